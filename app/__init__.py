@@ -1,0 +1,1 @@
+"""The HPINN prediction service (FastAPI). Imports hpinn; hpinn never imports app."""

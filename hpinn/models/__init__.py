@@ -1,0 +1,1 @@
+"""Sub-package; see docs/architecture.md."""
