@@ -1,13 +1,15 @@
 """The ``hpinn`` command line: a thin shell around the library and the service.
 
-Each sub-module registers its own commands; this module only assembles them.
+Each sub-module registers its own commands; this module only assembles them. The service
+commands (`serve`, `db`, `keys`, `worker`) are added by `app.cli`, the console script's entry
+point, so that the library never imports the web service.
 """
 
 from __future__ import annotations
 
 import typer
 
-from hpinn.cli import db, evaluate, keys, reproduce, serve, simulate, train
+from hpinn.cli import evaluate, reproduce, simulate, train
 
 __all__ = ["app", "main"]
 
@@ -19,7 +21,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-for _module in (simulate, train, evaluate, reproduce, serve, db, keys):
+for _module in (simulate, train, evaluate, reproduce):
     _module.register(app)
 
 

@@ -1,9 +1,0 @@
-"""`hpinn db` (owned by the helper that builds it)."""
-
-from __future__ import annotations
-
-import typer
-
-
-def register(app: typer.Typer) -> None:
-    """Add this module's commands to ``app``."""
