@@ -1,0 +1,393 @@
+"""Inference: a checkpoint -> load predictions for windows of a dig cycle.
+
+`Predictor` wraps a model loaded by `hpinn.checkpoint.load_checkpoint`. Windows of any
+lengths (≥ 3 samples) and sampling intervals are validated, their missing derivatives are
+computed with `hpinn.physics.differentiate.differentiate` (central differences, as for
+dataset files), and all windows go through **one** forward pass: they are padded at the
+end to the longest window and described by a mask, so the model is called once per
+`Predictor.predict` call, whatever the number of windows.
+
+Windows that do not start at the start of the dig cycle
+--------------------------------------------------------
+The sequence models (``hpinn`` and ``lstm``) carry the digging history in an LSTM state
+that starts empty at the first sample *of the window*. A window cut from the middle of a
+cycle is therefore predicted as if the dipper had started digging at the window's first
+sample: the history-dependent parts (the loaded mass inside the learned mass matrix H and
+potential V, and the history term of F_n) only know the samples inside the window. The
+loaded mass before the window is unknown to the model and is effectively taken as the
+history the window itself implies. Expect the first samples of such a window, and the
+latent estimates (``loaded_mass``, ``normal_resistance``) throughout, to be less accurate
+than for a window that starts at the start of the cycle; send whole cycles (or windows
+from the cycle's start) when accuracy matters. The ``analytical`` model's swept-volume
+loaded mass likewise integrates only over the window. See docs/results.md.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch import nn
+
+from hpinn.checkpoint import LoadedCheckpoint, Manifest, load_checkpoint
+from hpinn.types import LoadPrediction, SequenceBatch
+
+__all__ = ["MIN_WINDOW_STEPS", "InputError", "Predictor", "WindowInput", "WindowPrediction"]
+
+MIN_WINDOW_STEPS = 3
+"""Fewest samples in a window: the central-difference derivatives need three."""
+
+FloatArray = npt.NDArray[np.float64]
+
+_REQUIRED = ("psi", "r", "depth")
+_DERIVATIVES = ("psi_dot", "r_dot", "psi_ddot", "r_ddot")
+_AUTOGRAD_KINDS = frozenset({"hpinn", "delan"})
+"""Kinds whose forward pass differentiates H and V with respect to q (autograd)."""
+
+
+class InputError(ValueError):
+    """A window is unusable. ``window``, ``field`` and ``index`` say where.
+
+    Attributes:
+        window: index of the window in the list given to `Predictor.predict`.
+        field: the offending field (``"psi"``, ``"dt"``, ...).
+        index: the offending sample index within the field, or None for the whole field.
+    """
+
+    def __init__(self, message: str, *, window: int, field: str, index: int | None = None):
+        super().__init__(message)
+        self.window = window
+        self.field = field
+        self.index = index
+
+
+@dataclass(frozen=True)
+class WindowInput:
+    """Contiguous samples of one dig cycle, uniformly sampled, in SI units.
+
+    Attributes:
+        psi: handle angle ψ from the downward vertical (rad), shape ``(T,)``.
+        r: handle extension r (m), ``(T,)``.
+        depth: depth of the teeth below the pile surface (m, ≥ 0), ``(T,)``.
+        dt: sampling interval (s, > 0).
+        psi_dot, r_dot, psi_ddot, r_ddot: optional derivatives (rad/s, m/s, rad/s², m/s²),
+            ``(T,)`` each; the missing ones are computed from ψ and r by central differences.
+    """
+
+    psi: npt.ArrayLike
+    r: npt.ArrayLike
+    depth: npt.ArrayLike
+    dt: float
+    psi_dot: npt.ArrayLike | None = None
+    r_dot: npt.ArrayLike | None = None
+    psi_ddot: npt.ArrayLike | None = None
+    r_ddot: npt.ArrayLike | None = None
+
+
+@dataclass(frozen=True)
+class WindowPrediction:
+    """Predicted loads for one window, one value per input sample (SI units).
+
+    Attributes:
+        hoist_force: hoist-rope tension (N).
+        crowd_force: crowd force along the handle (N).
+        tangential_resistance: F_t (N), or None for a model without it (``lstm``).
+        normal_resistance: F_n (N), or None.
+        kinetic_energy: T (J), or None.
+        potential_energy: V (J, model's own reference), or None.
+        loaded_mass: m_t (kg), or None.
+    """
+
+    hoist_force: FloatArray
+    crowd_force: FloatArray
+    tangential_resistance: FloatArray | None = None
+    normal_resistance: FloatArray | None = None
+    kinetic_energy: FloatArray | None = None
+    potential_energy: FloatArray | None = None
+    loaded_mass: FloatArray | None = None
+
+    @property
+    def steps(self) -> int:
+        return int(self.hoist_force.shape[0])
+
+    def to_dict(self) -> dict[str, list[float] | None]:
+        """JSON-ready dict: field -> list of floats (None where not estimated)."""
+        out: dict[str, list[float] | None] = {}
+        for name in _OUTPUTS:
+            value = getattr(self, name)
+            out[name] = None if value is None else value.tolist()
+        return out
+
+
+_OUTPUTS = (
+    "hoist_force",
+    "crowd_force",
+    "tangential_resistance",
+    "normal_resistance",
+    "kinetic_energy",
+    "potential_energy",
+    "loaded_mass",
+)
+
+
+@dataclass(frozen=True)
+class _Window:
+    """A validated window: float64 arrays, derivatives possibly still missing."""
+
+    arrays: dict[str, FloatArray]
+    dt: float
+    steps: int
+
+
+def _as_1d(value: npt.ArrayLike, *, window: int, field: str) -> FloatArray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(
+            f"window {window}: {field} must be an array of numbers ({exc})",
+            window=window,
+            field=field,
+        ) from exc
+    if arr.ndim != 1:
+        raise InputError(
+            f"window {window}: {field} must be 1-D, got shape {arr.shape}",
+            window=window,
+            field=field,
+        )
+    bad = np.flatnonzero(~np.isfinite(arr))
+    if bad.size:
+        i = int(bad[0])
+        raise InputError(
+            f"window {window}: {field}[{i}] is {arr[i]}; every value must be finite",
+            window=window,
+            field=field,
+            index=i,
+        )
+    return arr
+
+
+def _validate(w: WindowInput, window: int) -> _Window:
+    """Check one window; raises `InputError` naming the field and sample index."""
+    if not isinstance(w.dt, int | float) or not math.isfinite(w.dt) or w.dt <= 0:
+        raise InputError(
+            f"window {window}: dt must be a finite number of seconds > 0, got {w.dt!r}",
+            window=window,
+            field="dt",
+        )
+    arrays: dict[str, FloatArray] = {}
+    for name in _REQUIRED + _DERIVATIVES:
+        value = getattr(w, name)
+        if value is None:
+            continue
+        arrays[name] = _as_1d(value, window=window, field=name)
+    steps = arrays["psi"].shape[0]
+    for name, arr in arrays.items():
+        if arr.shape[0] != steps:
+            raise InputError(
+                f"window {window}: {name} has {arr.shape[0]} samples but psi has {steps}; "
+                "every array of a window must have the same length",
+                window=window,
+                field=name,
+            )
+    if steps < MIN_WINDOW_STEPS:
+        raise InputError(
+            f"window {window}: psi has {steps} samples; a window needs at least "
+            f"{MIN_WINDOW_STEPS} (central differences)",
+            window=window,
+            field="psi",
+        )
+    negative = np.flatnonzero(arrays["depth"] < 0)
+    if negative.size:
+        i = int(negative[0])
+        raise InputError(
+            f"window {window}: depth[{i}] = {arrays['depth'][i]} m is negative; depth is the "
+            "depth of the teeth below the pile surface, 0 out of the pile",
+            window=window,
+            field="depth",
+            index=i,
+        )
+    return _Window(arrays=arrays, dt=float(w.dt), steps=steps)
+
+
+_DERIVATIVE_SOURCES = (
+    ("psi_dot", "psi", 1),
+    ("r_dot", "r", 1),
+    ("psi_ddot", "psi", 2),
+    ("r_ddot", "r", 2),
+)
+
+
+def _complete_derivatives(windows: Sequence[_Window]) -> list[dict[str, FloatArray]]:
+    """Fill missing derivatives, one batched call per (length, dt, derivative) group."""
+    done: list[dict[str, FloatArray]] = [dict(w.arrays) for w in windows]
+    groups: dict[tuple[int, float, str], list[int]] = {}
+    for i, w in enumerate(windows):
+        for target, _, _ in _DERIVATIVE_SOURCES:
+            if target not in w.arrays:
+                groups.setdefault((w.steps, w.dt, target), []).append(i)
+    if not groups:
+        return done
+    from hpinn.physics.differentiate import differentiate
+
+    spec = {target: (source, order) for target, source, order in _DERIVATIVE_SOURCES}
+    for (_, dt, target), members in groups.items():
+        source, order = spec[target]
+        x = torch.from_numpy(np.stack([windows[i].arrays[source] for i in members]))
+        d = differentiate(x, dt, dim=-1, order=order).numpy()
+        for row, i in enumerate(members):
+            done[i][target] = np.ascontiguousarray(d[row], dtype=np.float64)
+    return done
+
+
+def _make_batch(windows: Sequence[_Window], dtype: torch.dtype) -> SequenceBatch:
+    """Pad the validated, completed windows into one `SequenceBatch` (mask on real samples)."""
+    full = _complete_derivatives(windows)
+    b = len(windows)
+    t = max(w.steps for w in windows)
+    buf = np.zeros((7, b, t), dtype=np.float64)
+    mask = np.zeros((b, t), dtype=bool)
+    names = ("psi", "r", "psi_dot", "r_dot", "psi_ddot", "r_ddot", "depth")
+    for i, (w, arrays) in enumerate(zip(windows, full, strict=True)):
+        for k, name in enumerate(names):
+            buf[k, i, : w.steps] = arrays[name]
+        # end padding repeats the last sample (zero velocity would be a different motion);
+        # padded steps are masked and must not influence real ones (causal models).
+        if w.steps < t:
+            buf[:, i, w.steps :] = buf[:, i, w.steps - 1 : w.steps]
+        mask[i, : w.steps] = True
+    tensors = torch.from_numpy(buf).to(dtype)
+    return SequenceBatch(
+        q=torch.stack([tensors[0], tensors[1]], dim=-1),
+        qd=torch.stack([tensors[2], tensors[3]], dim=-1),
+        qdd=torch.stack([tensors[4], tensors[5]], dim=-1),
+        depth=tensors[6],
+        dt=torch.tensor([w.dt for w in windows], dtype=dtype),
+        mask=torch.from_numpy(mask),
+    )
+
+
+def _model_dtype(model: nn.Module) -> torch.dtype:
+    for p in model.parameters():
+        return p.dtype
+    for buf in model.buffers():
+        if buf.is_floating_point():
+            return buf.dtype
+    return torch.float32
+
+
+class Predictor:
+    """Predicts hoist/crowd forces and latent loads for windows with one loaded model.
+
+    Create it with `Predictor.from_checkpoint`. Thread-compatible for reading (the model is
+    in eval mode and not modified), but one `predict` call at a time per instance is the
+    simplest contract for a server (torch already parallelises a call).
+
+    Attributes:
+        manifest: the checkpoint's validated manifest.
+        model: the loaded model (eval mode).
+        kind: the model kind.
+        path: the checkpoint directory, or None when built from a model in memory.
+    """
+
+    def __init__(self, model: nn.Module, manifest: Manifest, *, path: Path | None = None) -> None:
+        self.model = model.eval()
+        self.manifest = manifest
+        self.kind = manifest.kind
+        self.path = path
+        self._dtype = _model_dtype(model)
+        self._needs_autograd = self.kind in _AUTOGRAD_KINDS
+
+    @classmethod
+    def from_checkpoint(
+        cls, path: str | os.PathLike[str], *, threads: int | None = None
+    ) -> Predictor:
+        """Load and verify the checkpoint at ``path`` (sha256 checked) and wrap it.
+
+        Args:
+            path: checkpoint directory.
+            threads: if given, ``torch.set_num_threads(threads)`` (process-wide).
+        """
+        if threads is not None:
+            torch.set_num_threads(threads)
+        loaded: LoadedCheckpoint = load_checkpoint(path)
+        return cls(loaded.model, loaded.manifest, path=loaded.path)
+
+    def warmup(self, steps: int = 120, windows: int = 2) -> None:
+        """Run a forward pass on synthetic windows so that the first real call is fast.
+
+        The windows are plausible for the checkpoint's shovel (handle extension from its
+        ``handle_length``), but any finite input would do.
+        """
+        length = float(self.manifest.shovel.get("handle_length", 1.0))
+        t = np.linspace(0.0, 1.0, steps)
+        w = WindowInput(
+            psi=0.3 + 0.5 * t,
+            r=length * (0.6 + 0.2 * t),
+            depth=np.maximum(0.0, np.sin(np.pi * t)) * 0.1 * length,
+            dt=0.1,
+        )
+        self.predict([w] * windows)
+
+    def _forward(self, batch: SequenceBatch, material: Any) -> LoadPrediction:
+        if self._needs_autograd:
+            # ∂H/∂q, ∂V/∂q need autograd inside the model; no graph is kept for parameters.
+            with torch.no_grad():
+                return self.model(batch, material)
+        with torch.inference_mode():
+            return self.model(batch, material)
+
+    def predict(
+        self, windows: Sequence[WindowInput], material: Any = None
+    ) -> list[WindowPrediction]:
+        """Predict every window in one vectorised forward pass.
+
+        Args:
+            windows: the windows (any lengths ≥ 3, any dt); see the module docstring for
+                windows that do not start at the dig cycle's start.
+            material: optional ``MaterialConfig`` overriding the checkpoint's material in
+                the McKyes tangential resistance (models without physics ignore it).
+
+        Returns:
+            One `WindowPrediction` per window, each as long as its window.
+
+        Raises:
+            InputError: a non-finite value, arrays of different lengths, fewer than 3
+                samples, a bad dt or a negative depth, naming window, field and index.
+        """
+        if len(windows) == 0:
+            return []
+        valid = [_validate(w, i) for i, w in enumerate(windows)]
+        batch = _make_batch(valid, self._dtype)
+        pred = self._forward(batch, material)
+        arrays: dict[str, FloatArray | None] = {}
+        for name in _OUTPUTS:
+            value = getattr(pred, name)
+            arrays[name] = None if value is None else value.detach().double().numpy()
+        out: list[WindowPrediction] = []
+        for i, w in enumerate(valid):
+
+            def cut(name: str, row: int = i, n: int = w.steps) -> FloatArray | None:
+                a = arrays[name]
+                return None if a is None else a[row, :n].copy()
+
+            hoist, crowd = cut("hoist_force"), cut("crowd_force")
+            assert hoist is not None and crowd is not None  # LoadPrediction requires them
+            out.append(
+                WindowPrediction(
+                    hoist_force=hoist,
+                    crowd_force=crowd,
+                    tangential_resistance=cut("tangential_resistance"),
+                    normal_resistance=cut("normal_resistance"),
+                    kinetic_energy=cut("kinetic_energy"),
+                    potential_energy=cut("potential_energy"),
+                    loaded_mass=cut("loaded_mass"),
+                )
+            )
+        return out
