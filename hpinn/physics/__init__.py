@@ -1,1 +1,91 @@
-"""Sub-package; see docs/architecture.md."""
+"""Physics of the electric cable shovel: pure, typed, batched torch functions (no nn.Module).
+
+Modules: ``config`` (shovel and material files), ``kinematics``, ``dynamics`` (DESIGN §2,
+Eq. 17), ``soil`` (McKyes trial wedge, Eqs. 2-5), ``differentiate`` (central-difference
+differentiator), ``energy`` (power balance with a growing load), ``loading`` (loaded mass from
+the swept volume). See docs/physics.md for the equations as implemented.
+"""
+
+from hpinn.physics.config import (
+    SHIPPED_MATERIALS,
+    SHIPPED_SHOVELS,
+    ConfigError,
+    MaterialConfig,
+    ShovelConfig,
+    load_material,
+    load_shovel,
+)
+from hpinn.physics.dynamics import (
+    MotorForces,
+    ShovelMasses,
+    coriolis,
+    gravity_torque,
+    inertia_about_o,
+    inertia_derivative,
+    inverse_dynamics,
+    kinetic_energy,
+    load_gain_force,
+    mass_matrix,
+    mass_matrix_load_derivative,
+    motor_forces_from_generalized,
+    motor_forces_from_motion,
+    motor_generalized_force,
+    potential_energy,
+    resistance_generalized_force,
+)
+from hpinn.physics.kinematics import (
+    Joints,
+    VelocityFrame,
+    bail_point,
+    handle_direction,
+    handle_normal,
+    joints_from_tip,
+    point_generalized_force,
+    point_jacobian,
+    rope_angle,
+    rope_direction,
+    tip_jacobian,
+    tip_position,
+    tip_velocity,
+    velocity_frame,
+)
+
+__all__ = [
+    "SHIPPED_MATERIALS",
+    "SHIPPED_SHOVELS",
+    "ConfigError",
+    "Joints",
+    "MaterialConfig",
+    "MotorForces",
+    "ShovelConfig",
+    "ShovelMasses",
+    "VelocityFrame",
+    "bail_point",
+    "coriolis",
+    "gravity_torque",
+    "handle_direction",
+    "handle_normal",
+    "inertia_about_o",
+    "inertia_derivative",
+    "inverse_dynamics",
+    "joints_from_tip",
+    "kinetic_energy",
+    "load_gain_force",
+    "load_material",
+    "load_shovel",
+    "mass_matrix",
+    "mass_matrix_load_derivative",
+    "motor_forces_from_generalized",
+    "motor_forces_from_motion",
+    "motor_generalized_force",
+    "point_generalized_force",
+    "point_jacobian",
+    "potential_energy",
+    "resistance_generalized_force",
+    "rope_angle",
+    "rope_direction",
+    "tip_jacobian",
+    "tip_position",
+    "tip_velocity",
+    "velocity_frame",
+]

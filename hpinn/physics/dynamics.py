@@ -1,0 +1,392 @@
+"""Rigid-body dynamics of the 2-DOF shovel front end with a growing load (DESIGN §2, Eq. 17).
+
+Model (DESIGN §2): the handle is a uniform rod of mass m_b (kg) and length L_b (m) spanning
+[r − L_b, r] along u(ψ); the dipper with its load is a uniform rod of mass m_d = m_0 + m_t (kg)
+and length L_d (m) spanning [r, r + L_d]. Gravity (0, −g), g in m/s². Joint vector
+q = [ψ (rad), r (m)], q̇ = [ψ̇ (rad/s), ṙ (m/s)], q̈ = [ψ̈ (rad/s²), r̈ (m/s²)].
+
+    T = ½ [(m_b + m_d) ṙ² + I_O(r) ψ̇²]                                           (J)
+    I_O = m_b (r² − L_b r + L_b²/3) + m_d (r² + L_d r + L_d²/3)                   (kg·m²)
+    I_O′ = ∂I_O/∂r = 2 (m_b + m_d) r − (m_b L_b − m_d L_d)  (erratum 4 fixed)     (kg·m)
+    V = −g cos ψ [m_b (r − L_b/2) + m_d (r + L_d/2)]                               (J)
+
+Lagrange with a growing load (material joins the dipper at rest), DESIGN §2:
+
+    Q = d/dt(∂T/∂q̇) − ∂T/∂q + ∂V/∂q = M q̈ + c(q, q̇) + g(q) + ṁ_d (∂M/∂m_d) q̇
+
+with M = diag(I_O, m_b + m_d) (diagonal: the cross term of T vanishes because ṗ·ṗ of a point on
+the handle axis is ṙ² + s² ψ̇²), c = [I_O′ ṙ ψ̇, −½ I_O′ ψ̇²], g = ∂V/∂q =
+[g sin ψ (m_b (r − L_b/2) + m_d (r + L_d/2)), −(m_b + m_d) g cos ψ] and
+∂M/∂m_d = diag(r² + L_d r + L_d²/3, 1). Q is [Q_ψ (N·m), Q_r (N)].
+
+External forces (DESIGN §2, erratum 5): hoist tension F_r along the rope e at the bail point
+(s = r, ∂s/∂r = 1); crowd F_h along +u through O (Q = [0, F_h]); resistance
+F_res = −F_t v̂ + F_n n̂ at the tip (s = r + L_d, ∂s/∂r = 1).
+
+All functions broadcast over leading dims, work in float32/float64 and are differentiable.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from hpinn.physics._tensor import stack_pair
+from hpinn.physics.config import ShovelConfig
+from hpinn.physics.kinematics import (
+    VELOCITY_EPS,
+    handle_direction,
+    handle_normal,
+    point_generalized_force,
+    rope_direction,
+    tip_velocity,
+    velocity_frame,
+)
+
+__all__ = [
+    "MotorForces",
+    "ShovelMasses",
+    "coriolis",
+    "gravity_torque",
+    "inertia_about_o",
+    "inertia_derivative",
+    "inverse_dynamics",
+    "kinetic_energy",
+    "load_gain_force",
+    "mass_matrix",
+    "mass_matrix_load_derivative",
+    "motor_forces_from_generalized",
+    "motor_forces_from_motion",
+    "motor_generalized_force",
+    "potential_energy",
+    "resistance_generalized_force",
+]
+
+Scalar = float | Tensor
+
+
+@dataclass(frozen=True)
+class ShovelMasses:
+    """Inertial parameters of the two bodies (DESIGN §2).
+
+    Attributes:
+        handle_mass: m_b (kg).
+        handle_length: L_b (m).
+        dipper_mass: m_d = m_0 + m_t, total mass of dipper and load (kg); a float or a tensor
+            that broadcasts with the joint tensors' leading dims (e.g. ``(B, T)``).
+        dipper_length: L_d (m).
+        gravity: g (m/s²).
+    """
+
+    handle_mass: Scalar
+    handle_length: Scalar
+    dipper_mass: Scalar
+    dipper_length: Scalar
+    gravity: Scalar = 9.81
+
+    @classmethod
+    def from_config(cls, shovel: ShovelConfig, loaded_mass: Scalar = 0.0) -> ShovelMasses:
+        """Masses of ``shovel`` carrying ``loaded_mass`` m_t (kg): m_d = m_0 + m_t."""
+        return cls(
+            handle_mass=shovel.handle_mass,
+            handle_length=shovel.handle_length,
+            dipper_mass=shovel.dipper_mass + loaded_mass,
+            dipper_length=shovel.dipper_length,
+            gravity=shovel.gravity,
+        )
+
+
+class MotorForces(NamedTuple):
+    """Hoist-rope tension ``hoist`` (F_r, N) and crowd force ``crowd`` (F_h, N), ``(...)``."""
+
+    hoist: Tensor
+    crowd: Tensor
+
+
+def _split(q: Tensor) -> tuple[Tensor, Tensor]:
+    return q[..., 0], q[..., 1]
+
+
+def inertia_about_o(r: Tensor, m_b: Scalar, L_b: Scalar, m_d: Scalar, L_d: Scalar) -> Tensor:
+    """Moment of inertia about O (DESIGN §2).
+
+    I_O = m_b (r² − L_b r + L_b²/3) + m_d (r² + L_d r + L_d²/3)
+
+    Args:
+        r: handle extension (m); m_b, m_d: handle and dipper(+load) masses (kg);
+        L_b, L_d: handle and dipper lengths (m).
+
+    Returns:
+        I_O (kg·m²), broadcast shape.
+    """
+    return m_b * (r * r - L_b * r + L_b * L_b / 3.0) + m_d * (r * r + L_d * r + L_d * L_d / 3.0)
+
+
+def inertia_derivative(r: Tensor, m_b: Scalar, L_b: Scalar, m_d: Scalar, L_d: Scalar) -> Tensor:
+    """I_O′ = ∂I_O/∂r = 2(m_b + m_d) r − (m_b L_b − m_d L_d) (kg·m); Eq. 17 with erratum 4."""
+    return 2.0 * (m_b + m_d) * r - (m_b * L_b - m_d * L_d)
+
+
+def mass_matrix(r: Tensor, m_b: Scalar, L_b: Scalar, m_d: Scalar, L_d: Scalar) -> Tensor:
+    """Mass matrix M(q) = diag(I_O(r), m_b + m_d) (DESIGN §2).
+
+    Args:
+        r: handle extension (m), ``(...)``; masses in kg, lengths in m.
+
+    Returns:
+        M, ``(..., 2, 2)``: M_ψψ in kg·m², M_rr in kg, off-diagonals 0.
+    """
+    i_o = inertia_about_o(r, m_b, L_b, m_d, L_d)
+    m = torch.zeros_like(i_o) + (m_b + m_d)
+    zero = torch.zeros_like(i_o)
+    return torch.stack([torch.stack([i_o, zero], -1), torch.stack([zero, m], -1)], -2)
+
+
+def mass_matrix_load_derivative(r: Tensor, L_d: Scalar) -> Tensor:
+    """∂M/∂m_d = diag(r² + L_d r + L_d²/3, 1), ``(..., 2, 2)`` (m², 1): the load's share of M."""
+    a = r * r + L_d * r + L_d * L_d / 3.0
+    zero = torch.zeros_like(a)
+    return torch.stack([torch.stack([a, zero], -1), torch.stack([zero, zero + 1.0], -1)], -2)
+
+
+def coriolis(q: Tensor, qd: Tensor, masses: ShovelMasses) -> Tensor:
+    """Coriolis and centripetal term c(q, q̇) = [I_O′ ṙ ψ̇, −½ I_O′ ψ̇²] (DESIGN §2, Eq. 17).
+
+    Equals Ṁ q̇ − ½ ∂(q̇ᵀ M q̇)/∂q at constant load.
+
+    Args:
+        q: ``(..., 2)`` [ψ (rad), r (m)]; qd: ``(..., 2)`` [ψ̇ (rad/s), ṙ (m/s)].
+
+    Returns:
+        c, ``(..., 2)`` [N·m, N].
+    """
+    _, r = _split(q)
+    psi_dot, r_dot = _split(qd)
+    m = masses
+    di = inertia_derivative(r, m.handle_mass, m.handle_length, m.dipper_mass, m.dipper_length)
+    return torch.stack([di * r_dot * psi_dot, -0.5 * di * psi_dot * psi_dot], dim=-1)
+
+
+def gravity_torque(q: Tensor, masses: ShovelMasses) -> Tensor:
+    """Gravity term g(q) = ∂V/∂q (DESIGN §2).
+
+    g = [g sin ψ (m_b (r − L_b/2) + m_d (r + L_d/2)), −(m_b + m_d) g cos ψ].
+
+    Args:
+        q: ``(..., 2)`` [ψ (rad), r (m)].
+
+    Returns:
+        ``(..., 2)`` [N·m, N].
+    """
+    psi, r = _split(q)
+    m = masses
+    moment = m.handle_mass * (r - m.handle_length / 2.0) + m.dipper_mass * (
+        r + m.dipper_length / 2.0
+    )
+    g_psi = m.gravity * torch.sin(psi) * moment
+    g_r = -(m.handle_mass + m.dipper_mass) * m.gravity * torch.cos(psi)
+    return stack_pair(g_psi, g_r)
+
+
+def kinetic_energy(q: Tensor, qd: Tensor, masses: ShovelMasses) -> Tensor:
+    """T = ½ [(m_b + m_d) ṙ² + I_O(r) ψ̇²] (J) (DESIGN §2); ``(...)``."""
+    _, r = _split(q)
+    psi_dot, r_dot = _split(qd)
+    m = masses
+    i_o = inertia_about_o(r, m.handle_mass, m.handle_length, m.dipper_mass, m.dipper_length)
+    return 0.5 * ((m.handle_mass + m.dipper_mass) * r_dot * r_dot + i_o * psi_dot * psi_dot)
+
+
+def potential_energy(q: Tensor, masses: ShovelMasses) -> Tensor:
+    """V = −g cos ψ [m_b (r − L_b/2) + m_d (r + L_d/2)] (J), zero at the height of O (DESIGN §2)."""
+    psi, r = _split(q)
+    m = masses
+    moment = m.handle_mass * (r - m.handle_length / 2.0) + m.dipper_mass * (
+        r + m.dipper_length / 2.0
+    )
+    return -m.gravity * torch.cos(psi) * moment
+
+
+def load_gain_force(q: Tensor, qd: Tensor, masses: ShovelMasses, m_d_dot: Scalar) -> Tensor:
+    """Growing-load term of d/dt(∂T/∂q̇): ṁ_d (∂M/∂m_d) q̇ = ṁ_d [(r² + L_d r + L_d²/3) ψ̇, ṙ].
+
+    Args:
+        q, qd: ``(..., 2)`` joint positions and velocities; m_d_dot: ṁ_d = ṁ_t (kg/s).
+
+    Returns:
+        ``(..., 2)`` [N·m, N].
+    """
+    _, r = _split(q)
+    psi_dot, r_dot = _split(qd)
+    L_d = masses.dipper_length
+    a = r * r + L_d * r + L_d * L_d / 3.0
+    q_psi = m_d_dot * a * psi_dot
+    q_r = m_d_dot * r_dot
+    return stack_pair(q_psi, q_r)
+
+
+def inverse_dynamics(
+    q: Tensor, qd: Tensor, qdd: Tensor, masses: ShovelMasses, m_d_dot: Scalar | None = None
+) -> Tensor:
+    """Generalised force required by a motion (DESIGN §2, Eq. 17 with errata 4-5).
+
+    Q = M(q) q̈ + c(q, q̇) + g(q) + ṁ_d (∂M/∂m_d) q̇, i.e. d/dt(∂T/∂q̇) − ∂T/∂q + ∂V/∂q with the
+    total derivative including the load growth ṁ_d (material joins the dipper at rest).
+    Q is the sum of all external generalised forces: motors plus resistance.
+
+    Args:
+        q: ``(..., 2)`` [ψ (rad), r (m)]; qd: [ψ̇ (rad/s), ṙ (m/s)]; qdd: [ψ̈ (rad/s²), r̈ (m/s²)].
+        masses: :class:`ShovelMasses` with m_d = m_0 + m_t (kg).
+        m_d_dot: ṁ_t (kg/s); None or 0 for a constant load.
+
+    Returns:
+        Q, ``(..., 2)`` [Q_ψ (N·m), Q_r (N)].
+    """
+    _, r = _split(q)
+    psi_ddot, r_ddot = _split(qdd)
+    m = masses
+    i_o = inertia_about_o(r, m.handle_mass, m.handle_length, m.dipper_mass, m.dipper_length)
+    inertial = stack_pair(i_o * psi_ddot, (m.handle_mass + m.dipper_mass) * r_ddot)
+    out = inertial + coriolis(q, qd, masses) + gravity_torque(q, masses)
+    if m_d_dot is not None:
+        out = out + load_gain_force(q, qd, masses, m_d_dot)
+    return out
+
+
+def resistance_generalized_force(
+    q: Tensor,
+    qd: Tensor,
+    tangential: Tensor,
+    normal: Tensor,
+    dipper_length: Scalar,
+    eps: float = VELOCITY_EPS,
+) -> Tensor:
+    """Generalised force of the digging resistance F_res = −F_t v̂ + F_n n̂ at the tip (DESIGN §2).
+
+    v̂ is the unit tip velocity, n̂ = v̂ rotated +90°
+    (:func:`~hpinn.physics.kinematics.velocity_frame`); the point of action is the tip,
+    s = r + L_d, ∂s/∂r = 1, so
+    Q_res = [(r + L_d) n·F_res, u·F_res]. Its power Q_res·q̇ = −F_t |v| (F_n does no work).
+
+    Args:
+        q, qd: ``(..., 2)`` joint positions and velocities.
+        tangential: F_t (N), ``(...)``, ≥ 0 opposes the motion.
+        normal: F_n (N), ``(...)``.
+        dipper_length: L_d (m).
+        eps: velocity regulariser of v̂ (m/s).
+
+    Returns:
+        ``(..., 2)`` [N·m, N].
+    """
+    psi, r = _split(q)
+    psi_dot, r_dot = _split(qd)
+    v = tip_velocity(psi, r, psi_dot, r_dot, dipper_length)
+    frame = velocity_frame(v, eps)
+    force = -tangential.unsqueeze(-1) * frame.v_hat + normal.unsqueeze(-1) * frame.n_hat
+    return point_generalized_force(psi, r + dipper_length, 1.0, force)
+
+
+def motor_generalized_force(
+    q: Tensor, hoist: Tensor, crowd: Tensor, sheave: tuple[Scalar, Scalar]
+) -> Tensor:
+    """Generalised force of the hoist and crowd motors (DESIGN §2).
+
+    Hoist tension F_r acts along e = (S − P_b)/|S − P_b| at the bail point (s = r, ∂s/∂r = 1);
+    crowd F_h acts along +u through O (s = 0, ∂s/∂r = 1):
+
+        Q_M = [r (n·e) F_r, (u·e) F_r + F_h] = [F_r r sin ϑ, F_h − F_r cos ϑ]   (Eq. 17)
+
+    Args:
+        q: ``(..., 2)`` [ψ (rad), r (m)].
+        hoist: F_r (N), ``(...)``; crowd: F_h (N), ``(...)``.
+        sheave: (S_x, S_y), the boom-point sheave relative to O (m).
+
+    Returns:
+        Q_M, ``(..., 2)`` [N·m, N].
+    """
+    psi, r = _split(q)
+    e = rope_direction(psi, r, sheave[0], sheave[1])
+    q_hoist = point_generalized_force(psi, r, 1.0, hoist.unsqueeze(-1) * e)
+    u = handle_direction(psi)
+    q_crowd = point_generalized_force(psi, torch.zeros_like(r), 1.0, crowd.unsqueeze(-1) * u)
+    return q_hoist + q_crowd
+
+
+def motor_forces_from_generalized(
+    q: Tensor,
+    q_motor: Tensor,
+    sheave: tuple[Scalar, Scalar],
+    *,
+    min_sin_rope_angle: float = 1e-6,
+) -> MotorForces:
+    """Invert :func:`motor_generalized_force`: hoist and crowd from Q_M (a 2×2 triangular solve).
+
+    F_r = Q_M,ψ / (r n·e),  F_h = Q_M,r − (u·e) F_r.
+
+    Args:
+        q: ``(..., 2)`` [ψ (rad), r (m)].
+        q_motor: Q_M = Q − Q_res, ``(..., 2)`` [N·m, N].
+        sheave: (S_x, S_y) relative to O (m).
+        min_sin_rope_angle: smallest admissible |r n·e| / |r| = |sin ϑ| (dimensionless).
+
+    Returns:
+        :class:`MotorForces` (N).
+
+    Raises:
+        ValueError: where the rope is (nearly) parallel to the handle (|sin ϑ| below
+            ``min_sin_rope_angle``) or r = 0: the hoist then has no lever on ψ and F_r is
+            undefined. Keep the motion away from that configuration.
+    """
+    psi, r = _split(q)
+    e = rope_direction(psi, r, sheave[0], sheave[1])
+    sin_theta = (handle_normal(psi) * e).sum(-1)
+    cos_part = (handle_direction(psi) * e).sum(-1)
+    lever = r * sin_theta
+    bad = (sin_theta.abs() < min_sin_rope_angle) | (r == 0)
+    if bool(bad.any()):
+        index = tuple(int(i) for i in torch.nonzero(bad)[0].tolist())
+        raise ValueError(
+            "motor_forces_from_generalized: the hoist rope is parallel to the handle (|sin ϑ| < "
+            f"min_sin_rope_angle={min_sin_rope_angle:g}) or r = 0 at index {index} "
+            f"(psi={float(psi[index]):.6g} rad, r={float(r[index]):.6g} m): the hoist force "
+            "is undefined there; keep the motion away from the line O-S"
+        )
+    hoist = q_motor[..., 0] / lever
+    crowd = q_motor[..., 1] - cos_part * hoist
+    return MotorForces(hoist=hoist, crowd=crowd)
+
+
+def motor_forces_from_motion(
+    q: Tensor,
+    qd: Tensor,
+    qdd: Tensor,
+    masses: ShovelMasses,
+    sheave: tuple[Scalar, Scalar],
+    tangential: Tensor,
+    normal: Tensor,
+    m_d_dot: Scalar | None = None,
+    *,
+    eps: float = VELOCITY_EPS,
+) -> MotorForces:
+    """Hoist and crowd forces that produce a motion against a resistance (Eq. 17, DESIGN §2).
+
+    Q_M = inverse_dynamics(q, q̇, q̈) − Q_res(F_t, F_n), then the 2×2 solve of
+    :func:`motor_forces_from_generalized`.
+
+    Args:
+        q, qd, qdd: ``(..., 2)`` joint positions, velocities, accelerations (SI).
+        masses: :class:`ShovelMasses` (m_d may vary along the leading dims).
+        sheave: (S_x, S_y) relative to O (m).
+        tangential, normal: F_t, F_n (N), ``(...)``.
+        m_d_dot: ṁ_t (kg/s), None for a constant load.
+        eps: velocity regulariser of v̂ (m/s).
+
+    Returns:
+        :class:`MotorForces` (N).
+    """
+    total = inverse_dynamics(q, qd, qdd, masses, m_d_dot)
+    q_res = resistance_generalized_force(q, qd, tangential, normal, masses.dipper_length, eps)
+    return motor_forces_from_generalized(q, total - q_res, sheave)
