@@ -39,7 +39,14 @@ from torch import nn
 from hpinn.checkpoint import LoadedCheckpoint, Manifest, load_checkpoint
 from hpinn.types import LoadPrediction, SequenceBatch
 
-__all__ = ["MIN_WINDOW_STEPS", "InputError", "Predictor", "WindowInput", "WindowPrediction"]
+__all__ = [
+    "MIN_WINDOW_STEPS",
+    "InputError",
+    "Predictor",
+    "WindowInput",
+    "WindowPrediction",
+    "model_forward",
+]
 
 MIN_WINDOW_STEPS = 3
 """Fewest samples in a window: the central-difference derivatives need three."""
@@ -273,6 +280,31 @@ def _make_batch(windows: Sequence[_Window], dtype: torch.dtype) -> SequenceBatch
     )
 
 
+def model_forward(
+    model: nn.Module, batch: SequenceBatch, material: Any = None, *, kind: str | None = None
+) -> LoadPrediction:
+    """One forward pass without building a graph through the parameters.
+
+    Models that differentiate H and V with respect to q (kinds ``hpinn`` and ``delan``) run
+    under ``torch.no_grad`` so that their own ``torch.enable_grad`` blocks still work; the
+    others run under ``torch.inference_mode``.
+
+    Args:
+        model: the model (``forward(batch, material) -> LoadPrediction``).
+        batch: the input batch.
+        material: optional material override passed to the model.
+        kind: the model kind; default ``model.kind``.
+    """
+    k = kind if kind is not None else str(getattr(model, "kind", ""))
+    if k in _AUTOGRAD_KINDS:
+        with torch.no_grad():
+            out: LoadPrediction = model(batch, material)
+            return out
+    with torch.inference_mode():
+        out = model(batch, material)
+        return out
+
+
 def _model_dtype(model: nn.Module) -> torch.dtype:
     for p in model.parameters():
         return p.dtype
@@ -302,7 +334,6 @@ class Predictor:
         self.kind = manifest.kind
         self.path = path
         self._dtype = _model_dtype(model)
-        self._needs_autograd = self.kind in _AUTOGRAD_KINDS
 
     @classmethod
     def from_checkpoint(
@@ -335,14 +366,6 @@ class Predictor:
         )
         self.predict([w] * windows)
 
-    def _forward(self, batch: SequenceBatch, material: Any) -> LoadPrediction:
-        if self._needs_autograd:
-            # ∂H/∂q, ∂V/∂q need autograd inside the model; no graph is kept for parameters.
-            with torch.no_grad():
-                return self.model(batch, material)
-        with torch.inference_mode():
-            return self.model(batch, material)
-
     def predict(
         self, windows: Sequence[WindowInput], material: Any = None
     ) -> list[WindowPrediction]:
@@ -365,7 +388,7 @@ class Predictor:
             return []
         valid = [_validate(w, i) for i, w in enumerate(windows)]
         batch = _make_batch(valid, self._dtype)
-        pred = self._forward(batch, material)
+        pred = model_forward(self.model, batch, material, kind=self.kind)
         arrays: dict[str, FloatArray | None] = {}
         for name in _OUTPUTS:
             value = getattr(pred, name)
