@@ -1,0 +1,186 @@
+"""Database engine, sessions and the declarative base shared by every ORM module.
+
+* :class:`Base` is the one ``DeclarativeBase`` of the service; its metadata carries a naming
+  convention so that constraint names are identical on SQLite and PostgreSQL (and in Alembic).
+* :func:`make_engine` and :func:`make_session_factory` are factories: nothing connects at import.
+  SQLite gets foreign keys on, WAL journaling and a busy timeout; ``postgresql://`` URLs use
+  psycopg 3.
+* :func:`session_scope` commits on success and rolls back on error; callbacks registered with
+  :func:`on_rollback` (e.g. "delete the files I just wrote") run when the transaction rolls back,
+  so that files and rows are stored together or not at all.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import DateTime, Engine, MetaData, create_engine, event
+from sqlalchemy.engine import Dialect, make_url
+from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
+from sqlalchemy.types import TypeDecorator
+
+__all__ = [
+    "Base",
+    "UTCDateTime",
+    "commit",
+    "make_engine",
+    "make_session_factory",
+    "on_rollback",
+    "rollback",
+    "session_scope",
+    "utcnow",
+]
+
+_log = logging.getLogger("hpinn.service.db")
+
+NAMING_CONVENTION = {
+    "ix": "ix_%(table_name)s_%(column_0_N_name)s",
+    "uq": "uq_%(table_name)s_%(column_0_N_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+_ROLLBACK_KEY = "hpinn_on_rollback"
+
+
+class Base(DeclarativeBase):
+    """Declarative base of every ORM model of the service (keys, registry, predictions, ...)."""
+
+    metadata = MetaData(naming_convention=NAMING_CONVENTION)
+
+
+def utcnow() -> datetime:
+    """The current time as a timezone-aware UTC datetime."""
+    return datetime.now(UTC)
+
+
+class UTCDateTime(TypeDecorator[datetime]):
+    """A timezone-aware UTC timestamp on every engine.
+
+    PostgreSQL stores ``timestamptz``; SQLite stores text without an offset, so values are
+    converted to UTC on the way in and tagged UTC on the way out. Naive datetimes are refused.
+    """
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect: Dialect) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            raise ValueError("UTCDateTime needs a timezone-aware datetime (use app.core.db.utcnow)")
+        value = value.astimezone(UTC)
+        return value.replace(tzinfo=None) if dialect.name == "sqlite" else value
+
+    def process_result_value(self, value: datetime | None, dialect: Dialect) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            return value.replace(tzinfo=UTC)
+        return value.astimezone(UTC)
+
+
+def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
+    cursor = dbapi_connection.cursor()
+    try:
+        cursor.execute("PRAGMA foreign_keys=ON")
+        cursor.execute("PRAGMA busy_timeout=30000")
+        cursor.execute("PRAGMA journal_mode=WAL")
+        cursor.execute("PRAGMA synchronous=NORMAL")
+    finally:
+        cursor.close()
+
+
+def make_engine(url: str, *, echo: bool = False) -> Engine:
+    """Create (but do not connect) the engine for ``url``.
+
+    Args:
+        url: a SQLAlchemy URL. ``sqlite:///path.db`` (the parent directory is created),
+            ``postgresql+psycopg://user@host:port/db``; ``postgresql://`` and ``postgres://``
+            are read as psycopg 3.
+        echo: log every SQL statement (debugging).
+
+    Raises:
+        ValueError: the URL names an unsupported backend (the message names the URL's scheme).
+    """
+    for prefix in ("postgresql://", "postgres://"):
+        if url.startswith(prefix):
+            url = "postgresql+psycopg://" + url[len(prefix) :]
+    parsed = make_url(url)
+    backend = parsed.get_backend_name()
+    if backend == "sqlite":
+        database = parsed.database
+        if database and database != ":memory:" and not database.startswith("file:"):
+            Path(database).expanduser().parent.mkdir(parents=True, exist_ok=True)
+        engine = create_engine(
+            url, echo=echo, connect_args={"check_same_thread": False, "timeout": 30}
+        )
+        event.listen(engine, "connect", _sqlite_pragmas)
+        return engine
+    if backend == "postgresql":
+        return create_engine(url, echo=echo, pool_pre_ping=True, pool_size=5, max_overflow=10)
+    raise ValueError(
+        f"HPINN_DATABASE_URL: unsupported database {backend!r} in {parsed!r}; "
+        "use sqlite:///<file> or postgresql+psycopg://user@host/db"
+    )
+
+
+def make_session_factory(engine: Engine) -> sessionmaker[Session]:
+    """A session factory bound to ``engine``; objects stay readable after commit."""
+    return sessionmaker(bind=engine, expire_on_commit=False, autoflush=True)
+
+
+def on_rollback(session: Session, callback: Callable[[], None]) -> None:
+    """Run ``callback`` if the session's current transaction is rolled back by
+    :func:`session_scope` or :func:`finish` (typically: remove files written for rows that
+    were never committed). The callbacks are dropped when the transaction commits."""
+    session.info.setdefault(_ROLLBACK_KEY, []).append(callback)
+
+
+def _run_rollback_callbacks(session: Session) -> None:
+    callbacks: list[Callable[[], None]] = session.info.pop(_ROLLBACK_KEY, [])
+    for callback in reversed(callbacks):
+        try:
+            callback()
+        except Exception:  # a failed clean-up must not hide the original error
+            _log.exception("rollback clean-up callback failed")
+
+
+def commit(session: Session) -> None:
+    """Commit ``session``; on failure roll back (running :func:`on_rollback` callbacks) and
+    re-raise. On success the pending callbacks are dropped."""
+    try:
+        session.commit()
+    except BaseException:
+        rollback(session)
+        raise
+    session.info.pop(_ROLLBACK_KEY, None)
+
+
+def rollback(session: Session) -> None:
+    """Roll back ``session`` and run its :func:`on_rollback` callbacks."""
+    try:
+        session.rollback()
+    finally:
+        _run_rollback_callbacks(session)
+
+
+@contextmanager
+def session_scope(factory: sessionmaker[Session]) -> Iterator[Session]:
+    """A session whose transaction commits when the block ends normally and rolls back (running
+    the :func:`on_rollback` callbacks) when it raises."""
+    session = factory()
+    try:
+        yield session
+        commit(session)
+    except BaseException:
+        rollback(session)
+        raise
+    finally:
+        session.close()

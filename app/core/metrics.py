@@ -1,0 +1,129 @@
+"""Prometheus metrics of one application instance.
+
+Each app gets its own :class:`prometheus_client.CollectorRegistry` (never the process-global
+default), so several apps in one test process do not collide. Exposed at ``GET /metrics``:
+
+* ``hpinn_http_requests_total{method, route, status}`` — requests by route *template*
+  (``/v1/predictions/{prediction_id}``), ``<unmatched>`` for unknown paths.
+* ``hpinn_http_request_duration_seconds{method, route}`` — latency histogram.
+* ``hpinn_predictions_total{model_name, model_version, endpoint}`` — prediction requests served.
+* ``hpinn_predicted_windows_total{model_name, model_version}`` — windows predicted.
+* ``hpinn_prediction_model_seconds{endpoint}`` — time in the model call alone.
+* ``hpinn_jobs_total{status}`` — training-job status transitions observed by this process
+  (:func:`observe_job_status`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+__all__ = ["Metrics", "MetricsMiddleware", "make_metrics", "observe_job_status", "render"]
+
+_LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+
+
+@dataclass(frozen=True)
+class Metrics:
+    """The collectors of one app, registered in ``registry``."""
+
+    registry: CollectorRegistry
+    http_requests: Counter
+    http_latency: Histogram
+    predictions: Counter
+    predicted_windows: Counter
+    model_seconds: Histogram
+    jobs: Counter
+
+
+def make_metrics() -> Metrics:
+    """Create a fresh registry and its collectors."""
+    registry = CollectorRegistry(auto_describe=True)
+    return Metrics(
+        registry=registry,
+        http_requests=Counter(
+            "hpinn_http_requests",
+            "HTTP requests by method, route template and status code.",
+            ["method", "route", "status"],
+            registry=registry,
+        ),
+        http_latency=Histogram(
+            "hpinn_http_request_duration_seconds",
+            "HTTP request latency by method and route template.",
+            ["method", "route"],
+            buckets=_LATENCY_BUCKETS,
+            registry=registry,
+        ),
+        predictions=Counter(
+            "hpinn_predictions",
+            "Prediction requests served, by model version and endpoint (single|batch).",
+            ["model_name", "model_version", "endpoint"],
+            registry=registry,
+        ),
+        predicted_windows=Counter(
+            "hpinn_predicted_windows",
+            "Windows predicted, by model version.",
+            ["model_name", "model_version"],
+            registry=registry,
+        ),
+        model_seconds=Histogram(
+            "hpinn_prediction_model_seconds",
+            "Seconds spent in the model call of a prediction request.",
+            ["endpoint"],
+            buckets=_LATENCY_BUCKETS,
+            registry=registry,
+        ),
+        jobs=Counter(
+            "hpinn_jobs",
+            "Training-job status transitions observed by this process, by new status.",
+            ["status"],
+            registry=registry,
+        ),
+    )
+
+
+def observe_job_status(metrics: Metrics, status: str) -> None:
+    """Count one training job entering ``status`` (queued, running, succeeded, ...)."""
+    metrics.jobs.labels(status=status).inc()
+
+
+def render(metrics: Metrics) -> bytes:
+    """The registry in the Prometheus text exposition format."""
+    return generate_latest(metrics.registry)
+
+
+class MetricsMiddleware:
+    """Pure ASGI middleware counting requests and timing them by route template."""
+
+    def __init__(self, app: ASGIApp, *, metrics: Metrics) -> None:
+        self.app = app
+        self.metrics = metrics
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        start = time.perf_counter()
+        status = 500
+
+        async def send_wrapper(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = int(message["status"])
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_wrapper)
+        finally:
+            route = scope.get("route")
+            template = getattr(route, "path", None) or "<unmatched>"
+            method = str(scope.get("method", "GET"))
+            self.metrics.http_requests.labels(
+                method=method, route=template, status=str(status)
+            ).inc()
+            self.metrics.http_latency.labels(method=method, route=template).observe(
+                time.perf_counter() - start
+            )

@@ -1,0 +1,163 @@
+"""Service settings, read from ``HPINN_*`` environment variables and an optional ``.env`` file.
+
+Every field is documented in the README's settings table; keep the two in step. Nothing is read
+at import time: call :func:`get_settings` (or build :class:`Settings` directly in tests).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+__all__ = ["Settings", "get_settings", "shipped_default_checkpoint"]
+
+MiB = 1024 * 1024
+
+
+def shipped_default_checkpoint() -> Path | None:
+    """The checkpoint shipped with the library, or None when the package carries none."""
+    from hpinn.checkpoint import default_checkpoint_path
+
+    path = Path(default_checkpoint_path())
+    return path if path.is_dir() else None
+
+
+class Settings(BaseSettings):
+    """Configuration of the prediction service (environment prefix ``HPINN_``).
+
+    Rules checked at construction (a ``ValueError`` names the setting and the fix):
+
+    * ``env="production"`` refuses ``auth_enabled=False`` unless
+      ``allow_unauthenticated_production=True`` is set as well (two explicit switches).
+    * SQLite is accepted in production (a single-node deployment is legitimate) but logged as a
+      warning by the application at start-up.
+    """
+
+    model_config = SettingsConfigDict(
+        env_prefix="HPINN_",
+        env_file=".env",
+        env_file_encoding="utf-8",
+        extra="ignore",
+        frozen=True,
+    )
+
+    data_dir: Path = Field(
+        default=Path("./var"),
+        description="Directory of the SQLite file, registered model files and datasets.",
+    )
+    database_url: str = Field(
+        default="",
+        description="SQLAlchemy URL; empty means sqlite:///<data_dir>/hpinn.db. "
+        "postgresql://... is read as postgresql+psycopg://...",
+    )
+    env: Literal["development", "production"] = Field(
+        default="development", description="Deployment environment; production is stricter."
+    )
+    auth_enabled: bool = Field(
+        default=True, description="Require an API key on /v1 routes (disabling logs a WARNING)."
+    )
+    allow_unauthenticated_production: bool = Field(
+        default=False,
+        description="Second switch needed to run production with auth_enabled=false.",
+    )
+    bootstrap_admin_key: SecretStr | None = Field(
+        default=None,
+        description="Admin key to create at first start instead of a random one (when no key "
+        "exists yet). Without it a random key is generated and printed once.",
+    )
+    host: str = Field(default="127.0.0.1", description="Interface `hpinn serve` binds to.")
+    port: int = Field(default=8000, ge=1, le=65535, description="Port `hpinn serve` binds to.")
+    log_level: Literal["debug", "info", "warning", "error", "critical"] = Field(
+        default="info", description="Log level of the service and of uvicorn."
+    )
+    max_window_steps: int = Field(
+        default=4096, ge=3, description="Longest window (samples) a prediction accepts."
+    )
+    max_batch_windows: int = Field(
+        default=1024, ge=1, description="Most windows one POST /v1/predictions:batch accepts."
+    )
+    max_body_bytes: int = Field(
+        default=16 * MiB, ge=1024, description="Largest JSON request body (413 above)."
+    )
+    max_upload_bytes: int = Field(
+        default=256 * MiB,
+        ge=1024,
+        description="Largest upload (POST /v1/models, POST /v1/datasets; 413 above).",
+    )
+    default_checkpoint: Path | None = Field(
+        default_factory=shipped_default_checkpoint,
+        description="Checkpoint registered at start-up and aliased production when its model "
+        "has no production alias yet; empty disables. Default: the shipped model.",
+    )
+    default_model_name: str | None = Field(
+        default=None,
+        description="Model used when a request names none; default: the default checkpoint's "
+        "model name.",
+    )
+    default_alias: str = Field(
+        default="production", description="Alias used when a request names no version or alias."
+    )
+    model_cache_size: int = Field(
+        default=4, ge=1, description="Loaded model versions kept in memory (LRU)."
+    )
+    torch_threads: int | None = Field(
+        default=None, ge=1, description="torch.set_num_threads for the API process; unset: torch's."
+    )
+    job_executor: Literal["local", "worker"] = Field(
+        default="local",
+        description="local: the API process runs training jobs in spawned processes; worker: "
+        "separate `hpinn worker` processes claim them from the database.",
+    )
+    job_max_concurrency: int = Field(default=1, ge=1, description="Training jobs run at once.")
+    job_poll_interval_s: float = Field(
+        default=1.0, gt=0, description="Seconds between job-queue polls."
+    )
+    redis_url: str | None = Field(
+        default=None, description="Reserved for the scale-out queue; unused by default."
+    )
+
+    @field_validator("default_checkpoint", mode="before")
+    @classmethod
+    def _empty_checkpoint_is_none(cls, value: Any) -> Any:
+        if isinstance(value, str) and value.strip().lower() in {"", "none", "null"}:
+            return None
+        return value
+
+    @field_validator("database_url", mode="after")
+    @classmethod
+    def _psycopg_driver(cls, value: str) -> str:
+        for prefix in ("postgresql://", "postgres://"):
+            if value.startswith(prefix):
+                return "postgresql+psycopg://" + value[len(prefix) :]
+        return value
+
+    @model_validator(mode="after")
+    def _check(self) -> Settings:
+        if not self.database_url:
+            url = f"sqlite:///{(self.data_dir / 'hpinn.db').as_posix()}"
+            object.__setattr__(self, "database_url", url)
+        insecure = self.env == "production" and not self.auth_enabled
+        if insecure and not self.allow_unauthenticated_production:
+            raise ValueError(
+                "HPINN_AUTH_ENABLED=false is refused when HPINN_ENV=production; set "
+                "HPINN_ALLOW_UNAUTHENTICATED_PRODUCTION=true as well if you really mean it"
+            )
+        return self
+
+    @property
+    def is_sqlite(self) -> bool:
+        """True when the database is a SQLite file (or in-memory) database."""
+        return self.database_url.startswith("sqlite")
+
+    @property
+    def models_dir(self) -> Path:
+        """Where registered model versions are stored: ``<data_dir>/models``."""
+        return self.data_dir / "models"
+
+
+def get_settings() -> Settings:
+    """Read the settings from the environment (and ``.env``) now; no caching, no singleton."""
+    return Settings()

@@ -1,0 +1,31 @@
+"""What one application instance holds: settings, engine, sessions, metrics, models, jobs."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+from sqlalchemy import Engine
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.core.metrics import Metrics
+from app.core.settings import Settings
+
+if TYPE_CHECKING:
+    from app.registry.runtime import ModelCache
+
+__all__ = ["AppState"]
+
+
+@dataclass
+class AppState:
+    """Per-app resources, stored on ``app.state.hpinn`` by :func:`app.main.create_app`."""
+
+    settings: Settings
+    engine: Engine
+    session_factory: sessionmaker[Session]
+    metrics: Metrics
+    model_cache: ModelCache
+    job_runtime: Any | None = None
+    ready: bool = False
+    startup_errors: list[str] = field(default_factory=list)

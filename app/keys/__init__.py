@@ -1,0 +1,1 @@
+"""API keys: creation, hashing, listing and revocation (scopes ``predict`` and ``admin``)."""

@@ -1,0 +1,1 @@
+"""Predictions: single windows and batches, stored runs, listings and the ops summary."""

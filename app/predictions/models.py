@@ -1,0 +1,75 @@
+"""ORM models of stored prediction runs.
+
+A *run* is one request (``endpoint`` single or batch): the model version that served it, the
+caller's key, latency, counts. Each window of the run is one ``prediction_windows`` row with its
+tags (shovel, cycle), per-channel residual metrics when measured forces came with it, the
+drive-limit flags, and every input and output array in one binary column (``arrays``: a
+safetensors blob of float64 1-D arrays keyed by field name; safe to read, never pickled). One
+binary column per window instead of JSON rows keeps a 1024-window batch fast to store (see
+docs/service.md for the measured figures).
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import JSON, Boolean, Float, ForeignKey, Integer, LargeBinary, String
+from sqlalchemy.orm import Mapped, mapped_column, relationship
+
+from app.core.db import Base, UTCDateTime, utcnow
+
+__all__ = ["PredictionRun", "PredictionWindow"]
+
+
+class PredictionRun(Base):
+    __tablename__ = "prediction_runs"
+
+    id: Mapped[str] = mapped_column(String(36), primary_key=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow, index=True)
+    endpoint: Mapped[str] = mapped_column(String(8))
+    model_version_id: Mapped[int] = mapped_column(
+        ForeignKey("model_versions.id", ondelete="RESTRICT"), index=True
+    )
+    model_name: Mapped[str] = mapped_column(String(100))
+    model_version: Mapped[str] = mapped_column(String(100))
+    model_sha256: Mapped[str] = mapped_column(String(64))
+    api_key_id: Mapped[int | None] = mapped_column(
+        ForeignKey("api_keys.id", ondelete="SET NULL"), index=True
+    )
+    latency_ms: Mapped[float] = mapped_column(Float)
+    model_ms: Mapped[float] = mapped_column(Float)
+    n_windows: Mapped[int] = mapped_column(Integer)
+    n_steps: Mapped[int] = mapped_column(Integer)
+    material: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    limit_exceeded: Mapped[bool | None] = mapped_column(Boolean)
+
+    windows: Mapped[list[PredictionWindow]] = relationship(
+        back_populates="run", order_by="PredictionWindow.position", cascade="all, delete-orphan"
+    )
+
+
+class PredictionWindow(Base):
+    __tablename__ = "prediction_windows"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    run_id: Mapped[str] = mapped_column(
+        ForeignKey("prediction_runs.id", ondelete="CASCADE"), index=True
+    )
+    position: Mapped[int] = mapped_column(Integer)
+    shovel_id: Mapped[str | None] = mapped_column(String(100), index=True)
+    cycle_id: Mapped[str | None] = mapped_column(String(100), index=True)
+    start_index: Mapped[int | None] = mapped_column(Integer)
+    n_steps: Mapped[int] = mapped_column(Integer)
+    dt: Mapped[float] = mapped_column(Float)
+    arrays: Mapped[bytes] = mapped_column(LargeBinary)
+    hoist_rmse: Mapped[float | None] = mapped_column(Float)
+    hoist_mae: Mapped[float | None] = mapped_column(Float)
+    hoist_r2: Mapped[float | None] = mapped_column(Float)
+    crowd_rmse: Mapped[float | None] = mapped_column(Float)
+    crowd_mae: Mapped[float | None] = mapped_column(Float)
+    crowd_r2: Mapped[float | None] = mapped_column(Float)
+    limits: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    limit_exceeded: Mapped[bool | None] = mapped_column(Boolean)
+
+    run: Mapped[PredictionRun] = relationship(back_populates="windows")
