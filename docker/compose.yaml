@@ -32,7 +32,7 @@ x-hpinn-common: &hpinn-common
     HPINN_DATA_DIR: /var/lib/hpinn
     HPINN_JOB_EXECUTOR: worker
     HPINN_REDIS_URL: redis://redis:6379/0
-    HPINN_LOG_LEVEL: INFO
+    HPINN_LOG_LEVEL: info
 
 services:
   postgres:

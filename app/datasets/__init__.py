@@ -1,0 +1,1 @@
+"""Datasets domain: upload, validate (hpinn.data), store and list training datasets."""

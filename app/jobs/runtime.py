@@ -1,0 +1,314 @@
+"""``JobRuntime``: the claim loop that runs training jobs in spawned child processes.
+
+One supervisor thread per runtime (inside the API process for ``job_executor="local"``, or the
+main thread of ``hpinn worker``) repeats, every ``settings.job_poll_interval_s``:
+
+1. **reap** children that exited: a job a child left ``running`` is finished here (the child
+   crashed or was killed: ``failed`` with its exit code, or ``cancelled`` if that was asked);
+   a child that stopped for shutdown (exit 3) has its job requeued without using an attempt;
+2. **heartbeat** the jobs it owns (every few seconds) and enforce cancellation: a child that
+   does not stop within ``cancel_grace_s`` after a cancel request is terminated;
+3. **recover** now and then (every ``recover_interval_s``) jobs of dead owners elsewhere, so a
+   crashed worker's jobs are requeued or failed by any live process;
+4. **claim** queued jobs while fewer than ``settings.job_max_concurrency`` children run, and
+   start a "spawn" child for each (:func:`app.jobs.runner.run_job_process`).
+
+The API's event loop never waits on any of this: the thread only talks to the database and to
+its children. :meth:`JobRuntime.stop` asks children to stop (SIGTERM: the trainer saves its
+state), waits ``shutdown_grace_s``, kills what is left and applies the restart policy.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import threading
+import time
+from dataclasses import dataclass
+from multiprocessing.process import BaseProcess
+
+from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.core.db import session_scope
+from app.core.metrics import Metrics, observe_job_status
+from app.core.settings import Settings
+from app.jobs import service
+from app.jobs.models import JobStatus, TrainingJob
+from app.jobs.runner import EXIT_SHUTDOWN, JobLaunch, run_job_process
+
+__all__ = ["JobRuntime", "RuntimeOptions"]
+
+_log = logging.getLogger("hpinn.service.jobs")
+
+
+@dataclass(frozen=True)
+class RuntimeOptions:
+    """Tuning of a :class:`JobRuntime` (the defaults suit a small machine).
+
+    Attributes:
+        torch_threads: ``torch.set_num_threads`` in each training child (1: a job never takes
+            more than one core from the predictions on a 2-core machine).
+        heartbeat_interval_s: seconds between heartbeats of owned jobs.
+        stale_after_s: a foreign owner without heartbeat for this long is taken for dead.
+        max_attempts: starts per job before an interruption fails it (requeue once).
+        recover_interval_s: seconds between two sweeps for jobs of dead owners.
+        cancel_grace_s: seconds a cancelled child gets to stop on its own before SIGTERM.
+        shutdown_grace_s: seconds children get to save their state at :meth:`JobRuntime.stop`.
+    """
+
+    torch_threads: int = 1
+    heartbeat_interval_s: float = 5.0
+    stale_after_s: float = service.DEFAULT_STALE_AFTER_S
+    max_attempts: int = service.DEFAULT_MAX_ATTEMPTS
+    recover_interval_s: float = 30.0
+    cancel_grace_s: float = 30.0
+    shutdown_grace_s: float = 10.0
+
+
+@dataclass
+class _Child:
+    process: BaseProcess
+    cancel_seen_at: float | None = None
+
+
+class JobRuntime:
+    """Claims queued jobs and supervises their child processes (see the module docstring).
+
+    Args:
+        settings: the service settings (database URL, data_dir, concurrency, poll interval).
+        session_factory: sessions on the service database (the runtime's own transactions).
+        metrics: counts job status transitions (``hpinn_jobs_total``) when given.
+        options: tuning; see :class:`RuntimeOptions`.
+    """
+
+    def __init__(
+        self,
+        settings: Settings,
+        session_factory: sessionmaker[Session],
+        *,
+        metrics: Metrics | None = None,
+        options: RuntimeOptions | None = None,
+    ) -> None:
+        self.settings = settings
+        self.session_factory = session_factory
+        self.metrics = metrics
+        self.options = options or RuntimeOptions()
+        self.owner = service.JobOwner.current()
+        self._context = multiprocessing.get_context("spawn")
+        self._children: dict[str, _Child] = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._next_heartbeat = 0.0
+        self._next_recover = 0.0
+
+    # -- life cycle -------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Start the supervisor thread (idempotent)."""
+        if self._thread is not None and self._thread.is_alive():
+            return
+        self._stop.clear()
+        self._thread = threading.Thread(
+            target=self.run_until_stopped, name="hpinn-job-runtime", daemon=True
+        )
+        self._thread.start()
+        _log.info(
+            "job runtime started (owner %s, up to %d job(s), %d torch thread(s) each)",
+            self.owner,
+            self.settings.job_max_concurrency,
+            self.options.torch_threads,
+        )
+
+    def stop(self) -> None:
+        """Stop claiming, stop the children (saving their state) and requeue their jobs."""
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=max(30.0, 3 * self.settings.job_poll_interval_s))
+        self._thread = None
+        self._shutdown_children()
+
+    def run_until_stopped(self) -> None:
+        """The supervisor loop; returns when :meth:`stop` (or :meth:`request_stop`) is called."""
+        while not self._stop.is_set():
+            try:
+                self.poll_once()
+            except SQLAlchemyError as exc:  # database briefly unreachable: retry next poll
+                _log.warning("job runtime: database error, retrying: %s", exc)
+            except Exception:
+                _log.exception("job runtime: unexpected error, retrying")
+            self._stop.wait(self.settings.job_poll_interval_s)
+
+    def request_stop(self) -> None:
+        """Make :meth:`run_until_stopped` return after the current poll (signal handlers)."""
+        self._stop.set()
+
+    @property
+    def running_job_ids(self) -> list[str]:
+        """Ids of the jobs whose child processes this runtime supervises."""
+        return list(self._children)
+
+    # -- one poll ---------------------------------------------------------------------------
+
+    def poll_once(self) -> None:
+        """Reap, heartbeat, recover and claim once (see the module docstring)."""
+        self._reap()
+        now = time.monotonic()
+        if now >= self._next_heartbeat:
+            self._next_heartbeat = now + self.options.heartbeat_interval_s
+            self._heartbeat(now)
+        if now >= self._next_recover:
+            self._next_recover = now + self.options.recover_interval_s
+            report = service.recover_interrupted_jobs(
+                self.session_factory,
+                owner=self.owner,
+                stale_after_s=self.options.stale_after_s,
+                max_attempts=self.options.max_attempts,
+            )
+            self._observe_report(report)
+        while not self._stop.is_set() and len(self._children) < self.settings.job_max_concurrency:
+            if not self._claim_and_spawn():
+                break
+
+    def _claim_and_spawn(self) -> bool:
+        with session_scope(self.session_factory) as session:
+            job = service.claim_next_job(session=session, owner=self.owner)
+            job_id = job.id if job is not None else None
+        if job_id is None:
+            return False
+        self._observe(JobStatus.RUNNING.value)
+        launch = JobLaunch(
+            job_id=job_id,
+            owner_token=self.owner.token,
+            parent_pid=self.owner.pid,
+            settings=self.settings,
+            torch_threads=self.options.torch_threads,
+        )
+        process = self._context.Process(
+            target=run_job_process, args=(launch,), name=f"hpinn-job-{job_id[:8]}"
+        )
+        try:
+            process.start()
+        except Exception as exc:
+            _log.exception("could not start the process of job %s", job_id)
+            with session_scope(self.session_factory) as session:
+                service.finish_job(
+                    session=session,
+                    job_id=job_id,
+                    token=self.owner.token,
+                    status=JobStatus.FAILED,
+                    error=f"could not start the training process: {exc}",
+                )
+            self._observe(JobStatus.FAILED.value)
+            return True
+        self._children[job_id] = _Child(process=process)
+        if process.pid is not None:
+            with session_scope(self.session_factory) as session:
+                service.set_child_pid(
+                    session=session, job_id=job_id, owner=self.owner, child_pid=process.pid
+                )
+        _log.info("job %s started in process %s", job_id, process.pid)
+        return True
+
+    def _reap(self) -> None:
+        for job_id, child in list(self._children.items()):
+            code = child.process.exitcode
+            if code is None:
+                continue
+            child.process.join()
+            del self._children[job_id]
+            if code == EXIT_SHUTDOWN:
+                self._release([job_id], "stopped for a shutdown", count_attempt=False)
+                continue
+            with session_scope(self.session_factory) as session:
+                job = session.get(TrainingJob, job_id, populate_existing=True)
+                status = job.status if job is not None else None
+                cancel = bool(job is not None and job.cancel_requested)
+                if job is not None and status == JobStatus.RUNNING.value:
+                    final = JobStatus.CANCELLED if cancel else JobStatus.FAILED
+                    how = "was terminated" if code < 0 else f"exited with code {code}"
+                    error = (
+                        f"cancelled: the training process {how} after the cancel request"
+                        if cancel
+                        else f"the training process {how} without reporting a result "
+                        "(crashed or killed, e.g. out of memory)"
+                    )
+                    service.finish_job(
+                        session=session,
+                        job_id=job_id,
+                        token=self.owner.token,
+                        status=final,
+                        error=error,
+                    )
+                    status = final.value
+            if status is not None:
+                self._observe(status)
+            _log.info("job %s ended: %s (exit code %s)", job_id, status, code)
+
+    def _heartbeat(self, now: float) -> None:
+        if not self._children:
+            return
+        with session_scope(self.session_factory) as session:
+            cancelled = service.heartbeat(
+                session=session, owner=self.owner, job_ids=list(self._children)
+            )
+        for job_id in cancelled:
+            child = self._children.get(job_id)
+            if child is None:
+                continue
+            if child.cancel_seen_at is None:
+                child.cancel_seen_at = now
+            elif now - child.cancel_seen_at > self.options.cancel_grace_s:
+                _log.warning("job %s ignored its cancel request; terminating it", job_id)
+                child.process.terminate()
+
+    def _shutdown_children(self) -> None:
+        if not self._children:
+            return
+        for child in self._children.values():
+            if child.process.is_alive():
+                child.process.terminate()  # SIGTERM: the child saves its state and exits 3
+        deadline = time.monotonic() + self.options.shutdown_grace_s
+        for child in self._children.values():
+            child.process.join(timeout=max(0.0, deadline - time.monotonic()))
+        graceful: list[str] = []
+        killed: list[str] = []
+        for job_id, child in self._children.items():
+            if child.process.is_alive():
+                child.process.kill()
+                child.process.join(timeout=5.0)
+            (graceful if child.process.exitcode == EXIT_SHUTDOWN else killed).append(job_id)
+        self._children.clear()
+        self._release(graceful, "stopped for a service shutdown", count_attempt=False)
+        self._release(killed, "interrupted by service shutdown", count_attempt=True)
+
+    def _release(self, job_ids: list[str], reason: str, *, count_attempt: bool) -> None:
+        if not job_ids:
+            return
+        try:
+            with session_scope(self.session_factory) as session:
+                report = service.release_jobs(
+                    session=session,
+                    owner=self.owner,
+                    job_ids=job_ids,
+                    reason=reason,
+                    max_attempts=self.options.max_attempts,
+                    count_attempt=count_attempt,
+                )
+        except SQLAlchemyError:
+            _log.exception("could not release jobs %s; recovery will handle them", job_ids)
+            return
+        self._observe_report(report)
+
+    def _observe(self, status: str) -> None:
+        if self.metrics is not None:
+            observe_job_status(self.metrics, status)
+
+    def _observe_report(self, report: service.RecoveryReport) -> None:
+        for status, ids in (
+            (JobStatus.QUEUED, report.requeued),
+            (JobStatus.FAILED, report.failed),
+            (JobStatus.CANCELLED, report.cancelled),
+        ):
+            for _ in ids:
+                self._observe(status.value)
