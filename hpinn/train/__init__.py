@@ -1,1 +1,21 @@
-"""Sub-package; see docs/architecture.md."""
+"""Training: `fit` a model kind on a dataset, early-stopped, resumable, cancellable.
+
+* `TrainConfig` – frozen hyper-parameters; `Progress` – per-epoch report; `TrainResult`.
+* `fit(config, dataset, out_dir, *, progress=None, should_stop=None, resume=False)`.
+* `split_cycles` – the (train, validation, test) cycles a run uses.
+"""
+
+from hpinn.train.config import MODEL_KINDS, ModelConfig, Progress, TrainConfig, TrainResult
+from hpinn.train.loop import CHECKPOINT_DIR, ModelFactory, fit, split_cycles
+
+__all__ = [
+    "CHECKPOINT_DIR",
+    "MODEL_KINDS",
+    "ModelConfig",
+    "ModelFactory",
+    "Progress",
+    "TrainConfig",
+    "TrainResult",
+    "fit",
+    "split_cycles",
+]

@@ -1,0 +1,181 @@
+"""Training configuration (frozen) and the records the training loop hands out."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Protocol, runtime_checkable
+
+__all__ = [
+    "MODEL_KINDS",
+    "ModelConfig",
+    "Progress",
+    "TrainConfig",
+    "TrainResult",
+]
+
+MODEL_KINDS = ("hpinn", "lstm", "analytical")
+"""Kinds `fit` trains: sequence models of the shovel (``delan`` is the generic n-DOF core)."""
+
+
+@runtime_checkable
+class ModelConfig(Protocol):
+    """A model's frozen config dataclass (``hpinn.models``): what goes in the manifest."""
+
+    def to_dict(self) -> dict[str, Any]: ...
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Hyper-parameters of one training run (`hpinn.train.fit`).
+
+    Attributes:
+        model_kind: ``"hpinn"``, ``"lstm"`` or ``"analytical"`` (fitted in closed form: its
+            k of F_n = k F_t by least squares; no epochs).
+        model: the model's own config dataclass (e.g. ``hpinn.models.HPINNConfig``: sizes,
+            loss weights α and η, regulariser λ); None takes that kind's defaults.
+        epochs: most passes over the training cycles (200: the HPINN's validation score
+            stops improving well before on the WK-55 sets; early stopping ends sooner).
+        batch_size: cycles per optimiser step (32: 25 steps per epoch on 800 cycles).
+        learning_rate: Adam's step size (1e-3, as the paper §4.3).
+        lr_schedule: ``"constant"`` (the paper) or ``"cosine"`` (decay to
+            ``min_lr_fraction`` × learning_rate over ``epochs``; stateless, so resumable).
+        min_lr_fraction: the final learning-rate fraction of the cosine schedule.
+        weight_decay: Adam's L2 weight decay (0: the model's own regulariser λΣw² is the
+            paper's Ω; this is an alternative knob).
+        grad_clip: clip the global gradient norm to this (None: no clipping); 1.0 keeps the
+            first steps of the LSTM stable when the forces are far from their mean.
+        seed: seeds torch (weights) and every shuffle; the same seed and data give the same
+            checkpoint.
+        patience: stop after this many epochs without a better validation score.
+        min_delta: relative improvement of the validation score that counts as better
+            (1e-4: a score must drop by 0.01 % to reset the patience counter).
+        validation_fraction: fraction of the training cycles held out for early stopping
+            (carved from the training cycles, never from the test split; at least 1 cycle).
+        max_train_cycles: use at most this many training cycles (a seeded random subset;
+            for the sample-efficiency curve); None uses all.
+        test_fraction: fraction of test cycles drawn (with ``seed``) only when the dataset
+            has no recorded split.
+        threads: ``torch.set_num_threads`` for the run (None: leave torch's setting).
+        name: model name in the manifest (default ``<shovel>-<kind>``).
+        version: version label in the manifest.
+    """
+
+    model_kind: str = "hpinn"
+    model: ModelConfig | None = None
+    epochs: int = 200
+    batch_size: int = 32
+    learning_rate: float = 1e-3
+    lr_schedule: Literal["constant", "cosine"] = "constant"
+    min_lr_fraction: float = 0.05
+    weight_decay: float = 0.0
+    grad_clip: float | None = 1.0
+    seed: int = 0
+    patience: int = 20
+    min_delta: float = 1e-4
+    validation_fraction: float = 0.1
+    max_train_cycles: int | None = None
+    test_fraction: float = 0.2
+    threads: int | None = None
+    name: str | None = None
+    version: str = "1"
+
+    def __post_init__(self) -> None:
+        def bad(name: str, why: str) -> ValueError:
+            return ValueError(f"TrainConfig.{name} {why}, got {getattr(self, name)!r}")
+
+        if self.model_kind not in MODEL_KINDS:
+            raise bad("model_kind", f"must be one of {', '.join(MODEL_KINDS)}")
+        if self.model is not None and not isinstance(self.model, ModelConfig):
+            raise bad("model", "must be a model config dataclass with to_dict()")
+        for name in ("epochs", "batch_size", "patience"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise bad(name, "must be an integer >= 1")
+        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
+            raise bad("learning_rate", "must be a positive number")
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise bad("lr_schedule", "must be 'constant' or 'cosine'")
+        if not 0 < self.min_lr_fraction <= 1:
+            raise bad("min_lr_fraction", "must be in (0, 1]")
+        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
+            raise bad("weight_decay", "must be >= 0")
+        if self.grad_clip is not None and not self.grad_clip > 0:
+            raise bad("grad_clip", "must be > 0 or None")
+        if not 0 <= self.min_delta < 1:
+            raise bad("min_delta", "must be in [0, 1)")
+        if not 0 < self.validation_fraction < 1:
+            raise bad("validation_fraction", "must be in (0, 1)")
+        if not 0 < self.test_fraction < 1:
+            raise bad("test_fraction", "must be in (0, 1)")
+        if self.max_train_cycles is not None and self.max_train_cycles < 2:
+            raise bad("max_train_cycles", "must be >= 2 (one for validation) or None")
+        if self.threads is not None and self.threads < 1:
+            raise bad("threads", "must be >= 1 or None")
+
+    def model_dict(self) -> dict[str, Any]:
+        """The model config as a dict ({} = the kind's defaults)."""
+        return {} if self.model is None else dict(self.model.to_dict())
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (for the manifest's ``training`` and the resume state)."""
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            out[f.name] = getattr(self, f.name)
+        out["model"] = self.model_dict()
+        return out
+
+
+@dataclass(frozen=True)
+class Progress:
+    """One epoch's report, handed to ``fit(progress=...)``.
+
+    Attributes:
+        epoch: the epoch just finished (1-based).
+        epochs: the most epochs of the run.
+        loss: mean training loss terms of the epoch (name -> value; see ``LossTerms``).
+        validation: validation figures: ``score`` (the early-stopping criterion, lower is
+            better), ``hoist_r2``, ``crowd_r2``, and the validation loss terms ``loss_*``.
+        elapsed_s: wall time since the run started (s), including earlier resumed parts.
+        epoch_s: wall time of this epoch (s).
+        best_epoch: the epoch of the best validation score so far.
+        improved: whether this epoch set the best score (and rewrote the checkpoint).
+        learning_rate: the learning rate used in this epoch.
+    """
+
+    epoch: int
+    epochs: int
+    loss: dict[str, float]
+    validation: dict[str, float]
+    elapsed_s: float
+    epoch_s: float
+    best_epoch: int
+    improved: bool
+    learning_rate: float
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What `fit` returns.
+
+    Attributes:
+        checkpoint_path: the best-on-validation checkpoint directory (``<out>/checkpoint``).
+        metrics: the manifest's metrics: ``validation`` and, when the data has a test split,
+            ``test`` (an ``EvaluationReport`` dict).
+        epochs_run: epochs completed (0 for the analytical kind).
+        best_epoch: epoch of the saved weights.
+        stopped_early: patience ran out before ``epochs``.
+        cancelled: ``should_stop()`` returned True; the state is saved for ``resume``.
+        elapsed_s: total training wall time (s).
+        history: one dict per epoch (loss terms, validation figures, times).
+    """
+
+    checkpoint_path: Path
+    metrics: dict[str, Any]
+    epochs_run: int
+    best_epoch: int
+    stopped_early: bool
+    cancelled: bool
+    elapsed_s: float
+    history: list[dict[str, Any]] = field(default_factory=list)
