@@ -1,0 +1,266 @@
+"""Central finite-difference (optionally Savitzky–Golay filtered) numerical differentiator.
+
+The paper's "central finite difference filter-based numerical differentiator" (Section 3): time
+derivatives of sampled series, used for dT/dt in the energy loss and for the joint velocities
+and accelerations of datasets that lack them (DESIGN §4).
+
+Every stencil is a local polynomial fit evaluated at the sample (a Savitzky–Golay row):
+a polynomial of degree p fitted by least squares to a window of samples x_{s}, …, x_{s+W−1}
+at uniform spacing Δt (s) is differentiated k times at the sample's position, so every stencil
+is exact on polynomials of degree ≤ p, ends included. Two modes:
+
+* ``smooth_window=None`` (plain finite differences, no smoothing):
+    - 1st derivative: interior ẋ_i = (x_{i+1} − x_{i−1}) / (2Δt); ends
+      ẋ_0 = (−3x_0 + 4x_1 − x_2)/(2Δt), ẋ_{N−1} = (3x_{N−1} − 4x_{N−2} + x_{N−3})/(2Δt).
+    - 2nd derivative: interior ẍ_i = (x_{i+1} − 2x_i + x_{i−1}) / Δt²; ends
+      ẍ_0 = (2x_0 − 5x_1 + 4x_2 − x_3)/Δt² (and its mirror).
+  All are second-order accurate (error O(Δt²)) and exact on quadratics. At least 3 samples
+  (1st derivative) or 4 (2nd) are needed.
+* ``smooth_window=W`` (odd): Savitzky–Golay filter of degree ``smooth_polyorder`` (p, default
+  3, at least max(2, order)) on W-sample windows; interior samples use the centred window, the
+  first and last (W − 1)/2 samples use the first and last full window (SciPy's ``"interp"``
+  mode). Exact on polynomials of degree ≤ p; attenuates noise at frequencies above about
+  (p + 1)/(W Δt). At least W samples are needed.
+
+Variable-length sequences: pass ``mask`` (True on each sequence's real prefix, False on the end
+padding); each sequence then gets the one-sided end stencils at its own last real sample, and
+the padding's derivatives are 0.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+__all__ = ["Derivatives", "derivatives", "differentiate", "stencil_table"]
+
+
+class Derivatives(NamedTuple):
+    """First and second time derivatives, each of the input's shape (units of x per s, per s²)."""
+
+    first: Tensor
+    second: Tensor
+
+
+class _Stencils(NamedTuple):
+    table: Tensor  # (2h + 1, W) float64: h left-end rows, the interior row, h right-end rows
+    half: int  # h: number of samples at each end that use an end stencil
+    interior_width: int  # 2h + 1
+    end_width: int  # window of the end stencils
+    width: int  # W = max(interior_width, end_width)
+
+
+def _fit_row(window: int, degree: int, order: int, at: float) -> list[float]:
+    """Row r with Σ_m r_m x_m = d^k/dt^k of the degree-p least-squares fit at ``at`` (Δt = 1)."""
+    pos = torch.arange(window, dtype=torch.float64)
+    vander = torch.stack([pos**n for n in range(degree + 1)], dim=1)  # (W, p + 1)
+    pinv = torch.linalg.pinv(vander)  # (p + 1, W): coefficients of the fit
+    weights = torch.tensor(
+        [
+            0.0 if n < order else math.factorial(n) / math.factorial(n - order) * at ** (n - order)
+            for n in range(degree + 1)
+        ],
+        dtype=torch.float64,
+    )
+    return [float(v) for v in weights @ pinv]
+
+
+@lru_cache(maxsize=64)
+def _stencils(order: int, smooth_window: int | None, polyorder: int) -> _Stencils:
+    if smooth_window is None:
+        half, interior_width = 1, 3
+        interior_degree = 2
+        end_width, end_degree = (3, 2) if order == 1 else (4, 3)
+    else:
+        half, interior_width = (smooth_window - 1) // 2, smooth_window
+        interior_degree = end_degree = polyorder
+        end_width = smooth_window
+    width = max(interior_width, end_width)
+    rows: list[list[float]] = []
+    for j in range(half):  # left end: window [0, end_width), sample j
+        rows.append(_fit_row(end_width, end_degree, order, float(j)))
+    rows.append(_fit_row(interior_width, interior_degree, order, float(half)))
+    for j in range(end_width - half, end_width):  # right end: window [L − end_width, L)
+        rows.append(_fit_row(end_width, end_degree, order, float(j)))
+    table = torch.zeros(2 * half + 1, width, dtype=torch.float64)
+    for i, row in enumerate(rows):
+        table[i, : len(row)] = torch.tensor(row, dtype=torch.float64)
+    return _Stencils(table, half, interior_width, end_width, width)
+
+
+def stencil_table(
+    order: int, smooth_window: int | None = None, smooth_polyorder: int = 3
+) -> Tensor:
+    """The stencil rows (in units of Δt^−order) used by :func:`differentiate`, ``(2h + 1, W)``.
+
+    Rows: the h left-end stencils (samples 0 … h−1, window starting at sample 0), the interior
+    stencil (window centred on the sample), and the h right-end stencils (window ending at the
+    last sample). For documentation and tests.
+    """
+    _check_options(order, smooth_window, smooth_polyorder)
+    return _stencils(order, smooth_window, smooth_polyorder).table.clone()
+
+
+def _check_options(order: int, smooth_window: int | None, smooth_polyorder: int) -> None:
+    if order not in (1, 2):
+        raise ValueError(f"differentiate: order must be 1 or 2, got {order!r}")
+    if smooth_window is not None:
+        if smooth_window < 3 or smooth_window % 2 == 0:
+            raise ValueError(
+                f"differentiate: smooth_window must be an odd integer >= 3, got {smooth_window!r}"
+            )
+        if not (max(2, order) <= smooth_polyorder < smooth_window):
+            raise ValueError(
+                "differentiate: smooth_polyorder must satisfy max(2, order) <= smooth_polyorder "
+                f"< smooth_window, got smooth_polyorder={smooth_polyorder!r}, "
+                f"smooth_window={smooth_window!r}"
+            )
+
+
+def differentiate(
+    x: Tensor,
+    dt: float | Tensor,
+    *,
+    dim: int,
+    order: int = 1,
+    smooth_window: int | None = None,
+    smooth_polyorder: int = 3,
+    mask: Tensor | None = None,
+) -> Tensor:
+    """Time derivative d^k x / dt^k of uniformly sampled series along ``dim`` (module docstring).
+
+    Args:
+        x: samples, any shape; time runs along ``dim``.
+        dt: Δt (s): a float, a 0-d tensor, or one interval per sequence as a tensor of shape
+            ``x.shape[:dim]``.
+        dim: the time dimension.
+        order: k, 1 or 2.
+        smooth_window: None for plain second-order finite differences, or an odd
+            Savitzky–Golay window length W (samples).
+        smooth_polyorder: p, the Savitzky–Golay polynomial degree (only with ``smooth_window``).
+        mask: optional bool tensor of shape ``x.shape[:dim + 1]``, True on each sequence's real
+            prefix; end stencils are applied at each sequence's last real sample and padded
+            samples get 0.
+
+    Returns:
+        The derivative (units of x per s^k), same shape and dtype as ``x``.
+
+    Raises:
+        ValueError: bad options, a ``dt`` or ``mask`` of the wrong shape, a mask that is not a
+            prefix, or a sequence shorter than the stencil needs.
+    """
+    _check_options(order, smooth_window, smooth_polyorder)
+    if not x.is_floating_point():
+        raise ValueError(f"differentiate: x must be a floating tensor, got {x.dtype}")
+    ndim = x.ndim
+    if not -ndim <= dim < ndim:
+        raise ValueError(
+            f"differentiate: dim={dim} is out of range for x of shape {tuple(x.shape)}"
+        )
+    dim = dim % ndim
+    lead, steps, trail = tuple(x.shape[:dim]), int(x.shape[dim]), tuple(x.shape[dim + 1 :])
+    n_lead = math.prod(lead)
+    n_trail = math.prod(trail)
+    st = _stencils(order, smooth_window, smooth_polyorder)
+    device = x.device
+
+    # Lengths of the real prefixes, (n_lead,).
+    if mask is None:
+        lengths = torch.full((n_lead,), steps, dtype=torch.long, device=device)
+    else:
+        if tuple(mask.shape) != (*lead, steps) or mask.dtype != torch.bool:
+            raise ValueError(
+                f"differentiate: mask must be a bool tensor of shape {(*lead, steps)} "
+                f"(x.shape[:dim + 1]), got {mask.dtype} {tuple(mask.shape)}"
+            )
+        flat_mask = mask.reshape(n_lead, steps)
+        lengths = flat_mask.sum(dim=1)
+        prefix = torch.arange(steps, device=device) < lengths.unsqueeze(1)
+        if not bool(torch.equal(prefix, flat_mask)):
+            raise ValueError(
+                "differentiate: mask must be True on a prefix of each sequence and False on the "
+                "end padding only; cut or reorder the sequences first"
+            )
+    need = max(st.interior_width, st.end_width)
+    short = lengths < need
+    if bool(short.any()):
+        bad = int(torch.nonzero(short)[0, 0])
+        raise ValueError(
+            f"differentiate: sequence {bad} has {int(lengths[bad])} samples but this "
+            f"stencil (order={order}, smooth_window={smooth_window}) needs at least {need}"
+        )
+
+    # Per-position stencil row and window start, (n_lead, T).
+    i = torch.arange(steps, device=device).unsqueeze(0)  # (1, T)
+    last = lengths.unsqueeze(1) - 1  # (n_lead, 1)
+    h = st.half
+    from_end = last - i
+    row = torch.where(i < h, i, torch.where(from_end < h, 2 * h - from_end, torch.full_like(i, h)))
+    start = torch.where(
+        i < h,
+        torch.zeros_like(i),
+        torch.where(from_end < h, lengths.unsqueeze(1) - st.end_width, i - h),
+    )
+    row = row.clamp(0, 2 * h)  # padded positions (from_end < 0) are zeroed below
+    offsets = torch.arange(st.width, device=device)
+    index = (start.unsqueeze(-1) + offsets).clamp(min=0)  # (n_lead, T, W)
+    index = torch.minimum(index, last.unsqueeze(-1).clamp(min=0))
+    table = st.table.to(dtype=x.dtype, device=device)
+    coeffs = table[row]  # (n_lead, T, W)
+
+    xf = x.reshape(n_lead, steps, n_trail)
+    gathered = torch.gather(
+        xf, 1, index.reshape(n_lead, steps * st.width, 1).expand(n_lead, steps * st.width, n_trail)
+    ).reshape(n_lead, steps, st.width, n_trail)
+    out = (gathered * coeffs.unsqueeze(-1)).sum(dim=2)  # (n_lead, T, n_trail)
+
+    # Divide by Δt^k.
+    dt_t = torch.as_tensor(dt, dtype=x.dtype, device=device)
+    if dt_t.ndim == 0:
+        scale = dt_t**order
+        out = out / scale
+    elif tuple(dt_t.shape) == lead:
+        out = out / (dt_t.reshape(n_lead, 1, 1) ** order)
+    else:
+        raise ValueError(
+            f"differentiate: dt must be a scalar or have shape {lead} (x.shape[:dim]), "
+            f"got {tuple(dt_t.shape)}"
+        )
+    if mask is not None:
+        out = torch.where((i <= last).unsqueeze(-1), out, torch.zeros_like(out))
+    return out.reshape(x.shape)
+
+
+def derivatives(
+    x: Tensor,
+    dt: float | Tensor,
+    *,
+    dim: int,
+    smooth_window: int | None = None,
+    smooth_polyorder: int = 3,
+    mask: Tensor | None = None,
+) -> Derivatives:
+    """First and second derivatives of ``x`` along ``dim`` (see :func:`differentiate`)."""
+    first = differentiate(
+        x,
+        dt,
+        dim=dim,
+        order=1,
+        smooth_window=smooth_window,
+        smooth_polyorder=smooth_polyorder,
+        mask=mask,
+    )
+    second = differentiate(
+        x,
+        dt,
+        dim=dim,
+        order=2,
+        smooth_window=smooth_window,
+        smooth_polyorder=smooth_polyorder,
+        mask=mask,
+    )
+    return Derivatives(first=first, second=second)

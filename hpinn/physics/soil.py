@@ -1,0 +1,339 @@
+"""Tangential digging resistance by the McKyes trial-wedge method (paper Eqs. 2-5, DESIGN §3, §6).
+
+    F_t = F_c + F_v + F_s                                                            (Eq. 2)
+    F_c = ω (γ g d² N_γ + c d N_c + γ v² d N_a)                                      (Eq. 3)
+    N_γ = ½ (cot β + cot ρ) / E_N
+    N_c = [1 + cot ρ cot(ρ + φ)] / E_N
+    N_a = [tan ρ + cot(ρ + φ)] / (E_N (1 + tan ρ cot β))                 (erratum 2, McKyes)
+    E_N = cos(β + δ) + sin(β + δ) cot(ρ + φ)
+    F_v = ω d v² γ [tan ρ sin(ρ + φ) + cos(ρ + φ)] / [sin(β + δ + ρ + φ)(1 + tan ρ cot β)] (Eq. 4)
+    F_s = 2 d³ γ g (cot β + cot ρ) sin(β + δ) √(cot²ρ + cot β cot ρ)
+          / (3 sin(β + ρ + φ + δ))                                                (erratum 3)
+
+Symbols: ω dipper width (m), γ bulk density (kg/m³), g gravity (m/s²), d depth of the teeth
+below the pile surface (m), c cohesion (Pa), v tip speed (m/s), β cutting (rake) angle, δ
+external (soil-steel) friction angle, φ internal friction angle, ρ failure-plane angle (rad).
+Every force is in N and, under Froude scaling (lengths ×λ, speeds ×√λ, cohesion ×λ), scales
+by λ³.
+
+Note: multiplying numerator and denominator of N_a by sin(ρ + φ) shows that F_v of Eq. 4 is
+identically ω γ v² d N_a, the inertial term already inside F_c: the paper's F_t counts the
+inertia of the accelerated material twice. This module keeps the paper's sum (Eq. 2) as
+printed, so that F_t is the paper's tangential resistance; the components are reported apart.
+
+Failure angle (errata 1): the printed ρ = π − φ is not a failure angle. Following the method of
+trial wedges, ρ minimises F_t over the admissible wedges. On (0, π) every factor above is
+positive exactly when ρ < ρ_max = min(π/2, π − β − δ − φ) (E_N = sin(β+δ+ρ+φ)/sin(ρ+φ) > 0,
+N_c ∝ cos φ / sin ρ, N_a ∝ cos φ / cos ρ, and the cot β terms stay positive for ρ < π − β), so
+the search runs on (0, ρ_max) and every candidate is additionally checked (inadmissible
+candidates get +∞). The search (:class:`TrialWedgeSearch`) is a fixed grid of ``coarse_points``
+cell centres on (0, ρ_max), refined ``refinements`` times on ``fine_points`` points spanning
+±1 spacing around the current best, then a soft-min (softmax of −(F_i − F_min)/(τ F_min)) on
+the last level gives the failure angle ρ̂ = Σ w_i ρ_i. The forces are the McKyes terms at ρ̂.
+Since F is smooth and stationary in ρ at the minimiser, F(ρ̂) is within ~1e-9 (relative) of
+the exact minimum, never below it, and its gradient with respect to d and v is the gradient of
+the minimum (envelope theorem); ρ̂ itself is returned without gradient. The search minimises
+F_t/d, which has the same minimiser for d > 0 and a well-defined limit at d = 0, so that a
+zero depth gives zero forces with finite gradients.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from hpinn.physics.config import MaterialConfig
+
+__all__ = [
+    "McKyesFactors",
+    "McKyesForces",
+    "TrialWedgeSearch",
+    "admissible_failure_angle_max",
+    "mckyes_factors",
+    "mckyes_forces_at",
+    "mckyes_resistance",
+]
+
+Scalar = float | Tensor
+
+
+class McKyesFactors(NamedTuple):
+    """Dimensionless McKyes factors at failure angle ρ (DESIGN §3), each ``(...)``.
+
+    Attributes:
+        n_gamma: N_γ (weight). n_c: N_c (cohesion). n_a: N_a (inertia, erratum 2).
+        e_n: E_N (common denominator). surcharge: S = (cot β + cot ρ) sin(β + δ)
+            √(cot²ρ + cot β cot ρ) / sin(β + ρ + φ + δ), so that F_s = (2/3) γ g d³ S.
+        admissible: bool, every factor finite and positive and β + δ + ρ + φ < π.
+    """
+
+    n_gamma: Tensor
+    n_c: Tensor
+    n_a: Tensor
+    e_n: Tensor
+    surcharge: Tensor
+    admissible: Tensor
+
+
+class McKyesForces(NamedTuple):
+    """Trial-wedge resistance (N) and the failure angle (rad), each ``(...)``.
+
+    Attributes:
+        cutting: F_c (Eq. 3). velocity: F_v (Eq. 4). surcharge: F_s (erratum 3).
+        total: F_t = F_c + F_v + F_s (Eq. 2). failure_angle: ρ̂ (rad), detached.
+    """
+
+    cutting: Tensor
+    velocity: Tensor
+    surcharge: Tensor
+    total: Tensor
+    failure_angle: Tensor
+
+
+@dataclass(frozen=True)
+class TrialWedgeSearch:
+    """Settings of the failure-angle search of :func:`mckyes_resistance`.
+
+    Attributes:
+        coarse_points: grid cells on (0, ρ_max); 64 cells resolve ρ to ~1.3° before refining.
+        fine_points: points of each refinement level over ±1 spacing of the level above
+            (each level divides the spacing by (fine_points − 1)/2 = 8 with 17).
+        refinements: number of refinement levels (2: final spacing ρ_max/4096 ≈ 0.02°).
+        temperature: τ, relative temperature of the soft-min on the last level: candidates
+            within a fraction ~τ of the minimum force share the weight. 1e-6 spreads the weight
+            over a few final grid points, so ρ̂ moves smoothly with d and v.
+    """
+
+    coarse_points: int = 64
+    fine_points: int = 17
+    refinements: int = 2
+    temperature: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if self.coarse_points < 4:
+            raise ValueError(
+                f"TrialWedgeSearch.coarse_points must be >= 4, got {self.coarse_points}"
+            )
+        if self.fine_points < 3 or self.fine_points % 2 == 0:
+            raise ValueError(
+                f"TrialWedgeSearch.fine_points must be odd and >= 3, got {self.fine_points}"
+            )
+        if self.refinements < 0:
+            raise ValueError(f"TrialWedgeSearch.refinements must be >= 0, got {self.refinements}")
+        if not (self.temperature > 0 and math.isfinite(self.temperature)):
+            raise ValueError(
+                f"TrialWedgeSearch.temperature must be finite and > 0, got {self.temperature}"
+            )
+
+
+DEFAULT_SEARCH = TrialWedgeSearch()
+
+
+def admissible_failure_angle_max(material: MaterialConfig) -> float:
+    """ρ_max = min(π/2, π − β − δ − φ) (rad): admissible wedges have 0 < ρ < ρ_max (DESIGN §3)."""
+    beta, delta, phi = (
+        material.cutting_angle,
+        material.external_friction,
+        material.internal_friction,
+    )
+    return min(math.pi / 2.0, math.pi - beta - delta - phi)
+
+
+def mckyes_factors(rho: Tensor, beta: Scalar, delta: Scalar, phi: Scalar) -> McKyesFactors:
+    """McKyes factors N_γ, N_c, N_a, E_N and the surcharge factor at failure angle ρ (Eqs. 3, 5).
+
+    N_γ = ½(cot β + cot ρ)/E_N, N_c = [1 + cot ρ cot(ρ+φ)]/E_N,
+    N_a = [tan ρ + cot(ρ+φ)]/(E_N (1 + tan ρ cot β)) (erratum 2),
+    E_N = cos(β+δ) + sin(β+δ) cot(ρ+φ),
+    S = (cot β + cot ρ) sin(β+δ) √(cot²ρ + cot β cot ρ)/sin(β+ρ+φ+δ) (erratum 3; F_s = ⅔γ g d³ S).
+
+    Args:
+        rho: failure-plane angle ρ (rad), ``(...)``.
+        beta: cutting angle β (rad). delta: external friction δ (rad). phi: internal friction
+            φ (rad). Floats or tensors broadcasting with ``rho``.
+
+    Returns:
+        :class:`McKyesFactors` (dimensionless). Outside the admissible range the values are
+        those of the formulas (possibly negative or NaN) and ``admissible`` is False.
+    """
+    beta_t = torch.as_tensor(beta, dtype=rho.dtype, device=rho.device)
+    delta_t = torch.as_tensor(delta, dtype=rho.dtype, device=rho.device)
+    phi_t = torch.as_tensor(phi, dtype=rho.dtype, device=rho.device)
+    cot_b = 1.0 / torch.tan(beta_t)
+    cot_r = 1.0 / torch.tan(rho)
+    tan_r = torch.tan(rho)
+    cot_rp = 1.0 / torch.tan(rho + phi_t)
+    e_n = torch.cos(beta_t + delta_t) + torch.sin(beta_t + delta_t) * cot_rp
+    n_gamma = 0.5 * (cot_b + cot_r) / e_n
+    n_c = (1.0 + cot_r * cot_rp) / e_n
+    wedge = 1.0 + tan_r * cot_b
+    n_a = (tan_r + cot_rp) / (e_n * wedge)
+    radicand = cot_r * cot_r + cot_b * cot_r
+    total_angle = beta_t + rho + phi_t + delta_t
+    surcharge = (
+        (cot_b + cot_r)
+        * torch.sin(beta_t + delta_t)
+        * torch.sqrt(radicand.clamp_min(0.0))
+        / torch.sin(total_angle)
+    )
+    admissible = (
+        (rho > 0)
+        & (total_angle < math.pi)
+        & (e_n > 0)
+        & (n_gamma > 0)
+        & (n_c > 0)
+        & (n_a > 0)
+        & (wedge > 0)
+        & (radicand >= 0)
+        & (surcharge >= 0)
+        & torch.isfinite(n_gamma)
+        & torch.isfinite(n_c)
+        & torch.isfinite(n_a)
+        & torch.isfinite(surcharge)
+    )
+    return McKyesFactors(n_gamma, n_c, n_a, e_n, surcharge, admissible)
+
+
+def mckyes_forces_at(
+    rho: Tensor,
+    depth: Tensor,
+    speed: Tensor,
+    material: MaterialConfig,
+    width: Scalar,
+    *,
+    gravity: Scalar = 9.81,
+) -> McKyesForces:
+    """The McKyes forces (Eqs. 2-5, errata 2-3) for a GIVEN failure angle ρ (no minimisation).
+
+    Args:
+        rho: ρ (rad), broadcasting with ``depth``.
+        depth: d (m), ``(...)``; negative values are treated as 0.
+        speed: v, tip speed (m/s), ``(...)``.
+        material: γ (kg/m³), c (Pa), φ, δ, β (rad).
+        width: ω, dipper width (m).
+        gravity: g (m/s²).
+
+    Returns:
+        :class:`McKyesForces` (N) with ``failure_angle`` = ``rho``.
+    """
+    d = depth.clamp_min(0.0)
+    beta, delta, phi = (
+        material.cutting_angle,
+        material.external_friction,
+        material.internal_friction,
+    )
+    gamma, c = material.density, material.cohesion
+    f = mckyes_factors(rho, beta, delta, phi)
+    v2 = speed * speed
+    cutting = width * (gamma * gravity * d * d * f.n_gamma + c * d * f.n_c + gamma * v2 * d * f.n_a)
+    # Eq. 4 as printed (identically ω γ v² d N_a, see the module docstring).
+    velocity = (
+        width
+        * d
+        * v2
+        * gamma
+        * (torch.tan(rho) * torch.sin(rho + phi) + torch.cos(rho + phi))
+        / (torch.sin(beta + delta + rho + phi) * (1.0 + torch.tan(rho) / math.tan(beta)))
+    )
+    surcharge = 2.0 * d * d * d * gamma * gravity * f.surcharge / 3.0
+    total = cutting + velocity + surcharge
+    return McKyesForces(cutting, velocity, surcharge, total, rho.expand_as(total))
+
+
+def _force_per_depth(rho: Tensor, features: Tensor, material: MaterialConfig) -> Tensor:
+    """F_t/d on candidate wedges: features ``(..., 4)`` [ωγg d, ωc, 2ωγv², ⅔γ g d²] times the
+    factors [N_γ, N_c, N_a, S] at ``rho`` (``(..., K)`` or ``(K,)``); inadmissible -> +∞."""
+    f = mckyes_factors(
+        rho, material.cutting_angle, material.external_friction, material.internal_friction
+    )
+    value = (
+        features[..., 0:1] * f.n_gamma
+        + features[..., 1:2] * f.n_c
+        + features[..., 2:3] * f.n_a
+        + features[..., 3:4] * f.surcharge
+    )
+    return torch.where(f.admissible, value, torch.full_like(value, math.inf))
+
+
+def _failure_angle(
+    depth: Tensor,
+    speed: Tensor,
+    material: MaterialConfig,
+    width: Scalar,
+    gravity: Scalar,
+    search: TrialWedgeSearch,
+) -> Tensor:
+    """Soft-argmin ρ̂ of F_t over admissible wedges (no gradient), ``(...)``."""
+    with torch.no_grad():
+        d = depth.clamp_min(0.0)
+        gamma, c = material.density, material.cohesion
+        w = torch.as_tensor(width, dtype=d.dtype, device=d.device)
+        g = torch.as_tensor(gravity, dtype=d.dtype, device=d.device)
+        v2 = speed * speed
+        shape = (d + v2).shape
+        d, v2 = d.expand(shape), v2.expand(shape)
+        features = torch.stack(
+            [
+                w * gamma * g * d,
+                w * c + torch.zeros_like(d),
+                2.0 * w * gamma * v2,
+                2.0 * gamma * g * d * d / 3.0,
+            ],
+            dim=-1,
+        )
+        rho_max = admissible_failure_angle_max(material)
+        k = search.coarse_points
+        h = rho_max / k
+        grid = (torch.arange(k, dtype=d.dtype, device=d.device) + 0.5) * h  # (K,)
+        values = _force_per_depth(grid, features, material)  # (..., K)
+        best = grid[values.argmin(dim=-1)]  # (...)
+        offsets = torch.linspace(-1.0, 1.0, search.fine_points, dtype=d.dtype, device=d.device)
+        lo, hi = rho_max * 1e-6, rho_max * (1.0 - 1e-6)
+        candidates = grid.expand(*d.shape, k)
+        for _ in range(search.refinements):
+            candidates = (best.unsqueeze(-1) + h * offsets).clamp(lo, hi)  # (..., F)
+            values = _force_per_depth(candidates, features, material)
+            best = torch.gather(candidates, -1, values.argmin(dim=-1, keepdim=True)).squeeze(-1)
+            h = h * 2.0 / (search.fine_points - 1)
+        f_min = values.min(dim=-1, keepdim=True).values
+        scale = f_min.abs().clamp_min(torch.finfo(d.dtype).tiny) * search.temperature
+        logits = torch.where(
+            torch.isfinite(values), -(values - f_min) / scale, torch.full_like(values, -math.inf)
+        )
+        weights = torch.softmax(logits, dim=-1)
+        return (weights * candidates).sum(dim=-1)
+
+
+def mckyes_resistance(
+    depth: Tensor,
+    speed: Tensor,
+    material: MaterialConfig,
+    width: Scalar,
+    *,
+    gravity: Scalar = 9.81,
+    search: TrialWedgeSearch = DEFAULT_SEARCH,
+) -> McKyesForces:
+    """Tangential digging resistance F_t = F_c + F_v + F_s by trial wedges (Eqs. 2-5, errata 1-3).
+
+    The failure angle ρ̂ minimises F_t over the admissible wedges (module docstring; grid and
+    soft-min of ``search``); the forces are the McKyes terms at ρ̂, differentiable in ``depth``
+    and ``speed``.
+
+    Args:
+        depth: d (m), ``(...)``; values < 0 are treated as 0 (out of the pile: no force).
+        speed: v, tip speed (m/s), broadcasting with ``depth``.
+        material: :class:`~hpinn.physics.config.MaterialConfig` (γ kg/m³, c Pa, angles rad).
+        width: ω, dipper width (m).
+        gravity: g (m/s²).
+        search: :class:`TrialWedgeSearch` settings.
+
+    Returns:
+        :class:`McKyesForces`: ``cutting``, ``velocity``, ``surcharge``, ``total`` (N) and
+        ``failure_angle`` ρ̂ (rad), each of the broadcast shape of ``depth`` and ``speed``.
+    """
+    rho = _failure_angle(depth, speed, material, width, gravity, search)
+    return mckyes_forces_at(rho, depth, speed, material, width, gravity=gravity)
