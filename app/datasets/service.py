@@ -197,7 +197,7 @@ def store_dataset(
             material_name=meta.material.name,
             meta=meta.to_dict(),
             created_at=utcnow(),
-            created_by=created_by[:64] if created_by else None,
+            created_by=created_by[:200] if created_by else None,
         )
         session.add(row)
         try:

@@ -6,7 +6,7 @@ import enum
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import JSON, Boolean, ForeignKey, Index, Integer, String, Text
+from sqlalchemy import JSON, Boolean, CheckConstraint, ForeignKey, Index, Integer, String, Text
 from sqlalchemy.orm import Mapped, mapped_column
 
 from app.core.db import Base, UTCDateTime
@@ -42,7 +42,12 @@ class TrainingJob(Base):
     """
 
     __tablename__ = "training_jobs"
-    __table_args__ = (Index("ix_training_jobs_status_created_at", "status", "created_at"),)
+    __table_args__ = (
+        Index("ix_training_jobs_status_created_at", "status", "created_at"),
+        CheckConstraint(
+            "status IN ('queued', 'running', 'succeeded', 'failed', 'cancelled')", name="status"
+        ),
+    )
 
     id: Mapped[str] = mapped_column(String(36), primary_key=True)
     status: Mapped[str] = mapped_column(String(16))
@@ -52,7 +57,7 @@ class TrainingJob(Base):
     model_name: Mapped[str | None] = mapped_column(String(255))
     promote_to: Mapped[str | None] = mapped_column(String(64))
     created_at: Mapped[datetime] = mapped_column(UTCDateTime())
-    created_by: Mapped[str | None] = mapped_column(String(64))
+    created_by: Mapped[str | None] = mapped_column(String(200))
     started_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     heartbeat_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
@@ -66,6 +71,6 @@ class TrainingJob(Base):
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
     progress: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     error: Mapped[str | None] = mapped_column(Text)
-    result_model_name: Mapped[str | None] = mapped_column(String(255))
-    result_model_version: Mapped[str | None] = mapped_column(String(64))
+    result_model_name: Mapped[str | None] = mapped_column(String(100))
+    result_model_version: Mapped[str | None] = mapped_column(String(100))
     result_sha256: Mapped[str | None] = mapped_column(String(64))

@@ -170,7 +170,7 @@ def submit_job(
         model_name=model_name,
         promote_to=promote_to,
         created_at=utcnow(),
-        created_by=created_by[:255] if created_by else None,
+        created_by=created_by[:200] if created_by else None,
         attempts=0,
         cancel_requested=False,
     )
