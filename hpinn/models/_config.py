@@ -1,0 +1,44 @@
+"""Helpers shared by the frozen model configurations (manifest round trip with clear errors)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, TypeVar
+
+__all__ = ["config_from_dict", "config_to_dict"]
+
+C = TypeVar("C")
+
+
+def config_to_dict(config: object) -> dict[str, Any]:
+    """Return a JSON-ready dict of a frozen config dataclass (tuples become lists)."""
+    if not dataclasses.is_dataclass(config) or isinstance(config, type):
+        raise TypeError(f"expected a config dataclass instance, got {type(config).__name__}")
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        out[f.name] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
+def config_from_dict(cls: type[C], data: dict[str, Any], *, what: str) -> C:
+    """Build ``cls`` from ``data``; unknown keys raise ``ValueError`` naming key and class.
+
+    Missing keys take the dataclass defaults, so manifests written by an older version with
+    fewer options still load. Lists become tuples (JSON has no tuples).
+    """
+    if not dataclasses.is_dataclass(cls):
+        raise TypeError(f"{cls!r} is not a dataclass")
+    if not isinstance(data, dict):
+        raise ValueError(f"{what} must be a JSON object (dict), got {type(data).__name__}")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(
+            f"{what}: unknown key(s) {unknown} for {cls.__name__}; valid keys: {sorted(names)}"
+        )
+    kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what}: invalid {cls.__name__}: {exc}") from exc

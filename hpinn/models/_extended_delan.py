@@ -1,0 +1,156 @@
+"""Extended DeLaN (paper §3.1): a history-dependent mass matrix and potential from an LSTM.
+
+The paper replaces DeLaN's feed-forward networks by an LSTM over x = [ψ, r, ψ̇, ṙ, ψ̈, r̈, d],
+because the loaded material makes the mass, inertia and centroid of the dipper depend on the
+digging history. To keep the partial derivatives ∂H/∂q and ∂V/∂q of Eq. 8 exact, the history and
+the current configuration enter separately:
+
+    h_{t−1} = LSTM(x̃₀ … x̃_{t−1})          (zeros at t = 0: nothing dug yet)
+    L_t, Ṽ_t = heads(q̃_t, d̃_t, h_{t−1})   (feed-forward, exact Jacobian w.r.t. q̃_t)
+
+so ∂/∂q is the derivative w.r.t. the current configuration at a fixed history, and the total
+time derivative Ḣ comes from the H time series by the central-difference differentiator
+(erratum 6). Lagrange then gives the growing-load generalized force of DESIGN §2,
+
+    Q_dyn = d/dt(H q̇) − ∂T/∂q + ∂V/∂q = H q̈ + Ḣ q̇ − ½ [q̇ᵀ ∂H/∂q_k q̇]_k + ∂V/∂q.
+
+Physics prior (``physics_prior=True``, the default): the learned terms add to the rigid-body
+terms of the *empty* shovel from :mod:`hpinn.physics.dynamics`,
+
+    H = M_rigid(q; m_b, L_b, m_0, L_d) + S L Lᵀ S,    V = V_rigid(q; m_0) + P · Ṽ,
+
+so the networks learn only the load's share, S = diag(√mass_scale) and P the generalized-force
+scale of ψ. The loaded-mass estimate is the learned radial mass H_rr − (m_b + m_0) (the rigid
+M_rr is m_b + m_d with m_d = m_0 + m_t, DESIGN §2). Without the prior, H = S (L Lᵀ + ε I) S and
+V = P·Ṽ carry everything and the same H_rr − (m_b + m_0) is reported.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+from hpinn.models._features import masked_time_derivative
+from hpinn.models._lagrangian import euler_lagrange
+from hpinn.models._nets import Activation, JacobianMLP, lower_triangular
+from hpinn.physics import dynamics
+from hpinn.physics.config import ShovelConfig
+
+__all__ = ["ExtendedDeLaN", "ExtendedDeLaNOutput"]
+
+
+class ExtendedDeLaNOutput(NamedTuple):
+    """Per-step outputs of the extended DeLaN (SI units).
+
+    Attributes:
+        generalized_force: ``(B, T, 2)`` Q_dyn, the inverse dynamics f⁻¹ [N·m, N].
+        mass_matrix: ``(B, T, 2, 2)`` H.
+        kinetic_energy: ``(B, T)`` T = ½ q̇ᵀ H q̇ (J).
+        potential_energy: ``(B, T)`` V (J), relative to the height of O (prior) or arbitrary.
+        loaded_mass: ``(B, T)`` H_rr − (m_b + m_0) (kg).
+    """
+
+    generalized_force: Tensor
+    mass_matrix: Tensor
+    kinetic_energy: Tensor
+    potential_energy: Tensor
+    loaded_mass: Tensor
+
+
+class ExtendedDeLaN(nn.Module):
+    """LSTM-based DeLaN for the 2-DOF shovel (see the module docstring).
+
+    Args:
+        in_features: size of the normalised input x̃ (7).
+        hidden: LSTM and head width.
+        lstm_layers: stacked LSTM layers of the history encoder.
+        head_layers: hidden layers of the L and V heads.
+        activation: heads' non-linearity.
+        diagonal_shift: ε added to the softplus diagonal of L.
+        physics_prior: add the empty shovel's rigid-body terms (recommended).
+    """
+
+    def __init__(
+        self,
+        in_features: int,
+        hidden: int,
+        lstm_layers: int,
+        head_layers: int,
+        activation: Activation,
+        diagonal_shift: float,
+        physics_prior: bool,
+    ) -> None:
+        super().__init__()
+        self.hidden = hidden
+        self.diagonal_shift = diagonal_shift
+        self.physics_prior = physics_prior
+        self.lstm = nn.LSTM(in_features, hidden, num_layers=lstm_layers, batch_first=True)
+        head_in = 3 + hidden  # [q̃ (2), d̃ (1), h_{t−1}]
+        self.mass_head = JacobianMLP(head_in, hidden, head_layers, 3, (0, 1), activation)
+        self.potential_head = JacobianMLP(head_in, hidden, head_layers, 1, (0, 1), activation)
+
+    def forward(
+        self,
+        x: Tensor,
+        q: Tensor,
+        qd: Tensor,
+        qdd: Tensor,
+        dt: Tensor,
+        mask: Tensor,
+        shovel: ShovelConfig,
+        q_scale: Tensor,
+        mass_scale: Tensor,
+        potential_scale: Tensor,
+    ) -> ExtendedDeLaNOutput:
+        """Evaluate Q_dyn and the energies of padded-and-held sequences.
+
+        Args:
+            x: ``(B, T, 7)`` normalised inputs x̃ (columns 0–1: q̃, column 6: d̃).
+            q, qd, qdd: ``(B, T, 2)`` joint positions, velocities, accelerations (SI).
+            dt: ``(B,)`` sampling intervals (s).
+            mask: ``(B, T)`` real samples.
+            shovel: rigid-body parameters for the prior and the loaded-mass estimate.
+            q_scale: ``(2,)`` scales of q̃ (rad, m): ∂/∂q = ∂/∂q̃ / q_scale.
+            mass_scale: ``(2,)`` [kg·m², kg] scales of H.
+            potential_scale: scalar J scale of V.
+        """
+        b = x.shape[0]
+        h, _ = self.lstm(x)  # (B, T, hidden)
+        h_prev = torch.cat([h.new_zeros(b, 1, self.hidden), h[:, :-1]], dim=1)  # history < t
+        head_in = torch.cat([x[..., 0:2], x[..., 6:7], h_prev], dim=-1)  # (B, T, 3 + hidden)
+        raw, raw_jac = self.mass_head(head_in)  # (B, T, 3), (B, T, 3, 2)
+        L, dL = lower_triangular(raw, raw_jac, 2, self.diagonal_shift)
+        s = mass_scale.sqrt()
+        outer = s.unsqueeze(-1) * s.unsqueeze(-2)  # (2, 2)
+        H_net = (L @ L.transpose(-1, -2)) * outer  # (B, T, 2, 2)
+        dLLt = torch.einsum("...iak,...ja->...ijk", dL, L)
+        dH_net = (dLLt + dLLt.transpose(-2, -3)) * outer.unsqueeze(-1) / q_scale  # (B,T,2,2,2)
+        v, dv = self.potential_head(head_in)
+        V_net = potential_scale * v.squeeze(-1)  # (B, T)
+        dV_net = potential_scale * dv.squeeze(-2) / q_scale  # (B, T, 2)
+        H_dot_net = masked_time_derivative(H_net, dt, mask)  # erratum 6
+        learned = euler_lagrange(H_net, dH_net, V_net, dV_net, qd, qdd, H_dot=H_dot_net)
+        empty_front_end = shovel.handle_mass + shovel.dipper_mass
+        if not self.physics_prior:
+            return ExtendedDeLaNOutput(
+                generalized_force=learned.tau,
+                mass_matrix=H_net,
+                kinetic_energy=learned.T,
+                potential_energy=learned.V,
+                loaded_mass=H_net[..., 1, 1] - empty_front_end,
+            )
+        masses = dynamics.ShovelMasses.from_config(shovel)  # empty dipper: m_d = m_0
+        rigid_q = dynamics.inverse_dynamics(q, qd, qdd, masses)
+        rigid_h = dynamics.mass_matrix(
+            q[..., 1], masses.handle_mass, masses.handle_length, masses.dipper_mass,
+            masses.dipper_length,
+        )  # fmt: skip
+        return ExtendedDeLaNOutput(
+            generalized_force=rigid_q + learned.tau,
+            mass_matrix=rigid_h + H_net,
+            kinetic_energy=dynamics.kinetic_energy(q, qd, masses) + learned.T,
+            potential_energy=dynamics.potential_energy(q, masses) + learned.V,
+            loaded_mass=H_net[..., 1, 1],
+        )

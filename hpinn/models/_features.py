@@ -1,0 +1,102 @@
+"""Input features, padding handling and time derivatives shared by the sequence models."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import torch
+from torch import Tensor
+
+from hpinn.physics.differentiate import differentiate
+from hpinn.types import SequenceBatch
+
+__all__ = [
+    "FEATURE_NAMES",
+    "hold_padding",
+    "input_features",
+    "masked_time_derivative",
+    "sequence_lengths",
+]
+
+#: Order of the input vector x of paper §2.1: [ψ, r, ψ̇, ṙ, ψ̈, r̈, d].
+FEATURE_NAMES: tuple[str, ...] = ("psi", "r", "psi_dot", "r_dot", "psi_ddot", "r_ddot", "depth")
+
+MIN_STEPS = 3
+
+
+def sequence_lengths(mask: Tensor) -> Tensor:
+    """Number of real steps of each sequence, ``(B,)``, checking the padding is at the end.
+
+    Raises:
+        ValueError: naming ``batch.mask`` when a sequence has a gap (True after False) or fewer
+            than 3 real steps (the central difference needs three).
+    """
+    lengths = mask.sum(dim=1)
+    steps = torch.arange(mask.shape[1], device=mask.device)
+    prefix = steps.unsqueeze(0) < lengths.unsqueeze(1)
+    if not bool(torch.equal(prefix, mask)):
+        raise ValueError(
+            "batch.mask must be True on a prefix of each sequence (padding only at the end)"
+        )
+    if bool((lengths < MIN_STEPS).any()):
+        bad = int(torch.nonzero(lengths < MIN_STEPS)[0, 0])
+        raise ValueError(
+            f"batch.mask: sequence {bad} has {int(lengths[bad])} real steps; "
+            f"at least {MIN_STEPS} are needed for the central-difference derivative"
+        )
+    return lengths
+
+
+def _hold(x: Tensor, mask: Tensor, last: Tensor) -> Tensor:
+    """Replace padded steps of ``x`` ``(B, T, ...)`` by the value at the last real step."""
+    index = last.view(-1, *([1] * (x.ndim - 1))).expand(-1, 1, *x.shape[2:])
+    held = torch.gather(x, 1, index)  # (B, 1, ...)
+    m = mask.view(*mask.shape, *([1] * (x.ndim - 2)))
+    return torch.where(m, x, held.expand_as(x))
+
+
+def hold_padding(batch: SequenceBatch) -> SequenceBatch:
+    """Return ``batch`` with every padded step holding the last real sample's values.
+
+    The models only ever read real steps to compute real outputs (the LSTMs are causal and the
+    time derivative is extrapolated, see :func:`masked_time_derivative`); holding the padding makes
+    every intermediate value finite whatever the padding held (zeros, NaN), so that masked
+    losses and their gradients stay clean.
+    """
+    last = sequence_lengths(batch.mask) - 1
+    changes: dict[str, Tensor] = {}
+    for name in (
+        "q",
+        "qd",
+        "qdd",
+        "depth",
+        "motor_forces",
+        "tangential_resistance",
+        "normal_resistance",
+        "loaded_mass",
+        "clean_motor_forces",
+    ):
+        value = getattr(batch, name)
+        if value is not None:
+            changes[name] = _hold(value, batch.mask, last)
+    return replace(batch, **changes)  # type: ignore[arg-type]
+
+
+def input_features(batch: SequenceBatch) -> Tensor:
+    """The paper's input vector x = [ψ, r, ψ̇, ṙ, ψ̈, r̈, d] per step, ``(B, T, 7)``, SI units."""
+    return torch.cat([batch.q, batch.qd, batch.qdd, batch.depth.unsqueeze(-1)], dim=-1)
+
+
+def masked_time_derivative(x: Tensor, dt: Tensor, mask: Tensor) -> Tensor:
+    """d/dt of a padded series ``x`` ``(B, T, ...)`` by :func:`hpinn.physics.differentiate`.
+
+    Second-order central differences inside each sequence and second-order one-sided stencils
+    at its first and last *real* sample, so every real step's derivative depends on real samples
+    only; padded steps get 0.
+
+    Args:
+        x: ``(B, T, ...)`` series.
+        dt: ``(B,)`` sampling intervals (s).
+        mask: ``(B, T)`` real samples (a prefix of each row).
+    """
+    return differentiate(x, dt, dim=1, mask=mask)

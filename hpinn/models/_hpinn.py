@@ -1,0 +1,246 @@
+"""The HPINN inverse model (paper §3, Fig. 7): extended DeLaN + McKyes F_t + F_n network.
+
+Per step, with q = [ψ, r] (DESIGN §2):
+
+    Q_dyn   = f⁻¹(x₀ … x_t)                      extended DeLaN (growing-load Lagrange form)
+    F_t     = McKyes(d, |v_tip|; material)        hpinn.physics.soil (Eqs. 2–5, errata 1–3)
+    F_n     = f_θ(x₀ … x_t)                       LSTM network, physically constrained
+    Q_res   = [(r + L_d) n·F_res, u·F_res],  F_res = −F_t v̂ + F_n n̂    (DESIGN §2, erratum 5)
+    Q_motor = Q_dyn − Q_res                       (the motors supply what the load does not)
+    [F_r, F_h] = motor_forces_from_generalized(q, Q_motor)                  (Eq. 17 inverted)
+
+Training minimises J = α J_d + η J_e + λΩ (Eq. 15) with τ_M = Q_motor(measured F_r, F_h) +
+Q_res(F_t, F_n); see :mod:`hpinn.models._losses` for each term. An optional weak supervised
+term (MSE of the normalised predicted motor forces) is off by default.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar, NamedTuple
+
+from torch import Tensor
+
+from hpinn.models._base import LoadModel, zero_padding
+from hpinn.models._config import config_from_dict, config_to_dict
+from hpinn.models._extended_delan import ExtendedDeLaN
+from hpinn.models._features import FEATURE_NAMES, hold_padding
+from hpinn.models._losses import (
+    LossTerms,
+    energy_loss,
+    lagrangian_loss,
+    supervised_force_loss,
+    total_loss,
+    weight_regulariser,
+)
+from hpinn.models._nets import Activation
+from hpinn.models._normal import NormalResistanceNet, NormalSign
+from hpinn.models._normalisation import Normalisation
+from hpinn.models._tangential import TangentialResistance
+from hpinn.physics import dynamics, kinematics
+from hpinn.physics.config import MaterialConfig, ShovelConfig
+from hpinn.types import LoadPrediction, SequenceBatch
+
+__all__ = ["HPINN", "HPINNConfig", "HPINNOutput"]
+
+
+@dataclass(frozen=True)
+class HPINNConfig:
+    """Architecture and loss weights of the HPINN.
+
+    Attributes:
+        hidden: width of every LSTM and head layer (64 keeps a 256-window batch in budget).
+        delan_lstm_layers: LSTM layers of the extended DeLaN's history encoder.
+        head_layers: hidden layers of the mass-matrix and potential heads.
+        head_activation: heads' non-linearity (smooth: their Jacobian enters the equations).
+        diagonal_shift: ε added to the softplus diagonal of L (H positive definite).
+        physics_prior: H = M_rigid(empty) + learned, V = V_rigid(empty) + learned (recommended).
+        normal_lstm_layers: LSTM layers of the F_n network (2, paper §4.3).
+        normal_sign: ``"nonnegative"`` (F_n ≥ 0 along n̂, DESIGN §2) or ``"free"``.
+        gate_depth: d₀ of the F_n contact gate tanh(d/d₀), as a fraction of the dipper length.
+        learn_material: learn the McKyes material within bounds (else fixed from the data).
+        material_bound: relative half-width of the learnable bounds (0.5: nominal ×[0.5, 1.5]).
+        alpha: α, weight of J_d (Eq. 15).
+        eta: η, weight of J_e (Eq. 15).
+        regulariser: λ of λΣw² (Eq. 11).
+        supervised: weight of the optional supervised motor-force MSE (0: off, the default).
+    """
+
+    hidden: int = 64
+    delan_lstm_layers: int = 1
+    head_layers: int = 2
+    head_activation: Activation = "softplus"
+    diagonal_shift: float = 1e-3
+    physics_prior: bool = True
+    normal_lstm_layers: int = 2
+    normal_sign: NormalSign = "nonnegative"
+    gate_depth: float = 0.05
+    learn_material: bool = False
+    material_bound: float = 0.5
+    alpha: float = 1.0
+    eta: float = 1.0
+    regulariser: float = 1e-7
+    supervised: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("hidden", "delan_lstm_layers", "head_layers", "normal_lstm_layers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"HPINNConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("diagonal_shift", "gate_depth"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"HPINNConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("alpha", "eta", "regulariser", "supervised"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"HPINNConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 < self.material_bound < 1.0:
+            raise ValueError(
+                f"HPINNConfig.material_bound must be in (0, 1), got {self.material_bound}"
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        return config_to_dict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> HPINNConfig:
+        return config_from_dict(cls, data, what="hpinn config")
+
+
+class HPINNOutput(NamedTuple):
+    """Every per-step quantity of the HPINN (SI units; padded steps hold meaningless values).
+
+    Attributes:
+        dynamic_force: ``(B, T, 2)`` Q_dyn [N·m, N].
+        resistance_force: ``(B, T, 2)`` Q_res [N·m, N].
+        motor_force: ``(B, T, 2)`` Q_motor = Q_dyn − Q_res [N·m, N].
+        hoist_force, crowd_force: ``(B, T)`` F_r, F_h (N).
+        tangential_resistance, normal_resistance: ``(B, T)`` F_t, F_n (N).
+        kinetic_energy, potential_energy: ``(B, T)`` T, V (J).
+        loaded_mass: ``(B, T)`` m_t estimate (kg).
+    """
+
+    dynamic_force: Tensor
+    resistance_force: Tensor
+    motor_force: Tensor
+    hoist_force: Tensor
+    crowd_force: Tensor
+    tangential_resistance: Tensor
+    normal_resistance: Tensor
+    kinetic_energy: Tensor
+    potential_energy: Tensor
+    loaded_mass: Tensor
+
+
+class HPINN(LoadModel):
+    """Hybrid physics-informed network of Fu et al. (see the module docstring)."""
+
+    kind: ClassVar[str] = "hpinn"
+
+    def __init__(
+        self,
+        config: HPINNConfig,
+        shovel: ShovelConfig,
+        material: MaterialConfig,
+        normalisation: Normalisation,
+    ) -> None:
+        super().__init__(shovel, material, normalisation)
+        self.config = config
+        n_in = len(FEATURE_NAMES)
+        self.delan = ExtendedDeLaN(
+            n_in,
+            config.hidden,
+            config.delan_lstm_layers,
+            config.head_layers,
+            config.head_activation,
+            config.diagonal_shift,
+            config.physics_prior,
+        )
+        self.normal = NormalResistanceNet(
+            n_in, config.hidden, config.normal_lstm_layers, config.normal_sign
+        )
+        self.tangential = TangentialResistance(
+            material, shovel, learnable=config.learn_material, bound=config.material_bound
+        )
+
+    def evaluate(self, batch: SequenceBatch, material: MaterialConfig | None = None) -> HPINNOutput:
+        """All per-step quantities of ``batch`` (held padding; see :class:`HPINNOutput`)."""
+        held = hold_padding(batch)
+        x = self.normalised_inputs(held)
+        q, qd = held.q, held.qd
+        dyn = self.delan(
+            x,
+            q,
+            qd,
+            held.qdd,
+            held.dt,
+            held.mask,
+            self.shovel,
+            self.norm_input_scale[:2],
+            self.norm_mass_scale,
+            self.norm_generalized_scale[0],
+        )
+        speed = kinematics.tip_velocity(
+            q[..., 0], q[..., 1], qd[..., 0], qd[..., 1], self.shovel.dipper_length
+        ).norm(dim=-1)
+        f_t = self.tangential(held.depth, speed, material)
+        f_n = self.normal(
+            x,
+            held.depth,
+            self.norm_resistance_scale,
+            self.config.gate_depth * self.shovel.dipper_length,
+        )
+        q_res = dynamics.resistance_generalized_force(q, qd, f_t, f_n, self.shovel.dipper_length)
+        q_motor = dyn.generalized_force - q_res
+        motor = dynamics.motor_forces_from_generalized(q, q_motor, self.sheave)
+        return HPINNOutput(
+            dynamic_force=dyn.generalized_force,
+            resistance_force=q_res,
+            motor_force=q_motor,
+            hoist_force=motor.hoist,
+            crowd_force=motor.crowd,
+            tangential_resistance=f_t,
+            normal_resistance=f_n,
+            kinetic_energy=dyn.kinetic_energy,
+            potential_energy=dyn.potential_energy,
+            loaded_mass=dyn.loaded_mass,
+        )
+
+    def forward(
+        self, batch: SequenceBatch, material: MaterialConfig | None = None
+    ) -> LoadPrediction:
+        """Hoist, crowd, F_t, F_n, T, V and loaded mass per step (padded steps are zero)."""
+        out = self.evaluate(batch, material)
+        m = batch.mask
+        return LoadPrediction(
+            hoist_force=zero_padding(out.hoist_force, m),
+            crowd_force=zero_padding(out.crowd_force, m),
+            tangential_resistance=zero_padding(out.tangential_resistance, m),
+            normal_resistance=zero_padding(out.normal_resistance, m),
+            kinetic_energy=zero_padding(out.kinetic_energy, m),
+            potential_energy=zero_padding(out.potential_energy, m),
+            loaded_mass=zero_padding(out.loaded_mass, m),
+        )
+
+    def loss(self, batch: SequenceBatch) -> LossTerms:
+        """J = α J_d + η J_e + λΩ (+ optional supervised term), each term named."""
+        self._check_batch(batch, need_forces=True)
+        held = hold_padding(batch)
+        assert held.motor_forces is not None
+        out = self.evaluate(held)
+        measured = held.motor_forces
+        q_measured = dynamics.motor_generalized_force(
+            held.q, measured[..., 0], measured[..., 1], self.sheave
+        )
+        tau_m = q_measured + out.resistance_force  # τ_M of Eq. 11
+        mask = batch.mask
+        j_d = lagrangian_loss(out.dynamic_force, tau_m, self.norm_generalized_scale, mask)
+        j_e = energy_loss(held.qd, out.dynamic_force, tau_m, self.norm_power_scale, mask)
+        reg = weight_regulariser(self.parameters(), self.config.regulariser)
+        total = total_loss(j_d, j_e, reg, alpha=self.config.alpha, eta=self.config.eta)
+        supervised = None
+        if self.config.supervised > 0:
+            predicted = LoadPrediction(out.hoist_force, out.crowd_force).motor_forces
+            supervised = supervised_force_loss(
+                predicted, measured, self.norm_force_mean, self.norm_force_scale, mask
+            )
+            total = total + self.config.supervised * supervised
+        return LossTerms(total=total, data=j_d, energy=j_e, regulariser=reg, supervised=supervised)

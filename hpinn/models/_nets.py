@@ -1,0 +1,141 @@
+"""Small network building blocks with exact input Jacobians.
+
+The Lagrangian models need ∂H/∂q and ∂V/∂q, the derivatives of network outputs with respect
+to a few of their inputs. Instead of calling ``torch.autograd.grad`` (which needs a graph, fails
+under ``torch.inference_mode`` and needs ``create_graph`` to be trained through), the
+:class:`JacobianMLP` propagates the Jacobian forward through its layers, as Lutter et al. do in
+the DeLaN reference::
+
+    z₁ = W₁ x + b₁,            J₁ = W₁[:, wrt]                       (h, n)
+    a_k = σ(z_k),              J_k ← σ'(z_k) ⊙ J_k
+    z_{k+1} = W_{k+1} a_k + b, J_{k+1} = W_{k+1} J_k
+    y = W_out a_K + b_out,     ∂y/∂x[wrt] = W_out J_K                  (out, n)
+
+This is exact (not a finite difference), fully batched, costs ``n`` extra matrix products per
+layer, works in float32 and float64, and is differentiable with respect to the weights, so a
+loss on ∂y/∂x trains the network with ordinary backpropagation.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, NamedTuple, cast
+
+import torch
+from torch import Tensor, nn
+
+__all__ = ["Activation", "JacobianMLP", "MLPOutput", "lower_triangular"]
+
+Activation = Literal["tanh", "softplus"]
+
+
+class MLPOutput(NamedTuple):
+    """Output of :class:`JacobianMLP`.
+
+    Attributes:
+        value: ``(..., out)`` the network output y.
+        jacobian: ``(..., out, n)`` ∂y/∂x restricted to the ``wrt`` input columns.
+    """
+
+    value: Tensor
+    jacobian: Tensor
+
+
+def _activate(z: Tensor, activation: Activation) -> tuple[Tensor, Tensor]:
+    """Return ``(σ(z), σ'(z))`` for the named activation."""
+    if activation == "tanh":
+        a = torch.tanh(z)
+        return a, 1.0 - a * a
+    if activation == "softplus":
+        return torch.nn.functional.softplus(z), torch.sigmoid(z)
+    raise ValueError(f"activation must be 'tanh' or 'softplus', got {activation!r}")
+
+
+class JacobianMLP(nn.Module):
+    """Feed-forward network that also returns its Jacobian w.r.t. selected inputs.
+
+    Args:
+        in_features: number of input features.
+        hidden: width of every hidden layer.
+        layers: number of hidden layers (≥ 1).
+        out_features: number of outputs.
+        wrt: indices of the input columns the Jacobian is taken with respect to.
+        activation: hidden non-linearity, ``"tanh"`` or ``"softplus"``.
+    """
+
+    def __init__(
+        self,
+        in_features: int,
+        hidden: int,
+        layers: int,
+        out_features: int,
+        wrt: tuple[int, ...],
+        activation: Activation,
+    ) -> None:
+        super().__init__()
+        if layers < 1:
+            raise ValueError(f"JacobianMLP layers must be >= 1, got {layers}")
+        if not wrt or any(i < 0 or i >= in_features for i in wrt):
+            raise ValueError(
+                f"JacobianMLP wrt must be non-empty indices in [0, {in_features}), got {wrt}"
+            )
+        _activate(torch.zeros(1), activation)  # validates the name early
+        self.activation: Activation = activation
+        self.hidden_layers = nn.ModuleList(
+            [nn.Linear(in_features if k == 0 else hidden, hidden) for k in range(layers)]
+        )
+        self.output_layer = nn.Linear(hidden, out_features)
+        self.wrt_index: Tensor
+        self.register_buffer("wrt_index", torch.tensor(wrt, dtype=torch.long), persistent=False)
+
+    def forward(self, x: Tensor) -> MLPOutput:
+        """Evaluate y(x) and ∂y/∂x[wrt] for ``x`` of shape ``(..., in_features)``."""
+        layers = [cast(nn.Linear, layer) for layer in self.hidden_layers]
+        first = layers[0]
+        z = first(x)  # (..., h)
+        a, da = _activate(z, self.activation)
+        # J: (..., h, n); the first layer's Jacobian is the same for every sample.
+        jac = da.unsqueeze(-1) * first.weight.index_select(1, self.wrt_index)
+        for layer in layers[1:]:
+            z = layer(a)
+            a, da = _activate(z, self.activation)
+            jac = da.unsqueeze(-1) * torch.matmul(layer.weight, jac)
+        value = self.output_layer(a)  # (..., out)
+        jacobian = torch.matmul(self.output_layer.weight, jac)  # (..., out, n)
+        return MLPOutput(value, jacobian)
+
+
+def lower_triangular(
+    raw: Tensor, raw_jacobian: Tensor, n: int, diagonal_shift: float
+) -> tuple[Tensor, Tensor]:
+    """Assemble the Cholesky factor L of a DeLaN mass matrix and its derivative.
+
+    The first ``n`` raw outputs are the diagonal, made positive by
+    ``L_ii = softplus(l_i) + diagonal_shift``; the remaining ``n(n−1)/2`` fill the strict lower
+    triangle row by row (``torch.tril_indices`` order).
+
+    Args:
+        raw: ``(..., n + n(n−1)/2)`` raw network outputs.
+        raw_jacobian: ``(..., n + n(n−1)/2, m)`` their derivatives w.r.t. m inputs.
+        n: matrix size.
+        diagonal_shift: ε > 0 added to the softplus diagonal, so L is invertible.
+
+    Returns:
+        ``(L, ∂L)`` with shapes ``(..., n, n)`` and ``(..., n, n, m)``.
+    """
+    n_off = n * (n - 1) // 2
+    if raw.shape[-1] != n + n_off:
+        raise ValueError(f"raw must have {n + n_off} entries for n={n}, got {raw.shape[-1]}")
+    diag_raw, off = raw[..., :n], raw[..., n:]
+    diag = torch.nn.functional.softplus(diag_raw) + diagonal_shift
+    ddiag = torch.sigmoid(diag_raw).unsqueeze(-1) * raw_jacobian[..., :n, :]  # (..., n, m)
+    entries = torch.cat([diag, off], dim=-1)  # (..., n + n_off)
+    dentries = torch.cat([ddiag, raw_jacobian[..., n:, :]], dim=-2)  # (..., n + n_off, m)
+    # Placement matrix P (n*n, n + n_off): vec(L) = P @ entries.
+    rows, cols = torch.tril_indices(n, n, -1)
+    place = torch.zeros(n * n, n + n_off, dtype=raw.dtype, device=raw.device)
+    idx = torch.arange(n, device=raw.device)
+    place[idx * n + idx, idx] = 1.0
+    place[rows * n + cols, n + torch.arange(n_off, device=raw.device)] = 1.0
+    L = torch.matmul(entries, place.T).reshape(*raw.shape[:-1], n, n)
+    dL = torch.matmul(place, dentries).reshape(*raw.shape[:-1], n, n, raw_jacobian.shape[-1])
+    return L, dL

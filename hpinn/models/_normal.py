@@ -1,0 +1,70 @@
+"""The normal-resistance network F_n (paper Eq. 6, §3.1, §4.3) with its physical constraints."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from torch import Tensor, nn
+
+__all__ = ["NormalResistanceNet", "depth_gate"]
+
+NormalSign = Literal["nonnegative", "free"]
+
+
+def depth_gate(depth: Tensor, gate_depth: float) -> Tensor:
+    """Smooth contact gate g(d) = tanh(d / d₀): 0 out of the pile (d = 0), → 1 once d ≫ d₀.
+
+    Args:
+        depth: d ≥ 0 (m), any shape.
+        gate_depth: d₀ > 0 (m).
+    """
+    return torch.tanh(depth.clamp(min=0.0) / gate_depth)
+
+
+class NormalResistanceNet(nn.Module):
+    """F_n = F_scale · g(d) · φ(z),  z = Linear(LSTM₂(LSTM₁(x̃)))  (paper §4.3: two LSTM layers,
+    tanh non-linearity inside the cells, one linear layer).
+
+    Physical constraints, each a consequence of the mechanics rather than of the data:
+
+    * **Zero out of the pile.** F_n is a contact force between the teeth and the material: the
+      gate g(d) = tanh(d/d₀) of the depth d makes it exactly 0 at d = 0 and smooth (so its
+      gradient exists) with d₀ a small fraction of the dipper length (Froude-consistent: it
+      scales with the shovel).
+    * **Sign (DESIGN §2).** With F_res = −F_t v̂ + F_n n̂ and n̂ = v̂ rotated +90° (away from the
+      bank while the tip climbs the face), the material under the teeth, compressed by the
+      dipper's bottom, pushes the dipper out of the face: F_n ≥ 0. ``sign="nonnegative"``
+      (default) uses φ = softplus; ``sign="free"`` uses φ = identity for materials/conventions
+      where this does not hold.
+    * **Scale.** F_scale is the RMS of the McKyes F_t on the training data
+      (``Normalisation.resistance_scale``): F_n is of the order of F_t (classically k F_t with
+      k ≈ 0.2–1), so the network's output is O(1).
+
+    Inputs are the normalised x̃ = [ψ, r, ψ̇, ṙ, ψ̈, r̈, d] of the whole sequence; the LSTM is
+    causal, so F_n at step t depends on x₀ … x_t only (paper Eq. 6).
+    """
+
+    def __init__(self, in_features: int, hidden: int, layers: int, sign: NormalSign) -> None:
+        super().__init__()
+        if sign not in ("nonnegative", "free"):
+            raise ValueError(
+                f"normal-resistance sign must be 'nonnegative' or 'free', got {sign!r}"
+            )
+        self.sign: NormalSign = sign
+        self.lstm = nn.LSTM(in_features, hidden, num_layers=layers, batch_first=True)
+        self.linear = nn.Linear(hidden, 1)
+
+    def forward(self, x: Tensor, depth: Tensor, scale: Tensor, gate_depth: float) -> Tensor:
+        """F_n (N), ``(B, T)``.
+
+        Args:
+            x: ``(B, T, F)`` normalised inputs.
+            depth: ``(B, T)`` depth d (m).
+            scale: scalar force scale (N).
+            gate_depth: d₀ of :func:`depth_gate` (m).
+        """
+        h, _ = self.lstm(x)  # (B, T, hidden)
+        z = self.linear(h).squeeze(-1)  # (B, T)
+        shaped = torch.nn.functional.softplus(z) if self.sign == "nonnegative" else z
+        return scale * depth_gate(depth, gate_depth) * shaped
