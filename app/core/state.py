@@ -26,6 +26,7 @@ class AppState:
     session_factory: sessionmaker[Session]
     metrics: Metrics
     model_cache: ModelCache
+    default_model_name: str | None = None
     job_runtime: Any | None = None
     ready: bool = False
     startup_errors: list[str] = field(default_factory=list)

@@ -82,6 +82,11 @@ class ModelCache:
         with self._lock:
             return (sha256, kind) in self._entries
 
+    def peek(self, *, sha256: str, kind: str) -> LoadedModel | None:
+        """The loaded model, if loaded (never loads)."""
+        with self._lock:
+            return self._entries.get((sha256, kind))
+
     def get(self, *, sha256: str, kind: str, path: Path) -> LoadedModel:
         """The loaded model with weights ``sha256``, loading (and verifying) ``path`` if needed.
 

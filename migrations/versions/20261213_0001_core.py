@@ -97,6 +97,7 @@ def upgrade() -> None:
     sa.Column('model_name', sa.String(length=100), nullable=False),
     sa.Column('model_version', sa.String(length=100), nullable=False),
     sa.Column('model_sha256', sa.String(length=64), nullable=False),
+    sa.Column('model_kind', sa.String(length=32), nullable=False),
     sa.Column('api_key_id', sa.Integer(), nullable=True),
     sa.Column('latency_ms', sa.Float(), nullable=False),
     sa.Column('model_ms', sa.Float(), nullable=False),

@@ -1,0 +1,229 @@
+"""The FastAPI application factory.
+
+``create_app(settings)`` builds everything but connects to nothing; the lifespan (run by
+uvicorn or by ``TestClient`` as a context manager) then, in order:
+
+1. migrates the database to the newest Alembic revision (the only source of the schema);
+2. when authentication is on and no API key exists yet, creates a first admin key
+   (``HPINN_BOOTSTRAP_ADMIN_KEY`` or a random one) and prints it once;
+3. registers the default checkpoint (``HPINN_DEFAULT_CHECKPOINT``, by default the shipped model)
+   unless a version with the same weights is registered, and points the default alias
+   (production) at it when the model has no such alias yet (a moved alias is never overridden);
+4. loads and warms the default model (``/readyz`` turns ready);
+5. with ``HPINN_JOB_EXECUTOR=local``, recovers jobs interrupted by a previous stop and starts
+   the in-process job runtime (stopped again at shutdown).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI
+from sqlalchemy.orm import Session
+
+import hpinn
+from app.core.db import make_engine, make_session_factory, session_scope
+from app.core.errors import NotFound, install_error_handlers
+from app.core.limits import BodyLimitMiddleware
+from app.core.metrics import MetricsMiddleware, make_metrics
+from app.core.migrate import upgrade
+from app.core.settings import Settings
+from app.core.state import AppState
+from app.keys.service import count_keys, create_key
+from app.registry import service as registry
+from app.registry.models import ModelVersion
+from app.registry.runtime import ModelCache
+from hpinn.checkpoint import CheckpointError, read_manifest
+
+__all__ = ["UPLOAD_PATHS", "create_app"]
+
+_log = logging.getLogger("hpinn.service")
+
+UPLOAD_PATHS = ("/v1/models", "/v1/datasets")
+"""POST targets that may receive ``max_upload_bytes`` instead of ``max_body_bytes``."""
+
+
+def _bootstrap_key(state: AppState) -> None:
+    settings = state.settings
+    if not settings.auth_enabled:
+        return
+    with session_scope(state.session_factory) as session:
+        if count_keys(session=session) > 0:
+            return
+        supplied = settings.bootstrap_admin_key
+        created = create_key(
+            session=session,
+            scope="admin",
+            name="bootstrap admin",
+            plaintext=supplied.get_secret_value() if supplied is not None else None,
+        )
+    if supplied is None:
+        message = (
+            "\n" + "=" * 72 + "\nFirst start: created an admin API key (shown only once):\n\n"
+            f"    {created.plaintext}\n\nSend it as 'Authorization: Bearer <key>'. Create more "
+            "with `hpinn keys create`.\n" + "=" * 72
+        )
+        print(message, flush=True)
+        _log.warning("created the first admin API key (id %d); it was printed once", created.key.id)
+    else:
+        _log.warning("created the first admin API key from HPINN_BOOTSTRAP_ADMIN_KEY")
+
+
+def _register_default(state: AppState, checkpoint: Path) -> str:
+    """Register the default checkpoint (idempotent) and return its model name."""
+    settings = state.settings
+    try:
+        manifest = read_manifest(checkpoint)
+    except CheckpointError as exc:
+        raise RuntimeError(f"HPINN_DEFAULT_CHECKPOINT={checkpoint}: {exc}") from exc
+    name = manifest.name
+    with session_scope(state.session_factory) as session:
+        existing = registry.find_version_by_sha(
+            session=session, name=name, sha256=manifest.weights_sha256
+        )
+        if existing is None:
+            label = manifest.version
+            taken = {v.version for v in _versions_or_empty(session, name)}
+            if label in taken:
+                label = f"{label}-{manifest.weights_sha256[:8]}"
+            existing = registry.register_version(
+                session=session,
+                data_dir=settings.data_dir,
+                checkpoint_dir=checkpoint,
+                version=label,
+                source="default",
+            )
+            _log.info("registered the default checkpoint as %s:%s", name, label)
+        model = registry.get_model(session=session, name=name)
+        if not any(a.alias == settings.default_alias for a in model.aliases):
+            registry.move_alias(
+                session=session, name=name, alias=settings.default_alias, version=existing.version
+            )
+    return name
+
+
+def _versions_or_empty(session: Session, name: str) -> list[ModelVersion]:
+    try:
+        return list(registry.list_versions(session=session, name=name))
+    except NotFound:
+        return []
+
+
+def _warm_default(state: AppState) -> None:
+    name = state.default_model_name
+    if name is None:
+        state.startup_errors.append("no default model: set HPINN_DEFAULT_CHECKPOINT")
+        return
+    with session_scope(state.session_factory) as session:
+        try:
+            version = registry.resolve_version(
+                session=session,
+                selection=registry.ModelSelection(name=name, alias=state.settings.default_alias),
+            )
+        except NotFound as exc:
+            state.startup_errors.append(exc.detail)
+            return
+        sha, kind, path = (
+            version.sha256,
+            version.kind,
+            state.settings.data_dir / version.storage_path,
+        )
+    state.model_cache.get(sha256=sha, kind=kind, path=path).warm()
+
+
+def _start_jobs(state: AppState) -> None:
+    if state.settings.job_executor != "local":
+        return
+    from app.jobs.runtime import JobRuntime
+    from app.jobs.service import recover_interrupted_jobs
+
+    report = recover_interrupted_jobs(state.session_factory)
+    _log.info("job recovery at start-up: %s", report)
+    runtime = JobRuntime(state.settings, state.session_factory, metrics=state.metrics)
+    runtime.start()
+    state.job_runtime = runtime
+
+
+@asynccontextmanager
+async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
+    state: AppState = app.state.hpinn
+    settings = state.settings
+    logging.getLogger("hpinn").setLevel(settings.log_level.upper())
+    if not settings.auth_enabled:
+        _log.warning(
+            "AUTHENTICATION IS DISABLED (HPINN_AUTH_ENABLED=false): every caller is an admin"
+        )
+    if settings.env == "production" and settings.is_sqlite:
+        _log.warning("production with SQLite: fine for one node; use PostgreSQL to scale out")
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    upgrade(state.engine)
+    _bootstrap_key(state)
+    if settings.default_checkpoint is not None:
+        name = _register_default(state, settings.default_checkpoint)
+        state.default_model_name = settings.default_model_name or name
+    else:
+        state.default_model_name = settings.default_model_name
+    _warm_default(state)
+    state.ready = not state.startup_errors
+    _start_jobs(state)
+    try:
+        yield
+    finally:
+        if state.job_runtime is not None:
+            state.job_runtime.stop()
+        state.engine.dispose()
+
+
+def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> FastAPI:
+    """Build the application for ``settings`` (nothing connects until the lifespan runs).
+
+    Args:
+        settings: the service settings.
+        model_cache: share an existing cache of loaded models (tests start several apps);
+            default: a new cache of ``settings.model_cache_size`` entries.
+    """
+    from app.datasets.router import router as datasets_router
+    from app.health import router as health_router
+    from app.jobs.router import router as jobs_router
+    from app.keys.router import router as keys_router
+    from app.predictions.router import router as predictions_router
+    from app.registry.router import router as registry_router
+
+    engine = make_engine(settings.database_url)
+    metrics = make_metrics()
+    state = AppState(
+        settings=settings,
+        engine=engine,
+        session_factory=make_session_factory(engine),
+        metrics=metrics,
+        model_cache=model_cache
+        or ModelCache(capacity=settings.model_cache_size, threads=settings.torch_threads),
+    )
+    app = FastAPI(
+        title="hpinn",
+        version=hpinn.__version__,
+        summary="Physics-informed load prediction for electric cable shovels",
+        lifespan=_lifespan,
+    )
+    app.state.hpinn = state
+    install_error_handlers(app)
+    app.add_middleware(
+        BodyLimitMiddleware,
+        max_body_bytes=settings.max_body_bytes,
+        max_upload_bytes=settings.max_upload_bytes,
+        upload_paths=UPLOAD_PATHS,
+    )
+    app.add_middleware(MetricsMiddleware, metrics=metrics)
+    for router in (
+        health_router,
+        predictions_router,
+        registry_router,
+        keys_router,
+        datasets_router,
+        jobs_router,
+    ):
+        app.include_router(router)
+    return app

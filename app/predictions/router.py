@@ -1,0 +1,234 @@
+"""Prediction routes. Each POST commits its stored run *before* the response is returned: a
+run is stored exactly when its response is produced (a failure before the commit stores
+nothing and answers with a problem document)."""
+
+from __future__ import annotations
+
+import time
+from datetime import datetime
+from typing import Annotated
+
+from fastapi import APIRouter, Query
+
+from app.core.db import commit
+from app.core.deps import MetricsDep, PredictKeyDep, SessionDep, StateDep
+from app.predictions import service
+from app.predictions.schemas import (
+    BatchPredictionOut,
+    BatchPredictionRequest,
+    PredictionList,
+    PredictionOut,
+    PredictionRequest,
+    PredictionSummary,
+    RunSummary,
+    StoredRun,
+    StoredWindow,
+    WindowIn,
+)
+
+__all__ = ["router", "to_batch_response", "to_single_response"]
+
+router = APIRouter(prefix="/v1", tags=["predictions"])
+
+
+def to_single_response(outcome: service.PredictionOutcome) -> PredictionOut:
+    """The response body of a single-window prediction."""
+    run = outcome.run
+    return PredictionOut(
+        **outcome.results[0].model_dump(),
+        id=run.id,
+        created_at=run.created_at,
+        model=outcome.model,
+        latency_ms=run.latency_ms,
+        model_ms=run.model_ms,
+    )
+
+
+def to_batch_response(outcome: service.PredictionOutcome) -> BatchPredictionOut:
+    """The response body of a batch prediction."""
+    run = outcome.run
+    return BatchPredictionOut(
+        id=run.id,
+        created_at=run.created_at,
+        model=outcome.model,
+        latency_ms=run.latency_ms,
+        model_ms=run.model_ms,
+        windows=outcome.results,
+    )
+
+
+def _observe(metrics: MetricsDep, outcome: service.PredictionOutcome, endpoint: str) -> None:
+    labels = {"model_name": outcome.model.name, "model_version": outcome.model.version}
+    metrics.predictions.labels(**labels, endpoint=endpoint).inc()
+    metrics.predicted_windows.labels(**labels).inc(len(outcome.results))
+    metrics.model_seconds.labels(endpoint=endpoint).observe(outcome.run.model_ms / 1e3)
+
+
+@router.post("/predictions", response_model=PredictionOut, summary="Predict one window")
+def predict_window(
+    body: PredictionRequest,
+    session: SessionDep,
+    state: StateDep,
+    metrics: MetricsDep,
+    key: PredictKeyDep,
+) -> PredictionOut:
+    started = time.perf_counter()
+    window = WindowIn.model_validate(body.model_dump(exclude={"model", "material"}))
+    outcome = service.predict(
+        session=session,
+        cache=state.model_cache,
+        settings=state.settings,
+        default_model_name=state.default_model_name,
+        windows=[window],
+        selector=body.model,
+        material=body.material,
+        endpoint="single",
+        api_key_id=key.key_id,
+        started=started,
+    )
+    response = to_single_response(outcome)
+    commit(session)
+    _observe(metrics, outcome, "single")
+    return response
+
+
+@router.post(
+    "/predictions:batch",
+    response_model=BatchPredictionOut,
+    summary="Predict many windows in one forward pass",
+)
+def predict_batch(
+    body: BatchPredictionRequest,
+    session: SessionDep,
+    state: StateDep,
+    metrics: MetricsDep,
+    key: PredictKeyDep,
+) -> BatchPredictionOut:
+    started = time.perf_counter()
+    outcome = service.predict(
+        session=session,
+        cache=state.model_cache,
+        settings=state.settings,
+        default_model_name=state.default_model_name,
+        windows=body.windows,
+        selector=body.model,
+        material=body.material,
+        endpoint="batch",
+        api_key_id=key.key_id,
+        started=started,
+    )
+    response = to_batch_response(outcome)
+    commit(session)
+    _observe(metrics, outcome, "batch")
+    return response
+
+
+def _filters(
+    created_after: datetime | None,
+    created_before: datetime | None,
+    model_name: str | None,
+    model_version: str | None,
+    shovel_id: str | None,
+    cycle_id: str | None,
+) -> service.RunFilter:
+    return service.RunFilter(
+        created_after=created_after,
+        created_before=created_before,
+        model_name=model_name,
+        model_version=model_version,
+        shovel_id=shovel_id,
+        cycle_id=cycle_id,
+    )
+
+
+@router.get("/predictions", response_model=PredictionList, summary="List stored predictions")
+def list_predictions(
+    session: SessionDep,
+    _key: PredictKeyDep,
+    created_after: datetime | None = None,
+    created_before: datetime | None = None,
+    model_name: str | None = None,
+    model_version: str | None = None,
+    shovel_id: str | None = None,
+    cycle_id: str | None = None,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    cursor: str | None = None,
+) -> PredictionList:
+    runs, next_cursor = service.list_runs(
+        session=session,
+        filters=_filters(
+            created_after, created_before, model_name, model_version, shovel_id, cycle_id
+        ),
+        limit=limit,
+        cursor=cursor,
+    )
+    items = [
+        RunSummary(
+            id=r.id,
+            created_at=r.created_at,
+            endpoint="batch" if r.endpoint == "batch" else "single",
+            model=service.model_ref(r),
+            latency_ms=r.latency_ms,
+            n_windows=r.n_windows,
+            n_steps=r.n_steps,
+            limit_exceeded=r.limit_exceeded,
+        )
+        for r in runs
+    ]
+    return PredictionList(items=items, next_cursor=next_cursor)
+
+
+@router.get(
+    "/predictions/summary",
+    response_model=PredictionSummary,
+    summary="Counts, latency percentiles and residual statistics by model version",
+)
+def prediction_summary(
+    session: SessionDep,
+    _key: PredictKeyDep,
+    created_after: datetime | None = None,
+    created_before: datetime | None = None,
+    model_name: str | None = None,
+    model_version: str | None = None,
+    shovel_id: str | None = None,
+    cycle_id: str | None = None,
+) -> PredictionSummary:
+    return service.summarize(
+        session=session,
+        filters=_filters(
+            created_after, created_before, model_name, model_version, shovel_id, cycle_id
+        ),
+    )
+
+
+@router.get("/predictions/{prediction_id}", response_model=StoredRun, summary="One stored run")
+def get_prediction(
+    prediction_id: str,
+    session: SessionDep,
+    _key: PredictKeyDep,
+    window_offset: Annotated[int, Query(ge=0)] = 0,
+    window_limit: Annotated[int, Query(ge=1, le=1024)] = 100,
+    include_arrays: bool = True,
+) -> StoredRun:
+    run, windows = service.get_run(
+        session=session,
+        run_id=prediction_id,
+        window_offset=window_offset,
+        window_limit=window_limit,
+        include_arrays=include_arrays,
+    )
+    return StoredRun(
+        id=run.id,
+        created_at=run.created_at,
+        endpoint="batch" if run.endpoint == "batch" else "single",
+        model=service.model_ref(run),
+        api_key_id=run.api_key_id,
+        latency_ms=run.latency_ms,
+        model_ms=run.model_ms,
+        n_windows=run.n_windows,
+        n_steps=run.n_steps,
+        material=run.material,
+        limit_exceeded=run.limit_exceeded,
+        window_offset=window_offset,
+        windows=[StoredWindow.model_validate(w) for w in windows],
+    )

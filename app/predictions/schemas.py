@@ -1,0 +1,271 @@
+"""Request and response bodies of the prediction endpoints (SI units throughout).
+
+Arrays are JSON lists of numbers, one value per sample; NaN and ±Infinity are refused (422
+naming e.g. ``psi[4]``). Sampling is uniform: give ``dt`` (s) or the sample times ``t`` (s).
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+__all__ = [
+    "BatchPredictionOut",
+    "BatchPredictionRequest",
+    "ChannelResidual",
+    "DriveLimitCheck",
+    "DriveLimits",
+    "MaterialOverrides",
+    "ModelRef",
+    "ModelSelector",
+    "PredictionList",
+    "PredictionOut",
+    "PredictionRequest",
+    "PredictionSummary",
+    "Residuals",
+    "RunSummary",
+    "StoredRun",
+    "StoredWindow",
+    "WindowIn",
+    "WindowResult",
+]
+
+_STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
+Tag = Field(default=None, min_length=1, max_length=100)
+
+
+class ModelSelector(BaseModel):
+    """Which registered model serves the request. Default: the service's default model
+    (``HPINN_DEFAULT_MODEL_NAME``, else the shipped checkpoint's name) at alias
+    ``HPINN_DEFAULT_ALIAS`` (production). Give ``version`` or ``alias``, not both."""
+
+    model_config = _STRICT
+
+    name: str | None = Field(default=None, min_length=1, max_length=100)
+    version: str | None = Field(default=None, min_length=1, max_length=100)
+    alias: str | None = Field(default=None, min_length=1, max_length=64)
+
+
+class MaterialOverrides(BaseModel):
+    """Partial material: each given field replaces the model's training material in the McKyes
+    tangential resistance (file keys of DESIGN §2; angles in degrees)."""
+
+    model_config = _STRICT
+
+    density: float | None = Field(default=None, description="γ, kg/m³")
+    cohesion: float | None = Field(default=None, description="c, Pa")
+    internal_friction_deg: float | None = Field(default=None, description="φ, degrees")
+    external_friction_deg: float | None = Field(default=None, description="δ, degrees")
+    cutting_angle_deg: float | None = Field(default=None, description="β, degrees")
+
+
+class WindowIn(BaseModel):
+    """One window: contiguous, uniformly sampled samples of one dig cycle.
+
+    The model's history (LSTM state, loaded mass) starts empty at the window's first sample:
+    a window cut from the middle of a cycle is predicted as if digging began there (see
+    docs/service.md). ``start_index`` records where the window starts in its cycle.
+    """
+
+    model_config = _STRICT
+
+    psi: list[float] = Field(description="ψ, handle angle from the downward vertical (rad)")
+    r: list[float] = Field(description="r, handle extension (m)")
+    depth: list[float] = Field(description="depth of the teeth below the pile surface (m, ≥ 0)")
+    psi_dot: list[float] | None = Field(
+        default=None, description="ψ̇ (rad/s); differentiated if absent"
+    )
+    r_dot: list[float] | None = Field(default=None, description="ṙ (m/s); differentiated if absent")
+    psi_ddot: list[float] | None = Field(default=None, description="ψ̈ (rad/s²)")
+    r_ddot: list[float] | None = Field(default=None, description="r̈ (m/s²)")
+    dt: float | None = Field(default=None, gt=0, description="sampling interval (s)")
+    t: list[float] | None = Field(default=None, description="sample times (s), uniform")
+    hoist_force: list[float] | None = Field(default=None, description="measured hoist force (N)")
+    crowd_force: list[float] | None = Field(default=None, description="measured crowd force (N)")
+    shovel_id: str | None = Tag
+    cycle_id: str | None = Tag
+    start_index: int | None = Field(
+        default=None, ge=0, description="index of the first sample within its dig cycle"
+    )
+
+
+class PredictionRequest(WindowIn):
+    """POST /v1/predictions: one window, an optional model selector and material overrides."""
+
+    model: ModelSelector | None = None
+    material: MaterialOverrides | None = None
+
+
+class BatchPredictionRequest(BaseModel):
+    """POST /v1/predictions:batch: up to ``HPINN_MAX_BATCH_WINDOWS`` windows, one model, one
+    material, one forward pass."""
+
+    model_config = _STRICT
+
+    windows: list[WindowIn] = Field(min_length=1)
+    model: ModelSelector | None = None
+    material: MaterialOverrides | None = None
+
+
+class ModelRef(BaseModel):
+    """The registered version that served a prediction."""
+
+    name: str
+    version: str
+    sha256: str
+    kind: str
+
+
+class ChannelResidual(BaseModel):
+    """Prediction minus measurement on one channel (N); ``r2`` None for a constant measurement."""
+
+    rmse: float
+    mae: float
+    r2: float | None
+
+
+class Residuals(BaseModel):
+    hoist_force: ChannelResidual | None = None
+    crowd_force: ChannelResidual | None = None
+
+
+class DriveLimitCheck(BaseModel):
+    """One limit of the shovel's drives against the window's peak absolute value."""
+
+    limit: float
+    peak: float
+    exceeded: bool
+    first_index: int | None = Field(description="first sample above the limit, if any")
+
+
+class DriveLimits(BaseModel):
+    """Drive-limit flags (present when the model's shovel config has limits). Forces are the
+    predicted ones; crowd speed/acceleration are |ṙ| and |r̈|; hoist speed is the rope's
+    pay-out rate |d|S − P_b|/dt|."""
+
+    exceeded: bool
+    checks: dict[str, DriveLimitCheck]
+
+
+class WindowResult(BaseModel):
+    """Predicted loads of one window, one value per sample (None where the model does not
+    estimate a quantity)."""
+
+    index: int
+    steps: int
+    dt: float
+    shovel_id: str | None
+    cycle_id: str | None
+    start_index: int | None
+    hoist_force: list[float]
+    crowd_force: list[float]
+    tangential_resistance: list[float] | None
+    normal_resistance: list[float] | None
+    kinetic_energy: list[float] | None
+    potential_energy: list[float] | None
+    loaded_mass: list[float] | None
+    residuals: Residuals | None
+    drive_limits: DriveLimits | None
+
+
+class PredictionOut(WindowResult):
+    """Response of POST /v1/predictions."""
+
+    id: str
+    created_at: datetime
+    model: ModelRef
+    latency_ms: float
+    model_ms: float
+
+
+class BatchPredictionOut(BaseModel):
+    """Response of POST /v1/predictions:batch (windows in request order)."""
+
+    id: str
+    created_at: datetime
+    model: ModelRef
+    latency_ms: float
+    model_ms: float
+    windows: list[WindowResult]
+
+
+class StoredWindow(WindowResult):
+    """A stored window: its result plus the inputs it was computed from (``inputs`` holds the
+    arrays used, derivatives included, and measured forces when given)."""
+
+    inputs: dict[str, list[float]] | None
+
+
+class StoredRun(BaseModel):
+    """GET /v1/predictions/{id}."""
+
+    id: str
+    created_at: datetime
+    endpoint: Literal["single", "batch"]
+    model: ModelRef
+    api_key_id: int | None
+    latency_ms: float
+    model_ms: float
+    n_windows: int
+    n_steps: int
+    material: dict[str, Any] | None
+    limit_exceeded: bool | None
+    window_offset: int
+    windows: list[StoredWindow]
+
+
+class RunSummary(BaseModel):
+    id: str
+    created_at: datetime
+    endpoint: Literal["single", "batch"]
+    model: ModelRef
+    latency_ms: float
+    n_windows: int
+    n_steps: int
+    limit_exceeded: bool | None
+
+
+class PredictionList(BaseModel):
+    """A page of runs, newest first; pass ``next_cursor`` as ``cursor`` for the next page."""
+
+    items: list[RunSummary]
+    next_cursor: str | None
+
+
+class LatencyStats(BaseModel):
+    p50: float | None
+    p90: float | None
+    p99: float | None
+    mean: float | None
+
+
+class ResidualStats(BaseModel):
+    windows: int
+    rmse_mean: float | None
+    mae_mean: float | None
+    r2_mean: float | None
+
+
+class VersionSummary(BaseModel):
+    model_name: str
+    model_version: str
+    runs: int
+    windows: int
+    limit_exceeded_windows: int
+    latency_ms: LatencyStats
+    residuals: dict[str, ResidualStats]
+
+
+class PredictionSummary(BaseModel):
+    """GET /v1/predictions/summary: counts, latency percentiles (ms, per run) and residual
+    statistics (means over windows with measured forces), overall and by model version."""
+
+    runs: int
+    windows: int
+    latency_ms: LatencyStats
+    by_model_version: list[VersionSummary]
+
+
+__all__ += ["LatencyStats", "ResidualStats", "VersionSummary"]

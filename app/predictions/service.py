@@ -1,0 +1,658 @@
+"""Prediction service functions (keyword-only, taking the session; the router commits).
+
+Flow of a request: resolve the model selection in the registry (an alias is followed on every
+request: hot reload), validate and complete the windows (uniform ``t`` -> ``dt``; missing
+derivatives by ``hpinn.physics.differentiate``, the library's central differences), apply the
+material overrides, run ONE ``Predictor.predict`` call for all windows, compute residuals
+(``hpinn.evaluate.metrics.channel_metrics``) and drive-limit flags, and add the run and its
+window rows to the session. The caller commits before it returns the response, so a stored run
+always goes with a response and a failed request stores nothing.
+
+Storage of a window: one safetensors blob (float64 arrays, see ``app.predictions.models``).
+"""
+
+from __future__ import annotations
+
+import base64
+import time
+import uuid
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Any, TypeVar
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from safetensors.numpy import load as st_load
+from safetensors.numpy import save as st_save
+from sqlalchemy import Select, exists, func, select
+from sqlalchemy.orm import Session
+
+from app.core.errors import InvalidInput, NotFound
+from app.core.settings import Settings
+from app.predictions.models import PredictionRun, PredictionWindow
+from app.predictions.schemas import (
+    ChannelResidual,
+    DriveLimitCheck,
+    DriveLimits,
+    LatencyStats,
+    MaterialOverrides,
+    ModelRef,
+    ModelSelector,
+    PredictionSummary,
+    Residuals,
+    ResidualStats,
+    VersionSummary,
+    WindowIn,
+    WindowResult,
+)
+from app.registry.models import ModelVersion
+from app.registry.runtime import ModelCache
+from app.registry.service import ModelSelection, resolve_version
+from hpinn.evaluate.metrics import channel_metrics
+from hpinn.inference import InputError, WindowInput, WindowPrediction
+from hpinn.physics.config import ConfigError, MaterialConfig, ShovelConfig
+from hpinn.physics.differentiate import differentiate
+from hpinn.physics.kinematics import handle_direction, handle_normal, rope_direction
+
+__all__ = [
+    "PredictionOutcome",
+    "RunFilter",
+    "decode_arrays",
+    "get_run",
+    "list_runs",
+    "model_ref",
+    "predict",
+    "summarize",
+    "window_result",
+]
+
+FloatArray = npt.NDArray[np.float64]
+_ARRAY_FIELDS = ("psi", "r", "depth", "psi_dot", "r_dot", "psi_ddot", "r_ddot")
+_OUTPUTS = (
+    "hoist_force",
+    "crowd_force",
+    "tangential_resistance",
+    "normal_resistance",
+    "kinetic_energy",
+    "potential_energy",
+    "loaded_mass",
+)
+_MEASURED_PREFIX = "measured_"
+_UNIFORM_RTOL = 1e-3
+_S = TypeVar("_S", bound="Select[*tuple[Any, ...]]")
+
+
+@dataclass(frozen=True)
+class PredictionOutcome:
+    """A stored (flushed, not yet committed) run and the per-window results to return."""
+
+    run: PredictionRun
+    model: ModelRef
+    results: list[WindowResult]
+
+
+@dataclass(frozen=True)
+class _Prepared:
+    arrays: dict[str, FloatArray]  # psi, r, depth and all four derivatives
+    measured: dict[str, FloatArray]  # hoist_force / crowd_force when given
+    dt: float
+    window: WindowIn
+
+
+def _field(prefix: str, name: str) -> str:
+    return f"{prefix}{name}"
+
+
+def _prepare(window: WindowIn, *, prefix: str, settings: Settings) -> _Prepared:
+    """Validate one window (lengths, limits, depth, sampling) and complete its derivatives."""
+    n = len(window.psi)
+    if n < 3:
+        raise InvalidInput(_field(prefix, "psi"), f"a window needs at least 3 samples, got {n}")
+    if n > settings.max_window_steps:
+        raise InvalidInput(
+            _field(prefix, "psi"),
+            f"a window holds at most {settings.max_window_steps} samples "
+            f"(HPINN_MAX_WINDOW_STEPS), got {n}",
+        )
+    arrays: dict[str, FloatArray] = {}
+    measured: dict[str, FloatArray] = {}
+    for name in (*_ARRAY_FIELDS, "hoist_force", "crowd_force", "t"):
+        value = getattr(window, name)
+        if value is None:
+            continue
+        if len(value) != n:
+            raise InvalidInput(
+                _field(prefix, name),
+                f"{name} has {len(value)} samples but psi has {n}; every array of a window "
+                "must have the same length",
+            )
+        arr = np.asarray(value, dtype=np.float64)
+        if name in ("hoist_force", "crowd_force"):
+            measured[name] = arr
+        elif name != "t":
+            arrays[name] = arr
+    negative = np.flatnonzero(arrays["depth"] < 0)
+    if negative.size:
+        i = int(negative[0])
+        raise InvalidInput(
+            _field(prefix, f"depth[{i}]"),
+            f"depth[{i}] = {arrays['depth'][i]} m is negative; depth is measured below the "
+            "pile surface and is 0 out of the pile",
+        )
+    dt = _sampling_interval(window, prefix=prefix)
+    for target, source, order in (
+        ("psi_dot", "psi", 1),
+        ("r_dot", "r", 1),
+        ("psi_ddot", "psi", 2),
+        ("r_ddot", "r", 2),
+    ):
+        if target not in arrays:
+            x = torch.from_numpy(arrays[source])
+            arrays[target] = differentiate(x, dt, dim=-1, order=order).numpy().astype(np.float64)
+    return _Prepared(arrays=arrays, measured=measured, dt=dt, window=window)
+
+
+def _sampling_interval(window: WindowIn, *, prefix: str) -> float:
+    if window.dt is not None and window.t is not None:
+        raise InvalidInput(_field(prefix, "t"), "give dt or t, not both")
+    if window.dt is not None:
+        return float(window.dt)
+    if window.t is None:
+        raise InvalidInput(_field(prefix, "dt"), "give the sampling interval dt (s) or times t")
+    t = np.asarray(window.t, dtype=np.float64)
+    steps = np.diff(t)
+    if np.any(steps <= 0):
+        i = int(np.flatnonzero(steps <= 0)[0]) + 1
+        raise InvalidInput(_field(prefix, f"t[{i}]"), "t must increase strictly")
+    dt = float(steps.mean())
+    worst = int(np.argmax(np.abs(steps - dt)))
+    if abs(steps[worst] - dt) > _UNIFORM_RTOL * dt:
+        raise InvalidInput(
+            _field(prefix, f"t[{worst + 1}]"),
+            f"t must be uniformly sampled (within {_UNIFORM_RTOL:.0e} relative); step "
+            f"{worst + 1} is {steps[worst]:.6g} s against a mean of {dt:.6g} s",
+        )
+    return dt
+
+
+def _material(version: ModelVersion, overrides: MaterialOverrides | None) -> MaterialConfig | None:
+    if overrides is None:
+        return None
+    given = overrides.model_dump(exclude_none=True)
+    if not given:
+        return None
+    merged = {**version.manifest["material"], **given}
+    try:
+        return MaterialConfig.from_dict(merged, source="material")
+    except ConfigError as exc:
+        key = exc.key or next(iter(given))
+        raise InvalidInput(f"material.{key}", exc.detail) from exc
+
+
+def _selection(
+    selector: ModelSelector | None, *, default_name: str | None, alias: str
+) -> ModelSelection:
+    name = selector.name if selector is not None and selector.name else default_name
+    if name is None:
+        raise InvalidInput(
+            "model.name", "no default model is configured: name the model (model.name)"
+        )
+    version = selector.version if selector is not None else None
+    chosen_alias = selector.alias if selector is not None else None
+    if version is None and chosen_alias is None:
+        chosen_alias = alias
+    return ModelSelection(name=name, version=version, alias=chosen_alias)
+
+
+def _residuals(pred: WindowPrediction, measured: dict[str, FloatArray]) -> Residuals | None:
+    if not measured:
+        return None
+    channels: dict[str, ChannelResidual] = {}
+    for name, truth in measured.items():
+        m = channel_metrics(
+            torch.from_numpy(getattr(pred, name))[None], torch.from_numpy(truth)[None]
+        )
+        channels[name] = ChannelResidual(rmse=m.rmse, mae=m.mae, r2=m.r2)
+    return Residuals(**channels)
+
+
+def _check(values: FloatArray, limit: float | None) -> DriveLimitCheck | None:
+    if limit is None:
+        return None
+    magnitude = np.abs(values)
+    over = np.flatnonzero(magnitude > limit)
+    return DriveLimitCheck(
+        limit=float(limit),
+        peak=float(magnitude.max()),
+        exceeded=bool(over.size),
+        first_index=int(over[0]) if over.size else None,
+    )
+
+
+def _hoist_speed(arrays: dict[str, FloatArray], shovel: ShovelConfig) -> FloatArray:
+    """Rope pay-out rate d|S − P_b|/dt = −e·(ṙ u + r ψ̇ n) (m/s), P_b = r u (DESIGN §2)."""
+    psi = torch.from_numpy(arrays["psi"])
+    r = torch.from_numpy(arrays["r"])
+    e = rope_direction(psi, r, shovel.sheave_x, shovel.sheave_y)
+    velocity = torch.from_numpy(arrays["r_dot"])[:, None] * handle_direction(psi) + (
+        r * torch.from_numpy(arrays["psi_dot"])
+    )[:, None] * handle_normal(psi)
+    return (-(e * velocity).sum(-1)).numpy()
+
+
+def _drive_limits(
+    pred: WindowPrediction, arrays: dict[str, FloatArray], shovel: ShovelConfig | None
+) -> DriveLimits | None:
+    if shovel is None:
+        return None
+    candidates: dict[str, DriveLimitCheck | None] = {
+        "hoist_force": _check(pred.hoist_force, shovel.hoist_force_max),
+        "crowd_force": _check(pred.crowd_force, shovel.crowd_force_max),
+        "crowd_speed": _check(arrays["r_dot"], shovel.crowd_speed_max),
+        "crowd_accel": _check(arrays["r_ddot"], shovel.crowd_accel_max),
+    }
+    if shovel.hoist_speed_max is not None:
+        candidates["hoist_speed"] = _check(_hoist_speed(arrays, shovel), shovel.hoist_speed_max)
+    checks = {k: v for k, v in candidates.items() if v is not None}
+    if not checks:
+        return None
+    return DriveLimits(exceeded=any(c.exceeded for c in checks.values()), checks=checks)
+
+
+def _shovel(version: ModelVersion) -> ShovelConfig | None:
+    try:
+        return ShovelConfig.from_dict(version.manifest["shovel"], source="manifest.shovel")
+    except (ConfigError, KeyError):
+        return None
+
+
+def _encode(prepared: _Prepared, pred: WindowPrediction) -> bytes:
+    tensors: dict[str, FloatArray] = {
+        k: np.ascontiguousarray(v) for k, v in prepared.arrays.items()
+    }
+    for name, arr in prepared.measured.items():
+        tensors[_MEASURED_PREFIX + name] = np.ascontiguousarray(arr)
+    for name in _OUTPUTS:
+        value = getattr(pred, name)
+        if value is not None:
+            tensors["out_" + name] = np.ascontiguousarray(value, dtype=np.float64)
+    return st_save(tensors)
+
+
+def decode_arrays(blob: bytes) -> dict[str, FloatArray]:
+    """The arrays of a stored window (safetensors; no code can run)."""
+    return dict(st_load(blob))
+
+
+def predict(
+    *,
+    session: Session,
+    cache: ModelCache,
+    settings: Settings,
+    default_model_name: str | None,
+    windows: Sequence[WindowIn],
+    selector: ModelSelector | None,
+    material: MaterialOverrides | None,
+    endpoint: str,
+    api_key_id: int | None,
+    started: float | None = None,
+) -> PredictionOutcome:
+    """Predict ``windows`` in one forward pass and add the run to ``session`` (flushed).
+
+    Raises:
+        InvalidInput: a window or override is invalid (the field is named, with the window
+            index for a batch: ``windows[3].depth[17]``).
+        NotFound: unknown model, version or alias (``model.name``/``model.version``/
+            ``model.alias``).
+    """
+    t0 = time.perf_counter() if started is None else started
+    batch = endpoint == "batch"
+    if batch and len(windows) > settings.max_batch_windows:
+        raise InvalidInput(
+            "windows",
+            f"a batch holds at most {settings.max_batch_windows} windows "
+            f"(HPINN_MAX_BATCH_WINDOWS), got {len(windows)}",
+        )
+    selection = _selection(selector, default_name=default_model_name, alias=settings.default_alias)
+    version = resolve_version(session=session, selection=selection)
+    mat = _material(version, material)
+    prepared = [
+        _prepare(w, prefix=f"windows[{i}]." if batch else "", settings=settings)
+        for i, w in enumerate(windows)
+    ]
+    inputs = [
+        WindowInput(
+            psi=p.arrays["psi"],
+            r=p.arrays["r"],
+            depth=p.arrays["depth"],
+            dt=p.dt,
+            psi_dot=p.arrays["psi_dot"],
+            r_dot=p.arrays["r_dot"],
+            psi_ddot=p.arrays["psi_ddot"],
+            r_ddot=p.arrays["r_ddot"],
+        )
+        for p in prepared
+    ]
+    loaded = cache.get(
+        sha256=version.sha256, kind=version.kind, path=settings.data_dir / version.storage_path
+    )
+    t_model = time.perf_counter()
+    try:
+        predictions = loaded.predict(inputs, mat)
+    except InputError as exc:
+        where = f"windows[{exc.window}]." if batch else ""
+        index = f"[{exc.index}]" if exc.index is not None else ""
+        raise InvalidInput(f"{where}{exc.field}{index}", str(exc)) from exc
+    model_ms = (time.perf_counter() - t_model) * 1e3
+
+    shovel = _shovel(version)
+    run_id = str(uuid.uuid4())
+    results: list[WindowResult] = []
+    rows: list[PredictionWindow] = []
+    for i, (p, pred) in enumerate(zip(prepared, predictions, strict=True)):
+        result = window_result(
+            index=i,
+            window=p.window,
+            dt=p.dt,
+            outputs=pred,
+            residuals=_residuals(pred, p.measured),
+            limits=_drive_limits(pred, p.arrays, shovel),
+        )
+        results.append(result)
+        hoist = result.residuals.hoist_force if result.residuals else None
+        crowd = result.residuals.crowd_force if result.residuals else None
+        rows.append(
+            PredictionWindow(
+                run_id=run_id,
+                position=i,
+                shovel_id=p.window.shovel_id,
+                cycle_id=p.window.cycle_id,
+                start_index=p.window.start_index,
+                n_steps=result.steps,
+                dt=p.dt,
+                arrays=_encode(p, pred),
+                hoist_rmse=hoist.rmse if hoist else None,
+                hoist_mae=hoist.mae if hoist else None,
+                hoist_r2=hoist.r2 if hoist else None,
+                crowd_rmse=crowd.rmse if crowd else None,
+                crowd_mae=crowd.mae if crowd else None,
+                crowd_r2=crowd.r2 if crowd else None,
+                limits=result.drive_limits.model_dump() if result.drive_limits else None,
+                limit_exceeded=result.drive_limits.exceeded if result.drive_limits else None,
+            )
+        )
+    flags = [r.drive_limits.exceeded for r in results if r.drive_limits is not None]
+    run = PredictionRun(
+        id=run_id,
+        endpoint=endpoint,
+        model_version_id=version.id,
+        model_name=version.model.name,
+        model_version=version.version,
+        model_sha256=version.sha256,
+        model_kind=version.kind,
+        api_key_id=api_key_id,
+        latency_ms=(time.perf_counter() - t0) * 1e3,
+        model_ms=model_ms,
+        n_windows=len(results),
+        n_steps=sum(r.steps for r in results),
+        material=material.model_dump(exclude_none=True) if material is not None else None,
+        limit_exceeded=any(flags) if flags else None,
+    )
+    session.add(run)
+    session.flush()
+    session.add_all(rows)
+    session.flush()
+    ref = ModelRef(
+        name=version.model.name, version=version.version, sha256=version.sha256, kind=version.kind
+    )
+    return PredictionOutcome(run=run, model=ref, results=results)
+
+
+def window_result(
+    *,
+    index: int,
+    window: WindowIn | None,
+    dt: float,
+    outputs: WindowPrediction | dict[str, FloatArray],
+    residuals: Residuals | None,
+    limits: DriveLimits | None,
+    shovel_id: str | None = None,
+    cycle_id: str | None = None,
+    start_index: int | None = None,
+) -> WindowResult:
+    """Assemble the response record of one window."""
+
+    def out(name: str) -> list[float] | None:
+        value = outputs.get("out_" + name) if isinstance(outputs, dict) else getattr(outputs, name)
+        return None if value is None else np.asarray(value).tolist()
+
+    hoist, crowd = out("hoist_force"), out("crowd_force")
+    assert hoist is not None and crowd is not None
+    return WindowResult(
+        index=index,
+        steps=len(hoist),
+        dt=dt,
+        shovel_id=window.shovel_id if window is not None else shovel_id,
+        cycle_id=window.cycle_id if window is not None else cycle_id,
+        start_index=window.start_index if window is not None else start_index,
+        hoist_force=hoist,
+        crowd_force=crowd,
+        tangential_resistance=out("tangential_resistance"),
+        normal_resistance=out("normal_resistance"),
+        kinetic_energy=out("kinetic_energy"),
+        potential_energy=out("potential_energy"),
+        loaded_mass=out("loaded_mass"),
+        residuals=residuals,
+        drive_limits=limits,
+    )
+
+
+def _stored_result(row: PredictionWindow, *, include_arrays: bool) -> dict[str, Any]:
+    arrays = decode_arrays(row.arrays)
+    hoist = crowd = None
+    if row.hoist_rmse is not None and row.hoist_mae is not None:
+        hoist = ChannelResidual(rmse=row.hoist_rmse, mae=row.hoist_mae, r2=row.hoist_r2)
+    if row.crowd_rmse is not None and row.crowd_mae is not None:
+        crowd = ChannelResidual(rmse=row.crowd_rmse, mae=row.crowd_mae, r2=row.crowd_r2)
+    residuals = Residuals(hoist_force=hoist, crowd_force=crowd) if hoist or crowd else None
+    result = window_result(
+        index=row.position,
+        window=None,
+        dt=row.dt,
+        outputs=arrays,
+        residuals=residuals,
+        limits=DriveLimits.model_validate(row.limits) if row.limits else None,
+        shovel_id=row.shovel_id,
+        cycle_id=row.cycle_id,
+        start_index=row.start_index,
+    )
+    inputs = None
+    if include_arrays:
+        inputs = {k: v.tolist() for k, v in arrays.items() if not k.startswith("out_")}
+    return {**result.model_dump(), "inputs": inputs}
+
+
+def model_ref(run: PredictionRun) -> ModelRef:
+    """The version that served ``run``."""
+    return ModelRef(
+        name=run.model_name, version=run.model_version, sha256=run.model_sha256, kind=run.model_kind
+    )
+
+
+def get_run(
+    *,
+    session: Session,
+    run_id: str,
+    window_offset: int = 0,
+    window_limit: int = 100,
+    include_arrays: bool = True,
+) -> tuple[PredictionRun, list[dict[str, Any]]]:
+    """A stored run and a page of its windows (``window_offset``, ``window_limit``).
+
+    Raises:
+        NotFound: no run ``run_id``.
+    """
+    run = session.get(PredictionRun, run_id)
+    if run is None:
+        raise NotFound(f"no prediction with id {run_id!r}")
+    rows = session.scalars(
+        select(PredictionWindow)
+        .where(PredictionWindow.run_id == run_id)
+        .order_by(PredictionWindow.position)
+        .offset(window_offset)
+        .limit(window_limit)
+    ).all()
+    return run, [_stored_result(r, include_arrays=include_arrays) for r in rows]
+
+
+@dataclass(frozen=True)
+class RunFilter:
+    """Filters of the listing and the summary (all optional, combined with AND)."""
+
+    created_after: datetime | None = None
+    created_before: datetime | None = None
+    model_name: str | None = None
+    model_version: str | None = None
+    shovel_id: str | None = None
+    cycle_id: str | None = None
+
+
+def _filtered(stmt: _S, f: RunFilter) -> _S:
+    if f.created_after is not None:
+        stmt = stmt.where(PredictionRun.created_at >= f.created_after)
+    if f.created_before is not None:
+        stmt = stmt.where(PredictionRun.created_at < f.created_before)
+    if f.model_name is not None:
+        stmt = stmt.where(PredictionRun.model_name == f.model_name)
+    if f.model_version is not None:
+        stmt = stmt.where(PredictionRun.model_version == f.model_version)
+    for column, value in (
+        (PredictionWindow.shovel_id, f.shovel_id),
+        (PredictionWindow.cycle_id, f.cycle_id),
+    ):
+        if value is not None:
+            stmt = stmt.where(
+                exists().where(PredictionWindow.run_id == PredictionRun.id, column == value)
+            )
+    return stmt
+
+
+def _encode_cursor(run: PredictionRun) -> str:
+    raw = f"{run.created_at.isoformat()}|{run.id}"
+    return base64.urlsafe_b64encode(raw.encode()).decode().rstrip("=")
+
+
+def _decode_cursor(cursor: str) -> tuple[datetime, str]:
+    try:
+        raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode()
+        stamp, run_id = raw.split("|", 1)
+        return datetime.fromisoformat(stamp), run_id
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise InvalidInput("cursor", "cursor is not one this service returned") from exc
+
+
+def list_runs(
+    *, session: Session, filters: RunFilter, limit: int = 50, cursor: str | None = None
+) -> tuple[list[PredictionRun], str | None]:
+    """A page of runs, newest first (keyset pagination on ``(created_at, id)``)."""
+    stmt = _filtered(select(PredictionRun), filters)
+    if cursor is not None:
+        stamp, run_id = _decode_cursor(cursor)
+        stmt = stmt.where(
+            (PredictionRun.created_at < stamp)
+            | ((PredictionRun.created_at == stamp) & (PredictionRun.id < run_id))
+        )
+    stmt = stmt.order_by(PredictionRun.created_at.desc(), PredictionRun.id.desc()).limit(limit + 1)
+    runs = list(session.scalars(stmt).all())
+    next_cursor = _encode_cursor(runs[limit - 1]) if len(runs) > limit else None
+    return runs[:limit], next_cursor
+
+
+def _latency(values: Sequence[float]) -> LatencyStats:
+    if not values:
+        return LatencyStats(p50=None, p90=None, p99=None, mean=None)
+    arr = np.asarray(values, dtype=np.float64)
+    p50, p90, p99 = np.percentile(arr, [50, 90, 99])
+    return LatencyStats(p50=float(p50), p90=float(p90), p99=float(p99), mean=float(arr.mean()))
+
+
+def _mean(value: Any) -> float | None:
+    return None if value is None else float(value)
+
+
+def summarize(*, session: Session, filters: RunFilter) -> PredictionSummary:
+    """Counts, latency percentiles and residual statistics, overall and by model version."""
+    runs = session.execute(
+        _filtered(
+            select(
+                PredictionRun.model_name,
+                PredictionRun.model_version,
+                PredictionRun.latency_ms,
+                PredictionRun.n_windows,
+            ),
+            filters,
+        )
+    ).all()
+    by_version: dict[tuple[str, str], list[tuple[float, int]]] = {}
+    for name, version, latency, n_windows in runs:
+        by_version.setdefault((name, version), []).append((float(latency), int(n_windows)))
+
+    window_stats: dict[tuple[str, str], Any] = {}
+    stats_stmt = _filtered(
+        select(
+            PredictionRun.model_name,
+            PredictionRun.model_version,
+            func.count(PredictionWindow.hoist_rmse),
+            func.avg(PredictionWindow.hoist_rmse),
+            func.avg(PredictionWindow.hoist_mae),
+            func.avg(PredictionWindow.hoist_r2),
+            func.count(PredictionWindow.crowd_rmse),
+            func.avg(PredictionWindow.crowd_rmse),
+            func.avg(PredictionWindow.crowd_mae),
+            func.avg(PredictionWindow.crowd_r2),
+            func.count().filter(PredictionWindow.limit_exceeded.is_(True)),
+        ).join(PredictionWindow, PredictionWindow.run_id == PredictionRun.id),
+        filters,
+    ).group_by(PredictionRun.model_name, PredictionRun.model_version)
+    for row in session.execute(stats_stmt).all():
+        window_stats[(row[0], row[1])] = row[2:]
+
+    versions: list[VersionSummary] = []
+    for key in sorted(by_version):
+        entries = by_version[key]
+        stats = window_stats.get(key)
+        residuals: dict[str, ResidualStats] = {}
+        exceeded = 0
+        if stats is not None:
+            h_n, h_rmse, h_mae, h_r2, c_n, c_rmse, c_mae, c_r2, exceeded = stats
+            residuals["hoist_force"] = ResidualStats(
+                windows=int(h_n),
+                rmse_mean=_mean(h_rmse),
+                mae_mean=_mean(h_mae),
+                r2_mean=_mean(h_r2),
+            )
+            residuals["crowd_force"] = ResidualStats(
+                windows=int(c_n),
+                rmse_mean=_mean(c_rmse),
+                mae_mean=_mean(c_mae),
+                r2_mean=_mean(c_r2),
+            )
+        versions.append(
+            VersionSummary(
+                model_name=key[0],
+                model_version=key[1],
+                runs=len(entries),
+                windows=sum(n for _, n in entries),
+                limit_exceeded_windows=int(exceeded or 0),
+                latency_ms=_latency([lat for lat, _ in entries]),
+                residuals=residuals,
+            )
+        )
+    return PredictionSummary(
+        runs=len(runs),
+        windows=sum(int(r[3]) for r in runs),
+        latency_ms=_latency([float(r[2]) for r in runs]),
+        by_model_version=versions,
+    )
