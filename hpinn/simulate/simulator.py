@@ -1,0 +1,461 @@
+"""Synthetic dig cycles: trajectory -> kinematics -> depth -> load -> resistance -> motor forces.
+
+For each cycle (vectorised over a block of cycles, torch float64):
+
+1. draw a pile surface and the path's end points (`hpinn.simulate.scene`), fit the sextic tip
+   path of Eq. 16 (`hpinn.simulate.trajectory`);
+2. sample it at t = 0, Δt, …, T and map it to the joints with the inverse kinematics
+   (`physics.kinematics.joints_from_tip`); velocities and accelerations are exact derivatives
+   of that map (forward-mode automatic differentiation in t, no finite differences);
+3. depth below the pile surface, d = max(0, y_s(x) − y);
+4. tangential resistance F_t (`physics.soil.mckyes_resistance`, at the tip speed |ṗ|);
+5. loaded mass m_t and its rate ṁ_t from the swept volume (`physics.loading`);
+6. the hidden normal resistance F_n (`hpinn.simulate._hidden`);
+7. hoist and crowd forces from the inverse dynamics with the growing load
+   (`physics.dynamics.motor_forces_from_motion`);
+8. the feasibility check (`hpinn.simulate.feasibility`): a draw that leaves the workspace,
+   slackens the rope or exceeds a drive limit of the shovel is rejected and resampled;
+9. noise (DESIGN §4) on positions, velocities, accelerations and motor forces.
+
+Determinism: candidates are drawn in blocks of `BLOCK` cycles, block k from its own generator
+seeded by (seed, k); the dataset is the first ``n_cycles`` feasible candidates in order. The
+same seed therefore gives the same cycles (and the same file bytes) whatever else changes, a
+smaller run is a prefix of a larger one, and the clean cycles are the same at every noise
+level (the noise has its own generator).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Final, NamedTuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+import hpinn
+from hpinn.data import Dataset, DatasetMeta, make_split
+from hpinn.physics import loading
+from hpinn.physics.config import MaterialConfig, ShovelConfig
+from hpinn.physics.dynamics import ShovelMasses, motor_forces_from_motion
+from hpinn.physics.kinematics import bail_point, joints_from_tip, rope_angle
+from hpinn.physics.soil import mckyes_resistance
+from hpinn.simulate import _hidden
+from hpinn.simulate.feasibility import DriveReport, check_cycles
+from hpinn.simulate.noise import NOISY_COLUMNS, apply_noise
+from hpinn.simulate.scene import PileSurface, SceneConfig, draw_piles, reach
+from hpinn.simulate.trajectory import TipTrajectory, fit_sextic
+
+__all__ = [
+    "BLOCK",
+    "GENERATOR_VERSION",
+    "SimulationConfig",
+    "SimulationError",
+    "SimulationResult",
+    "simulate",
+    "simulate_block",
+]
+
+#: Recorded in every dataset's metadata; bump when the simulator's output changes.
+GENERATOR_VERSION: Final = f"hpinn.simulate {hpinn.__version__}"
+#: Candidates drawn per block (fixes the random streams; see the module docstring).
+BLOCK: Final = 256
+_DTYPE: Final = torch.float64
+
+
+class SimulationError(RuntimeError):
+    """No feasible cycles could be drawn (the message lists the limits that rejected them)."""
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    """Everything that determines a synthetic dataset.
+
+    Attributes:
+        shovel: the shovel (geometry, masses, drive limits).
+        material: the dug material.
+        n_cycles: number of cycles (≥ 1).
+        duration: T, duration of a cycle (s); the paper's 12 s by default. A whole multiple
+            of ``dt``.
+        dt: sampling interval Δt (s); the paper's 0.1 s.
+        noise: noise amplitude a as a fraction in [0, 1) (0.10 = ±10 %, DESIGN §4).
+        seed: seed of every random draw.
+        test_fraction: share of cycles in the recorded test split (paper: 200 of 1000).
+        scene: ranges of the random scenes and paths.
+        max_candidates_per_cycle: give up (SimulationError) when more than this many
+            candidates per requested cycle (plus one block) have been rejected.
+    """
+
+    shovel: ShovelConfig
+    material: MaterialConfig
+    n_cycles: int = 1000
+    duration: float = 12.0
+    dt: float = 0.1
+    noise: float = 0.0
+    seed: int = 0
+    test_fraction: float = 0.2
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    max_candidates_per_cycle: int = 50
+
+    def __post_init__(self) -> None:
+        if self.n_cycles < 1:
+            raise ValueError(f"SimulationConfig.n_cycles must be >= 1, got {self.n_cycles}")
+        if not (math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"SimulationConfig.dt must be > 0 s, got {self.dt}")
+        if not (math.isfinite(self.duration) and self.duration > 0):
+            raise ValueError(f"SimulationConfig.duration must be > 0 s, got {self.duration}")
+        steps = round(self.duration / self.dt)
+        if abs(steps * self.dt - self.duration) > 1e-9 * self.duration:
+            raise ValueError(
+                f"SimulationConfig.duration ({self.duration} s) must be a whole multiple of dt "
+                f"({self.dt} s)"
+            )
+        if steps < 2:
+            raise ValueError(
+                "SimulationConfig: a cycle needs at least 3 samples (duration/dt >= 2)"
+            )
+        if not 0.0 <= self.noise < 1.0:
+            raise ValueError(
+                f"SimulationConfig.noise is a fraction in [0, 1) (0.10 = ±10 %), got {self.noise}"
+            )
+        if not 0.0 < self.test_fraction < 1.0:
+            raise ValueError(
+                f"SimulationConfig.test_fraction must lie in (0, 1), got {self.test_fraction}"
+            )
+        if self.max_candidates_per_cycle < 1:
+            raise ValueError("SimulationConfig.max_candidates_per_cycle must be >= 1")
+
+    @property
+    def n_samples(self) -> int:
+        """Samples per cycle, T/Δt + 1 (both ends included)."""
+        return round(self.duration / self.dt) + 1
+
+
+class CycleBlock(NamedTuple):
+    """Clean simulated channels of a block of candidate cycles, each ``(B, T)`` float64 (SI).
+
+    ``feasible`` (``(B,)`` bool) marks the candidates that passed every check; ``report``
+    says which checks the others failed and the peak drive values of the feasible ones.
+    """
+
+    t: Tensor
+    x: Tensor
+    y: Tensor
+    psi: Tensor
+    r: Tensor
+    psi_dot: Tensor
+    r_dot: Tensor
+    psi_ddot: Tensor
+    r_ddot: Tensor
+    depth: Tensor
+    surface_y: Tensor
+    speed: Tensor
+    tangential_resistance: Tensor
+    normal_resistance: Tensor
+    loaded_mass: Tensor
+    loaded_mass_rate: Tensor
+    hoist_force: Tensor
+    crowd_force: Tensor
+    rope_speed: Tensor
+    rope_accel: Tensor
+    feasible: Tensor
+    report: DriveReport
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    """A simulated dataset and how it was drawn.
+
+    Attributes:
+        dataset: the validated dataset (metadata with shovel, material, dt, noise, seed,
+            generator version and the train/test split).
+        candidates: cycles drawn until ``n_cycles`` were feasible.
+        resamples: infeasible draws that were replaced (``candidates − n_cycles``).
+        report: rejections per check and the peak drive values of the kept cycles.
+        elapsed_s: wall-clock time of the simulation (s).
+    """
+
+    dataset: Dataset
+    candidates: int
+    resamples: int
+    report: DriveReport
+    elapsed_s: float
+
+    @property
+    def resample_rate(self) -> float:
+        """Share of drawn candidates that were rejected."""
+        return self.resamples / self.candidates
+
+
+def _block_generator(seed: int, stream: int, block: int) -> torch.Generator:
+    state = np.random.SeedSequence([seed, stream, block]).generate_state(2, dtype=np.uint32)
+    gen = torch.Generator()
+    gen.manual_seed(int(state[0]) << 32 | int(state[1]))
+    return gen
+
+
+def _uniform(bounds: tuple[float, float], n: int, gen: torch.Generator) -> Tensor:
+    low, high = bounds
+    return low + (high - low) * torch.rand(n, generator=gen, dtype=_DTYPE)
+
+
+def _derivatives(
+    f: Callable[[Tensor], tuple[Tensor, ...]], t: Tensor
+) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...], tuple[Tensor, ...]]:
+    """Values, first and second time derivatives of an elementwise function of ``t``.
+
+    Forward-mode AD (``torch.func.jvp`` with a unit tangent, nested once): exact to rounding.
+    """
+    ones = torch.ones_like(t)
+
+    def first(s: Tensor) -> tuple[Tensor, ...]:
+        return tuple(torch.func.jvp(f, (s,), (ones,))[1])
+
+    values = f(t)
+    both = torch.func.jvp(first, (t,), (ones,))
+    return values, tuple(both[0]), tuple(both[1])
+
+
+def draw_paths(
+    n: int, config: SimulationConfig, gen: torch.Generator
+) -> tuple[TipTrajectory, PileSurface]:
+    """Draw ``n`` scenes and their sextic tip paths (see `hpinn.simulate.scene`)."""
+    scene, shovel = config.scene, config.shovel
+    length = reach(shovel)
+    piles = draw_piles(n, scene, shovel, gen)
+    start = torch.stack([piles.toe_x, piles.floor_y.expand(n)], dim=-1)
+    end_x = piles.crest_x + _uniform(scene.crest_overshoot, n, gen) * length
+    end = torch.stack([end_x, piles.height_at(end_x)], dim=-1)
+    via_time = _uniform(scene.via_time, n, gen)
+    chord = start + via_time.unsqueeze(-1) * (end - start)
+    headroom = chord[:, 1] - piles.floor_y
+    sag = torch.minimum(_uniform(scene.via_sag, n, gen) * length, 0.8 * headroom)
+    via = torch.stack([chord[:, 0], chord[:, 1] - sag], dim=-1)
+    mean_speed = torch.linalg.vector_norm(end - start, dim=-1) / config.duration
+    exit_speed = _uniform(scene.exit_speed, n, gen) * mean_speed
+    exit_angle = torch.deg2rad(_uniform(scene.exit_angle_deg, n, gen))
+    end_velocity = exit_speed.unsqueeze(-1) * torch.stack(
+        [torch.cos(exit_angle), torch.sin(exit_angle)], dim=-1
+    )
+    path = fit_sextic(start, end, end_velocity, via, via_time, config.duration)
+    return path, piles
+
+
+def simulate_block(config: SimulationConfig, gen: torch.Generator, n: int = BLOCK) -> CycleBlock:
+    """Simulate ``n`` candidate cycles (clean, float64) and check their feasibility."""
+    shovel, material = config.shovel, config.material
+    path, piles = draw_paths(n, config, gen)
+    t = (torch.arange(config.n_samples, dtype=_DTYPE) * config.dt).expand(n, -1).contiguous()
+    sheave = torch.tensor([shovel.sheave_x, shovel.sheave_y], dtype=_DTYPE)
+    length_d = shovel.dipper_length
+
+    def chain(s: Tensor) -> tuple[Tensor, ...]:
+        p = path.position(s)
+        joints = joints_from_tip(p[..., 0], p[..., 1], length_d)
+        rope = torch.linalg.vector_norm(sheave - bail_point(joints.psi, joints.r), dim=-1)
+        return p[..., 0], p[..., 1], joints.psi, joints.r, rope
+
+    (x, y, psi, r, _), (xd, yd, psi_d, r_d, rope_d), (_, _, psi_dd, r_dd, rope_dd) = _derivatives(
+        chain, t
+    )
+    speed = torch.sqrt(xd * xd + yd * yd)
+    surface = piles.height_at(x)
+    depth = torch.clamp(surface - y, min=0.0)
+    f_t = mckyes_resistance(
+        depth, speed, material, shovel.dipper_width, gravity=shovel.gravity
+    ).total
+    load = loading.loaded_mass(
+        depth,
+        speed,
+        config.dt,
+        width=shovel.dipper_width,
+        density=material.density,
+        capacity=shovel.dipper_capacity,
+    )
+    m_t, m_t_dot = load.mass, load.rate
+    f_n = _hidden.normal_resistance(
+        f_t,
+        depth,
+        m_t,
+        dt=config.dt,
+        density=material.density,
+        capacity=shovel.dipper_capacity,
+        dipper_width=shovel.dipper_width,
+        dipper_length=length_d,
+        gravity=shovel.gravity,
+    )
+    q = torch.stack([psi, r], dim=-1)
+    qd = torch.stack([psi_d, r_d], dim=-1)
+    qdd = torch.stack([psi_dd, r_dd], dim=-1)
+
+    # Geometry first: the motor-force inversion is singular where the rope is parallel to the
+    # handle, so rows that fail the geometric checks get a harmless stand-in motion.
+    sin_rope = torch.sin(rope_angle(psi, r, shovel.sheave_x, shovel.sheave_y))
+    geometry_ok = (sin_rope.abs() > 1e-3).all(dim=1) & (r > 0).all(dim=1)
+    safe = geometry_ok.nonzero().flatten()
+    hoist = torch.full_like(t, math.nan)
+    crowd = torch.full_like(t, math.nan)
+    if safe.numel():
+        masses = ShovelMasses.from_config(shovel, loaded_mass=m_t[safe])
+        forces = motor_forces_from_motion(
+            q[safe],
+            qd[safe],
+            qdd[safe],
+            masses,
+            (shovel.sheave_x, shovel.sheave_y),
+            f_t[safe],
+            f_n[safe],
+            m_t_dot[safe],
+        )
+        hoist[safe] = forces.hoist
+        crowd[safe] = forces.crowd
+    feasible, report = check_cycles(
+        shovel=shovel,
+        scene=config.scene,
+        x=x,
+        x_dot=xd,
+        y=y,
+        floor_y=float(piles.floor_y),
+        r=r,
+        sin_rope_angle=sin_rope,
+        hoist_force=hoist,
+        crowd_force=crowd,
+        hoist_speed=rope_d,
+        crowd_speed=r_d,
+        hoist_accel=rope_dd,
+        crowd_accel=r_dd,
+        geometry_ok=geometry_ok,
+    )
+    return CycleBlock(
+        t=t,
+        x=x,
+        y=y,
+        psi=psi,
+        r=r,
+        psi_dot=psi_d,
+        r_dot=r_d,
+        psi_ddot=psi_dd,
+        r_ddot=r_dd,
+        depth=depth,
+        surface_y=surface,
+        speed=speed,
+        tangential_resistance=f_t,
+        normal_resistance=f_n,
+        loaded_mass=m_t,
+        loaded_mass_rate=m_t_dot,
+        hoist_force=hoist,
+        crowd_force=crowd,
+        rope_speed=rope_d,
+        rope_accel=rope_dd,
+        feasible=feasible,
+        report=report,
+    )
+
+
+_SAVED: Final = (
+    "t",
+    "psi",
+    "r",
+    "psi_dot",
+    "r_dot",
+    "psi_ddot",
+    "r_ddot",
+    "depth",
+    "hoist_force",
+    "crowd_force",
+    "tangential_resistance",
+    "normal_resistance",
+    "loaded_mass",
+)
+
+
+def simulate(
+    config: SimulationConfig, progress: Callable[[int, int], None] | None = None
+) -> SimulationResult:
+    """Simulate a dataset of ``config.n_cycles`` feasible cycles.
+
+    Args:
+        config: the `SimulationConfig`.
+        progress: called as ``progress(done, total)`` after each block of candidates.
+
+    Raises:
+        SimulationError: the feasible cycles are too rare (more than
+            ``max_candidates_per_cycle`` candidates per cycle rejected); the message gives the
+            rejections per drive limit.
+    """
+    start_time = time.perf_counter()
+    kept: dict[str, list[Tensor]] = {name: [] for name in _SAVED}
+    have = 0
+    candidates = 0
+    reports: list[DriveReport] = []
+    budget = config.max_candidates_per_cycle * config.n_cycles + BLOCK
+    block = 0
+    while have < config.n_cycles:
+        if candidates >= budget:
+            total = DriveReport.merge(reports)
+            raise SimulationError(
+                f"only {have} of {config.n_cycles} cycles feasible after {candidates} "
+                f"candidates for shovel {config.shovel.name!r}; rejections: "
+                f"{total.describe_rejections()}. Relax the scene ranges (SceneConfig) or the "
+                "duration, or check the shovel's drive limits"
+            )
+        out = simulate_block(config, _block_generator(config.seed, 0, block))
+        block += 1
+        index = out.feasible.nonzero().flatten()
+        need = config.n_cycles - have
+        if index.numel() >= need:
+            last = int(index[need - 1])  # candidates after the last one used are not counted
+            index = index[:need]
+            candidates += last + 1
+            reports.append(out.report.restricted(last + 1))
+        else:
+            candidates += BLOCK
+            reports.append(out.report)
+        for name in _SAVED:
+            kept[name].append(getattr(out, name)[index])
+        have += int(index.numel())
+        if progress is not None:
+            progress(have, config.n_cycles)
+    clean = {name: torch.cat(parts)[: config.n_cycles] for name, parts in kept.items()}
+    noisy = apply_noise(
+        {name: clean[name] for name in NOISY_COLUMNS},
+        config.noise,
+        _block_generator(config.seed, 1, 0),
+    )
+    n, steps = config.n_cycles, config.n_samples
+    columns: dict[str, np.ndarray] = {"cycle_id": np.repeat(np.arange(n, dtype=np.int64), steps)}
+    for name in _SAVED:
+        source = noisy[name] if name in noisy else clean[name]
+        columns[name] = source.reshape(-1).numpy()
+    columns["hoist_force_clean"] = clean["hoist_force"].reshape(-1).numpy()
+    columns["crowd_force_clean"] = clean["crowd_force"].reshape(-1).numpy()
+    report = DriveReport.merge(reports)
+    ids = [str(i) for i in range(n)]
+    meta = DatasetMeta(
+        shovel=config.shovel,
+        material=config.material,
+        dt=config.dt,
+        noise=config.noise,
+        seed=config.seed,
+        generator_version=GENERATOR_VERSION,
+        split=make_split(ids, config.test_fraction, config.seed),
+        extra={
+            "duration": config.duration,
+            "n_cycles": n,
+            "scene": config.scene.to_dict(),
+            "candidates": candidates,
+            "resamples": candidates - n,
+            "hidden_normal_law": "hpinn.simulate._hidden v1",
+        },
+    )
+    dataset = Dataset.from_frame(columns, meta, source="<simulator>")
+    return SimulationResult(
+        dataset=dataset,
+        candidates=candidates,
+        resamples=candidates - n,
+        report=report,
+        elapsed_s=time.perf_counter() - start_time,
+    )
