@@ -1,9 +1,64 @@
-"""`hpinn reproduce` (owned by the helper that builds it)."""
+"""`hpinn reproduce`: the paper's synthetic study end to end (hpinn.evaluate.study)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Annotated
+
 import typer
+
+__all__ = ["register", "reproduce_command"]
+
+
+def reproduce_command(
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out",
+            help="Output folder: data/, runs/, study.json, README.md (the tables) and PNG plots. "
+            "Reruns reuse the datasets and finished runs found there.",
+        ),
+    ] = Path("reports"),
+    quick: Annotated[
+        bool,
+        typer.Option(
+            "--quick", help="Smoke-test settings: 40 cycles, 3 noise levels, 2 epochs (< 5 min)."
+        ),
+    ] = False,
+    epochs: Annotated[
+        int | None,
+        typer.Option(help="Most epochs of every full-size HPINN and LSTM run (default 200)."),
+    ] = None,
+    cycles: Annotated[
+        int | None, typer.Option(help="Cycles per simulated dataset (default 1000).")
+    ] = None,
+    patience: Annotated[int | None, typer.Option(help="Early-stopping patience.")] = None,
+    threads: Annotated[int | None, typer.Option(help="torch threads.")] = None,
+    seed: Annotated[int | None, typer.Option(help="Training seed (default 0).")] = None,
+) -> None:
+    """Reproduce the paper's study: Tables 1-3, a Table-5-style comparison, the
+    sample-efficiency curve and Figures 9-11, written to --out."""
+    import dataclasses
+
+    from hpinn.evaluate.study import StudyConfig, run_study
+
+    config = StudyConfig.quick() if quick else StudyConfig()
+    changes: dict[str, object] = {}
+    if epochs is not None:
+        changes.update(hpinn_epochs=epochs, lstm_epochs=epochs)
+    if cycles is not None:
+        changes["n_cycles"] = cycles
+    if patience is not None:
+        changes["patience"] = patience
+    if threads is not None:
+        changes["threads"] = threads
+    if seed is not None:
+        changes["train_seed"] = seed
+    config = dataclasses.replace(config, **changes)  # type: ignore[arg-type]
+    result = run_study(config, out, log=typer.echo)
+    typer.echo(f"wrote {', '.join(str(p) for p in result.files)}")
 
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to ``app``."""
+    """Add ``hpinn reproduce`` to ``app``."""
+    app.command("reproduce", help="Run the paper's synthetic study end to end.")(reproduce_command)

@@ -136,8 +136,10 @@ class _DefaultFactory:
         return model
 
     def architecture(self, model: nn.Module) -> dict[str, Any]:
-        from hpinn.models import model_config_dict
+        from hpinn.models import LoadModel, model_config_dict
 
+        if not isinstance(model, LoadModel):
+            raise TypeError(f"expected an hpinn.models.LoadModel, got {type(model).__name__}")
         result: dict[str, Any] = model_config_dict(model)
         return result
 
