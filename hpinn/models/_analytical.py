@@ -26,6 +26,7 @@ from hpinn.models._config import config_from_dict, config_to_dict
 from hpinn.models._features import hold_padding
 from hpinn.models._losses import LossTerms, lagrangian_loss
 from hpinn.models._normalisation import Normalisation
+from hpinn.models._tangential import MODEL_WEDGE_SEARCH
 from hpinn.physics import dynamics, kinematics, loading, soil
 from hpinn.physics.config import MaterialConfig, ShovelConfig
 from hpinn.types import LoadPrediction, SequenceBatch
@@ -102,7 +103,7 @@ class AnalyticalModel(LoadModel):
             q[..., 0], q[..., 1], qd[..., 0], qd[..., 1], s.dipper_length
         ).norm(dim=-1)
         f_t = soil.mckyes_resistance(
-            held.depth, speed, used, s.dipper_width, gravity=s.gravity
+            held.depth, speed, used, s.dipper_width, gravity=s.gravity, search=MODEL_WEDGE_SEARCH
         ).total
         load = loading.loaded_mass(
             held.depth, speed, held.dt, width=s.dipper_width, density=used.density,

@@ -6,7 +6,7 @@ digging history. To keep the partial derivatives ∂H/∂q and ∂V/∂q of Eq. 
 the current configuration enter separately:
 
     h_{t−1} = LSTM(x̃₀ … x̃_{t−1})          (zeros at t = 0: nothing dug yet)
-    L_t, Ṽ_t = heads(q̃_t, d̃_t, h_{t−1})   (feed-forward, exact Jacobian w.r.t. q̃_t)
+    L_t, Ṽ_t = head(q̃_t, d̃_t, h_{t−1})    (feed-forward, exact Jacobian w.r.t. q̃_t)
 
 so ∂/∂q is the derivative w.r.t. the current configuration at a fixed history, and the total
 time derivative Ḣ comes from the H time series by the central-difference differentiator
@@ -66,7 +66,7 @@ class ExtendedDeLaN(nn.Module):
         in_features: size of the normalised input x̃ (7).
         hidden: LSTM and head width.
         lstm_layers: stacked LSTM layers of the history encoder.
-        head_layers: hidden layers of the L and V heads.
+        head_layers: hidden layers of the (shared) L and V head.
         activation: heads' non-linearity.
         diagonal_shift: ε added to the softplus diagonal of L.
         physics_prior: add the empty shovel's rigid-body terms (recommended).
@@ -88,8 +88,8 @@ class ExtendedDeLaN(nn.Module):
         self.physics_prior = physics_prior
         self.lstm = nn.LSTM(in_features, hidden, num_layers=lstm_layers, batch_first=True)
         head_in = 3 + hidden  # [q̃ (2), d̃ (1), h_{t−1}]
-        self.mass_head = JacobianMLP(head_in, hidden, head_layers, 3, (0, 1), activation)
-        self.potential_head = JacobianMLP(head_in, hidden, head_layers, 1, (0, 1), activation)
+        # One head for both (3 entries of L, then Ṽ): half the cost of two heads.
+        self.head = JacobianMLP(head_in, hidden, head_layers, 4, (0, 1), activation)
 
     def forward(
         self,
@@ -120,16 +120,15 @@ class ExtendedDeLaN(nn.Module):
         h, _ = self.lstm(x)  # (B, T, hidden)
         h_prev = torch.cat([h.new_zeros(b, 1, self.hidden), h[:, :-1]], dim=1)  # history < t
         head_in = torch.cat([x[..., 0:2], x[..., 6:7], h_prev], dim=-1)  # (B, T, 3 + hidden)
-        raw, raw_jac = self.mass_head(head_in)  # (B, T, 3), (B, T, 3, 2)
-        L, dL = lower_triangular(raw, raw_jac, 2, self.diagonal_shift)
+        out, out_jac = self.head(head_in)  # (B, T, 4), (B, T, 4, 2)
+        L, dL = lower_triangular(out[..., :3], out_jac[..., :3, :], 2, self.diagonal_shift)
         s = mass_scale.sqrt()
         outer = s.unsqueeze(-1) * s.unsqueeze(-2)  # (2, 2)
         H_net = (L @ L.transpose(-1, -2)) * outer  # (B, T, 2, 2)
         dLLt = torch.einsum("...iak,...ja->...ijk", dL, L)
         dH_net = (dLLt + dLLt.transpose(-2, -3)) * outer.unsqueeze(-1) / q_scale  # (B,T,2,2,2)
-        v, dv = self.potential_head(head_in)
-        V_net = potential_scale * v.squeeze(-1)  # (B, T)
-        dV_net = potential_scale * dv.squeeze(-2) / q_scale  # (B, T, 2)
+        V_net = potential_scale * out[..., 3]  # (B, T)
+        dV_net = potential_scale * out_jac[..., 3, :] / q_scale  # (B, T, 2)
         H_dot_net = masked_time_derivative(H_net, dt, mask)  # erratum 6
         learned = euler_lagrange(H_net, dH_net, V_net, dV_net, qd, qdd, H_dot=H_dot_net)
         empty_front_end = shovel.handle_mass + shovel.dipper_mass

@@ -69,7 +69,7 @@ class HPINNConfig:
     hidden: int = 64
     delan_lstm_layers: int = 1
     head_layers: int = 2
-    head_activation: Activation = "softplus"
+    head_activation: Activation = "tanh"
     diagonal_shift: float = 1e-3
     physics_prior: bool = True
     normal_lstm_layers: int = 2

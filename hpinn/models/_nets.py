@@ -50,6 +50,12 @@ def _activate(z: Tensor, activation: Activation) -> tuple[Tensor, Tensor]:
     raise ValueError(f"activation must be 'tanh' or 'softplus', got {activation!r}")
 
 
+def _right_matmul(x: Tensor, w: Tensor) -> Tensor:
+    """``x @ w`` for ``x`` ``(..., k)`` and ``w`` ``(k, m)`` as one flat GEMM (faster on CPU than
+    the broadcast batched matmul)."""
+    return (x.reshape(-1, x.shape[-1]) @ w).reshape(*x.shape[:-1], w.shape[-1])
+
+
 class JacobianMLP(nn.Module):
     """Feed-forward network that also returns its Jacobian w.r.t. selected inputs.
 
@@ -93,14 +99,16 @@ class JacobianMLP(nn.Module):
         first = layers[0]
         z = first(x)  # (..., h)
         a, da = _activate(z, self.activation)
-        # J: (..., h, n); the first layer's Jacobian is the same for every sample.
-        jac = da.unsqueeze(-1) * first.weight.index_select(1, self.wrt_index)
+        # The Jacobian is carried transposed, Jᵀ (..., n, h), so each layer is ONE matrix
+        # product (..., n, h) @ (h, h) instead of a batch of small ones.
+        jac_t = first.weight.index_select(1, self.wrt_index).T * da.unsqueeze(-2)
         for layer in layers[1:]:
             z = layer(a)
             a, da = _activate(z, self.activation)
-            jac = da.unsqueeze(-1) * torch.matmul(layer.weight, jac)
+            jac_t = _right_matmul(jac_t, layer.weight.T) * da.unsqueeze(-2)
         value = self.output_layer(a)  # (..., out)
-        jacobian = torch.matmul(self.output_layer.weight, jac)  # (..., out, n)
+        jac_t = _right_matmul(jac_t, self.output_layer.weight.T)  # (..., n, out)
+        jacobian = jac_t.transpose(-1, -2)  # (..., out, n)
         return MLPOutput(value, jacobian)
 
 
