@@ -25,9 +25,11 @@ Failure angle (errata 1): the printed ρ = π − φ is not a failure angle. Fol
 trial wedges, ρ minimises F_t over the admissible wedges. On (0, π) every factor above is
 positive exactly when ρ < ρ_max = min(π/2, π − β − δ − φ) (E_N = sin(β+δ+ρ+φ)/sin(ρ+φ) > 0,
 N_c ∝ cos φ / sin ρ, N_a ∝ cos φ / cos ρ, and the cot β terms stay positive for ρ < π − β), so
-the search runs on (0, ρ_max) and every candidate is additionally checked (inadmissible
-candidates get +∞). The search (:class:`TrialWedgeSearch`) is a fixed grid of ``coarse_points``
-cell centres on (0, ρ_max), refined ``refinements`` times on ``fine_points`` points spanning
+the search runs on [10⁻⁶ ρ_max, (1 − 10⁻⁶) ρ_max] and every candidate is additionally checked
+(inadmissible candidates get +∞). The search (:class:`TrialWedgeSearch`) is a fixed grid of
+``coarse_points`` cell centres on (0, ρ_max) plus both ends of the range (where ρ_max = π/2,
+i.e. β + δ + φ < π/2, the surcharge term falls steeply as ρ → π/2 and the minimum can sit at
+that end), refined ``refinements`` times on ``fine_points`` points spanning
 ±1 spacing around the current best, then a soft-min (softmax of −(F_i − F_min)/(τ F_min)) on
 the last level gives the failure angle ρ̂ = Σ w_i ρ_i. The forces are the McKyes terms at ρ̂.
 Since F is smooth and stationary in ρ at the minimiser, F(ρ̂) is within ~1e-9 (relative) of
@@ -131,6 +133,9 @@ class TrialWedgeSearch:
 
 
 DEFAULT_SEARCH = TrialWedgeSearch()
+
+#: The search runs on [ρ_max·_EDGE, ρ_max·(1 − _EDGE)]: open ends, representable in float32.
+_EDGE = 1e-6
 
 
 def admissible_failure_angle_max(material: MaterialConfig) -> float:
@@ -288,12 +293,15 @@ def _failure_angle(
         rho_max = admissible_failure_angle_max(material)
         k = search.coarse_points
         h = rho_max / k
-        grid = (torch.arange(k, dtype=d.dtype, device=d.device) + 0.5) * h  # (K,)
-        values = _force_per_depth(grid, features, material)  # (..., K)
+        lo, hi = rho_max * _EDGE, rho_max * (1.0 - _EDGE)
+        # cell centres plus both ends: the minimum may sit at the edge of the admissible range
+        centres = (torch.arange(k, dtype=d.dtype, device=d.device) + 0.5) * h
+        edges = torch.tensor([lo, hi], dtype=d.dtype, device=d.device)
+        grid = torch.cat([edges[:1], centres, edges[1:]])  # (K + 2,)
+        values = _force_per_depth(grid, features, material)  # (..., K + 2)
         best = grid[values.argmin(dim=-1)]  # (...)
         offsets = torch.linspace(-1.0, 1.0, search.fine_points, dtype=d.dtype, device=d.device)
-        lo, hi = rho_max * 1e-6, rho_max * (1.0 - 1e-6)
-        candidates = grid.expand(*d.shape, k)
+        candidates = grid.expand(*d.shape, k + 2)
         for _ in range(search.refinements):
             candidates = (best.unsqueeze(-1) + h * offsets).clamp(lo, hi)  # (..., F)
             values = _force_per_depth(candidates, features, material)
