@@ -34,13 +34,16 @@ ENV PATH=/opt/venv/bin:$PATH \
     HPINN_ENV=production \
     HPINN_HOST=0.0.0.0 \
     HPINN_PORT=8000 \
-    HPINN_DATA_DIR=/var/lib/hpinn
+    HPINN_DATA_DIR=/var/lib/hpinn \
+    HPINN_MIGRATIONS_DIR=/opt/hpinn/migrations
 RUN groupadd --system --gid 10001 hpinn \
     && useradd --system --uid 10001 --gid hpinn --home-dir /var/lib/hpinn --shell /usr/sbin/nologin hpinn \
     && mkdir -p /var/lib/hpinn \
     && chown hpinn:hpinn /var/lib/hpinn
 COPY --from=build /opt/venv /opt/venv
-# Alembic reads alembic.ini and migrations/ from the working directory.
+# The package is installed into site-packages, so the migrations travel beside it in /opt/hpinn
+# and HPINN_MIGRATIONS_DIR points `hpinn db upgrade` (and the API's start-up) at them;
+# alembic.ini keeps the plain `alembic` command usable from /opt/hpinn.
 WORKDIR /opt/hpinn
 COPY alembic.ini ./
 COPY migrations ./migrations

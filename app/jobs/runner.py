@@ -9,7 +9,7 @@ running). The child
 2. loads the dataset file with ``hpinn.data.load_dataset`` and builds the ``TrainConfig``
    (``app.jobs.schemas.build_train_config``);
 3. runs ``hpinn.train.fit`` in ``<data_dir>/jobs/<job id>/`` (resuming the saved state when
-   this is a requeued attempt), writing each epoch's progress to the job row;
+   an earlier attempt saved one), writing each epoch's progress to the job row;
 4. on success registers the checkpoint as version ``job-<job id>`` via
    ``app.registry.service.register_version`` (moving an alias only when the job asked, with
    ``promote_to``) and marks the job ``succeeded`` in the same transaction.
@@ -212,7 +212,9 @@ def _run(launch: JobLaunch, factory: sessionmaker[Session], stop: _StopSignal) -
         )
         dataset = load_dataset(spec.dataset_path)
         out_dir = launch.settings.data_dir / "jobs" / spec.job_id
-        resume = spec.attempts > 1 and out_dir.exists()
+        # fit resumes from <out_dir>/state when an earlier attempt saved one (a requeued job,
+        # or one stopped for a shutdown), and starts afresh otherwise.
+        resume = out_dir.exists()
 
         def on_progress(record: Progress) -> None:
             nonlocal last

@@ -146,6 +146,22 @@ def test_dockerfile_is_slim_non_root_with_healthcheck_and_cpu_torch() -> None:
     assert entry and "entrypoint.sh" in entry[0]
 
 
+def test_dockerfile_points_the_installed_package_at_the_copied_migrations() -> None:
+    """app.core.migrate looks beside the package unless HPINN_MIGRATIONS_DIR says otherwise;
+    in the image the package lives in site-packages, so the variable must name the copy."""
+    instructions = _dockerfile_instructions()
+    env = " ".join(a for word, a in instructions if word == "ENV")
+    match = re.search(r"HPINN_MIGRATIONS_DIR=(\S+)", env)
+    assert match, "HPINN_MIGRATIONS_DIR is not set"
+    workdirs = [a for word, a in instructions if word == "WORKDIR"]
+    copies = [a.split() for word, a in instructions if word == "COPY" and "migrations" in a]
+    assert copies and copies[-1][0] == "migrations"
+    target = copies[-1][1]
+    resolved = target if target.startswith("/") else f"{workdirs[-1]}/{target.removeprefix('./')}"
+    assert match.group(1).rstrip("/") == resolved.rstrip("/")
+    assert (ROOT / "migrations" / "env.py").is_file()
+
+
 def test_dockerfile_copies_only_paths_that_exist_and_are_not_ignored() -> None:
     ignored = {
         line.strip()
