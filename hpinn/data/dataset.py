@@ -228,8 +228,8 @@ class Dataset:
             raise where.error(
                 "depth",
                 i,
-                f"depth is {depth[i]!r} m; depth is the vertical distance of the teeth below the "
-                "pile surface and must be >= 0 (use 0 outside the pile)",
+                f"depth is {float(depth[i])!r} m; depth is the vertical distance of the teeth "
+                "below the pile surface and must be >= 0 (use 0 outside the pile)",
             )
         _check_meta(meta, dts, ids_in_order, offsets, perm, where)
 
@@ -574,7 +574,7 @@ def _float_column(table: pa.Table, name: str, where: _Where) -> FloatArray:
     bad = np.flatnonzero(~np.isfinite(values))
     if bad.size:
         i = int(bad[0])
-        raise where.error(name, i, f"value is {values[i]!r}; every value must be finite")
+        raise where.error(name, i, f"value is {float(values[i])!r}; every value must be finite")
     return values
 
 
@@ -595,8 +595,8 @@ def _check_time(
         raise where.error(
             cols.TIME,
             int(perm[k + 1]),
-            f"t = {t[k + 1]!r} s does not increase (previous sample of cycle "
-            f"{ids[codes_sorted[k]]!r}, {where.row(int(perm[k]))}, has t = {t[k]!r} s); "
+            f"t = {float(t[k + 1])!r} s does not increase (previous sample of cycle "
+            f"{ids[codes_sorted[k]]!r}, {where.row(int(perm[k]))}, has t = {float(t[k])!r} s); "
             "sort the rows of each cycle by t and drop duplicate time stamps",
         )
     first, last = offsets[:-1], offsets[1:] - 1
@@ -609,9 +609,9 @@ def _check_time(
         raise where.error(
             cols.TIME,
             int(perm[k + 1]),
-            f"interval {step[k]!r} s differs from cycle {ids[c]!r}'s mean interval "
-            f"{dts[c]!r} s; samples must be uniform in t within a cycle (resample the cycle "
-            "to a uniform grid)",
+            f"t steps by {float(step[k]):.6g} s from the previous sample, but cycle "
+            f"{ids[c]!r} averages {float(dts[c]):.6g} s per step; samples must be uniform in t "
+            "within a cycle (resample the cycle to a uniform grid)",
         )
     return np.asarray(dts, dtype=np.float64)
 
@@ -631,7 +631,7 @@ def _check_meta(
             raise where.error(
                 cols.TIME,
                 int(perm[offsets[c]]),
-                f"cycle {ids[c]!r} is sampled every {dts[c]!r} s but the metadata says dt = "
+                f"cycle {ids[c]!r} is sampled every {float(dts[c])!r} s but the metadata says dt = "
                 f"{meta.dt!r} s; fix the metadata 'dt' (use null when cycles differ)",
             )
     if meta.split is None:
