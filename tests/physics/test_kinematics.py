@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import pytest
 import torch
-from torch.autograd.functional import jacobian
 
 from hpinn.physics.config import load_shovel
 from hpinn.physics.dynamics import motor_generalized_force, resistance_generalized_force
@@ -27,6 +27,14 @@ from hpinn.physics.kinematics import (
 
 F64 = torch.float64
 L_D = 3.22
+
+
+def jacobian(f: Callable[[torch.Tensor], torch.Tensor], q0: torch.Tensor) -> torch.Tensor:
+    """∂f/∂q at q0 by autograd, rows = components of f."""
+    q = q0.detach().clone().requires_grad_(True)
+    out = f(q)
+    rows = [torch.autograd.grad(out[k], q, retain_graph=True)[0] for k in range(out.shape[0])]
+    return torch.stack(rows)
 
 
 @pytest.fixture
@@ -113,8 +121,8 @@ def test_velocity_frame() -> None:
     # climbing the face (moving up and toward the bank): n̂ points away from the bank
     assert float(frame.n_hat[0, 0]) < 0
     vz = torch.zeros(2, dtype=F64, requires_grad=True)
-    velocity_frame(vz).v_hat.sum().backward()
-    assert vz.grad is not None and bool(torch.isfinite(vz.grad).all())
+    (grad,) = torch.autograd.grad(velocity_frame(vz).v_hat.sum(), vz)
+    assert bool(torch.isfinite(grad).all())
 
 
 def test_rope_direction_points_at_the_sheave(states: tuple[torch.Tensor, ...]) -> None:

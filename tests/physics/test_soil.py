@@ -248,23 +248,23 @@ def test_zero_depth_gives_zero_force_with_finite_gradients() -> None:
     out = mckyes_resistance(depth, speed, material, WIDTH)
     assert float(out.total.detach().abs().max()) == 0.0
     assert bool(torch.isfinite(out.failure_angle).all())
-    out.total.sum().backward()
-    assert depth.grad is not None and speed.grad is not None
-    assert bool(torch.isfinite(depth.grad).all()) and bool(torch.isfinite(speed.grad).all())
-    assert float(depth.grad[0]) > 0  # entering the pile raises the force
-    assert float(depth.grad[1]) == 0.0  # out of the pile
+    grad_d, grad_v = torch.autograd.grad(out.total.sum(), (depth, speed))
+    assert bool(torch.isfinite(grad_d).all()) and bool(torch.isfinite(grad_v).all())
+    assert float(grad_d[0]) > 0  # entering the pile raises the force
+    assert float(grad_d[1]) == 0.0  # out of the pile
 
 
 def test_gradient_is_the_envelope_derivative() -> None:
     material = load_material("ore")
     depth = torch.tensor([0.8], dtype=F64, requires_grad=True)
     speed = torch.tensor([1.1], dtype=F64)
-    mckyes_resistance(depth, speed, material, WIDTH).total.sum().backward()
+    (grad,) = torch.autograd.grad(
+        mckyes_resistance(depth, speed, material, WIDTH).total.sum(), depth
+    )
     h = 1e-5
     plus = mckyes_resistance(depth.detach() + h, speed, material, WIDTH).total
     minus = mckyes_resistance(depth.detach() - h, speed, material, WIDTH).total
-    assert depth.grad is not None
-    assert float(depth.grad[0]) == pytest.approx(float((plus - minus)[0] / (2 * h)), rel=1e-6)
+    assert float(grad[0]) == pytest.approx(float((plus - minus)[0] / (2 * h)), rel=1e-6)
 
 
 def test_float32_and_search_settings() -> None:
