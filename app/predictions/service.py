@@ -27,7 +27,7 @@ import torch
 from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 from sqlalchemy import Select, exists, func, select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, aliased
 
 from app.core.errors import InvalidInput, NotFound
 from app.core.settings import Settings
@@ -528,13 +528,13 @@ def _filtered(stmt: _S, f: RunFilter) -> _S:
         stmt = stmt.where(PredictionRun.model_name == f.model_name)
     if f.model_version is not None:
         stmt = stmt.where(PredictionRun.model_version == f.model_version)
-    for column, value in (
-        (PredictionWindow.shovel_id, f.shovel_id),
-        (PredictionWindow.cycle_id, f.cycle_id),
-    ):
+    tagged = aliased(PredictionWindow)
+    for column, value in ((tagged.shovel_id, f.shovel_id), (tagged.cycle_id, f.cycle_id)):
         if value is not None:
             stmt = stmt.where(
-                exists().where(PredictionWindow.run_id == PredictionRun.id, column == value)
+                exists()
+                .where(tagged.run_id == PredictionRun.id, column == value)
+                .correlate(PredictionRun)
             )
     return stmt
 
