@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, Protocol
 
 import torch
 from torch import Tensor
@@ -51,6 +51,7 @@ from torch import Tensor
 from hpinn.physics.config import MaterialConfig
 
 __all__ = [
+    "MaterialParameters",
     "McKyesFactors",
     "McKyesForces",
     "TrialWedgeSearch",
@@ -61,6 +62,22 @@ __all__ = [
 ]
 
 Scalar = float | Tensor
+
+
+class MaterialParameters(Protocol):
+    """What the McKyes forces read from a material: a :class:`MaterialConfig` or a stand-in
+    whose parameters are tensors (γ kg/m³, c Pa, φ, δ, β rad)."""
+
+    @property
+    def density(self) -> float | Tensor: ...
+    @property
+    def cohesion(self) -> float | Tensor: ...
+    @property
+    def internal_friction(self) -> float | Tensor: ...
+    @property
+    def external_friction(self) -> float | Tensor: ...
+    @property
+    def cutting_angle(self) -> float | Tensor: ...
 
 
 class McKyesFactors(NamedTuple):
@@ -207,18 +224,22 @@ def mckyes_forces_at(
     rho: Tensor,
     depth: Tensor,
     speed: Tensor,
-    material: MaterialConfig,
+    material: MaterialParameters,
     width: Scalar,
     *,
     gravity: Scalar = 9.81,
 ) -> McKyesForces:
     """The McKyes forces (Eqs. 2-5, errata 2-3) for a GIVEN failure angle ρ (no minimisation).
 
+    ``material`` may carry tensors (e.g. learnable parameters): the forces are differentiable
+    in them.
+
     Args:
         rho: ρ (rad), broadcasting with ``depth``.
         depth: d (m), ``(...)``; negative values are treated as 0.
         speed: v, tip speed (m/s), ``(...)``.
-        material: γ (kg/m³), c (Pa), φ, δ, β (rad).
+        material: a :class:`~hpinn.physics.config.MaterialConfig` or any
+            :class:`MaterialParameters`: γ (kg/m³), c (Pa), φ, δ, β (rad).
         width: ω, dipper width (m).
         gravity: g (m/s²).
 
@@ -227,9 +248,8 @@ def mckyes_forces_at(
     """
     d = depth.clamp_min(0.0)
     beta, delta, phi = (
-        material.cutting_angle,
-        material.external_friction,
-        material.internal_friction,
+        torch.as_tensor(a, dtype=d.dtype, device=d.device)
+        for a in (material.cutting_angle, material.external_friction, material.internal_friction)
     )
     gamma, c = material.density, material.cohesion
     f = mckyes_factors(rho, beta, delta, phi)
@@ -242,7 +262,7 @@ def mckyes_forces_at(
         * v2
         * gamma
         * (torch.tan(rho) * torch.sin(rho + phi) + torch.cos(rho + phi))
-        / (torch.sin(beta + delta + rho + phi) * (1.0 + torch.tan(rho) / math.tan(beta)))
+        / (torch.sin(beta + delta + rho + phi) * (1.0 + torch.tan(rho) / torch.tan(beta)))
     )
     surcharge = 2.0 * d * d * d * gamma * gravity * f.surcharge / 3.0
     total = cutting + velocity + surcharge

@@ -281,3 +281,30 @@ def test_float32_and_search_settings() -> None:
     torch.testing.assert_close(coarse.total, ref.total, rtol=1e-8, atol=1e-9)
     with pytest.raises(ValueError, match="fine_points"):
         TrialWedgeSearch(fine_points=4)
+
+
+def test_forces_are_differentiable_in_tensor_material_parameters() -> None:
+    """A stand-in material with tensor parameters (MaterialParameters) gives exact gradients."""
+    from dataclasses import dataclass
+
+    @dataclass(frozen=True)
+    class TensorMaterial:
+        density: torch.Tensor
+        cohesion: torch.Tensor
+        internal_friction: torch.Tensor
+        external_friction: torch.Tensor
+        cutting_angle: torch.Tensor
+
+    ore = load_material("ore")
+    keys = ("density", "cohesion", "internal_friction", "external_friction", "cutting_angle")
+    params = [torch.tensor(getattr(ore, k), dtype=F64, requires_grad=True) for k in keys]
+    rho, depth, speed = (torch.tensor(x, dtype=F64) for x in (0.7, 0.9, 1.2))
+    out = mckyes_forces_at(rho, depth, speed, TensorMaterial(*params), WIDTH)
+    grads = torch.autograd.grad(out.total, params)
+    torch.testing.assert_close(out.total, mckyes_forces_at(rho, depth, speed, ore, WIDTH).total)
+    for k, grad in zip(keys, grads, strict=True):
+        h = 1e-6 * max(abs(getattr(ore, k)), 1.0)
+        plus = mckyes_forces_at(rho, depth, speed, replace(ore, **{k: getattr(ore, k) + h}), WIDTH)
+        minus = mckyes_forces_at(rho, depth, speed, replace(ore, **{k: getattr(ore, k) - h}), WIDTH)
+        numeric = float((plus.total - minus.total) / (2 * h))
+        assert float(grad) == pytest.approx(numeric, rel=1e-6), k
