@@ -16,7 +16,11 @@ from hpinn.models._analytical import AnalyticalConfig, AnalyticalFit, Analytical
 from hpinn.models._base import LoadModel
 from hpinn.models._delan import DeLaN, DeLaNConfig
 from hpinn.models._delan_model import DeLaNLoadModel, DeLaNLoadModelConfig
-from hpinn.models._extended_delan import ExtendedDeLaN, ExtendedDeLaNOutput
+from hpinn.models._extended_delan import (
+    ExtendedDeLaN,
+    ExtendedDeLaNOutput,
+    history_euler_lagrange,
+)
 from hpinn.models._features import FEATURE_NAMES
 from hpinn.models._hpinn import HPINN, HPINNConfig, HPINNOutput
 from hpinn.models._lagrangian import LagrangianTerms, euler_lagrange
@@ -63,6 +67,7 @@ __all__ = [
     "depth_gate",
     "energy_loss",
     "euler_lagrange",
+    "history_euler_lagrange",
     "lagrangian_loss",
     "masked_mean",
     "model_config_dict",

@@ -33,12 +33,37 @@ import torch
 from torch import Tensor, nn
 
 from hpinn.models._features import masked_time_derivative
-from hpinn.models._lagrangian import euler_lagrange
+from hpinn.models._lagrangian import LagrangianTerms, euler_lagrange
 from hpinn.models._nets import Activation, JacobianMLP, lower_triangular
 from hpinn.physics import dynamics
 from hpinn.physics.config import ShovelConfig
 
-__all__ = ["ExtendedDeLaN", "ExtendedDeLaNOutput"]
+__all__ = ["ExtendedDeLaN", "ExtendedDeLaNOutput", "history_euler_lagrange"]
+
+
+def history_euler_lagrange(
+    H: Tensor,
+    dH_dq: Tensor,
+    V: Tensor,
+    dV_dq: Tensor,
+    qd: Tensor,
+    qdd: Tensor,
+    dt: Tensor,
+    mask: Tensor,
+) -> LagrangianTerms:
+    """Eq. 8 for a history-dependent H: Ḣ from the time series (erratum 6).
+
+    τ = H q̈ + Ḣ q̇ − ½ [q̇ᵀ ∂H/∂q_k q̇]_k + ∂V/∂q = d/dt(H q̇) − ∂T/∂q + ∂V/∂q, with Ḣ the
+    masked central difference of the ``(B, T, n, n)`` series H and ∂H/∂q, ∂V/∂q the partial
+    derivatives at a fixed history. For the rigid shovel with a growing load (H = M(r, m_t(t)))
+    this is the growing-load inverse dynamics of DESIGN §2 up to the differentiator's O(Δt²).
+
+    Args:
+        H: ``(B, T, n, n)``; dH_dq: ``(B, T, n, n, n)``; V: ``(B, T)``; dV_dq: ``(B, T, n)``.
+        qd, qdd: ``(B, T, n)``; dt: ``(B,)`` (s); mask: ``(B, T)`` real samples.
+    """
+    H_dot = masked_time_derivative(H, dt, mask)
+    return euler_lagrange(H, dH_dq, V, dV_dq, qd, qdd, H_dot=H_dot)
 
 
 class ExtendedDeLaNOutput(NamedTuple):
@@ -129,8 +154,7 @@ class ExtendedDeLaN(nn.Module):
         dH_net = (dLLt + dLLt.transpose(-2, -3)) * outer.unsqueeze(-1) / q_scale  # (B,T,2,2,2)
         V_net = potential_scale * out[..., 3]  # (B, T)
         dV_net = potential_scale * out_jac[..., 3, :] / q_scale  # (B, T, 2)
-        H_dot_net = masked_time_derivative(H_net, dt, mask)  # erratum 6
-        learned = euler_lagrange(H_net, dH_net, V_net, dV_net, qd, qdd, H_dot=H_dot_net)
+        learned = history_euler_lagrange(H_net, dH_net, V_net, dV_net, qd, qdd, dt, mask)
         empty_front_end = shovel.handle_mass + shovel.dipper_mass
         if not self.physics_prior:
             return ExtendedDeLaNOutput(

@@ -88,7 +88,7 @@ class TangentialResistance(nn.Module):
         """The material in use now (the learned values when learnable), as floats."""
         if not self.learnable:
             return self.material
-        density, cohesion, internal, external, cutting = (float(v) for v in self._values())
+        density, cohesion, internal, external, cutting = (float(v) for v in self._values().detach())
         return MaterialConfig(
             name=f"{self.material.name} (learned)",
             density=density,
