@@ -45,7 +45,7 @@ def test_jacobian_mlp_matches_autograd(activation: str) -> None:
 def test_mass_and_potential_derivatives_match_autograd(activation: str) -> None:
     model = _delan(activation=activation)
     q, _, _ = _states(3)
-    H, dH, _, dV = model.mass_and_potential(q)
+    _, dH, _, dV = model.mass_and_potential(q)
     jac_h = torch.autograd.functional.jacobian(lambda x: model.mass_and_potential(x)[0].sum(0), q)
     jac_v = torch.autograd.functional.jacobian(lambda x: model.mass_and_potential(x)[2].sum(0), q)
     torch.testing.assert_close(dH, jac_h.permute(2, 0, 1, 3), rtol=1e-10, atol=1e-12)
