@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import cast
 
 import torch
 from torch import Tensor, nn
@@ -32,11 +31,8 @@ LEARNABLE_MATERIAL_FIELDS: tuple[str, ...] = (
 
 @dataclass(frozen=True)
 class _MaterialTensors:
-    """Material parameters as tensors (γ kg/m³, c Pa, φ, δ, β rad) for the McKyes forces.
-
-    :func:`hpinn.physics.soil.mckyes_forces_at` only does arithmetic on these five attributes,
-    so it accepts this stand-in for a :class:`MaterialConfig` (whose validation needs floats).
-    """
+    """Material parameters as tensors (γ kg/m³, c Pa, φ, δ, β rad): a
+    :class:`hpinn.physics.soil.MaterialParameters` for the differentiable McKyes forces."""
 
     name: str
     density: Tensor
@@ -132,5 +128,5 @@ class TangentialResistance(nn.Module):
             current.name, **dict(zip(LEARNABLE_MATERIAL_FIELDS, values.unbind(), strict=True))
         )
         return soil.mckyes_forces_at(
-            rho, depth, speed, cast(MaterialConfig, tensors), self.width, gravity=self.gravity
+            rho, depth, speed, tensors, self.width, gravity=self.gravity
         ).total
