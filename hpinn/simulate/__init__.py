@@ -20,6 +20,7 @@ from hpinn.simulate.simulator import (
     SimulationConfig,
     SimulationError,
     SimulationResult,
+    block_generator,
     simulate,
     simulate_block,
 )
@@ -40,6 +41,7 @@ __all__ = [
     "SimulationResult",
     "TipTrajectory",
     "apply_noise",
+    "block_generator",
     "fit_sextic",
     "reach",
     "simulate",

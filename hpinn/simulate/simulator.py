@@ -6,7 +6,7 @@ For each cycle (vectorised over a block of cycles, torch float64):
    path of Eq. 16 (`hpinn.simulate.trajectory`);
 2. sample it at t = 0, Δt, …, T and map it to the joints with the inverse kinematics
    (`physics.kinematics.joints_from_tip`); velocities and accelerations are exact derivatives
-   of that map (forward-mode automatic differentiation in t, no finite differences);
+   of that map (automatic differentiation in t, no finite differences);
 3. depth below the pile surface, d = max(0, y_s(x) − y);
 4. tangential resistance F_t (`physics.soil.mckyes_resistance`, at the tip speed |ṗ|);
 5. loaded mass m_t and its rate ṁ_t from the swept volume (`physics.loading`);
@@ -55,6 +55,7 @@ __all__ = [
     "SimulationConfig",
     "SimulationError",
     "SimulationResult",
+    "block_generator",
     "simulate",
     "simulate_block",
 ]
@@ -190,7 +191,11 @@ class SimulationResult:
         return self.resamples / self.candidates
 
 
-def _block_generator(seed: int, stream: int, block: int) -> torch.Generator:
+def block_generator(seed: int, stream: int, block: int) -> torch.Generator:
+    """The generator of random stream ``stream`` (0: scenes and paths, 1: noise), block ``block``.
+
+    Seeded from numpy's SeedSequence([seed, stream, block]), so streams never overlap.
+    """
     state = np.random.SeedSequence([seed, stream, block]).generate_state(2, dtype=np.uint32)
     gen = torch.Generator()
     gen.manual_seed(int(state[0]) << 32 | int(state[1]))
@@ -207,16 +212,21 @@ def _derivatives(
 ) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...], tuple[Tensor, ...]]:
     """Values, first and second time derivatives of an elementwise function of ``t``.
 
-    Forward-mode AD (``torch.func.jvp`` with a unit tangent, nested once): exact to rounding.
+    Each output sample depends on its own time sample only, so the gradient of the sum of an
+    output with respect to ``t`` is its elementwise derivative (reverse-mode automatic
+    differentiation, twice): exact to rounding, no finite differences.
     """
-    ones = torch.ones_like(t)
-
-    def first(s: Tensor) -> tuple[Tensor, ...]:
-        return tuple(torch.func.jvp(f, (s,), (ones,))[1])
-
-    values = f(t)
-    both = torch.func.jvp(first, (t,), (ones,))
-    return values, tuple(both[0]), tuple(both[1])
+    s = t.detach().clone().requires_grad_(True)
+    values = f(s)
+    first = tuple(
+        torch.autograd.grad(v.sum(), s, create_graph=True, retain_graph=True)[0] for v in values
+    )
+    second = tuple(torch.autograd.grad(d.sum(), s, retain_graph=True)[0] for d in first)
+    return (
+        tuple(v.detach() for v in values),
+        tuple(d.detach() for d in first),
+        tuple(d.detach() for d in second),
+    )
 
 
 def draw_paths(
@@ -402,7 +412,7 @@ def simulate(
                 f"{total.describe_rejections()}. Relax the scene ranges (SceneConfig) or the "
                 "duration, or check the shovel's drive limits"
             )
-        out = simulate_block(config, _block_generator(config.seed, 0, block))
+        out = simulate_block(config, block_generator(config.seed, 0, block))
         block += 1
         index = out.feasible.nonzero().flatten()
         need = config.n_cycles - have
@@ -423,7 +433,7 @@ def simulate(
     noisy = apply_noise(
         {name: clean[name] for name in NOISY_COLUMNS},
         config.noise,
-        _block_generator(config.seed, 1, 0),
+        block_generator(config.seed, 1, 0),
     )
     n, steps = config.n_cycles, config.n_samples
     columns: dict[str, np.ndarray] = {"cycle_id": np.repeat(np.arange(n, dtype=np.int64), steps)}

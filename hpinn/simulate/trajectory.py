@@ -44,7 +44,7 @@ class TipTrajectory:
         """Tip position p(t) (m), ``(B, T, 2)``, at times ``t`` (s) of shape ``(B, T)``.
 
         Horner's scheme in τ = t / T; differentiable in ``t`` (the simulator takes the
-        velocities and accelerations by forward-mode differentiation).
+        velocities and accelerations by automatic differentiation).
         """
         tau = (t / self.duration).unsqueeze(-1)  # (B, T, 1)
         c = self.coefficients.transpose(1, 2).unsqueeze(1)  # (B, 1, 7, 2)
