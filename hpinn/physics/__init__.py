@@ -53,6 +53,7 @@ from hpinn.physics.kinematics import (
 )
 from hpinn.physics.loading import LoadedMass, loaded_mass, saturate, swept_volume_rate
 from hpinn.physics.soil import (
+    MaterialParameters,
     McKyesFactors,
     McKyesForces,
     TrialWedgeSearch,
@@ -70,6 +71,7 @@ __all__ = [
     "Joints",
     "LoadedMass",
     "MaterialConfig",
+    "MaterialParameters",
     "McKyesFactors",
     "McKyesForces",
     "MotorForces",
