@@ -25,7 +25,9 @@ from hpinn.physics._tensor import stack_pair
 __all__ = [
     "Joints",
     "VelocityFrame",
+    "bail_jacobian",
     "bail_point",
+    "crowd_jacobian",
     "handle_direction",
     "handle_normal",
     "joints_from_tip",
@@ -155,6 +157,23 @@ def point_jacobian(psi: Tensor, s: Tensor, ds_dr: Scalar) -> Tensor:
 def tip_jacobian(psi: Tensor, r: Tensor, dipper_length: Scalar) -> Tensor:
     """Jacobian of the tip, ∂p/∂q = [(r + L_d) n, u], ``(..., 2, 2)`` (columns ψ, r)."""
     return point_jacobian(psi, r + dipper_length, 1.0)
+
+
+def bail_jacobian(psi: Tensor, r: Tensor) -> Tensor:
+    """Jacobian of the bail point P_b = r u, ∂P_b/∂q = [r n, u], ``(..., 2, 2)`` (columns ψ, r).
+
+    The hoist force's generalised force is its transpose times F_r e (DESIGN §2).
+    """
+    return point_jacobian(psi, r, 1.0)
+
+
+def crowd_jacobian(psi: Tensor) -> Tensor:
+    """Jacobian of the crowd force's point of action, [0, u], ``(..., 2, 2)`` (columns ψ, r).
+
+    The crowd force acts along the handle on the material point at O (s = 0, ∂s/∂r = 1): it
+    has no lever on ψ, and its generalised force is [0, u·F] (DESIGN §2).
+    """
+    return point_jacobian(psi, torch.zeros_like(psi), 1.0)
 
 
 def tip_velocity(

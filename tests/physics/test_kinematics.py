@@ -11,7 +11,9 @@ import torch
 from hpinn.physics.config import load_shovel
 from hpinn.physics.dynamics import motor_generalized_force, resistance_generalized_force
 from hpinn.physics.kinematics import (
+    bail_jacobian,
     bail_point,
+    crowd_jacobian,
     handle_direction,
     handle_normal,
     joints_from_tip,
@@ -93,6 +95,7 @@ def test_tip_jacobian_matches_autograd_and_velocity(states: tuple[torch.Tensor, 
         torch.testing.assert_close(
             point_jacobian(q0[0], q0[1], 1.0), auto_bail, rtol=1e-13, atol=1e-13
         )
+        torch.testing.assert_close(bail_jacobian(q0[0], q0[1]), auto_bail, rtol=1e-13, atol=1e-13)
     jac = tip_jacobian(psi, r, L_D)
     qd = torch.stack([psi_dot, r_dot], -1)
     torch.testing.assert_close(
@@ -149,6 +152,14 @@ def test_generalized_forces_by_virtual_work(states: tuple[torch.Tensor, ...]) ->
     q_bail = point_generalized_force(psi, r, 1.0, force)
     v_bail = tip_velocity(psi, r, psi_dot, r_dot, 0.0)
     torch.testing.assert_close((q_bail * qd).sum(-1), (force * v_bail).sum(-1))
+    # Q = Jᵀ F for the bail point and for the crowd (a force along u through O)
+    jt_f = (bail_jacobian(psi, r).transpose(-1, -2) @ force.unsqueeze(-1)).squeeze(-1)
+    torch.testing.assert_close(q_bail, jt_f)
+    crowd = 3e5 * handle_direction(psi)
+    q_crowd = (crowd_jacobian(psi).transpose(-1, -2) @ crowd.unsqueeze(-1)).squeeze(-1)
+    torch.testing.assert_close(
+        q_crowd, torch.stack([torch.zeros_like(psi), torch.full_like(psi, 3e5)], -1)
+    )
 
 
 def test_motor_projection_is_eq_17_with_the_rope_angle(states: tuple[torch.Tensor, ...]) -> None:
