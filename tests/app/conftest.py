@@ -42,8 +42,7 @@ from app.keys.service import create_key
 from app.main import create_app
 from app.registry.runtime import ModelCache
 from hpinn.checkpoint import Manifest, save_checkpoint
-from hpinn.models import build_model, model_config_dict
-from hpinn.models._normalisation import Normalisation
+from hpinn.models import Normalisation, build_model, model_config_dict
 from hpinn.physics.config import load_material, load_shovel
 
 with warnings.catch_warnings():

@@ -199,14 +199,16 @@ def test_batch_is_one_run_matching_single_predictions(
     for w, result in zip(windows, out["windows"], strict=True):
         single = client.post("/v1/predictions", json=w, headers=predict_headers).json()
         assert result["hoist_force"] == pytest.approx(single["hoist_force"], rel=1e-4, abs=1.0)
-    run = client.get(f"/v1/predictions/{out['id']}?window_offset=1&window_limit=1",
-                     headers=predict_headers).json()  # fmt: skip
+    run = client.get(
+        f"/v1/predictions/{out['id']}?window_offset=1&window_limit=1", headers=predict_headers
+    ).json()
     assert run["endpoint"] == "batch" and run["n_windows"] == 3
     assert [w["index"] for w in run["windows"]] == [1]
 
 
-def test_batch_limit(make_client: Any, settings: Settings, predict_headers: dict[str, str],
-                     stored: Any) -> None:  # fmt: skip
+def test_batch_limit(
+    make_client: Any, settings: Settings, predict_headers: dict[str, str], stored: Any
+) -> None:
     small = make_client(settings.model_copy(update={"max_batch_windows": 2}))
     with stored.nothing():
         resp = small.post(
@@ -313,9 +315,11 @@ def test_oversized_body_is_413_before_parsing(
 
 
 def test_failure_after_the_model_call_stores_nothing(
-    client: TestClient, predict_headers: dict[str, str], stored: Any,
+    client: TestClient,
+    predict_headers: dict[str, str],
+    stored: Any,
     monkeypatch: pytest.MonkeyPatch,
-) -> None:  # fmt: skip
+) -> None:
     import app.predictions.router as router
 
     def broken(outcome: Any) -> Any:
@@ -352,9 +356,10 @@ def test_listing_filters_and_cursor_pagination(
             break
     assert sorted(seen) == sorted(ids) and len(seen) == 5  # newest first, no duplicates
     cyc = client.get(
-        "/v1/predictions", params={"shovel_id": shovel, "cycle_id": "cyc-1"},
+        "/v1/predictions",
+        params={"shovel_id": shovel, "cycle_id": "cyc-1"},
         headers=predict_headers,
-    ).json()  # fmt: skip
+    ).json()
     assert sorted(item["id"] for item in cyc["items"]) == sorted([ids[1], ids[3]])
     later = client.get(
         "/v1/predictions",
@@ -363,9 +368,10 @@ def test_listing_filters_and_cursor_pagination(
     ).json()
     assert later["items"] == []
     other = client.get(
-        "/v1/predictions", params={"shovel_id": shovel, "model_version": "nope"},
+        "/v1/predictions",
+        params={"shovel_id": shovel, "model_version": "nope"},
         headers=predict_headers,
-    ).json()  # fmt: skip
+    ).json()
     assert other["items"] == []
     bad = client.get("/v1/predictions", params={"cursor": "%%%"}, headers=predict_headers)
     assert bad.status_code == 422 and _field(bad) == "cursor"
@@ -384,10 +390,16 @@ def test_summary_counts_latency_and_residuals_by_version(
     first = client.post("/v1/predictions", json=window(20), headers=predict_headers).json()
     measured = (np.asarray(first["hoist_force"]) + 500.0).tolist()
     for _ in range(3):
-        client.post("/v1/predictions", json=window(20, shovel_id=shovel, hoist_force=measured),
-                    headers=predict_headers)  # fmt: skip
-    client.post("/v1/predictions:batch", json={"windows": [window(20, shovel_id=shovel)] * 2},
-                headers=predict_headers)  # fmt: skip
+        client.post(
+            "/v1/predictions",
+            json=window(20, shovel_id=shovel, hoist_force=measured),
+            headers=predict_headers,
+        )
+    client.post(
+        "/v1/predictions:batch",
+        json={"windows": [window(20, shovel_id=shovel)] * 2},
+        headers=predict_headers,
+    )
     summary = client.get(
         "/v1/predictions/summary", params={"shovel_id": shovel}, headers=predict_headers
     ).json()
