@@ -168,9 +168,8 @@ def _as_1d(value: npt.ArrayLike, *, window: int, field: str) -> FloatArray:
             window=window,
             field=field,
         )
-    bad = np.flatnonzero(~np.isfinite(arr))
-    if bad.size:
-        i = int(bad[0])
+    if not np.isfinite(arr.sum()):  # fast path: a finite sum means every value is finite
+        i = int(np.flatnonzero(~np.isfinite(arr))[0])
         raise InputError(
             f"window {window}: {field}[{i}] is {arr[i]}; every value must be finite",
             window=window,
@@ -210,9 +209,8 @@ def _validate(w: WindowInput, window: int) -> _Window:
             window=window,
             field="psi",
         )
-    negative = np.flatnonzero(arrays["depth"] < 0)
-    if negative.size:
-        i = int(negative[0])
+    if arrays["depth"].min() < 0:
+        i = int(np.flatnonzero(arrays["depth"] < 0)[0])
         raise InputError(
             f"window {window}: depth[{i}] = {arrays['depth'][i]} m is negative; depth is the "
             "depth of the teeth below the pile surface, 0 out of the pile",
@@ -256,20 +254,17 @@ def _complete_derivatives(windows: Sequence[_Window]) -> list[dict[str, FloatArr
 def _make_batch(windows: Sequence[_Window], dtype: torch.dtype) -> SequenceBatch:
     """Pad the validated, completed windows into one `SequenceBatch` (mask on real samples)."""
     full = _complete_derivatives(windows)
-    b = len(windows)
     t = max(w.steps for w in windows)
-    buf = np.zeros((7, b, t), dtype=np.float64)
-    mask = np.zeros((b, t), dtype=bool)
     names = ("psi", "r", "psi_dot", "r_dot", "psi_ddot", "r_ddot", "depth")
-    for i, (w, arrays) in enumerate(zip(windows, full, strict=True)):
-        for k, name in enumerate(names):
-            buf[k, i, : w.steps] = arrays[name]
-        # end padding repeats the last sample (zero velocity would be a different motion);
-        # padded steps are masked and must not influence real ones (causal models).
-        if w.steps < t:
-            buf[:, i, w.steps :] = buf[:, i, w.steps - 1 : w.steps]
-        mask[i, : w.steps] = True
-    tensors = torch.from_numpy(buf).to(dtype)
+    lengths = np.array([w.steps for w in windows])
+    # (B, T) source index: end padding repeats the last sample (zero velocity would be another
+    # motion); padded steps are masked and must not influence real ones (causal models).
+    index = np.minimum(np.arange(t)[None, :], lengths[:, None] - 1)
+    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    flat = np.stack([np.concatenate([a[name] for a in full]) for name in names])  # (7, ΣT)
+    buf = flat[:, offsets[:, None] + index]  # (7, B, T)
+    mask = np.arange(t)[None, :] < lengths[:, None]
+    tensors = torch.from_numpy(np.ascontiguousarray(buf)).to(dtype)
     return SequenceBatch(
         q=torch.stack([tensors[0], tensors[1]], dim=-1),
         qd=torch.stack([tensors[2], tensors[3]], dim=-1),

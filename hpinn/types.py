@@ -54,7 +54,9 @@ class SequenceBatch:
 
     def __post_init__(self) -> None:
         if self.q.ndim != 3 or self.q.shape[-1] != 2:
-            raise ValueError(f"SequenceBatch.q must have shape (B, T, 2), got {tuple(self.q.shape)}")
+            raise ValueError(
+                f"SequenceBatch.q must have shape (B, T, 2), got {tuple(self.q.shape)}"
+            )
         b, t, _ = self.q.shape
         for name in ("qd", "qdd"):
             shape = tuple(getattr(self, name).shape)
@@ -77,7 +79,9 @@ class SequenceBatch:
     def steps(self) -> int:
         return int(self.q.shape[1])
 
-    def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> SequenceBatch:
+    def to(
+        self, dtype: torch.dtype | None = None, device: torch.device | str | None = None
+    ) -> SequenceBatch:
         """Return a copy with every floating tensor moved to ``dtype``/``device``."""
         changes: dict[str, object] = {}
         for f in fields(self):

@@ -36,6 +36,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
 
+import app.core.orm  # noqa: F401  # every table, so cross-module foreign keys resolve in the child
 from app.core.db import make_engine, make_session_factory, session_scope, utcnow
 from app.core.settings import Settings
 from app.datasets.models import Dataset

@@ -86,6 +86,12 @@ class HyperParameters(BaseModel):
     patience: int = Field(
         default=_DEFAULTS["patience"], ge=1, description="Epochs without improvement to stop."
     )
+    min_delta: float = Field(
+        default=_DEFAULTS["min_delta"],
+        ge=0,
+        lt=1,
+        description="Relative improvement of the validation score that counts as better.",
+    )
     validation_fraction: float = Field(
         default=_DEFAULTS["validation_fraction"],
         gt=0,
@@ -232,13 +238,23 @@ def build_train_config(
         InvalidInput: a value TrainConfig or the model's config class rejects (field
             ``hyperparameters`` or ``hyperparameters.model``).
     """
-    from hpinn.models import MODEL_KINDS  # torch-heavy: imported when needed
+    # torch-heavy: imported when needed
+    from hpinn.models import AnalyticalConfig, HPINNConfig, LSTMConfig
 
+    config_classes: dict[str, Any] = {
+        "hpinn": HPINNConfig,
+        "lstm": LSTMConfig,
+        "analytical": AnalyticalConfig,
+    }
     params = HyperParameters.model_validate(hyperparameters).model_dump()
     model_dict = params.pop("model")
     model_config = None
     if model_dict is not None:
-        config_cls = MODEL_KINDS[model_kind][1]
+        config_cls = config_classes.get(model_kind)
+        if config_cls is None:
+            raise InvalidInput(
+                "model_kind", f"unknown model kind {model_kind!r}; use hpinn, lstm or analytical"
+            )
         try:
             model_config = config_cls.from_dict(model_dict)
         except (TypeError, ValueError) as exc:

@@ -35,7 +35,7 @@ import torch
 
 from hpinn.evaluate.report import CHANNELS, EvaluationReport, predict_batch
 
-__all__ = ["PAPER_TABLES", "StudyConfig", "StudyResult", "run_study"]
+__all__ = ["PAPER_TABLES", "StudyConfig", "StudyResult", "noise_ceiling", "run_study"]
 
 PAPER_TABLES: dict[str, dict[float, tuple[float, float, float]]] = {
     # channel -> noise -> (RMSE, MAE, R²), SI units (N); paper Tables 1-3 (×1e5 N / ×1e3 N)
@@ -285,7 +285,33 @@ def _fmt(x: float | None, scale: float = 1.0, digits: int = 2) -> str:
     return f"{x / scale:.{digits}f}"
 
 
-def _noise_tables(c: StudyConfig, noise_runs: dict[float, dict[str, Any]]) -> list[str]:
+def noise_ceiling(dataset: Any) -> dict[str, float | None]:
+    """R² of the *clean truth* against the noisy targets on the test split, per motor force.
+
+    No model can beat it on average against the noisy targets: it is what a perfect
+    prediction of the noise-free force scores (paper Eq. 18), set by the noise amplitude and
+    by how much each force varies within a cycle.
+    """
+    from hpinn.evaluate.metrics import channel_metrics
+
+    split = dataset.meta.split
+    batch = dataset.to_batch(split.test if split is not None else None)
+    if batch.clean_motor_forces is None or batch.motor_forces is None:
+        return {}
+    out: dict[str, float | None] = {}
+    for j, ch in enumerate(("hoist_force", "crowd_force")):
+        m = channel_metrics(
+            batch.clean_motor_forces[..., j], batch.motor_forces[..., j], batch.mask
+        )
+        out[ch] = m.r2
+    return out
+
+
+def _noise_tables(
+    c: StudyConfig,
+    noise_runs: dict[float, dict[str, Any]],
+    ceilings: dict[float, dict[str, float | None]],
+) -> list[str]:
     lines: list[str] = []
     specs = (
         ("hoist_force", "Table 1: hoist force", 1e5, "10⁵ N"),
@@ -297,11 +323,12 @@ def _noise_tables(c: StudyConfig, noise_runs: dict[float, dict[str, Any]]) -> li
             f"### {title}",
             "",
             f"RMSE and MAE in {unit}. *noisy*: against the noisy targets (the paper's tables); "
-            "*clean*: against the noise-free truth. F_n is never noisy.",
+            "*clean*: against the noise-free truth. F_n is never noisy. *ceiling*: R² of the "
+            "clean truth itself against the noisy targets (no model can beat it on average).",
             "",
-            "| noise | RMSE noisy | MAE noisy | R² noisy | RMSE clean | MAE clean | R² clean "
-            "| paper RMSE | paper MAE | paper R² |",
-            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+            "| noise | RMSE noisy | MAE noisy | R² noisy | ceiling | RMSE clean | MAE clean "
+            "| R² clean | paper RMSE | paper MAE | paper R² |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
         ]
         for noise in c.noise_levels:
             s = noise_runs[noise]
@@ -314,6 +341,8 @@ def _noise_tables(c: StudyConfig, noise_runs: dict[float, dict[str, Any]]) -> li
                     if m
                     else ["n/a"] * 3
                 )
+                if m is n:
+                    cells.append(_fmt(ceilings.get(noise, {}).get(ch), 1, 4))
             cells += (
                 [_fmt(paper[0], scale), _fmt(paper[1], scale), _fmt(paper[2])]
                 if paper
@@ -503,6 +532,7 @@ def run_study(
         noise_levels = (*noise_levels, config.comparison_noise)
 
     noise_runs = {noise: study.run("hpinn", noise) for noise in noise_levels}
+    ceilings = {noise: noise_ceiling(study.dataset(noise)) for noise in noise_levels}
     comp = {
         "analytical": study.run("analytical", config.comparison_noise),
         "lstm": study.run("lstm", config.comparison_noise),
@@ -529,6 +559,7 @@ def run_study(
     figures: dict[str, Any] = {
         "config": config.to_dict(),
         "noise_study": {f"{k:.2f}": v for k, v in noise_runs.items()},
+        "noise_ceiling_r2": {f"{k:.2f}": v for k, v in ceilings.items()},
         "comparison": comp,
         "ratios": ratios,
         "sample_efficiency": curve,
@@ -546,7 +577,7 @@ def run_study(
         f"training seed {config.train_seed}, {torch.get_num_threads()} torch thread(s), "
         f"{elapsed / 60:.1f} min in total. Figures: study.json.",
         "",
-        *_noise_tables(config, noise_runs),
+        *_noise_tables(config, noise_runs, ceilings),
         *table_lines,
         *_sample_table(curve),
         "### Training time (comparison set)",

@@ -14,20 +14,28 @@ time derivative Ḣ comes from the H time series by the central-difference diffe
 
     Q_dyn = d/dt(H q̇) − ∂T/∂q + ∂V/∂q = H q̈ + Ḣ q̇ − ½ [q̇ᵀ ∂H/∂q_k q̇]_k + ∂V/∂q.
 
-Physics prior (``physics_prior=True``, the default): the learned terms add to the rigid-body
-terms of the *empty* shovel from :mod:`hpinn.physics.dynamics`,
+Three structures (``structure``), from the most to the least physics:
 
-    H = M_rigid(q; m_b, L_b, m_0, L_d) + S L Lᵀ S,    V = V_rigid(q; m_0) + P · Ṽ,
-
-so the networks learn only the load's share, S = diag(√mass_scale) and P the generalized-force
-scale of ψ. The loaded-mass estimate is the learned radial mass H_rr − (m_b + m_0) (the rigid
-M_rr is m_b + m_d with m_d = m_0 + m_t, DESIGN §2). Without the prior, H = S (L Lᵀ + ε I) S and
-V = P·Ṽ carry everything and the same H_rr − (m_b + m_0) is reported.
+* ``"rigid-load"`` (default): the load is material inside the dipper, so the dynamic part is
+  the rigid body of DESIGN §2 with m_d = m_0 + m̂_t, and the network learns only the loaded mass
+  from the history, m̂_t = γ V_cap · softplus(z(h_{t−1})) ≥ 0 (independent of the current q, so
+  ∂H/∂q and ∂V/∂q are the rigid ones, exactly). Then H = M(q; m_0 + m̂_t), V = V(q; m_0 + m̂_t)
+  and Q_dyn = inverse_dynamics(q, q̇, q̈; m_0 + m̂_t, ṁ_t) of :mod:`hpinn.physics.dynamics`,
+  with ṁ_t the central difference of the m̂_t series (erratum 6). Why the default: with a free
+  history-dependent V, ∂V/∂q at each step is an arbitrary vector, so the dynamic part can absorb
+  the component of the force balance along F_n's direction and F_n is not identifiable
+  (measured: hoist/crowd R² > 0.99 but F_n R² < 0 on simulated WK-55 data); constraining the
+  load's share to a mass makes the force balance determine F_n.
+* ``"rigid+delan"``: the learned terms add to the rigid-body terms of the *empty* shovel,
+  H = M_rigid(q; m_0) + S L Lᵀ S, V = V_rigid(q; m_0) + P · Ṽ, S = diag(√mass_scale), P the
+  generalized-force scale of ψ; loaded mass reported as H_rr − (m_b + m_0) (M_rr = m_b + m_d).
+* ``"delan"``: no prior, H = S L Lᵀ S, V = P·Ṽ (the paper's extended DeLaN as described);
+  loaded mass reported as H_rr − (m_b + m_0).
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -38,7 +46,10 @@ from hpinn.models._nets import Activation, JacobianMLP, lower_triangular
 from hpinn.physics import dynamics
 from hpinn.physics.config import ShovelConfig
 
-__all__ = ["ExtendedDeLaN", "ExtendedDeLaNOutput", "history_euler_lagrange"]
+__all__ = ["DynamicsStructure", "ExtendedDeLaN", "ExtendedDeLaNOutput", "history_euler_lagrange"]
+
+DynamicsStructure = Literal["rigid-load", "rigid+delan", "delan"]
+STRUCTURES: tuple[str, ...] = ("rigid-load", "rigid+delan", "delan")
 
 
 def history_euler_lagrange(
@@ -73,8 +84,9 @@ class ExtendedDeLaNOutput(NamedTuple):
         generalized_force: ``(B, T, 2)`` Q_dyn, the inverse dynamics f⁻¹ [N·m, N].
         mass_matrix: ``(B, T, 2, 2)`` H.
         kinetic_energy: ``(B, T)`` T = ½ q̇ᵀ H q̇ (J).
-        potential_energy: ``(B, T)`` V (J), relative to the height of O (prior) or arbitrary.
-        loaded_mass: ``(B, T)`` H_rr − (m_b + m_0) (kg).
+        potential_energy: ``(B, T)`` V (J), relative to the height of O (with a rigid prior)
+            or to the network's own reference (``"delan"``).
+        loaded_mass: ``(B, T)`` m̂_t (``"rigid-load"``) or H_rr − (m_b + m_0) (kg).
     """
 
     generalized_force: Tensor
@@ -94,7 +106,7 @@ class ExtendedDeLaN(nn.Module):
         head_layers: hidden layers of the (shared) L and V head.
         activation: heads' non-linearity.
         diagonal_shift: ε added to the softplus diagonal of L.
-        physics_prior: add the empty shovel's rigid-body terms (recommended).
+        structure: ``"rigid-load"``, ``"rigid+delan"`` or ``"delan"`` (module docstring).
     """
 
     def __init__(
@@ -105,16 +117,27 @@ class ExtendedDeLaN(nn.Module):
         head_layers: int,
         activation: Activation,
         diagonal_shift: float,
-        physics_prior: bool,
+        structure: DynamicsStructure,
     ) -> None:
         super().__init__()
+        if structure not in STRUCTURES:
+            raise ValueError(f"structure must be one of {STRUCTURES}, got {structure!r}")
         self.hidden = hidden
         self.diagonal_shift = diagonal_shift
-        self.physics_prior = physics_prior
+        self.structure: DynamicsStructure = structure
         self.lstm = nn.LSTM(in_features, hidden, num_layers=lstm_layers, batch_first=True)
-        head_in = 3 + hidden  # [q̃ (2), d̃ (1), h_{t−1}]
-        # One head for both (3 entries of L, then Ṽ): half the cost of two heads.
-        self.head = JacobianMLP(head_in, hidden, head_layers, 4, (0, 1), activation)
+        if structure == "rigid-load":
+            # m̂_t from the history only: an MLP of h_{t−1}; starts near an empty dipper.
+            layers: list[nn.Module] = []
+            for _ in range(head_layers):
+                layers += [nn.Linear(hidden, hidden), nn.Tanh()]
+            final = nn.Linear(hidden, 1)
+            nn.init.constant_(final.bias, -3.0)  # softplus(−3) ≈ 5 % of a full dipper
+            self.mass_head = nn.Sequential(*layers, final)
+        else:
+            head_in = 3 + hidden  # [q̃ (2), d̃ (1), h_{t−1}]
+            # One head for both (3 entries of L, then Ṽ): half the cost of two heads.
+            self.head = JacobianMLP(head_in, hidden, head_layers, 4, (0, 1), activation)
 
     def forward(
         self,
@@ -128,6 +151,7 @@ class ExtendedDeLaN(nn.Module):
         q_scale: Tensor,
         mass_scale: Tensor,
         potential_scale: Tensor,
+        full_load: float,
     ) -> ExtendedDeLaNOutput:
         """Evaluate Q_dyn and the energies of padded-and-held sequences.
 
@@ -140,10 +164,13 @@ class ExtendedDeLaN(nn.Module):
             q_scale: ``(2,)`` scales of q̃ (rad, m): ∂/∂q = ∂/∂q̃ / q_scale.
             mass_scale: ``(2,)`` [kg·m², kg] scales of H.
             potential_scale: scalar J scale of V.
+            full_load: γ V_cap (kg), the scale of m̂_t (``"rigid-load"``).
         """
         b = x.shape[0]
         h, _ = self.lstm(x)  # (B, T, hidden)
         h_prev = torch.cat([h.new_zeros(b, 1, self.hidden), h[:, :-1]], dim=1)  # history < t
+        if self.structure == "rigid-load":
+            return self._rigid_load(h_prev, q, qd, qdd, dt, mask, shovel, full_load)
         head_in = torch.cat([x[..., 0:2], x[..., 6:7], h_prev], dim=-1)  # (B, T, 3 + hidden)
         out, out_jac = self.head(head_in)  # (B, T, 4), (B, T, 4, 2)
         L, dL = lower_triangular(out[..., :3], out_jac[..., :3, :], 2, self.diagonal_shift)
@@ -156,7 +183,7 @@ class ExtendedDeLaN(nn.Module):
         dV_net = potential_scale * out_jac[..., 3, :] / q_scale  # (B, T, 2)
         learned = history_euler_lagrange(H_net, dH_net, V_net, dV_net, qd, qdd, dt, mask)
         empty_front_end = shovel.handle_mass + shovel.dipper_mass
-        if not self.physics_prior:
+        if self.structure == "delan":
             return ExtendedDeLaNOutput(
                 generalized_force=learned.tau,
                 mass_matrix=H_net,
@@ -176,4 +203,33 @@ class ExtendedDeLaN(nn.Module):
             kinetic_energy=dynamics.kinetic_energy(q, qd, masses) + learned.T,
             potential_energy=dynamics.potential_energy(q, masses) + learned.V,
             loaded_mass=H_net[..., 1, 1],
+        )
+
+    def _rigid_load(
+        self,
+        h_prev: Tensor,
+        q: Tensor,
+        qd: Tensor,
+        qdd: Tensor,
+        dt: Tensor,
+        mask: Tensor,
+        shovel: ShovelConfig,
+        full_load: float,
+    ) -> ExtendedDeLaNOutput:
+        """The ``"rigid-load"`` structure: rigid body with the learned loaded mass m̂_t."""
+        loaded = full_load * torch.nn.functional.softplus(self.mass_head(h_prev).squeeze(-1))
+        rate = masked_time_derivative(loaded, dt, mask)  # ṁ_t from the series (erratum 6)
+        masses = dynamics.ShovelMasses.from_config(shovel, loaded_mass=loaded)
+        return ExtendedDeLaNOutput(
+            generalized_force=dynamics.inverse_dynamics(q, qd, qdd, masses, m_d_dot=rate),
+            mass_matrix=dynamics.mass_matrix(
+                q[..., 1],
+                masses.handle_mass,
+                masses.handle_length,
+                masses.dipper_mass,
+                masses.dipper_length,
+            ),
+            kinetic_energy=dynamics.kinetic_energy(q, qd, masses),
+            potential_energy=dynamics.potential_energy(q, masses),
+            loaded_mass=loaded,
         )

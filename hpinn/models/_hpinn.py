@@ -23,7 +23,7 @@ from torch import Tensor
 
 from hpinn.models._base import LoadModel, zero_padding
 from hpinn.models._config import config_from_dict, config_to_dict
-from hpinn.models._extended_delan import ExtendedDeLaN
+from hpinn.models._extended_delan import DynamicsStructure, ExtendedDeLaN
 from hpinn.models._features import FEATURE_NAMES, hold_padding
 from hpinn.models._losses import (
     LossTerms,
@@ -54,7 +54,9 @@ class HPINNConfig:
         head_layers: hidden layers of the mass-matrix and potential heads.
         head_activation: heads' non-linearity (smooth: their Jacobian enters the equations).
         diagonal_shift: ε added to the softplus diagonal of L (H positive definite).
-        physics_prior: H = M_rigid(empty) + learned, V = V_rigid(empty) + learned (recommended).
+        structure: the extended DeLaN's structure, ``"rigid-load"`` (default: rigid body with a
+            learned loaded mass), ``"rigid+delan"`` or ``"delan"`` (see
+            :mod:`hpinn.models._extended_delan`).
         normal_lstm_layers: LSTM layers of the F_n network (2, paper §4.3).
         normal_sign: ``"nonnegative"`` (F_n ≥ 0 along n̂, DESIGN §2) or ``"free"``.
         gate_depth: d₀ of the F_n contact gate tanh(d/d₀), as a fraction of the dipper length.
@@ -71,7 +73,7 @@ class HPINNConfig:
     head_layers: int = 2
     head_activation: Activation = "tanh"
     diagonal_shift: float = 1e-3
-    physics_prior: bool = True
+    structure: DynamicsStructure = "rigid-load"
     normal_lstm_layers: int = 2
     normal_sign: NormalSign = "nonnegative"
     gate_depth: float = 0.05
@@ -152,7 +154,7 @@ class HPINN(LoadModel):
             config.head_layers,
             config.head_activation,
             config.diagonal_shift,
-            config.physics_prior,
+            config.structure,
         )
         self.normal = NormalResistanceNet(
             n_in, config.hidden, config.normal_lstm_layers, config.normal_sign
@@ -177,6 +179,7 @@ class HPINN(LoadModel):
             self.norm_input_scale[:2],
             self.norm_mass_scale,
             self.norm_generalized_scale[0],
+            self.material.density * self.shovel.dipper_capacity,
         )
         speed = kinematics.tip_velocity(
             q[..., 0], q[..., 1], qd[..., 0], qd[..., 1], self.shovel.dipper_length

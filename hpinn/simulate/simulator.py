@@ -139,7 +139,8 @@ class CycleBlock(NamedTuple):
     """Clean simulated channels of a block of candidate cycles, each ``(B, T)`` float64 (SI).
 
     ``feasible`` (``(B,)`` bool) marks the candidates that passed every check; ``report``
-    says which checks the others failed and the peak drive values of the feasible ones.
+    says which checks the others failed and the peak drive values of the feasible ones;
+    ``pile`` holds the candidates' pile surfaces.
     """
 
     t: Tensor
@@ -164,6 +165,7 @@ class CycleBlock(NamedTuple):
     rope_accel: Tensor
     feasible: Tensor
     report: DriveReport
+    pile: PileSurface
 
 
 @dataclass(frozen=True)
@@ -362,6 +364,7 @@ def simulate_block(config: SimulationConfig, gen: torch.Generator, n: int = BLOC
         rope_accel=rope_dd,
         feasible=feasible,
         report=report,
+        pile=piles,
     )
 
 

@@ -1,0 +1,62 @@
+"""Time per training epoch of the LSTM baseline and the HPINN, side by side.
+
+Simulates a WK-55 dataset (``--cycles``, default 1000 with the recorded 800/200 split),
+trains each kind for ``--epochs`` epochs (default 3) on the training cycles and prints the
+median epoch time (including the validation pass) and the validation R² reached.
+
+    .venv/bin/python benchmarks/bench_train.py [--cycles 1000] [--epochs 3] [--threads 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import warnings
+
+import torch
+
+from hpinn.physics.config import load_material, load_shovel
+from hpinn.simulate.simulator import SimulationConfig, simulate
+from hpinn.train import Progress, TrainConfig, fit, split_cycles
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cycles", type=int, default=1000)
+    parser.add_argument("--epochs", type=int, default=3)
+    parser.add_argument("--noise", type=float, default=0.0)
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--batch-size", type=int, default=32)
+    args = parser.parse_args()
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        ds = simulate(
+            SimulationConfig(shovel=load_shovel("wk55"), material=load_material("ore"),
+                             n_cycles=args.cycles, noise=args.noise, seed=0)
+        ).dataset  # fmt: skip
+    print(f"{ds!r}, torch threads {torch.get_num_threads()}")
+    rows = []
+    for kind in ("lstm", "hpinn"):
+        seen: list[Progress] = []
+        cfg = TrainConfig(model_kind=kind, epochs=args.epochs, batch_size=args.batch_size,
+                          patience=args.epochs + 1, seed=0)  # fmt: skip
+        with tempfile.TemporaryDirectory() as tmp:
+            result = fit(cfg, ds, tmp, progress=seen.append)
+        epoch_s = statistics.median(p.epoch_s for p in seen)
+        last = seen[-1].validation
+        train_ids, val_ids, _ = split_cycles(ds, cfg)
+        rows.append((kind, epoch_s, last["hoist_r2"], last["crowd_r2"], len(train_ids)))
+        print(f"{kind}: {result.epochs_run} epochs, {len(train_ids)} training + "
+              f"{len(val_ids)} validation cycles")  # fmt: skip
+    print(f"{'model':<6} {'epoch (s)':>10} {'val R² hoist':>13} {'val R² crowd':>13}")
+    for kind, epoch_s, h, c, _ in rows:
+        print(f"{kind:<6} {epoch_s:>10.2f} {h:>13.4f} {c:>13.4f}")
+    print(f"HPINN / LSTM epoch time: {rows[1][1] / rows[0][1]:.1f}x "
+          f"({rows[0][4]} training cycles per epoch)")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

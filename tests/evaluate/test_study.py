@@ -1,0 +1,33 @@
+"""`hpinn reproduce --quick`: every table and plot of the study is produced."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+from hpinn.cli import app
+
+
+def test_quick_study_writes_tables_and_plots(tmp_path: Path) -> None:
+    out = tmp_path / "reports"
+    r = CliRunner().invoke(app, ["reproduce", "--quick", "--out", str(out), "--threads", "1"])
+    assert r.exit_code == 0, r.output
+    readme = (out / "README.md").read_text()
+    for heading in ("Table 1: hoist force", "Table 2: crowd force", "Table 3: normal resistance",
+                    "Table 5 style", "Sample efficiency", "Training time"):  # fmt: skip
+        assert heading in readme
+    assert "| 25 % |" in readme and "0.55" in readme  # the paper's 0-noise hoist RMSE beside
+    figures = json.loads((out / "study.json").read_text())
+    assert set(figures["comparison"]) == {"analytical", "lstm", "hpinn"}
+    assert [r["train_cycles"] for r in figures["sample_efficiency"]["hpinn"]] == [10, 32]
+    for png in ("fig9-hoist.png", "fig10-crowd.png", "fig11-normal-resistance.png",
+                "fn-scatter.png", "sample-efficiency.png"):  # fmt: skip
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # a rerun reuses the datasets and the finished runs
+    before = (out / "runs" / "hpinn-n00" / "summary.json").stat().st_mtime_ns
+    r = CliRunner().invoke(app, ["reproduce", "--quick", "--out", str(out), "--threads", "1"])
+    assert r.exit_code == 0, r.output
+    assert (out / "runs" / "hpinn-n00" / "summary.json").stat().st_mtime_ns == before
+    assert "simulated" not in r.output and "trained" not in r.output

@@ -1,0 +1,86 @@
+"""`hpinn train` and `hpinn evaluate` end to end on a small simulated dataset."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from hpinn.checkpoint import verify
+from hpinn.cli import app
+from hpinn.data import write_dataset
+from hpinn.physics.config import load_material, load_shovel
+from hpinn.simulate.simulator import SimulationConfig, simulate
+
+
+@pytest.fixture(scope="module")
+def data_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    with warnings.catch_warnings():
+        # torch.func.jvp's first call warns that torch.jit.script is deprecated (torch 2.13)
+        warnings.simplefilter("ignore", DeprecationWarning)
+        result = simulate(
+            SimulationConfig(
+                shovel=load_shovel("wk55"), material=load_material("ore"), n_cycles=12,
+                noise=0.05, seed=1,
+            )
+        )  # fmt: skip
+    return write_dataset(result.dataset, tmp_path_factory.mktemp("data") / "small.parquet")
+
+
+def test_train_then_evaluate(data_file: Path, tmp_path: Path) -> None:
+    runner = CliRunner()
+    out = tmp_path / "run"
+    r = runner.invoke(
+        app,
+        ["train", "--data", str(data_file), "--model", "hpinn", "--out", str(out),
+         "--epochs", "2", "--batch-size", "4", "--seed", "5", "--hidden", "16", "--eta", "0.5"],
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    manifest = verify(out / "checkpoint")
+    assert manifest.kind == "hpinn" and manifest.architecture["hidden"] == 16
+    assert manifest.architecture["eta"] == 0.5 and manifest.training["seed"] == 5
+    assert "test" in manifest.metrics
+    assert json.loads(r.stdout.strip().splitlines()[-1])["epochs"] == 2
+
+    report = tmp_path / "rep" / "report"
+    r = runner.invoke(
+        app, ["evaluate", "--checkpoint", str(out / "checkpoint"), "--data", str(data_file),
+              "--out", str(report)],
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    doc = json.loads(report.with_suffix(".json").read_text())
+    assert set(doc["metrics"]) == {"noisy", "clean"}
+    assert "normal_resistance" in doc["metrics"]["noisy"]
+    # the CLI's test metrics equal those stored in the manifest by training
+    stored = manifest.metrics["test"]["metrics"]["noisy"]["hoist_force"]["rmse"]
+    assert doc["metrics"]["noisy"]["hoist_force"]["rmse"] == pytest.approx(stored, rel=1e-6)
+    assert "| hoist force F_r | N |" in report.with_suffix(".md").read_text()
+
+
+def test_analytical_and_bad_options(data_file: Path, tmp_path: Path) -> None:
+    runner = CliRunner()
+    r = runner.invoke(
+        app, ["train", "--data", str(data_file), "--model", "analytical", "--out", str(tmp_path)]
+    )
+    assert r.exit_code == 0, r.output
+    assert verify(tmp_path / "checkpoint").kind == "analytical"
+    r = runner.invoke(
+        app, ["train", "--data", str(data_file), "--model", "gpt", "--out", str(tmp_path)]
+    )
+    assert r.exit_code != 0 and "--model" in r.output
+    r = runner.invoke(
+        app, ["train", "--data", str(data_file), "--model", "lstm", "--eta", "1",
+              "--out", str(tmp_path)],
+    )  # fmt: skip
+    assert r.exit_code != 0 and "--eta" in r.output
+
+
+def test_help_documents_every_option() -> None:
+    runner = CliRunner()
+    for command in ("train", "evaluate", "reproduce"):
+        r = runner.invoke(app, [command, "--help"], terminal_width=200)
+        assert r.exit_code == 0
+        assert "--out" in r.output and "--help" in r.output
