@@ -15,7 +15,13 @@ from hpinn.physics.config import (
     load_material,
     load_shovel,
 )
-from hpinn.physics.differentiate import Derivatives, derivatives, differentiate, stencil_table
+from hpinn.physics.differentiate import (
+    Derivatives,
+    derivatives,
+    differentiate,
+    smooth,
+    stencil_table,
+)
 from hpinn.physics.dynamics import (
     MotorForces,
     ShovelMasses,
@@ -119,6 +125,7 @@ __all__ = [
     "rope_angle",
     "rope_direction",
     "saturate",
+    "smooth",
     "stencil_table",
     "swept_volume_rate",
     "tip_jacobian",

@@ -36,7 +36,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-__all__ = ["Derivatives", "derivatives", "differentiate", "stencil_table"]
+__all__ = ["Derivatives", "derivatives", "differentiate", "smooth", "stencil_table"]
 
 
 class Derivatives(NamedTuple):
@@ -106,14 +106,14 @@ def stencil_table(
 
 
 def _check_options(order: int, smooth_window: int | None, smooth_polyorder: int) -> None:
-    if order not in (1, 2):
+    if order not in (0, 1, 2) or (order == 0 and smooth_window is None):
         raise ValueError(f"differentiate: order must be 1 or 2, got {order!r}")
     if smooth_window is not None:
         if smooth_window < 3 or smooth_window % 2 == 0:
             raise ValueError(
                 f"differentiate: smooth_window must be an odd integer >= 3, got {smooth_window!r}"
             )
-        if not (max(2, order) <= smooth_polyorder < smooth_window):
+        if not (2 <= smooth_polyorder < smooth_window):
             raise ValueError(
                 "differentiate: smooth_polyorder must satisfy max(2, order) <= smooth_polyorder "
                 f"< smooth_window, got smooth_polyorder={smooth_polyorder!r}, "
@@ -153,6 +153,59 @@ def differentiate(
         ValueError: bad options, a ``dt`` or ``mask`` of the wrong shape, a mask that is not a
             prefix, or a sequence shorter than the stencil needs.
     """
+    if order not in (1, 2):
+        raise ValueError(f"differentiate: order must be 1 or 2, got {order!r}")
+    return _apply_stencils(x, dt, dim, order, smooth_window, smooth_polyorder, mask)
+
+
+def smooth(
+    x: Tensor,
+    *,
+    dim: int,
+    window: int,
+    polyorder: int = 3,
+    mask: Tensor | None = None,
+) -> Tensor:
+    """Savitzky–Golay smoothing of uniformly sampled series along ``dim`` (the 0-th derivative).
+
+    Each sample is replaced by the value at that sample of the degree-p least-squares
+    polynomial fitted to the W-sample window centred on it (the first and last (W − 1)/2
+    samples use the first and last full window), so the filter is exact on polynomials of
+    degree ≤ p and, for white noise of variance σ², leaves an interior variance of
+    σ² · 3(3h² + 3h − 1) / ((2h − 1)(2h + 1)(2h + 3)) for p = 3 and W = 2h + 1 (Savitzky &
+    Golay 1964; Press et al., *Numerical Recipes*, §14.9). The smoothed series has the units of
+    ``x``; the filter does not depend on Δt.
+
+    Args:
+        x: samples, any shape; time runs along ``dim``.
+        dim: the time dimension.
+        window: W, an odd window length ≥ 3 (samples).
+        polyorder: p, 2 ≤ p < W.
+        mask: optional bool tensor of shape ``x.shape[:dim + 1]``, True on each sequence's real
+            prefix; each sequence uses its own last real sample for its end windows, and
+            padded samples are returned unchanged.
+
+    Raises:
+        ValueError: as :func:`differentiate`, naming the offending option or sequence.
+    """
+    _check_options(0, window, polyorder)
+    out = _apply_stencils(x, 1.0, dim, 0, window, polyorder, mask)
+    if mask is None:
+        return out
+    keep = mask.reshape(*mask.shape, *([1] * (x.ndim - mask.ndim)))
+    return torch.where(keep, out, x)
+
+
+def _apply_stencils(
+    x: Tensor,
+    dt: float | Tensor,
+    dim: int,
+    order: int,
+    smooth_window: int | None,
+    smooth_polyorder: int,
+    mask: Tensor | None,
+) -> Tensor:
+    """Shared body of :func:`differentiate` and :func:`smooth` (order 0 needs a window)."""
     _check_options(order, smooth_window, smooth_polyorder)
     if not x.is_floating_point():
         raise ValueError(f"differentiate: x must be a floating tensor, got {x.dtype}")
