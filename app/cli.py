@@ -2,7 +2,8 @@
 
 Service commands (each reads the ``HPINN_*`` settings, see the README's settings table):
 
-* ``hpinn serve [--host --port --log-level]`` — migrate, then run the API with uvicorn.
+* ``hpinn serve [--host --port --log-level]`` — migrate, then run the API with uvicorn (the
+  service's ``hpinn.*`` loggers at the log level, beside uvicorn's).
 * ``hpinn db upgrade [REVISION]`` / ``hpinn db current`` / ``hpinn db downgrade REVISION``.
 * ``hpinn keys create --scope predict|admin [--name]`` / ``hpinn keys list`` /
   ``hpinn keys revoke ID``.
@@ -11,7 +12,8 @@ Service commands (each reads the ``HPINN_*`` settings, see the README's settings
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Annotated
+import copy
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import typer
 
@@ -26,32 +28,68 @@ db_app = typer.Typer(help="Database schema (Alembic migrations).", no_args_is_he
 keys_app = typer.Typer(help="API keys (stored hashed; a key is shown once).", no_args_is_help=True)
 
 
+LogLevel = Literal["debug", "info", "warning", "error", "critical"]
+
+
+def service_log_config(level: str) -> dict[str, Any]:
+    """uvicorn's logging configuration plus the service's own ``hpinn`` loggers at ``level``
+    (to stderr, ``LEVEL:    hpinn.service: message``), so that start-up notices (registered
+    default model, job recovery, NOT READY reasons) are visible, not only warnings."""
+    from uvicorn.config import LOGGING_CONFIG
+
+    config = copy.deepcopy(LOGGING_CONFIG)
+    config["formatters"]["service"] = {
+        "()": "uvicorn.logging.DefaultFormatter",
+        "fmt": "%(levelprefix)s %(name)s: %(message)s",
+        "use_colors": None,
+    }
+    config["handlers"]["service"] = {
+        "formatter": "service",
+        "class": "logging.StreamHandler",
+        "stream": "ext://sys.stderr",
+    }
+    config["loggers"]["hpinn"] = {
+        "handlers": ["service"],
+        "level": level.upper(),
+        "propagate": False,
+    }
+    return config
+
+
 @app.command()
 def serve(
     host: Annotated[
         str | None, typer.Option(help="Interface to bind (default HPINN_HOST, 127.0.0.1).")
     ] = None,
-    port: Annotated[int | None, typer.Option(help="Port (default HPINN_PORT, 8000).")] = None,
+    port: Annotated[
+        int | None, typer.Option(min=1, max=65535, help="Port (default HPINN_PORT, 8000).")
+    ] = None,
     log_level: Annotated[
-        str | None, typer.Option(help="debug|info|warning|error (default HPINN_LOG_LEVEL).")
+        LogLevel | None, typer.Option(help="Log level (default HPINN_LOG_LEVEL, info).")
     ] = None,
 ) -> None:
-    """Start the prediction service (migrates the database first; SQLite and the shipped model
-    by default)."""
+    """Start the prediction service on the HPINN_* settings (SQLite and the shipped model by
+    default).
+
+    At start-up it migrates the database, prints a first admin API key when none exists
+    (authentication on), registers the default checkpoint with alias production and warms it,
+    and runs training jobs in spawned processes (HPINN_JOB_EXECUTOR=local). Without a default
+    model it still starts, and /readyz answers 503 with the reason.
+    """
     import uvicorn
 
-    from app.core.settings import get_settings
+    from app.core.settings import Settings
     from app.main import create_app
 
-    settings = get_settings()
-    updates = {k: v for k, v in {"host": host, "port": port, "log_level": log_level}.items() if v}
-    if updates:
-        settings = settings.model_validate({**settings.model_dump(), **updates})
+    given = {"host": host, "port": port, "log_level": log_level}
+    # validated like the environment; only the options given count as set explicitly
+    settings = Settings.model_validate({k: v for k, v in given.items() if v is not None})
     uvicorn.run(
         create_app(settings),
         host=settings.host,
         port=settings.port,
         log_level=settings.log_level,
+        log_config=service_log_config(settings.log_level),
     )
 
 
@@ -149,10 +187,14 @@ def keys_revoke(key_id: Annotated[int, typer.Argument(help="Id from `hpinn keys 
 @app.command()
 def worker() -> None:
     """Run training jobs claimed from the database until SIGTERM (the compose 'worker')."""
+    import logging.config
+
     from app.core.settings import get_settings
     from app.jobs.worker import run_worker
 
-    run_worker(get_settings())
+    settings = get_settings()
+    logging.config.dictConfig(service_log_config(settings.log_level))
+    run_worker(settings)
 
 
 app.add_typer(db_app, name="db")
@@ -162,3 +204,7 @@ app.add_typer(keys_app, name="keys")
 def main() -> None:
     """Console-script entry point."""
     app()
+
+
+if __name__ == "__main__":
+    main()

@@ -36,7 +36,7 @@ from app.keys.service import count_keys, create_key
 from app.registry import service as registry
 from app.registry.models import ModelVersion
 from app.registry.runtime import ModelCache
-from hpinn.checkpoint import CheckpointError, read_manifest
+from hpinn.checkpoint import CheckpointError, default_checkpoint_path, read_manifest
 
 __all__ = ["UPLOAD_PATHS", "create_app"]
 
@@ -112,10 +112,27 @@ def _versions_or_empty(session: Session, name: str) -> list[ModelVersion]:
         return []
 
 
+def _no_default_model_reason(settings: Settings) -> str:
+    """Why there is no default model, and how to get one (readiness error and start-up log)."""
+    fixes = (
+        "set HPINN_DEFAULT_CHECKPOINT to a checkpoint directory, or upload one (POST /v1/models "
+        "with aliases=production) and set HPINN_DEFAULT_MODEL_NAME to its name"
+    )
+    if "default_checkpoint" in settings.model_fields_set:
+        return f"no default model: HPINN_DEFAULT_CHECKPOINT is empty; {fixes}"
+    shipped = Path(default_checkpoint_path())
+    return (
+        f"no default model: the shipped checkpoint {shipped} is not present (this installation "
+        f"carries no trained model); {fixes}"
+    )
+
+
 def _warm_default(state: AppState) -> None:
     name = state.default_model_name
     if name is None:
-        state.startup_errors.append("no default model: set HPINN_DEFAULT_CHECKPOINT")
+        reason = _no_default_model_reason(state.settings)
+        state.startup_errors.append(reason)
+        _log.warning("NOT READY: %s", reason)
         return
     with session_scope(state.session_factory) as session:
         try:
@@ -125,6 +142,7 @@ def _warm_default(state: AppState) -> None:
             )
         except NotFound as exc:
             state.startup_errors.append(exc.detail)
+            _log.warning("NOT READY: %s", exc.detail)
             return
         sha, kind, path = (
             version.sha256,
@@ -200,7 +218,8 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
         session_factory=make_session_factory(engine),
         metrics=metrics,
         model_cache=model_cache
-        or ModelCache(capacity=settings.model_cache_size, threads=settings.torch_threads),
+        if model_cache is not None  # an empty cache is falsy (len 0): test for None
+        else ModelCache(capacity=settings.model_cache_size, threads=settings.torch_threads),
     )
     app = FastAPI(
         title="hpinn",

@@ -11,6 +11,9 @@ default), so several apps in one test process do not collide. Exposed at ``GET /
 * ``hpinn_prediction_model_seconds{endpoint}`` — time in the model call alone.
 * ``hpinn_jobs_total{status}`` — training-job status transitions observed by this process
   (:func:`observe_job_status`).
+* ``hpinn_training_jobs{status}`` — gauge: training jobs now in each status (queued, running,
+  succeeded, failed, cancelled), counted in the database at each scrape, so it is right
+  whichever process (API or worker) moved them.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 __all__ = ["Metrics", "MetricsMiddleware", "make_metrics", "observe_job_status", "render"]
@@ -37,6 +40,7 @@ class Metrics:
     predicted_windows: Counter
     model_seconds: Histogram
     jobs: Counter
+    jobs_by_status: Gauge
 
 
 def make_metrics() -> Metrics:
@@ -79,6 +83,12 @@ def make_metrics() -> Metrics:
         jobs=Counter(
             "hpinn_jobs",
             "Training-job status transitions observed by this process, by new status.",
+            ["status"],
+            registry=registry,
+        ),
+        jobs_by_status=Gauge(
+            "hpinn_training_jobs",
+            "Training jobs in each status now (counted in the database at scrape time).",
             ["status"],
             registry=registry,
         ),

@@ -80,7 +80,10 @@ class Settings(BaseSettings):
         default=1024, ge=1, description="Most windows one POST /v1/predictions:batch accepts."
     )
     max_body_bytes: int = Field(
-        default=16 * MiB, ge=1024, description="Largest JSON request body (413 above)."
+        default=32 * MiB,
+        ge=1024,
+        description="Largest JSON request body (413 above); a batch of 1024 windows of 120 "
+        "samples with all nine arrays is about 22 MB.",
     )
     max_upload_bytes: int = Field(
         default=256 * MiB,

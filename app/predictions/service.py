@@ -14,6 +14,7 @@ Storage of a window: one safetensors blob (float64 arrays, see ``app.predictions
 from __future__ import annotations
 
 import base64
+import re
 import time
 import uuid
 from collections.abc import Sequence
@@ -29,7 +30,7 @@ from safetensors.numpy import save as st_save
 from sqlalchemy import Select, exists, func, select
 from sqlalchemy.orm import Session, aliased
 
-from app.core.errors import InvalidInput, NotFound
+from app.core.errors import FieldError, InvalidInput, NotFound
 from app.core.settings import Settings
 from app.predictions.models import PredictionRun, PredictionWindow
 from app.predictions.schemas import (
@@ -81,6 +82,7 @@ _OUTPUTS = (
 )
 _MEASURED_PREFIX = "measured_"
 _UNIFORM_RTOL = 1e-3
+_MODEL_INDEX = re.compile(r"at index \((\d+), (\d+)\)")
 _S = TypeVar("_S", bound="Select[*tuple[Any, ...]]")
 
 
@@ -133,6 +135,7 @@ def _prepare(window: WindowIn, *, prefix: str, settings: Settings) -> _Prepared:
             measured[name] = arr
         elif name != "t":
             arrays[name] = arr
+    _check_geometry(arrays, prefix=prefix)
     negative = np.flatnonzero(arrays["depth"] < 0)
     if negative.size:
         i = int(negative[0])
@@ -152,6 +155,61 @@ def _prepare(window: WindowIn, *, prefix: str, settings: Settings) -> _Prepared:
             x = torch.from_numpy(arrays[source])
             arrays[target] = differentiate(x, dt, dim=-1, order=order).numpy().astype(np.float64)
     return _Prepared(arrays=arrays, measured=measured, dt=dt, window=window)
+
+
+def _check_geometry(arrays: dict[str, FloatArray], *, prefix: str) -> None:
+    """Refuse configurations no shovel can take: r ≤ 0 (r is a distance from the crowd-gear
+    axis O, DESIGN §1) and |ψ| > π (ψ is an angle from the downward vertical, in radians; a
+    larger value is almost always degrees sent by mistake)."""
+    r = arrays["r"]
+    bad = np.flatnonzero(r <= 0)
+    if bad.size:
+        i = int(bad[0])
+        raise InvalidInput(
+            _field(prefix, f"r[{i}]"),
+            f"r[{i}] = {r[i]} m: the handle extension is the distance from the crowd-gear axis "
+            "to the handle/dipper joint and must be > 0",
+        )
+    psi = arrays["psi"]
+    bad = np.flatnonzero(np.abs(psi) > np.pi)
+    if bad.size:
+        i = int(bad[0])
+        raise InvalidInput(
+            _field(prefix, f"psi[{i}]"),
+            f"psi[{i}] = {psi[i]} rad lies outside [-π, π]: psi is the handle angle from the "
+            "downward vertical in radians (convert degrees with × π/180)",
+        )
+
+
+def _model_error(exc: ValueError, *, batch: bool) -> InvalidInput | None:
+    """A model's refusal of a configuration (e.g. the hoist rope parallel to the handle, where
+    the hoist force is undefined) as a 422 naming ψ and r at the sample, or None when the error
+    is not such a refusal (then it stays a 500)."""
+    match = _MODEL_INDEX.search(str(exc))
+    if match is None:
+        return None
+    window, step = int(match.group(1)), int(match.group(2))
+    where = f"windows[{window}]." if batch else ""
+    fields = [FieldError(f"{where}{name}[{step}]", str(exc)) for name in ("psi", "r")]
+    return InvalidInput(fields[0].field, str(exc), errors=fields)
+
+
+def _check_outputs(pred: WindowPrediction, *, index: int, batch: bool) -> None:
+    """Refuse a result with non-finite values (inputs far outside the model's range): a
+    response full of nulls must not be served, nor stored."""
+    for name in _OUTPUTS:
+        value = getattr(pred, name)
+        if value is None:
+            continue
+        bad = np.flatnonzero(~np.isfinite(value))
+        if bad.size:
+            where = f"windows[{index}]" if batch else "body"
+            raise InvalidInput(
+                where,
+                f"the model's {name} is not finite at sample {int(bad[0])} of the window: the "
+                "inputs lie far outside the range the model was trained on (check units: "
+                "psi in rad, r and depth in m, dt in s)",
+            )
 
 
 def _sampling_interval(window: WindowIn, *, prefix: str) -> float:
@@ -345,7 +403,14 @@ def predict(
         where = f"windows[{exc.window}]." if batch else ""
         index = f"[{exc.index}]" if exc.index is not None else ""
         raise InvalidInput(f"{where}{exc.field}{index}", str(exc)) from exc
+    except ValueError as exc:
+        refusal = _model_error(exc, batch=batch)
+        if refusal is None:
+            raise
+        raise refusal from exc
     model_ms = (time.perf_counter() - t_model) * 1e3
+    for i, pred in enumerate(predictions):
+        _check_outputs(pred, index=i, batch=batch)
 
     shovel = _shovel(version)
     run_id = str(uuid.uuid4())

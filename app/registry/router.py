@@ -22,8 +22,10 @@ from fastapi import APIRouter, Form, UploadFile, status
 from app.core.db import commit
 from app.core.deps import AdminKeyDep, ModelCacheDep, PredictKeyDep, SessionDep, SettingsDep
 from app.core.errors import InvalidInput, PayloadTooLarge
+from app.core.settings import Settings
 from app.registry import service
 from app.registry.models import ModelAlias, ModelVersion, RegisteredModel
+from app.registry.runtime import ModelCache
 from app.registry.schemas import AliasMove, AliasOut, ModelOut, VersionOut
 from hpinn.checkpoint import MANIFEST_FILE, WEIGHTS_FILE
 
@@ -216,8 +218,16 @@ def move_alias(
     out = _alias_out(row)
     target = row.version
     commit(session)
-    cache.get(sha256=target.sha256, kind=target.kind, path=settings.data_dir / target.storage_path)
+    _warm(cache, settings, target)
     return out
+
+
+def _warm(cache: ModelCache, settings: Settings, target: ModelVersion) -> None:
+    """Load and warm an alias's new target, so that the next request on the alias (and
+    ``/readyz``) finds it ready."""
+    cache.get(
+        sha256=target.sha256, kind=target.kind, path=settings.data_dir / target.storage_path
+    ).warm()
 
 
 @router.post(
@@ -225,10 +235,19 @@ def move_alias(
     response_model=AliasOut,
     summary="Move an alias back to the version it pointed at before its last move",
 )
-def rollback_alias(name: str, alias: str, session: SessionDep, key: AdminKeyDep) -> AliasOut:
+def rollback_alias(
+    name: str,
+    alias: str,
+    session: SessionDep,
+    settings: SettingsDep,
+    cache: ModelCacheDep,
+    key: AdminKeyDep,
+) -> AliasOut:
     row = service.rollback_alias(session=session, name=name, alias=alias, key_id=key.key_id)
     out = _alias_out(row)
+    target = row.version
     commit(session)
+    _warm(cache, settings, target)
     return out
 
 

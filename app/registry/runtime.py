@@ -41,9 +41,12 @@ class LoadedModel:
     def predict(
         self, windows: Sequence[WindowInput], material: Any = None
     ) -> list[WindowPrediction]:
-        """One vectorised forward pass over ``windows`` (serialised per model)."""
+        """One vectorised forward pass over ``windows`` (serialised per model); a model that
+        has served a call counts as warmed."""
         with self.lock:
-            return self.predictor.predict(windows, material)
+            out = self.predictor.predict(windows, material)
+            self.warmed = True
+            return out
 
     def warm(self) -> None:
         """Run the predictor's warm-up pass once."""

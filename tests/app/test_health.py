@@ -5,9 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import pytest
 from fastapi.testclient import TestClient
 
 from app.core.settings import Settings
+from app.main import create_app
+from app.registry.runtime import ModelCache
 
 
 def test_healthz(client: TestClient) -> None:
@@ -59,3 +62,83 @@ def test_openapi_documents_the_api(client: TestClient) -> None:
     ):
         assert path in spec["paths"], path
     assert client.get("/docs").status_code == 200
+
+
+def test_readyz_without_the_shipped_checkpoint_says_so_and_how_to_fix_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    import app.main
+    import hpinn.checkpoint
+
+    missing = tmp_path / "no-such-checkpoint"
+    monkeypatch.setattr(hpinn.checkpoint, "default_checkpoint_path", lambda: missing)
+    monkeypatch.setattr(app.main, "default_checkpoint_path", lambda: missing)
+    bare = Settings(data_dir=tmp_path, job_executor="worker", _env_file=None)  # type: ignore[call-arg]
+    assert bare.default_checkpoint is None
+    with (
+        caplog.at_level("WARNING", logger="hpinn.service"),
+        TestClient(create_app(bare, model_cache=ModelCache(capacity=1))) as c,
+    ):
+        resp = c.get("/readyz")
+    assert resp.status_code == 503
+    (reason,) = resp.json()["checks"]["startup"]
+    assert f"shipped checkpoint {missing} is not present" in reason
+    assert "HPINN_DEFAULT_CHECKPOINT" in reason and "HPINN_DEFAULT_MODEL_NAME" in reason
+    assert "NOT READY" in caplog.text and str(missing) in caplog.text
+    assert c.get("/healthz").status_code == 200
+
+
+def test_the_shipped_checkpoint_is_the_default_once_it_exists(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, checkpoint: Path
+) -> None:
+    import hpinn.checkpoint
+
+    monkeypatch.setattr(hpinn.checkpoint, "default_checkpoint_path", lambda: checkpoint)
+    shipped = Settings(data_dir=tmp_path, job_executor="worker", _env_file=None)  # type: ignore[call-arg]
+    assert shipped.default_checkpoint == checkpoint
+    with TestClient(create_app(shipped, model_cache=ModelCache(capacity=1))) as c:
+        ready = c.get("/readyz")
+    assert ready.status_code == 200 and "test-hpinn:1 loaded and warmed" in ready.text
+
+
+def test_readyz_follows_a_moved_alias_and_warms_its_new_target(
+    tmp_path: Path, checkpoint: Path, other_checkpoint: Path
+) -> None:
+    from app.core.db import session_scope
+    from app.registry import service as registry
+
+    cfg = Settings(
+        data_dir=tmp_path,
+        default_checkpoint=checkpoint,
+        job_executor="worker",
+        auth_enabled=False,
+        _env_file=None,  # type: ignore[call-arg]
+    )
+    cache = ModelCache(capacity=4)
+    with TestClient(create_app(cfg, model_cache=cache)) as c:
+        up = c.post(
+            "/v1/models",
+            files={
+                "manifest": ("manifest.json", (other_checkpoint / "manifest.json").read_bytes()),
+                "weights": (
+                    "model.safetensors",
+                    (other_checkpoint / "model.safetensors").read_bytes(),
+                ),
+            },
+        )
+        assert up.status_code == 201, up.text
+        # another replica moves production: this process has not loaded version 2
+        factory = c.app.state.hpinn.session_factory  # type: ignore[attr-defined]
+        with session_scope(factory) as session:
+            registry.move_alias(session=session, name="test-hpinn", alias="production", version="2")
+        sha2 = up.json()["sha256"]
+        assert cache.peek(sha256=sha2, kind="hpinn") is None
+        ready = c.get("/readyz")
+        assert ready.status_code == 200, ready.text
+        assert ready.json()["checks"]["model"] == "test-hpinn:2 loaded and warmed"
+        # moved through the API (rollback included), the target is warmed at once
+        back = c.post("/v1/models/test-hpinn/aliases/production:rollback")
+        assert back.status_code == 200 and back.json()["version"] == "1"
+        entry = cache.peek(sha256=back.json()["sha256"], kind="hpinn")
+        assert entry is not None and entry.warmed
+        assert c.get("/readyz").json()["checks"]["model"] == "test-hpinn:1 loaded and warmed"

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from fastapi.testclient import TestClient
 
+from app.core.settings import Settings
+
 WINDOW = {
     "psi": [0.3, 0.35, 0.4, 0.45],
     "r": [9.5, 9.6, 9.7, 9.8],
@@ -60,3 +62,28 @@ def test_each_app_has_its_own_registry(client: TestClient) -> None:
     observe_job_status(a, "succeeded")
     assert 'hpinn_jobs_total{status="succeeded"} 1.0' in render(a).decode()
     assert 'status="succeeded"' not in render(b).decode()
+
+
+def test_training_jobs_gauge_counts_the_database_at_each_scrape(
+    client: TestClient, settings: Settings
+) -> None:
+    from app.core.db import make_engine, make_session_factory
+    from app.jobs.models import JobStatus
+    from app.jobs.service import count_jobs_by_status
+    from tests.app.test_jobs_support import insert_dataset, insert_job
+
+    engine = make_engine(settings.database_url)
+    try:
+        factory = make_session_factory(engine)
+        before = _value(client.get("/metrics").text, 'hpinn_training_jobs{status="failed"}')
+        # written by "another process" (a worker): this app observed no transition
+        insert_job(factory, insert_dataset(factory), status=JobStatus.FAILED, error="test")
+        text = client.get("/metrics").text
+        with factory() as session:
+            counts = count_jobs_by_status(session=session)
+    finally:
+        engine.dispose()
+    assert "# TYPE hpinn_training_jobs gauge" in text
+    assert _value(text, 'hpinn_training_jobs{status="failed"}') == before + 1
+    for status, n in counts.items():
+        assert _value(text, f'hpinn_training_jobs{{status="{status}"}}') == n, status

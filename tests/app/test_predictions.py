@@ -230,6 +230,9 @@ def _field(resp: Any) -> str:
         (lambda w: w["r"].__setitem__(2, float("inf")), "r[2]"),
         (lambda w: w["r"].pop(), "r"),
         (lambda w: w["depth"].__setitem__(7, -0.5), "depth[7]"),
+        (lambda w: w["r"].__setitem__(5, 0.0), "r[5]"),
+        (lambda w: w["r"].__setitem__(6, -9.5), "r[6]"),
+        (lambda w: w["psi"].__setitem__(3, 45.0), "psi[3]"),  # degrees sent by mistake
         (lambda w: w.update(hoist_force=[1.0, 2.0]), "hoist_force"),
         (lambda w: w.update(dt=None), "dt"),
         (lambda w: w.update(dt=-0.1), "dt"),
@@ -254,6 +257,41 @@ def test_bad_input_names_the_field_and_stores_nothing(
         )
     assert 400 <= resp.status_code < 500, resp.text
     assert _field(resp) == field, resp.json()
+
+
+def test_inputs_far_outside_the_model_range_are_refused_not_served_as_nulls(
+    client: TestClient, predict_headers: dict[str, str], stored: Any
+) -> None:
+    absurd = window(20)
+    absurd["r"] = [1e300] * 20
+    with stored.nothing():
+        single = client.post("/v1/predictions", json=absurd, headers=predict_headers)
+        batch = client.post(
+            "/v1/predictions:batch", json={"windows": [window(20), absurd]}, headers=predict_headers
+        )
+    assert single.status_code == 422, single.text
+    assert _field(single) == "body" and "not finite" in single.json()["detail"]
+    assert batch.status_code == 422 and _field(batch) == "windows[1]"
+
+
+def test_rope_parallel_to_the_handle_is_422_naming_psi_and_r(
+    client: TestClient, predict_headers: dict[str, str], stored: Any
+) -> None:
+    from hpinn.physics.config import load_shovel
+
+    shovel = load_shovel("wk55")
+    # u(ψ) = (sin ψ, −cos ψ) points at the sheave S: the rope runs along the handle there
+    aligned = math.atan2(shovel.sheave_x, -shovel.sheave_y)
+    body = window(20)
+    body["psi"][9] = aligned
+    with stored.nothing():
+        resp = client.post(
+            "/v1/predictions:batch", json={"windows": [window(20), body]}, headers=predict_headers
+        )
+    assert resp.status_code == 422, resp.text
+    fields = [e["field"] for e in resp.json()["errors"]]
+    assert fields == ["windows[1].psi[9]", "windows[1].r[9]"]
+    assert "parallel" in resp.json()["detail"]
 
 
 def test_window_length_limits(

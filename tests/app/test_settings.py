@@ -15,7 +15,7 @@ def test_defaults(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     assert s.database_url == "sqlite:///var/hpinn.db"
     assert (s.host, s.port, s.env, s.auth_enabled) == ("127.0.0.1", 8000, "development", True)
     assert (s.max_window_steps, s.max_batch_windows) == (4096, 1024)
-    assert s.max_body_bytes == 16 * 1024 * 1024 and s.max_upload_bytes == 256 * 1024 * 1024
+    assert s.max_body_bytes == 32 * 1024 * 1024 and s.max_upload_bytes == 256 * 1024 * 1024
     assert s.job_executor == "local" and s.job_max_concurrency == 1 and s.redis_url is None
 
 
@@ -45,3 +45,50 @@ def test_sqlite_default_follows_data_dir(tmp_path: Path) -> None:
 def test_invalid_values_name_the_setting(key: str, value: object) -> None:
     with pytest.raises(ValueError, match=key):
         Settings.model_validate({key: value})
+
+
+README = Path(__file__).resolve().parents[2] / "README.md"
+NOT_SETTINGS = {"HPINN_MIGRATIONS_DIR", "HPINN_MIGRATE", "HPINN_DB_WAIT_TIMEOUT"}
+
+
+def _readme_settings_table() -> dict[str, tuple[str, str]]:
+    """``HPINN_X -> (default, meaning)`` from the README's "Settings" table."""
+    text = README.read_text(encoding="utf-8")
+    section = text.split("\n## Settings\n", 1)[1].split("\n## ", 1)[0]
+    rows: dict[str, tuple[str, str]] = {}
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 3 and cells[0].startswith("`HPINN_"):
+            rows[cells[0].strip("`")] = (cells[1], cells[2])
+    return rows
+
+
+def test_every_setting_is_documented_in_the_readme_table() -> None:
+    table = _readme_settings_table()
+    fields = {f"HPINN_{name.upper()}": field for name, field in Settings.model_fields.items()}
+    assert set(table) == set(fields), {
+        "undocumented": sorted(set(fields) - set(table)),
+        "not settings": sorted(set(table) - set(fields)),
+    }
+    for name, (default, meaning) in table.items():
+        assert default and len(meaning) > 20, name
+    section = README.read_text(encoding="utf-8").split("\n## Settings\n", 1)[1]
+    for name in NOT_SETTINGS:
+        assert f"`{name}`" in section, name
+
+
+@pytest.mark.parametrize(
+    "name",
+    [n for n, f in Settings.model_fields.items() if f.default_factory is None],
+)
+def test_readme_defaults_match_the_code(name: str) -> None:
+    default = Settings.model_fields[name].default
+    documented = _readme_settings_table()[f"HPINN_{name.upper()}"][0]
+    if default is None or default == "":
+        assert documented.startswith(("unset", "empty")), (name, documented)
+    elif isinstance(default, bool):
+        assert documented == f"`{str(default).lower()}`", (name, documented)
+    elif isinstance(default, Path):
+        assert documented == f"`./{default.as_posix()}`", (name, documented)
+    else:
+        assert documented.split(" ")[0] == f"`{default}`", (name, documented)
