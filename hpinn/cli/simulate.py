@@ -130,6 +130,12 @@ def simulate_command(
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
 
+    import torch
+
+    # The simulator runs many small tensor operations: intra-op threads only add overhead
+    # (measured on the 2-core machine: 1000 WK-55 cycles in 2.8 s on one thread, 10-40 s on
+    # two threads while other jobs ran). The process ends after the command.
+    torch.set_num_threads(1)
     with Progress(
         "[progress.description]{task.description}",
         BarColumn(),

@@ -97,7 +97,7 @@ def plot_cycle(block: CycleBlock, row: int, config: SimulationConfig, out: Path)
         f"{shovel.name} digging {material.name} (seed {config.seed}): handle grey,\n"
         "dipper red, hoist rope thin, at t = 0, T/2, T"
     )
-    ax.legend(loc="upper right")
+    ax.legend(loc="upper left")
 
     def panel(position: tuple[int, int], title: str, unit: str) -> Axes:
         a = fig.add_subplot(grid[position])
@@ -139,12 +139,31 @@ def plot_cycle(block: CycleBlock, row: int, config: SimulationConfig, out: Path)
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Command-line entry: ``python -m hpinn.simulate.plot --out FILE.png``."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, required=True, help="PNG file to write")
-    parser.add_argument("--shovel", default="wk55", help="shipped name or config file")
-    parser.add_argument("--material", default=None, help="default: ore (ore-1to7 for prototype)")
-    parser.add_argument("--seed", type=int, default=0, help="dataset seed (as hpinn simulate)")
-    parser.add_argument("--cycle", type=int, default=0, help="index of the cycle in the dataset")
+    parser = argparse.ArgumentParser(
+        prog="python -m hpinn.simulate.plot",
+        description=(
+            "Draw one simulated dig cycle (tip path over the pile with the handle, dipper and "
+            "rope at t = 0, T/2, T; depth, loaded mass, hoist and crowd forces, F_t and F_n "
+            "over time) and save it as a PNG. The cycle is cycle CYCLE of the clean dataset "
+            "that `hpinn simulate` writes with the same --shovel, --material and --seed "
+            "(12 s at 0.1 s)."
+        ),
+        epilog="The figure of docs/physics.md: "
+        "python -m hpinn.simulate.plot --out docs/img/wk55-cycle.png",
+    )
+    parser.add_argument("--out", type=Path, required=True, help="PNG file to write (required)")
+    parser.add_argument(
+        "--shovel", default="wk55", help="shipped shovel name or TOML/JSON/YAML file (wk55)"
+    )
+    parser.add_argument(
+        "--material",
+        default=None,
+        help="shipped material name or config file (default: ore, ore-1to7 for the prototype)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="dataset seed, as hpinn simulate (0)")
+    parser.add_argument(
+        "--cycle", type=int, default=0, help="index of the cycle in that dataset (0)"
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     shovel = load_shovel(args.shovel)
