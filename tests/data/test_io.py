@@ -194,3 +194,89 @@ def test_write_refuses_a_table_without_meta_or_with_bad_rows(
     assert not (tmp_path / "x.parquet").exists()
     with pytest.raises(DatasetError, match=r"unsupported file type '\.xlsx'"):
         write_dataset(columns, tmp_path / "x.xlsx", meta)
+
+
+def _customer_meta(dt: float | None) -> DatasetMeta:
+    """A customer's own shovel and material: nothing shipped, no WK-55 number, no drive limits."""
+    from hpinn.physics.config import MaterialConfig, ShovelConfig
+
+    shovel = ShovelConfig.from_dict(
+        {
+            "name": "customer-p&h-2300",
+            "handle_mass": 21_500.0,
+            "handle_length": 10.4,
+            "dipper_mass": 38_000.0,
+            "dipper_length": 2.6,
+            "dipper_width": 3.1,
+            "dipper_capacity": 18.5,
+            "sheave_x": 8.1,
+            "sheave_y": 9.3,
+            "gravity": 9.80665,
+        },
+        source="customer.json",
+    )
+    material = MaterialConfig.from_dict(
+        {
+            "name": "wet-overburden",
+            "density": 2_050.0,
+            "cohesion": 22_000.0,
+            "internal_friction_deg": 28.0,
+            "external_friction_deg": 17.0,
+            "cutting_angle_deg": 52.0,
+        },
+        source="customer.json",
+    )
+    return DatasetMeta(shovel=shovel, material=material, dt=dt)
+
+
+@pytest.mark.parametrize("suffix", [".parquet", ".csv"])
+@pytest.mark.parametrize(
+    ("lengths", "dts"),
+    [((40, 9, 173), (0.05, 0.05, 0.05)), ((12, 301, 5), (0.2, 0.02, 0.5))],
+    ids=["one-dt-any-length", "each-cycle-its-own-dt"],
+)
+def test_customer_shovel_and_any_cycle_length_and_dt_load(
+    tmp_path: Path, suffix: str, lengths: tuple[int, ...], dts: tuple[float, ...]
+) -> None:
+    """Measured data of the customer's own machine: the config travels in the metadata.
+
+    The loader takes the full shovel and material objects (not only shipped names), cycles of
+    any length and any sampling interval, and fills the derivative columns from the positions
+    cycle by cycle with each cycle's own interval (positions are quadratics in t, so the
+    central differences are exact).
+    """
+    dt = dts[0] if len(set(dts)) == 1 else None
+    meta = _customer_meta(dt)
+    columns = make_columns(lengths, dts, derivatives=False, latent=False)
+    path = tmp_path / f"customer{suffix}"
+    pq_or_csv = write_dataset(columns, path, meta)
+    loaded = load_dataset(pq_or_csv)
+    assert loaded.meta.shovel == meta.shovel  # every number as given, name included
+    assert loaded.meta.shovel.hoist_force_max is None
+    assert loaded.meta.material.to_dict() == pytest.approx(meta.material.to_dict())
+    assert loaded.meta.material.name == "wet-overburden"
+    assert loaded.meta.dt == dt
+    assert loaded.cycle_lengths().tolist() == list(lengths)
+    np.testing.assert_allclose(loaded.cycle_dts(), dts, rtol=1e-12)
+    assert loaded.computed_columns == {"psi_dot", "r_dot", "psi_ddot", "r_ddot"}
+    for c, cycle in enumerate(loaded.cycles()):
+        k = c + 1.0
+        t = cycle["t"]
+        np.testing.assert_allclose(cycle["psi_dot"], 0.1 * k + 0.04 * t, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(cycle["r_ddot"], np.full_like(t, -0.1 * k), atol=1e-7)
+    batch = loaded.to_batch(dtype=torch.float64)
+    assert batch.q.shape == (3, max(lengths), 2)
+    torch.testing.assert_close(batch.dt, torch.tensor(dts, dtype=torch.float64))
+
+
+def test_customer_config_errors_in_metadata_name_the_key_and_unit(tmp_path: Path) -> None:
+    obj = json.loads(_customer_meta(0.05).to_json())
+    obj["shovel"]["dipper_width"] = -3.1
+    path = tmp_path / "bad-customer.parquet"
+    table = Dataset.from_frame(make_columns((5, 5), (0.05, 0.05)), _customer_meta(0.05)).to_table()
+    pq.write_table(table.replace_schema_metadata({META_KEY: json.dumps(obj)}), path)
+    with pytest.raises(DatasetError) as info:
+        load_dataset(path)
+    assert str(info.value) == (
+        f"{path}: metadata 'hpinn.shovel': key 'dipper_width': must be > 0 m, got -3.1"
+    )

@@ -97,7 +97,43 @@ def test_help_documents_every_option(app: typer.Typer) -> None:
     result = CliRunner().invoke(app, ["simulate", "--help"], terminal_width=200)
     assert result.exit_code == 0
     text = _plain(result.output)
-    for option in ("--out", "--shovel", "--material", "--cycles", "--noise", "--seed",
-                   "--duration", "--dt", "--test-fraction"):  # fmt: skip
-        assert option in text, option
+    command = typer.main.get_command(app).commands["simulate"]  # type: ignore[attr-defined]
+    options = [p for p in command.params if p.param_type_name == "option" and p.name != "help"]
+    assert {o.name for o in options} >= {"out", "shovel", "material", "cycles", "noise", "seed",
+                                         "duration", "dt", "test_fraction"}  # fmt: skip
+    for option in options:
+        assert option.help and len(option.help) > 20, option.name  # every option explained
+        for flag in option.opts:
+            assert flag in text, flag
     assert "FRACTION" in text and "0.10 means ±10 %" in text
+
+
+def test_simulate_takes_a_customer_shovel_and_material_file(
+    app: typer.Typer, tmp_path: Path
+) -> None:
+    """Config files instead of shipped names, a 7.5 s cycle at 0.125 s: nothing assumes 12 s."""
+    import json
+
+    from hpinn.physics.config import load_material, load_shovel
+
+    shovel = load_shovel("prototype").froude_scaled(3.0, name="customer-3x")
+    material = load_material("ore-1to7").froude_scaled(3.0, name="customer-ore")
+    shovel_file = tmp_path / "customer.json"
+    shovel_file.write_text(json.dumps(shovel.to_dict()))
+    material_file = tmp_path / "ore.yaml"
+    material_file.write_text("\n".join(f"{k}: {v!r}" for k, v in material.to_dict().items()))
+    out = tmp_path / "customer.parquet"
+    result = CliRunner().invoke(
+        app,
+        ["simulate", "--shovel", str(shovel_file), "--material", str(material_file),
+         "--cycles", "6", "--duration", "7.5", "--dt", "0.125", "--out", str(out)],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    data = load_dataset(out)
+    assert data.meta.shovel == shovel
+    assert data.meta.material.name == "customer-ore"
+    assert data.meta.material.cohesion == pytest.approx(material.cohesion)
+    assert data.meta.dt == 0.125 and data.meta.extra["duration"] == 7.5
+    assert data.cycle_lengths().tolist() == [61] * 6
+    assert shovel.hoist_force_max is not None
+    assert data.column("hoist_force_clean").max() <= shovel.hoist_force_max

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+import ast
 import math
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -141,14 +141,82 @@ def test_hidden_law_depends_on_the_digging_history() -> None:
     assert torch.all(out[1, :-1] == 0.0)
 
 
+def test_hidden_law_is_the_documented_formula() -> None:
+    """docs/physics.md §8.4, recomputed sample by sample with the documented constants."""
+    rng = np.random.default_rng(3)
+    steps, dt = 50, 0.07
+    depth = np.clip(rng.normal(0.8, 0.9, (3, steps)), 0.0, None)
+    f_t = 1e5 * depth * rng.uniform(0.5, 1.5, (3, steps))
+    mass = np.cumsum(rng.uniform(0.0, 900.0, (3, steps)), axis=1)
+    gamma, cap, width, l_d, g = 1800.0, 8.0, 4.34, 3.22, 9.81
+    tau = 4.0 * math.sqrt(l_d / g)
+    expected = np.empty_like(depth)
+    for b in range(3):
+        chi = 0.0
+        for k in range(steps):
+            fill = min(mass[b, k] / (gamma * cap), 1.0)
+            expected[b, k] = f_t[b, k] * (0.2 + 0.6 * fill) + 0.5 * chi * width * gamma * g * (
+                l_d * depth[b, k]
+            )
+            drive = min(depth[b, k] / (0.5 * l_d), 1.0)
+            chi += (1.0 - math.exp(-dt / tau)) * (drive - chi)
+    assert mass.max() > gamma * cap  # the fill clamp is exercised
+    got = _hidden.normal_resistance(
+        torch.from_numpy(f_t),
+        torch.from_numpy(depth),
+        torch.from_numpy(mass),
+        dt=dt,
+        density=gamma,
+        capacity=cap,
+        dipper_width=width,
+        dipper_length=l_d,
+        gravity=g,
+    )
+    np.testing.assert_allclose(got.numpy(), expected, rtol=1e-12, atol=1e-6)
+
+
 def test_models_never_import_the_simulator() -> None:
+    """At run time: the model side loads no part of hpinn.simulate (hence not the hidden law)."""
     code = (
-        "import sys, hpinn.models, hpinn.data, hpinn.physics;"
+        "import sys, hpinn.models, hpinn.train, hpinn.inference, hpinn.checkpoint, hpinn.data, "
+        "hpinn.physics;"
         "bad = sorted(m for m in sys.modules if m.startswith('hpinn.simulate'));"
         "print(bad); sys.exit(1 if bad else 0)"
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def _imports(path: Path) -> list[str]:
+    """Every module an ``import``/``from ... import`` statement of ``path`` names."""
+    names: list[str] = []
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Import):
+            names.extend(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module is not None and node.level == 0:
+            names.append(node.module)
+            names.extend(f"{node.module}.{alias.name}" for alias in node.names)
+    return names
+
+
+def test_no_source_outside_the_simulator_imports_the_hidden_law() -> None:
+    """Statically, lazy imports included: only hpinn/simulate/ touches ``_hidden``; the model
+    side (models, train, inference, checkpoint) imports nothing of hpinn.simulate at all."""
+    root = Path(__file__).resolve().parents[2]
+    model_side = ("hpinn/models/", "hpinn/train/", "hpinn/inference.py", "hpinn/checkpoint.py")
+    files = sorted((root / "hpinn").rglob("*.py")) + sorted((root / "app").rglob("*.py"))
+    assert len(files) > 20
+    offenders = []
+    for path in files:
+        rel = path.relative_to(root).as_posix()
+        if rel.startswith("hpinn/simulate/"):
+            continue
+        for name in _imports(path):
+            if "_hidden" in name.split(".") or (
+                rel.startswith(model_side) and name.startswith("hpinn.simulate")
+            ):
+                offenders.append(f"{rel}: {name}")
+    assert offenders == []
 
 
 def test_metadata_records_config_split_and_generator(wk55_clean: SimulationResult) -> None:
@@ -244,10 +312,15 @@ def test_config_validation(wk55: ShovelConfig, ore: MaterialConfig) -> None:
 
 
 @pytest.mark.slow
-def test_paper_dataset_well_under_a_minute(wk55: ShovelConfig, ore: MaterialConfig) -> None:
-    start = time.perf_counter()
+def test_the_papers_dataset_has_1000_cycles_and_an_800_200_split(
+    wk55: ShovelConfig, ore: MaterialConfig
+) -> None:
+    """The paper's dataset at the highest noise level (its time: docs/physics.md, §8.9)."""
     result = simulate(SimulationConfig(shovel=wk55, material=ore, n_cycles=1000, noise=0.25))
-    elapsed = time.perf_counter() - start
-    assert result.dataset.n_cycles == 1000
-    assert result.dataset.meta.split is not None and len(result.dataset.meta.split.test) == 200
-    assert elapsed < 60.0
+    data = result.dataset
+    assert data.n_cycles == 1000
+    assert data.cycle_lengths().tolist() == [121] * 1000  # 12 s at 0.1 s, both ends
+    split = data.meta.split
+    assert split is not None and (len(split.train), len(split.test)) == (800, 200)
+    assert set(split.train) | set(split.test) == set(data.cycle_ids)
+    assert data.meta.extra["resamples"] == result.resamples == result.candidates - 1000

@@ -250,3 +250,34 @@ def test_simulator_is_froude_consistent() -> None:
         big_v = getattr(b, name)[ok]
         torch.testing.assert_close(big_v, small_v, rtol=1e-7, atol=1e-9 * float(big_v.abs().max()))
     assert torch.equal(a.feasible, b.feasible)
+
+
+def test_loaded_mass_accumulates_up_to_the_dipper_capacity(
+    wk55: ShovelConfig, ore: MaterialConfig
+) -> None:
+    """A customer shovel with a small dipper fills it: m_t rises to γ V_cap and stops there.
+
+    (The shipped WK-55 never fills its 99 t dipper within the hoist rating, docs/physics.md
+    §8.4; a 10 m³ dipper on the same machine does.)
+    """
+    small = replace(wk55, name="small-dipper", dipper_capacity=10.0)
+    config = SimulationConfig(shovel=small, material=ore, n_cycles=1)
+    block = simulate_block(config, block_generator(SEED, 0, 0), n=64)
+    f = block.feasible
+    assert int(f.sum()) >= 16
+    cap = ore.density * small.dipper_capacity
+    m, rate = block.loaded_mass[f], block.loaded_mass_rate[f]
+    full = m[:, -1] >= 0.99 * cap
+    assert int(full.sum()) >= 8
+    assert float(m.max()) <= cap
+    assert float(torch.diff(m, dim=1).min()) >= 0.0
+    # once full, no more material enters although the teeth are still in the pile
+    unsaturated = ore.density * loading.swept_volume_rate(
+        block.depth[f], block.speed[f], small.dipper_width
+    )
+    brimful = (m >= 0.999 * cap) & (unsaturated > 0.0)
+    assert bool(brimful.any())
+    assert float((rate[brimful] / unsaturated[brimful]).max()) < 0.02
+    # below the saturation band the rate is exactly the swept volume rate
+    filling = m < 0.8 * cap
+    torch.testing.assert_close(rate[filling], unsaturated[filling], rtol=1e-12, atol=1e-9)
