@@ -5,7 +5,7 @@ of motion (the paper's Eq. 6 learns it with an LSTM). For that to be a real test
 F_n must not be something a model could guess from the physics it is given: it is not a
 constant multiple of F_t (the classical "F_n = k F_t" of the mechanistic models), and it depends
 on the digging *history*, not only on the current sample. The law (documented in
-docs/physics.md, simulator section):
+docs/physics.md §8.4):
 
     F_n = F_t (a_0 + a_f f) + a_χ χ ω γ g L_d d                           (N)
 
@@ -23,8 +23,10 @@ Properties, each checked by tests/simulate:
 * zero out of the pile (F_t = 0 and d = 0 there);
 * F_n ≥ 0 in DESIGN §2's sign convention (n̂ = v̂ rotated +90°, pointing away from the bank while
   the tip climbs): the compacted material under the dipper's lip pushes it out of the bank;
-* F_n / F_t starts near a_0 = 0.2 with an empty dipper and grows to ≈ 1 as the dipper fills and
-  the material under it compacts: it varies within a cycle and between cycles;
+* F_n / F_t starts near a_0 = 0.2 with an empty dipper and grows as the dipper fills and the
+  material under it compacts (to ≈ 1 when full; 0.23–0.76, 5th–95th percentile, on the shipped
+  WK-55 dataset, whose dipper fills to at most 44 %): it varies within a cycle and between
+  cycles;
 * Froude-consistent: f and χ are dimensionless, τ_χ scales with √λ like every time, and
   ω γ g L_d d scales with λ³ like F_t, so F_n scales with λ³;
 * χ is the exact zero-order-hold discretisation χ_{k+1} = χ_k + (1 − e^{−Δt/τ_χ})(s_k − χ_k),

@@ -31,7 +31,7 @@ fragments and of the previous cut's scallops). Toe distance and pile height were
 a first choice (toe 5.6–7.2 m, pile 5.0–6.1 m) because the Froude-scaled dipper is heavy
 (125 t empty): the hoist torque grows with sin ψ, and cuts that end far out could not be
 hoisted within the WK-55's 1,987 kN rating (62 % of the draws were rejected, against 37 % now);
-see docs/physics.md (simulator section) for the measured rates and fills.
+see docs/physics.md §8.1, §8.3 and §8.6 for the measured rates and fills.
 """
 
 from __future__ import annotations
