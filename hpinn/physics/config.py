@@ -152,16 +152,20 @@ def _text(source: str, key: str, value: Any) -> str:
 
 
 def _check_keys(
-    source: str, data: Mapping[str, Any], known: tuple[str, ...], required: tuple[str, ...]
+    source: str,
+    data: Mapping[str, Any],
+    known: tuple[str, ...],
+    required: Mapping[str, str],
 ) -> None:
+    """Unknown keys and missing required keys (``required``: key -> its unit)."""
     for key in data:
         if key not in known:
             raise ConfigError(
                 source, str(key), f"unknown key; known keys are: {', '.join(sorted(known))}"
             )
-    for key in required:
+    for key, unit in required.items():
         if key not in data:
-            raise ConfigError(source, key, "missing required key")
+            raise ConfigError(source, key, f"missing required key: give a number in {unit}")
 
 
 def _check_lambda(lam: float) -> float:
@@ -237,7 +241,7 @@ class ShovelConfig:
             source,
             data,
             known=(*_TEXT_KEYS, *_SHOVEL_SPECS),
-            required=tuple(k for k, s in _SHOVEL_SPECS.items() if s.required),
+            required={k: s.unit for k, s in _SHOVEL_SPECS.items() if s.required},
         )
         values: dict[str, Any] = {}
         for key, spec in _SHOVEL_SPECS.items():
@@ -355,7 +359,10 @@ class MaterialConfig:
             ConfigError: unknown or missing key, non-number, value out of range.
         """
         _check_keys(
-            source, data, known=(*_TEXT_KEYS, *_MATERIAL_NUMBERS), required=tuple(_MATERIAL_NUMBERS)
+            source,
+            data,
+            known=(*_TEXT_KEYS, *_MATERIAL_NUMBERS),
+            required={k: unit for k, (_, unit, *_) in _MATERIAL_NUMBERS.items()},
         )
         values: dict[str, Any] = {}
         for key, (attr, unit, _, _, _) in _MATERIAL_NUMBERS.items():

@@ -136,8 +136,8 @@ def test_dict_round_trip_and_name_default(tmp_path: Path) -> None:
 
 SHOVEL_CASES: list[tuple[str, Any, str]] = [
     # (key, value or "DELETE", text that the message must contain besides the key)
-    ("handle_mass", "DELETE", "missing"),
-    ("sheave_y", "DELETE", "missing"),
+    ("handle_mass", "DELETE", "missing required key: give a number in kg"),
+    ("sheave_y", "DELETE", "missing required key: give a number in m"),
     ("handle_mass", "heavy", "kg"),
     ("dipper_length", True, "m"),
     ("dipper_mass", -5.0, "kg"),
@@ -178,7 +178,7 @@ def test_sheave_at_o_is_rejected() -> None:
 
 
 MATERIAL_CASES: list[tuple[str, Any, str]] = [
-    ("density", "DELETE", "missing"),
+    ("density", "DELETE", "missing required key: give a number in kg/m³"),
     ("density", 0.0, "kg/m³"),
     ("cohesion", -1.0, "Pa"),
     ("cohesion", "stiff", "Pa"),
