@@ -281,3 +281,29 @@ def test_loaded_mass_accumulates_up_to_the_dipper_capacity(
     # below the saturation band the rate is exactly the swept volume rate
     filling = m < 0.8 * cap
     torch.testing.assert_close(rate[filling], unsaturated[filling], rtol=1e-12, atol=1e-9)
+
+
+def test_a_shovel_without_drive_limits_skips_those_checks_only(
+    wk55: ShovelConfig, ore: MaterialConfig
+) -> None:
+    unrated = replace(
+        wk55,
+        name="unrated",
+        hoist_force_max=None,
+        crowd_force_max=None,
+        hoist_speed_max=None,
+        crowd_speed_max=None,
+        hoist_accel_max=None,
+        crowd_accel_max=None,
+    )
+    config = SimulationConfig(shovel=unrated, material=ore, n_cycles=1)
+    free = simulate_block(config, block_generator(SEED, 0, 0), n=64)
+    rated = simulate_block(replace(config, shovel=wk55), block_generator(SEED, 0, 0), n=64)
+    assert free.report.limits == (None,) * 6
+    rejected = free.report.rejections()
+    assert all(rejected[name] == 0 for name in free.report.limit_values())
+    # the same draws: the geometric checks still reject, the force limits no longer do
+    assert torch.equal(free.report.failed[:, :4], rated.report.failed[:, :4])
+    assert int(free.feasible.sum()) > int(rated.feasible.sum())
+    assert bool((free.feasible & ~rated.feasible).any())
+    assert float(free.hoist_force[free.feasible].max()) > float(wk55.hoist_force_max or 0.0)
