@@ -137,3 +137,18 @@ def test_simulate_takes_a_customer_shovel_and_material_file(
     assert data.cycle_lengths().tolist() == [61] * 6
     assert shovel.hoist_force_max is not None
     assert data.column("hoist_force_clean").max() <= shovel.hoist_force_max
+
+
+def test_simulate_restores_the_callers_torch_threads(app: typer.Typer, tmp_path: Path) -> None:
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        result = CliRunner().invoke(
+            app, ["simulate", "--cycles", "2", "--out", str(tmp_path / "t.parquet")]
+        )
+        assert result.exit_code == 0, result.output
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
