@@ -130,13 +130,6 @@ def simulate_command(
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
 
-    import torch
-
-    # The simulator runs many small tensor operations: intra-op threads only add overhead
-    # (measured on the 2-core machine: 1000 WK-55 cycles in 2.8 s on one thread, 10-40 s on
-    # two threads while other jobs ran). The caller's setting is restored afterwards.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
     with Progress(
         "[progress.description]{task.description}",
         BarColumn(),
@@ -155,8 +148,6 @@ def simulate_command(
         except SimulationError as exc:
             console.print(f"[red]error:[/red] {exc}")
             raise typer.Exit(code=1) from exc
-        finally:
-            torch.set_num_threads(threads)
     path = write_dataset(result.dataset, out)
 
     console.print(

@@ -386,19 +386,42 @@ _SAVED: Final = (
 
 
 def simulate(
-    config: SimulationConfig, progress: Callable[[int, int], None] | None = None
+    config: SimulationConfig,
+    progress: Callable[[int, int], None] | None = None,
+    *,
+    threads: int | None = 1,
 ) -> SimulationResult:
     """Simulate a dataset of ``config.n_cycles`` feasible cycles.
 
     Args:
         config: the `SimulationConfig`.
         progress: called as ``progress(done, total)`` after each block of candidates.
+        threads: torch intra-op threads while simulating (the caller's setting is restored
+            afterwards); None leaves torch's setting alone. The default 1 is the fastest: the
+            simulator runs many small tensor operations (1000 WK-55 cycles: 2-3 s on one
+            thread, 10-40 s on two threads of the busy 2-core build machine). The result does
+            not depend on it.
 
     Raises:
         SimulationError: the feasible cycles are too rare (more than
             ``max_candidates_per_cycle`` candidates per cycle rejected); the message gives the
             rejections per drive limit.
     """
+    if threads is None:
+        return _simulate(config, progress)
+    if threads < 1:
+        raise ValueError(f"simulate: threads must be >= 1 or None, got {threads}")
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        return _simulate(config, progress)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _simulate(
+    config: SimulationConfig, progress: Callable[[int, int], None] | None
+) -> SimulationResult:
     start_time = time.perf_counter()
     kept: dict[str, list[Tensor]] = {name: [] for name in _SAVED}
     have = 0

@@ -324,3 +324,21 @@ def test_the_papers_dataset_has_1000_cycles_and_an_800_200_split(
     assert split is not None and (len(split.train), len(split.test)) == (800, 200)
     assert set(split.train) | set(split.test) == set(data.cycle_ids)
     assert data.meta.extra["resamples"] == result.resamples == result.candidates - 1000
+
+
+def test_thread_setting_is_restored_and_does_not_change_the_data(
+    wk55: ShovelConfig, ore: MaterialConfig
+) -> None:
+    config = SimulationConfig(shovel=wk55, material=ore, n_cycles=12, seed=5, noise=0.05)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        one = simulate(config)  # threads=1 by default
+        assert torch.get_num_threads() == 2
+        two = simulate(config, threads=None)  # on torch's 2 threads
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    assert one.dataset.fingerprint == two.dataset.fingerprint
+    with pytest.raises(ValueError, match="threads must be >= 1"):
+        simulate(config, threads=0)
