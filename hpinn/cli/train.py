@@ -14,30 +14,27 @@ __all__ = ["register", "train_command"]
 
 
 def _model_config(kind: str, hidden: int | None, alpha: float | None, eta: float | None,
-                  regulariser: float | None, supervised: float | None) -> Any:  # fmt: skip
+                  regulariser: float | None, supervised: float | None,
+                  motion_smoothing: float | None) -> Any:  # fmt: skip
     """The model's config dataclass with the options given on the command line."""
     from hpinn.models import AnalyticalConfig, HPINNConfig, LSTMConfig
 
-    changes: dict[str, Any] = {}
-    if hidden is not None:
-        changes["hidden"] = hidden
-    if regulariser is not None:
-        changes["regulariser"] = regulariser
-    if kind == "hpinn":
-        for name, value in (("alpha", alpha), ("eta", eta), ("supervised", supervised)):
-            if value is not None:
-                changes[name] = value
-        return HPINNConfig(**changes)
-    for name, value in (("--alpha", alpha), ("--eta", eta), ("--supervised", supervised)):
-        if value is not None:
-            raise typer.BadParameter(f"{name} applies to --model hpinn only", param_hint=name)
-    if kind == "lstm":
-        return LSTMConfig(**changes)
-    if changes:
-        raise typer.BadParameter(
-            "--hidden/--regulariser do not apply to --model analytical", param_hint="--model"
-        )
-    return AnalyticalConfig()
+    given = {"hidden": hidden, "alpha": alpha, "eta": eta, "regulariser": regulariser,
+             "supervised": supervised, "motion_smoothing": motion_smoothing}  # fmt: skip
+    applies = {
+        "hpinn": set(given),
+        "lstm": {"hidden", "regulariser"},
+        "analytical": {"motion_smoothing"},
+    }[kind]
+    for name, value in given.items():
+        if value is not None and name not in applies:
+            option = "--" + name.replace("_", "-")
+            raise typer.BadParameter(
+                f"{option} does not apply to --model {kind}", param_hint=option
+            )
+    changes = {name: value for name, value in given.items() if value is not None}
+    config_cls = {"hpinn": HPINNConfig, "lstm": LSTMConfig, "analytical": AnalyticalConfig}[kind]
+    return config_cls(**changes)
 
 
 def train_command(
@@ -95,6 +92,14 @@ def train_command(
         float | None,
         typer.Option(help="HPINN: weight of the optional supervised motor-force MSE (0: off)."),
     ] = None,
+    motion_smoothing: Annotated[
+        float | None,
+        typer.Option(
+            help="HPINN/analytical: Savitzky-Golay window (s) smoothing the measured psi, r "
+            "and their derivatives before the physics terms (0: off; default: model's own, 0). "
+            "The shipped checkpoint uses 2.0 for noisy sensor data."
+        ),
+    ] = None,
     threads: Annotated[
         int | None, typer.Option(help="torch threads (default: torch's own choice).")
     ] = None,
@@ -122,7 +127,9 @@ def train_command(
     try:
         config = TrainConfig(
             model_kind=model,
-            model=_model_config(model, hidden, alpha, eta, regulariser, supervised),
+            model=_model_config(
+                model, hidden, alpha, eta, regulariser, supervised, motion_smoothing
+            ),
             epochs=epochs,
             batch_size=batch_size,
             learning_rate=lr,

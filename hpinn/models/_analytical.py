@@ -23,7 +23,6 @@ from torch import Tensor
 
 from hpinn.models._base import LoadModel, zero_padding
 from hpinn.models._config import config_from_dict, config_to_dict
-from hpinn.models._features import hold_padding
 from hpinn.models._losses import LossTerms, lagrangian_loss
 from hpinn.models._normalisation import Normalisation
 from hpinn.models._tangential import MODEL_WEDGE_SEARCH
@@ -44,6 +43,13 @@ class AnalyticalConfig:
     """
 
     normal_ratio: float = 0.3
+    motion_smoothing: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.motion_smoothing < 0:
+            raise ValueError(
+                f"AnalyticalConfig.motion_smoothing must be >= 0, got {self.motion_smoothing}"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return config_to_dict(self)
@@ -135,7 +141,7 @@ class AnalyticalModel(LoadModel):
             ValueError: when the batch has no motor forces, or no sample in the pile (G = 0).
         """
         self._check_batch(batch, need_forces=True)
-        held = hold_padding(batch)
+        held = self.prepared(batch)
         assert held.motor_forces is not None
         with torch.no_grad():
             terms = self._terms(held, None)
@@ -159,7 +165,7 @@ class AnalyticalModel(LoadModel):
         self, batch: SequenceBatch, material: MaterialConfig | None = None
     ) -> LoadPrediction:
         """Hoist, crowd, F_t, F_n = k F_t, T, V and the swept-volume loaded mass per step."""
-        held = hold_padding(batch)
+        held = self.prepared(batch)
         terms = self._terms(held, material)
         motor = dynamics.motor_forces_from_generalized(held.q, self._motor(terms), self.sheave)
         m = batch.mask
@@ -176,7 +182,7 @@ class AnalyticalModel(LoadModel):
     def loss(self, batch: SequenceBatch) -> LossTerms:
         """J_d of the current k (no trainable parameter: ``total`` carries no gradient)."""
         self._check_batch(batch, need_forces=True)
-        held = hold_padding(batch)
+        held = self.prepared(batch)
         assert held.motor_forces is not None
         terms = self._terms(held, None)
         f = held.motor_forces

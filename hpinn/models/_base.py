@@ -8,7 +8,7 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor, nn
 
-from hpinn.models._features import input_features
+from hpinn.models._features import hold_padding, input_features, smooth_motion
 from hpinn.models._losses import LossTerms
 from hpinn.models._normalisation import Normalisation
 from hpinn.physics.config import MaterialConfig, ShovelConfig
@@ -57,6 +57,19 @@ class LoadModel(nn.Module, ABC):
     def sheave(self) -> tuple[float, float]:
         """Boom-point sheave S = (S_x, S_y) relative to O (m)."""
         return (self.shovel.sheave_x, self.shovel.sheave_y)
+
+    @property
+    def motion_smoothing(self) -> float:
+        """Savitzky–Golay window (s) applied to q, q̇, q̈ before the physics (0: none)."""
+        return float(getattr(self.config, "motion_smoothing", 0.0))
+
+    def prepared(self, batch: SequenceBatch) -> SequenceBatch:
+        """``batch`` with held padding and, when configured, smoothed motion (the model's view).
+
+        See :func:`hpinn.models._features.smooth_motion`; every output of a model is computed
+        from this view, so training and inference treat the measured motion alike.
+        """
+        return smooth_motion(hold_padding(batch), self.motion_smoothing)
 
     def normalised_inputs(self, batch: SequenceBatch) -> Tensor:
         """x̃ = (x − mean) / scale for x = [ψ, r, ψ̇, ṙ, ψ̈, r̈, d], ``(B, T, 7)``."""

@@ -7,7 +7,7 @@ from dataclasses import replace
 import torch
 from torch import Tensor
 
-from hpinn.physics.differentiate import differentiate
+from hpinn.physics.differentiate import differentiate, smooth
 from hpinn.types import SequenceBatch
 
 __all__ = [
@@ -16,6 +16,8 @@ __all__ = [
     "input_features",
     "masked_time_derivative",
     "sequence_lengths",
+    "smooth_motion",
+    "smoothing_window",
 ]
 
 #: Order of the input vector x of paper §2.1: [ψ, r, ψ̇, ṙ, ψ̈, r̈, d].
@@ -100,3 +102,48 @@ def masked_time_derivative(x: Tensor, dt: Tensor, mask: Tensor) -> Tensor:
         mask: ``(B, T)`` real samples (a prefix of each row).
     """
     return differentiate(x, dt, dim=1, mask=mask)
+
+
+#: Polynomial degree of the motion smoother (exact on cubic motion, :func:`smooth_motion`).
+SMOOTHING_POLYORDER = 3
+
+
+def smoothing_window(duration: float, dt: float, steps: int) -> int | None:
+    """Odd Savitzky–Golay window (samples) of ``duration`` seconds for one sequence.
+
+    W = 2·round(duration / (2Δt)) + 1, shrunk to the longest odd window the sequence holds;
+    None (no smoothing) when that is shorter than ``SMOOTHING_POLYORDER + 2`` samples or when
+    ``duration`` is 0.
+    """
+    if duration <= 0:
+        return None
+    window = 2 * round(duration / (2.0 * dt)) + 1
+    window = min(window, steps if steps % 2 == 1 else steps - 1)
+    return window if window >= SMOOTHING_POLYORDER + 2 else None
+
+
+def smooth_motion(batch: SequenceBatch, duration: float) -> SequenceBatch:
+    """The batch with q, q̇ and q̈ each Savitzky–Golay smoothed over ``duration`` seconds.
+
+    Measured joint positions, velocities and accelerations carry independent per-sample noise
+    (DESIGN §4); the physics terms of a model (gravity torque, Coriolis, McKyes speed, the load's
+    swept volume) would pass that noise straight into the predicted forces. Each channel is
+    replaced by its local cubic least-squares fit (:func:`hpinn.physics.differentiate.smooth`),
+    exact on cubic motion. The window is a duration, so the smoothing is the same at any
+    sampling rate; each sequence gets :func:`smoothing_window` of its own Δt and length, so a
+    sequence's result never depends on the other sequences of the batch. Depth, forces and
+    latent channels are left as they are. Expects held padding (:func:`hold_padding`).
+    """
+    if duration <= 0:
+        return batch
+    lengths = batch.mask.sum(dim=1).tolist()
+    dts = batch.dt.tolist()
+    windows = [smoothing_window(duration, dt, int(n)) for dt, n in zip(dts, lengths, strict=True)]
+    q, qd, qdd = batch.q.clone(), batch.qd.clone(), batch.qdd.clone()
+    for window in sorted({w for w in windows if w is not None}):
+        rows = torch.tensor([i for i, w in enumerate(windows) if w == window], dtype=torch.long)
+        mask = batch.mask[rows]
+        for target, source in ((q, batch.q), (qd, batch.qd), (qdd, batch.qdd)):
+            target[rows] = smooth(source[rows], dim=1, window=window,
+                                  polyorder=SMOOTHING_POLYORDER, mask=mask)  # fmt: skip
+    return replace(batch, q=q, qd=qd, qdd=qdd)

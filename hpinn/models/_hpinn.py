@@ -24,7 +24,7 @@ from torch import Tensor
 from hpinn.models._base import LoadModel, zero_padding
 from hpinn.models._config import config_from_dict, config_to_dict
 from hpinn.models._extended_delan import DynamicsStructure, ExtendedDeLaN
-from hpinn.models._features import FEATURE_NAMES, hold_padding
+from hpinn.models._features import FEATURE_NAMES
 from hpinn.models._losses import (
     LossTerms,
     energy_loss,
@@ -34,7 +34,7 @@ from hpinn.models._losses import (
     weight_regulariser,
 )
 from hpinn.models._nets import Activation
-from hpinn.models._normal import NormalResistanceNet, NormalSign
+from hpinn.models._normal import NormalForm, NormalResistanceNet, NormalSign
 from hpinn.models._normalisation import Normalisation
 from hpinn.models._tangential import TangentialResistance
 from hpinn.physics import dynamics, kinematics
@@ -59,7 +59,14 @@ class HPINNConfig:
             :mod:`hpinn.models._extended_delan`).
         normal_lstm_layers: LSTM layers of the F_n network (2, paper §4.3).
         normal_sign: ``"nonnegative"`` (F_n ≥ 0 along n̂, DESIGN §2) or ``"free"``.
+        normal_form: ``"ratio"`` (F_n = F_t · k(history), the default) or ``"scaled"`` (F_n =
+            F_scale · gate(d) · net, the paper's direct form); see
+            :class:`hpinn.models._normal.NormalResistanceNet`.
         gate_depth: d₀ of the F_n contact gate tanh(d/d₀), as a fraction of the dipper length.
+        motion_smoothing: Savitzky–Golay window (s) of the cubic smoother applied to the
+            measured ψ, r and their derivatives before every physics term (0: off); it keeps
+            the sensors' per-sample noise out of the gravity, inertia and McKyes terms
+            (:func:`hpinn.models._features.smooth_motion`).
         learn_material: learn the McKyes material within bounds (else fixed from the data).
         material_bound: relative half-width of the learnable bounds (0.5: nominal ×[0.5, 1.5]).
         alpha: α, weight of J_d (Eq. 15).
@@ -76,7 +83,9 @@ class HPINNConfig:
     structure: DynamicsStructure = "rigid-load"
     normal_lstm_layers: int = 2
     normal_sign: NormalSign = "nonnegative"
+    normal_form: NormalForm = "ratio"
     gate_depth: float = 0.05
+    motion_smoothing: float = 0.0
     learn_material: bool = False
     material_bound: float = 0.5
     alpha: float = 1.0
@@ -91,7 +100,7 @@ class HPINNConfig:
         for name in ("diagonal_shift", "gate_depth"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"HPINNConfig.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("alpha", "eta", "regulariser", "supervised"):
+        for name in ("alpha", "eta", "regulariser", "supervised", "motion_smoothing"):
             if getattr(self, name) < 0:
                 raise ValueError(f"HPINNConfig.{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 < self.material_bound < 1.0:
@@ -157,7 +166,7 @@ class HPINN(LoadModel):
             config.structure,
         )
         self.normal = NormalResistanceNet(
-            n_in, config.hidden, config.normal_lstm_layers, config.normal_sign
+            n_in, config.hidden, config.normal_lstm_layers, config.normal_sign, config.normal_form
         )
         self.tangential = TangentialResistance(
             material, shovel, learnable=config.learn_material, bound=config.material_bound
@@ -165,7 +174,10 @@ class HPINN(LoadModel):
 
     def evaluate(self, batch: SequenceBatch, material: MaterialConfig | None = None) -> HPINNOutput:
         """All per-step quantities of ``batch`` (held padding; see :class:`HPINNOutput`)."""
-        held = hold_padding(batch)
+        return self._evaluate(self.prepared(batch), material)
+
+    def _evaluate(self, held: SequenceBatch, material: MaterialConfig | None) -> HPINNOutput:
+        """:meth:`evaluate` of a batch already :meth:`prepared`."""
         x = self.normalised_inputs(held)
         q, qd = held.q, held.qd
         dyn = self.delan(
@@ -190,6 +202,7 @@ class HPINN(LoadModel):
             held.depth,
             self.norm_resistance_scale,
             self.config.gate_depth * self.shovel.dipper_length,
+            f_t,
         )
         q_res = dynamics.resistance_generalized_force(q, qd, f_t, f_n, self.shovel.dipper_length)
         q_motor = dyn.generalized_force - q_res
@@ -226,9 +239,9 @@ class HPINN(LoadModel):
     def loss(self, batch: SequenceBatch) -> LossTerms:
         """J = α J_d + η J_e + λΩ (+ optional supervised term), each term named."""
         self._check_batch(batch, need_forces=True)
-        held = hold_padding(batch)
+        held = self.prepared(batch)
         assert held.motor_forces is not None
-        out = self.evaluate(held)
+        out = self._evaluate(held, None)
         measured = held.motor_forces
         q_measured = dynamics.motor_generalized_force(
             held.q, measured[..., 0], measured[..., 1], self.sheave

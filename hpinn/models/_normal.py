@@ -7,9 +7,10 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-__all__ = ["NormalResistanceNet", "depth_gate"]
+__all__ = ["NormalForm", "NormalResistanceNet", "NormalSign", "depth_gate"]
 
 NormalSign = Literal["nonnegative", "free"]
+NormalForm = Literal["scaled", "ratio"]
 
 
 def depth_gate(depth: Tensor, gate_depth: float) -> Tensor:
@@ -23,8 +24,15 @@ def depth_gate(depth: Tensor, gate_depth: float) -> Tensor:
 
 
 class NormalResistanceNet(nn.Module):
-    """F_n = F_scale · g(d) · φ(z),  z = Linear(LSTM₂(LSTM₁(x̃)))  (paper §4.3: two LSTM layers,
-    tanh non-linearity inside the cells, one linear layer).
+    """F_n = F_scale · g(d) · φ(z)  (``form="scaled"``)  or  F_n = F_t · φ(z)  (``form="ratio"``),
+    z = Linear(LSTM₂(LSTM₁(x̃)))  (paper §4.3: two LSTM layers, tanh inside the cells, one
+    linear layer).
+
+    The ``"ratio"`` form generalises the classical mechanistic F_n = k F_t (the analytical
+    baseline) to a history-dependent ratio k(x₀ … x_t) = φ(z_t): it is zero wherever the McKyes
+    F_t is (out of the pile), of the right magnitude and shape from the start, and leaves the
+    network an O(1) dimensionless quantity to learn, which keeps F_n identifiable when noisy
+    motor forces leave little signal about it. ``"scaled"`` is the paper's direct form.
 
     Physical constraints, each a consequence of the mechanics rather than of the data:
 
@@ -45,26 +53,41 @@ class NormalResistanceNet(nn.Module):
     causal, so F_n at step t depends on x₀ … x_t only (paper Eq. 6).
     """
 
-    def __init__(self, in_features: int, hidden: int, layers: int, sign: NormalSign) -> None:
+    def __init__(
+        self,
+        in_features: int,
+        hidden: int,
+        layers: int,
+        sign: NormalSign,
+        form: NormalForm = "scaled",
+    ) -> None:
         super().__init__()
         if sign not in ("nonnegative", "free"):
             raise ValueError(
                 f"normal-resistance sign must be 'nonnegative' or 'free', got {sign!r}"
             )
+        if form not in ("scaled", "ratio"):
+            raise ValueError(f"normal-resistance form must be 'scaled' or 'ratio', got {form!r}")
         self.sign: NormalSign = sign
+        self.form: NormalForm = form
         self.lstm = nn.LSTM(in_features, hidden, num_layers=layers, batch_first=True)
         self.linear = nn.Linear(hidden, 1)
 
-    def forward(self, x: Tensor, depth: Tensor, scale: Tensor, gate_depth: float) -> Tensor:
+    def forward(
+        self, x: Tensor, depth: Tensor, scale: Tensor, gate_depth: float, tangential: Tensor
+    ) -> Tensor:
         """F_n (N), ``(B, T)``.
 
         Args:
             x: ``(B, T, F)`` normalised inputs.
             depth: ``(B, T)`` depth d (m).
-            scale: scalar force scale (N).
-            gate_depth: d₀ of :func:`depth_gate` (m).
+            scale: scalar force scale (N) (``"scaled"``).
+            gate_depth: d₀ of :func:`depth_gate` (m) (``"scaled"``).
+            tangential: ``(B, T)`` the McKyes F_t (N) (``"ratio"``).
         """
         h, _ = self.lstm(x)  # (B, T, hidden)
         z = self.linear(h).squeeze(-1)  # (B, T)
         shaped = torch.nn.functional.softplus(z) if self.sign == "nonnegative" else z
+        if self.form == "ratio":
+            return tangential * shaped
         return scale * depth_gate(depth, gate_depth) * shaped

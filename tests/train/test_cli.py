@@ -63,10 +63,12 @@ def test_train_then_evaluate(data_file: Path, tmp_path: Path) -> None:
 def test_analytical_and_bad_options(data_file: Path, tmp_path: Path) -> None:
     runner = CliRunner()
     r = runner.invoke(
-        app, ["train", "--data", str(data_file), "--model", "analytical", "--out", str(tmp_path)]
-    )
+        app, ["train", "--data", str(data_file), "--model", "analytical", "--out", str(tmp_path),
+              "--motion-smoothing", "1.5"],
+    )  # fmt: skip
     assert r.exit_code == 0, r.output
-    assert verify(tmp_path / "checkpoint").kind == "analytical"
+    manifest = verify(tmp_path / "checkpoint")
+    assert manifest.kind == "analytical" and manifest.architecture["motion_smoothing"] == 1.5
     r = runner.invoke(
         app, ["train", "--data", str(data_file), "--model", "gpt", "--out", str(tmp_path)]
     )
@@ -76,6 +78,14 @@ def test_analytical_and_bad_options(data_file: Path, tmp_path: Path) -> None:
               "--out", str(tmp_path)],
     )  # fmt: skip
     assert r.exit_code != 0 and "--eta" in r.output
+    cases = {
+        "--motion-smoothing": ["--model", "lstm", "--motion-smoothing", "2"],
+        "--hidden": ["--model", "analytical", "--hidden", "8"],
+        "motion_smoothing must be >= 0": ["--model", "hpinn", "--motion-smoothing", "-1"],
+    }
+    for expected, bad in cases.items():
+        r = runner.invoke(app, ["train", "--data", str(data_file), "--out", str(tmp_path), *bad])
+        assert r.exit_code != 0 and expected in " ".join(r.output.split()), (bad, r.output)
 
 
 def test_help_documents_every_option() -> None:

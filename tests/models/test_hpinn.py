@@ -1,0 +1,152 @@
+"""HPINN composition, motion smoothing, the F_n forms and the analytical baseline's fit."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+import torch
+
+from hpinn.models import HPINN, AnalyticalModel, HPINNConfig, Normalisation, build_model
+from hpinn.models._features import hold_padding, smooth_motion, smoothing_window
+from hpinn.physics import dynamics
+from hpinn.physics.config import MaterialConfig, ShovelConfig
+from hpinn.physics.differentiate import differentiate
+from tests.models._synthetic import Synthetic, make_cycles
+
+
+def _cubic_batch(data: Synthetic) -> Synthetic:
+    """The synthetic batch with cubic joint motion (exact derivatives): smoothing is exact."""
+    b = data.batch
+    t = torch.arange(b.steps, dtype=torch.float64) * float(b.dt[0])
+    c = torch.tensor([[0.4, 0.05, -0.004, 2e-4], [9.0, 0.3, 0.02, -1e-3]], dtype=torch.float64)
+    q = sum(c[:, k] * t.unsqueeze(-1) ** k for k in range(4))
+    qd = sum(k * c[:, k] * t.unsqueeze(-1) ** (k - 1) for k in range(1, 4))
+    qdd = 2 * c[:, 2] + 6 * c[:, 3] * t.unsqueeze(-1)
+    expand = (b.batch_size, b.steps, 2)
+    batch = replace(
+        b, q=q.expand(expand).clone(), qd=qd.expand(expand).clone(), qdd=qdd.expand(expand)
+    )
+    return replace(data, batch=batch)
+
+
+def test_smoothing_window_is_a_duration_and_fits_the_sequence() -> None:
+    assert smoothing_window(2.0, 0.1, 120) == 21
+    assert smoothing_window(2.0, 0.05, 120) == 41
+    assert smoothing_window(2.0, 0.1, 12) == 11  # shrunk to the sequence
+    assert smoothing_window(2.0, 0.1, 4) is None  # too short for a cubic fit
+    assert smoothing_window(0.0, 0.1, 120) is None
+
+
+def test_smooth_motion_is_exact_on_cubic_motion_and_removes_noise(
+    wk55: ShovelConfig, ore: MaterialConfig
+) -> None:
+    clean = _cubic_batch(make_cycles(wk55, ore, steps=80)).batch
+    torch.testing.assert_close(smooth_motion(clean, 2.0).q, clean.q, rtol=0, atol=1e-9)
+    g = torch.Generator().manual_seed(0)
+    noisy = replace(clean, q=clean.q * (1 + 0.1 * (2 * torch.rand(clean.q.shape, generator=g) - 1)))
+    raw_error = (noisy.q - clean.q).square().mean()
+    smoothed_error = (smooth_motion(noisy, 2.0).q - clean.q).square().mean()
+    assert float(smoothed_error) < 0.2 * float(raw_error)
+
+
+def test_smooth_motion_of_a_sequence_does_not_depend_on_the_batch(
+    wk55: ShovelConfig, ore: MaterialConfig
+) -> None:
+    batch = make_cycles(wk55, ore, batch=3, steps=50).batch
+    mask = batch.mask.clone()
+    mask[1, 9:] = False  # a short window: its own, smaller smoothing window
+    mixed = hold_padding(replace(batch, mask=mask))
+    together = smooth_motion(mixed, 2.0)
+    fields = ("q", "qd", "qdd", "depth", "dt", "mask", "motor_forces", "tangential_resistance",
+              "normal_resistance", "loaded_mass", "clean_motor_forces")  # fmt: skip
+    for i in range(3):
+        one = replace(mixed, **{n: getattr(mixed, n)[i : i + 1] for n in fields})
+        alone = smooth_motion(one, 2.0)
+        n = int(mask[i].sum())
+        torch.testing.assert_close(together.q[i, :n], alone.q[0, :n], rtol=0, atol=0)
+    assert not torch.equal(together.q[0], mixed.q[0])  # it did smooth
+
+
+@pytest.fixture(scope="module")
+def model_and_data(wk55: ShovelConfig, ore: MaterialConfig) -> tuple[HPINN, Synthetic]:
+    torch.manual_seed(0)
+    data = make_cycles(wk55, ore, steps=40)
+    norm = Normalisation.from_batch(data.batch, wk55, ore)
+    model = build_model("hpinn", HPINNConfig(hidden=16).to_dict(), wk55, ore, norm).double()
+    assert isinstance(model, HPINN)
+    return model.eval(), data
+
+
+def test_rigid_load_dynamics_are_the_physics_with_the_learned_mass(
+    model_and_data: tuple[HPINN, Synthetic], wk55: ShovelConfig
+) -> None:
+    model, data = model_and_data
+    b = data.batch
+    with torch.no_grad():
+        out = model.evaluate(b)
+    masses = dynamics.ShovelMasses.from_config(wk55, loaded_mass=out.loaded_mass)
+    rate = differentiate(out.loaded_mass, b.dt, dim=1, mask=b.mask)
+    expected = dynamics.inverse_dynamics(b.q, b.qd, b.qdd, masses, m_d_dot=rate)
+    torch.testing.assert_close(out.dynamic_force, expected)
+    torch.testing.assert_close(out.kinetic_energy, dynamics.kinetic_energy(b.q, b.qd, masses))
+    assert bool((out.loaded_mass >= 0).all())
+    # the motor forces are the dynamics minus the resistances, through Eq. 17 inverted
+    motor = dynamics.motor_forces_from_generalized(
+        b.q, out.dynamic_force - out.resistance_force, model.sheave
+    )
+    torch.testing.assert_close(out.hoist_force, motor.hoist)
+    torch.testing.assert_close(out.crowd_force, motor.crowd)
+
+
+def test_normal_resistance_forms(
+    model_and_data: tuple[HPINN, Synthetic], wk55: ShovelConfig, ore: MaterialConfig
+) -> None:
+    model, data = model_and_data
+    with torch.no_grad():
+        out = model.evaluate(data.batch)
+    out_of_pile = data.batch.depth == 0
+    assert bool(out_of_pile.any()) and bool((~out_of_pile).any())
+    assert bool((out.normal_resistance[out_of_pile] == 0).all())
+    ratio = out.normal_resistance[~out_of_pile] / out.tangential_resistance[~out_of_pile]
+    assert bool((ratio > 0).all())  # softplus: F_n >= 0 along n̂
+    scaled = HPINN(replace(model.config, normal_form="scaled"), wk55, ore, model.normalisation)
+    scaled.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        other = scaled.double().eval().evaluate(data.batch)
+    assert bool((other.normal_resistance[out_of_pile] == 0).all())
+    assert not torch.allclose(other.normal_resistance, out.normal_resistance)
+    with pytest.raises(ValueError, match="form must be 'scaled' or 'ratio'"):
+        HPINN(replace(model.config, normal_form="other"), wk55, ore, model.normalisation)  # type: ignore[arg-type]
+
+
+def test_motion_smoothing_is_the_model_on_the_smoothed_batch(
+    model_and_data: tuple[HPINN, Synthetic], wk55: ShovelConfig, ore: MaterialConfig
+) -> None:
+    model, data = model_and_data
+    smoothing = HPINN(replace(model.config, motion_smoothing=1.5), wk55, ore, model.normalisation)
+    smoothing.load_state_dict(model.state_dict())
+    smoothing = smoothing.double().eval()
+    with torch.no_grad():
+        direct = smoothing(data.batch)
+        reference = model(smooth_motion(hold_padding(data.batch), 1.5))
+        unsmoothed = model(data.batch)
+    torch.testing.assert_close(direct.hoist_force, reference.hoist_force)
+    assert not torch.allclose(direct.hoist_force, unsmoothed.hoist_force)
+    with pytest.raises(ValueError, match="motion_smoothing must be >= 0"):
+        replace(model.config, motion_smoothing=-1.0)
+
+
+def test_analytical_fit_recovers_the_normal_ratio(wk55: ShovelConfig, ore: MaterialConfig) -> None:
+    data = make_cycles(wk55, ore, steps=50, load="swept", normal_ratio=0.37)
+    norm = Normalisation.from_batch(data.batch, wk55, ore)
+    model = build_model("analytical", {}, wk55, ore, norm).double()
+    assert isinstance(model, AnalyticalModel)
+    fit = model.fit(data.batch)  # the model's wedge search is coarser: forces agree to 1e-5
+    assert fit.normal_ratio == pytest.approx(0.37, rel=1e-6)
+    with torch.no_grad():
+        pred = model(data.batch)
+    assert data.batch.motor_forces is not None
+    torch.testing.assert_close(
+        pred.motor_forces, data.batch.motor_forces, rtol=1e-5, atol=1.0
+    )  # cheaper model wedge search
