@@ -484,9 +484,7 @@ def _finalise(
     model.eval()
     metrics: dict[str, Any] = dict(manifest.metrics)
     if test_ids:
-        report = evaluate_model(
-            model, dataset.to_batch(test_ids), info={"split": "test", "cycles": len(test_ids)}
-        )
+        report = evaluate_model(model, dataset.to_batch(test_ids), info={"split": "test"})
         metrics["test"] = report.to_dict()
     training = _training_info(config, run_info, best_epoch, elapsed)
     training.update({"epochs_run": epochs_run, "stopped_early": stopped_early})
