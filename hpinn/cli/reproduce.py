@@ -35,6 +35,13 @@ def reproduce_command(
     patience: Annotated[int | None, typer.Option(help="Early-stopping patience.")] = None,
     threads: Annotated[int | None, typer.Option(help="torch threads.")] = None,
     seed: Annotated[int | None, typer.Option(help="Training seed (default 0).")] = None,
+    motion_smoothing: Annotated[
+        float | None,
+        typer.Option(
+            help="Motion-smoothing window (s) of the HPINN and the analytical method, the same "
+            "at every noise level (default 3.0; 0: off)."
+        ),
+    ] = None,
 ) -> None:
     """Reproduce the paper's study: Tables 1-3, a Table-5-style comparison, the
     sample-efficiency curve and Figures 9-11, written to --out."""
@@ -54,6 +61,10 @@ def reproduce_command(
         changes["threads"] = threads
     if seed is not None:
         changes["train_seed"] = seed
+    if motion_smoothing is not None:
+        if motion_smoothing < 0:
+            raise typer.BadParameter("must be >= 0", param_hint="--motion-smoothing")
+        changes["motion_smoothing"] = motion_smoothing
     config = dataclasses.replace(config, **changes)  # type: ignore[arg-type]
     result = run_study(config, out, log=typer.echo)
     typer.echo(f"wrote {', '.join(str(p) for p in result.files)}")

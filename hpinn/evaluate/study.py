@@ -93,7 +93,10 @@ class StudyConfig:
         small_epochs_factor: runs on N < full training cycles get up to
             ``min(factor, full/N)`` × the epochs (fewer steps per epoch), still early-stopped.
         batch_size, learning_rate, lr_schedule: as `hpinn.train.TrainConfig`.
-        hpinn, lstm: model config dicts (``{}``: the models' defaults).
+        hpinn, lstm, analytical: model config dicts (``{}``: the models' defaults, with
+            ``motion_smoothing`` below for the two physics models).
+        motion_smoothing: Savitzky–Golay window (s) of the HPINN's and the analytical method's
+            motion smoother (``HPINNConfig.motion_smoothing``), the same at every noise level.
         threads: torch threads for the whole study.
     """
 
@@ -117,6 +120,8 @@ class StudyConfig:
     lr_schedule: str = "constant"
     hpinn: dict[str, Any] = field(default_factory=dict)
     lstm: dict[str, Any] = field(default_factory=dict)
+    analytical: dict[str, Any] = field(default_factory=dict)
+    motion_smoothing: float = 3.0
     threads: int | None = None
 
     @classmethod
@@ -203,7 +208,7 @@ class _Study:
     def run(self, kind: str, noise: float, n_train: int | None = None) -> dict[str, Any]:
         """Train (or reuse) one run; return its summary (test report, timings)."""
         from hpinn.checkpoint import read_manifest
-        from hpinn.models import HPINNConfig, LSTMConfig
+        from hpinn.models import AnalyticalConfig, HPINNConfig, LSTMConfig
         from hpinn.train import TrainConfig, fit
 
         ds = self.dataset(noise)
@@ -213,17 +218,24 @@ class _Study:
         run_dir = self.out / "runs" / name
         ckpt = run_dir / "checkpoint"
         summary_file = run_dir / "summary.json"
+        smoothing = {"motion_smoothing": self.c.motion_smoothing}
+        model_cfg: Any
+        if kind == "hpinn":
+            model_cfg = HPINNConfig.from_dict({**smoothing, **self.c.hpinn})
+        elif kind == "lstm":
+            model_cfg = LSTMConfig.from_dict(dict(self.c.lstm))
+        else:
+            model_cfg = AnalyticalConfig.from_dict({**smoothing, **self.c.analytical})
         if summary_file.is_file() and (ckpt / "manifest.json").is_file():
             summary: dict[str, Any] = json.loads(summary_file.read_text())
-            if read_manifest(ckpt).data_fingerprint == ds.fingerprint:
+            manifest = read_manifest(ckpt)
+            if (
+                manifest.data_fingerprint == ds.fingerprint
+                and manifest.architecture == model_cfg.to_dict()
+            ):
                 return summary
         base_epochs = self.c.hpinn_epochs if kind == "hpinn" else self.c.lstm_epochs
         factor = 1.0 if size is None else min(self.c.small_epochs_factor, full / size)
-        model_cfg: Any = None
-        if kind == "hpinn":
-            model_cfg = HPINNConfig.from_dict(dict(self.c.hpinn))
-        elif kind == "lstm":
-            model_cfg = LSTMConfig.from_dict(dict(self.c.lstm))
         config = TrainConfig(
             model_kind=kind,
             model=model_cfg,
