@@ -247,29 +247,18 @@ def _apply_stencils(
             f"stencil (order={order}, smooth_window={smooth_window}) needs at least {need}"
         )
 
-    # Per-position stencil row and window start, (n_lead, T).
-    i = torch.arange(steps, device=device).unsqueeze(0)  # (1, T)
-    last = lengths.unsqueeze(1) - 1  # (n_lead, 1)
-    h = st.half
-    from_end = last - i
-    row = torch.where(i < h, i, torch.where(from_end < h, 2 * h - from_end, torch.full_like(i, h)))
-    start = torch.where(
-        i < h,
-        torch.zeros_like(i),
-        torch.where(from_end < h, lengths.unsqueeze(1) - st.end_width, i - h),
-    )
-    row = row.clamp(0, 2 * h)  # padded positions (from_end < 0) are zeroed below
-    offsets = torch.arange(st.width, device=device)
-    index = (start.unsqueeze(-1) + offsets).clamp(min=0)  # (n_lead, T, W)
-    index = torch.minimum(index, last.unsqueeze(-1).clamp(min=0))
-    table = st.table.to(dtype=x.dtype, device=device)
-    coeffs = table[row]  # (n_lead, T, W)
-
+    # Sequences of one length share every stencil position: one conv1d for the interior and
+    # two small products for the ends per distinct length (cost O(T·W), no (T, W) gather).
     xf = x.reshape(n_lead, steps, n_trail)
-    gathered = torch.gather(
-        xf, 1, index.reshape(n_lead, steps * st.width, 1).expand(n_lead, steps * st.width, n_trail)
-    ).reshape(n_lead, steps, st.width, n_trail)
-    out = (gathered * coeffs.unsqueeze(-1)).sum(dim=2)  # (n_lead, T, n_trail)
+    table = st.table.to(dtype=x.dtype, device=device)
+    distinct = torch.unique(lengths).tolist()
+    if distinct == [steps]:
+        out = _apply_to_length(xf, table, st)
+    else:
+        out = torch.zeros_like(xf)
+        for length in distinct:
+            rows = torch.nonzero(lengths == length).squeeze(1)
+            out[rows, :length] = _apply_to_length(xf[rows, :length], table, st)
 
     # Divide by Δt^k.
     dt_t = torch.as_tensor(dt, dtype=x.dtype, device=device)
@@ -283,9 +272,22 @@ def _apply_stencils(
             f"differentiate: dt must be a scalar or have shape {lead} (x.shape[:dim]), "
             f"got {tuple(dt_t.shape)}"
         )
-    if mask is not None:
-        out = torch.where((i <= last).unsqueeze(-1), out, torch.zeros_like(out))
     return out.reshape(x.shape)
+
+
+def _apply_to_length(seq: Tensor, table: Tensor, st: _Stencils) -> Tensor:
+    """Stencils of ``st`` applied to sequences of one length L, ``(n, L, C) -> (n, L, C)``."""
+    n, length, channels = seq.shape
+    h, iw, ew = st.half, st.interior_width, st.end_width
+    flat = seq.permute(0, 2, 1).reshape(n * channels, 1, length)  # (nC, 1, L)
+    interior = torch.nn.functional.conv1d(flat, table[h, :iw].view(1, 1, iw)).squeeze(1)
+    parts = [interior]  # positions h … L−1−h
+    if h:
+        left = flat[:, 0, :ew] @ table[:h, :ew].T  # positions 0 … h−1, window [0, ew)
+        right = flat[:, 0, length - ew :] @ table[h + 1 :, :ew].T  # window [L − ew, L)
+        parts = [left, interior, right]
+    out = torch.cat(parts, dim=1)  # (nC, L)
+    return out.view(n, channels, length).permute(0, 2, 1)
 
 
 def derivatives(
