@@ -1,6 +1,6 @@
-"""Prediction routes. Each POST commits its stored run *before* the response is returned: a
-run is stored exactly when its response is produced (a failure before the commit stores
-nothing and answers with a problem document)."""
+"""Prediction routes. Each POST renders its response to JSON bytes, then commits its stored
+run, then returns the bytes: a run is stored exactly when its response is produced (a failure
+before the commit stores nothing and answers with a problem document)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import time
 from datetime import datetime
 from typing import Annotated
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Response
 
 from app.core.db import commit
 from app.core.deps import MetricsDep, PredictKeyDep, SessionDep, StateDep
@@ -57,6 +57,13 @@ def to_batch_response(outcome: service.PredictionOutcome) -> BatchPredictionOut:
     )
 
 
+def _render(body: PredictionOut | BatchPredictionOut) -> Response:
+    """The response, serialised to JSON bytes now, *before* the run is committed: a response
+    that cannot be rendered fails the request while nothing is stored yet (and pydantic's
+    encoder skips the second validation and the Python ``json`` pass of a returned model)."""
+    return Response(content=body.model_dump_json(), media_type="application/json")
+
+
 def _observe(metrics: MetricsDep, outcome: service.PredictionOutcome, endpoint: str) -> None:
     labels = {"model_name": outcome.model.name, "model_version": outcome.model.version}
     metrics.predictions.labels(**labels, endpoint=endpoint).inc()
@@ -71,7 +78,7 @@ def predict_window(
     state: StateDep,
     metrics: MetricsDep,
     key: PredictKeyDep,
-) -> PredictionOut:
+) -> Response:
     started = time.perf_counter()
     window = WindowIn.model_validate(body.model_dump(exclude={"model", "material"}))
     outcome = service.predict(
@@ -86,10 +93,10 @@ def predict_window(
         api_key_id=key.key_id,
         started=started,
     )
-    response = to_single_response(outcome)
+    rendered = _render(to_single_response(outcome))
     commit(session)
     _observe(metrics, outcome, "single")
-    return response
+    return rendered
 
 
 @router.post(
@@ -103,7 +110,7 @@ def predict_batch(
     state: StateDep,
     metrics: MetricsDep,
     key: PredictKeyDep,
-) -> BatchPredictionOut:
+) -> Response:
     started = time.perf_counter()
     outcome = service.predict(
         session=session,
@@ -117,10 +124,10 @@ def predict_batch(
         api_key_id=key.key_id,
         started=started,
     )
-    response = to_batch_response(outcome)
+    rendered = _render(to_batch_response(outcome))
     commit(session)
     _observe(metrics, outcome, "batch")
-    return response
+    return rendered
 
 
 def _filters(

@@ -2,7 +2,8 @@
 
 Flow of a request: resolve the model selection in the registry (an alias is followed on every
 request: hot reload), validate and complete the windows (uniform ``t`` -> ``dt``; missing
-derivatives by ``hpinn.physics.differentiate``, the library's central differences), apply the
+derivatives by ``hpinn.physics.differentiate``, the library's central differences, batched over
+windows of one length and dt), apply the
 material overrides, run ONE ``Predictor.predict`` call for all windows, compute residuals
 (``hpinn.evaluate.metrics.channel_metrics``) and drive-limit flags, and add the run and its
 window rows to the session. The caller commits before it returns the response, so a stored run
@@ -14,7 +15,9 @@ Storage of a window: one safetensors blob (float64 arrays, see ``app.predictions
 from __future__ import annotations
 
 import base64
+import json
 import re
+import struct
 import time
 import uuid
 from collections.abc import Sequence
@@ -26,8 +29,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 from safetensors.numpy import load as st_load
-from safetensors.numpy import save as st_save
-from sqlalchemy import Select, exists, func, select
+from sqlalchemy import Select, exists, func, insert, select
 from sqlalchemy.orm import Session, aliased
 
 from app.core.errors import FieldError, InvalidInput, NotFound
@@ -61,6 +63,7 @@ __all__ = [
     "PredictionOutcome",
     "RunFilter",
     "decode_arrays",
+    "encode_arrays",
     "get_run",
     "list_runs",
     "model_ref",
@@ -145,16 +148,33 @@ def _prepare(window: WindowIn, *, prefix: str, settings: Settings) -> _Prepared:
             "pile surface and is 0 out of the pile",
         )
     dt = _sampling_interval(window, prefix=prefix)
-    for target, source, order in (
-        ("psi_dot", "psi", 1),
-        ("r_dot", "r", 1),
-        ("psi_ddot", "psi", 2),
-        ("r_ddot", "r", 2),
-    ):
-        if target not in arrays:
-            x = torch.from_numpy(arrays[source])
-            arrays[target] = differentiate(x, dt, dim=-1, order=order).numpy().astype(np.float64)
     return _Prepared(arrays=arrays, measured=measured, dt=dt, window=window)
+
+
+_DERIVATIVES = (
+    ("psi_dot", "psi", 1),
+    ("r_dot", "r", 1),
+    ("psi_ddot", "psi", 2),
+    ("r_ddot", "r", 2),
+)
+
+
+def _complete_derivatives(prepared: Sequence[_Prepared]) -> None:
+    """Fill the derivatives a request left out (``hpinn.physics.differentiate``, the library's
+    central differences), with one batched call per (length, dt, derivative) group of windows
+    instead of one call per window."""
+    groups: dict[tuple[int, float, str], list[int]] = {}
+    for i, p in enumerate(prepared):
+        for target, _, _ in _DERIVATIVES:
+            if target not in p.arrays:
+                groups.setdefault((p.arrays["psi"].shape[0], p.dt, target), []).append(i)
+    spec = {target: (source, order) for target, source, order in _DERIVATIVES}
+    for (_, dt, target), members in groups.items():
+        source, order = spec[target]
+        x = torch.from_numpy(np.stack([prepared[i].arrays[source] for i in members]))
+        d = differentiate(x, dt, dim=-1, order=order).numpy()
+        for row, i in enumerate(members):
+            prepared[i].arrays[target] = np.ascontiguousarray(d[row], dtype=np.float64)
 
 
 def _check_geometry(arrays: dict[str, FloatArray], *, prefix: str) -> None:
@@ -289,19 +309,28 @@ def _check(values: FloatArray, limit: float | None) -> DriveLimitCheck | None:
     )
 
 
-def _hoist_speed(arrays: dict[str, FloatArray], shovel: ShovelConfig) -> FloatArray:
-    """Rope pay-out rate d|S − P_b|/dt = −e·(ṙ u + r ψ̇ n) (m/s), P_b = r u (DESIGN §2)."""
-    psi = torch.from_numpy(arrays["psi"])
-    r = torch.from_numpy(arrays["r"])
+def _hoist_speeds(prepared: Sequence[_Prepared], shovel: ShovelConfig) -> list[FloatArray]:
+    """Rope pay-out rate d|S − P_b|/dt = −e·(ṙ u + r ψ̇ n) (m/s), P_b = r u (DESIGN §2), of
+    every window, computed in one call on the concatenated samples."""
+
+    def flat(name: str) -> torch.Tensor:
+        return torch.from_numpy(np.concatenate([p.arrays[name] for p in prepared]))
+
+    psi, r = flat("psi"), flat("r")
     e = rope_direction(psi, r, shovel.sheave_x, shovel.sheave_y)
-    velocity = torch.from_numpy(arrays["r_dot"])[:, None] * handle_direction(psi) + (
-        r * torch.from_numpy(arrays["psi_dot"])
-    )[:, None] * handle_normal(psi)
-    return (-(e * velocity).sum(-1)).numpy()
+    velocity = flat("r_dot")[:, None] * handle_direction(psi) + (r * flat("psi_dot"))[
+        :, None
+    ] * handle_normal(psi)
+    speed = (-(e * velocity).sum(-1)).numpy()
+    bounds = np.cumsum([p.arrays["psi"].shape[0] for p in prepared])[:-1]
+    return np.split(speed, bounds)
 
 
 def _drive_limits(
-    pred: WindowPrediction, arrays: dict[str, FloatArray], shovel: ShovelConfig | None
+    pred: WindowPrediction,
+    arrays: dict[str, FloatArray],
+    shovel: ShovelConfig | None,
+    hoist_speed: FloatArray | None,
 ) -> DriveLimits | None:
     if shovel is None:
         return None
@@ -311,8 +340,8 @@ def _drive_limits(
         "crowd_speed": _check(arrays["r_dot"], shovel.crowd_speed_max),
         "crowd_accel": _check(arrays["r_ddot"], shovel.crowd_accel_max),
     }
-    if shovel.hoist_speed_max is not None:
-        candidates["hoist_speed"] = _check(_hoist_speed(arrays, shovel), shovel.hoist_speed_max)
+    if shovel.hoist_speed_max is not None and hoist_speed is not None:
+        candidates["hoist_speed"] = _check(hoist_speed, shovel.hoist_speed_max)
     checks = {k: v for k, v in candidates.items() if v is not None}
     if not checks:
         return None
@@ -336,7 +365,31 @@ def _encode(prepared: _Prepared, pred: WindowPrediction) -> bytes:
         value = getattr(pred, name)
         if value is not None:
             tensors["out_" + name] = np.ascontiguousarray(value, dtype=np.float64)
-    return st_save(tensors)
+    return encode_arrays(tensors)
+
+
+def encode_arrays(arrays: dict[str, FloatArray]) -> bytes:
+    """1-D float64 arrays as a safetensors blob, byte for byte what ``safetensors.numpy.save``
+    writes for them (tensors ordered by name, header padded with spaces to 8 bytes), without
+    its per-tensor dtype introspection (~0.1 ms per window, a tenth of a 1024-window batch).
+    Read back with :func:`decode_arrays`."""
+    header: dict[str, dict[str, Any]] = {}
+    chunks: list[bytes] = []
+    offset = 0
+    for name in sorted(arrays):
+        data = np.ascontiguousarray(arrays[name], dtype="<f8")
+        if data.ndim != 1:
+            raise ValueError(f"encode_arrays: {name} must be 1-D, got shape {data.shape}")
+        header[name] = {
+            "dtype": "F64",
+            "shape": [int(data.shape[0])],
+            "data_offsets": [offset, offset + data.nbytes],
+        }
+        chunks.append(data.tobytes())
+        offset += data.nbytes
+    encoded = json.dumps(header, separators=(",", ":")).encode()
+    encoded += b" " * (-len(encoded) % 8)
+    return struct.pack("<Q", len(encoded)) + encoded + b"".join(chunks)
 
 
 def decode_arrays(blob: bytes) -> dict[str, FloatArray]:
@@ -380,6 +433,7 @@ def predict(
         _prepare(w, prefix=f"windows[{i}]." if batch else "", settings=settings)
         for i, w in enumerate(windows)
     ]
+    _complete_derivatives(prepared)
     inputs = [
         WindowInput(
             psi=p.arrays["psi"],
@@ -413,23 +467,26 @@ def predict(
         _check_outputs(pred, index=i, batch=batch)
 
     shovel = _shovel(version)
+    speeds: Sequence[FloatArray | None] = [None] * len(prepared)
+    if shovel is not None and shovel.hoist_speed_max is not None:
+        speeds = _hoist_speeds(prepared, shovel)
     run_id = str(uuid.uuid4())
     results: list[WindowResult] = []
-    rows: list[PredictionWindow] = []
-    for i, (p, pred) in enumerate(zip(prepared, predictions, strict=True)):
+    rows: list[dict[str, Any]] = []
+    for i, (p, pred, speed) in enumerate(zip(prepared, predictions, speeds, strict=True)):
         result = window_result(
             index=i,
             window=p.window,
             dt=p.dt,
             outputs=pred,
             residuals=_residuals(pred, p.measured),
-            limits=_drive_limits(pred, p.arrays, shovel),
+            limits=_drive_limits(pred, p.arrays, shovel, speed),
         )
         results.append(result)
         hoist = result.residuals.hoist_force if result.residuals else None
         crowd = result.residuals.crowd_force if result.residuals else None
         rows.append(
-            PredictionWindow(
+            dict(
                 run_id=run_id,
                 position=i,
                 shovel_id=p.window.shovel_id,
@@ -467,8 +524,8 @@ def predict(
     )
     session.add(run)
     session.flush()
-    session.add_all(rows)
-    session.flush()
+    # one executemany (not one ORM object and INSERT per window): a 1024-window batch stays fast
+    session.execute(insert(PredictionWindow), rows)
     ref = ModelRef(
         name=version.model.name, version=version.version, sha256=version.sha256, kind=version.kind
     )

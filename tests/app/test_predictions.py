@@ -128,6 +128,38 @@ def test_given_derivatives_are_used_not_recomputed(
     assert max(plain["kinetic_energy"]) > 1.0
 
 
+def test_window_history_starts_at_the_first_sample_of_the_window(
+    client: TestClient, predict_headers: dict[str, str]
+) -> None:
+    """docs/service.md, "Windows that do not start at the cycle's start": the model is causal
+    and its history (LSTM state, loaded mass) starts empty at the window's first sample."""
+    full = window(60)
+    full_dt = 0.1
+    for name, source, order in (("psi_dot", "psi", 1), ("r_dot", "r", 1)):
+        x = __import__("torch").tensor(full[source], dtype=__import__("torch").float64)
+        full[name] = differentiate(x, full_dt, dim=-1, order=order).tolist()
+    full["psi_ddot"] = [0.0] * 60
+    full["r_ddot"] = [0.0] * 60
+
+    def cut(start: int, stop: int) -> dict[str, Any]:
+        return {k: (v[start:stop] if isinstance(v, list) else v) for k, v in full.items()}
+
+    whole = client.post("/v1/predictions", json=full, headers=predict_headers).json()
+    prefix = client.post("/v1/predictions", json=cut(0, 30), headers=predict_headers).json()
+    middle = client.post("/v1/predictions", json=cut(30, 60), headers=predict_headers).json()
+    # a window from the cycle's start is the cycle's prediction, up to the last two samples
+    # (the loaded mass's time derivative is one-sided at a window's end)
+    assert prefix["hoist_force"][:-2] == pytest.approx(whole["hoist_force"][:28], rel=1e-5)
+    assert prefix["loaded_mass"] == pytest.approx(whole["loaded_mass"][:30], rel=1e-6)
+    # a window from the middle starts with the loaded mass of a cycle's first sample ...
+    assert middle["loaded_mass"][0] == pytest.approx(whole["loaded_mass"][0], rel=1e-6)
+    assert middle["loaded_mass"][0] != pytest.approx(whole["loaded_mass"][30], rel=1e-3)
+    # ... so its loads differ from the same samples predicted inside the whole cycle (by
+    # little for this untrained test model, by the load's weight for a trained one)
+    gap = np.abs(np.asarray(middle["hoist_force"]) - np.asarray(whole["hoist_force"][30:]))
+    assert gap.max() > 0.0
+
+
 def test_uniform_times_equal_dt(client: TestClient, predict_headers: dict[str, str]) -> None:
     base = window(30, dt=0.2)
     by_t = dict(base)
@@ -450,3 +482,22 @@ def test_summary_counts_latency_and_residuals_by_version(
     assert hoist["windows"] == 3
     assert hoist["rmse_mean"] == pytest.approx(500.0, rel=1e-4)
     assert version["residuals"]["crowd_force"]["windows"] == 0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_stored_window_blob_is_exactly_safetensors(seed: int) -> None:
+    from safetensors.numpy import save
+
+    from app.predictions.service import decode_arrays, encode_arrays
+
+    rng = np.random.default_rng(seed)
+    names = ["psi", "r", "depth", "out_hoist_force", "measured_crowd_force", "r_ddot"]
+    arrays = {n: rng.standard_normal(int(rng.integers(3, 50))) for n in names[: 2 + seed * 2]}
+    blob = encode_arrays(arrays)
+    assert blob == save(arrays)
+    back = decode_arrays(blob)
+    assert set(back) == set(arrays)
+    for name, value in arrays.items():
+        assert np.array_equal(back[name], value)
+    with pytest.raises(ValueError, match="1-D"):
+        encode_arrays({"psi": np.zeros((2, 3))})

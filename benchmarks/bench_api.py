@@ -1,0 +1,386 @@
+"""Latency and throughput of the prediction service beside the in-process model time.
+
+For one 120-step window (``POST /v1/predictions``) and for batches of 256 and 1024 such windows
+(``POST /v1/predictions:batch``) it prints p50/p99 wall time per request and windows per second,
+next to ``hpinn.inference.Predictor.predict`` on the same inputs in this process (the model
+alone: validation, derivatives, one forward pass). The ratio service / model is the service's
+overhead, printed as the ratio of the medians and as the median of the ratios of alternating
+service and model calls (robust to other load on a shared machine). The overhead is JSON
+parsing and validation, the API-key lookup, derivatives, residuals and drive-limit flags,
+storing the run (inputs and outputs) in the database, and JSON encoding. Two columns come
+from the responses: "model in service" (``model_ms``, the model call inside the service) and
+"handler" (``latency_ms``, from the route's start to the stored run, before JSON encoding);
+the rest of the service time is reading and parsing the request body and writing the response.
+
+Transports (``--transport``):
+
+* ``asgi``: the app in this process through Starlette's TestClient (no sockets);
+* ``http``: ``hpinn serve`` (uvicorn) in a child process, called over loopback HTTP with a
+  keep-alive ``httpx.Client`` — what a client on the same host sees.
+
+The windows are whole simulated WK-55 dig cycles of ``--steps`` samples (psi, r, depth, dt;
+no derivatives, so the service differentiates them). The checkpoint is the shipped default
+when present, else an untrained HPINN of the default architecture built here (the same
+arithmetic as a trained one of that architecture); the printout says which. The service runs
+on a temporary SQLite database with authentication on and no job executor.
+
+    OMP_NUM_THREADS=2 .venv/bin/python benchmarks/bench_api.py [--transport both]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import torch
+
+from hpinn.checkpoint import default_checkpoint_path
+from hpinn.inference import Predictor, WindowInput
+
+ROOT = Path(__file__).resolve().parents[1]
+BOOTSTRAP_KEY = "hpinn_benchkey_" + "b" * 40
+
+
+@dataclass(frozen=True)
+class Case:
+    label: str
+    path: str
+    windows: int
+    repeats: int
+
+
+@dataclass(frozen=True)
+class Timing:
+    p50_ms: float
+    p99_ms: float
+
+    @classmethod
+    def of(cls, seconds: list[float]) -> Timing:
+        ordered = sorted(seconds)
+        p99 = ordered[min(len(ordered) - 1, round(0.99 * (len(ordered) - 1)))]
+        return cls(statistics.median(ordered) * 1e3, p99 * 1e3)
+
+
+def _build_checkpoint(target: Path) -> Path:
+    """An untrained HPINN of the default architecture (HPINNConfig()) for the WK-55 shovel."""
+    from hpinn.checkpoint import save_checkpoint
+    from hpinn.models import HPINNConfig, Normalisation, build_model, model_config_dict
+    from hpinn.physics.config import load_material, load_shovel
+
+    shovel, material = load_shovel("wk55"), load_material("ore")
+    norm = Normalisation(  # orders of magnitude of a WK-55 cycle; timing does not depend on them
+        input_mean=(0.5, 10.0, 0.1, 0.2, 0.0, 0.0, 1.0),
+        input_scale=(0.3, 1.5, 0.1, 0.2, 0.1, 0.1, 1.0),
+        force_mean=(1.0e6, 4.0e5),
+        force_scale=(3.0e5, 2.0e5),
+        generalized_scale=(5.0e6, 3.0e5),
+        power_scale=1.0e6,
+        resistance_scale=2.0e5,
+        mass_scale=(1.0e7, 2.0e5),
+    )
+    torch.manual_seed(0)
+    model = build_model("hpinn", HPINNConfig().to_dict(), shovel, material, norm)
+    save_checkpoint(
+        model,
+        target,
+        kind="hpinn",
+        name="bench-hpinn",
+        version="untrained",
+        architecture=model_config_dict(model),
+        normalisation=norm.to_dict(),
+        shovel=shovel,
+        material=material,
+        data_fingerprint="0" * 64,
+        metrics={},
+        training={"note": "untrained, built by benchmarks/bench_api.py"},
+    )
+    return target
+
+
+def _checkpoint(arg: Path | None, work: Path) -> tuple[Path, str]:
+    if arg is not None:
+        return arg, f"{arg} (given)"
+    shipped = default_checkpoint_path()
+    if shipped.is_dir():
+        return shipped, f"{shipped} (the shipped default)"
+    built = _build_checkpoint(work / "bench-hpinn")
+    return built, "untrained HPINN, default architecture, built here (no shipped checkpoint)"
+
+
+def _cycles(steps: int, n: int) -> list[dict[str, Any]]:
+    """``n`` window bodies: whole simulated WK-55 cycles of ``steps`` samples."""
+    from hpinn.physics.config import load_material, load_shovel
+    from hpinn.simulate.simulator import SimulationConfig, simulate
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        config = SimulationConfig(
+            shovel=load_shovel("wk55"),
+            material=load_material("ore"),
+            n_cycles=32,
+            seed=7,
+            duration=steps * 0.1 - 0.1,
+        )
+        ds = simulate(config).dataset
+    cycles = list(ds.cycles())
+    bodies = []
+    for i in range(n):
+        c = cycles[i % len(cycles)]
+        bodies.append(
+            {
+                "psi": np.asarray(c["psi"]).tolist(),
+                "r": np.asarray(c["r"]).tolist(),
+                "depth": np.asarray(c["depth"]).tolist(),
+                "dt": float(c.dt),
+                "shovel_id": "wk55-bench",
+                "cycle_id": f"c{i}",
+            }
+        )
+    assert all(len(b["psi"]) == steps for b in bodies), "simulated cycles have another length"
+    return bodies
+
+
+def _inputs(bodies: list[dict[str, Any]]) -> list[WindowInput]:
+    return [
+        WindowInput(
+            psi=np.asarray(b["psi"]), r=np.asarray(b["r"]), depth=np.asarray(b["depth"]), dt=b["dt"]
+        )
+        for b in bodies
+    ]
+
+
+def _payload(case: Case, bodies: list[dict[str, Any]]) -> bytes:
+    if case.path == "/v1/predictions":
+        return json.dumps(bodies[0]).encode()
+    return json.dumps({"windows": bodies[: case.windows]}).encode()
+
+
+Post = Callable[[str, bytes], httpx.Response]
+
+
+@dataclass(frozen=True)
+class Row:
+    case: Case
+    service: Timing
+    model: Timing
+    server_model_ms: float
+    handler_ms: float
+    paired_ratio: float | None
+    request_bytes: int
+    response_bytes: int
+
+
+def _model_seconds(case: Case, bodies: list[dict[str, Any]], predictor: Predictor) -> float:
+    t0 = time.perf_counter()
+    predictor.predict(_inputs(bodies[: case.windows]))
+    return time.perf_counter() - t0
+
+
+def _measure(
+    post: Post,
+    case: Case,
+    bodies: list[dict[str, Any]],
+    predictor: Predictor,
+    model_block: list[float] | None,
+) -> Row:
+    """Time ``case`` on the service (two warm-up calls first) and the same windows through the
+    in-process Predictor: alternating with the service calls when ``model_block`` is None
+    (same process: both see the same load), else ``model_block``, timed beforehand (a server in
+    another process: its idle OpenMP threads would slow calls made right after its own)."""
+    payload = _payload(case, bodies)
+    service: list[float] = []
+    model: list[float] = []
+    server_model_ms: list[float] = []
+    handler_ms: list[float] = []
+    response_bytes = 0
+    for i in range(case.repeats + 2):
+        t0 = time.perf_counter()
+        resp = post(case.path, payload)
+        elapsed = time.perf_counter() - t0
+        if resp.status_code != 200:
+            raise SystemExit(f"{case.label}: HTTP {resp.status_code}: {resp.text[:500]}")
+        own = _model_seconds(case, bodies, predictor) if model_block is None else None
+        if i >= 2:
+            service.append(elapsed)
+            if own is not None:
+                model.append(own)
+            out = resp.json()
+            server_model_ms.append(float(out["model_ms"]))
+            handler_ms.append(float(out["latency_ms"]))
+            response_bytes = len(resp.content)
+    paired = None
+    if model_block is None:
+        paired = statistics.median(a / b for a, b in zip(service, model, strict=True))
+    return Row(
+        case=case,
+        service=Timing.of(service),
+        model=Timing.of(model if model_block is None else model_block),
+        server_model_ms=statistics.median(server_model_ms),
+        handler_ms=statistics.median(handler_ms),
+        paired_ratio=paired,
+        request_bytes=len(payload),
+        response_bytes=response_bytes,
+    )
+
+
+def _settings_env(data_dir: Path, checkpoint: Path) -> dict[str, str]:
+    return {
+        "HPINN_DATA_DIR": str(data_dir),
+        "HPINN_DEFAULT_CHECKPOINT": str(checkpoint),
+        "HPINN_BOOTSTRAP_ADMIN_KEY": BOOTSTRAP_KEY,
+        "HPINN_JOB_EXECUTOR": "worker",  # no job thread in the API process
+        "HPINN_LOG_LEVEL": "warning",
+        "HPINN_MAX_BODY_BYTES": str(64 * 1024 * 1024),
+    }
+
+
+def _run_asgi(
+    cases: list[Case], bodies: list[dict[str, Any]], env: dict[str, str], predictor: Predictor
+) -> list[Row]:
+    from fastapi.testclient import TestClient
+
+    from app.core.settings import Settings
+    from app.main import create_app
+
+    fields = {k.removeprefix("HPINN_").lower(): v for k, v in env.items()}
+    settings = Settings.model_validate(fields)
+    headers = {"Authorization": f"Bearer {BOOTSTRAP_KEY}", "content-type": "application/json"}
+    with (
+        warnings.catch_warnings(),
+        TestClient(create_app(settings)) as client,
+    ):
+        warnings.simplefilter("ignore")
+
+        def post(path: str, payload: bytes) -> httpx.Response:
+            return client.post(path, content=payload, headers=headers)
+
+        return [_measure(post, case, bodies, predictor, None) for case in cases]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _run_http(
+    cases: list[Case], bodies: list[dict[str, Any]], env: dict[str, str], predictor: Predictor
+) -> list[Row]:
+    blocks = {  # before the server exists (see _measure)
+        case.label: [_model_seconds(case, bodies, predictor) for _ in range(case.repeats + 2)][2:]
+        for case in cases
+    }
+    port = _free_port()
+    child_env = {**os.environ, **env, "HPINN_PORT": str(port), "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "serve"],
+        env=child_env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            if proc.poll() is not None:
+                raise SystemExit(f"hpinn serve exited: {proc.stderr.read() if proc.stderr else ''}")
+            try:
+                if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if time.monotonic() > deadline:
+                raise SystemExit("hpinn serve did not become ready in 120 s")
+            time.sleep(0.3)
+        headers = {"Authorization": f"Bearer {BOOTSTRAP_KEY}", "content-type": "application/json"}
+        with httpx.Client(base_url=base, headers=headers, timeout=300) as client:
+
+            def post(path: str, payload: bytes) -> httpx.Response:
+                return client.post(path, content=payload)
+
+            return [_measure(post, case, bodies, predictor, blocks[case.label]) for case in cases]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=60)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    parser.add_argument("--checkpoint", type=Path, default=None, help="default: shipped/built")
+    parser.add_argument("--transport", choices=("asgi", "http", "both"), default="both")
+    parser.add_argument("--steps", type=int, default=120, help="samples per window")
+    parser.add_argument("--repeats", type=int, default=200, help="single-window requests")
+    parser.add_argument("--batch-repeats", type=int, default=20, help="batch requests per size")
+    args = parser.parse_args()
+
+    cases = [
+        Case("single window", "/v1/predictions", 1, args.repeats),
+        Case("batch 256", "/v1/predictions:batch", 256, args.batch_repeats),
+        Case("batch 1024", "/v1/predictions:batch", 1024, max(5, args.batch_repeats // 2)),
+    ]
+    load_before = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory(prefix="hpinn-bench-") as tmp:
+        work = Path(tmp)
+        checkpoint, described = _checkpoint(args.checkpoint, work)
+        bodies = _cycles(args.steps, max(c.windows for c in cases))
+        predictor = Predictor.from_checkpoint(checkpoint)
+        predictor.warmup(steps=args.steps)
+        transports = ["asgi", "http"] if args.transport == "both" else [args.transport]
+        results: dict[str, list[Row]] = {}
+        for transport in transports:
+            env = _settings_env(work / f"data-{transport}", checkpoint)
+            run = _run_asgi if transport == "asgi" else _run_http
+            results[transport] = run(cases, bodies, env, predictor)
+        load_after = os.getloadavg()[0]
+
+    print(
+        f"# bench_api  {datetime.now(UTC):%Y-%m-%d %H:%M} UTC  {platform.machine()}, "
+        f"{os.cpu_count()} CPUs, torch {torch.__version__}, {torch.get_num_threads()} threads "
+        f"(OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')})"
+    )
+    print(f"# checkpoint: {described} ({predictor.kind})")
+    print(f"# windows: simulated WK-55 cycles of {args.steps} samples, derivatives not sent")
+    print(
+        f"# 1-min load average before the run {load_before:.2f}, at its end {load_after:.2f} "
+        "(other processes share the CPUs: figures are medians of alternating calls)"
+    )
+    print(
+        "| transport | request | windows | service p50 ms | service p99 ms | model p50 ms "
+        "| model p99 ms | overhead (p50/p50) | overhead (paired) | service windows/s "
+        "| model in service p50 ms | handler p50 ms | request MB | response MB |"
+    )
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for transport, rows in results.items():
+        for row in rows:
+            sv, m = row.service, row.model
+            paired = "-" if row.paired_ratio is None else f"{row.paired_ratio:.2f}"
+            print(
+                f"| {transport} | {row.case.label} | {row.case.windows} | {sv.p50_ms:.1f} "
+                f"| {sv.p99_ms:.1f} | {m.p50_ms:.1f} | {m.p99_ms:.1f} "
+                f"| {sv.p50_ms / m.p50_ms:.2f} | {paired} "
+                f"| {row.case.windows / sv.p50_ms * 1e3:.0f} "
+                f"| {row.server_model_ms:.1f} | {row.handler_ms:.1f} "
+                f"| {row.request_bytes / 1e6:.2f} "
+                f"| {row.response_bytes / 1e6:.2f} |"
+            )
+
+
+if __name__ == "__main__":
+    main()
