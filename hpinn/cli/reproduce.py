@@ -39,7 +39,7 @@ def reproduce_command(
         float | None,
         typer.Option(
             help="Motion-smoothing window (s) of the HPINN and the analytical method, the same "
-            "at every noise level (default 3.0; 0: off)."
+            "at every noise level (default 2.0; 0: off)."
         ),
     ] = None,
 ) -> None:

@@ -121,7 +121,7 @@ class StudyConfig:
     hpinn: dict[str, Any] = field(default_factory=dict)
     lstm: dict[str, Any] = field(default_factory=dict)
     analytical: dict[str, Any] = field(default_factory=dict)
-    motion_smoothing: float = 3.0
+    motion_smoothing: float = 2.0
     threads: int | None = None
 
     @classmethod

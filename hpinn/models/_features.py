@@ -7,7 +7,8 @@ from dataclasses import replace
 import torch
 from torch import Tensor
 
-from hpinn.physics.differentiate import differentiate, smooth
+from hpinn.physics.differentiate import differentiate
+from hpinn.physics.fusion import fuse_motion
 from hpinn.types import SequenceBatch
 
 __all__ = [
@@ -123,16 +124,17 @@ def smoothing_window(duration: float, dt: float, steps: int) -> int | None:
 
 
 def smooth_motion(batch: SequenceBatch, duration: float) -> SequenceBatch:
-    """The batch with q, q̇ and q̈ each Savitzky–Golay smoothed over ``duration`` seconds.
+    """The batch with its measured motion denoised over ``duration`` seconds.
 
     Measured joint positions, velocities and accelerations carry independent per-sample noise
     (DESIGN §4); the physics terms of a model (gravity torque, Coriolis, McKyes speed, the load's
-    swept volume) would pass that noise straight into the predicted forces. Each channel is
-    replaced by its local cubic least-squares fit (:func:`hpinn.physics.differentiate.smooth`),
-    exact on cubic motion. The window is a duration, so the smoothing is the same at any
-    sampling rate; each sequence gets :func:`smoothing_window` of its own Δt and length, so a
-    sequence's result never depends on the other sequences of the batch. Depth, forces and
-    latent channels are left as they are. Expects held padding (:func:`hold_padding`).
+    swept volume) would pass that noise straight into the predicted forces. q and q̇ are
+    replaced by their kinematically consistent least-squares fusion and q̈ by its cubic
+    Savitzky–Golay smoothing (:func:`hpinn.physics.fusion.fuse_motion`), whose window W is
+    ``duration`` seconds: the same at any sampling rate, and each sequence gets
+    :func:`smoothing_window` of its own Δt and length, so that a sequence's result never
+    depends on the other sequences of the batch. Depth, forces and latent channels are left
+    as they are. Expects held padding (:func:`hold_padding`).
     """
     if duration <= 0:
         return batch
@@ -142,8 +144,7 @@ def smooth_motion(batch: SequenceBatch, duration: float) -> SequenceBatch:
     q, qd, qdd = batch.q.clone(), batch.qd.clone(), batch.qdd.clone()
     for window in sorted({w for w in windows if w is not None}):
         rows = torch.tensor([i for i, w in enumerate(windows) if w == window], dtype=torch.long)
-        mask = batch.mask[rows]
-        for target, source in ((q, batch.q), (qd, batch.qd), (qdd, batch.qdd)):
-            target[rows] = smooth(source[rows], dim=1, window=window,
-                                  polyorder=SMOOTHING_POLYORDER, mask=mask)  # fmt: skip
+        fused = fuse_motion(batch.q[rows], batch.qd[rows], batch.qdd[rows], batch.dt[rows],
+                            window=window, mask=batch.mask[rows])  # fmt: skip
+        q[rows], qd[rows], qdd[rows] = fused.position, fused.velocity, fused.acceleration
     return replace(batch, q=q, qd=qd, qdd=qdd)

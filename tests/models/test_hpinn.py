@@ -38,16 +38,17 @@ def test_smoothing_window_is_a_duration_and_fits_the_sequence() -> None:
     assert smoothing_window(0.0, 0.1, 120) is None
 
 
-def test_smooth_motion_is_exact_on_cubic_motion_and_removes_noise(
+def test_smooth_motion_keeps_clean_motion_and_removes_noise(
     wk55: ShovelConfig, ore: MaterialConfig
 ) -> None:
     clean = _cubic_batch(make_cycles(wk55, ore, steps=80)).batch
-    torch.testing.assert_close(smooth_motion(clean, 2.0).q, clean.q, rtol=0, atol=1e-9)
+    # noise-free: within the central difference's O(Δt²) consistency error of the samples
+    torch.testing.assert_close(smooth_motion(clean, 2.0).q, clean.q, rtol=1e-5, atol=1e-5)
     g = torch.Generator().manual_seed(0)
     noisy = replace(clean, q=clean.q * (1 + 0.1 * (2 * torch.rand(clean.q.shape, generator=g) - 1)))
     raw_error = (noisy.q - clean.q).square().mean()
     smoothed_error = (smooth_motion(noisy, 2.0).q - clean.q).square().mean()
-    assert float(smoothed_error) < 0.2 * float(raw_error)
+    assert float(smoothed_error) < 0.05 * float(raw_error)
 
 
 def test_smooth_motion_of_a_sequence_does_not_depend_on_the_batch(

@@ -1,0 +1,244 @@
+"""Kinematically consistent estimate of a joint's motion from noisy q, q̇ and q̈ samples.
+
+A shovel's joint position, velocity and acceleration channels are measured (or logged)
+separately and each carries its own per-sample noise (DESIGN §4: x·(1 + ε), independently per
+sample and channel). Physics terms evaluated on the raw samples — gravity torque, inertia,
+Coriolis, the McKyes speed — pass that noise straight into predicted forces. The three
+channels are redundant: the velocity is the time derivative of the position. This module
+fuses them by weighted least squares (a discrete smoothing spline whose roughness penalty is
+the measured derivative itself):
+
+    x̂ = argmin_x Σ_i (x_i − x̃_i)²/σ₀² + Σ_i ((D₁x)_i − ẋ̃_i)²/σ₁² + Σ_i ((D₂x)_i − ẍ̃_i)²/σ₂²
+
+with x̃, ẋ̃, ẍ̃ the measured position (rad or m), velocity (per s) and acceleration (per s²),
+D₁, D₂ the second-order central-difference operators of :mod:`hpinn.physics.differentiate`
+(one-sided at the ends, 1/Δt and 1/Δt² included) and σ₀², σ₁², σ₂² the channels' noise
+variances. The minimiser solves the normal equations
+
+    (I/σ₀² + D₁ᵀD₁/σ₁² + D₂ᵀD₂/σ₂²) x̂ = x̃/σ₀² + D₁ᵀẋ̃/σ₁² + D₂ᵀẍ̃/σ₂²       (SPD, banded)
+
+and the fused velocity is D₁x̂. Differentiating twice amplifies what noise is left, so the
+fused acceleration is the measured one, Savitzky–Golay smoothed (:func:`smooth`).
+
+The variances are estimated from the data, per sequence and channel: the residual r = x̃ − S x̃
+of the cubic Savitzky–Golay smoother S of window W has variance σ²(1 − g_W) for white noise,
+g_W the smoother's centre gain (:func:`savgol_gain`), so σ̂² = mean(r²) / (1 − g_W). On
+noise-free data every σ̂² is tiny and x̂ stays on the samples. Reference: weighted least-squares
+fusion of redundant kinematic measurements, e.g. Crassidis & Junkins, *Optimal Estimation of
+Dynamic Systems* (2012), §1.2 and §5.4 (fixed-interval smoothing as one least-squares problem).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from hpinn.physics.differentiate import smooth
+
+__all__ = ["FusedMotion", "fuse_motion", "noise_variance", "savgol_gain"]
+
+
+class FusedMotion(NamedTuple):
+    """Fused motion, each ``(B, T, C)`` in the units of the inputs (x, x per s, x per s²)."""
+
+    position: Tensor
+    velocity: Tensor
+    acceleration: Tensor
+
+
+def savgol_gain(window: int, polyorder: int = 3) -> float:
+    """Centre gain g_W of the degree-p Savitzky–Golay smoother: its white-noise variance ratio.
+
+    Equals the centre weight of the smoothing stencil (the stencil is a projection row, so the
+    sum of its squares equals its centre weight); for p = 3 and W = 2h + 1 it is
+    3(3h² + 3h − 1) / ((2h − 1)(2h + 1)(2h + 3)).
+    """
+    from hpinn.physics.differentiate import _stencils
+
+    st = _stencils(0, window, polyorder)
+    return float(st.table[st.half, st.half])
+
+
+def noise_variance(x: Tensor, *, window: int, mask: Tensor | None = None) -> Tensor:
+    """σ̂² of white noise on ``x`` ``(B, T, C)`` along T, per sequence and channel ``(B, C)``.
+
+    σ̂² = mean over real samples of (x − S_W x)², divided by 1 − g_W (module docstring), with a
+    floor of (1e-12 · RMS(x))² so that noise-free series get a finite, tiny variance.
+    """
+    residual = x - smooth(x, dim=1, window=window, mask=mask)
+    if mask is None:
+        mask = torch.ones(x.shape[:2], dtype=torch.bool, device=x.device)
+    m = mask.unsqueeze(-1).to(x.dtype)
+    count = m.sum(dim=1).clamp(min=1)
+    mean_sq = (residual.square() * m).sum(dim=1) / count
+    power = (x.square() * m).sum(dim=1) / count
+    floor = (1e-12 * power.sqrt()).square() + torch.finfo(x.dtype).tiny
+    return torch.maximum(mean_sq / (1.0 - savgol_gain(window)), floor)
+
+
+#: Cap of the weight ratios σ₀²/σ_k²Δt^2k: a noise-free derivative channel would otherwise
+#: make the identity term vanish against DₖᵀDₖ (singular on constants), and the normal
+#: equations with it; at 1e12 they stay well-posed in float64 and x̂ is still D-consistent.
+MAX_RATIO = 1e12
+
+#: Half-bandwidth of the normal equations: D₂'s end rows span 4 samples, so D₂ᵀD₂ couples
+#: samples up to 3 apart (D₁ᵀD₁: 2).
+_BANDWIDTH = 3
+
+
+class _Operator(NamedTuple):
+    """A sparse difference operator for Δt = 1: row i is Σ_w coeffs[i, w] x[cols[i, w]]."""
+
+    coeffs: Tensor  # (T, W) float64
+    cols: Tensor  # (T, W) long
+
+    def apply(self, x: Tensor) -> Tensor:
+        """D x for rows ``(N, T)``."""
+        return (x[:, self.cols] * self.coeffs.to(x.dtype)).sum(dim=-1)
+
+    def transpose_apply(self, y: Tensor) -> Tensor:
+        """Dᵀ y for rows ``(N, T)``."""
+        contributions = (y.unsqueeze(-1) * self.coeffs.to(y.dtype)).reshape(y.shape[0], -1)
+        return torch.zeros_like(y).index_add_(1, self.cols.reshape(-1), contributions)
+
+    def gram_band(self, bandwidth: int) -> Tensor:
+        """Lower bands of DᵀD, ``(bandwidth + 1, T)``: ``band[k, j]`` = (DᵀD)[j + k, j]."""
+        steps, width = self.cols.shape
+        band = torch.zeros(bandwidth + 1, steps, dtype=torch.float64)
+        for w1 in range(width):
+            for w2 in range(width):
+                offset = self.cols[:, w1] - self.cols[:, w2]
+                keep = (offset >= 0) & (offset <= bandwidth)
+                value = self.coeffs[:, w1] * self.coeffs[:, w2]
+                band.index_put_((offset[keep], self.cols[keep, w2]), value[keep], accumulate=True)
+        return band
+
+
+@lru_cache(maxsize=64)
+def _operator(steps: int, order: int) -> _Operator:
+    """The plain central-difference operator of :func:`differentiate` (ends one-sided)."""
+    from hpinn.physics.differentiate import _stencils
+
+    st = _stencils(order, None, 3)
+    i = torch.arange(steps)
+    h = st.half
+    from_end = steps - 1 - i
+    row = torch.where(i < h, i, torch.where(from_end < h, 2 * h - from_end, torch.full_like(i, h)))
+    start = torch.where(
+        i < h, torch.zeros_like(i), torch.where(from_end < h, steps - st.end_width, i - h)
+    )
+    cols = (start.unsqueeze(1) + torch.arange(st.width)).clamp(max=steps - 1)
+    return _Operator(coeffs=st.table[row].clone(), cols=cols)
+
+
+def _banded_cholesky_solve(band: Tensor, rhs: Tensor) -> Tensor:
+    """Solve A x = rhs for SPD banded A given by its lower bands ``(N, p + 1, T)``; rhs ``(N, T)``.
+
+    Banded Cholesky A = L Lᵀ (Golub & Van Loan, *Matrix Computations*, Alg. 4.3.5), then the
+    two triangular solves, O(T p²) per system, vectorised over N.
+    """
+    _, width, steps = band.shape
+    p = width - 1
+    chol = torch.zeros_like(band)  # chol[:, k, j] = L[j + k, j]
+    for j in range(steps):
+        diag = band[:, 0, j].clone()
+        for k in range(1, min(p, j) + 1):
+            diag -= chol[:, k, j - k].square()
+        d = diag.sqrt()
+        chol[:, 0, j] = d
+        for i in range(1, min(p, steps - 1 - j) + 1):
+            val = band[:, i, j].clone()
+            for m in range(1, min(p - i, j) + 1):
+                val -= chol[:, i + m, j - m] * chol[:, m, j - m]
+            chol[:, i, j] = val / d
+    y = torch.zeros_like(rhs)
+    for j in range(steps):  # L y = rhs
+        acc = rhs[:, j].clone()
+        for k in range(1, min(p, j) + 1):
+            acc -= chol[:, k, j - k] * y[:, j - k]
+        y[:, j] = acc / chol[:, 0, j]
+    x = torch.zeros_like(rhs)
+    for j in range(steps - 1, -1, -1):  # Lᵀ x = y
+        acc = y[:, j].clone()
+        for k in range(1, min(p, steps - 1 - j) + 1):
+            acc -= chol[:, k, j] * x[:, j + k]
+        x[:, j] = acc / chol[:, 0, j]
+    return x
+
+
+def _solve(x: Tensor, v: Tensor, a: Tensor, ratios: tuple[Tensor, Tensor]) -> Tensor:
+    """x̂ of rows ``(N, L)`` in Δt = 1 form, with the variance ratios σ₀²/σ_k² ``(N,)``."""
+    steps = x.shape[1]
+    d1, d2 = _operator(steps, 1), _operator(steps, 2)
+    r1, r2 = (r.unsqueeze(-1) for r in ratios)
+    k1 = d1.gram_band(_BANDWIDTH).to(x.dtype)
+    k2 = d2.gram_band(_BANDWIDTH).to(x.dtype)
+    band = r1.unsqueeze(-1) * k1 + r2.unsqueeze(-1) * k2  # (N, p + 1, L)
+    band[:, 0] += 1.0
+    rhs = x + r1 * d1.transpose_apply(v) + r2 * d2.transpose_apply(a)
+    return _banded_cholesky_solve(band, rhs)
+
+
+def fuse_motion(
+    position: Tensor,
+    velocity: Tensor,
+    acceleration: Tensor,
+    dt: Tensor,
+    *,
+    window: int,
+    mask: Tensor | None = None,
+) -> FusedMotion:
+    """Least-squares fusion of measured position, velocity and acceleration (module docstring).
+
+    Args:
+        position: ``(B, T, C)`` measured x̃ (e.g. C = 2 for [ψ rad, r m]).
+        velocity: ``(B, T, C)`` measured ẋ̃ (per s).
+        acceleration: ``(B, T, C)`` measured ẍ̃ (per s²).
+        dt: ``(B,)`` sampling interval Δt of each sequence (s).
+        window: odd Savitzky–Golay window W (samples, ≥ 5) of the noise estimate and of the
+            acceleration smoother.
+        mask: optional ``(B, T)`` bool, True on each sequence's real prefix; padded samples
+            are returned unchanged.
+
+    Returns:
+        :class:`FusedMotion` (position x̂, velocity D₁x̂, smoothed acceleration).
+
+    Raises:
+        ValueError: a window the smoother rejects or a sequence shorter than the window.
+    """
+    b, steps, channels = position.shape
+    dtype = position.dtype
+    # float64 inside: the normal equations mix terms of very different size
+    position, velocity, acceleration = (t.double() for t in (position, velocity, acceleration))
+    acc = smooth(acceleration, dim=1, window=window, mask=mask)
+    var = [noise_variance(s, window=window, mask=mask) for s in (position, velocity, acceleration)]
+    lengths = (
+        mask.sum(dim=1) if mask is not None else torch.full((b,), steps, device=position.device)
+    )
+    pos_out, vel_out = position.clone(), velocity.clone()
+    for length in torch.unique(lengths).tolist():
+        rows = torch.nonzero(lengths == length).squeeze(1)
+        h = dt[rows].double().view(-1, 1, 1)  # (n, 1, 1)
+
+        def flat(t: Tensor, length: int = length) -> Tensor:  # (n, L, C) -> (n·C, L)
+            return t.permute(0, 2, 1).reshape(-1, length)
+
+        # Δt = 1 form: x stays, ẋ·Δt and ẍ·Δt² are per-sample differences.
+        x = flat(position[rows, :length])
+        v = flat(velocity[rows, :length] * h)
+        a = flat(acceleration[rows, :length] * h.square())
+        v0, v1, v2 = (w[rows].reshape(-1) for w in var)  # (n·C,), n-major like `flat`
+        step = h.view(-1, 1).expand(-1, channels).reshape(-1)
+        ratios = (
+            (v0 / (v1 * step.square())).clamp(max=MAX_RATIO),
+            (v0 / (v2 * step.pow(4))).clamp(max=MAX_RATIO),
+        )
+        fused = _solve(x, v, a, ratios)  # (n·C, L)
+        speed = _operator(length, 1).apply(fused)  # per-sample difference; divide by Δt below
+        shape = (rows.numel(), channels, length)
+        pos_out[rows, :length] = fused.view(shape).permute(0, 2, 1)
+        vel_out[rows, :length] = speed.view(shape).permute(0, 2, 1) / h
+    return FusedMotion(pos_out.to(dtype), vel_out.to(dtype), acc.to(dtype))
