@@ -95,9 +95,9 @@ def train_command(
     motion_smoothing: Annotated[
         float | None,
         typer.Option(
-            help="HPINN/analytical: Savitzky-Golay window (s) smoothing the measured psi, r "
-            "and their derivatives before the physics terms (0: off; default: model's own, 0). "
-            "The shipped checkpoint uses 2.0 for noisy sensor data."
+            help="HPINN/analytical: window (s) of the denoiser (least-squares fusion of psi, r "
+            "and their measured derivatives) applied before the physics terms (0: off; "
+            "default: the model's own, 0). The shipped checkpoint uses 2.0."
         ),
     ] = None,
     threads: Annotated[

@@ -60,7 +60,7 @@ class LoadModel(nn.Module, ABC):
 
     @property
     def motion_smoothing(self) -> float:
-        """Savitzky–Golay window (s) applied to q, q̇, q̈ before the physics (0: none)."""
+        """Window (s) of the motion denoiser applied to q, q̇, q̈ before the physics (0: none)."""
         return float(getattr(self.config, "motion_smoothing", 0.0))
 
     def prepared(self, batch: SequenceBatch) -> SequenceBatch:

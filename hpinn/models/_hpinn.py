@@ -63,9 +63,10 @@ class HPINNConfig:
             F_scale · gate(d) · net, the paper's direct form); see
             :class:`hpinn.models._normal.NormalResistanceNet`.
         gate_depth: d₀ of the F_n contact gate tanh(d/d₀), as a fraction of the dipper length.
-        motion_smoothing: Savitzky–Golay window (s) of the cubic smoother applied to the
-            measured ψ, r and their derivatives before every physics term (0: off); it keeps
-            the sensors' per-sample noise out of the gravity, inertia and McKyes terms
+        motion_smoothing: window (s) of the motion denoiser applied to the measured ψ, r and
+            their derivatives before every physics term (0: off): least-squares fusion of
+            q, q̇, q̈ (:func:`hpinn.physics.fusion.fuse_motion`); it keeps the sensors'
+            per-sample noise out of the gravity, inertia and McKyes terms
             (:func:`hpinn.models._features.smooth_motion`).
         learn_material: learn the McKyes material within bounds (else fixed from the data).
         material_bound: relative half-width of the learnable bounds (0.5: nominal ×[0.5, 1.5]).
