@@ -253,7 +253,9 @@ def _settings_env(data_dir: Path, checkpoint: Path) -> dict[str, str]:
 def _run_asgi(
     cases: list[Case], bodies: list[dict[str, Any]], env: dict[str, str], predictor: Predictor
 ) -> list[Row]:
-    from fastapi.testclient import TestClient
+    with warnings.catch_warnings():  # starlette's TestClient would prefer httpx2
+        warnings.simplefilter("ignore")
+        from fastapi.testclient import TestClient
 
     from app.core.settings import Settings
     from app.main import create_app

@@ -10,6 +10,7 @@ manifest, or nothing is stored (422, field ``checkpoint``).
 
 from __future__ import annotations
 
+import os
 import shutil
 import tarfile
 import tempfile
@@ -21,7 +22,7 @@ from fastapi import APIRouter, Form, UploadFile, status
 
 from app.core.db import commit
 from app.core.deps import AdminKeyDep, ModelCacheDep, PredictKeyDep, SessionDep, SettingsDep
-from app.core.errors import InvalidInput, PayloadTooLarge
+from app.core.errors import FieldError, InvalidInput, PayloadTooLarge
 from app.core.settings import Settings
 from app.registry import service
 from app.registry.models import ModelAlias, ModelVersion, RegisteredModel
@@ -181,21 +182,35 @@ def upload_version(
             _save(manifest, tmp / MANIFEST_FILE, settings.max_upload_bytes)
             _save(weights, tmp / WEIGHTS_FILE, settings.max_upload_bytes)
         alias_list = [a.strip() for a in (aliases or "").split(",") if a.strip()]
-        row = service.register_version(
-            session=session,
-            data_dir=settings.data_dir,
-            checkpoint_dir=checkpoint,
-            model_name=name,
-            version=version,
-            source="upload",
-            aliases=alias_list,
-            key_id=key.key_id,
-        )
+        try:
+            row = service.register_version(
+                session=session,
+                data_dir=settings.data_dir,
+                checkpoint_dir=checkpoint,
+                model_name=name,
+                version=version,
+                source="upload",
+                aliases=alias_list,
+                key_id=key.key_id,
+            )
+        except InvalidInput as exc:
+            raise _without_server_paths(exc, checkpoint) from exc
         out = version_out(row)
         commit(session)
         return out
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _without_server_paths(exc: InvalidInput, checkpoint: Path) -> InvalidInput:
+    """The error with the server's temporary upload paths cut out of its messages: the caller
+    reads ``model.safetensors does not match manifest.json: ...``."""
+
+    def clean(text: str) -> str:
+        return text.replace(f"{checkpoint}{os.sep}", "").replace(str(checkpoint), "upload")
+
+    errors = [FieldError(e.field, clean(e.message)) for e in exc.errors]
+    return InvalidInput(exc.field, clean(exc.detail), errors=errors)
 
 
 @router.put(

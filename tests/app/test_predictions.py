@@ -447,6 +447,42 @@ def test_listing_filters_and_cursor_pagination(
     assert bad.status_code == 422 and _field(bad) == "cursor"
 
 
+def test_listing_by_time_range_and_model_version(
+    client: TestClient, predict_headers: dict[str, str]
+) -> None:
+    shovel = f"range-{np.random.default_rng().integers(1 << 30)}"
+    outs = [
+        client.post(
+            "/v1/predictions", json=window(10, shovel_id=shovel), headers=predict_headers
+        ).json()
+        for _ in range(5)
+    ]
+    ids = [o["id"] for o in outs]
+    middle = outs[2]["created_at"]
+
+    def listed(**params: str) -> list[str]:
+        page = client.get(
+            "/v1/predictions", params={"shovel_id": shovel, **params}, headers=predict_headers
+        ).json()
+        return [item["id"] for item in page["items"]]
+
+    assert listed(created_after=middle) == ids[:1:-1]  # newest first, the bound included
+    assert listed(created_before=middle) == ids[1::-1]  # the bound excluded
+    assert listed(created_after=outs[1]["created_at"], created_before=outs[4]["created_at"]) == [
+        ids[3],
+        ids[2],
+        ids[1],
+    ]
+    version = outs[0]["model"]["version"]
+    assert listed(model_name="test-hpinn", model_version=version) == ids[::-1]
+    summary = client.get(
+        "/v1/predictions/summary",
+        params={"shovel_id": shovel, "created_after": middle},
+        headers=predict_headers,
+    ).json()
+    assert summary["runs"] == 3 and summary["by_model_version"][0]["model_version"] == version
+
+
 def test_unknown_prediction_is_404(client: TestClient, predict_headers: dict[str, str]) -> None:
     resp = client.get("/v1/predictions/does-not-exist", headers=predict_headers)
     assert resp.status_code == 404

@@ -150,6 +150,9 @@ def test_sha256_mismatch_is_rejected_and_nothing_is_stored(
     problem = resp.json()
     assert problem["errors"][0]["field"] == "checkpoint"
     assert "sha256" in problem["detail"]
+    # named by the uploaded files, not by the server's temporary paths
+    assert problem["detail"].startswith("model.safetensors does not match manifest.json")
+    assert str(settings.data_dir) not in resp.text
     assert client.get(f"/v1/models/{name}/versions", headers=admin_headers).status_code == 404
     assert not (settings.data_dir / "models" / name).exists()
 
