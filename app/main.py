@@ -8,7 +8,9 @@ uvicorn or by ``TestClient`` as a context manager) then, in order:
    (``HPINN_BOOTSTRAP_ADMIN_KEY`` or a random one) and prints it once;
 3. registers the default checkpoint (``HPINN_DEFAULT_CHECKPOINT``, by default the shipped model)
    unless a version with the same weights is registered, and points the default alias
-   (production) at it when the model has no such alias yet (a moved alias is never overridden);
+   (production) at it when the model has no such alias yet, or when the alias still points at
+   an earlier default checkpoint placed there by a start-up (a new package's model takes over);
+   an alias moved through the API is never overridden;
 4. loads and warms the default model (``/readyz`` turns ready);
 5. with ``HPINN_JOB_EXECUTOR=local``, recovers jobs interrupted by a previous stop and starts
    the in-process job runtime (stopped again at shutdown).
@@ -22,6 +24,7 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 
 from fastapi import FastAPI
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 import hpinn
@@ -34,7 +37,7 @@ from app.core.settings import Settings
 from app.core.state import AppState
 from app.keys.service import count_keys, create_key
 from app.registry import service as registry
-from app.registry.models import ModelVersion
+from app.registry.models import AliasEvent, ModelAlias, ModelVersion
 from app.registry.runtime import ModelCache
 from hpinn.checkpoint import CheckpointError, default_checkpoint_path, read_manifest
 
@@ -98,11 +101,36 @@ def _register_default(state: AppState, checkpoint: Path) -> str:
             )
             _log.info("registered the default checkpoint as %s:%s", name, label)
         model = registry.get_model(session=session, name=name)
-        if not any(a.alias == settings.default_alias for a in model.aliases):
+        current = next((a for a in model.aliases if a.alias == settings.default_alias), None)
+        if current is None or (
+            current.version_id != existing.id and _set_by_start_up(session, current)
+        ):
+            if current is not None:
+                _log.warning(
+                    "the default checkpoint changed: moving %s:%s from version %s to %s",
+                    name,
+                    settings.default_alias,
+                    current.version.version,
+                    existing.version,
+                )
             registry.move_alias(
                 session=session, name=name, alias=settings.default_alias, version=existing.version
             )
     return name
+
+
+def _set_by_start_up(session: Session, alias: ModelAlias) -> bool:
+    """True when ``alias`` points at a version registered from a default checkpoint and its
+    last move was made by a start-up (no API key), so a new default checkpoint (an upgraded
+    package) may take it over; an alias someone moved through the API is left alone."""
+    if alias.version.source != "default":
+        return False
+    last = session.scalars(
+        select(AliasEvent)
+        .where(AliasEvent.model_id == alias.model_id, AliasEvent.alias == alias.alias)
+        .order_by(AliasEvent.id.desc())
+    ).first()
+    return last is None or last.key_id is None
 
 
 def _versions_or_empty(session: Session, name: str) -> list[ModelVersion]:

@@ -192,3 +192,34 @@ def test_oversized_upload_is_413(
     small = make_client(settings.model_copy(update={"max_upload_bytes": 4096}))
     resp = _upload(small, admin_headers, checkpoint, _unique())
     assert resp.status_code == 413
+
+
+def test_a_new_default_checkpoint_takes_over_production_unless_someone_moved_it(
+    make_client: Any, tmp_path: Path, checkpoint: Path, other_checkpoint: Path
+) -> None:
+    key = "hpinn_abcdef01_" + "k" * 32
+    headers = {"Authorization": f"Bearer {key}"}
+    base = Settings(
+        data_dir=tmp_path,
+        default_checkpoint=checkpoint,
+        bootstrap_admin_key=key,
+        job_executor="worker",
+        _env_file=None,  # type: ignore[call-arg]
+    )
+
+    def production(client: TestClient) -> str:
+        aliases = client.get("/v1/models/test-hpinn/aliases", headers=headers).json()
+        return str(next(a["version"] for a in aliases if a["alias"] == "production"))
+
+    assert production(make_client(base)) == "1"
+    # an upgraded package ships new weights: production follows the new default ...
+    upgraded = base.model_copy(update={"default_checkpoint": other_checkpoint})
+    assert production(make_client(upgraded)) == "2"
+    # ... but once an operator moved the alias, a start-up never moves it again
+    c = make_client(upgraded)
+    moved = c.put(
+        "/v1/models/test-hpinn/aliases/production", json={"version": "1"}, headers=headers
+    )
+    assert moved.status_code == 200
+    assert production(make_client(upgraded)) == "1"
+    assert production(make_client(base)) == "1"
