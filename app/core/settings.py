@@ -92,8 +92,9 @@ class Settings(BaseSettings):
     )
     default_checkpoint: Path | None = Field(
         default_factory=shipped_default_checkpoint,
-        description="Checkpoint registered at start-up and aliased production when its model "
-        "has no production alias yet; empty disables. Default: the shipped model.",
+        description="Checkpoint registered at start-up and given the default alias when its "
+        "model has none yet, or still has an earlier default placed by a start-up; empty "
+        "disables. Default: the shipped model when the package carries it.",
     )
     default_model_name: str | None = Field(
         default=None,
