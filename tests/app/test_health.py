@@ -61,6 +61,12 @@ def test_openapi_documents_the_api(client: TestClient) -> None:
         "/readyz",
     ):
         assert path in spec["paths"], path
+    for path, schema in (
+        ("/v1/predictions", "PredictionOut"),
+        ("/v1/predictions:batch", "BatchPredictionOut"),
+    ):  # the routes return pre-rendered JSON; the documented schema must stay
+        ok = spec["paths"][path]["post"]["responses"]["200"]["content"]["application/json"]
+        assert ok["schema"] == {"$ref": f"#/components/schemas/{schema}"}
     assert client.get("/docs").status_code == 200
 
 
