@@ -25,6 +25,9 @@ arithmetic as a trained one of that architecture); the printout says which. The 
 on a temporary SQLite database with authentication on and no job executor.
 
     OMP_NUM_THREADS=2 .venv/bin/python benchmarks/bench_api.py [--transport both]
+
+``--offsets DATASET --checkpoint DIR`` prints instead the window-offset table of
+docs/service.md (what a window that starts inside a dig cycle costs a trained model).
 """
 
 from __future__ import annotations
@@ -323,6 +326,55 @@ def _run_http(
         proc.wait(timeout=60)
 
 
+def offset_study(checkpoint: Path, dataset: Path, n_cycles: int = 100) -> None:
+    """Print what a window's start offset costs (docs/service.md, "Windows that do not start
+    at the cycle's start"): test cycles of ``dataset`` cut to windows from offset k to the
+    cycle's end (derivatives given), predicted alone and inside the whole cycle, against the
+    clean forces, and the loaded-mass estimate at each window's first sample."""
+    from hpinn.data import load_dataset
+
+    predictor = Predictor.from_checkpoint(checkpoint)
+    data = load_dataset(dataset)
+    ids = data.split.test if data.split is not None else tuple(c.cycle_id for c in data.cycles())
+    cycles = [data.cycle(c) for c in ids[:n_cycles]]
+    names = ("psi", "r", "depth", "psi_dot", "r_dot", "psi_ddot", "r_ddot")
+
+    def windows(k: int) -> list[WindowInput]:
+        return [WindowInput(dt=c.dt, **{n: np.asarray(c[n])[k:] for n in names}) for c in cycles]
+
+    def rms_kn(parts: list[Any]) -> float:
+        return float(np.sqrt(np.mean(np.concatenate(parts) ** 2))) / 1e3
+
+    whole = predictor.predict(windows(0))
+    print(f"# {checkpoint}, {len(cycles)} test cycles of {dataset}")
+    print("| window starts at | hoist RMSE window kN | hoist RMSE same samples in whole cycle kN "
+          "| crowd RMSE window / whole kN | loaded mass error at first sample t "
+          "| true loaded mass there t |")  # fmt: skip
+    print("|---:|---:|---:|---:|---:|---:|")
+    dt = cycles[0].dt
+    for seconds in (0, 2, 4, 6, 8):
+        k = round(seconds / dt)
+        part = predictor.predict(windows(k))
+        err: dict[str, list[Any]] = {"hw": [], "hf": [], "cw": [], "cf": []}
+        mass, true_mass = [], []
+        for c, p, w in zip(cycles, part, whole, strict=True):
+            hoist, crowd = (
+                np.asarray(c["hoist_force_clean"])[k:],
+                np.asarray(c["crowd_force_clean"])[k:],
+            )
+            err["hw"].append(p.hoist_force - hoist)
+            err["hf"].append(w.hoist_force[k:] - hoist)
+            err["cw"].append(p.crowd_force - crowd)
+            err["cf"].append(w.crowd_force[k:] - crowd)
+            if p.loaded_mass is not None:
+                mass.append(p.loaded_mass[0] - float(np.asarray(c["loaded_mass"])[k]))
+            true_mass.append(float(np.asarray(c["loaded_mass"])[k]))
+        m = f"{np.mean(mass) / 1e3:+.1f}" if mass else "-"
+        print(f"| {seconds} s | {rms_kn(err['hw']):.0f} | {rms_kn(err['hf']):.0f} "
+              f"| {rms_kn(err['cw']):.0f} / {rms_kn(err['cf']):.0f} | {m} "
+              f"| {np.mean(true_mass) / 1e3:.1f} |")  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--checkpoint", type=Path, default=None, help="default: shipped/built")
@@ -330,7 +382,20 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=120, help="samples per window")
     parser.add_argument("--repeats", type=int, default=200, help="single-window requests")
     parser.add_argument("--batch-repeats", type=int, default=20, help="batch requests per size")
+    parser.add_argument(
+        "--offsets",
+        type=Path,
+        default=None,
+        metavar="DATASET",
+        help="instead: the window-offset study of docs/service.md on DATASET's test cycles "
+        "(a simulated dataset with clean forces; needs a trained --checkpoint)",
+    )
     args = parser.parse_args()
+    if args.offsets is not None:
+        if args.checkpoint is None:
+            raise SystemExit("--offsets needs a trained --checkpoint")
+        offset_study(args.checkpoint, args.offsets)
+        return
 
     cases = [
         Case("single window", "/v1/predictions", 1, args.repeats),
