@@ -7,7 +7,10 @@ alone: validation, derivatives, one forward pass). The ratio service / model is 
 overhead, printed as the ratio of the medians and as the median of the ratios of alternating
 service and model calls (robust to other load on a shared machine). The overhead is JSON
 parsing and validation, the API-key lookup, derivatives, residuals and drive-limit flags,
-storing the run (inputs and outputs) in the database, and JSON encoding. Two columns come
+storing the run (inputs and outputs) in the database, and JSON encoding. "Overhead (in
+request)" is the median over requests of the request's wall time divided by the model time the
+same request reports (``model_ms``, measured inside the server): the one ratio that needs no
+second measurement, so it holds on a loaded machine and for both transports. Two columns come
 from the responses: "model in service" (``model_ms``, the model call inside the service) and
 "handler" (``latency_ms``, from the route's start to the stored run, before JSON encoding);
 the rest of the service time is reading and parsing the request body and writing the response.
@@ -185,6 +188,7 @@ class Row:
     server_model_ms: float
     handler_ms: float
     paired_ratio: float | None
+    in_request_ratio: float
     request_bytes: int
     response_bytes: int
 
@@ -237,6 +241,9 @@ def _measure(
         server_model_ms=statistics.median(server_model_ms),
         handler_ms=statistics.median(handler_ms),
         paired_ratio=paired,
+        in_request_ratio=statistics.median(
+            a / (m / 1e3) for a, m in zip(service, server_model_ms, strict=True)
+        ),
         request_bytes=len(payload),
         response_bytes=response_bytes,
     )
@@ -430,10 +437,11 @@ def main() -> None:
     )
     print(
         "| transport | request | windows | service p50 ms | service p99 ms | model p50 ms "
-        "| model p99 ms | overhead (p50/p50) | overhead (paired) | service windows/s "
+        "| model p99 ms | overhead (p50/p50) | overhead (paired) | overhead (in request) "
+        "| service windows/s "
         "| model in service p50 ms | handler p50 ms | request MB | response MB |"
     )
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for transport, rows in results.items():
         for row in rows:
             sv, m = row.service, row.model
@@ -441,7 +449,7 @@ def main() -> None:
             print(
                 f"| {transport} | {row.case.label} | {row.case.windows} | {sv.p50_ms:.1f} "
                 f"| {sv.p99_ms:.1f} | {m.p50_ms:.1f} | {m.p99_ms:.1f} "
-                f"| {sv.p50_ms / m.p50_ms:.2f} | {paired} "
+                f"| {sv.p50_ms / m.p50_ms:.2f} | {paired} | {row.in_request_ratio:.2f} "
                 f"| {row.case.windows / sv.p50_ms * 1e3:.0f} "
                 f"| {row.server_model_ms:.1f} | {row.handler_ms:.1f} "
                 f"| {row.request_bytes / 1e6:.2f} "
