@@ -391,27 +391,30 @@ def _comparison_table(
             )
     lines.append("")
     lines += [
-        "| ratio of RMSE | hoist | crowd | target |",
-        "|---|---:|---:|---|",
+        "| ratio of RMSE | hoist (noisy) | crowd (noisy) | hoist (clean) | crowd (clean) "
+        "| target |",
+        "|---|---:|---:|---:|---:|---|",
     ]
     for other, target in (("lstm", 0.75), ("analytical", 0.65)):
         row = []
-        for ch in ("hoist_force", "crowd_force"):
-            h, o = _metric(comp["hpinn"], ch), _metric(comp[other], ch)
-            r = h["rmse"] / o["rmse"] if h and o and o["rmse"] > 0 else float("nan")
-            ratios[f"hpinn_over_{other}_{ch}"] = r
-            row.append(f"{r:.3f}")
-        lines.append(f"| HPINN / {other} | {row[0]} | {row[1]} | ≤ {target} |")
+        for which in ("noisy", "clean"):
+            for ch in ("hoist_force", "crowd_force"):
+                h, o = _metric(comp["hpinn"], ch, which), _metric(comp[other], ch, which)
+                r = h["rmse"] / o["rmse"] if h and o and o["rmse"] > 0 else float("nan")
+                suffix = "" if which == "noisy" else "_clean"
+                ratios[f"hpinn_over_{other}_{ch}{suffix}"] = r
+                row.append(f"{r:.3f}")
+        lines.append(f"| HPINN / {other} | {' | '.join(row)} | ≤ {target} |")
     lines.append("")
     return lines, ratios
 
 
 def _sample_table(curve: dict[str, list[dict[str, Any]]]) -> list[str]:
     lines = [
-        "### Sample efficiency (test R² against the noisy targets)",
+        "### Sample efficiency (test R²: against the noisy targets / against the clean truth)",
         "",
-        "| training cycles | LSTM hoist | LSTM crowd | HPINN hoist | HPINN crowd |",
-        "|---:|---:|---:|---:|---:|",
+        "| training cycles | LSTM hoist | LSTM crowd | HPINN hoist | HPINN crowd | HPINN F_n |",
+        "|---:|---:|---:|---:|---:|---:|",
     ]
     by_n: dict[int, dict[str, dict[str, Any]]] = {}
     for kind, rows in curve.items():
@@ -423,7 +426,12 @@ def _sample_table(curve: dict[str, list[dict[str, Any]]]) -> list[str]:
             for ch in ("hoist_force", "crowd_force"):
                 s = by_n[n].get(kind)
                 m = _metric(s, ch) if s else None
-                cells.append(_fmt(m["r2"] if m else None, 1, 4))
+                cl = _metric(s, ch, "clean") if s else None
+                cells.append(
+                    f"{_fmt(m['r2'] if m else None, 1, 4)} / {_fmt(cl['r2'] if cl else None, 1, 4)}"
+                )
+        fn = _metric(by_n[n]["hpinn"], "normal_resistance") if "hpinn" in by_n[n] else None
+        cells.append(_fmt(fn["r2"] if fn else None, 1, 4))
         lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
     return lines

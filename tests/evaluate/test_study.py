@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from hpinn.cli import app
@@ -21,6 +22,14 @@ def test_quick_study_writes_tables_and_plots(tmp_path: Path) -> None:
     assert "| 25 % |" in readme and "0.55" in readme  # the paper's 0-noise hoist RMSE beside
     figures = json.loads((out / "study.json").read_text())
     assert set(figures["comparison"]) == {"analytical", "lstm", "hpinn"}
+    for other in ("lstm", "analytical"):  # RMSE ratios against the noisy and the clean targets
+        for target, suffix in (("noisy", ""), ("clean", "_clean")):
+            rmse = {
+                kind: figures["comparison"][kind]["test"]["metrics"][target]["hoist_force"]["rmse"]
+                for kind in ("hpinn", other)
+            }
+            ratio = figures["ratios"][f"hpinn_over_{other}_hoist_force{suffix}"]
+            assert ratio == pytest.approx(rmse["hpinn"] / rmse[other])
     assert [r["train_cycles"] for r in figures["sample_efficiency"]["hpinn"]] == [10, 32]
     for png in ("fig9-hoist.png", "fig10-crowd.png", "fig11-normal-resistance.png",
                 "fn-scatter.png", "sample-efficiency.png"):  # fmt: skip
