@@ -84,6 +84,10 @@ def noise_variance(x: Tensor, *, window: int, mask: Tensor | None = None) -> Ten
 #: equations with it; at 1e12 they stay well-posed in float64 and x̂ is still D-consistent.
 MAX_RATIO = 1e12
 
+#: Systems × T³ up to which the dense LAPACK solve beats the O(T p²) banded loop (whose cost
+#: is Python overhead per time step): a few windows are solved densely, batches by the loop.
+DENSE_WORK = 2e7
+
 #: Half-bandwidth of the normal equations: D₂'s end rows span 4 samples, so D₂ᵀD₂ couples
 #: samples up to 3 apart (D₁ᵀD₁: 2).
 _BANDWIDTH = 3
@@ -169,17 +173,35 @@ def _banded_cholesky_solve(band: Tensor, rhs: Tensor) -> Tensor:
     return x
 
 
+@lru_cache(maxsize=64)
+def _gram_bands(steps: int) -> tuple[Tensor, Tensor]:
+    """Lower bands of D₁ᵀD₁ and D₂ᵀD₂ for ``steps`` samples (Δt = 1)."""
+    return _operator(steps, 1).gram_band(_BANDWIDTH), _operator(steps, 2).gram_band(_BANDWIDTH)
+
+
 def _solve(x: Tensor, v: Tensor, a: Tensor, ratios: tuple[Tensor, Tensor]) -> Tensor:
     """x̂ of rows ``(N, L)`` in Δt = 1 form, with the variance ratios σ₀²/σ_k² ``(N,)``."""
     steps = x.shape[1]
     d1, d2 = _operator(steps, 1), _operator(steps, 2)
     r1, r2 = (r.unsqueeze(-1) for r in ratios)
-    k1 = d1.gram_band(_BANDWIDTH).to(x.dtype)
-    k2 = d2.gram_band(_BANDWIDTH).to(x.dtype)
+    k1, k2 = (band.to(device=x.device, dtype=x.dtype) for band in _gram_bands(steps))
     band = r1.unsqueeze(-1) * k1 + r2.unsqueeze(-1) * k2  # (N, p + 1, L)
     band[:, 0] += 1.0
     rhs = x + r1 * d1.transpose_apply(v) + r2 * d2.transpose_apply(a)
+    if x.shape[0] * steps**3 <= DENSE_WORK:
+        return _dense_solve(band, rhs)
     return _banded_cholesky_solve(band, rhs)
+
+
+def _dense_solve(band: Tensor, rhs: Tensor) -> Tensor:
+    """The banded system solved densely (LAPACK Cholesky): faster for a few short sequences."""
+    steps = band.shape[-1]
+    system = torch.diag_embed(band[:, 0])
+    for k in range(1, band.shape[1]):
+        off = torch.diag_embed(band[:, k, : steps - k], offset=-k)
+        system = system + off + off.transpose(-1, -2)
+    chol = torch.linalg.cholesky(system)
+    return torch.cholesky_solve(rhs.unsqueeze(-1), chol).squeeze(-1)
 
 
 def fuse_motion(

@@ -104,3 +104,14 @@ def test_long_sequences_are_linear_in_time_and_sampling_rate_free() -> None:
     xn, vn, an = (_noisy(s, 0.1, g) for s in (x, v, a))
     fused = fuse_motion(xn, vn, an, torch.tensor([0.01], dtype=F64), window=301)
     assert float((fused.position - x).square().mean()) < 0.1 * float((xn - x).square().mean())
+
+
+def test_dense_and_banded_solves_agree() -> None:
+    x, v, a = _motion(30, 121, 0.1, seed=9)
+    g = torch.Generator().manual_seed(10)
+    xn, vn, an = (_noisy(s, 0.1, g) for s in (x, v, a))
+    dt = torch.full((30,), 0.1, dtype=F64)
+    batch = fuse_motion(xn, vn, an, dt, window=21)  # 60 systems of 121: the banded loop
+    alone = fuse_motion(xn[:1], vn[:1], an[:1], dt[:1], window=21)  # 2 systems: dense
+    torch.testing.assert_close(batch.position[:1], alone.position, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(batch.velocity[:1], alone.velocity, rtol=1e-8, atol=1e-10)
