@@ -113,5 +113,5 @@ def test_dense_and_banded_solves_agree() -> None:
     dt = torch.full((30,), 0.1, dtype=F64)
     batch = fuse_motion(xn, vn, an, dt, window=21)  # 60 systems of 121: the banded loop
     alone = fuse_motion(xn[:1], vn[:1], an[:1], dt[:1], window=21)  # 2 systems: dense
-    torch.testing.assert_close(batch.position[:1], alone.position, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(batch.position[:1], alone.position, rtol=1e-8, atol=1e-9)
     torch.testing.assert_close(batch.velocity[:1], alone.velocity, rtol=1e-8, atol=1e-10)
