@@ -16,6 +16,7 @@ import warnings
 
 import torch
 
+from hpinn.models import HPINNConfig
 from hpinn.physics.config import load_material, load_shovel
 from hpinn.simulate.simulator import SimulationConfig, simulate
 from hpinn.train import Progress, TrainConfig, fit, split_cycles
@@ -28,6 +29,9 @@ def main() -> None:
     parser.add_argument("--noise", type=float, default=0.0)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument(
+        "--motion-smoothing", type=float, default=2.0, help="HPINN window (s), as shipped"
+    )
     args = parser.parse_args()
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -41,8 +45,10 @@ def main() -> None:
     rows = []
     for kind in ("lstm", "hpinn"):
         seen: list[Progress] = []
-        cfg = TrainConfig(model_kind=kind, epochs=args.epochs, batch_size=args.batch_size,
-                          patience=args.epochs + 1, seed=0)  # fmt: skip
+        model = HPINNConfig(motion_smoothing=args.motion_smoothing) if kind == "hpinn" else None
+        cfg = TrainConfig(model_kind=kind, model=model, epochs=args.epochs,
+                          batch_size=args.batch_size, patience=args.epochs + 1,
+                          seed=0)  # fmt: skip
         with tempfile.TemporaryDirectory() as tmp:
             result = fit(cfg, ds, tmp, progress=seen.append)
         epoch_s = statistics.median(p.epoch_s for p in seen)
