@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -45,6 +45,7 @@ __all__ = [
     "Predictor",
     "WindowInput",
     "WindowPrediction",
+    "complete_derivatives",
     "model_forward",
 ]
 
@@ -229,14 +230,26 @@ _DERIVATIVE_SOURCES = (
 )
 
 
-def _complete_derivatives(windows: Sequence[_Window]) -> list[dict[str, FloatArray]]:
-    """Fill missing derivatives, one batched call per (length, dt, derivative) group."""
-    done: list[dict[str, FloatArray]] = [dict(w.arrays) for w in windows]
+def complete_derivatives(
+    arrays: Sequence[Mapping[str, FloatArray]], dts: Sequence[float]
+) -> list[dict[str, FloatArray]]:
+    """Each window's arrays with the derivatives it lacks filled in.
+
+    ``psi_dot``, ``r_dot``, ``psi_ddot`` and ``r_ddot`` that a window does not carry are
+    computed from its ``psi`` and ``r`` by the library's central differences
+    (:func:`hpinn.physics.differentiate.differentiate`, DESIGN §4), with one batched call per
+    (length, Δt, derivative) group of windows. Given arrays are returned unchanged.
+
+    Args:
+        arrays: per window, the 1-D float64 arrays by name (at least ``psi`` and ``r``).
+        dts: per window, the sampling interval Δt (s).
+    """
+    done: list[dict[str, FloatArray]] = [dict(a) for a in arrays]
     groups: dict[tuple[int, float, str], list[int]] = {}
-    for i, w in enumerate(windows):
+    for i, (a, dt) in enumerate(zip(arrays, dts, strict=True)):
         for target, _, _ in _DERIVATIVE_SOURCES:
-            if target not in w.arrays:
-                groups.setdefault((w.steps, w.dt, target), []).append(i)
+            if target not in a:
+                groups.setdefault((len(a["psi"]), dt, target), []).append(i)
     if not groups:
         return done
     from hpinn.physics.differentiate import differentiate
@@ -244,11 +257,16 @@ def _complete_derivatives(windows: Sequence[_Window]) -> list[dict[str, FloatArr
     spec = {target: (source, order) for target, source, order in _DERIVATIVE_SOURCES}
     for (_, dt, target), members in groups.items():
         source, order = spec[target]
-        x = torch.from_numpy(np.stack([windows[i].arrays[source] for i in members]))
+        x = torch.from_numpy(np.stack([arrays[i][source] for i in members]))
         d = differentiate(x, dt, dim=-1, order=order).numpy()
         for row, i in enumerate(members):
             done[i][target] = np.ascontiguousarray(d[row], dtype=np.float64)
     return done
+
+
+def _complete_derivatives(windows: Sequence[_Window]) -> list[dict[str, FloatArray]]:
+    """:func:`complete_derivatives` of validated windows."""
+    return complete_derivatives([w.arrays for w in windows], [w.dt for w in windows])
 
 
 def _make_batch(windows: Sequence[_Window], dtype: torch.dtype) -> SequenceBatch:

@@ -164,3 +164,20 @@ def test_warmup_runs_the_model() -> None:
     Predictor(model, _manifest("lstm")).warmup(steps=10)
     assert model.calls == 1
     assert model.last_batch is not None and model.last_batch.steps == 10
+
+
+def test_complete_derivatives_fills_only_what_is_missing() -> None:
+    import numpy as np
+
+    from hpinn.inference import complete_derivatives
+
+    t = np.arange(50) * 0.1
+    given = {"psi": 0.3 + 0.1 * t**2, "r": 9.0 + 0.2 * t, "psi_dot": np.full(50, 7.0)}
+    other = {"psi": 0.5 - 0.05 * t**2, "r": 10.0 - 0.1 * t}
+    first, second = complete_derivatives([given, other], [0.1, 0.1])
+    assert first["psi_dot"] is not None and np.array_equal(first["psi_dot"], given["psi_dot"])
+    np.testing.assert_allclose(first["psi_ddot"], 0.2, atol=1e-9)  # exact on quadratics
+    np.testing.assert_allclose(first["r_dot"], 0.2, atol=1e-9)
+    np.testing.assert_allclose(second["psi_dot"], -0.1 * t, atol=1e-9)
+    np.testing.assert_allclose(second["r_ddot"], 0.0, atol=1e-9)
+    assert set(given) == {"psi", "r", "psi_dot"}  # the inputs are not modified

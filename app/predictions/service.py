@@ -54,9 +54,8 @@ from app.registry.models import ModelVersion
 from app.registry.runtime import ModelCache
 from app.registry.service import ModelSelection, resolve_version
 from hpinn.evaluate.metrics import channel_metrics
-from hpinn.inference import InputError, WindowInput, WindowPrediction
+from hpinn.inference import InputError, WindowInput, WindowPrediction, complete_derivatives
 from hpinn.physics.config import ConfigError, MaterialConfig, ShovelConfig
-from hpinn.physics.differentiate import differentiate
 from hpinn.physics.kinematics import handle_direction, handle_normal, rope_direction
 
 __all__ = [
@@ -151,30 +150,12 @@ def _prepare(window: WindowIn, *, prefix: str, settings: Settings) -> _Prepared:
     return _Prepared(arrays=arrays, measured=measured, dt=dt, window=window)
 
 
-_DERIVATIVES = (
-    ("psi_dot", "psi", 1),
-    ("r_dot", "r", 1),
-    ("psi_ddot", "psi", 2),
-    ("r_ddot", "r", 2),
-)
-
-
 def _complete_derivatives(prepared: Sequence[_Prepared]) -> None:
-    """Fill the derivatives a request left out (``hpinn.physics.differentiate``, the library's
-    central differences), with one batched call per (length, dt, derivative) group of windows
-    instead of one call per window."""
-    groups: dict[tuple[int, float, str], list[int]] = {}
-    for i, p in enumerate(prepared):
-        for target, _, _ in _DERIVATIVES:
-            if target not in p.arrays:
-                groups.setdefault((p.arrays["psi"].shape[0], p.dt, target), []).append(i)
-    spec = {target: (source, order) for target, source, order in _DERIVATIVES}
-    for (_, dt, target), members in groups.items():
-        source, order = spec[target]
-        x = torch.from_numpy(np.stack([prepared[i].arrays[source] for i in members]))
-        d = differentiate(x, dt, dim=-1, order=order).numpy()
-        for row, i in enumerate(members):
-            prepared[i].arrays[target] = np.ascontiguousarray(d[row], dtype=np.float64)
+    """Fill the derivatives a request left out, in place (the library's batched
+    :func:`hpinn.inference.complete_derivatives`)."""
+    filled = complete_derivatives([p.arrays for p in prepared], [p.dt for p in prepared])
+    for p, arrays in zip(prepared, filled, strict=True):
+        p.arrays.update(arrays)
 
 
 def _check_geometry(arrays: dict[str, FloatArray], *, prefix: str) -> None:
