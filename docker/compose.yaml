@@ -8,8 +8,6 @@
 # worker    `hpinn worker`: claims queued jobs from PostgreSQL (FOR UPDATE SKIP LOCKED) and runs
 #           each in a spawned child process; scale with `--scale worker=N`.
 # postgres  the database, which is also the job queue.
-# redis     reserved for a future scale-out queue; no hpinn code reads it today (HPINN_REDIS_URL
-#           is passed so that the setting is in place). Remove the service if you prefer.
 #
 # api and worker share the volume `hpinn-data` (HPINN_DATA_DIR): uploaded datasets, training
 # output and registered model versions live there, so both must see the same files.
@@ -31,7 +29,6 @@ x-hpinn-common: &hpinn-common
     HPINN_DATABASE_URL: postgresql+psycopg://hpinn:${POSTGRES_PASSWORD:-hpinn}@postgres:5432/hpinn
     HPINN_DATA_DIR: /var/lib/hpinn
     HPINN_JOB_EXECUTOR: worker
-    HPINN_REDIS_URL: redis://redis:6379/0
     HPINN_LOG_LEVEL: info
 
 services:
@@ -49,16 +46,6 @@ services:
       interval: 5s
       timeout: 3s
       retries: 20
-
-  redis:
-    image: redis:7-alpine
-    restart: unless-stopped
-    command: ["redis-server", "--save", "", "--appendonly", "no"]
-    healthcheck:
-      test: ["CMD", "redis-cli", "ping"]
-      interval: 10s
-      timeout: 3s
-      retries: 5
 
   api:
     <<: *hpinn-common

@@ -119,9 +119,6 @@ class Settings(BaseSettings):
     job_poll_interval_s: float = Field(
         default=1.0, gt=0, description="Seconds between job-queue polls."
     )
-    redis_url: str | None = Field(
-        default=None, description="Reserved for the scale-out queue; unused by default."
-    )
 
     @field_validator("default_checkpoint", mode="before")
     @classmethod

@@ -71,10 +71,10 @@ def _free_port() -> int:
 # -- compose -----------------------------------------------------------------------------------
 
 
-def test_compose_has_the_four_services_with_healthchecks() -> None:
+def test_compose_has_the_three_services_with_healthchecks() -> None:
     services = _compose()["services"]
-    assert set(services) == {"api", "worker", "postgres", "redis"}
-    for name in ("api", "postgres", "redis"):
+    assert set(services) == {"api", "worker", "postgres"}
+    for name in ("api", "postgres"):
         test = services[name]["healthcheck"]["test"]
         assert test and test[0] in {"CMD", "CMD-SHELL"}, name
     assert "pg_isready" in " ".join(services["postgres"]["healthcheck"]["test"])

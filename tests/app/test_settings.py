@@ -16,7 +16,7 @@ def test_defaults(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     assert (s.host, s.port, s.env, s.auth_enabled) == ("127.0.0.1", 8000, "development", True)
     assert (s.max_window_steps, s.max_batch_windows) == (4096, 1024)
     assert s.max_body_bytes == 32 * 1024 * 1024 and s.max_upload_bytes == 256 * 1024 * 1024
-    assert s.job_executor == "local" and s.job_max_concurrency == 1 and s.redis_url is None
+    assert s.job_executor == "local" and s.job_max_concurrency == 1
 
 
 def test_environment_and_dotenv(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
