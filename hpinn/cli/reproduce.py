@@ -12,13 +12,14 @@ __all__ = ["register", "reproduce_command"]
 
 def reproduce_command(
     out: Annotated[
-        Path,
+        Path | None,
         typer.Option(
             "--out",
             help="Output folder: data/, runs/, study.json, README.md (the tables) and PNG plots. "
-            "Reruns reuse the datasets and finished runs found there.",
+            "Reruns reuse the datasets and finished runs found there. Default: reports "
+            "(reports/_quick with --quick, so a smoke test never overwrites the full study).",
         ),
-    ] = Path("reports"),
+    ] = None,
     quick: Annotated[
         bool,
         typer.Option(
@@ -66,6 +67,8 @@ def reproduce_command(
             raise typer.BadParameter("must be >= 0", param_hint="--motion-smoothing")
         changes["motion_smoothing"] = motion_smoothing
     config = dataclasses.replace(config, **changes)  # type: ignore[arg-type]
+    if out is None:
+        out = Path("reports/_quick") if quick else Path("reports")
     result = run_study(config, out, log=typer.echo)
     typer.echo(f"wrote {', '.join(str(p) for p in result.files)}")
 

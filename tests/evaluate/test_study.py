@@ -40,3 +40,21 @@ def test_quick_study_writes_tables_and_plots(tmp_path: Path) -> None:
     assert r.exit_code == 0, r.output
     assert (out / "runs" / "hpinn-n00" / "summary.json").stat().st_mtime_ns == before
     assert "simulated" not in r.output and "trained" not in r.output
+
+
+def test_quick_default_folder_never_overwrites_the_full_study(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import hpinn.evaluate.study as study
+
+    seen: list[Path] = []
+
+    def fake_run_study(config: object, out: Path, log: object) -> object:
+        seen.append(out)
+        raise SystemExit(0)
+
+    monkeypatch.setattr(study, "run_study", fake_run_study)
+    monkeypatch.chdir(tmp_path)
+    for args, expected in ((["--quick"], Path("reports/_quick")), ([], Path("reports"))):
+        CliRunner().invoke(app, ["reproduce", *args])
+        assert seen[-1] == expected
