@@ -56,7 +56,6 @@ FloatArray = npt.NDArray[np.float64]
 
 _REQUIRED = ("psi", "r", "depth")
 _DERIVATIVES = ("psi_dot", "r_dot", "psi_ddot", "r_ddot")
-_AUTOGRAD_KINDS = frozenset({"hpinn", "delan"})
 """Kinds whose forward pass differentiates H and V with respect to q (autograd)."""
 
 
@@ -296,25 +295,20 @@ def _make_batch(windows: Sequence[_Window], dtype: torch.dtype) -> SequenceBatch
 def model_forward(
     model: nn.Module, batch: SequenceBatch, material: Any = None, *, kind: str | None = None
 ) -> LoadPrediction:
-    """One forward pass without building a graph through the parameters.
+    """One forward pass under ``torch.inference_mode`` (no graph, no version counters).
 
-    Models that differentiate H and V with respect to q (kinds ``hpinn`` and ``delan``) run
-    under ``torch.no_grad`` so that their own ``torch.enable_grad`` blocks still work; the
-    others run under ``torch.inference_mode``.
+    Every model computes its derivatives ∂H/∂q, ∂V/∂q in forward mode inside the network
+    (``hpinn.models._nets``), so none needs autograd at inference.
 
     Args:
         model: the model (``forward(batch, material) -> LoadPrediction``).
         batch: the input batch.
         material: optional material override passed to the model.
-        kind: the model kind; default ``model.kind``.
+        kind: the model kind (kept for callers that pass it; every kind runs the same way).
     """
-    k = kind if kind is not None else str(getattr(model, "kind", ""))
-    if k in _AUTOGRAD_KINDS:
-        with torch.no_grad():
-            out: LoadPrediction = model(batch, material)
-            return out
+    del kind
     with torch.inference_mode():
-        out = model(batch, material)
+        out: LoadPrediction = model(batch, material)
         return out
 
 

@@ -36,19 +36,15 @@ class _Causal(nn.Module):
         return LoadPrediction(hoist_force=hoist, crowd_force=crowd)
 
 
-class _NeedsGrad(_Causal):
-    """A model that differentiates with respect to its input, like the HPINN's ∂V/∂q."""
+class _RecordsMode(_Causal):
+    """Records whether it ran under ``torch.inference_mode`` (no autograd graph at all)."""
 
     kind: ClassVar[str] = "hpinn"
+    inference_mode: bool | None = None
 
     def forward(self, batch: SequenceBatch, material: Any = None) -> LoadPrediction:
-        with torch.enable_grad():
-            q = batch.q.detach().requires_grad_(True)
-            v = (self.gain * q[..., 1] ** 3).sum()
-            (dv,) = torch.autograd.grad(v, q)
-        return LoadPrediction(
-            hoist_force=dv[..., 1], crowd_force=batch.q[..., 1], potential_energy=q[..., 1]
-        )
+        self.inference_mode = torch.is_inference_mode_enabled()
+        return super().forward(batch, material)
 
 
 def _manifest(kind: str) -> Manifest:
@@ -97,14 +93,12 @@ def test_material_is_passed_to_the_model() -> None:
     np.testing.assert_allclose(shifted - base, 10.0, rtol=1e-5)
 
 
-def test_autograd_models_get_gradients_and_others_inference_mode() -> None:
-    pred = Predictor(_NeedsGrad(), _manifest("hpinn"))
-    w = _window(6)
-    out = pred.predict([w])[0]
-    np.testing.assert_allclose(out.hoist_force, 3 * np.asarray(w.r) ** 2, rtol=1e-5)
-    assert out.potential_energy is not None
-    d = out.to_dict()
-    assert d["normal_resistance"] is None and len(d["hoist_force"] or []) == 6
+@pytest.mark.parametrize("kind", ["hpinn", "lstm", "analytical", "delan"])
+def test_every_kind_predicts_under_inference_mode(kind: str) -> None:
+    model = _RecordsMode()
+    out = Predictor(model, _manifest(kind)).predict([_window(6)])[0]
+    assert model.inference_mode is True
+    assert len(out.to_dict()["hoist_force"] or []) == 6
 
 
 @pytest.mark.parametrize(

@@ -71,6 +71,13 @@ def _fit_row(window: int, degree: int, order: int, at: float) -> list[float]:
 
 @lru_cache(maxsize=64)
 def _stencils(order: int, smooth_window: int | None, polyorder: int) -> _Stencils:
+    # cached tensors must be ordinary ones even when first built under inference_mode, or a
+    # later autograd pass that saves them for backward would fail
+    with torch.inference_mode(False):
+        return _build_stencils(order, smooth_window, polyorder)
+
+
+def _build_stencils(order: int, smooth_window: int | None, polyorder: int) -> _Stencils:
     if smooth_window is None:
         half, interior_width = 1, 3
         interior_degree = 2

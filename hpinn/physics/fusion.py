@@ -68,7 +68,12 @@ def noise_variance(x: Tensor, *, window: int, mask: Tensor | None = None) -> Ten
     σ̂² = mean over real samples of (x − S_W x)², divided by 1 − g_W (module docstring), with a
     floor of (1e-12 · RMS(x))² so that noise-free series get a finite, tiny variance.
     """
-    residual = x - smooth(x, dim=1, window=window, mask=mask)
+    return _variance(x, smooth(x, dim=1, window=window, mask=mask), window, mask)
+
+
+def _variance(x: Tensor, smoothed: Tensor, window: int, mask: Tensor | None) -> Tensor:
+    """:func:`noise_variance` given ``smoothed`` = S_W x."""
+    residual = x - smoothed
     if mask is None:
         mask = torch.ones(x.shape[:2], dtype=torch.bool, device=x.device)
     m = mask.unsqueeze(-1).to(x.dtype)
@@ -124,6 +129,11 @@ class _Operator(NamedTuple):
 @lru_cache(maxsize=64)
 def _operator(steps: int, order: int) -> _Operator:
     """The plain central-difference operator of :func:`differentiate` (ends one-sided)."""
+    with torch.inference_mode(False):  # cached: an ordinary tensor even under inference_mode
+        return _build_operator(steps, order)
+
+
+def _build_operator(steps: int, order: int) -> _Operator:
     from hpinn.physics.differentiate import _stencils
 
     st = _stencils(order, None, 3)
@@ -176,7 +186,11 @@ def _banded_cholesky_solve(band: Tensor, rhs: Tensor) -> Tensor:
 @lru_cache(maxsize=64)
 def _gram_bands(steps: int) -> tuple[Tensor, Tensor]:
     """Lower bands of D₁ᵀD₁ and D₂ᵀD₂ for ``steps`` samples (Δt = 1)."""
-    return _operator(steps, 1).gram_band(_BANDWIDTH), _operator(steps, 2).gram_band(_BANDWIDTH)
+    with torch.inference_mode(False):  # cached: an ordinary tensor even under inference_mode
+        return (
+            _operator(steps, 1).gram_band(_BANDWIDTH),
+            _operator(steps, 2).gram_band(_BANDWIDTH),
+        )
 
 
 def _solve(x: Tensor, v: Tensor, a: Tensor, ratios: tuple[Tensor, Tensor]) -> Tensor:
@@ -235,8 +249,12 @@ def fuse_motion(
     dtype = position.dtype
     # float64 inside: the normal equations mix terms of very different size
     position, velocity, acceleration = (t.double() for t in (position, velocity, acceleration))
-    acc = smooth(acceleration, dim=1, window=window, mask=mask)
-    var = [noise_variance(s, window=window, mask=mask) for s in (position, velocity, acceleration)]
+    # one smoothing pass for all three channels: the noise estimates and the acceleration
+    stacked = torch.cat([position, velocity, acceleration], dim=-1)  # (B, T, 3C)
+    smoothed = smooth(stacked, dim=1, window=window, mask=mask)
+    variances = _variance(stacked, smoothed, window, mask)  # (B, 3C)
+    var = [variances[:, k * channels : (k + 1) * channels] for k in range(3)]
+    acc = smoothed[..., 2 * channels :]
     lengths = (
         mask.sum(dim=1) if mask is not None else torch.full((b,), steps, device=position.device)
     )

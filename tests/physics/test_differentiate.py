@@ -140,3 +140,12 @@ def test_gradients_flow_and_bad_options_are_named() -> None:
         differentiate(torch.arange(5), 0.1, dim=0)
     with pytest.raises(ValueError, match="mask must be a bool tensor"):
         differentiate(x, 0.1, dim=1, mask=torch.ones(2, 6, dtype=torch.bool))
+
+
+def test_stencils_first_built_under_inference_mode_still_serve_autograd() -> None:
+    x = torch.linspace(0.0, 1.0, 40, dtype=torch.float64) ** 3
+    with torch.inference_mode():  # first use of this stencil: built and cached here
+        differentiate(x, 0.1, dim=0, order=2, smooth_window=13, smooth_polyorder=4)
+    y = x.clone().requires_grad_(True)
+    differentiate(y, 0.1, dim=0, order=2, smooth_window=13, smooth_polyorder=4).sum().backward()
+    assert y.grad is not None and bool(torch.isfinite(y.grad).all())
