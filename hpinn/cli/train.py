@@ -97,7 +97,7 @@ def train_command(
         typer.Option(
             help="HPINN/analytical: window (s) of the denoiser (least-squares fusion of psi, r "
             "and their measured derivatives) applied before the physics terms (0: off; "
-            "default: the model's own, 0). The shipped checkpoint uses 2.0."
+            "default: the model's own, 2.0, as the shipped checkpoint)."
         ),
     ] = None,
     threads: Annotated[

@@ -40,12 +40,12 @@ class AnalyticalConfig:
     Attributes:
         normal_ratio: k of F_n = k F_t before :meth:`AnalyticalModel.fit` (0.3: a common
             rule-of-thumb value); ``fit`` replaces it (the fitted k is a buffer in the weights).
-        motion_smoothing: window (s) of the motion denoiser applied before the physics (0:
-            off), as the HPINN's option of the same name.
+        motion_smoothing: window (s) of the motion denoiser applied before the physics
+            (default 2 s; 0: off), as the HPINN's option of the same name.
     """
 
     normal_ratio: float = 0.3
-    motion_smoothing: float = 0.0
+    motion_smoothing: float = 2.0
 
     def __post_init__(self) -> None:
         if self.motion_smoothing < 0:

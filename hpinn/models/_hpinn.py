@@ -64,9 +64,9 @@ class HPINNConfig:
             :class:`hpinn.models._normal.NormalResistanceNet`.
         gate_depth: d₀ of the F_n contact gate tanh(d/d₀), as a fraction of the dipper length.
         motion_smoothing: window (s) of the motion denoiser applied to the measured ψ, r and
-            their derivatives before every physics term (0: off): least-squares fusion of
-            q, q̇, q̈ (:func:`hpinn.physics.fusion.fuse_motion`); it keeps the sensors'
-            per-sample noise out of the gravity, inertia and McKyes terms
+            their derivatives before every physics term (default 2 s; 0: off): least-squares
+            fusion of q, q̇, q̈ (:func:`hpinn.physics.fusion.fuse_motion`); it keeps the
+            sensors' per-sample noise out of the gravity, inertia and McKyes terms
             (:func:`hpinn.models._features.smooth_motion`).
         learn_material: learn the McKyes material within bounds (else fixed from the data).
         material_bound: relative half-width of the learnable bounds (0.5: nominal ×[0.5, 1.5]).
@@ -86,7 +86,7 @@ class HPINNConfig:
     normal_sign: NormalSign = "nonnegative"
     normal_form: NormalForm = "ratio"
     gate_depth: float = 0.05
-    motion_smoothing: float = 0.0
+    motion_smoothing: float = 2.0
     learn_material: bool = False
     material_bound: float = 0.5
     alpha: float = 1.0

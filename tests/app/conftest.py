@@ -80,7 +80,15 @@ def write_checkpoint(
     shovel, material = load_shovel("wk55"), load_material("ore")
     norm = _normalisation()
     torch.manual_seed(seed)
-    model = build_model("hpinn", {"hidden": 8, "normal_lstm_layers": 1}, shovel, material, norm)
+    # no motion denoiser: the window-history tests check the causal recurrent state exactly
+    # (docs/service.md); the denoiser itself is tested in tests/physics and tests/models
+    model = build_model(
+        "hpinn",
+        {"hidden": 8, "normal_lstm_layers": 1, "motion_smoothing": 0.0},
+        shovel,
+        material,
+        norm,
+    )
     save_checkpoint(
         model,
         path,

@@ -74,7 +74,9 @@ def model_and_data(wk55: ShovelConfig, ore: MaterialConfig) -> tuple[HPINN, Synt
     torch.manual_seed(0)
     data = make_cycles(wk55, ore, steps=40)
     norm = Normalisation.from_batch(data.batch, wk55, ore)
-    model = build_model("hpinn", HPINNConfig(hidden=16).to_dict(), wk55, ore, norm).double()
+    # no motion smoothing: these tests compare the model with the physics on the raw batch
+    config = HPINNConfig(hidden=16, motion_smoothing=0.0)
+    model = build_model("hpinn", config.to_dict(), wk55, ore, norm).double()
     assert isinstance(model, HPINN)
     return model.eval(), data
 
@@ -141,7 +143,7 @@ def test_motion_smoothing_is_the_model_on_the_smoothed_batch(
 def test_analytical_fit_recovers_the_normal_ratio(wk55: ShovelConfig, ore: MaterialConfig) -> None:
     data = make_cycles(wk55, ore, steps=50, load="swept", normal_ratio=0.37)
     norm = Normalisation.from_batch(data.batch, wk55, ore)
-    model = build_model("analytical", {}, wk55, ore, norm).double()
+    model = build_model("analytical", {"motion_smoothing": 0.0}, wk55, ore, norm).double()
     assert isinstance(model, AnalyticalModel)
     fit = model.fit(data.batch)  # the model's wedge search is coarser: forces agree to 1e-5
     assert fit.normal_ratio == pytest.approx(0.37, rel=1e-6)
