@@ -36,7 +36,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from hpinn.physics.differentiate import smooth
+from hpinn.physics.differentiate import differentiate, smooth
 
 __all__ = ["FusedMotion", "fuse_motion", "noise_variance", "savgol_gain"]
 
@@ -99,14 +99,11 @@ _BANDWIDTH = 3
 
 
 class _Operator(NamedTuple):
-    """A sparse difference operator for Δt = 1: row i is Σ_w coeffs[i, w] x[cols[i, w]]."""
+    """The rows of a difference operator for Δt = 1 (row i is Σ_w coeffs[i, w] x[cols[i, w]]),
+    for its transpose and Gram matrix; D x itself is :func:`differentiate`."""
 
     coeffs: Tensor  # (T, W) float64
     cols: Tensor  # (T, W) long
-
-    def apply(self, x: Tensor) -> Tensor:
-        """D x for rows ``(N, T)``."""
-        return (x[:, self.cols] * self.coeffs.to(x.dtype)).sum(dim=-1)
 
     def transpose_apply(self, y: Tensor) -> Tensor:
         """Dᵀ y for rows ``(N, T)``."""
@@ -277,8 +274,8 @@ def fuse_motion(
             (v0 / (v2 * step.pow(4))).clamp(max=MAX_RATIO),
         )
         fused = _solve(x, v, a, ratios)  # (n·C, L)
-        speed = _operator(length, 1).apply(fused)  # per-sample difference; divide by Δt below
         shape = (rows.numel(), channels, length)
-        pos_out[rows, :length] = fused.view(shape).permute(0, 2, 1)
-        vel_out[rows, :length] = speed.view(shape).permute(0, 2, 1) / h
+        fused_rows = fused.view(shape).permute(0, 2, 1)  # (n, L, C)
+        pos_out[rows, :length] = fused_rows
+        vel_out[rows, :length] = differentiate(fused_rows, dt[rows].double(), dim=1)
     return FusedMotion(pos_out.to(dtype), vel_out.to(dtype), acc.to(dtype))
