@@ -292,9 +292,7 @@ def _make_batch(windows: Sequence[_Window], dtype: torch.dtype) -> SequenceBatch
     )
 
 
-def model_forward(
-    model: nn.Module, batch: SequenceBatch, material: Any = None, *, kind: str | None = None
-) -> LoadPrediction:
+def model_forward(model: nn.Module, batch: SequenceBatch, material: Any = None) -> LoadPrediction:
     """One forward pass under ``torch.inference_mode`` (no graph, no version counters).
 
     Every model computes its derivatives ∂H/∂q, ∂V/∂q in forward mode inside the network
@@ -304,9 +302,7 @@ def model_forward(
         model: the model (``forward(batch, material) -> LoadPrediction``).
         batch: the input batch.
         material: optional material override passed to the model.
-        kind: the model kind (kept for callers that pass it; every kind runs the same way).
     """
-    del kind
     with torch.inference_mode():
         out: LoadPrediction = model(batch, material)
         return out
@@ -395,7 +391,7 @@ class Predictor:
             return []
         valid = [_validate(w, i) for i, w in enumerate(windows)]
         batch = _make_batch(valid, self._dtype)
-        pred = model_forward(self.model, batch, material, kind=self.kind)
+        pred = model_forward(self.model, batch, material)
         arrays: dict[str, FloatArray | None] = {}
         for name in _OUTPUTS:
             value = getattr(pred, name)

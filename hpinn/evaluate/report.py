@@ -169,11 +169,10 @@ def predict_batch(
     """
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
-    kind = str(getattr(model, "kind", ""))
     parts: list[LoadPrediction] = []
     for start in range(0, batch.batch_size, chunk_size):
         sub = batch.select(slice(start, start + chunk_size))
-        parts.append(model_forward(model, sub, material, kind=kind))
+        parts.append(model_forward(model, sub, material))
     if len(parts) == 1:
         return parts[0]
     out: dict[str, Tensor | None] = {}
