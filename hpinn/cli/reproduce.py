@@ -1,4 +1,4 @@
-"""`hpinn reproduce`: the paper's synthetic study end to end (hpinn.evaluate.study)."""
+"""`hpinn reproduce`: the paper's synthetic study end to end (hpinn.study)."""
 
 from __future__ import annotations
 
@@ -23,7 +23,8 @@ def reproduce_command(
     quick: Annotated[
         bool,
         typer.Option(
-            "--quick", help="Smoke-test settings: 40 cycles, 3 noise levels, 2 epochs (< 5 min)."
+            "--quick",
+            help="Smoke-test settings: 40 cycles, 3 noise levels, 2 epochs (under a minute).",
         ),
     ] = False,
     epochs: Annotated[
@@ -48,7 +49,7 @@ def reproduce_command(
     sample-efficiency curve and Figures 9-11, written to --out."""
     import dataclasses
 
-    from hpinn.evaluate.study import StudyConfig, run_study
+    from hpinn.study import StudyConfig, run_study
 
     config = StudyConfig.quick() if quick else StudyConfig()
     changes: dict[str, object] = {}

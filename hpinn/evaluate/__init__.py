@@ -1,12 +1,14 @@
-"""Evaluation: the paper's metrics (Eqs. 18-20, DESIGN §5), reports, and the reproduction study.
+"""Evaluation: the paper's metrics (Eqs. 18-20, DESIGN §5) and reports.
 
 * `channel_metrics` / `ChannelMetrics` – mean per-cycle R², pooled MAE and RMSE of one channel.
 * `evaluate_model`, `evaluate_prediction`, `EvaluationReport`, `write_report` – per channel,
   against the noisy (recorded) and the clean targets; JSON and Markdown.
-* `hpinn.evaluate.study` – the paper's study (`hpinn reproduce`).
+* `noise_ceiling` – R² of the clean truth against the noisy targets (what no model beats).
+
+The paper's study (`hpinn reproduce`) is the package `hpinn.study`, one layer above.
 """
 
-from hpinn.evaluate.metrics import ChannelMetrics, channel_metrics
+from hpinn.evaluate.metrics import ChannelMetrics, channel_metrics, noise_ceiling
 from hpinn.evaluate.report import (
     CHANNELS,
     EvaluationReport,
@@ -23,6 +25,7 @@ __all__ = [
     "channel_metrics",
     "evaluate_model",
     "evaluate_prediction",
+    "noise_ceiling",
     "predict_batch",
     "write_report",
 ]

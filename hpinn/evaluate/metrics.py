@@ -20,12 +20,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
 
-__all__ = ["ChannelMetrics", "channel_metrics"]
+if TYPE_CHECKING:
+    from hpinn.data import Dataset
+
+__all__ = ["ChannelMetrics", "channel_metrics", "noise_ceiling"]
 
 
 @dataclass(frozen=True)
@@ -109,3 +112,24 @@ def channel_metrics(
     n_r2 = int(has_r2.sum().item())
     r2 = float((1.0 - sse[has_r2] / sst[has_r2]).mean().item()) if n_r2 else None
     return ChannelMetrics(r2=r2, mae=mae, rmse=rmse, r2_cycles=n_r2, samples=samples)
+
+
+def noise_ceiling(dataset: Dataset) -> dict[str, float | None]:
+    """R² of the *clean truth* against the noisy targets on the test split, per motor force.
+
+    No model can beat it on average against the noisy targets: it is what a perfect
+    prediction of the noise-free force scores (paper Eq. 18), set by the noise amplitude and
+    by how much each force varies within a cycle. Empty when the data carries no clean
+    motor forces (field data).
+    """
+    split = dataset.meta.split
+    batch = dataset.to_batch(split.test if split is not None else None)
+    if batch.clean_motor_forces is None or batch.motor_forces is None:
+        return {}
+    out: dict[str, float | None] = {}
+    for j, ch in enumerate(("hoist_force", "crowd_force")):
+        m = channel_metrics(
+            batch.clean_motor_forces[..., j], batch.motor_forces[..., j], batch.mask
+        )
+        out[ch] = m.r2
+    return out

@@ -114,3 +114,29 @@ def test_report_needs_some_truth() -> None:
     pred = LoadPrediction(hoist_force=b.depth, crowd_force=b.depth)
     with pytest.raises(ValueError, match="hoist_force and crowd_force"):
         evaluate_prediction(pred, bare)
+
+
+def test_noise_ceiling_is_one_without_noise_and_below_one_with_it() -> None:
+    """The clean truth scores R² = 1 against itself and < 1 against noisy targets; field data
+    (no clean columns) has no ceiling."""
+    from hpinn.data import Dataset
+    from hpinn.evaluate.metrics import noise_ceiling
+    from hpinn.physics.config import load_material, load_shovel
+    from hpinn.simulate import SimulationConfig, simulate
+
+    def data(noise: float) -> Dataset:
+        config = SimulationConfig(
+            shovel=load_shovel("wk55"), material=load_material("ore"), n_cycles=5, noise=noise,
+            seed=3, test_fraction=0.4,
+        )  # fmt: skip
+        return simulate(config).dataset
+
+    clean, noisy = noise_ceiling(data(0.0)), noise_ceiling(data(0.2))
+    assert set(clean) == set(noisy) == {"hoist_force", "crowd_force"}
+    for ch in clean:
+        assert clean[ch] == pytest.approx(1.0, abs=1e-9)
+        value = noisy[ch]
+        assert value is not None and 0.0 < value < 0.999
+    field = data(0.2)
+    table = field.to_table().drop_columns(["hoist_force_clean", "crowd_force_clean"])
+    assert noise_ceiling(Dataset.from_frame(table, field.meta)) == {}

@@ -45,7 +45,7 @@ def test_quick_study_writes_tables_and_plots(tmp_path: Path) -> None:
 def test_quick_default_folder_never_overwrites_the_full_study(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import hpinn.evaluate.study as study
+    import hpinn.study as study
 
     seen: list[Path] = []
 
