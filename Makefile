@@ -25,6 +25,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check hpinn app tests migrations benchmarks
 	$(BIN)/ruff format --check hpinn app tests migrations benchmarks
 	$(BIN)/mypy
+	$(BIN)/lint-imports
 
 test: lint
 	$(BIN)/python -m pytest $(PYTEST_ARGS)

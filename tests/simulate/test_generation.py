@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import ast
 import math
 import subprocess
 import sys
@@ -176,7 +175,10 @@ def test_hidden_law_is_the_documented_formula() -> None:
 
 
 def test_models_never_import_the_simulator() -> None:
-    """At run time: the model side loads no part of hpinn.simulate (hence not the hidden law)."""
+    """At run time: the model side loads no part of hpinn.simulate (hence not the hidden law).
+
+    The static rules (lazy imports included) are the import-linter contracts in pyproject.toml,
+    checked by `make lint`."""
     code = (
         "import sys, hpinn.models, hpinn.train, hpinn.inference, hpinn.checkpoint, hpinn.data, "
         "hpinn.physics;"
@@ -185,38 +187,6 @@ def test_models_never_import_the_simulator() -> None:
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-
-
-def _imports(path: Path) -> list[str]:
-    """Every module an ``import``/``from ... import`` statement of ``path`` names."""
-    names: list[str] = []
-    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
-        if isinstance(node, ast.Import):
-            names.extend(alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module is not None and node.level == 0:
-            names.append(node.module)
-            names.extend(f"{node.module}.{alias.name}" for alias in node.names)
-    return names
-
-
-def test_no_source_outside_the_simulator_imports_the_hidden_law() -> None:
-    """Statically, lazy imports included: only hpinn/simulate/ touches ``_hidden``; the model
-    side (models, train, inference, checkpoint) imports nothing of hpinn.simulate at all."""
-    root = Path(__file__).resolve().parents[2]
-    model_side = ("hpinn/models/", "hpinn/train/", "hpinn/inference.py", "hpinn/checkpoint.py")
-    files = sorted((root / "hpinn").rglob("*.py")) + sorted((root / "app").rglob("*.py"))
-    assert len(files) > 20
-    offenders = []
-    for path in files:
-        rel = path.relative_to(root).as_posix()
-        if rel.startswith("hpinn/simulate/"):
-            continue
-        for name in _imports(path):
-            if "_hidden" in name.split(".") or (
-                rel.startswith(model_side) and name.startswith("hpinn.simulate")
-            ):
-                offenders.append(f"{rel}: {name}")
-    assert offenders == []
 
 
 def test_metadata_records_config_split_and_generator(wk55_clean: SimulationResult) -> None:
