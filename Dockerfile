@@ -47,7 +47,7 @@ COPY --from=build /opt/venv /opt/venv
 WORKDIR /opt/hpinn
 COPY alembic.ini ./
 COPY migrations ./migrations
-COPY docker/entrypoint.sh docker/wait_for_db.py ./docker/
+COPY docker/entrypoint.sh ./docker/
 RUN chmod 0755 docker/entrypoint.sh
 USER hpinn:hpinn
 VOLUME ["/var/lib/hpinn"]

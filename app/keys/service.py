@@ -12,7 +12,6 @@ import hmac
 import secrets
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
@@ -20,6 +19,7 @@ from sqlalchemy.orm import Session
 from app.core.db import utcnow
 from app.core.errors import InvalidInput, NotFound
 from app.keys.models import ApiKey
+from app.keys.scopes import SCOPES, Scope
 
 __all__ = [
     "SCOPES",
@@ -33,8 +33,6 @@ __all__ = [
     "revoke_key",
 ]
 
-Scope = Literal["predict", "admin"]
-SCOPES: tuple[Scope, ...] = ("predict", "admin")
 _PREFIX = "hpinn_"
 
 

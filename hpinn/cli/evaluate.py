@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import typer
 
 __all__ = ["evaluate_command", "register"]
 
-_SPLITS = ("test", "train", "all")
+Split = Literal["test", "train", "all"]
 
 
 def evaluate_command(
@@ -39,7 +39,7 @@ def evaluate_command(
         ),
     ] = Path("report"),
     split: Annotated[
-        str,
+        Split,
         typer.Option(
             help="Cycles to evaluate: 'test' (the dataset's recorded test split; all cycles "
             "when it has none), 'train', or 'all'."
@@ -48,12 +48,11 @@ def evaluate_command(
     batch_size: Annotated[int, typer.Option(help="Cycles per forward pass.")] = 256,
 ) -> None:
     """Evaluate a checkpoint: R² (mean per cycle), MAE and RMSE per channel, in SI units."""
+    # in the body: `hpinn --help` must not import torch
     from hpinn.checkpoint import load_checkpoint
     from hpinn.data import load_dataset
     from hpinn.evaluate.report import evaluate_model, write_report
 
-    if split not in _SPLITS:
-        raise typer.BadParameter(f"must be one of {', '.join(_SPLITS)}", param_hint="--split")
     loaded = load_checkpoint(checkpoint)
     dataset = load_dataset(data)
     recorded = dataset.meta.split

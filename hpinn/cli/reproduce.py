@@ -47,10 +47,16 @@ def reproduce_command(
 ) -> None:
     """Reproduce the paper's study: Tables 1-3, a Table-5-style comparison, the
     sample-efficiency curve and Figures 9-11, written to --out."""
+    # in the body: `hpinn --help` must not import torch
     import dataclasses
+    import importlib.util
 
     from hpinn.study import StudyConfig, run_study
 
+    if importlib.util.find_spec("matplotlib") is None:  # checked before hours of training
+        raise typer.BadParameter(
+            "the study draws its figures with matplotlib: pip install 'hpinn[plot]'"
+        )
     config = StudyConfig.quick() if quick else StudyConfig()
     changes: dict[str, object] = {}
     if epochs is not None:

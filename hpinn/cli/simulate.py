@@ -89,6 +89,7 @@ def simulate_command(
     ] = 0.2,
 ) -> None:
     """Simulate dig cycles and write them as a dataset file (see `HELP`)."""
+    # in the body: `hpinn --help` must not import torch
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
     from rich.table import Table

@@ -8,7 +8,7 @@ from typing import Annotated, Any
 
 import typer
 
-from hpinn.train.config import MODEL_KINDS
+from hpinn.names import LrSchedule, TrainableKind
 
 __all__ = ["register", "train_command"]
 
@@ -17,7 +17,7 @@ def _model_config(kind: str, hidden: int | None, alpha: float | None, eta: float
                   regulariser: float | None, supervised: float | None,
                   motion_smoothing: float | None) -> Any:  # fmt: skip
     """The model's config dataclass with the options given on the command line."""
-    from hpinn.models import AnalyticalConfig, HPINNConfig, LSTMConfig
+    from hpinn.models import AnalyticalConfig, HPINNConfig, LSTMConfig  # torch: not at import
 
     given = {"hidden": hidden, "alpha": alpha, "eta": eta, "regulariser": regulariser,
              "supervised": supervised, "motion_smoothing": motion_smoothing}  # fmt: skip
@@ -57,15 +57,15 @@ def train_command(
         ),
     ],
     model: Annotated[
-        str,
-        typer.Option("--model", help=f"Model kind: {' | '.join(MODEL_KINDS)}."),
+        TrainableKind,
+        typer.Option("--model", help="Model kind: the HPINN, or the LSTM or analytical baseline."),
     ] = "hpinn",
     epochs: Annotated[int, typer.Option(help="Most epochs (early stopping may end sooner).")] = 200,
     seed: Annotated[int, typer.Option(help="Seed of the weights and every shuffle.")] = 0,
     batch_size: Annotated[int, typer.Option(help="Cycles per optimiser step.")] = 32,
     lr: Annotated[float, typer.Option(help="Adam learning rate (paper: 1e-3).")] = 1e-3,
     lr_schedule: Annotated[
-        str, typer.Option(help="'constant' (paper) or 'cosine' decay to 5 % of --lr.")
+        LrSchedule, typer.Option(help="'constant' (paper) or 'cosine' decay to 5 % of --lr.")
     ] = "constant",
     patience: Annotated[
         int, typer.Option(help="Stop after this many epochs without a better validation score.")
@@ -112,6 +112,7 @@ def train_command(
     ] = False,
 ) -> None:
     """Train a load model (HPINN, LSTM baseline, or fit the analytical baseline)."""
+    # in the body: `hpinn --help` must not import torch
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -119,10 +120,6 @@ def train_command(
     from hpinn.train import TrainConfig, fit
     from hpinn.train.config import Progress as EpochProgress
 
-    if model not in MODEL_KINDS:
-        raise typer.BadParameter(f"must be one of {', '.join(MODEL_KINDS)}", param_hint="--model")
-    if lr_schedule not in ("constant", "cosine"):
-        raise typer.BadParameter("must be 'constant' or 'cosine'", param_hint="--lr-schedule")
     console = Console(stderr=True)
     try:
         config = TrainConfig(
@@ -133,7 +130,7 @@ def train_command(
             epochs=epochs,
             batch_size=batch_size,
             learning_rate=lr,
-            lr_schedule=lr_schedule,  # type: ignore[arg-type]
+            lr_schedule=lr_schedule,
             weight_decay=weight_decay,
             grad_clip=grad_clip if grad_clip > 0 else None,
             seed=seed,

@@ -25,6 +25,7 @@ from torch import Tensor, nn
 
 from hpinn.evaluate.metrics import ChannelMetrics, channel_metrics
 from hpinn.inference import model_forward
+from hpinn.names import OUTPUT_NAMES
 from hpinn.types import LoadPrediction, SequenceBatch
 
 __all__ = [
@@ -176,7 +177,7 @@ def predict_batch(
     if len(parts) == 1:
         return parts[0]
     out: dict[str, Tensor | None] = {}
-    for name in CHANNELS.keys() | {"kinetic_energy", "potential_energy"}:
+    for name in OUTPUT_NAMES:
         values = [getattr(p, name) for p in parts]
         out[name] = None if any(v is None for v in values) else torch.cat(values, dim=0)
     hoist, crowd = out.pop("hoist_force"), out.pop("crowd_force")

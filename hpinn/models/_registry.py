@@ -13,7 +13,7 @@ from hpinn.models._lstm import LSTMConfig, LSTMForceModel
 from hpinn.models._normalisation import Normalisation
 from hpinn.physics.config import MaterialConfig, ShovelConfig
 
-__all__ = ["MODEL_KINDS", "build_model", "model_config_dict"]
+__all__ = ["MODEL_FACTORIES", "build_model", "model_config_dict"]
 
 _Factory = Callable[[dict[str, Any], ShovelConfig, MaterialConfig, Normalisation], LoadModel]
 
@@ -37,7 +37,7 @@ def _delan(c: dict[str, Any], s: ShovelConfig, m: MaterialConfig, n: Normalisati
 
 
 #: Every model kind and the factory that builds it from a config dict.
-MODEL_KINDS: dict[str, _Factory] = {
+MODEL_FACTORIES: dict[str, _Factory] = {
     HPINN.kind: _hpinn,
     LSTMForceModel.kind: _lstm,
     AnalyticalModel.kind: _analytical,
@@ -55,7 +55,8 @@ def build_model(
     """Construct a model of ``kind`` (untrained weights; load a state dict into it after).
 
     Args:
-        kind: one of :data:`MODEL_KINDS` (``"hpinn"``, ``"lstm"``, ``"analytical"``, ``"delan"``).
+        kind: one of :data:`MODEL_FACTORIES` (``"hpinn"``, ``"lstm"``, ``"analytical"``,
+            ``"delan"``).
         config: the model's config dict (``model_config_dict`` / the manifest's
             ``architecture``); missing keys take the defaults, unknown keys raise.
         shovel, material: the configurations the model was built for.
@@ -65,14 +66,14 @@ def build_model(
         ValueError: unknown ``kind``, or an invalid ``config`` / ``normalisation`` (the message
             names the key).
     """
-    if kind not in MODEL_KINDS:
-        raise ValueError(f"unknown model kind {kind!r}; expected one of {sorted(MODEL_KINDS)}")
+    if kind not in MODEL_FACTORIES:
+        raise ValueError(f"unknown model kind {kind!r}; expected one of {sorted(MODEL_FACTORIES)}")
     norm = (
         normalisation
         if isinstance(normalisation, Normalisation)
         else Normalisation.from_dict(normalisation)
     )
-    return MODEL_KINDS[kind](config, shovel, material, norm)
+    return MODEL_FACTORIES[kind](config, shovel, material, norm)
 
 
 def model_config_dict(model: LoadModel) -> dict[str, Any]:

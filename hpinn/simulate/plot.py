@@ -1,22 +1,21 @@
 """Figure of one simulated dig cycle: tip path over the pile and every channel over time.
 
-Remake the figure of docs/physics.md with::
+Remake the figure of docs/physics.md with ``hpinn plot-cycle`` (`hpinn.cli.plot_cycle`)::
 
-    python -m hpinn.simulate.plot --out docs/img/wk55-cycle.png
+    hpinn plot-cycle --out docs/img/wk55-cycle.png
 
 The cycle shown is cycle ``--cycle`` (default 0) of the dataset that ``hpinn simulate`` would
 write with the same ``--shovel``, ``--material`` and ``--seed`` (clean, 12 s at 0.1 s).
+matplotlib is the optional extra ``plot`` (``pip install 'hpinn[plot]'``), imported only
+inside `plot_cycle`: the simulator itself never needs it.
 """
 
 from __future__ import annotations
 
-import argparse
-from collections.abc import Sequence
 from pathlib import Path
 
 import torch
 
-from hpinn.physics.config import load_material, load_shovel
 from hpinn.physics.kinematics import handle_direction
 from hpinn.simulate.simulator import (
     BLOCK,
@@ -26,7 +25,7 @@ from hpinn.simulate.simulator import (
     simulate_block,
 )
 
-__all__ = ["find_cycle", "main", "plot_cycle"]
+__all__ = ["find_cycle", "plot_cycle"]
 
 
 def find_cycle(config: SimulationConfig, index: int) -> tuple[CycleBlock, int]:
@@ -46,6 +45,7 @@ def find_cycle(config: SimulationConfig, index: int) -> tuple[CycleBlock, int]:
 
 def plot_cycle(block: CycleBlock, row: int, config: SimulationConfig, out: Path) -> Path:
     """Draw cycle ``row`` of ``block`` and save it as a PNG at ``out``."""
+    # matplotlib only here: the optional extra `plot`, and slow to import
     import matplotlib
 
     matplotlib.use("Agg")
@@ -135,48 +135,3 @@ def plot_cycle(block: CycleBlock, row: int, config: SimulationConfig, out: Path)
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
-
-
-def main(argv: Sequence[str] | None = None) -> None:
-    """Command-line entry: ``python -m hpinn.simulate.plot --out FILE.png``."""
-    parser = argparse.ArgumentParser(
-        prog="python -m hpinn.simulate.plot",
-        description=(
-            "Draw one simulated dig cycle (tip path over the pile with the handle, dipper and "
-            "rope at t = 0, T/2, T; depth, loaded mass, hoist and crowd forces, F_t and F_n "
-            "over time) and save it as a PNG. The cycle is cycle CYCLE of the clean dataset "
-            "that `hpinn simulate` writes with the same --shovel, --material and --seed "
-            "(12 s at 0.1 s)."
-        ),
-        epilog="The figure of docs/physics.md: "
-        "python -m hpinn.simulate.plot --out docs/img/wk55-cycle.png",
-    )
-    parser.add_argument("--out", type=Path, required=True, help="PNG file to write (required)")
-    parser.add_argument(
-        "--shovel", default="wk55", help="shipped shovel name or TOML/JSON/YAML file (wk55)"
-    )
-    parser.add_argument(
-        "--material",
-        default=None,
-        help="shipped material name or config file (default: ore, ore-1to7 for the prototype)",
-    )
-    parser.add_argument("--seed", type=int, default=0, help="dataset seed, as hpinn simulate (0)")
-    parser.add_argument(
-        "--cycle", type=int, default=0, help="index of the cycle in that dataset (0)"
-    )
-    args = parser.parse_args(argv)
-    torch.set_num_threads(1)
-    shovel = load_shovel(args.shovel)
-    material = load_material(args.material or ("ore-1to7" if shovel.name == "prototype" else "ore"))
-    config = SimulationConfig(shovel=shovel, material=material, n_cycles=1, seed=args.seed)
-    block, row = find_cycle(config, args.cycle)
-    path = plot_cycle(block, row, config, args.out)
-    fill = float(block.loaded_mass[row, -1]) / (material.density * shovel.dipper_capacity)
-    print(
-        f"wrote {path}: cycle {args.cycle}, peak hoist {float(block.hoist_force[row].max()):.4g} "
-        f"N, final fill {100 * fill:.0f} %, depth max {float(block.depth[row].max()):.2f} m"
-    )
-
-
-if __name__ == "__main__":
-    main()

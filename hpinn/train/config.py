@@ -6,18 +6,16 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
+
+from hpinn.names import LR_SCHEDULES, TRAINABLE_KINDS, LrSchedule
 
 __all__ = [
-    "MODEL_KINDS",
     "ModelConfig",
     "Progress",
     "TrainConfig",
     "TrainResult",
 ]
-
-MODEL_KINDS = ("hpinn", "lstm", "analytical")
-"""Kinds `fit` trains: sequence models of the shovel (``delan`` is the generic n-DOF core)."""
 
 
 @runtime_checkable
@@ -68,7 +66,7 @@ class TrainConfig:
     epochs: int = 200
     batch_size: int = 32
     learning_rate: float = 1e-3
-    lr_schedule: Literal["constant", "cosine"] = "constant"
+    lr_schedule: LrSchedule = "constant"
     min_lr_fraction: float = 0.05
     weight_decay: float = 0.0
     grad_clip: float | None = 1.0
@@ -86,8 +84,8 @@ class TrainConfig:
         def bad(name: str, why: str) -> ValueError:
             return ValueError(f"TrainConfig.{name} {why}, got {getattr(self, name)!r}")
 
-        if self.model_kind not in MODEL_KINDS:
-            raise bad("model_kind", f"must be one of {', '.join(MODEL_KINDS)}")
+        if self.model_kind not in TRAINABLE_KINDS:
+            raise bad("model_kind", f"must be one of {', '.join(TRAINABLE_KINDS)}")
         if self.model is not None and not isinstance(self.model, ModelConfig):
             raise bad("model", "must be a model config dataclass with to_dict()")
         for name in ("epochs", "batch_size", "patience"):
@@ -95,8 +93,8 @@ class TrainConfig:
                 raise bad(name, "must be an integer >= 1")
         if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
             raise bad("learning_rate", "must be a positive number")
-        if self.lr_schedule not in ("constant", "cosine"):
-            raise bad("lr_schedule", "must be 'constant' or 'cosine'")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise bad("lr_schedule", f"must be one of {', '.join(LR_SCHEDULES)}")
         if not 0 < self.min_lr_fraction <= 1:
             raise bad("min_lr_fraction", "must be in (0, 1]")
         if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):

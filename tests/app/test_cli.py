@@ -12,6 +12,7 @@ from pathlib import Path
 
 import httpx
 import pytest
+import typer
 from typer.testing import CliRunner
 
 from app.cli import app, service_log_config
@@ -95,3 +96,66 @@ def test_help_of_the_service_commands(args: list[str], expected: list[str]) -> N
 def test_serve_refuses_a_bad_log_level() -> None:
     result = CliRunner().invoke(app, ["serve", "--log-level", "loud"], env={"COLUMNS": "200"})
     assert result.exit_code != 0 and "loud" in result.output
+
+
+def test_help_of_db_lists_wait() -> None:
+    result = CliRunner().invoke(app, ["db", "--help"], env={"COLUMNS": "200"})
+    assert result.exit_code == 0 and "wait" in result.output
+
+
+@pytest.mark.parametrize(
+    ("args", "choices"),
+    [
+        (["train", "--help"], ["hpinn|lstm|analytical", "constant|cosine"]),
+        (["evaluate", "--help"], ["test|train|all"]),
+        (["keys", "create", "--help"], ["predict|admin"]),
+    ],
+)
+def test_options_with_a_fixed_set_of_values_list_them(args: list[str], choices: list[str]) -> None:
+    result = CliRunner().invoke(app, args, env={"COLUMNS": "200"})
+    assert result.exit_code == 0, result.output
+    for choice in choices:
+        assert choice in result.output, (choice, result.output)
+
+
+def test_bad_choice_names_the_option_and_the_choices() -> None:
+    result = CliRunner().invoke(app, ["keys", "create", "--scope", "root"])
+    assert result.exit_code == 2
+    assert "--scope" in result.output and "predict" in result.output
+
+
+def test_console_script_builds_its_own_app_and_leaves_the_librarys_alone() -> None:
+    """The service's commands live on app.cli's Typer app only; the library's set is the same
+    whether or not app.cli was imported."""
+    import hpinn.cli
+
+    def names(cli: typer.Typer) -> set[str]:
+        return {c.name or "" for c in cli.registered_commands} | {
+            g.name or "" for g in cli.registered_groups
+        }
+
+    library = names(hpinn.cli.build_app())
+    assert {"simulate", "plot-cycle", "train", "evaluate", "reproduce"} <= library
+    assert not library & {"serve", "db", "keys", "worker"}
+    assert names(app) == library | {"serve", "db", "keys", "worker"}
+
+
+def test_help_imports_neither_torch_nor_the_web_stack() -> None:
+    """`hpinn --help` (and a command's --help) stays fast: run in a fresh interpreter and look
+    at what it imported."""
+    code = (
+        "import sys\n"
+        "from app.cli import app\n"
+        "for args in (['--help'], ['train', '--help'], ['serve', '--help']):\n"
+        "    try:\n"
+        "        app(args)\n"
+        "    except SystemExit:\n"
+        "        pass\n"
+        "heavy = ('torch', 'matplotlib', 'fastapi', 'uvicorn', 'sqlalchemy')\n"
+        "print('IMPORTED', sorted(m for m in heavy if m in sys.modules))\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert done.returncode == 0, done.stderr
+    assert "IMPORTED []" in done.stdout, done.stdout[-500:]

@@ -3,13 +3,12 @@
 No Docker engine runs on the test machines, so the image is never built here. These tests
 check what can be checked without one: the compose file's services, healthchecks and shared
 volume; the Dockerfile's base image, pinned CPU torch, non-root user and HEALTHCHECK; the entry
-point's shell syntax; and the entry point's database wait (docker/wait_for_db.py) against a
-real PostgreSQL and an unreachable one.
+point's shell syntax; and the entry point's database wait (`hpinn db wait`, app.core.wait)
+against a real PostgreSQL and an unreachable one.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import re
 import shutil
@@ -17,17 +16,19 @@ import socket
 import subprocess
 import sys
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import pytest
 import yaml
+from typer.testing import CliRunner
+
+from app.cli import app as cli_app
+from app.core import wait
 
 ROOT = Path(__file__).resolve().parents[2]
 DOCKERFILE = ROOT / "Dockerfile"
 COMPOSE = ROOT / "docker" / "compose.yaml"
 ENTRYPOINT = ROOT / "docker" / "entrypoint.sh"
-WAIT_SCRIPT = ROOT / "docker" / "wait_for_db.py"
 POSTGRES_URL = os.environ.get(
     "HPINN_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 )
@@ -53,13 +54,9 @@ def _dockerfile_instructions() -> list[tuple[str, str]]:
     return out
 
 
-def _wait_module() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("hpinn_wait_for_db", WAIT_SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+def _db_wait(*args: str) -> int:
+    """Exit status of `hpinn db wait ARGS`."""
+    return CliRunner().invoke(cli_app, ["db", "wait", *args]).exit_code
 
 
 def _free_port() -> int:
@@ -185,7 +182,7 @@ def test_entrypoint_is_valid_posix_shell_and_execs_the_command() -> None:
     subprocess.run(["sh", "-n", str(ENTRYPOINT)], check=True)
     assert os.access(ENTRYPOINT, os.X_OK)
     text = ENTRYPOINT.read_text(encoding="utf-8")
-    assert 'exec "$@"' in text and "hpinn db upgrade" in text and "wait_for_db.py" in text
+    assert 'exec "$@"' in text and "hpinn db upgrade" in text and "hpinn db wait" in text
 
 
 @pytest.mark.skipif(shutil.which("sh") is None, reason="no POSIX shell")
@@ -197,13 +194,10 @@ def test_entrypoint_runs_wait_then_migration_then_command(tmp_path: Path) -> Non
     fake = bin_dir / "hpinn"
     fake.write_text(f'#!/bin/sh\necho "hpinn $*" >> {log}\n', encoding="utf-8")
     fake.chmod(0o755)
-    python = bin_dir / "python"
-    python.write_text(f'#!/bin/sh\necho "python $*" >> {log}\n', encoding="utf-8")
-    python.chmod(0o755)
     env = {"PATH": f"{bin_dir}:/usr/bin:/bin", "HPINN_DATABASE_URL": "postgresql://x@db/y"}
     subprocess.run([str(ENTRYPOINT), "echo", "started"], env=env, check=True, capture_output=True)
     calls = log.read_text(encoding="utf-8").splitlines()
-    assert calls[0].startswith("python ") and calls[0].endswith("--timeout 60")
+    assert calls[0] == "hpinn db wait --timeout 60"
     assert calls[1] == "hpinn db upgrade"
     log.unlink()
     out = subprocess.run(
@@ -221,7 +215,6 @@ def test_entrypoint_runs_wait_then_migration_then_command(tmp_path: Path) -> Non
 
 
 def test_wait_for_db_gives_up_on_an_unreachable_database() -> None:
-    wait = _wait_module()
     url = f"postgresql+psycopg://postgres@127.0.0.1:{_free_port()}/none"
     fake_time = [0.0]
 
@@ -237,11 +230,10 @@ def test_wait_for_db_gives_up_on_an_unreachable_database() -> None:
 
 
 def test_wait_for_db_rejects_a_malformed_url() -> None:
-    wait = _wait_module()
     with pytest.raises(ValueError, match="HPINN_DATABASE_URL"):
         wait.wait_for_database("not a url")
-    assert wait.main(["not a url"]) == 2
-    assert wait.main([]) == 2 or os.environ.get("HPINN_DATABASE_URL")
+    assert _db_wait("not a url") == 2
+    assert _db_wait() == 2 or os.environ.get("HPINN_DATABASE_URL")
 
 
 @pytest.mark.postgres
@@ -251,7 +243,6 @@ def test_wait_for_db_then_migrate_against_the_local_postgres(tmp_path: Path) -> 
     sqlalchemy = pytest.importorskip("sqlalchemy")
     from sqlalchemy.engine import make_url
 
-    wait = _wait_module()
     maintenance = make_url(POSTGRES_URL)
     probe = wait.wait_for_database(POSTGRES_URL, timeout_s=5.0, interval_s=0.5)
     if not probe.ok:
@@ -264,7 +255,7 @@ def test_wait_for_db_then_migrate_against_the_local_postgres(tmp_path: Path) -> 
         conn.execute(sqlalchemy.text(f'CREATE DATABASE "{name}"'))
     url = maintenance.set(database=name).render_as_string(hide_password=False)
     try:
-        assert wait.main(["--timeout", "5", url]) == 0
+        assert _db_wait("--timeout", "5", url) == 0
         for _ in range(2):
             subprocess.run(
                 [sys.executable, "-m", "alembic", "-x", f"url={url}", "upgrade", "head"],

@@ -1,31 +1,30 @@
-"""`python -m hpinn.simulate.plot` remakes the figure of docs/physics.md (a documented command)."""
+"""`hpinn plot-cycle` remakes the figure of docs/physics.md (a documented command)."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
-import pytest
 import torch
+from typer.testing import CliRunner
 
+from hpinn.cli import build_app
 from hpinn.physics.config import load_material, load_shovel
 from hpinn.simulate import SimulationConfig, simulate
-from hpinn.simulate.plot import find_cycle, main
+from hpinn.simulate.plot import find_cycle
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
-def test_main_writes_a_png_of_the_requested_cycle(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
+def test_plot_cycle_writes_a_png_of_the_requested_cycle(tmp_path: Path) -> None:
     out = tmp_path / "img" / "cycle.png"
-    main(["--out", str(out), "--shovel", "wk55", "--seed", "4", "--cycle", "1"])
+    args = ["plot-cycle", "--out", str(out), "--shovel", "wk55", "--seed", "4", "--cycle", "1"]
+    result = CliRunner().invoke(build_app(), args)
+    assert result.exit_code == 0, result.output
     data = out.read_bytes()
     assert data.startswith(PNG_SIGNATURE)
     width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
     assert width > 1000 and height > 500  # the 16 x 8.5 in figure at 110 dpi
-    assert f"wrote {out}: cycle 1" in capsys.readouterr().out
+    assert f"wrote {out}: cycle 1" in result.output
 
 
 def test_the_plotted_cycle_is_the_datasets_cycle() -> None:
@@ -42,14 +41,9 @@ def test_the_plotted_cycle_is_the_datasets_cycle() -> None:
         )
 
 
-def test_module_help_documents_every_option() -> None:
-    done = subprocess.run(
-        [sys.executable, "-m", "hpinn.simulate.plot", "--help"],
-        capture_output=True,
-        text=True,
-        check=True,
-        timeout=120,
-    )
+def test_help_documents_every_option() -> None:
+    result = CliRunner().invoke(build_app(), ["plot-cycle", "--help"], env={"COLUMNS": "200"})
+    assert result.exit_code == 0, result.output
     for option in ("--out", "--shovel", "--material", "--seed", "--cycle"):
-        assert option in done.stdout, option
-    assert "docs/img/wk55-cycle.png" in done.stdout
+        assert option in result.output, option
+    assert "docs/img/wk55-cycle.png" in result.output

@@ -8,7 +8,9 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from hpinn.cli import app
+from hpinn.cli import build_app
+
+app = build_app()
 
 
 def test_quick_study_writes_tables_and_plots(tmp_path: Path) -> None:

@@ -10,10 +10,12 @@ import pytest
 from typer.testing import CliRunner
 
 from hpinn.checkpoint import verify
-from hpinn.cli import app
+from hpinn.cli import build_app
 from hpinn.data import write_dataset
 from hpinn.physics.config import load_material, load_shovel
 from hpinn.simulate.simulator import SimulationConfig, simulate
+
+app = build_app()
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,5 @@
+"""``python -m app.cli``: the ``hpinn`` console script."""
+
+from app.cli import main
+
+main()

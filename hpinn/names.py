@@ -1,0 +1,42 @@
+"""Names that several layers share, each written once (and importable without torch).
+
+* `OUTPUT_NAMES` – the per-step outputs of a load model, in `hpinn.types.LoadPrediction`'s
+  field order: the two motor forces, the two digging resistances, the two energies and the
+  loaded mass (SI units: N, N, N, N, J, J, kg).
+* `TRAINABLE_KINDS` – the model kinds `hpinn.train.fit` trains (``hpinn train --model``, the
+  service's training jobs). ``delan``, the generic n-DOF core, is a model kind
+  (`hpinn.models.MODEL_FACTORIES`) but not one of these.
+* `LR_SCHEDULES` – the learning-rate schedules of `hpinn.train.TrainConfig`.
+
+The command line reads these for its choices, so this module imports nothing heavy.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, get_args
+
+__all__ = [
+    "LR_SCHEDULES",
+    "OUTPUT_NAMES",
+    "TRAINABLE_KINDS",
+    "LrSchedule",
+    "OutputName",
+    "TrainableKind",
+]
+
+OutputName = Literal[
+    "hoist_force",
+    "crowd_force",
+    "tangential_resistance",
+    "normal_resistance",
+    "kinetic_energy",
+    "potential_energy",
+    "loaded_mass",
+]
+OUTPUT_NAMES: tuple[OutputName, ...] = get_args(OutputName)
+
+TrainableKind = Literal["hpinn", "lstm", "analytical"]
+TRAINABLE_KINDS: tuple[TrainableKind, ...] = get_args(TrainableKind)
+
+LrSchedule = Literal["constant", "cosine"]
+LR_SCHEDULES: tuple[LrSchedule, ...] = get_args(LrSchedule)
