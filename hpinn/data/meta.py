@@ -24,9 +24,9 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Final
+from typing import Any, Final, TypeVar
 
 from hpinn.data._errors import DatasetError
 from hpinn.physics.config import (
@@ -187,54 +187,58 @@ class DatasetMeta:
         )
 
 
-def _shovel(value: object, source: str) -> ShovelConfig:
-    key = f"{META_KEY}.shovel"
+_C = TypeVar("_C", ShovelConfig, MaterialConfig)
+
+
+def _shipped_or_inline(
+    value: object,
+    source: str,
+    *,
+    what: str,
+    shipped: tuple[str, ...],
+    load: Callable[[str], _C],
+    from_dict: Callable[..., _C],
+) -> _C:
+    """The ``what`` (``"shovel"``/``"material"``) config of the metadata: a shipped name or
+    the full config object, never a path.
+
+    Only shipped names: metadata of an uploaded file must never make the loader read an
+    arbitrary path from the server's disk.
+    """
+    key = f"{META_KEY}.{what}"
     if isinstance(value, str):
-        # Only shipped names: metadata of an uploaded file must never make the loader read
-        # an arbitrary path from the server's disk.
-        if value not in SHIPPED_SHOVELS:
+        if value not in shipped:
             raise DatasetError(
-                f"{source}: unknown shovel {value!r} in metadata key '{key}'; give a shipped "
-                f"name ({', '.join(SHIPPED_SHOVELS)}) or the full config object"
+                f"{source}: unknown {what} {value!r} in metadata key '{key}'; give a shipped "
+                f"name ({', '.join(shipped)}) or the full config object"
             )
         try:
-            return load_shovel(value)
+            return load(value)
         except ConfigError as exc:
             raise DatasetError(f"{source}: metadata key '{key}': {exc}") from exc
     if isinstance(value, Mapping):
         try:
-            return ShovelConfig.from_dict(dict(value), source=f"{source}: metadata '{key}'")
+            return from_dict(dict(value), source=f"{source}: metadata '{key}'")
         except ConfigError as exc:
             raise DatasetError(str(exc)) from exc
     raise DatasetError(
         f"{source}: metadata key '{key}' must be a shipped name or a config object, "
         f"got {type(value).__name__}"
     )
+
+
+def _shovel(value: object, source: str) -> ShovelConfig:
+    return _shipped_or_inline(
+        value, source, what="shovel", shipped=SHIPPED_SHOVELS, load=load_shovel,
+        from_dict=ShovelConfig.from_dict,
+    )  # fmt: skip
 
 
 def _material(value: object, source: str) -> MaterialConfig:
-    key = f"{META_KEY}.material"
-    if isinstance(value, str):
-        # Only shipped names: metadata of an uploaded file must never make the loader read
-        # an arbitrary path from the server's disk.
-        if value not in SHIPPED_MATERIALS:
-            raise DatasetError(
-                f"{source}: unknown material {value!r} in metadata key '{key}'; give a shipped "
-                f"name ({', '.join(SHIPPED_MATERIALS)}) or the full config object"
-            )
-        try:
-            return load_material(value)
-        except ConfigError as exc:
-            raise DatasetError(f"{source}: metadata key '{key}': {exc}") from exc
-    if isinstance(value, Mapping):
-        try:
-            return MaterialConfig.from_dict(dict(value), source=f"{source}: metadata '{key}'")
-        except ConfigError as exc:
-            raise DatasetError(str(exc)) from exc
-    raise DatasetError(
-        f"{source}: metadata key '{key}' must be a shipped name or a config object, "
-        f"got {type(value).__name__}"
-    )
+    return _shipped_or_inline(
+        value, source, what="material", shipped=SHIPPED_MATERIALS, load=load_material,
+        from_dict=MaterialConfig.from_dict,
+    )  # fmt: skip
 
 
 def _optional_float(

@@ -16,13 +16,13 @@ s the per-coordinate scales of the normalisation. No gradient training.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar, NamedTuple
+from typing import ClassVar, NamedTuple
 
 import torch
 from torch import Tensor
 
 from hpinn.models._base import LoadModel, zero_padding
-from hpinn.models._config import config_from_dict, config_to_dict
+from hpinn.models._config import DictConfig
 from hpinn.models._losses import LossTerms, lagrangian_loss
 from hpinn.models._normalisation import Normalisation
 from hpinn.models._tangential import MODEL_WEDGE_SEARCH
@@ -34,7 +34,7 @@ __all__ = ["AnalyticalConfig", "AnalyticalFit", "AnalyticalModel"]
 
 
 @dataclass(frozen=True)
-class AnalyticalConfig:
+class AnalyticalConfig(DictConfig):
     """Settings of the analytical method.
 
     Attributes:
@@ -44,6 +44,8 @@ class AnalyticalConfig:
             (default 2 s; 0: off), as the HPINN's option of the same name.
     """
 
+    config_name: ClassVar[str] = "analytical config"
+
     normal_ratio: float = 0.3
     motion_smoothing: float = 2.0
 
@@ -52,13 +54,6 @@ class AnalyticalConfig:
             raise ValueError(
                 f"AnalyticalConfig.motion_smoothing must be >= 0, got {self.motion_smoothing}"
             )
-
-    def to_dict(self) -> dict[str, Any]:
-        return config_to_dict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> AnalyticalConfig:
-        return config_from_dict(cls, data, what="analytical config")
 
 
 class AnalyticalFit(NamedTuple):

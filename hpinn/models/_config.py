@@ -1,11 +1,17 @@
-"""Helpers shared by the frozen model configurations (manifest round trip with clear errors)."""
+"""The frozen model configurations' manifest round trip, written once (`DictConfig`).
+
+A model config is a frozen dataclass that inherits `DictConfig` and names itself in
+``config_name`` (used in error messages); it gets ``to_dict()`` (JSON-ready, tuples become
+lists) and ``from_dict(data)`` (missing keys take the defaults, unknown keys raise
+``ValueError`` naming the key and the class).
+"""
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, TypeVar
+from typing import Any, ClassVar, Self, TypeVar
 
-__all__ = ["config_from_dict", "config_to_dict"]
+__all__ = ["DictConfig", "config_from_dict", "config_to_dict"]
 
 C = TypeVar("C")
 
@@ -42,3 +48,19 @@ def config_from_dict(cls: type[C], data: dict[str, Any], *, what: str) -> C:
         return cls(**kwargs)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{what}: invalid {cls.__name__}: {exc}") from exc
+
+
+class DictConfig:
+    """Mixin of the model config dataclasses: ``to_dict`` / ``from_dict`` (the manifest's
+    ``architecture``). Subclasses set ``config_name`` (e.g. ``"hpinn config"``)."""
+
+    config_name: ClassVar[str] = "config"
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready dict of the fields (tuples become lists)."""
+        return config_to_dict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Self:
+        """Build the config from ``data``; unknown keys raise ``ValueError`` naming them."""
+        return config_from_dict(cls, data, what=cls.config_name)

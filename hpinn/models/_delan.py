@@ -15,12 +15,12 @@ Inverse dynamics τ = H q̈ + c + g and forward dynamics q̈ = H⁻¹(τ − c �
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import torch
 from torch import Tensor, nn
 
-from hpinn.models._config import config_from_dict, config_to_dict
+from hpinn.models._config import DictConfig
 from hpinn.models._lagrangian import LagrangianTerms, euler_lagrange
 from hpinn.models._nets import Activation, JacobianMLP, lower_triangular
 
@@ -28,7 +28,7 @@ __all__ = ["DeLaN", "DeLaNConfig"]
 
 
 @dataclass(frozen=True)
-class DeLaNConfig:
+class DeLaNConfig(DictConfig):
     """Architecture of a feed-forward DeLaN.
 
     Attributes:
@@ -40,6 +40,8 @@ class DeLaNConfig:
             stays invertible whatever the weights.
         mass_epsilon: ε_H added to L Lᵀ (normalised units) before scaling.
     """
+
+    config_name: ClassVar[str] = "DeLaN config"
 
     n_dof: int = 2
     hidden: int = 64
@@ -55,13 +57,6 @@ class DeLaNConfig:
             raise ValueError("DeLaNConfig.hidden and DeLaNConfig.layers must be >= 1")
         if self.diagonal_shift <= 0.0 or self.mass_epsilon < 0.0:
             raise ValueError("DeLaNConfig.diagonal_shift must be > 0 and mass_epsilon >= 0")
-
-    def to_dict(self) -> dict[str, Any]:
-        return config_to_dict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> DeLaNConfig:
-        return config_from_dict(cls, data, what="DeLaN config")
 
 
 class DeLaN(nn.Module):

@@ -13,12 +13,12 @@ trained with the same J_d and J_e as the HPINN (:mod:`hpinn.models._losses`).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import torch
 
 from hpinn.models._base import LoadModel, zero_padding
-from hpinn.models._config import config_from_dict, config_to_dict
+from hpinn.models._config import DictConfig
 from hpinn.models._delan import DeLaN, DeLaNConfig
 from hpinn.models._features import hold_padding
 from hpinn.models._losses import (
@@ -39,13 +39,15 @@ __all__ = ["DeLaNLoadModel", "DeLaNLoadModelConfig"]
 
 
 @dataclass(frozen=True)
-class DeLaNLoadModelConfig:
+class DeLaNLoadModelConfig(DictConfig):
     """Architecture and loss weights of the ``"delan"`` load model.
 
     Attributes:
         hidden, layers, activation, diagonal_shift: of the two DeLaN networks.
         alpha, eta, regulariser: weights of J_d, J_e and λ of λΣw² (Eqs. 11, 15).
     """
+
+    config_name: ClassVar[str] = "delan config"
 
     hidden: int = 64
     layers: int = 2
@@ -60,13 +62,6 @@ class DeLaNLoadModelConfig:
         for name in ("alpha", "eta", "regulariser"):
             if getattr(self, name) < 0:
                 raise ValueError(f"DeLaNLoadModelConfig.{name} must be >= 0")
-
-    def to_dict(self) -> dict[str, Any]:
-        return config_to_dict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> DeLaNLoadModelConfig:
-        return config_from_dict(cls, data, what="delan config")
 
 
 class DeLaNLoadModel(LoadModel):

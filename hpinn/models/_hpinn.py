@@ -17,12 +17,12 @@ term (MSE of the normalised predicted motor forces) is off by default.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar, NamedTuple
+from typing import ClassVar, NamedTuple
 
 from torch import Tensor
 
 from hpinn.models._base import LoadModel, zero_padding
-from hpinn.models._config import config_from_dict, config_to_dict
+from hpinn.models._config import DictConfig
 from hpinn.models._extended_delan import DynamicsStructure, ExtendedDeLaN
 from hpinn.models._features import FEATURE_NAMES
 from hpinn.models._losses import (
@@ -45,7 +45,7 @@ __all__ = ["HPINN", "HPINNConfig", "HPINNOutput"]
 
 
 @dataclass(frozen=True)
-class HPINNConfig:
+class HPINNConfig(DictConfig):
     """Architecture and loss weights of the HPINN.
 
     Attributes:
@@ -75,6 +75,8 @@ class HPINNConfig:
         regulariser: λ of λΣw² (Eq. 11).
         supervised: weight of the optional supervised motor-force MSE (0: off, the default).
     """
+
+    config_name: ClassVar[str] = "hpinn config"
 
     hidden: int = 64
     delan_lstm_layers: int = 1
@@ -108,13 +110,6 @@ class HPINNConfig:
             raise ValueError(
                 f"HPINNConfig.material_bound must be in (0, 1), got {self.material_bound}"
             )
-
-    def to_dict(self) -> dict[str, Any]:
-        return config_to_dict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> HPINNConfig:
-        return config_from_dict(cls, data, what="hpinn config")
 
 
 class HPINNOutput(NamedTuple):

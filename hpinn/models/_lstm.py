@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import ClassVar
 
 from torch import nn
 
 from hpinn.models._base import LoadModel, zero_padding
-from hpinn.models._config import config_from_dict, config_to_dict
+from hpinn.models._config import DictConfig
 from hpinn.models._features import FEATURE_NAMES, hold_padding
 from hpinn.models._losses import LossTerms, supervised_force_loss, weight_regulariser
 from hpinn.models._normalisation import Normalisation
@@ -19,7 +19,7 @@ __all__ = ["LSTMConfig", "LSTMForceModel"]
 
 
 @dataclass(frozen=True)
-class LSTMConfig:
+class LSTMConfig(DictConfig):
     """Architecture and loss of the LSTM baseline.
 
     Attributes:
@@ -27,6 +27,8 @@ class LSTMConfig:
         layers: stacked LSTM layers (2, as the paper's baseline).
         regulariser: λ of the weight penalty λΣw² (0: plain MSE as the paper).
     """
+
+    config_name: ClassVar[str] = "lstm config"
 
     hidden: int = 64
     layers: int = 2
@@ -37,13 +39,6 @@ class LSTMConfig:
             raise ValueError("LSTMConfig.hidden and LSTMConfig.layers must be >= 1")
         if self.regulariser < 0:
             raise ValueError(f"LSTMConfig.regulariser must be >= 0, got {self.regulariser}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return config_to_dict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> LSTMConfig:
-        return config_from_dict(cls, data, what="lstm config")
 
 
 class LSTMForceModel(LoadModel):
