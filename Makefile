@@ -22,8 +22,8 @@ run: $(STAMP)
 	$(BIN)/hpinn serve
 
 lint: $(STAMP)
-	$(BIN)/ruff check hpinn app tests migrations benchmarks
-	$(BIN)/ruff format --check hpinn app tests migrations benchmarks
+	$(BIN)/ruff check hpinn app tests migrations benchmarks examples
+	$(BIN)/ruff format --check hpinn app tests migrations benchmarks examples
 	$(BIN)/mypy
 	$(BIN)/lint-imports
 
