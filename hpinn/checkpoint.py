@@ -53,6 +53,7 @@ from safetensors.torch import save as st_save
 from torch import nn
 
 import hpinn
+from hpinn.physics.config import MaterialConfig, ShovelConfig
 
 __all__ = [
     "FORMAT_VERSION",
@@ -428,8 +429,8 @@ def load_checkpoint(
     state = load_state(path)
     directory = _directory(path)
     m = state.manifest
-    from hpinn.models import build_model  # deferred: keeps `hpinn.checkpoint` import light
-    from hpinn.physics.config import MaterialConfig, ShovelConfig
+    # deferred: reading and verifying manifests (the service's registry) needs no model classes
+    from hpinn.models import build_model
 
     try:
         shovel = ShovelConfig.from_dict(m.shovel)

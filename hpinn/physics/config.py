@@ -117,7 +117,7 @@ def _read_mapping(path: Path) -> dict[str, Any]:
         elif suffix == ".json":
             data = json.loads(text)
         elif suffix in (".yaml", ".yml"):
-            import yaml  # PyYAML, a dependency of the package
+            import yaml  # deferred: only YAML files need PyYAML (a dependency)
 
             data = yaml.safe_load(text)
         else:
