@@ -37,6 +37,7 @@ import torch
 from torch import nn
 
 from hpinn.checkpoint import LoadedCheckpoint, Manifest, load_checkpoint
+from hpinn.names import OUTPUT_NAMES
 from hpinn.types import LoadPrediction, SequenceBatch
 
 __all__ = [
@@ -133,15 +134,7 @@ class WindowPrediction:
         return out
 
 
-_OUTPUTS = (
-    "hoist_force",
-    "crowd_force",
-    "tangential_resistance",
-    "normal_resistance",
-    "kinetic_energy",
-    "potential_energy",
-    "loaded_mass",
-)
+_OUTPUTS = OUTPUT_NAMES
 
 
 @dataclass(frozen=True)

@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import dataclasses
 from datetime import datetime
-from typing import Any, Literal
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.core.errors import InvalidInput
 from app.jobs.models import JobStatus, TrainingJob
+from hpinn.names import LrSchedule, TrainableKind
 from hpinn.train import TrainConfig
 
 __all__ = [
@@ -34,7 +35,7 @@ __all__ = [
     "validate_hyperparameters",
 ]
 
-ModelKind = Literal["hpinn", "lstm", "analytical"]
+ModelKind = TrainableKind  # the kinds hpinn.train fits, defined once in hpinn.names
 
 SERVICE_SET_FIELDS = frozenset({"model_kind", "name", "version", "threads"})
 """TrainConfig fields a request cannot set (see the module docstring)."""
@@ -64,7 +65,7 @@ class HyperParameters(BaseModel):
     learning_rate: float = Field(
         default=_DEFAULTS["learning_rate"], gt=0, allow_inf_nan=False, description="Adam step."
     )
-    lr_schedule: Literal["constant", "cosine"] = Field(
+    lr_schedule: LrSchedule = Field(
         default=_DEFAULTS["lr_schedule"], description="Learning-rate schedule."
     )
     min_lr_fraction: float = Field(
