@@ -30,3 +30,15 @@ def test_lr_schedules_are_what_train_accepts() -> None:
         assert TrainConfig(lr_schedule=schedule).lr_schedule == schedule
     with pytest.raises(ValueError, match="lr_schedule"):
         TrainConfig(lr_schedule="step")  # type: ignore[arg-type]
+
+
+def test_every_model_kind_has_its_config_class() -> None:
+    from hpinn.models import MODEL_CONFIGS
+
+    assert set(MODEL_CONFIGS) == set(MODEL_FACTORIES)
+    for kind, config_cls in MODEL_CONFIGS.items():
+        config = config_cls()
+        assert config_cls.from_dict(config.to_dict()) == config
+        with pytest.raises(ValueError, match=f"{config_cls.config_name}: unknown key"):
+            config_cls.from_dict({"no_such_option": 1})
+        assert kind in config_cls.config_name.lower()

@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from app.core.errors import InvalidInput
 from app.jobs.models import JobStatus, TrainingJob
-from hpinn.names import LrSchedule, TrainableKind
+from hpinn.names import TRAINABLE_KINDS, LrSchedule, TrainableKind
 from hpinn.train import TrainConfig
 
 __all__ = [
@@ -240,21 +240,17 @@ def build_train_config(
             ``hyperparameters`` or ``hyperparameters.model``).
     """
     # torch-heavy: imported when needed
-    from hpinn.models import AnalyticalConfig, HPINNConfig, LSTMConfig
+    from hpinn.models import MODEL_CONFIGS
 
-    config_classes: dict[str, Any] = {
-        "hpinn": HPINNConfig,
-        "lstm": LSTMConfig,
-        "analytical": AnalyticalConfig,
-    }
     params = HyperParameters.model_validate(hyperparameters).model_dump()
     model_dict = params.pop("model")
     model_config = None
     if model_dict is not None:
-        config_cls = config_classes.get(model_kind)
+        config_cls = MODEL_CONFIGS.get(model_kind) if model_kind in TRAINABLE_KINDS else None
         if config_cls is None:
             raise InvalidInput(
-                "model_kind", f"unknown model kind {model_kind!r}; use hpinn, lstm or analytical"
+                "model_kind",
+                f"unknown model kind {model_kind!r}; use {', '.join(TRAINABLE_KINDS)}",
             )
         try:
             model_config = config_cls.from_dict(model_dict)

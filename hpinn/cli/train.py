@@ -17,7 +17,7 @@ def _model_config(kind: str, hidden: int | None, alpha: float | None, eta: float
                   regulariser: float | None, supervised: float | None,
                   motion_smoothing: float | None) -> Any:  # fmt: skip
     """The model's config dataclass with the options given on the command line."""
-    from hpinn.models import AnalyticalConfig, HPINNConfig, LSTMConfig  # torch: not at import
+    from hpinn.models import MODEL_CONFIGS  # torch: not at import
 
     given = {"hidden": hidden, "alpha": alpha, "eta": eta, "regulariser": regulariser,
              "supervised": supervised, "motion_smoothing": motion_smoothing}  # fmt: skip
@@ -33,8 +33,7 @@ def _model_config(kind: str, hidden: int | None, alpha: float | None, eta: float
                 f"{option} does not apply to --model {kind}", param_hint=option
             )
     changes = {name: value for name, value in given.items() if value is not None}
-    config_cls = {"hpinn": HPINNConfig, "lstm": LSTMConfig, "analytical": AnalyticalConfig}[kind]
-    return config_cls(**changes)
+    return MODEL_CONFIGS[kind](**changes)
 
 
 def train_command(

@@ -36,13 +36,14 @@ from hpinn.models._losses import (
 from hpinn.models._lstm import LSTMConfig, LSTMForceModel
 from hpinn.models._normal import NormalResistanceNet, depth_gate
 from hpinn.models._normalisation import Normalisation
-from hpinn.models._registry import MODEL_FACTORIES, build_model, model_config_dict
+from hpinn.models._registry import MODEL_CONFIGS, MODEL_FACTORIES, build_model, model_config_dict
 from hpinn.models._tangential import LEARNABLE_MATERIAL_FIELDS, TangentialResistance
 
 __all__ = [
     "FEATURE_NAMES",
     "HPINN",
     "LEARNABLE_MATERIAL_FIELDS",
+    "MODEL_CONFIGS",
     "MODEL_FACTORIES",
     "AnalyticalConfig",
     "AnalyticalFit",

@@ -7,13 +7,14 @@ from typing import Any
 
 from hpinn.models._analytical import AnalyticalConfig, AnalyticalModel
 from hpinn.models._base import LoadModel
+from hpinn.models._config import DictConfig
 from hpinn.models._delan_model import DeLaNLoadModel, DeLaNLoadModelConfig
 from hpinn.models._hpinn import HPINN, HPINNConfig
 from hpinn.models._lstm import LSTMConfig, LSTMForceModel
 from hpinn.models._normalisation import Normalisation
 from hpinn.physics.config import MaterialConfig, ShovelConfig
 
-__all__ = ["MODEL_FACTORIES", "build_model", "model_config_dict"]
+__all__ = ["MODEL_CONFIGS", "MODEL_FACTORIES", "build_model", "model_config_dict"]
 
 _Factory = Callable[[dict[str, Any], ShovelConfig, MaterialConfig, Normalisation], LoadModel]
 
@@ -42,6 +43,15 @@ MODEL_FACTORIES: dict[str, _Factory] = {
     LSTMForceModel.kind: _lstm,
     AnalyticalModel.kind: _analytical,
     DeLaNLoadModel.kind: _delan,
+}
+
+
+#: Every model kind and its config dataclass (``config_cls.from_dict`` / ``config_cls(**options)``).
+MODEL_CONFIGS: dict[str, type[DictConfig]] = {
+    HPINN.kind: HPINNConfig,
+    LSTMForceModel.kind: LSTMConfig,
+    AnalyticalModel.kind: AnalyticalConfig,
+    DeLaNLoadModel.kind: DeLaNLoadModelConfig,
 }
 
 

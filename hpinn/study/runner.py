@@ -13,7 +13,7 @@ import torch
 from hpinn.checkpoint import read_manifest
 from hpinn.data import Dataset, load_dataset, write_dataset
 from hpinn.evaluate.metrics import noise_ceiling
-from hpinn.models import AnalyticalConfig, HPINNConfig, LSTMConfig
+from hpinn.models import MODEL_CONFIGS
 from hpinn.physics.config import load_material, load_shovel
 from hpinn.simulate.simulator import SimulationConfig, simulate
 from hpinn.study.config import StudyConfig, StudyResult
@@ -83,13 +83,9 @@ class _Study:
         ckpt = run_dir / "checkpoint"
         summary_file = run_dir / "summary.json"
         smoothing = {"motion_smoothing": self.c.motion_smoothing}
-        model_cfg: Any
-        if kind == "hpinn":
-            model_cfg = HPINNConfig.from_dict({**smoothing, **self.c.hpinn})
-        elif kind == "lstm":
-            model_cfg = LSTMConfig.from_dict(dict(self.c.lstm))
-        else:
-            model_cfg = AnalyticalConfig.from_dict({**smoothing, **self.c.analytical})
+        options = {"hpinn": {**smoothing, **self.c.hpinn}, "lstm": dict(self.c.lstm),
+                   "analytical": {**smoothing, **self.c.analytical}}[kind]  # fmt: skip
+        model_cfg = MODEL_CONFIGS[kind].from_dict(options)
         if summary_file.is_file() and (ckpt / "manifest.json").is_file():
             summary: dict[str, Any] = json.loads(summary_file.read_text())
             manifest = read_manifest(ckpt)
