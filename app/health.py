@@ -56,11 +56,7 @@ def readyz(state: StateDep) -> JSONResponse:
                 )
                 # The alias may have moved (here or in another replica) since the last probe:
                 # load and warm its target now, so that readiness never waits for traffic.
-                loaded = state.model_cache.get(
-                    sha256=version.sha256,
-                    kind=version.kind,
-                    path=state.settings.data_dir / version.storage_path,
-                )
+                loaded = state.model_cache.for_version(version, state.settings.data_dir)
                 loaded.warm()
                 checks["model"] = f"{name}:{version.version} loaded and warmed"
     except SQLAlchemyError as exc:

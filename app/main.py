@@ -29,7 +29,9 @@ from sqlalchemy.orm import Session
 
 import hpinn
 from app.core.db import make_engine, make_session_factory, session_scope
+from app.core.docs import install_docs
 from app.core.errors import NotFound, install_error_handlers
+from app.core.http import InputGuardMiddleware, SecurityHeadersMiddleware
 from app.core.limits import BodyLimitMiddleware
 from app.core.metrics import MetricsMiddleware, make_metrics
 from app.core.migrate import upgrade
@@ -172,12 +174,8 @@ def _warm_default(state: AppState) -> None:
             state.startup_errors.append(exc.detail)
             _log.warning("NOT READY: %s", exc.detail)
             return
-        sha, kind, path = (
-            version.sha256,
-            version.kind,
-            state.settings.data_dir / version.storage_path,
-        )
-    state.model_cache.get(sha256=sha, kind=kind, path=path).warm()
+        loaded = state.model_cache.for_version(version, state.settings.data_dir)
+    loaded.warm()
 
 
 def _start_jobs(state: AppState) -> None:
@@ -254,16 +252,21 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
         version=hpinn.__version__,
         summary="Physics-informed load prediction for electric cable shovels",
         lifespan=_lifespan,
+        docs_url=None,  # served below from the installed swagger-ui-bundle, no CDN
+        redoc_url=None,
     )
     app.state.hpinn = state
-    install_error_handlers(app)
+    install_error_handlers(app)  # innermost: the catch-all 500 keeps the connection
     app.add_middleware(
         BodyLimitMiddleware,
         max_body_bytes=settings.max_body_bytes,
         max_upload_bytes=settings.max_upload_bytes,
         upload_paths=UPLOAD_PATHS,
     )
+    app.add_middleware(InputGuardMiddleware, upload_paths=UPLOAD_PATHS)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
+    app.add_middleware(SecurityHeadersMiddleware)
+    install_docs(app)
     for router in (
         health_router,
         predictions_router,

@@ -14,8 +14,13 @@ Exception tree (raise these from service functions; routers never build error re
 Every problem document has ``type, title, status, detail, instance`` and ``errors``, a list of
 ``{field, message}`` (empty when no single field is at fault). Request validation errors of
 FastAPI/pydantic become 422 problems whose ``field`` is the dotted path into the body, e.g.
-``windows[2].psi[5]``; unmatched routes and wrong methods become 404/405 problems; anything
-else becomes a 500 problem without internals (the traceback is logged).
+``windows[2].psi[5]``; unmatched routes and wrong methods become 404/405 problems (405 with
+``Allow`` listing every method of the path); a database that cannot be reached (connection
+refused or lost, pool exhausted, SQLite locked) becomes 503 with ``Retry-After``; a value the
+database refuses (out of its integer range) 422; anything else becomes a 500 problem without
+internals (the traceback is logged), answered by :class:`CatchAllMiddleware` so that the
+connection stays open (Starlette's server-error layer would re-raise and make the server drop
+a keep-alive connection).
 """
 
 from __future__ import annotations
@@ -28,10 +33,16 @@ from typing import Any, ClassVar
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import DataError, DBAPIError, InterfaceError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 __all__ = [
+    "DATABASE_RETRY_AFTER_S",
     "PROBLEM_JSON",
+    "CatchAllMiddleware",
     "Conflict",
     "FieldError",
     "Forbidden",
@@ -48,6 +59,8 @@ __all__ = [
 PROBLEM_JSON = "application/problem+json"
 _TYPE_BASE = "https://hpinn.dev/problems/"
 _log = logging.getLogger("hpinn.service.errors")
+DATABASE_RETRY_AFTER_S = 5
+"""``Retry-After`` (s) of a 503 answered while the database cannot be reached."""
 
 
 @dataclass(frozen=True)
@@ -168,6 +181,9 @@ _HTTP_TITLES = {
     405: ("Method not allowed", "method-not-allowed"),
     413: ("Payload too large", "payload-too-large"),
     415: ("Unsupported media type", "unsupported-media-type"),
+    422: ("Invalid input", "invalid-input"),
+    429: ("Too many requests", "too-many-requests"),
+    503: ("Service unavailable", "unavailable"),
 }
 
 
@@ -202,21 +218,70 @@ async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
     )
 
 
+def _allowed_methods(request: Request) -> list[str]:
+    """Every method some route of the app serves at the request's path."""
+    methods: set[str] = set()
+    for route in request.app.router.routes:
+        match, _ = route.matches({**request.scope, "method": "OPTIONS"})
+        if match != Match.NONE:
+            methods |= set(getattr(route, "methods", None) or ())
+    return sorted(methods)
+
+
 async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     title, slug = _HTTP_TITLES.get(exc.status_code, ("HTTP error", f"http-{exc.status_code}"))
     detail = exc.detail if isinstance(exc.detail, str) else title
+    headers = dict(exc.headers) if exc.headers else {}
+    if exc.status_code == 405:
+        allowed = _allowed_methods(request)
+        if allowed:
+            headers["Allow"] = ", ".join(allowed)
+            detail = f"{request.method} is not allowed here; use {', '.join(allowed)}"
     return problem_response(
         status=exc.status_code,
         title=title,
         detail=detail,
         instance=_instance(request),
         slug=slug,
-        headers=dict(exc.headers) if exc.headers else None,
+        errors=tuple(getattr(exc, "errors", ())),
+        headers=headers or None,
     )
 
 
-async def _unhandled_error(request: Request, exc: Exception) -> JSONResponse:
+def _is_connection_failure(exc: DBAPIError) -> bool:
+    return isinstance(exc, OperationalError | InterfaceError) or exc.connection_invalidated
+
+
+async def _database_error(request: Request, exc: Exception) -> JSONResponse:
+    """Connection failures -> 503 with Retry-After; refused values -> 422; others -> 500."""
+    if isinstance(exc, PoolTimeoutError) or (
+        isinstance(exc, DBAPIError) and _is_connection_failure(exc)
+    ):
+        _log.warning("database unavailable on %s %s: %s", request.method, request.url.path, exc)
+        return problem_response(
+            status=503,
+            title="Service unavailable",
+            detail="the database cannot be reached or is busy; retry shortly (the service "
+            "reconnects on its own)",
+            instance=_instance(request),
+            slug="database-unavailable",
+            headers={"Retry-After": str(DATABASE_RETRY_AFTER_S)},
+        )
+    if isinstance(exc, DataError):
+        _log.info("database refused a value on %s %s: %s", request.method, request.url.path, exc)
+        return problem_response(
+            status=422,
+            title="Invalid input",
+            detail="a value lies outside what the database stores (an integer beyond 32 bits, "
+            "text with control characters); check the parameters",
+            instance=_instance(request),
+            slug="invalid-input",
+        )
+    return _internal(request, exc)
+
+
+def _internal(request: Request, exc: BaseException) -> JSONResponse:
     _log.error("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
     return problem_response(
         status=500,
@@ -227,9 +292,46 @@ async def _unhandled_error(request: Request, exc: Exception) -> JSONResponse:
     )
 
 
+class CatchAllMiddleware:
+    """Pure ASGI middleware answering any unhandled exception with a 500 problem document
+    (traceback logged) while keeping the connection: unlike Starlette's server-error layer it
+    does not re-raise. Added as the innermost user middleware (around the exception layer)."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def tracking_send(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, tracking_send)
+        except Exception as exc:
+            if started:  # the response is under way: nothing sensible can be sent any more
+                _log.error("error after the response started", exc_info=exc)
+                raise
+            request = Request(scope)
+            if isinstance(exc, DBAPIError | PoolTimeoutError):
+                response = await _database_error(request, exc)
+            else:
+                response = _internal(request, exc)
+            await response(scope, receive, send)
+
+
 def install_error_handlers(app: FastAPI) -> None:
-    """Register the problem+json handlers on ``app`` (the one place errors are mapped)."""
+    """Register the problem+json handlers and the catch-all middleware on ``app`` (the one
+    place errors are mapped). Call before adding other middleware."""
     app.add_exception_handler(ServiceError, _service_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
-    app.add_exception_handler(Exception, _unhandled_error)
+    app.add_exception_handler(DBAPIError, _database_error)
+    app.add_exception_handler(PoolTimeoutError, _database_error)
+    app.add_middleware(CatchAllMiddleware)

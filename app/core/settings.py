@@ -120,6 +120,61 @@ class Settings(BaseSettings):
         default=1.0, gt=0, description="Seconds between job-queue polls."
     )
 
+    database_connect_timeout_s: float = Field(
+        default=5.0,
+        gt=0,
+        le=300,
+        description="Seconds the start-up waits for the database before it stops with one line "
+        "naming HPINN_DATABASE_URL (and the PostgreSQL connect timeout).",
+    )
+    bounds_r_max_factor: float = Field(
+        default=1.25,
+        gt=0,
+        description="Largest accepted handle extension r, as a multiple of the serving model's "
+        "handle_length.",
+    )
+    bounds_psi_min_deg: float = Field(
+        default=-90.0,
+        ge=-180,
+        le=180,
+        description="Smallest accepted handle angle ψ (degrees from the downward vertical).",
+    )
+    bounds_psi_max_deg: float = Field(
+        default=180.0,
+        ge=-180,
+        le=180,
+        description="Largest accepted handle angle ψ (degrees; handles pass the horizontal, 90).",
+    )
+    bounds_depth_factor: float = Field(
+        default=1.0,
+        gt=0,
+        description="Largest accepted depth, as a multiple of the front end's reach "
+        "(bounds_r_max_factor · handle_length + dipper_length).",
+    )
+    bounds_speed_factor: float = Field(
+        default=10.0,
+        gt=0,
+        description="Given speeds |ṙ| and |r·ψ̇| accepted up to this multiple of the shovel's "
+        "speed limits.",
+    )
+    bounds_accel_factor: float = Field(
+        default=100.0,
+        gt=0,
+        description="Given accelerations |r̈| and |r·ψ̈| accepted up to this multiple of the "
+        "shovel's acceleration limits.",
+    )
+    bounds_force_factor: float = Field(
+        default=10.0,
+        gt=0,
+        description="Measured forces accepted up to this multiple of the shovel's force limits.",
+    )
+    bounds_dt_min_s: float = Field(
+        default=1e-4, gt=0, description="Smallest accepted sampling interval dt (s)."
+    )
+    bounds_dt_max_s: float = Field(
+        default=10.0, gt=0, description="Largest accepted sampling interval dt (s)."
+    )
+
     @field_validator("default_checkpoint", mode="before")
     @classmethod
     def _empty_checkpoint_is_none(cls, value: Any) -> Any:
@@ -140,6 +195,16 @@ class Settings(BaseSettings):
         if not self.database_url:
             url = f"sqlite:///{(self.data_dir / 'hpinn.db').as_posix()}"
             object.__setattr__(self, "database_url", url)
+        if self.bounds_dt_max_s <= self.bounds_dt_min_s:
+            raise ValueError("HPINN_BOUNDS_DT_MAX_S must exceed HPINN_BOUNDS_DT_MIN_S")
+        if self.bounds_psi_max_deg <= self.bounds_psi_min_deg:
+            raise ValueError("HPINN_BOUNDS_PSI_MAX_DEG must exceed HPINN_BOUNDS_PSI_MIN_DEG")
+        if self.bootstrap_admin_key is not None:
+            from app.keys.service import key_format_error
+
+            problem = key_format_error(self.bootstrap_admin_key.get_secret_value())
+            if problem is not None:
+                raise ValueError(f"HPINN_BOOTSTRAP_ADMIN_KEY: {problem}")
         insecure = self.env == "production" and not self.auth_enabled
         if insecure and not self.allow_unauthenticated_production:
             raise ValueError(

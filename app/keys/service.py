@@ -18,7 +18,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.core.db import utcnow
-from app.core.errors import InvalidInput, NotFound
+from app.core.errors import Conflict, InvalidInput, NotFound
 from app.keys.models import ApiKey
 
 __all__ = [
@@ -29,6 +29,7 @@ __all__ = [
     "count_keys",
     "create_key",
     "hash_key",
+    "key_format_error",
     "list_keys",
     "revoke_key",
 ]
@@ -60,6 +61,17 @@ def _split(plaintext: str) -> str | None:
     if not sep or len(prefix) != 8 or len(secret) < 16:
         return None
     return prefix
+
+
+def key_format_error(plaintext: str) -> str | None:
+    """Why ``plaintext`` is not a well-formed key, or None when it is one."""
+    if _split(plaintext) is None or not plaintext.isascii() or not plaintext.isprintable():
+        return (
+            "a key must read hpinn_<8 characters>_<at least 16 characters> (printable ASCII, "
+            "no '_' in the 8 characters); create one with `hpinn keys create` or leave the "
+            "setting empty for a random key"
+        )
+    return None
 
 
 def _new_prefix() -> str:
@@ -125,11 +137,27 @@ def count_keys(*, session: Session) -> int:
 
 
 def revoke_key(*, session: Session, key_id: int) -> ApiKey:
-    """Revoke key ``key_id`` (idempotent). Raises NotFound for an unknown id."""
+    """Revoke key ``key_id`` (idempotent).
+
+    Raises:
+        NotFound: unknown id.
+        Conflict: the key is the last active admin key.
+    """
     key = session.get(ApiKey, key_id)
     if key is None:
         raise NotFound(f"no API key with id {key_id}")
     if key.revoked_at is None:
+        if key.scope == "admin":
+            others = session.scalar(
+                select(func.count())
+                .select_from(ApiKey)
+                .where(ApiKey.scope == "admin", ApiKey.revoked_at.is_(None), ApiKey.id != key.id)
+            )
+            if not others:
+                raise Conflict(
+                    f"API key {key_id} is the last active admin key; create another admin key "
+                    "before revoking it, or nobody can manage the service any more"
+                )
         key.revoked_at = utcnow()
         session.flush()
     return key

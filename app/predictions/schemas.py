@@ -7,9 +7,9 @@ naming e.g. ``psi[4]``). Sampling is uniform: give ``dt`` (s) or the sample time
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, Strict
 
 __all__ = [
     "BatchPredictionOut",
@@ -33,7 +33,14 @@ __all__ = [
 ]
 
 _STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
-Tag = Field(default=None, min_length=1, max_length=100)
+TEXT_PATTERN = r"^[^\x00-\x1f\x7f]+$"
+"""Printable text: no NUL or other control character (PostgreSQL refuses NUL in text)."""
+Tag = Field(default=None, min_length=1, max_length=100, pattern=TEXT_PATTERN)
+Number = Annotated[float, Strict()]
+"""A JSON number: strings ("0.3") and booleans are refused, not coerced."""
+INT32_MAX = 2**31 - 1
+"""Largest integer every database column of the service holds (PostgreSQL ``integer``)."""
+MIN_SAMPLES = 3
 
 
 class ModelSelector(BaseModel):
@@ -43,9 +50,9 @@ class ModelSelector(BaseModel):
 
     model_config = _STRICT
 
-    name: str | None = Field(default=None, min_length=1, max_length=100)
-    version: str | None = Field(default=None, min_length=1, max_length=100)
-    alias: str | None = Field(default=None, min_length=1, max_length=64)
+    name: str | None = Field(default=None, min_length=1, max_length=100, pattern=TEXT_PATTERN)
+    version: str | None = Field(default=None, min_length=1, max_length=100, pattern=TEXT_PATTERN)
+    alias: str | None = Field(default=None, min_length=1, max_length=64, pattern=TEXT_PATTERN)
 
 
 class MaterialOverrides(BaseModel):
@@ -54,11 +61,11 @@ class MaterialOverrides(BaseModel):
 
     model_config = _STRICT
 
-    density: float | None = Field(default=None, description="γ, kg/m³")
-    cohesion: float | None = Field(default=None, description="c, Pa")
-    internal_friction_deg: float | None = Field(default=None, description="φ, degrees")
-    external_friction_deg: float | None = Field(default=None, description="δ, degrees")
-    cutting_angle_deg: float | None = Field(default=None, description="β, degrees")
+    density: Number | None = Field(default=None, description="γ, kg/m³")
+    cohesion: Number | None = Field(default=None, description="c, Pa")
+    internal_friction_deg: Number | None = Field(default=None, description="φ, degrees")
+    external_friction_deg: Number | None = Field(default=None, description="δ, degrees")
+    cutting_angle_deg: Number | None = Field(default=None, description="β, degrees")
 
 
 class WindowIn(BaseModel):
@@ -71,23 +78,45 @@ class WindowIn(BaseModel):
 
     model_config = _STRICT
 
-    psi: list[float] = Field(description="ψ, handle angle from the downward vertical (rad)")
-    r: list[float] = Field(description="r, handle extension (m)")
-    depth: list[float] = Field(description="depth of the teeth below the pile surface (m, ≥ 0)")
-    psi_dot: list[float] | None = Field(
-        default=None, description="ψ̇ (rad/s); differentiated if absent"
+    psi: list[Number] = Field(
+        min_length=MIN_SAMPLES,
+        description="ψ, handle angle from the downward vertical (rad); at least 3 samples "
+        "with all four derivatives, 4 without",
     )
-    r_dot: list[float] | None = Field(default=None, description="ṙ (m/s); differentiated if absent")
-    psi_ddot: list[float] | None = Field(default=None, description="ψ̈ (rad/s²)")
-    r_ddot: list[float] | None = Field(default=None, description="r̈ (m/s²)")
-    dt: float | None = Field(default=None, gt=0, description="sampling interval (s)")
-    t: list[float] | None = Field(default=None, description="sample times (s), uniform")
-    hoist_force: list[float] | None = Field(default=None, description="measured hoist force (N)")
-    crowd_force: list[float] | None = Field(default=None, description="measured crowd force (N)")
+    r: list[Number] = Field(min_length=MIN_SAMPLES, description="r, handle extension (m)")
+    depth: list[Number] = Field(
+        min_length=MIN_SAMPLES,
+        description="depth of the teeth below the pile surface (m, ≥ 0)",
+    )
+    psi_dot: list[Number] | None = Field(
+        default=None, min_length=MIN_SAMPLES, description="ψ̇ (rad/s); differentiated if absent"
+    )
+    r_dot: list[Number] | None = Field(
+        default=None, min_length=MIN_SAMPLES, description="ṙ (m/s); differentiated if absent"
+    )
+    psi_ddot: list[Number] | None = Field(
+        default=None, min_length=MIN_SAMPLES, description="ψ̈ (rad/s²)"
+    )
+    r_ddot: list[Number] | None = Field(
+        default=None, min_length=MIN_SAMPLES, description="r̈ (m/s²)"
+    )
+    dt: Number | None = Field(default=None, gt=0, description="sampling interval (s)")
+    t: list[Number] | None = Field(
+        default=None, min_length=MIN_SAMPLES, description="sample times (s), uniform"
+    )
+    hoist_force: list[Number] | None = Field(
+        default=None, min_length=MIN_SAMPLES, description="measured hoist force (N)"
+    )
+    crowd_force: list[Number] | None = Field(
+        default=None, min_length=MIN_SAMPLES, description="measured crowd force (N)"
+    )
     shovel_id: str | None = Tag
     cycle_id: str | None = Tag
-    start_index: int | None = Field(
-        default=None, ge=0, description="index of the first sample within its dig cycle"
+    start_index: Annotated[int, Strict()] | None = Field(
+        default=None,
+        ge=0,
+        le=INT32_MAX,
+        description="index of the first sample within its dig cycle",
     )
 
 
@@ -268,4 +297,4 @@ class PredictionSummary(BaseModel):
     by_model_version: list[VersionSummary]
 
 
-__all__ += ["LatencyStats", "ResidualStats", "VersionSummary"]
+__all__ += ["INT32_MAX", "TEXT_PATTERN", "LatencyStats", "ResidualStats", "VersionSummary"]

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import base64
 import json
-import re
 import struct
 import time
 import uuid
@@ -50,12 +49,15 @@ from app.predictions.schemas import (
     WindowIn,
     WindowResult,
 )
+from app.predictions.validation import PreparedWindow, bounds_for, prepare_window
 from app.registry.models import ModelVersion
 from app.registry.runtime import ModelCache
 from app.registry.service import ModelSelection, resolve_version
 from hpinn.evaluate.metrics import channel_metrics
 from hpinn.inference import InputError, WindowInput, WindowPrediction, complete_derivatives
+from hpinn.physics.bounds import WindowBounds
 from hpinn.physics.config import ConfigError, MaterialConfig, ShovelConfig
+from hpinn.physics.dynamics import SingularConfigurationError
 from hpinn.physics.kinematics import handle_direction, handle_normal, rope_direction
 
 __all__ = [
@@ -83,8 +85,6 @@ _OUTPUTS = (
     "loaded_mass",
 )
 _MEASURED_PREFIX = "measured_"
-_UNIFORM_RTOL = 1e-3
-_MODEL_INDEX = re.compile(r"at index \((\d+), (\d+)\)")
 _S = TypeVar("_S", bound="Select[*tuple[Any, ...]]")
 
 
@@ -97,57 +97,14 @@ class PredictionOutcome:
     results: list[WindowResult]
 
 
-@dataclass(frozen=True)
-class _Prepared:
-    arrays: dict[str, FloatArray]  # psi, r, depth and all four derivatives
-    measured: dict[str, FloatArray]  # hoist_force / crowd_force when given
-    dt: float
-    window: WindowIn
+_Prepared = PreparedWindow
 
 
-def _field(prefix: str, name: str) -> str:
-    return f"{prefix}{name}"
-
-
-def _prepare(window: WindowIn, *, prefix: str, settings: Settings) -> _Prepared:
-    """Validate one window (lengths, limits, depth, sampling) and complete its derivatives."""
-    n = len(window.psi)
-    if n < 3:
-        raise InvalidInput(_field(prefix, "psi"), f"a window needs at least 3 samples, got {n}")
-    if n > settings.max_window_steps:
-        raise InvalidInput(
-            _field(prefix, "psi"),
-            f"a window holds at most {settings.max_window_steps} samples "
-            f"(HPINN_MAX_WINDOW_STEPS), got {n}",
-        )
-    arrays: dict[str, FloatArray] = {}
-    measured: dict[str, FloatArray] = {}
-    for name in (*_ARRAY_FIELDS, "hoist_force", "crowd_force", "t"):
-        value = getattr(window, name)
-        if value is None:
-            continue
-        if len(value) != n:
-            raise InvalidInput(
-                _field(prefix, name),
-                f"{name} has {len(value)} samples but psi has {n}; every array of a window "
-                "must have the same length",
-            )
-        arr = np.asarray(value, dtype=np.float64)
-        if name in ("hoist_force", "crowd_force"):
-            measured[name] = arr
-        elif name != "t":
-            arrays[name] = arr
-    _check_geometry(arrays, prefix=prefix)
-    negative = np.flatnonzero(arrays["depth"] < 0)
-    if negative.size:
-        i = int(negative[0])
-        raise InvalidInput(
-            _field(prefix, f"depth[{i}]"),
-            f"depth[{i}] = {arrays['depth'][i]} m is negative; depth is measured below the "
-            "pile surface and is 0 out of the pile",
-        )
-    dt = _sampling_interval(window, prefix=prefix)
-    return _Prepared(arrays=arrays, measured=measured, dt=dt, window=window)
+def _prepare(
+    window: WindowIn, *, prefix: str, settings: Settings, bounds: WindowBounds | None
+) -> _Prepared:
+    """Validate one window (:func:`app.predictions.validation.prepare_window`)."""
+    return prepare_window(window, prefix=prefix, settings=settings, bounds=bounds)
 
 
 def _complete_derivatives(prepared: Sequence[_Prepared]) -> None:
@@ -158,41 +115,42 @@ def _complete_derivatives(prepared: Sequence[_Prepared]) -> None:
         p.arrays.update(arrays)
 
 
-def _check_geometry(arrays: dict[str, FloatArray], *, prefix: str) -> None:
-    """Refuse configurations no shovel can take: r ≤ 0 (r is a distance from the crowd-gear
-    axis O, DESIGN §1) and |ψ| > π (ψ is an angle from the downward vertical, in radians; a
-    larger value is almost always degrees sent by mistake)."""
-    r = arrays["r"]
-    bad = np.flatnonzero(r <= 0)
-    if bad.size:
-        i = int(bad[0])
-        raise InvalidInput(
-            _field(prefix, f"r[{i}]"),
-            f"r[{i}] = {r[i]} m: the handle extension is the distance from the crowd-gear axis "
-            "to the handle/dipper joint and must be > 0",
-        )
-    psi = arrays["psi"]
-    bad = np.flatnonzero(np.abs(psi) > np.pi)
-    if bad.size:
-        i = int(bad[0])
-        raise InvalidInput(
-            _field(prefix, f"psi[{i}]"),
-            f"psi[{i}] = {psi[i]} rad lies outside [-π, π]: psi is the handle angle from the "
-            "downward vertical in radians (convert degrees with × π/180)",
-        )
-
-
-def _model_error(exc: ValueError, *, batch: bool) -> InvalidInput | None:
-    """A model's refusal of a configuration (e.g. the hoist rope parallel to the handle, where
-    the hoist force is undefined) as a 422 naming ψ and r at the sample, or None when the error
-    is not such a refusal (then it stays a 500)."""
-    match = _MODEL_INDEX.search(str(exc))
-    if match is None:
+def _model_error(exc: Exception, *, batch: bool) -> InvalidInput | None:
+    """A model's refusal of a configuration (the hoist rope parallel to the handle, where the
+    hoist force is undefined: :class:`SingularConfigurationError` with the (window, step)
+    index) as a 422 naming ψ and r at the sample, or None for any other error."""
+    if not isinstance(exc, SingularConfigurationError) or len(exc.index) < 2:
         return None
-    window, step = int(match.group(1)), int(match.group(2))
+    window, step = exc.index[0], exc.index[-1]
     where = f"windows[{window}]." if batch else ""
     fields = [FieldError(f"{where}{name}[{step}]", str(exc)) for name in ("psi", "r")]
     return InvalidInput(fields[0].field, str(exc), errors=fields)
+
+
+_NUMERICAL = (ValueError, RuntimeError, ArithmeticError)
+"""What a model's forward pass raises on inputs it cannot handle (torch.linalg errors are
+RuntimeErrors)."""
+
+
+def _numerical_failure(
+    loaded: Any, inputs: Sequence[WindowInput], mat: Any, exc: Exception, *, batch: bool
+) -> InvalidInput:
+    """A forward pass failed: find the first window that fails alone and name it (422)."""
+    culprit = 0
+    if len(inputs) > 1:
+        for i, w in enumerate(inputs):
+            try:
+                loaded.predict([w], mat)
+            except _NUMERICAL:
+                culprit = i
+                break
+    where = f"windows[{culprit}]" if batch else "body"
+    return InvalidInput(
+        where,
+        f"the model cannot compute this window ({type(exc).__name__}: {exc}); the inputs lie "
+        "far outside the motions the model handles (check units: psi in rad, r and depth in m, "
+        "dt in s, and that the derivatives belong to the positions)",
+    )
 
 
 def _check_outputs(pred: WindowPrediction, *, index: int, batch: bool) -> None:
@@ -211,29 +169,6 @@ def _check_outputs(pred: WindowPrediction, *, index: int, batch: bool) -> None:
                 "inputs lie far outside the range the model was trained on (check units: "
                 "psi in rad, r and depth in m, dt in s)",
             )
-
-
-def _sampling_interval(window: WindowIn, *, prefix: str) -> float:
-    if window.dt is not None and window.t is not None:
-        raise InvalidInput(_field(prefix, "t"), "give dt or t, not both")
-    if window.dt is not None:
-        return float(window.dt)
-    if window.t is None:
-        raise InvalidInput(_field(prefix, "dt"), "give the sampling interval dt (s) or times t")
-    t = np.asarray(window.t, dtype=np.float64)
-    steps = np.diff(t)
-    if np.any(steps <= 0):
-        i = int(np.flatnonzero(steps <= 0)[0]) + 1
-        raise InvalidInput(_field(prefix, f"t[{i}]"), "t must increase strictly")
-    dt = float(steps.mean())
-    worst = int(np.argmax(np.abs(steps - dt)))
-    if abs(steps[worst] - dt) > _UNIFORM_RTOL * dt:
-        raise InvalidInput(
-            _field(prefix, f"t[{worst + 1}]"),
-            f"t must be uniformly sampled (within {_UNIFORM_RTOL:.0e} relative); step "
-            f"{worst + 1} is {steps[worst]:.6g} s against a mean of {dt:.6g} s",
-        )
-    return dt
 
 
 def _material(version: ModelVersion, overrides: MaterialOverrides | None) -> MaterialConfig | None:
@@ -265,7 +200,11 @@ def _selection(
     return ModelSelection(name=name, version=version, alias=chosen_alias)
 
 
-def _residuals(pred: WindowPrediction, measured: dict[str, FloatArray]) -> Residuals | None:
+def _residuals(
+    pred: WindowPrediction, measured: dict[str, FloatArray], *, prefix: str = ""
+) -> Residuals | None:
+    """Residual statistics of the measured channels; a non-finite statistic (measurements
+    beyond float range) is a 422 naming the channel: nothing non-finite is stored."""
     if not measured:
         return None
     channels: dict[str, ChannelResidual] = {}
@@ -273,6 +212,13 @@ def _residuals(pred: WindowPrediction, measured: dict[str, FloatArray]) -> Resid
         m = channel_metrics(
             torch.from_numpy(getattr(pred, name))[None], torch.from_numpy(truth)[None]
         )
+        stats = (m.rmse, m.mae, m.r2 if m.r2 is not None else 0.0)
+        if not all(np.isfinite(v) for v in stats):
+            raise InvalidInput(
+                f"{prefix}{name}",
+                f"the residual of the measured {name} is not finite: the measurements lie "
+                "beyond what can be compared (N, finite and within the shovel's force range)",
+            )
         channels[name] = ChannelResidual(rmse=m.rmse, mae=m.mae, r2=m.r2)
     return Residuals(**channels)
 
@@ -410,8 +356,10 @@ def predict(
     selection = _selection(selector, default_name=default_model_name, alias=settings.default_alias)
     version = resolve_version(session=session, selection=selection)
     mat = _material(version, material)
+    shovel = _shovel(version)
+    bounds = bounds_for(shovel, settings) if shovel is not None else None
     prepared = [
-        _prepare(w, prefix=f"windows[{i}]." if batch else "", settings=settings)
+        _prepare(w, prefix=f"windows[{i}]." if batch else "", settings=settings, bounds=bounds)
         for i, w in enumerate(windows)
     ]
     _complete_derivatives(prepared)
@@ -428,9 +376,7 @@ def predict(
         )
         for p in prepared
     ]
-    loaded = cache.get(
-        sha256=version.sha256, kind=version.kind, path=settings.data_dir / version.storage_path
-    )
+    loaded = cache.for_version(version, settings.data_dir)
     t_model = time.perf_counter()
     try:
         predictions = loaded.predict(inputs, mat)
@@ -438,16 +384,15 @@ def predict(
         where = f"windows[{exc.window}]." if batch else ""
         index = f"[{exc.index}]" if exc.index is not None else ""
         raise InvalidInput(f"{where}{exc.field}{index}", str(exc)) from exc
-    except ValueError as exc:
+    except _NUMERICAL as exc:
         refusal = _model_error(exc, batch=batch)
         if refusal is None:
-            raise
+            refusal = _numerical_failure(loaded, inputs, mat, exc, batch=batch)
         raise refusal from exc
     model_ms = (time.perf_counter() - t_model) * 1e3
     for i, pred in enumerate(predictions):
         _check_outputs(pred, index=i, batch=batch)
 
-    shovel = _shovel(version)
     speeds: Sequence[FloatArray | None] = [None] * len(prepared)
     if shovel is not None and shovel.hoist_speed_max is not None:
         speeds = _hoist_speeds(prepared, shovel)
@@ -460,7 +405,7 @@ def predict(
             window=p.window,
             dt=p.dt,
             outputs=pred,
-            residuals=_residuals(pred, p.measured),
+            residuals=_residuals(pred, p.measured, prefix=f"windows[{i}]." if batch else ""),
             limits=_drive_limits(pred, p.arrays, shovel, speed),
         )
         results.append(result)

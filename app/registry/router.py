@@ -22,7 +22,13 @@ from fastapi import APIRouter, Form, UploadFile, status
 
 from app.core.db import commit
 from app.core.deps import AdminKeyDep, ModelCacheDep, PredictKeyDep, SessionDep, SettingsDep
-from app.core.errors import FieldError, InvalidInput, PayloadTooLarge
+from app.core.errors import (
+    Conflict,
+    FieldError,
+    InvalidInput,
+    PayloadTooLarge,
+    ServiceUnavailable,
+)
 from app.core.settings import Settings
 from app.registry import service
 from app.registry.models import ModelAlias, ModelVersion, RegisteredModel
@@ -231,18 +237,23 @@ def move_alias(
         session=session, name=name, alias=alias, version=body.version, key_id=key.key_id
     )
     out = _alias_out(row)
-    target = row.version
+    _warm(cache, settings, row.version, alias=alias)
     commit(session)
-    _warm(cache, settings, target)
     return out
 
 
-def _warm(cache: ModelCache, settings: Settings, target: ModelVersion) -> None:
-    """Load and warm an alias's new target, so that the next request on the alias (and
-    ``/readyz``) finds it ready."""
-    cache.get(
-        sha256=target.sha256, kind=target.kind, path=settings.data_dir / target.storage_path
-    ).warm()
+def _warm(cache: ModelCache, settings: Settings, target: ModelVersion, *, alias: str) -> None:
+    """Load and warm an alias's new target BEFORE the move is committed, so that the next
+    request on the alias (and ``/readyz``) finds it ready; when the target cannot be loaded
+    the move is refused (409) and the alias stays where it was (the session rolls back)."""
+    try:
+        cache.for_version(target, settings.data_dir).warm()
+    except ServiceUnavailable as exc:
+        raise Conflict(
+            f"alias {alias!r} stays where it was: version {target.version!r} cannot be "
+            f"loaded ({exc.detail})",
+            errors=[FieldError("version", "cannot be loaded")],
+        ) from exc
 
 
 @router.post(
@@ -260,9 +271,8 @@ def rollback_alias(
 ) -> AliasOut:
     row = service.rollback_alias(session=session, name=name, alias=alias, key_id=key.key_id)
     out = _alias_out(row)
-    target = row.version
+    _warm(cache, settings, row.version, alias=alias)
     commit(session)
-    _warm(cache, settings, target)
     return out
 
 

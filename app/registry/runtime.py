@@ -4,8 +4,11 @@ Hot reload: a request resolves its model selection (alias -> version) in the dat
 call, then asks the cache for that version. Moving an alias therefore takes effect on the very
 next request, with no restart: the new version is loaded on first use (or warmed right after
 the move by the registry router) and the least-recently-used one is dropped when the cache is
-full. Entries are keyed by the weights' sha256 and kind, so the same checkpoint registered
-twice, or in two apps of one test process, is loaded once.
+full. Entries are keyed by a version's full identity: the weights' sha256, the kind and the
+sha256 of its canonical manifest (:func:`manifest_digest`; material, shovel, normalisation and
+architecture all live there), so the same checkpoint registered twice, or in two apps of one
+test process, is loaded once, while a version with the same weights but another manifest gets
+its own model.
 
 Each entry carries a lock: ``Predictor.predict`` is called by one thread at a time per model
 (torch parallelises inside a call), while different models run concurrently.
@@ -13,9 +16,12 @@ Each entry carries a lock: ``Predictor.predict`` is called by one thread at a ti
 
 from __future__ import annotations
 
+import hashlib
+import json
+import logging
 import threading
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,7 +30,18 @@ from app.core.errors import ServiceUnavailable
 from hpinn.checkpoint import CheckpointError
 from hpinn.inference import Predictor, WindowInput, WindowPrediction
 
-__all__ = ["LoadedModel", "ModelCache"]
+_log = logging.getLogger("hpinn.service.models")
+
+__all__ = ["CacheKey", "LoadedModel", "ModelCache", "manifest_digest"]
+
+CacheKey = tuple[str, str, str]
+"""(weights sha256, kind, manifest digest)."""
+
+
+def manifest_digest(manifest: Mapping[str, Any]) -> str:
+    """sha256 of a manifest's canonical JSON (sorted keys, no whitespace)."""
+    text = json.dumps(manifest, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+    return hashlib.sha256(text.encode("ascii")).hexdigest()
 
 
 @dataclass
@@ -35,6 +52,7 @@ class LoadedModel:
     kind: str
     path: Path
     predictor: Predictor
+    manifest_sha256: str = ""
     warmed: bool = False
     lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -69,35 +87,55 @@ class ModelCache:
             raise ValueError(f"ModelCache capacity must be >= 1, got {capacity}")
         self.capacity = capacity
         self.threads = threads
-        self._entries: OrderedDict[tuple[str, str], LoadedModel] = OrderedDict()
+        self._entries: OrderedDict[CacheKey, LoadedModel] = OrderedDict()
         self._lock = threading.Lock()
-        self._loading: dict[tuple[str, str], threading.Lock] = {}
+        self._loading: dict[CacheKey, threading.Lock] = {}
 
     def __len__(self) -> int:
         return len(self._entries)
 
-    def keys(self) -> list[tuple[str, str]]:
-        """The (sha256, kind) of the loaded versions, least recently used first."""
+    def keys(self) -> list[CacheKey]:
+        """The (sha256, kind, manifest digest) of the loaded versions, least recently used
+        first."""
         with self._lock:
             return list(self._entries)
 
-    def is_loaded(self, sha256: str, kind: str) -> bool:
-        with self._lock:
-            return (sha256, kind) in self._entries
+    def is_loaded(self, sha256: str, kind: str, manifest_sha256: str | None = None) -> bool:
+        return self.peek(sha256=sha256, kind=kind, manifest_sha256=manifest_sha256) is not None
 
-    def peek(self, *, sha256: str, kind: str) -> LoadedModel | None:
-        """The loaded model, if loaded (never loads)."""
+    def peek(
+        self, *, sha256: str, kind: str, manifest_sha256: str | None = None
+    ) -> LoadedModel | None:
+        """The loaded model, if loaded (never loads); without ``manifest_sha256`` any loaded
+        model with these weights and kind."""
         with self._lock:
-            return self._entries.get((sha256, kind))
+            if manifest_sha256 is not None:
+                return self._entries.get((sha256, kind, manifest_sha256))
+            for (sha, k, _), entry in self._entries.items():
+                if sha == sha256 and k == kind:
+                    return entry
+            return None
 
-    def get(self, *, sha256: str, kind: str, path: Path) -> LoadedModel:
-        """The loaded model with weights ``sha256``, loading (and verifying) ``path`` if needed.
+    def for_version(self, version: Any, data_dir: Path) -> LoadedModel:
+        """The loaded model of a registry version row (``sha256``, ``kind``, ``manifest``,
+        ``storage_path`` relative to ``data_dir``)."""
+        return self.get(
+            sha256=version.sha256,
+            kind=version.kind,
+            path=data_dir / version.storage_path,
+            manifest_sha256=manifest_digest(version.manifest),
+        )
+
+    def get(self, *, sha256: str, kind: str, path: Path, manifest_sha256: str) -> LoadedModel:
+        """The loaded model of identity (``sha256``, ``kind``, ``manifest_sha256``), loading
+        (and verifying) ``path`` if needed.
 
         Raises:
             ServiceUnavailable: the stored checkpoint cannot be loaded (missing files, digest
-                mismatch: the registry's files were altered), naming the path.
+                mismatch: the registry's files were altered); the problem is named, the path
+                is logged, not returned.
         """
-        key = (sha256, kind)
+        key = (sha256, kind, manifest_sha256)
         with self._lock:
             entry = self._entries.get(key)
             if entry is not None:
@@ -113,13 +151,34 @@ class ModelCache:
             try:
                 predictor = Predictor.from_checkpoint(path, threads=self.threads)
             except (CheckpointError, OSError) as exc:
-                raise ServiceUnavailable(f"model files at {path} cannot be loaded: {exc}") from exc
-            if predictor.manifest.weights_sha256 != sha256:
+                _log.error("model files at %s cannot be loaded: %s", path, exc)
                 raise ServiceUnavailable(
-                    f"model files at {path} have sha256 {predictor.manifest.weights_sha256}, "
-                    f"the registry recorded {sha256}; the stored files were replaced"
+                    "the stored model files of this version cannot be loaded (missing or "
+                    "corrupt; the path and cause are in the service log): roll the alias back "
+                    "or register the version again"
+                ) from exc
+            loaded_digest = manifest_digest(predictor.manifest.model_dump(mode="json"))
+            if predictor.manifest.weights_sha256 != sha256 or loaded_digest != manifest_sha256:
+                _log.error(
+                    "model files at %s (weights %s, manifest %s) differ from the registry's "
+                    "record (weights %s, manifest %s)",
+                    path,
+                    predictor.manifest.weights_sha256,
+                    loaded_digest,
+                    sha256,
+                    manifest_sha256,
                 )
-            entry = LoadedModel(sha256=sha256, kind=kind, path=path, predictor=predictor)
+                raise ServiceUnavailable(
+                    "the stored model files of this version differ from what the registry "
+                    "recorded (they were replaced); register the version again"
+                )
+            entry = LoadedModel(
+                sha256=sha256,
+                kind=kind,
+                path=path,
+                predictor=predictor,
+                manifest_sha256=manifest_sha256,
+            )
             with self._lock:
                 self._entries[key] = entry
                 self._loading.pop(key, None)

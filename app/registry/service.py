@@ -1,11 +1,15 @@
 """Registry service functions (keyword-only, taking the session; the caller commits).
 
-Storage: a version's files live in ``<data_dir>/models/<name>/<version>/`` (``manifest.json``
-and ``model.safetensors`` only). :func:`register_version` copies a checkpoint there through a
-temporary directory, re-verifies the copy's sha256 and only then adds the row; if the
-transaction later rolls back (``app.core.db.commit``/``session_scope``), an
-``on_rollback`` callback removes the files again, so files and rows are stored together or not
-at all.
+Storage: a version's files live in ``<data_dir>/models/<name>/<version>/<token>/``
+(``manifest.json`` and ``model.safetensors`` only; ``token`` is unique to the registration,
+the row's ``storage_path`` names the directory). :func:`register_version` first builds the
+model and runs it on a synthetic window (an unusable checkpoint is refused), copies the files
+into a staging directory of its own, re-verifies the copy's sha256, adds the row (the unique
+constraint on (model, version) decides between concurrent registrations: the loser gets a
+Conflict and removes only its own staging) and then publishes the staging directory with one
+rename. If the transaction later rolls back (``app.core.db.commit``/``session_scope``), an
+``on_rollback`` callback removes this registration's directory again, so files and rows are
+stored together or not at all.
 
 Versions are immutable: registering ``(name, version)`` twice is a Conflict. Aliases
 (``production``, ``staging``, ...) are movable; each move is recorded, and
@@ -21,14 +25,16 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, selectinload
 
-from app.core.db import on_rollback, utcnow
+from app.core.db import on_rollback, rollback, utcnow
 from app.core.errors import Conflict, FieldError, InvalidInput, NotFound
 from app.registry.models import AliasEvent, ModelAlias, ModelVersion, RegisteredModel
 from hpinn.checkpoint import MANIFEST_FILE, WEIGHTS_FILE, CheckpointError, verify
+from hpinn.inference import Predictor, WindowInput
 
 __all__ = [
     "ModelSelection",
@@ -164,24 +170,68 @@ def find_version_by_sha(*, session: Session, name: str, sha256: str) -> ModelVer
     ).first()
 
 
-def _copy_checkpoint(source: Path, target: Path) -> int:
-    """Copy the two checkpoint files into ``target`` via a temporary sibling; returns bytes."""
-    staging = target.parent.parent / ".incoming" / uuid.uuid4().hex
+def _stage_checkpoint(source: Path, staging: Path) -> int:
+    """Copy the two checkpoint files into the new directory ``staging`` and verify the copy
+    (not only the source) against its manifest; returns the bytes copied."""
     staging.mkdir(parents=True)
+    size = 0
+    for filename in (MANIFEST_FILE, WEIGHTS_FILE):
+        shutil.copyfile(source / filename, staging / filename)
+        size += (staging / filename).stat().st_size
     try:
-        size = 0
-        for filename in (MANIFEST_FILE, WEIGHTS_FILE):
-            shutil.copyfile(source / filename, staging / filename)
-            size += (staging / filename).stat().st_size
-        verify(staging)  # the copy, not only the source, must match its manifest
-        target.parent.mkdir(parents=True, exist_ok=True)
-        if target.exists():  # left by a transaction that never committed (no row refers to it)
-            shutil.rmtree(target)
-        staging.rename(target)
-        return size
-    finally:
-        if staging.exists():
-            shutil.rmtree(staging, ignore_errors=True)
+        verify(staging)
+    except CheckpointError as exc:
+        raise InvalidInput("checkpoint", f"the stored copy does not verify: {exc}") from exc
+    return size
+
+
+def _remove_tree(path: Path, stop: Path) -> None:
+    """Remove ``path`` and then its parents up to (not including) ``stop`` while empty."""
+    shutil.rmtree(path, ignore_errors=True)
+    parent = path.parent
+    while parent != stop and stop in parent.parents:
+        try:
+            parent.rmdir()
+        except OSError:
+            return
+        parent = parent.parent
+
+
+def _smoke_test(checkpoint_dir: Path) -> None:
+    """Build the checkpoint's model and run it on a synthetic window of its shovel; refuse
+    (422, field ``checkpoint``) a model that cannot be built, loaded or run, or whose outputs
+    are not finite (degenerate normalisation), so that no unusable version is registered."""
+    try:
+        predictor = Predictor.from_checkpoint(checkpoint_dir)
+    except CheckpointError as exc:
+        raise InvalidInput("checkpoint", f"the model cannot be built: {exc}") from exc
+    except Exception as exc:  # build_model / load_state_dict of arbitrary uploaded content
+        raise InvalidInput(
+            "checkpoint", f"the model cannot be built ({type(exc).__name__}: {exc})"
+        ) from exc
+    length = float(predictor.manifest.shovel.get("handle_length", 1.0))
+    steps = 40
+    t = np.linspace(0.0, 1.0, steps)
+    window = WindowInput(
+        psi=0.3 + 0.5 * t,
+        r=length * (0.6 + 0.2 * t),
+        depth=np.maximum(0.0, np.sin(np.pi * t)) * 0.1 * length,
+        dt=0.1,
+    )
+    try:
+        (out,) = predictor.predict([window])
+    except Exception as exc:  # any failure of an uploaded model's forward pass
+        raise InvalidInput(
+            "checkpoint",
+            f"the model fails on a synthetic window ({type(exc).__name__}: {exc})",
+        ) from exc
+    for name, value in out.to_dict().items():
+        if value is not None and not np.all(np.isfinite(value)):
+            raise InvalidInput(
+                "checkpoint",
+                f"the model's {name} on a synthetic window is not finite: check the "
+                "normalisation (zero or non-finite scales) and the weights",
+            )
 
 
 def register_version(
@@ -194,8 +244,10 @@ def register_version(
     source: str,
     aliases: Sequence[str] = (),
     key_id: int | None = None,
+    smoke_test: bool = True,
 ) -> ModelVersion:
-    """Verify ``checkpoint_dir``, copy it into the registry and record a new version.
+    """Verify ``checkpoint_dir``, build and run its model, copy it into the registry and
+    record a new version.
 
     Args:
         session: the caller's session; the caller commits (files are removed on rollback).
@@ -207,10 +259,13 @@ def register_version(
         source: provenance, e.g. ``"upload"``, ``"default"``, ``"training-job:<id>"``.
         aliases: aliases to point at the new version (e.g. ``["staging"]``).
         key_id: API key that asked for it (recorded with alias moves).
+        smoke_test: build the model and run it on a synthetic window first (422 when it
+            cannot be built or run, or its outputs are not finite).
 
     Raises:
-        InvalidInput: the checkpoint is invalid or its sha256 does not match (field
-            ``checkpoint``), or a name/version/alias is malformed.
+        InvalidInput: the checkpoint is invalid, its sha256 does not match, or its model
+            cannot be built or run (field ``checkpoint``), or a name/version/alias is
+            malformed.
         Conflict: ``name``/``version`` is already registered.
     """
     try:
@@ -220,16 +275,55 @@ def register_version(
     name = _check_name(model_name or manifest.name, "name")
     label = _check_name(version or manifest.version, "version")
     checked_aliases = [_check_alias(a) for a in aliases]
+    _check_not_registered(session=session, name=name, label=label)
+    if smoke_test:
+        _smoke_test(Path(checkpoint_dir))
 
-    model = session.scalars(
-        select(RegisteredModel).where(RegisteredModel.name == name)
-    ).one_or_none()
-    if model is None:
-        model = RegisteredModel(name=name)
-        session.add(model)
-        session.flush()
+    # Stage in a directory of this registration alone; the unique constraint on
+    # (model, version) decides between concurrent registrations; the loser removes only its
+    # own directory, never the winner's files.
+    models_root = data_dir / "models"
+    target = version_dir(data_dir, name, label) / uuid.uuid4().hex[:16]
+    staging = models_root / ".incoming" / uuid.uuid4().hex
+    try:
+        size = _stage_checkpoint(Path(checkpoint_dir), staging)
+        model = _get_or_create_model(session=session, name=name)
+        row = ModelVersion(
+            model_id=model.id,
+            version=label,
+            kind=manifest.kind,
+            sha256=manifest.weights_sha256,
+            manifest=manifest.model_dump(mode="json"),
+            storage_path=target.relative_to(data_dir).as_posix(),
+            size_bytes=size,
+            source=source,
+        )
+        session.add(row)
+        try:
+            session.flush()
+        except IntegrityError as exc:  # a concurrent registration of the same version won
+            rollback(session)
+            raise Conflict(
+                f"model {name!r} version {label!r} was registered concurrently; versions are "
+                "immutable: register under a new version",
+                errors=[FieldError("version", "already registered")],
+            ) from exc
+        target.parent.mkdir(parents=True, exist_ok=True)
+        staging.rename(target)  # publish: atomic on one file system
+    finally:
+        if staging.exists():
+            shutil.rmtree(staging, ignore_errors=True)
+    on_rollback(session, lambda: _remove_tree(target, models_root))
+    for alias in checked_aliases:
+        move_alias(session=session, name=name, alias=alias, version=label, key_id=key_id)
+    return row
+
+
+def _check_not_registered(*, session: Session, name: str, label: str) -> None:
     existing = session.scalars(
-        select(ModelVersion).where(ModelVersion.model_id == model.id, ModelVersion.version == label)
+        select(ModelVersion)
+        .join(RegisteredModel)
+        .where(RegisteredModel.name == name, ModelVersion.version == label)
     ).one_or_none()
     if existing is not None:
         raise Conflict(
@@ -238,27 +332,21 @@ def register_version(
             errors=[FieldError("version", "already registered")],
         )
 
-    target = version_dir(data_dir, name, label)
-    size = _copy_checkpoint(Path(checkpoint_dir), target)
-    on_rollback(session, lambda: shutil.rmtree(target, ignore_errors=True))
-    row = ModelVersion(
-        model_id=model.id,
-        version=label,
-        kind=manifest.kind,
-        sha256=manifest.weights_sha256,
-        manifest=manifest.model_dump(mode="json"),
-        storage_path=target.relative_to(data_dir).as_posix(),
-        size_bytes=size,
-        source=source,
-    )
-    session.add(row)
+
+def _get_or_create_model(*, session: Session, name: str) -> RegisteredModel:
+    """The model row ``name``, created if absent (a concurrent creation is tolerated: the
+    insert runs in a savepoint and the other transaction's row is read instead)."""
+    stmt = select(RegisteredModel).where(RegisteredModel.name == name)
+    model = session.scalars(stmt).one_or_none()
+    if model is not None:
+        return model
     try:
-        session.flush()
-    except IntegrityError as exc:  # a concurrent registration of the same version won
-        raise Conflict(f"model {name!r} version {label!r} was registered concurrently") from exc
-    for alias in checked_aliases:
-        move_alias(session=session, name=name, alias=alias, version=label, key_id=key_id)
-    return row
+        with session.begin_nested():
+            model = RegisteredModel(name=name)
+            session.add(model)
+    except IntegrityError:
+        model = session.scalars(stmt).one()
+    return model
 
 
 def move_alias(

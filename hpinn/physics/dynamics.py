@@ -49,6 +49,7 @@ from hpinn.physics.kinematics import (
 __all__ = [
     "MotorForces",
     "ShovelMasses",
+    "SingularConfigurationError",
     "coriolis",
     "gravity_torque",
     "inertia_about_o",
@@ -66,6 +67,16 @@ __all__ = [
 ]
 
 Scalar = float | Tensor
+
+
+class SingularConfigurationError(ValueError):
+    """The hoist force is undefined at a configuration (the rope parallel to the handle, or
+    r = 0). ``index`` is the first offending position in the batch shape, e.g.
+    ``(window, step)`` for ``(B, T)`` inputs."""
+
+    def __init__(self, index: tuple[int, ...], message: str) -> None:
+        super().__init__(message)
+        self.index = index
 
 
 @dataclass(frozen=True)
@@ -348,11 +359,12 @@ def motor_forces_from_generalized(
     bad = (sin_theta.abs() < min_sin_rope_angle) | (r == 0)
     if bool(bad.any()):
         index = tuple(int(i) for i in torch.nonzero(bad)[0].tolist())
-        raise ValueError(
+        raise SingularConfigurationError(
+            index,
             "motor_forces_from_generalized: the hoist rope is parallel to the handle (|sin ϑ| < "
             f"min_sin_rope_angle={min_sin_rope_angle:g}) or r = 0 at index {index} "
             f"(psi={float(psi[index]):.6g} rad, r={float(r[index]):.6g} m): the hoist force "
-            "is undefined there; keep the motion away from the line O-S"
+            "is undefined there; keep the motion away from the line O-S",
         )
     hoist = q_motor[..., 0] / lever
     crowd = q_motor[..., 1] - cos_part * hoist

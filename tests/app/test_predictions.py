@@ -302,8 +302,8 @@ def test_inputs_far_outside_the_model_range_are_refused_not_served_as_nulls(
             "/v1/predictions:batch", json={"windows": [window(20), absurd]}, headers=predict_headers
         )
     assert single.status_code == 422, single.text
-    assert _field(single) == "body" and "not finite" in single.json()["detail"]
-    assert batch.status_code == 422 and _field(batch) == "windows[1]"
+    assert _field(single) == "r[0]" and "travel" in single.json()["detail"]
+    assert batch.status_code == 422 and _field(batch) == "windows[1].r[0]"
 
 
 def test_rope_parallel_to_the_handle_is_422_naming_psi_and_r(
