@@ -83,14 +83,48 @@ def serve(
 
     given = {"host": host, "port": port, "log_level": log_level}
     # validated like the environment; only the options given count as set explicitly
-    settings = Settings.model_validate({k: v for k, v in given.items() if v is not None})
+    settings = _checked_settings(
+        lambda: Settings.model_validate({k: v for k, v in given.items() if v is not None})
+    )
+    _check_database(settings)
     uvicorn.run(
         create_app(settings),
         host=settings.host,
         port=settings.port,
         log_level=settings.log_level,
         log_config=service_log_config(settings.log_level),
+        server_header=False,
     )
+
+
+def _checked_settings(build: Any) -> Any:
+    """The settings, or exit 2 with one line per invalid setting (no traceback)."""
+    from pydantic import ValidationError
+
+    try:
+        return build()
+    except ValidationError as exc:
+        for err in exc.errors():
+            loc = ".".join(str(p) for p in err.get("loc", ()))
+            name = f"HPINN_{loc.upper()}" if loc else "settings"
+            msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
+            typer.echo(f"hpinn: invalid setting {name}: {msg}", err=True)
+        raise typer.Exit(2) from None
+
+
+def _check_database(settings: Any) -> None:
+    """Exit 2 with one line when the database cannot be reached within
+    HPINN_DATABASE_CONNECT_TIMEOUT_S."""
+    from app.core.db import DatabaseUnreachable, check_connection, make_engine
+
+    engine = make_engine(settings.database_url, connect_timeout=settings.database_connect_timeout_s)
+    try:
+        check_connection(engine)
+    except DatabaseUnreachable as exc:
+        typer.echo(f"hpinn: {exc}", err=True)
+        raise typer.Exit(2) from None
+    finally:
+        engine.dispose()
 
 
 def _engine() -> Engine:

@@ -28,9 +28,20 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 import hpinn
-from app.core.db import make_engine, make_session_factory, session_scope
+from app.core.db import (
+    check_connection,
+    make_engine,
+    make_session_factory,
+    private_dir,
+    session_scope,
+)
 from app.core.docs import install_docs
-from app.core.errors import NotFound, install_error_handlers
+from app.core.errors import (
+    NotFound,
+    ServiceError,
+    document_problem_responses,
+    install_error_handlers,
+)
 from app.core.http import InputGuardMiddleware, SecurityHeadersMiddleware
 from app.core.limits import BodyLimitMiddleware
 from app.core.metrics import MetricsMiddleware, make_metrics
@@ -174,8 +185,12 @@ def _warm_default(state: AppState) -> None:
             state.startup_errors.append(exc.detail)
             _log.warning("NOT READY: %s", exc.detail)
             return
-        loaded = state.model_cache.for_version(version, state.settings.data_dir)
-    loaded.warm()
+        try:
+            loaded = state.model_cache.for_version(version, state.settings.data_dir)
+            loaded.warm()
+        except ServiceError as exc:
+            state.startup_errors.append(exc.detail)
+            _log.warning("NOT READY: %s", exc.detail)
 
 
 def _start_jobs(state: AppState) -> None:
@@ -202,7 +217,8 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         )
     if settings.env == "production" and settings.is_sqlite:
         _log.warning("production with SQLite: fine for one node; use PostgreSQL to scale out")
-    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    private_dir(settings.data_dir)
+    check_connection(state.engine)
     upgrade(state.engine)
     _bootstrap_key(state)
     if settings.default_checkpoint is not None:
@@ -236,7 +252,7 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
     from app.predictions.router import router as predictions_router
     from app.registry.router import router as registry_router
 
-    engine = make_engine(settings.database_url)
+    engine = make_engine(settings.database_url, connect_timeout=settings.database_connect_timeout_s)
     metrics = make_metrics()
     state = AppState(
         settings=settings,
@@ -276,4 +292,5 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
         jobs_router,
     ):
         app.include_router(router)
+    document_problem_responses(app)
     return app

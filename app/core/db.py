@@ -13,6 +13,8 @@
 from __future__ import annotations
 
 import logging
+import math
+import os
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
@@ -26,11 +28,14 @@ from sqlalchemy.types import TypeDecorator
 
 __all__ = [
     "Base",
+    "DatabaseUnreachable",
     "UTCDateTime",
+    "check_connection",
     "commit",
     "make_engine",
     "make_session_factory",
     "on_rollback",
+    "private_dir",
     "rollback",
     "session_scope",
     "utcnow",
@@ -97,7 +102,54 @@ def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
         cursor.close()
 
 
-def make_engine(url: str, *, echo: bool = False) -> Engine:
+def private_dir(path: Path) -> None:
+    """Create ``path`` (and parents) readable by the service's user only (0700) when absent."""
+    if not path.exists():
+        path.mkdir(parents=True, exist_ok=True, mode=0o700)
+        os.chmod(path, 0o700)
+
+
+def _private_file(path: Path) -> None:
+    """Create the SQLite file 0600 (its -wal/-shm files inherit the mode) in a 0700 directory
+    when absent."""
+    private_dir(path.parent)
+    if not path.exists():
+        fd = os.open(path, os.O_CREAT | os.O_WRONLY, 0o600)
+        os.close(fd)
+        os.chmod(path, 0o600)
+
+
+def check_connection(engine: Engine, *, setting: str = "HPINN_DATABASE_URL") -> None:
+    """Connect once (within the engine's connect timeout).
+
+    Raises:
+        DatabaseUnreachable: one line naming ``setting``, the host and what to check.
+    """
+    from sqlalchemy.exc import SQLAlchemyError
+
+    try:
+        with engine.connect() as conn:
+            conn.exec_driver_sql("SELECT 1")
+    except SQLAlchemyError as exc:
+        url = engine.url
+        where = (
+            f"{url.host}:{url.port or 5432}/{url.database}"
+            if url.get_backend_name() == "postgresql"
+            else str(url.database)
+        )
+        cause = str(getattr(exc, "orig", exc) or exc).strip().splitlines()
+        reason = cause[0] if cause else type(exc).__name__
+        raise DatabaseUnreachable(
+            f"cannot reach the database at {where} ({setting}): {reason}; check the host, "
+            "port, database name and credentials in the URL, and that the server is running"
+        ) from exc
+
+
+class DatabaseUnreachable(RuntimeError):  # noqa: N818 (reads as a sentence)
+    """The database cannot be reached at start-up; the message is one line."""
+
+
+def make_engine(url: str, *, echo: bool = False, connect_timeout: float = 10.0) -> Engine:
     """Create (but do not connect) the engine for ``url``.
 
     Args:
@@ -105,6 +157,8 @@ def make_engine(url: str, *, echo: bool = False) -> Engine:
             ``postgresql+psycopg://user@host:port/db``; ``postgresql://`` and ``postgres://``
             are read as psycopg 3.
         echo: log every SQL statement (debugging).
+        connect_timeout: seconds a PostgreSQL connection attempt (and a wait for a pooled
+            connection) may take (``HPINN_DATABASE_CONNECT_TIMEOUT_S``).
 
     Raises:
         ValueError: the URL names an unsupported backend (the message names the URL's scheme).
@@ -117,14 +171,24 @@ def make_engine(url: str, *, echo: bool = False) -> Engine:
     if backend == "sqlite":
         database = parsed.database
         if database and database != ":memory:" and not database.startswith("file:"):
-            Path(database).expanduser().parent.mkdir(parents=True, exist_ok=True)
+            _private_file(Path(database).expanduser())
         engine = create_engine(
             url, echo=echo, connect_args={"check_same_thread": False, "timeout": 30}
         )
         event.listen(engine, "connect", _sqlite_pragmas)
         return engine
     if backend == "postgresql":
-        return create_engine(url, echo=echo, pool_pre_ping=True, pool_size=5, max_overflow=10)
+        # libpq's connect_timeout is whole seconds (at least 2 s is honoured)
+        timeout = max(2, math.ceil(connect_timeout))
+        return create_engine(
+            url,
+            echo=echo,
+            pool_pre_ping=True,
+            pool_size=5,
+            max_overflow=10,
+            pool_timeout=connect_timeout,
+            connect_args={"connect_timeout": timeout},
+        )
     raise ValueError(
         f"HPINN_DATABASE_URL: unsupported database {backend!r} in {parsed!r}; "
         "use sqlite:///<file> or postgresql+psycopg://user@host/db"

@@ -26,6 +26,7 @@ a keep-alive connection).
 from __future__ import annotations
 
 import logging
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -33,10 +34,16 @@ from typing import Any, ClassVar
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from sqlalchemy.exc import DataError, DBAPIError, InterfaceError, OperationalError
+from sqlalchemy.exc import (
+    DataError,
+    DBAPIError,
+    InterfaceError,
+    OperationalError,
+    StatementError,
+)
 from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.routing import Match
+from starlette.routing import compile_path
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 __all__ = [
@@ -52,8 +59,10 @@ __all__ = [
     "ServiceError",
     "ServiceUnavailable",
     "Unauthorized",
+    "document_problem_responses",
     "install_error_handlers",
     "problem_response",
+    "problem_responses",
 ]
 
 PROBLEM_JSON = "application/problem+json"
@@ -219,12 +228,21 @@ async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
 
 
 def _allowed_methods(request: Request) -> list[str]:
-    """Every method some route of the app serves at the request's path."""
+    """Every method the app's OpenAPI schema serves at the request's path."""
+    app = request.app
+    table: list[tuple[re.Pattern[str], set[str]]] | None = getattr(
+        app.state, "hpinn_method_table", None
+    )
+    if table is None:
+        table = []
+        for template, item in app.openapi().get("paths", {}).items():
+            regex, _, _ = compile_path(template)
+            table.append((regex, {m.upper() for m in item}))
+        app.state.hpinn_method_table = table
     methods: set[str] = set()
-    for route in request.app.router.routes:
-        match, _ = route.matches({**request.scope, "method": "OPTIONS"})
-        if match != Match.NONE:
-            methods |= set(getattr(route, "methods", None) or ())
+    for regex, allowed in table:
+        if regex.match(request.url.path):
+            methods |= allowed
     return sorted(methods)
 
 
@@ -321,9 +339,124 @@ class CatchAllMiddleware:
             request = Request(scope)
             if isinstance(exc, DBAPIError | PoolTimeoutError):
                 response = await _database_error(request, exc)
+            elif isinstance(exc, OverflowError | StatementError):
+                response = await _overflow_error(request, exc)
             else:
                 response = _internal(request, exc)
             await response(scope, receive, send)
+
+
+async def _overflow_error(request: Request, exc: Exception) -> JSONResponse:
+    """An integer the database driver cannot bind (SQLite: beyond 64 bits) -> 422."""
+    cause = exc.orig if isinstance(exc, StatementError) else exc
+    if not isinstance(cause, OverflowError):
+        return _internal(request, exc)
+    return problem_response(
+        status=422,
+        title="Invalid input",
+        detail="an integer parameter lies beyond what the database stores (32-bit ids and "
+        "offsets); check the parameters",
+        instance=_instance(request),
+        slug="invalid-input",
+    )
+
+
+_PROBLEM_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "required": ["type", "title", "status", "detail", "instance", "errors"],
+    "properties": {
+        "type": {"type": "string"},
+        "title": {"type": "string"},
+        "status": {"type": "integer"},
+        "detail": {"type": "string"},
+        "instance": {"type": "string"},
+        "errors": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "required": ["field", "message"],
+                "properties": {"field": {"type": "string"}, "message": {"type": "string"}},
+            },
+        },
+    },
+}
+_STATUS_TEXT = {
+    400: "Malformed request body",
+    401: "No API key, or an unknown or revoked one",
+    403: "The API key lacks the scope",
+    404: "Not found (the field names what)",
+    405: "Method not allowed (Allow lists the methods)",
+    409: "Conflict with the current state",
+    413: "Body larger than the limit",
+    415: "Body not of the expected media type",
+    422: "Invalid input (errors[].field names the field and index)",
+    429: "Too many requests; retry after Retry-After seconds",
+    500: "Internal error (logged, no internals in the body)",
+    503: "Unavailable: database unreachable (Retry-After) or model not loadable",
+}
+
+
+def problem_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` for problem documents of ``codes`` (``application/problem+json``)."""
+    return {
+        code: {
+            "description": _STATUS_TEXT.get(code, "Problem"),
+            "content": {PROBLEM_JSON: {"schema": _PROBLEM_SCHEMA}},
+        }
+        for code in codes
+    }
+
+
+def _problem_codes(path: str, method: str, operation: dict[str, Any]) -> set[int]:
+    codes = {422, 500, 503}
+    v1 = path.startswith("/v1")
+    has_body = "requestBody" in operation
+    if v1:
+        codes |= {401, 403}
+    if "{" in path or path.startswith("/v1/predictions") or has_body:
+        codes.add(404)
+    if has_body or method in {"post", "put", "patch"}:
+        codes |= {400, 413, 415}
+    if v1 and method in {"post", "put", "patch", "delete"}:
+        codes.add(409)
+    if path.startswith("/v1/predictions") and method == "post":
+        codes.add(429)
+    return codes
+
+
+def document_problem_responses(app: FastAPI) -> None:
+    """Make the app's OpenAPI schema list the problem statuses each operation can return, as
+    ``application/problem+json`` (FastAPI's own 422 ``HTTPValidationError`` entry is replaced:
+    the service answers every 422 with a problem document).
+
+    Every operation: 422, 500 and 503; under ``/v1``: 401 and 403; one with path parameters,
+    a body, or under ``/v1/predictions``: 404; one with a body or a write: 400, 413, 415;
+    every write under ``/v1``: 409; prediction POSTs: 429."""
+    from fastapi.openapi.utils import get_openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = get_openapi(
+            title=app.title,
+            version=app.version,
+            summary=app.summary,
+            description=app.description,
+            routes=app.routes,
+        )
+        for path, item in schema.get("paths", {}).items():
+            for method, operation in item.items():
+                responses = operation.setdefault("responses", {})
+                for code, doc in problem_responses(
+                    *sorted(_problem_codes(path, method, operation))
+                ).items():
+                    responses[str(code)] = doc
+        schema.get("components", {}).get("schemas", {}).pop("HTTPValidationError", None)
+        schema.get("components", {}).get("schemas", {}).pop("ValidationError", None)
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 def install_error_handlers(app: FastAPI) -> None:
@@ -334,4 +467,6 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(DBAPIError, _database_error)
     app.add_exception_handler(PoolTimeoutError, _database_error)
+    app.add_exception_handler(OverflowError, _overflow_error)
+    app.add_exception_handler(StatementError, _overflow_error)
     app.add_middleware(CatchAllMiddleware)

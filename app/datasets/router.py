@@ -123,7 +123,7 @@ def list_datasets(
     session: SessionDep,
     _principal: PredictKeyDep,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0,
 ) -> DatasetPageOut:
     page = service.list_datasets(session=session, limit=limit, offset=offset)
     return DatasetPageOut(

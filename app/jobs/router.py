@@ -72,9 +72,11 @@ def list_training_jobs(
     session: SessionDep,
     _principal: PredictKeyDep,
     status: Annotated[JobStatus | None, Query(description="Only jobs in this status.")] = None,
-    dataset_id: Annotated[str | None, Query(description="Only jobs on this dataset.")] = None,
+    dataset_id: Annotated[
+        str | None, Query(min_length=1, max_length=100, description="Only jobs on this dataset.")
+    ] = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0,
 ) -> TrainingJobPageOut:
     page = service.list_jobs(
         session=session, status=status, dataset_id=dataset_id, limit=limit, offset=offset

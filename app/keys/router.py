@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, status
+from typing import Annotated
+
+from fastapi import APIRouter, Path, status
 
 from app.core.db import commit
 from app.core.deps import AdminKeyDep, SessionDep
@@ -13,6 +15,7 @@ from app.keys.schemas import KeyCreate, KeyCreated, KeyOut
 __all__ = ["router"]
 
 router = APIRouter(prefix="/v1/keys", tags=["keys"])
+KeyId = Annotated[int, Path(ge=1, le=2**31 - 1, description="id of the key")]
 
 
 def key_out(key: ApiKey) -> KeyOut:
@@ -40,7 +43,7 @@ def list_keys(session: SessionDep, _key: AdminKeyDep) -> list[KeyOut]:
 
 
 @router.delete("/{key_id}", response_model=KeyOut, summary="Revoke a key")
-def revoke_key(key_id: int, session: SessionDep, _key: AdminKeyDep) -> KeyOut:
+def revoke_key(key_id: KeyId, session: SessionDep, _key: AdminKeyDep) -> KeyOut:
     key = service.revoke_key(session=session, key_id=key_id)
     out = key_out(key)
     commit(session)

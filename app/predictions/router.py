@@ -14,6 +14,8 @@ from app.core.db import commit
 from app.core.deps import MetricsDep, PredictKeyDep, SessionDep, StateDep
 from app.predictions import service
 from app.predictions.schemas import (
+    INT32_MAX,
+    TEXT_PATTERN,
     BatchPredictionOut,
     BatchPredictionRequest,
     PredictionList,
@@ -25,6 +27,9 @@ from app.predictions.schemas import (
     StoredWindow,
     WindowIn,
 )
+
+TextQuery = Annotated[str | None, Query(min_length=1, max_length=100, pattern=TEXT_PATTERN)]
+"""A text filter: 1-100 printable characters."""
 
 __all__ = ["router", "to_batch_response", "to_single_response"]
 
@@ -154,12 +159,12 @@ def list_predictions(
     _key: PredictKeyDep,
     created_after: datetime | None = None,
     created_before: datetime | None = None,
-    model_name: str | None = None,
-    model_version: str | None = None,
-    shovel_id: str | None = None,
-    cycle_id: str | None = None,
+    model_name: TextQuery = None,
+    model_version: TextQuery = None,
+    shovel_id: TextQuery = None,
+    cycle_id: TextQuery = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    cursor: str | None = None,
+    cursor: Annotated[str | None, Query(min_length=1, max_length=500)] = None,
 ) -> PredictionList:
     runs, next_cursor = service.list_runs(
         session=session,
@@ -195,10 +200,10 @@ def prediction_summary(
     _key: PredictKeyDep,
     created_after: datetime | None = None,
     created_before: datetime | None = None,
-    model_name: str | None = None,
-    model_version: str | None = None,
-    shovel_id: str | None = None,
-    cycle_id: str | None = None,
+    model_name: TextQuery = None,
+    model_version: TextQuery = None,
+    shovel_id: TextQuery = None,
+    cycle_id: TextQuery = None,
 ) -> PredictionSummary:
     return service.summarize(
         session=session,
@@ -213,7 +218,7 @@ def get_prediction(
     prediction_id: str,
     session: SessionDep,
     _key: PredictKeyDep,
-    window_offset: Annotated[int, Query(ge=0)] = 0,
+    window_offset: Annotated[int, Query(ge=0, le=INT32_MAX)] = 0,
     window_limit: Annotated[int, Query(ge=1, le=1024)] = 100,
     include_arrays: bool = True,
 ) -> StoredRun:
