@@ -3,8 +3,11 @@
 One supervisor thread per runtime (inside the API process for ``job_executor="local"``, or the
 main thread of ``hpinn worker``) repeats, every ``settings.job_poll_interval_s``:
 
-1. **reap** children that exited: a job a child left ``running`` is finished here (the child
-   crashed or was killed: ``failed`` with its exit code, or ``cancelled`` if that was asked);
+1. **reap** children that exited: a job a child left ``running`` is finished here: killed
+   from outside the job (SIGKILL of the out-of-memory killer, SIGTERM/SIGINT/SIGHUP) it is
+   requeued once to resume from its saved state (restart policy, ``max_attempts``), the reason
+   naming the signal and exit code; crashed otherwise (another signal, a non-zero exit code)
+   it is ``failed`` with the signal or code named; ``cancelled`` if that was asked;
    a child that stopped for shutdown (exit 3) has its job requeued without using an attempt;
 2. **heartbeat** the jobs it owns (every few seconds) and enforce cancellation: a child that
    does not stop within ``cancel_grace_s`` after a cancel request is terminated;
@@ -22,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import signal
 import threading
 import time
 from dataclasses import dataclass
@@ -37,9 +41,33 @@ from app.jobs import service
 from app.jobs.models import JobStatus, TrainingJob
 from app.jobs.runner import EXIT_SHUTDOWN, JobLaunch, run_job_process
 
-__all__ = ["JobRuntime", "RuntimeOptions"]
+__all__ = ["JobRuntime", "RuntimeOptions", "describe_exit", "is_external_cause"]
 
 _log = logging.getLogger("hpinn.service.jobs")
+
+
+_EXTERNAL_SIGNALS = {signal.SIGKILL, signal.SIGTERM, signal.SIGINT, signal.SIGHUP}
+"""Signals that stop a training child from outside the job (the kernel's out-of-memory killer
+sends SIGKILL; an operator or an orchestrator SIGTERM/SIGKILL): the job is retried."""
+
+
+def describe_exit(code: int) -> str:
+    """How a child process ended, naming the signal and the exit code (``exitcode`` of
+    :mod:`multiprocessing`: negative for a signal)."""
+    if code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        hint = " (out of memory, or killed from outside)" if -code == signal.SIGKILL else ""
+        return f"was killed by {name} (signal {-code}, exit code {code}){hint}"
+    return f"exited with code {code}"
+
+
+def is_external_cause(code: int) -> bool:
+    """True when exit ``code`` means the child was stopped from outside the job (a signal of
+    :data:`_EXTERNAL_SIGNALS`), so a retry from the saved state may succeed."""
+    return code < 0 and -code in {int(s) for s in _EXTERNAL_SIGNALS}
 
 
 @dataclass(frozen=True)
@@ -220,19 +248,23 @@ class JobRuntime:
             if code == EXIT_SHUTDOWN:
                 self._release([job_id], "stopped for a shutdown", count_attempt=False)
                 continue
+            retry = False
             with session_scope(self.session_factory) as session:
                 job = session.get(TrainingJob, job_id, populate_existing=True)
                 status = job.status if job is not None else None
                 cancel = bool(job is not None and job.cancel_requested)
                 if job is not None and status == JobStatus.RUNNING.value:
                     final = JobStatus.CANCELLED if cancel else JobStatus.FAILED
-                    how = "was terminated" if code < 0 else f"exited with code {code}"
+                    how = describe_exit(code)
+                    retry = not cancel and is_external_cause(code)
                     error = (
                         f"cancelled: the training process {how} after the cancel request"
                         if cancel
-                        else f"the training process {how} without reporting a result "
-                        "(crashed or killed, e.g. out of memory)"
+                        else f"the training process {how} without reporting a result"
                     )
+                if retry:
+                    status = None
+                elif job is not None and status == JobStatus.RUNNING.value:
                     service.finish_job(
                         session=session,
                         job_id=job_id,
@@ -241,6 +273,10 @@ class JobRuntime:
                         error=error,
                     )
                     status = final.value
+            if retry:  # killed from outside (OOM killer, kill): resume from the saved state
+                _log.warning("job %s: the training process %s; retrying", job_id, how)
+                self._release([job_id], f"the training process {how}", count_attempt=True)
+                continue
             if status is not None:
                 self._observe(status)
             _log.info("job %s ended: %s (exit code %s)", job_id, status, code)
