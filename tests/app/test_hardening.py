@@ -14,6 +14,7 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
+from pydantic import SecretStr
 from sqlalchemy import select
 
 from app.core.db import make_engine, make_session_factory, session_scope
@@ -316,7 +317,7 @@ def test_unhandled_error_is_a_problem_document_not_a_dropped_connection(
     def boom() -> None:
         raise RuntimeError("/secret/server/path exploded")
 
-    client.app.add_api_route("/boom", boom)  # type: ignore[attr-defined]
+    client.app.add_api_route("/boom", boom)
     # raise_server_exceptions is on: Starlette's server-error layer would re-raise here
     resp = client.get("/boom")
     assert resp.status_code == 500
@@ -334,7 +335,7 @@ def test_database_unreachable_is_503_with_retry_after(
     from sqlalchemy.exc import OperationalError
 
     client = make_client(settings)
-    state = client.app.state.hpinn  # type: ignore[attr-defined]
+    state = client.app.state.hpinn
     real = state.session_factory
 
     class Down:
@@ -344,10 +345,10 @@ def test_database_unreachable_is_503_with_retry_after(
             def fail(*args: Any, **kwargs: Any) -> Any:
                 raise OperationalError("SELECT 1", {}, Exception("connection refused"))
 
-            session.execute = fail  # type: ignore[method-assign]
-            session.scalars = fail  # type: ignore[method-assign]
-            session.scalar = fail  # type: ignore[method-assign]
-            session.get = fail  # type: ignore[method-assign]
+            session.execute = fail
+            session.scalars = fail
+            session.scalar = fail
+            session.get = fail
             return session
 
     state.session_factory = Down()
@@ -484,7 +485,7 @@ def test_the_last_active_admin_key_cannot_be_revoked(tmp_path: Path, make_client
         data_dir=tmp_path,
         default_checkpoint=None,
         job_executor="worker",
-        bootstrap_admin_key="hpinn_0123abcd_" + "s" * 32,
+        bootstrap_admin_key=SecretStr("hpinn_0123abcd_" + "s" * 32),
         _env_file=None,  # type: ignore[call-arg]
     )
     client = make_client(cfg)
@@ -516,4 +517,4 @@ def test_data_directory_and_sqlite_file_are_private(tmp_path: Path, make_client:
 
 def test_malformed_bootstrap_key_is_refused_by_the_settings() -> None:
     with pytest.raises(ValueError, match="HPINN_BOOTSTRAP_ADMIN_KEY"):
-        Settings(bootstrap_admin_key="not-a-key", _env_file=None)  # type: ignore[call-arg]
+        Settings(bootstrap_admin_key=SecretStr("not-a-key"), _env_file=None)  # type: ignore[call-arg]

@@ -27,7 +27,11 @@ MAX_EXAMPLES = int(os.environ.get("HPINN_TEST_SCHEMATHESIS_EXAMPLES", "8"))
 
 def _operations(client: TestClient) -> list[Any]:
     loaded = schemathesis.openapi.from_asgi("/openapi.json", client.app)
-    return [result.ok() for result in loaded.get_all_operations()]
+    operations = []
+    for result in loaded.get_all_operations():
+        operation = result.ok()  # type: ignore[union-attr]  # an Err raises here: a bad schema
+        operations.append(operation)
+    return operations
 
 
 @pytest.mark.slow
