@@ -167,11 +167,14 @@ def test_alias_move_onto_an_unloadable_version_leaves_the_alias(
     client: TestClient,
     admin_headers: dict[str, str],
     checkpoint: Path,
-    other_checkpoint: Path,
+    make_checkpoint: Any,
     settings: Settings,
+    tmp_path: Path,
 ) -> None:
     name = _unique()
-    for label, ckpt, aliases in (("1", checkpoint, "production"), ("2", other_checkpoint, "")):
+    # weights of its own: no app of the test session has this model in its cache
+    fresh = make_checkpoint(tmp_path / "fresh", version="2", seed=uuid.uuid4().int % 10_000 + 7)
+    for label, ckpt, aliases in (("1", checkpoint, "production"), ("2", fresh, "")):
         up = client.post(
             "/v1/models",
             files=_files(ckpt),
