@@ -7,6 +7,7 @@ import app.jobs.models
 import app.keys.models
 import app.predictions.models
 import app.registry.models
+import app.trajectories.models
 from app.core.db import Base
 
 __all__ = ["Base", "metadata"]
@@ -19,4 +20,5 @@ _MODULES = (
     app.predictions.models,
     app.datasets.models,
     app.jobs.models,
+    app.trajectories.models,
 )

@@ -119,6 +119,14 @@ class Settings(BaseSettings):
     job_poll_interval_s: float = Field(
         default=1.0, gt=0, description="Seconds between job-queue polls."
     )
+    max_trajectory_candidates: int = Field(
+        default=4096, ge=1, description="Most candidates one POST /v1/trajectories:score accepts."
+    )
+    trajectory_time_budget_s: float = Field(
+        default=60.0,
+        gt=0,
+        description="Longest wall-clock time (s) one POST /v1/trajectories:optimize may run.",
+    )
 
     @field_validator("default_checkpoint", mode="before")
     @classmethod

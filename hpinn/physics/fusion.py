@@ -199,7 +199,10 @@ def _solve(x: Tensor, v: Tensor, a: Tensor, ratios: tuple[Tensor, Tensor]) -> Te
     band = r1.unsqueeze(-1) * k1 + r2.unsqueeze(-1) * k2  # (N, p + 1, L)
     band[:, 0] += 1.0
     rhs = x + r1 * d1.transpose_apply(v) + r2 * d2.transpose_apply(a)
-    if x.shape[0] * steps**3 <= DENSE_WORK:
+    # the banded loop writes its results in place (autograd cannot differentiate it): a solve
+    # that must carry gradients (the trajectory optimiser) takes the dense LAPACK path
+    differentiable = torch.is_grad_enabled() and (rhs.requires_grad or band.requires_grad)
+    if differentiable or x.shape[0] * steps**3 <= DENSE_WORK:
         return _dense_solve(band, rhs)
     return _banded_cholesky_solve(band, rhs)
 

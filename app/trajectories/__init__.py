@@ -1,0 +1,1 @@
+"""Trajectory planner endpoints: score and optimise dig trajectories against a scanned pile."""

@@ -1,0 +1,573 @@
+"""Trajectory planner service functions (keyword-only, taking the session; the router commits).
+
+``score``: resolve the model (as predictions do: an alias is followed on every request), build
+the pile surface, validate the candidates, and score them all with ONE batched forward pass of
+the loaded model through :func:`hpinn.planner.score_candidates` (the same ``Predictor.predict``
+call as ``POST /v1/predictions:batch``, so the forces are those :batch returns for the same
+windows). ``optimize``: :func:`hpinn.planner.optimize_trajectory` within the request's time
+budget. Each call is stored compactly (``app.trajectories.models``).
+"""
+
+from __future__ import annotations
+
+import base64
+import math
+import re
+import time
+import uuid
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Any
+
+import numpy as np
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.core.errors import FieldError, InvalidInput, NotFound
+from app.core.settings import Settings
+from app.predictions.schemas import ModelRef, ModelSelector
+from app.predictions.service import decode_arrays, encode_arrays
+from app.registry.models import ModelVersion
+from app.registry.runtime import LoadedModel, ModelCache
+from app.registry.service import ModelSelection, resolve_version
+from app.trajectories.models import TrajectoryCall
+from app.trajectories.schemas import (
+    CandidateIn,
+    CandidateOut,
+    OptimizeRequest,
+    PileIn,
+    SeriesOut,
+    TraceEntry,
+    ViolationOut,
+)
+from hpinn.inference import InputError, WindowInput, WindowPrediction
+from hpinn.physics.config import ConfigError, MaterialConfig, ShovelConfig
+from hpinn.planner import (
+    Candidate,
+    CandidateError,
+    CandidateScore,
+    HeightmapSurface,
+    ProfileSurface,
+    Surface,
+    SurfaceError,
+    Violation,
+    score_candidates,
+)
+from hpinn.planner.optimize import OptimizeProblem, OptimizeSettings, optimize_trajectory
+
+__all__ = [
+    "OptimizeOutcome",
+    "ScoreOutcome",
+    "candidate_out",
+    "get_call",
+    "list_calls",
+    "model_ref",
+    "optimize",
+    "score",
+]
+
+_SCALARS = (
+    "feasible",
+    "payload",
+    "fill",
+    "energy",
+    "net_energy",
+    "energy_per_tonne",
+    "peak_hoist_force",
+    "peak_crowd_force",
+    "duration",
+)
+_SERIES = tuple(SeriesOut.model_fields)
+_MODEL_INDEX = re.compile(r"at index \((\d+), (\d+)\)")
+
+
+@dataclass(frozen=True)
+class ScoreOutcome:
+    call: TrajectoryCall
+    model: ModelRef
+    ranking: list[str]
+    candidates: list[CandidateOut]
+
+
+@dataclass(frozen=True)
+class OptimizeOutcome:
+    call: TrajectoryCall
+    model: ModelRef
+    candidate: CandidateOut
+    trace: list[TraceEntry]
+    iterations: int
+    stopped_by: str
+
+
+@dataclass(frozen=True)
+class _Model:
+    version: ModelVersion
+    loaded: LoadedModel
+    shovel: ShovelConfig
+    material: MaterialConfig
+    ref: ModelRef
+
+
+def _resolve(
+    *,
+    session: Session,
+    cache: ModelCache,
+    settings: Settings,
+    default_model_name: str | None,
+    selector: ModelSelector | None,
+) -> _Model:
+    name = selector.name if selector is not None and selector.name else default_model_name
+    if name is None:
+        raise InvalidInput(
+            "model.name", "no default model is configured: name the model (model.name)"
+        )
+    version_label = selector.version if selector is not None else None
+    alias = selector.alias if selector is not None else None
+    if version_label is None and alias is None:
+        alias = settings.default_alias
+    version = resolve_version(
+        session=session, selection=ModelSelection(name=name, version=version_label, alias=alias)
+    )
+    try:
+        shovel = ShovelConfig.from_dict(version.manifest["shovel"], source="manifest.shovel")
+        material = MaterialConfig.from_dict(
+            version.manifest["material"], source="manifest.material"
+        )
+    except (ConfigError, KeyError) as exc:
+        raise InvalidInput(
+            "model",
+            f"model {name}:{version.version} carries no usable shovel/material configuration "
+            f"({exc}); the planner needs its geometry and drive limits",
+        ) from exc
+    loaded = cache.get(
+        sha256=version.sha256, kind=version.kind, path=settings.data_dir / version.storage_path
+    )
+    ref = ModelRef(
+        name=version.model.name, version=version.version, sha256=version.sha256, kind=version.kind
+    )
+    return _Model(version=version, loaded=loaded, shovel=shovel, material=material, ref=ref)
+
+
+def build_surface(pile: PileIn) -> Surface:
+    """The pile surface of a request (a profile or a heightmap at a swing angle).
+
+    Raises:
+        InvalidInput: both or neither form, or a bad value (naming ``pile.x[3]`` etc.).
+    """
+    profile = pile.x is not None or pile.y is not None
+    grid = pile.heightmap is not None
+    try:
+        if profile and grid:
+            raise SurfaceError(
+                "pile", "give a profile (x, y) or a heightmap (with swing), not both"
+            )
+        if profile:
+            if pile.x is None or pile.y is None:
+                missing = "pile.y" if pile.y is None else "pile.x"
+                raise SurfaceError(missing, "a profile needs both x and y")
+            if pile.swing is not None:
+                raise SurfaceError("pile.swing", "swing belongs to a heightmap, not a profile")
+            return ProfileSurface.from_points(pile.x, pile.y)
+        if pile.heightmap is None:
+            raise SurfaceError("pile", "give a profile {x, y} or {heightmap, swing}")
+        if pile.swing is None:
+            raise SurfaceError("pile.swing", "a heightmap needs the swing angle (rad)")
+        h = pile.heightmap
+        return HeightmapSurface.from_grid(
+            x0=h.x0, z0=h.z0, dx=h.dx, dz=h.dz, heights=h.heights, swing=pile.swing
+        )
+    except SurfaceError as exc:
+        raise InvalidInput(exc.field, str(exc)) from exc
+
+
+def _candidates(items: Sequence[CandidateIn], settings: Settings) -> list[Candidate]:
+    if len(items) > settings.max_trajectory_candidates:
+        raise InvalidInput(
+            "candidates",
+            f"a call scores at most {settings.max_trajectory_candidates} candidates "
+            f"(HPINN_MAX_TRAJECTORY_CANDIDATES), got {len(items)}",
+        )
+    seen: dict[str, int] = {}
+    for i, c in enumerate(items):
+        if c.id in seen:
+            raise InvalidInput(
+                f"candidates[{i}].id",
+                f"candidate {i}: id {c.id!r} is already used by candidates[{seen[c.id]}]; ids "
+                "must be unique (the ranking lists ids)",
+            )
+        seen[c.id] = i
+    return [
+        Candidate(id=c.id, dt=c.dt, psi=c.psi, r=c.r, tip_x=c.tip_x, tip_y=c.tip_y) for c in items
+    ]
+
+
+def _candidate_error(exc: CandidateError) -> InvalidInput:
+    step = f"[{exc.step}]" if exc.step is not None else ""
+    field = f"candidates[{exc.index}].{exc.field}{step}"
+    return InvalidInput(field, str(exc))
+
+
+def _predict_fn(model: _Model, ids: Sequence[str]) -> Any:
+    """``model.loaded.predict`` with the library's and the model's refusals as 422s."""
+
+    def predict(windows: Sequence[WindowInput]) -> list[WindowPrediction]:
+        try:
+            out = model.loaded.predict(windows, None)
+        except InputError as exc:
+            index = f"[{exc.index}]" if exc.index is not None else ""
+            raise InvalidInput(
+                f"candidates[{exc.window}].{exc.field}{index}",
+                f"candidate {exc.window} (id {ids[exc.window]!r}): {exc}",
+            ) from exc
+        except ValueError as exc:
+            match = _MODEL_INDEX.search(str(exc))
+            if match is None:
+                raise
+            window, step = int(match.group(1)), int(match.group(2))
+            fields = [
+                FieldError(f"candidates[{window}].{n}[{step}]", str(exc)) for n in ("psi", "r")
+            ]
+            raise InvalidInput(fields[0].field, str(exc), errors=fields) from exc
+        for i, pred in enumerate(out):
+            for name in ("hoist_force", "crowd_force", "loaded_mass"):
+                value = getattr(pred, name)
+                if value is not None and not np.isfinite(value).all():
+                    raise InvalidInput(
+                        f"candidates[{i}]",
+                        f"candidate {i} (id {ids[i]!r}): the model's {name} is not finite: the "
+                        "trajectory lies far outside the range the model was trained on",
+                    )
+        return out
+
+    return predict
+
+
+def _finite(value: float | None) -> float | None:
+    return value if value is not None and math.isfinite(value) else None
+
+
+def candidate_out(score: CandidateScore, *, include_series: bool) -> CandidateOut:
+    """The response record of a scored candidate."""
+    series = None
+    if include_series:
+        values: dict[str, Any] = {}
+        for name in _SERIES:
+            arr = score.series.get(name)
+            values[name] = None if arr is None else np.asarray(arr).tolist()
+        series = SeriesOut(**values)
+    return CandidateOut(
+        id=score.id,
+        feasible=score.feasible,
+        violations=[
+            ViolationOut(kind=v.kind, first_step=v.first_step, value=v.value, limit=v.limit)
+            for v in score.violations
+        ],
+        payload=score.payload,
+        fill=score.fill,
+        energy=score.energy,
+        net_energy=score.net_energy,
+        energy_per_tonne=_finite(score.energy_per_tonne),
+        peak_hoist_force=score.peak_hoist_force,
+        peak_crowd_force=score.peak_crowd_force,
+        duration=score.duration,
+        series=series,
+    )
+
+
+def _store(
+    *,
+    session: Session,
+    endpoint: str,
+    model: _Model,
+    api_key_id: int | None,
+    objective: str,
+    scores: Sequence[CandidateScore],
+    ranking: list[str],
+    store_series: bool,
+    trace: list[TraceEntry] | None,
+    started: float,
+) -> TrajectoryCall:
+    arrays: dict[str, np.ndarray] = {}
+    for name in _SCALARS:
+        values = [getattr(s, name) for s in scores]
+        arrays[name] = np.array(
+            [math.nan if v is None else float(v) for v in values], dtype=np.float64
+        )
+    series_blob = None
+    if store_series:
+        blob: dict[str, np.ndarray] = {}
+        for i, s in enumerate(scores):
+            for name in _SERIES:
+                arr = s.series.get(name)
+                if arr is not None:
+                    blob[f"{i}.{name}"] = np.asarray(arr, dtype=np.float64)
+        series_blob = encode_arrays(blob)
+    feasible = [s for s in scores if s.feasible]
+    call = TrajectoryCall(
+        id=str(uuid.uuid4()),
+        endpoint=endpoint,
+        model_version_id=model.version.id,
+        model_name=model.ref.name,
+        model_version=model.ref.version,
+        model_sha256=model.ref.sha256,
+        model_kind=model.ref.kind,
+        api_key_id=api_key_id,
+        objective=objective,
+        n_candidates=len(scores),
+        n_feasible=len(feasible),
+        best_id=ranking[0] if ranking and feasible else None,
+        latency_ms=(time.perf_counter() - started) * 1e3,
+        ranking=ranking,
+        candidate_ids=[s.id for s in scores],
+        violations=[
+            [[v.kind, v.first_step, v.value, v.limit] for v in s.violations] for s in scores
+        ],
+        scalars=encode_arrays(arrays),
+        trace=[t.model_dump() for t in trace] if trace is not None else None,
+        series=series_blob,
+    )
+    session.add(call)
+    session.flush()
+    return call
+
+
+def score(
+    *,
+    session: Session,
+    cache: ModelCache,
+    settings: Settings,
+    default_model_name: str | None,
+    selector: ModelSelector | None,
+    pile: PileIn,
+    candidates: Sequence[CandidateIn],
+    objective: str,
+    include_series: bool,
+    store_series: bool,
+    api_key_id: int | None,
+    started: float | None = None,
+) -> ScoreOutcome:
+    """Score and rank ``candidates`` on ``pile`` with one forward pass; store the call.
+
+    Raises:
+        InvalidInput: a bad pile, candidate (``candidates[3].tip_x[17]``), too many candidates.
+        NotFound: unknown model, version or alias.
+    """
+    t0 = time.perf_counter() if started is None else started
+    items = _candidates(candidates, settings)
+    surface = build_surface(pile)
+    model = _resolve(
+        session=session,
+        cache=cache,
+        settings=settings,
+        default_model_name=default_model_name,
+        selector=selector,
+    )
+    ids = [c.id for c in items]
+    try:
+        result = score_candidates(
+            _predict_fn(model, ids),
+            items,
+            surface,
+            shovel=model.shovel,
+            material=model.material,
+            objective=objective,
+        )
+    except CandidateError as exc:
+        raise _candidate_error(exc) from exc
+    call = _store(
+        session=session,
+        endpoint="score",
+        model=model,
+        api_key_id=api_key_id,
+        objective=objective,
+        scores=result.candidates,
+        ranking=result.ranking,
+        store_series=store_series,
+        trace=None,
+        started=t0,
+    )
+    out = [candidate_out(s, include_series=include_series) for s in result.candidates]
+    return ScoreOutcome(call=call, model=model.ref, ranking=result.ranking, candidates=out)
+
+
+def optimize(
+    *,
+    session: Session,
+    cache: ModelCache,
+    settings: Settings,
+    default_model_name: str | None,
+    request: OptimizeRequest,
+    api_key_id: int | None,
+    started: float | None = None,
+) -> OptimizeOutcome:
+    """Optimise one trajectory (energy per tonne) within the request's time budget; store it.
+
+    Raises:
+        InvalidInput: a bad pile, region, constraint, or a time budget above
+            ``HPINN_TRAJECTORY_TIME_BUDGET_S``.
+    """
+    t0 = time.perf_counter() if started is None else started
+    if request.time_budget_s > settings.trajectory_time_budget_s:
+        raise InvalidInput(
+            "time_budget_s",
+            f"a synchronous optimisation may run at most {settings.trajectory_time_budget_s:g} s "
+            f"(HPINN_TRAJECTORY_TIME_BUDGET_S), asked {request.time_budget_s:g} s; lower "
+            "time_budget_s or iterations",
+        )
+    surface = build_surface(request.pile)
+    model = _resolve(
+        session=session,
+        cache=cache,
+        settings=settings,
+        default_model_name=default_model_name,
+        selector=request.model,
+    )
+    c = request.constraints
+    try:
+        problem = OptimizeProblem(
+            start=(request.start.x, request.start.y),
+            end_x=(request.end.x_min, request.end.x_max),
+            end_y=(request.end.y_min, request.end.y_max),
+            min_payload=c.min_payload,
+            max_duration=c.max_duration,
+            min_duration=c.min_duration if c.min_duration is not None else 0.5 * c.max_duration,
+            steps=request.steps,
+        )
+        problem.check(model.shovel)
+    except ValueError as exc:
+        field = getattr(exc, "field", "constraints")
+        raise InvalidInput(field, str(exc)) from exc
+    options = OptimizeSettings(
+        starts=request.starts,
+        iterations=request.iterations,
+        time_budget_s=request.time_budget_s,
+        seed=request.seed,
+    )
+    with model.loaded.lock:  # the model is used outside LoadedModel.predict
+        result = optimize_trajectory(
+            model.loaded.predictor,
+            surface,
+            problem,
+            options,
+            shovel=model.shovel,
+            material=model.material,
+        )
+    trace = [
+        TraceEntry(
+            iteration=t.iteration, objective=t.objective, worst_constraint=t.worst_constraint
+        )
+        for t in result.trace
+    ]
+    best = result.best
+    call = _store(
+        session=session,
+        endpoint="optimize",
+        model=model,
+        api_key_id=api_key_id,
+        objective="energy_per_tonne",
+        scores=[best],
+        ranking=[best.id],
+        store_series=request.store_series,
+        trace=trace,
+        started=t0,
+    )
+    return OptimizeOutcome(
+        call=call,
+        model=model.ref,
+        candidate=candidate_out(best, include_series=request.include_series),
+        trace=trace,
+        iterations=result.iterations,
+        stopped_by=result.stopped_by,
+    )
+
+
+def model_ref(call: TrajectoryCall) -> ModelRef:
+    return ModelRef(
+        name=call.model_name,
+        version=call.model_version,
+        sha256=call.model_sha256,
+        kind=call.model_kind,
+    )
+
+
+def _encode_cursor(call: TrajectoryCall) -> str:
+    raw = f"{call.created_at.isoformat()}|{call.id}"
+    return base64.urlsafe_b64encode(raw.encode()).decode().rstrip("=")
+
+
+def _decode_cursor(cursor: str) -> tuple[datetime, str]:
+    try:
+        raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode()
+        stamp, call_id = raw.split("|", 1)
+        return datetime.fromisoformat(stamp), call_id
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise InvalidInput("cursor", "cursor is not one this service returned") from exc
+
+
+def list_calls(
+    *,
+    session: Session,
+    limit: int = 50,
+    cursor: str | None = None,
+    endpoint: str | None = None,
+    model_name: str | None = None,
+) -> tuple[list[TrajectoryCall], str | None]:
+    """A page of stored calls, newest first (keyset pagination on ``(created_at, id)``)."""
+    stmt = select(TrajectoryCall)
+    if endpoint is not None:
+        stmt = stmt.where(TrajectoryCall.endpoint == endpoint)
+    if model_name is not None:
+        stmt = stmt.where(TrajectoryCall.model_name == model_name)
+    if cursor is not None:
+        stamp, call_id = _decode_cursor(cursor)
+        stmt = stmt.where(
+            (TrajectoryCall.created_at < stamp)
+            | ((TrajectoryCall.created_at == stamp) & (TrajectoryCall.id < call_id))
+        )
+    stmt = stmt.order_by(TrajectoryCall.created_at.desc(), TrajectoryCall.id.desc()).limit(
+        limit + 1
+    )
+    calls = list(session.scalars(stmt).all())
+    next_cursor = _encode_cursor(calls[limit - 1]) if len(calls) > limit else None
+    return calls[:limit], next_cursor
+
+
+def get_call(*, session: Session, call_id: str) -> tuple[TrajectoryCall, list[CandidateOut]]:
+    """A stored call and its candidates rebuilt from the compact columns.
+
+    Raises:
+        NotFound: no call ``call_id``.
+    """
+    call = session.get(TrajectoryCall, call_id)
+    if call is None:
+        raise NotFound(f"no trajectory call with id {call_id!r}")
+    scalars = decode_arrays(call.scalars)
+    series = decode_arrays(call.series) if call.series is not None else None
+    out: list[CandidateOut] = []
+    for i, cid in enumerate(call.candidate_ids):
+        values = {name: float(scalars[name][i]) for name in _SCALARS}
+        violations = tuple(
+            Violation(kind=str(v[0]), first_step=int(v[1]), value=float(v[2]), limit=float(v[3]))
+            for v in call.violations[i]
+        )
+        per_step: dict[str, Any] = {}
+        if series is not None:
+            per_step = {name: series.get(f"{i}.{name}") for name in _SERIES}
+        e_t = values["energy_per_tonne"]
+        record = CandidateScore(
+            id=cid,
+            feasible=bool(values["feasible"]),
+            violations=violations,
+            payload=values["payload"],
+            fill=values["fill"],
+            energy=values["energy"],
+            net_energy=values["net_energy"],
+            energy_per_tonne=None if math.isnan(e_t) else e_t,
+            peak_hoist_force=values["peak_hoist_force"],
+            peak_crowd_force=values["peak_crowd_force"],
+            duration=values["duration"],
+            series=per_step,
+        )
+        out.append(candidate_out(record, include_series=series is not None))
+    return call, out

@@ -1,0 +1,165 @@
+"""Hoist-rope kinematics and the motor powers of a dig cycle (DESIGN §2).
+
+Frame of DESIGN §2 (origin at the crowd-gear axis O, x toward the bank, y up, m). The hoist rope
+runs from the fixed boom-point sheave S to the bail point P_b = r u(ψ); its free length is
+
+    ℓ = |S − P_b| = |S − r u(ψ)|                                   (m)
+
+and it is paid out at ℓ̇ (m/s, > 0 while the rope lengthens, < 0 while the hoist pulls in).
+The hoist motor delivers P_hoist = F_r·(−ℓ̇) (W): positive while it winds the rope in against
+the tension F_r (N). The crowd motor delivers P_crowd = F_h·ṙ (W), F_h (N) the crowd force
+along +u and ṙ (m/s) the handle speed. The energy drawn from the drives over a cycle is
+E = ∫ max(0, P_hoist + P_crowd) dt (J, no regeneration credited); the net energy leaves the max
+out (J, regeneration fully credited).
+
+Every function is pure, batched over leading dimensions, differentiable and works in float32
+and float64.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from hpinn.physics._tensor import stack_pair
+from hpinn.physics.kinematics import bail_point, handle_direction, handle_normal
+
+__all__ = [
+    "CycleEnergy",
+    "RopeMotion",
+    "crowd_power",
+    "cycle_energy",
+    "hoist_power",
+    "rope_length",
+    "rope_motion",
+]
+
+Scalar = float | Tensor
+
+
+class RopeMotion(NamedTuple):
+    """Hoist-rope length ℓ (m), pay-out speed ℓ̇ (m/s) and acceleration ℓ̈ (m/s²), ``(...)``."""
+
+    length: Tensor
+    speed: Tensor
+    accel: Tensor
+
+
+class CycleEnergy(NamedTuple):
+    """Energy drawn ∫ max(0, P) dt (J) and net energy ∫ P dt (J) per sequence, ``(...)``."""
+
+    energy: Tensor
+    net_energy: Tensor
+
+
+def _sheave_minus_bail(psi: Tensor, r: Tensor, sheave_x: Scalar, sheave_y: Scalar) -> Tensor:
+    sx = torch.as_tensor(sheave_x, dtype=psi.dtype, device=psi.device)
+    sy = torch.as_tensor(sheave_y, dtype=psi.dtype, device=psi.device)
+    return stack_pair(sx, sy) - bail_point(psi, r)
+
+
+def rope_length(psi: Tensor, r: Tensor, sheave_x: Scalar, sheave_y: Scalar) -> Tensor:
+    """Free hoist-rope length ℓ = |S − r u(ψ)| (m), sheave S to bail point (DESIGN §2).
+
+    Args:
+        psi: ψ (rad), ``(...)``.
+        r: handle extension r (m), ``(...)``.
+        sheave_x, sheave_y: S relative to O (m).
+
+    Returns:
+        ℓ (m), ``(...)``.
+    """
+    return torch.linalg.vector_norm(_sheave_minus_bail(psi, r, sheave_x, sheave_y), dim=-1)
+
+
+def rope_motion(
+    psi: Tensor,
+    r: Tensor,
+    psi_dot: Tensor,
+    r_dot: Tensor,
+    psi_ddot: Tensor,
+    r_ddot: Tensor,
+    sheave_x: Scalar,
+    sheave_y: Scalar,
+) -> RopeMotion:
+    """Rope length ℓ and its exact time derivatives from the joint motion.
+
+    With d = S − P_b (m), w = Ṗ_b = ṙ u + r ψ̇ n (m/s) and
+    a = P̈_b = (r̈ − r ψ̇²) u + (2 ṙ ψ̇ + r ψ̈) n (m/s², using dn/dψ = −u):
+
+        ℓ = |d|,   ℓ̇ = −d·w / ℓ,   ℓ̈ = (|w|² − d·a − ℓ̇²) / ℓ.
+
+    Args:
+        psi, r: ψ (rad), r (m); psi_dot, r_dot: ψ̇ (rad/s), ṙ (m/s);
+        psi_ddot, r_ddot: ψ̈ (rad/s²), r̈ (m/s²); all ``(...)``.
+        sheave_x, sheave_y: S relative to O (m).
+
+    Returns:
+        :class:`RopeMotion` (m, m/s, m/s²).
+    """
+    d = _sheave_minus_bail(psi, r, sheave_x, sheave_y)
+    u, n = handle_direction(psi), handle_normal(psi)
+    w = r_dot.unsqueeze(-1) * u + (r * psi_dot).unsqueeze(-1) * n
+    a = (r_ddot - r * psi_dot * psi_dot).unsqueeze(-1) * u + (
+        2.0 * r_dot * psi_dot + r * psi_ddot
+    ).unsqueeze(-1) * n
+    length = torch.linalg.vector_norm(d, dim=-1)
+    speed = -(d * w).sum(-1) / length
+    accel = ((w * w).sum(-1) - (d * a).sum(-1) - speed * speed) / length
+    return RopeMotion(length=length, speed=speed, accel=accel)
+
+
+def hoist_power(hoist_force: Tensor, rope_speed: Tensor) -> Tensor:
+    """Hoist motor power P_hoist = F_r·(−ℓ̇) (W).
+
+    Args:
+        hoist_force: rope tension F_r (N), ``(...)``.
+        rope_speed: pay-out speed ℓ̇ (m/s), ``(...)``; negative while the rope is wound in.
+
+    Returns:
+        P_hoist (W), positive while the hoist lifts against the tension.
+    """
+    return -hoist_force * rope_speed
+
+
+def crowd_power(crowd_force: Tensor, r_dot: Tensor) -> Tensor:
+    """Crowd motor power P_crowd = F_h·ṙ (W).
+
+    Args:
+        crowd_force: crowd force F_h along +u (N), ``(...)``.
+        r_dot: handle speed ṙ (m/s), ``(...)``.
+
+    Returns:
+        P_crowd (W), positive while the crowd pushes the handle out against the load.
+    """
+    return crowd_force * r_dot
+
+
+def cycle_energy(power: Tensor, dt: Scalar, mask: Tensor | None = None) -> CycleEnergy:
+    """Energy of sampled power series by the trapezoidal rule along the last dimension.
+
+    E = ∫ max(0, P) dt ≈ Σ_k ½ (P⁺_k + P⁺_{k+1}) Δt and E_net = ∫ P dt likewise (J), P⁺ =
+    max(0, P). Padded samples (``mask`` False, an end padding) are left out.
+
+    Args:
+        power: P (W), ``(..., T)``.
+        dt: Δt (s): a float or a tensor broadcastable to ``power.shape[:-1]``.
+        mask: optional bool ``(..., T)``, True on real samples (a prefix).
+
+    Returns:
+        :class:`CycleEnergy` (J), each ``power.shape[:-1]``.
+    """
+    positive = torch.clamp(power, min=0.0)
+    weight = torch.ones_like(power)
+    if mask is not None:
+        weight = weight * mask.to(power.dtype)
+    # trapezoid: each interval [k, k+1] counts when both ends are real samples
+    pair = weight[..., 1:] * weight[..., :-1]
+    step = torch.as_tensor(dt, dtype=power.dtype, device=power.device)
+
+    def trapezoid(p: Tensor) -> Tensor:
+        return (0.5 * (p[..., 1:] + p[..., :-1]) * pair).sum(-1) * step
+
+    return CycleEnergy(energy=trapezoid(positive), net_energy=trapezoid(power))

@@ -1,0 +1,54 @@
+"""Trajectory planning against a scanned ore pile: surfaces, scoring, ranking, optimisation.
+
+* ``surface``: pile profiles and heightmaps in the digging plane, dig depth (DESIGN §1);
+* ``scoring``: depth, loads (one batched model call), energy, payload, drive-limit violations
+  and the ranking of candidate trajectories;
+* ``optimize``: gradient descent through the differentiable model over smooth sixth-order
+  polynomial tip paths (the paper's Eq. 16) with penalties, from several starts.
+
+See docs/planner.md.
+"""
+
+from hpinn.planner.scoring import (
+    OBJECTIVES,
+    SERIES,
+    VIOLATION_KINDS,
+    Candidate,
+    CandidateError,
+    CandidateScore,
+    Objective,
+    PredictFn,
+    ScoreResult,
+    Violation,
+    objective_value,
+    rank,
+    score_candidates,
+)
+from hpinn.planner.surface import (
+    HeightmapSurface,
+    ProfileSurface,
+    Surface,
+    SurfaceError,
+    dig_depth,
+)
+
+__all__ = [
+    "OBJECTIVES",
+    "SERIES",
+    "VIOLATION_KINDS",
+    "Candidate",
+    "CandidateError",
+    "CandidateScore",
+    "HeightmapSurface",
+    "Objective",
+    "PredictFn",
+    "ProfileSurface",
+    "ScoreResult",
+    "Surface",
+    "SurfaceError",
+    "Violation",
+    "dig_depth",
+    "objective_value",
+    "rank",
+    "score_candidates",
+]
