@@ -131,7 +131,7 @@ class OptimizeSettings:
     iterations: int = 60
     time_budget_s: float = 30.0
     seed: int = 0
-    learning_rate: float = 0.08
+    learning_rate: float = 0.2
     pool: int = 48
     penalty_weight: float = 20.0
 

@@ -157,6 +157,13 @@ class CandidateScore:
     duration: float
     series: dict[str, FloatArray | None]
 
+    def array(self, name: str) -> FloatArray:
+        """The series ``name`` (KeyError when absent or not estimated by the model)."""
+        value = self.series.get(name)
+        if value is None:
+            raise KeyError(f"candidate {self.id!r} has no series {name!r}")
+        return value
+
 
 @dataclass(frozen=True)
 class ScoreResult:
