@@ -376,7 +376,8 @@ def optimize_trajectory(
         ev = _evaluate(
             predictor, _values(theta, problem), problem, surface, shovel, material, weight
         )
-        ev.loss.sum().backward()  # type: ignore[no-untyped-call]
+        # gradients for θ only: nothing accumulates in the (shared, loaded) model's parameters
+        (theta.grad,) = torch.autograd.grad(ev.loss.sum(), [theta])
         for s in range(len(order)):
             key = (int(ev.worst[s] > 0), float(ev.objective[s]))
             if key < best_key[s]:

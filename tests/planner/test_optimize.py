@@ -48,8 +48,8 @@ def test_the_objective_has_gradients_through_the_model(
 ) -> None:
     theta = torch.zeros(2, 7, dtype=torch.float64, requires_grad=True)
     ev = _evaluate(predictor, _values(theta, PROBLEM), PROBLEM, bank(), shovel, material, 1.0)
-    ev.loss.sum().backward()  # type: ignore[no-untyped-call]
-    assert theta.grad is not None and bool(theta.grad.abs().sum() > 0)
+    (grad,) = torch.autograd.grad(ev.loss.sum(), [theta])
+    assert bool(grad.abs().sum() > 0) and bool(torch.isfinite(grad).all())
     assert bool(torch.isfinite(ev.objective).all())
 
 
@@ -66,6 +66,7 @@ def test_optimised_trajectory_is_feasible_and_beats_random_candidates(
         material=material,
     )
     best = result.best
+    assert all(p.grad is None for p in predictor.model.parameters())  # the model is untouched
     assert best.feasible and best.payload >= PROBLEM.min_payload
     assert best.energy_per_tonne is not None
     assert len(result.trace) == result.iterations == 30
