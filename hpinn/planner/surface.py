@@ -121,7 +121,10 @@ class ProfileSurface:
                 f"{field}.x[{i}]",
                 f"x must increase strictly: x[{i}] = {xs[i]} m after x[{i - 1}] = {xs[i - 1]} m",
             )
-        return cls(x=torch.from_numpy(xs), y=torch.from_numpy(ys))
+        return cls(
+            x=torch.from_numpy(np.ascontiguousarray(xs)),
+            y=torch.from_numpy(np.ascontiguousarray(ys)),
+        )
 
     def height_at(self, x: Tensor) -> Tensor:
         """y_s(x) (m), linear between the points, flat beyond the ends; shape of ``x``."""
@@ -210,7 +213,7 @@ class HeightmapSurface:
             z0=float(z0),
             dx=float(dx),
             dz=float(dz),
-            heights=torch.from_numpy(grid),
+            heights=torch.from_numpy(np.ascontiguousarray(grid)),
             swing=float(swing),
         )
 
