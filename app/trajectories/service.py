@@ -444,15 +444,18 @@ def optimize(
         time_budget_s=request.time_budget_s,
         seed=request.seed,
     )
-    with model.loaded.lock:  # the model is used outside LoadedModel.predict
-        result = optimize_trajectory(
-            model.loaded.predictor,
-            surface,
-            problem,
-            options,
-            shovel=model.shovel,
-            material=model.material,
-        )
+    # the model's lock is held per forward pass (scoring through LoadedModel.predict, the
+    # gradient passes through ``lock``), so predictions interleave with a long optimisation
+    result = optimize_trajectory(
+        model.loaded.predictor,
+        surface,
+        problem,
+        options,
+        shovel=model.shovel,
+        material=model.material,
+        predict=lambda windows: model.loaded.predict(windows, None),
+        lock=model.loaded.lock,
+    )
     trace = [
         TraceEntry(
             iteration=t.iteration, objective=t.objective, worst_constraint=t.worst_constraint

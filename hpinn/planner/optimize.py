@@ -30,8 +30,9 @@ from __future__ import annotations
 
 import math
 import time
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, replace
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
@@ -42,7 +43,7 @@ from hpinn.physics.differentiate import differentiate
 from hpinn.physics.kinematics import joints_from_tip, tip_velocity
 from hpinn.physics.loading import loaded_mass as swept_loaded_mass
 from hpinn.physics.power import crowd_power, cycle_energy, hoist_power, rope_motion
-from hpinn.planner.scoring import Candidate, CandidateScore, rank, score_candidates
+from hpinn.planner.scoring import Candidate, CandidateScore, PredictFn, rank, score_candidates
 from hpinn.planner.surface import Surface, dig_depth
 from hpinn.simulate.trajectory import fit_sextic
 from hpinn.types import SequenceBatch
@@ -263,6 +264,7 @@ def _evaluate(
     shovel: ShovelConfig,
     material: MaterialConfig,
     weight: float,
+    lock: AbstractContextManager[Any] | None = None,
 ) -> _Evaluation:
     x, y, dt = family_paths(values, problem)
     joints = joints_from_tip(x, y, shovel.dipper_length)
@@ -280,7 +282,8 @@ def _evaluate(
         dt=dt.to(dtype),
         mask=torch.ones((n, steps), dtype=torch.bool),
     )
-    pred = predictor.model(batch, None)
+    with lock if lock is not None else nullcontext():  # the forward pass only; not backward
+        pred = predictor.model(batch, None)
     hoist, crowd = pred.hoist_force.double(), pred.crowd_force.double()
     if pred.loaded_mass is not None:
         mass = pred.loaded_mass.double()[:, -1]
@@ -333,6 +336,8 @@ def optimize_trajectory(
     *,
     shovel: ShovelConfig,
     material: MaterialConfig,
+    predict: PredictFn | None = None,
+    lock: AbstractContextManager[Any] | None = None,
 ) -> OptimizeResult:
     """Minimise energy per tonne over the family (module docstring).
 
@@ -343,6 +348,10 @@ def optimize_trajectory(
         problem: start, end region, constraints, samples.
         settings: starts, iterations, time budget.
         shovel, material: the model's shovel and material.
+        predict: the batched forward pass used to score (default ``predictor.predict``).
+        lock: held around each differentiable forward pass of ``predictor.model`` (a service
+            serialising the calls of a shared model passes its lock; it is released between
+            iterations, so other requests interleave).
 
     Returns:
         :class:`OptimizeResult`; ``best.feasible`` is False only when no start reached a
@@ -353,7 +362,8 @@ def optimize_trajectory(
     # 1. the starts: the best members of a random pool, scored exactly
     pool = random_candidates(problem, settings.pool, shovel, seed=settings.seed, prefix="")
     theta_pool = _pool_theta(settings.pool, settings.seed)  # the θ of those members
-    scored = score_candidates(predictor.predict, pool, surface, shovel=shovel, material=material)
+    score_fn = predict if predict is not None else predictor.predict
+    scored = score_candidates(score_fn, pool, surface, shovel=shovel, material=material)
     order = [int(i) for i in scored.ranking[: settings.starts]]
     theta = theta_pool[order].clone().requires_grad_(True)
     optimiser = torch.optim.Adam([theta], lr=settings.learning_rate)
@@ -374,7 +384,7 @@ def optimize_trajectory(
             weight *= 2.0
         optimiser.zero_grad()
         ev = _evaluate(
-            predictor, _values(theta, problem), problem, surface, shovel, material, weight
+            predictor, _values(theta, problem), problem, surface, shovel, material, weight, lock
         )
         # gradients for θ only: nothing accumulates in the (shared, loaded) model's parameters
         (theta.grad,) = torch.autograd.grad(ev.loss.sum(), [theta])
@@ -390,9 +400,7 @@ def optimize_trajectory(
         last = time.perf_counter() - t_it
     # 2. re-score every start's best iterate and the best pool members exactly
     finals = _to_candidates(_values(best_theta, problem), problem, shovel, "optimised-")
-    rescored = score_candidates(
-        predictor.predict, finals, surface, shovel=shovel, material=material
-    )
+    rescored = score_candidates(score_fn, finals, surface, shovel=shovel, material=material)
     options = list(rescored.candidates) + [scored.candidates[i] for i in order]
     thetas = torch.cat([best_theta, theta_pool[order]])
     ranking = rank(options, "energy_per_tonne")
