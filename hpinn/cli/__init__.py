@@ -25,6 +25,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "hpinn.cli.train",
     "hpinn.cli.evaluate",
     "hpinn.cli.reproduce",
+    "hpinn.cli.plan",
 )
 """The library's command modules, in ``--help`` order; each has ``register(app)``."""
 
