@@ -140,9 +140,7 @@ def _resolve(
             f"model {name}:{version.version} carries no usable shovel/material configuration "
             f"({exc}); the planner needs its geometry and drive limits",
         ) from exc
-    loaded = cache.get(
-        sha256=version.sha256, kind=version.kind, path=settings.data_dir / version.storage_path
-    )
+    loaded = cache.for_version(version, settings.data_dir)
     ref = ModelRef(
         name=version.model.name, version=version.version, sha256=version.sha256, kind=version.kind
     )
