@@ -53,6 +53,7 @@ def test_the_objective_has_gradients_through_the_model(
     assert bool(torch.isfinite(ev.objective).all())
 
 
+@pytest.mark.slow  # 10 s on an idle 2-core machine, 25 s at load 12
 def test_optimised_trajectory_is_feasible_and_beats_random_candidates(
     predictor: Predictor, shovel: ShovelConfig, material: MaterialConfig
 ) -> None:
