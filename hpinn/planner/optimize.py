@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, replace
 from typing import Any, NamedTuple
@@ -155,7 +156,7 @@ class OptimizeResult:
     parameters: dict[str, float]
     trace: list[TraceStep]
     iterations: int
-    stopped_by: str
+    stopped_by: str  # "iterations", "time_budget" or "cancelled" (``on_step`` returned False)
 
 
 def _box(problem: OptimizeProblem) -> tuple[Tensor, Tensor]:
@@ -338,6 +339,7 @@ def optimize_trajectory(
     material: MaterialConfig,
     predict: PredictFn | None = None,
     lock: AbstractContextManager[Any] | None = None,
+    on_step: Callable[[TraceStep], bool] | None = None,
 ) -> OptimizeResult:
     """Minimise energy per tonne over the family (module docstring).
 
@@ -352,6 +354,8 @@ def optimize_trajectory(
         lock: held around each differentiable forward pass of ``predictor.model`` (a service
             serialising the calls of a shared model passes its lock; it is released between
             iterations, so other requests interleave).
+        on_step: called with each iteration's :class:`TraceStep` (progress reporting); return
+            False to stop early (``stopped_by == "cancelled"``), e.g. a job runner's cancel.
 
     Returns:
         :class:`OptimizeResult`; ``best.feasible`` is False only when no start reached a
@@ -398,6 +402,9 @@ def optimize_trajectory(
         optimiser.step()
         iterations = it + 1
         last = time.perf_counter() - t_it
+        if on_step is not None and on_step(trace[-1]) is False:
+            stopped_by = "cancelled"
+            break
     # 2. re-score every start's best iterate and the best pool members exactly
     finals = _to_candidates(_values(best_theta, problem), problem, shovel, "optimised-")
     rescored = score_candidates(score_fn, finals, surface, shovel=shovel, material=material)

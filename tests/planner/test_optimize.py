@@ -13,6 +13,7 @@ from hpinn.planner.optimize import (
     OptimizeProblem,
     OptimizeSettings,
     ProblemError,
+    TraceStep,
     _evaluate,
     _values,
     family_paths,
@@ -100,3 +101,25 @@ def test_an_inconsistent_problem_names_the_field(shovel: ShovelConfig) -> None:
     with pytest.raises(ProblemError) as err:
         bad.check(shovel)
     assert err.value.field == "start.x"
+
+
+def test_on_step_reports_progress_and_can_stop_the_run(
+    predictor: Predictor, shovel: ShovelConfig, material: MaterialConfig
+) -> None:
+    seen: list[int] = []
+
+    def on_step(step: TraceStep) -> bool:
+        seen.append(step.iteration)
+        return step.iteration < 2
+
+    result = optimize_trajectory(
+        predictor,
+        bank(),
+        PROBLEM,
+        OptimizeSettings(starts=1, iterations=50, pool=4, time_budget_s=120.0),
+        shovel=shovel,
+        material=material,
+        on_step=on_step,
+    )
+    assert seen == [0, 1, 2]
+    assert result.stopped_by == "cancelled" and result.iterations == 3
