@@ -54,6 +54,17 @@ def evaluate_command(
 
     if split not in _SPLITS:
         raise typer.BadParameter(f"must be one of {', '.join(_SPLITS)}", param_hint="--split")
+    from hpinn.checkpoint import read_manifest
+    from hpinn.robot import ROBOT_KIND
+
+    manifest = read_manifest(checkpoint)
+    if manifest.kind == ROBOT_KIND:
+        from hpinn.cli._robot import evaluate_robot_checkpoint
+
+        evaluate_robot_checkpoint(
+            checkpoint=checkpoint, data=data, out=out, split=split, manifest=manifest
+        )
+        return
     loaded = load_checkpoint(checkpoint)
     dataset = load_dataset(data)
     recorded = dataset.meta.split

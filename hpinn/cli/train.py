@@ -8,7 +8,10 @@ from typing import Annotated, Any
 
 import typer
 
-from hpinn.train.config import MODEL_KINDS
+from hpinn.train.config import MODEL_KINDS, TEST_SPLITS
+
+_KINDS = (*MODEL_KINDS, "delan")
+"""``delan``: the generic n-joint DeLaN on a robot table (`hpinn.robot`)."""
 
 __all__ = ["register", "train_command"]
 
@@ -43,7 +46,8 @@ def train_command(
         typer.Option(
             "--data",
             help="Dataset file (.parquet, or .csv with its .meta.json sidecar) with hoist_force "
-            "and crowd_force columns. Its recorded train/test split is honoured.",
+            "and crowd_force columns; for --model delan a robot table with trajectory_id, "
+            "q_<i>, qd_<i>, qdd_<i>, tau_<i>. Its recorded train/test split is honoured.",
             exists=True,
             dir_okay=False,
         ),
@@ -58,11 +62,18 @@ def train_command(
     ],
     model: Annotated[
         str,
-        typer.Option("--model", help=f"Model kind: {' | '.join(MODEL_KINDS)}."),
+        typer.Option(
+            "--model",
+            help=f"Model kind: {' | '.join(_KINDS)} (delan: the generic DeLaN of an n-joint "
+            "robot, trained on its inverse dynamics).",
+        ),
     ] = "hpinn",
     epochs: Annotated[int, typer.Option(help="Most epochs (early stopping may end sooner).")] = 200,
     seed: Annotated[int, typer.Option(help="Seed of the weights and every shuffle.")] = 0,
-    batch_size: Annotated[int, typer.Option(help="Cycles per optimiser step.")] = 32,
+    batch_size: Annotated[
+        int | None,
+        typer.Option(help="Cycles per optimiser step (default 32; --model delan: samples, 256)."),
+    ] = None,
     lr: Annotated[float, typer.Option(help="Adam learning rate (paper: 1e-3).")] = 1e-3,
     lr_schedule: Annotated[
         str, typer.Option(help="'constant' (paper) or 'cosine' decay to 5 % of --lr.")
@@ -73,6 +84,23 @@ def train_command(
     validation_fraction: Annotated[
         float, typer.Option(help="Share of the training cycles held out for early stopping.")
     ] = 0.1,
+    test_split: Annotated[
+        str,
+        typer.Option(
+            help="Test cycles: 'auto' (the file's recorded split; a file without one loses "
+            "--test-fraction of its cycles, drawn with --seed, and the run lists them), "
+            "'recorded' (error without a recorded split) or 'none' (train on every cycle; no "
+            "test metrics). --model delan: 'auto' or 'none' (of the trajectories)."
+        ),
+    ] = "auto",
+    test_fraction: Annotated[
+        float,
+        typer.Option(help="Share of the cycles held out as the test set when none is recorded."),
+    ] = 0.2,
+    time_limit: Annotated[
+        float | None,
+        typer.Option(help="--model delan: stop after this many seconds (best weights kept)."),
+    ] = None,
     max_train_cycles: Annotated[
         int | None, typer.Option(help="Train on a seeded subset of this many training cycles.")
     ] = None,
@@ -119,8 +147,30 @@ def train_command(
     from hpinn.train import TrainConfig, fit
     from hpinn.train.config import Progress as EpochProgress
 
-    if model not in MODEL_KINDS:
-        raise typer.BadParameter(f"must be one of {', '.join(MODEL_KINDS)}", param_hint="--model")
+    if model not in _KINDS:
+        raise typer.BadParameter(f"must be one of {', '.join(_KINDS)}", param_hint="--model")
+    if test_split not in TEST_SPLITS:
+        raise typer.BadParameter(f"must be one of {', '.join(TEST_SPLITS)}",
+                                 param_hint="--test-split")  # fmt: skip
+    if model == "delan":
+        from hpinn.cli._robot import train_robot
+
+        given = {"--alpha": alpha, "--eta": eta, "--regulariser": regulariser,
+                 "--supervised": supervised, "--motion-smoothing": motion_smoothing,
+                 "--max-train-cycles": max_train_cycles}  # fmt: skip
+        for option, value in given.items():
+            if value is not None:
+                raise typer.BadParameter(f"{option} does not apply to --model delan",
+                                         param_hint=option)  # fmt: skip
+        train_robot(data=data, out=out, epochs=epochs, seed=seed,
+                    batch_size=256 if batch_size is None else batch_size, lr=lr,
+                    weight_decay=weight_decay, patience=patience,
+                    validation_fraction=validation_fraction, test_fraction=test_fraction,
+                    test_split=test_split, time_limit=time_limit, hidden=hidden,
+                    threads=threads, name=name, version=version)  # fmt: skip
+        return
+    if time_limit is not None:
+        raise typer.BadParameter("applies to --model delan only", param_hint="--time-limit")
     if lr_schedule not in ("constant", "cosine"):
         raise typer.BadParameter("must be 'constant' or 'cosine'", param_hint="--lr-schedule")
     console = Console(stderr=True)
@@ -131,7 +181,7 @@ def train_command(
                 model, hidden, alpha, eta, regulariser, supervised, motion_smoothing
             ),
             epochs=epochs,
-            batch_size=batch_size,
+            batch_size=32 if batch_size is None else batch_size,
             learning_rate=lr,
             lr_schedule=lr_schedule,  # type: ignore[arg-type]
             weight_decay=weight_decay,
@@ -140,6 +190,8 @@ def train_command(
             patience=patience,
             validation_fraction=validation_fraction,
             max_train_cycles=max_train_cycles,
+            test_split=test_split,  # type: ignore[arg-type]
+            test_fraction=test_fraction,
             threads=threads,
             name=name,
             version=version,
@@ -148,6 +200,10 @@ def train_command(
         raise typer.BadParameter(str(exc)) from exc
     dataset = load_dataset(data)
     console.print(f"[bold]hpinn train[/] {model} on {dataset!r}")
+    foreign = dataset.meta.foreign_report()
+    if foreign is not None:
+        console.print(f"[yellow]note:[/] {data}: {foreign}")
+    _print_split(console, dataset, config)
     with Progress(
         TextColumn("[progress.description]{task.description}"),
         BarColumn(),
@@ -174,11 +230,43 @@ def train_command(
         f"{result.epochs_run} epochs, {'stopped early, ' if result.stopped_early else ''}"
         f"{result.elapsed_s:.1f} s)"
     )
+    if result.still_improving:
+        console.print(
+            f"[yellow]warning:[/] stopped at the epoch cap ({config.epochs}) while the "
+            f"validation score was still improving (best epoch {result.best_epoch}, within "
+            f"the last {config.patience}): more epochs would probably help; raise --epochs "
+            "and train again (or --resume with more --epochs)"
+        )
     if test is not None:
         from hpinn.evaluate.report import EvaluationReport
 
         console.print(EvaluationReport.from_dict(test).to_markdown("Test metrics"))
     typer.echo(json.dumps({"checkpoint": str(result.checkpoint_path), "epochs": result.epochs_run}))
+
+
+def _print_split(console: Any, dataset: Any, config: Any) -> None:
+    """Say on stderr which cycles are held out as the test set, and why."""
+    from hpinn.train import split_cycles
+    from hpinn.train.loop import test_split_source
+
+    try:
+        source = test_split_source(dataset, config)
+        _, _, test_ids = split_cycles(dataset, config)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--test-split") from exc
+    shown = ", ".join(test_ids[:20]) + (" ..." if len(test_ids) > 20 else "")
+    if source == "none":
+        console.print("test split: none (--test-split none): every cycle trains; no test metrics")
+    elif source == "recorded":
+        console.print(f"test split: the file's recorded split, {len(test_ids)} cycles held out: "
+                      f"{shown}")  # fmt: skip
+    else:
+        console.print(
+            f"[yellow]test split:[/] the file records none: {len(test_ids)} of "
+            f"{len(dataset.cycle_ids)} cycles (--test-fraction {config.test_fraction}, drawn "
+            f"with --seed {config.seed}) are held out and never trained on: {shown} "
+            "(--test-split none trains on all)"
+        )
 
 
 def register(app: typer.Typer) -> None:

@@ -15,13 +15,18 @@ In Parquet it is the schema key-value metadata entry ``hpinn``; in CSV it is the
       "extra": {...}              # free-form provenance (the simulator's settings)
     }
 
-``shovel`` and ``material`` are required; every other key is optional. Unknown keys are
-rejected, so a misspelt key cannot be silently ignored. The writer always stores the full
-configuration objects, never a name, so a file stays valid when shipped configs change.
+``shovel`` and ``material`` are required; every other key is optional. Keys this format does
+not know (files written by other tools carry their own) are kept verbatim in
+`DatasetMeta.foreign`, written back unchanged, and reported: `DatasetMeta.foreign_report`
+names them, with the known key a misspelt one probably meant (``nosie`` -> ``noise``); the
+CLI prints it on stderr. Only known keys with wrong values are errors. The writer always
+stores the full configuration objects, never a name, so a file stays valid when shipped
+configs change.
 """
 
 from __future__ import annotations
 
+import difflib
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -82,6 +87,8 @@ class DatasetMeta:
         generator_version: name and version of the generator, or None for measured data.
         split: recorded train/test split, or None.
         extra: free-form JSON-compatible provenance (the simulator stores its settings here).
+        foreign: top-level keys this format does not know, kept verbatim (JSON values) and
+            written back; see `foreign_report`.
     """
 
     shovel: ShovelConfig
@@ -92,10 +99,33 @@ class DatasetMeta:
     generator_version: str | None = None
     split: Split | None = None
     extra: Mapping[str, Any] = field(default_factory=dict)
+    foreign: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def foreign_keys(self) -> tuple[str, ...]:
+        """The unknown top-level keys that were kept, sorted."""
+        return tuple(sorted(self.foreign))
+
+    def foreign_report(self) -> str | None:
+        """One line naming the kept unknown keys (and a likely misspelling), or None."""
+        if not self.foreign:
+            return None
+        parts = []
+        for key in self.foreign_keys:
+            close = difflib.get_close_matches(key, sorted(_KNOWN_KEYS), n=1, cutoff=0.7)
+            parts.append(f"{key!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+        return (
+            f"metadata '{META_KEY}' has key(s) this format does not know, kept unchanged and "
+            f"not used by hpinn: {', '.join(parts)}"
+        )
 
     def to_dict(self) -> dict[str, Any]:
-        """The JSON object written under ``hpinn`` (full config objects, never names)."""
+        """The JSON object written under ``hpinn`` (full config objects, never names).
+
+        Kept unknown keys (`foreign`) come first, so a known key always wins.
+        """
         return {
+            **{k: v for k, v in self.foreign.items() if k not in _KNOWN_KEYS},
             "format_version": FORMAT_VERSION,
             "shovel": self.shovel.to_dict(),
             "material": self.material.to_dict(),
@@ -130,13 +160,7 @@ class DatasetMeta:
             raise DatasetError(
                 f"{source}: metadata '{META_KEY}' must be a JSON object, got {type(obj).__name__}"
             )
-        unknown = sorted(set(obj) - _KNOWN_KEYS)
-        if unknown:
-            raise DatasetError(
-                f"{source}: unknown metadata key(s) {', '.join(map(repr, unknown))} in "
-                f"'{META_KEY}'; allowed keys are {', '.join(sorted(_KNOWN_KEYS))} "
-                "(put free-form provenance under 'extra')"
-            )
+        foreign = {str(k): obj[k] for k in sorted(set(obj) - _KNOWN_KEYS)}
         version = obj.get("format_version", FORMAT_VERSION)
         if version != FORMAT_VERSION:
             raise DatasetError(
@@ -184,6 +208,7 @@ class DatasetMeta:
             generator_version=version_str,
             split=_split(obj.get("split"), source),
             extra=dict(extra),
+            foreign=foreign,
         )
 
 

@@ -10,11 +10,15 @@ from typing import Any, Literal, Protocol, runtime_checkable
 
 __all__ = [
     "MODEL_KINDS",
+    "TEST_SPLITS",
     "ModelConfig",
     "Progress",
     "TrainConfig",
     "TrainResult",
 ]
+
+TEST_SPLITS = ("auto", "recorded", "none")
+"""Values of `TrainConfig.test_split`."""
 
 MODEL_KINDS = ("hpinn", "lstm", "analytical")
 """Kinds `fit` trains: sequence models of the shovel (``delan`` is the generic n-DOF core)."""
@@ -57,7 +61,13 @@ class TrainConfig:
         max_train_cycles: use at most this many training cycles (a seeded random subset;
             for the sample-efficiency curve); None uses all.
         test_fraction: fraction of test cycles drawn (with ``seed``) only when the dataset
-            has no recorded split.
+            has no recorded split and ``test_split`` is ``"auto"``.
+        test_split: where the test cycles come from: ``"auto"`` (default: the dataset's
+            recorded split; a file without one loses ``test_fraction`` of its cycles, drawn
+            with ``seed``, to a test set that the run names in `TrainResult.test_cycles`,
+            the manifest and the CLI output), ``"recorded"`` (the recorded split; an error
+            when the file has none) or ``"none"`` (no test set: every cycle is a training
+            cycle, validation still carved from them; no test metrics).
         threads: ``torch.set_num_threads`` for the run (None: leave torch's setting).
         name: model name in the manifest (default ``<shovel>-<kind>``).
         version: version label in the manifest.
@@ -78,6 +88,7 @@ class TrainConfig:
     validation_fraction: float = 0.1
     max_train_cycles: int | None = None
     test_fraction: float = 0.2
+    test_split: Literal["auto", "recorded", "none"] = "auto"
     threads: int | None = None
     name: str | None = None
     version: str = "1"
@@ -109,6 +120,8 @@ class TrainConfig:
             raise bad("validation_fraction", "must be in (0, 1)")
         if not 0 < self.test_fraction < 1:
             raise bad("test_fraction", "must be in (0, 1)")
+        if self.test_split not in TEST_SPLITS:
+            raise bad("test_split", f"must be one of {', '.join(TEST_SPLITS)}")
         if self.max_train_cycles is not None and self.max_train_cycles < 2:
             raise bad("max_train_cycles", "must be >= 2 (one for validation) or None")
         if self.threads is not None and self.threads < 1:
@@ -169,6 +182,11 @@ class TrainResult:
         cancelled: ``should_stop()`` returned True; the state is saved for ``resume``.
         elapsed_s: total training wall time (s).
         history: one dict per epoch (loss terms, validation figures, times).
+        test_cycles: the ids of the cycles held out as the test set (never trained on).
+        test_split_source: ``"recorded"`` (the file's split), ``"drawn"`` (``test_fraction``
+            of the cycles drawn with the seed: the file had no split) or ``"none"``.
+        still_improving: the run stopped at the epoch cap while its validation score had
+            improved within the last ``patience`` epochs: more epochs would probably help.
     """
 
     checkpoint_path: Path
@@ -179,3 +197,6 @@ class TrainResult:
     cancelled: bool
     elapsed_s: float
     history: list[dict[str, Any]] = field(default_factory=list)
+    test_cycles: tuple[str, ...] = ()
+    test_split_source: str = "recorded"
+    still_improving: bool = False

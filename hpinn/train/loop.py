@@ -8,9 +8,11 @@ writes, under ``out_dir``::
     <out_dir>/state/         resume state after the last finished epoch (safetensors + JSON)
     <out_dir>/history.json   one record per epoch (loss terms, validation figures, times)
 
-Cycles. The test cycles are the dataset's recorded split (`Dataset.train_test`; a split is
-drawn with the seed only when none is recorded) and are used once, at the end, for the
-manifest's test metrics: never for early stopping. From the training cycles, a seeded random
+Cycles. The test cycles follow ``TrainConfig.test_split``: by default the dataset's recorded
+split; a file without one loses ``test_fraction`` of its cycles (drawn with the seed) to the
+test set, and the run says so (`TrainResult.test_cycles`, ``training.split`` in the manifest);
+``"none"`` keeps every cycle for training. They are used once, at the end, for the manifest's
+test metrics: never for early stopping. From the training cycles, a seeded random
 subset of ``max_train_cycles`` is taken (all by default), then ``validation_fraction`` of
 those (at least one cycle) is held out for early stopping.
 
@@ -52,7 +54,7 @@ from hpinn.train._state import STATE_DIR, load_training_state, save_training_sta
 from hpinn.train.config import Progress, TrainConfig, TrainResult
 from hpinn.types import LoadPrediction, SequenceBatch
 
-__all__ = ["CHECKPOINT_DIR", "ModelFactory", "fit", "split_cycles"]
+__all__ = ["CHECKPOINT_DIR", "ModelFactory", "fit", "split_cycles", "test_split_source"]
 
 CHECKPOINT_DIR = "checkpoint"
 _HISTORY = "history.json"
@@ -144,12 +146,33 @@ class _DefaultFactory:
         return result
 
 
+def test_split_source(dataset: _Data, config: TrainConfig) -> str:
+    """Where a run's test cycles come from: ``"recorded"``, ``"drawn"`` or ``"none"``.
+
+    Raises:
+        ValueError: ``test_split="recorded"`` on a file without a recorded split.
+    """
+    if config.test_split == "none":
+        return "none"
+    if dataset.meta.split is not None:
+        return "recorded"
+    if config.test_split == "recorded":
+        raise ValueError(
+            "test_split='recorded' but the dataset has no recorded train/test split; use "
+            "'auto' (draws test_fraction of the cycles) or 'none' (no test set)"
+        )
+    return "drawn"
+
+
 def split_cycles(
     dataset: _Data, config: TrainConfig
 ) -> tuple[tuple[str, ...], tuple[str, ...], tuple[str, ...]]:
     """(train, validation, test) cycle ids of a run, as `fit` uses them (see module doc)."""
     split = dataset.meta.split
-    if split is not None:
+    source = test_split_source(dataset, config)
+    if source == "none":
+        train_pool, test = tuple(dataset.cycle_ids), ()
+    elif split is not None:
         train_pool, test = tuple(split.train), tuple(split.test)
     else:
         ids = list(dataset.cycle_ids)
@@ -276,6 +299,7 @@ def fit(
         "config": config.to_dict(),
         "data_fingerprint": dataset.fingerprint,
         "cycles": {"train": len(train_ids), "validation": len(val_ids), "test": len(test_ids)},
+        "split": {"source": test_split_source(dataset, config), "test": list(test_ids)},
     }
     history: list[dict[str, Any]] = []
     best_score = math.inf
@@ -431,7 +455,14 @@ def fit(
         from hpinn.checkpoint import read_manifest
 
         metrics = dict(read_manifest(ckpt).metrics)
+    still_improving = (
+        trains_by_gradient and not cancelled
+        and _still_improving(config, stopped_early, epochs_run, best_epoch)
+    )  # fmt: skip
     return TrainResult(
+        test_cycles=test_ids,
+        test_split_source=run_info["split"]["source"],
+        still_improving=still_improving,
         checkpoint_path=ckpt,
         metrics=metrics,
         epochs_run=epochs_run,
@@ -452,9 +483,20 @@ def _training_info(
         "best_epoch": epoch,
         "elapsed_s": elapsed,
         "cycles": run_info["cycles"],
+        "split": run_info["split"],
         "torch_version": torch.__version__,
         "threads": torch.get_num_threads(),
     }
+
+
+def _still_improving(
+    config: TrainConfig, stopped_early: bool, epochs_run: int, best_epoch: int
+) -> bool:
+    """At the epoch cap with an improvement within the last ``patience`` epochs."""
+    return (
+        epochs_run > 0 and not stopped_early and epochs_run == config.epochs
+        and epochs_run - best_epoch < config.patience
+    )  # fmt: skip
 
 
 def _finalise(
@@ -487,7 +529,9 @@ def _finalise(
         report = evaluate_model(model, dataset.to_batch(test_ids), info={"split": "test"})
         metrics["test"] = report.to_dict()
     training = _training_info(config, run_info, best_epoch, elapsed)
-    training.update({"epochs_run": epochs_run, "stopped_early": stopped_early})
+    training.update({"epochs_run": epochs_run, "stopped_early": stopped_early,
+                     "still_improving": _still_improving(config, stopped_early, epochs_run,
+                                                         best_epoch)})  # fmt: skip
     save_checkpoint(
         model,
         ckpt,

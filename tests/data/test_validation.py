@@ -173,7 +173,6 @@ def _meta_case(
         (lambda o: o.update(noise=10), ("hpinn.noise", "fraction")),
         (lambda o: o.update(dt=-0.1), ("hpinn.dt", "> 0")),
         (lambda o: o.update(seed=1.5), ("hpinn.seed", "integer")),
-        (lambda o: o.update(nosie=0.1), ("unknown metadata key(s) 'nosie'",)),
         (lambda o: o.update(format_version=9), ("format_version",)),
         (
             lambda o: o.update(split={"train": ["0", "1"], "test": ["9"]}),
@@ -191,6 +190,23 @@ def test_invalid_metadata(
     fragments: tuple[str, ...],
 ) -> None:
     _expect(_meta_case(tmp_path, meta, change), *fragments)
+
+
+def test_unknown_metadata_keys_are_kept_and_reported(tmp_path: Path, meta: DatasetMeta) -> None:
+    def add(o: dict[str, object]) -> None:
+        o.update(nosie=0.1, vendor={"tool": "other", "rev": 3})
+
+    data = load_dataset(_meta_case(tmp_path, meta, add))
+    assert data.meta.foreign == {"nosie": 0.1, "vendor": {"tool": "other", "rev": 3}}
+    assert data.meta.noise == meta.noise  # the misspelt key is not taken for the known one
+    report = data.meta.foreign_report()
+    assert report is not None
+    assert "'nosie' (did you mean 'noise'?)" in report and "'vendor'" in report
+    assert meta.foreign_report() is None
+    out = write_dataset(data, tmp_path / "again.parquet")
+    again = load_dataset(out)
+    assert again.meta.foreign == data.meta.foreign
+    assert again.fingerprint == data.fingerprint
 
 
 def test_shovel_by_shipped_name_is_accepted(tmp_path: Path, meta: DatasetMeta) -> None:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -38,6 +38,7 @@ class _Linear(nn.Module):
     def __init__(self, scale: list[float]) -> None:
         super().__init__()
         self.lin = nn.Linear(7, 2)
+        self.scale: Tensor
         self.register_buffer("scale", torch.tensor(scale))
 
     def forward(self, batch: SequenceBatch, material: Any = None) -> LoadPrediction:
@@ -198,3 +199,38 @@ def test_config_errors_name_the_field() -> None:
         TrainConfig(validation_fraction=1.0)
     with pytest.raises(ValueError, match="max_train_cycles"):
         TrainConfig(max_train_cycles=1)
+
+
+def test_test_split_option_says_what_is_held_out(tmp_path: Path) -> None:
+    recorded = _dataset(n_cycles=10)
+    unsplit = recorded.with_meta(replace(recorded.meta, split=None))
+    cfg = replace(CFG, epochs=2)
+    # auto on a file without a split: test_fraction drawn with the seed, and named
+    drawn = fit(cfg, unsplit, tmp_path / "drawn", factory=_Factory())
+    assert drawn.test_split_source == "drawn" and len(drawn.test_cycles) == 2
+    manifest = read_manifest(drawn.checkpoint_path)
+    assert manifest.training["split"] == {"source": "drawn", "test": list(drawn.test_cycles)}
+    assert "test" in manifest.metrics
+    # none: every cycle trains (validation carved from them), no test metrics
+    none = fit(replace(cfg, test_split="none"), unsplit, tmp_path / "none", factory=_Factory())
+    assert none.test_cycles == () and none.test_split_source == "none"
+    assert "test" not in read_manifest(none.checkpoint_path).metrics
+    train, val, test = split_cycles(unsplit, replace(cfg, test_split="none"))
+    assert test == () and len(train) + len(val) == 10
+    # recorded: the file's split, or a clear error without one
+    rec = fit(replace(cfg, test_split="recorded"), recorded, tmp_path / "rec", factory=_Factory())
+    assert rec.test_split_source == "recorded" and rec.test_cycles == ("6", "7", "8", "9")
+    with pytest.raises(ValueError, match="no recorded train/test split"):
+        fit(replace(cfg, test_split="recorded"), unsplit, tmp_path / "x", factory=_Factory())
+    with pytest.raises(ValueError, match="test_split"):
+        TrainConfig(test_split="half")  # type: ignore[arg-type]
+
+
+def test_run_at_epoch_cap_still_improving_says_so(tmp_path: Path) -> None:
+    improving = fit(CFG, _dataset(), tmp_path / "a", factory=_Factory())  # lr 3e-2: improves
+    assert not improving.stopped_early and improving.still_improving
+    assert read_manifest(improving.checkpoint_path).training["still_improving"] is True
+    flat = replace(CFG, learning_rate=1e-9, patience=3, epochs=4)  # nothing improves after 1
+    stalled = fit(flat, _dataset(), tmp_path / "b", factory=_Factory())
+    assert stalled.epochs_run == 4 and not stalled.stopped_early
+    assert not stalled.still_improving
