@@ -20,6 +20,14 @@ latent estimates (``loaded_mass``, ``normal_resistance``) throughout, to be less
 than for a window that starts at the start of the cycle; send whole cycles (or windows
 from the cycle's start) when accuracy matters. The ``analytical`` model's swept-volume
 loaded mass likewise integrates only over the window. See docs/results.md.
+
+Guards (`hpinn.guards`)
+-----------------------
+`Predictor.configuration_warnings` compares the shovel and material the checkpoint was
+trained for with the data's and warns (`hpinn.guards.ConfigurationMismatchWarning`);
+``predict(..., shovel=...)`` does it for the shovel. `Predictor.consistency_warnings` checks
+windows with measured motor forces against the model's validation RMSE
+(`hpinn.guards.PhysicsConsistencyWarning`).
 """
 
 from __future__ import annotations
@@ -369,8 +377,60 @@ class Predictor:
         )
         self.predict([w] * windows)
 
+    def configuration_warnings(
+        self, shovel: Any = None, material: Any = None, *, warn: bool = True
+    ) -> list[str]:
+        """Where ``shovel`` / ``material`` (configs or file-key dicts) differ from the training.
+
+        Args:
+            shovel, material: the data's configuration; None skips that side.
+            warn: also emit each message as a `hpinn.guards.ConfigurationMismatchWarning`.
+        """
+        from hpinn.guards import configuration_differences, warn_configuration
+
+        if warn:
+            return warn_configuration(
+                self.manifest.shovel, self.manifest.material, shovel, material, stacklevel=2
+            )
+        return configuration_differences(
+            self.manifest.shovel, self.manifest.material, shovel, material
+        )
+
+    def consistency_warnings(
+        self,
+        windows: Sequence[WindowInput],
+        predictions: Sequence[WindowPrediction],
+        measured: Sequence[tuple[npt.ArrayLike, npt.ArrayLike] | None],
+        *,
+        warn: bool = True,
+    ) -> list[list[str]]:
+        """Per window, `hpinn.guards.consistency_check` of the measured (hoist, crowd) forces
+        (None: not measured, nothing checked) against the manifest's validation RMSE.
+
+        Args:
+            windows, predictions: the inputs and outputs of one `predict` call.
+            measured: per window, (hoist, crowd) arrays (N) or None.
+            warn: also emit each message as a `hpinn.guards.PhysicsConsistencyWarning`.
+        """
+        from hpinn.guards import consistency_check, warn_consistency
+
+        validation = self.manifest.metrics.get("validation")
+        out: list[list[str]] = []
+        for i, (w, p, m) in enumerate(zip(windows, predictions, measured, strict=True)):
+            if m is None:
+                out.append([])
+                continue
+            pred = np.stack([p.hoist_force, p.crowd_force], axis=-1)
+            meas = np.stack([np.asarray(m[0], float), np.asarray(m[1], float)], axis=-1)
+            found = consistency_check(pred, meas, np.asarray(w.depth, float), validation)
+            msgs = [f"window {i}: {text}" for text in found]
+            if warn:
+                warn_consistency(msgs, stacklevel=2)
+            out.append(msgs)
+        return out
+
     def predict(
-        self, windows: Sequence[WindowInput], material: Any = None
+        self, windows: Sequence[WindowInput], material: Any = None, *, shovel: Any = None
     ) -> list[WindowPrediction]:
         """Predict every window in one vectorised forward pass.
 
@@ -379,6 +439,9 @@ class Predictor:
                 windows that do not start at the dig cycle's start.
             material: optional ``MaterialConfig`` overriding the checkpoint's material in
                 the McKyes tangential resistance (models without physics ignore it).
+            shovel: optional shovel the windows come from (config or file-key dict); where
+                it differs from the checkpoint's, a `hpinn.guards.ConfigurationMismatchWarning`
+                is emitted (the model still predicts with its own shovel).
 
         Returns:
             One `WindowPrediction` per window, each as long as its window.
@@ -387,6 +450,8 @@ class Predictor:
             InputError: a non-finite value, arrays of different lengths, fewer than 3
                 samples, a bad dt or a negative depth, naming window, field and index.
         """
+        if shovel is not None:
+            self.configuration_warnings(shovel, None)
         if len(windows) == 0:
             return []
         valid = [_validate(w, i) for i, w in enumerate(windows)]

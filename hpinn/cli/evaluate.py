@@ -41,8 +41,9 @@ def evaluate_command(
     split: Annotated[
         str,
         typer.Option(
-            help="Cycles to evaluate: 'test' (the dataset's recorded test split; all cycles "
-            "when it has none), 'train', or 'all'."
+            help="Cycles to evaluate: 'test' (the dataset's recorded test split; for a file "
+            "without one, the test cycles its training run drew, else all cycles), 'train', "
+            "or 'all'."
         ),
     ] = "test",
     batch_size: Annotated[int, typer.Option(help="Cycles per forward pass.")] = 256,
@@ -65,10 +66,30 @@ def evaluate_command(
             checkpoint=checkpoint, data=data, out=out, split=split, manifest=manifest
         )
         return
+    from hpinn.guards import configuration_differences
+
     loaded = load_checkpoint(checkpoint)
     dataset = load_dataset(data)
+    foreign = dataset.meta.foreign_report()
+    if foreign is not None:
+        typer.echo(f"note: {data}: {foreign}", err=True)
+    for message in configuration_differences(
+        loaded.manifest.shovel, loaded.manifest.material, dataset.meta.shovel, dataset.meta.material
+    ):
+        typer.echo(f"warning: {message}", err=True)
     recorded = dataset.meta.split
-    if split == "all" or recorded is None:
+    drawn = loaded.manifest.training.get("split") or {}
+    if (
+        split != "all"
+        and recorded is None
+        and drawn.get("source") == "drawn"
+        and (loaded.manifest.data_fingerprint == dataset.fingerprint)
+    ):
+        # the file records no split: use the test cycles the training run drew and held out
+        held = set(drawn.get("test", []))
+        ids = tuple(c for c in dataset.cycle_ids if (c in held) == (split == "test"))
+        used = f"{split} (drawn by training)"
+    elif split == "all" or recorded is None:
         ids = dataset.cycle_ids
         used = "all"
     else:

@@ -1,0 +1,111 @@
+"""`hpinn predict`: every output of a checkpoint, per sample, for a whole dataset (offline).
+
+    hpinn predict --checkpoint DIR --data FILE --out FILE.parquet
+
+Writes one row per sample of the data, cycle by cycle in time order: ``cycle_id``, ``t``, ``depth``,
+the predicted ``hoist_force`` and ``crowd_force``, the latents ``tangential_resistance``,
+``normal_resistance`` and ``loaded_mass``, the energies ``kinetic_energy`` and
+``potential_energy`` (a column is left out when the model does not estimate it: the LSTM has
+no latents), and, when the data has measured motor forces, ``hoist_force_measured`` and
+``crowd_force_measured`` with a per-sample ``consistency_warning`` flag (True on the cycles the
+physics-consistency guard flags). The warnings of `hpinn.guards` (the checkpoint's shovel or
+material against the data's; cycles whose motor forces the model explains far worse than
+its validation data) go to stderr and into the Parquet key-value metadata ``hpinn_predict``
+(JSON: checkpoint, model, data, warnings). Latent intervals are not produced yet.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+__all__ = ["predict_command", "register"]
+
+_OUTPUTS = ("hoist_force", "crowd_force", "tangential_resistance", "normal_resistance",
+            "loaded_mass", "kinetic_energy", "potential_energy")  # fmt: skip
+
+
+def predict_command(
+    checkpoint: Annotated[
+        Path,
+        typer.Option("--checkpoint", help="Checkpoint directory (sha256 verified).",
+                     exists=True, file_okay=False),
+    ],
+    data: Annotated[
+        Path,
+        typer.Option("--data", help="Dataset file (.parquet, or .csv with its .meta.json); "
+                     "motor forces optional.", exists=True, dir_okay=False),
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Output Parquet file (one row per sample).")],
+    batch_size: Annotated[int, typer.Option(help="Cycles per forward pass.")] = 256,
+) -> None:  # fmt: skip
+    """Predict every sample of a dataset with a checkpoint and write a Parquet table."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from hpinn.checkpoint import load_checkpoint
+    from hpinn.data import load_dataset
+    from hpinn.evaluate.report import predict_batch
+    from hpinn.guards import configuration_differences, consistency_check
+
+    if out.suffix not in (".parquet", ".pq"):
+        raise typer.BadParameter("the output is a Parquet file: end it in .parquet",
+                                 param_hint="--out")  # fmt: skip
+    if batch_size < 1:
+        raise typer.BadParameter("must be >= 1", param_hint="--batch-size")
+    loaded = load_checkpoint(checkpoint)
+    manifest = loaded.manifest
+    dataset = load_dataset(data)
+    warnings: list[str] = []
+    foreign = dataset.meta.foreign_report()
+    if foreign is not None:
+        typer.echo(f"note: {data}: {foreign}", err=True)
+    warnings += configuration_differences(
+        manifest.shovel, manifest.material, dataset.meta.shovel, dataset.meta.material
+    )
+    batch = dataset.to_batch()
+    pred = predict_batch(loaded.model, batch, chunk_size=batch_size)
+    mask = batch.mask.numpy()
+    columns: dict[str, Any] = {
+        "cycle_id": np.repeat(np.asarray(batch.cycle_ids, dtype=object), mask.sum(axis=1)),
+        "t": np.concatenate([c["t"] for c in dataset.cycles()]),
+        "depth": batch.depth.double().numpy()[mask],
+    }
+    for name in _OUTPUTS:
+        value = getattr(pred, name)
+        if value is not None:
+            columns[name] = value.detach().double().numpy()[mask]
+    if batch.motor_forces is not None:
+        measured = batch.motor_forces.double().numpy()
+        predicted = pred.motor_forces.detach().double().numpy()
+        depth = batch.depth.double().numpy()
+        flag = np.zeros(mask.shape, dtype=bool)
+        validation = manifest.metrics.get("validation")
+        for i, cycle in enumerate(batch.cycle_ids):
+            m = mask[i]
+            found = consistency_check(predicted[i, m], measured[i, m], depth[i, m], validation)
+            if found:
+                flag[i] = True
+                warnings += [f"cycle {cycle}: {text}" for text in found]
+        columns["hoist_force_measured"] = measured[..., 0][mask]
+        columns["crowd_force_measured"] = measured[..., 1][mask]
+        columns["consistency_warning"] = flag[mask]
+    info = {"checkpoint": str(checkpoint), "data": str(data), "warnings": warnings,
+            "model": f"{manifest.kind} {manifest.name} v{manifest.version}"}  # fmt: skip
+    table = pa.table(columns).replace_schema_metadata({"hpinn_predict": json.dumps(info)})
+    out.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(table, out)
+    for text in warnings:
+        typer.echo(f"warning: {text}", err=True)
+    typer.echo(json.dumps({"out": str(out), "rows": table.num_rows, "warnings": len(warnings)}))
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``hpinn predict`` to ``app``."""
+    app.command("predict", help="Predict every sample of a dataset; write a Parquet table.")(
+        predict_command
+    )
