@@ -81,12 +81,12 @@ def test_predict_and_evaluate_warn_on_another_shovel(
         "handle_mass" in json.loads(pq.read_schema(out).metadata[b"hpinn_predict"])["warnings"][0]
     )
     ckpt = str(files["ckpt"])
-    r = runner.invoke(app, ["evaluate", "--checkpoint", ckpt,
-                            "--data", str(files["other"]), "--out", str(tmp_path / "rep")])  # fmt: skip
+    r = runner.invoke(app, ["evaluate", "--checkpoint", ckpt, "--data", str(files["other"]),
+                            "--out", str(tmp_path / "rep")])  # fmt: skip
     assert r.exit_code == 0, r.output
     assert "warning: the data's shovel" in r.stderr
-    r = runner.invoke(app, ["evaluate", "--checkpoint", ckpt,
-                            "--data", str(files["data"]), "--out", str(tmp_path / "rep2")])  # fmt: skip
+    r = runner.invoke(app, ["evaluate", "--checkpoint", ckpt, "--data", str(files["data"]),
+                            "--out", str(tmp_path / "rep2")])  # fmt: skip
     assert r.exit_code == 0 and "warning" not in r.stderr
 
 
