@@ -9,6 +9,8 @@ default), so several apps in one test process do not collide. Exposed at ``GET /
 * ``hpinn_predictions_total{model_name, model_version, endpoint}`` — prediction requests served.
 * ``hpinn_predicted_windows_total{model_name, model_version}`` — windows predicted.
 * ``hpinn_prediction_model_seconds{endpoint}`` — time in the model call alone.
+* ``hpinn_prediction_warnings_total{model_name, model_version}`` — guard warnings returned in
+  prediction responses (:func:`observe_warnings`; ``hpinn.guards``).
 * ``hpinn_jobs_total{status}`` — training-job status transitions observed by this process
   (:func:`observe_job_status`).
 * ``hpinn_training_jobs{status}`` — gauge: training jobs now in each status (queued, running,
@@ -24,7 +26,14 @@ from dataclasses import dataclass
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-__all__ = ["Metrics", "MetricsMiddleware", "make_metrics", "observe_job_status", "render"]
+__all__ = [
+    "Metrics",
+    "MetricsMiddleware",
+    "make_metrics",
+    "observe_job_status",
+    "observe_warnings",
+    "render",
+]
 
 _LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
 
@@ -41,6 +50,7 @@ class Metrics:
     model_seconds: Histogram
     jobs: Counter
     jobs_by_status: Gauge
+    prediction_warnings: Counter
 
 
 def make_metrics() -> Metrics:
@@ -92,7 +102,21 @@ def make_metrics() -> Metrics:
             ["status"],
             registry=registry,
         ),
+        prediction_warnings=Counter(
+            "hpinn_prediction_warnings",
+            "Guard warnings returned in prediction responses, by model version.",
+            ["model_name", "model_version"],
+            registry=registry,
+        ),
     )
+
+
+def observe_warnings(metrics: Metrics, model_name: str, model_version: str, count: int) -> None:
+    """Count ``count`` guard warnings returned for a model version (0: nothing counted)."""
+    if count > 0:
+        metrics.prediction_warnings.labels(model_name=model_name, model_version=model_version).inc(
+            count
+        )
 
 
 def observe_job_status(metrics: Metrics, status: str) -> None:

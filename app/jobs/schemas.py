@@ -109,6 +109,12 @@ class HyperParameters(BaseModel):
         lt=1,
         description="Test fraction drawn when the dataset records no split.",
     )
+    test_split: Literal["auto", "recorded", "none"] = Field(
+        default=_DEFAULTS["test_split"],
+        description="Test cycles: 'auto' (recorded split, else test_fraction drawn with the "
+        "seed and listed in the manifest's training.split), 'recorded' (error without one) "
+        "or 'none' (train on every cycle, no test metrics).",
+    )
 
 
 class TrainingJobCreate(BaseModel):

@@ -12,6 +12,7 @@ from fastapi import APIRouter, Query, Response
 
 from app.core.db import commit
 from app.core.deps import MetricsDep, PredictKeyDep, SessionDep, StateDep
+from app.core.metrics import observe_warnings
 from app.predictions import service
 from app.predictions.schemas import (
     BatchPredictionOut,
@@ -54,6 +55,7 @@ def to_batch_response(outcome: service.PredictionOutcome) -> BatchPredictionOut:
         latency_ms=run.latency_ms,
         model_ms=run.model_ms,
         windows=outcome.results,
+        warnings=[f"windows[{r.index}]: {w}" for r in outcome.results for w in r.warnings],
     )
 
 
@@ -69,6 +71,8 @@ def _observe(metrics: MetricsDep, outcome: service.PredictionOutcome, endpoint: 
     metrics.predictions.labels(**labels, endpoint=endpoint).inc()
     metrics.predicted_windows.labels(**labels).inc(len(outcome.results))
     metrics.model_seconds.labels(endpoint=endpoint).observe(outcome.run.model_ms / 1e3)
+    observe_warnings(metrics, outcome.model.name, outcome.model.version,
+                     sum(len(r.warnings) for r in outcome.results))  # fmt: skip
 
 
 @router.post("/predictions", response_model=PredictionOut, summary="Predict one window")

@@ -168,6 +168,11 @@ class WindowResult(BaseModel):
     loaded_mass: list[float] | None
     residuals: Residuals | None
     drive_limits: DriveLimits | None
+    warnings: list[str] = Field(
+        default_factory=list,
+        description="guard messages (hpinn.guards): e.g. measured motor forces that the model "
+        "explains far worse than its validation data (latents not to be trusted)",
+    )
 
 
 class PredictionOut(WindowResult):
@@ -189,6 +194,9 @@ class BatchPredictionOut(BaseModel):
     latency_ms: float
     model_ms: float
     windows: list[WindowResult]
+    warnings: list[str] = Field(
+        default_factory=list, description="every window's warnings, prefixed windows[i]"
+    )
 
 
 class StoredWindow(WindowResult):

@@ -54,6 +54,7 @@ from app.registry.models import ModelVersion
 from app.registry.runtime import ModelCache
 from app.registry.service import ModelSelection, resolve_version
 from hpinn.evaluate.metrics import channel_metrics
+from hpinn.guards import consistency_check
 from hpinn.inference import InputError, WindowInput, WindowPrediction, complete_derivatives
 from hpinn.physics.config import ConfigError, MaterialConfig, ShovelConfig
 from hpinn.physics.kinematics import handle_direction, handle_normal, rope_direction
@@ -277,6 +278,17 @@ def _residuals(pred: WindowPrediction, measured: dict[str, FloatArray]) -> Resid
     return Residuals(**channels)
 
 
+def _window_warnings(version: ModelVersion, p: _Prepared, pred: WindowPrediction) -> list[str]:
+    """Physics-consistency messages of one window with measured forces (`hpinn.guards`)."""
+    if not p.measured:
+        return []
+    nan = np.full(len(pred.hoist_force), np.nan)
+    measured = [p.measured.get("hoist_force", nan), p.measured.get("crowd_force", nan)]
+    validation = (version.manifest.get("metrics") or {}).get("validation")
+    predicted = np.stack([pred.hoist_force, pred.crowd_force], axis=-1)
+    return consistency_check(predicted, np.stack(measured, axis=-1), p.arrays["depth"], validation)
+
+
 def _check(values: FloatArray, limit: float | None) -> DriveLimitCheck | None:
     if limit is None:
         return None
@@ -462,6 +474,7 @@ def predict(
             outputs=pred,
             residuals=_residuals(pred, p.measured),
             limits=_drive_limits(pred, p.arrays, shovel, speed),
+            warnings=_window_warnings(version, p, pred),
         )
         results.append(result)
         hoist = result.residuals.hoist_force if result.residuals else None
@@ -521,6 +534,7 @@ def window_result(
     outputs: WindowPrediction | dict[str, FloatArray],
     residuals: Residuals | None,
     limits: DriveLimits | None,
+    warnings: Sequence[str] = (),
     shovel_id: str | None = None,
     cycle_id: str | None = None,
     start_index: int | None = None,
@@ -549,6 +563,7 @@ def window_result(
         loaded_mass=out("loaded_mass"),
         residuals=residuals,
         drive_limits=limits,
+        warnings=list(warnings),
     )
 
 
