@@ -87,6 +87,14 @@ def simulate_command(
             "paper: 0.2, i.e. 800/200)."
         ),
     ] = 0.2,
+    scenario: Annotated[
+        str,
+        typer.Option(
+            help="Named scenario: 'classic' (the paper's physics) or 'field' (material varying "
+            "along the face with fragments, a fill law with spillage and bulking, drive "
+            "friction, sensor lag of the motor forces: hpinn.simulate.field)."
+        ),
+    ] = "classic",
 ) -> None:
     """Simulate dig cycles and write them as a dataset file (see `HELP`)."""
     from rich.console import Console
@@ -116,6 +124,12 @@ def simulate_command(
         material_config = load_material(material_name)
     except ConfigError as exc:
         raise typer.BadParameter(str(exc), param_hint="--material") from exc
+    from hpinn.simulate.field import scenario as named_scenario
+
+    try:
+        effects = named_scenario(scenario)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--scenario") from exc
     try:
         config = SimulationConfig(
             shovel=shovel_config,
@@ -126,6 +140,7 @@ def simulate_command(
             noise=noise,
             seed=seed,
             test_fraction=test_fraction,
+            field=effects,
         )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc

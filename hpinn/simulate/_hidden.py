@@ -56,8 +56,8 @@ def normal_resistance(
     loaded_mass: Tensor,
     *,
     dt: float,
-    density: float,
-    capacity: float,
+    density: float | Tensor,
+    capacity: float | Tensor,
     dipper_width: float,
     dipper_length: float,
     gravity: float,
@@ -69,7 +69,8 @@ def normal_resistance(
         depth: d (m), ``(B, T)``.
         loaded_mass: m_t (kg), ``(B, T)``.
         dt: sampling interval Δt (s).
-        density: γ (kg/m³); capacity: V_cap (m³); dipper_width: ω (m);
+        density: γ (kg/m³); capacity: V_cap (m³) (floats, or ``(B, 1)`` per cycle);
+            dipper_width: ω (m);
         dipper_length: L_d (m); gravity: g (m/s²).
     """
     fill = torch.clamp(loaded_mass / (density * capacity), 0.0, 1.0)

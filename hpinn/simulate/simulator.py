@@ -17,6 +17,11 @@ For each cycle (vectorised over a block of cycles, torch float64):
    slackens the rope or exceeds a drive limit of the shovel is rejected and resampled;
 9. noise (DESIGN §4) on positions, velocities, accelerations and motor forces.
 
+With ``SimulationConfig.field`` (the ``field`` scenario, `hpinn.simulate.field`), steps 4, 5
+and 7 gain what the classical method does not model: material varying along the face and
+fragments in F_t, a fill law with spillage and bulking, drive friction in the motor forces,
+and a sensor lag of the measured motor forces (before the noise; the clean truth is unlagged).
+
 Determinism: candidates are drawn in blocks of `BLOCK` cycles, block k from its own generator
 seeded by (seed, k); the dataset is the first ``n_cycles`` feasible candidates in order. The
 same seed therefore gives the same cycles (and the same file bytes) whatever else changes, a
@@ -42,8 +47,9 @@ from hpinn.physics import loading
 from hpinn.physics.config import MaterialConfig, ShovelConfig
 from hpinn.physics.dynamics import ShovelMasses, motor_forces_from_motion
 from hpinn.physics.kinematics import bail_point, joints_from_tip, rope_angle
-from hpinn.physics.soil import mckyes_resistance
+from hpinn.physics.soil import mckyes_forces_at, mckyes_resistance
 from hpinn.simulate import _hidden
+from hpinn.simulate import field as _field
 from hpinn.simulate.feasibility import DriveReport, check_cycles
 from hpinn.simulate.noise import NOISY_COLUMNS, apply_noise
 from hpinn.simulate.scene import PileSurface, SceneConfig, draw_piles, reach
@@ -88,6 +94,8 @@ class SimulationConfig:
         scene: ranges of the random scenes and paths.
         max_candidates_per_cycle: give up (SimulationError) when more than this many
             candidates per requested cycle (plus one block) have been rejected.
+        field: the field effects (`hpinn.simulate.field.FieldEffects`; the ``field``
+            scenario), or None for the classical physics.
     """
 
     shovel: ShovelConfig
@@ -100,6 +108,7 @@ class SimulationConfig:
     test_fraction: float = 0.2
     scene: SceneConfig = field(default_factory=SceneConfig)
     max_candidates_per_cycle: int = 50
+    field: _field.FieldEffects | None = None
 
     def __post_init__(self) -> None:
         if self.n_cycles < 1:
@@ -276,16 +285,33 @@ def simulate_block(config: SimulationConfig, gen: torch.Generator, n: int = BLOC
     speed = torch.sqrt(xd * xd + yd * yd)
     surface = piles.height_at(x)
     depth = torch.clamp(surface - y, min=0.0)
-    f_t = mckyes_resistance(
-        depth, speed, material, shovel.dipper_width, gravity=shovel.gravity
-    ).total
+    mck = mckyes_resistance(depth, speed, material, shovel.dipper_width, gravity=shovel.gravity)
+    f_t = mck.total
+    density: float | Tensor = material.density
+    fill_density: float | Tensor = material.density
+    capacity: float | Tensor = shovel.dipper_capacity
+    fx = config.field
+    if fx is not None:  # field scenario: hpinn.simulate.field, items 1 and 2
+        length = reach(shovel)
+        varied = _field.material_along_face(x, material, fx, length, gen)
+        f_t = mckyes_forces_at(
+            mck.failure_angle, depth, speed, varied, shovel.dipper_width, gravity=shovel.gravity
+        ).total * _field.fragments(x, fx, length, gen)
+        in_pile = (depth > 0).to(_DTYPE)
+        density = (varied.density * in_pile).sum(1, keepdim=True) / in_pile.sum(
+            1, keepdim=True
+        ).clamp(min=1.0)
+        eff = _uniform(fx.fill_efficiency, n, gen).unsqueeze(-1)
+        bulk = _uniform(fx.bulking, n, gen).unsqueeze(-1)
+        fill_density = eff * density
+        capacity = shovel.dipper_capacity / (eff * bulk)
     load = loading.loaded_mass(
         depth,
         speed,
         config.dt,
         width=shovel.dipper_width,
-        density=material.density,
-        capacity=shovel.dipper_capacity,
+        density=fill_density,
+        capacity=capacity,
     )
     m_t, m_t_dot = load.mass, load.rate
     f_n = _hidden.normal_resistance(
@@ -293,8 +319,8 @@ def simulate_block(config: SimulationConfig, gen: torch.Generator, n: int = BLOC
         depth,
         m_t,
         dt=config.dt,
-        density=material.density,
-        capacity=shovel.dipper_capacity,
+        density=fill_density,
+        capacity=capacity,
         dipper_width=shovel.dipper_width,
         dipper_length=length_d,
         gravity=shovel.gravity,
@@ -324,6 +350,15 @@ def simulate_block(config: SimulationConfig, gen: torch.Generator, n: int = BLOC
         )
         hoist[safe] = forces.hoist
         crowd[safe] = forces.crowd
+    if fx is not None:  # item 3: drive and mechanism friction (hoisting shortens the rope)
+        f0_h = fx.friction_coulomb * (
+            shovel.hoist_force_max or float(hoist.nan_to_num().abs().max())
+        )
+        f0_c = fx.friction_coulomb * (
+            shovel.crowd_force_max or float(crowd.nan_to_num().abs().max())
+        )
+        hoist = hoist + _field.drive_friction(hoist, -rope_d, f0_h, fx)
+        crowd = crowd + _field.drive_friction(crowd, r_d, f0_c, fx)
     feasible, report = check_cycles(
         shovel=shovel,
         scene=config.scene,
@@ -456,11 +491,11 @@ def _simulate(
         if progress is not None:
             progress(have, config.n_cycles)
     clean = {name: torch.cat(parts)[: config.n_cycles] for name, parts in kept.items()}
-    noisy = apply_noise(
-        {name: clean[name] for name in NOISY_COLUMNS},
-        config.noise,
-        block_generator(config.seed, 1, 0),
-    )
+    measured = {name: clean[name] for name in NOISY_COLUMNS}
+    if config.field is not None and config.field.sensor_lag > 0:  # field item 4: sensor lag
+        for name in ("hoist_force", "crowd_force"):
+            measured[name] = _field.first_order_lag(clean[name], config.dt, config.field.sensor_lag)
+    noisy = apply_noise(measured, config.noise, block_generator(config.seed, 1, 0))
     n, steps = config.n_cycles, config.n_samples
     columns: dict[str, np.ndarray] = {"cycle_id": np.repeat(np.arange(n, dtype=np.int64), steps)}
     for name in _SAVED:
@@ -485,6 +520,11 @@ def _simulate(
             "candidates": candidates,
             "resamples": candidates - n,
             "hidden_normal_law": "hpinn.simulate._hidden v1",
+            **(
+                {}
+                if config.field is None
+                else {"scenario": "field", "field": config.field.to_dict()}
+            ),
         },
     )
     dataset = Dataset.from_frame(columns, meta, source="<simulator>")
