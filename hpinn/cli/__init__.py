@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import typer
 
-from hpinn.cli import evaluate, predict, reproduce, simulate, train
+from hpinn.cli import evaluate, predict, reproduce, robustness, simulate, train
 
 __all__ = ["app", "main"]
 
@@ -21,7 +21,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-for _module in (simulate, train, evaluate, reproduce, predict):
+for _module in (simulate, train, evaluate, reproduce, predict, robustness):
     _module.register(app)
 
 

@@ -1,0 +1,160 @@
+"""The perturbation study: latent estimates when the configuration the model is given is wrong.
+
+One dataset is simulated with the TRUE shovel and material (`RobustnessConfig.shovel`, a
+material `TRUE_MATERIAL` that is not shipped: γ 2,000 kg/m³, c 4,000 Pa, φ 38°). Each
+perturbation replaces the configuration in the file's metadata — what a user believes — and
+keeps the samples: handle and dipper masses ×0.9 / ×1.1, the sheave ±0.3 m in x, the
+material swapped for the shipped ``ore``, and all of them combined. Every listed model kind is
+trained on the perturbed file (same split, same seed) and evaluated on its test cycles
+against the truth: F_n, F_t and loaded-mass R² (mean per cycle) and hoist/crowd R² against
+the clean motor forces. The ``exact`` row is the reference.
+
+``hpinn robustness`` writes ``robustness.json`` and ``robustness.md`` under ``--out``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from hpinn.physics.config import MaterialConfig, ShovelConfig, load_material, load_shovel
+
+__all__ = ["PERTURBATIONS", "TRUE_MATERIAL", "RobustnessConfig", "perturb", "run_robustness"]
+
+TRUE_MATERIAL = MaterialConfig(
+    name="face-true", density=2000.0, cohesion=4000.0, internal_friction=0.6632251157578453,
+    external_friction=0.3490658503988659, cutting_angle=0.7853981633974483,
+    description="the study's true material (38°, 20°, 45°); not shipped",
+)  # fmt: skip
+"""The material the study's data is simulated with (φ 38°, δ 20°, β 45°)."""
+
+
+def _masses(k: float) -> Callable[[ShovelConfig], ShovelConfig]:
+    return lambda s: replace(s, handle_mass=s.handle_mass * k, dipper_mass=s.dipper_mass * k)
+
+
+def _sheave(dx: float) -> Callable[[ShovelConfig], ShovelConfig]:
+    return lambda s: replace(s, sheave_x=s.sheave_x + dx)
+
+
+PERTURBATIONS: dict[str, tuple[Callable[[ShovelConfig], ShovelConfig], bool]] = {
+    "exact": (lambda s: s, False),
+    "masses x0.9": (_masses(0.9), False),
+    "masses x1.1": (_masses(1.1), False),
+    "sheave +0.3 m": (_sheave(0.3), False),
+    "sheave -0.3 m": (_sheave(-0.3), False),
+    "material: ore": (lambda s: s, True),
+    "combined": (lambda s: _sheave(0.3)(_masses(1.1)(s)), True),
+}
+"""name -> (shovel transform, swap the material for the shipped 'ore')."""
+
+
+@dataclass(frozen=True)
+class RobustnessConfig:
+    """Settings of the perturbation study.
+
+    Attributes:
+        shovel: the true shovel (a shipped name).
+        n_cycles, noise, seed: of the simulated data.
+        kinds: model kinds to train on every perturbed file.
+        epochs, patience, threads: of each training run.
+        perturbations: names from `PERTURBATIONS`.
+    """
+
+    shovel: str = "wk55"
+    n_cycles: int = 200
+    noise: float = 0.05
+    seed: int = 0
+    kinds: tuple[str, ...] = ("analytical", "hpinn")
+    epochs: int = 60
+    patience: int = 15
+    threads: int | None = 1
+    perturbations: tuple[str, ...] = field(default_factory=lambda: tuple(PERTURBATIONS))
+
+    def __post_init__(self) -> None:
+        unknown = [p for p in self.perturbations if p not in PERTURBATIONS]
+        if unknown:
+            raise ValueError(f"unknown perturbation(s) {unknown}; known: {list(PERTURBATIONS)}")
+
+
+def perturb(
+    shovel: ShovelConfig, material: MaterialConfig, name: str
+) -> tuple[ShovelConfig, MaterialConfig]:
+    """The configuration a user believes under perturbation ``name``."""
+    transform, swap = PERTURBATIONS[name]
+    return transform(shovel), (load_material("ore") if swap else material)
+
+
+def _r2(block: dict[str, Any], channel: str) -> float | None:
+    value = block.get(channel, {}).get("r2")
+    return None if value is None else float(value)
+
+
+def run_robustness(
+    config: RobustnessConfig, out: str | Path, log: Callable[[str], None] = print
+) -> dict[str, Any]:
+    """Run the study (module docstring); returns and writes the rows."""
+    from hpinn.simulate import SimulationConfig, simulate
+    from hpinn.train import TrainConfig, fit
+
+    root = Path(out)
+    root.mkdir(parents=True, exist_ok=True)
+    shovel = load_shovel(config.shovel)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # torch.func's first call (2.13)
+        data = simulate(SimulationConfig(shovel=shovel, material=TRUE_MATERIAL,
+                                         n_cycles=config.n_cycles, noise=config.noise,
+                                         seed=config.seed)).dataset  # fmt: skip
+    rows: list[dict[str, Any]] = []
+    for name in config.perturbations:
+        given_shovel, given_material = perturb(shovel, TRUE_MATERIAL, name)
+        believed = data.with_meta(replace(data.meta, shovel=given_shovel, material=given_material))
+        for kind in config.kinds:
+            t0 = time.perf_counter()
+            cfg = TrainConfig(model_kind=kind, epochs=config.epochs, patience=config.patience,
+                              threads=config.threads, seed=config.seed)  # fmt: skip
+            result = fit(cfg, believed, root / "runs" / f"{name.replace(' ', '_')}-{kind}")
+            test = result.metrics["test"]["metrics"]
+            row = {
+                "perturbation": name, "kind": kind,
+                "F_n_r2": _r2(test["noisy"], "normal_resistance"),
+                "F_t_r2": _r2(test["noisy"], "tangential_resistance"),
+                "m_t_r2": _r2(test["noisy"], "loaded_mass"),
+                "hoist_r2_clean": _r2(test["clean"], "hoist_force"),
+                "crowd_r2_clean": _r2(test["clean"], "crowd_force"),
+                "epochs": result.epochs_run, "still_improving": result.still_improving,
+                "train_s": time.perf_counter() - t0,
+            }  # fmt: skip
+            rows.append(row)
+            log(json.dumps(row))
+    summary = {"config": {**config.__dict__, "true_material": TRUE_MATERIAL.to_dict()},
+               "rows": rows}  # fmt: skip
+    (root / "robustness.json").write_text(json.dumps(summary, indent=1) + "\n", encoding="utf-8")
+    (root / "robustness.md").write_text(_markdown(summary) + "\n", encoding="utf-8")
+    return summary
+
+
+def _markdown(summary: dict[str, Any]) -> str:
+    def f(x: float | None) -> str:
+        return "-" if x is None else f"{x:.3f}"
+
+    c = summary["config"]
+    lines = [
+        f"Perturbation study: {c['shovel']}, {c['n_cycles']} cycles, noise {c['noise']}, "
+        f"{c['epochs']} epochs (patience {c['patience']}); targets F_n ≥ 0.95, F_t ≥ 0.97, "
+        "m_t ≥ 0.97, hoist/crowd ≥ 0.995 (R², clean truth)",
+        "",
+        "| perturbation | model | F_n R² | F_t R² | m_t R² | hoist R² | crowd R² |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in summary["rows"]:
+        lines.append(
+            f"| {r['perturbation']} | {r['kind']} | {f(r['F_n_r2'])} | {f(r['F_t_r2'])} | "
+            f"{f(r['m_t_r2'])} | {f(r['hoist_r2_clean'])} | {f(r['crowd_r2_clean'])} |"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,47 @@
+"""The perturbation study: the perturbed configurations, and a tiny run end to end."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from hpinn.evaluate.robustness import (
+    PERTURBATIONS,
+    TRUE_MATERIAL,
+    RobustnessConfig,
+    perturb,
+    run_robustness,
+)
+from hpinn.physics.config import load_shovel
+
+
+def test_perturbations_change_what_they_name() -> None:
+    s = load_shovel("wk55")
+    heavy, mat = perturb(s, TRUE_MATERIAL, "masses x1.1")
+    assert heavy.handle_mass == pytest.approx(1.1 * s.handle_mass)
+    assert heavy.dipper_mass == pytest.approx(1.1 * s.dipper_mass) and mat == TRUE_MATERIAL
+    moved, _ = perturb(s, TRUE_MATERIAL, "sheave -0.3 m")
+    assert moved.sheave_x == pytest.approx(s.sheave_x - 0.3) and moved.sheave_y == s.sheave_y
+    both, swapped = perturb(s, TRUE_MATERIAL, "combined")
+    assert swapped.name == "ore" and both.sheave_x == pytest.approx(s.sheave_x + 0.3)
+    assert perturb(s, TRUE_MATERIAL, "exact") == (s, TRUE_MATERIAL)
+    with pytest.raises(ValueError, match="unknown perturbation"):
+        RobustnessConfig(perturbations=("masses x2",))
+    assert set(PERTURBATIONS) >= {"exact", "material: ore", "combined"}
+
+
+def test_tiny_study_runs_and_the_wrong_material_shows(tmp_path: Path) -> None:
+    cfg = RobustnessConfig(n_cycles=12, noise=0.0, kinds=("analytical",),
+                           perturbations=("exact", "material: ore"))  # fmt: skip
+    summary = run_robustness(cfg, tmp_path, log=lambda s: None)
+    rows = {r["perturbation"]: r for r in summary["rows"]}
+    assert set(rows) == {"exact", "material: ore"}
+    assert rows["exact"]["F_t_r2"] > 0.99  # McKyes with the true material is the truth's F_t
+    assert rows["material: ore"]["F_t_r2"] < rows["exact"]["F_t_r2"] - 0.01
+    doc = json.loads((tmp_path / "robustness.json").read_text())
+    assert (
+        len(doc["rows"]) == 2
+        and "| material: ore | analytical |" in (tmp_path / "robustness.md").read_text()
+    )
