@@ -18,9 +18,11 @@ from typing import Literal, get_args
 __all__ = [
     "LR_SCHEDULES",
     "OUTPUT_NAMES",
+    "TEST_SPLITS",
     "TRAINABLE_KINDS",
     "LrSchedule",
     "OutputName",
+    "TestSplit",
     "TrainableKind",
 ]
 
@@ -40,3 +42,8 @@ TRAINABLE_KINDS: tuple[TrainableKind, ...] = get_args(TrainableKind)
 
 LrSchedule = Literal["constant", "cosine"]
 LR_SCHEDULES: tuple[LrSchedule, ...] = get_args(LrSchedule)
+
+TestSplit = Literal["auto", "recorded", "none"]
+"""Where the test cycles of a training run come from: ``auto`` (the file's recorded split, else
+a drawn test fraction), ``recorded`` (error without one) or ``none`` (train on every cycle)."""
+TEST_SPLITS: tuple[TestSplit, ...] = get_args(TestSplit)

@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from app.core.errors import InvalidInput
 from app.jobs.models import JobStatus, TrainingJob
-from hpinn.names import TRAINABLE_KINDS, LrSchedule, TrainableKind
+from hpinn.names import TRAINABLE_KINDS, LrSchedule, TestSplit, TrainableKind
 from hpinn.train import TrainConfig
 
 __all__ = [
@@ -109,6 +109,12 @@ class HyperParameters(BaseModel):
         gt=0,
         lt=1,
         description="Test fraction drawn when the dataset records no split.",
+    )
+    test_split: TestSplit = Field(
+        default=_DEFAULTS["test_split"],
+        description="Test cycles: 'auto' (recorded split, else test_fraction drawn with the "
+        "seed and listed in the manifest's training.split), 'recorded' (error without one) "
+        "or 'none' (train on every cycle, no test metrics).",
     )
 
 

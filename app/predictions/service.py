@@ -54,6 +54,7 @@ from app.registry.models import ModelVersion
 from app.registry.runtime import ModelCache
 from app.registry.service import ModelSelection, resolve_version
 from hpinn.evaluate.metrics import channel_metrics
+from hpinn.guards import consistency_check
 from hpinn.inference import InputError, WindowInput, WindowPrediction, complete_derivatives
 from hpinn.physics.bounds import WindowBounds
 from hpinn.physics.config import ConfigError, MaterialConfig, ShovelConfig
@@ -221,6 +222,17 @@ def _residuals(
             )
         channels[name] = ChannelResidual(rmse=m.rmse, mae=m.mae, r2=m.r2)
     return Residuals(**channels)
+
+
+def _window_warnings(version: ModelVersion, p: _Prepared, pred: WindowPrediction) -> list[str]:
+    """Physics-consistency messages of one window with measured forces (`hpinn.guards`)."""
+    if not p.measured:
+        return []
+    nan = np.full(len(pred.hoist_force), np.nan)
+    measured = [p.measured.get("hoist_force", nan), p.measured.get("crowd_force", nan)]
+    validation = (version.manifest.get("metrics") or {}).get("validation")
+    predicted = np.stack([pred.hoist_force, pred.crowd_force], axis=-1)
+    return consistency_check(predicted, np.stack(measured, axis=-1), p.arrays["depth"], validation)
 
 
 def _check(values: FloatArray, limit: float | None) -> DriveLimitCheck | None:
@@ -407,6 +419,7 @@ def predict(
             outputs=pred,
             residuals=_residuals(pred, p.measured, prefix=f"windows[{i}]." if batch else ""),
             limits=_drive_limits(pred, p.arrays, shovel, speed),
+            warnings=_window_warnings(version, p, pred),
         )
         results.append(result)
         hoist = result.residuals.hoist_force if result.residuals else None
@@ -466,6 +479,7 @@ def window_result(
     outputs: WindowPrediction | dict[str, FloatArray],
     residuals: Residuals | None,
     limits: DriveLimits | None,
+    warnings: Sequence[str] = (),
     shovel_id: str | None = None,
     cycle_id: str | None = None,
     start_index: int | None = None,
@@ -494,6 +508,7 @@ def window_result(
         loaded_mass=out("loaded_mass"),
         residuals=residuals,
         drive_limits=limits,
+        warnings=list(warnings),
     )
 
 

@@ -25,6 +25,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "hpinn.cli.train",
     "hpinn.cli.evaluate",
     "hpinn.cli.reproduce",
+    "hpinn.cli.predict",
+    "hpinn.cli.robustness",
     "hpinn.cli.plan",
 )
 """The library's command modules, in ``--help`` order; each has ``register(app)``."""

@@ -41,22 +41,52 @@ def evaluate_command(
     split: Annotated[
         Split,
         typer.Option(
-            help="Cycles to evaluate: 'test' (the dataset's recorded test split; all cycles "
-            "when it has none), 'train', or 'all'."
+            help="Cycles to evaluate: 'test' (the dataset's recorded test split; for a file "
+            "without one, the test cycles its training run drew, else all cycles), 'train', "
+            "or 'all'."
         ),
     ] = "test",
     batch_size: Annotated[int, typer.Option(help="Cycles per forward pass.")] = 256,
 ) -> None:
     """Evaluate a checkpoint: R² (mean per cycle), MAE and RMSE per channel, in SI units."""
     # in the body: `hpinn --help` must not import torch
-    from hpinn.checkpoint import load_checkpoint
+    from hpinn.checkpoint import load_checkpoint, read_manifest
     from hpinn.data import load_dataset
     from hpinn.evaluate.report import evaluate_model, write_report
+    from hpinn.robot import ROBOT_KIND
+
+    manifest = read_manifest(checkpoint)
+    if manifest.kind == ROBOT_KIND:
+        from hpinn.cli._robot import evaluate_robot_checkpoint
+
+        evaluate_robot_checkpoint(
+            checkpoint=checkpoint, data=data, out=out, split=split, manifest=manifest
+        )
+        return
+    from hpinn.guards import configuration_differences
 
     loaded = load_checkpoint(checkpoint)
     dataset = load_dataset(data)
+    foreign = dataset.meta.foreign_report()
+    if foreign is not None:
+        typer.echo(f"note: {data}: {foreign}", err=True)
+    for message in configuration_differences(
+        loaded.manifest.shovel, loaded.manifest.material, dataset.meta.shovel, dataset.meta.material
+    ):
+        typer.echo(f"warning: {message}", err=True)
     recorded = dataset.meta.split
-    if split == "all" or recorded is None:
+    drawn = loaded.manifest.training.get("split") or {}
+    if (
+        split != "all"
+        and recorded is None
+        and drawn.get("source") == "drawn"
+        and (loaded.manifest.data_fingerprint == dataset.fingerprint)
+    ):
+        # the file records no split: use the test cycles the training run drew and held out
+        held = set(drawn.get("test", []))
+        ids = tuple(c for c in dataset.cycle_ids if (c in held) == (split == "test"))
+        used = f"{split} (drawn by training)"
+    elif split == "all" or recorded is None:
         ids = dataset.cycle_ids
         used = "all"
     else:
