@@ -35,6 +35,7 @@ from app.core.metrics import MetricsMiddleware, make_metrics
 from app.core.migrate import upgrade
 from app.core.settings import Settings
 from app.core.state import AppState
+from app.dashboard import install as install_dashboard
 from app.keys.service import count_keys, create_key
 from app.registry import service as registry
 from app.registry.models import AliasEvent, ModelAlias, ModelVersion
@@ -273,4 +274,5 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
         jobs_router,
     ):
         app.include_router(router)
+    install_dashboard(app)
     return app

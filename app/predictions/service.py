@@ -29,7 +29,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 from safetensors.numpy import load as st_load
-from sqlalchemy import Select, exists, func, insert, select
+from sqlalchemy import Integer, Select, exists, func, insert, or_, select
 from sqlalchemy.orm import Session, aliased
 
 from app.core.errors import FieldError, InvalidInput, NotFound
@@ -673,12 +673,93 @@ def list_runs(
     return runs[:limit], next_cursor
 
 
-def _latency(values: Sequence[float]) -> LatencyStats:
-    if not values:
+_QUANTILES = (0.5, 0.9, 0.99)
+_Key = tuple[str, str]
+_OVERALL: _Key = ("", "")
+
+
+def _interpolate(ranked: dict[int, float], n: int, q: float) -> float:
+    """The ``q`` quantile of ``n`` sorted values of which ``ranked`` holds those at the two
+    ranks around ``(n - 1) q``: linear interpolation, as ``numpy.percentile`` and PostgreSQL's
+    ``percentile_cont``."""
+    h = (n - 1) * q
+    lo = int(h)
+    low = ranked[lo]
+    if lo + 1 >= n:
+        return low
+    return low + (h - lo) * (ranked[lo + 1] - low)
+
+
+def _latency_quantiles(
+    *, session: Session, filters: RunFilter, grouped: bool
+) -> dict[_Key, tuple[float, ...]]:
+    """Latency p50/p90/p99 of the filtered runs, by model version (``grouped``) or overall
+    (key ``("", "")``), computed in the database.
+
+    PostgreSQL: ``percentile_cont(q) WITHIN GROUP (ORDER BY latency_ms)``. SQLite (no
+    percentile aggregate): ``ROW_NUMBER() OVER (PARTITION BY version ORDER BY latency_ms)`` and
+    ``COUNT(*) OVER (PARTITION BY version)`` rank the runs inside the database, which returns only
+    the rows at the two ranks around each quantile's position ``(n - 1) q`` (at most six rows a
+    version); Python interpolates between them. No query returns every run.
+    """
+    groups = [PredictionRun.model_name, PredictionRun.model_version] if grouped else []
+    bind = session.get_bind()
+    if bind.dialect.name == "postgresql":
+        stmt = _filtered(
+            select(
+                *groups,
+                *(
+                    func.percentile_cont(q).within_group(PredictionRun.latency_ms)
+                    for q in _QUANTILES
+                ),
+            ),
+            filters,
+        )
+        if grouped:
+            stmt = stmt.group_by(*groups)
+        out: dict[_Key, tuple[float, ...]] = {}
+        for row in session.execute(stmt).all():
+            key = (row[0], row[1]) if grouped else _OVERALL
+            if row[-1] is not None:
+                out[key] = tuple(float(v) for v in row[-len(_QUANTILES) :])
+        return out
+    rank = (
+        func.row_number().over(partition_by=groups or None, order_by=PredictionRun.latency_ms) - 1
+    )
+    count = func.count().over(partition_by=groups or None)
+    inner = _filtered(
+        select(
+            *groups,
+            PredictionRun.latency_ms.label("latency"),
+            rank.label("rank"),
+            count.label("n"),
+        ),
+        filters,
+    ).subquery()
+    wanted = []
+    for q in _QUANTILES:
+        position = func.cast((inner.c.n - 1) * q, Integer)
+        wanted.extend([inner.c.rank == position, inner.c.rank == position + 1])
+    cols = [inner.c.model_name, inner.c.model_version] if grouped else []
+    rows = session.execute(
+        select(*cols, inner.c.latency, inner.c.rank, inner.c.n).where(or_(*wanted))
+    ).all()
+    picked: dict[_Key, tuple[int, dict[int, float]]] = {}
+    for row in rows:
+        key = (row[0], row[1]) if grouped else _OVERALL
+        _, ranked = picked.setdefault(key, (int(row[-1]), {}))
+        ranked[int(row[-2])] = float(row[-3])
+    return {
+        key: tuple(_interpolate(ranked, n, q) for q in _QUANTILES)
+        for key, (n, ranked) in picked.items()
+    }
+
+
+def _latency(quantiles: tuple[float, ...] | None, mean: Any) -> LatencyStats:
+    if quantiles is None or mean is None:
         return LatencyStats(p50=None, p90=None, p99=None, mean=None)
-    arr = np.asarray(values, dtype=np.float64)
-    p50, p90, p99 = np.percentile(arr, [50, 90, 99])
-    return LatencyStats(p50=float(p50), p90=float(p90), p99=float(p99), mean=float(arr.mean()))
+    p50, p90, p99 = quantiles
+    return LatencyStats(p50=p50, p90=p90, p99=p99, mean=float(mean))
 
 
 def _mean(value: Any) -> float | None:
@@ -686,21 +767,23 @@ def _mean(value: Any) -> float | None:
 
 
 def summarize(*, session: Session, filters: RunFilter) -> PredictionSummary:
-    """Counts, latency percentiles and residual statistics, overall and by model version."""
-    runs = session.execute(
-        _filtered(
-            select(
-                PredictionRun.model_name,
-                PredictionRun.model_version,
-                PredictionRun.latency_ms,
-                PredictionRun.n_windows,
-            ),
-            filters,
-        )
-    ).all()
-    by_version: dict[tuple[str, str], list[tuple[float, int]]] = {}
-    for name, version, latency, n_windows in runs:
-        by_version.setdefault((name, version), []).append((float(latency), int(n_windows)))
+    """Counts, latency percentiles and residual statistics, overall and by model version.
+
+    Every figure is aggregated in the database (``GROUP BY`` model version; latency
+    percentiles by :func:`_latency_quantiles`): the work in Python is per version, not per run.
+    """
+    counts_stmt = _filtered(
+        select(
+            PredictionRun.model_name,
+            PredictionRun.model_version,
+            func.count(),
+            func.sum(PredictionRun.n_windows),
+            func.avg(PredictionRun.latency_ms),
+        ),
+        filters,
+    ).group_by(PredictionRun.model_name, PredictionRun.model_version)
+    counts = {(row[0], row[1]): row[2:] for row in session.execute(counts_stmt).all()}
+    quantiles = _latency_quantiles(session=session, filters=filters, grouped=True)
 
     window_stats: dict[tuple[str, str], Any] = {}
     stats_stmt = _filtered(
@@ -723,8 +806,8 @@ def summarize(*, session: Session, filters: RunFilter) -> PredictionSummary:
         window_stats[(row[0], row[1])] = row[2:]
 
     versions: list[VersionSummary] = []
-    for key in sorted(by_version):
-        entries = by_version[key]
+    for key in sorted(counts):
+        n_runs, n_windows, mean_latency = counts[key]
         stats = window_stats.get(key)
         residuals: dict[str, ResidualStats] = {}
         exceeded = 0
@@ -746,16 +829,23 @@ def summarize(*, session: Session, filters: RunFilter) -> PredictionSummary:
             VersionSummary(
                 model_name=key[0],
                 model_version=key[1],
-                runs=len(entries),
-                windows=sum(n for _, n in entries),
+                runs=int(n_runs),
+                windows=int(n_windows or 0),
                 limit_exceeded_windows=int(exceeded or 0),
-                latency_ms=_latency([lat for lat, _ in entries]),
+                latency_ms=_latency(quantiles.get(key), mean_latency),
                 residuals=residuals,
             )
         )
+    total_runs = sum(int(c[0]) for c in counts.values())
+    total_latency = sum(float(c[2]) * int(c[0]) for c in counts.values())
+    overall = (
+        _latency_quantiles(session=session, filters=filters, grouped=False).get(_OVERALL)
+        if total_runs
+        else None
+    )
     return PredictionSummary(
-        runs=len(runs),
-        windows=sum(int(r[3]) for r in runs),
-        latency_ms=_latency([float(r[2]) for r in runs]),
+        runs=total_runs,
+        windows=sum(int(c[1] or 0) for c in counts.values()),
+        latency_ms=_latency(overall, total_latency / total_runs if total_runs else None),
         by_model_version=versions,
     )
