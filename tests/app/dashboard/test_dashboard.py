@@ -6,6 +6,7 @@ import json
 import re
 import warnings
 from datetime import timedelta
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -60,7 +61,7 @@ def test_signin_page_and_cookie_attributes(client: TestClient, admin_key: str) -
     browser = _browser(client)
     page = browser.get("/")
     assert page.status_code == 200 and "Sign in" in page.text
-    assert "data-testid=\"total-runs\"" not in page.text
+    assert 'data-testid="total-runs"' not in page.text
     token = _csrf(page.text)
     resp = browser.post("/signin", data={"api_key": admin_key, "csrf_token": token})
     assert resp.status_code == 303 and resp.headers["location"] == "/"
@@ -217,7 +218,9 @@ def test_predict_key_sees_no_enabled_admin_control_and_its_forged_post_is_refuse
     browser = _browser(client)
     _sign_in(browser, predict_key)
     page = browser.get("/dashboard/models").text
-    buttons = re.findall(r'<button type="submit" data-testid="(promote|rollback-[^"]+)"([^>]*)>', page)
+    buttons = re.findall(
+        r'<button type="submit" data-testid="(promote|rollback-[^"]+)"([^>]*)>', page
+    )
     assert buttons and all("disabled" in attrs for _, attrs in buttons)
     token = _csrf(page)
     before = client.get("/v1/models", headers=predict_headers).json()
@@ -226,7 +229,11 @@ def test_predict_key_sees_no_enabled_admin_control_and_its_forged_post_is_refuse
         data={"csrf_token": token, "name": "test-hpinn", "alias": "production", "version": "x"},
     )
     assert forged.status_code == 403
-    assert browser.get("/dashboard/models/confirm", params={"action": "rollback", "name": "test-hpinn", "alias": "production"}).status_code == 403  # noqa: E501
+    confirm = browser.get(
+        "/dashboard/models/confirm",
+        params={"action": "rollback", "name": "test-hpinn", "alias": "production"},
+    )
+    assert confirm.status_code == 403
     assert client.get("/v1/models", headers=predict_headers).json() == before
 
 
@@ -245,9 +252,10 @@ def test_admin_promotes_and_rolls_back_with_confirmation_and_audit(
     finally:
         engine.dispose()
     headers = {"Authorization": f"Bearer {key}"}
-    with (other_checkpoint / "manifest.json").open("rb") as m, (
-        other_checkpoint / "model.safetensors"
-    ).open("rb") as w:
+    with (
+        (other_checkpoint / "manifest.json").open("rb") as m,
+        (other_checkpoint / "model.safetensors").open("rb") as w,
+    ):
         up = app_client.post(
             "/v1/models",
             files={"manifest": m, "weights": w},
@@ -263,7 +271,12 @@ def test_admin_promotes_and_rolls_back_with_confirmation_and_audit(
     _sign_in(browser, key)
     confirm = browser.get(
         "/dashboard/models/confirm",
-        params={"action": "promote", "name": "test-hpinn", "alias": "production", "version": target},
+        params={
+            "action": "promote",
+            "name": "test-hpinn",
+            "alias": "production",
+            "version": target,
+        },
     )
     assert confirm.status_code == 200 and f"from version <strong>{start}</strong>" in confirm.text
     no_csrf = browser.post(
@@ -421,7 +434,9 @@ def test_jobs_page_and_progress_json(
     _sign_in(reader, predict_key)
     reader_page = reader.get("/dashboard/jobs").text
     assert re.search(rf'data-testid="cancel-{job_id}" disabled', reader_page)
-    refused = reader.post(f"/dashboard/jobs/{job_id}/cancel", data={"csrf_token": _csrf(reader_page)})
+    refused = reader.post(
+        f"/dashboard/jobs/{job_id}/cancel", data={"csrf_token": _csrf(reader_page)}
+    )
     assert refused.status_code == 403
     page = browser.get("/dashboard/jobs").text
     assert browser.post(f"/dashboard/jobs/{job_id}/cancel", data={}).status_code == 403
@@ -446,7 +461,9 @@ def test_assets_come_from_the_service(client: TestClient) -> None:
     browser = _browser(client)
     js = browser.get("/dashboard/static/plotly.min.js")
     assert js.status_code == 200 and js.content == PLOTLY_JS.read_bytes()
-    assert "plotly" in str(PLOTLY_JS) and "site-packages" in str(PLOTLY_JS) or PLOTLY_JS.exists()
+    import plotly
+
+    assert PLOTLY_JS.is_relative_to(Path(plotly.__file__).parent)  # the wheel's own file
     assert browser.get("/dashboard/static/dashboard.css").status_code == 200
     assert browser.get("/dashboard/static/../router.py").status_code == 404
     assert browser.get("/dashboard/static/nope.js").status_code == 404
