@@ -83,6 +83,13 @@ def _bucket_expr(bucket: Bucket, dialect: str) -> Any:
     return func.substr(column, 1, 13 if bucket == "hour" else 10)
 
 
+def _run_key(dialect: str) -> Any:
+    """``prediction_runs.id`` for the join to the windows. On SQLite as ``id || ''``: the
+    planner then walks the runs in a covering index (time range first) and looks their windows
+    up by ``run_id``, instead of scanning every window and looking each run up by id."""
+    return PredictionRun.id.concat("") if dialect == "sqlite" else PredictionRun.id
+
+
 def _parse_bucket(value: Any) -> datetime:
     if isinstance(value, datetime):
         return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
@@ -140,7 +147,7 @@ def time_series(*, session: Session, filters: RunFilter, bucket: Bucket) -> list
             func.avg(PredictionWindow.crowd_rmse),
             func.avg(PredictionWindow.hoist_r2),
             func.avg(PredictionWindow.crowd_r2),
-        ).join(PredictionWindow, PredictionWindow.run_id == PredictionRun.id),
+        ).join(PredictionWindow, PredictionWindow.run_id == _run_key(dialect)),
         filters,
     ).group_by(b, PredictionRun.model_name, PredictionRun.model_version)
     windows = {(str(r[0]), r[1], r[2]): r[3:] for r in session.execute(win_stmt).all()}

@@ -14,7 +14,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import JSON, Boolean, Float, ForeignKey, Integer, LargeBinary, String
+from sqlalchemy import JSON, Boolean, Float, ForeignKey, Index, Integer, LargeBinary, String
 from sqlalchemy.orm import Mapped, mapped_column, relationship
 
 from app.core.db import Base, UTCDateTime, utcnow
@@ -24,6 +24,30 @@ __all__ = ["PredictionRun", "PredictionWindow"]
 
 class PredictionRun(Base):
     __tablename__ = "prediction_runs"
+    # Covering indexes of the dashboard's aggregations (migration 0004): per-version counts and
+    # latency percentiles walk the first in order, time buckets the second, overall percentiles
+    # the third, without reading the table.
+    __table_args__ = (
+        Index(
+            "ix_prediction_runs_version_latency",
+            "model_name",
+            "model_version",
+            "latency_ms",
+            "created_at",
+            "n_windows",
+            "id",
+        ),
+        Index(
+            "ix_prediction_runs_created_version",
+            "created_at",
+            "model_name",
+            "model_version",
+            "latency_ms",
+            "n_windows",
+            "id",
+        ),
+        Index("ix_prediction_runs_latency", "latency_ms", "created_at"),
+    )
 
     id: Mapped[str] = mapped_column(String(36), primary_key=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow, index=True)
@@ -52,6 +76,22 @@ class PredictionRun(Base):
 
 class PredictionWindow(Base):
     __tablename__ = "prediction_windows"
+    # Covering index of the residual and drive-limit aggregates (migration 0004): the blob
+    # column ``arrays`` sits in the row before these columns, so without it SQLite would read
+    # every window's arrays (overflow pages) to average a metric.
+    __table_args__ = (
+        Index(
+            "ix_prediction_windows_run_metrics",
+            "run_id",
+            "hoist_rmse",
+            "hoist_mae",
+            "hoist_r2",
+            "crowd_rmse",
+            "crowd_mae",
+            "crowd_r2",
+            "limit_exceeded",
+        ),
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     run_id: Mapped[str] = mapped_column(

@@ -29,7 +29,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 from safetensors.numpy import load as st_load
-from sqlalchemy import Integer, Select, exists, func, insert, or_, select
+from sqlalchemy import Select, exists, func, insert, select
 from sqlalchemy.orm import Session, aliased
 
 from app.core.errors import FieldError, InvalidInput, NotFound
@@ -691,20 +691,20 @@ def _interpolate(ranked: dict[int, float], n: int, q: float) -> float:
 
 
 def _latency_quantiles(
-    *, session: Session, filters: RunFilter, grouped: bool
+    *, session: Session, filters: RunFilter, counts: dict[_Key, int], grouped: bool
 ) -> dict[_Key, tuple[float, ...]]:
-    """Latency p50/p90/p99 of the filtered runs, by model version (``grouped``) or overall
-    (key ``("", "")``), computed in the database.
+    """Latency p50/p90/p99 of the filtered runs, by model version (``grouped``; ``counts``
+    holds each version's number of runs) or overall (key ``("", "")``, ``counts`` holds the
+    total under that key), computed in the database.
 
     PostgreSQL: ``percentile_cont(q) WITHIN GROUP (ORDER BY latency_ms)``. SQLite (no
-    percentile aggregate): ``ROW_NUMBER() OVER (PARTITION BY version ORDER BY latency_ms)`` and
-    ``COUNT(*) OVER (PARTITION BY version)`` rank the runs inside the database, which returns only
-    the rows at the two ranks around each quantile's position ``(n - 1) q`` (at most six rows a
-    version); Python interpolates between them. No query returns every run.
+    percentile aggregate): for each quantile the two values at ranks ``floor((n - 1) q)`` and the
+    next, read with ``ORDER BY latency_ms LIMIT 2 OFFSET floor((n - 1) q)`` (walking the index
+    ``ix_prediction_runs_version_latency``/``ix_prediction_runs_latency``, no sort), and
+    interpolated linearly. No query returns more than two runs.
     """
     groups = [PredictionRun.model_name, PredictionRun.model_version] if grouped else []
-    bind = session.get_bind()
-    if bind.dialect.name == "postgresql":
+    if session.get_bind().dialect.name == "postgresql":
         stmt = _filtered(
             select(
                 *groups,
@@ -723,36 +723,26 @@ def _latency_quantiles(
             if row[-1] is not None:
                 out[key] = tuple(float(v) for v in row[-len(_QUANTILES) :])
         return out
-    rank = (
-        func.row_number().over(partition_by=groups or None, order_by=PredictionRun.latency_ms) - 1
-    )
-    count = func.count().over(partition_by=groups or None)
-    inner = _filtered(
-        select(
-            *groups,
-            PredictionRun.latency_ms.label("latency"),
-            rank.label("rank"),
-            count.label("n"),
-        ),
-        filters,
-    ).subquery()
-    wanted = []
-    for q in _QUANTILES:
-        position = func.cast((inner.c.n - 1) * q, Integer)
-        wanted.extend([inner.c.rank == position, inner.c.rank == position + 1])
-    cols = [inner.c.model_name, inner.c.model_version] if grouped else []
-    rows = session.execute(
-        select(*cols, inner.c.latency, inner.c.rank, inner.c.n).where(or_(*wanted))
-    ).all()
-    picked: dict[_Key, tuple[int, dict[int, float]]] = {}
-    for row in rows:
-        key = (row[0], row[1]) if grouped else _OVERALL
-        _, ranked = picked.setdefault(key, (int(row[-1]), {}))
-        ranked[int(row[-2])] = float(row[-3])
-    return {
-        key: tuple(_interpolate(ranked, n, q) for q in _QUANTILES)
-        for key, (n, ranked) in picked.items()
-    }
+    result: dict[_Key, tuple[float, ...]] = {}
+    for key, n in counts.items():
+        if n <= 0:
+            continue
+        stmt = _filtered(select(PredictionRun.latency_ms), filters)  # type: ignore[arg-type]
+        if grouped:
+            stmt = stmt.where(
+                PredictionRun.model_name == key[0], PredictionRun.model_version == key[1]
+            )
+        stmt = stmt.order_by(PredictionRun.latency_ms)
+        ranked: dict[int, float] = {}
+        for q in _QUANTILES:
+            lo = int((n - 1) * q)
+            if lo in ranked and (lo + 1 in ranked or lo + 1 >= n):
+                continue
+            values = session.scalars(stmt.offset(lo).limit(2)).all()
+            for i, value in enumerate(values):
+                ranked[lo + i] = float(value)
+        result[key] = tuple(_interpolate(ranked, n, q) for q in _QUANTILES)
+    return result
 
 
 def _latency(quantiles: tuple[float, ...] | None, mean: Any) -> LatencyStats:
@@ -783,7 +773,12 @@ def summarize(*, session: Session, filters: RunFilter) -> PredictionSummary:
         filters,
     ).group_by(PredictionRun.model_name, PredictionRun.model_version)
     counts = {(row[0], row[1]): row[2:] for row in session.execute(counts_stmt).all()}
-    quantiles = _latency_quantiles(session=session, filters=filters, grouped=True)
+    quantiles = _latency_quantiles(
+        session=session,
+        filters=filters,
+        counts={key: int(c[0]) for key, c in counts.items()},
+        grouped=True,
+    )
 
     window_stats: dict[tuple[str, str], Any] = {}
     stats_stmt = _filtered(
@@ -839,7 +834,9 @@ def summarize(*, session: Session, filters: RunFilter) -> PredictionSummary:
     total_runs = sum(int(c[0]) for c in counts.values())
     total_latency = sum(float(c[2]) * int(c[0]) for c in counts.values())
     overall = (
-        _latency_quantiles(session=session, filters=filters, grouped=False).get(_OVERALL)
+        _latency_quantiles(
+            session=session, filters=filters, counts={_OVERALL: total_runs}, grouped=False
+        ).get(_OVERALL)
         if total_runs
         else None
     )
