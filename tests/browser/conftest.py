@@ -71,12 +71,14 @@ def _free_port() -> int:
 
 
 def _window(n: int, *, seed: int, shovel: str, cycle: str) -> dict[str, Any]:
-    rng = np.random.default_rng(seed)
+    """A smooth dig: ψ and r follow smoothsteps (no noise: the service differentiates them)."""
     s = np.linspace(0.0, 1.0, n)
+    ease = s * s * (3.0 - 2.0 * s)
+    lift = 0.05 * (seed % 5) / 4
     return {
-        "psi": (0.25 + 0.55 * s + 0.005 * rng.standard_normal(n)).tolist(),
-        "r": (9.4 + 2.2 * s - 0.6 * s**2).tolist(),
-        "depth": np.clip(1.8 * np.sin(np.pi * s), 0.0, None).tolist(),
+        "psi": (0.2 + (0.6 + lift) * ease).tolist(),
+        "r": (9.6 + 1.8 * ease - 0.4 * np.sin(np.pi * s)).tolist(),
+        "depth": np.clip(1.6 * np.sin(np.pi * s), 0.0, None).tolist(),
         "dt": 12.0 / n,
         "shovel_id": shovel,
         "cycle_id": cycle,

@@ -28,8 +28,25 @@
     window.Plotly.newPlot(el, traces, lay, CONFIG);
   }
 
+  /* A date axis that shows at least one bucket around a lone point (Plotly would otherwise
+   * zoom a single timestamp to milliseconds). */
+  function dateAxis(title, xs, spanMs) {
+    var axis = { title: { text: title }, type: "date" };
+    var times = xs.map(function (x) { return Date.parse(x); }).filter(isFinite);
+    if (times.length) {
+      var lo = Math.min.apply(null, times), hi = Math.max.apply(null, times);
+      if (hi - lo < spanMs) {
+        axis.range = [new Date(lo - spanMs).toISOString(), new Date(hi + spanMs).toISOString()];
+      }
+    }
+    return axis;
+  }
+
   /* ---- overview ---- */
   function overview(series) {
+    var holder = document.getElementById("overview-plots");
+    var span = holder && holder.getAttribute("data-bucket") === "hour" ? 3600e3 : 86400e3;
+    var xaxis = dateAxis("time (UTC)", series.map(function (p) { return p.bucket; }), span);
     var models = [];
     series.forEach(function (p) { if (models.indexOf(p.model) < 0) { models.push(p.model); } });
     function traces(field, suffix) {
@@ -42,14 +59,14 @@
         };
       });
     }
-    plot("plot-runs", traces("runs"), layout("Runs", "time (UTC)", "runs"));
-    plot("plot-latency", traces("latency_mean_ms"), layout("Mean latency", "time (UTC)", "ms"));
+    plot("plot-runs", traces("runs"), layout("Runs", "", "runs", { xaxis: xaxis }));
+    plot("plot-latency", traces("latency_mean_ms"), layout("Mean latency", "", "ms", { xaxis: xaxis }));
     plot("plot-exceeded", traces("exceeded_windows"),
-      layout("Windows over a drive limit", "time (UTC)", "windows"));
+      layout("Windows over a drive limit", "", "windows", { xaxis: xaxis }));
     plot("plot-rmse", traces("hoist_rmse", " hoist").concat(traces("crowd_rmse", " crowd")),
-      layout("Residual RMSE (measured windows)", "time (UTC)", "N"));
+      layout("Residual RMSE (measured windows)", "", "N", { xaxis: xaxis }));
     plot("plot-r2", traces("hoist_r2", " hoist").concat(traces("crowd_r2", " crowd")),
-      layout("Residual R²", "time (UTC)", "R²"));
+      layout("Residual R²", "", "R²", { xaxis: xaxis }));
   }
 
   /* ---- run detail ---- */
@@ -100,7 +117,7 @@
     plot("plot-energy", en, layout("Energy", "t (s)", "J"));
     var tip = [];
     if (w.pile) {
-      tip.push(line(w.pile.x, w.pile.y, "pile surface", { fill: "tozeroy", line: { color: "#a0785a" } }));
+      tip.push(line(w.pile.x, w.pile.y, "pile surface (tip y + depth)", { line: { color: "#a0785a", width: 3 } }));
     }
     if (w.tip) { tip.push(line(w.tip.x, w.tip.y, "dipper tip path", { line: { color: "#1f5fa8" } })); }
     plot("plot-tip", tip, layout("Dipper tip path (x–y)", "x (m)", "y (m)",
@@ -176,7 +193,7 @@
         shapes.push({ type: "line", xref: "paper", x0: 0, x1: 1, y0: p[0], y1: p[0], line: { color: p[1], dash: "dot", width: 1 } });
         shapes.push({ type: "line", xref: "paper", x0: 0, x1: 1, y0: p[0] * h.multiple, y1: p[0] * h.multiple, line: { color: p[1], dash: "dash", width: 1 } });
       });
-      plot("health-" + i, traces, layout("Daily residual RMSE (dotted: validation, dashed: " + h.multiple + " × validation)", "day (UTC)", "N", { shapes: shapes }));
+      plot("health-" + i, traces, layout("Daily residual RMSE (dotted: validation, dashed: " + h.multiple + " × validation)", "", "N", { shapes: shapes, xaxis: dateAxis("day (UTC)", r.days, 86400e3) }));
     });
   }
 
