@@ -11,7 +11,7 @@ import io
 import json
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime, timedelta
 from typing import Any, Literal
 
@@ -198,7 +198,17 @@ class RunPage:
 
 
 def _runs_query(stmt: Select[Any], filters: RunFilter, over_limit: bool) -> Select[Any]:
-    stmt = _filtered(stmt, filters)
+    """``stmt`` with the listing's filters. The tag filters are ``id IN (SELECT run_id FROM
+    prediction_windows WHERE shovel_id = ?)``: the tag's index finds the few matching windows,
+    where a correlated ``EXISTS`` would test every run."""
+    stmt = _filtered(stmt, replace(filters, shovel_id=None, cycle_id=None))
+    tagged = aliased(PredictionWindow)
+    for column, value in (
+        (tagged.shovel_id, filters.shovel_id),
+        (tagged.cycle_id, filters.cycle_id),
+    ):
+        if value is not None:
+            stmt = stmt.where(PredictionRun.id.in_(select(tagged.run_id).where(column == value)))
     if over_limit:
         stmt = stmt.where(PredictionRun.limit_exceeded.is_(True))
     return stmt
