@@ -100,7 +100,7 @@ def test_run_page_draws_every_sample(open_context: Any, server: Server) -> None:
     tip = page.evaluate(
         "document.getElementById('plot-tip').data.map(t => t.name + ':' + t.x.length)"
     )
-    assert f"dipper tip path:{n}" in tip and any(t.startswith("pile surface:") for t in tip)
+    assert f"dipper tip path:{n}" in tip and any(t.startswith("pile surface") for t in tip)
     _shot(page, "run")
     page.goto(server.url + f"/dashboard/runs/{server.long_run}")
     page.wait_for_function("document.getElementById('plot-hoist').data !== undefined")
