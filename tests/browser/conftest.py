@@ -31,11 +31,7 @@ CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 ROOT = Path(__file__).resolve().parents[2]
 ADMIN_KEY = "hpinn_0badc0de_browser-test-admin-key-0123456789"
 
-if CHROMIUM is None:
-    pytest.skip(
-        "no chromium executable on PATH (apt-get install -y chromium; .ci/run does this)",
-        allow_module_level=True,
-    )
+NO_CHROMIUM = "no chromium executable on PATH (apt-get install -y chromium; .ci/run does this)"
 
 
 @dataclass

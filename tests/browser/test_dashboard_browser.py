@@ -16,9 +16,9 @@ from typing import Any
 import httpx
 import pytest
 
-from tests.browser.conftest import Server
+from tests.browser.conftest import CHROMIUM, NO_CHROMIUM, Server
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(CHROMIUM is None, reason=NO_CHROMIUM)]
 
 SHOTS = os.environ.get("HPINN_DASHBOARD_SCREENSHOTS")
 ADMIN_CONTROLS = (
