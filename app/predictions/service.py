@@ -633,12 +633,83 @@ def list_runs(
     return runs[:limit], next_cursor
 
 
-def _latency(values: Sequence[float]) -> LatencyStats:
-    if not values:
+_QUANTILES = (0.5, 0.9, 0.99)
+_Key = tuple[str, str]
+_OVERALL: _Key = ("", "")
+
+
+def _interpolate(ranked: dict[int, float], n: int, q: float) -> float:
+    """The ``q`` quantile of ``n`` sorted values of which ``ranked`` holds those at the two
+    ranks around ``(n - 1) q``: linear interpolation, as ``numpy.percentile`` and PostgreSQL's
+    ``percentile_cont``."""
+    h = (n - 1) * q
+    lo = int(h)
+    low = ranked[lo]
+    if lo + 1 >= n:
+        return low
+    return low + (h - lo) * (ranked[lo + 1] - low)
+
+
+def _latency_quantiles(
+    *, session: Session, filters: RunFilter, counts: dict[_Key, int], grouped: bool
+) -> dict[_Key, tuple[float, ...]]:
+    """Latency p50/p90/p99 of the filtered runs, by model version (``grouped``; ``counts``
+    holds each version's number of runs) or overall (key ``("", "")``, ``counts`` holds the
+    total under that key), computed in the database.
+
+    PostgreSQL: ``percentile_cont(q) WITHIN GROUP (ORDER BY latency_ms)``. SQLite (no
+    percentile aggregate): for each quantile the two values at ranks ``floor((n - 1) q)`` and the
+    next, read with ``ORDER BY latency_ms LIMIT 2 OFFSET floor((n - 1) q)`` (walking the index
+    ``ix_prediction_runs_version_latency``/``ix_prediction_runs_latency``, no sort), and
+    interpolated linearly. No query returns more than two runs.
+    """
+    groups = [PredictionRun.model_name, PredictionRun.model_version] if grouped else []
+    if session.get_bind().dialect.name == "postgresql":
+        stmt = _filtered(
+            select(
+                *groups,
+                *(
+                    func.percentile_cont(q).within_group(PredictionRun.latency_ms)
+                    for q in _QUANTILES
+                ),
+            ),
+            filters,
+        )
+        if grouped:
+            stmt = stmt.group_by(*groups)
+        out: dict[_Key, tuple[float, ...]] = {}
+        for row in session.execute(stmt).all():
+            key = (row[0], row[1]) if grouped else _OVERALL
+            if row[-1] is not None:
+                out[key] = tuple(float(v) for v in row[-len(_QUANTILES) :])
+        return out
+    result: dict[_Key, tuple[float, ...]] = {}
+    for key, n in counts.items():
+        if n <= 0:
+            continue
+        stmt = _filtered(select(PredictionRun.latency_ms), filters)  # type: ignore[arg-type]
+        if grouped:
+            stmt = stmt.where(
+                PredictionRun.model_name == key[0], PredictionRun.model_version == key[1]
+            )
+        stmt = stmt.order_by(PredictionRun.latency_ms)
+        ranked: dict[int, float] = {}
+        for q in _QUANTILES:
+            lo = int((n - 1) * q)
+            if lo in ranked and (lo + 1 in ranked or lo + 1 >= n):
+                continue
+            values = session.scalars(stmt.offset(lo).limit(2)).all()
+            for i, value in enumerate(values):
+                ranked[lo + i] = float(value)
+        result[key] = tuple(_interpolate(ranked, n, q) for q in _QUANTILES)
+    return result
+
+
+def _latency(quantiles: tuple[float, ...] | None, mean: Any) -> LatencyStats:
+    if quantiles is None or mean is None:
         return LatencyStats(p50=None, p90=None, p99=None, mean=None)
-    arr = np.asarray(values, dtype=np.float64)
-    p50, p90, p99 = np.percentile(arr, [50, 90, 99])
-    return LatencyStats(p50=float(p50), p90=float(p90), p99=float(p99), mean=float(arr.mean()))
+    p50, p90, p99 = quantiles
+    return LatencyStats(p50=p50, p90=p90, p99=p99, mean=float(mean))
 
 
 def _mean(value: Any) -> float | None:
@@ -646,21 +717,28 @@ def _mean(value: Any) -> float | None:
 
 
 def summarize(*, session: Session, filters: RunFilter) -> PredictionSummary:
-    """Counts, latency percentiles and residual statistics, overall and by model version."""
-    runs = session.execute(
-        _filtered(
-            select(
-                PredictionRun.model_name,
-                PredictionRun.model_version,
-                PredictionRun.latency_ms,
-                PredictionRun.n_windows,
-            ),
-            filters,
-        )
-    ).all()
-    by_version: dict[tuple[str, str], list[tuple[float, int]]] = {}
-    for name, version, latency, n_windows in runs:
-        by_version.setdefault((name, version), []).append((float(latency), int(n_windows)))
+    """Counts, latency percentiles and residual statistics, overall and by model version.
+
+    Every figure is aggregated in the database (``GROUP BY`` model version; latency
+    percentiles by :func:`_latency_quantiles`): the work in Python is per version, not per run.
+    """
+    counts_stmt = _filtered(
+        select(
+            PredictionRun.model_name,
+            PredictionRun.model_version,
+            func.count(),
+            func.sum(PredictionRun.n_windows),
+            func.avg(PredictionRun.latency_ms),
+        ),
+        filters,
+    ).group_by(PredictionRun.model_name, PredictionRun.model_version)
+    counts = {(row[0], row[1]): row[2:] for row in session.execute(counts_stmt).all()}
+    quantiles = _latency_quantiles(
+        session=session,
+        filters=filters,
+        counts={key: int(c[0]) for key, c in counts.items()},
+        grouped=True,
+    )
 
     window_stats: dict[tuple[str, str], Any] = {}
     stats_stmt = _filtered(
@@ -683,8 +761,8 @@ def summarize(*, session: Session, filters: RunFilter) -> PredictionSummary:
         window_stats[(row[0], row[1])] = row[2:]
 
     versions: list[VersionSummary] = []
-    for key in sorted(by_version):
-        entries = by_version[key]
+    for key in sorted(counts):
+        n_runs, n_windows, mean_latency = counts[key]
         stats = window_stats.get(key)
         residuals: dict[str, ResidualStats] = {}
         exceeded = 0
@@ -706,16 +784,25 @@ def summarize(*, session: Session, filters: RunFilter) -> PredictionSummary:
             VersionSummary(
                 model_name=key[0],
                 model_version=key[1],
-                runs=len(entries),
-                windows=sum(n for _, n in entries),
+                runs=int(n_runs),
+                windows=int(n_windows or 0),
                 limit_exceeded_windows=int(exceeded or 0),
-                latency_ms=_latency([lat for lat, _ in entries]),
+                latency_ms=_latency(quantiles.get(key), mean_latency),
                 residuals=residuals,
             )
         )
+    total_runs = sum(int(c[0]) for c in counts.values())
+    total_latency = sum(float(c[2]) * int(c[0]) for c in counts.values())
+    overall = (
+        _latency_quantiles(
+            session=session, filters=filters, counts={_OVERALL: total_runs}, grouped=False
+        ).get(_OVERALL)
+        if total_runs
+        else None
+    )
     return PredictionSummary(
-        runs=len(runs),
-        windows=sum(int(r[3]) for r in runs),
-        latency_ms=_latency([float(r[2]) for r in runs]),
+        runs=total_runs,
+        windows=sum(int(c[1] or 0) for c in counts.values()),
+        latency_ms=_latency(overall, total_latency / total_runs if total_runs else None),
         by_model_version=versions,
     )
