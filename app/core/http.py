@@ -10,8 +10,10 @@
   - 422 (problem+json naming the parameter) for a NUL character in the path or in a query
     parameter, and for a ``\\u0000`` escape in a JSON body (PostgreSQL cannot store NUL in
     text; SQLite would store it silently truncated by many readers);
-  - 415 for a body that is not ``application/json`` on a JSON route, or not
-    ``multipart/form-data`` on an upload route (``upload_paths``).
+  - 415 for a body that is not ``application/json`` on a JSON route of the API (paths under
+    ``api_prefixes``: ``/v1/``, ``/v2/``), or not ``multipart/form-data`` on an upload route
+    (``upload_paths``); the dashboard's HTML forms (``application/x-www-form-urlencoded``) are
+    outside the API and not checked here.
 """
 
 from __future__ import annotations
@@ -114,13 +116,21 @@ class InputGuardMiddleware:
 
     Args:
         app: the wrapped application.
-        upload_paths: POST targets that take ``multipart/form-data``; every other request
+        upload_paths: POST targets that take ``multipart/form-data``; every other API request
             with a body takes ``application/json``.
+        api_prefixes: path prefixes of the JSON API whose media type is checked.
     """
 
-    def __init__(self, app: ASGIApp, *, upload_paths: Sequence[str]) -> None:
+    def __init__(
+        self,
+        app: ASGIApp,
+        *,
+        upload_paths: Sequence[str],
+        api_prefixes: Sequence[str] = ("/v1/", "/v2/"),
+    ) -> None:
         self.app = app
         self.upload_paths = tuple(upload_paths)
+        self.api_prefixes = tuple(api_prefixes)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -141,7 +151,12 @@ class InputGuardMiddleware:
             await response(scope, receive, send)
             return
         method = str(scope.get("method", "GET"))
-        if method not in _BODY_METHODS or not _has_body(scope):
+        path = str(scope.get("path", ""))
+        if (
+            method not in _BODY_METHODS
+            or not _has_body(scope)
+            or not path.startswith(self.api_prefixes)
+        ):
             await self.app(scope, receive, send)
             return
         media = _media_type(scope)

@@ -39,7 +39,6 @@ from app.jobs.schemas import HyperParameters, TrainingJobCreate, validate_hyperp
 from app.keys.service import authenticate
 from app.predictions.service import RunFilter, summarize
 from app.registry import service as registry
-from app.registry.runtime import ModelCache
 
 __all__ = ["PLOTLY_JS", "router"]
 
@@ -485,11 +484,6 @@ def confirm_alias(
     )
 
 
-def _warm(cache: ModelCache, data_dir: Path, row: Any) -> None:
-    version = row.version
-    cache.get(sha256=version.sha256, kind=version.kind, path=data_dir / version.storage_path).warm()
-
-
 @router.post("/dashboard/models/promote")
 def promote(
     session: SessionDep,
@@ -507,10 +501,13 @@ def promote(
         row = registry.move_alias(
             session=session, name=name, alias=alias, version=version, key_id=admin.key_id
         )
+        registry.warm_alias_target(
+            state.model_cache, state.settings.data_dir, row.version, alias=alias
+        )
         commit(session)
     except ServiceError as exc:
+        session.rollback()
         return _redirect("/dashboard/models", error=exc.detail)
-    _warm(state.model_cache, state.settings.data_dir, row)
     return _redirect("/dashboard/models", flash=f"{name}:{alias} now points at version {version}")
 
 
@@ -529,10 +526,13 @@ def rollback(
     try:
         row = registry.rollback_alias(session=session, name=name, alias=alias, key_id=admin.key_id)
         target = row.version.version
+        registry.warm_alias_target(
+            state.model_cache, state.settings.data_dir, row.version, alias=alias
+        )
         commit(session)
     except ServiceError as exc:
+        session.rollback()
         return _redirect("/dashboard/models", error=exc.detail)
-    _warm(state.model_cache, state.settings.data_dir, row)
     return _redirect("/dashboard/models", flash=f"{name}:{alias} rolled back to version {target}")
 
 

@@ -23,11 +23,9 @@ from fastapi import APIRouter, Form, UploadFile, status
 from app.core.db import commit
 from app.core.deps import AdminKeyDep, ModelCacheDep, PredictKeyDep, SessionDep, SettingsDep
 from app.core.errors import (
-    Conflict,
     FieldError,
     InvalidInput,
     PayloadTooLarge,
-    ServiceUnavailable,
 )
 from app.core.settings import Settings
 from app.registry import service
@@ -243,17 +241,7 @@ def move_alias(
 
 
 def _warm(cache: ModelCache, settings: Settings, target: ModelVersion, *, alias: str) -> None:
-    """Load and warm an alias's new target BEFORE the move is committed, so that the next
-    request on the alias (and ``/readyz``) finds it ready; when the target cannot be loaded
-    the move is refused (409) and the alias stays where it was (the session rolls back)."""
-    try:
-        cache.for_version(target, settings.data_dir).warm()
-    except ServiceUnavailable as exc:
-        raise Conflict(
-            f"alias {alias!r} stays where it was: version {target.version!r} cannot be "
-            f"loaded ({exc.detail})",
-            errors=[FieldError("version", "cannot be loaded")],
-        ) from exc
+    service.warm_alias_target(cache, settings.data_dir, target, alias=alias)
 
 
 @router.post(

@@ -31,8 +31,9 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, selectinload
 
 from app.core.db import on_rollback, rollback, utcnow
-from app.core.errors import Conflict, FieldError, InvalidInput, NotFound
+from app.core.errors import Conflict, FieldError, InvalidInput, NotFound, ServiceUnavailable
 from app.registry.models import AliasEvent, ModelAlias, ModelVersion, RegisteredModel
+from app.registry.runtime import ModelCache
 from hpinn.checkpoint import MANIFEST_FILE, WEIGHTS_FILE, CheckpointError, verify
 from hpinn.inference import Predictor, WindowInput
 
@@ -410,3 +411,23 @@ def rollback_alias(
     return move_alias(
         session=session, name=name, alias=alias, version=earlier.version, key_id=key_id
     )
+
+
+def warm_alias_target(
+    cache: ModelCache, data_dir: Path, target: ModelVersion, *, alias: str
+) -> None:
+    """Load and warm an alias's new target BEFORE the move is committed, so that the next
+    request on the alias (and ``/readyz``) finds it ready.
+
+    Raises:
+        Conflict: the target cannot be loaded; the caller must not commit, so the alias stays
+            where it was (the session rolls back).
+    """
+    try:
+        cache.for_version(target, data_dir).warm()
+    except ServiceUnavailable as exc:
+        raise Conflict(
+            f"alias {alias!r} stays where it was: version {target.version!r} cannot be "
+            f"loaded ({exc.detail})",
+            errors=[FieldError("version", "cannot be loaded")],
+        ) from exc

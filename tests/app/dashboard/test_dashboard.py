@@ -375,15 +375,16 @@ def test_health_flags_a_version_above_the_multiple(
     body = window(30, shovel_id="health")
     out = client.post("/v1/predictions", json=body, headers=headers).json()
     # the test checkpoint's manifest has no validation residuals: no reference, never flagged
-    body["hoist_force"] = (np.asarray(out["hoist_force"]) + 5e6).tolist()
-    client.post("/v1/predictions", json=body, headers=headers)
+    # an offset within the input bounds (measured forces up to 10x the drive limits)
+    body["hoist_force"] = (np.asarray(out["hoist_force"]) + 5e5).tolist()
+    assert client.post("/v1/predictions", json=body, headers=headers).status_code == 200
     browser = _browser(client)
     _sign_in(browser, key)
     page = browser.get("/dashboard/health").text
     data = _json_block(page, "health-data")
     assert data["multiple"] == HEALTH_MULTIPLE
     row = next(r for r in data["rows"] if r["model"].startswith("test-hpinn:"))
-    assert row["hoist_recent"] is not None and row["hoist_recent"] > 1e6
+    assert row["hoist_recent"] is not None and row["hoist_recent"] > 1e5
     assert row["hoist_reference"] is None and row["flags"] == []
 
 
