@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import urllib.parse
 from dataclasses import asdict
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -222,7 +222,7 @@ def home(
         start=start or "",
         end=end or "",
         readiness=_readiness(state),
-        job_counts=service.job_counts(session=session),
+        job_counts=jobs.count_jobs_by_status(session=session),
         summary_query=urllib.parse.urlencode(
             {k: v.isoformat() for k, v in (("created_after", lo), ("created_before", hi)) if v}
         ),
@@ -674,8 +674,8 @@ def health_page(
     _user: UserDep,
     days: Annotated[int, Query(ge=1, le=3650)] = 30,
 ) -> HTMLResponse:
-    since = datetime.now(UTC).replace(hour=0, minute=0, second=0, microsecond=0)
-    since = since.fromtimestamp(since.timestamp() - (days - 1) * 86400, UTC)
+    today = datetime.now(UTC).replace(hour=0, minute=0, second=0, microsecond=0)
+    since = today - timedelta(days=days - 1)
     rows = service.model_health(session=session, since=since)
     return _page(
         request,

@@ -21,7 +21,6 @@ from sqlalchemy import Select, func, select
 from sqlalchemy.orm import Session, aliased
 
 from app.core.errors import NotFound
-from app.jobs.models import TrainingJob
 from app.keys.models import ApiKey
 from app.predictions.models import PredictionRun, PredictionWindow
 from app.predictions.service import RunFilter, _filtered, decode_arrays
@@ -593,11 +592,3 @@ def model_health(
         )
     out.sort(key=lambda h: h.model)
     return out
-
-
-def job_counts(*, session: Session) -> dict[str, int]:
-    """Training jobs by status."""
-    rows = session.execute(
-        select(TrainingJob.status, func.count()).group_by(TrainingJob.status)
-    ).all()
-    return {str(s): int(n) for s, n in rows}
