@@ -1,4 +1,4 @@
-"""`hpinn robustness`: the perturbation study of `hpinn.evaluate.robustness`."""
+"""`hpinn robustness`: the perturbation study of `hpinn.robustness`."""
 
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ def robustness_command(
     seed: Annotated[int, typer.Option(help="Seed of the data and the training.")] = 0,
 ) -> None:
     """Train on the same data with a perturbed shovel/material; report the latent R²."""
-    from hpinn.evaluate.robustness import PERTURBATIONS, RobustnessConfig, run_robustness
+    from hpinn.robustness import PERTURBATIONS, RobustnessConfig, run_robustness
 
     names = tuple(PERTURBATIONS) if perturbations is None else tuple(
         p.strip() for p in perturbations.split(","))  # fmt: skip

@@ -7,14 +7,14 @@ from pathlib import Path
 
 import pytest
 
-from hpinn.evaluate.robustness import (
+from hpinn.physics.config import load_shovel
+from hpinn.robustness import (
     PERTURBATIONS,
     TRUE_MATERIAL,
     RobustnessConfig,
     perturb,
     run_robustness,
 )
-from hpinn.physics.config import load_shovel
 
 
 def test_perturbations_change_what_they_name() -> None:
