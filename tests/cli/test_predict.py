@@ -12,10 +12,12 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-from hpinn.cli import app
+from hpinn.cli import build_app
 from hpinn.data import Dataset, load_dataset, write_dataset
 from hpinn.physics.config import load_material, load_shovel
 from hpinn.simulate.simulator import SimulationConfig, simulate
+
+CLI = build_app()
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +32,7 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
             )
         )  # fmt: skip
     data = write_dataset(result.dataset, root / "data.parquet")
-    r = CliRunner().invoke(app, ["train", "--model", "analytical", "--data", str(data),
+    r = CliRunner().invoke(CLI, ["train", "--model", "analytical", "--data", str(data),
                                  "--out", str(root / "run")])  # fmt: skip
     assert r.exit_code == 0, r.output
     ds = load_dataset(data)
@@ -49,7 +51,7 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 def test_predict_writes_every_output_per_sample(files: dict[str, Path], tmp_path: Path) -> None:
     out = tmp_path / "pred.parquet"
-    r = CliRunner().invoke(app, ["predict", "--checkpoint", str(files["ckpt"]),
+    r = CliRunner().invoke(CLI, ["predict", "--checkpoint", str(files["ckpt"]),
                                  "--data", str(files["data"]), "--out", str(out)])  # fmt: skip
     assert r.exit_code == 0, r.output
     table = pq.read_table(out)
@@ -73,7 +75,7 @@ def test_predict_and_evaluate_warn_on_another_shovel(
 ) -> None:
     runner = CliRunner()
     out = tmp_path / "p.parquet"
-    r = runner.invoke(app, ["predict", "--checkpoint", str(files["ckpt"]),
+    r = runner.invoke(CLI, ["predict", "--checkpoint", str(files["ckpt"]),
                             "--data", str(files["other"]), "--out", str(out)])  # fmt: skip
     assert r.exit_code == 0, r.output
     assert "warning: the data's shovel" in r.stderr and "handle_mass" in r.stderr
@@ -81,11 +83,11 @@ def test_predict_and_evaluate_warn_on_another_shovel(
         "handle_mass" in json.loads(pq.read_schema(out).metadata[b"hpinn_predict"])["warnings"][0]
     )
     ckpt = str(files["ckpt"])
-    r = runner.invoke(app, ["evaluate", "--checkpoint", ckpt, "--data", str(files["other"]),
+    r = runner.invoke(CLI, ["evaluate", "--checkpoint", ckpt, "--data", str(files["other"]),
                             "--out", str(tmp_path / "rep")])  # fmt: skip
     assert r.exit_code == 0, r.output
     assert "warning: the data's shovel" in r.stderr
-    r = runner.invoke(app, ["evaluate", "--checkpoint", ckpt, "--data", str(files["data"]),
+    r = runner.invoke(CLI, ["evaluate", "--checkpoint", ckpt, "--data", str(files["data"]),
                             "--out", str(tmp_path / "rep2")])  # fmt: skip
     assert r.exit_code == 0 and "warning" not in r.stderr
 
@@ -94,7 +96,7 @@ def test_predict_flags_cycles_the_model_cannot_explain(
     files: dict[str, Path], tmp_path: Path
 ) -> None:
     out = tmp_path / "b.parquet"
-    r = CliRunner().invoke(app, ["predict", "--checkpoint", str(files["ckpt"]),
+    r = CliRunner().invoke(CLI, ["predict", "--checkpoint", str(files["ckpt"]),
                                  "--data", str(files["broken"]), "--out", str(out)])  # fmt: skip
     assert r.exit_code == 0, r.output
     assert "hoist force" in r.stderr and "validation RMSE" in r.stderr
@@ -105,11 +107,11 @@ def test_train_says_what_is_held_out(files: dict[str, Path], tmp_path: Path) -> 
     ds = load_dataset(files["data"])
     unsplit = write_dataset(ds.with_meta(replace(ds.meta, split=None)), tmp_path / "u.parquet")
     runner = CliRunner()
-    r = runner.invoke(app, ["train", "--model", "analytical", "--data", str(unsplit),
+    r = runner.invoke(CLI, ["train", "--model", "analytical", "--data", str(unsplit),
                             "--out", str(tmp_path / "a")], terminal_width=300)  # fmt: skip
     assert r.exit_code == 0, r.output
     assert "the file records none: 2 of 8 cycles" in " ".join(r.stderr.split())
-    r = runner.invoke(app, ["train", "--model", "analytical", "--data", str(unsplit),
+    r = runner.invoke(CLI, ["train", "--model", "analytical", "--data", str(unsplit),
                             "--test-split", "recorded", "--out", str(tmp_path / "b")],
                        terminal_width=300)  # fmt: skip
     assert r.exit_code != 0

@@ -10,7 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from hpinn.checkpoint import verify
-from hpinn.cli import app
+from hpinn.cli import build_app
 from hpinn.robot import (
     RobotDataError,
     RobotDataset,
@@ -23,6 +23,8 @@ from hpinn.robot import (
     two_link_dataset,
 )
 from hpinn.robot.two_link import two_link_torque
+
+CLI = build_app()
 
 
 def test_closed_form_two_link_matches_pinocchio() -> None:
@@ -108,7 +110,7 @@ def test_cli_train_delan_then_evaluate_reports_tau_mse(tmp_path: Path) -> None:
     path = two_link_dataset(6, duration=1.0, dt=0.02, seed=2).write(tmp_path / "arm.parquet")
     runner = CliRunner()
     out = tmp_path / "run"
-    r = runner.invoke(app, ["train", "--model", "delan", "--data", str(path), "--out", str(out),
+    r = runner.invoke(CLI, ["train", "--model", "delan", "--data", str(path), "--out", str(out),
                             "--epochs", "3", "--hidden", "16", "--seed", "1"])  # fmt: skip
     assert r.exit_code == 0, r.output
     assert "test split: 1 of 6 trajectories" in r.stderr
@@ -116,12 +118,12 @@ def test_cli_train_delan_then_evaluate_reports_tau_mse(tmp_path: Path) -> None:
     assert manifest.kind == "robot-delan" and manifest.architecture["n_dof"] == 2
     stored = json.loads(r.stdout.strip().splitlines()[-1])["metrics"]["test"]["tau_mse"]
     report = tmp_path / "rep"
-    r = runner.invoke(app, ["evaluate", "--checkpoint", str(out / "checkpoint"),
+    r = runner.invoke(CLI, ["evaluate", "--checkpoint", str(out / "checkpoint"),
                             "--data", str(path), "--out", str(report)])  # fmt: skip
     assert r.exit_code == 0, r.output
     doc = json.loads(report.with_suffix(".json").read_text())
     assert doc["split"] == "test" and doc["tau_mse"] == pytest.approx(stored, rel=1e-6)
     assert "tau_mse" in report.with_suffix(".md").read_text()
-    r = runner.invoke(app, ["train", "--model", "delan", "--data", str(path), "--out", str(out),
+    r = runner.invoke(CLI, ["train", "--model", "delan", "--data", str(path), "--out", str(out),
                             "--eta", "1"])  # fmt: skip
     assert r.exit_code != 0 and "--eta" in r.output

@@ -10,7 +10,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from hpinn.cli import app
+from hpinn.cli import build_app
 from hpinn.data import load_dataset
 from hpinn.physics.config import load_material, load_shovel
 from hpinn.physics.kinematics import tip_velocity
@@ -24,6 +24,8 @@ from hpinn.simulate.field import (
     material_along_face,
     scenario,
 )
+
+CLI = build_app()
 
 
 def test_first_order_lag_step_response() -> None:
@@ -95,9 +97,9 @@ def test_cli_scenario_option(tmp_path: object) -> None:
     from pathlib import Path
 
     out = Path(str(tmp_path)) / "f.parquet"
-    r = CliRunner().invoke(app, ["simulate", "--scenario", "field", "--cycles", "3",
+    r = CliRunner().invoke(CLI, ["simulate", "--scenario", "field", "--cycles", "3",
                                  "--out", str(out)])  # fmt: skip
     assert r.exit_code == 0, r.output
     assert load_dataset(out).meta.extra["scenario"] == "field"
-    r = CliRunner().invoke(app, ["simulate", "--scenario", "moon", "--out", str(out)])
+    r = CliRunner().invoke(CLI, ["simulate", "--scenario", "moon", "--out", str(out)])
     assert r.exit_code != 0 and "--scenario" in r.output
