@@ -157,8 +157,8 @@ def make_engine(url: str, *, echo: bool = False, connect_timeout: float = 10.0) 
             ``postgresql+psycopg://user@host:port/db``; ``postgresql://`` and ``postgres://``
             are read as psycopg 3.
         echo: log every SQL statement (debugging).
-        connect_timeout: seconds a PostgreSQL connection attempt (and a wait for a pooled
-            connection) may take (``HPINN_DATABASE_CONNECT_TIMEOUT_S``).
+        connect_timeout: seconds a PostgreSQL connection attempt may take
+            (``HPINN_DATABASE_CONNECT_TIMEOUT_S``).
 
     Raises:
         ValueError: the URL names an unsupported backend (the message names the URL's scheme).
@@ -186,7 +186,6 @@ def make_engine(url: str, *, echo: bool = False, connect_timeout: float = 10.0) 
             pool_pre_ping=True,
             pool_size=5,
             max_overflow=10,
-            pool_timeout=connect_timeout,
             connect_args={"connect_timeout": timeout},
         )
     raise ValueError(
