@@ -162,9 +162,11 @@ def _no_default_model_reason(settings: Settings) -> str:
     if "default_checkpoint" in settings.model_fields_set:
         return f"no default model: HPINN_DEFAULT_CHECKPOINT is empty; {fixes}"
     shipped = Path(default_checkpoint_path())
+    # the unauthenticated /readyz names the checkpoint, not the server's absolute path (logged)
+    _log.info("the shipped checkpoint would be at %s", shipped)
     return (
-        f"no default model: the shipped checkpoint {shipped} is not present (this installation "
-        f"carries no trained model); {fixes}"
+        f"no default model: the shipped checkpoint hpinn/checkpoints/{shipped.name} is not "
+        f"present (this installation carries no trained model); {fixes}"
     )
 
 

@@ -82,13 +82,14 @@ def test_readyz_without_the_shipped_checkpoint_says_so_and_how_to_fix_it(
     bare = Settings(data_dir=tmp_path, job_executor="worker", _env_file=None)  # type: ignore[call-arg]
     assert bare.default_checkpoint is None
     with (
-        caplog.at_level("WARNING", logger="hpinn.service"),
+        caplog.at_level("INFO", logger="hpinn.service"),
         TestClient(create_app(bare, model_cache=ModelCache(capacity=1))) as c,
     ):
         resp = c.get("/readyz")
     assert resp.status_code == 503
     (reason,) = resp.json()["checks"]["startup"]
-    assert f"shipped checkpoint {missing} is not present" in reason
+    assert f"shipped checkpoint hpinn/checkpoints/{missing.name} is not present" in reason
+    assert str(tmp_path) not in resp.text  # the path is logged, not served
     assert "HPINN_DEFAULT_CHECKPOINT" in reason and "HPINN_DEFAULT_MODEL_NAME" in reason
     assert "NOT READY" in caplog.text and str(missing) in caplog.text
     assert c.get("/healthz").status_code == 200
