@@ -237,7 +237,7 @@ def complete_derivatives(
 
     ``psi_dot``, ``r_dot``, ``psi_ddot`` and ``r_ddot`` that a window does not carry are
     computed from its ``psi`` and ``r`` by the library's central differences
-    (:func:`hpinn.physics.differentiate.differentiate`, DESIGN §4), with one batched call per
+    (:func:`hpinn.physics.differentiate.differentiate`, conventions §4), with one batched call per
     (length, Δt, derivative) group of windows. Given arrays are returned unchanged.
 
     Args:

@@ -52,7 +52,7 @@ _UPLOAD_BODY: dict[str, Any] = {
                             "type": "string",
                             "format": "binary",
                             "description": "Dataset file: .parquet/.pq (metadata inside) or "
-                            ".csv (DESIGN §4).",
+                            ".csv (conventions §4).",
                         },
                         "meta": {
                             "type": "string",

@@ -33,7 +33,7 @@ class DatasetOut(BaseModel):
     columns: list[str] = Field(description="Numeric columns given in the file.")
     shovel: str = Field(description="Name of the shovel configuration in the metadata.")
     material: str = Field(description="Name of the material configuration in the metadata.")
-    meta: dict[str, Any] = Field(description="The full metadata object (DESIGN §4).")
+    meta: dict[str, Any] = Field(description="The full metadata object (conventions §4).")
     created_at: datetime
     created_by: str | None = Field(description="Name of the API key that uploaded it.")
 

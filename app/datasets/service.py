@@ -1,7 +1,7 @@
 """Dataset service: validate an uploaded file with hpinn.data and store it with its row.
 
 Storage: ``<data_dir>/datasets/<id>/data.parquet``, or ``data.csv`` plus its sidecar
-``data.csv.meta.json`` (DESIGN §4). An upload is first assembled in
+``data.csv.meta.json`` (conventions §4). An upload is first assembled in
 ``<data_dir>/datasets/.staging/<random>/`` and validated there by ``hpinn.data.load_dataset``;
 only a valid dataset is renamed into its final directory (same file system: atomic), its row
 added, and an ``on_rollback`` callback registered that removes the directory again if the
@@ -110,7 +110,7 @@ def store_dataset(
         data_dir: the service's data directory.
         max_bytes: the upload limit (``Settings.max_upload_bytes``) for the files together.
         file: the data file; its name must end in ``.parquet`` (or ``.pq``) or ``.csv``.
-        meta_file: CSV only: the sidecar ``<file>.meta.json`` (DESIGN §4).
+        meta_file: CSV only: the sidecar ``<file>.meta.json`` (conventions §4).
         metadata: CSV only: the sidecar's JSON given as a form field instead of a file.
         name: display name; default: the uploaded file name.
         created_by: who uploaded it (API key name).
@@ -127,7 +127,7 @@ def store_dataset(
         raise InvalidInput(
             "file",
             f"file {file.filename!r}: unsupported type {suffix or '(no extension)'!r}; upload a "
-            "'.parquet' or '.csv' file (DESIGN §4)",
+            "'.parquet' or '.csv' file (conventions §4)",
         )
     if fmt == "csv" and meta_file is not None and metadata is not None:
         raise InvalidInput(

@@ -57,7 +57,7 @@ class ModelSelector(BaseModel):
 
 class MaterialOverrides(BaseModel):
     """Partial material: each given field replaces the model's training material in the McKyes
-    tangential resistance (file keys of DESIGN §2; angles in degrees)."""
+    tangential resistance (file keys of conventions §2; angles in degrees)."""
 
     model_config = _STRICT
 

@@ -249,7 +249,7 @@ def _check(values: FloatArray, limit: float | None) -> DriveLimitCheck | None:
 
 
 def _hoist_speeds(prepared: Sequence[_Prepared], shovel: ShovelConfig) -> list[FloatArray]:
-    """Rope pay-out rate d|S − P_b|/dt = −e·(ṙ u + r ψ̇ n) (m/s), P_b = r u (DESIGN §2), of
+    """Rope pay-out rate d|S − P_b|/dt = −e·(ṙ u + r ψ̇ n) (m/s), P_b = r u (conventions §2), of
     every window, computed in one call on the concatenated samples."""
 
     def flat(name: str) -> torch.Tensor:

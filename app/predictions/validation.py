@@ -199,7 +199,7 @@ def bounds_note(field: str) -> str:
 
 def _check_geometry(arrays: dict[str, FloatArray], *, prefix: str) -> None:
     """Refuse configurations no shovel can take, whatever its size: r ≤ 0 (r is a distance
-    from the crowd-gear axis O, DESIGN §1), |ψ| > π (ψ is an angle from the downward vertical
+    from the crowd-gear axis O, conventions §1), |ψ| > π (ψ is an angle from the downward vertical
     in radians; a larger value is almost always degrees sent by mistake) and depth < 0."""
     r = arrays["r"]
     bad = np.flatnonzero(r <= 0)

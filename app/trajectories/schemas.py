@@ -1,6 +1,6 @@
 """Request and response bodies of the trajectory planner endpoints (SI units throughout).
 
-Frame of DESIGN §2: origin at the crowd-gear axis O, x toward the bank, y up (m). NaN and
+Frame of conventions §2: origin at the crowd-gear axis O, x toward the bank, y up (m). NaN and
 ±Infinity are refused (422 naming the field, e.g. ``candidates[3].psi[4]``).
 """
 

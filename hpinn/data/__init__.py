@@ -1,6 +1,6 @@
 """Dataset files of dig cycles: format, validation, loading, writing and batching.
 
-The format is DESIGN.md §4: a long-form table (one row per sample, columns in
+The format is conventions §4: a long-form table (one row per sample, columns in
 `hpinn.data.columns`) in Parquet or CSV, with the configuration metadata (`DatasetMeta`)
 under the key ``hpinn``. `load_dataset` and `Dataset.from_frame` validate every table and
 raise `DatasetError` naming the file, the column, the row and the fix.

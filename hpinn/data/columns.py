@@ -1,4 +1,4 @@
-"""Column names of the long-form dataset table (DESIGN.md §4), with their units.
+"""Column names of the long-form dataset table (conventions §4), with their units.
 
 One row per sample. Every value is in SI units.
 
@@ -17,13 +17,13 @@ column                     unit    meaning
 ``hoist_force``            N       hoist-rope tension F_r (optional; absent for prediction)
 ``crowd_force``            N       crowd force F_h along the handle (optional, with hoist)
 ``tangential_resistance``  N       true F_t (synthetic data only)
-``normal_resistance``      N       true F_n, DESIGN §2 sign convention (synthetic data only)
+``normal_resistance``      N       true F_n, conventions §2 sign convention (synthetic data only)
 ``loaded_mass``            kg      true mass m_t inside the dipper (synthetic data only)
 ``hoist_force_clean``      N       noise-free hoist force (synthetic data only)
 ``crowd_force_clean``      N       noise-free crowd force (synthetic data only)
 ========================== ======= ==========================================================
 
-Noise (DESIGN §4) is applied by the simulator to the positions, velocities, accelerations and
+Noise (conventions §4) is applied by the simulator to the positions, velocities, accelerations and
 the two motor forces; ``depth``, the latent columns and the ``*_clean`` copies are never noisy,
 so metrics can be reported against the noisy targets and against the clean truth.
 """

@@ -1,4 +1,4 @@
-"""The validated, in-memory dataset: long-form dig cycles plus their metadata (DESIGN.md §4).
+"""The validated, in-memory dataset: long-form dig cycles plus their metadata (conventions §4).
 
 `Dataset.from_frame` is the one gate every table passes, whether it comes from a file
 (`hpinn.data.load_dataset`), from the simulator or from a service upload. It checks, in this

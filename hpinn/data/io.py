@@ -1,4 +1,4 @@
-"""Reading and writing dataset files: Parquet, or CSV with a JSON sidecar (DESIGN.md §4).
+"""Reading and writing dataset files: Parquet, or CSV with a JSON sidecar (conventions §4).
 
 * ``*.parquet`` / ``*.pq``: the long-form table; the metadata JSON (`hpinn.data.meta`) is the
   schema's key-value metadata entry ``hpinn``. Written with zstd compression.
@@ -78,7 +78,7 @@ def load_dataset(path: str | os.PathLike[str], *, smooth_window: int | None = No
             raise DatasetError(
                 f"{p}: no '{META_KEY}' entry in the Parquet key-value metadata; write the file "
                 "with hpinn.data.write_dataset (or `hpinn simulate`), or add the JSON object of "
-                "DESIGN §4 under that key"
+                "conventions §4 under that key"
             )
         meta = DatasetMeta.from_json(raw, source=str(p))
         return Dataset.from_frame(table, meta, source=str(p), smooth_window=smooth_window)
@@ -87,7 +87,7 @@ def load_dataset(path: str | os.PathLike[str], *, smooth_window: int | None = No
         raise DatasetError(
             f"{p}: metadata sidecar {side.name} not found next to the CSV file; write the file "
             "with hpinn.data.write_dataset, or create the sidecar with the JSON object of "
-            "DESIGN §4 (shovel, material, ...)"
+            "conventions §4 (shovel, material, ...)"
         )
     meta = DatasetMeta.from_json(side.read_bytes(), source=str(side))
     try:

@@ -1,4 +1,4 @@
-"""Dataset metadata: the JSON object stored under the key ``hpinn`` (DESIGN.md §4).
+"""Dataset metadata: the JSON object stored under the key ``hpinn`` (conventions §4).
 
 In Parquet it is the schema key-value metadata entry ``hpinn``; in CSV it is the sidecar file
 ``<file>.meta.json``. The object::
@@ -82,7 +82,7 @@ class DatasetMeta:
         material: the digging material.
         dt: nominal sampling interval (s), or None when cycles use different intervals.
             When set, every cycle's interval must equal it (relative tolerance 1e-4).
-        noise: noise amplitude ``a`` as a fraction (0.10 means ±10 %, DESIGN §4), or None.
+        noise: noise amplitude ``a`` as a fraction (0.10 means ±10 %, conventions §4), or None.
         seed: seed of the generator, or None for measured data.
         generator_version: name and version of the generator, or None for measured data.
         split: recorded train/test split, or None.

@@ -1,4 +1,4 @@
-"""Evaluation: the paper's metrics (Eqs. 18-20, DESIGN §5) and reports.
+"""Evaluation: the paper's metrics (Eqs. 18-20, conventions §5) and reports.
 
 * `channel_metrics` / `ChannelMetrics` – mean per-cycle R², pooled MAE and RMSE of one channel.
 * `evaluate_model`, `evaluate_prediction`, `EvaluationReport`, `write_report` – per channel,

@@ -1,4 +1,4 @@
-"""Prediction metrics of the paper (Eqs. 18–20) exactly as DESIGN §5 defines them.
+"""Prediction metrics of the paper (Eqs. 18–20) exactly as conventions §5 defines them.
 
 For one output channel with predictions ŷ and truths y over N cycles (cycle i has T_i real,
 unmasked samples):
@@ -72,7 +72,7 @@ class ChannelMetrics:
 def channel_metrics(
     prediction: Tensor, truth: Tensor, mask: Tensor | None = None
 ) -> ChannelMetrics:
-    """R², MAE and RMSE of one channel (DESIGN §5, paper Eqs. 18–20).
+    """R², MAE and RMSE of one channel (conventions §5, paper Eqs. 18–20).
 
     Args:
         prediction: ``(B, T)`` predicted values ŷ (channel unit, e.g. N).

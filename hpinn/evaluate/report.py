@@ -7,7 +7,7 @@ Two target sets, each channel evaluated with `hpinn.evaluate.metrics.channel_met
 * ``"clean"``: the noise-free motor forces (``hoist_force_clean``/``crowd_force_clean``), only
   for synthetic data that carries them.
 
-The latent channels (F_t, F_n, m_t) are never noisy (DESIGN §4), so they are evaluated against
+The latent channels (F_t, F_n, m_t) are never noisy (conventions §4), so they are evaluated against
 their single truth and appear identically in both sets. A channel is reported only when the
 model predicts it and the data has its truth.
 """

@@ -1,6 +1,6 @@
 """The classical analytical method (paper §5): nominal rigid body, swept-volume load, F_n = k F_t.
 
-Per step (DESIGN §2, §3):
+Per step (conventions §2, §3):
 
     m_t, ṁ_t = swept-volume loaded mass (hpinn.physics.loading: dV/dt = ω d |v|, capped)
     Q        = rigid-body inverse dynamics with m_d = m_0 + m_t and ṁ_t (hpinn.physics.dynamics)

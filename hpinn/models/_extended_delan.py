@@ -10,14 +10,14 @@ the current configuration enter separately:
 
 so ∂/∂q is the derivative w.r.t. the current configuration at a fixed history, and the total
 time derivative Ḣ comes from the H time series by the central-difference differentiator
-(erratum 6). Lagrange then gives the growing-load generalized force of DESIGN §2,
+(erratum 6). Lagrange then gives the growing-load generalized force of conventions §2,
 
     Q_dyn = d/dt(H q̇) − ∂T/∂q + ∂V/∂q = H q̈ + Ḣ q̇ − ½ [q̇ᵀ ∂H/∂q_k q̇]_k + ∂V/∂q.
 
 Three structures (``structure``), from the most to the least physics:
 
 * ``"rigid-load"`` (default): the load is material inside the dipper, so the dynamic part is
-  the rigid body of DESIGN §2 with m_d = m_0 + m̂_t, and the network learns only the loaded mass
+  the rigid body of conventions §2 with m_d = m_0 + m̂_t, and the network learns only the loaded mass
   from the history, m̂_t = γ V_cap · softplus(z(h_{t−1})) ≥ 0 (independent of the current q, so
   ∂H/∂q and ∂V/∂q are the rigid ones, exactly). Then H = M(q; m_0 + m̂_t), V = V(q; m_0 + m̂_t)
   and Q_dyn = inverse_dynamics(q, q̇, q̈; m_0 + m̂_t, ṁ_t) of :mod:`hpinn.physics.dynamics`,
@@ -67,7 +67,7 @@ def history_euler_lagrange(
     τ = H q̈ + Ḣ q̇ − ½ [q̇ᵀ ∂H/∂q_k q̇]_k + ∂V/∂q = d/dt(H q̇) − ∂T/∂q + ∂V/∂q, with Ḣ the
     masked central difference of the ``(B, T, n, n)`` series H and ∂H/∂q, ∂V/∂q the partial
     derivatives at a fixed history. For the rigid shovel with a growing load (H = M(r, m_t(t)))
-    this is the growing-load inverse dynamics of DESIGN §2 up to the differentiator's O(Δt²).
+    this is the growing-load inverse dynamics of conventions §2 up to the differentiator's O(Δt²).
 
     Args:
         H: ``(B, T, n, n)``; dH_dq: ``(B, T, n, n, n)``; V: ``(B, T)``; dV_dq: ``(B, T, n)``.

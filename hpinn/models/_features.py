@@ -127,8 +127,8 @@ def smooth_motion(batch: SequenceBatch, duration: float) -> SequenceBatch:
     """The batch with its measured motion denoised over ``duration`` seconds.
 
     Measured joint positions, velocities and accelerations carry independent per-sample noise
-    (DESIGN §4); the physics terms of a model (gravity torque, Coriolis, McKyes speed, the load's
-    swept volume) would pass that noise straight into the predicted forces. q and q̇ are
+    (conventions §4); the physics terms of a model (gravity torque, Coriolis, McKyes speed, the
+    load's swept volume) would pass that noise straight into the predicted forces. q and q̇ are
     replaced by their kinematically consistent least-squares fusion and q̈ by its cubic
     Savitzky–Golay smoothing (:func:`hpinn.physics.fusion.fuse_motion`), whose window W is
     ``duration`` seconds: the same at any sampling rate, and each sequence gets

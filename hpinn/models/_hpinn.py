@@ -1,11 +1,11 @@
 """The HPINN inverse model (paper §3, Fig. 7): extended DeLaN + McKyes F_t + F_n network.
 
-Per step, with q = [ψ, r] (DESIGN §2):
+Per step, with q = [ψ, r] (conventions §2):
 
     Q_dyn   = f⁻¹(x₀ … x_t)                      extended DeLaN (growing-load Lagrange form)
     F_t     = McKyes(d, |v_tip|; material)        hpinn.physics.soil (Eqs. 2–5, errata 1–3)
     F_n     = f_θ(x₀ … x_t)                       LSTM network, physically constrained
-    Q_res   = [(r + L_d) n·F_res, u·F_res],  F_res = −F_t v̂ + F_n n̂    (DESIGN §2, erratum 5)
+    Q_res   = [(r + L_d) n·F_res, u·F_res],  F_res = −F_t v̂ + F_n n̂    (conventions §2, erratum 5)
     Q_motor = Q_dyn − Q_res                       (the motors supply what the load does not)
     [F_r, F_h] = motor_forces_from_generalized(q, Q_motor)                  (Eq. 17 inverted)
 
@@ -58,7 +58,7 @@ class HPINNConfig(DictConfig):
             learned loaded mass), ``"rigid+delan"`` or ``"delan"`` (see
             :mod:`hpinn.models._extended_delan`).
         normal_lstm_layers: LSTM layers of the F_n network (2, paper §4.3).
-        normal_sign: ``"nonnegative"`` (F_n ≥ 0 along n̂, DESIGN §2) or ``"free"``.
+        normal_sign: ``"nonnegative"`` (F_n ≥ 0 along n̂, conventions §2) or ``"free"``.
         normal_form: ``"ratio"`` (F_n = F_t · k(history), the default) or ``"scaled"`` (F_n =
             F_scale · gate(d) · net, the paper's direct form); see
             :class:`hpinn.models._normal.NormalResistanceNet`.

@@ -8,10 +8,10 @@ With T = ½ q̇ᵀ H q̇ and a potential V, Lagrange's equation gives the genera
 
     τ = H q̈ + c + g,   c = Ḣ q̇ − ½ [q̇ᵀ (∂H/∂q_k) q̇]_k,   g = ∂V/∂q          (paper Eq. 8)
 
-(the paper's ``− ∂V/∂q`` is an extraction error: gravity enters as +∂V/∂q, DESIGN §2).
+(the paper's ``− ∂V/∂q`` is an extraction error: gravity enters as +∂V/∂q, conventions §2).
 For a feed-forward DeLaN, H = H(q) and Ḣ = Σ_k (∂H/∂q_k) q̇_k. For the extended DeLaN, H also
 depends on the digging history and Ḣ is the total time derivative taken from the time series
-(erratum 6); then H q̈ + Ḣ q̇ = d/dt(H q̇) and τ is the growing-load form of DESIGN §2,
+(erratum 6); then H q̈ + Ḣ q̇ = d/dt(H q̇) and τ is the growing-load form of conventions §2,
 Q = d/dt(∂T/∂q̇) − ∂T/∂q + ∂V/∂q.
 
 Units: for the shovel q = [ψ (rad), r (m)], H = [[kg·m², kg·m], [kg·m, kg]], V in J,

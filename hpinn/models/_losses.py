@@ -1,4 +1,5 @@
-"""Loss terms of the HPINN (paper §3.2, Eqs. 11–15, with DESIGN §2 / erratum 7), as pure functions.
+"""Loss terms of the HPINN (paper §3.2, Eqs. 11–15, with conventions §2 / erratum 7), as pure
+functions.
 
 Every term is a mean over the *real* samples (``mask`` True); padded steps never contribute,
 whatever values they hold (they are selected out with ``torch.where``, not multiplied by zero,
@@ -98,13 +99,13 @@ def lagrangian_loss(
 def energy_loss(
     qd: Tensor, inverse_dynamics: Tensor, external_force: Tensor, power_scale: Tensor, mask: Tensor
 ) -> Tensor:
-    """J_e, paper Eq. 13 corrected for a growing load (DESIGN §2, erratum 7).
+    """J_e, paper Eq. 13 corrected for a growing load (conventions §2, erratum 7).
 
         J_e = mean_{i,t} ((q̇ᵀ[d/dt(H q̇) − ½ q̇ᵀ(∂H/∂q) q̇ + ∂V/∂q] − q̇·τ_M) / P)²
             = mean_{i,t} ((q̇·(f⁻¹ − τ_M)) / P)²
 
     Why this form: the printed Eq. 13, Ṫ + V̇ = τ_M·q̇, holds only at constant load; while the
-    dipper fills, d(T+V)/dt also holds −½ṁ_t q̇ᵀ(∂M/∂m_t)q̇ + ṁ_t ∂V/∂m_t (DESIGN §2), a 38 %
+    dipper fills, d(T+V)/dt also holds −½ṁ_t q̇ᵀ(∂M/∂m_t)q̇ + ṁ_t ∂V/∂m_t (conventions §2), a 38 %
     error on a WK-55 cycle. The Lagrange equation dotted with q̇ is the power balance that stays
     exact with a history-dependent H and V, and it is what this function computes, with
     d/dt(H q̇) taken from the time series by the central difference (inside f⁻¹).

@@ -40,7 +40,7 @@ class NormalResistanceNet(nn.Module):
       gate g(d) = tanh(d/d₀) of the depth d makes it exactly 0 at d = 0 and smooth (so its
       gradient exists) with d₀ a small fraction of the dipper length (Froude-consistent: it
       scales with the shovel).
-    * **Sign (DESIGN §2).** With F_res = −F_t v̂ + F_n n̂ and n̂ = v̂ rotated +90° (away from the
+    * **Sign (conventions §2).** With F_res = −F_t v̂ + F_n n̂ and n̂ = v̂ rotated +90° (away from the
       bank while the tip climbs the face), the material under the teeth, compressed by the
       dipper's bottom, pushes the dipper out of the face: F_n ≥ 0. ``sign="nonnegative"``
       (default) uses φ = softplus; ``sign="free"`` uses φ = identity for materials/conventions

@@ -1,6 +1,6 @@
 """Physics of the electric cable shovel: pure, typed, batched torch functions (no nn.Module).
 
-Modules: ``config`` (shovel and material files), ``kinematics``, ``dynamics`` (DESIGN §2,
+Modules: ``config`` (shovel and material files), ``kinematics``, ``dynamics`` (conventions §2,
 Eq. 17), ``soil`` (McKyes trial wedge, Eqs. 2-5), ``differentiate`` (central-difference
 differentiator), ``energy`` (power balance with a growing load), ``loading`` (loaded mass from
 the swept volume). See docs/physics.md for the equations as implemented.

@@ -7,7 +7,7 @@ of 1e22 N). :func:`window_bounds` turns a :class:`~hpinn.physics.config.ShovelCo
 set of :class:`BoundFactors` into numeric limits, :func:`check_window` finds the first sample
 outside them.
 
-Bounds (symbols of DESIGN §1-2, SI units):
+Bounds (symbols of conventions §1-2, SI units):
 
 * handle extension ``0 < r ≤ f_r · L_b`` (m): r is the distance from the crowd-gear axis O to
   the bail point and the handle is L_b long; f_r (default 1.25) allows for idealised geometry;

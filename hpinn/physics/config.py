@@ -1,6 +1,6 @@
 """Shovel and material configurations: frozen dataclasses loaded from TOML, JSON or YAML files.
 
-A configuration is data, not code (DESIGN §2). Files hold SI values; angles are in degrees only
+A configuration is data, not code (conventions §2). Files hold SI values; angles are in degrees only
 where the key ends in ``_deg`` and are converted to radians inside the dataclasses. Two shovels
 ship with the package (``"prototype"``, the paper's 1:7 model of Table 4, and ``"wk55"``, its
 Froude ×7 scaling) and two materials (``"ore"`` for the WK-55 and ``"ore-1to7"``, its Froude
@@ -183,7 +183,7 @@ def _check_lambda(lam: float) -> float:
 
 @dataclass(frozen=True)
 class ShovelConfig:
-    """Geometry, masses and drive limits of a cable shovel's front end (SI units; DESIGN §2).
+    """Geometry, masses and drive limits of a cable shovel's front end (SI units; conventions §2).
 
     Frame: origin at the crowd-gear axis O, x horizontal toward the bank, y up.
 
@@ -269,7 +269,7 @@ class ShovelConfig:
         """The Froude-similar shovel scaled by ``lam`` (λ) in length.
 
         Lengths and the sheave position ×λ, masses and capacity ×λ³, forces ×λ³, speeds ×√λ,
-        accelerations and gravity ×1 (DESIGN §2).
+        accelerations and gravity ×1 (conventions §2).
 
         Args:
             lam: length scale factor λ (> 0).
@@ -324,7 +324,7 @@ _MATERIAL_NUMBERS: dict[str, tuple[str, str, float, float, bool]] = {
 
 @dataclass(frozen=True)
 class MaterialConfig:
-    """Mechanical properties of the dug material (SI, radians inside; DESIGN §2-3).
+    """Mechanical properties of the dug material (SI, radians inside; conventions §2-3).
 
     Attributes:
         name: identifier.
@@ -335,7 +335,7 @@ class MaterialConfig:
         cutting_angle: β, rake angle of the dipper teeth to the horizontal (rad), in (0, π).
         description: free text.
 
-    β + δ + φ < π is required, else no trial wedge is admissible (DESIGN §3).
+    β + δ + φ < π is required, else no trial wedge is admissible (conventions §3).
     """
 
     name: str
@@ -389,7 +389,7 @@ class MaterialConfig:
     def froude_scaled(self, lam: float, name: str | None = None) -> MaterialConfig:
         """The material that keeps Froude similarity at length scale λ: cohesion ×λ.
 
-        Density and angles are unchanged (DESIGN §3).
+        Density and angles are unchanged (conventions §3).
         """
         lam = _check_lambda(lam)
         return replace(

@@ -2,7 +2,7 @@
 
 The paper's "central finite difference filter-based numerical differentiator" (Section 3): time
 derivatives of sampled series, used for dT/dt in the energy loss and for the joint velocities
-and accelerations of datasets that lack them (DESIGN §4).
+and accelerations of datasets that lack them (conventions §4).
 
 Every stencil is a local polynomial fit evaluated at the sample (a Savitzky–Golay row):
 a polynomial of degree p fitted by least squares to a window of samples x_{s}, …, x_{s+W−1}

@@ -1,6 +1,6 @@
-"""Rigid-body dynamics of the 2-DOF shovel front end with a growing load (DESIGN §2, Eq. 17).
+"""Rigid-body dynamics of the 2-DOF shovel front end with a growing load (conventions §2, Eq. 17).
 
-Model (DESIGN §2): the handle is a uniform rod of mass m_b (kg) and length L_b (m) spanning
+Model (conventions §2): the handle is a uniform rod of mass m_b (kg) and length L_b (m) spanning
 [r − L_b, r] along u(ψ); the dipper with its load is a uniform rod of mass m_d = m_0 + m_t (kg)
 and length L_d (m) spanning [r, r + L_d]. Gravity (0, −g), g in m/s². Joint vector
 q = [ψ (rad), r (m)], q̇ = [ψ̇ (rad/s), ṙ (m/s)], q̈ = [ψ̈ (rad/s²), r̈ (m/s²)].
@@ -10,7 +10,7 @@ q = [ψ (rad), r (m)], q̇ = [ψ̇ (rad/s), ṙ (m/s)], q̈ = [ψ̈ (rad/s²), r
     I_O′ = ∂I_O/∂r = 2 (m_b + m_d) r − (m_b L_b − m_d L_d)  (erratum 4 fixed)     (kg·m)
     V = −g cos ψ [m_b (r − L_b/2) + m_d (r + L_d/2)]                               (J)
 
-Lagrange with a growing load (material joins the dipper at rest), DESIGN §2:
+Lagrange with a growing load (material joins the dipper at rest), conventions §2:
 
     Q = d/dt(∂T/∂q̇) − ∂T/∂q + ∂V/∂q = M q̈ + c(q, q̇) + g(q) + ṁ_d (∂M/∂m_d) q̇
 
@@ -19,7 +19,7 @@ the handle axis is ṙ² + s² ψ̇²), c = [I_O′ ṙ ψ̇, −½ I_O′ ψ̇�
 [g sin ψ (m_b (r − L_b/2) + m_d (r + L_d/2)), −(m_b + m_d) g cos ψ] and
 ∂M/∂m_d = diag(r² + L_d r + L_d²/3, 1). Q is [Q_ψ (N·m), Q_r (N)].
 
-External forces (DESIGN §2, erratum 5): hoist tension F_r along the rope e at the bail point
+External forces (conventions §2, erratum 5): hoist tension F_r along the rope e at the bail point
 (s = r, ∂s/∂r = 1); crowd F_h along +u through O (Q = [0, F_h]); resistance
 F_res = −F_t v̂ + F_n n̂ at the tip (s = r + L_d, ∂s/∂r = 1).
 
@@ -81,7 +81,7 @@ class SingularConfigurationError(ValueError):
 
 @dataclass(frozen=True)
 class ShovelMasses:
-    """Inertial parameters of the two bodies (DESIGN §2).
+    """Inertial parameters of the two bodies (conventions §2).
 
     Attributes:
         handle_mass: m_b (kg).
@@ -122,7 +122,7 @@ def _split(q: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def inertia_about_o(r: Tensor, m_b: Scalar, L_b: Scalar, m_d: Scalar, L_d: Scalar) -> Tensor:
-    """Moment of inertia about O (DESIGN §2).
+    """Moment of inertia about O (conventions §2).
 
     I_O = m_b (r² − L_b r + L_b²/3) + m_d (r² + L_d r + L_d²/3)
 
@@ -142,7 +142,7 @@ def inertia_derivative(r: Tensor, m_b: Scalar, L_b: Scalar, m_d: Scalar, L_d: Sc
 
 
 def mass_matrix(r: Tensor, m_b: Scalar, L_b: Scalar, m_d: Scalar, L_d: Scalar) -> Tensor:
-    """Mass matrix M(q) = diag(I_O(r), m_b + m_d) (DESIGN §2).
+    """Mass matrix M(q) = diag(I_O(r), m_b + m_d) (conventions §2).
 
     Args:
         r: handle extension (m), ``(...)``; masses in kg, lengths in m.
@@ -164,7 +164,7 @@ def mass_matrix_load_derivative(r: Tensor, L_d: Scalar) -> Tensor:
 
 
 def coriolis(q: Tensor, qd: Tensor, masses: ShovelMasses) -> Tensor:
-    """Coriolis and centripetal term c(q, q̇) = [I_O′ ṙ ψ̇, −½ I_O′ ψ̇²] (DESIGN §2, Eq. 17).
+    """Coriolis and centripetal term c(q, q̇) = [I_O′ ṙ ψ̇, −½ I_O′ ψ̇²] (conventions §2, Eq. 17).
 
     Equals Ṁ q̇ − ½ ∂(q̇ᵀ M q̇)/∂q at constant load.
 
@@ -182,7 +182,7 @@ def coriolis(q: Tensor, qd: Tensor, masses: ShovelMasses) -> Tensor:
 
 
 def gravity_torque(q: Tensor, masses: ShovelMasses) -> Tensor:
-    """Gravity term g(q) = ∂V/∂q (DESIGN §2).
+    """Gravity term g(q) = ∂V/∂q (conventions §2).
 
     g = [g sin ψ (m_b (r − L_b/2) + m_d (r + L_d/2)), −(m_b + m_d) g cos ψ].
 
@@ -203,7 +203,7 @@ def gravity_torque(q: Tensor, masses: ShovelMasses) -> Tensor:
 
 
 def kinetic_energy(q: Tensor, qd: Tensor, masses: ShovelMasses) -> Tensor:
-    """T = ½ [(m_b + m_d) ṙ² + I_O(r) ψ̇²] (J) (DESIGN §2); ``(...)``."""
+    """T = ½ [(m_b + m_d) ṙ² + I_O(r) ψ̇²] (J) (conventions §2); ``(...)``."""
     _, r = _split(q)
     psi_dot, r_dot = _split(qd)
     m = masses
@@ -212,7 +212,8 @@ def kinetic_energy(q: Tensor, qd: Tensor, masses: ShovelMasses) -> Tensor:
 
 
 def potential_energy(q: Tensor, masses: ShovelMasses) -> Tensor:
-    """V = −g cos ψ [m_b (r − L_b/2) + m_d (r + L_d/2)] (J), zero at the height of O (DESIGN §2)."""
+    """V = −g cos ψ [m_b (r − L_b/2) + m_d (r + L_d/2)] (J), zero at the height of O
+    (conventions §2)."""
     psi, r = _split(q)
     m = masses
     moment = m.handle_mass * (r - m.handle_length / 2.0) + m.dipper_mass * (
@@ -242,7 +243,7 @@ def load_gain_force(q: Tensor, qd: Tensor, masses: ShovelMasses, m_d_dot: Scalar
 def inverse_dynamics(
     q: Tensor, qd: Tensor, qdd: Tensor, masses: ShovelMasses, m_d_dot: Scalar | None = None
 ) -> Tensor:
-    """Generalised force required by a motion (DESIGN §2, Eq. 17 with errata 4-5).
+    """Generalised force required by a motion (conventions §2, Eq. 17 with errata 4-5).
 
     Q = M(q) q̈ + c(q, q̇) + g(q) + ṁ_d (∂M/∂m_d) q̇, i.e. d/dt(∂T/∂q̇) − ∂T/∂q + ∂V/∂q with the
     total derivative including the load growth ṁ_d (material joins the dipper at rest).
@@ -275,7 +276,8 @@ def resistance_generalized_force(
     dipper_length: Scalar,
     eps: float = VELOCITY_EPS,
 ) -> Tensor:
-    """Generalised force of the digging resistance F_res = −F_t v̂ + F_n n̂ at the tip (DESIGN §2).
+    """Generalised force of the digging resistance F_res = −F_t v̂ + F_n n̂ at the tip
+    (conventions §2).
 
     v̂ is the unit tip velocity, n̂ = v̂ rotated +90°
     (:func:`~hpinn.physics.kinematics.velocity_frame`); the point of action is the tip,
@@ -303,7 +305,7 @@ def resistance_generalized_force(
 def motor_generalized_force(
     q: Tensor, hoist: Tensor, crowd: Tensor, sheave: tuple[Scalar, Scalar]
 ) -> Tensor:
-    """Generalised force of the hoist and crowd motors (DESIGN §2).
+    """Generalised force of the hoist and crowd motors (conventions §2).
 
     Hoist tension F_r acts along e = (S − P_b)/|S − P_b| at the bail point (s = r, ∂s/∂r = 1);
     crowd F_h acts along +u through O (s = 0, ∂s/∂r = 1):
@@ -383,7 +385,7 @@ def motor_forces_from_motion(
     *,
     eps: float = VELOCITY_EPS,
 ) -> MotorForces:
-    """Hoist and crowd forces that produce a motion against a resistance (Eq. 17, DESIGN §2).
+    """Hoist and crowd forces that produce a motion against a resistance (Eq. 17, conventions §2).
 
     Q_M = inverse_dynamics(q, q̇, q̈) − Q_res(F_t, F_n), then the 2×2 solve of
     :func:`motor_forces_from_generalized`.

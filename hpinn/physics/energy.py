@@ -1,4 +1,4 @@
-"""Power balance with a growing load (DESIGN §2; paper Eq. 12 corrected, erratum 7).
+"""Power balance with a growing load (conventions §2; paper Eq. 12 corrected, erratum 7).
 
 With E = T + V (J), Q the total external generalised force (motors plus resistance; N·m, N),
 q̇ = [ψ̇ (rad/s), ṙ (m/s)] and m_d = m_0 + m_t the dipper mass growing at ṁ_t (kg/s) by material
@@ -48,12 +48,12 @@ class PowerBalance(NamedTuple):
 
 
 def mechanical_energy(q: Tensor, qd: Tensor, masses: ShovelMasses) -> Tensor:
-    """E = T + V (J), ``(...)``, of DESIGN §2 (see :mod:`hpinn.physics.dynamics`)."""
+    """E = T + V (J), ``(...)``, of conventions §2 (see :mod:`hpinn.physics.dynamics`)."""
     return kinetic_energy(q, qd, masses) + potential_energy(q, masses)
 
 
 def load_gain_power(q: Tensor, qd: Tensor, masses: ShovelMasses, m_d_dot: Scalar) -> Tensor:
-    """The growing load's power terms −½ ṁ_t q̇ᵀ(∂M/∂m_d)q̇ + ṁ_t ∂V/∂m_d (W) (DESIGN §2).
+    """The growing load's power terms −½ ṁ_t q̇ᵀ(∂M/∂m_d)q̇ + ṁ_t ∂V/∂m_d (W) (conventions §2).
 
     = ṁ_t [−½ ((r² + L_d r + L_d²/3) ψ̇² + ṙ²) − g cos ψ (r + L_d/2)].
 
@@ -85,7 +85,7 @@ def power_balance(
     smooth_window: int | None = None,
     mask: Tensor | None = None,
 ) -> PowerBalance:
-    """Residual of dE/dt = Q·q̇ − ½ ṁ_t q̇ᵀ(∂M/∂m_d)q̇ + ṁ_t ∂V/∂m_d on time series (DESIGN §2).
+    """Residual of dE/dt = Q·q̇ − ½ ṁ_t q̇ᵀ(∂M/∂m_d)q̇ + ṁ_t ∂V/∂m_d on time series (conventions §2).
 
     Args:
         q: ``(..., T, 2)`` [ψ (rad), r (m)]; time along dim −2.

@@ -1,7 +1,7 @@
 """Kinematically consistent estimate of a joint's motion from noisy q, q̇ and q̈ samples.
 
 A shovel's joint position, velocity and acceleration channels are measured (or logged)
-separately and each carries its own per-sample noise (DESIGN §4: x·(1 + ε), independently per
+separately and each carries its own per-sample noise (conventions §4: x·(1 + ε), independently per
 sample and channel). Physics terms evaluated on the raw samples — gravity torque, inertia,
 Coriolis, the McKyes speed — pass that noise straight into predicted forces. The three
 channels are redundant: the velocity is the time derivative of the position. This module

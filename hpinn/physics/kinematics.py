@@ -1,4 +1,4 @@
-"""Planar kinematics of the cable-shovel front end (DESIGN §2).
+"""Planar kinematics of the cable-shovel front end (conventions §2).
 
 Frame: origin at the crowd-gear axis O, x horizontal toward the bank, y up (m).
 Joint coordinates q = [ψ, r]: ψ (rad) the angle from the downward vertical to the handle axis,
@@ -62,7 +62,7 @@ class VelocityFrame(NamedTuple):
 
 
 def handle_direction(psi: Tensor) -> Tensor:
-    """Unit vector along the handle, u(ψ) = (sin ψ, −cos ψ) (DESIGN §2).
+    """Unit vector along the handle, u(ψ) = (sin ψ, −cos ψ) (conventions §2).
 
     Args:
         psi: ψ (rad), ``(...)``.
@@ -74,7 +74,7 @@ def handle_direction(psi: Tensor) -> Tensor:
 
 
 def handle_normal(psi: Tensor) -> Tensor:
-    """Unit normal of the handle, n(ψ) = du/dψ = (cos ψ, sin ψ) (DESIGN §2).
+    """Unit normal of the handle, n(ψ) = du/dψ = (cos ψ, sin ψ) (conventions §2).
 
     Args:
         psi: ψ (rad), ``(...)``.
@@ -86,7 +86,7 @@ def handle_normal(psi: Tensor) -> Tensor:
 
 
 def bail_point(psi: Tensor, r: Tensor) -> Tensor:
-    """Bail point (handle/dipper joint) P_b = r u(ψ) (DESIGN §2).
+    """Bail point (handle/dipper joint) P_b = r u(ψ) (conventions §2).
 
     Args:
         psi: ψ (rad), ``(...)``.
@@ -99,7 +99,7 @@ def bail_point(psi: Tensor, r: Tensor) -> Tensor:
 
 
 def tip_position(psi: Tensor, r: Tensor, dipper_length: Scalar) -> Tensor:
-    """Position of the dipper teeth, p = (r + L_d) u(ψ) (DESIGN §2).
+    """Position of the dipper teeth, p = (r + L_d) u(ψ) (conventions §2).
 
     Args:
         psi: ψ (rad), ``(...)``.
@@ -162,7 +162,7 @@ def tip_jacobian(psi: Tensor, r: Tensor, dipper_length: Scalar) -> Tensor:
 def bail_jacobian(psi: Tensor, r: Tensor) -> Tensor:
     """Jacobian of the bail point P_b = r u, ∂P_b/∂q = [r n, u], ``(..., 2, 2)`` (columns ψ, r).
 
-    The hoist force's generalised force is its transpose times F_r e (DESIGN §2).
+    The hoist force's generalised force is its transpose times F_r e (conventions §2).
     """
     return point_jacobian(psi, r, 1.0)
 
@@ -171,7 +171,7 @@ def crowd_jacobian(psi: Tensor) -> Tensor:
     """Jacobian of the crowd force's point of action, [0, u], ``(..., 2, 2)`` (columns ψ, r).
 
     The crowd force acts along the handle on the material point at O (s = 0, ∂s/∂r = 1): it
-    has no lever on ψ, and its generalised force is [0, u·F] (DESIGN §2).
+    has no lever on ψ, and its generalised force is [0, u·F] (conventions §2).
     """
     return point_jacobian(psi, torch.zeros_like(psi), 1.0)
 
@@ -194,7 +194,7 @@ def tip_velocity(
 
 
 def velocity_frame(v: Tensor, eps: float = VELOCITY_EPS) -> VelocityFrame:
-    """Unit tip velocity and its normal (DESIGN §2).
+    """Unit tip velocity and its normal (conventions §2).
 
     v̂ = v / √(|v|² + ε²) (a smooth unit vector: exact to O(ε²/|v|²) while moving, → 0 at rest,
     differentiable everywhere), n̂ = v̂ rotated by +90° = (−v̂_y, v̂_x): it points away from the
@@ -220,7 +220,7 @@ def _sheave(sheave_x: Scalar, sheave_y: Scalar, like: Tensor) -> Tensor:
 
 
 def rope_direction(psi: Tensor, r: Tensor, sheave_x: Scalar, sheave_y: Scalar) -> Tensor:
-    """Unit direction of the hoist rope at the bail point, e = (S − P_b)/|S − P_b| (DESIGN §2).
+    """Unit direction of the hoist rope at the bail point, e = (S − P_b)/|S − P_b| (conventions §2).
 
     Args:
         psi: ψ (rad), ``(...)``.
@@ -256,7 +256,7 @@ def rope_angle(psi: Tensor, r: Tensor, sheave_x: Scalar, sheave_y: Scalar) -> Te
 
 
 def point_generalized_force(psi: Tensor, s: Tensor, ds_dr: Scalar, force: Tensor) -> Tensor:
-    """Generalised force of a point force F applied at p_s = s u(ψ) (DESIGN §2).
+    """Generalised force of a point force F applied at p_s = s u(ψ) (conventions §2).
 
     Virtual work δW = F·δp_s = F·(s n δψ + (∂s/∂r) u δr), hence
     Q = [s (n·F), (∂s/∂r)(u·F)] (Q_ψ in N·m, Q_r in N).

@@ -1,7 +1,7 @@
-"""Hoist-rope kinematics and the motor powers of a dig cycle (DESIGN §2).
+"""Hoist-rope kinematics and the motor powers of a dig cycle (conventions §2).
 
-Frame of DESIGN §2 (origin at the crowd-gear axis O, x toward the bank, y up, m). The hoist rope
-runs from the fixed boom-point sheave S to the bail point P_b = r u(ψ); its free length is
+Frame of conventions §2 (origin at the crowd-gear axis O, x toward the bank, y up, m). The hoist
+rope runs from the fixed boom-point sheave S to the bail point P_b = r u(ψ); its free length is
 
     ℓ = |S − P_b| = |S − r u(ψ)|                                   (m)
 
@@ -61,7 +61,7 @@ def _sheave_minus_bail(psi: Tensor, r: Tensor, sheave_x: Scalar, sheave_y: Scala
 
 
 def rope_length(psi: Tensor, r: Tensor, sheave_x: Scalar, sheave_y: Scalar) -> Tensor:
-    """Free hoist-rope length ℓ = |S − r u(ψ)| (m), sheave S to bail point (DESIGN §2).
+    """Free hoist-rope length ℓ = |S − r u(ψ)| (m), sheave S to bail point (conventions §2).
 
     Args:
         psi: ψ (rad), ``(...)``.

@@ -1,4 +1,5 @@
-"""Tangential digging resistance by the McKyes trial-wedge method (paper Eqs. 2-5, DESIGN §3, §6).
+"""Tangential digging resistance by the McKyes trial-wedge method (paper Eqs. 2-5, conventions
+§3, §6).
 
     F_t = F_c + F_v + F_s                                                            (Eq. 2)
     F_c = ω (γ g d² N_γ + c d N_c + γ v² d N_a)                                      (Eq. 3)
@@ -81,7 +82,7 @@ class MaterialParameters(Protocol):
 
 
 class McKyesFactors(NamedTuple):
-    """Dimensionless McKyes factors at failure angle ρ (DESIGN §3), each ``(...)``.
+    """Dimensionless McKyes factors at failure angle ρ (conventions §3), each ``(...)``.
 
     Attributes:
         n_gamma: N_γ (weight). n_c: N_c (cohesion). n_a: N_a (inertia, erratum 2).
@@ -156,7 +157,8 @@ _EDGE = 1e-6
 
 
 def admissible_failure_angle_max(material: MaterialConfig) -> float:
-    """ρ_max = min(π/2, π − β − δ − φ) (rad): admissible wedges have 0 < ρ < ρ_max (DESIGN §3)."""
+    """ρ_max = min(π/2, π − β − δ − φ) (rad): admissible wedges have 0 < ρ < ρ_max
+    (conventions §3)."""
     beta, delta, phi = (
         material.cutting_angle,
         material.external_friction,

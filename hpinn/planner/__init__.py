@@ -1,6 +1,6 @@
 """Trajectory planning against a scanned ore pile: surfaces, scoring, ranking, optimisation.
 
-* ``surface``: pile profiles and heightmaps in the digging plane, dig depth (DESIGN §1);
+* ``surface``: pile profiles and heightmaps in the digging plane, dig depth (conventions §1);
 * ``scoring``: depth, loads (one batched model call), energy, payload, drive-limit violations
   and the ranking of candidate trajectories;
 * ``optimize``: gradient descent through the differentiable model over smooth sixth-order

@@ -3,7 +3,7 @@
 * Pile: a CSV profile ``x,y`` (m; a header line is optional), or a heightmap as ``.npz`` with
   arrays ``heights`` (NX, NZ) and scalars ``x0``, ``z0``, ``dx``, ``dz`` (and optionally
   ``swing``, rad), or as ``.npy`` (the heights only; the grid is then given separately).
-* Candidates: a table in the dataset layout (DESIGN §4), Parquet or CSV, one row per sample:
+* Candidates: a table in the dataset layout (conventions §4), Parquet or CSV, one row per sample:
   ``cycle_id``, ``t`` (s, uniform within a cycle) and either joint columns ``psi``, ``r`` or
   tip columns ``tip_x``, ``tip_y``; each cycle is one candidate whose id is its cycle_id.
 """

@@ -4,7 +4,7 @@ For each candidate (joint space ψ, r, or tip space: teeth positions inverted wi
 :func:`hpinn.physics.kinematics.joints_from_tip`):
 
 1. tip position p = (r + L_d) u(ψ) (:func:`hpinn.physics.kinematics.tip_position`) and dig depth
-   d = max(0, y_s(x_tip) − y_tip) on the given surface (DESIGN §1);
+   d = max(0, y_s(x_tip) − y_tip) on the given surface (conventions §1);
 2. missing derivatives ψ̇, ṙ, ψ̈, r̈ by the library's central differences
    (:func:`hpinn.inference.complete_derivatives`, as the service and the dataset files);
 3. ONE batched forward pass of the model (:meth:`hpinn.inference.Predictor.predict`, the call

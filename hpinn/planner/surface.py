@@ -1,11 +1,11 @@
-"""Ore-pile surfaces in the digging plane and the dig depth below them (DESIGN §1, §2).
+"""Ore-pile surfaces in the digging plane and the dig depth below them (conventions §1, §2).
 
-Frame of DESIGN §2: origin at the crowd-gear axis O, x horizontal toward the bank, y up (m).
+Frame of conventions §2: origin at the crowd-gear axis O, x horizontal toward the bank, y up (m).
 A surface is anything with ``height_at(x) -> y_s(x)`` (the :class:`Surface` protocol; the
 simulator's ``hpinn.simulate.PileSurface`` of one cycle qualifies too). The dig depth of a tip
 at (x, y) is
 
-    d = max(0, y_s(x) − y)                                          (m, DESIGN §1)
+    d = max(0, y_s(x) − y)                                          (m, conventions §1)
 
 zero out of the pile (above the surface).
 
@@ -63,7 +63,8 @@ class Surface(Protocol):
 
 
 def dig_depth(surface: Surface, x: Tensor, y: Tensor) -> Tensor:
-    """Dig depth d = max(0, y_s(x) − y) (m) of tips at (x, y) (m) (DESIGN §1), shape of ``x``."""
+    """Dig depth d = max(0, y_s(x) − y) (m) of tips at (x, y) (m) (conventions §1), shape of
+    ``x``."""
     return torch.clamp(surface.height_at(x) - y, min=0.0)
 
 

@@ -21,7 +21,7 @@ a_χ = 0.5, κ = 0.5, k_τ = 4 (τ_χ = 2.3 s on the WK-55, 0.87 s on the protot
 Properties, each checked by tests/simulate:
 
 * zero out of the pile (F_t = 0 and d = 0 there);
-* F_n ≥ 0 in DESIGN §2's sign convention (n̂ = v̂ rotated +90°, pointing away from the bank while
+* F_n ≥ 0 in conventions §2's sign convention (n̂ = v̂ rotated +90°, pointing away from the bank while
   the tip climbs): the compacted material under the dipper's lip pushes it out of the bank;
 * F_n / F_t starts near a_0 = 0.2 with an empty dipper and grows as the dipper fills and the
   material under it compacts (to ≈ 1 when full; 0.23–0.76, 5th–95th percentile, on the shipped

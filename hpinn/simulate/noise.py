@@ -1,4 +1,4 @@
-"""Measurement noise of the synthetic data (DESIGN.md §4, the paper's "±a %").
+"""Measurement noise of the synthetic data (conventions §4, the paper's "±a %").
 
 Each noisy channel value x becomes x (1 + ε) with ε ~ U(−a, a) drawn independently per sample
 and per channel. The noisy channels are the joint positions, velocities and accelerations and

@@ -1,6 +1,6 @@
 """Dig scenes: the floor, the ore pile and the dig path's end points, scaled to the shovel.
 
-Frame of DESIGN §2: origin at the crowd-gear axis O, x toward the bank, y up (m).
+Frame of conventions §2: origin at the crowd-gear axis O, x toward the bank, y up (m).
 
 Every length of a `SceneConfig` is a fraction of the shovel's *reach* R = L_b + L_d (handle
 plus dipper length, m), and every speed a fraction of the mean tip speed of the cycle, so the
@@ -20,11 +20,11 @@ Froude-consistency of the whole simulator rests on this). A scene, per cycle:
 * **end point** C on the surface just beyond the crest: x_C = x_B + H / tan α + u_C R,
   y_C = y_s(x_C), so the dipper leaves the pile at C (depth 0 at the end of the cycle).
 
-The dig depth is d = max(0, y_s(x_tip) − y_tip) (DESIGN §1): zero out of the pile, including
+The dig depth is d = max(0, y_s(x_tip) − y_tip) (conventions §1): zero out of the pile, including
 above the floor in front of the toe.
 
 The default ranges put the WK-55 (R = 17.08 m) floor 11.6 m below O and the toe 4.8–6.1 m in
-front of it, so the handle starts at r ≈ 9.3–9.9 m (the published 9.5–10 m, DESIGN §2); the
+front of it, so the handle starts at r ≈ 9.3–9.9 m (the published 9.5–10 m, conventions §2); the
 pile is 3.8–5.1 m high at 35–40° (blasted ore stands at its angle of repose, 35–40°), with
 undulations of at most 0.15 m amplitude over 1.7–5.1 m wavelengths (the scale of blasted
 fragments and of the previous cut's scallops). Toe distance and pile height were lowered from

@@ -15,7 +15,7 @@ For each cycle (vectorised over a block of cycles, torch float64):
    (`physics.dynamics.motor_forces_from_motion`);
 8. the feasibility check (`hpinn.simulate.feasibility`): a draw that leaves the workspace,
    slackens the rope or exceeds a drive limit of the shovel is rejected and resampled;
-9. noise (DESIGN §4) on positions, velocities, accelerations and motor forces.
+9. noise (conventions §4) on positions, velocities, accelerations and motor forces.
 
 With ``SimulationConfig.field`` (the ``field`` scenario, `hpinn.simulate.field`), steps 4, 5
 and 7 gain what the classical method does not model: material varying along the face and
@@ -88,7 +88,7 @@ class SimulationConfig:
         duration: T, duration of a cycle (s); the paper's 12 s by default. A whole multiple
             of ``dt``.
         dt: sampling interval Δt (s); the paper's 0.1 s.
-        noise: noise amplitude a as a fraction in [0, 1) (0.10 = ±10 %, DESIGN §4).
+        noise: noise amplitude a as a fraction in [0, 1) (0.10 = ±10 %, conventions §4).
         seed: seed of every random draw.
         test_fraction: share of cycles in the recorded test split (paper: 200 of 1000).
         scene: ranges of the random scenes and paths.

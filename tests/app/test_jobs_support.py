@@ -1,7 +1,7 @@
 """Helpers shared by the dataset, job, restart and worker tests (no tests in here).
 
 * :func:`dataset_table` / :func:`write_test_dataset`: a small, valid long-form dataset
-  (DESIGN §4) with motor forces, written with hpinn.data so that it round-trips.
+  (conventions §4) with motor forces, written with hpinn.data so that it round-trips.
 * :func:`fresh_database`: a migrated, empty database on SQLite (a temp file) or PostgreSQL (a
   uniquely named database created on the server of ``HPINN_TEST_POSTGRES_URL`` and dropped
   afterwards), for tests of the service functions below the HTTP layer.

@@ -1,4 +1,4 @@
-"""Metrics exactly as DESIGN §5: mean per-cycle R², pooled MAE/RMSE, masks respected."""
+"""Metrics exactly as conventions §5: mean per-cycle R², pooled MAE/RMSE, masks respected."""
 
 from __future__ import annotations
 

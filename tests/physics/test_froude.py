@@ -1,4 +1,4 @@
-"""Froude similarity: lengths ×λ, speeds ×√λ, cohesion ×λ => every force ×λ³ (DESIGN §3)."""
+"""Froude similarity: lengths ×λ, speeds ×√λ, cohesion ×λ => every force ×λ³ (conventions §3)."""
 
 from __future__ import annotations
 

@@ -25,7 +25,7 @@ def _motion(batch: int, steps: int, dt: float, seed: int = 0) -> tuple[torch.Ten
 
 
 def _noisy(x: torch.Tensor, a: float, g: torch.Generator) -> torch.Tensor:
-    """DESIGN §4 noise: x·(1 + ε), ε ~ U(−a, a) per sample."""
+    """conventions §4 noise: x·(1 + ε), ε ~ U(−a, a) per sample."""
     return x * (1 + a * (2 * torch.rand(x.shape, generator=g, dtype=F64) - 1))
 
 
