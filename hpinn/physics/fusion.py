@@ -33,12 +33,13 @@ from __future__ import annotations
 from functools import lru_cache
 from typing import NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from hpinn.physics.differentiate import differentiate, smooth
 
-__all__ = ["FusedMotion", "fuse_motion", "noise_variance", "savgol_gain"]
+__all__ = ["FusedMotion", "FusionError", "fuse_motion", "noise_variance", "savgol_gain"]
 
 
 class FusedMotion(NamedTuple):
@@ -88,10 +89,6 @@ def _variance(x: Tensor, smoothed: Tensor, window: int, mask: Tensor | None) -> 
 #: make the identity term vanish against DₖᵀDₖ (singular on constants), and the normal
 #: equations with it; at 1e12 they stay well-posed in float64 and x̂ is still D-consistent.
 MAX_RATIO = 1e12
-
-#: Systems × T³ up to which the dense LAPACK solve beats the O(T p²) banded loop (whose cost
-#: is Python overhead per time step): a few windows are solved densely, batches by the loop.
-DENSE_WORK = 2e7
 
 #: Half-bandwidth of the normal equations: D₂'s end rows span 4 samples, so D₂ᵀD₂ couples
 #: samples up to 3 apart (D₁ᵀD₁: 2).
@@ -145,39 +142,63 @@ def _build_operator(steps: int, order: int) -> _Operator:
     return _Operator(coeffs=st.table[row].clone(), cols=cols)
 
 
+class FusionError(ValueError):
+    """The normal equations of one system are not numerically positive definite (or not
+    finite): inputs far outside any physical range (e.g. ψ̇ = 1e200). ``system`` is the row of
+    the ``(N, T)`` right-hand side, ``step`` the sample where the factorisation failed."""
+
+    def __init__(self, message: str, *, system: int, step: int) -> None:
+        super().__init__(message)
+        self.system = system
+        self.step = step
+
+
 def _banded_cholesky_solve(band: Tensor, rhs: Tensor) -> Tensor:
     """Solve A x = rhs for SPD banded A given by its lower bands ``(N, p + 1, T)``; rhs ``(N, T)``.
 
-    Banded Cholesky A = L Lᵀ (Golub & Van Loan, *Matrix Computations*, Alg. 4.3.5), then the
-    two triangular solves, O(T p²) per system, vectorised over N.
+    Banded Cholesky A = L Lᵀ and the two triangular solves (Golub & Van Loan, *Matrix
+    Computations*, Alg. 4.3.5 and 4.3.6) by LAPACK ``dpbtrf``/``dpbtrs``, O(N T p²). The N
+    systems are solved as ONE block-diagonal banded system of N·T unknowns: each system's last
+    k entries of band k are zero (they would couple it to the next), so the factor of the
+    stack is the stack of the factors, operation for operation, and nothing loops in Python.
+
+    Raises:
+        FusionError: a system is not finite or not positive definite (names the system and
+            the sample).
     """
-    _, width, steps = band.shape
-    p = width - 1
-    chol = torch.zeros_like(band)  # chol[:, k, j] = L[j + k, j]
-    for j in range(steps):
-        diag = band[:, 0, j].clone()
-        for k in range(1, min(p, j) + 1):
-            diag -= chol[:, k, j - k].square()
-        d = diag.sqrt()
-        chol[:, 0, j] = d
-        for i in range(1, min(p, steps - 1 - j) + 1):
-            val = band[:, i, j].clone()
-            for m in range(1, min(p - i, j) + 1):
-                val -= chol[:, i + m, j - m] * chol[:, m, j - m]
-            chol[:, i, j] = val / d
-    y = torch.zeros_like(rhs)
-    for j in range(steps):  # L y = rhs
-        acc = rhs[:, j].clone()
-        for k in range(1, min(p, j) + 1):
-            acc -= chol[:, k, j - k] * y[:, j - k]
-        y[:, j] = acc / chol[:, 0, j]
-    x = torch.zeros_like(rhs)
-    for j in range(steps - 1, -1, -1):  # Lᵀ x = y
-        acc = y[:, j].clone()
-        for k in range(1, min(p, steps - 1 - j) + 1):
-            acc -= chol[:, k, j] * x[:, j + k]
-        x[:, j] = acc / chol[:, 0, j]
-    return x
+    from scipy.linalg import lapack
+
+    n, width, steps = band.shape
+    ab = band.detach().double().cpu().numpy()
+    b = rhs.detach().double().cpu().numpy()
+    bad = ~(np.isfinite(ab).all(axis=(1, 2)) & np.isfinite(b).all(axis=1))
+    if bad.any():
+        system = int(np.flatnonzero(bad)[0])
+        step = int(np.flatnonzero(~np.isfinite(b[system]) | ~np.isfinite(ab[system]).all(0))[0])
+        raise FusionError(
+            f"motion fusion: the normal equations of system {system} are not finite at sample "
+            f"{step}",
+            system=system,
+            step=step,
+        )
+    stacked = np.ascontiguousarray(ab.transpose(1, 0, 2).reshape(width, n * steps))
+    for k in range(1, width):  # never couple one system to the next
+        stacked.reshape(width, n, steps)[k, :, steps - k :] = 0.0
+    chol, info = lapack.dpbtrf(stacked, lower=1)
+    if info != 0:
+        column = (info - 1) if info > 0 else 0
+        system, step = divmod(column, steps)
+        raise FusionError(
+            f"motion fusion: the normal equations of system {system} are not positive definite "
+            f"at sample {step} (LAPACK dpbtrf info {info})",
+            system=system,
+            step=step,
+        )
+    x, info = lapack.dpbtrs(chol, b.reshape(n * steps, 1), lower=1)
+    if info != 0:  # pragma: no cover - dpbtrs fails only on malformed arguments
+        raise ValueError(f"motion fusion: LAPACK dpbtrs failed (info {info})")
+    out = torch.from_numpy(np.ascontiguousarray(x.reshape(n, steps)))
+    return out.to(device=rhs.device, dtype=rhs.dtype)
 
 
 @lru_cache(maxsize=64)
@@ -199,20 +220,7 @@ def _solve(x: Tensor, v: Tensor, a: Tensor, ratios: tuple[Tensor, Tensor]) -> Te
     band = r1.unsqueeze(-1) * k1 + r2.unsqueeze(-1) * k2  # (N, p + 1, L)
     band[:, 0] += 1.0
     rhs = x + r1 * d1.transpose_apply(v) + r2 * d2.transpose_apply(a)
-    if x.shape[0] * steps**3 <= DENSE_WORK:
-        return _dense_solve(band, rhs)
     return _banded_cholesky_solve(band, rhs)
-
-
-def _dense_solve(band: Tensor, rhs: Tensor) -> Tensor:
-    """The banded system solved densely (LAPACK Cholesky): faster for a few short sequences."""
-    steps = band.shape[-1]
-    system = torch.diag_embed(band[:, 0])
-    for k in range(1, band.shape[1]):
-        off = torch.diag_embed(band[:, k, : steps - k], offset=-k)
-        system = system + off + off.transpose(-1, -2)
-    chol = torch.linalg.cholesky(system)
-    return torch.cholesky_solve(rhs.unsqueeze(-1), chol).squeeze(-1)
 
 
 def fuse_motion(
@@ -241,6 +249,9 @@ def fuse_motion(
 
     Raises:
         ValueError: a window the smoother rejects or a sequence shorter than the window.
+        FusionError: (a ValueError) the normal equations of a sequence are not finite or not
+            positive definite: ``system`` is the index of that sequence in the batch, ``step``
+            the sample, and the message carries ``at index (b, t)``.
     """
     b, steps, channels = position.shape
     dtype = position.dtype
@@ -273,7 +284,18 @@ def fuse_motion(
             (v0 / (v1 * step.square())).clamp(max=MAX_RATIO),
             (v0 / (v2 * step.pow(4))).clamp(max=MAX_RATIO),
         )
-        fused = _solve(x, v, a, ratios)  # (n·C, L)
+        try:
+            fused = _solve(x, v, a, ratios)  # (n·C, L)
+        except FusionError as exc:
+            window, channel = divmod(exc.system, channels)
+            index = int(rows[window])
+            raise FusionError(
+                f"motion fusion failed for window {index}, channel {channel} at index "
+                f"({index}, {exc.step}): {exc}; the motion lies far outside any physical range "
+                "(check units and magnitudes of the positions and their derivatives)",
+                system=index,
+                step=exc.step,
+            ) from exc
         shape = (rows.numel(), channels, length)
         fused_rows = fused.view(shape).permute(0, 2, 1)  # (n, L, C)
         pos_out[rows, :length] = fused_rows

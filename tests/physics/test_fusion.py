@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 
+from hpinn.physics import fusion
 from hpinn.physics.differentiate import smooth
 from hpinn.physics.fusion import _banded_cholesky_solve, fuse_motion, noise_variance, savgol_gain
 
@@ -106,12 +107,55 @@ def test_long_sequences_are_linear_in_time_and_sampling_rate_free() -> None:
     assert float((fused.position - x).square().mean()) < 0.1 * float((xn - x).square().mean())
 
 
-def test_dense_and_banded_solves_agree() -> None:
-    x, v, a = _motion(30, 121, 0.1, seed=9)
+def _dense(band: torch.Tensor) -> torch.Tensor:
+    """The symmetric matrices ``(N, T, T)`` of lower bands ``(N, p + 1, T)``."""
+    steps = band.shape[-1]
+    dense = torch.diag_embed(band[:, 0])
+    for k in range(1, band.shape[1]):
+        off = torch.diag_embed(band[:, k, : steps - k], offset=-k)
+        dense = dense + off + off.transpose(-1, -2)
+    return dense
+
+
+def test_fusion_equals_the_dense_solve_of_its_normal_equations() -> None:
+    """The banded LAPACK solve of many systems at once equals a dense solve of each system."""
+    x, v, a = _motion(7, 150, 0.1, seed=9)
     g = torch.Generator().manual_seed(10)
     xn, vn, an = (_noisy(s, 0.1, g) for s in (x, v, a))
-    dt = torch.full((30,), 0.1, dtype=F64)
-    batch = fuse_motion(xn, vn, an, dt, window=21)  # 60 systems of 121: the banded loop
-    alone = fuse_motion(xn[:1], vn[:1], an[:1], dt[:1], window=21)  # 2 systems: dense
-    torch.testing.assert_close(batch.position[:1], alone.position, rtol=1e-8, atol=1e-9)
-    torch.testing.assert_close(batch.velocity[:1], alone.velocity, rtol=1e-8, atol=1e-10)
+    h = 0.1
+    ratios = (torch.rand(14, generator=g, dtype=F64) * 10, torch.rand(14, generator=g, dtype=F64))
+    flat = [t.permute(0, 2, 1).reshape(-1, 150) for t in (xn, vn * h, an * h * h)]
+    got = fusion._solve(flat[0], flat[1], flat[2], ratios)
+    k1, k2 = fusion._gram_bands(150)
+    band = ratios[0].view(-1, 1, 1) * k1 + ratios[1].view(-1, 1, 1) * k2
+    band[:, 0] += 1.0
+    d1, d2 = fusion._operator(150, 1), fusion._operator(150, 2)
+    rhs = flat[0] + ratios[0][:, None] * d1.transpose_apply(flat[1])
+    rhs = rhs + ratios[1][:, None] * d2.transpose_apply(flat[2])
+    expected = torch.linalg.solve(_dense(band), rhs.unsqueeze(-1)).squeeze(-1)
+    torch.testing.assert_close(got, expected, rtol=1e-10, atol=1e-12)
+    # and the stacked solve equals each system solved on its own
+    one = fusion._solve(flat[0][3:4], flat[1][3:4], flat[2][3:4], (ratios[0][3:4], ratios[1][3:4]))
+    torch.testing.assert_close(got[3:4], one, rtol=1e-12, atol=0)
+
+
+def test_a_system_that_is_not_positive_definite_names_its_row() -> None:
+    band = torch.zeros(3, 4, 30, dtype=F64)
+    band[:, 0] = 2.0
+    band[:, 1, :29] = -0.5
+    band[2, 0, 17] = -1.0  # row 2 loses definiteness at sample 17
+    with pytest.raises(fusion.FusionError) as err:
+        _banded_cholesky_solve(band, torch.ones(3, 30, dtype=F64))
+    assert (err.value.system, err.value.step) == (2, 17)
+
+
+def test_overflowing_motion_is_a_value_error_naming_the_window() -> None:
+    x, v, a = _motion(3, 120, 0.1, seed=11)
+    x, v = x.clone(), v.clone()
+    # r = ṙ = 1e300: both variances overflow, their ratio and the normal equations are NaN
+    x[1, 50, 1] = v[1, 50, 1] = 1e300
+    with pytest.raises(fusion.FusionError, match=r"at index \(1, \d+\)") as err:
+        fuse_motion(x, v, a, torch.full((3,), 0.1, dtype=F64), window=21)
+    assert err.value.system == 1
+    fine = fuse_motion(x[[0, 2]], v[[0, 2]], a[[0, 2]], torch.full((2,), 0.1, dtype=F64), window=21)
+    assert bool(torch.isfinite(fine.position).all())
