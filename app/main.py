@@ -35,6 +35,7 @@ from app.core.metrics import MetricsMiddleware, make_metrics
 from app.core.migrate import upgrade
 from app.core.settings import Settings
 from app.core.state import AppState
+from app.execution import ExecutionConfig, Executor
 from app.keys.service import count_keys, create_key
 from app.registry import service as registry
 from app.registry.models import AliasEvent, ModelAlias, ModelVersion
@@ -220,6 +221,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     finally:
         if state.job_runtime is not None:
             state.job_runtime.stop()
+        state.executor.close()
         state.engine.dispose()
 
 
@@ -240,6 +242,13 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
 
     engine = make_engine(settings.database_url)
     metrics = make_metrics()
+    execution = ExecutionConfig(
+        batch_max_windows=settings.batch_max_windows,
+        batch_max_samples=settings.batch_max_samples,
+        batch_max_wait_s=settings.batch_max_wait_ms / 1e3,
+        queue_max_samples=settings.queue_max_samples,
+        deadline_s=settings.prediction_deadline_s,
+    )
     state = AppState(
         settings=settings,
         engine=engine,
@@ -248,6 +257,7 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
         model_cache=model_cache
         if model_cache is not None  # an empty cache is falsy (len 0): test for None
         else ModelCache(capacity=settings.model_cache_size, threads=settings.torch_threads),
+        executor=Executor(execution, metrics),
     )
     app = FastAPI(
         title="hpinn",

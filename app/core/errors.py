@@ -9,13 +9,18 @@ Exception tree (raise these from service functions; routers never build error re
     ├── PayloadTooLarge          413
     ├── Unauthorized             401  (adds ``WWW-Authenticate: Bearer``)
     ├── Forbidden                403
+    ├── Overloaded               429  the work queue is full (adds ``Retry-After``)
     └── ServiceUnavailable       503
+        └── DeadlineExceeded     503  a prediction missed its deadline (adds ``Retry-After``)
 
 Every problem document has ``type, title, status, detail, instance`` and ``errors``, a list of
 ``{field, message}`` (empty when no single field is at fault). Request validation errors of
 FastAPI/pydantic become 422 problems whose ``field`` is the dotted path into the body, e.g.
 ``windows[2].psi[5]``; unmatched routes and wrong methods become 404/405 problems; anything
 else becomes a 500 problem without internals (the traceback is logged).
+
+Under ``/v2`` (the Open Inference Protocol) the same errors keep their status but the body is
+the protocol's ``{"error": "<detail>"}`` (``application/json``), and invalid input is 400.
 """
 
 from __future__ import annotations
@@ -33,10 +38,12 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 __all__ = [
     "PROBLEM_JSON",
     "Conflict",
+    "DeadlineExceeded",
     "FieldError",
     "Forbidden",
     "InvalidInput",
     "NotFound",
+    "Overloaded",
     "PayloadTooLarge",
     "ServiceError",
     "ServiceUnavailable",
@@ -119,6 +126,28 @@ class ServiceUnavailable(ServiceError):  # noqa: N818 (names fixed by the servic
     slug = "unavailable"
 
 
+class Overloaded(ServiceError):  # noqa: N818 (names fixed by the service contract)
+    """Load shedding: the model's work queue is full; retry after ``retry_after`` seconds."""
+
+    status = 429
+    title = "Too many requests"
+    slug = "overloaded"
+
+    def __init__(self, detail: str, *, retry_after: int) -> None:
+        super().__init__(detail)
+        self.retry_after = retry_after
+
+
+class DeadlineExceeded(ServiceUnavailable):
+    """The prediction was not done within its deadline (nothing is stored)."""
+
+    slug = "deadline-exceeded"
+
+    def __init__(self, detail: str, *, retry_after: int) -> None:
+        super().__init__(detail)
+        self.retry_after = retry_after
+
+
 def problem_response(
     *,
     status: int,
@@ -171,9 +200,23 @@ _HTTP_TITLES = {
 }
 
 
+def _is_v2(request: Request) -> bool:
+    """Open Inference Protocol routes answer ``{"error": ...}`` instead of problem+json."""
+    return request.url.path == "/v2" or request.url.path.startswith("/v2/")
+
+
+def _v2_response(status: int, detail: str, headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse({"error": detail}, status_code=status, headers=headers)
+
+
 async def _service_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, ServiceError)
     headers = {"WWW-Authenticate": "Bearer"} if isinstance(exc, Unauthorized) else None
+    retry_after = getattr(exc, "retry_after", None)
+    if retry_after is not None:
+        headers = {**(headers or {}), "Retry-After": str(int(retry_after))}
+    if _is_v2(request):  # the protocol's "bad request" is 400
+        return _v2_response(400 if exc.status == 422 else exc.status, exc.detail, headers)
     return problem_response(
         status=exc.status,
         title=exc.title,
@@ -192,6 +235,8 @@ async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
         for err in exc.errors()
     ]
     detail = "; ".join(f"{e.field}: {e.message}" for e in errors[:5]) or "invalid request"
+    if _is_v2(request):
+        return _v2_response(400, detail)
     return problem_response(
         status=422,
         title="Invalid input",
@@ -206,6 +251,8 @@ async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     title, slug = _HTTP_TITLES.get(exc.status_code, ("HTTP error", f"http-{exc.status_code}"))
     detail = exc.detail if isinstance(exc.detail, str) else title
+    if _is_v2(request):
+        return _v2_response(exc.status_code, detail, dict(exc.headers) if exc.headers else None)
     return problem_response(
         status=exc.status_code,
         title=title,
@@ -218,6 +265,8 @@ async def _http_error(request: Request, exc: Exception) -> JSONResponse:
 
 async def _unhandled_error(request: Request, exc: Exception) -> JSONResponse:
     _log.error("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
+    if _is_v2(request):
+        return _v2_response(500, "the server failed to handle the request; the error is logged")
     return problem_response(
         status=500,
         title="Internal error",

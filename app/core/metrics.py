@@ -9,6 +9,12 @@ default), so several apps in one test process do not collide. Exposed at ``GET /
 * ``hpinn_predictions_total{model_name, model_version, endpoint}`` — prediction requests served.
 * ``hpinn_predicted_windows_total{model_name, model_version}`` — windows predicted.
 * ``hpinn_prediction_model_seconds{endpoint}`` — time in the model call alone.
+* ``hpinn_batch_windows`` — histogram of the windows per forward pass of the execution
+  queues (``app.execution``): concurrent requests merged into one pass show as sizes > 1.
+* ``hpinn_queue_wait_seconds`` — histogram of the time from a prediction's submission to the
+  execution queue to the start of its first forward pass.
+* ``hpinn_shed_requests_total{reason}`` — predictions refused by admission control
+  (``queue_full``: 429; ``deadline``: 503).
 * ``hpinn_jobs_total{status}`` — training-job status transitions observed by this process
   (:func:`observe_job_status`).
 * ``hpinn_training_jobs{status}`` — gauge: training jobs now in each status (queued, running,
@@ -26,6 +32,8 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 __all__ = ["Metrics", "MetricsMiddleware", "make_metrics", "observe_job_status", "render"]
 
+_BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
+_WAIT_BUCKETS = (0.0001, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 1.0, 5.0)
 _LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
 
 
@@ -39,6 +47,9 @@ class Metrics:
     predictions: Counter
     predicted_windows: Counter
     model_seconds: Histogram
+    batch_windows: Histogram
+    queue_wait: Histogram
+    shed_requests: Counter
     jobs: Counter
     jobs_by_status: Gauge
 
@@ -78,6 +89,24 @@ def make_metrics() -> Metrics:
             "Seconds spent in the model call of a prediction request.",
             ["endpoint"],
             buckets=_LATENCY_BUCKETS,
+            registry=registry,
+        ),
+        batch_windows=Histogram(
+            "hpinn_batch_windows",
+            "Windows per forward pass of the execution queues (merged requests and chunks).",
+            buckets=_BATCH_BUCKETS,
+            registry=registry,
+        ),
+        queue_wait=Histogram(
+            "hpinn_queue_wait_seconds",
+            "Seconds from a prediction's submission to the start of its first forward pass.",
+            buckets=_WAIT_BUCKETS,
+            registry=registry,
+        ),
+        shed_requests=Counter(
+            "hpinn_shed_requests",
+            "Predictions refused by admission control (queue_full: 429, deadline: 503).",
+            ["reason"],
             registry=registry,
         ),
         jobs=Counter(

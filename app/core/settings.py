@@ -79,6 +79,42 @@ class Settings(BaseSettings):
     max_batch_windows: int = Field(
         default=1024, ge=1, description="Most windows one POST /v1/predictions:batch accepts."
     )
+    max_request_samples: int = Field(
+        default=262144,
+        ge=3,
+        description="Most samples (all windows together) one prediction request may carry; "
+        "more get 422.",
+    )
+    batch_max_windows: int = Field(
+        default=256,
+        ge=1,
+        description="Most windows in one forward pass of the execution queue; concurrent "
+        "requests are merged up to it, bigger requests split into chunks of it.",
+    )
+    batch_max_samples: int = Field(
+        default=32768,
+        ge=3,
+        description="Most padded samples (windows x longest window) in one forward pass; a "
+        "request's chunks hold at most this many (a lone longer window is its own chunk).",
+    )
+    batch_max_wait_ms: float = Field(
+        default=2.0,
+        ge=0,
+        description="Longest a forward pass waits for more requests to merge; it waits only "
+        "while requests arrive faster than this.",
+    )
+    queue_max_samples: int = Field(
+        default=1048576,
+        ge=3,
+        description="Most samples queued per model version; a request beyond gets 429 with "
+        "Retry-After.",
+    )
+    prediction_deadline_s: float = Field(
+        default=30.0,
+        gt=0,
+        description="A prediction not done this long after the request started gets 503 with "
+        "Retry-After.",
+    )
     max_body_bytes: int = Field(
         default=32 * MiB,
         ge=1024,

@@ -12,6 +12,7 @@ from app.core.metrics import Metrics
 from app.core.settings import Settings
 
 if TYPE_CHECKING:
+    from app.execution import Executor
     from app.registry.runtime import ModelCache
 
 __all__ = ["AppState"]
@@ -26,6 +27,7 @@ class AppState:
     session_factory: sessionmaker[Session]
     metrics: Metrics
     model_cache: ModelCache
+    executor: Executor
     default_model_name: str | None = None
     job_runtime: Any | None = None
     ready: bool = False

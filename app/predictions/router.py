@@ -92,6 +92,7 @@ def predict_window(
         endpoint="single",
         api_key_id=key.key_id,
         started=started,
+        executor=state.executor,
     )
     rendered = _render(to_single_response(outcome))
     commit(session)
@@ -123,6 +124,7 @@ def predict_batch(
         endpoint="batch",
         api_key_id=key.key_id,
         started=started,
+        executor=state.executor,
     )
     rendered = _render(to_batch_response(outcome))
     commit(session)

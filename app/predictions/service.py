@@ -34,6 +34,7 @@ from sqlalchemy.orm import Session, aliased
 
 from app.core.errors import FieldError, InvalidInput, NotFound
 from app.core.settings import Settings
+from app.execution import Executor, check_request_size
 from app.predictions.models import PredictionRun, PredictionWindow
 from app.predictions.schemas import (
     ChannelResidual,
@@ -390,6 +391,7 @@ def predict(
     endpoint: str,
     api_key_id: int | None,
     started: float | None = None,
+    executor: Executor | None = None,
 ) -> PredictionOutcome:
     """Predict ``windows`` in one forward pass and add the run to ``session`` (flushed).
 
@@ -398,6 +400,8 @@ def predict(
             index for a batch: ``windows[3].depth[17]``).
         NotFound: unknown model, version or alias (``model.name``/``model.version``/
             ``model.alias``).
+        Overloaded: the version's execution queue is full (429; with ``executor``).
+        DeadlineExceeded: not predicted within the deadline (503; with ``executor``).
     """
     t0 = time.perf_counter() if started is None else started
     batch = endpoint == "batch"
@@ -433,7 +437,15 @@ def predict(
     )
     t_model = time.perf_counter()
     try:
-        predictions = loaded.predict(inputs, mat)
+        if executor is None:
+            predictions = loaded.predict(inputs, mat)
+        else:  # the version's execution queue: micro-batched, chunked, admission, deadline
+            check_request_size(
+                sum(p.arrays["psi"].shape[0] for p in prepared),
+                limit=settings.max_request_samples,
+                field_name="windows" if batch else "psi",
+            )
+            predictions = executor.run(loaded, inputs, mat, started=t0)
     except InputError as exc:
         where = f"windows[{exc.window}]." if batch else ""
         index = f"[{exc.index}]" if exc.index is not None else ""

@@ -1,0 +1,9 @@
+"""The one execution queue of the service's predictions (``/v1`` and ``/v2``).
+
+See :mod:`app.execution.queue`: a queue and a worker thread per loaded model version,
+adaptive micro-batching, chunking of big requests, admission control and deadlines.
+"""
+
+from app.execution.queue import ExecutionConfig, Executor, ModelQueue, check_request_size
+
+__all__ = ["ExecutionConfig", "Executor", "ModelQueue", "check_request_size"]

@@ -1,0 +1,518 @@
+"""One execution queue per loaded model version: micro-batching, chunking, admission, deadlines.
+
+Every prediction of the service (``POST /v1/predictions``, ``POST /v1/predictions:batch``,
+``POST /v2/models/.../infer``) validates its windows in the request's own thread, then hands
+them to :meth:`Executor.run`, which blocks that thread (never the event loop: the handlers are
+synchronous and run in the server's thread pool) until the model has predicted them:
+
+* **A queue and a worker thread per loaded version** (:class:`ModelQueue`). The worker is the
+  only caller of the version's ``Predictor.predict``; torch releases the GIL inside the
+  forward pass, so the request threads keep parsing, validating and storing meanwhile.
+* **Adaptive micro-batching.** The worker takes every queued piece of work that fits one
+  forward pass (at most ``batch_max_windows`` windows and ``batch_max_samples`` padded samples,
+  the same material override, lengths close enough that padding costs ≤ 25 %) and runs them
+  as ONE ``predict`` call. While a forward pass runs, new requests queue up and form the next
+  batch, so a loaded server batches without waiting. When the batch is not full the worker
+  waits for more only if requests arrive faster than ``batch_max_wait_ms`` apart (an
+  exponentially weighted mean of the gaps between arrivals and the latest gap both shorter,
+  and no silence of twice the mean gap since the latest arrival), and at most that long after
+  the first request of the batch arrived: a lone client, whose requests are further apart than
+  the wait (a request and its response take longer than the default 2 ms), never waits (the
+  hand-over to the worker costs tens of µs).
+* **Each request keeps its own result.** A batch's predictions are cut back into each
+  request's windows. When a merged batch fails (a window the model refuses, a numerical
+  failure), its halves are re-run apart, recursively, so only the guilty request gets the
+  error, with the window index of *its* body, and the others are still served together.
+* **Chunks, interleaved fairly.** A request is split into chunks of at most
+  ``batch_max_windows`` windows and ``batch_max_samples`` samples. The queue is a round robin
+  over requests: a batch takes at most one chunk from each request, and a request with chunks
+  left goes to the back. A 64 × 4096-sample batch therefore delays a single window by one
+  chunk, not by the whole batch.
+* **Admission control.** A request of more than ``max_request_samples`` samples in all is
+  refused with 422 (:func:`check_request_size`); one that would bring the queued samples of its
+  version above ``queue_max_samples`` is shed with 429 and ``Retry-After`` (the queued work
+  divided by the measured throughput); a request not done ``deadline_s`` after it started is
+  withdrawn (its chunks not yet run are dropped) and answered 503 with ``Retry-After``.
+
+Metrics (``/metrics``): ``hpinn_batch_windows`` (windows per forward pass),
+``hpinn_queue_wait_seconds`` (from a request's submission to the start of its first chunk)
+and ``hpinn_shed_requests_total{reason}`` (``queue_full``, ``deadline``).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import threading
+import time
+from collections import deque
+from collections.abc import Sequence
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from app.core.errors import DeadlineExceeded, InvalidInput, Overloaded, ServiceUnavailable
+from app.core.metrics import Metrics
+from app.registry.runtime import LoadedModel
+from hpinn.inference import InputError, WindowInput, WindowPrediction
+from hpinn.physics.fusion import FusionError
+
+__all__ = ["ExecutionConfig", "Executor", "ModelQueue", "check_request_size"]
+
+_PAD_SLACK = 1.25
+"""Most padded samples of a merged batch per real sample (windows are padded to the longest)."""
+
+_GAP_WEIGHT = 0.2
+"""Weight of the newest gap in the mean gap between arrivals."""
+
+_IDLE_S = 60.0
+"""A worker with nothing to do for this long ends (a version dropped from the model cache is
+then freed); the next request for the version starts a new one."""
+
+
+class _Retired(Exception):  # noqa: N818
+    """The queue's worker ended for idleness between the lookup and the submission."""
+
+
+_AT_INDEX = re.compile(r"at index \((\d+), (\d+)\)")
+_WINDOW_PREFIX = re.compile(r"^window (\d+)")
+
+
+@dataclass(frozen=True)
+class ExecutionConfig:
+    """Limits of the execution queues (the ``HPINN_BATCH_*``/``HPINN_QUEUE_*`` settings).
+
+    Attributes:
+        batch_max_windows: most windows in one forward pass (and in one chunk of a request).
+        batch_max_samples: most padded samples (windows × longest window) in one forward pass.
+        batch_max_wait_s: longest a batch waits for more requests after its first arrived.
+        queue_max_samples: most samples queued per model version; more is shed with 429.
+        deadline_s: a request not predicted this long after it started is answered 503.
+    """
+
+    batch_max_windows: int = 64
+    batch_max_samples: int = 32768
+    batch_max_wait_s: float = 0.002
+    queue_max_samples: int = 1 << 20
+    deadline_s: float = 30.0
+
+
+def check_request_size(samples: int, *, limit: int, field_name: str) -> None:
+    """Refuse a request of more than ``limit`` samples in all (``HPINN_MAX_REQUEST_SAMPLES``).
+
+    Raises:
+        InvalidInput: naming ``field_name`` and the limit.
+    """
+    if samples > limit:
+        raise InvalidInput(
+            field_name,
+            f"a request holds at most {limit} samples in all windows together "
+            f"(HPINN_MAX_REQUEST_SAMPLES), got {samples}; split it into several requests",
+        )
+
+
+@dataclass
+class _Chunk:
+    offset: int  # index of its first window in the request
+    windows: Sequence[WindowInput]
+    lengths: list[int]
+
+    @property
+    def samples(self) -> int:
+        return sum(self.lengths)
+
+
+@dataclass(eq=False)
+class _Job:
+    """One request's work: its chunks, results and the future its thread waits on."""
+
+    material: Any
+    chunks: deque[_Chunk]
+    n_windows: int
+    samples: int
+    submitted: float
+    deadline: float
+    future: Future[list[WindowPrediction]] = field(default_factory=Future)
+    results: list[WindowPrediction | None] = field(default_factory=list)
+    pending: int = 0  # chunks not yet finished
+    started: bool = False
+    done: bool = False
+
+
+def _length(w: WindowInput) -> int:
+    return int(np.shape(w.psi)[0])
+
+
+def _chunks(windows: Sequence[WindowInput], config: ExecutionConfig) -> deque[_Chunk]:
+    """Consecutive chunks of at most ``batch_max_windows`` windows and (but for a lone window
+    longer than that) ``batch_max_samples`` padded samples."""
+    out: deque[_Chunk] = deque()
+    start, longest = 0, 0
+    lengths: list[int] = []
+    for i, w in enumerate(windows):
+        n = _length(w)
+        grown = max(longest, n) * (len(lengths) + 1)
+        if lengths and (
+            len(lengths) >= config.batch_max_windows or grown > config.batch_max_samples
+        ):
+            out.append(_Chunk(offset=start, windows=windows[start:i], lengths=lengths))
+            start, longest, lengths = i, 0, []
+        lengths.append(n)
+        longest = max(longest, n)
+    if lengths:
+        out.append(_Chunk(offset=start, windows=windows[start:], lengths=lengths))
+    return out
+
+
+def _shifted(exc: BaseException, offset: int) -> BaseException:
+    """``exc`` of a chunk re-addressed to the request: window indices moved by ``offset``."""
+    if offset == 0:
+        return exc
+    if isinstance(exc, InputError):
+        message = _WINDOW_PREFIX.sub(f"window {exc.window + offset}", str(exc), count=1)
+        return InputError(message, window=exc.window + offset, field=exc.field, index=exc.index)
+    if isinstance(exc, ValueError):
+        match = _AT_INDEX.search(str(exc))
+        if match is None:
+            return exc
+        window = int(match.group(1)) + offset
+        message = _AT_INDEX.sub(f"at index ({window}, {match.group(2)})", str(exc))
+        if isinstance(exc, FusionError):
+            return FusionError(message, system=exc.system + offset, step=exc.step)
+        return ValueError(message)
+    return exc
+
+
+class ModelQueue:
+    """The queue and worker thread of one loaded model version (module docstring)."""
+
+    def __init__(
+        self,
+        model: LoadedModel,
+        config: ExecutionConfig,
+        metrics: Metrics | None,
+        *,
+        on_exit: Any = None,
+    ) -> None:
+        self.model = model
+        self.config = config
+        self.metrics = metrics
+        self._on_exit = on_exit
+        self._cond = threading.Condition()
+        self._jobs: deque[_Job] = deque()
+        self._queued_samples = 0
+        self._gap = math.inf  # mean gap between arrivals (s)
+        self._last_gap = math.inf
+        self._last_arrival: float | None = None
+        self._throughput = 0.0  # samples per second of the forward passes (EWMA)
+        self._closed = False
+        self._retired = False
+        self.forwards = 0  # forward passes run (tests, benchmarks)
+        self._thread = threading.Thread(
+            target=self._loop, name=f"hpinn-model-{model.sha256[:8]}", daemon=True
+        )
+        self._thread.start()
+
+    # -- the requests' side ---------------------------------------------------------------
+
+    def retry_after(self) -> int:
+        """Seconds after which the queued work should be done (1 ... 60)."""
+        with self._cond:
+            return self._retry_after_locked()
+
+    def _retry_after_locked(self) -> int:
+        if self._throughput <= 0:
+            return 1
+        return int(min(60, max(1, math.ceil(self._queued_samples / self._throughput))))
+
+    def submit(
+        self, windows: Sequence[WindowInput], material: Any, *, started: float, deadline: float
+    ) -> _Job:
+        """Queue a request's windows (split into chunks).
+
+        Raises:
+            Overloaded: the queued samples would exceed ``queue_max_samples``.
+            ServiceUnavailable: the queue is shut down.
+        """
+        chunks = _chunks(windows, self.config)
+        samples = sum(c.samples for c in chunks)
+        job = _Job(
+            material=material,
+            chunks=chunks,
+            n_windows=len(windows),
+            samples=samples,
+            submitted=time.perf_counter(),
+            deadline=deadline,
+            results=[None] * len(windows),
+            pending=len(chunks),
+        )
+        with self._cond:
+            if self._retired:
+                raise _Retired
+            if self._closed:
+                raise ServiceUnavailable("the service is shutting down; retry on another replica")
+            queued = self._queued_samples
+            if queued and queued + samples > self.config.queue_max_samples:
+                if self.metrics is not None:
+                    self.metrics.shed_requests.labels(reason="queue_full").inc()
+                raise Overloaded(
+                    f"the model's work queue is full ({queued} samples queued, at most "
+                    f"{self.config.queue_max_samples}: HPINN_QUEUE_MAX_SAMPLES); retry later",
+                    retry_after=self._retry_after_locked(),
+                )
+            now = job.submitted
+            if self._last_arrival is not None:
+                gap = now - self._last_arrival
+                self._last_gap = gap
+                self._gap = (
+                    gap
+                    if math.isinf(self._gap)
+                    else ((1 - _GAP_WEIGHT) * self._gap + _GAP_WEIGHT * gap)
+                )
+            self._last_arrival = now
+            self._queued_samples += samples
+            if not chunks:
+                job.done = True
+                job.future.set_result([])
+            else:
+                self._jobs.append(job)
+                self._cond.notify()
+        return job
+
+    def withdraw(self, job: _Job) -> None:
+        """Drop the chunks of ``job`` not yet started (its deadline passed)."""
+        with self._cond:
+            self._finish_locked(job)
+
+    def close(self) -> None:
+        """Stop the worker; queued requests get 503."""
+        with self._cond:
+            self._closed = True
+            for job in list(self._jobs):
+                self._finish_locked(job, ServiceUnavailable("the service is shutting down"))
+            self._cond.notify_all()
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive() and not self._closed and not self._retired
+
+    # -- the worker's side ----------------------------------------------------------------
+
+    def _finish_locked(self, job: _Job, exc: BaseException | None = None) -> None:
+        if job.done:
+            return
+        job.done = True
+        self._queued_samples -= sum(c.samples for c in job.chunks)
+        job.chunks.clear()
+        if job in self._jobs:
+            self._jobs.remove(job)
+        if exc is not None and not job.future.done():
+            job.future.set_exception(exc)
+
+    def _fits(self, batch: list[tuple[_Job, _Chunk]], job: _Job, chunk: _Chunk) -> bool:
+        if not batch:
+            return True
+        if job.material != batch[0][0].material:
+            return False
+        lengths = [n for _, c in batch for n in c.lengths] + chunk.lengths
+        if len(lengths) > self.config.batch_max_windows:
+            return False
+        padded = max(lengths) * len(lengths)
+        return padded <= self.config.batch_max_samples and padded <= _PAD_SLACK * sum(lengths)
+
+    def _take_locked(self, batch: list[tuple[_Job, _Chunk]]) -> None:
+        """Add to ``batch`` the next chunk of each queued request that fits, round robin."""
+        in_batch = {id(j) for j, _ in batch}
+        now = time.perf_counter()
+        for job in list(self._jobs):
+            if id(job) in in_batch:
+                continue
+            if now > job.deadline:  # its thread answers 503 and withdraws it
+                continue
+            chunk = job.chunks[0]
+            if not self._fits(batch, job, chunk):
+                continue
+            job.chunks.popleft()
+            self._queued_samples -= chunk.samples
+            self._jobs.remove(job)
+            if job.chunks:
+                self._jobs.append(job)  # the rest of a big request goes to the back
+            if not job.started:
+                job.started = True
+                if self.metrics is not None:
+                    self.metrics.queue_wait.observe(now - job.submitted)
+            batch.append((job, chunk))
+            in_batch.add(id(job))
+            if sum(len(c.lengths) for _, c in batch) >= self.config.batch_max_windows:
+                return
+
+    def _full(self, batch: list[tuple[_Job, _Chunk]]) -> bool:
+        return sum(len(c.lengths) for _, c in batch) >= self.config.batch_max_windows
+
+    def _next_batch(self) -> list[tuple[_Job, _Chunk]] | None:
+        with self._cond:
+            batch: list[tuple[_Job, _Chunk]] = []
+            while not batch:
+                while not self._jobs:
+                    if self._closed:
+                        return None
+                    if not self._cond.wait(timeout=_IDLE_S) and not self._jobs:
+                        self._retired = True
+                        return None
+                self._take_locked(batch)
+                if not batch:  # only requests past their deadline: let their threads act
+                    self._cond.wait(timeout=0.001)
+            first = min(j.submitted for j, _ in batch)
+            until = first + self.config.batch_max_wait_s
+            # wait for more only while requests arrive faster than the wait (adaptive): the
+            # mean gap and the latest gap both shorter than it, and no silence of twice the
+            # mean gap since the latest arrival
+            while not self._full(batch) and self._expect_more():
+                now = time.perf_counter()
+                if now + self._gap > until:
+                    break
+                self._cond.wait(timeout=until - now)
+                self._take_locked(batch)
+            return batch
+
+    def _expect_more(self) -> bool:
+        wait = self.config.batch_max_wait_s
+        if not (self._gap < wait and self._last_gap < wait) or self._last_arrival is None:
+            return False
+        return time.perf_counter() - self._last_arrival < 2 * self._gap
+
+    def _loop(self) -> None:
+        try:
+            while True:
+                batch = self._next_batch()
+                if batch is None:
+                    return
+                self._execute(batch)
+        finally:
+            if self._on_exit is not None:
+                self._on_exit(self)
+
+    def _execute(self, batch: list[tuple[_Job, _Chunk]]) -> None:
+        windows = [w for _, c in batch for w in c.windows]
+        material = batch[0][0].material
+        t0 = time.perf_counter()
+        try:
+            predictions = self.model.predict(windows, material)
+        except Exception as exc:
+            if len(batch) > 1:  # isolate the guilty request: bisect, the halves alone
+                half = len(batch) // 2
+                self._execute(batch[:half])
+                self._execute(batch[half:])
+                return
+            job, chunk = batch[0]
+            with self._cond:
+                self._finish_locked(job, _shifted(exc, chunk.offset))
+            return
+        elapsed = time.perf_counter() - t0
+        samples = sum(c.samples for _, c in batch)
+        if self.metrics is not None:
+            self.metrics.batch_windows.observe(len(windows))
+        with self._cond:
+            self.forwards += 1
+            rate = samples / max(elapsed, 1e-6)
+            self._throughput = (
+                rate if self._throughput == 0 else 0.8 * self._throughput + 0.2 * rate
+            )
+            at = 0
+            for job, chunk in batch:
+                n = len(chunk.windows)
+                if not job.done:
+                    job.results[chunk.offset : chunk.offset + n] = predictions[at : at + n]
+                    job.pending -= 1
+                    if job.pending == 0:
+                        job.done = True
+                        out = [p for p in job.results if p is not None]
+                        job.future.set_result(out)
+                at += n
+
+
+class Executor:
+    """The execution queues of one application: one :class:`ModelQueue` per loaded version."""
+
+    def __init__(self, config: ExecutionConfig, metrics: Metrics | None = None) -> None:
+        self.config = config
+        self.metrics = metrics
+        self._queues: dict[int, ModelQueue] = {}
+        self._lock = threading.Lock()
+        self._closed = False
+
+    def queue(self, model: LoadedModel) -> ModelQueue:
+        """The queue of ``model``, started on first use."""
+        with self._lock:
+            if self._closed:
+                raise ServiceUnavailable("the service is shutting down")
+            q = self._queues.get(id(model))
+            if q is None or q.model is not model or not q.alive:
+                q = ModelQueue(model, self.config, self.metrics, on_exit=self._forget)
+                self._queues[id(model)] = q
+            return q
+
+    def _forget(self, q: ModelQueue) -> None:
+        with self._lock:
+            if self._queues.get(id(q.model)) is q:
+                del self._queues[id(q.model)]
+
+    def run(
+        self,
+        model: LoadedModel,
+        windows: Sequence[WindowInput],
+        material: Any = None,
+        *,
+        started: float | None = None,
+    ) -> list[WindowPrediction]:
+        """Predict ``windows`` with ``model`` through its queue; blocks the calling thread.
+
+        Args:
+            model: the loaded version.
+            windows: the request's windows (validated).
+            material: the request's material override, or None.
+            started: ``time.perf_counter()`` at the request's start (the deadline counts from
+                it); default now.
+
+        Raises:
+            Overloaded: the queue is full (429).
+            DeadlineExceeded: not done within ``deadline_s`` of ``started`` (503).
+            InputError, ValueError: the model refused a window (indices of this request).
+        """
+        start = time.perf_counter() if started is None else started
+        deadline = start + self.config.deadline_s
+        q = self.queue(model)
+        try:
+            job = q.submit(windows, material, started=start, deadline=deadline)
+        except _Retired:  # its worker just ended for idleness: a new one takes the request
+            q = self.queue(model)
+            job = q.submit(windows, material, started=start, deadline=deadline)
+        try:
+            return job.future.result(timeout=max(0.0, deadline - time.perf_counter()))
+        except TimeoutError:
+            q.withdraw(job)
+            if job.future.done() and job.future.exception() is None:
+                return job.future.result()
+            if self.metrics is not None:
+                self.metrics.shed_requests.labels(reason="deadline").inc()
+            raise DeadlineExceeded(
+                f"the prediction was not done within its deadline of {self.config.deadline_s:g} s "
+                "(HPINN_PREDICTION_DEADLINE_S): the model is busy; retry later or send fewer "
+                "samples",
+                retry_after=q.retry_after(),
+            ) from None
+
+    def forwards(self) -> int:
+        """Forward passes run by the live queues (tests)."""
+        with self._lock:
+            return sum(q.forwards for q in self._queues.values())
+
+    def close(self) -> None:
+        """Stop every worker (application shutdown)."""
+        with self._lock:
+            self._closed = True
+            queues = list(self._queues.values())
+        for q in queues:
+            q.close()

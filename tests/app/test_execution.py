@@ -1,0 +1,302 @@
+"""The execution queue (``app.execution``): merged forward passes, own results and errors,
+chunks interleaved fairly, request-size bound, load shedding (429) and deadlines (503)."""
+
+from __future__ import annotations
+
+import re
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from app.core.metrics import make_metrics, render
+from app.core.settings import Settings
+from app.execution import ExecutionConfig, Executor
+from app.registry.runtime import LoadedModel, ModelCache
+from hpinn.inference import InputError, WindowInput, WindowPrediction
+from tests.app.conftest import manifest_of
+from tests.app.test_predictions import count_runs, window
+
+
+def _loaded(cache: ModelCache, checkpoint: Path) -> LoadedModel:
+    m = manifest_of(checkpoint)
+    return cache.get(sha256=m.weights_sha256, kind=m.kind, path=checkpoint)
+
+
+def _inputs(n: int, steps: int = 40, seed: int = 0) -> list[WindowInput]:
+    out = []
+    for i in range(n):
+        w = window(steps, seed=seed + i)
+        out.append(WindowInput(psi=w["psi"], r=w["r"], depth=w["depth"], dt=w["dt"]))
+    return out
+
+
+@contextmanager
+def _held(model: LoadedModel) -> Iterator[None]:
+    """Block the model (its worker waits on the lock) while requests queue up."""
+    model.lock.acquire()
+    try:
+        yield
+    finally:
+        model.lock.release()
+
+
+def _wait_for(condition: Callable[[], bool], timeout: float = 10.0) -> None:
+    end = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < end, "condition not reached"
+        time.sleep(0.005)
+
+
+def _queued(executor: Executor, model: LoadedModel) -> int:
+    return len(executor.queue(model)._jobs)
+
+
+def _same(a: WindowPrediction, b: WindowPrediction) -> None:
+    np.testing.assert_allclose(a.hoist_force, b.hoist_force, rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(a.crowd_force, b.crowd_force, rtol=1e-5, atol=1e-3)
+
+
+def test_concurrent_requests_share_one_forward_pass_and_keep_their_own_results(
+    model_cache: ModelCache, checkpoint: Path
+) -> None:
+    model = _loaded(model_cache, checkpoint)
+    metrics = make_metrics()
+    executor = Executor(ExecutionConfig(batch_max_wait_s=0.0), metrics)
+    requests = [_inputs(1, seed=10 * i) for i in range(6)]
+    alone = [model.predict(r)[0] for r in requests]
+    try:
+        with ThreadPoolExecutor(6) as pool, _held(model):
+            first = pool.submit(executor.run, model, requests[0])
+            _wait_for(lambda: _queued(executor, model) == 0 and executor.queue(model).forwards == 0)
+            time.sleep(0.05)  # the worker now waits on the held lock with request 0
+            rest = [pool.submit(executor.run, model, r) for r in requests[1:]]
+            _wait_for(lambda: _queued(executor, model) == 5)
+        results = [first.result(10)[0]] + [f.result(10)[0] for f in rest]
+    finally:
+        executor.close()
+    text = render(metrics).decode()
+    assert "hpinn_batch_windows_count 2.0" in text  # two passes: 1 window, then 5 merged
+    assert "hpinn_batch_windows_sum 6.0" in text
+    assert "hpinn_queue_wait_seconds_count 6.0" in text
+    for got, expected in zip(results, alone, strict=True):
+        _same(got, expected)
+
+
+def test_a_failing_request_does_not_fail_the_requests_merged_with_it(
+    model_cache: ModelCache, checkpoint: Path
+) -> None:
+    model = _loaded(model_cache, checkpoint)
+    executor = Executor(ExecutionConfig(batch_max_windows=2, batch_max_wait_s=0.0))
+    good = _inputs(2, seed=1)
+    bad = _inputs(3, seed=5)
+    bad[2] = WindowInput(psi=bad[2].psi, r=bad[2].r, depth=[-1.0] * 40, dt=0.1)
+    try:
+        with ThreadPoolExecutor(3) as pool, _held(model):
+            blocker = pool.submit(executor.run, model, _inputs(1, seed=9))
+            time.sleep(0.05)
+            f_good = pool.submit(executor.run, model, good)
+            f_bad = pool.submit(executor.run, model, bad)
+            _wait_for(lambda: _queued(executor, model) == 2)
+        blocker.result(10)
+        with pytest.raises(InputError) as err:
+            f_bad.result(10)
+        got = f_good.result(10)
+    finally:
+        executor.close()
+    # the bad window is window 2 of ITS request (its second chunk: batch_max_windows = 2)
+    assert err.value.window == 2 and err.value.field == "depth"
+    assert str(err.value).startswith("window 2:")
+    for g, w in zip(got, good, strict=True):
+        _same(g, model.predict([w])[0])
+
+
+def test_a_big_request_is_chunked_and_a_small_one_overtakes_it(
+    model_cache: ModelCache, checkpoint: Path
+) -> None:
+    model = _loaded(model_cache, checkpoint)
+    executor = Executor(ExecutionConfig(batch_max_windows=64, batch_max_samples=80))
+    big, small = _inputs(10, seed=20), _inputs(1, seed=40)
+    finished: list[tuple[str, int]] = []
+    try:
+        with ThreadPoolExecutor(2) as pool, _held(model):
+            f_big = pool.submit(executor.run, model, big)  # 5 chunks of 2 windows x 40
+            time.sleep(0.05)
+            f_small = pool.submit(executor.run, model, small)
+            _wait_for(lambda: _queued(executor, model) == 2)
+            q = executor.queue(model)
+
+            def record(name: str) -> Callable[[Any], None]:
+                return lambda _: finished.append((name, q.forwards))
+
+            f_big.add_done_callback(record("big"))
+            f_small.add_done_callback(record("small"))
+        big_out, small_out = f_big.result(10), f_small.result(10)
+    finally:
+        executor.close()
+    # passes: big 1 (in flight when small came), big 2 (queued ahead), small, big 3, 4, 5
+    assert [n for n, _ in finished] == ["small", "big"]
+    assert dict(finished)["small"] == 3 and dict(finished)["big"] == 6
+    assert len(big_out) == 10
+    for g, w in zip(big_out + small_out, big + small, strict=True):
+        _same(g, model.predict([w])[0])
+
+
+def test_a_lone_request_does_not_wait(model_cache: ModelCache, checkpoint: Path) -> None:
+    model = _loaded(model_cache, checkpoint)
+    executor = Executor(ExecutionConfig(batch_max_wait_s=0.5))  # a long wait, never used
+    try:
+        one = _inputs(1)
+        executor.run(model, one)
+        time.sleep(0.6)
+        t0 = time.perf_counter()
+        for _ in range(5):
+            executor.run(model, one)
+            time.sleep(0.6)  # further apart than the wait: the worker must not wait
+        per_request = (time.perf_counter() - t0) / 5 - 0.6
+    finally:
+        executor.close()
+    assert per_request < 0.25  # far below the 0.5 s wait (the model takes a few ms)
+
+
+def _problem(resp: Any) -> dict[str, Any]:
+    assert resp.headers["content-type"].startswith("application/problem+json")
+    body: dict[str, Any] = resp.json()
+    return body
+
+
+def test_http_requests_are_merged_and_each_stores_its_own_run(
+    make_client: Any,
+    settings: Settings,
+    predict_headers: dict[str, str],
+    model_cache: ModelCache,
+    checkpoint: Path,
+) -> None:
+    client: TestClient = make_client(settings.model_copy(update={"batch_max_wait_ms": 0.0}))
+    model = _loaded(model_cache, checkpoint)
+    executor = client.app.state.hpinn.executor  # type: ignore[attr-defined]
+    bodies = [window(30, seed=50 + i) for i in range(6)]
+    bad = window(30, seed=60)
+    bad["psi"][7] = float(np.arctan2(*_sheave()))  # the rope along the handle: model refuses
+    bodies = [*bodies[:2], bad, *bodies[2:]]
+    before = count_runs(settings)
+    with ThreadPoolExecutor(8) as pool, _held(model):
+        lead = pool.submit(client.post, "/v1/predictions", json=bodies[0], headers=predict_headers)
+        time.sleep(0.2)  # request 0 reaches the worker, which waits on the held lock
+        futures = [
+            pool.submit(client.post, "/v1/predictions", json=b, headers=predict_headers)
+            for b in bodies[1:]
+        ]
+        _wait_for(lambda: _queued(executor, model) == 6)
+    responses = [lead.result(30)] + [f.result(30) for f in futures]
+    assert [r.status_code for r in responses] == [200, 200, 422, 200, 200, 200, 200]
+    assert [e["field"] for e in _problem(responses[2])["errors"]] == ["psi[7]", "r[7]"]
+    served = [(b, r) for b, r in zip(bodies, responses, strict=True) if r.status_code == 200]
+    assert len({r.json()["id"] for _, r in served}) == 6
+    assert count_runs(settings) == (before[0] + 6, before[1] + 6)
+    for body, resp in served:
+        alone = client.post("/v1/predictions", json=body, headers=predict_headers).json()
+        assert resp.json()["hoist_force"] == pytest.approx(alone["hoist_force"], rel=1e-5)
+        stored = client.get(f"/v1/predictions/{resp.json()['id']}", headers=predict_headers)
+        assert stored.json()["windows"][0]["hoist_force"] == resp.json()["hoist_force"]
+    text = client.get("/metrics").text
+    sizes = re.findall(r'hpinn_batch_windows_bucket\{le="([0-9.]+)"\} ([0-9.]+)', text)
+    counts = {float(le): float(n) for le, n in sizes}
+    # the 6 queued ones failed together (the refused one among them), then were bisected:
+    # [1, 2, bad] and [3, 4, 5]; the latter is one forward pass of 3 windows
+    assert counts[2.0] < counts[4.0]
+
+
+def _sheave() -> tuple[float, float]:
+    from hpinn.physics.config import load_shovel
+
+    shovel = load_shovel("wk55")
+    return shovel.sheave_x, -shovel.sheave_y
+
+
+def test_request_size_bound_is_422(
+    make_client: Any, settings: Settings, predict_headers: dict[str, str]
+) -> None:
+    client = make_client(settings.model_copy(update={"max_request_samples": 100}))
+    resp = client.post(
+        "/v1/predictions:batch",
+        json={"windows": [window(60), window(60)]},
+        headers=predict_headers,
+    )
+    assert resp.status_code == 422
+    problem = _problem(resp)
+    assert problem["errors"][0]["field"] == "windows"
+    assert "HPINN_MAX_REQUEST_SAMPLES" in problem["detail"]
+    assert client.post("/v1/predictions", json=window(60), headers=predict_headers).is_success
+
+
+def test_a_full_queue_sheds_with_429_and_retry_after(
+    make_client: Any,
+    settings: Settings,
+    predict_headers: dict[str, str],
+    model_cache: ModelCache,
+    checkpoint: Path,
+) -> None:
+    client = make_client(settings.model_copy(update={"queue_max_samples": 100}))
+    model = _loaded(model_cache, checkpoint)
+    executor = client.app.state.hpinn.executor
+    before = count_runs(settings)
+    with ThreadPoolExecutor(3) as pool, _held(model):
+        running = pool.submit(
+            client.post, "/v1/predictions", json=window(60), headers=predict_headers
+        )
+        time.sleep(0.2)  # taken by the worker, which waits on the lock: queue empty again
+        queued = pool.submit(
+            client.post, "/v1/predictions", json=window(60), headers=predict_headers
+        )
+        _wait_for(lambda: _queued(executor, model) == 1)
+        shed = client.post("/v1/predictions", json=window(60), headers=predict_headers)
+    assert shed.status_code == 429
+    assert int(shed.headers["retry-after"]) >= 1
+    assert "HPINN_QUEUE_MAX_SAMPLES" in _problem(shed)["detail"]
+    assert running.result(30).status_code == 200 and queued.result(30).status_code == 200
+    assert count_runs(settings)[0] == before[0] + 2  # the shed request stored nothing
+    assert 'hpinn_shed_requests_total{reason="queue_full"} 1.0' in client.get("/metrics").text
+
+
+def test_a_request_past_its_deadline_is_503_with_retry_after_and_stores_nothing(
+    make_client: Any,
+    settings: Settings,
+    predict_headers: dict[str, str],
+    model_cache: ModelCache,
+    checkpoint: Path,
+) -> None:
+    client = make_client(settings.model_copy(update={"prediction_deadline_s": 0.3}))
+    model = _loaded(model_cache, checkpoint)
+    before = count_runs(settings)
+    with _held(model):
+        t0 = time.perf_counter()
+        resp = client.post("/v1/predictions", json=window(40), headers=predict_headers)
+        waited = time.perf_counter() - t0
+    assert resp.status_code == 503
+    assert int(resp.headers["retry-after"]) >= 1
+    assert "HPINN_PREDICTION_DEADLINE_S" in _problem(resp)["detail"]
+    assert 0.3 <= waited < 5
+    assert count_runs(settings) == before
+    ok = client.post("/v1/predictions", json=window(40), headers=predict_headers)
+    assert ok.status_code == 200  # the queue works on once the model is free
+
+
+def test_worker_threads_stop_with_the_app(
+    make_client: Any, settings: Settings, predict_headers: dict[str, str]
+) -> None:
+    client = make_client(settings)
+    assert client.post("/v1/predictions", json=window(20), headers=predict_headers).is_success
+    executor = client.app.state.hpinn.executor
+    threads = [q._thread for q in executor._queues.values()]
+    assert threads and all(t.is_alive() for t in threads)
+    executor.close()
+    for t in threads:
+        t.join(timeout=5)
+    assert not any(t.is_alive() for t in threads)
