@@ -239,6 +239,7 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
     from app.keys.router import router as keys_router
     from app.predictions.router import router as predictions_router
     from app.registry.router import router as registry_router
+    from app.v2.router import router as v2_router
 
     engine = make_engine(settings.database_url)
     metrics = make_metrics()
@@ -281,6 +282,7 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
         keys_router,
         datasets_router,
         jobs_router,
+        v2_router,
     ):
         app.include_router(router)
     return app

@@ -1,0 +1,1 @@
+"""Open Inference Protocol v2 (KServe/Triton REST): routes and service."""
