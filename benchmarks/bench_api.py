@@ -29,6 +29,13 @@ on a temporary SQLite database with authentication on and no job executor.
 
     OMP_NUM_THREADS=2 .venv/bin/python benchmarks/bench_api.py [--transport both]
 
+``--concurrency N`` prints instead the closed-loop load figures of docs/results.md: ``hpinn
+serve`` pinned to one core (``taskset -c 0``, one torch thread), N client threads (on the other
+cores) each sending single-window ``POST /v1/predictions`` back to back for ``--duration``
+seconds: windows/s in all and p50/p99 latency, beside the raw model's throughput at batch N and
+its one-window latency on the same core, and one client alone. ``--server-root DIR`` runs the
+server from another checkout (e.g. the code before a change) for a before/after comparison.
+
 ``--offsets DATASET --checkpoint DIR`` prints instead the window-offset table of
 docs/service.md (what a window that starts inside a dig cycle costs a trained model).
 """
@@ -333,6 +340,132 @@ def _run_http(
         proc.wait(timeout=60)
 
 
+def _start_server(
+    env: dict[str, str], root: Path, *, pin: str | None
+) -> tuple[subprocess.Popen[str], str]:
+    port = _free_port()
+    child_env = {**os.environ, **env, "HPINN_PORT": str(port), "PYTHONPATH": str(root)}
+    command = [sys.executable, "-m", "app.cli", "serve"]
+    if pin is not None:
+        command = ["taskset", "-c", pin, *command]
+    proc = subprocess.Popen(
+        command,
+        env=child_env,
+        cwd=root,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 120
+    while True:
+        if proc.poll() is not None:
+            raise SystemExit(f"hpinn serve exited: {proc.stderr.read() if proc.stderr else ''}")
+        try:
+            if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
+                return proc, base
+        except httpx.TransportError:
+            pass
+        if time.monotonic() > deadline:
+            raise SystemExit("hpinn serve did not become ready in 120 s")
+        time.sleep(0.3)
+
+
+def _closed_loop(
+    base: str, payload: bytes, clients: int, duration: float
+) -> tuple[int, list[float], int]:
+    """``clients`` threads posting ``payload`` back to back: (windows served, latencies, errors)."""
+    import threading
+
+    headers = {"Authorization": f"Bearer {BOOTSTRAP_KEY}", "content-type": "application/json"}
+    latencies: list[float] = []
+    errors = [0]
+    lock = threading.Lock()
+    start = threading.Barrier(clients + 1)
+    stop_at = [0.0]
+
+    def client() -> None:
+        with httpx.Client(base_url=base, headers=headers, timeout=60) as c:
+            c.post("/v1/predictions", content=payload)  # connect, warm
+            start.wait()
+            mine: list[float] = []
+            bad = 0
+            while time.perf_counter() < stop_at[0]:
+                t0 = time.perf_counter()
+                r = c.post("/v1/predictions", content=payload)
+                if r.status_code == 200:
+                    mine.append(time.perf_counter() - t0)
+                else:
+                    bad += 1
+            with lock:
+                latencies.extend(mine)
+                errors[0] += bad
+
+    threads = [threading.Thread(target=client) for _ in range(clients)]
+    for t in threads:
+        t.start()
+    stop_at[0] = time.perf_counter() + duration + 60  # until the barrier releases
+    start.wait()
+    stop_at[0] = time.perf_counter() + duration
+    for t in threads:
+        t.join()
+    return len(latencies), latencies, errors[0]
+
+
+def concurrency_study(args: argparse.Namespace) -> None:
+    """The closed-loop load figures (module docstring, ``--concurrency``)."""
+    n = args.concurrency
+    root = (args.server_root or ROOT).resolve()
+    cores = sorted(os.sched_getaffinity(0))
+    server_core = str(cores[0])
+    with tempfile.TemporaryDirectory(prefix="hpinn-bench-") as tmp:
+        work = Path(tmp)
+        checkpoint, described = _checkpoint(args.checkpoint, work)
+        bodies = _cycles(args.steps, n)
+        payload = json.dumps(bodies[0]).encode()
+        # the raw model on the server's core, one thread, before the server exists
+        os.sched_setaffinity(0, {cores[0]})
+        torch.set_num_threads(1)
+        predictor = Predictor.from_checkpoint(checkpoint)
+        predictor.warmup(steps=args.steps)
+        one = Timing.of([_model_seconds(Case("", "", 1, 0), bodies, predictor) for _ in range(50)])
+        batch = Timing.of(
+            [_model_seconds(Case("", "", n, 0), bodies, predictor) for _ in range(10)]
+        )
+        os.sched_setaffinity(0, set(cores[1:]) or set(cores))
+        env = _settings_env(work / "data", checkpoint) | {"HPINN_TORCH_THREADS": "1"}
+        env |= {"OMP_NUM_THREADS": "1"}
+        load_before = os.getloadavg()[0]
+        proc, base = _start_server(env, root, pin=server_core)
+        try:
+            rows = []
+            for clients in (1, n):
+                served, lat, errors = _closed_loop(base, payload, clients, args.duration)
+                rows.append((clients, served / args.duration, Timing.of(lat), errors))
+        finally:
+            proc.terminate()
+            proc.wait(timeout=60)
+        load_after = os.getloadavg()[0]
+    raw = n / batch.p50_ms * 1e3
+    print(
+        f"# bench_api --concurrency {n}  {datetime.now(UTC):%Y-%m-%d %H:%M} UTC  server from "
+        f"{root}, pinned to core {server_core} (taskset), 1 torch thread; clients on the other "
+        f"cores; {args.duration:g} s per row; checkpoint {described} ({predictor.kind})"
+    )
+    print(f"# 1-min load average before {load_before:.2f}, after {load_after:.2f}")
+    print(
+        f"# raw model on that core: 1 window p50 {one.p50_ms:.2f} ms; batch {n} p50 "
+        f"{batch.p50_ms:.1f} ms = {raw:.0f} windows/s"
+    )
+    print("| clients | windows/s | of raw batch throughput | p50 ms | p99 ms | errors |")
+    print("|---:|---:|---:|---:|---:|---:|")
+    for clients, rate, t, errors in rows:
+        print(
+            f"| {clients} | {rate:.0f} | {rate / raw:.0%} | {t.p50_ms:.1f} | {t.p99_ms:.1f} "
+            f"| {errors} |"
+        )
+
+
 def offset_study(checkpoint: Path, dataset: Path, n_cycles: int = 100) -> None:
     """Print what a window's start offset costs (docs/service.md, "Windows that do not start
     at the cycle's start"): test cycles of ``dataset`` cut to windows from offset k to the
@@ -397,7 +530,24 @@ def main() -> None:
         help="instead: the window-offset study of docs/service.md on DATASET's test cycles "
         "(a simulated dataset with clean forces; needs a trained --checkpoint)",
     )
+    parser.add_argument(
+        "--concurrency",
+        type=int,
+        default=None,
+        metavar="N",
+        help="instead: N closed-loop single-window clients (docs/results.md)",
+    )
+    parser.add_argument("--duration", type=float, default=15.0, help="seconds per load row")
+    parser.add_argument(
+        "--server-root",
+        type=Path,
+        default=None,
+        help="checkout the --concurrency server runs from (default: this one)",
+    )
     args = parser.parse_args()
+    if args.concurrency is not None:
+        concurrency_study(args)
+        return
     if args.offsets is not None:
         if args.checkpoint is None:
             raise SystemExit("--offsets needs a trained --checkpoint")
