@@ -84,9 +84,38 @@ class _Terms(Protocol):
     def as_dict(self) -> dict[str, float]: ...
 
 
-def _loss(model: nn.Module, batch: SequenceBatch) -> _Terms:
+def _loss(model: nn.Module, batch: SequenceBatch, *, prepared: bool = False) -> _Terms:
+    """The model's loss on ``batch``; ``prepared``: the batch is already the model's view
+    (:func:`_prepared_view`), so the model's own ``prepared`` is skipped for this call."""
     fn = cast(Callable[[SequenceBatch], _Terms], model.loss)
-    return fn(batch)
+    if not prepared:
+        return fn(batch)
+    setattr(model, "prepared", _already_prepared)  # noqa: B010 (shadows the method)
+    try:
+        return fn(batch)
+    finally:
+        del model.prepared
+
+
+def _already_prepared(batch: SequenceBatch) -> SequenceBatch:
+    return batch
+
+
+def _prepared_view(model: nn.Module, batch: SequenceBatch) -> SequenceBatch | None:
+    """The model's view of the whole training ``batch`` (held padding, denoised motion:
+    ``model.prepared``), computed once per dataset, or None for a model without a motion
+    denoiser (``motion_smoothing`` 0: nothing worth caching).
+
+    The fusion of a cycle depends on that cycle alone (its own Δt, length and noise
+    estimate), so ``prepared(batch).select(rows)`` equals ``prepared(batch.select(rows))``:
+    the minibatches of every epoch are cut from this one view instead of fusing the motion
+    of every minibatch again.
+    """
+    prepare = getattr(model, "prepared", None)
+    if not callable(prepare) or float(getattr(model, "motion_smoothing", 0.0)) <= 0:
+        return None
+    with torch.no_grad():
+        return cast(SequenceBatch, prepare(batch))
 
 
 class ModelFactory(Protocol):
@@ -336,6 +365,7 @@ def fit(
                 stopped_early = bool(loop.get("stopped_early", False))
         n = train_batch.batch_size
         epochs_run = first_epoch - 1
+        train_view = _prepared_view(model, train_batch)  # the motion fusion once per dataset
         for epoch in range(first_epoch, config.epochs + 1):
             if stopped_early:
                 break
@@ -352,9 +382,10 @@ def fit(
                 if should_stop is not None and should_stop():
                     cancelled = True
                     break
-                mb = train_batch.select(perm[start : start + config.batch_size])
+                rows = perm[start : start + config.batch_size]
+                mb = (train_view if train_view is not None else train_batch).select(rows)
                 optimizer.zero_grad(set_to_none=True)
-                terms = _loss(model, mb)
+                terms = _loss(model, mb, prepared=train_view is not None)
                 if not torch.isfinite(terms.total):
                     raise FloatingPointError(
                         f"epoch {epoch}: the training loss is {float(terms.total)} "

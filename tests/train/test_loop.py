@@ -198,3 +198,45 @@ def test_config_errors_name_the_field() -> None:
         TrainConfig(validation_fraction=1.0)
     with pytest.raises(ValueError, match="max_train_cycles"):
         TrainConfig(max_train_cycles=1)
+
+
+@pytest.mark.slow  # two real HPINN runs on simulated cycles: ~50 s on a loaded 2-core machine
+@pytest.mark.parametrize("smoothing", [1.0])
+def test_motion_fused_once_per_dataset_trains_identically(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, smoothing: float
+) -> None:
+    """The cached per-dataset motion fusion gives the same run as fusing every minibatch."""
+    import warnings
+
+    from hpinn.models import HPINNConfig
+    from hpinn.simulate.simulator import SimulationConfig, simulate
+    from hpinn.train import loop
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        data = simulate(
+            SimulationConfig(shovel=load_shovel("wk55"), material=load_material("ore"),
+                             n_cycles=12, duration=12.0, noise=0.05, seed=2, test_fraction=0.25)
+        ).dataset  # fmt: skip
+    cfg = TrainConfig(
+        model_kind="hpinn", epochs=2, batch_size=3, learning_rate=1e-3, seed=5, patience=50,
+        validation_fraction=0.2,
+        model=HPINNConfig(hidden=8, normal_lstm_layers=1, motion_smoothing=smoothing),
+    )  # fmt: skip
+    calls: list[int] = []
+    fuse = loop._prepared_view
+
+    def counted(model: nn.Module, batch: SequenceBatch) -> SequenceBatch | None:
+        calls.append(batch.batch_size)
+        return fuse(model, batch)
+
+    monkeypatch.setattr(loop, "_prepared_view", counted)
+    cached = fit(cfg, data, tmp_path / "cached")
+    assert calls == [7]  # the 7 training cycles fused once, not once per minibatch
+    monkeypatch.setattr(loop, "_prepared_view", lambda model, batch: None)
+    every = fit(cfg, data, tmp_path / "every")
+    assert [h["loss"] for h in cached.history] == [h["loss"] for h in every.history]
+    assert [h["validation"] for h in cached.history] == [h["validation"] for h in every.history]
+    a = read_manifest(cached.checkpoint_path).weights_sha256
+    b = read_manifest(every.checkpoint_path).weights_sha256
+    assert a == b
