@@ -6,6 +6,10 @@ cut from simulated WK-55 cycles (derivatives given, as the service's clients may
 and also without derivatives: they are then computed by central differences).
 
     .venv/bin/python benchmarks/bench_inference.py [--checkpoint DIR] [--threads N]
+        [--steps 120] [--batch 256]
+
+``--steps 4096 --batch 0`` times one long window (the linear-cost target: per sample at most
+1.5 × a 120-step window's). ``PYTHONPATH`` picks the code measured (e.g. another checkout).
 """
 
 from __future__ import annotations
@@ -64,6 +68,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch threads")
     parser.add_argument("--steps", type=int, default=120)
     parser.add_argument("--repeats", type=int, default=100)
+    parser.add_argument("--batch", type=int, default=256, help="windows of the batch row (0: none)")
     args = parser.parse_args()
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -72,14 +77,15 @@ def main() -> None:
     print(f"checkpoint {args.checkpoint} ({pred.kind}), torch threads {torch.get_num_threads()}")
     for derivatives in (True, False):
         one = _windows(1, args.steps, derivatives)
-        many = _windows(256, args.steps, derivatives)
         p50_1, p99_1 = _time(pred, one, args.repeats)
-        p50_b, p99_b = _time(pred, many, max(5, args.repeats // 10))
         label = "derivatives given" if derivatives else "derivatives computed"
         print(f"{label:>22}: 1 x {args.steps} steps   p50 {p50_1:7.2f} ms  p99 {p99_1:7.2f} ms"
-              f"  (target <= 5 ms)")  # fmt: skip
-        print(f"{'':>22}  256 x {args.steps} steps p50 {p50_b:7.2f} ms  p99 {p99_b:7.2f} ms"
-              f"  (target <= 250 ms)")  # fmt: skip
+              f"  ({p50_1 / args.steps * 1e3:.1f} µs per sample)")  # fmt: skip
+        if args.batch:
+            many = _windows(args.batch, args.steps, derivatives)
+            p50_b, p99_b = _time(pred, many, max(5, args.repeats // 10))
+            print(f"{'':>22}  {args.batch} x {args.steps} steps p50 {p50_b:7.2f} ms  p99 "
+                  f"{p99_b:7.2f} ms")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -310,23 +310,11 @@ def _failure_angle(
             ],
             dim=-1,
         )
-        rho_max = admissible_failure_angle_max(material)
-        k = search.coarse_points
-        h = rho_max / k
-        lo, hi = rho_max * _EDGE, rho_max * (1.0 - _EDGE)
-        # cell centres plus both ends: the minimum may sit at the edge of the admissible range
-        centres = (torch.arange(k, dtype=d.dtype, device=d.device) + 0.5) * h
-        edges = torch.tensor([lo, hi], dtype=d.dtype, device=d.device)
-        grid = torch.cat([edges[:1], centres, edges[1:]])  # (K + 2,)
-        values = _force_per_depth(grid, features, material)  # (..., K + 2)
-        best = grid[values.argmin(dim=-1)]  # (...)
-        offsets = torch.linspace(-1.0, 1.0, search.fine_points, dtype=d.dtype, device=d.device)
-        candidates = grid.expand(*d.shape, k + 2)
-        for _ in range(search.refinements):
-            candidates = (best.unsqueeze(-1) + h * offsets).clamp(lo, hi)  # (..., F)
-            values = _force_per_depth(candidates, features, material)
-            best = torch.gather(candidates, -1, values.argmin(dim=-1, keepdim=True)).squeeze(-1)
-            h = h * 2.0 / (search.fine_points - 1)
+        table = _wedge_table(material, search, d.dtype, d.device)
+        if table is not None:  # the candidates' factors depend on the material only: cached
+            candidates, values = _search_table(table, features, search.fine_points)
+        else:
+            candidates, values = _search(features, material, search, d)
         f_min = values.min(dim=-1, keepdim=True).values
         scale = f_min.abs().clamp_min(torch.finfo(d.dtype).tiny) * search.temperature
         logits = torch.where(
@@ -334,6 +322,110 @@ def _failure_angle(
         )
         weights = torch.softmax(logits, dim=-1)
         return (weights * candidates).sum(dim=-1)
+
+
+class _WedgeTable(NamedTuple):
+    """The trial wedges of every search level for one material and search (no gradient).
+
+    Level 0 is the coarse grid (K + 2 angles); level ℓ holds, for every wedge of level ℓ − 1
+    (flat index i), its F refinement candidates at flat indices i·F … i·F + F − 1. ``factors``
+    are [N_γ, N_c, N_a, S] of each wedge, ``admissible`` its admissibility.
+    """
+
+    rho: tuple[Tensor, ...]
+    factors: tuple[Tensor, ...]  # each (M_ℓ, 4)
+    admissible: tuple[Tensor, ...]
+
+
+def _levels(material: MaterialConfig, search: TrialWedgeSearch, dtype: torch.dtype,
+            device: torch.device) -> tuple[Tensor, float, float, list[float]]:  # fmt: skip
+    """The coarse grid, the clamp bounds and the spacing h of each refinement level."""
+    rho_max = admissible_failure_angle_max(material)
+    k = search.coarse_points
+    h = rho_max / k
+    lo, hi = rho_max * _EDGE, rho_max * (1.0 - _EDGE)
+    centres = (torch.arange(k, dtype=dtype, device=device) + 0.5) * h
+    edges = torch.tensor([lo, hi], dtype=dtype, device=device)
+    spacings = []
+    for _ in range(search.refinements):
+        spacings.append(h)
+        h = h * 2.0 / (search.fine_points - 1)
+    return torch.cat([edges[:1], centres, edges[1:]]), lo, hi, spacings
+
+
+_TABLES: dict[tuple[object, ...], _WedgeTable] = {}
+
+
+def _wedge_table(
+    material: MaterialConfig, search: TrialWedgeSearch, dtype: torch.dtype, device: torch.device
+) -> _WedgeTable | None:
+    """The cached :class:`_WedgeTable` of a material given by plain numbers, or None (angles
+    given as tensors, e.g. learned: no cache)."""
+    angles = (material.cutting_angle, material.external_friction, material.internal_friction)
+    if not all(isinstance(a, float | int) for a in angles):
+        return None
+    key = (*angles, search, dtype, str(device))
+    table = _TABLES.get(key)
+    if table is not None:
+        return table
+    with torch.inference_mode(False), torch.no_grad():
+        grid, lo, hi, spacings = _levels(material, search, dtype, device)
+        offsets = torch.linspace(-1.0, 1.0, search.fine_points, dtype=dtype, device=device)
+        rhos = [grid]
+        for h in spacings:
+            rhos.append((rhos[-1].unsqueeze(-1) + h * offsets).clamp(lo, hi).reshape(-1))
+        factors, admissible = [], []
+        for rho in rhos:
+            f = mckyes_factors(rho, *angles)
+            factors.append(torch.stack([f.n_gamma, f.n_c, f.n_a, f.surcharge], dim=-1))
+            admissible.append(f.admissible)
+    table = _WedgeTable(tuple(rhos), tuple(factors), tuple(admissible))
+    if len(_TABLES) >= 16:
+        _TABLES.pop(next(iter(_TABLES)))
+    _TABLES[key] = table
+    return table
+
+
+def _values(features: Tensor, factors: Tensor, admissible: Tensor) -> Tensor:
+    """F_t/d of :func:`_force_per_depth` from the wedges' factors ``(..., M, 4)``."""
+    value = (
+        features[..., 0:1] * factors[..., 0]
+        + features[..., 1:2] * factors[..., 1]
+        + features[..., 2:3] * factors[..., 2]
+        + features[..., 3:4] * factors[..., 3]
+    )
+    return torch.where(admissible, value, torch.full_like(value, math.inf))
+
+
+def _search_table(table: _WedgeTable, features: Tensor, fine: int) -> tuple[Tensor, Tensor]:
+    """The last level's candidates and F_t/d of :func:`_search`, by lookups in ``table``."""
+    values = _values(features, table.factors[0], table.admissible[0])  # (..., K + 2)
+    rows = torch.arange(table.rho[0].shape[0], device=features.device).expand(values.shape)
+    best = values.argmin(dim=-1, keepdim=True)  # index into level 0
+    span = torch.arange(fine, device=features.device)
+    for level in range(1, len(table.rho)):
+        rows = best * fine + span  # (..., F): the refinement candidates of the best wedge
+        values = _values(features, table.factors[level][rows], table.admissible[level][rows])
+        best = torch.gather(rows, -1, values.argmin(dim=-1, keepdim=True))
+    return table.rho[-1][rows], values
+
+
+def _search(
+    features: Tensor, material: MaterialConfig, search: TrialWedgeSearch, d: Tensor
+) -> tuple[Tensor, Tensor]:
+    """The coarse grid, then ``search.refinements`` levels around the best wedge: the last
+    level's candidates ``(..., F)`` and their F_t/d (inadmissible: +∞)."""
+    grid, lo, hi, spacings = _levels(material, search, d.dtype, d.device)
+    k = search.coarse_points
+    values = _force_per_depth(grid, features, material)  # (..., K + 2)
+    best = grid[values.argmin(dim=-1)]  # (...)
+    offsets = torch.linspace(-1.0, 1.0, search.fine_points, dtype=d.dtype, device=d.device)
+    candidates = grid.expand(*d.shape, k + 2)
+    for h in spacings:
+        candidates = (best.unsqueeze(-1) + h * offsets).clamp(lo, hi)  # (..., F)
+        values = _force_per_depth(candidates, features, material)
+        best = torch.gather(candidates, -1, values.argmin(dim=-1, keepdim=True)).squeeze(-1)
+    return candidates, values
 
 
 def mckyes_resistance(
