@@ -210,6 +210,7 @@ class ModelQueue:
         self._closed = False
         self._retired = False
         self.forwards = 0  # forward passes run (tests, benchmarks)
+        self.taken = 0  # chunks handed to the model (tests, benchmarks)
         self._thread = threading.Thread(
             target=self._loop, name=f"hpinn-model-{model.sha256[:8]}", daemon=True
         )
@@ -344,6 +345,7 @@ class ModelQueue:
                 if self.metrics is not None:
                     self.metrics.queue_wait.observe(now - job.submitted)
             batch.append((job, chunk))
+            self.taken += 1
             in_batch.add(id(job))
             if sum(len(c.lengths) for _, c in batch) >= self.config.batch_max_windows:
                 return

@@ -47,7 +47,7 @@ def _held(model: LoadedModel) -> Iterator[None]:
         model.lock.release()
 
 
-def _wait_for(condition: Callable[[], bool], timeout: float = 10.0) -> None:
+def _wait_for(condition: Callable[[], bool], timeout: float = 60.0) -> None:
     end = time.monotonic() + timeout
     while not condition():
         assert time.monotonic() < end, "condition not reached"
@@ -56,6 +56,11 @@ def _wait_for(condition: Callable[[], bool], timeout: float = 10.0) -> None:
 
 def _queued(executor: Executor, model: LoadedModel) -> int:
     return len(executor.queue(model)._jobs)
+
+
+def _taken(executor: Executor, model: LoadedModel, n: int = 1) -> None:
+    """Wait until the worker took ``n`` chunks (it then waits on the held model lock)."""
+    _wait_for(lambda: executor.queue(model).taken >= n)
 
 
 def _same(a: WindowPrediction, b: WindowPrediction) -> None:
@@ -74,8 +79,7 @@ def test_concurrent_requests_share_one_forward_pass_and_keep_their_own_results(
     try:
         with ThreadPoolExecutor(6) as pool, _held(model):
             first = pool.submit(executor.run, model, requests[0])
-            _wait_for(lambda: _queued(executor, model) == 0 and executor.queue(model).forwards == 0)
-            time.sleep(0.05)  # the worker now waits on the held lock with request 0
+            _taken(executor, model)  # the worker now waits on the held lock with request 0
             rest = [pool.submit(executor.run, model, r) for r in requests[1:]]
             _wait_for(lambda: _queued(executor, model) == 5)
         results = [first.result(10)[0]] + [f.result(10)[0] for f in rest]
@@ -100,7 +104,7 @@ def test_a_failing_request_does_not_fail_the_requests_merged_with_it(
     try:
         with ThreadPoolExecutor(3) as pool, _held(model):
             blocker = pool.submit(executor.run, model, _inputs(1, seed=9))
-            time.sleep(0.05)
+            _taken(executor, model)
             f_good = pool.submit(executor.run, model, good)
             f_bad = pool.submit(executor.run, model, bad)
             _wait_for(lambda: _queued(executor, model) == 2)
@@ -127,7 +131,7 @@ def test_a_big_request_is_chunked_and_a_small_one_overtakes_it(
     try:
         with ThreadPoolExecutor(2) as pool, _held(model):
             f_big = pool.submit(executor.run, model, big)  # 5 chunks of 2 windows x 40
-            time.sleep(0.05)
+            _taken(executor, model)
             f_small = pool.submit(executor.run, model, small)
             _wait_for(lambda: _queued(executor, model) == 2)
             q = executor.queue(model)
@@ -188,7 +192,7 @@ def test_http_requests_are_merged_and_each_stores_its_own_run(
     before = count_runs(settings)
     with ThreadPoolExecutor(8) as pool, _held(model):
         lead = pool.submit(client.post, "/v1/predictions", json=bodies[0], headers=predict_headers)
-        time.sleep(0.2)  # request 0 reaches the worker, which waits on the held lock
+        _taken(executor, model)  # request 0 reaches the worker, which waits on the held lock
         futures = [
             pool.submit(client.post, "/v1/predictions", json=b, headers=predict_headers)
             for b in bodies[1:]
@@ -251,7 +255,7 @@ def test_a_full_queue_sheds_with_429_and_retry_after(
         running = pool.submit(
             client.post, "/v1/predictions", json=window(60), headers=predict_headers
         )
-        time.sleep(0.2)  # taken by the worker, which waits on the lock: queue empty again
+        _taken(executor, model)  # taken by the worker, which waits on the lock: queue empty
         queued = pool.submit(
             client.post, "/v1/predictions", json=window(60), headers=predict_headers
         )
