@@ -92,7 +92,7 @@ class Settings(BaseSettings):
         "requests are merged up to it, bigger requests split into chunks of it.",
     )
     batch_max_samples: int = Field(
-        default=32768,
+        default=16384,
         ge=3,
         description="Most padded samples (windows x longest window) in one forward pass; a "
         "request's chunks hold at most this many (a lone longer window is its own chunk).",

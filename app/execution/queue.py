@@ -24,10 +24,11 @@ synchronous and run in the server's thread pool) until the model has predicted t
   failure), its halves are re-run apart, recursively, so only the guilty request gets the
   error, with the window index of *its* body, and the others are still served together.
 * **Chunks, interleaved fairly.** A request is split into chunks of at most
-  ``batch_max_windows`` windows and ``batch_max_samples`` samples. The queue is a round robin
-  over requests: a batch takes at most one chunk from each request, and a request with chunks
-  left goes to the back. A 64 × 4096-sample batch therefore delays a single window by one
-  chunk, not by the whole batch.
+  ``batch_max_windows`` windows and ``batch_max_samples`` samples. A pass takes at most one
+  chunk from each request, in this order: a request the previous pass left out, then requests
+  not served yet, then the others round robin (a request with chunks left goes to the back). A
+  single window arriving while a 64 × 4096-sample batch runs therefore waits for the chunk in
+  flight only, and a stream of new requests overtakes a big one by one pass at most.
 * **Admission control.** A request of more than ``max_request_samples`` samples in all is
   refused with 422 (:func:`check_request_size`); one that would bring the queued samples of its
   version above ``queue_max_samples`` is shed with 429 and ``Retry-After`` (the queued work
@@ -93,7 +94,7 @@ class ExecutionConfig:
     """
 
     batch_max_windows: int = 64
-    batch_max_samples: int = 32768
+    batch_max_samples: int = 16384
     batch_max_wait_s: float = 0.002
     queue_max_samples: int = 1 << 20
     deadline_s: float = 30.0
@@ -138,6 +139,7 @@ class _Job:
     results: list[WindowPrediction | None] = field(default_factory=list)
     pending: int = 0  # chunks not yet finished
     started: bool = False
+    passed: bool = False  # left out of the latest pass while it had chunks queued
     done: bool = False
 
 
@@ -327,7 +329,12 @@ class ModelQueue:
         """Add to ``batch`` the next chunk of each queued request that fits, round robin."""
         in_batch = {id(j) for j, _ in batch}
         now = time.perf_counter()
-        for job in list(self._jobs):
+        # fair order: a request passed over by the latest pass, then requests not served yet
+        # (a single window overtakes the rest of a big batch), then the others round robin
+        due = [j for j in self._jobs if j.started and j.passed]
+        fresh = [j for j in self._jobs if not j.started]
+        rest = [j for j in self._jobs if j.started and not j.passed]
+        for job in due + fresh + rest:
             if id(job) in in_batch:
                 continue
             if now > job.deadline:  # its thread answers 503 and withdraws it
@@ -349,6 +356,13 @@ class ModelQueue:
             in_batch.add(id(job))
             if sum(len(c.lengths) for _, c in batch) >= self.config.batch_max_windows:
                 return
+
+    def _mark_passed(self, batch: list[tuple[_Job, _Chunk]]) -> None:
+        """Flag the started requests the pass leaves out: they go first next time (a stream of
+        new requests can overtake a big one by one pass at most)."""
+        chosen = {id(j) for j, _ in batch}
+        for job in self._jobs:
+            job.passed = job.started and id(job) not in chosen
 
     def _full(self, batch: list[tuple[_Job, _Chunk]]) -> bool:
         return sum(len(c.lengths) for _, c in batch) >= self.config.batch_max_windows
@@ -377,6 +391,7 @@ class ModelQueue:
                     break
                 self._cond.wait(timeout=until - now)
                 self._take_locked(batch)
+            self._mark_passed(batch)
             return batch
 
     def _expect_more(self) -> bool:

@@ -144,9 +144,9 @@ def test_a_big_request_is_chunked_and_a_small_one_overtakes_it(
         big_out, small_out = f_big.result(10), f_small.result(10)
     finally:
         executor.close()
-    # passes: big 1 (in flight when small came), big 2 (queued ahead), small, big 3, 4, 5
+    # passes: big 1 (in flight when small came), small (not served yet: first), big 2 ... 5
     assert [n for n, _ in finished] == ["small", "big"]
-    assert dict(finished)["small"] == 3 and dict(finished)["big"] == 6
+    assert dict(finished)["small"] == 2 and dict(finished)["big"] == 6
     assert len(big_out) == 10
     for g, w in zip(big_out + small_out, big + small, strict=True):
         _same(g, model.predict([w])[0])
