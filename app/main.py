@@ -49,6 +49,7 @@ from app.core.migrate import upgrade
 from app.core.settings import Settings
 from app.core.state import AppState
 from app.dashboard import install as install_dashboard
+from app.execution import ExecutionConfig, Executor
 from app.keys.service import count_keys, create_key
 from app.registry import service as registry
 from app.registry.models import AliasEvent, ModelAlias, ModelVersion
@@ -237,6 +238,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     finally:
         if state.job_runtime is not None:
             state.job_runtime.stop()
+        state.executor.close()
         state.engine.dispose()
 
 
@@ -255,9 +257,17 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
     from app.predictions.router import router as predictions_router
     from app.registry.router import router as registry_router
     from app.trajectories.router import router as trajectories_router
+    from app.v2.router import router as v2_router
 
     engine = make_engine(settings.database_url, connect_timeout=settings.database_connect_timeout_s)
     metrics = make_metrics()
+    execution = ExecutionConfig(
+        batch_max_windows=settings.batch_max_windows,
+        batch_max_samples=settings.batch_max_samples,
+        batch_max_wait_s=settings.batch_max_wait_ms / 1e3,
+        queue_max_samples=settings.queue_max_samples,
+        deadline_s=settings.prediction_deadline_s,
+    )
     state = AppState(
         settings=settings,
         engine=engine,
@@ -266,6 +276,7 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
         model_cache=model_cache
         if model_cache is not None  # an empty cache is falsy (len 0): test for None
         else ModelCache(capacity=settings.model_cache_size, threads=settings.torch_threads),
+        executor=Executor(execution, metrics),
     )
     app = FastAPI(
         title="hpinn",
@@ -295,6 +306,7 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
         datasets_router,
         jobs_router,
         trajectories_router,
+        v2_router,
     ):
         app.include_router(router)
     install_dashboard(app)

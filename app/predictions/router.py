@@ -101,6 +101,7 @@ def predict_window(
         endpoint="single",
         api_key_id=key.key_id,
         started=started,
+        executor=state.executor,
     )
     rendered = _render(to_single_response(outcome))
     commit(session)
@@ -132,6 +133,7 @@ def predict_batch(
         endpoint="batch",
         api_key_id=key.key_id,
         started=started,
+        executor=state.executor,
     )
     rendered = _render(to_batch_response(outcome))
     commit(session)

@@ -262,7 +262,7 @@ def test_malformed_forms_are_rejected_naming_the_part(
     parquet = write_test_dataset(tmp_path / "p.parquet", seed=_seed()).read_bytes()
     assert post({"file": ("p.parquet", parquet), "meta": ("m.json", meta)}) == (422, "meta")
     bad_meta = json.loads(meta)
-    bad_meta["shovle"] = "wk55"
+    bad_meta["noise"] = "loud"  # a known key with a wrong value (unknown keys are kept)
     status, field = post({"file": ("x.csv", data)}, {"metadata": json.dumps(bad_meta)})
     assert (status, field) == (422, "file")
     r = client.post("/v1/datasets", headers=admin_headers, content=data)
