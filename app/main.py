@@ -28,6 +28,8 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 import hpinn
+from app.artifacts.store import configure as configure_artifacts
+from app.artifacts.store import version_fetcher
 from app.core.db import (
     check_connection,
     make_engine,
@@ -37,6 +39,7 @@ from app.core.db import (
 )
 from app.core.docs import install_docs
 from app.core.errors import (
+    Conflict,
     NotFound,
     ServiceError,
     document_problem_responses,
@@ -47,6 +50,7 @@ from app.core.limits import BodyLimitMiddleware
 from app.core.metrics import MetricsMiddleware, make_metrics
 from app.core.migrate import upgrade
 from app.core.settings import Settings
+from app.core.startup_lock import startup_lock
 from app.core.state import AppState
 from app.keys.service import count_keys, create_key
 from app.registry import service as registry
@@ -54,7 +58,7 @@ from app.registry.models import AliasEvent, ModelAlias, ModelVersion
 from app.registry.runtime import ModelCache
 from hpinn.checkpoint import CheckpointError, default_checkpoint_path, read_manifest
 
-__all__ = ["UPLOAD_PATHS", "create_app"]
+__all__ = ["UPLOAD_PATHS", "create_app", "create_app_from_environment"]
 
 _log = logging.getLogger("hpinn.service")
 
@@ -219,13 +223,17 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         _log.warning("production with SQLite: fine for one node; use PostgreSQL to scale out")
     private_dir(settings.data_dir)
     check_connection(state.engine)
-    upgrade(state.engine)
-    _bootstrap_key(state)
-    if settings.default_checkpoint is not None:
-        name = _register_default(state, settings.default_checkpoint)
-        state.default_model_name = settings.default_model_name or name
-    else:
-        state.default_model_name = settings.default_model_name
+    with startup_lock(state.engine):  # replicas starting together: one after the other
+        upgrade(state.engine)
+        _bootstrap_key(state)
+        if settings.default_checkpoint is not None:
+            try:
+                name = _register_default(state, settings.default_checkpoint)
+            except Conflict:  # a concurrent start-up (SQLite, --workers N) registered it
+                name = _register_default(state, settings.default_checkpoint)
+            state.default_model_name = settings.default_model_name or name
+        else:
+            state.default_model_name = settings.default_model_name
     _warm_default(state)
     state.ready = not state.startup_errors
     _start_jobs(state)
@@ -263,6 +271,10 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
         if model_cache is not None  # an empty cache is falsy (len 0): test for None
         else ModelCache(capacity=settings.model_cache_size, threads=settings.torch_threads),
     )
+    if configure_artifacts(state.session_factory, settings.artifacts_url) == "db":
+        state.model_cache.add_fetcher(
+            settings.data_dir, version_fetcher(state.session_factory, settings.data_dir)
+        )
     app = FastAPI(
         title="hpinn",
         version=hpinn.__version__,
@@ -294,3 +306,11 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
         app.include_router(router)
     document_problem_responses(app)
     return app
+
+
+def create_app_from_environment() -> FastAPI:
+    """The application for the ``HPINN_*`` environment: the factory each worker process of
+    ``hpinn serve --workers N`` imports (uvicorn's ``factory=True``)."""
+    from app.core.settings import get_settings
+
+    return create_app(get_settings())

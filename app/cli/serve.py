@@ -49,6 +49,15 @@ def serve(
     log_level: Annotated[
         LogLevel | None, typer.Option(help="Log level (default HPINN_LOG_LEVEL, info).")
     ] = None,
+    workers: Annotated[
+        int,
+        typer.Option(
+            min=1,
+            max=64,
+            help="Worker processes sharing the port (more than 1: /metrics aggregates them "
+            "through PROMETHEUS_MULTIPROC_DIR, a fresh temporary directory when unset).",
+        ),
+    ] = 1,
 ) -> None:
     """Start the prediction service on the HPINN_* settings (SQLite and the shipped model by
     default).
@@ -70,8 +79,39 @@ def serve(
         lambda: Settings.model_validate({k: v for k, v in given.items() if v is not None})
     )
     _check_database(settings)
+    if workers > 1:
+        _serve_workers(settings, workers, log_level)
+        return
     uvicorn.run(
         create_app(settings),
+        host=settings.host,
+        port=settings.port,
+        log_level=settings.log_level,
+        log_config=service_log_config(settings.log_level),
+        server_header=False,
+    )
+
+
+def _serve_workers(settings: Any, workers: int, log_level: str | None) -> None:
+    """uvicorn with ``workers`` processes, each building the app from the environment."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    import uvicorn
+
+    if log_level is not None:
+        os.environ["HPINN_LOG_LEVEL"] = log_level  # the workers read the environment
+    given = os.environ.get("PROMETHEUS_MULTIPROC_DIR")
+    metrics_dir = Path(given) if given else Path(tempfile.mkdtemp(prefix="hpinn-metrics-"))
+    metrics_dir.mkdir(parents=True, exist_ok=True)
+    for stale in metrics_dir.glob("*.db"):  # values of an earlier run of this server
+        stale.unlink()
+    os.environ["PROMETHEUS_MULTIPROC_DIR"] = str(metrics_dir)
+    uvicorn.run(
+        "app.main:create_app_from_environment",
+        factory=True,
+        workers=workers,
         host=settings.host,
         port=settings.port,
         log_level=settings.log_level,

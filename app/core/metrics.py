@@ -18,10 +18,18 @@ default), so several apps in one test process do not collide. Exposed at ``GET /
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client import (
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    generate_latest,
+    multiprocess,
+)
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 __all__ = ["Metrics", "MetricsMiddleware", "make_metrics", "observe_job_status", "render"]
@@ -91,6 +99,7 @@ def make_metrics() -> Metrics:
             "Training jobs in each status now (counted in the database at scrape time).",
             ["status"],
             registry=registry,
+            multiprocess_mode="mostrecent",  # every worker counts the same database
         ),
     )
 
@@ -101,7 +110,15 @@ def observe_job_status(metrics: Metrics, status: str) -> None:
 
 
 def render(metrics: Metrics) -> bytes:
-    """The registry in the Prometheus text exposition format."""
+    """The registry in the Prometheus text exposition format.
+
+    With ``PROMETHEUS_MULTIPROC_DIR`` set (``hpinn serve --workers N``), the values of every
+    worker process of this server, aggregated from that directory (prometheus-client's
+    multiprocess mode: counters and histograms summed, the job gauge the most recent)."""
+    if os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
+        registry = CollectorRegistry()
+        multiprocess.MultiProcessCollector(registry)  # type: ignore[no-untyped-call]
+        return generate_latest(registry)
     return generate_latest(metrics.registry)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import app.artifacts.models
 import app.datasets.models
 import app.jobs.models
 import app.keys.models
@@ -19,4 +20,5 @@ _MODULES = (
     app.predictions.models,
     app.datasets.models,
     app.jobs.models,
+    app.artifacts.models,
 )

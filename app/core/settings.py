@@ -120,6 +120,13 @@ class Settings(BaseSettings):
         default=1.0, gt=0, description="Seconds between job-queue polls."
     )
 
+    artifacts_url: str = Field(
+        default="",
+        description="Where model versions, datasets and training state are kept beyond this "
+        "process: empty: the data directory alone; db: the database too (chunked, "
+        "content-addressed by sha256), each process's data directory being its local cache.",
+    )
+
     database_connect_timeout_s: float = Field(
         default=5.0,
         gt=0,
@@ -181,6 +188,14 @@ class Settings(BaseSettings):
         if isinstance(value, str) and value.strip().lower() in {"", "none", "null"}:
             return None
         return value
+
+    @field_validator("artifacts_url", mode="after")
+    @classmethod
+    def _known_store(cls, value: str) -> str:
+        from app.artifacts.store import parse_artifacts_url
+
+        parse_artifacts_url(value)
+        return value.strip()
 
     @field_validator("database_url", mode="after")
     @classmethod

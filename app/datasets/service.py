@@ -26,6 +26,7 @@ from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from app.artifacts import store as artifacts
 from app.core.db import on_rollback, rollback, utcnow
 from app.core.errors import InvalidInput, NotFound, PayloadTooLarge
 from app.datasets.models import Dataset
@@ -181,6 +182,7 @@ def store_dataset(
         final = datasets_root / dataset_id
         staging.rename(final)
         on_rollback(session, _remover(final))
+        artifacts.publish(session, data_dir, final)  # HPINN_ARTIFACTS_URL=db: in the DB too
         meta = loaded.meta
         row = Dataset(
             id=dataset_id,

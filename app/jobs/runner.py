@@ -37,6 +37,7 @@ from typing import Any
 from sqlalchemy.orm import Session, sessionmaker
 
 import app.core.orm  # noqa: F401  # every table, so cross-module foreign keys resolve in the child
+from app.artifacts import store as artifacts
 from app.core.db import make_engine, make_session_factory, session_scope, utcnow
 from app.core.settings import Settings
 from app.datasets.models import Dataset
@@ -92,6 +93,7 @@ def run_job_process(launch: JobLaunch) -> None:
     engine = make_engine(launch.settings.database_url)
     try:
         factory = make_session_factory(engine)
+        artifacts.configure(factory, launch.settings.artifacts_url)
         stop.attach(factory)
         _run(launch, factory, stop)
     finally:
@@ -211,8 +213,11 @@ def _run(launch: JobLaunch, factory: sessionmaker[Session], stop: _StopSignal) -
             version=label,
             threads=launch.torch_threads,
         )
+        data_dir = launch.settings.data_dir
+        artifacts.ensure_local(factory, data_dir, spec.dataset_path.parent)  # artifacts: db
         dataset = load_dataset(spec.dataset_path)
-        out_dir = launch.settings.data_dir / "jobs" / spec.job_id
+        out_dir = data_dir / "jobs" / spec.job_id
+        artifacts.ensure_local(factory, data_dir, out_dir)  # an earlier attempt's, elsewhere
         # fit resumes from <out_dir>/state when an earlier attempt saved one (a requeued job,
         # or one stopped for a shutdown), and starts afresh otherwise.
         resume = out_dir.exists()
@@ -225,6 +230,8 @@ def _run(launch: JobLaunch, factory: sessionmaker[Session], stop: _StopSignal) -
                 ours = service.record_progress(
                     session=session, job_id=launch.job_id, token=launch.owner_token, progress=last
                 )
+                if ours:  # artifacts: db: this epoch's state, for a resume on another host
+                    artifacts.publish(session, data_dir, out_dir)
             if not ours:
                 stop.fence()
 

@@ -21,7 +21,7 @@ import json
 import logging
 import threading
 from collections import OrderedDict
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -90,6 +90,13 @@ class ModelCache:
         self._entries: OrderedDict[CacheKey, LoadedModel] = OrderedDict()
         self._lock = threading.Lock()
         self._loading: dict[CacheKey, threading.Lock] = {}
+        self._fetchers: dict[Path, Callable[[Path], object]] = {}
+
+    def add_fetcher(self, data_dir: Path, fetch: Callable[[Path], object]) -> None:
+        """Have a version's files under ``data_dir`` fetched by ``fetch(path)`` (the artifact
+        store) when they are missing locally (``HPINN_ARTIFACTS_URL=db``: another replica
+        registered the version)."""
+        self._fetchers[Path(data_dir)] = fetch
 
     def __len__(self) -> int:
         return len(self._entries)
@@ -119,10 +126,18 @@ class ModelCache:
     def for_version(self, version: Any, data_dir: Path) -> LoadedModel:
         """The loaded model of a registry version row (``sha256``, ``kind``, ``manifest``,
         ``storage_path`` relative to ``data_dir``)."""
+        path = data_dir / version.storage_path
+        fetch = self._fetchers.get(Path(data_dir))
+        if (
+            fetch is not None
+            and not path.exists()
+            and not self.is_loaded(version.sha256, version.kind, manifest_digest(version.manifest))
+        ):
+            fetch(path)
         return self.get(
             sha256=version.sha256,
             kind=version.kind,
-            path=data_dir / version.storage_path,
+            path=path,
             manifest_sha256=manifest_digest(version.manifest),
         )
 

@@ -30,6 +30,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, selectinload
 
+from app.artifacts import store as artifacts
 from app.core.db import on_rollback, rollback, utcnow
 from app.core.errors import Conflict, FieldError, InvalidInput, NotFound
 from app.registry.models import AliasEvent, ModelAlias, ModelVersion, RegisteredModel
@@ -310,6 +311,7 @@ def register_version(
             ) from exc
         target.parent.mkdir(parents=True, exist_ok=True)
         staging.rename(target)  # publish: atomic on one file system
+        artifacts.publish(session, data_dir, target)  # HPINN_ARTIFACTS_URL=db: in the DB too
     finally:
         if staging.exists():
             shutil.rmtree(staging, ignore_errors=True)
