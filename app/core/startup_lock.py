@@ -12,7 +12,7 @@ from sqlalchemy import Engine, text
 
 __all__ = ["STARTUP_LOCK_KEY", "startup_lock"]
 
-STARTUP_LOCK_KEY = 0x6870696E6E  # "hpinn"
+STARTUP_LOCK_KEY = 0x6870696E6E01  # "hpinn" 1; the migration holds "hpinn" (migrations/env.py)
 """The advisory-lock key (a bigint) held during a start-up."""
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -21,7 +22,7 @@ from tests.app.test_jobs_support import BACKENDS, fresh_database
 
 
 @pytest.fixture(params=BACKENDS)
-def db_factory(request: pytest.FixtureRequest, tmp_path: Path) -> sessionmaker[Session]:
+def db_factory(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[sessionmaker[Session]]:
     with fresh_database(request.param, tmp_path) as factory:
         store.configure(factory, "db")
         yield factory
@@ -51,9 +52,12 @@ def test_a_directory_published_from_one_data_dir_is_fetched_into_another_in_chun
     with session_scope(db_factory) as session:
         big = hashlib.sha256((src / "state" / "model.bin").read_bytes()).hexdigest()
         assert session.get(ArtifactBlob, big).n_chunks == 5  # type: ignore[union-attr]
-        assert session.scalar(
-            select(func.max(func.length(ArtifactChunk.data))).where(ArtifactChunk.sha256 == big)
-        ) == 1000
+        assert (
+            session.scalar(
+                select(func.max(func.length(ArtifactChunk.data))).where(ArtifactChunk.sha256 == big)
+            )
+            == 1000
+        )
     assert store.ensure_local(db_factory, b, b / "jobs" / "j1")
     assert _tree(b / "jobs" / "j1") == _tree(src)
     assert not store.ensure_local(db_factory, b, b / "jobs" / "never-published")
@@ -83,7 +87,9 @@ def test_altered_bytes_are_refused_on_read_and_leave_nothing_behind(
     sha = hashlib.sha256(b"original weights").hexdigest()
     with session_scope(db_factory) as session:
         session.execute(
-            update(ArtifactChunk).where(ArtifactChunk.sha256 == sha).values(data=b"tampered weights")
+            update(ArtifactChunk)
+            .where(ArtifactChunk.sha256 == sha)
+            .values(data=b"tampered weights")
         )
     target = tmp_path / "b" / "models" / "m"
     with pytest.raises(store.ArtifactCorruptError, match=sha):
@@ -139,5 +145,5 @@ def test_the_local_default_publishes_nothing(tmp_path: Path) -> None:
 def test_unknown_stores_are_refused_naming_the_accepted_values(url: str) -> None:
     from app.core.settings import Settings
 
-    with pytest.raises(ValueError, match="use '' .* or 'db'"):
+    with pytest.raises(ValueError, match=r"use '' .* or 'db'"):
         Settings(artifacts_url=url, default_checkpoint=None)
