@@ -1,16 +1,22 @@
-# hpinn deployment: API + training worker on PostgreSQL.
+# hpinn distributed deployment: two API replicas behind a reverse proxy and two training
+# workers, sharing nothing but PostgreSQL.
 #
 #   docker compose -f docker/compose.yaml up --build -d
-#   docker compose -f docker/compose.yaml exec api hpinn keys create --scope admin
+#   docker compose -f docker/compose.yaml exec api-a hpinn keys create --scope admin
 #
-# api       `hpinn serve`: predictions, registry, datasets, job submission. HPINN_JOB_EXECUTOR is
-#           "worker", so the API process never trains: it only writes queued jobs.
-# worker    `hpinn worker`: claims queued jobs from PostgreSQL (FOR UPDATE SKIP LOCKED) and runs
-#           each in a spawned child process; scale with `--scale worker=N`.
-# postgres  the database, which is also the job queue.
+# proxy     nginx on ${HPINN_PUBLISH_PORT:-8000}: round robin over api-a and api-b; a replica
+#           that refuses or fails a connection is skipped for the next one (docker/nginx.conf).
+# api-a/b   `hpinn serve`: predictions, registry, datasets, job submission. HPINN_JOB_EXECUTOR
+#           is "worker", so an API process never trains: it only writes queued jobs.
+# worker    `hpinn worker` x2 (deploy.replicas): claims queued jobs from PostgreSQL (FOR UPDATE
+#           SKIP LOCKED) and runs each in a spawned child process.
+# postgres  the database: job queue, registry AND artifact store (HPINN_ARTIFACTS_URL=db).
 #
-# api and worker share the volume `hpinn-data` (HPINN_DATA_DIR): uploaded datasets, training
-# output and registered model versions live there, so both must see the same files.
+# HPINN_ARTIFACTS_URL=db: model versions, datasets, job outputs and training state are stored
+# in the database (chunked, content-addressed by sha256) and fetched on first use; each
+# container's data directory (its own volume: the image declares /var/lib/hpinn a VOLUME) is
+# only a local cache. Replicas start one after the other on an advisory lock (migrations, first
+# key, default model), so they may start together.
 # Set POSTGRES_PASSWORD in the environment or an .env file next to this one for anything but a
 # trial run.
 
@@ -22,14 +28,33 @@ x-hpinn-common: &hpinn-common
     dockerfile: Dockerfile
   image: hpinn:latest
   restart: unless-stopped
-  volumes:
-    - hpinn-data:/var/lib/hpinn
   environment: &hpinn-env
     HPINN_ENV: production
     HPINN_DATABASE_URL: postgresql+psycopg://hpinn:${POSTGRES_PASSWORD:-hpinn}@postgres:5432/hpinn
     HPINN_DATA_DIR: /var/lib/hpinn
+    HPINN_ARTIFACTS_URL: db
     HPINN_JOB_EXECUTOR: worker
     HPINN_LOG_LEVEL: info
+
+x-hpinn-api: &hpinn-api
+  <<: *hpinn-common
+  command: ["hpinn", "serve"]
+  environment:
+    <<: *hpinn-env
+    HPINN_HOST: 0.0.0.0
+  depends_on:
+    postgres:
+      condition: service_healthy
+  healthcheck:
+    test:
+      - CMD
+      - python
+      - -c
+      - "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=4)"
+    interval: 10s
+    timeout: 5s
+    start_period: 60s
+    retries: 3
 
 services:
   postgres:
@@ -47,41 +72,53 @@ services:
       timeout: 3s
       retries: 20
 
-  api:
-    <<: *hpinn-common
-    command: ["hpinn", "serve"]
+  api-a:
+    <<: *hpinn-api
+    volumes:
+      - hpinn-cache-a:/var/lib/hpinn
+
+  api-b:
+    <<: *hpinn-api
+    volumes:
+      - hpinn-cache-b:/var/lib/hpinn
+
+  proxy:
+    image: nginx:1.27-alpine
+    restart: unless-stopped
     ports:
       - "${HPINN_PUBLISH_PORT:-8000}:8000"
+    volumes:
+      - ./nginx.conf:/etc/nginx/nginx.conf:ro
     depends_on:
-      postgres:
+      api-a:
+        condition: service_healthy
+      api-b:
         condition: service_healthy
     healthcheck:
-      test:
-        - CMD
-        - python
-        - -c
-        - "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4)"
-      interval: 15s
-      timeout: 5s
-      start_period: 60s
+      test: ["CMD-SHELL", "wget -q -O /dev/null http://127.0.0.1:8000/healthz"]
+      interval: 10s
+      timeout: 3s
       retries: 3
 
   worker:
     <<: *hpinn-common
     command: ["hpinn", "worker"]
+    deploy:
+      replicas: 2
     environment:
       <<: *hpinn-env
-      # The api applies the migrations; the worker starts once the api is healthy.
+      # The api replicas apply the migrations; the workers start once one is healthy.
       HPINN_MIGRATE: "0"
     depends_on:
       postgres:
         condition: service_healthy
-      api:
+      api-a:
         condition: service_healthy
-    # The worker serves no HTTP; its liveness is the job heartbeat in the database.
+    # A worker serves no HTTP; its liveness is the job heartbeat in the database.
     healthcheck:
       disable: true
 
 volumes:
   postgres-data:
-  hpinn-data:
+  hpinn-cache-a:
+  hpinn-cache-b:

@@ -68,40 +68,56 @@ def _free_port() -> int:
 # -- compose -----------------------------------------------------------------------------------
 
 
-def test_compose_has_the_three_services_with_healthchecks() -> None:
+def test_compose_has_postgres_two_replicas_a_proxy_and_two_workers() -> None:
     services = _compose()["services"]
-    assert set(services) == {"api", "worker", "postgres"}
-    for name in ("api", "postgres"):
+    assert set(services) == {"api-a", "api-b", "proxy", "worker", "postgres"}
+    for name in ("api-a", "api-b", "proxy", "postgres"):
         test = services[name]["healthcheck"]["test"]
         assert test and test[0] in {"CMD", "CMD-SHELL"}, name
     assert "pg_isready" in " ".join(services["postgres"]["healthcheck"]["test"])
-    assert "/healthz" in " ".join(services["api"]["healthcheck"]["test"])
+    for name in ("api-a", "api-b"):  # the proxy sends traffic only to ready replicas
+        assert "/readyz" in " ".join(services[name]["healthcheck"]["test"])
+    assert services["worker"]["deploy"]["replicas"] == 2
+    proxy = services["proxy"]
+    assert {d: c["condition"] for d, c in proxy["depends_on"].items()} == {
+        "api-a": "service_healthy",
+        "api-b": "service_healthy",
+    }
+    conf = (COMPOSE.parent / "nginx.conf").read_text(encoding="utf-8")
+    assert "server api-a:8000" in conf and "server api-b:8000" in conf
+    assert "proxy_next_upstream error timeout http_502 http_503" in conf
+    assert any(v.endswith(":/etc/nginx/nginx.conf:ro") for v in proxy["volumes"])
 
 
-def test_compose_api_and_worker_share_image_database_and_data_volume() -> None:
+def test_compose_replicas_and_workers_share_only_the_database() -> None:
     compose = _compose()
     services = compose["services"]
-    api, worker = services["api"], services["worker"]
-    assert api["command"] == ["hpinn", "serve"]
+    api_a, api_b, worker = services["api-a"], services["api-b"], services["worker"]
+    assert api_a["command"] == api_b["command"] == ["hpinn", "serve"]
     assert worker["command"] == ["hpinn", "worker"]
-    assert api["image"] == worker["image"]
-    for service in (api, worker):
+    assert api_a["image"] == api_b["image"] == worker["image"]
+    urls = set()
+    for service in (api_a, api_b, worker):
         env = service["environment"]
         assert env["HPINN_DATABASE_URL"].startswith("postgresql+psycopg://")
         assert "@postgres:5432/" in env["HPINN_DATABASE_URL"]
         assert env["HPINN_JOB_EXECUTOR"] == "worker"  # the API never trains in compose
-        mounts = {m.split(":")[0]: m.split(":")[1] for m in service["volumes"]}
-        assert mounts["hpinn-data"] == env["HPINN_DATA_DIR"]
+        assert env["HPINN_ARTIFACTS_URL"] == "db"  # files travel through the database
         assert service["depends_on"]["postgres"]["condition"] == "service_healthy"
-    assert "hpinn-data" in compose["volumes"]
-    # only the api migrates; the worker waits until the api is healthy
+        urls.add(env["HPINN_DATABASE_URL"])
+    assert len(urls) == 1
+    # no volume is shared: each replica has its own cache, the workers none named
+    cache_a = {m.split(":")[0] for m in api_a["volumes"]}
+    cache_b = {m.split(":")[0] for m in api_b["volumes"]}
+    assert cache_a and cache_b and not cache_a & cache_b
+    assert "volumes" not in worker
+    # the replicas migrate (one at a time); the workers wait until one is healthy
     assert worker["environment"]["HPINN_MIGRATE"] == "0"
-    assert worker["depends_on"]["api"]["condition"] == "service_healthy"
-    assert api["environment"]["HPINN_DATABASE_URL"] == worker["environment"]["HPINN_DATABASE_URL"]
+    assert worker["depends_on"]["api-a"]["condition"] == "service_healthy"
 
 
 def test_compose_build_context_points_at_the_dockerfile() -> None:
-    build = _compose()["services"]["api"]["build"]
+    build = _compose()["services"]["api-a"]["build"]
     context = (COMPOSE.parent / build["context"]).resolve()
     assert (context / build["dockerfile"]).resolve() == DOCKERFILE
 
@@ -112,7 +128,7 @@ def test_compose_settings_are_settings_the_service_reads() -> None:
     known = {f"HPINN_{name.upper()}" for name in Settings.model_fields}
     # container-only switches read by docker/entrypoint.sh
     known |= {"HPINN_MIGRATE", "HPINN_DB_WAIT_TIMEOUT"}
-    for name in ("api", "worker"):
+    for name in ("api-a", "api-b", "worker"):
         env = _compose()["services"][name]["environment"]
         assert set(env) <= known, set(env) - known
         Settings.model_validate(  # values parse (log level spelling, executor, env)
