@@ -139,7 +139,8 @@ def deployment(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]
             logs.append(log)
             client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30, headers=HEADERS)
             clients.append(client)
-            _wait_ready(client, proc, log)
+        for client, proc, log in zip(clients, procs, logs, strict=True):  # started together:
+            _wait_ready(client, proc, log)  # the start-up lock lets them in one at a time
         workers = []
         for w in ("w1", "w2"):
             log = tmp / f"worker-{w}.log"
