@@ -9,8 +9,9 @@ Printed, side by side in one run:
 * **throughput, 2 replicas vs 1**: ``--clients`` threads post single-window predictions for
   ``--seconds`` to A alone, then spread over A and B: requests per second and the ratio;
 * **job pick-up latency**: ``--jobs`` tiny training jobs queued one at a time while the worker
-  polls every ``--poll`` seconds; pick-up = ``started_at - created_at`` of each job (the time a
-  queued job waits before a worker claims it), median and max.
+  polls every ``--poll`` seconds (started before the other phases, so it is warm, with room
+  for 4 children); pick-up = ``started_at - created_at`` of each job (the time a queued job
+  waits before a worker claims it), median and max.
 
 On a machine with fewer cores than processes the throughput ratio says more about the CPU
 than about the replicas: say so when you report it.
@@ -224,11 +225,13 @@ def main() -> None:
             _served(a), _served(b)  # both replicas have fetched and loaded version 1
             b.put("/v1/models/bench/aliases/production", json={"version": "2"}).raise_for_status()
             _served(a), _served(b)
+            # the worker starts now (warm by the pick-up phase) and may run several children,
+            # so a finishing child's teardown never delays the next claim
+            wenv = env | {"HPINN_DATA_DIR": str(tmp / "w"), "HPINN_JOB_MAX_CONCURRENCY": "4"}
+            procs.append(_start(["worker"], wenv, tmp / "w.log"))
             moves = propagation(a, b, args.moves)
             one = throughput(urls[:1], args.clients, args.seconds)
             two = throughput(urls, args.clients, args.seconds)
-            wenv = env | {"HPINN_DATA_DIR": str(tmp / "w")}
-            procs.append(_start(["worker"], wenv, tmp / "w.log"))
             waits = pickup(a, url, args.jobs, tmp)
             print(f"cpus: {os.cpu_count()}; load average: {os.getloadavg()[0]:.1f}")
             print(
