@@ -8,7 +8,8 @@ Printed, side by side in one run:
   version (B polled every 10 ms): median and max;
 * **throughput, 2 replicas vs 1**: ``--clients`` threads post single-window predictions for
   ``--seconds`` to A alone, then spread over A and B: requests per second and the ratio;
-* **job pick-up latency**: ``--jobs`` tiny training jobs queued one at a time while the worker
+* **job pick-up latency**, without and then with LISTEN/NOTIFY (``HPINN_JOB_NOTIFY``):
+  ``--jobs`` tiny training jobs queued one at a time while the worker
   polls every ``--poll`` seconds (started before the other phases, so it is warm, with room
   for 4 children); pick-up = ``started_at - created_at`` of each job (the time a queued job
   waits before a worker claims it), median and max.
@@ -133,10 +134,10 @@ def throughput(urls: list[str], clients: int, seconds: float) -> float:
     return sum(done) / seconds
 
 
-def pickup(client: httpx.Client, url: str, jobs: int, tmp: Path) -> list[float]:
+def pickup(client: httpx.Client, url: str, jobs: int, tmp: Path, label: str) -> list[float]:
     path = write_test_dataset(tmp / "bench.parquet")
     r = client.post("/v1/datasets", files={"file": (path.name, path.read_bytes())})
-    r.raise_for_status()
+    r.raise_for_status()  # the same content twice: the same dataset
     dataset_id = r.json()["id"]
     waits = []
     engine = create_engine(url)
@@ -148,7 +149,7 @@ def pickup(client: httpx.Client, url: str, jobs: int, tmp: Path) -> list[float]:
                 json={
                     "dataset_id": dataset_id,
                     "model_kind": "hpinn",
-                    "model_name": f"bench-job-{i}",
+                    "model_name": f"bench-{label}-{i}",
                     "hyperparameters": {"epochs": 1, "batch_size": 3, "model": {"hidden": 8}},
                 },
             )
@@ -225,14 +226,19 @@ def main() -> None:
             _served(a), _served(b)  # both replicas have fetched and loaded version 1
             b.put("/v1/models/bench/aliases/production", json={"version": "2"}).raise_for_status()
             _served(a), _served(b)
-            # the worker starts now (warm by the pick-up phase) and may run several children,
-            # so a finishing child's teardown never delays the next claim
+            # the first worker (1 s poll, no NOTIFY) starts now, warm by the pick-up phase, and
+            # may run several children, so a finishing child's teardown never delays a claim
             wenv = env | {"HPINN_DATA_DIR": str(tmp / "w"), "HPINN_JOB_MAX_CONCURRENCY": "4"}
-            procs.append(_start(["worker"], wenv, tmp / "w.log"))
+            procs.append(_start(["worker"], wenv | {"HPINN_JOB_NOTIFY": "false"}, tmp / "w.log"))
             moves = propagation(a, b, args.moves)
             one = throughput(urls[:1], args.clients, args.seconds)
             two = throughput(urls, args.clients, args.seconds)
-            waits = pickup(a, url, args.jobs, tmp)
+            waits = pickup(a, url, args.jobs, tmp, "poll")
+            procs[-1].send_signal(signal.SIGTERM)
+            procs[-1].wait(timeout=60)
+            procs.append(_start(["worker"], wenv | {"HPINN_JOB_NOTIFY": "true"}, tmp / "w2.log"))
+            time.sleep(15)  # started and listening
+            notified = pickup(a, url, args.jobs, tmp, "notify")
             print(f"cpus: {os.cpu_count()}; load average: {os.getloadavg()[0]:.1f}")
             print(
                 f"promotion propagation A->B over {len(moves)} moves: median "
@@ -245,6 +251,11 @@ def main() -> None:
             print(
                 f"job pick-up latency, poll every {args.poll:g} s, {len(waits)} jobs: median "
                 f"{statistics.median(waits) * 1000:.0f} ms, max {max(waits) * 1000:.0f} ms"
+            )
+            print(
+                f"job pick-up latency, LISTEN/NOTIFY (poll {args.poll:g} s as fallback), "
+                f"{len(notified)} jobs: median {statistics.median(notified) * 1000:.0f} ms, "
+                f"max {max(notified) * 1000:.0f} ms"
             )
             for c in clients:
                 c.close()

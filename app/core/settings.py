@@ -120,6 +120,11 @@ class Settings(BaseSettings):
         default=1.0, gt=0, description="Seconds between job-queue polls."
     )
 
+    job_notify: bool = Field(
+        default=True,
+        description="PostgreSQL: `hpinn worker` also wakes on NOTIFY when a job is queued "
+        "(pick-up in milliseconds; the poll interval remains the fallback).",
+    )
     artifacts_url: str = Field(
         default="",
         description="Where model versions, datasets and training state are kept beyond this "

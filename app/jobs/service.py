@@ -34,7 +34,7 @@ from dataclasses import asdict, dataclass, field, is_dataclass
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import func, select, update
+from sqlalchemy import func, select, text, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.core.db import session_scope, utcnow
@@ -45,6 +45,7 @@ from app.jobs.models import JobStatus, TrainingJob
 __all__ = [
     "DEFAULT_MAX_ATTEMPTS",
     "DEFAULT_STALE_AFTER_S",
+    "JOBS_CHANNEL",
     "CancelOutcome",
     "JobOwner",
     "JobPage",
@@ -59,6 +60,7 @@ __all__ = [
     "heartbeat",
     "jsonable",
     "list_jobs",
+    "notify_job_queued",
     "record_progress",
     "recover_interrupted_jobs",
     "release_jobs",
@@ -75,6 +77,9 @@ DEFAULT_STALE_AFTER_S = 60.0
 refresh it every few seconds; hosts' clocks must agree to well within this)."""
 
 _ERROR_MAX_CHARS = 4000
+
+JOBS_CHANNEL = "hpinn_jobs"
+"""PostgreSQL notification channel: a job was queued (``app.jobs.notify`` listens)."""
 
 _PROCESS_TOKEN = uuid.uuid4().hex
 """Identity of this process as a job owner (see the module docstring)."""
@@ -176,6 +181,7 @@ def submit_job(
     )
     session.add(job)
     session.flush()
+    notify_job_queued(session)
     return job
 
 
@@ -389,6 +395,8 @@ def recover_interrupted_jobs(
                 _apply_restart_policy(
                     job, reason=f"{reason}: {why}", max_attempts=max_attempts, report=report
                 )
+        if report.requeued:
+            notify_job_queued(session)
     return report
 
 
@@ -467,6 +475,13 @@ def finish_job(
 
 # ---------------------------------------------------------------------------------------------
 # helpers
+
+
+def notify_job_queued(session: Session) -> None:
+    """``NOTIFY hpinn_jobs`` in the session's transaction, delivered when it commits
+    (PostgreSQL; nothing on SQLite)."""
+    if _for_update(session):
+        session.execute(text(f"NOTIFY {JOBS_CHANNEL}"))
 
 
 def jsonable(value: Any) -> Any:

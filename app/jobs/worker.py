@@ -16,6 +16,7 @@ from types import FrameType
 
 from app.core.db import make_engine, make_session_factory
 from app.core.settings import Settings
+from app.jobs.notify import NotifiedJobRuntime
 from app.jobs.runtime import JobRuntime, RuntimeOptions
 from app.jobs.service import recover_interrupted_jobs
 
@@ -44,7 +45,9 @@ def run_worker(settings: Settings, *, options: RuntimeOptions | None = None) -> 
                 report.failed,
                 report.cancelled,
             )
-        runtime = JobRuntime(settings, factory, options=options)
+        notified = settings.job_notify and not settings.is_sqlite
+        runtime_class = NotifiedJobRuntime if notified else JobRuntime  # LISTEN/NOTIFY wake-up
+        runtime = runtime_class(settings, factory, options=options)
 
         def on_signal(signum: int, _frame: FrameType | None) -> None:
             _log.info("worker: signal %d, stopping", signum)
