@@ -7,7 +7,8 @@ the caller's transaction, so PostgreSQL delivers it when the job row commits.
 more thread holding ``LISTEN hpinn_jobs`` on
 its own autocommit connection: a notification wakes the supervisor loop at once, and the poll
 interval remains the fallback (a notification lost while the listener reconnects is caught by
-the next poll). SQLite has no notifications: nothing changes there.
+the next poll). SQLite has no notifications: nothing changes there. Once an hour the loop
+also prunes the outputs of jobs that ended over a week ago (:mod:`app.artifacts.prune`).
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ import time
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import SQLAlchemyError
 
+from app.artifacts.prune import prune_job_outputs
+from app.core.db import session_scope
 from app.jobs.runtime import JobRuntime
 from app.jobs.service import JOBS_CHANNEL as CHANNEL
 from app.jobs.service import notify_job_queued
@@ -26,6 +29,9 @@ from app.jobs.service import notify_job_queued
 __all__ = ["CHANNEL", "NotifiedJobRuntime", "notify_job_queued"]
 
 _log = logging.getLogger("hpinn.service.jobs")
+
+PRUNE_INTERVAL_S = 3600.0
+"""Seconds between two prunes of finished jobs' outputs by a worker."""
 
 
 def _libpq_url(database_url: str) -> str:
@@ -53,7 +59,27 @@ class NotifiedJobRuntime(JobRuntime):
                 _log.warning("job runtime: database error, retrying: %s", exc)
             except Exception:
                 _log.exception("job runtime: unexpected error, retrying")
+            self._maybe_prune()
             self._wake.wait(self.settings.job_poll_interval_s)
+
+    def _maybe_prune(self) -> None:
+        """Once an hour: :func:`app.artifacts.prune.prune_job_outputs` (the periodic task)."""
+        now = time.monotonic()
+        if now < getattr(self, "_next_prune", 0.0):
+            return
+        self._next_prune = now + PRUNE_INTERVAL_S
+        try:
+            with session_scope(self.session_factory) as session:
+                report = prune_job_outputs(session, self.settings.data_dir)
+        except SQLAlchemyError as exc:
+            _log.warning("job runtime: pruning job outputs failed, next hour again: %s", exc)
+            return
+        if report.jobs:
+            _log.info(
+                "pruned the outputs of %d finished job(s), %d unused blob(s)",
+                len(report.jobs),
+                report.blobs_deleted,
+            )
 
     def request_stop(self) -> None:
         super().request_stop()

@@ -14,6 +14,7 @@ import signal
 import threading
 from types import FrameType
 
+from app.artifacts import store as artifacts
 from app.core.db import make_engine, make_session_factory
 from app.core.settings import Settings
 from app.jobs.notify import NotifiedJobRuntime
@@ -37,6 +38,7 @@ def run_worker(settings: Settings, *, options: RuntimeOptions | None = None) -> 
     engine = make_engine(settings.database_url)
     try:
         factory = make_session_factory(engine)
+        artifacts.configure(factory, settings.artifacts_url)  # the hourly prune of job outputs
         report = recover_interrupted_jobs(factory)
         if report.changed:
             _log.warning(

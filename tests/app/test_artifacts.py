@@ -147,3 +147,33 @@ def test_unknown_stores_are_refused_naming_the_accepted_values(url: str) -> None
 
     with pytest.raises(ValueError, match=r"use '' .* or 'db'"):
         Settings(artifacts_url=url, default_checkpoint=None)
+
+
+def test_prune_removes_only_old_finished_jobs_outputs_here_and_in_the_store(
+    db_factory: sessionmaker[Session], tmp_path: Path
+) -> None:
+    from datetime import timedelta
+
+    from app.artifacts.prune import prune_job_outputs
+    from app.core.db import utcnow
+    from app.jobs.models import JobStatus
+    from tests.app.test_jobs_support import insert_dataset, insert_job
+
+    dataset_id = insert_dataset(db_factory)
+    old = utcnow() - timedelta(days=8)
+    ended_long_ago = insert_job(db_factory, dataset_id, status=JobStatus.SUCCEEDED, finished_at=old)
+    ended_today = insert_job(db_factory, dataset_id, status=JobStatus.FAILED, finished_at=utcnow())
+    still_running = insert_job(db_factory, dataset_id, status=JobStatus.RUNNING)
+    for job_id in (ended_long_ago, ended_today, still_running):
+        out = tmp_path / "jobs" / job_id / "state"
+        out.mkdir(parents=True)
+        (out / "state.json").write_text(job_id)
+        with session_scope(db_factory) as session:
+            store.publish(session, tmp_path, out.parent)
+    with session_scope(db_factory) as session:
+        report = prune_job_outputs(session, tmp_path, older_than=timedelta(days=7))
+    assert report.jobs == [ended_long_ago]
+    assert not (tmp_path / "jobs" / ended_long_ago).exists()
+    with session_scope(db_factory) as session:
+        refs = set(session.scalars(select(ArtifactRef.path)).all())
+    assert refs == {f"jobs/{ended_today}", f"jobs/{still_running}"}
