@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import app.artifacts.models
 import app.datasets.models
 import app.jobs.models
 import app.keys.models
@@ -21,4 +22,5 @@ _MODULES = (
     app.datasets.models,
     app.jobs.models,
     app.trajectories.models,
+    app.artifacts.models,
 )

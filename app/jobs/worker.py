@@ -14,8 +14,10 @@ import signal
 import threading
 from types import FrameType
 
+from app.artifacts import store as artifacts
 from app.core.db import make_engine, make_session_factory
 from app.core.settings import Settings
+from app.jobs.notify import NotifiedJobRuntime
 from app.jobs.runtime import JobRuntime, RuntimeOptions
 from app.jobs.service import recover_interrupted_jobs
 
@@ -36,6 +38,7 @@ def run_worker(settings: Settings, *, options: RuntimeOptions | None = None) -> 
     engine = make_engine(settings.database_url)
     try:
         factory = make_session_factory(engine)
+        artifacts.configure(factory, settings.artifacts_url)  # the hourly prune of job outputs
         report = recover_interrupted_jobs(factory)
         if report.changed:
             _log.warning(
@@ -44,7 +47,9 @@ def run_worker(settings: Settings, *, options: RuntimeOptions | None = None) -> 
                 report.failed,
                 report.cancelled,
             )
-        runtime = JobRuntime(settings, factory, options=options)
+        notified = settings.job_notify and not settings.is_sqlite
+        runtime_class = NotifiedJobRuntime if notified else JobRuntime  # LISTEN/NOTIFY wake-up
+        runtime = runtime_class(settings, factory, options=options)
 
         def on_signal(signum: int, _frame: FrameType | None) -> None:
             _log.info("worker: signal %d, stopping", signum)
