@@ -239,6 +239,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         else:
             state.default_model_name = settings.default_model_name
     _warm_default(state)
+    state.executor.open()  # one lifespan more (the same app may be started again)
     state.ready = not state.startup_errors
     _start_jobs(state)
     try:

@@ -462,20 +462,30 @@ def problem_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
     }
 
 
+_V2_ERROR_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "required": ["error"],
+    "properties": {"error": {"type": "string"}},
+}
+"""An Open Inference Protocol v2 error body."""
+
+
 def _problem_codes(path: str, method: str, operation: dict[str, Any]) -> set[int]:
     codes = {422, 500, 503}
-    v1 = path.startswith("/v1")
+    keyed = path.startswith(("/v1", "/v2"))  # both behind the API keys
     has_body = "requestBody" in operation
-    if v1:
+    if keyed:
         codes |= {401, 403}
     if "{" in path or path.startswith("/v1/predictions") or has_body:
         codes.add(404)
     if has_body or method in {"post", "put", "patch"}:
         codes |= {400, 413, 415}
-    if v1 and method in {"post", "put", "patch", "delete"}:
+    if keyed and method in {"post", "put", "patch", "delete"}:
         codes.add(409)
     if path.startswith("/v1/predictions") and method == "post":
         codes.add(429)
+    if path.startswith("/v2/") and path.endswith("/infer"):
+        codes |= {400, 404, 429}
     return codes
 
 
@@ -502,9 +512,13 @@ def document_problem_responses(app: FastAPI) -> None:
         for path, item in schema.get("paths", {}).items():
             for method, operation in item.items():
                 responses = operation.setdefault("responses", {})
-                for code, doc in problem_responses(
-                    *sorted(_problem_codes(path, method, operation))
-                ).items():
+                documented = problem_responses(*sorted(_problem_codes(path, method, operation)))
+                for code, doc in documented.items():
+                    if path == "/v2" or path.startswith("/v2/"):
+                        # the protocol's {"error": ...}; the layers in front of the routes
+                        # (body limit, NUL guard) still answer with problem documents
+                        doc["content"] = {"application/json": {"schema": _V2_ERROR_SCHEMA}}
+                        doc["content"][PROBLEM_JSON] = {"schema": _PROBLEM_SCHEMA}
                     responses[str(code)] = doc
         schema.get("components", {}).get("schemas", {}).pop("HTTPValidationError", None)
         schema.get("components", {}).get("schemas", {}).pop("ValidationError", None)

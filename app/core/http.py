@@ -11,9 +11,10 @@
     parameter, and for a ``\\u0000`` escape in a JSON body (PostgreSQL cannot store NUL in
     text; SQLite would store it silently truncated by many readers);
   - 415 for a body that is not ``application/json`` on a JSON route of the API (paths under
-    ``api_prefixes``: ``/v1/``, ``/v2/``), or not ``multipart/form-data`` on an upload route
-    (``upload_paths``); the dashboard's HTML forms (``application/x-www-form-urlencoded``) are
-    outside the API and not checked here.
+    ``api_prefixes``: ``/v1/``), or not ``multipart/form-data`` on an upload route
+    (``upload_paths``); the dashboard's HTML forms (``application/x-www-form-urlencoded``) and
+    the Open Inference Protocol's ``/v2`` (JSON or its binary tensor form, often sent without a
+    Content-Type by its clients) are not checked here.
 """
 
 from __future__ import annotations
@@ -126,7 +127,7 @@ class InputGuardMiddleware:
         app: ASGIApp,
         *,
         upload_paths: Sequence[str],
-        api_prefixes: Sequence[str] = ("/v1/", "/v2/"),
+        api_prefixes: Sequence[str] = ("/v1/",),
     ) -> None:
         self.app = app
         self.upload_paths = tuple(upload_paths)

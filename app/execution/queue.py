@@ -459,6 +459,7 @@ class Executor:
         self._queues: dict[int, ModelQueue] = {}
         self._lock = threading.Lock()
         self._closed = False
+        self._opened = 0
 
     def queue(self, model: LoadedModel) -> ModelQueue:
         """The queue of ``model``, started on first use."""
@@ -526,9 +527,21 @@ class Executor:
         with self._lock:
             return sum(q.forwards for q in self._queues.values())
 
-    def close(self) -> None:
-        """Stop every worker (application shutdown)."""
+    def open(self) -> None:
+        """Enter one run of the application's lifespan. The same app may be started more than
+        once, even overlapping (a test client inside another, an ASGI tool that runs its own
+        lifespan): the executor stops only when the last of them has closed, and accepts work
+        again when one starts after a shutdown (a closed queue is replaced on its next use)."""
         with self._lock:
+            self._opened += 1
+            self._closed = False
+
+    def close(self) -> None:
+        """Leave one run of the lifespan; the last one stops every worker (shutdown)."""
+        with self._lock:
+            self._opened = max(0, self._opened - 1)
+            if self._opened > 0:
+                return
             self._closed = True
             queues = list(self._queues.values())
         for q in queues:

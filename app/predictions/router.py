@@ -4,11 +4,13 @@ before the commit stores nothing and answers with a problem document)."""
 
 from __future__ import annotations
 
+import re
 import time
 from datetime import datetime
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Response
+from pydantic import BeforeValidator
 
 from app.core.db import commit
 from app.core.deps import MetricsDep, PredictKeyDep, SessionDep, StateDep
@@ -31,6 +33,20 @@ from app.predictions.schemas import (
 
 TextQuery = Annotated[str | None, Query(min_length=1, max_length=100, pattern=TEXT_PATTERN)]
 """A text filter: 1-100 printable characters."""
+
+_ISO_DATE = re.compile(r"^\d{4}-\d{2}-\d{2}")
+
+
+def _iso_time(value: object) -> object:
+    """Refuse what pydantic's lax mode would read as a Unix timestamp ("0.78"): the filters
+    take ISO 8601 date-times only, as documented."""
+    if isinstance(value, str) and not _ISO_DATE.match(value):
+        raise ValueError("must be an ISO 8601 date-time, e.g. 2026-12-16T08:00:00Z")
+    return value
+
+
+TimeQuery = Annotated[datetime | None, BeforeValidator(_iso_time), Query()]
+"""A time filter: an ISO 8601 date-time (a time zone is recommended; naive means UTC)."""
 
 __all__ = ["router", "to_batch_response", "to_single_response"]
 
@@ -163,8 +179,8 @@ def _filters(
 def list_predictions(
     session: SessionDep,
     _key: PredictKeyDep,
-    created_after: datetime | None = None,
-    created_before: datetime | None = None,
+    created_after: TimeQuery = None,
+    created_before: TimeQuery = None,
     model_name: TextQuery = None,
     model_version: TextQuery = None,
     shovel_id: TextQuery = None,
@@ -204,8 +220,8 @@ def list_predictions(
 def prediction_summary(
     session: SessionDep,
     _key: PredictKeyDep,
-    created_after: datetime | None = None,
-    created_before: datetime | None = None,
+    created_after: TimeQuery = None,
+    created_before: TimeQuery = None,
     model_name: TextQuery = None,
     model_version: TextQuery = None,
     shovel_id: TextQuery = None,

@@ -3,6 +3,7 @@ chunks interleaved fairly, request-size bound, load shedding (429) and deadlines
 
 from __future__ import annotations
 
+import json
 import re
 import time
 from collections.abc import Callable, Iterator
@@ -18,7 +19,7 @@ from fastapi.testclient import TestClient
 from app.core.metrics import make_metrics, render
 from app.core.settings import Settings
 from app.execution import ExecutionConfig, Executor
-from app.registry.runtime import LoadedModel, ModelCache
+from app.registry.runtime import LoadedModel, ModelCache, manifest_digest
 from hpinn.inference import InputError, WindowInput, WindowPrediction
 from tests.app.conftest import manifest_of
 from tests.app.test_predictions import count_runs, window
@@ -26,7 +27,8 @@ from tests.app.test_predictions import count_runs, window
 
 def _loaded(cache: ModelCache, checkpoint: Path) -> LoadedModel:
     m = manifest_of(checkpoint)
-    return cache.get(sha256=m.weights_sha256, kind=m.kind, path=checkpoint)
+    digest = manifest_digest(json.loads((checkpoint / "manifest.json").read_text()))
+    return cache.get(sha256=m.weights_sha256, kind=m.kind, path=checkpoint, manifest_sha256=digest)
 
 
 def _inputs(n: int, steps: int = 40, seed: int = 0) -> list[WindowInput]:
