@@ -14,7 +14,6 @@ Storage of a window: one safetensors blob (float64 arrays, see ``app.predictions
 
 from __future__ import annotations
 
-import base64
 import json
 import struct
 import time
@@ -32,6 +31,7 @@ from sqlalchemy import Select, exists, func, insert, select
 from sqlalchemy.orm import Session, aliased
 
 from app.core.errors import FieldError, InvalidInput, NotFound
+from app.core.pagination import keyset_page
 from app.core.settings import Settings
 from app.execution import Executor, check_request_size
 from app.predictions.models import PredictionRun, PredictionWindow
@@ -614,35 +614,19 @@ def _filtered(stmt: _S, f: RunFilter) -> _S:
     return stmt
 
 
-def _encode_cursor(run: PredictionRun) -> str:
-    raw = f"{run.created_at.isoformat()}|{run.id}"
-    return base64.urlsafe_b64encode(raw.encode()).decode().rstrip("=")
-
-
-def _decode_cursor(cursor: str) -> tuple[datetime, str]:
-    try:
-        raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode()
-        stamp, run_id = raw.split("|", 1)
-        return datetime.fromisoformat(stamp), run_id
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise InvalidInput("cursor", "cursor is not one this service returned") from exc
-
-
 def list_runs(
     *, session: Session, filters: RunFilter, limit: int = 50, cursor: str | None = None
 ) -> tuple[list[PredictionRun], str | None]:
     """A page of runs, newest first (keyset pagination on ``(created_at, id)``)."""
     stmt = _filtered(select(PredictionRun), filters)
-    if cursor is not None:
-        stamp, run_id = _decode_cursor(cursor)
-        stmt = stmt.where(
-            (PredictionRun.created_at < stamp)
-            | ((PredictionRun.created_at == stamp) & (PredictionRun.id < run_id))
-        )
-    stmt = stmt.order_by(PredictionRun.created_at.desc(), PredictionRun.id.desc()).limit(limit + 1)
-    runs = list(session.scalars(stmt).all())
-    next_cursor = _encode_cursor(runs[limit - 1]) if len(runs) > limit else None
-    return runs[:limit], next_cursor
+    return keyset_page(
+        session=session,
+        stmt=stmt,
+        created_at=PredictionRun.created_at,
+        id_=PredictionRun.id,
+        limit=limit,
+        cursor=cursor,
+    )
 
 
 _QUANTILES = (0.5, 0.9, 0.99)

@@ -10,14 +10,12 @@ budget. Each call is stored compactly (``app.trajectories.models``).
 
 from __future__ import annotations
 
-import base64
 import math
 import re
 import time
 import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
-from datetime import datetime
 from typing import Any
 
 import numpy as np
@@ -25,6 +23,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.core.errors import FieldError, InvalidInput, NotFound
+from app.core.pagination import keyset_page
 from app.core.settings import Settings
 from app.predictions.schemas import ModelRef, ModelSelector
 from app.predictions.service import decode_arrays, encode_arrays
@@ -492,20 +491,6 @@ def model_ref(call: TrajectoryCall) -> ModelRef:
     )
 
 
-def _encode_cursor(call: TrajectoryCall) -> str:
-    raw = f"{call.created_at.isoformat()}|{call.id}"
-    return base64.urlsafe_b64encode(raw.encode()).decode().rstrip("=")
-
-
-def _decode_cursor(cursor: str) -> tuple[datetime, str]:
-    try:
-        raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode()
-        stamp, call_id = raw.split("|", 1)
-        return datetime.fromisoformat(stamp), call_id
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise InvalidInput("cursor", "cursor is not one this service returned") from exc
-
-
 def list_calls(
     *,
     session: Session,
@@ -520,18 +505,14 @@ def list_calls(
         stmt = stmt.where(TrajectoryCall.endpoint == endpoint)
     if model_name is not None:
         stmt = stmt.where(TrajectoryCall.model_name == model_name)
-    if cursor is not None:
-        stamp, call_id = _decode_cursor(cursor)
-        stmt = stmt.where(
-            (TrajectoryCall.created_at < stamp)
-            | ((TrajectoryCall.created_at == stamp) & (TrajectoryCall.id < call_id))
-        )
-    stmt = stmt.order_by(TrajectoryCall.created_at.desc(), TrajectoryCall.id.desc()).limit(
-        limit + 1
+    return keyset_page(
+        session=session,
+        stmt=stmt,
+        created_at=TrajectoryCall.created_at,
+        id_=TrajectoryCall.id,
+        limit=limit,
+        cursor=cursor,
     )
-    calls = list(session.scalars(stmt).all())
-    next_cursor = _encode_cursor(calls[limit - 1]) if len(calls) > limit else None
-    return calls[:limit], next_cursor
 
 
 def get_call(*, session: Session, call_id: str) -> tuple[TrajectoryCall, list[CandidateOut]]:
