@@ -23,7 +23,13 @@ from sqlalchemy.orm import Session, aliased
 from app.core.errors import NotFound
 from app.keys.models import ApiKey
 from app.predictions.models import PredictionRun, PredictionWindow
-from app.predictions.service import RunFilter, _filtered, decode_arrays
+from app.predictions.service import (
+    RunFilter,
+    _filtered,
+    decode_arrays,
+    optional_float,
+    run_totals,
+)
 from app.registry.models import AliasEvent, ModelVersion, RegisteredModel
 from hpinn.physics.kinematics import tip_position
 
@@ -115,10 +121,6 @@ class SeriesPoint:
     crowd_r2: float | None
 
 
-def _opt(value: Any) -> float | None:
-    return None if value is None else float(value)
-
-
 def time_series(*, session: Session, filters: RunFilter, bucket: Bucket) -> list[SeriesPoint]:
     """Per bucket and model version: runs, windows, mean latency (from ``prediction_runs``) and
     windows over a drive limit and mean residual RMSE/R² (from ``prediction_windows``), each
@@ -126,14 +128,7 @@ def time_series(*, session: Session, filters: RunFilter, bucket: Bucket) -> list
     dialect = session.get_bind().dialect.name
     b = _bucket_expr(bucket, dialect).label("bucket")
     runs_stmt = _filtered(
-        select(
-            b,
-            PredictionRun.model_name,
-            PredictionRun.model_version,
-            func.count(),
-            func.sum(PredictionRun.n_windows),
-            func.avg(PredictionRun.latency_ms),
-        ),
+        select(b, PredictionRun.model_name, PredictionRun.model_version, *run_totals()),
         filters,
     ).group_by(b, PredictionRun.model_name, PredictionRun.model_version)
     win_stmt = _filtered(
@@ -159,12 +154,12 @@ def time_series(*, session: Session, filters: RunFilter, bucket: Bucket) -> list
                 model=f"{row[1]}:{row[2]}",
                 runs=int(row[3]),
                 windows=int(row[4] or 0),
-                latency_mean_ms=_opt(row[5]),
+                latency_mean_ms=optional_float(row[5]),
                 exceeded_windows=int(w[0] or 0),
-                hoist_rmse=_opt(w[1]),
-                crowd_rmse=_opt(w[2]),
-                hoist_r2=_opt(w[3]),
-                crowd_r2=_opt(w[4]),
+                hoist_rmse=optional_float(w[1]),
+                crowd_rmse=optional_float(w[2]),
+                hoist_r2=optional_float(w[3]),
+                crowd_r2=optional_float(w[4]),
             )
         )
     out.sort(key=lambda p: (p.bucket, p.model))
@@ -563,8 +558,8 @@ def model_health(
             continue
         hoist_ref = _reference(version.manifest, "hoist")
         crowd_ref = _reference(version.manifest, "crowd")
-        hoist = [_opt(r[2]) for r in rows]
-        crowd = [_opt(r[3]) for r in rows]
+        hoist = [optional_float(r[2]) for r in rows]
+        crowd = [optional_float(r[3]) for r in rows]
         hoist_recent = next((v for v in reversed(hoist) if v is not None), None)
         crowd_recent = next((v for v in reversed(crowd) if v is not None), None)
         flags = []

@@ -27,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 from safetensors.numpy import load as st_load
-from sqlalchemy import Select, exists, func, insert, select
+from sqlalchemy import ColumnElement, Select, exists, func, insert, select
 from sqlalchemy.orm import Session, aliased
 
 from app.core.errors import FieldError, InvalidInput, NotFound
@@ -70,7 +70,9 @@ __all__ = [
     "get_run",
     "list_runs",
     "model_ref",
+    "optional_float",
     "predict",
+    "run_totals",
     "summarize",
     "window_result",
 ]
@@ -708,8 +710,14 @@ def _latency(quantiles: tuple[float, ...] | None, mean: Any) -> LatencyStats:
     return LatencyStats(p50=p50, p90=p90, p99=p99, mean=float(mean))
 
 
-def _mean(value: Any) -> float | None:
+def optional_float(value: Any) -> float | None:
+    """A SQL aggregate as a float, ``None`` kept (e.g. ``AVG`` over no rows)."""
     return None if value is None else float(value)
+
+
+def run_totals() -> tuple[ColumnElement[Any], ColumnElement[Any], ColumnElement[Any]]:
+    """The per-group run aggregates of ``prediction_runs``: runs, windows, mean latency (ms)."""
+    return func.count(), func.sum(PredictionRun.n_windows), func.avg(PredictionRun.latency_ms)
 
 
 def summarize(*, session: Session, filters: RunFilter) -> PredictionSummary:
@@ -719,13 +727,7 @@ def summarize(*, session: Session, filters: RunFilter) -> PredictionSummary:
     percentiles by :func:`_latency_quantiles`): the work in Python is per version, not per run.
     """
     counts_stmt = _filtered(
-        select(
-            PredictionRun.model_name,
-            PredictionRun.model_version,
-            func.count(),
-            func.sum(PredictionRun.n_windows),
-            func.avg(PredictionRun.latency_ms),
-        ),
+        select(PredictionRun.model_name, PredictionRun.model_version, *run_totals()),
         filters,
     ).group_by(PredictionRun.model_name, PredictionRun.model_version)
     counts = {(row[0], row[1]): row[2:] for row in session.execute(counts_stmt).all()}
@@ -766,15 +768,15 @@ def summarize(*, session: Session, filters: RunFilter) -> PredictionSummary:
             h_n, h_rmse, h_mae, h_r2, c_n, c_rmse, c_mae, c_r2, exceeded = stats
             residuals["hoist_force"] = ResidualStats(
                 windows=int(h_n),
-                rmse_mean=_mean(h_rmse),
-                mae_mean=_mean(h_mae),
-                r2_mean=_mean(h_r2),
+                rmse_mean=optional_float(h_rmse),
+                mae_mean=optional_float(h_mae),
+                r2_mean=optional_float(h_r2),
             )
             residuals["crowd_force"] = ResidualStats(
                 windows=int(c_n),
-                rmse_mean=_mean(c_rmse),
-                mae_mean=_mean(c_mae),
-                r2_mean=_mean(c_r2),
+                rmse_mean=optional_float(c_rmse),
+                mae_mean=optional_float(c_mae),
+                r2_mean=optional_float(c_r2),
             )
         versions.append(
             VersionSummary(
