@@ -21,7 +21,7 @@ import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime
-from typing import Any, TypeVar
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -70,6 +70,7 @@ __all__ = [
     "get_run",
     "list_runs",
     "model_ref",
+    "model_selection",
     "optional_float",
     "predict",
     "run_totals",
@@ -189,9 +190,15 @@ def _material(version: ModelVersion, overrides: MaterialOverrides | None) -> Mat
         raise InvalidInput(f"material.{key}", exc.detail) from exc
 
 
-def _selection(
+def model_selection(
     selector: ModelSelector | None, *, default_name: str | None, alias: str
 ) -> ModelSelection:
+    """The version a request's ``model`` selector names: ``default_name`` when it names no
+    model, ``alias`` (the configured default alias) when it names neither version nor alias.
+
+    Raises:
+        InvalidInput: (``model.name``) no model named and no default configured.
+    """
     name = selector.name if selector is not None and selector.name else default_name
     if name is None:
         raise InvalidInput(
@@ -371,7 +378,9 @@ def predict(
             f"a batch holds at most {settings.max_batch_windows} windows "
             f"(HPINN_MAX_BATCH_WINDOWS), got {len(windows)}",
         )
-    selection = _selection(selector, default_name=default_model_name, alias=settings.default_alias)
+    selection = model_selection(
+        selector, default_name=default_model_name, alias=settings.default_alias
+    )
     version = resolve_version(session=session, selection=selection)
     mat = _material(version, material)
     shovel = _shovel(version)
@@ -551,8 +560,24 @@ def _stored_result(row: PredictionWindow, *, include_arrays: bool) -> dict[str, 
     return {**result.model_dump(), "inputs": inputs}
 
 
-def model_ref(run: PredictionRun) -> ModelRef:
-    """The version that served ``run``."""
+class _Served(Protocol):
+    """A stored call with the identity of the model version that served it."""
+
+    @property
+    def model_name(self) -> str: ...
+
+    @property
+    def model_version(self) -> str: ...
+
+    @property
+    def model_sha256(self) -> str: ...
+
+    @property
+    def model_kind(self) -> str: ...
+
+
+def model_ref(run: _Served) -> ModelRef:
+    """The version that served ``run`` (a prediction run or a stored planner call)."""
     return ModelRef(
         name=run.model_name, version=run.model_version, sha256=run.model_sha256, kind=run.model_kind
     )

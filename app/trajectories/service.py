@@ -26,10 +26,10 @@ from app.core.errors import FieldError, InvalidInput, NotFound
 from app.core.pagination import keyset_page
 from app.core.settings import Settings
 from app.predictions.schemas import ModelRef, ModelSelector
-from app.predictions.service import decode_arrays, encode_arrays
+from app.predictions.service import decode_arrays, encode_arrays, model_ref, model_selection
 from app.registry.models import ModelVersion
 from app.registry.runtime import LoadedModel, ModelCache
-from app.registry.service import ModelSelection, resolve_version
+from app.registry.service import resolve_version
 from app.trajectories.models import TrajectoryCall
 from app.trajectories.schemas import (
     CandidateIn,
@@ -116,18 +116,11 @@ def _resolve(
     default_model_name: str | None,
     selector: ModelSelector | None,
 ) -> _Model:
-    name = selector.name if selector is not None and selector.name else default_model_name
-    if name is None:
-        raise InvalidInput(
-            "model.name", "no default model is configured: name the model (model.name)"
-        )
-    version_label = selector.version if selector is not None else None
-    alias = selector.alias if selector is not None else None
-    if version_label is None and alias is None:
-        alias = settings.default_alias
-    version = resolve_version(
-        session=session, selection=ModelSelection(name=name, version=version_label, alias=alias)
+    selection = model_selection(
+        selector, default_name=default_model_name, alias=settings.default_alias
     )
+    name = selection.name
+    version = resolve_version(session=session, selection=selection)
     try:
         shovel = ShovelConfig.from_dict(version.manifest["shovel"], source="manifest.shovel")
         material = MaterialConfig.from_dict(
@@ -479,15 +472,6 @@ def optimize(
         trace=trace,
         iterations=result.iterations,
         stopped_by=result.stopped_by,
-    )
-
-
-def model_ref(call: TrajectoryCall) -> ModelRef:
-    return ModelRef(
-        name=call.model_name,
-        version=call.model_version,
-        sha256=call.model_sha256,
-        kind=call.model_kind,
     )
 
 
