@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import urllib.parse
+from collections.abc import Callable
 from dataclasses import asdict
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -23,6 +24,7 @@ import plotly
 from fastapi import APIRouter, Depends, Form, Query, Request, UploadFile
 from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse, Response
 from fastapi.templating import Jinja2Templates
+from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException
 
@@ -39,6 +41,7 @@ from app.jobs.schemas import HyperParameters, TrainingJobCreate, validate_hyperp
 from app.keys.service import authenticate
 from app.predictions.service import RunFilter, summarize
 from app.registry import service as registry
+from app.registry.models import ModelAlias
 
 __all__ = ["PLOTLY_JS", "router"]
 
@@ -484,6 +487,24 @@ def confirm_alias(
     )
 
 
+def _change_alias(
+    session: Session, state: Any, alias: str, change: Callable[[], ModelAlias]
+) -> tuple[str | None, str | None]:
+    """Move ``alias`` by ``change`` (a registry call returning the alias row), warm its new
+    target and commit: ``(target version, None)``, or ``(None, error detail)`` rolled back."""
+    try:
+        row = change()
+        target = row.version.version
+        registry.warm_alias_target(
+            state.model_cache, state.settings.data_dir, row.version, alias=alias
+        )
+        commit(session)
+    except ServiceError as exc:
+        session.rollback()
+        return None, exc.detail
+    return target, None
+
+
 @router.post("/dashboard/models/promote")
 def promote(
     session: SessionDep,
@@ -497,17 +518,16 @@ def promote(
     csrf_token: CsrfField = None,
 ) -> Response:
     _require_csrf(signer, browser, csrf_token)
-    try:
-        row = registry.move_alias(
+    _, error = _change_alias(
+        session,
+        state,
+        alias,
+        lambda: registry.move_alias(
             session=session, name=name, alias=alias, version=version, key_id=admin.key_id
-        )
-        registry.warm_alias_target(
-            state.model_cache, state.settings.data_dir, row.version, alias=alias
-        )
-        commit(session)
-    except ServiceError as exc:
-        session.rollback()
-        return _redirect("/dashboard/models", error=exc.detail)
+        ),
+    )
+    if error is not None:
+        return _redirect("/dashboard/models", error=error)
     return _redirect("/dashboard/models", flash=f"{name}:{alias} now points at version {version}")
 
 
@@ -523,16 +543,16 @@ def rollback(
     csrf_token: CsrfField = None,
 ) -> Response:
     _require_csrf(signer, browser, csrf_token)
-    try:
-        row = registry.rollback_alias(session=session, name=name, alias=alias, key_id=admin.key_id)
-        target = row.version.version
-        registry.warm_alias_target(
-            state.model_cache, state.settings.data_dir, row.version, alias=alias
-        )
-        commit(session)
-    except ServiceError as exc:
-        session.rollback()
-        return _redirect("/dashboard/models", error=exc.detail)
+    target, error = _change_alias(
+        session,
+        state,
+        alias,
+        lambda: registry.rollback_alias(
+            session=session, name=name, alias=alias, key_id=admin.key_id
+        ),
+    )
+    if error is not None:
+        return _redirect("/dashboard/models", error=error)
     return _redirect("/dashboard/models", flash=f"{name}:{alias} rolled back to version {target}")
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import urllib.parse
 import warnings
 from datetime import timedelta
 from pathlib import Path
@@ -310,6 +311,22 @@ def test_admin_promotes_and_rolls_back_with_confirmation_and_audit(
         data={"csrf_token": _csrf(page), "name": "test-hpinn", "alias": "production"},
     )
     assert back.status_code == 303
+    assert alias_now() == start
+    flash = urllib.parse.parse_qs(urllib.parse.urlsplit(back.headers["location"]).query)
+    assert flash == {"flash": [f"test-hpinn:production rolled back to version {start}"]}
+    page = browser.get("/dashboard/models").text
+    missing = browser.post(
+        "/dashboard/models/promote",
+        data={
+            "csrf_token": _csrf(page),
+            "name": "test-hpinn",
+            "alias": "production",
+            "version": "no-such-version",
+        },
+    )
+    assert missing.status_code == 303
+    error = urllib.parse.parse_qs(urllib.parse.urlsplit(missing.headers["location"]).query)
+    assert set(error) == {"error"} and "no-such-version" in error["error"][0]
     assert alias_now() == start
 
 
