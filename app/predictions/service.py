@@ -57,6 +57,7 @@ from app.registry.service import ModelSelection, resolve_version
 from hpinn.evaluate.metrics import channel_metrics
 from hpinn.guards import consistency_check
 from hpinn.inference import InputError, WindowInput, WindowPrediction, complete_derivatives
+from hpinn.names import OUTPUT_NAMES
 from hpinn.physics.bounds import WindowBounds
 from hpinn.physics.config import ConfigError, MaterialConfig, ShovelConfig
 from hpinn.physics.dynamics import SingularConfigurationError
@@ -80,15 +81,7 @@ __all__ = [
 
 FloatArray = npt.NDArray[np.float64]
 _ARRAY_FIELDS = ("psi", "r", "depth", "psi_dot", "r_dot", "psi_ddot", "r_ddot")
-_OUTPUTS = (
-    "hoist_force",
-    "crowd_force",
-    "tangential_resistance",
-    "normal_resistance",
-    "kinetic_energy",
-    "potential_energy",
-    "loaded_mass",
-)
+_OUTPUTS = OUTPUT_NAMES
 _MEASURED_PREFIX = "measured_"
 _S = TypeVar("_S", bound="Select[*tuple[Any, ...]]")
 
