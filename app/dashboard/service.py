@@ -29,6 +29,7 @@ from app.predictions.service import (
     decode_arrays,
     optional_float,
     run_totals,
+    run_windows,
 )
 from app.registry.models import AliasEvent, ModelVersion, RegisteredModel
 from hpinn.physics.kinematics import tip_position
@@ -359,19 +360,12 @@ def run_detail(
 ) -> RunDetail:
     """A run with the plot data of windows ``window_offset`` .. ``+window_limit``; the tip
     path uses the dipper length of the shovel in the serving version's manifest."""
-    run = session.get(PredictionRun, run_id)
-    if run is None:
-        raise NotFound(f"no prediction with id {run_id!r}")
+    run, rows = run_windows(
+        session=session, run_id=run_id, window_offset=window_offset, window_limit=window_limit
+    )
     version = session.get(ModelVersion, run.model_version_id)
     shovel = (version.manifest.get("shovel") or {}) if version is not None else {}
     dipper = shovel.get("dipper_length")
-    rows = session.scalars(
-        select(PredictionWindow)
-        .where(PredictionWindow.run_id == run_id)
-        .order_by(PredictionWindow.position)
-        .offset(window_offset)
-        .limit(window_limit)
-    ).all()
     windows = [_window_plot(r, float(dipper) if dipper is not None else None) for r in rows]
     return RunDetail(
         run=run,

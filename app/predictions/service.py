@@ -75,6 +75,7 @@ __all__ = [
     "optional_float",
     "predict",
     "run_totals",
+    "run_windows",
     "summarize",
     "window_result",
 ]
@@ -576,15 +577,10 @@ def model_ref(run: _Served) -> ModelRef:
     )
 
 
-def get_run(
-    *,
-    session: Session,
-    run_id: str,
-    window_offset: int = 0,
-    window_limit: int = 100,
-    include_arrays: bool = True,
-) -> tuple[PredictionRun, list[dict[str, Any]]]:
-    """A stored run and a page of its windows (``window_offset``, ``window_limit``).
+def run_windows(
+    *, session: Session, run_id: str, window_offset: int, window_limit: int
+) -> tuple[PredictionRun, Sequence[PredictionWindow]]:
+    """A stored run and its window rows ``window_offset`` .. ``+window_limit`` (by position).
 
     Raises:
         NotFound: no run ``run_id``.
@@ -599,6 +595,25 @@ def get_run(
         .offset(window_offset)
         .limit(window_limit)
     ).all()
+    return run, rows
+
+
+def get_run(
+    *,
+    session: Session,
+    run_id: str,
+    window_offset: int = 0,
+    window_limit: int = 100,
+    include_arrays: bool = True,
+) -> tuple[PredictionRun, list[dict[str, Any]]]:
+    """A stored run and a page of its windows (``window_offset``, ``window_limit``).
+
+    Raises:
+        NotFound: no run ``run_id``.
+    """
+    run, rows = run_windows(
+        session=session, run_id=run_id, window_offset=window_offset, window_limit=window_limit
+    )
     return run, [_stored_result(r, include_arrays=include_arrays) for r in rows]
 
 
