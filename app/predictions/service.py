@@ -14,7 +14,6 @@ Storage of a window: one safetensors blob (float64 arrays, see ``app.predictions
 
 from __future__ import annotations
 
-import base64
 import json
 import struct
 import time
@@ -22,16 +21,17 @@ import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime
-from typing import Any, TypeVar
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 import numpy.typing as npt
 import torch
 from safetensors.numpy import load as st_load
-from sqlalchemy import Select, exists, func, insert, select
+from sqlalchemy import ColumnElement, Select, exists, func, insert, select
 from sqlalchemy.orm import Session, aliased
 
 from app.core.errors import FieldError, InvalidInput, NotFound
+from app.core.pagination import keyset_page
 from app.core.settings import Settings
 from app.execution import Executor, check_request_size
 from app.predictions.models import PredictionRun, PredictionWindow
@@ -57,6 +57,7 @@ from app.registry.service import ModelSelection, resolve_version
 from hpinn.evaluate.metrics import channel_metrics
 from hpinn.guards import consistency_check
 from hpinn.inference import InputError, WindowInput, WindowPrediction, complete_derivatives
+from hpinn.names import OUTPUT_NAMES
 from hpinn.physics.bounds import WindowBounds
 from hpinn.physics.config import ConfigError, MaterialConfig, ShovelConfig
 from hpinn.physics.dynamics import SingularConfigurationError
@@ -70,22 +71,18 @@ __all__ = [
     "get_run",
     "list_runs",
     "model_ref",
+    "model_selection",
+    "optional_float",
     "predict",
+    "run_totals",
+    "run_windows",
     "summarize",
     "window_result",
 ]
 
 FloatArray = npt.NDArray[np.float64]
 _ARRAY_FIELDS = ("psi", "r", "depth", "psi_dot", "r_dot", "psi_ddot", "r_ddot")
-_OUTPUTS = (
-    "hoist_force",
-    "crowd_force",
-    "tangential_resistance",
-    "normal_resistance",
-    "kinetic_energy",
-    "potential_energy",
-    "loaded_mass",
-)
+_OUTPUTS = OUTPUT_NAMES
 _MEASURED_PREFIX = "measured_"
 _S = TypeVar("_S", bound="Select[*tuple[Any, ...]]")
 
@@ -187,9 +184,15 @@ def _material(version: ModelVersion, overrides: MaterialOverrides | None) -> Mat
         raise InvalidInput(f"material.{key}", exc.detail) from exc
 
 
-def _selection(
+def model_selection(
     selector: ModelSelector | None, *, default_name: str | None, alias: str
 ) -> ModelSelection:
+    """The version a request's ``model`` selector names: ``default_name`` when it names no
+    model, ``alias`` (the configured default alias) when it names neither version nor alias.
+
+    Raises:
+        InvalidInput: (``model.name``) no model named and no default configured.
+    """
     name = selector.name if selector is not None and selector.name else default_name
     if name is None:
         raise InvalidInput(
@@ -369,7 +372,9 @@ def predict(
             f"a batch holds at most {settings.max_batch_windows} windows "
             f"(HPINN_MAX_BATCH_WINDOWS), got {len(windows)}",
         )
-    selection = _selection(selector, default_name=default_model_name, alias=settings.default_alias)
+    selection = model_selection(
+        selector, default_name=default_model_name, alias=settings.default_alias
+    )
     version = resolve_version(session=session, selection=selection)
     mat = _material(version, material)
     shovel = _shovel(version)
@@ -549,11 +554,48 @@ def _stored_result(row: PredictionWindow, *, include_arrays: bool) -> dict[str, 
     return {**result.model_dump(), "inputs": inputs}
 
 
-def model_ref(run: PredictionRun) -> ModelRef:
-    """The version that served ``run``."""
+class _Served(Protocol):
+    """A stored call with the identity of the model version that served it."""
+
+    @property
+    def model_name(self) -> str: ...
+
+    @property
+    def model_version(self) -> str: ...
+
+    @property
+    def model_sha256(self) -> str: ...
+
+    @property
+    def model_kind(self) -> str: ...
+
+
+def model_ref(run: _Served) -> ModelRef:
+    """The version that served ``run`` (a prediction run or a stored planner call)."""
     return ModelRef(
         name=run.model_name, version=run.model_version, sha256=run.model_sha256, kind=run.model_kind
     )
+
+
+def run_windows(
+    *, session: Session, run_id: str, window_offset: int, window_limit: int
+) -> tuple[PredictionRun, Sequence[PredictionWindow]]:
+    """A stored run and its window rows ``window_offset`` .. ``+window_limit`` (by position).
+
+    Raises:
+        NotFound: no run ``run_id``.
+    """
+    run = session.get(PredictionRun, run_id)
+    if run is None:
+        raise NotFound(f"no prediction with id {run_id!r}")
+    rows = session.scalars(
+        select(PredictionWindow)
+        .where(PredictionWindow.run_id == run_id)
+        .order_by(PredictionWindow.position)
+        .offset(window_offset)
+        .limit(window_limit)
+    ).all()
+    return run, rows
 
 
 def get_run(
@@ -569,16 +611,9 @@ def get_run(
     Raises:
         NotFound: no run ``run_id``.
     """
-    run = session.get(PredictionRun, run_id)
-    if run is None:
-        raise NotFound(f"no prediction with id {run_id!r}")
-    rows = session.scalars(
-        select(PredictionWindow)
-        .where(PredictionWindow.run_id == run_id)
-        .order_by(PredictionWindow.position)
-        .offset(window_offset)
-        .limit(window_limit)
-    ).all()
+    run, rows = run_windows(
+        session=session, run_id=run_id, window_offset=window_offset, window_limit=window_limit
+    )
     return run, [_stored_result(r, include_arrays=include_arrays) for r in rows]
 
 
@@ -614,35 +649,19 @@ def _filtered(stmt: _S, f: RunFilter) -> _S:
     return stmt
 
 
-def _encode_cursor(run: PredictionRun) -> str:
-    raw = f"{run.created_at.isoformat()}|{run.id}"
-    return base64.urlsafe_b64encode(raw.encode()).decode().rstrip("=")
-
-
-def _decode_cursor(cursor: str) -> tuple[datetime, str]:
-    try:
-        raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode()
-        stamp, run_id = raw.split("|", 1)
-        return datetime.fromisoformat(stamp), run_id
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise InvalidInput("cursor", "cursor is not one this service returned") from exc
-
-
 def list_runs(
     *, session: Session, filters: RunFilter, limit: int = 50, cursor: str | None = None
 ) -> tuple[list[PredictionRun], str | None]:
     """A page of runs, newest first (keyset pagination on ``(created_at, id)``)."""
     stmt = _filtered(select(PredictionRun), filters)
-    if cursor is not None:
-        stamp, run_id = _decode_cursor(cursor)
-        stmt = stmt.where(
-            (PredictionRun.created_at < stamp)
-            | ((PredictionRun.created_at == stamp) & (PredictionRun.id < run_id))
-        )
-    stmt = stmt.order_by(PredictionRun.created_at.desc(), PredictionRun.id.desc()).limit(limit + 1)
-    runs = list(session.scalars(stmt).all())
-    next_cursor = _encode_cursor(runs[limit - 1]) if len(runs) > limit else None
-    return runs[:limit], next_cursor
+    return keyset_page(
+        session=session,
+        stmt=stmt,
+        created_at=PredictionRun.created_at,
+        id_=PredictionRun.id,
+        limit=limit,
+        cursor=cursor,
+    )
 
 
 _QUANTILES = (0.5, 0.9, 0.99)
@@ -724,8 +743,14 @@ def _latency(quantiles: tuple[float, ...] | None, mean: Any) -> LatencyStats:
     return LatencyStats(p50=p50, p90=p90, p99=p99, mean=float(mean))
 
 
-def _mean(value: Any) -> float | None:
+def optional_float(value: Any) -> float | None:
+    """A SQL aggregate as a float, ``None`` kept (e.g. ``AVG`` over no rows)."""
     return None if value is None else float(value)
+
+
+def run_totals() -> tuple[ColumnElement[Any], ColumnElement[Any], ColumnElement[Any]]:
+    """The per-group run aggregates of ``prediction_runs``: runs, windows, mean latency (ms)."""
+    return func.count(), func.sum(PredictionRun.n_windows), func.avg(PredictionRun.latency_ms)
 
 
 def summarize(*, session: Session, filters: RunFilter) -> PredictionSummary:
@@ -735,13 +760,7 @@ def summarize(*, session: Session, filters: RunFilter) -> PredictionSummary:
     percentiles by :func:`_latency_quantiles`): the work in Python is per version, not per run.
     """
     counts_stmt = _filtered(
-        select(
-            PredictionRun.model_name,
-            PredictionRun.model_version,
-            func.count(),
-            func.sum(PredictionRun.n_windows),
-            func.avg(PredictionRun.latency_ms),
-        ),
+        select(PredictionRun.model_name, PredictionRun.model_version, *run_totals()),
         filters,
     ).group_by(PredictionRun.model_name, PredictionRun.model_version)
     counts = {(row[0], row[1]): row[2:] for row in session.execute(counts_stmt).all()}
@@ -782,15 +801,15 @@ def summarize(*, session: Session, filters: RunFilter) -> PredictionSummary:
             h_n, h_rmse, h_mae, h_r2, c_n, c_rmse, c_mae, c_r2, exceeded = stats
             residuals["hoist_force"] = ResidualStats(
                 windows=int(h_n),
-                rmse_mean=_mean(h_rmse),
-                mae_mean=_mean(h_mae),
-                r2_mean=_mean(h_r2),
+                rmse_mean=optional_float(h_rmse),
+                mae_mean=optional_float(h_mae),
+                r2_mean=optional_float(h_r2),
             )
             residuals["crowd_force"] = ResidualStats(
                 windows=int(c_n),
-                rmse_mean=_mean(c_rmse),
-                mae_mean=_mean(c_mae),
-                r2_mean=_mean(c_r2),
+                rmse_mean=optional_float(c_rmse),
+                mae_mean=optional_float(c_mae),
+                r2_mean=optional_float(c_r2),
             )
         versions.append(
             VersionSummary(

@@ -10,14 +10,12 @@ budget. Each call is stored compactly (``app.trajectories.models``).
 
 from __future__ import annotations
 
-import base64
 import math
 import re
 import time
 import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
-from datetime import datetime
 from typing import Any
 
 import numpy as np
@@ -25,12 +23,13 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.core.errors import FieldError, InvalidInput, NotFound
+from app.core.pagination import keyset_page
 from app.core.settings import Settings
 from app.predictions.schemas import ModelRef, ModelSelector
-from app.predictions.service import decode_arrays, encode_arrays
+from app.predictions.service import decode_arrays, encode_arrays, model_ref, model_selection
 from app.registry.models import ModelVersion
 from app.registry.runtime import LoadedModel, ModelCache
-from app.registry.service import ModelSelection, resolve_version
+from app.registry.service import resolve_version
 from app.trajectories.models import TrajectoryCall
 from app.trajectories.schemas import (
     CandidateIn,
@@ -117,18 +116,11 @@ def _resolve(
     default_model_name: str | None,
     selector: ModelSelector | None,
 ) -> _Model:
-    name = selector.name if selector is not None and selector.name else default_model_name
-    if name is None:
-        raise InvalidInput(
-            "model.name", "no default model is configured: name the model (model.name)"
-        )
-    version_label = selector.version if selector is not None else None
-    alias = selector.alias if selector is not None else None
-    if version_label is None and alias is None:
-        alias = settings.default_alias
-    version = resolve_version(
-        session=session, selection=ModelSelection(name=name, version=version_label, alias=alias)
+    selection = model_selection(
+        selector, default_name=default_model_name, alias=settings.default_alias
     )
+    name = selection.name
+    version = resolve_version(session=session, selection=selection)
     try:
         shovel = ShovelConfig.from_dict(version.manifest["shovel"], source="manifest.shovel")
         material = MaterialConfig.from_dict(
@@ -483,29 +475,6 @@ def optimize(
     )
 
 
-def model_ref(call: TrajectoryCall) -> ModelRef:
-    return ModelRef(
-        name=call.model_name,
-        version=call.model_version,
-        sha256=call.model_sha256,
-        kind=call.model_kind,
-    )
-
-
-def _encode_cursor(call: TrajectoryCall) -> str:
-    raw = f"{call.created_at.isoformat()}|{call.id}"
-    return base64.urlsafe_b64encode(raw.encode()).decode().rstrip("=")
-
-
-def _decode_cursor(cursor: str) -> tuple[datetime, str]:
-    try:
-        raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode()
-        stamp, call_id = raw.split("|", 1)
-        return datetime.fromisoformat(stamp), call_id
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise InvalidInput("cursor", "cursor is not one this service returned") from exc
-
-
 def list_calls(
     *,
     session: Session,
@@ -520,18 +489,14 @@ def list_calls(
         stmt = stmt.where(TrajectoryCall.endpoint == endpoint)
     if model_name is not None:
         stmt = stmt.where(TrajectoryCall.model_name == model_name)
-    if cursor is not None:
-        stamp, call_id = _decode_cursor(cursor)
-        stmt = stmt.where(
-            (TrajectoryCall.created_at < stamp)
-            | ((TrajectoryCall.created_at == stamp) & (TrajectoryCall.id < call_id))
-        )
-    stmt = stmt.order_by(TrajectoryCall.created_at.desc(), TrajectoryCall.id.desc()).limit(
-        limit + 1
+    return keyset_page(
+        session=session,
+        stmt=stmt,
+        created_at=TrajectoryCall.created_at,
+        id_=TrajectoryCall.id,
+        limit=limit,
+        cursor=cursor,
     )
-    calls = list(session.scalars(stmt).all())
-    next_cursor = _encode_cursor(calls[limit - 1]) if len(calls) > limit else None
-    return calls[:limit], next_cursor
 
 
 def get_call(*, session: Session, call_id: str) -> tuple[TrajectoryCall, list[CandidateOut]]:
