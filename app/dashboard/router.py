@@ -573,6 +573,9 @@ def _job_json(job: Any) -> dict[str, Any]:
         "epochs": progress.get("epochs"),
         "loss": progress.get("loss") or {},
         "validation": progress.get("validation") or {},
+        # The per-epoch history (the loss curve), for running jobs only: the curve draws
+        # running jobs, and the list refreshes every 2 s.
+        "history": (progress.get("history") or []) if job.status == JobStatus.RUNNING.value else [],
         "error": job.error,
         "result": (
             f"{job.result_model_name}:{job.result_model_version}" if job.result_model_name else None

@@ -153,6 +153,7 @@ class _JobSpec:
     model_name: str | None
     promote_to: str | None
     dataset_path: Path
+    progress: dict[str, Any] | None
 
 
 def _load_spec(factory: sessionmaker[Session], launch: JobLaunch) -> _JobSpec:
@@ -171,6 +172,7 @@ def _load_spec(factory: sessionmaker[Session], launch: JobLaunch) -> _JobSpec:
             model_name=job.model_name,
             promote_to=job.promote_to,
             dataset_path=launch.settings.data_dir / dataset.path,
+            progress=None if job.progress is None else dict(job.progress),
         )
 
 
@@ -221,10 +223,13 @@ def _run(launch: JobLaunch, factory: sessionmaker[Session], stop: _StopSignal) -
         # fit resumes from <out_dir>/state when an earlier attempt saved one (a requeued job,
         # or one stopped for a shutdown), and starts afresh otherwise.
         resume = out_dir.exists()
+        # Each record carries the per-epoch history, continued from the stored progress (so a
+        # resumed or retried job keeps its earlier attempts' epochs).
+        last = dict(spec.progress or {})
 
         def on_progress(record: Progress) -> None:
             nonlocal last
-            last = service.jsonable(record)
+            last = service.with_history(service.jsonable(record), last)
             last["updated_at"] = utcnow().isoformat()
             with session_scope(factory) as session:
                 ours = service.record_progress(

@@ -25,6 +25,7 @@ from hpinn.train import TrainConfig
 __all__ = [
     "SERVICE_SET_FIELDS",
     "HyperParameters",
+    "JobEpochOut",
     "JobProgressOut",
     "JobResultOut",
     "ModelKind",
@@ -139,8 +140,26 @@ class TrainingJobCreate(BaseModel):
     )
 
 
+class JobEpochOut(BaseModel):
+    """One epoch of a job's progress history."""
+
+    model_config = ConfigDict(frozen=True, extra="allow")
+
+    epoch: int = Field(description="The epoch (1-based).")
+    loss: dict[str, float | None] = Field(
+        default_factory=dict, description="Mean training loss terms of that epoch."
+    )
+    validation: dict[str, float | None] = Field(
+        default_factory=dict, description="Validation figures (score, R², loss terms)."
+    )
+    learning_rate: float | None = Field(default=None, description="Learning rate of the epoch.")
+    elapsed_s: float | None = Field(
+        default=None, description="Wall time since the run started (s), earlier attempts included."
+    )
+
+
 class JobProgressOut(BaseModel):
-    """The latest progress record of a job (one per epoch)."""
+    """The latest progress record of a job (one per epoch), with the per-epoch history."""
 
     model_config = ConfigDict(frozen=True, extra="allow")
 
@@ -151,6 +170,12 @@ class JobProgressOut(BaseModel):
     )
     validation: dict[str, float | None] = Field(
         default_factory=dict, description="Validation figures (score, R², loss terms)."
+    )
+    history: list[JobEpochOut] = Field(
+        default_factory=list,
+        description="Every epoch's entry so far, oldest first, earlier attempts of a resumed or "
+        "retried job included; the latest 2000 epochs at most. Empty for jobs recorded before "
+        "the history was kept.",
     )
 
 

@@ -45,6 +45,7 @@ from app.jobs.models import JobStatus, TrainingJob
 __all__ = [
     "DEFAULT_MAX_ATTEMPTS",
     "DEFAULT_STALE_AFTER_S",
+    "HISTORY_LIMIT",
     "JOBS_CHANNEL",
     "CancelOutcome",
     "JobOwner",
@@ -66,7 +67,13 @@ __all__ = [
     "release_jobs",
     "set_child_pid",
     "submit_job",
+    "with_history",
 ]
+
+HISTORY_LIMIT = 2000
+"""Most per-epoch entries a job's ``progress["history"]`` keeps (the latest ones)."""
+
+_HISTORY_KEYS = ("epoch", "loss", "validation", "learning_rate", "elapsed_s")
 
 DEFAULT_MAX_ATTEMPTS = 2
 """A job is run at most this often: an interrupted first attempt is requeued once, an
@@ -423,6 +430,29 @@ def record_progress(
         .execution_options(synchronize_session=False)
     )
     return bool(result.rowcount)  # type: ignore[attr-defined]
+
+
+def with_history(
+    record: Mapping[str, Any], previous: Mapping[str, Any] | None, *, limit: int = HISTORY_LIMIT
+) -> dict[str, Any]:
+    """``record`` (one epoch's progress) with ``history``: the per-epoch entries of
+    ``previous`` (the job's stored progress, earlier attempts included) plus this epoch's.
+
+    An entry holds the record's ``epoch``, ``loss``, ``validation``, ``learning_rate`` and
+    ``elapsed_s``. Entries of ``previous`` at or after this epoch are dropped (a resumed attempt
+    redoes the epochs after its saved state), and only the latest ``limit`` entries are kept.
+    """
+    earlier = (previous or {}).get("history") or []
+    epoch = record.get("epoch")
+    kept = [
+        dict(e)
+        for e in earlier
+        if isinstance(e, Mapping)
+        and isinstance(e.get("epoch"), int)
+        and (not isinstance(epoch, int) or e["epoch"] < epoch)
+    ]
+    kept.append({k: record[k] for k in _HISTORY_KEYS if k in record})
+    return {k: v for k, v in record.items() if k != "history"} | {"history": kept[-limit:]}
 
 
 def cancel_requested(*, session: Session, job_id: str, token: str) -> bool:

@@ -47,11 +47,13 @@ def _local(client_factory: MakeClient, settings: Settings) -> TestClient:
     )
 
 
-def _wait_final(client: TestClient, job_id: str, headers: dict[str, str], timeout: float = 90):
+def _wait_final(
+    client: TestClient, job_id: str, headers: dict[str, str], timeout: float = 90
+) -> dict[str, Any]:
     deadline = time.monotonic() + timeout
     body: dict[str, Any] = {}
     while time.monotonic() < deadline:
-        body = client.get(f"/v1/training-jobs/{job_id}", headers=headers).json()
+        body = dict(client.get(f"/v1/training-jobs/{job_id}", headers=headers).json())
         if body["status"] in ("succeeded", "failed", "cancelled"):
             return body
         time.sleep(0.25)
@@ -104,6 +106,12 @@ def test_a_job_trains_registers_a_version_and_promotes_nothing(
     assert done["progress"]["epoch"] == 2 and done["progress"]["epochs"] == 2
     assert done["progress"]["loss"] and done["progress"]["validation"]
     assert set(done["progress"]["metrics"]) >= {"validation"}
+    history = done["progress"]["history"]  # one entry per epoch, in order
+    assert [h["epoch"] for h in history] == [1, 2]
+    assert history[-1]["loss"] == done["progress"]["loss"]
+    assert history[-1]["validation"] == done["progress"]["validation"]
+    assert all(h["loss"]["total"] is not None and h["validation"] for h in history)
+    assert history[0]["loss"] != history[1]["loss"]
     result = done["result"]
     assert result["model_name"] == name and result["model_version"] == f"job-{job['id']}"
 
@@ -293,3 +301,43 @@ def test_job_routes_need_the_right_scope(
     assert got.status_code == 200 and got.json()["id"] == r.json()["id"]
     # leave nothing queued for the other tests' job runtimes (the database is per session)
     client.post(f"/v1/training-jobs/{r.json()['id']}/cancel", headers=admin_headers)
+
+
+def _epoch(epoch: int, total: float) -> dict[str, Any]:
+    return {
+        "epoch": epoch,
+        "epochs": 10,
+        "loss": {"total": total},
+        "validation": {"score": total / 2},
+        "learning_rate": 1e-3,
+        "elapsed_s": float(epoch),
+        "epoch_s": 1.0,
+        "improved": True,
+    }
+
+
+def test_with_history_appends_resumes_and_caps() -> None:
+    from app.jobs.service import HISTORY_LIMIT, with_history
+
+    stored: dict[str, Any] | None = None
+    for e in range(1, 4):
+        stored = with_history(_epoch(e, 1.0 / e), stored)
+    assert stored is not None
+    assert [h["epoch"] for h in stored["history"]] == [1, 2, 3]
+    assert stored["history"][1] == {
+        "epoch": 2,
+        "loss": {"total": 0.5},
+        "validation": {"score": 0.25},
+        "learning_rate": 1e-3,
+        "elapsed_s": 2.0,
+    }
+    assert stored["epoch"] == 3 and stored["epoch_s"] == 1.0  # the latest record stays on top
+    # a resumed attempt restarting at epoch 3 replaces the earlier attempt's epoch 3
+    resumed = with_history(_epoch(3, 9.0) | {"updated_at": "x"}, stored | {"updated_at": "y"})
+    assert [h["epoch"] for h in resumed["history"]] == [1, 2, 3]
+    assert resumed["history"][-1]["loss"] == {"total": 9.0} and resumed["updated_at"] == "x"
+    capped = stored
+    for e in range(4, 9):
+        capped = with_history(_epoch(e, 1.0), capped, limit=4)
+    assert [h["epoch"] for h in capped["history"]] == [5, 6, 7, 8]
+    assert HISTORY_LIMIT == 2000  # documented in docs/service.md and the schema

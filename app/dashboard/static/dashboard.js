@@ -149,6 +149,16 @@
       }
       if (j.status === "running" && j.epoch !== null && j.loss.total !== undefined) {
         var c = curves[j.id] || (curves[j.id] = { epochs: [], loss: [], val: [] });
+        if (j.history && j.history.length) {
+          /* the stored per-epoch history is the whole curve; the live record tops it up */
+          c.epochs = []; c.loss = []; c.val = [];
+          j.history.forEach(function (h) {
+            if (h.loss && h.loss.total !== undefined) {
+              c.epochs.push(h.epoch); c.loss.push(h.loss.total);
+              c.val.push(!h.validation || h.validation.loss_total === undefined ? null : h.validation.loss_total);
+            }
+          });
+        }
         if (c.epochs.indexOf(j.epoch) < 0) {
           c.epochs.push(j.epoch); c.loss.push(j.loss.total);
           c.val.push(j.validation.loss_total === undefined ? null : j.validation.loss_total);

@@ -465,6 +465,60 @@ def test_jobs_page_and_progress_json(
     assert next(j for j in items if j["id"] == job_id)["status"] == "cancelled"
 
 
+def test_jobs_json_carries_a_running_jobs_whole_history(
+    client: TestClient, settings: Settings, admin_key: str, admin_headers: dict[str, str]
+) -> None:
+    import os
+    import socket
+
+    from app.jobs.models import JobStatus
+    from app.jobs.service import jsonable, with_history
+    from tests.app.test_jobs_support import insert_dataset, insert_job
+
+    progress: dict[str, Any] | None = None
+    for epoch in range(1, 8):  # the records a job of 7 epochs so far wrote, as the runner does
+        record = {
+            "epoch": epoch,
+            "epochs": 50,
+            "loss": {"total": 10.0 / epoch, "data": 5.0 / epoch},
+            "validation": {"score": 3.0 / epoch, "loss_total": 12.0 / epoch},
+            "learning_rate": 1e-3,
+            "elapsed_s": 0.5 * epoch,
+        }
+        progress = with_history(jsonable(record), progress)
+    engine = make_engine(settings.database_url)
+    try:
+        factory = make_session_factory(engine)
+        dataset_id = insert_dataset(factory)
+        alive: dict[str, Any] = {"owner_host": socket.gethostname(), "owner_pid": os.getpid()}
+        running = insert_job(
+            factory,
+            dataset_id,
+            status=JobStatus.RUNNING,
+            progress=progress,
+            started_at=utcnow(),
+            heartbeat_at=utcnow(),
+            attempts=1,
+            owner_token="dashboard-test",
+            **alive,
+        )
+        finished = insert_job(factory, dataset_id, status=JobStatus.SUCCEEDED, progress=progress)
+    finally:
+        engine.dispose()
+    browser = _browser(client)
+    _sign_in(browser, admin_key)
+    items = {j["id"]: j for j in browser.get("/dashboard/api/jobs").json()["items"]}
+    job = items[running]
+    assert [h["epoch"] for h in job["history"]] == list(range(1, 8))
+    assert [h["loss"]["total"] for h in job["history"]] == [10.0 / e for e in range(1, 8)]
+    assert job["history"][0]["validation"]["loss_total"] == 12.0
+    assert job["epoch"] == 7 and job["loss"]["total"] == 10.0 / 7
+    assert items[finished]["history"] == []  # the curve draws running jobs only
+    public = client.get(f"/v1/training-jobs/{running}", headers=admin_headers).json()
+    assert [h["epoch"] for h in public["progress"]["history"]] == list(range(1, 8))
+    assert public["progress"]["history"][3]["learning_rate"] == 1e-3
+
+
 def test_auth_disabled_is_open_with_a_banner(make_client: MakeClient, settings: Settings) -> None:
     client = make_client(settings.model_copy(update={"auth_enabled": False}))
     browser = _browser(client)
