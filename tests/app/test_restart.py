@@ -207,3 +207,7 @@ def test_shutdown_requeues_a_running_job_which_resumes_at_the_next_start(
         final = _wait(second_run, job_id, admin_headers, lambda b: b["status"] != "running", 60)
     assert final["status"] == "cancelled", final
     assert final["result"] is None
+    # the history runs through both attempts: every epoch once, in order
+    history = [h["epoch"] for h in final["progress"]["history"]]
+    assert history == list(range(1, final["progress"]["epoch"] + 1))
+    assert len(history) > before["progress"]["epoch"]
