@@ -422,7 +422,8 @@ def _fenced(job_id: str, token: str) -> tuple[Any, ...]:
 def record_progress(
     *, session: Session, job_id: str, token: str, progress: Mapping[str, Any]
 ) -> bool:
-    """Store the latest progress record; False when the job is no longer ours to write."""
+    """Store the latest progress record (with its ``history``, see :func:`with_history`); False
+    when the job is no longer ours to write."""
     result = session.execute(
         update(TrainingJob)
         .where(*_fenced(job_id, token))
