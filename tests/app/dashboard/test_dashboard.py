@@ -505,18 +505,32 @@ def test_jobs_json_carries_a_running_jobs_whole_history(
         finished = insert_job(factory, dataset_id, status=JobStatus.SUCCEEDED, progress=progress)
     finally:
         engine.dispose()
-    browser = _browser(client)
-    _sign_in(browser, admin_key)
-    items = {j["id"]: j for j in browser.get("/dashboard/api/jobs").json()["items"]}
-    job = items[running]
-    assert [h["epoch"] for h in job["history"]] == list(range(1, 8))
-    assert [h["loss"]["total"] for h in job["history"]] == [10.0 / e for e in range(1, 8)]
-    assert job["history"][0]["validation"]["loss_total"] == 12.0
-    assert job["epoch"] == 7 and job["loss"]["total"] == 10.0 / 7
-    assert items[finished]["history"] == []  # the curve draws running jobs only
-    public = client.get(f"/v1/training-jobs/{running}", headers=admin_headers).json()
-    assert [h["epoch"] for h in public["progress"]["history"]] == list(range(1, 8))
-    assert public["progress"]["history"][3]["learning_rate"] == 1e-3
+    try:
+        browser = _browser(client)
+        _sign_in(browser, admin_key)
+        items = {j["id"]: j for j in browser.get("/dashboard/api/jobs").json()["items"]}
+        job = items[running]
+        assert [h["epoch"] for h in job["history"]] == list(range(1, 8))
+        assert [h["loss"]["total"] for h in job["history"]] == [10.0 / e for e in range(1, 8)]
+        assert job["history"][0]["validation"]["loss_total"] == 12.0
+        assert job["epoch"] == 7 and job["loss"]["total"] == 10.0 / 7
+        assert items[finished]["history"] == []  # the curve draws running jobs only
+        public = client.get(f"/v1/training-jobs/{running}", headers=admin_headers).json()
+        assert [h["epoch"] for h in public["progress"]["history"]] == list(range(1, 8))
+        assert public["progress"]["history"][3]["learning_rate"] == 1e-3
+    finally:  # the session's shared database: leave no row without its files behind
+        from sqlalchemy import delete
+
+        from app.datasets.models import Dataset
+        from app.jobs.models import TrainingJob
+
+        engine = make_engine(settings.database_url)
+        try:
+            with session_scope(make_session_factory(engine)) as session:
+                session.execute(delete(TrainingJob).where(TrainingJob.id.in_([running, finished])))
+                session.execute(delete(Dataset).where(Dataset.id == dataset_id))
+        finally:
+            engine.dispose()
 
 
 def test_auth_disabled_is_open_with_a_banner(make_client: MakeClient, settings: Settings) -> None:
