@@ -564,6 +564,7 @@ def _job_json(job: Any) -> dict[str, Any]:
     return {
         "id": job.id,
         "status": job.status,
+        "kind": job.kind,  # train, or optimize (a trajectory optimisation: no epochs, no loss)
         "model_kind": job.model_kind,
         "dataset_id": job.dataset_id,
         "created_at": job.created_at.isoformat(),
@@ -575,7 +576,9 @@ def _job_json(job: Any) -> dict[str, Any]:
         "validation": progress.get("validation") or {},
         # The per-epoch history (the loss curve), for running jobs only: the curve draws
         # running jobs, and the list refreshes every 2 s.
-        "history": (progress.get("history") or []) if job.status == JobStatus.RUNNING.value else [],
+        "history": (progress.get("history") or [])
+        if job.status == JobStatus.RUNNING.value and job.kind == "train"
+        else [],
         "error": job.error,
         "result": (
             f"{job.result_model_name}:{job.result_model_version}" if job.result_model_name else None

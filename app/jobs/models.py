@@ -1,4 +1,8 @@
-"""ORM model of a training job (table ``training_jobs``), which is also the job queue."""
+"""ORM model of a job (table ``training_jobs``), which is also the job queue.
+
+A job has a ``kind``: ``train`` (fit a model on an uploaded dataset, register a version) or
+``optimize`` (a long ``POST /v1/trajectories:optimize`` run as a job, ``app.trajectories.jobs``).
+"""
 
 from __future__ import annotations
 
@@ -11,7 +15,7 @@ from sqlalchemy.orm import Mapped, mapped_column
 
 from app.core.db import Base, UTCDateTime
 
-__all__ = ["JobStatus", "TrainingJob"]
+__all__ = ["JobKind", "JobStatus", "TrainingJob"]
 
 
 class JobStatus(enum.StrEnum):
@@ -32,6 +36,14 @@ class JobStatus(enum.StrEnum):
         return self in (JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED)
 
 
+class JobKind(enum.StrEnum):
+    """What a job runs: ``train`` (``hpinn.train.fit``) or ``optimize`` (the trajectory
+    optimiser, ``app.trajectories.jobs``)."""
+
+    TRAIN = "train"
+    OPTIMIZE = "optimize"
+
+
 class TrainingJob(Base):
     """One training request and its state.
 
@@ -39,6 +51,10 @@ class TrainingJob(Base):
     transaction and records itself as owner (``owner_host``, ``owner_pid``); while the job runs,
     the owner refreshes ``heartbeat_at`` so that any other process can tell a live owner from
     a dead one. The child process writes ``progress`` and, at the end, the final state.
+
+    An ``optimize`` job has no dataset; ``hyperparameters`` holds its spec (the optimise
+    request, with the model version resolved at submission) and ``result`` its outcome (the
+    synchronous response's body); ``result_model_*`` name the model version it used.
     """
 
     __tablename__ = "training_jobs"
@@ -47,11 +63,15 @@ class TrainingJob(Base):
         CheckConstraint(
             "status IN ('queued', 'running', 'succeeded', 'failed', 'cancelled')", name="status"
         ),
+        CheckConstraint("kind IN ('train', 'optimize')", name="kind"),
     )
 
     id: Mapped[str] = mapped_column(String(36), primary_key=True)
     status: Mapped[str] = mapped_column(String(16))
-    dataset_id: Mapped[str] = mapped_column(ForeignKey("datasets.id", ondelete="RESTRICT"))
+    kind: Mapped[str] = mapped_column(
+        String(16), default=JobKind.TRAIN.value, server_default="train"
+    )
+    dataset_id: Mapped[str | None] = mapped_column(ForeignKey("datasets.id", ondelete="RESTRICT"))
     model_kind: Mapped[str] = mapped_column(String(32))
     hyperparameters: Mapped[dict[str, Any]] = mapped_column(JSON)
     model_name: Mapped[str | None] = mapped_column(String(255))
@@ -74,3 +94,4 @@ class TrainingJob(Base):
     result_model_name: Mapped[str | None] = mapped_column(String(100))
     result_model_version: Mapped[str | None] = mapped_column(String(100))
     result_sha256: Mapped[str | None] = mapped_column(String(64))
+    result: Mapped[dict[str, Any] | None] = mapped_column(JSON)

@@ -7,8 +7,16 @@
   when a running job was asked to stop (it ends ``cancelled`` at its next batch), 409 when the
   job already ended.
 
-The routes only read and write rows; training runs elsewhere (``app.jobs.runtime``), so the
-API never waits on it.
+Routes ``/v1/jobs``: every job, of any ``kind`` (``train``, or ``optimize``: a long
+``POST /v1/trajectories:optimize`` queued as a job):
+
+* ``GET /v1/jobs?kind=optimize&status=running`` -> a page of jobs, newest first (predict).
+* ``GET /v1/jobs/{id}`` -> the job, with the optimize result once it succeeded (predict).
+* ``POST /v1/jobs/{id}/cancel`` -> as above; an optimize job needs the predict scope (the one
+  that submits it), a training job the admin scope.
+
+``/v1/training-jobs`` lists training jobs only. The routes only read and write rows; jobs run
+elsewhere (``app.jobs.runtime``), so the API never waits on them.
 """
 
 from __future__ import annotations
@@ -17,11 +25,12 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query, Response
 
+from app.core.auth import authorize
 from app.core.db import commit
 from app.core.deps import AdminKeyDep, MetricsDep, PredictKeyDep, SessionDep
 from app.core.metrics import observe_job_status
 from app.jobs import service
-from app.jobs.models import JobStatus
+from app.jobs.models import JobKind, JobStatus
 from app.jobs.schemas import (
     TrainingJobCreate,
     TrainingJobOut,
@@ -79,7 +88,12 @@ def list_training_jobs(
     offset: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0,
 ) -> TrainingJobPageOut:
     page = service.list_jobs(
-        session=session, status=status, dataset_id=dataset_id, limit=limit, offset=offset
+        session=session,
+        status=status,
+        dataset_id=dataset_id,
+        limit=limit,
+        offset=offset,
+        kind=JobKind.TRAIN,
     )
     return TrainingJobPageOut(
         items=[TrainingJobOut.of(j) for j in page.items],
@@ -113,6 +127,58 @@ def cancel_training_job(
     metrics: MetricsDep,
     _principal: AdminKeyDep,
 ) -> TrainingJobOut:
+    outcome = service.cancel_job(session=session, job_id=job_id)
+    commit(session)
+    if outcome.immediate:
+        observe_job_status(metrics, JobStatus.CANCELLED.value)
+    else:
+        response.status_code = 202
+    return TrainingJobOut.of(outcome.job)
+
+
+@router.get("/jobs", response_model=TrainingJobPageOut, summary="List jobs of every kind")
+def list_jobs(
+    session: SessionDep,
+    _principal: PredictKeyDep,
+    kind: Annotated[JobKind | None, Query(description="Only jobs of this kind.")] = None,
+    status: Annotated[JobStatus | None, Query(description="Only jobs in this status.")] = None,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    offset: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0,
+) -> TrainingJobPageOut:
+    page = service.list_jobs(session=session, status=status, kind=kind, limit=limit, offset=offset)
+    return TrainingJobPageOut(
+        items=[TrainingJobOut.of(j) for j in page.items],
+        total=page.total,
+        limit=limit,
+        offset=offset,
+    )
+
+
+@router.get("/jobs/{job_id}", response_model=TrainingJobOut, summary="Get one job")
+def get_job(job_id: str, session: SessionDep, _principal: PredictKeyDep) -> TrainingJobOut:
+    return TrainingJobOut.of(service.get_job(session=session, job_id=job_id))
+
+
+@router.post(
+    "/jobs/{job_id}/cancel",
+    response_model=TrainingJobOut,
+    summary="Cancel a job",
+    responses={
+        200: {"description": "The queued job was cancelled."},
+        202: {"description": "The running job was asked to stop (next batch or iteration)."},
+        403: {"description": "A training job needs an admin key."},
+        409: {"description": "The job already ended."},
+    },
+)
+def cancel_job(
+    job_id: str,
+    response: Response,
+    session: SessionDep,
+    metrics: MetricsDep,
+    principal: PredictKeyDep,
+) -> TrainingJobOut:
+    if service.get_job(session=session, job_id=job_id).kind != JobKind.OPTIMIZE.value:
+        authorize(principal, "admin")
     outcome = service.cancel_job(session=session, job_id=job_id)
     commit(session)
     if outcome.immediate:

@@ -1,4 +1,9 @@
-"""What a spawned training process runs: one job, from its dataset to a registered version.
+"""What a spawned job process runs: one job, from its dataset to a registered version.
+
+A job of kind ``optimize`` (a trajectory optimisation queued by ``POST
+/v1/trajectories:optimize``) is handed to :func:`app.trajectories.jobs.run_optimize_job`
+instead, with the same stop signal (cancel, shutdown, fencing); the rest of this docstring is
+about training jobs.
 
 :func:`run_job_process` is the ``target`` of a ``multiprocessing`` "spawn" process started by
 :class:`app.jobs.runtime.JobRuntime` (never forked: the parent has torch loaded and threads
@@ -42,7 +47,7 @@ from app.core.db import make_engine, make_session_factory, session_scope, utcnow
 from app.core.settings import Settings
 from app.datasets.models import Dataset
 from app.jobs import service
-from app.jobs.models import JobStatus, TrainingJob
+from app.jobs.models import JobKind, JobStatus, TrainingJob
 
 __all__ = ["JobLaunch", "StopReason", "result_version_label", "run_job_process"]
 
@@ -197,7 +202,25 @@ def _finish(
         _log.warning("job no longer owned by this process; %s not recorded", status.value)
 
 
+def _job_kind(factory: sessionmaker[Session], job_id: str) -> str:
+    with session_scope(factory) as session:
+        job = session.get(TrainingJob, job_id)
+        return job.kind if job is not None else JobKind.TRAIN.value
+
+
 def _run(launch: JobLaunch, factory: sessionmaker[Session], stop: _StopSignal) -> None:
+    if _job_kind(factory, launch.job_id) == JobKind.OPTIMIZE.value:
+        # a long trajectory optimisation queued as a job (app.trajectories.jobs)
+        from app.trajectories.jobs import run_optimize_job
+
+        run_optimize_job(
+            job_id=launch.job_id,
+            token=launch.owner_token,
+            settings=launch.settings,
+            factory=factory,
+            stop=stop,
+        )
+        return
     # Imported in the child only: hpinn.train pulls in torch and the models.
     from app.jobs.schemas import build_train_config
     from app.registry.service import register_version

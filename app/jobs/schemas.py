@@ -18,7 +18,8 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.core.errors import InvalidInput
-from app.jobs.models import JobStatus, TrainingJob
+from app.jobs.models import JobKind, JobStatus, TrainingJob
+from app.trajectories.schemas import OptimizeOut
 from hpinn.names import TRAINABLE_KINDS, LrSchedule, TestSplit, TrainableKind
 from hpinn.train import TrainConfig
 
@@ -26,9 +27,12 @@ __all__ = [
     "SERVICE_SET_FIELDS",
     "HyperParameters",
     "JobEpochOut",
+    "JobLinks",
     "JobProgressOut",
     "JobResultOut",
     "ModelKind",
+    "OptimizeIterationOut",
+    "OptimizeProgressOut",
     "TrainingJobCreate",
     "TrainingJobOut",
     "TrainingJobPageOut",
@@ -179,6 +183,49 @@ class JobProgressOut(BaseModel):
     )
 
 
+class OptimizeIterationOut(BaseModel):
+    """One iteration of an optimize job (the optimiser's trace entry)."""
+
+    model_config = ConfigDict(frozen=True, extra="allow")
+
+    iteration: int = Field(description="The iteration (0-based, as the trace).")
+    objective: float | None = Field(
+        default=None, description="The best start's energy per tonne (J/t)."
+    )
+    worst_constraint: float | None = Field(
+        default=None,
+        description="Its largest relative excess over a limit (<= 0: every constraint holds).",
+    )
+
+
+class OptimizeProgressOut(BaseModel):
+    """The latest progress record of an optimize job, with every iteration so far."""
+
+    model_config = ConfigDict(frozen=True, extra="allow")
+
+    iteration: int | None = Field(default=None, description="Last finished iteration (0-based).")
+    iterations: int | None = Field(default=None, description="Most iterations of the run.")
+    objective: float | None = Field(default=None, description="Energy per tonne (J/t) then.")
+    worst_constraint: float | None = Field(default=None, description="Worst constraint then.")
+    elapsed_s: float | None = Field(default=None, description="Wall time of the run so far (s).")
+    history: list[OptimizeIterationOut] = Field(
+        default_factory=list, description="Every iteration so far, oldest first."
+    )
+
+
+class JobLinks(BaseModel):
+    """Where to follow and cancel a job."""
+
+    model_config = ConfigDict(frozen=True)
+
+    self: str = Field(description="GET: the job (status, progress, result).")
+    cancel: str = Field(description="POST: cancel the job.")
+
+    @classmethod
+    def of(cls, job_id: str) -> JobLinks:
+        return cls(self=f"/v1/jobs/{job_id}", cancel=f"/v1/jobs/{job_id}/cancel")
+
+
 class JobResultOut(BaseModel):
     """The model version a succeeded job registered."""
 
@@ -190,22 +237,36 @@ class JobResultOut(BaseModel):
 
 
 class TrainingJobOut(BaseModel):
-    """A training job."""
+    """A job: a training job, or an optimize job (``kind``)."""
 
     model_config = ConfigDict(frozen=True)
 
     id: str
+    kind: JobKind = Field(
+        description="train (fit a model) or optimize (a trajectory optimisation)."
+    )
     status: JobStatus
-    dataset_id: str
+    links: JobLinks
+    dataset_id: str | None = Field(description="The training data (null for an optimize job).")
     model_kind: str
     hyperparameters: dict[str, Any]
     model_name: str | None
     promote_to: str | None
     cancel_requested: bool
     attempts: int = Field(description="Times the job was started (at most 2: requeued once).")
-    progress: JobProgressOut | None
+    progress: JobProgressOut | OptimizeProgressOut | None = Field(
+        description="train: per epoch (JobProgressOut); optimize: per iteration "
+        "(OptimizeProgressOut)."
+    )
     error: str | None = Field(description="Why the job failed, was cancelled or requeued.")
-    result: JobResultOut | None = Field(description="The registered model version.")
+    result: JobResultOut | None = Field(
+        description="train: the registered model version; optimize: the model version it used."
+    )
+    optimize_result: OptimizeOut | None = Field(
+        default=None,
+        description="optimize, once succeeded: the body POST /v1/trajectories:optimize returns "
+        "(the optimised scored candidate and the trace; its id is the stored trajectory call).",
+    )
     created_at: datetime
     created_by: str | None
     started_at: datetime | None
@@ -223,9 +284,22 @@ class TrainingJobOut(BaseModel):
                 sha256=job.result_sha256,
             )
         owner = f"{job.owner_host}:{job.owner_pid}" if job.owner_host else None
+        kind = JobKind(job.kind or JobKind.TRAIN.value)
+        progress: JobProgressOut | OptimizeProgressOut | None = None
+        if job.progress is not None:
+            progress = (
+                OptimizeProgressOut(**job.progress)
+                if kind is JobKind.OPTIMIZE
+                else JobProgressOut(**job.progress)
+            )
+        optimize_result = None
+        if kind is JobKind.OPTIMIZE and job.result is not None:
+            optimize_result = OptimizeOut.model_validate(job.result)
         return cls(
             id=job.id,
+            kind=kind,
             status=JobStatus(job.status),
+            links=JobLinks.of(job.id),
             dataset_id=job.dataset_id,
             model_kind=job.model_kind,
             hyperparameters=dict(job.hyperparameters),
@@ -233,9 +307,10 @@ class TrainingJobOut(BaseModel):
             promote_to=job.promote_to,
             cancel_requested=job.cancel_requested,
             attempts=job.attempts,
-            progress=None if job.progress is None else JobProgressOut(**job.progress),
+            progress=progress,
             error=job.error,
             result=result,
+            optimize_result=optimize_result,
             created_at=job.created_at,
             created_by=job.created_by,
             started_at=job.started_at,

@@ -40,7 +40,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.core.db import session_scope, utcnow
 from app.core.errors import Conflict, InvalidInput, NotFound
 from app.datasets.models import Dataset
-from app.jobs.models import JobStatus, TrainingJob
+from app.jobs.models import JobKind, JobStatus, TrainingJob
 
 __all__ = [
     "DEFAULT_MAX_ATTEMPTS",
@@ -155,20 +155,22 @@ class RecoveryReport:
 def submit_job(
     *,
     session: Session,
-    dataset_id: str,
+    dataset_id: str | None,
     model_kind: str,
     hyperparameters: Mapping[str, Any],
     model_name: str | None,
     promote_to: str | None,
     created_by: str | None,
+    kind: JobKind = JobKind.TRAIN,
 ) -> TrainingJob:
-    """Queue a training job. ``hyperparameters`` must already be validated
-    (``app.jobs.schemas.validate_hyperparameters``).
+    """Queue a job. ``hyperparameters`` must already be validated
+    (``app.jobs.schemas.validate_hyperparameters``; an ``optimize`` job's spec by
+    ``app.trajectories.jobs``).
 
     Raises:
-        InvalidInput: ``dataset_id`` names no uploaded dataset.
+        InvalidInput: a training job's ``dataset_id`` names no uploaded dataset.
     """
-    if session.get(Dataset, dataset_id) is None:
+    if kind is JobKind.TRAIN and (dataset_id is None or session.get(Dataset, dataset_id) is None):
         raise InvalidInput(
             "dataset_id",
             f"no dataset {dataset_id!r}; upload one with POST /v1/datasets and use its id",
@@ -176,6 +178,7 @@ def submit_job(
     job = TrainingJob(
         id=str(uuid.uuid4()),
         status=JobStatus.QUEUED.value,
+        kind=kind.value,
         dataset_id=dataset_id,
         model_kind=model_kind,
         hyperparameters=jsonable(dict(hyperparameters)),
@@ -207,9 +210,12 @@ def list_jobs(
     dataset_id: str | None = None,
     limit: int = 50,
     offset: int = 0,
+    kind: JobKind | None = None,
 ) -> JobPage:
-    """Jobs, newest first, optionally of one ``status`` and/or ``dataset_id``."""
+    """Jobs, newest first, optionally of one ``status``, ``dataset_id`` and/or ``kind``."""
     conditions = []
+    if kind is not None:
+        conditions.append(TrainingJob.kind == kind.value)
     if status is not None:
         conditions.append(TrainingJob.status == status.value)
     if dataset_id is not None:

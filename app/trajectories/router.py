@@ -1,6 +1,7 @@
 """Trajectory planner routes. Each POST renders its response to JSON bytes, then commits its
 stored call, then returns the bytes (as the prediction routes: a stored call always goes with a
-response)."""
+response). An optimisation that would exceed the request time budget (or asks
+``run_as_job``) is queued as an optimize job instead: 202 with the job and its Location."""
 
 from __future__ import annotations
 
@@ -10,8 +11,11 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Query, Response
 
 from app.core.db import commit
-from app.core.deps import PredictKeyDep, SessionDep, StateDep
-from app.trajectories import service
+from app.core.deps import MetricsDep, PredictKeyDep, SessionDep, StateDep
+from app.core.metrics import observe_job_status
+from app.jobs.models import JobStatus
+from app.jobs.schemas import TrainingJobOut
+from app.trajectories import jobs, service
 from app.trajectories.models import TrajectoryCall
 from app.trajectories.schemas import (
     OptimizeOut,
@@ -69,12 +73,42 @@ def score_trajectories(
 @router.post(
     "/trajectories:optimize",
     response_model=OptimizeOut,
-    summary="Optimise a dig trajectory for energy per tonne (synchronous, time-budgeted)",
+    summary="Optimise a dig trajectory for energy per tonne (synchronous, or queued as a job)",
+    responses={
+        202: {
+            "model": TrainingJobOut,
+            "description": "Queued as an optimize job (run_as_job, or a time budget above "
+            "HPINN_TRAJECTORY_TIME_BUDGET_S): follow GET /v1/jobs/{id} (the Location).",
+            "headers": {"Location": {"schema": {"type": "string"}}},
+        }
+    },
 )
 def optimize_trajectory(
-    body: OptimizeRequest, session: SessionDep, state: StateDep, key: PredictKeyDep
+    body: OptimizeRequest,
+    session: SessionDep,
+    state: StateDep,
+    metrics: MetricsDep,
+    key: PredictKeyDep,
 ) -> Response:
     started = time.perf_counter()
+    if service.runs_as_job(body, state.settings):
+        job = jobs.submit(
+            session=session,
+            settings=state.settings,
+            default_model_name=state.default_model_name,
+            request=body,
+            api_key_id=key.key_id,
+            created_by=key.name,
+        )
+        commit(session)
+        observe_job_status(metrics, JobStatus.QUEUED.value)
+        queued = TrainingJobOut.of(job)
+        return Response(
+            content=queued.model_dump_json(),
+            status_code=202,
+            media_type="application/json",
+            headers={"Location": queued.links.self},
+        )
     outcome = service.optimize(
         session=session,
         cache=state.model_cache,
@@ -84,17 +118,7 @@ def optimize_trajectory(
         api_key_id=key.key_id,
         started=started,
     )
-    out = OptimizeOut(
-        id=outcome.call.id,
-        created_at=outcome.call.created_at,
-        model=outcome.model,
-        candidate=outcome.candidate,
-        feasible=outcome.candidate.feasible,
-        trace=outcome.trace,
-        iterations=outcome.iterations,
-        stopped_by="time_budget" if outcome.stopped_by == "time_budget" else "iterations",
-        latency_ms=outcome.call.latency_ms,
-    )
+    out = service.optimize_out(outcome)
     rendered = Response(content=out.model_dump_json(), media_type="application/json")
     commit(session)
     return rendered

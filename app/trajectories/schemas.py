@@ -181,7 +181,19 @@ class OptimizeRequest(BaseModel):
     steps: int = Field(default=121, ge=11, le=1001, description="samples per trajectory")
     starts: int = Field(default=6, ge=1, le=32, description="optimiser starts")
     iterations: int = Field(default=60, ge=1, le=2000)
-    time_budget_s: float = Field(default=30.0, gt=0, description="wall-clock budget (s)")
+    time_budget_s: float = Field(
+        default=30.0,
+        gt=0,
+        le=86400.0,
+        description="wall-clock budget (s); above HPINN_TRAJECTORY_TIME_BUDGET_S the call is "
+        "queued as a job (202) unless run_as_job is false",
+    )
+    run_as_job: bool | None = Field(
+        default=None,
+        description="true: queue as a job (202 with the job, follow GET /v1/jobs/{id}); false: "
+        "run synchronously (422 when time_budget_s exceeds the setting); null (default): a job "
+        "exactly when time_budget_s exceeds HPINN_TRAJECTORY_TIME_BUDGET_S",
+    )
     seed: int = 0
     include_series: bool = True
     store_series: bool = False

@@ -14,8 +14,9 @@ import math
 import re
 import time
 import uuid
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -34,6 +35,7 @@ from app.trajectories.models import TrajectoryCall
 from app.trajectories.schemas import (
     CandidateIn,
     CandidateOut,
+    OptimizeOut,
     OptimizeRequest,
     PileIn,
     SeriesOut,
@@ -53,17 +55,30 @@ from hpinn.planner import (
     Violation,
     score_candidates,
 )
-from hpinn.planner.optimize import OptimizeProblem, OptimizeSettings, optimize_trajectory
+from hpinn.planner.optimize import (
+    OptimizeProblem,
+    OptimizeResult,
+    OptimizeSettings,
+    TraceStep,
+    optimize_trajectory,
+)
 
 __all__ = [
     "OptimizeOutcome",
+    "PreparedOptimize",
     "ScoreOutcome",
     "candidate_out",
     "get_call",
     "list_calls",
     "model_ref",
     "optimize",
+    "optimize_out",
+    "prepare_optimize",
+    "resolve_optimize",
+    "run_optimize",
+    "runs_as_job",
     "score",
+    "store_optimize",
 ]
 
 _SCALARS = (
@@ -119,8 +134,13 @@ def _resolve(
     selection = model_selection(
         selector, default_name=default_model_name, alias=settings.default_alias
     )
-    name = selection.name
     version = resolve_version(session=session, selection=selection)
+    return _model_of(version, cache=cache, data_dir=settings.data_dir)
+
+
+def _configs(version: ModelVersion) -> tuple[ShovelConfig, MaterialConfig]:
+    """The shovel and material of a version's manifest (InvalidInput when unusable)."""
+    name = version.model.name
     try:
         shovel = ShovelConfig.from_dict(version.manifest["shovel"], source="manifest.shovel")
         material = MaterialConfig.from_dict(
@@ -132,7 +152,12 @@ def _resolve(
             f"model {name}:{version.version} carries no usable shovel/material configuration "
             f"({exc}); the planner needs its geometry and drive limits",
         ) from exc
-    loaded = cache.for_version(version, settings.data_dir)
+    return shovel, material
+
+
+def _model_of(version: ModelVersion, *, cache: ModelCache, data_dir: Path) -> _Model:
+    shovel, material = _configs(version)
+    loaded = cache.for_version(version, data_dir)
     ref = ModelRef(
         name=version.model.name, version=version.version, sha256=version.sha256, kind=version.kind
     )
@@ -381,38 +406,28 @@ def score(
     return ScoreOutcome(call=call, model=model.ref, ranking=result.ranking, candidates=out)
 
 
-def optimize(
+@dataclass(frozen=True)
+class PreparedOptimize:
+    """A checked optimisation: the model version, the pile, the problem and the settings."""
+
+    version: ModelVersion
+    surface: Surface
+    problem: OptimizeProblem
+    options: OptimizeSettings
+
+
+def prepare_optimize(
     *,
-    session: Session,
-    cache: ModelCache,
-    settings: Settings,
-    default_model_name: str | None,
     request: OptimizeRequest,
-    api_key_id: int | None,
-    started: float | None = None,
-) -> OptimizeOutcome:
-    """Optimise one trajectory (energy per tonne) within the request's time budget; store it.
+    version: ModelVersion,
+) -> PreparedOptimize:
+    """Check an optimise request against the model version's shovel (nothing is loaded).
 
     Raises:
-        InvalidInput: a bad pile, region, constraint, or a time budget above
-            ``HPINN_TRAJECTORY_TIME_BUDGET_S``.
+        InvalidInput: a bad pile, region or constraint (the field named).
     """
-    t0 = time.perf_counter() if started is None else started
-    if request.time_budget_s > settings.trajectory_time_budget_s:
-        raise InvalidInput(
-            "time_budget_s",
-            f"a synchronous optimisation may run at most {settings.trajectory_time_budget_s:g} s "
-            f"(HPINN_TRAJECTORY_TIME_BUDGET_S), asked {request.time_budget_s:g} s; lower "
-            "time_budget_s or iterations",
-        )
     surface = build_surface(request.pile)
-    model = _resolve(
-        session=session,
-        cache=cache,
-        settings=settings,
-        default_model_name=default_model_name,
-        selector=request.model,
-    )
+    shovel, _material = _configs(version)
     c = request.constraints
     try:
         problem = OptimizeProblem(
@@ -424,7 +439,7 @@ def optimize(
             min_duration=c.min_duration if c.min_duration is not None else 0.5 * c.max_duration,
             steps=request.steps,
         )
-        problem.check(model.shovel)
+        problem.check(shovel)
     except ValueError as exc:
         field = getattr(exc, "field", "constraints")
         raise InvalidInput(field, str(exc)) from exc
@@ -434,18 +449,60 @@ def optimize(
         time_budget_s=request.time_budget_s,
         seed=request.seed,
     )
+    return PreparedOptimize(version=version, surface=surface, problem=problem, options=options)
+
+
+def resolve_optimize(
+    *,
+    session: Session,
+    settings: Settings,
+    default_model_name: str | None,
+    request: OptimizeRequest,
+) -> PreparedOptimize:
+    """The model version a request names (its alias followed now) and the checked problem."""
+    selection = model_selection(
+        request.model, default_name=default_model_name, alias=settings.default_alias
+    )
+    version = resolve_version(session=session, selection=selection)
+    return prepare_optimize(request=request, version=version)
+
+
+def run_optimize(
+    *,
+    prepared: PreparedOptimize,
+    cache: ModelCache,
+    data_dir: Path,
+    on_step: Callable[[TraceStep], bool] | None = None,
+) -> tuple[_Model, OptimizeResult]:
+    """Run the optimiser on the loaded model (no session: a job runs it outside any
+    transaction). ``on_step`` as for :func:`hpinn.planner.optimize.optimize_trajectory`."""
+    model = _model_of(prepared.version, cache=cache, data_dir=data_dir)
     # the model's lock is held per forward pass (scoring through LoadedModel.predict, the
     # gradient passes through ``lock``), so predictions interleave with a long optimisation
     result = optimize_trajectory(
         model.loaded.predictor,
-        surface,
-        problem,
-        options,
+        prepared.surface,
+        prepared.problem,
+        prepared.options,
         shovel=model.shovel,
         material=model.material,
         predict=lambda windows: model.loaded.predict(windows, None),
         lock=model.loaded.lock,
+        on_step=on_step,
     )
+    return model, result
+
+
+def store_optimize(
+    *,
+    session: Session,
+    model: _Model,
+    result: OptimizeResult,
+    request: OptimizeRequest,
+    api_key_id: int | None,
+    started: float,
+) -> OptimizeOutcome:
+    """Store an optimisation's call (added to ``session``, flushed) and build its outcome."""
     trace = [
         TraceEntry(
             iteration=t.iteration, objective=t.objective, worst_constraint=t.worst_constraint
@@ -463,7 +520,7 @@ def optimize(
         ranking=[best.id],
         store_series=request.store_series,
         trace=trace,
-        started=t0,
+        started=started,
     )
     return OptimizeOutcome(
         call=call,
@@ -472,6 +529,67 @@ def optimize(
         trace=trace,
         iterations=result.iterations,
         stopped_by=result.stopped_by,
+    )
+
+
+def optimize_out(outcome: OptimizeOutcome) -> OptimizeOut:
+    """The response body of an optimisation (synchronous, or an optimize job's result)."""
+    return OptimizeOut(
+        id=outcome.call.id,
+        created_at=outcome.call.created_at,
+        model=outcome.model,
+        candidate=outcome.candidate,
+        feasible=outcome.candidate.feasible,
+        trace=outcome.trace,
+        iterations=outcome.iterations,
+        stopped_by="time_budget" if outcome.stopped_by == "time_budget" else "iterations",
+        latency_ms=outcome.call.latency_ms,
+    )
+
+
+def runs_as_job(request: OptimizeRequest, settings: Settings) -> bool:
+    """Whether an optimise request is queued as a job: ``run_as_job`` when given, else when
+    its time budget exceeds ``HPINN_TRAJECTORY_TIME_BUDGET_S``."""
+    if request.run_as_job is not None:
+        return request.run_as_job
+    return request.time_budget_s > settings.trajectory_time_budget_s
+
+
+def optimize(
+    *,
+    session: Session,
+    cache: ModelCache,
+    settings: Settings,
+    default_model_name: str | None,
+    request: OptimizeRequest,
+    api_key_id: int | None,
+    started: float | None = None,
+) -> OptimizeOutcome:
+    """Optimise one trajectory (energy per tonne) within the request's time budget; store it.
+
+    Raises:
+        InvalidInput: a bad pile, region, constraint, or (``run_as_job: false``) a time budget
+            above ``HPINN_TRAJECTORY_TIME_BUDGET_S``.
+    """
+    t0 = time.perf_counter() if started is None else started
+    if request.time_budget_s > settings.trajectory_time_budget_s:
+        raise InvalidInput(
+            "time_budget_s",
+            f"a synchronous optimisation may run at most {settings.trajectory_time_budget_s:g} s "
+            f"(HPINN_TRAJECTORY_TIME_BUDGET_S), asked {request.time_budget_s:g} s; lower "
+            "time_budget_s, or leave run_as_job unset (or true) to queue it as a job",
+        )
+    prepared = resolve_optimize(
+        session=session, settings=settings, default_model_name=default_model_name, request=request
+    )
+    model, result = run_optimize(prepared=prepared, cache=cache, data_dir=settings.data_dir)
+    return store_optimize(
+        session=session,
+        model=model,
+        result=result,
+        request=request,
+        api_key_id=api_key_id,
+        started=t0,
     )
 
 

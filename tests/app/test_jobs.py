@@ -299,6 +299,12 @@ def test_job_routes_need_the_right_scope(
     assert r.status_code == 202
     got = client.get(f"/v1/training-jobs/{r.json()['id']}", headers=predict_headers)
     assert got.status_code == 200 and got.json()["id"] == r.json()["id"]
+    assert got.json()["kind"] == "train"
+    # /v1/jobs shows every kind; cancelling a training job there needs the admin scope too
+    listed = client.get("/v1/jobs", params={"kind": "train"}, headers=predict_headers).json()
+    assert r.json()["id"] in [j["id"] for j in listed["items"]]
+    cancel = f"/v1/jobs/{r.json()['id']}/cancel"
+    assert client.post(cancel, headers=predict_headers).status_code == 403
     # leave nothing queued for the other tests' job runtimes (the database is per session)
     client.post(f"/v1/training-jobs/{r.json()['id']}/cancel", headers=admin_headers)
 

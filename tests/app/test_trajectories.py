@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 from typing import Any
 
 import numpy as np
@@ -12,7 +13,9 @@ from sqlalchemy import func, select
 
 from app.core.db import make_engine, make_session_factory
 from app.core.settings import Settings
+from app.jobs.models import TrainingJob
 from app.trajectories.models import TrajectoryCall
+from tests.app.conftest import MakeClient
 
 L_D = 3.22  # WK-55 dipper length of the test checkpoint's shovel (m)
 TOE, FLOOR, CREST_X, CREST_Y = 5.5, -11.6, 11.5, -7.1
@@ -292,12 +295,162 @@ def test_optimize_returns_a_scored_candidate_and_the_trace(
     assert len(stored["trace"]) == 3
 
 
-def test_optimize_refuses_a_budget_above_the_setting(
+def test_optimize_refuses_a_budget_above_the_setting_when_not_a_job(
     client: TestClient, predict_headers: dict[str, str], settings: Settings
 ) -> None:
-    body = {**OPTIMIZE, "time_budget_s": settings.trajectory_time_budget_s + 1}
+    before = count_jobs(settings)
+    body = {**OPTIMIZE, "time_budget_s": settings.trajectory_time_budget_s + 1, "run_as_job": False}
     resp = client.post("/v1/trajectories:optimize", json=body, headers=predict_headers)
     assert _field(resp) == "time_budget_s"
+    assert "run_as_job" in resp.json()["errors"][0]["message"]
     far = {**OPTIMIZE, "start": {"x": 40.0, "y": 0.0}}
     resp = client.post("/v1/trajectories:optimize", json=far, headers=predict_headers)
     assert _field(resp) == "start.x"
+    # queued as a job, bad input is still refused at once, naming the field, and queues nothing
+    for change, field in (
+        ({"start": {"x": 40.0, "y": 0.0}}, "start.x"),
+        ({"end": {**OPTIMIZE["end"], "x_max": 10.0}}, "end.x_max"),
+        ({"pile": {"x": [0.0, 0.0], "y": [1.0, 2.0]}}, "pile.x[1]"),
+        ({"time_budget_s": 1e6}, "time_budget_s"),
+    ):
+        bad = {**OPTIMIZE, "run_as_job": True, **change}
+        resp = client.post("/v1/trajectories:optimize", json=bad, headers=predict_headers)
+        assert resp.status_code == 422, resp.text
+        assert resp.json()["errors"][0]["field"].endswith(field.split(".")[-1]), resp.text
+    assert count_jobs(settings) == before
+
+
+# --- optimize jobs ------------------------------------------------------------------------
+
+
+def count_jobs(settings: Settings) -> int:
+    engine = make_engine(settings.database_url)
+    try:
+        with make_session_factory(engine)() as session:
+            return int(session.scalar(select(func.count()).select_from(TrainingJob)) or 0)
+    finally:
+        engine.dispose()
+
+
+def _local(make_client: MakeClient, settings: Settings) -> TestClient:
+    return make_client(
+        settings.model_copy(update={"job_executor": "local", "job_poll_interval_s": 0.2})
+    )
+
+
+def _wait(
+    client: TestClient, job_id: str, headers: dict[str, str], until: Any, timeout: float = 90
+) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout
+    body: dict[str, Any] = {}
+    while time.monotonic() < deadline:
+        body = dict(client.get(f"/v1/jobs/{job_id}", headers=headers).json())
+        if until(body):
+            return body
+        time.sleep(0.2)
+    raise AssertionError(f"job {job_id} still {body.get('status')} after {timeout} s: {body}")
+
+
+def _final(body: dict[str, Any]) -> bool:
+    return body["status"] in ("succeeded", "failed", "cancelled")
+
+
+def test_a_long_optimisation_is_a_job_that_succeeds_with_the_call_stored_and_listed(
+    client: TestClient,
+    settings: Settings,
+    make_client: MakeClient,
+    predict_headers: dict[str, str],
+) -> None:
+    runner = _local(make_client, settings)
+    # a budget above HPINN_TRAJECTORY_TIME_BUDGET_S is queued as a job instead of refused
+    body = {**OPTIMIZE, "time_budget_s": settings.trajectory_time_budget_s + 30.0}
+    resp = runner.post("/v1/trajectories:optimize", json=body, headers=predict_headers)
+    assert resp.status_code == 202, resp.text
+    job = resp.json()
+    assert job["kind"] == "optimize" and job["status"] in ("queued", "running")
+    assert job["links"] == {
+        "self": f"/v1/jobs/{job['id']}",
+        "cancel": f"/v1/jobs/{job['id']}/cancel",
+    }
+    assert resp.headers["location"] == f"/v1/jobs/{job['id']}"
+    assert job["dataset_id"] is None and job["hyperparameters"]["request"]["iterations"] == 3
+    done = _wait(runner, job["id"], predict_headers, _final)
+    assert done["status"] == "succeeded", done
+    out = done["optimize_result"]
+    # the synchronous response's schema: the scored candidate and the trace
+    assert out["iterations"] == len(out["trace"]) == 3
+    assert set(out["trace"][0]) == {"iteration", "objective", "worst_constraint"}
+    assert len(out["candidate"]["series"]["tip_x"]) == 31
+    assert out["candidate"]["series"]["tip_x"][0] == pytest.approx(TOE, abs=1e-9)
+    assert done["result"]["model_version"] == out["model"]["version"]
+    # progress per iteration, the history equal to the trace
+    progress = done["progress"]
+    assert progress["iterations"] == 3 and progress["iteration"] == 2
+    assert [h["iteration"] for h in progress["history"]] == [0, 1, 2]
+    assert [h["objective"] for h in progress["history"]] == [t["objective"] for t in out["trace"]]
+    # the trajectory call is stored like a synchronous one
+    stored = runner.get(f"/v1/trajectories/{out['id']}", headers=predict_headers).json()
+    assert stored["endpoint"] == "optimize" and stored["trace"] == out["trace"]
+    assert stored["candidates"][0]["energy"] == pytest.approx(out["candidate"]["energy"])
+    listed = runner.get("/v1/trajectories?endpoint=optimize", headers=predict_headers).json()
+    assert out["id"] in [c["id"] for c in listed["items"]]
+    # listed as an optimize job, not as a training job
+    jobs = runner.get("/v1/jobs", params={"kind": "optimize"}, headers=predict_headers).json()
+    assert job["id"] in [j["id"] for j in jobs["items"]]
+    assert all(j["kind"] == "optimize" for j in jobs["items"])
+    training = runner.get("/v1/training-jobs", headers=predict_headers).json()
+    assert job["id"] not in [j["id"] for j in training["items"]]
+
+
+def test_cancel_a_running_optimize_job_stops_it_at_the_next_iteration(
+    client: TestClient,
+    settings: Settings,
+    make_client: MakeClient,
+    predict_headers: dict[str, str],
+) -> None:
+    runner = _local(make_client, settings)
+    body = {**OPTIMIZE, "iterations": 2000, "time_budget_s": 600.0, "run_as_job": True}
+    job = runner.post("/v1/trajectories:optimize", json=body, headers=predict_headers).json()
+    running = _wait(
+        runner,
+        job["id"],
+        predict_headers,
+        lambda b: _final(b) or (b["status"] == "running" and b["progress"]),
+    )
+    assert running["status"] == "running", running
+    assert running["progress"]["history"][0]["iteration"] == 0
+    r = runner.post(job["links"]["cancel"], headers=predict_headers)
+    assert r.status_code == 202 and r.json()["cancel_requested"] is True
+    done = _wait(runner, job["id"], predict_headers, _final, timeout=60)
+    assert done["status"] == "cancelled", done
+    assert "cancelled while running" in done["error"]
+    assert 1 <= len(done["progress"]["history"]) < 2000
+    assert done["optimize_result"] is None
+
+
+def test_a_queued_optimize_job_is_cancelled_at_once_with_a_predict_key(
+    client: TestClient,
+    settings: Settings,
+    predict_headers: dict[str, str],
+    admin_headers: dict[str, str],
+) -> None:
+    """The session's app runs no jobs (worker executor, no worker): the job stays queued."""
+    body = {**OPTIMIZE, "run_as_job": True}
+    resp = client.post("/v1/trajectories:optimize", json=body, headers=predict_headers)
+    assert resp.status_code == 202, resp.text
+    job = resp.json()
+    assert job["status"] == "queued" and job["progress"] is None
+    got = client.get(f"/v1/jobs/{job['id']}", headers=predict_headers).json()
+    assert got["kind"] == "optimize" and got["model_kind"] == job["model_kind"]
+    r = client.post(f"/v1/jobs/{job['id']}/cancel", headers=predict_headers)
+    assert r.status_code == 200 and r.json()["status"] == "cancelled"
+    again = client.post(f"/v1/jobs/{job['id']}/cancel", headers=predict_headers)
+    assert again.status_code == 409
+    listed = client.get(
+        "/v1/jobs", params={"kind": "optimize", "status": "cancelled"}, headers=predict_headers
+    ).json()
+    assert job["id"] in [j["id"] for j in listed["items"]]
+    assert (
+        client.get("/v1/jobs", params={"kind": "nope"}, headers=predict_headers).status_code == 422
+    )
+    assert client.get(f"/v1/jobs/{job['id']}").status_code == 401
