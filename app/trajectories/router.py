@@ -55,6 +55,7 @@ def score_trajectories(
         store_series=body.store_series,
         api_key_id=key.key_id,
         started=started,
+        executor=state.executor,
     )
     out = ScoreOut(
         id=outcome.call.id,

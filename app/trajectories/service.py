@@ -26,6 +26,7 @@ from sqlalchemy.orm import Session
 from app.core.errors import FieldError, InvalidInput, NotFound
 from app.core.pagination import keyset_page
 from app.core.settings import Settings
+from app.execution import Executor
 from app.predictions.schemas import ModelRef, ModelSelector
 from app.predictions.service import decode_arrays, encode_arrays, model_ref, model_selection
 from app.registry.models import ModelVersion
@@ -223,12 +224,19 @@ def _candidate_error(exc: CandidateError) -> InvalidInput:
     return InvalidInput(field, str(exc))
 
 
-def _predict_fn(model: _Model, ids: Sequence[str]) -> Any:
-    """``model.loaded.predict`` with the library's and the model's refusals as 422s."""
+def _predict_fn(
+    model: _Model, ids: Sequence[str], executor: Executor | None = None, started: float = 0.0
+) -> Any:
+    """``model.loaded.predict`` with the library's and the model's refusals as 422s; through
+    the version's execution queue when ``executor`` is given (as the predictions: chunked,
+    micro-batched, admission control, the deadline counted from ``started``)."""
 
     def predict(windows: Sequence[WindowInput]) -> list[WindowPrediction]:
         try:
-            out = model.loaded.predict(windows, None)
+            if executor is None:
+                out = model.loaded.predict(windows, None)
+            else:
+                out = executor.run(model.loaded, windows, None, started=started)
         except InputError as exc:
             index = f"[{exc.index}]" if exc.index is not None else ""
             raise InvalidInput(
@@ -361,12 +369,18 @@ def score(
     store_series: bool,
     api_key_id: int | None,
     started: float | None = None,
+    executor: Executor | None = None,
 ) -> ScoreOutcome:
     """Score and rank ``candidates`` on ``pile`` with one forward pass; store the call.
+
+    With ``executor`` the forward pass goes through the version's execution queue, as the
+    predictions do (the queue splits it into chunks of ``HPINN_BATCH_MAX_WINDOWS``).
 
     Raises:
         InvalidInput: a bad pile, candidate (``candidates[3].tip_x[17]``), too many candidates.
         NotFound: unknown model, version or alias.
+        Overloaded: the version's execution queue is full (429 with Retry-After).
+        DeadlineExceeded: not predicted within ``HPINN_PREDICTION_DEADLINE_S`` (503).
     """
     t0 = time.perf_counter() if started is None else started
     items = _candidates(candidates, settings)
@@ -381,7 +395,7 @@ def score(
     ids = [c.id for c in items]
     try:
         result = score_candidates(
-            _predict_fn(model, ids),
+            _predict_fn(model, ids, executor, t0),
             items,
             surface,
             shovel=model.shovel,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -14,8 +15,10 @@ from sqlalchemy import func, select
 from app.core.db import make_engine, make_session_factory
 from app.core.settings import Settings
 from app.jobs.models import TrainingJob
+from app.registry.runtime import ModelCache
 from app.trajectories.models import TrajectoryCall
 from tests.app.conftest import MakeClient
+from tests.app.test_execution import _held, _loaded
 
 L_D = 3.22  # WK-55 dipper length of the test checkpoint's shovel (m)
 TOE, FLOOR, CREST_X, CREST_Y = 5.5, -11.6, 11.5, -7.1
@@ -454,3 +457,29 @@ def test_a_queued_optimize_job_is_cancelled_at_once_with_a_predict_key(
         client.get("/v1/jobs", params={"kind": "nope"}, headers=predict_headers).status_code == 422
     )
     assert client.get(f"/v1/jobs/{job['id']}").status_code == 401
+
+
+# --- :score through the execution queue (admission control as for predictions) ------------
+
+
+def test_score_goes_through_the_execution_queue_and_gets_its_deadline(
+    make_client: MakeClient,
+    settings: Settings,
+    predict_headers: dict[str, str],
+    model_cache: ModelCache,
+    checkpoint: Path,
+) -> None:
+    client = make_client(settings.model_copy(update={"prediction_deadline_s": 0.3}))
+    executor = client.app.state.hpinn.executor  # type: ignore[attr-defined]
+    forwards = executor.forwards()
+    assert post_score(client, predict_headers).status_code == 200
+    assert executor.forwards() == forwards + 1  # one pass of the version's queue
+    before = count_calls(settings)
+    model = _loaded(model_cache, checkpoint)
+    with _held(model):  # the model is busy: the queue cannot serve the call within 0.3 s
+        resp = post_score(client, predict_headers)
+    assert resp.status_code == 503, resp.text
+    assert int(resp.headers["retry-after"]) >= 1
+    assert "HPINN_PREDICTION_DEADLINE_S" in resp.json()["detail"]
+    assert count_calls(settings) == before  # a refused call is not stored
+    assert post_score(client, predict_headers).status_code == 200
