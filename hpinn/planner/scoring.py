@@ -26,7 +26,6 @@ Nothing here assumes a trajectory family, a cycle duration or a particular shove
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Final, Literal, get_args
@@ -35,11 +34,13 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from hpinn.inference import MIN_WINDOW_STEPS, WindowInput, WindowPrediction, complete_derivatives
+from hpinn.inference import WindowInput, WindowPrediction, complete_derivatives
 from hpinn.physics.config import MaterialConfig, ShovelConfig
-from hpinn.physics.kinematics import joints_from_tip, tip_position, tip_velocity
+from hpinn.physics.kinematics import tip_position, tip_velocity
 from hpinn.physics.loading import loaded_mass as swept_loaded_mass
 from hpinn.physics.power import crowd_power, cycle_energy, hoist_power, rope_motion
+from hpinn.planner.arrays import FloatArray
+from hpinn.planner.candidates import Candidate, CandidateError, prepare
 from hpinn.planner.surface import Surface, dig_depth
 
 __all__ = [
@@ -58,7 +59,6 @@ __all__ = [
     "score_candidates",
 ]
 
-FloatArray = npt.NDArray[np.float64]
 Objective = Literal["energy_per_tonne", "energy", "duration", "peak_hoist_force"]
 OBJECTIVES: Final[tuple[str, ...]] = get_args(Objective)
 PredictFn = Callable[[Sequence[WindowInput]], list[WindowPrediction]]
@@ -89,37 +89,6 @@ SERIES: Final[tuple[str, ...]] = (
     "hoist_power",
     "crowd_power",
 )
-
-
-class CandidateError(ValueError):
-    """A candidate is unusable: ``index`` (position in the list), ``id``, ``field`` (``"psi"``,
-    ``"tip_x"``, ...) and ``step`` (sample index, or None for the whole field)."""
-
-    def __init__(
-        self, message: str, *, index: int, candidate_id: str, field: str, step: int | None = None
-    ) -> None:
-        super().__init__(f"candidate {index} (id {candidate_id!r}): {message}")
-        self.index = index
-        self.candidate_id = candidate_id
-        self.field = field
-        self.step = step
-        self.detail = message
-
-
-@dataclass(frozen=True)
-class Candidate:
-    """One candidate trajectory, uniformly sampled at ``dt`` (s).
-
-    Give either joint space ``psi`` (rad) and ``r`` (m), or tip space ``tip_x``, ``tip_y`` (m,
-    teeth position in the frame of O); 1-D arrays of equal length ≥ 3.
-    """
-
-    id: str
-    dt: float
-    psi: npt.ArrayLike | None = None
-    r: npt.ArrayLike | None = None
-    tip_x: npt.ArrayLike | None = None
-    tip_y: npt.ArrayLike | None = None
 
 
 @dataclass(frozen=True)
@@ -172,135 +141,6 @@ class ScoreResult:
     candidates: list[CandidateScore]
     ranking: list[str]
     objective: str
-
-
-@dataclass(frozen=True)
-class _Prepared:
-    id: str
-    dt: float
-    psi: FloatArray
-    r: FloatArray
-
-
-def _array(value: npt.ArrayLike, *, index: int, cid: str, field: str) -> FloatArray:
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise CandidateError(
-            f"{field} must be an array of numbers ({exc})",
-            index=index,
-            candidate_id=cid,
-            field=field,
-        ) from exc
-    if arr.ndim != 1:
-        raise CandidateError(
-            f"{field} must be a 1-D array, got shape {arr.shape}",
-            index=index,
-            candidate_id=cid,
-            field=field,
-        )
-    bad = np.flatnonzero(~np.isfinite(arr))
-    if bad.size:
-        i = int(bad[0])
-        raise CandidateError(
-            f"{field}[{i}] is {arr[i]}; every value must be finite",
-            index=index,
-            candidate_id=cid,
-            field=field,
-            step=i,
-        )
-    return arr
-
-
-def _prepare(c: Candidate, index: int, shovel: ShovelConfig) -> _Prepared:
-    cid = c.id
-    if isinstance(c.dt, bool) or not isinstance(c.dt, int | float) or not math.isfinite(c.dt):
-        raise CandidateError(
-            f"dt must be a finite number of seconds > 0, got {c.dt!r}",
-            index=index,
-            candidate_id=cid,
-            field="dt",
-        )
-    if c.dt <= 0:
-        raise CandidateError(
-            f"dt must be > 0 s, got {c.dt}", index=index, candidate_id=cid, field="dt"
-        )
-    joint = c.psi is not None or c.r is not None
-    tip = c.tip_x is not None or c.tip_y is not None
-    if joint == tip:
-        raise CandidateError(
-            "give either psi and r (joint space) or tip_x and tip_y (tip space)",
-            index=index,
-            candidate_id=cid,
-            field="psi" if joint else "tip_x",
-        )
-    names = ("psi", "r") if joint else ("tip_x", "tip_y")
-    arrays: list[FloatArray] = []
-    for name in names:
-        value = getattr(c, name)
-        if value is None:
-            other = names[1 - names.index(name)]
-            raise CandidateError(
-                f"{name} is missing: {other} needs it", index=index, candidate_id=cid, field=name
-            )
-        arrays.append(_array(value, index=index, cid=cid, field=name))
-    a, b = arrays
-    if b.shape[0] != a.shape[0]:
-        raise CandidateError(
-            f"{names[1]} has {b.shape[0]} samples but {names[0]} has {a.shape[0]}; the arrays "
-            "of a candidate must have the same length",
-            index=index,
-            candidate_id=cid,
-            field=names[1],
-        )
-    if a.shape[0] < MIN_WINDOW_STEPS:
-        raise CandidateError(
-            f"{names[0]} has {a.shape[0]} samples; a candidate needs at least "
-            f"{MIN_WINDOW_STEPS} (central differences)",
-            index=index,
-            candidate_id=cid,
-            field=names[0],
-        )
-    if joint:
-        psi, r = a, b
-        bad = np.flatnonzero(np.abs(psi) > math.pi)
-        if bad.size:
-            i = int(bad[0])
-            raise CandidateError(
-                f"psi[{i}] = {psi[i]} rad lies outside [-π, π]: psi is the handle angle from the "
-                "downward vertical in radians",
-                index=index,
-                candidate_id=cid,
-                field="psi",
-                step=i,
-            )
-        bad = np.flatnonzero(r <= 0)
-        if bad.size:
-            i = int(bad[0])
-            raise CandidateError(
-                f"r[{i}] = {r[i]} m: the handle extension must be > 0",
-                index=index,
-                candidate_id=cid,
-                field="r",
-                step=i,
-            )
-        return _Prepared(id=cid, dt=float(c.dt), psi=psi, r=r)
-    joints = joints_from_tip(torch.from_numpy(a), torch.from_numpy(b), shovel.dipper_length)
-    psi, r = joints.psi.numpy(), joints.r.numpy()
-    out = np.flatnonzero((r <= 0) | (r >= shovel.handle_length))
-    if out.size:
-        i = int(out[0])
-        raise CandidateError(
-            f"tip ({a[i]:.4g}, {b[i]:.4g}) m at step {i} is out of reach of shovel "
-            f"{shovel.name!r}: it needs a handle extension r = {r[i]:.4g} m, and r must lie in "
-            f"(0, {shovel.handle_length:g}) m (the handle, of length L_b, must pass through its "
-            "saddle at O)",
-            index=index,
-            candidate_id=cid,
-            field="tip_x",
-            step=i,
-        )
-    return _Prepared(id=cid, dt=float(c.dt), psi=psi, r=r)
 
 
 def _pad(parts: Sequence[FloatArray], steps: int) -> FloatArray:
@@ -367,7 +207,7 @@ def score_candidates(
     """
     if objective not in OBJECTIVES:
         raise ValueError(f"unknown objective {objective!r}; choose one of {', '.join(OBJECTIVES)}")
-    prepared = [_prepare(c, i, shovel) for i, c in enumerate(candidates)]
+    prepared = [prepare(c, i, shovel) for i, c in enumerate(candidates)]
     if not prepared:
         return ScoreResult(candidates=[], ranking=[], objective=objective)
     lengths = np.array([p.psi.shape[0] for p in prepared])

@@ -37,6 +37,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from hpinn.planner.arrays import ArrayError, finite_1d
+
 __all__ = [
     "HeightmapSurface",
     "ProfileSurface",
@@ -70,16 +72,9 @@ def dig_depth(surface: Surface, x: Tensor, y: Tensor) -> Tensor:
 
 def _finite_1d(values: Sequence[float] | np.ndarray, field: str) -> np.ndarray:
     try:
-        arr = np.asarray(values, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise SurfaceError(field, f"must be an array of numbers ({exc})") from exc
-    if arr.ndim != 1:
-        raise SurfaceError(field, f"must be 1-D, got shape {arr.shape}")
-    bad = np.flatnonzero(~np.isfinite(arr))
-    if bad.size:
-        i = int(bad[0])
-        raise SurfaceError(f"{field}[{i}]", f"is {arr[i]}; every value must be finite")
-    return arr
+        return finite_1d(values, field)
+    except ArrayError as exc:
+        raise SurfaceError(exc.where, exc.detail) from exc
 
 
 @dataclass(frozen=True)

@@ -9,16 +9,15 @@ import torch
 from hpinn.inference import Predictor
 from hpinn.physics.config import MaterialConfig, ShovelConfig
 from hpinn.planner import score_candidates
+from hpinn.planner.family import family_paths, random_candidates
+from hpinn.planner.family import parameter_values as _values
 from hpinn.planner.optimize import (
     OptimizeProblem,
     OptimizeSettings,
     ProblemError,
     TraceStep,
     _evaluate,
-    _values,
-    family_paths,
     optimize_trajectory,
-    random_candidates,
 )
 from tests.planner.conftest import bank
 
@@ -123,3 +122,28 @@ def test_on_step_reports_progress_and_can_stop_the_run(
     )
     assert seen == [0, 1, 2]
     assert result.stopped_by == "cancelled" and result.iterations == 3
+
+
+def test_one_forward_pass_of_the_model_per_iteration(
+    predictor: Predictor, shovel: ShovelConfig, material: MaterialConfig
+) -> None:
+    """The loss, the trace and the best-iterate bookkeeping all come from the iteration's one
+    differentiable pass; the exact scoring passes are the pool's and the final re-scoring."""
+    calls: list[bool] = []
+    hook = predictor.model.register_forward_hook(
+        lambda *_: calls.append(torch.is_grad_enabled() and not torch.is_inference_mode_enabled())
+    )
+    try:
+        result = optimize_trajectory(
+            predictor,
+            bank(),
+            PROBLEM,
+            OptimizeSettings(starts=2, iterations=4, pool=4, time_budget_s=120.0),
+            shovel=shovel,
+            material=material,
+        )
+    finally:
+        hook.remove()
+    assert result.iterations == 4
+    assert sum(calls) == 4  # one differentiable pass per iteration
+    assert len(calls) == 4 + 2  # plus the pool's scoring and the final re-scoring
