@@ -45,7 +45,7 @@ from app.jobs.models import JobKind, JobStatus, TrainingJob
 from app.jobs.runner import StopReason
 from app.registry.models import ModelVersion
 from app.registry.runtime import ModelCache
-from app.trajectories import service
+from app.trajectories import optimize
 from app.trajectories.schemas import OptimizeRequest
 from hpinn.planner.optimize import TraceStep
 
@@ -84,7 +84,7 @@ def submit(
         InvalidInput: a bad pile, region or constraint (as the synchronous call).
         NotFound: unknown model, version or alias.
     """
-    prepared = service.resolve_optimize(
+    prepared = optimize.resolve_optimize(
         session=session, settings=settings, default_model_name=default_model_name, request=request
     )
     version = prepared.version
@@ -168,7 +168,7 @@ def run_optimize_job(
         request = spec.request
         data_dir = settings.data_dir
         artifacts.ensure_local(factory, data_dir, data_dir / spec.version.storage_path)
-        prepared = service.prepare_optimize(request=request, version=spec.version)
+        prepared = optimize.prepare_optimize(request=request, version=spec.version)
         next_write = 0.0
 
         def on_step(step: TraceStep) -> bool:
@@ -192,7 +192,7 @@ def run_optimize_job(
             request.iterations,
             request.time_budget_s,
         )
-        model, result = service.run_optimize(
+        model, result = optimize.run_optimize(
             prepared=prepared,
             cache=ModelCache(capacity=1),
             data_dir=data_dir,
@@ -219,7 +219,7 @@ def run_optimize_job(
             )
         return  # shutdown: the parent requeues; fenced: someone else owns the job now
     with session_scope(factory) as session:
-        outcome = service.store_optimize(
+        outcome = optimize.store_optimize(
             session=session,
             model=model,
             result=result,
@@ -227,7 +227,7 @@ def run_optimize_job(
             api_key_id=spec.api_key_id,
             started=started,
         )
-        body = service.optimize_out(outcome).model_dump(mode="json")
+        body = optimize.optimize_out(outcome).model_dump(mode="json")
         written = jobs.finish_job(
             session=session,
             job_id=job_id,

@@ -15,7 +15,7 @@ from app.core.deps import MetricsDep, PredictKeyDep, SessionDep, StateDep
 from app.core.metrics import observe_job_status
 from app.jobs.models import JobStatus
 from app.jobs.schemas import TrainingJobOut
-from app.trajectories import jobs, service
+from app.trajectories import calls, jobs, optimize, service
 from app.trajectories.models import TrajectoryCall
 from app.trajectories.schemas import (
     OptimizeOut,
@@ -92,7 +92,7 @@ def optimize_trajectory(
     key: PredictKeyDep,
 ) -> Response:
     started = time.perf_counter()
-    if service.runs_as_job(body, state.settings):
+    if optimize.runs_as_job(body, state.settings):
         job = jobs.submit(
             session=session,
             settings=state.settings,
@@ -110,7 +110,7 @@ def optimize_trajectory(
             media_type="application/json",
             headers={"Location": queued.links.self},
         )
-    outcome = service.optimize(
+    outcome = optimize.optimize(
         session=session,
         cache=state.model_cache,
         settings=state.settings,
@@ -119,7 +119,7 @@ def optimize_trajectory(
         api_key_id=key.key_id,
         started=started,
     )
-    out = service.optimize_out(outcome)
+    out = optimize.optimize_out(outcome)
     rendered = Response(content=out.model_dump_json(), media_type="application/json")
     commit(session)
     return rendered
@@ -148,10 +148,10 @@ def list_trajectory_calls(
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
     cursor: str | None = None,
 ) -> TrajectoryCallList:
-    calls, next_cursor = service.list_calls(
+    page, next_cursor = calls.list_calls(
         session=session, limit=limit, cursor=cursor, endpoint=endpoint, model_name=model_name
     )
-    return TrajectoryCallList(items=[_summary(c) for c in calls], next_cursor=next_cursor)
+    return TrajectoryCallList(items=[_summary(c) for c in page], next_cursor=next_cursor)
 
 
 @router.get(
@@ -160,7 +160,7 @@ def list_trajectory_calls(
 def get_trajectory_call(
     call_id: str, session: SessionDep, _key: PredictKeyDep
 ) -> StoredTrajectoryCall:
-    call, candidates = service.get_call(session=session, call_id=call_id)
+    call, candidates = calls.get_call(session=session, call_id=call_id)
     trace = [TraceEntry.model_validate(t) for t in call.trace] if call.trace is not None else None
     return StoredTrajectoryCall(
         **_summary(call).model_dump(),

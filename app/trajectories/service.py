@@ -4,8 +4,10 @@
 the pile surface, validate the candidates, and score them all with ONE batched forward pass of
 the loaded model through :func:`hpinn.planner.score_candidates` (the same ``Predictor.predict``
 call as ``POST /v1/predictions:batch``, so the forces are those :batch returns for the same
-windows). ``optimize``: :func:`hpinn.planner.optimize_trajectory` within the request's time
-budget. Each call is stored compactly (``app.trajectories.models``).
+windows); with the application's executor the pass goes through the version's execution
+queue (``app.execution``: chunks, admission control, deadline) as the predictions' do. Each
+call is stored compactly (``app.trajectories.models``) by :func:`store_call`; the optimiser's
+steps are ``app.trajectories.optimize``, the stored calls' listing ``app.trajectories.calls``.
 """
 
 from __future__ import annotations
@@ -14,21 +16,19 @@ import math
 import re
 import time
 import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.core.errors import FieldError, InvalidInput, NotFound
-from app.core.pagination import keyset_page
+from app.core.errors import FieldError, InvalidInput
 from app.core.settings import Settings
 from app.execution import Executor
 from app.predictions.schemas import ModelRef, ModelSelector
-from app.predictions.service import decode_arrays, encode_arrays, model_ref, model_selection
+from app.predictions.service import encode_arrays, model_ref, model_selection
 from app.registry.models import ModelVersion
 from app.registry.runtime import LoadedModel, ModelCache
 from app.registry.service import resolve_version
@@ -36,8 +36,6 @@ from app.trajectories.models import TrajectoryCall
 from app.trajectories.schemas import (
     CandidateIn,
     CandidateOut,
-    OptimizeOut,
-    OptimizeRequest,
     PileIn,
     SeriesOut,
     TraceEntry,
@@ -53,36 +51,24 @@ from hpinn.planner import (
     ProfileSurface,
     Surface,
     SurfaceError,
-    Violation,
     score_candidates,
-)
-from hpinn.planner.optimize import (
-    OptimizeProblem,
-    OptimizeResult,
-    OptimizeSettings,
-    TraceStep,
-    optimize_trajectory,
 )
 
 __all__ = [
-    "OptimizeOutcome",
-    "PreparedOptimize",
+    "SCALARS",
+    "SERIES",
     "ScoreOutcome",
+    "ServedModel",
+    "build_surface",
     "candidate_out",
-    "get_call",
-    "list_calls",
+    "load_model",
+    "model_configs",
     "model_ref",
-    "optimize",
-    "optimize_out",
-    "prepare_optimize",
-    "resolve_optimize",
-    "run_optimize",
-    "runs_as_job",
     "score",
-    "store_optimize",
+    "store_call",
 ]
 
-_SCALARS = (
+SCALARS = (
     "feasible",
     "payload",
     "fill",
@@ -93,7 +79,7 @@ _SCALARS = (
     "peak_crowd_force",
     "duration",
 )
-_SERIES = tuple(SeriesOut.model_fields)
+SERIES = tuple(SeriesOut.model_fields)
 _MODEL_INDEX = re.compile(r"at index \((\d+), (\d+)\)")
 
 
@@ -106,17 +92,9 @@ class ScoreOutcome:
 
 
 @dataclass(frozen=True)
-class OptimizeOutcome:
-    call: TrajectoryCall
-    model: ModelRef
-    candidate: CandidateOut
-    trace: list[TraceEntry]
-    iterations: int
-    stopped_by: str
+class ServedModel:
+    """A resolved, loaded model version with its shovel and material."""
 
-
-@dataclass(frozen=True)
-class _Model:
     version: ModelVersion
     loaded: LoadedModel
     shovel: ShovelConfig
@@ -131,15 +109,15 @@ def _resolve(
     settings: Settings,
     default_model_name: str | None,
     selector: ModelSelector | None,
-) -> _Model:
+) -> ServedModel:
     selection = model_selection(
         selector, default_name=default_model_name, alias=settings.default_alias
     )
     version = resolve_version(session=session, selection=selection)
-    return _model_of(version, cache=cache, data_dir=settings.data_dir)
+    return load_model(version, cache=cache, data_dir=settings.data_dir)
 
 
-def _configs(version: ModelVersion) -> tuple[ShovelConfig, MaterialConfig]:
+def model_configs(version: ModelVersion) -> tuple[ShovelConfig, MaterialConfig]:
     """The shovel and material of a version's manifest (InvalidInput when unusable)."""
     name = version.model.name
     try:
@@ -156,13 +134,13 @@ def _configs(version: ModelVersion) -> tuple[ShovelConfig, MaterialConfig]:
     return shovel, material
 
 
-def _model_of(version: ModelVersion, *, cache: ModelCache, data_dir: Path) -> _Model:
-    shovel, material = _configs(version)
+def load_model(version: ModelVersion, *, cache: ModelCache, data_dir: Path) -> ServedModel:
+    shovel, material = model_configs(version)
     loaded = cache.for_version(version, data_dir)
     ref = ModelRef(
         name=version.model.name, version=version.version, sha256=version.sha256, kind=version.kind
     )
-    return _Model(version=version, loaded=loaded, shovel=shovel, material=material, ref=ref)
+    return ServedModel(version=version, loaded=loaded, shovel=shovel, material=material, ref=ref)
 
 
 def build_surface(pile: PileIn) -> Surface:
@@ -225,7 +203,7 @@ def _candidate_error(exc: CandidateError) -> InvalidInput:
 
 
 def _predict_fn(
-    model: _Model, ids: Sequence[str], executor: Executor | None = None, started: float = 0.0
+    model: ServedModel, ids: Sequence[str], executor: Executor | None = None, started: float = 0.0
 ) -> Any:
     """``model.loaded.predict`` with the library's and the model's refusals as 422s; through
     the version's execution queue when ``executor`` is given (as the predictions: chunked,
@@ -275,7 +253,7 @@ def candidate_out(score: CandidateScore, *, include_series: bool) -> CandidateOu
     series = None
     if include_series:
         values: dict[str, Any] = {}
-        for name in _SERIES:
+        for name in SERIES:
             arr = score.series.get(name)
             values[name] = None if arr is None else np.asarray(arr).tolist()
         series = SeriesOut(**values)
@@ -298,11 +276,11 @@ def candidate_out(score: CandidateScore, *, include_series: bool) -> CandidateOu
     )
 
 
-def _store(
+def store_call(
     *,
     session: Session,
     endpoint: str,
-    model: _Model,
+    model: ServedModel,
     api_key_id: int | None,
     objective: str,
     scores: Sequence[CandidateScore],
@@ -312,7 +290,7 @@ def _store(
     started: float,
 ) -> TrajectoryCall:
     arrays: dict[str, np.ndarray] = {}
-    for name in _SCALARS:
+    for name in SCALARS:
         values = [getattr(s, name) for s in scores]
         arrays[name] = np.array(
             [math.nan if v is None else float(v) for v in values], dtype=np.float64
@@ -321,7 +299,7 @@ def _store(
     if store_series:
         blob: dict[str, np.ndarray] = {}
         for i, s in enumerate(scores):
-            for name in _SERIES:
+            for name in SERIES:
                 arr = s.series.get(name)
                 if arr is not None:
                     blob[f"{i}.{name}"] = np.asarray(arr, dtype=np.float64)
@@ -404,7 +382,7 @@ def score(
         )
     except CandidateError as exc:
         raise _candidate_error(exc) from exc
-    call = _store(
+    call = store_call(
         session=session,
         endpoint="score",
         model=model,
@@ -418,254 +396,3 @@ def score(
     )
     out = [candidate_out(s, include_series=include_series) for s in result.candidates]
     return ScoreOutcome(call=call, model=model.ref, ranking=result.ranking, candidates=out)
-
-
-@dataclass(frozen=True)
-class PreparedOptimize:
-    """A checked optimisation: the model version, the pile, the problem and the settings."""
-
-    version: ModelVersion
-    surface: Surface
-    problem: OptimizeProblem
-    options: OptimizeSettings
-
-
-def prepare_optimize(
-    *,
-    request: OptimizeRequest,
-    version: ModelVersion,
-) -> PreparedOptimize:
-    """Check an optimise request against the model version's shovel (nothing is loaded).
-
-    Raises:
-        InvalidInput: a bad pile, region or constraint (the field named).
-    """
-    surface = build_surface(request.pile)
-    shovel, _material = _configs(version)
-    c = request.constraints
-    try:
-        problem = OptimizeProblem(
-            start=(request.start.x, request.start.y),
-            end_x=(request.end.x_min, request.end.x_max),
-            end_y=(request.end.y_min, request.end.y_max),
-            min_payload=c.min_payload,
-            max_duration=c.max_duration,
-            min_duration=c.min_duration if c.min_duration is not None else 0.5 * c.max_duration,
-            steps=request.steps,
-        )
-        problem.check(shovel)
-    except ValueError as exc:
-        field = getattr(exc, "field", "constraints")
-        raise InvalidInput(field, str(exc)) from exc
-    options = OptimizeSettings(
-        starts=request.starts,
-        iterations=request.iterations,
-        time_budget_s=request.time_budget_s,
-        seed=request.seed,
-    )
-    return PreparedOptimize(version=version, surface=surface, problem=problem, options=options)
-
-
-def resolve_optimize(
-    *,
-    session: Session,
-    settings: Settings,
-    default_model_name: str | None,
-    request: OptimizeRequest,
-) -> PreparedOptimize:
-    """The model version a request names (its alias followed now) and the checked problem."""
-    selection = model_selection(
-        request.model, default_name=default_model_name, alias=settings.default_alias
-    )
-    version = resolve_version(session=session, selection=selection)
-    return prepare_optimize(request=request, version=version)
-
-
-def run_optimize(
-    *,
-    prepared: PreparedOptimize,
-    cache: ModelCache,
-    data_dir: Path,
-    on_step: Callable[[TraceStep], bool] | None = None,
-) -> tuple[_Model, OptimizeResult]:
-    """Run the optimiser on the loaded model (no session: a job runs it outside any
-    transaction). ``on_step`` as for :func:`hpinn.planner.optimize.optimize_trajectory`."""
-    model = _model_of(prepared.version, cache=cache, data_dir=data_dir)
-    # the model's lock is held per forward pass (scoring through LoadedModel.predict, the
-    # gradient passes through ``lock``), so predictions interleave with a long optimisation
-    result = optimize_trajectory(
-        model.loaded.predictor,
-        prepared.surface,
-        prepared.problem,
-        prepared.options,
-        shovel=model.shovel,
-        material=model.material,
-        predict=lambda windows: model.loaded.predict(windows, None),
-        lock=model.loaded.lock,
-        on_step=on_step,
-    )
-    return model, result
-
-
-def store_optimize(
-    *,
-    session: Session,
-    model: _Model,
-    result: OptimizeResult,
-    request: OptimizeRequest,
-    api_key_id: int | None,
-    started: float,
-) -> OptimizeOutcome:
-    """Store an optimisation's call (added to ``session``, flushed) and build its outcome."""
-    trace = [
-        TraceEntry(
-            iteration=t.iteration, objective=t.objective, worst_constraint=t.worst_constraint
-        )
-        for t in result.trace
-    ]
-    best = result.best
-    call = _store(
-        session=session,
-        endpoint="optimize",
-        model=model,
-        api_key_id=api_key_id,
-        objective="energy_per_tonne",
-        scores=[best],
-        ranking=[best.id],
-        store_series=request.store_series,
-        trace=trace,
-        started=started,
-    )
-    return OptimizeOutcome(
-        call=call,
-        model=model.ref,
-        candidate=candidate_out(best, include_series=request.include_series),
-        trace=trace,
-        iterations=result.iterations,
-        stopped_by=result.stopped_by,
-    )
-
-
-def optimize_out(outcome: OptimizeOutcome) -> OptimizeOut:
-    """The response body of an optimisation (synchronous, or an optimize job's result)."""
-    return OptimizeOut(
-        id=outcome.call.id,
-        created_at=outcome.call.created_at,
-        model=outcome.model,
-        candidate=outcome.candidate,
-        feasible=outcome.candidate.feasible,
-        trace=outcome.trace,
-        iterations=outcome.iterations,
-        stopped_by="time_budget" if outcome.stopped_by == "time_budget" else "iterations",
-        latency_ms=outcome.call.latency_ms,
-    )
-
-
-def runs_as_job(request: OptimizeRequest, settings: Settings) -> bool:
-    """Whether an optimise request is queued as a job: ``run_as_job`` when given, else when
-    its time budget exceeds ``HPINN_TRAJECTORY_TIME_BUDGET_S``."""
-    if request.run_as_job is not None:
-        return request.run_as_job
-    return request.time_budget_s > settings.trajectory_time_budget_s
-
-
-def optimize(
-    *,
-    session: Session,
-    cache: ModelCache,
-    settings: Settings,
-    default_model_name: str | None,
-    request: OptimizeRequest,
-    api_key_id: int | None,
-    started: float | None = None,
-) -> OptimizeOutcome:
-    """Optimise one trajectory (energy per tonne) within the request's time budget; store it.
-
-    Raises:
-        InvalidInput: a bad pile, region, constraint, or (``run_as_job: false``) a time budget
-            above ``HPINN_TRAJECTORY_TIME_BUDGET_S``.
-    """
-    t0 = time.perf_counter() if started is None else started
-    if request.time_budget_s > settings.trajectory_time_budget_s:
-        raise InvalidInput(
-            "time_budget_s",
-            f"a synchronous optimisation may run at most {settings.trajectory_time_budget_s:g} s "
-            f"(HPINN_TRAJECTORY_TIME_BUDGET_S), asked {request.time_budget_s:g} s; lower "
-            "time_budget_s, or leave run_as_job unset (or true) to queue it as a job",
-        )
-    prepared = resolve_optimize(
-        session=session, settings=settings, default_model_name=default_model_name, request=request
-    )
-    model, result = run_optimize(prepared=prepared, cache=cache, data_dir=settings.data_dir)
-    return store_optimize(
-        session=session,
-        model=model,
-        result=result,
-        request=request,
-        api_key_id=api_key_id,
-        started=t0,
-    )
-
-
-def list_calls(
-    *,
-    session: Session,
-    limit: int = 50,
-    cursor: str | None = None,
-    endpoint: str | None = None,
-    model_name: str | None = None,
-) -> tuple[list[TrajectoryCall], str | None]:
-    """A page of stored calls, newest first (keyset pagination on ``(created_at, id)``)."""
-    stmt = select(TrajectoryCall)
-    if endpoint is not None:
-        stmt = stmt.where(TrajectoryCall.endpoint == endpoint)
-    if model_name is not None:
-        stmt = stmt.where(TrajectoryCall.model_name == model_name)
-    return keyset_page(
-        session=session,
-        stmt=stmt,
-        created_at=TrajectoryCall.created_at,
-        id_=TrajectoryCall.id,
-        limit=limit,
-        cursor=cursor,
-    )
-
-
-def get_call(*, session: Session, call_id: str) -> tuple[TrajectoryCall, list[CandidateOut]]:
-    """A stored call and its candidates rebuilt from the compact columns.
-
-    Raises:
-        NotFound: no call ``call_id``.
-    """
-    call = session.get(TrajectoryCall, call_id)
-    if call is None:
-        raise NotFound(f"no trajectory call with id {call_id!r}")
-    scalars = decode_arrays(call.scalars)
-    series = decode_arrays(call.series) if call.series is not None else None
-    out: list[CandidateOut] = []
-    for i, cid in enumerate(call.candidate_ids):
-        values = {name: float(scalars[name][i]) for name in _SCALARS}
-        violations = tuple(
-            Violation(kind=str(v[0]), first_step=int(v[1]), value=float(v[2]), limit=float(v[3]))
-            for v in call.violations[i]
-        )
-        per_step: dict[str, Any] = {}
-        if series is not None:
-            per_step = {name: series.get(f"{i}.{name}") for name in _SERIES}
-        e_t = values["energy_per_tonne"]
-        record = CandidateScore(
-            id=cid,
-            feasible=bool(values["feasible"]),
-            violations=violations,
-            payload=values["payload"],
-            fill=values["fill"],
-            energy=values["energy"],
-            net_energy=values["net_energy"],
-            energy_per_tonne=None if math.isnan(e_t) else e_t,
-            peak_hoist_force=values["peak_hoist_force"],
-            peak_crowd_force=values["peak_crowd_force"],
-            duration=values["duration"],
-            series=per_step,
-        )
-        out.append(candidate_out(record, include_series=series is not None))
-    return call, out
