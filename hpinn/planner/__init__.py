@@ -1,10 +1,14 @@
 """Trajectory planning against a scanned ore pile: surfaces, scoring, ranking, optimisation.
 
 * ``surface``: pile profiles and heightmaps in the digging plane, dig depth (conventions §1);
+* ``candidates``: a candidate trajectory (joint or tip space) and its checks (``arrays``: the
+  one finite 1-D array check, shared with the surfaces);
 * ``scoring``: depth, loads (one batched model call), energy, payload, drive-limit violations
   and the ranking of candidate trajectories;
-* ``optimize``: gradient descent through the differentiable model over smooth sixth-order
-  polynomial tip paths (the paper's Eq. 16) with penalties, from several starts.
+* ``family``: the optimiser's trajectory family, smooth sixth-order polynomial tip paths (the
+  paper's Eq. 16) with seven bounded parameters, and random members of it;
+* ``optimize``: gradient descent through the differentiable model over the family with
+  penalties, from several starts.
 
 See docs/planner.md.
 """
