@@ -1,4 +1,5 @@
-"""`hpinn worker`: run training jobs claimed from the database (the compose 'worker')."""
+"""`hpinn worker`: run jobs (training, long trajectory optimisations) claimed from the database
+(the compose 'worker')."""
 
 from __future__ import annotations
 
@@ -10,7 +11,8 @@ __all__ = ["register", "worker"]
 
 
 def worker() -> None:
-    """Run training jobs claimed from the database until SIGTERM (the compose 'worker')."""
+    """Run jobs (training, and optimize jobs: long trajectory optimisations) claimed from the
+    database until SIGTERM (the compose 'worker')."""
     # in the body: `hpinn --help` must not import the service or torch
     import logging.config
 

@@ -110,7 +110,6 @@ class _Spec:
     request: OptimizeRequest
     version: ModelVersion
     api_key_id: int | None
-    progress: dict[str, Any]
 
 
 def _load_spec(session: Session, job_id: str) -> _Spec:
@@ -126,7 +125,6 @@ def _load_spec(session: Session, job_id: str) -> _Spec:
         request=OptimizeRequest.model_validate(spec["request"]),
         version=version,
         api_key_id=spec.get("api_key_id"),
-        progress=dict(job.progress or {}),
     )
 
 
