@@ -18,6 +18,7 @@ from app.jobs.models import TrainingJob
 from app.registry.runtime import ModelCache
 from app.trajectories.models import TrajectoryCall
 from tests.app.conftest import MakeClient
+from tests.app.dashboard.test_dashboard import _browser, _sign_in
 from tests.app.test_execution import _held, _loaded
 
 L_D = 3.22  # WK-55 dipper length of the test checkpoint's shovel (m)
@@ -434,8 +435,8 @@ def test_cancel_a_running_optimize_job_stops_it_at_the_next_iteration(
 def test_a_queued_optimize_job_is_cancelled_at_once_with_a_predict_key(
     client: TestClient,
     settings: Settings,
+    predict_key: str,
     predict_headers: dict[str, str],
-    admin_headers: dict[str, str],
 ) -> None:
     """The session's app runs no jobs (worker executor, no worker): the job stays queued."""
     body = {**OPTIMIZE, "run_as_job": True}
@@ -445,6 +446,16 @@ def test_a_queued_optimize_job_is_cancelled_at_once_with_a_predict_key(
     assert job["status"] == "queued" and job["progress"] is None
     got = client.get(f"/v1/jobs/{job['id']}", headers=predict_headers).json()
     assert got["kind"] == "optimize" and got["model_kind"] == job["model_kind"]
+    # the dashboard's jobs page lists it with its kind
+    browser = _browser(client)
+    _sign_in(browser, predict_key)
+    page = browser.get("/dashboard/jobs")
+    assert page.status_code == 200
+    row = page.text[page.text.index(f'id="job-{job["id"]}"') :]
+    assert "(optimize)" in row[: row.index("</tr>")]
+    listed = browser.get("/dashboard/api/jobs").json()["items"]
+    entry = next(j for j in listed if j["id"] == job["id"])
+    assert entry["kind"] == "optimize" and entry["history"] == []
     r = client.post(f"/v1/jobs/{job['id']}/cancel", headers=predict_headers)
     assert r.status_code == 200 and r.json()["status"] == "cancelled"
     again = client.post(f"/v1/jobs/{job['id']}/cancel", headers=predict_headers)
