@@ -4,8 +4,10 @@
 the pile surface, validate the candidates, and score them all with ONE batched forward pass of
 the loaded model through :func:`hpinn.planner.score_candidates` (the same ``Predictor.predict``
 call as ``POST /v1/predictions:batch``, so the forces are those :batch returns for the same
-windows). ``optimize``: :func:`hpinn.planner.optimize_trajectory` within the request's time
-budget. Each call is stored compactly (``app.trajectories.models``).
+windows); with the application's executor the pass goes through the version's execution
+queue (``app.execution``: chunks, admission control, deadline) as the predictions' do. Each
+call is stored compactly (``app.trajectories.models``) by :func:`store_call`; the optimiser's
+steps are ``app.trajectories.optimize``, the stored calls' listing ``app.trajectories.calls``.
 """
 
 from __future__ import annotations
@@ -16,17 +18,17 @@ import time
 import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.core.errors import FieldError, InvalidInput, NotFound
-from app.core.pagination import keyset_page
+from app.core.errors import FieldError, InvalidInput
 from app.core.settings import Settings
+from app.execution import Executor
 from app.predictions.schemas import ModelRef, ModelSelector
-from app.predictions.service import decode_arrays, encode_arrays, model_ref, model_selection
+from app.predictions.service import encode_arrays, model_ref, model_selection
 from app.registry.models import ModelVersion
 from app.registry.runtime import LoadedModel, ModelCache
 from app.registry.service import resolve_version
@@ -34,7 +36,6 @@ from app.trajectories.models import TrajectoryCall
 from app.trajectories.schemas import (
     CandidateIn,
     CandidateOut,
-    OptimizeRequest,
     PileIn,
     SeriesOut,
     TraceEntry,
@@ -50,23 +51,24 @@ from hpinn.planner import (
     ProfileSurface,
     Surface,
     SurfaceError,
-    Violation,
     score_candidates,
 )
-from hpinn.planner.optimize import OptimizeProblem, OptimizeSettings, optimize_trajectory
 
 __all__ = [
-    "OptimizeOutcome",
+    "SCALARS",
+    "SERIES",
     "ScoreOutcome",
+    "ServedModel",
+    "build_surface",
     "candidate_out",
-    "get_call",
-    "list_calls",
+    "load_model",
+    "model_configs",
     "model_ref",
-    "optimize",
     "score",
+    "store_call",
 ]
 
-_SCALARS = (
+SCALARS = (
     "feasible",
     "payload",
     "fill",
@@ -77,7 +79,7 @@ _SCALARS = (
     "peak_crowd_force",
     "duration",
 )
-_SERIES = tuple(SeriesOut.model_fields)
+SERIES = tuple(SeriesOut.model_fields)
 _MODEL_INDEX = re.compile(r"at index \((\d+), (\d+)\)")
 
 
@@ -90,17 +92,9 @@ class ScoreOutcome:
 
 
 @dataclass(frozen=True)
-class OptimizeOutcome:
-    call: TrajectoryCall
-    model: ModelRef
-    candidate: CandidateOut
-    trace: list[TraceEntry]
-    iterations: int
-    stopped_by: str
+class ServedModel:
+    """A resolved, loaded model version with its shovel and material."""
 
-
-@dataclass(frozen=True)
-class _Model:
     version: ModelVersion
     loaded: LoadedModel
     shovel: ShovelConfig
@@ -115,12 +109,17 @@ def _resolve(
     settings: Settings,
     default_model_name: str | None,
     selector: ModelSelector | None,
-) -> _Model:
+) -> ServedModel:
     selection = model_selection(
         selector, default_name=default_model_name, alias=settings.default_alias
     )
-    name = selection.name
     version = resolve_version(session=session, selection=selection)
+    return load_model(version, cache=cache, data_dir=settings.data_dir)
+
+
+def model_configs(version: ModelVersion) -> tuple[ShovelConfig, MaterialConfig]:
+    """The shovel and material of a version's manifest (InvalidInput when unusable)."""
+    name = version.model.name
     try:
         shovel = ShovelConfig.from_dict(version.manifest["shovel"], source="manifest.shovel")
         material = MaterialConfig.from_dict(
@@ -132,11 +131,16 @@ def _resolve(
             f"model {name}:{version.version} carries no usable shovel/material configuration "
             f"({exc}); the planner needs its geometry and drive limits",
         ) from exc
-    loaded = cache.for_version(version, settings.data_dir)
+    return shovel, material
+
+
+def load_model(version: ModelVersion, *, cache: ModelCache, data_dir: Path) -> ServedModel:
+    shovel, material = model_configs(version)
+    loaded = cache.for_version(version, data_dir)
     ref = ModelRef(
         name=version.model.name, version=version.version, sha256=version.sha256, kind=version.kind
     )
-    return _Model(version=version, loaded=loaded, shovel=shovel, material=material, ref=ref)
+    return ServedModel(version=version, loaded=loaded, shovel=shovel, material=material, ref=ref)
 
 
 def build_surface(pile: PileIn) -> Surface:
@@ -198,12 +202,19 @@ def _candidate_error(exc: CandidateError) -> InvalidInput:
     return InvalidInput(field, str(exc))
 
 
-def _predict_fn(model: _Model, ids: Sequence[str]) -> Any:
-    """``model.loaded.predict`` with the library's and the model's refusals as 422s."""
+def _predict_fn(
+    model: ServedModel, ids: Sequence[str], executor: Executor | None = None, started: float = 0.0
+) -> Any:
+    """``model.loaded.predict`` with the library's and the model's refusals as 422s; through
+    the version's execution queue when ``executor`` is given (as the predictions: chunked,
+    micro-batched, admission control, the deadline counted from ``started``)."""
 
     def predict(windows: Sequence[WindowInput]) -> list[WindowPrediction]:
         try:
-            out = model.loaded.predict(windows, None)
+            if executor is None:
+                out = model.loaded.predict(windows, None)
+            else:
+                out = executor.run(model.loaded, windows, None, started=started)
         except InputError as exc:
             index = f"[{exc.index}]" if exc.index is not None else ""
             raise InvalidInput(
@@ -242,7 +253,7 @@ def candidate_out(score: CandidateScore, *, include_series: bool) -> CandidateOu
     series = None
     if include_series:
         values: dict[str, Any] = {}
-        for name in _SERIES:
+        for name in SERIES:
             arr = score.series.get(name)
             values[name] = None if arr is None else np.asarray(arr).tolist()
         series = SeriesOut(**values)
@@ -265,11 +276,11 @@ def candidate_out(score: CandidateScore, *, include_series: bool) -> CandidateOu
     )
 
 
-def _store(
+def store_call(
     *,
     session: Session,
     endpoint: str,
-    model: _Model,
+    model: ServedModel,
     api_key_id: int | None,
     objective: str,
     scores: Sequence[CandidateScore],
@@ -279,7 +290,7 @@ def _store(
     started: float,
 ) -> TrajectoryCall:
     arrays: dict[str, np.ndarray] = {}
-    for name in _SCALARS:
+    for name in SCALARS:
         values = [getattr(s, name) for s in scores]
         arrays[name] = np.array(
             [math.nan if v is None else float(v) for v in values], dtype=np.float64
@@ -288,7 +299,7 @@ def _store(
     if store_series:
         blob: dict[str, np.ndarray] = {}
         for i, s in enumerate(scores):
-            for name in _SERIES:
+            for name in SERIES:
                 arr = s.series.get(name)
                 if arr is not None:
                     blob[f"{i}.{name}"] = np.asarray(arr, dtype=np.float64)
@@ -336,12 +347,18 @@ def score(
     store_series: bool,
     api_key_id: int | None,
     started: float | None = None,
+    executor: Executor | None = None,
 ) -> ScoreOutcome:
     """Score and rank ``candidates`` on ``pile`` with one forward pass; store the call.
+
+    With ``executor`` the forward pass goes through the version's execution queue, as the
+    predictions do (the queue splits it into chunks of ``HPINN_BATCH_MAX_WINDOWS``).
 
     Raises:
         InvalidInput: a bad pile, candidate (``candidates[3].tip_x[17]``), too many candidates.
         NotFound: unknown model, version or alias.
+        Overloaded: the version's execution queue is full (429 with Retry-After).
+        DeadlineExceeded: not predicted within ``HPINN_PREDICTION_DEADLINE_S`` (503).
     """
     t0 = time.perf_counter() if started is None else started
     items = _candidates(candidates, settings)
@@ -356,7 +373,7 @@ def score(
     ids = [c.id for c in items]
     try:
         result = score_candidates(
-            _predict_fn(model, ids),
+            _predict_fn(model, ids, executor, t0),
             items,
             surface,
             shovel=model.shovel,
@@ -365,7 +382,7 @@ def score(
         )
     except CandidateError as exc:
         raise _candidate_error(exc) from exc
-    call = _store(
+    call = store_call(
         session=session,
         endpoint="score",
         model=model,
@@ -379,161 +396,3 @@ def score(
     )
     out = [candidate_out(s, include_series=include_series) for s in result.candidates]
     return ScoreOutcome(call=call, model=model.ref, ranking=result.ranking, candidates=out)
-
-
-def optimize(
-    *,
-    session: Session,
-    cache: ModelCache,
-    settings: Settings,
-    default_model_name: str | None,
-    request: OptimizeRequest,
-    api_key_id: int | None,
-    started: float | None = None,
-) -> OptimizeOutcome:
-    """Optimise one trajectory (energy per tonne) within the request's time budget; store it.
-
-    Raises:
-        InvalidInput: a bad pile, region, constraint, or a time budget above
-            ``HPINN_TRAJECTORY_TIME_BUDGET_S``.
-    """
-    t0 = time.perf_counter() if started is None else started
-    if request.time_budget_s > settings.trajectory_time_budget_s:
-        raise InvalidInput(
-            "time_budget_s",
-            f"a synchronous optimisation may run at most {settings.trajectory_time_budget_s:g} s "
-            f"(HPINN_TRAJECTORY_TIME_BUDGET_S), asked {request.time_budget_s:g} s; lower "
-            "time_budget_s or iterations",
-        )
-    surface = build_surface(request.pile)
-    model = _resolve(
-        session=session,
-        cache=cache,
-        settings=settings,
-        default_model_name=default_model_name,
-        selector=request.model,
-    )
-    c = request.constraints
-    try:
-        problem = OptimizeProblem(
-            start=(request.start.x, request.start.y),
-            end_x=(request.end.x_min, request.end.x_max),
-            end_y=(request.end.y_min, request.end.y_max),
-            min_payload=c.min_payload,
-            max_duration=c.max_duration,
-            min_duration=c.min_duration if c.min_duration is not None else 0.5 * c.max_duration,
-            steps=request.steps,
-        )
-        problem.check(model.shovel)
-    except ValueError as exc:
-        field = getattr(exc, "field", "constraints")
-        raise InvalidInput(field, str(exc)) from exc
-    options = OptimizeSettings(
-        starts=request.starts,
-        iterations=request.iterations,
-        time_budget_s=request.time_budget_s,
-        seed=request.seed,
-    )
-    # the model's lock is held per forward pass (scoring through LoadedModel.predict, the
-    # gradient passes through ``lock``), so predictions interleave with a long optimisation
-    result = optimize_trajectory(
-        model.loaded.predictor,
-        surface,
-        problem,
-        options,
-        shovel=model.shovel,
-        material=model.material,
-        predict=lambda windows: model.loaded.predict(windows, None),
-        lock=model.loaded.lock,
-    )
-    trace = [
-        TraceEntry(
-            iteration=t.iteration, objective=t.objective, worst_constraint=t.worst_constraint
-        )
-        for t in result.trace
-    ]
-    best = result.best
-    call = _store(
-        session=session,
-        endpoint="optimize",
-        model=model,
-        api_key_id=api_key_id,
-        objective="energy_per_tonne",
-        scores=[best],
-        ranking=[best.id],
-        store_series=request.store_series,
-        trace=trace,
-        started=t0,
-    )
-    return OptimizeOutcome(
-        call=call,
-        model=model.ref,
-        candidate=candidate_out(best, include_series=request.include_series),
-        trace=trace,
-        iterations=result.iterations,
-        stopped_by=result.stopped_by,
-    )
-
-
-def list_calls(
-    *,
-    session: Session,
-    limit: int = 50,
-    cursor: str | None = None,
-    endpoint: str | None = None,
-    model_name: str | None = None,
-) -> tuple[list[TrajectoryCall], str | None]:
-    """A page of stored calls, newest first (keyset pagination on ``(created_at, id)``)."""
-    stmt = select(TrajectoryCall)
-    if endpoint is not None:
-        stmt = stmt.where(TrajectoryCall.endpoint == endpoint)
-    if model_name is not None:
-        stmt = stmt.where(TrajectoryCall.model_name == model_name)
-    return keyset_page(
-        session=session,
-        stmt=stmt,
-        created_at=TrajectoryCall.created_at,
-        id_=TrajectoryCall.id,
-        limit=limit,
-        cursor=cursor,
-    )
-
-
-def get_call(*, session: Session, call_id: str) -> tuple[TrajectoryCall, list[CandidateOut]]:
-    """A stored call and its candidates rebuilt from the compact columns.
-
-    Raises:
-        NotFound: no call ``call_id``.
-    """
-    call = session.get(TrajectoryCall, call_id)
-    if call is None:
-        raise NotFound(f"no trajectory call with id {call_id!r}")
-    scalars = decode_arrays(call.scalars)
-    series = decode_arrays(call.series) if call.series is not None else None
-    out: list[CandidateOut] = []
-    for i, cid in enumerate(call.candidate_ids):
-        values = {name: float(scalars[name][i]) for name in _SCALARS}
-        violations = tuple(
-            Violation(kind=str(v[0]), first_step=int(v[1]), value=float(v[2]), limit=float(v[3]))
-            for v in call.violations[i]
-        )
-        per_step: dict[str, Any] = {}
-        if series is not None:
-            per_step = {name: series.get(f"{i}.{name}") for name in _SERIES}
-        e_t = values["energy_per_tonne"]
-        record = CandidateScore(
-            id=cid,
-            feasible=bool(values["feasible"]),
-            violations=violations,
-            payload=values["payload"],
-            fill=values["fill"],
-            energy=values["energy"],
-            net_energy=values["net_energy"],
-            energy_per_tonne=None if math.isnan(e_t) else e_t,
-            peak_hoist_force=values["peak_hoist_force"],
-            peak_crowd_force=values["peak_crowd_force"],
-            duration=values["duration"],
-            series=per_step,
-        )
-        out.append(candidate_out(record, include_series=series is not None))
-    return call, out
