@@ -2,10 +2,11 @@
 
 `Predictor` wraps a model loaded by `hpinn.checkpoint.load_checkpoint`. Windows of any
 lengths (≥ 3 samples) and sampling intervals are validated, their missing derivatives are
-computed with `hpinn.physics.differentiate.differentiate` (central differences, as for
-dataset files), and all windows go through **one** forward pass: they are padded at the
-end to the longest window and described by a mask, so the model is called once per
-`Predictor.predict` call, whatever the number of windows.
+computed and all windows go through **one** forward pass: they are padded at the end to the
+longest window and described by a mask, so the model is called once per `Predictor.predict`
+call, whatever the number of windows. Derivatives and padding are those of dataset files
+(`hpinn.data.batching`: `complete_derivatives`, central differences; `padded_batch`, the
+last sample repeated).
 
 Windows that do not start at the start of the dig cycle
 --------------------------------------------------------
@@ -34,7 +35,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -45,6 +46,8 @@ import torch
 from torch import nn
 
 from hpinn.checkpoint import LoadedCheckpoint, Manifest, load_checkpoint
+from hpinn.data.batching import BATCH_COLUMNS, complete_derivatives, padded_batch
+from hpinn.data.columns import DERIVATIVE_COLUMNS
 from hpinn.names import OUTPUT_NAMES
 from hpinn.types import LoadPrediction, SequenceBatch
 
@@ -64,8 +67,7 @@ MIN_WINDOW_STEPS = 3
 FloatArray = npt.NDArray[np.float64]
 
 _REQUIRED = ("psi", "r", "depth")
-_DERIVATIVES = ("psi_dot", "r_dot", "psi_ddot", "r_ddot")
-"""Kinds whose forward pass differentiates H and V with respect to q (autograd)."""
+_DERIVATIVES = DERIVATIVE_COLUMNS
 
 
 class InputError(ValueError):
@@ -157,7 +159,7 @@ class _Window:
 def _as_1d(value: npt.ArrayLike, *, window: int, field: str) -> FloatArray:
     try:
         arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:  # OverflowError: an int > 1.8e308
         raise InputError(
             f"window {window}: {field} must be an array of numbers ({exc})",
             window=window,
@@ -169,15 +171,28 @@ def _as_1d(value: npt.ArrayLike, *, window: int, field: str) -> FloatArray:
             window=window,
             field=field,
         )
-    if not np.isfinite(arr.sum()):  # fast path: a finite sum means every value is finite
-        i = int(np.flatnonzero(~np.isfinite(arr))[0])
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported below
+        total = arr.sum()
+    if np.isfinite(total):  # fast path: a finite sum means every value is finite
+        return arr
+    bad = np.flatnonzero(~np.isfinite(arr))
+    if bad.size:
+        i = int(bad[0])
         raise InputError(
             f"window {window}: {field}[{i}] is {arr[i]}; every value must be finite",
             window=window,
             field=field,
             index=i,
         )
-    return arr
+    # Every value is finite but their sum overflows float64: values no SI quantity here has.
+    i = int(np.argmax(np.abs(arr)))
+    raise InputError(
+        f"window {window}: {field}[{i}] is {arr[i]:.3g}, too large: the values of {field} "
+        f"overflow float64 when added; give {field} in SI units",
+        window=window,
+        field=field,
+        index=i,
+    )
 
 
 def _validate(w: WindowInput, window: int) -> _Window:
@@ -222,75 +237,15 @@ def _validate(w: WindowInput, window: int) -> _Window:
     return _Window(arrays=arrays, dt=float(w.dt), steps=steps)
 
 
-_DERIVATIVE_SOURCES = (
-    ("psi_dot", "psi", 1),
-    ("r_dot", "r", 1),
-    ("psi_ddot", "psi", 2),
-    ("r_ddot", "r", 2),
-)
-
-
-def complete_derivatives(
-    arrays: Sequence[Mapping[str, FloatArray]], dts: Sequence[float]
-) -> list[dict[str, FloatArray]]:
-    """Each window's arrays with the derivatives it lacks filled in.
-
-    ``psi_dot``, ``r_dot``, ``psi_ddot`` and ``r_ddot`` that a window does not carry are
-    computed from its ``psi`` and ``r`` by the library's central differences
-    (:func:`hpinn.physics.differentiate.differentiate`, conventions §4), with one batched call per
-    (length, Δt, derivative) group of windows. Given arrays are returned unchanged.
-
-    Args:
-        arrays: per window, the 1-D float64 arrays by name (at least ``psi`` and ``r``).
-        dts: per window, the sampling interval Δt (s).
-    """
-    done: list[dict[str, FloatArray]] = [dict(a) for a in arrays]
-    groups: dict[tuple[int, float, str], list[int]] = {}
-    for i, (a, dt) in enumerate(zip(arrays, dts, strict=True)):
-        for target, _, _ in _DERIVATIVE_SOURCES:
-            if target not in a:
-                groups.setdefault((len(a["psi"]), dt, target), []).append(i)
-    if not groups:
-        return done
-    from hpinn.physics.differentiate import differentiate
-
-    spec = {target: (source, order) for target, source, order in _DERIVATIVE_SOURCES}
-    for (_, dt, target), members in groups.items():
-        source, order = spec[target]
-        x = torch.from_numpy(np.stack([arrays[i][source] for i in members]))
-        d = differentiate(x, dt, dim=-1, order=order).numpy()
-        for row, i in enumerate(members):
-            done[i][target] = np.ascontiguousarray(d[row], dtype=np.float64)
-    return done
-
-
-def _complete_derivatives(windows: Sequence[_Window]) -> list[dict[str, FloatArray]]:
-    """:func:`complete_derivatives` of validated windows."""
-    return complete_derivatives([w.arrays for w in windows], [w.dt for w in windows])
-
-
 def _make_batch(windows: Sequence[_Window], dtype: torch.dtype) -> SequenceBatch:
-    """Pad the validated, completed windows into one `SequenceBatch` (mask on real samples)."""
-    full = _complete_derivatives(windows)
-    t = max(w.steps for w in windows)
-    names = ("psi", "r", "psi_dot", "r_dot", "psi_ddot", "r_ddot", "depth")
-    lengths = np.array([w.steps for w in windows])
-    # (B, T) source index: end padding repeats the last sample (zero velocity would be another
-    # motion); padded steps are masked and must not influence real ones (causal models).
-    index = np.minimum(np.arange(t)[None, :], lengths[:, None] - 1)
-    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-    flat = np.stack([np.concatenate([a[name] for a in full]) for name in names])  # (7, ΣT)
-    buf = flat[:, offsets[:, None] + index]  # (7, B, T)
-    mask = np.arange(t)[None, :] < lengths[:, None]
-    tensors = torch.from_numpy(np.ascontiguousarray(buf)).to(dtype)
-    return SequenceBatch(
-        q=torch.stack([tensors[0], tensors[1]], dim=-1),
-        qd=torch.stack([tensors[2], tensors[3]], dim=-1),
-        qdd=torch.stack([tensors[4], tensors[5]], dim=-1),
-        depth=tensors[6],
-        dt=torch.tensor([w.dt for w in windows], dtype=dtype),
-        mask=torch.from_numpy(mask),
-    )
+    """Pad the validated windows, derivatives completed, into one `SequenceBatch` (mask on
+    real samples), as dataset cycles are (`hpinn.data.batching`)."""
+    full = complete_derivatives([w.arrays for w in windows], [w.dt for w in windows])
+    lengths = np.array([w.steps for w in windows], dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    flat = {name: np.concatenate([a[name] for a in full]) for name in BATCH_COLUMNS}
+    dts = np.array([w.dt for w in windows], dtype=np.float64)
+    return padded_batch(flat, starts, lengths, dts, dtype=dtype)
 
 
 def model_forward(model: nn.Module, batch: SequenceBatch, material: Any = None) -> LoadPrediction:

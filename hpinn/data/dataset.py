@@ -1,26 +1,12 @@
 """The validated, in-memory dataset: long-form dig cycles plus their metadata (conventions §4).
 
-`Dataset.from_frame` is the one gate every table passes, whether it comes from a file
-(`hpinn.data.load_dataset`), from the simulator or from a service upload. It checks, in this
-order, and raises `DatasetError` naming the source, the column, the row and the fix:
-
-1. required columns present (``cycle_id, t, psi, r, depth``); motor forces both or neither;
-2. column types: ``cycle_id`` integer or string, every other column numeric;
-3. no empty (null) values, no NaN or ±Inf;
-4. every cycle has at least 3 samples, strictly increasing ``t`` and a uniform interval
-   (relative tolerance ``DT_RTOL`` = 1e-4 of the cycle's mean interval);
-5. ``depth`` ≥ 0;
-6. the metadata's ``dt`` (when given) matches every cycle; the recorded split (when given)
-   names each cycle exactly once.
-
-Rows are grouped by cycle in the order cycles first appear; within a cycle the file order is
-kept (and must already be sorted by ``t``). Columns other than those of `hpinn.data.columns`
-are ignored. Derivative columns that are absent are computed from the positions with
-`hpinn.physics.differentiate.differentiate` (central differences, one-sided ends), cycle by
-cycle with its own interval; `Dataset.computed_columns` lists them.
-
-Rows are numbered from 0 in the order of the source table; for CSV files the message also
-gives the file line (the header is line 1, so row ``i`` is line ``i + 2``).
+`Dataset.from_frame` passes every table through the one gate, `hpinn.data.validate`
+(whether it comes from a file, from the simulator or from a service upload), then fills in
+the derivative columns that are absent with `hpinn.data.batching.complete_derivatives`
+(central differences, one-sided ends, cycle by cycle with its own interval;
+`Dataset.computed_columns` lists them). `Dataset.to_batch` pads cycles into a masked
+`SequenceBatch` with `hpinn.data.batching.padded_batch`; `Dataset.train_test` splits with
+`hpinn.data.split.make_split`.
 """
 
 from __future__ import annotations
@@ -38,17 +24,13 @@ import torch
 from numpy.typing import NDArray
 
 from hpinn.data import columns as cols
-from hpinn.data._errors import DatasetError
+from hpinn.data.batching import complete_derivatives, padded_batch
 from hpinn.data.meta import DatasetMeta, Split
-from hpinn.physics.differentiate import differentiate
+from hpinn.data.split import make_split
+from hpinn.data.validate import Where, check_meta, validate_table
 from hpinn.types import SequenceBatch
 
-__all__ = ["DT_RTOL", "Cycle", "Dataset", "TrainTest", "make_split"]
-
-#: Relative tolerance on the uniformity of ``t`` within a cycle (and on the metadata ``dt``).
-DT_RTOL: Final = 1e-4
-#: Fewest samples a cycle may have (central differences need three).
-MIN_SAMPLES: Final = 3
+__all__ = ["Cycle", "Dataset", "TrainTest"]
 
 FloatArray = NDArray[np.float64]
 _CANONICAL_INT: Final = re.compile(r"^(0|-?[1-9][0-9]*)$")
@@ -86,27 +68,6 @@ class TrainTest(NamedTuple):
 
     train: Dataset
     test: Dataset
-
-
-class _Where:
-    """Formats the location of a problem for error messages."""
-
-    def __init__(self, source: str, *, csv_lines: bool) -> None:
-        self.source = source
-        self.csv_lines = csv_lines
-
-    def row(self, index: int) -> str:
-        index = int(index)
-        return f"row {index} (line {index + 2})" if self.csv_lines else f"row {index}"
-
-    def error(self, column: str | None, row: int | None, message: str) -> DatasetError:
-        where = []
-        if column is not None:
-            where.append(f"column {column!r}")
-        if row is not None:
-            where.append(self.row(row))
-        prefix = f"{self.source}: {', '.join(where)}" if where else self.source
-        return DatasetError(f"{prefix}: {message}")
 
 
 class Dataset:
@@ -169,78 +130,16 @@ class Dataset:
             csv_lines: also give CSV file line numbers in error messages.
 
         Raises:
-            DatasetError: the table breaks one of the rules of the module docstring.
+            DatasetError: the table breaks one of the rules of `hpinn.data.validate`.
         """
-        where = _Where(source, csv_lines=csv_lines)
-        table = _as_table(frame, where)
-        present = set(table.column_names)
-        missing = [c for c in (cols.CYCLE_ID, *cols.REQUIRED_FLOAT_COLUMNS) if c not in present]
-        if missing:
-            raise where.error(
-                None,
-                None,
-                f"missing required column(s) {', '.join(map(repr, missing))}; a dataset needs "
-                f"{cols.CYCLE_ID}, {', '.join(cols.REQUIRED_FLOAT_COLUMNS)} "
-                "(see hpinn.data.columns)",
-            )
-        for group in (cols.FORCE_COLUMNS, cols.CLEAN_FORCE_COLUMNS):
-            have = [c for c in group if c in present]
-            if have and len(have) != len(group):
-                lacking = [c for c in group if c not in present]
-                raise where.error(
-                    None,
-                    None,
-                    f"column {have[0]!r} is present but {lacking[0]!r} is missing; give both "
-                    f"{' and '.join(group)} or neither",
-                )
-        raw_ids = _id_column(table, where)
-        given = [c for c in cols.FLOAT_COLUMNS if c in present]
-        values = {c: _float_column(table, c, where) for c in given}
-
-        # Group rows by cycle (cycles in order of first appearance, rows in file order).
-        uniques, first, inverse = np.unique(raw_ids, return_index=True, return_inverse=True)
-        rank = np.empty(len(uniques), dtype=np.int64)
-        rank[np.argsort(first, kind="stable")] = np.arange(len(uniques))
-        codes = rank[inverse.reshape(-1)]
-        perm = np.argsort(codes, kind="stable")
-        ids_in_order = tuple(str(u) for u in uniques[np.argsort(first, kind="stable")])
-        counts = np.bincount(codes, minlength=len(uniques))
-        offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        codes_sorted = codes[perm]
-
-        short = np.flatnonzero(counts < MIN_SAMPLES)
-        if short.size:
-            c = int(short[0])
-            raise where.error(
-                cols.CYCLE_ID,
-                int(perm[offsets[c]]),
-                f"cycle {ids_in_order[c]!r} has {int(counts[c])} sample(s); every cycle needs "
-                f"at least {MIN_SAMPLES} (drop it or merge it with its neighbours)",
-            )
-
-        t = values[cols.TIME][perm]
-        dts = _check_time(t, perm, codes_sorted, offsets, ids_in_order, where)
-
-        depth = values["depth"]
-        negative = np.flatnonzero(depth < 0.0)
-        if negative.size:
-            i = int(negative[0])
-            raise where.error(
-                "depth",
-                i,
-                f"depth is {float(depth[i])!r} m; depth is the vertical distance of the teeth "
-                "below the pile surface and must be >= 0 (use 0 outside the pile)",
-            )
-        _check_meta(meta, dts, ids_in_order, offsets, perm, where)
-
-        data = {c: np.ascontiguousarray(v[perm]) for c, v in values.items()}
-        computed = _compute_derivatives(data, offsets, dts, smooth_window)
+        valid = validate_table(frame, meta, source=source, csv_lines=csv_lines)
+        computed = _complete_columns(valid.data, valid.offsets, valid.dts, smooth_window)
         return cls(
             meta=meta,
-            cycle_ids=ids_in_order,
-            offsets=offsets,
-            dts=dts,
-            data=data,
+            cycle_ids=valid.cycle_ids,
+            offsets=valid.offsets,
+            dts=valid.dts,
+            data=valid.data,
             computed_columns=frozenset(computed),
             source=source,
         )
@@ -361,8 +260,8 @@ class Dataset:
 
     def with_meta(self, meta: DatasetMeta) -> Dataset:
         """The same data with other metadata (validated against the cycles)."""
-        where = _Where(self.source, csv_lines=False)
-        _check_meta(
+        where = Where(self.source, csv_lines=False)
+        check_meta(
             meta, self._dts, self._cycle_ids, self._offsets, np.arange(self.n_samples), where
         )
         return Dataset(
@@ -415,38 +314,12 @@ class Dataset:
         ids = self._cycle_ids if cycle_ids is None else tuple(str(c) for c in cycle_ids)
         positions = np.array([self._position(c) for c in ids], dtype=np.int64)
         lengths = self.cycle_lengths()[positions] if len(ids) else np.zeros(0, dtype=np.int64)
-        b = len(ids)
-        steps = int(lengths.max()) if b else 0
-        # (B, T) index of the source sample: last sample repeated on the padding.
-        step = np.arange(steps)[None, :]
-        starts = self._offsets[positions][:, None]
-        index = starts + np.minimum(step, lengths[:, None] - 1)
-
-        def channel(name: str) -> torch.Tensor:
-            return torch.from_numpy(self._data[name][index]).to(dtype)
-
-        def pair(a: str, c: str) -> torch.Tensor:
-            return torch.stack([channel(a), channel(c)], dim=-1)  # (B, T, 2)
-
-        def optional(name: str) -> torch.Tensor | None:
-            return channel(name) if name in self._data else None
-
-        return SequenceBatch(
-            q=pair("psi", "r"),
-            qd=pair("psi_dot", "r_dot"),
-            qdd=pair("psi_ddot", "r_ddot"),
-            depth=channel("depth"),
-            dt=torch.from_numpy(self._dts[positions]).to(dtype),
-            mask=torch.from_numpy(step < lengths[:, None]),
-            motor_forces=pair(*cols.FORCE_COLUMNS) if self.has_forces else None,
-            tangential_resistance=optional("tangential_resistance"),
-            normal_resistance=optional("normal_resistance"),
-            loaded_mass=optional("loaded_mass"),
-            clean_motor_forces=(
-                pair(*cols.CLEAN_FORCE_COLUMNS)
-                if all(c in self._data for c in cols.CLEAN_FORCE_COLUMNS)
-                else None
-            ),
+        return padded_batch(
+            self._data,
+            self._offsets[positions],
+            lengths,
+            self._dts[positions],
+            dtype=dtype,
             cycle_ids=ids,
         )
 
@@ -472,223 +345,20 @@ class Dataset:
         return h.hexdigest()
 
 
-def make_split(cycle_ids: Sequence[str], test_fraction: float, seed: int) -> Split:
-    """A random train/test split of ``cycle_ids``, reproducible from ``seed``.
-
-    ``round(n · test_fraction)`` cycles (at least one of each part when n ≥ 2) go to the test
-    set, drawn with numpy's PCG64 generator; both parts keep the order of ``cycle_ids``.
-    """
-    if not 0.0 < test_fraction < 1.0:
-        raise ValueError(f"test_fraction must lie in (0, 1), got {test_fraction}")
-    n = len(cycle_ids)
-    n_test = round(n * test_fraction)
-    if n >= 2:
-        n_test = min(max(n_test, 1), n - 1)
-    chosen = np.random.Generator(np.random.PCG64(seed)).permutation(n)[:n_test]
-    is_test = np.zeros(n, dtype=bool)
-    is_test[chosen] = True
-    ids = [str(c) for c in cycle_ids]
-    return Split(
-        train=tuple(c for c, t in zip(ids, is_test, strict=True) if not t),
-        test=tuple(c for c, t in zip(ids, is_test, strict=True) if t),
-    )
-
-
-# -- validation helpers ---------------------------------------------------------------------
-
-
-def _as_table(frame: pa.Table | Mapping[str, Any], where: _Where) -> pa.Table:
-    if isinstance(frame, pa.Table):
-        return frame
-    if isinstance(frame, Mapping):
-        lengths = {k: len(v) for k, v in frame.items()}
-        if len(set(lengths.values())) > 1:
-            raise where.error(
-                None,
-                None,
-                f"columns have different lengths {lengths}; every column needs one value per row",
-            )
-        try:
-            return pa.table(
-                {k: (np.asarray(v) if not isinstance(v, list) else v) for k, v in frame.items()}
-            )
-        except (pa.ArrowException, TypeError, ValueError) as exc:
-            raise where.error(None, None, f"cannot build a table from the columns: {exc}") from exc
-    raise DatasetError(
-        f"{where.source}: expected a pyarrow.Table or a mapping of columns, got "
-        f"{type(frame).__name__}"
-    )
-
-
-def _first_null(column: pa.ChunkedArray) -> int | None:
-    if column.null_count == 0:
-        return None
-    mask = column.is_null().to_numpy(zero_copy_only=False)
-    return int(np.flatnonzero(mask)[0])
-
-
-def _id_column(table: pa.Table, where: _Where) -> NDArray[np.str_]:
-    column = table.column(cols.CYCLE_ID)
-    null = _first_null(column)
-    if null is not None:
-        raise where.error(cols.CYCLE_ID, null, "cycle id is empty; every row needs a cycle id")
-    kind = column.type
-    if pa.types.is_integer(kind):
-        values = column.to_numpy().astype(np.int64).astype(str)
-    elif pa.types.is_string(kind) or pa.types.is_large_string(kind):
-        values = np.array(column.to_pylist(), dtype=str)
-        empty = np.flatnonzero(np.char.str_len(values) == 0) if values.size else np.zeros(0)
-        if empty.size:
-            raise where.error(
-                cols.CYCLE_ID, int(empty[0]), "cycle id is empty; every row needs a cycle id"
-            )
-    else:
-        raise where.error(
-            cols.CYCLE_ID,
-            None,
-            f"has type {kind}; cycle ids must be integers or strings (not floats or booleans)",
-        )
-    return values
-
-
-def _float_column(table: pa.Table, name: str, where: _Where) -> FloatArray:
-    column = table.column(name)
-    unit = cols.UNITS[name]
-    null = _first_null(column)
-    if null is not None:
-        raise where.error(name, null, f"value is empty (null); give a number in {unit}")
-    kind = column.type
-    if pa.types.is_floating(kind) or pa.types.is_integer(kind):
-        values = np.asarray(column.to_numpy(), dtype=np.float64)
-    elif pa.types.is_string(kind) or pa.types.is_large_string(kind):
-        for i, text in enumerate(column.to_pylist()):
-            try:
-                float(text)
-            except (TypeError, ValueError):
-                raise where.error(
-                    name, i, f"holds {text!r}, which is not a number; give a number in {unit}"
-                ) from None
-        raise where.error(name, None, f"is stored as text ({kind}); store numbers in {unit}")
-    else:
-        raise where.error(name, None, f"has type {kind}; it must be numeric (float, in {unit})")
-    bad = np.flatnonzero(~np.isfinite(values))
-    if bad.size:
-        i = int(bad[0])
-        raise where.error(name, i, f"value is {float(values[i])!r}; every value must be finite")
-    return values
-
-
-def _check_time(
-    t: FloatArray,
-    perm: NDArray[np.int64],
-    codes_sorted: NDArray[np.int64],
-    offsets: NDArray[np.int64],
-    ids: tuple[str, ...],
-    where: _Where,
-) -> FloatArray:
-    """Check strictly increasing, uniform ``t`` per cycle; return each cycle's interval."""
-    step = np.diff(t)
-    same = codes_sorted[1:] == codes_sorted[:-1]
-    backwards = np.flatnonzero(same & (step <= 0.0))
-    if backwards.size:
-        k = int(backwards[0])
-        raise where.error(
-            cols.TIME,
-            int(perm[k + 1]),
-            f"t = {float(t[k + 1])!r} s does not increase (previous sample of cycle "
-            f"{ids[codes_sorted[k]]!r}, {where.row(int(perm[k]))}, has t = {float(t[k])!r} s); "
-            "sort the rows of each cycle by t and drop duplicate time stamps",
-        )
-    first, last = offsets[:-1], offsets[1:] - 1
-    dts = (t[last] - t[first]) / (last - first)
-    expected = dts[codes_sorted[1:]]
-    uneven = np.flatnonzero(same & (np.abs(step - expected) > DT_RTOL * expected))
-    if uneven.size:
-        k = int(uneven[0])
-        c = int(codes_sorted[k])
-        raise where.error(
-            cols.TIME,
-            int(perm[k + 1]),
-            f"t steps by {float(step[k]):.6g} s from the previous sample, but cycle "
-            f"{ids[c]!r} averages {float(dts[c]):.6g} s per step; samples must be uniform in t "
-            "within a cycle (resample the cycle to a uniform grid)",
-        )
-    return np.asarray(dts, dtype=np.float64)
-
-
-def _check_meta(
-    meta: DatasetMeta,
-    dts: FloatArray,
-    ids: tuple[str, ...],
-    offsets: NDArray[np.int64],
-    perm: NDArray[np.int64],
-    where: _Where,
-) -> None:
-    if meta.dt is not None:
-        off = np.flatnonzero(np.abs(dts - meta.dt) > DT_RTOL * meta.dt)
-        if off.size:
-            c = int(off[0])
-            raise where.error(
-                cols.TIME,
-                int(perm[offsets[c]]),
-                f"cycle {ids[c]!r} is sampled every {float(dts[c])!r} s but the metadata says dt = "
-                f"{meta.dt!r} s; fix the metadata 'dt' (use null when cycles differ)",
-            )
-    if meta.split is None:
-        return
-    known = set(ids)
-    train, test = meta.split.train, meta.split.test
-    for name, part in (("train", train), ("test", test)):
-        unknown = [c for c in part if c not in known]
-        if unknown:
-            raise where.error(
-                None,
-                None,
-                f"metadata split '{name}' names cycle {unknown[0]!r}, which is not "
-                "in the data; the split must list the data's own cycle ids",
-            )
-        if len(set(part)) != len(part):
-            raise where.error(None, None, f"metadata split '{name}' lists a cycle twice")
-    both = set(train) & set(test)
-    if both:
-        raise where.error(
-            None, None, f"cycle {sorted(both)[0]!r} is in both the train and the test split"
-        )
-    left = [c for c in ids if c not in set(train) and c not in set(test)]
-    if left:
-        raise where.error(
-            None,
-            None,
-            f"cycle {left[0]!r} is in neither the train nor the test split; the "
-            "split must name every cycle once (or be null)",
-        )
-
-
-def _compute_derivatives(
+def _complete_columns(
     data: dict[str, FloatArray],
     offsets: NDArray[np.int64],
     dts: FloatArray,
     smooth_window: int | None,
 ) -> list[str]:
-    """Fill in absent derivative columns with the central-difference differentiator.
-
-    Cycles with the same length and interval are differentiated together as one batch.
-    """
+    """Fill in ``data``'s absent derivative columns, cycle by cycle; return their names."""
     missing = [c for c in cols.DERIVATIVE_COLUMNS if c not in data]
     if not missing:
         return []
-    lengths = np.diff(offsets)
-    groups: dict[tuple[int, float], list[int]] = {}
-    for i, (n, dt) in enumerate(zip(lengths.tolist(), dts.tolist(), strict=True)):
-        groups.setdefault((int(n), float(dt)), []).append(i)
-    total = int(offsets[-1])
+    bounds = list(zip(offsets[:-1].tolist(), offsets[1:].tolist(), strict=True))
+    views = [{c: data[c][a:b] for c in ("psi", "r")} for a, b in bounds]
+    done = complete_derivatives(views, dts.tolist(), smooth_window=smooth_window)
     for name in missing:
-        source, order = cols.DERIVATIVE_SOURCES[name]
-        out = np.empty(total, dtype=np.float64)
-        for (n, dt), members in groups.items():
-            rows = offsets[members][:, None] + np.arange(n)[None, :]  # (B, n)
-            x = torch.from_numpy(data[source][rows])
-            d = differentiate(x, dt, dim=-1, order=order, smooth_window=smooth_window)
-            out[rows] = d.detach().numpy()
-        data[name] = out
+        parts = [d[name] for d in done]
+        data[name] = np.concatenate(parts) if parts else np.zeros(0, dtype=np.float64)
     return missing
