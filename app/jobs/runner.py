@@ -103,7 +103,7 @@ def run_job_process(launch: JobLaunch) -> None:
 
 
 class _StopSignal:
-    """The ``should_stop`` callable handed to ``fit``."""
+    """The ``should_stop`` callable of the job's `hpinn.train.Cancellation` callback."""
 
     def __init__(self, launch: JobLaunch) -> None:
         self.launch = launch
@@ -202,7 +202,7 @@ def _run(launch: JobLaunch, factory: sessionmaker[Session], stop: _StopSignal) -
     from app.jobs.schemas import build_train_config
     from app.registry.service import register_version
     from hpinn.data import load_dataset
-    from hpinn.train import Progress, fit
+    from hpinn.train import Cancellation, Progress, ProgressReporter, fit
 
     last: dict[str, Any] = {}
     try:
@@ -243,9 +243,8 @@ def _run(launch: JobLaunch, factory: sessionmaker[Session], stop: _StopSignal) -
         _log.info(
             "training %s on %s (attempt %d)", spec.model_kind, spec.dataset_path.name, spec.attempts
         )
-        result = fit(
-            config, dataset, out_dir, progress=on_progress, should_stop=stop, resume=resume
-        )
+        hooks = [ProgressReporter(on_progress), Cancellation(stop)]  # fit's callbacks
+        result = fit(config, dataset, out_dir, callbacks=hooks, resume=resume)
     except Exception as exc:
         if stop.reason in (StopReason.ORPHANED, StopReason.SHUTDOWN):
             return

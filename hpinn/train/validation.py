@@ -1,0 +1,70 @@
+"""The validation figures of a training run: what early stopping and the checkpoint select on.
+
+After every epoch the model predicts the validation cycles; the *score* is the mean over hoist
+and crowd of RMSE / σ (σ the standard deviation of that force over the training cycles,
+`force_sigma`): lower is better. It measures what the user needs (force prediction) the same
+way for every kind, whatever its loss. `validation_figures` adds each force's R² and RMSE
+(`hpinn.evaluate.metrics.channel_metrics`) and the validation loss terms ``loss_*``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from hpinn.evaluate.metrics import channel_metrics
+from hpinn.evaluate.report import predict_batch
+from hpinn.train._model import model_loss
+from hpinn.types import LoadPrediction, SequenceBatch
+
+__all__ = ["finite_or_none", "force_sigma", "motor_figures", "validation_figures"]
+
+
+def force_sigma(batch: SequenceBatch) -> torch.Tensor:
+    """``(2,)`` float64 standard deviation of hoist and crowd force over the real samples
+    (1 where a force is constant)."""
+    assert batch.motor_forces is not None
+    real = batch.motor_forces[batch.mask].double()  # (N, 2)
+    sigma = real.std(dim=0, unbiased=False)
+    return torch.where(sigma > 0, sigma, torch.ones_like(sigma))
+
+
+def validation_figures(
+    model: nn.Module, batch: SequenceBatch, sigma: torch.Tensor
+) -> dict[str, float]:
+    """Validation figures: the score (mean RMSE/σ of hoist and crowd), R², RMSE, loss terms.
+
+    Puts ``model`` in eval mode.
+    """
+    model.eval()
+    pred = predict_batch(model, batch)
+    assert batch.motor_forces is not None
+    report = motor_figures(pred, batch)
+    err = (pred.motor_forces.double() - batch.motor_forces.double())[batch.mask]  # (N, 2)
+    nrmse = (err.square().mean(dim=0).sqrt() / sigma).mean()
+    out = {"score": float(nrmse)}
+    out.update(report)
+    if callable(getattr(model, "loss", None)) and getattr(model, "requires_training", True):
+        with torch.enable_grad():
+            terms = model_loss(model, batch)
+        for name, value in terms.as_dict().items():
+            out[f"loss_{name}"] = value
+    return out
+
+
+def motor_figures(pred: LoadPrediction, batch: SequenceBatch) -> dict[str, float]:
+    """``hoist_r2``, ``hoist_rmse``, ``crowd_r2``, ``crowd_rmse`` (R² NaN when undefined)."""
+    assert batch.motor_forces is not None
+    out: dict[str, float] = {}
+    for j, name in enumerate(("hoist", "crowd")):
+        m = channel_metrics(pred.motor_forces[..., j], batch.motor_forces[..., j], batch.mask)
+        out[f"{name}_r2"] = math.nan if m.r2 is None else m.r2
+        out[f"{name}_rmse"] = m.rmse
+    return out
+
+
+def finite_or_none(d: dict[str, float]) -> dict[str, float | None]:
+    """The figures for JSON: NaN and ±Inf become None."""
+    return {k: (None if not math.isfinite(v) else v) for k, v in d.items()}
