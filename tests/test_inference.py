@@ -175,3 +175,17 @@ def test_complete_derivatives_fills_only_what_is_missing() -> None:
     np.testing.assert_allclose(second["psi_dot"], -0.1 * t, atol=1e-9)
     np.testing.assert_allclose(second["r_ddot"], 0.0, atol=1e-9)
     assert set(given) == {"psi", "r", "psi_dot"}  # the inputs are not modified
+
+
+@pytest.mark.parametrize(
+    ("value", "index"),
+    [([1e308, 1e308, 1.0, 0.5], 0), ([0.1, 0.2, 10**400, 0.3], None)],
+    ids=["finite-values-whose-sum-overflows", "int-beyond-float64"],
+)
+def test_values_that_overflow_are_an_input_error(value: list[float], index: int | None) -> None:
+    pred = Predictor(_Causal(), _manifest("lstm"))
+    bad = WindowInput(psi=value, r=[1.0, 1.1, 1.2, 1.3], depth=[0.0] * 4, dt=0.1)
+    with pytest.raises(InputError) as info:
+        pred.predict([bad])
+    assert (info.value.window, info.value.field, info.value.index) == (0, "psi", index)
+    assert "psi" in str(info.value)
