@@ -48,11 +48,11 @@ from typing import Any, Protocol
 import torch
 from torch import nn
 
-from hpinn.checkpoint import save_checkpoint
+from hpinn.checkpoint import read_manifest, save_checkpoint
 from hpinn.data.split import SplitSource, run_split
 from hpinn.data.split import test_split_source as _source_of
-from hpinn.evaluate.report import evaluate_model
 from hpinn.physics.config import MaterialConfig, ShovelConfig
+from hpinn.train._finish import finalise, still_improving, training_info
 from hpinn.train._model import DefaultFactory, ModelFactory, model_loss
 from hpinn.train._model import prepared_view as _prepared_view
 from hpinn.train._state import STATE_DIR, load_training_state
@@ -209,7 +209,7 @@ def fit(
             material=material,
             data_fingerprint=dataset.fingerprint,
             metrics={"validation": finite_or_none(s.validation)},
-            training=_training_info(config, run_info, s.epoch, s.elapsed()),
+            training=training_info(config, run_info, s.epoch, s.elapsed()),
         )
 
     if not trains_by_gradient:
@@ -235,20 +235,18 @@ def fit(
     epochs_run = state.epoch
     metrics: dict[str, Any] = {}
     if (ckpt / "manifest.json").is_file() and not state.cancelled:
-        metrics = _finalise(ckpt, dataset, test_ids, config, run_info, state.best_epoch,
+        metrics = finalise(ckpt, dataset, test_ids, config, run_info, state.best_epoch,
                             state.elapsed(), fac, state.stopped_early, epochs_run)  # fmt: skip
     elif (ckpt / "manifest.json").is_file():
-        from hpinn.checkpoint import read_manifest
-
         metrics = dict(read_manifest(ckpt).metrics)
-    still_improving = (
+    improving = (
         trains_by_gradient and not state.cancelled
-        and _still_improving(config, state.stopped_early, epochs_run, state.best_epoch)
+        and still_improving(config, state.stopped_early, epochs_run, state.best_epoch)
     )  # fmt: skip
     return TrainResult(
         test_cycles=test_ids,
         test_split_source=run_info["split"]["source"],
-        still_improving=still_improving,
+        still_improving=improving,
         checkpoint_path=ckpt,
         metrics=metrics,
         epochs_run=epochs_run,
@@ -366,78 +364,3 @@ def _train(
         )
         callbacks.on_epoch_end(state)
     callbacks.on_train_end(state)
-
-
-def _training_info(
-    config: TrainConfig, run_info: dict[str, Any], epoch: int, elapsed: float
-) -> dict[str, Any]:
-    return {
-        "hyperparameters": config.to_dict(),
-        "seed": config.seed,
-        "best_epoch": epoch,
-        "elapsed_s": elapsed,
-        "cycles": run_info["cycles"],
-        "split": run_info["split"],
-        "torch_version": torch.__version__,
-        "threads": torch.get_num_threads(),
-    }
-
-
-def _still_improving(
-    config: TrainConfig, stopped_early: bool, epochs_run: int, best_epoch: int
-) -> bool:
-    """At the epoch cap with an improvement within the last ``patience`` epochs."""
-    return (
-        epochs_run > 0 and not stopped_early and epochs_run == config.epochs
-        and epochs_run - best_epoch < config.patience
-    )  # fmt: skip
-
-
-def _finalise(
-    ckpt: Path,
-    dataset: _Data,
-    test_ids: tuple[str, ...],
-    config: TrainConfig,
-    run_info: dict[str, Any],
-    best_epoch: int,
-    elapsed: float,
-    fac: ModelFactory,
-    stopped_early: bool,
-    epochs_run: int,
-) -> dict[str, Any]:
-    """Reload the best weights, evaluate them on the test cycles, rewrite the manifest."""
-    from safetensors.torch import load_file
-
-    from hpinn.checkpoint import read_manifest
-
-    manifest = read_manifest(ckpt)
-    meta = dataset.meta
-    model = fac.build(
-        manifest.kind, dict(manifest.architecture), meta.shovel, meta.material,
-        dict(manifest.normalisation),
-    )  # fmt: skip
-    model.load_state_dict(load_file(str(ckpt / "model.safetensors")), strict=True)
-    model.eval()
-    metrics: dict[str, Any] = dict(manifest.metrics)
-    if test_ids:
-        report = evaluate_model(model, dataset.to_batch(test_ids), info={"split": "test"})
-        metrics["test"] = report.to_dict()
-    training = _training_info(config, run_info, best_epoch, elapsed)
-    training.update({"epochs_run": epochs_run, "stopped_early": stopped_early,
-                     "still_improving": _still_improving(config, stopped_early, epochs_run,
-                                                         best_epoch)})  # fmt: skip
-    save_checkpoint(
-        model,
-        ckpt,
-        kind=manifest.kind,
-        name=manifest.name,
-        version=manifest.version,
-        architecture=manifest.architecture,
-        normalisation=manifest.normalisation,
-        shovel=manifest.shovel,
-        material=manifest.material,
-        data_fingerprint=manifest.data_fingerprint,
-        metrics=metrics,
-        training=training,
-    )
-    return metrics
