@@ -1,5 +1,8 @@
 """Model checkpoints: safetensors weights plus a JSON manifest, verified by sha256.
 
+One module (over 400 lines): the manifest schema, the writer, the verifier and the loader are
+one file format and change together (`FORMAT_VERSION`).
+
 A checkpoint is a directory::
 
     <checkpoint>/

@@ -1,5 +1,8 @@
 """Inference: a checkpoint -> load predictions for windows of a dig cycle.
 
+One module (over 400 lines): the window records, their validation and `Predictor` are the
+service's one entry point into the models; most of its length is their documentation.
+
 `Predictor` wraps a model loaded by `hpinn.checkpoint.load_checkpoint`. Windows of any
 lengths (≥ 3 samples) and sampling intervals are validated, their missing derivatives are
 computed and all windows go through **one** forward pass: they are padded at the end to the

@@ -1,5 +1,8 @@
 """Shovel and material configurations: frozen dataclasses loaded from TOML, JSON or YAML files.
 
+One module (over 400 lines): the two configurations share one file reader, key checker, error
+and Froude scaling rules.
+
 A configuration is data, not code (conventions §2). Files hold SI values; angles are in degrees only
 where the key ends in ``_deg`` and are converted to radians inside the dataclasses. Two shovels
 ship with the package (``"prototype"``, the paper's 1:7 model of Table 4, and ``"wk55"``, its

@@ -1,5 +1,8 @@
 """Rigid-body dynamics of the 2-DOF shovel front end with a growing load (conventions §2, Eq. 17).
 
+One module (over 400 lines): T, V, H, C, g and the force projections are one derivation on one
+model and frame, each function the next line of it.
+
 Model (conventions §2): the handle is a uniform rod of mass m_b (kg) and length L_b (m) spanning
 [r − L_b, r] along u(ψ); the dipper with its load is a uniform rod of mass m_d = m_0 + m_t (kg)
 and length L_d (m) spanning [r, r + L_d]. Gravity (0, −g), g in m/s². Joint vector

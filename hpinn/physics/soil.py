@@ -1,6 +1,9 @@
 """Tangential digging resistance by the McKyes trial-wedge method (paper Eqs. 2-5, conventions
 §3, §6).
 
+One module (over 400 lines): the McKyes factors and the trial-wedge search that minimises them
+over ρ are one method; the search's tables exist only for these equations.
+
     F_t = F_c + F_v + F_s                                                            (Eq. 2)
     F_c = ω (γ g d² N_γ + c d N_c + γ v² d N_a)                                      (Eq. 3)
     N_γ = ½ (cot β + cot ρ) / E_N

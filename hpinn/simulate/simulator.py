@@ -1,5 +1,8 @@
 """Synthetic dig cycles: trajectory -> kinematics -> depth -> load -> resistance -> motor forces.
 
+One module (over 400 lines): the configuration, the block pipeline below and its result are one
+procedure whose stages already live elsewhere (`scene`, `trajectory`, the hidden law).
+
 For each cycle (vectorised over a block of cycles, torch float64):
 
 1. draw a pile surface and the path's end points (`hpinn.simulate.scene`), fit the sextic tip
