@@ -151,6 +151,7 @@ def fit(
         factory: how to build the model (tests inject small models); default ``hpinn.models``.
         callbacks: more `hpinn.train.callbacks.Callback`s, called after fit's own (early
             stopping, best checkpoint, resume state) and before ``progress``/``should_stop``.
+            A closed-form kind (``analytical``) runs no epoch and calls none of them.
 
     Returns:
         `TrainResult`.
