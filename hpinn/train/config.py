@@ -173,7 +173,8 @@ class TrainResult:
         epochs_run: epochs completed (0 for the analytical kind).
         best_epoch: epoch of the saved weights.
         stopped_early: patience ran out before ``epochs``.
-        cancelled: ``should_stop()`` returned True; the state is saved for ``resume``.
+        cancelled: a callback cancelled the run (``should_stop()`` returned True); the state
+            of the last finished epoch is saved for ``resume``.
         elapsed_s: total training wall time (s).
         history: one dict per epoch (loss terms, validation figures, times).
         test_cycles: the ids of the cycles held out as the test set (never trained on).
