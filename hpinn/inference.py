@@ -398,8 +398,9 @@ class Predictor:
             One `WindowPrediction` per window, each as long as its window.
 
         Raises:
-            InputError: a non-finite value, arrays of different lengths, fewer than 3
-                samples, a bad dt or a negative depth, naming window, field and index.
+            InputError: a non-finite value (or values whose sum overflows float64), arrays
+                of different lengths, fewer than 3 samples, a bad dt or a negative depth,
+                naming window, field and index.
         """
         if shovel is not None:
             self.configuration_warnings(shovel, None)
