@@ -271,8 +271,25 @@ def test_motion_fused_once_per_dataset_trains_identically(
     assert calls == [7]  # the 7 training cycles fused once, not once per minibatch
     monkeypatch.setattr(loop, "_prepared_view", lambda model, batch: None)
     every = fit(cfg, data, tmp_path / "every")
-    assert [h["loss"] for h in cached.history] == [h["loss"] for h in every.history]
-    assert [h["validation"] for h in cached.history] == [h["validation"] for h in every.history]
+    # The same run up to the floating-point rounding of the banded solve: LAPACK's summation
+    # order depends on where a sequence sits in the batched system (7 cycles at once against
+    # minibatches of 3), so the figures agree to float32 rounding, not bit for bit.
+    for mine, theirs in zip(cached.history, every.history, strict=True):
+        for part in ("loss", "validation"):
+            assert mine[part].keys() == theirs[part].keys()
+            for name, value in mine[part].items():
+                assert value == pytest.approx(theirs[part][name], rel=1e-5, abs=1e-12), (part, name)
+    for name, tensor in _weights(cached.checkpoint_path).items():
+        torch.testing.assert_close(tensor, _weights(every.checkpoint_path)[name], rtol=1e-5, atol=1e-7)
+    # and the cached path itself is deterministic for a seed: bit for bit the same weights
+    calls.clear()
+    monkeypatch.setattr(loop, "_prepared_view", counted)
+    again = fit(cfg, data, tmp_path / "again")
     a = read_manifest(cached.checkpoint_path).weights_sha256
-    b = read_manifest(every.checkpoint_path).weights_sha256
-    assert a == b
+    assert read_manifest(again.checkpoint_path).weights_sha256 == a
+
+
+def _weights(checkpoint: Path) -> dict[str, Tensor]:
+    from safetensors.torch import load_file
+
+    return load_file(str(checkpoint / "model.safetensors"))
