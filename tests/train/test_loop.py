@@ -279,8 +279,9 @@ def test_motion_fused_once_per_dataset_trains_identically(
             assert mine[part].keys() == theirs[part].keys()
             for name, value in mine[part].items():
                 assert value == pytest.approx(theirs[part][name], rel=1e-5, abs=1e-12), (part, name)
+    reference = _weights(every.checkpoint_path)
     for name, tensor in _weights(cached.checkpoint_path).items():
-        torch.testing.assert_close(tensor, _weights(every.checkpoint_path)[name], rtol=1e-5, atol=1e-7)
+        torch.testing.assert_close(tensor, reference[name], rtol=1e-5, atol=1e-7)
     # and the cached path itself is deterministic for a seed: bit for bit the same weights
     calls.clear()
     monkeypatch.setattr(loop, "_prepared_view", counted)
