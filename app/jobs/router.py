@@ -95,12 +95,7 @@ def list_training_jobs(
         offset=offset,
         kind=JobKind.TRAIN,
     )
-    return TrainingJobPageOut(
-        items=[TrainingJobOut.of(j) for j in page.items],
-        total=page.total,
-        limit=limit,
-        offset=offset,
-    )
+    return _page(page, limit, offset)
 
 
 @router.get(
@@ -127,13 +122,7 @@ def cancel_training_job(
     metrics: MetricsDep,
     _principal: AdminKeyDep,
 ) -> TrainingJobOut:
-    outcome = service.cancel_job(session=session, job_id=job_id)
-    commit(session)
-    if outcome.immediate:
-        observe_job_status(metrics, JobStatus.CANCELLED.value)
-    else:
-        response.status_code = 202
-    return TrainingJobOut.of(outcome.job)
+    return _cancel(session, metrics, response, job_id)
 
 
 @router.get("/jobs", response_model=TrainingJobPageOut, summary="List jobs of every kind")
@@ -146,12 +135,7 @@ def list_jobs(
     offset: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0,
 ) -> TrainingJobPageOut:
     page = service.list_jobs(session=session, status=status, kind=kind, limit=limit, offset=offset)
-    return TrainingJobPageOut(
-        items=[TrainingJobOut.of(j) for j in page.items],
-        total=page.total,
-        limit=limit,
-        offset=offset,
-    )
+    return _page(page, limit, offset)
 
 
 @router.get("/jobs/{job_id}", response_model=TrainingJobOut, summary="Get one job")
@@ -179,6 +163,23 @@ def cancel_job(
 ) -> TrainingJobOut:
     if service.get_job(session=session, job_id=job_id).kind != JobKind.OPTIMIZE.value:
         authorize(principal, "admin")
+    return _cancel(session, metrics, response, job_id)
+
+
+def _page(page: service.JobPage, limit: int, offset: int) -> TrainingJobPageOut:
+    return TrainingJobPageOut(
+        items=[TrainingJobOut.of(j) for j in page.items],
+        total=page.total,
+        limit=limit,
+        offset=offset,
+    )
+
+
+def _cancel(
+    session: SessionDep, metrics: MetricsDep, response: Response, job_id: str
+) -> TrainingJobOut:
+    """Cancel ``job_id`` and commit: 200 when it was queued (cancelled now), 202 when it runs
+    (asked to stop at its next batch or iteration)."""
     outcome = service.cancel_job(session=session, job_id=job_id)
     commit(session)
     if outcome.immediate:
