@@ -39,7 +39,7 @@ from app.core.settings import Settings
 from app.keys.service import create_key
 from app.main import create_app
 from app.predictions.models import PredictionRun, PredictionWindow
-from app.predictions.service import encode_arrays
+from app.predictions.storage import encode_arrays
 from app.registry import service as registry
 from app.registry.models import ModelVersion
 from hpinn.checkpoint import default_checkpoint_path

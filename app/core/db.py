@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import sqlite3
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
@@ -98,8 +99,16 @@ def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
         cursor.execute("PRAGMA busy_timeout=30000")
         cursor.execute("PRAGMA journal_mode=WAL")
         cursor.execute("PRAGMA synchronous=NORMAL")
+        try:  # the latency histogram's bucket (app.predictions.rollup) needs log2
+            cursor.execute("SELECT log2(2.0)")
+        except sqlite3.OperationalError:  # a build without the math functions
+            dbapi_connection.create_function("log2", 1, _log2, deterministic=True)
     finally:
         cursor.close()
+
+
+def _log2(x: float | None) -> float | None:
+    return None if x is None or x <= 0 else math.log2(x)
 
 
 def private_dir(path: Path) -> None:

@@ -32,6 +32,7 @@ from app.core.auth import Principal, authorize
 from app.core.db import commit
 from app.core.deps import SessionDep, StateDep
 from app.core.errors import InvalidInput, ServiceError
+from app.dashboard import run_page as runs_data
 from app.dashboard import service
 from app.dashboard.sessions import BrowserSession, SessionSigner, load_secret
 from app.datasets import service as datasets
@@ -39,7 +40,8 @@ from app.jobs import service as jobs
 from app.jobs.models import JobStatus
 from app.jobs.schemas import HyperParameters, TrainingJobCreate, validate_hyperparameters
 from app.keys.service import authenticate
-from app.predictions.service import RunFilter, summarize
+from app.predictions.filters import RunFilter
+from app.predictions.queries import summarize
 from app.registry import service as registry
 from app.registry.models import ModelAlias
 
@@ -382,7 +384,7 @@ def run_page(
     _user: UserDep,
     window: Annotated[int, Query(ge=0)] = 0,
 ) -> HTMLResponse:
-    detail = service.run_detail(
+    detail = runs_data.run_detail(
         session=session, run_id=run_id, window_offset=window, window_limit=1
     )
     return _page(
@@ -400,7 +402,7 @@ def run_page(
 
 @router.get("/dashboard/runs/{run_id}/download.json")
 def run_download_json(run_id: str, session: SessionDep, _user: UserDep) -> Response:
-    body = service.run_json(session=session, run_id=run_id)
+    body = runs_data.run_json(session=session, run_id=run_id)
     return Response(
         body,
         media_type="application/json",
@@ -410,7 +412,7 @@ def run_download_json(run_id: str, session: SessionDep, _user: UserDep) -> Respo
 
 @router.get("/dashboard/runs/{run_id}/download.csv")
 def run_download_csv(run_id: str, session: SessionDep, _user: UserDep) -> Response:
-    body = service.run_csv(session=session, run_id=run_id)
+    body = runs_data.run_csv(session=session, run_id=run_id)
     return Response(
         body,
         media_type="text/csv",

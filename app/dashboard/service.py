@@ -6,47 +6,33 @@ Python handles one row per bucket, per version or per listed run, never every st
 
 from __future__ import annotations
 
-import csv
-import io
-import json
 import math
-from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
-from datetime import UTC, datetime, timedelta
+from dataclasses import dataclass, replace
+from datetime import datetime, timedelta
 from typing import Any, Literal
 
-import numpy as np
-import torch
 from sqlalchemy import Select, func, select
 from sqlalchemy.orm import Session, aliased
 
-from app.core.errors import NotFound
 from app.keys.models import ApiKey
+from app.predictions.aggregates import Bucket, aggregate, parse_bucket, time_bucket
+from app.predictions.filters import RunFilter, filtered
 from app.predictions.models import PredictionRun, PredictionWindow
-from app.predictions.service import (
-    RunFilter,
-    _filtered,
-    decode_arrays,
-    optional_float,
-    run_totals,
-    run_windows,
-)
+from app.predictions.queries import optional_float
 from app.registry.models import AliasEvent, ModelVersion, RegisteredModel
-from hpinn.physics.kinematics import tip_position
 
 __all__ = [
     "HEALTH_MULTIPLE",
     "RANGES",
     "AuditEntry",
+    "Bucket",
     "HealthRow",
     "RunPage",
     "RunRow",
     "SeriesPoint",
     "audit_log",
     "model_health",
-    "run_csv",
-    "run_detail",
-    "run_json",
+    "previous_version",
     "runs_page",
     "time_range",
     "time_series",
@@ -61,7 +47,6 @@ RANGES: dict[str, timedelta] = {
     "day": timedelta(days=1),
     "week": timedelta(days=7),
 }
-Bucket = Literal["hour", "day"]
 SortKey = Literal["created_at", "latency_ms", "n_windows", "n_steps"]
 SORT_KEYS: tuple[SortKey, ...] = ("created_at", "latency_ms", "n_windows", "n_steps")
 
@@ -81,31 +66,6 @@ def time_range(
     return None, None, "day"
 
 
-def _bucket_expr(bucket: Bucket, dialect: str) -> Any:
-    column = PredictionRun.created_at
-    if dialect == "postgresql":
-        return func.date_trunc(bucket, func.timezone("UTC", column))
-    # SQLite keeps UTC text 'YYYY-MM-DD HH:MM:SS[.ffffff]': the prefix is the bucket
-    return func.substr(column, 1, 13 if bucket == "hour" else 10)
-
-
-def _run_key(dialect: str) -> Any:
-    """``prediction_runs.id`` for the join to the windows. On SQLite as ``id || ''``: the
-    planner then walks the runs in a covering index (time range first) and looks their windows
-    up by ``run_id``, instead of scanning every window and looking each run up by id."""
-    return PredictionRun.id.concat("") if dialect == "sqlite" else PredictionRun.id
-
-
-def _parse_bucket(value: Any) -> datetime:
-    if isinstance(value, datetime):
-        return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
-    text = str(value)
-    stamp = datetime.strptime(text, "%Y-%m-%d %H") if len(text) == 13 else None
-    if stamp is None:
-        stamp = datetime.strptime(text[:10], "%Y-%m-%d")
-    return stamp.replace(tzinfo=UTC)
-
-
 @dataclass(frozen=True)
 class SeriesPoint:
     """One time bucket of one model version."""
@@ -115,6 +75,8 @@ class SeriesPoint:
     runs: int
     windows: int
     latency_mean_ms: float | None
+    latency_p50_ms: float | None
+    latency_p99_ms: float | None
     exceeded_windows: int
     hoist_rmse: float | None
     crowd_rmse: float | None
@@ -123,46 +85,29 @@ class SeriesPoint:
 
 
 def time_series(*, session: Session, filters: RunFilter, bucket: Bucket) -> list[SeriesPoint]:
-    """Per bucket and model version: runs, windows, mean latency (from ``prediction_runs``) and
-    windows over a drive limit and mean residual RMSE/R² (from ``prediction_windows``), each
-    one ``GROUP BY`` query."""
-    dialect = session.get_bind().dialect.name
-    b = _bucket_expr(bucket, dialect).label("bucket")
-    runs_stmt = _filtered(
-        select(b, PredictionRun.model_name, PredictionRun.model_version, *run_totals()),
-        filters,
-    ).group_by(b, PredictionRun.model_name, PredictionRun.model_version)
-    win_stmt = _filtered(
-        select(
-            b,
-            PredictionRun.model_name,
-            PredictionRun.model_version,
-            func.count().filter(PredictionWindow.limit_exceeded.is_(True)),
-            func.avg(PredictionWindow.hoist_rmse),
-            func.avg(PredictionWindow.crowd_rmse),
-            func.avg(PredictionWindow.hoist_r2),
-            func.avg(PredictionWindow.crowd_r2),
-        ).join(PredictionWindow, PredictionWindow.run_id == _run_key(dialect)),
-        filters,
-    ).group_by(b, PredictionRun.model_name, PredictionRun.model_version)
-    windows = {(str(r[0]), r[1], r[2]): r[3:] for r in session.execute(win_stmt).all()}
-    out: list[SeriesPoint] = []
-    for row in session.execute(runs_stmt).all():
-        w = windows.get((str(row[0]), row[1], row[2]), (0, None, None, None, None))
-        out.append(
-            SeriesPoint(
-                bucket=_parse_bucket(row[0]),
-                model=f"{row[1]}:{row[2]}",
-                runs=int(row[3]),
-                windows=int(row[4] or 0),
-                latency_mean_ms=optional_float(row[5]),
-                exceeded_windows=int(w[0] or 0),
-                hoist_rmse=optional_float(w[1]),
-                crowd_rmse=optional_float(w[2]),
-                hoist_r2=optional_float(w[3]),
-                crowd_r2=optional_float(w[4]),
-            )
+    """Per bucket and model version: runs, windows, latency mean, p50 and p99, windows over a
+    drive limit and mean residual RMSE/R² — :func:`app.predictions.aggregates.aggregate`, the
+    computation of the summary (rollup for full hours, raw rows at the edges, percentiles from
+    the latency histogram)."""
+    groups = aggregate(session=session, filters=filters, by_version=True, bucket=bucket)
+    out = [
+        SeriesPoint(
+            bucket=key[0],
+            model=f"{key[1]}:{key[2]}",
+            runs=g.totals.runs,
+            windows=g.totals.windows,
+            latency_mean_ms=g.totals.mean("latency_ms"),
+            latency_p50_ms=g.latency.p50,
+            latency_p99_ms=g.latency.p99,
+            exceeded_windows=g.totals.limit_exceeded_windows,
+            hoist_rmse=g.totals.mean("hoist_rmse"),
+            crowd_rmse=g.totals.mean("crowd_rmse"),
+            hoist_r2=g.totals.mean("hoist_r2"),
+            crowd_r2=g.totals.mean("crowd_r2"),
         )
+        for key, g in groups.items()
+        if key[0] is not None
+    ]
     out.sort(key=lambda p: (p.bucket, p.model))
     return out
 
@@ -196,7 +141,7 @@ def _runs_query(stmt: Select[Any], filters: RunFilter, over_limit: bool) -> Sele
     """``stmt`` with the listing's filters. The tag filters are ``id IN (SELECT run_id FROM
     prediction_windows WHERE shovel_id = ?)``: the tag's index finds the few matching windows,
     where a correlated ``EXISTS`` would test every run."""
-    stmt = _filtered(stmt, replace(filters, shovel_id=None, cycle_id=None))
+    stmt = filtered(stmt, replace(filters, shovel_id=None, cycle_id=None))
     tagged = aliased(PredictionWindow)
     for column, value in (
         (tagged.shovel_id, filters.shovel_id),
@@ -264,178 +209,6 @@ def runs_page(
     return RunPage(rows=rows, total=total, page=page, pages=pages)
 
 
-_PLOTTED = (
-    "hoist_force",
-    "crowd_force",
-    "tangential_resistance",
-    "normal_resistance",
-    "loaded_mass",
-    "kinetic_energy",
-    "potential_energy",
-)
-_LIMIT_CHANNELS = {"hoist_force": "hoist_force", "crowd_force": "crowd_force"}
-
-
-def _round(values: np.ndarray[Any, Any]) -> list[float | None]:
-    return [None if not math.isfinite(v) else float(f"{v:.6g}") for v in values.tolist()]
-
-
-def _window_plot(row: PredictionWindow, dipper_length: float | None) -> dict[str, Any]:
-    """The arrays one window's plots need (rounded to 6 significant digits)."""
-    arrays = decode_arrays(row.arrays)
-    n = row.n_steps
-    t = np.arange(n, dtype=np.float64) * row.dt
-    out: dict[str, Any] = {
-        "position": row.position,
-        "shovel_id": row.shovel_id,
-        "cycle_id": row.cycle_id,
-        "steps": n,
-        "dt": row.dt,
-        "t": _round(t),
-        "series": {},
-        "measured": {},
-        "residual": {},
-        "limits": {},
-        "exceeded": {},
-        "tip": None,
-        "pile": None,
-        "metrics": {
-            "hoist_rmse": row.hoist_rmse,
-            "hoist_r2": row.hoist_r2,
-            "crowd_rmse": row.crowd_rmse,
-            "crowd_r2": row.crowd_r2,
-        },
-    }
-    for name in _PLOTTED:
-        value = arrays.get(f"out_{name}")
-        if value is not None:
-            out["series"][name] = _round(value)
-    for name in ("hoist_force", "crowd_force"):
-        measured = arrays.get(f"measured_{name}")
-        predicted = arrays.get(f"out_{name}")
-        if measured is not None and predicted is not None:
-            out["measured"][name] = _round(measured)
-            out["residual"][name] = _round(predicted - measured)
-    checks = (row.limits or {}).get("checks", {})
-    for name, channel in _LIMIT_CHANNELS.items():
-        check = checks.get(name)
-        predicted = arrays.get(f"out_{channel}")
-        if check is None or predicted is None:
-            continue
-        limit = float(check["limit"])
-        out["limits"][name] = limit
-        out["exceeded"][name] = np.flatnonzero(np.abs(predicted) > limit).tolist()
-    if dipper_length is not None and "psi" in arrays and "r" in arrays:
-        tip = tip_position(
-            torch.from_numpy(arrays["psi"]), torch.from_numpy(arrays["r"]), dipper_length
-        ).numpy()
-        out["tip"] = {"x": _round(tip[:, 0]), "y": _round(tip[:, 1])}
-        depth = arrays.get("depth")
-        if depth is not None:
-            inside = np.flatnonzero(depth > 0)
-            if inside.size:
-                # depth is measured vertically below the pile surface at the tip's x
-                order = inside[np.argsort(tip[inside, 0], kind="stable")]
-                out["pile"] = {
-                    "x": _round(tip[order, 0]),
-                    "y": _round(tip[order, 1] + depth[order]),
-                }
-    return out
-
-
-@dataclass(frozen=True)
-class RunDetail:
-    """A run, its serving version and a page of its windows' plot data."""
-
-    run: PredictionRun
-    version: ModelVersion | None
-    windows: list[dict[str, Any]]
-    window_offset: int
-    window_limit: int
-    drive_limits: dict[str, Any] = field(default_factory=dict)
-
-
-def run_detail(
-    *, session: Session, run_id: str, window_offset: int = 0, window_limit: int = 8
-) -> RunDetail:
-    """A run with the plot data of windows ``window_offset`` .. ``+window_limit``; the tip
-    path uses the dipper length of the shovel in the serving version's manifest."""
-    run, rows = run_windows(
-        session=session, run_id=run_id, window_offset=window_offset, window_limit=window_limit
-    )
-    version = session.get(ModelVersion, run.model_version_id)
-    shovel = (version.manifest.get("shovel") or {}) if version is not None else {}
-    dipper = shovel.get("dipper_length")
-    windows = [_window_plot(r, float(dipper) if dipper is not None else None) for r in rows]
-    return RunDetail(
-        run=run,
-        version=version,
-        windows=windows,
-        window_offset=window_offset,
-        window_limit=window_limit,
-    )
-
-
-def _all_windows(session: Session, run_id: str) -> tuple[PredictionRun, Sequence[PredictionWindow]]:
-    run = session.get(PredictionRun, run_id)
-    if run is None:
-        raise NotFound(f"no prediction with id {run_id!r}")
-    rows = session.scalars(
-        select(PredictionWindow)
-        .where(PredictionWindow.run_id == run_id)
-        .order_by(PredictionWindow.position)
-    ).all()
-    return run, rows
-
-
-def run_json(*, session: Session, run_id: str) -> str:
-    """The whole run (every window, inputs, outputs and measurements) as JSON text."""
-    run, rows = _all_windows(session, run_id)
-    body = {
-        "id": run.id,
-        "created_at": run.created_at.isoformat(),
-        "endpoint": run.endpoint,
-        "model": {
-            "name": run.model_name,
-            "version": run.model_version,
-            "sha256": run.model_sha256,
-            "kind": run.model_kind,
-        },
-        "latency_ms": run.latency_ms,
-        "n_windows": run.n_windows,
-        "n_steps": run.n_steps,
-        "limit_exceeded": run.limit_exceeded,
-        "windows": [
-            {
-                "index": w.position,
-                "shovel_id": w.shovel_id,
-                "cycle_id": w.cycle_id,
-                "start_index": w.start_index,
-                "dt": w.dt,
-                "drive_limits": w.limits,
-                "arrays": {k: v.tolist() for k, v in decode_arrays(w.arrays).items()},
-            }
-            for w in rows
-        ],
-    }
-    return json.dumps(body)
-
-
-def run_csv(*, session: Session, run_id: str) -> str:
-    """The run as CSV: one line per sample (window, step, t and every stored array)."""
-    _run, rows = _all_windows(session, run_id)
-    decoded = [(w, decode_arrays(w.arrays)) for w in rows]
-    names = sorted({k for _, arrays in decoded for k in arrays})
-    buffer = io.StringIO()
-    writer = csv.writer(buffer)
-    writer.writerow(["window", "shovel_id", "cycle_id", "step", "t", *names])
-    for w, arrays in decoded:
-        for i in range(w.n_steps):
-            values = [repr(float(arrays[k][i])) if k in arrays else "" for k in names]
-            writer.writerow([w.position, w.shovel_id or "", w.cycle_id or "", i, i * w.dt, *values])
-    return buffer.getvalue()
-
-
 @dataclass(frozen=True)
 class AuditEntry:
     """One alias move: who, when, which alias, from which version to which."""
@@ -495,6 +268,12 @@ def previous_version(*, session: Session, model_id: int, alias: str) -> str | No
     return None if earlier is None else earlier.version
 
 
+def _day(value: Any) -> str:
+    stamp = parse_bucket(value)
+    assert stamp is not None
+    return stamp.date().isoformat()
+
+
 @dataclass(frozen=True)
 class HealthRow:
     """One model version's daily residuals beside its validation residuals."""
@@ -524,7 +303,7 @@ def model_health(
     with measured forces (one ``GROUP BY`` query); flagged when the most recent day's mean
     exceeds ``multiple`` x the version's validation RMSE from its manifest."""
     dialect = session.get_bind().dialect.name
-    day = _bucket_expr("day", dialect).label("day")
+    day = time_bucket(PredictionRun.created_at, "day", dialect).label("day")
     stmt = (
         select(
             PredictionRun.model_version_id,
@@ -568,7 +347,7 @@ def model_health(
         out.append(
             HealthRow(
                 model=f"{version.model.name}:{version.version}",
-                days=[_parse_bucket(r[1]).date().isoformat() for r in rows],
+                days=[_day(r[1]) for r in rows],
                 hoist_rmse=hoist,
                 crowd_rmse=crowd,
                 windows=[int(r[4]) for r in rows],

@@ -19,7 +19,7 @@ from sqlalchemy.orm import Mapped, mapped_column, relationship
 
 from app.core.db import Base, UTCDateTime, utcnow
 
-__all__ = ["PredictionRun", "PredictionWindow"]
+__all__ = ["PredictionHourly", "PredictionLatencyHourly", "PredictionRun", "PredictionWindow"]
 
 
 class PredictionRun(Base):
@@ -114,3 +114,44 @@ class PredictionWindow(Base):
     limit_exceeded: Mapped[bool | None] = mapped_column(Boolean)
 
     run: Mapped[PredictionRun] = relationship(back_populates="windows")
+
+
+class PredictionHourly(Base):
+    """The hourly rollup of stored runs (migration ``0007_hourly_rollup``): per UTC hour and
+    model version, the sums from which the overview and ``GET /v1/predictions/summary`` read
+    full hours without touching the runs (``app.predictions.rollup``). Written in the
+    transaction of each stored run; ``*_windows`` count the windows whose metric is not null."""
+
+    __tablename__ = "prediction_hourly"
+
+    hour: Mapped[datetime] = mapped_column(UTCDateTime(), primary_key=True)
+    model_name: Mapped[str] = mapped_column(String(100), primary_key=True)
+    model_version: Mapped[str] = mapped_column(String(100), primary_key=True)
+    runs: Mapped[int] = mapped_column(Integer)
+    windows: Mapped[int] = mapped_column(Integer)
+    latency_ms_sum: Mapped[float] = mapped_column(Float)
+    limit_exceeded_windows: Mapped[int] = mapped_column(Integer)
+    hoist_windows: Mapped[int] = mapped_column(Integer)
+    hoist_rmse_sum: Mapped[float] = mapped_column(Float)
+    hoist_mae_sum: Mapped[float] = mapped_column(Float)
+    hoist_r2_windows: Mapped[int] = mapped_column(Integer)
+    hoist_r2_sum: Mapped[float] = mapped_column(Float)
+    crowd_windows: Mapped[int] = mapped_column(Integer)
+    crowd_rmse_sum: Mapped[float] = mapped_column(Float)
+    crowd_mae_sum: Mapped[float] = mapped_column(Float)
+    crowd_r2_windows: Mapped[int] = mapped_column(Integer)
+    crowd_r2_sum: Mapped[float] = mapped_column(Float)
+
+
+class PredictionLatencyHourly(Base):
+    """The latency histogram of the hourly rollup: runs per UTC hour, model version and
+    log-spaced latency bucket (``app.predictions.rollup.latency_bucket``); only buckets that
+    hold a run have a row."""
+
+    __tablename__ = "prediction_latency_hourly"
+
+    hour: Mapped[datetime] = mapped_column(UTCDateTime(), primary_key=True)
+    model_name: Mapped[str] = mapped_column(String(100), primary_key=True)
+    model_version: Mapped[str] = mapped_column(String(100), primary_key=True)
+    bucket: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
+    runs: Mapped[int] = mapped_column(Integer)

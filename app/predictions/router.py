@@ -15,7 +15,7 @@ from pydantic import BeforeValidator
 from app.core.db import commit
 from app.core.deps import MetricsDep, PredictKeyDep, SessionDep, StateDep
 from app.core.metrics import observe_warnings
-from app.predictions import service
+from app.predictions import queries, service
 from app.predictions.schemas import (
     INT32_MAX,
     TEXT_PATTERN,
@@ -164,8 +164,8 @@ def _filters(
     model_version: str | None,
     shovel_id: str | None,
     cycle_id: str | None,
-) -> service.RunFilter:
-    return service.RunFilter(
+) -> queries.RunFilter:
+    return queries.RunFilter(
         created_after=created_after,
         created_before=created_before,
         model_name=model_name,
@@ -188,7 +188,7 @@ def list_predictions(
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
     cursor: Annotated[str | None, Query(min_length=1, max_length=500)] = None,
 ) -> PredictionList:
-    runs, next_cursor = service.list_runs(
+    runs, next_cursor = queries.list_runs(
         session=session,
         filters=_filters(
             created_after, created_before, model_name, model_version, shovel_id, cycle_id
@@ -227,7 +227,7 @@ def prediction_summary(
     shovel_id: TextQuery = None,
     cycle_id: TextQuery = None,
 ) -> PredictionSummary:
-    return service.summarize(
+    return queries.summarize(
         session=session,
         filters=_filters(
             created_after, created_before, model_name, model_version, shovel_id, cycle_id
@@ -244,7 +244,7 @@ def get_prediction(
     window_limit: Annotated[int, Query(ge=1, le=1024)] = 100,
     include_arrays: bool = True,
 ) -> StoredRun:
-    run, windows = service.get_run(
+    run, windows = queries.get_run(
         session=session,
         run_id=prediction_id,
         window_offset=window_offset,

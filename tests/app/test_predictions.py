@@ -524,7 +524,7 @@ def test_summary_counts_latency_and_residuals_by_version(
 def test_stored_window_blob_is_exactly_safetensors(seed: int) -> None:
     from safetensors.numpy import save
 
-    from app.predictions.service import decode_arrays, encode_arrays
+    from app.predictions.storage import decode_arrays, encode_arrays
 
     rng = np.random.default_rng(seed)
     names = ["psi", "r", "depth", "out_hoist_force", "measured_crowd_force", "r_ddot"]

@@ -60,7 +60,9 @@
       });
     }
     plot("plot-runs", traces("runs"), layout("Runs", "", "runs", { xaxis: xaxis }));
-    plot("plot-latency", traces("latency_mean_ms"), layout("Mean latency", "", "ms", { xaxis: xaxis }));
+    plot("plot-latency", traces("latency_p50_ms", " p50").concat(
+      traces("latency_p99_ms", " p99").map(function (t) { t.line = { dash: "dot" }; return t; })),
+      layout("Latency p50 / p99", "", "ms", { xaxis: xaxis }));
     plot("plot-exceeded", traces("exceeded_windows"),
       layout("Windows over a drive limit", "", "windows", { xaxis: xaxis }));
     plot("plot-rmse", traces("hoist_rmse", " hoist").concat(traces("crowd_rmse", " crowd")),

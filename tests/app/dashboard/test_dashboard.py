@@ -20,8 +20,9 @@ from app.dashboard.router import PLOTLY_JS
 from app.dashboard.service import HEALTH_MULTIPLE
 from app.dashboard.sessions import COOKIE
 from app.keys.service import create_key, revoke_key
-from app.predictions.models import PredictionRun
-from app.predictions.service import RunFilter, summarize
+from app.predictions import rollup
+from app.predictions.models import PredictionHourly, PredictionLatencyHourly, PredictionRun
+from app.predictions.queries import RunFilter, summarize
 from app.registry.models import ModelVersion
 from tests.app.conftest import MakeClient
 from tests.app.test_predictions import window
@@ -331,8 +332,9 @@ def test_admin_promotes_and_rolls_back_with_confirmation_and_audit(
 
 
 def test_summary_latency_percentiles_match_numpy(settings: Settings, client: TestClient) -> None:
-    """The SQL percentiles (percentile_cont on PostgreSQL, ranked rows on SQLite) equal
-    numpy's linear interpolation, per version and overall."""
+    """The summary's percentiles (read from the latency histogram in SQL) lie within the
+    documented relative error of numpy's linear interpolation, per version and overall; the
+    mean is exact."""
     rng = np.random.default_rng(7)
     engine = make_engine(settings.database_url)
     try:
@@ -361,10 +363,13 @@ def test_summary_latency_percentiles_match_numpy(settings: Settings, client: Tes
                 for i, v in enumerate(values)
             ]
             session.execute(insert(PredictionRun), rows)
+            rollup.record(session, rows, [])  # a bulk loader adds its rows to the rollup
         with factory() as session:
             got = summarize(session=session, filters=RunFilter(model_name="pct-model"))
         with session_scope(factory) as session:
             session.query(PredictionRun).filter(PredictionRun.model_name == "pct-model").delete()
+            for table in (PredictionHourly, PredictionLatencyHourly):
+                session.query(table).filter(table.model_name == "pct-model").delete()
     finally:
         engine.dispose()
     assert got.runs == 138 and got.windows == 276
@@ -374,7 +379,8 @@ def test_summary_latency_percentiles_match_numpy(settings: Settings, client: Tes
         *[(v.latency_ms, latencies[v.model_version]) for v in got.by_model_version],
     ]:
         expected = np.percentile(values, [50, 90, 99])
-        assert [stats.p50, stats.p90, stats.p99] == pytest.approx(expected, rel=1e-12)
+        got_p = np.array([stats.p50, stats.p90, stats.p99])
+        assert np.all(np.abs(got_p - expected) <= rollup.RELATIVE_ERROR * expected)
         assert stats.mean == pytest.approx(values.mean(), rel=1e-12)
 
 

@@ -1,0 +1,82 @@
+"""Drive-limit checks of predicted windows against the serving version's shovel: hoist and
+crowd force, crowd speed and acceleration, and the hoist rope's pay-out speed."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from app.predictions.schemas import DriveLimitCheck, DriveLimits
+from app.predictions.validation import PreparedWindow
+from app.registry.models import ModelVersion
+from hpinn.inference import WindowPrediction
+from hpinn.physics.config import ConfigError, ShovelConfig
+from hpinn.physics.kinematics import handle_direction, handle_normal, rope_direction
+
+__all__ = ["drive_limits", "hoist_speeds", "serving_shovel"]
+
+FloatArray = npt.NDArray[np.float64]
+
+
+def _check(values: FloatArray, limit: float | None) -> DriveLimitCheck | None:
+    if limit is None:
+        return None
+    magnitude = np.abs(values)
+    over = np.flatnonzero(magnitude > limit)
+    return DriveLimitCheck(
+        limit=float(limit),
+        peak=float(magnitude.max()),
+        exceeded=bool(over.size),
+        first_index=int(over[0]) if over.size else None,
+    )
+
+
+def hoist_speeds(prepared: Sequence[PreparedWindow], shovel: ShovelConfig) -> list[FloatArray]:
+    """Rope pay-out rate d|S − P_b|/dt = −e·(ṙ u + r ψ̇ n) (m/s), P_b = r u (conventions §2), of
+    every window, computed in one call on the concatenated samples."""
+
+    def flat(name: str) -> torch.Tensor:
+        return torch.from_numpy(np.concatenate([p.arrays[name] for p in prepared]))
+
+    psi, r = flat("psi"), flat("r")
+    e = rope_direction(psi, r, shovel.sheave_x, shovel.sheave_y)
+    velocity = flat("r_dot")[:, None] * handle_direction(psi) + (r * flat("psi_dot"))[
+        :, None
+    ] * handle_normal(psi)
+    speed = (-(e * velocity).sum(-1)).numpy()
+    bounds = np.cumsum([p.arrays["psi"].shape[0] for p in prepared])[:-1]
+    return np.split(speed, bounds)
+
+
+def drive_limits(
+    pred: WindowPrediction,
+    arrays: dict[str, FloatArray],
+    shovel: ShovelConfig | None,
+    hoist_speed: FloatArray | None,
+) -> DriveLimits | None:
+    """The drive-limit checks of one window (``None`` without a shovel or any limit)."""
+    if shovel is None:
+        return None
+    candidates: dict[str, DriveLimitCheck | None] = {
+        "hoist_force": _check(pred.hoist_force, shovel.hoist_force_max),
+        "crowd_force": _check(pred.crowd_force, shovel.crowd_force_max),
+        "crowd_speed": _check(arrays["r_dot"], shovel.crowd_speed_max),
+        "crowd_accel": _check(arrays["r_ddot"], shovel.crowd_accel_max),
+    }
+    if shovel.hoist_speed_max is not None and hoist_speed is not None:
+        candidates["hoist_speed"] = _check(hoist_speed, shovel.hoist_speed_max)
+    checks = {k: v for k, v in candidates.items() if v is not None}
+    if not checks:
+        return None
+    return DriveLimits(exceeded=any(c.exceeded for c in checks.values()), checks=checks)
+
+
+def serving_shovel(version: ModelVersion) -> ShovelConfig | None:
+    """The shovel of a version's manifest, ``None`` when it has none or it is invalid."""
+    try:
+        return ShovelConfig.from_dict(version.manifest["shovel"], source="manifest.shovel")
+    except (ConfigError, KeyError):
+        return None
