@@ -2,12 +2,14 @@
 
 Seeds ``--runs`` stored runs (default 100,000; one window each, spread over the last
 ``--days`` days, four model versions, residuals on a third of the windows, drive-limit flags on
-some) straight into a fresh database with bulk inserts, then stores one real ``--steps``-sample
-prediction (default 4096) through ``POST /v1/predictions`` with the shipped checkpoint. It then
-times, in this process through Starlette's TestClient (the full request: session check, SQL,
-template rendering; no network), the median and the worst of ``--repeat`` requests of:
+some) straight into a fresh database with bulk inserts (adding them to the hourly rollup with
+``app.predictions.rollup.record``, as the service's write path does), then stores one real
+``--steps``-sample prediction (default 4096) through ``POST /v1/predictions`` with the shipped
+checkpoint. It then times, in this process through Starlette's TestClient (the full request:
+session check, SQL, template rendering; no network), the median and the worst of ``--repeat``
+requests of:
 
-* the overview (``/``) for the last day, the last week and all time;
+* the overview (``/``) for the last hour, the last day, the last week and all time;
 * ``GET /v1/predictions/summary`` over all runs (the SQL aggregation alone);
 * the runs list, first page (50 rows) newest first, sorted by latency, and filtered by shovel;
 * the run page of the ``--steps``-sample window.
@@ -20,6 +22,7 @@ Target: each page <= 1 s server time. Figures: docs/results.md.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import tempfile
@@ -39,7 +42,14 @@ from app.core.settings import Settings
 from app.keys.service import create_key
 from app.main import create_app
 from app.predictions.models import PredictionRun, PredictionWindow
-from app.predictions.storage import encode_arrays
+
+try:
+    from app.predictions import rollup
+    from app.predictions.storage import encode_arrays
+except ImportError:  # the code before the rollup (for before/after runs of this script)
+    from app.predictions.service import encode_arrays  # type: ignore[attr-defined,no-redef]
+
+    rollup = None  # type: ignore[assignment]
 from app.registry import service as registry
 from app.registry.models import ModelVersion
 from hpinn.checkpoint import default_checkpoint_path
@@ -128,6 +138,8 @@ def _seed(settings: Settings, n_runs: int, days: float, seed: int) -> None:
         with session_scope(factory) as session:
             session.execute(insert(PredictionRun), runs)
             session.execute(insert(PredictionWindow), windows)
+            if rollup is not None:  # the hourly rollup, as the service maintains it
+                rollup.record(session, runs, windows)
     engine.dispose()
 
 
@@ -186,6 +198,7 @@ def main() -> None:
             signed = client.post("/signin", data={"api_key": key, "csrf_token": token})
             assert signed.status_code == 303, signed.text
             cases: list[tuple[str, str, Any]] = [
+                ("overview, last hour", "/?range=hour", None),
                 ("overview, last day", "/?range=day", None),
                 ("overview, last week", "/?range=week", None),
                 ("overview, all time", "/?range=all", None),
@@ -199,7 +212,8 @@ def main() -> None:
             print(
                 f"dashboard server time: {args.runs:,} runs over {args.days:g} days on {backend}; "
                 f"seeded in {seeded:.1f} s; {platform.processor() or platform.machine()}, "
-                f"median (worst) of {args.repeat} requests"
+                f"median (worst) of {args.repeat} requests; load average "
+                + " ".join(f"{x:.1f}" for x in os.getloadavg())
             )
             print(f"{'page':42s} {'median s':>9s} {'worst s':>9s}  status  <= 1 s")
             for label, path, extra in cases:

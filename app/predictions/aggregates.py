@@ -28,6 +28,7 @@ from app.predictions import rollup
 from app.predictions.filters import RunFilter, filtered
 from app.predictions.models import (
     PredictionHourly,
+    PredictionLatencyDaily,
     PredictionLatencyHourly,
     PredictionRun,
     PredictionWindow,
@@ -161,12 +162,15 @@ class _Grouping:
         return len(self.columns)
 
 
-def _rollup_where(stmt: Select[Any], table: Any, hours: tuple[Any, Any], f: RunFilter) -> Any:
-    first, end = hours
+def _rollup_where(
+    stmt: Select[Any], table: Any, span: tuple[Any, Any], f: RunFilter, *, column: Any = None
+) -> Any:
+    time = table.hour if column is None else column
+    first, end = span
     if first is not None:
-        stmt = stmt.where(table.hour >= first)
+        stmt = stmt.where(time >= first)
     if end is not None:
-        stmt = stmt.where(table.hour < end)
+        stmt = stmt.where(time < end)
     if f.model_name is not None:
         stmt = stmt.where(table.model_name == f.model_name)
     if f.model_version is not None:
@@ -275,11 +279,17 @@ def _histogram(
     t = PredictionLatencyHourly
     g = _grouping(t, t.hour, bucket, by_version, d)
     if split.hours is not None:
-        parts.append(
-            _rollup_where(
-                select(*g.columns, t.bucket.label("bucket"), t.runs.label("n")), t, split.hours, f
-            )
-        )
+        hourly = [split.hours]
+        if bucket != "hour":  # full days from the daily histogram
+            days, hourly = rollup.days_within(split.hours)
+            if days is not None:
+                daily = PredictionLatencyDaily
+                gd = _grouping(daily, daily.day, bucket, by_version, d)
+                cols = (*gd.columns, daily.bucket.label("bucket"), daily.runs.label("n"))
+                parts.append(_rollup_where(select(*cols), daily, days, f, column=daily.day))
+        for span in hourly:
+            cols = (*g.columns, t.bucket.label("bucket"), t.runs.label("n"))
+            parts.append(_rollup_where(select(*cols), t, span, f))
     raw_g = _grouping(PredictionRun, PredictionRun.created_at, bucket, by_version, d)
     b = rollup.latency_bucket_sql(PredictionRun.latency_ms, d)
     for raw in split.raw:

@@ -19,7 +19,13 @@ from sqlalchemy.orm import Mapped, mapped_column, relationship
 
 from app.core.db import Base, UTCDateTime, utcnow
 
-__all__ = ["PredictionHourly", "PredictionLatencyHourly", "PredictionRun", "PredictionWindow"]
+__all__ = [
+    "PredictionHourly",
+    "PredictionLatencyDaily",
+    "PredictionLatencyHourly",
+    "PredictionRun",
+    "PredictionWindow",
+]
 
 
 class PredictionRun(Base):
@@ -151,6 +157,19 @@ class PredictionLatencyHourly(Base):
     __tablename__ = "prediction_latency_hourly"
 
     hour: Mapped[datetime] = mapped_column(UTCDateTime(), primary_key=True)
+    model_name: Mapped[str] = mapped_column(String(100), primary_key=True)
+    model_version: Mapped[str] = mapped_column(String(100), primary_key=True)
+    bucket: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
+    runs: Mapped[int] = mapped_column(Integer)
+
+
+class PredictionLatencyDaily(Base):
+    """The same latency histogram per UTC day (``day`` is midnight UTC): ranges of days read
+    24 times fewer rows than from the hourly histogram."""
+
+    __tablename__ = "prediction_latency_daily"
+
+    day: Mapped[datetime] = mapped_column(UTCDateTime(), primary_key=True)
     model_name: Mapped[str] = mapped_column(String(100), primary_key=True)
     model_version: Mapped[str] = mapped_column(String(100), primary_key=True)
     bucket: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)

@@ -40,13 +40,19 @@ from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
 from app.predictions.filters import RunFilter
-from app.predictions.models import PredictionHourly, PredictionLatencyHourly
+from app.predictions.models import (
+    PredictionHourly,
+    PredictionLatencyDaily,
+    PredictionLatencyHourly,
+)
 
 __all__ = [
     "BUCKETS_PER_OCTAVE",
     "RELATIVE_ERROR",
     "RangeSplit",
     "bucket_value",
+    "day_of",
+    "days_within",
     "hour_of",
     "latency_bucket",
     "latency_bucket_sql",
@@ -92,6 +98,33 @@ def latency_bucket_sql(column: Any, dialect: str) -> ColumnElement[int]:
 def hour_of(stamp: datetime) -> datetime:
     """The UTC hour that holds ``stamp`` (aware)."""
     return stamp.replace(minute=0, second=0, microsecond=0)
+
+
+def day_of(stamp: datetime) -> datetime:
+    """The UTC day (midnight) that holds ``stamp`` (aware)."""
+    return stamp.replace(hour=0, minute=0, second=0, microsecond=0)
+
+
+def days_within(
+    hours: tuple[datetime | None, datetime | None],
+) -> tuple[
+    tuple[datetime | None, datetime | None] | None, list[tuple[datetime | None, datetime | None]]
+]:
+    """Split a span of full hours ``[first, end)`` into the full days inside it (``None``
+    when there are none) and the spans of hours before and after them."""
+    first, end = hours
+    d1 = None
+    if first is not None:
+        d1 = day_of(first) if first == day_of(first) else day_of(first) + timedelta(days=1)
+    d2 = None if end is None else day_of(end)
+    if d1 is not None and d2 is not None and d1 >= d2:
+        return None, [hours]
+    spans: list[tuple[datetime | None, datetime | None]] = []
+    if first is not None and d1 is not None and first < d1:
+        spans.append((first, d1))
+    if end is not None and d2 is not None and d2 < end:
+        spans.append((d2, end))
+    return (d1, d2), spans
 
 
 _SUMS = (
@@ -145,6 +178,7 @@ def record(
     key_of: dict[str, tuple[datetime, str, str]] = {}
     hourly: dict[tuple[datetime, str, str], dict[str, Any]] = {}
     latency: dict[tuple[datetime, str, str, int], int] = {}
+    daily: dict[tuple[datetime, str, str, int], int] = {}
     for run in runs:
         key = (hour_of(run["created_at"]), run["model_name"], run["model_version"])
         key_of[run["id"]] = key
@@ -154,6 +188,8 @@ def record(
         sums["latency_ms_sum"] += sign * float(run["latency_ms"])
         bucket = (*key, latency_bucket(float(run["latency_ms"])))
         latency[bucket] = latency.get(bucket, 0) + sign
+        day = (day_of(key[0]), *bucket[1:])
+        daily[day] = daily.get(day, 0) + sign
     for window in windows:
         sums = hourly[key_of[window["run_id"]]]
         if window.get("limit_exceeded"):
@@ -182,6 +218,15 @@ def record(
         [
             dict(zip((*keys, "bucket"), key, strict=True), runs=n)
             for key, n in sorted(latency.items())
+        ],
+    )
+    _upsert(
+        session,
+        PredictionLatencyDaily,
+        ("day", "model_name", "model_version", "bucket"),
+        [
+            dict(zip(("day", "model_name", "model_version", "bucket"), key, strict=True), runs=n)
+            for key, n in sorted(daily.items())
         ],
     )
 

@@ -1,10 +1,11 @@
-"""hourly_rollup: the hourly rollup of prediction runs and its latency histogram, backfilled
+"""hourly_rollup: the hourly rollup of prediction runs, its latency histograms, backfilled
 
 Revision ID: 0007_hourly_rollup
 Revises: 0006
 Create Date: 2026-12-16 20:10:00
 
-The tables ``app.predictions.rollup`` maintains with every stored run; the backfill fills
+The tables ``app.predictions.rollup`` maintains with every stored run (the hourly sums, the
+hourly and the daily latency histogram); the backfill fills
 them from the runs already stored, with the same bucket rule (16 log-spaced latency buckets
 per factor 2: ``k = min(floor(16 log2 max(ms, 2^-10)) + 160, 543)``) and the same sums, in
 SQL (one ``INSERT ... SELECT ... GROUP BY`` per table).
@@ -71,6 +72,16 @@ def upgrade() -> None:
         sa.Column('runs', sa.Integer(), nullable=False),
         sa.PrimaryKeyConstraint(*_KEY, 'bucket', name=op.f('pk_prediction_latency_hourly')),
     )
+    op.create_table(
+        'prediction_latency_daily',
+        sa.Column('day', sa.DateTime(timezone=True), nullable=False),
+        *_key_columns()[1:],
+        sa.Column('bucket', sa.Integer(), autoincrement=False, nullable=False),
+        sa.Column('runs', sa.Integer(), nullable=False),
+        sa.PrimaryKeyConstraint(
+            'day', 'model_name', 'model_version', 'bucket', name=op.f('pk_prediction_latency_daily')
+        ),
+    )
     _backfill()
 
 
@@ -78,6 +89,7 @@ def _backfill() -> None:
     bind = op.get_bind()
     if bind.dialect.name == 'postgresql':
         hour = "date_trunc('hour', {t}.created_at AT TIME ZONE 'UTC') AT TIME ZONE 'UTC'"
+        day = "date_trunc('day', {t}.created_at AT TIME ZONE 'UTC') AT TIME ZONE 'UTC'"
         bucket = (
             'least(CAST(floor(16 * ln(greatest(latency_ms, 0.0009765625)) / '
             '0.6931471805599453) AS INTEGER) + 160, 543)'
@@ -85,6 +97,7 @@ def _backfill() -> None:
     else:  # SQLite keeps UTC text 'YYYY-MM-DD HH:MM:SS.ffffff'
         _sqlite_log2(bind)
         hour = "substr({t}.created_at, 1, 13) || ':00:00.000000'"
+        day = "substr({t}.created_at, 1, 10) || ' 00:00:00.000000'"
         bucket = 'min(CAST(16 * log2(max(latency_ms, 0.0009765625)) + 160 AS INTEGER), 543)'
     channel_sums = ', '.join(
         f'count(w.{c}_rmse) AS {c}_windows, coalesce(sum(w.{c}_rmse), 0) AS {c}_rmse_sum, '
@@ -129,6 +142,20 @@ def _backfill() -> None:
     )
 
 
+    op.execute(
+        f"""
+        INSERT INTO prediction_latency_daily (day, model_name, model_version, bucket, runs)
+        SELECT day, model_name, model_version, bucket, count(*)
+        FROM (
+            SELECT {day.format(t='p')} AS day, p.model_name, p.model_version,
+                {bucket} AS bucket
+            FROM prediction_runs p
+        ) b GROUP BY 1, 2, 3, 4
+        """
+    )
+
+
 def downgrade() -> None:
+    op.drop_table('prediction_latency_daily')
     op.drop_table('prediction_latency_hourly')
     op.drop_table('prediction_hourly')

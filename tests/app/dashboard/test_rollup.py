@@ -24,6 +24,7 @@ from app.dashboard.service import time_series
 from app.predictions import rollup
 from app.predictions.models import (
     PredictionHourly,
+    PredictionLatencyDaily,
     PredictionLatencyHourly,
     PredictionRun,
     PredictionWindow,
@@ -41,8 +42,9 @@ ERR = rollup.RELATIVE_ERROR
 def _synthetic(
     rng: np.random.Generator, n: int, version: Any, name: str, labels: tuple[str, ...]
 ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-    """``n`` runs over 6 hours from T0 (1-3 windows each, residuals on about half of the
-    windows, a drive-limit flag on some) of ``len(labels)`` versions."""
+    """``n`` runs over 54 hours from T0 (05:00 of day 1 to 11:00 of day 3; 1-3 windows each,
+    residuals on about half of the windows, a drive-limit flag on some) of ``len(labels)``
+    versions."""
     runs, windows = [], []
     for i in range(n):
         run_id = str(uuid.uuid4())
@@ -50,7 +52,7 @@ def _synthetic(
         runs.append(
             dict(
                 id=run_id,
-                created_at=T0 + timedelta(seconds=float(rng.uniform(0, 6 * 3600))),
+                created_at=T0 + timedelta(seconds=float(rng.uniform(0, 54 * 3600))),
                 endpoint="batch",
                 model_version_id=version.id,
                 model_name=name,
@@ -113,7 +115,7 @@ def _store(session: Session, runs: list[dict[str, Any]], windows: list[dict[str,
 
 
 def _remove(session: Session, name: str) -> None:
-    for table in (PredictionHourly, PredictionLatencyHourly):
+    for table in (PredictionHourly, PredictionLatencyHourly, PredictionLatencyDaily):
         session.execute(delete(table).where(table.model_name == name))
     ids = select(PredictionRun.id).where(PredictionRun.model_name == name)
     session.execute(delete(PredictionWindow).where(PredictionWindow.run_id.in_(ids)))
@@ -125,6 +127,13 @@ def engine(settings: Settings) -> Iterator[Engine]:
     engine = make_engine(settings.database_url)
     yield engine
     engine.dispose()
+
+
+def _close(value: float | None, exact: float | None, rel: float = 1e-9) -> bool:
+    """Both None, or equal within ``rel``."""
+    if exact is None:
+        return value is None
+    return value is not None and value == pytest.approx(exact, rel=rel)
 
 
 def _check_summary(got: Any, want: dict[str, Any]) -> None:
@@ -144,17 +153,19 @@ def test_rollup_equals_the_raw_aggregation_across_hour_boundaries(
     with session_scope(factory) as session:
         version = session.scalars(select(ModelVersion)).first()
         assert version is not None
-        runs, windows = _synthetic(rng, 400, version, name, ("a", "b", "c"))
-        first = {r["id"] for r in runs[:150]}  # two batches: the second adds to existing rows
-        _store(session, runs[:150], [w for w in windows if w["run_id"] in first])
-        _store(session, runs[150:], [w for w in windows if w["run_id"] not in first])
+        runs, windows = _synthetic(rng, 1200, version, name, ("a", "b", "c"))
+        first = {r["id"] for r in runs[:500]}  # two batches: the second adds to existing rows
+        _store(session, runs[:500], [w for w in windows if w["run_id"] in first])
+        _store(session, runs[500:], [w for w in windows if w["run_id"] not in first])
     try:
         with factory() as session:
             # 1. the rollup table, row by row, equals the rows grouped by hour and version
             stored = session.scalars(
                 select(PredictionHourly).where(PredictionHourly.model_name == name)
             ).all()
-            assert len(stored) == 18  # 6 hours x 3 versions
+            keys = {(rollup.hour_of(r["created_at"]), r["model_version"]) for r in runs}
+            assert {(row.hour, row.model_version) for row in stored} == keys
+            assert len(keys) > 150  # 54 hours x 3 versions, nearly all with runs
             for row in stored:
                 hour = row.hour
                 mine = [
@@ -168,12 +179,12 @@ def test_rollup_equals_the_raw_aggregation_across_hour_boundaries(
                 assert row.limit_exceeded_windows == want["exceeded"]
                 assert row.hoist_windows == want["hoist_windows"]
                 assert row.latency_ms_sum == pytest.approx(want["mean"] * want["runs"], rel=1e-12)
-                assert row.hoist_rmse_sum / row.hoist_windows == pytest.approx(
-                    want["hoist_rmse"], rel=1e-12
-                )
-                assert row.hoist_r2_sum / row.hoist_r2_windows == pytest.approx(
-                    want["hoist_r2"], rel=1e-12
-                )
+                for c in ("hoist", "crowd"):
+                    n, n_r2 = getattr(row, f"{c}_windows"), getattr(row, f"{c}_r2_windows")
+                    mean_rmse = getattr(row, f"{c}_rmse_sum") / n if n else None
+                    mean_r2 = getattr(row, f"{c}_r2_sum") / n_r2 if n_r2 else None
+                    assert _close(mean_rmse, want[f"{c}_rmse"], 1e-12)
+                    assert _close(mean_r2, want[f"{c}_r2"], 1e-12)
                 hist = session.execute(
                     select(PredictionLatencyHourly.bucket, PredictionLatencyHourly.runs).where(
                         PredictionLatencyHourly.model_name == name,
@@ -184,13 +195,36 @@ def test_rollup_equals_the_raw_aggregation_across_hour_boundaries(
                 buckets = [rollup.latency_bucket(r["latency_ms"]) for r in mine]
                 assert dict(hist) == {b: buckets.count(b) for b in set(buckets)}
 
-            # 2. the summary over ranges with partial edge hours, inside one hour, by version
+            daily = session.execute(
+                select(
+                    PredictionLatencyDaily.day,
+                    PredictionLatencyDaily.model_version,
+                    PredictionLatencyDaily.bucket,
+                    PredictionLatencyDaily.runs,
+                ).where(PredictionLatencyDaily.model_name == name)
+            ).all()
+            want_daily: dict[tuple[Any, ...], int] = {}
+            for r in runs:
+                key = (
+                    rollup.day_of(r["created_at"]),
+                    r["model_version"],
+                    rollup.latency_bucket(r["latency_ms"]),
+                )
+                want_daily[key] = want_daily.get(key, 0) + 1
+            assert {tuple(row[:3]): row[3] for row in daily} == want_daily
+
+            # 2. the summary over ranges with partial edge hours and days, inside one hour,
+            # whole hours, whole days, open ends; overall and by version
+            day2 = T0.replace(hour=0) + timedelta(days=1)
             ranges = [
                 (None, None),
                 (T0 + timedelta(minutes=17), T0 + timedelta(hours=3, minutes=42)),
                 (T0 + timedelta(hours=2, minutes=5), T0 + timedelta(hours=2, minutes=50)),
                 (T0 + timedelta(hours=1), T0 + timedelta(hours=4)),  # whole hours only
                 (T0 + timedelta(minutes=30), None),
+                (T0 + timedelta(minutes=30), T0 + timedelta(hours=50, minutes=10)),  # a full day
+                (day2, day2 + timedelta(days=1)),  # exactly one day
+                (None, day2 + timedelta(hours=7, minutes=1)),
             ]
             for lo, hi in ranges:
                 f = RunFilter(created_after=lo, created_before=hi, model_name=name)
@@ -213,16 +247,19 @@ def test_rollup_equals_the_raw_aggregation_across_hour_boundaries(
                     )
                     for c in ("hoist", "crowd"):
                         res = v.residuals[f"{c}_force"]
-                        assert res.rmse_mean == pytest.approx(w[f"{c}_rmse"], rel=1e-9)
-                        assert res.mae_mean == pytest.approx(w[f"{c}_mae"], rel=1e-9)
-                        assert res.r2_mean == pytest.approx(w[f"{c}_r2"], rel=1e-9)
+                        assert _close(res.rmse_mean, w[f"{c}_rmse"], 1e-9)
+                        assert _close(res.mae_mean, w[f"{c}_mae"], 1e-9)
+                        assert _close(res.r2_mean, w[f"{c}_r2"], 1e-9)
                     _check_summary(v, w)
 
             # 3. the hourly series: p50/p99 per hour and version within the error bound
             lo, hi = T0 + timedelta(minutes=20), T0 + timedelta(hours=5, minutes=10)
             f = RunFilter(created_after=lo, created_before=hi, model_name=name)
             series = time_series(session=session, filters=f, bucket="hour")
-            assert len(series) == 18
+            assert len(series) == len(
+                {(rollup.hour_of(r["created_at"]), r["model_version"]) for r in runs
+                 if lo <= r["created_at"] < hi}
+            )  # fmt: skip
             for point in series:
                 mine = [
                     r
@@ -237,12 +274,26 @@ def test_rollup_equals_the_raw_aggregation_across_hour_boundaries(
                 assert abs(point.latency_p50_ms - p50) <= ERR * p50
                 assert abs(point.latency_p99_ms - p99) <= ERR * p99
                 assert point.latency_mean_ms == pytest.approx(lat.mean(), rel=1e-12)
-            days = time_series(session=session, filters=RunFilter(model_name=name), bucket="day")
-            assert sum(p.runs for p in days) == 400 and {p.bucket for p in days} == {
-                T0.replace(hour=0)
+            # 4. the daily series (full days from the daily histogram, edges hourly and raw)
+            lo, hi = T0 + timedelta(minutes=50), T0 + timedelta(hours=52, minutes=5)
+            f = RunFilter(created_after=lo, created_before=hi, model_name=name)
+            days = time_series(session=session, filters=f, bucket="day")
+            assert sum(p.runs for p in days) == sum(1 for r in runs if lo <= r["created_at"] < hi)
+            assert {p.bucket for p in days} == {
+                T0.replace(hour=0) + timedelta(days=i) for i in range(3)
             }
+            for point in days:
+                lat = np.array([
+                    r["latency_ms"] for r in runs
+                    if lo <= r["created_at"] < hi and rollup.day_of(r["created_at"]) == point.bucket
+                    and point.model == f"{name}:{r['model_version']}"
+                ])  # fmt: skip
+                p50, p99 = np.percentile(lat, [50, 99])
+                assert point.runs == len(lat)
+                assert abs(point.latency_p50_ms - p50) <= ERR * p50
+                assert abs(point.latency_p99_ms - p99) <= ERR * p99
 
-            # 4. a shovel filter reads the raw rows only, with the same histogram percentiles
+            # 5. a shovel filter reads the raw rows only, with the same histogram percentiles
             tagged = summarize(session=session, filters=RunFilter(model_name=name, shovel_id="x"))
             assert tagged.runs == 0 and tagged.latency_ms.p50 is None
     finally:
@@ -296,6 +347,18 @@ def empty_engine(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Eng
         engine.dispose()
 
 
+def _histograms(session: Session) -> tuple[list[Any], list[Any]]:
+    """Every row of the hourly and of the daily latency histogram, sorted."""
+    out = []
+    for t, time in (
+        (PredictionLatencyHourly, PredictionLatencyHourly.hour),
+        (PredictionLatencyDaily, PredictionLatencyDaily.day),
+    ):
+        rows = session.execute(select(time, t.model_version, t.bucket, t.runs)).all()
+        out.append(sorted(tuple(r) for r in rows))
+    return out[0], out[1]
+
+
 def test_the_migration_backfills_the_rollup_from_stored_runs(empty_engine: Engine) -> None:
     upgrade(empty_engine, _down_revision())
     factory = make_session_factory(empty_engine)
@@ -325,14 +388,7 @@ def test_the_migration_backfills_the_rollup_from_stored_runs(empty_engine: Engin
         backfilled = {
             (h.hour, h.model_version): h for h in session.scalars(select(PredictionHourly)).all()
         }
-        hist = session.execute(
-            select(
-                PredictionLatencyHourly.hour,
-                PredictionLatencyHourly.model_version,
-                PredictionLatencyHourly.bucket,
-                PredictionLatencyHourly.runs,
-            )
-        ).all()
+        hist = _histograms(session)
     # the rows the write path would have produced for the same runs
     expected_engine = make_engine("sqlite://")
     try:
@@ -345,17 +401,10 @@ def test_the_migration_backfills_the_rollup_from_stored_runs(empty_engine: Engin
                 (h.hour, h.model_version): h
                 for h in session.scalars(select(PredictionHourly)).all()
             }
-            expected_hist = session.execute(
-                select(
-                    PredictionLatencyHourly.hour,
-                    PredictionLatencyHourly.model_version,
-                    PredictionLatencyHourly.bucket,
-                    PredictionLatencyHourly.runs,
-                )
-            ).all()
+            expected_hist = _histograms(session)
     finally:
         expected_engine.dispose()
-    assert set(backfilled) == set(expected) and len(expected) == 12
+    assert set(backfilled) == set(expected) and len(expected) > 80
     for key, want in expected.items():
         got = backfilled[key]
         for column in PredictionHourly.__table__.columns.keys():  # noqa: SIM118
@@ -364,4 +413,4 @@ def test_the_migration_backfills_the_rollup_from_stored_runs(empty_engine: Engin
                 assert value == pytest.approx(target, rel=1e-12, abs=1e-9), column
             else:
                 assert value == target, column
-    assert sorted(hist) == sorted(expected_hist)
+    assert hist == expected_hist and len(hist[1]) > 0
