@@ -8,7 +8,8 @@ Tables (``app.predictions.models``, migration ``0007_hourly_rollup``):
   is a ratio of two of these sums, so a full hour read from the rollup gives the same figure as
   the raw rows (up to floating-point summation order).
 * ``prediction_latency_hourly``: the latency histogram of the same hour and version, runs per
-  log-spaced bucket. Bucket ``k`` holds the latencies ``ℓ`` (ms) with
+  log-spaced bucket; ``prediction_latency_daily`` the same per UTC day (ranges of days read
+  24 times fewer rows). Bucket ``k`` holds the latencies ``ℓ`` (ms) with
   ``floor(16 log2 ℓ) + 160 = k``: 16 buckets per factor 2, each ``2^(1/16)`` (4.4 %) wide, from
   ``2^-10`` ms (1 µs) to ``2^24`` ms (4.7 h); shorter latencies go to bucket 0 and longer to the
   last. A percentile is read at the geometric middle of the buckets of the two ranks around
@@ -17,7 +18,7 @@ Tables (``app.predictions.models``, migration ``0007_hourly_rollup``):
   **relative error at most** :data:`RELATIVE_ERROR` **= 2.19 %** for latencies inside the
   bucketed range.
 
-Both tables are written by :func:`record` in the transaction that stores the runs (the
+The tables are written by :func:`record` in the transaction that stores the runs (the
 prediction service for every request; bulk loaders such as the dashboard benchmark call it
 with the rows they insert), and filled for existing runs by the migration. Nothing in the
 service deletes runs; a retention job would have to subtract its runs with :func:`record`'s
