@@ -62,7 +62,9 @@
     plot("plot-runs", traces("runs"), layout("Runs", "", "runs", { xaxis: xaxis }));
     plot("plot-latency", traces("latency_p50_ms", " p50").concat(
       traces("latency_p99_ms", " p99").map(function (t) { t.line = { dash: "dot" }; return t; })),
-      layout("Latency p50 / p99", "", "ms", { xaxis: xaxis }));
+      layout("Latency p50 / p99", "", "ms", {
+        xaxis: xaxis, yaxis: { title: { text: "ms (log scale)" }, type: "log" }
+      }));
     plot("plot-exceeded", traces("exceeded_windows"),
       layout("Windows over a drive limit", "", "windows", { xaxis: xaxis }));
     plot("plot-rmse", traces("hoist_rmse", " hoist").concat(traces("crowd_rmse", " crowd")),
