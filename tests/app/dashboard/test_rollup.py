@@ -296,6 +296,21 @@ def test_rollup_equals_the_raw_aggregation_across_hour_boundaries(
             # 5. a shovel filter reads the raw rows only, with the same histogram percentiles
             tagged = summarize(session=session, filters=RunFilter(model_name=name, shovel_id="x"))
             assert tagged.runs == 0 and tagged.latency_ms.p50 is None
+
+        # 6. deleting runs with their share subtracted (sign=-1) keeps the rollup in step
+        gone, kept = runs[::3], [r for i, r in enumerate(runs) if i % 3]
+        ids = {r["id"] for r in gone}
+        with session_scope(factory) as session:
+            rollup.record(session, gone, [w for w in windows if w["run_id"] in ids], sign=-1)
+            session.execute(delete(PredictionWindow).where(PredictionWindow.run_id.in_(ids)))
+            session.execute(delete(PredictionRun).where(PredictionRun.id.in_(ids)))
+        with factory() as session:
+            lo, hi = T0 + timedelta(minutes=40), T0 + timedelta(hours=30, minutes=15)
+            f = RunFilter(created_after=lo, created_before=hi, model_name=name)
+            inside = [r for r in kept if lo <= r["created_at"] < hi]
+            _check_summary(summarize(session=session, filters=f), _exact(inside, windows))
+            everything = summarize(session=session, filters=RunFilter(model_name=name))
+            _check_summary(everything, _exact(kept, windows))
     finally:
         with session_scope(factory) as session:
             _remove(session, name)
