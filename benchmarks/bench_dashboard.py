@@ -12,7 +12,8 @@ requests of:
 * the overview (``/``) for the last hour, the last day, the last week and all time;
 * ``GET /v1/predictions/summary`` over all runs (the SQL aggregation alone);
 * the runs list, first page (50 rows) newest first, sorted by latency, and filtered by shovel;
-* the run page of the ``--steps``-sample window.
+* the run page of the ``--steps``-sample window;
+* the model health page (last 30 days; not part of the target).
 
 Target: each page <= 1 s server time. Figures: docs/results.md.
 
@@ -207,6 +208,7 @@ def main() -> None:
                 ("runs list, by latency", "/dashboard/runs?sort=latency_ms", None),
                 ("runs list, one shovel", "/dashboard/runs?shovel_id=shovel-7", None),
                 (f"run page, {args.steps}-step window", f"/dashboard/runs/{run_id}", None),
+                ("model health, last 30 days", "/dashboard/health", None),
             ]
             backend = "PostgreSQL" if settings.database_url.startswith("postgresql") else "SQLite"
             print(

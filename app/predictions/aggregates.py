@@ -273,7 +273,8 @@ def _histogram(
     by_version: bool,
 ) -> tuple[Any, _Grouping] | None:
     """The latency histogram rows (group columns, ``bucket``, ``n``) of the range: the
-    rollup's for the full hours, the raw runs bucketed in SQL for the edges (UNION ALL)."""
+    rollup's for the full hours (the daily histogram's for the full days among them unless
+    the buckets are hours), the raw runs bucketed in SQL for the edges (UNION ALL)."""
     d = session.get_bind().dialect.name
     parts: list[Select[Any]] = []
     t = PredictionLatencyHourly
