@@ -51,6 +51,7 @@ def _window_plot(row: PredictionWindow, dipper_length: float | None) -> dict[str
         "position": row.position,
         "shovel_id": row.shovel_id,
         "cycle_id": row.cycle_id,
+        "warnings": row.warnings or [],
         "steps": n,
         "dt": row.dt,
         "t": _round(t),
@@ -167,6 +168,7 @@ def run_json(*, session: Session, run_id: str) -> str:
         "n_windows": run.n_windows,
         "n_steps": run.n_steps,
         "limit_exceeded": run.limit_exceeded,
+        "warnings": run.warnings or [],
         "windows": [
             {
                 "index": w.position,
@@ -175,6 +177,7 @@ def run_json(*, session: Session, run_id: str) -> str:
                 "start_index": w.start_index,
                 "dt": w.dt,
                 "drive_limits": w.limits,
+                "warnings": w.warnings or [],
                 "arrays": {k: v.tolist() for k, v in decode_arrays(w.arrays).items()},
             }
             for w in rows

@@ -74,6 +74,9 @@ class PredictionRun(Base):
     n_steps: Mapped[int] = mapped_column(Integer)
     material: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     limit_exceeded: Mapped[bool | None] = mapped_column(Boolean)
+    # configuration guards (the request's shovel/material against the model's; migration
+    # 0008): they apply to every window of the run; null when there were none
+    warnings: Mapped[list[str] | None] = mapped_column(JSON)
 
     windows: Mapped[list[PredictionWindow]] = relationship(
         back_populates="run", order_by="PredictionWindow.position", cascade="all, delete-orphan"
@@ -118,6 +121,8 @@ class PredictionWindow(Base):
     crowd_r2: Mapped[float | None] = mapped_column(Float)
     limits: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     limit_exceeded: Mapped[bool | None] = mapped_column(Boolean)
+    # the window's own guard messages (physics consistency; migration 0008); null: none
+    warnings: Mapped[list[str] | None] = mapped_column(JSON)
 
     run: Mapped[PredictionRun] = relationship(back_populates="windows")
 

@@ -47,7 +47,9 @@ def optional_float(value: Any) -> float | None:
     return None if value is None else float(value)
 
 
-def _stored_result(row: PredictionWindow, *, include_arrays: bool) -> dict[str, Any]:
+def _stored_result(
+    row: PredictionWindow, *, include_arrays: bool, run_warnings: Sequence[str] = ()
+) -> dict[str, Any]:
     arrays = decode_arrays(row.arrays)
     hoist = crowd = None
     if row.hoist_rmse is not None and row.hoist_mae is not None:
@@ -62,6 +64,7 @@ def _stored_result(row: PredictionWindow, *, include_arrays: bool) -> dict[str, 
         outputs=arrays,
         residuals=residuals,
         limits=DriveLimits.model_validate(row.limits) if row.limits else None,
+        warnings=[*run_warnings, *(row.warnings or ())],  # as the response gave them
         shovel_id=row.shovel_id,
         cycle_id=row.cycle_id,
         start_index=row.start_index,
@@ -109,7 +112,10 @@ def get_run(
     run, rows = run_windows(
         session=session, run_id=run_id, window_offset=window_offset, window_limit=window_limit
     )
-    return run, [_stored_result(r, include_arrays=include_arrays) for r in rows]
+    run_warnings = run.warnings or ()
+    return run, [
+        _stored_result(r, include_arrays=include_arrays, run_warnings=run_warnings) for r in rows
+    ]
 
 
 def list_runs(

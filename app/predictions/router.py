@@ -76,7 +76,14 @@ def to_batch_response(outcome: service.PredictionOutcome) -> BatchPredictionOut:
         latency_ms=run.latency_ms,
         model_ms=run.model_ms,
         windows=outcome.results,
-        warnings=[f"windows[{r.index}]: {w}" for r in outcome.results for w in r.warnings],
+        warnings=[
+            *outcome.warnings,
+            *(
+                f"windows[{r.index}]: {w}"
+                for r in outcome.results
+                for w in r.warnings[len(outcome.warnings) :]  # the window's own messages
+            ),
+        ],
     )
 
 
@@ -92,8 +99,9 @@ def _observe(metrics: MetricsDep, outcome: service.PredictionOutcome, endpoint: 
     metrics.predictions.labels(**labels, endpoint=endpoint).inc()
     metrics.predicted_windows.labels(**labels).inc(len(outcome.results))
     metrics.model_seconds.labels(endpoint=endpoint).observe(outcome.run.model_ms / 1e3)
+    own = sum(len(r.warnings) - len(outcome.warnings) for r in outcome.results)
     observe_warnings(metrics, outcome.model.name, outcome.model.version,
-                     sum(len(r.warnings) for r in outcome.results))  # fmt: skip
+                     len(outcome.warnings) + own)  # fmt: skip
 
 
 @router.post("/predictions", response_model=PredictionOut, summary="Predict one window")
@@ -105,7 +113,7 @@ def predict_window(
     key: PredictKeyDep,
 ) -> Response:
     started = time.perf_counter()
-    window = WindowIn.model_validate(body.model_dump(exclude={"model", "material"}))
+    window = WindowIn.model_validate(body.model_dump(exclude={"model", "material", "shovel"}))
     outcome = service.predict(
         session=session,
         cache=state.model_cache,
@@ -114,6 +122,7 @@ def predict_window(
         windows=[window],
         selector=body.model,
         material=body.material,
+        shovel=body.shovel,
         endpoint="single",
         api_key_id=key.key_id,
         started=started,
@@ -146,6 +155,7 @@ def predict_batch(
         windows=body.windows,
         selector=body.model,
         material=body.material,
+        shovel=body.shovel,
         endpoint="batch",
         api_key_id=key.key_id,
         started=started,
@@ -263,6 +273,7 @@ def get_prediction(
         n_steps=run.n_steps,
         material=run.material,
         limit_exceeded=run.limit_exceeded,
+        warnings=run.warnings or [],
         window_offset=window_offset,
         windows=[StoredWindow.model_validate(w) for w in windows],
     )

@@ -26,6 +26,7 @@ __all__ = [
     "PredictionSummary",
     "Residuals",
     "RunSummary",
+    "ShovelDescription",
     "StoredRun",
     "StoredWindow",
     "WindowIn",
@@ -66,6 +67,35 @@ class MaterialOverrides(BaseModel):
     internal_friction_deg: Number | None = Field(default=None, description="φ, degrees")
     external_friction_deg: Number | None = Field(default=None, description="δ, degrees")
     cutting_angle_deg: Number | None = Field(default=None, description="β, degrees")
+
+
+class ShovelDescription(BaseModel):
+    """The shovel the data comes from, in the file keys of conventions §2 (SI units), each
+    optional: the service compares the given numbers with the shovel the model was trained for
+    and warns where they differ (``warnings``). It predicts with the model's own shovel: a
+    model describes the machine it was trained on."""
+
+    model_config = _STRICT
+
+    name: str | None = Field(default=None, min_length=1, max_length=100, pattern=TEXT_PATTERN)
+    handle_mass: Number | None = Field(default=None, gt=0, description="m_b, kg")
+    handle_length: Number | None = Field(default=None, gt=0, description="L_b, m")
+    dipper_mass: Number | None = Field(default=None, gt=0, description="m_0 (empty), kg")
+    dipper_length: Number | None = Field(default=None, gt=0, description="L_d, m")
+    dipper_width: Number | None = Field(default=None, gt=0, description="ω, m")
+    dipper_capacity: Number | None = Field(default=None, gt=0, description="m³")
+    sheave_x: Number | None = Field(default=None, description="S_x relative to O, m")
+    sheave_y: Number | None = Field(default=None, description="S_y relative to O, m")
+    gravity: Number | None = Field(default=None, gt=0, description="g, m/s²")
+
+
+ShovelField = Annotated[
+    str | ShovelDescription | None,
+    Field(
+        description="the data's shovel: a shipped name (prototype, wk55) or its numbers "
+        "(ShovelDescription); compared with the model's, differences are warnings",
+    ),
+]
 
 
 class WindowIn(BaseModel):
@@ -125,6 +155,7 @@ class PredictionRequest(WindowIn):
 
     model: ModelSelector | None = None
     material: MaterialOverrides | None = None
+    shovel: ShovelField = None
 
 
 class BatchPredictionRequest(BaseModel):
@@ -136,6 +167,7 @@ class BatchPredictionRequest(BaseModel):
     windows: list[WindowIn] = Field(min_length=1)
     model: ModelSelector | None = None
     material: MaterialOverrides | None = None
+    shovel: ShovelField = None
 
 
 class ModelRef(BaseModel):
@@ -199,8 +231,9 @@ class WindowResult(BaseModel):
     drive_limits: DriveLimits | None
     warnings: list[str] = Field(
         default_factory=list,
-        description="guard messages (hpinn.guards): e.g. measured motor forces that the model "
-        "explains far worse than its validation data (latents not to be trusted)",
+        description="guard messages (hpinn.guards): the request's shovel or material differs "
+        "from the model's; measured motor forces that the model explains far worse than its "
+        "validation data (latents not to be trusted)",
     )
 
 
@@ -224,7 +257,9 @@ class BatchPredictionOut(BaseModel):
     model_ms: float
     windows: list[WindowResult]
     warnings: list[str] = Field(
-        default_factory=list, description="every window's warnings, prefixed windows[i]"
+        default_factory=list,
+        description="the run's configuration warnings (shovel, material: they apply to every "
+        "window), then each window's own warnings prefixed windows[i]",
     )
 
 
@@ -249,6 +284,9 @@ class StoredRun(BaseModel):
     n_steps: int
     material: dict[str, Any] | None
     limit_exceeded: bool | None
+    warnings: list[str] = Field(
+        default_factory=list, description="the run's configuration warnings (shovel, material)"
+    )
     window_offset: int
     windows: list[StoredWindow]
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import time
 import uuid
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -31,6 +31,7 @@ from app.core.db import utcnow
 from app.core.errors import FieldError, InvalidInput
 from app.core.settings import Settings
 from app.execution import Executor, check_request_size
+from app.predictions.guards import configuration_warnings
 from app.predictions.limits import drive_limits, hoist_speeds, serving_shovel
 from app.predictions.models import PredictionRun
 from app.predictions.schemas import (
@@ -40,6 +41,7 @@ from app.predictions.schemas import (
     ModelRef,
     ModelSelector,
     Residuals,
+    ShovelDescription,
     WindowIn,
     WindowResult,
 )
@@ -77,6 +79,8 @@ class PredictionOutcome:
     run: PredictionRun
     model: ModelRef
     results: list[WindowResult]
+    warnings: list[str] = field(default_factory=list)
+    """The run's configuration warnings (also at the head of each window's ``warnings``)."""
 
 
 _Prepared = PreparedWindow
@@ -235,6 +239,7 @@ def predict(
     api_key_id: int | None,
     started: float | None = None,
     executor: Executor | None = None,
+    shovel: str | ShovelDescription | None = None,
 ) -> PredictionOutcome:
     """Predict ``windows`` in one forward pass and add the run to ``session`` (flushed).
 
@@ -259,8 +264,9 @@ def predict(
     )
     version = resolve_version(session=session, selection=selection)
     mat = _material(version, material)
-    shovel = serving_shovel(version)
-    bounds = bounds_for(shovel, settings) if shovel is not None else None
+    run_warnings = configuration_warnings(version.manifest, shovel, material)
+    serving = serving_shovel(version)
+    bounds = bounds_for(serving, settings) if serving is not None else None
     prepared = [
         _prepare(w, prefix=f"windows[{i}]." if batch else "", settings=settings, bounds=bounds)
         for i, w in enumerate(windows)
@@ -305,23 +311,24 @@ def predict(
         _check_outputs(pred, index=i, batch=batch)
 
     speeds: Sequence[FloatArray | None] = [None] * len(prepared)
-    if shovel is not None and shovel.hoist_speed_max is not None:
-        speeds = hoist_speeds(prepared, shovel)
+    if serving is not None and serving.hoist_speed_max is not None:
+        speeds = hoist_speeds(prepared, serving)
     run_id = str(uuid.uuid4())
     results: list[WindowResult] = []
     rows: list[dict[str, Any]] = []
     for i, (p, pred, speed) in enumerate(zip(prepared, predictions, speeds, strict=True)):
+        own = _window_warnings(version, p, pred)
         result = window_result(
             index=i,
             window=p.window,
             dt=p.dt,
             outputs=pred,
             residuals=_residuals(pred, p.measured, prefix=f"windows[{i}]." if batch else ""),
-            limits=drive_limits(pred, p.arrays, shovel, speed),
-            warnings=_window_warnings(version, p, pred),
+            limits=drive_limits(pred, p.arrays, serving, speed),
+            warnings=[*run_warnings, *own],
         )
         results.append(result)
-        rows.append(window_row(run_id=run_id, prepared=p, pred=pred, result=result))
+        rows.append(window_row(run_id=run_id, prepared=p, pred=pred, result=result, warnings=own))
     flags = [r.drive_limits.exceeded for r in results if r.drive_limits is not None]
     run = PredictionRun(
         id=run_id,
@@ -338,13 +345,14 @@ def predict(
         n_steps=sum(r.steps for r in results),
         material=material.model_dump(exclude_none=True) if material is not None else None,
         limit_exceeded=any(flags) if flags else None,
+        warnings=run_warnings or None,
         created_at=utcnow(),
     )
     store_run(session, run=run, rows=rows)
     ref = ModelRef(
         name=version.model.name, version=version.version, sha256=version.sha256, kind=version.kind
     )
-    return PredictionOutcome(run=run, model=ref, results=results)
+    return PredictionOutcome(run=run, model=ref, results=results, warnings=run_warnings)
 
 
 def window_result(

@@ -86,9 +86,15 @@ def encode_window(prepared: PreparedWindow, pred: WindowPrediction) -> bytes:
 
 
 def window_row(
-    *, run_id: str, prepared: PreparedWindow, pred: WindowPrediction, result: WindowResult
+    *,
+    run_id: str,
+    prepared: PreparedWindow,
+    pred: WindowPrediction,
+    result: WindowResult,
+    warnings: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """The ``prediction_windows`` row of one predicted window."""
+    """The ``prediction_windows`` row of one predicted window (``warnings``: the window's own
+    guard messages; the run's configuration warnings are stored with the run)."""
     hoist = result.residuals.hoist_force if result.residuals else None
     crowd = result.residuals.crowd_force if result.residuals else None
     return dict(
@@ -108,6 +114,7 @@ def window_row(
         crowd_r2=crowd.r2 if crowd else None,
         limits=result.drive_limits.model_dump() if result.drive_limits else None,
         limit_exceeded=result.drive_limits.exceeded if result.drive_limits else None,
+        warnings=list(warnings) or None,
     )
 
 

@@ -10,8 +10,10 @@ from fastapi.testclient import TestClient
 
 from app.core.metrics import make_metrics, observe_warnings, render
 from app.predictions import service
-from app.predictions.schemas import WindowIn
+from app.predictions.guards import configuration_warnings
+from app.predictions.schemas import ShovelDescription, WindowIn
 from hpinn.inference import WindowPrediction
+from hpinn.physics.config import load_material, load_shovel
 from tests.app.test_predictions import window
 
 
@@ -61,3 +63,72 @@ def test_warnings_metric_counts_by_model_version() -> None:
     observe_warnings(metrics, "m", "1", 3)
     line = 'hpinn_prediction_warnings_total{model_name="m",model_version="1"} 3.0'
     assert line.encode() in render(metrics)
+
+
+def test_a_request_shovel_that_differs_from_the_models_is_warned_and_stored(
+    client: TestClient, predict_headers: dict[str, str]
+) -> None:
+    """The model was trained for the shipped WK-55 (tests/app/conftest.py): a request whose
+    handle is 10 % heavier gets a warning naming the key and the difference, in the response
+    and in the stored run; the prediction itself is the same as without the field."""
+    heavier = load_shovel("wk55").handle_mass * 1.1
+    plain = client.post("/v1/predictions", json=window(30), headers=predict_headers).json()
+    body = window(30, shovel={"name": "ours", "handle_mass": heavier})
+    got = client.post("/v1/predictions", json=body, headers=predict_headers)
+    assert got.status_code == 200, got.text
+    out = got.json()
+    assert len(out["warnings"]) == 1
+    assert "shovel 'ours'" in out["warnings"][0] and "handle_mass" in out["warnings"][0]
+    assert "+10.0 %" in out["warnings"][0]
+    assert out["hoist_force"] == plain["hoist_force"]  # predicted with the model's own shovel
+    stored = client.get(f"/v1/predictions/{out['id']}", headers=predict_headers).json()
+    assert stored["warnings"] == out["warnings"]
+    assert stored["windows"][0]["warnings"] == out["warnings"]
+    # the model's own shovel by name, or the same numbers: nothing to say
+    same = client.post("/v1/predictions", json=window(30, shovel="wk55"), headers=predict_headers)
+    assert same.status_code == 200 and same.json()["warnings"] == []
+    exact = window(30, shovel={"handle_mass": load_shovel("wk55").handle_mass})
+    assert (
+        client.post("/v1/predictions", json=exact, headers=predict_headers).json()["warnings"] == []
+    )
+
+
+def test_batch_lists_the_runs_configuration_warnings_once(
+    client: TestClient, predict_headers: dict[str, str]
+) -> None:
+    body = {
+        "windows": [window(30), window(20, seed=1)],
+        "shovel": "prototype",
+        "material": {"cohesion": load_material("ore").cohesion * 2},
+    }
+    got = client.post("/v1/predictions:batch", json=body, headers=predict_headers)
+    assert got.status_code == 200, got.text
+    out = got.json()
+    shovel_msg = [w for w in out["warnings"] if "shovel 'prototype'" in w]
+    material_msg = [w for w in out["warnings"] if "material" in w and "cohesion" in w]
+    assert len(shovel_msg) == 1 and len(material_msg) == 1 and len(out["warnings"]) == 2
+    assert all(w["warnings"] == out["warnings"] for w in out["windows"])
+    stored = client.get(f"/v1/predictions/{out['id']}", headers=predict_headers).json()
+    assert stored["warnings"] == out["warnings"]
+    assert [w["warnings"] for w in stored["windows"]] == [out["warnings"]] * 2
+
+
+def test_unknown_shovel_names_and_keys_are_refused(
+    client: TestClient, predict_headers: dict[str, str]
+) -> None:
+    for shovel, field in (("/etc/hpinn/shovel.toml", "shovel"), ({"boom_mass": 1.0}, "boom_mass")):
+        got = client.post("/v1/predictions", json=window(30, shovel=shovel),
+                          headers=predict_headers)  # fmt: skip
+        assert got.status_code == 422, got.text
+        assert field in got.text
+
+
+def test_configuration_warnings_compare_only_the_given_numbers() -> None:
+    manifest = {"shovel": load_shovel("wk55").to_dict(), "material": load_material("ore").to_dict()}
+    assert configuration_warnings(manifest, None, None) == []
+    assert configuration_warnings(manifest, ShovelDescription(sheave_x=0.0), None) != []
+    found = configuration_warnings(
+        manifest, ShovelDescription(dipper_mass=load_shovel("wk55").dipper_mass * 0.9), None
+    )
+    assert len(found) == 1 and "dipper_mass" in found[0] and "-10.0 %" in found[0]
+    assert found[0].startswith("the request's shovel")

@@ -214,6 +214,23 @@ def test_run_page_plots_every_sample_and_the_tip_path(
     assert browser.get("/dashboard/runs/no-such-run").status_code == 404
 
 
+def test_run_page_shows_the_runs_configuration_warnings(
+    client: TestClient, predict_key: str, predict_headers: dict[str, str]
+) -> None:
+    body = window(30, shovel={"name": "site-7", "sheave_x": 0.0})
+    out = client.post("/v1/predictions", json=body, headers=predict_headers).json()
+    assert len(out["warnings"]) == 1
+    browser = _browser(client)
+    _sign_in(browser, predict_key)
+    page = browser.get(f"/dashboard/runs/{out['id']}").text
+    shown = re.findall(r'data-testid="run-warning">([^<]*)<', page)
+    assert len(shown) == 1 and "site-7" in shown[0] and "sheave_x" in shown[0]
+    as_json = browser.get(f"/dashboard/runs/{out['id']}/download.json").json()
+    assert as_json["warnings"] == out["warnings"]
+    plain = client.post("/v1/predictions", json=window(30), headers=predict_headers).json()
+    assert "run-warning" not in browser.get(f"/dashboard/runs/{plain['id']}").text
+
+
 def test_predict_key_sees_no_enabled_admin_control_and_its_forged_post_is_refused(
     client: TestClient, predict_key: str, predict_headers: dict[str, str]
 ) -> None:

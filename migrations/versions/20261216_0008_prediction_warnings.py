@@ -1,0 +1,32 @@
+"""prediction warnings: the guards' messages stored with each run and window
+
+Revision ID: 0008_prediction_warnings
+Revises: 0007_hourly_rollup
+Create Date: 2026-12-16 20:45:00
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import sqlalchemy as sa
+from alembic import op
+
+revision: str = '0008_prediction_warnings'
+down_revision: str | None = '0007_hourly_rollup'
+branch_labels: str | Sequence[str] | None = None
+depends_on: str | Sequence[str] | None = None
+
+
+def upgrade() -> None:
+    with op.batch_alter_table('prediction_runs', schema=None) as batch_op:
+        batch_op.add_column(sa.Column('warnings', sa.JSON(), nullable=True))
+    with op.batch_alter_table('prediction_windows', schema=None) as batch_op:
+        batch_op.add_column(sa.Column('warnings', sa.JSON(), nullable=True))
+
+
+def downgrade() -> None:
+    with op.batch_alter_table('prediction_windows', schema=None) as batch_op:
+        batch_op.drop_column('warnings')
+    with op.batch_alter_table('prediction_runs', schema=None) as batch_op:
+        batch_op.drop_column('warnings')
