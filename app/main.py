@@ -204,8 +204,8 @@ def _warm_default(state: AppState) -> None:
 def _start_jobs(state: AppState) -> None:
     if state.settings.job_executor != "local":
         return
+    from app.jobs.queue import recover_interrupted_jobs
     from app.jobs.runtime import JobRuntime
-    from app.jobs.service import recover_interrupted_jobs
 
     report = recover_interrupted_jobs(state.session_factory)
     _log.info("job recovery at start-up: %s", report)

@@ -4,7 +4,11 @@ Modules:
 
 * ``models`` – the ``training_jobs`` table (ORM).
 * ``schemas`` – request/response models, the hyper-parameter model mirroring TrainConfig.
-* ``service`` – keyword-only functions: submit, get, list, cancel, claim, heartbeat, recover.
+* ``service`` – the router's side: submit, get, list, cancel, count (keyword-only functions).
+* ``queue`` – the in-process queue: claim, heartbeat, release, recover jobs of dead owners.
+* ``fenced`` – the training child's writes (progress, cancel flag, final state), token-fenced.
+* ``policy`` – the restart policy (requeue once, then fail; cancelled when asked).
+* ``records`` – JSON-safe values, clipped reasons, the backend test.
 * ``runner`` – what a spawned child process runs: one job, from dataset to registered version.
 * ``runtime`` – ``JobRuntime``: the claim loop that spawns and supervises child processes.
 * ``worker`` – ``run_worker(settings)``: the same loop as a stand-alone process.

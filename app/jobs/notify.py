@@ -1,7 +1,7 @@
 """Job pick-up by PostgreSQL LISTEN/NOTIFY instead of waiting out the poll interval.
 
 :func:`notify_job_queued` (called by :func:`app.jobs.service.submit_job` and by the restart
-policy when it requeues; it lives in :mod:`app.jobs.service`) sends ``NOTIFY hpinn_jobs`` in
+policy when it requeues; it lives in :mod:`app.jobs.queue`) sends ``NOTIFY hpinn_jobs`` in
 the caller's transaction, so PostgreSQL delivers it when the job row commits.
 :class:`NotifiedJobRuntime` is the worker's :class:`~app.jobs.runtime.JobRuntime` with one
 more thread holding ``LISTEN hpinn_jobs`` on
@@ -22,9 +22,9 @@ from sqlalchemy.exc import SQLAlchemyError
 
 from app.artifacts.prune import prune_job_outputs
 from app.core.db import session_scope
+from app.jobs.queue import JOBS_CHANNEL as CHANNEL
+from app.jobs.queue import notify_job_queued
 from app.jobs.runtime import JobRuntime
-from app.jobs.service import JOBS_CHANNEL as CHANNEL
-from app.jobs.service import notify_job_queued
 
 __all__ = ["CHANNEL", "NotifiedJobRuntime", "notify_job_queued"]
 

@@ -41,8 +41,9 @@ from app.artifacts import store as artifacts
 from app.core.db import make_engine, make_session_factory, session_scope, utcnow
 from app.core.settings import Settings
 from app.datasets.models import Dataset
-from app.jobs import service
+from app.jobs import fenced
 from app.jobs.models import JobStatus, TrainingJob
+from app.jobs.records import jsonable
 
 __all__ = ["JobLaunch", "StopReason", "result_version_label", "run_job_process"]
 
@@ -136,7 +137,7 @@ class _StopSignal:
         with self._lock:
             self._next_poll = now + _CANCEL_POLL_S
             with session_scope(self._factory) as session:
-                stop = service.cancel_requested(
+                stop = fenced.cancel_requested(
                     session=session, job_id=self.launch.job_id, token=self.launch.owner_token
                 )
         if stop:
@@ -185,7 +186,7 @@ def _finish(
     progress: dict[str, Any] | None = None,
 ) -> None:
     with session_scope(factory) as session:
-        written = service.finish_job(
+        written = fenced.finish_job(
             session=session,
             job_id=launch.job_id,
             token=launch.owner_token,
@@ -229,10 +230,10 @@ def _run(launch: JobLaunch, factory: sessionmaker[Session], stop: _StopSignal) -
 
         def on_progress(record: Progress) -> None:
             nonlocal last
-            last = service.with_history(service.jsonable(record), last)
+            last = fenced.with_history(jsonable(record), last)
             last["updated_at"] = utcnow().isoformat()
             with session_scope(factory) as session:
-                ours = service.record_progress(
+                ours = fenced.record_progress(
                     session=session, job_id=launch.job_id, token=launch.owner_token, progress=last
                 )
                 if ours:  # artifacts: db: this epoch's state, for a resume on another host
@@ -258,7 +259,7 @@ def _run(launch: JobLaunch, factory: sessionmaker[Session], stop: _StopSignal) -
         "best_epoch": result.best_epoch,
         "stopped_early": result.stopped_early,
         "elapsed_s": result.elapsed_s,
-        "metrics": service.jsonable(result.metrics),
+        "metrics": jsonable(result.metrics),
     }
     if result.cancelled or stop.reason is not None:
         if stop.reason is StopReason.CANCELLED:
@@ -282,12 +283,12 @@ def _run(launch: JobLaunch, factory: sessionmaker[Session], stop: _StopSignal) -
                 source=f"training-job:{spec.job_id}",
                 aliases=[spec.promote_to] if spec.promote_to else [],
             )
-            written = service.finish_job(
+            written = fenced.finish_job(
                 session=session,
                 job_id=launch.job_id,
                 token=launch.owner_token,
                 status=JobStatus.SUCCEEDED,
-                result=service.JobResult(
+                result=fenced.JobResult(
                     model_name=version.model_name,
                     model_version=version.version,
                     sha256=version.sha256,

@@ -37,8 +37,10 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.core.db import session_scope
 from app.core.metrics import Metrics, observe_job_status
 from app.core.settings import Settings
-from app.jobs import service
+from app.jobs import queue
+from app.jobs.fenced import finish_job
 from app.jobs.models import JobStatus, TrainingJob
+from app.jobs.policy import DEFAULT_MAX_ATTEMPTS, RecoveryReport
 from app.jobs.runner import EXIT_SHUTDOWN, JobLaunch, run_job_process
 
 __all__ = ["JobRuntime", "RuntimeOptions", "describe_exit", "is_external_cause"]
@@ -87,8 +89,8 @@ class RuntimeOptions:
 
     torch_threads: int = 1
     heartbeat_interval_s: float = 5.0
-    stale_after_s: float = service.DEFAULT_STALE_AFTER_S
-    max_attempts: int = service.DEFAULT_MAX_ATTEMPTS
+    stale_after_s: float = queue.DEFAULT_STALE_AFTER_S
+    max_attempts: int = DEFAULT_MAX_ATTEMPTS
     recover_interval_s: float = 30.0
     cancel_grace_s: float = 30.0
     shutdown_grace_s: float = 10.0
@@ -122,7 +124,7 @@ class JobRuntime:
         self.session_factory = session_factory
         self.metrics = metrics
         self.options = options or RuntimeOptions()
-        self.owner = service.JobOwner.current()
+        self.owner = queue.JobOwner.current()
         self._context = multiprocessing.get_context("spawn")
         self._children: dict[str, _Child] = {}
         self._stop = threading.Event()
@@ -187,7 +189,7 @@ class JobRuntime:
             self._heartbeat(now)
         if now >= self._next_recover:
             self._next_recover = now + self.options.recover_interval_s
-            report = service.recover_interrupted_jobs(
+            report = queue.recover_interrupted_jobs(
                 self.session_factory,
                 owner=self.owner,
                 stale_after_s=self.options.stale_after_s,
@@ -200,7 +202,7 @@ class JobRuntime:
 
     def _claim_and_spawn(self) -> bool:
         with session_scope(self.session_factory) as session:
-            job = service.claim_next_job(session=session, owner=self.owner)
+            job = queue.claim_next_job(session=session, owner=self.owner)
             job_id = job.id if job is not None else None
         if job_id is None:
             return False
@@ -220,7 +222,7 @@ class JobRuntime:
         except Exception as exc:
             _log.exception("could not start the process of job %s", job_id)
             with session_scope(self.session_factory) as session:
-                service.finish_job(
+                finish_job(
                     session=session,
                     job_id=job_id,
                     token=self.owner.token,
@@ -232,7 +234,7 @@ class JobRuntime:
         self._children[job_id] = _Child(process=process)
         if process.pid is not None:
             with session_scope(self.session_factory) as session:
-                service.set_child_pid(
+                queue.set_child_pid(
                     session=session, job_id=job_id, owner=self.owner, child_pid=process.pid
                 )
         _log.info("job %s started in process %s", job_id, process.pid)
@@ -265,7 +267,7 @@ class JobRuntime:
                 if retry:
                     status = None
                 elif job is not None and status == JobStatus.RUNNING.value:
-                    service.finish_job(
+                    finish_job(
                         session=session,
                         job_id=job_id,
                         token=self.owner.token,
@@ -285,7 +287,7 @@ class JobRuntime:
         if not self._children:
             return
         with session_scope(self.session_factory) as session:
-            cancelled = service.heartbeat(
+            cancelled = queue.heartbeat(
                 session=session, owner=self.owner, job_ids=list(self._children)
             )
         for job_id in cancelled:
@@ -323,7 +325,7 @@ class JobRuntime:
             return
         try:
             with session_scope(self.session_factory) as session:
-                report = service.release_jobs(
+                report = queue.release_jobs(
                     session=session,
                     owner=self.owner,
                     job_ids=job_ids,
@@ -340,7 +342,7 @@ class JobRuntime:
         if self.metrics is not None:
             observe_job_status(self.metrics, status)
 
-    def _observe_report(self, report: service.RecoveryReport) -> None:
+    def _observe_report(self, report: RecoveryReport) -> None:
         for status, ids in (
             (JobStatus.QUEUED, report.requeued),
             (JobStatus.FAILED, report.failed),

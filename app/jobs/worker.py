@@ -18,8 +18,8 @@ from app.artifacts import store as artifacts
 from app.core.db import make_engine, make_session_factory
 from app.core.settings import Settings
 from app.jobs.notify import NotifiedJobRuntime
+from app.jobs.queue import recover_interrupted_jobs
 from app.jobs.runtime import JobRuntime, RuntimeOptions
-from app.jobs.service import recover_interrupted_jobs
 
 __all__ = ["run_worker"]
 

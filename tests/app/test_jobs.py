@@ -317,7 +317,7 @@ def _epoch(epoch: int, total: float) -> dict[str, Any]:
 
 
 def test_with_history_appends_resumes_and_caps() -> None:
-    from app.jobs.service import HISTORY_LIMIT, with_history
+    from app.jobs.fenced import HISTORY_LIMIT, with_history
 
     stored: dict[str, Any] | None = None
     for e in range(1, 4):

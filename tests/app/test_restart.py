@@ -25,7 +25,7 @@ from fastapi.testclient import TestClient
 
 from app.core.db import make_engine, make_session_factory, utcnow
 from app.core.settings import Settings
-from app.jobs import service
+from app.jobs import queue
 from app.jobs.models import JobStatus
 from app.main import create_app
 from app.registry.runtime import ModelCache
@@ -67,7 +67,7 @@ def test_recovery_applies_the_policy_to_dead_owners_only(backend: str, tmp_path:
     with fresh_database(backend, tmp_path) as factory:
         ds = insert_dataset(factory)
         stale = utcnow() - timedelta(minutes=10)
-        me = service.JobOwner.current()
+        me = queue.JobOwner.current()
         jobs = {
             "dead_first": insert_job(factory, ds, **_running(attempts=1)),
             "dead_second": insert_job(factory, ds, **_running(attempts=2)),
@@ -81,7 +81,7 @@ def test_recovery_applies_the_policy_to_dead_owners_only(backend: str, tmp_path:
             "no_owner": insert_job(factory, ds, **_running(owner_host=None, owner_pid=None)),
             "queued": insert_job(factory, ds),
         }
-        report = service.recover_interrupted_jobs(factory, owner=me)
+        report = queue.recover_interrupted_jobs(factory, owner=me)
         state = {k: job_row(factory, v) for k, v in jobs.items()}
 
         assert sorted(report.requeued) == sorted(
@@ -104,7 +104,7 @@ def test_recovery_applies_the_policy_to_dead_owners_only(backend: str, tmp_path:
             assert state[key].status == JobStatus.RUNNING.value, key
         assert state["queued"].status == JobStatus.QUEUED.value
         # a second sweep changes nothing
-        assert service.recover_interrupted_jobs(factory, owner=me).changed == 0
+        assert queue.recover_interrupted_jobs(factory, owner=me).changed == 0
 
 
 def _wait(client: TestClient, job_id: str, headers: dict[str, str], until: Any, timeout: float):

@@ -24,7 +24,7 @@ from sqlalchemy import select
 from app.core.db import session_scope, utcnow
 from app.core.settings import Settings
 from app.datasets.models import Dataset
-from app.jobs import service
+from app.jobs import fenced, queue
 from app.jobs.models import JobStatus
 from app.registry.models import ModelAlias, ModelVersion
 from tests.app.test_jobs_support import (
@@ -37,8 +37,8 @@ from tests.app.test_jobs_support import (
 )
 
 
-def _owner(name: str) -> service.JobOwner:
-    return service.JobOwner(host=f"host-{name}", pid=10_000, token=f"token-{name}")
+def _owner(name: str) -> queue.JobOwner:
+    return queue.JobOwner(host=f"host-{name}", pid=10_000, token=f"token-{name}")
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -55,7 +55,7 @@ def test_claim_takes_the_oldest_queued_job_and_records_the_owner(
         claimed = []
         for _ in range(3):
             with session_scope(factory) as session:
-                job = service.claim_next_job(session=session, owner=owner)
+                job = queue.claim_next_job(session=session, owner=owner)
                 claimed.append(None if job is None else job.id)
         assert claimed == [older, newer, None]
         row = job_row(factory, older)
@@ -82,7 +82,7 @@ def test_concurrent_claimers_never_take_the_same_job(backend: str, tmp_path: Pat
                 misses = 0
                 while misses < 3:  # a miss can be a lost race; three in a row: queue empty
                     with session_scope(factory) as session:
-                        job = service.claim_next_job(session=session, owner=owner)
+                        job = queue.claim_next_job(session=session, owner=owner)
                         got = None if job is None else job.id
                     if got is None:
                         misses += 1
@@ -146,7 +146,7 @@ def test_heartbeat_is_fenced_by_owner_and_reports_cancel_requests(
             attempts=1,
         )
         with session_scope(factory) as session:
-            asked = service.heartbeat(
+            asked = queue.heartbeat(
                 session=session, owner=_owner("a"), job_ids=[mine, cancelled, theirs]
             )
         assert asked == {cancelled}
@@ -154,7 +154,7 @@ def test_heartbeat_is_fenced_by_owner_and_reports_cancel_requests(
         assert job_row(factory, theirs).heartbeat_at == old
         # a fenced-off writer cannot finish someone else's job
         with session_scope(factory) as session:
-            assert not service.finish_job(
+            assert not fenced.finish_job(
                 session=session, job_id=theirs, token="token-a", status=JobStatus.SUCCEEDED
             )
         assert job_row(factory, theirs).status == JobStatus.RUNNING.value

@@ -471,8 +471,9 @@ def test_jobs_json_carries_a_running_jobs_whole_history(
     import os
     import socket
 
+    from app.jobs.fenced import with_history
     from app.jobs.models import JobStatus
-    from app.jobs.service import jsonable, with_history
+    from app.jobs.records import jsonable
     from tests.app.test_jobs_support import insert_dataset, insert_job
 
     progress: dict[str, Any] | None = None
