@@ -54,6 +54,7 @@ from app.core.startup_lock import startup_lock
 from app.core.state import AppState
 from app.dashboard import install as install_dashboard
 from app.execution import ExecutionConfig, Executor
+from app.jobs.engine import configure as configure_task_engine
 from app.keys.service import count_keys, create_key
 from app.registry import service as registry
 from app.registry.models import AliasEvent, ModelAlias, ModelVersion
@@ -287,6 +288,7 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
         else ModelCache(capacity=settings.model_cache_size, threads=settings.torch_threads),
         executor=Executor(execution, metrics),
     )
+    configure_task_engine(state.session_factory, settings)  # submit_job defers procrastinate's
     if configure_artifacts(state.session_factory, settings.artifacts_url) == "db":
         state.model_cache.add_fetcher(
             settings.data_dir, version_fetcher(state.session_factory, settings.data_dir)

@@ -15,6 +15,7 @@ from alembic import context
 from sqlalchemy import Connection, text
 
 from app.core.db import UTCDateTime, make_engine
+from app.core.migrate import include_name
 from app.core.orm import metadata
 
 config = context.config
@@ -45,6 +46,7 @@ def _run(connection: Connection) -> None:
         render_as_batch=connection.dialect.name == "sqlite",
         compare_type=True,
         render_item=_render_item,
+        include_name=include_name,  # procrastinate's tables are its own
     )
     if connection.dialect.name == "postgresql":
         connection.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": _LOCK_ID})

@@ -63,3 +63,13 @@ def current_revision(engine: Engine) -> str | None:
 def head_revision() -> str | None:
     """The newest revision of the scripts."""
     return ScriptDirectory.from_config(alembic_config()).get_current_head()
+
+
+ENGINE_TABLE_PREFIX = "procrastinate_"
+"""Tables of the task engine (migration 0008_procrastinate applies procrastinate's own schema):
+not described by the ORM, so autogenerate and the model comparison leave them out."""
+
+
+def include_name(name: str | None, type_: str, parent_names: object) -> bool:
+    """Alembic's ``include_name`` hook: everything but the task engine's tables."""
+    return not (type_ == "table" and name is not None and name.startswith(ENGINE_TABLE_PREFIX))

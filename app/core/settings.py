@@ -164,10 +164,17 @@ class Settings(BaseSettings):
         description="Longest wall-clock time (s) one POST /v1/trajectories:optimize may run.",
     )
 
-    job_notify: bool = Field(
-        default=True,
-        description="PostgreSQL: `hpinn worker` also wakes on NOTIFY when a job is queued "
-        "(pick-up in milliseconds; the poll interval remains the fallback).",
+    job_engine: Literal["procrastinate", "builtin"] = Field(
+        default="procrastinate",
+        description="PostgreSQL with HPINN_JOB_EXECUTOR=worker: procrastinate dispatches "
+        "training jobs to `hpinn worker` (LISTEN/NOTIFY, retries, stalled-worker detection); "
+        "builtin: the in-process claim loop polls the jobs table instead (SQLite always).",
+    )
+    job_stalled_after_s: float = Field(
+        default=30.0,
+        ge=2,
+        description="procrastinate: a worker without heartbeat for this long is stalled and its "
+        "jobs are retried elsewhere (workers beat every third of it).",
     )
     artifacts_url: str = Field(
         default="",
@@ -281,6 +288,16 @@ class Settings(BaseSettings):
     def is_sqlite(self) -> bool:
         """True when the database is a SQLite file (or in-memory) database."""
         return self.database_url.startswith("sqlite")
+
+    @property
+    def uses_task_engine(self) -> bool:
+        """True when procrastinate dispatches training jobs (PostgreSQL, ``job_executor=worker``
+        and ``job_engine=procrastinate``); otherwise the in-process ``JobRuntime`` claims them."""
+        return (
+            not self.is_sqlite
+            and self.job_executor == "worker"
+            and self.job_engine == "procrastinate"
+        )
 
     @property
     def models_dir(self) -> Path:

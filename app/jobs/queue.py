@@ -24,7 +24,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
-from sqlalchemy import select, text, update
+from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.core.db import session_scope, utcnow
@@ -34,11 +34,9 @@ from app.jobs.records import is_postgres
 
 __all__ = [
     "DEFAULT_STALE_AFTER_S",
-    "JOBS_CHANNEL",
     "JobOwner",
     "claim_next_job",
     "heartbeat",
-    "notify_job_queued",
     "recover_interrupted_jobs",
     "release_jobs",
     "set_child_pid",
@@ -47,9 +45,6 @@ __all__ = [
 DEFAULT_STALE_AFTER_S = 60.0
 """An owner whose heartbeat is older than this is taken for dead by other hosts (owners
 refresh it every few seconds; hosts' clocks must agree to well within this)."""
-
-JOBS_CHANNEL = "hpinn_jobs"
-"""PostgreSQL notification channel: a job was queued (``app.jobs.notify`` listens)."""
 
 _PROCESS_TOKEN = uuid.uuid4().hex
 """Identity of this process as a job owner (see the module docstring)."""
@@ -204,16 +199,7 @@ def recover_interrupted_jobs(
                 apply_restart_policy(
                     job, reason=f"{reason}: {why}", max_attempts=max_attempts, report=report
                 )
-        if report.requeued:
-            notify_job_queued(session)
     return report
-
-
-def notify_job_queued(session: Session) -> None:
-    """``NOTIFY hpinn_jobs`` in the session's transaction, delivered when it commits
-    (PostgreSQL; nothing on SQLite)."""
-    if is_postgres(session):
-        session.execute(text(f"NOTIFY {JOBS_CHANNEL}"))
 
 
 def _pid_alive(pid: int) -> bool:

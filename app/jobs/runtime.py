@@ -43,7 +43,14 @@ from app.jobs.models import JobStatus, TrainingJob
 from app.jobs.policy import DEFAULT_MAX_ATTEMPTS, RecoveryReport
 from app.jobs.runner import EXIT_SHUTDOWN, JobLaunch, run_job_process
 
-__all__ = ["JobRuntime", "RuntimeOptions", "describe_exit", "is_external_cause"]
+__all__ = [
+    "ExitOutcome",
+    "JobRuntime",
+    "RuntimeOptions",
+    "describe_exit",
+    "is_external_cause",
+    "settle_exit",
+]
 
 _log = logging.getLogger("hpinn.service.jobs")
 
@@ -70,6 +77,49 @@ def is_external_cause(code: int) -> bool:
     """True when exit ``code`` means the child was stopped from outside the job (a signal of
     :data:`_EXTERNAL_SIGNALS`), so a retry from the saved state may succeed."""
     return code < 0 and -code in {int(s) for s in _EXTERNAL_SIGNALS}
+
+
+@dataclass(frozen=True)
+class ExitOutcome:
+    """What :func:`settle_exit` made of a child's exit.
+
+    Attributes:
+        status: the job's status afterwards when it is settled (final, or what the child left),
+            None when it must be released.
+        release: the restart policy must be applied (``release_jobs``): the child stopped for
+            a shutdown (``count_attempt`` False) or was killed from outside (True).
+        reason: why, for the job's ``error``.
+    """
+
+    status: str | None
+    release: bool = False
+    count_attempt: bool = True
+    reason: str = ""
+
+
+def settle_exit(factory: sessionmaker[Session], job_id: str, token: str, code: int) -> ExitOutcome:
+    """Settle the job of a child that exited with ``code`` (see the module docstring, step 1):
+    a job the child left ``running`` is finished ``failed`` (crash) or ``cancelled`` (asked),
+    or handed back for the restart policy (shutdown exit 3, or killed from outside)."""
+    if code == EXIT_SHUTDOWN:
+        return ExitOutcome(None, release=True, count_attempt=False, reason="stopped for a shutdown")
+    with session_scope(factory) as session:
+        job = session.get(TrainingJob, job_id, populate_existing=True)
+        if job is None or job.status != JobStatus.RUNNING.value or job.owner_token != token:
+            return ExitOutcome(job.status if job is not None else None)
+        how = describe_exit(code)
+        if not job.cancel_requested and is_external_cause(code):
+            # killed from outside (OOM killer, kill): resume from the saved state
+            _log.warning("job %s: the training process %s; retrying", job_id, how)
+            return ExitOutcome(None, release=True, reason=f"the training process {how}")
+        final = JobStatus.CANCELLED if job.cancel_requested else JobStatus.FAILED
+        error = (
+            f"cancelled: the training process {how} after the cancel request"
+            if job.cancel_requested
+            else f"the training process {how} without reporting a result"
+        )
+        finish_job(session=session, job_id=job_id, token=token, status=final, error=error)
+        return ExitOutcome(final.value)
 
 
 @dataclass(frozen=True)
@@ -247,41 +297,13 @@ class JobRuntime:
                 continue
             child.process.join()
             del self._children[job_id]
-            if code == EXIT_SHUTDOWN:
-                self._release([job_id], "stopped for a shutdown", count_attempt=False)
+            outcome = settle_exit(self.session_factory, job_id, self.owner.token, code)
+            if outcome.release:
+                self._release([job_id], outcome.reason, count_attempt=outcome.count_attempt)
                 continue
-            retry = False
-            with session_scope(self.session_factory) as session:
-                job = session.get(TrainingJob, job_id, populate_existing=True)
-                status = job.status if job is not None else None
-                cancel = bool(job is not None and job.cancel_requested)
-                if job is not None and status == JobStatus.RUNNING.value:
-                    final = JobStatus.CANCELLED if cancel else JobStatus.FAILED
-                    how = describe_exit(code)
-                    retry = not cancel and is_external_cause(code)
-                    error = (
-                        f"cancelled: the training process {how} after the cancel request"
-                        if cancel
-                        else f"the training process {how} without reporting a result"
-                    )
-                if retry:
-                    status = None
-                elif job is not None and status == JobStatus.RUNNING.value:
-                    finish_job(
-                        session=session,
-                        job_id=job_id,
-                        token=self.owner.token,
-                        status=final,
-                        error=error,
-                    )
-                    status = final.value
-            if retry:  # killed from outside (OOM killer, kill): resume from the saved state
-                _log.warning("job %s: the training process %s; retrying", job_id, how)
-                self._release([job_id], f"the training process {how}", count_attempt=True)
-                continue
-            if status is not None:
-                self._observe(status)
-            _log.info("job %s ended: %s (exit code %s)", job_id, status, code)
+            if outcome.status is not None:
+                self._observe(outcome.status)
+            _log.info("job %s ended: %s (exit code %s)", job_id, outcome.status, code)
 
     def _heartbeat(self, now: float) -> None:
         if not self._children:

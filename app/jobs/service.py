@@ -10,8 +10,11 @@ States and transitions (docs/service.md draws them)::
        └──cancel──> cancelled    running ──owner dead, attempts < max──> queued (requeued)
                                  running ──owner dead, attempts = max──> failed
 
-The queue's claim/heartbeat/recover is in :mod:`app.jobs.queue`, the child's fenced writes
-in :mod:`app.jobs.fenced`, the restart policy in :mod:`app.jobs.policy`.
+Who runs a queued job: on PostgreSQL with ``job_executor="worker"`` the task engine
+(:mod:`app.jobs.engine`, procrastinate: :func:`submit_job` defers its task in the same
+transaction); otherwise the in-process queue, whose claim/heartbeat/recover is in
+:mod:`app.jobs.queue`. The child's fenced writes are in :mod:`app.jobs.fenced`, the restart
+policy in :mod:`app.jobs.policy`.
 """
 
 from __future__ import annotations
@@ -27,8 +30,8 @@ from sqlalchemy.orm import Session
 from app.core.db import utcnow
 from app.core.errors import Conflict, InvalidInput, NotFound
 from app.datasets.models import Dataset
+from app.jobs import engine
 from app.jobs.models import JobStatus, TrainingJob
-from app.jobs.queue import notify_job_queued
 from app.jobs.records import is_postgres, jsonable
 
 __all__ = [
@@ -95,7 +98,8 @@ def submit_job(
     )
     session.add(job)
     session.flush()
-    notify_job_queued(session)
+    if engine.uses_engine(session):  # procrastinate: the task commits with the row
+        engine.defer_job(session, job.id)
     return job
 
 
@@ -153,10 +157,19 @@ def cancel_job(*, session: Session, job_id: str) -> CancelOutcome:
         job.finished_at = utcnow()
         job.error = "cancelled before it started"
         session.flush()
+        _abort_task(session, job_id)
         return CancelOutcome(job=job, immediate=True)
     job.cancel_requested = True
     session.flush()
+    _abort_task(session, job_id)
     return CancelOutcome(job=job, immediate=False)
+
+
+def _abort_task(session: Session, job_id: str) -> None:
+    """procrastinate: cancel the queued task or ask the running one to abort (the child
+    also polls ``cancel_requested``)."""
+    if engine.uses_engine(session):
+        engine.abort_job(session, job_id)
 
 
 def count_jobs_by_status(*, session: Session) -> dict[str, int]:

@@ -1,73 +1,212 @@
-"""LISTEN/NOTIFY job pick-up on PostgreSQL: a worker runtime polling only every 30 s claims a
-job within a second or two of its submission, woken by the NOTIFY of the submitting
-transaction."""
+"""The task engine on PostgreSQL (procrastinate, :mod:`app.jobs.engine`): the task is deferred
+in the transaction of the job row, cancel reaches procrastinate, the task claims exactly its
+job row (the restart policy first when a stalled attempt left it running), and a worker
+polling only every 30 s picks a job up within a second or two, woken by LISTEN/NOTIFY."""
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from sqlalchemy import text
+from sqlalchemy.orm import Session, sessionmaker
 
 from app.core.db import session_scope
 from app.core.settings import Settings
-from app.jobs import service
+from app.jobs import engine, service
 from app.jobs.models import JobStatus, TrainingJob
-from app.jobs.notify import NotifiedJobRuntime
-from tests.app.test_jobs_support import fresh_database, insert_dataset
+from app.jobs.queue import JobOwner
+from tests.app.test_jobs_support import fresh_database, insert_dataset, insert_job, job_row
 
 pytestmark = pytest.mark.postgres
 
 
-def test_a_queued_job_is_claimed_on_notify_long_before_the_next_poll(tmp_path: Path) -> None:
+def _settings(factory: sessionmaker[Session], tmp_path: Path, **extra: Any) -> Settings:
+    url = factory.kw["bind"].url.render_as_string(hide_password=False)
+    return Settings(
+        database_url=url,
+        data_dir=tmp_path / "data",
+        job_executor="worker",
+        default_checkpoint=None,
+        **extra,
+    )
+
+
+@pytest.fixture
+def engine_db(tmp_path: Path) -> Iterator[tuple[sessionmaker[Session], Settings]]:
     with fresh_database("postgresql", tmp_path) as factory:
-        url = factory.kw["bind"].url.render_as_string(hide_password=False)
-        settings = Settings(
-            database_url=url,
-            data_dir=tmp_path / "data",
-            job_poll_interval_s=30.0,
-            default_checkpoint=None,
+        settings = _settings(factory, tmp_path)
+        assert engine.configure(factory, settings)
+        yield factory, settings
+
+
+def _submit(session: Session, dataset_id: str) -> str:
+    job = service.submit_job(
+        session=session,
+        dataset_id=dataset_id,
+        model_kind="hpinn",
+        hyperparameters={"epochs": 1},
+        model_name=None,
+        promote_to=None,
+        created_by=None,
+    )
+    return job.id
+
+
+def _tasks(factory: sessionmaker[Session]) -> list[Any]:
+    with factory() as session:
+        return list(
+            session.execute(
+                text(
+                    "SELECT task_name, queueing_lock, args->>'job_id' AS job, status::text, "
+                    "abort_requested FROM procrastinate_jobs WHERE task_name = :t ORDER BY id"
+                ),
+                {"t": engine.TRAIN_TASK},
+            )
         )
-        runtime = NotifiedJobRuntime(settings, factory)
+
+
+def test_the_task_commits_and_rolls_back_with_the_job_row(
+    engine_db: tuple[sessionmaker[Session], Settings],
+) -> None:
+    factory, _ = engine_db
+    dataset_id = insert_dataset(factory)
+    with factory() as session:
+        _submit(session, dataset_id)
+        session.rollback()
+    assert _tasks(factory) == []
+    with session_scope(factory) as session:
+        job_id = _submit(session, dataset_id)
+    assert [tuple(t) for t in _tasks(factory)] == [
+        (engine.TRAIN_TASK, job_id, job_id, "todo", False)
+    ]
+    with session_scope(factory) as session:  # a second defer of the same job: still one
+        engine.defer_job(session, job_id)
+    assert len(_tasks(factory)) == 1
+
+
+def test_cancel_cancels_a_queued_task_and_aborts_a_running_one(
+    engine_db: tuple[sessionmaker[Session], Settings],
+) -> None:
+    factory, _ = engine_db
+    dataset_id = insert_dataset(factory)
+    with session_scope(factory) as session:
+        queued, running = _submit(session, dataset_id), _submit(session, dataset_id)
+    with session_scope(factory) as session:  # as if a worker had taken the second one
+        session.execute(
+            text("UPDATE procrastinate_jobs SET status = 'doing' WHERE queueing_lock = :j"),
+            {"j": running},
+        )
+        session.execute(
+            text("UPDATE training_jobs SET status = 'running' WHERE id = :j"), {"j": running}
+        )
+    with session_scope(factory) as session:
+        assert service.cancel_job(session=session, job_id=queued).immediate
+        assert not service.cancel_job(session=session, job_id=running).immediate
+    states = {t.job: t for t in _tasks(factory)}
+    assert states[queued].status == "cancelled"  # no worker will take it
+    assert (states[running].status, states[running].abort_requested) == ("doing", True)
+    assert job_row(factory, running).cancel_requested
+
+
+def test_the_task_claims_its_row_and_applies_the_restart_policy_to_a_stalled_attempt(
+    tmp_path: Path,
+) -> None:
+    with fresh_database("postgresql", tmp_path) as factory:
         dataset_id = insert_dataset(factory)
-        runtime.start()
-        try:
-            deadline = time.monotonic() + 20
-            while True:  # the listener is connected once its LISTEN shows in pg_stat_activity
-                with factory() as session:
-                    listening = session.scalar(
-                        text(
-                            "SELECT count(*) FROM pg_stat_activity WHERE datname = "
-                            "current_database() AND query ILIKE 'LISTEN hpinn_jobs%'"
-                        )
+        me = JobOwner(host="host-new", pid=2, token="token-new")
+        fresh = insert_job(factory, dataset_id)
+        stalled = insert_job(
+            factory,
+            dataset_id,
+            status=JobStatus.RUNNING,
+            attempts=1,
+            owner_host="host-old",
+            owner_pid=1,
+            owner_token="token-old",
+        )
+        spent = insert_job(factory, dataset_id, status=JobStatus.RUNNING, attempts=2)
+        done = insert_job(factory, dataset_id, status=JobStatus.CANCELLED)
+        with session_scope(factory) as session:
+            claimed = [engine.claim_job(session, j, me) for j in (fresh, stalled, spent, done)]
+            got = [None if j is None else (j.id, j.attempts, j.owner_token) for j in claimed]
+        assert got == [(fresh, 1, "token-new"), (stalled, 2, "token-new"), None, None]
+        assert job_row(factory, stalled).status == JobStatus.RUNNING.value
+        assert "host-old:1" in (job_row(factory, stalled).error or "")
+        failed = job_row(factory, spent)
+        assert failed.status == JobStatus.FAILED.value and "2 of 2" in (failed.error or "")
+        assert job_row(factory, done).status == JobStatus.CANCELLED.value
+
+
+def test_a_worker_polling_every_30_s_picks_a_job_up_on_notify(
+    engine_db: tuple[sessionmaker[Session], Settings],
+) -> None:
+    factory, settings = engine_db
+    dataset_id = insert_dataset(factory)  # no file behind it: the child fails fast
+    supervisor = engine.Supervisor(settings=settings, factory=factory)
+    options = engine.worker_options(settings, supervisor) | {
+        "fetch_job_polling_interval": 30.0,
+        "install_signal_handlers": False,
+    }
+    loop = asyncio.new_event_loop()
+    listening = threading.Event()
+
+    async def run() -> None:
+        with engine.tasks.replace_connector(engine.connector_for(settings)) as app:
+            async with app.open_async():
+                listening.set()
+                with contextlib.suppress(asyncio.CancelledError):  # how the test stops it
+                    await app.run_worker_async(**options)
+
+    worker = loop.create_task(run())
+    thread = threading.Thread(target=loop.run_until_complete, args=(worker,), daemon=True)
+    thread.start()
+    try:
+        assert listening.wait(20)
+        deadline = time.monotonic() + 20
+        while True:  # the worker listens once its LISTEN shows in pg_stat_activity
+            with factory() as session:
+                n = session.scalar(
+                    text(
+                        "SELECT count(*) FROM pg_stat_activity WHERE datname = "
+                        "current_database() AND query ILIKE 'LISTEN%procrastinate%'"
                     )
-                if listening:
-                    break
-                assert time.monotonic() < deadline, "the runtime never listened"
-                time.sleep(0.1)
-            time.sleep(0.5)  # past the poll the listener's connection triggered
-            with session_scope(factory) as session:
-                job = service.submit_job(
-                    session=session,
-                    dataset_id=dataset_id,
-                    model_kind="hpinn",
-                    hyperparameters={"epochs": 1},
-                    model_name=None,
-                    promote_to=None,
-                    created_by=None,
                 )
-                job_id = job.id
-            submitted = time.monotonic()
-            while True:
-                with factory() as session:
-                    row = session.get(TrainingJob, job_id)
-                    assert row is not None
-                    status = row.status
-                if status != JobStatus.QUEUED.value:
-                    break
-                assert time.monotonic() - submitted < 5.0, "not claimed within 5 s (poll: 30 s)"
-                time.sleep(0.02)
-            assert time.monotonic() - submitted < 5.0
-        finally:
-            runtime.stop()
+            if n:
+                break
+            assert time.monotonic() < deadline, "the worker never listened"
+            time.sleep(0.1)
+        time.sleep(0.5)  # past the first fetch
+        with session_scope(factory) as session:
+            job_id = _submit(session, dataset_id)
+        submitted = time.monotonic()
+        while True:
+            with factory() as session:
+                row = session.get(TrainingJob, job_id)
+                assert row is not None
+                status, attempts = row.status, row.attempts
+            if status != JobStatus.QUEUED.value:
+                break
+            assert time.monotonic() - submitted < 5.0, "not picked up within 5 s (poll: 30 s)"
+            time.sleep(0.02)
+        assert attempts == 1
+        deadline = time.monotonic() + 60
+        while (row := job_row(factory, job_id)).status == JobStatus.RUNNING.value:
+            assert time.monotonic() < deadline, "the child never settled its job"
+            time.sleep(0.2)
+        assert row.status == JobStatus.FAILED.value, row.error  # the dataset file is missing
+        assert "dataset" in (row.error or "").lower() or "no such file" in (row.error or "").lower()
+        deadline = time.monotonic() + 10
+        while (done := [t.status for t in _tasks(factory)]) != ["succeeded"]:
+            assert time.monotonic() < deadline, done  # the task ends; the job record is ours
+            time.sleep(0.1)
+    finally:
+        loop.call_soon_threadsafe(worker.cancel)
+        thread.join(timeout=30)
+        loop.close()
