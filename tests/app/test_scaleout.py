@@ -7,21 +7,29 @@ One module-scoped deployment on loopback ports; the tests run in order on it:
 2. an alias moved on A is served by B within 2 s;
 3. a dataset uploaded on B and four training jobs: both workers run them, each exactly once,
    and every resulting model predicts on both replicas;
-4. ``kill -9`` of the worker running a job: the other worker takes it over (resuming the
-   state its predecessor published) and it ends succeeded with exactly one model version.
+4. ``kill -9`` of the worker running a job: procrastinate takes its silent worker for stalled,
+   the task is retried on the other worker, which takes the job over (resuming the state its
+   predecessor published); it ends succeeded with exactly one model version;
+5. 60 s of 32 clients spread over both replicas while replica A is killed (``kill -9``) and
+   restarted: every 2xx response has its stored run, no run id is answered twice, and the
+   clients that retried on the other replica lost nothing.
+
+The workers are procrastinate's (``HPINN_JOB_EXECUTOR=worker`` on PostgreSQL).
 """
 
 from __future__ import annotations
 
 import os
+import random
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +63,21 @@ def _free_port() -> int:
 
 
 @dataclass
+class Replica:
+    """One ``hpinn serve`` process (restartable on the same port and data directory)."""
+
+    port: int
+    env: dict[str, str]
+    log: Path
+    proc: subprocess.Popen[bytes]
+    restarts: list[subprocess.Popen[bytes]] = field(default_factory=list)
+
+    def restart(self) -> None:
+        self.restarts.append(self.proc)
+        self.proc = _start(["serve", "--port", str(self.port)], self.env, self.log)
+
+
+@dataclass
 class Deployment:
     database_url: str
     a: httpx.Client
@@ -63,6 +86,7 @@ class Deployment:
     env: dict[str, str]
     tmp: Path
     logs: list[Path]
+    replicas: list[Replica]
 
     def sql(self, query: str, **params: Any) -> list[Any]:
         engine = create_engine(self.database_url)
@@ -121,37 +145,39 @@ def deployment(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]
         "HPINN_ARTIFACTS_URL": "db",
         "HPINN_JOB_EXECUTOR": "worker",
         "HPINN_JOB_POLL_INTERVAL_S": "0.2",
+        "HPINN_JOB_STALLED_AFTER_S": "4",  # a kill -9ed worker's job moves on within ~15 s
         "HPINN_BOOTSTRAP_ADMIN_KEY": ADMIN_KEY,
         "HPINN_DEFAULT_CHECKPOINT": str(ckpt),
         "HPINN_TORCH_THREADS": "1",
         "HPINN_LOG_LEVEL": "info",
     }
-    procs: list[subprocess.Popen[bytes]] = []
+    workers: list[subprocess.Popen[bytes]] = []
+    replicas: list[Replica] = []
     clients: list[httpx.Client] = []
     logs: list[Path] = []
     try:
-        for replica in ("a", "b"):
+        for name in ("a", "b"):
             port = _free_port()
-            log = tmp / f"serve-{replica}.log"
-            renv = env | {"HPINN_DATA_DIR": str(tmp / f"data-{replica}")}
-            proc = _start(["serve", "--port", str(port)], renv, log)
-            procs.append(proc)
+            log = tmp / f"serve-{name}.log"
+            renv = env | {"HPINN_DATA_DIR": str(tmp / f"data-{name}")}
+            replicas.append(
+                Replica(port, renv, log, _start(["serve", "--port", str(port)], renv, log))
+            )
             logs.append(log)
             client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30, headers=HEADERS)
             clients.append(client)
-        for client, proc, log in zip(clients, procs, logs, strict=True):  # started together:
-            _wait_ready(client, proc, log)  # the start-up lock lets them in one at a time
-        workers = []
+        for client, replica in zip(clients, replicas, strict=True):  # started together:
+            _wait_ready(client, replica.proc, replica.log)  # the start-up lock: one at a time
         for w in ("w1", "w2"):
             log = tmp / f"worker-{w}.log"
             wenv = env | {"HPINN_DATA_DIR": str(tmp / f"data-{w}")}
             workers.append(_start(["worker"], wenv, log))
             logs.append(log)
-        procs += workers
-        yield Deployment(url, clients[0], clients[1], workers, env, tmp, logs)
+        yield Deployment(url, clients[0], clients[1], workers, env, tmp, logs, replicas)
     finally:
         for client in clients:
             client.close()
+        procs = [p for r in replicas for p in (r.proc, *r.restarts)] + workers
         for proc in procs:
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
@@ -239,6 +265,15 @@ def _wait_final(client: httpx.Client, job_ids: list[str], timeout: float) -> lis
     pytest.fail(f"jobs not finished within {timeout} s: {jobs}")
 
 
+def _train_tasks(deployment: Deployment, job_ids: list[str]) -> list[tuple[str, str]]:
+    rows = deployment.sql(
+        "SELECT args->>'job_id', status::text FROM procrastinate_jobs "
+        "WHERE task_name = 'hpinn.train' AND args->>'job_id' = ANY(:ids)",
+        ids=job_ids,
+    )
+    return sorted((str(j), str(s)) for j, s in rows)
+
+
 def test_both_workers_run_queued_jobs_exactly_once(deployment: Deployment) -> None:
     dataset_id = _upload_dataset(deployment)
     names = [f"scale-job-{i}" for i in range(4)]
@@ -246,6 +281,11 @@ def test_both_workers_run_queued_jobs_exactly_once(deployment: Deployment) -> No
     jobs = _wait_final(deployment.a, job_ids, timeout=240)
     assert [j["status"] for j in jobs] == ["succeeded"] * 4, jobs
     assert [j["attempts"] for j in jobs] == [1] * 4
+    expected = sorted((j, "succeeded") for j in job_ids)  # one task each, run once
+    deadline = time.monotonic() + 10  # the task returns just after the child settled the job
+    while (tasks := _train_tasks(deployment, job_ids)) != expected:
+        assert time.monotonic() < deadline, tasks
+        time.sleep(0.2)
     worker_pids = {str(w.pid) for w in deployment.workers}
     owners = {j["owner"].rsplit(":", 1)[1] for j in jobs}
     assert owners == worker_pids, (owners, worker_pids)  # both workers took part
@@ -301,3 +341,124 @@ def test_a_job_of_a_killed_worker_resumes_elsewhere_and_ends_with_one_version(
     assert f"fetched jobs/{job_id}" in survivor_log  # resumed from the published state
     served = _predict(deployment.b, {"name": "scale-killed", "version": f"job-{job_id}"})
     assert served["model"]["version"] == f"job-{job_id}"
+
+
+LOAD_S = 60.0
+CLIENTS = 32
+KILL_AT_S = 15.0
+
+
+@dataclass
+class _Answer:
+    tag: str
+    run_id: str
+    replica: int
+    retried: bool
+    at: float
+
+
+@dataclass
+class _Load:
+    answers: list[_Answer] = field(default_factory=list)
+    lost: list[str] = field(default_factory=list)  # a request neither replica answered
+    failed_tries: int = 0
+    unexpected: list[str] = field(default_factory=list)  # a 4xx: the test's own fault
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+def _client_loop(index: int, ports: list[int], stop: float, load: _Load) -> None:
+    """One client: its requests alternate between the replicas; a request that finds its replica
+    down (transport error, 5xx) is retried on the other one, with the same tag."""
+    clients = [
+        httpx.Client(base_url=f"http://127.0.0.1:{p}", timeout=15, headers=HEADERS) for p in ports
+    ]
+    rng = random.Random(index)
+    seq = 0
+    try:
+        while time.monotonic() < stop:
+            seq += 1
+            tag = f"load-{index}-{seq}"
+            body = {**WINDOW, "shovel_id": "scale-load", "cycle_id": tag}
+            first = rng.randrange(2)
+            for attempt, replica in enumerate((first, 1 - first, first, 1 - first)):
+                try:
+                    r = clients[replica].post("/v1/predictions", json=body)
+                except httpx.TransportError:
+                    r = None
+                if r is not None and r.status_code == 200:
+                    with load.lock:
+                        load.answers.append(
+                            _Answer(tag, r.json()["id"], replica, attempt > 0, time.monotonic())
+                        )
+                    break
+                with load.lock:
+                    load.failed_tries += 1
+                    if r is not None and r.status_code < 500:
+                        load.unexpected.append(f"{r.status_code} {r.text[:200]}")
+                time.sleep(0.2)
+            else:
+                with load.lock:
+                    load.lost.append(tag)
+    finally:
+        for c in clients:
+            c.close()
+
+
+def test_32_clients_over_both_replicas_while_one_is_killed_and_restarted(
+    deployment: Deployment,
+) -> None:
+    a = deployment.replicas[0]
+    ports = [r.port for r in deployment.replicas]
+    load = _Load()
+    start = time.monotonic()
+    stop = start + LOAD_S
+    threads = [
+        threading.Thread(target=_client_loop, args=(i, ports, stop, load), daemon=True)
+        for i in range(CLIENTS)
+    ]
+    for t in threads:
+        t.start()
+    time.sleep(KILL_AT_S)
+    a.proc.send_signal(signal.SIGKILL)
+    a.proc.wait()
+    killed_at = time.monotonic()
+    with load.lock:
+        answered_before_kill = len(load.answers)
+    a.restart()
+    _wait_ready(deployment.a, a.proc, a.log)
+    back_at = time.monotonic()
+    assert back_at < stop - 5, f"replica A took {back_at - killed_at:.0f} s to come back"
+    for t in threads:
+        t.join(timeout=LOAD_S + 30)
+    assert not load.unexpected, load.unexpected[:3]
+    assert not load.lost, f"requests neither replica answered: {load.lost[:5]}"
+    assert answered_before_kill > 0
+    ids = [x.run_id for x in load.answers]
+    assert len(ids) == len(set(ids)), "a run id was answered twice"
+    rows = deployment.sql(
+        "SELECT r.id, w.cycle_id FROM prediction_runs r JOIN prediction_windows w "
+        "ON w.run_id = r.id WHERE w.shovel_id = 'scale-load'"
+    )
+    stored = {str(run_id): str(tag) for run_id, tag in rows}
+    for answer in load.answers:  # every 2xx response has its stored run, with its request's tag
+        assert stored.get(answer.run_id) == answer.tag, answer
+    per_tag: dict[str, int] = {}
+    for tag in stored.values():
+        per_tag[tag] = per_tag.get(tag, 0) + 1
+    answered_first_time = {x.tag for x in load.answers if not x.retried}
+    twice = {t for t, n in per_tag.items() if n > 1}
+    # a run is stored twice only when the killed replica committed it but its answer was lost
+    # and the client retried (no idempotency key in the API): never for a first-try answer,
+    # and at most one in-flight request per client at the kill
+    assert not twice & answered_first_time, sorted(twice & answered_first_time)[:5]
+    assert len(twice) <= CLIENTS, len(twice)
+    retried = [x for x in load.answers if x.retried]
+    assert retried, "no client had to retry: the kill did not hit any request"
+    after_restart = [x for x in load.answers if x.replica == 0 and x.at > back_at]
+    assert after_restart, "the restarted replica A served nothing"
+    print(
+        f"\n{len(load.answers)} answers in {LOAD_S:.0f} s by {CLIENTS} clients "
+        f"({len(load.answers) / LOAD_S:.1f}/s); {len(retried)} answered on a retry, "
+        f"{load.failed_tries} failed tries, {len(twice)} runs stored twice (answer lost in the "
+        f"kill); replica A back after {back_at - killed_at:.1f} s"
+    )
