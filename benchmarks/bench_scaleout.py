@@ -8,11 +8,12 @@ Printed, side by side in one run:
   version (B polled every 10 ms): median and max;
 * **throughput, 2 replicas vs 1**: ``--clients`` threads post single-window predictions for
   ``--seconds`` to A alone, then spread over A and B: requests per second and the ratio;
-* **job pick-up latency**, without and then with LISTEN/NOTIFY (``HPINN_JOB_NOTIFY``):
-  ``--jobs`` tiny training jobs queued one at a time while the worker
-  polls every ``--poll`` seconds (started before the other phases, so it is warm, with room
-  for 4 children); pick-up = ``started_at - created_at`` of each job (the time a queued job
-  waits before a worker claims it), median and max.
+* **job pick-up latency**, the old in-process claim loop polling every ``--poll`` seconds
+  (``HPINN_JOB_ENGINE=builtin``) against procrastinate's worker woken by LISTEN/NOTIFY (the
+  default on PostgreSQL): ``--jobs`` tiny training jobs queued one at a time (the builtin worker
+  is started before the other phases, so it is warm, with room for 4 children; the
+  procrastinate worker gets 15 s to start); pick-up = ``started_at - created_at`` of each job
+  (the time a queued job waits before a worker claims it), median and max.
 
 On a machine with fewer cores than processes the throughput ratio says more about the CPU
 than about the replicas: say so when you report it.
@@ -171,6 +172,17 @@ def pickup(client: httpx.Client, url: str, jobs: int, tmp: Path, label: str) -> 
     return waits
 
 
+def _drop_tasks(url: str) -> None:
+    """Delete the procrastinate tasks the replicas deferred while the builtin worker ran (it
+    claimed their rows itself; procrastinate's worker would find nothing to run in them)."""
+    engine = create_engine(url)
+    try:
+        with engine.begin() as conn:
+            conn.execute(text("DELETE FROM procrastinate_jobs WHERE status = 'todo'"))
+    finally:
+        engine.dispose()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
@@ -229,14 +241,16 @@ def main() -> None:
             # the first worker (1 s poll, no NOTIFY) starts now, warm by the pick-up phase, and
             # may run several children, so a finishing child's teardown never delays a claim
             wenv = env | {"HPINN_DATA_DIR": str(tmp / "w"), "HPINN_JOB_MAX_CONCURRENCY": "4"}
-            procs.append(_start(["worker"], wenv | {"HPINN_JOB_NOTIFY": "false"}, tmp / "w.log"))
+            builtin = wenv | {"HPINN_JOB_ENGINE": "builtin"}
+            procs.append(_start(["worker"], builtin, tmp / "w.log"))
             moves = propagation(a, b, args.moves)
             one = throughput(urls[:1], args.clients, args.seconds)
             two = throughput(urls, args.clients, args.seconds)
             waits = pickup(a, url, args.jobs, tmp, "poll")
             procs[-1].send_signal(signal.SIGTERM)
             procs[-1].wait(timeout=60)
-            procs.append(_start(["worker"], wenv | {"HPINN_JOB_NOTIFY": "true"}, tmp / "w2.log"))
+            _drop_tasks(url)
+            procs.append(_start(["worker"], wenv, tmp / "w2.log"))  # procrastinate
             time.sleep(15)  # started and listening
             notified = pickup(a, url, args.jobs, tmp, "notify")
             print(f"cpus: {os.cpu_count()}; load average: {os.getloadavg()[0]:.1f}")
@@ -249,11 +263,12 @@ def main() -> None:
                 f"{one:.1f} req/s, 2 replicas {two:.1f} req/s, ratio {two / one:.2f}"
             )
             print(
-                f"job pick-up latency, poll every {args.poll:g} s, {len(waits)} jobs: median "
+                f"job pick-up latency, builtin claim loop polling every {args.poll:g} s, "
+                f"{len(waits)} jobs: median "
                 f"{statistics.median(waits) * 1000:.0f} ms, max {max(waits) * 1000:.0f} ms"
             )
             print(
-                f"job pick-up latency, LISTEN/NOTIFY (poll {args.poll:g} s as fallback), "
+                f"job pick-up latency, procrastinate LISTEN/NOTIFY, "
                 f"{len(notified)} jobs: median {statistics.median(notified) * 1000:.0f} ms, "
                 f"max {max(notified) * 1000:.0f} ms"
             )

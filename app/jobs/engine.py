@@ -21,7 +21,8 @@ Used when ``Settings.uses_task_engine`` (PostgreSQL, ``HPINN_JOB_EXECUTOR=worker
 * Stalled workers: procrastinate workers beat every third of ``HPINN_JOB_STALLED_AFTER_S``; the
   periodic task :func:`retry_stalled` (every 10 s) retries the tasks of workers silent for
   longer, so the job resumes elsewhere from its published state (attempts counted, at most
-  ``DEFAULT_MAX_ATTEMPTS``). :func:`prune_outputs` (hourly) prunes old job outputs.
+  ``DEFAULT_MAX_ATTEMPTS``). :func:`prune_outputs` (hourly) prunes old job outputs and
+  procrastinate's finished tasks older than a day.
 """
 
 from __future__ import annotations
@@ -71,6 +72,8 @@ _log = logging.getLogger("hpinn.service.jobs.engine")
 TRAIN_TASK = "hpinn.train"
 QUEUE = "hpinn"
 _INFO_KEY = "hpinn_task_engine"
+TASKS_KEPT_H = 24
+"""Hours procrastinate's finished tasks are kept (``prune_outputs`` deletes older ones)."""
 _POLL_S = 0.5
 """Seconds between two looks at a supervised child (exit, abort request)."""
 
@@ -323,20 +326,31 @@ async def retry_stalled(context: JobContext, timestamp: int) -> int:
     queueing_lock="hpinn.prune_outputs",
     pass_context=True,
 )
-def prune_outputs(context: JobContext, timestamp: int) -> int:
-    """Hourly: prune the outputs of jobs that ended over a week ago (:mod:`app.artifacts.prune`)."""
+async def prune_outputs(context: JobContext, timestamp: int) -> int:
+    """Hourly: prune the outputs of jobs that ended over a week ago (:mod:`app.artifacts.prune`)
+    and procrastinate's own finished tasks older than a day (the job records stay)."""
+    import asyncio
+
     from app.artifacts.prune import prune_job_outputs
 
     supervisor: Supervisor = context.additional_context["hpinn"]
-    with session_scope(supervisor.factory) as session:
-        report = prune_job_outputs(session, supervisor.settings.data_dir)
-    if report.jobs:
-        _log.info(
-            "pruned the outputs of %d finished job(s), %d unused blob(s)",
-            len(report.jobs),
-            report.blobs_deleted,
-        )
-    return len(report.jobs)
+
+    def prune() -> int:
+        with session_scope(supervisor.factory) as session:
+            report = prune_job_outputs(session, supervisor.settings.data_dir)
+        if report.jobs:
+            _log.info(
+                "pruned the outputs of %d finished job(s), %d unused blob(s)",
+                len(report.jobs),
+                report.blobs_deleted,
+            )
+        return len(report.jobs)
+
+    pruned = await asyncio.to_thread(prune)
+    await context.app.job_manager.delete_old_jobs(
+        nb_hours=TASKS_KEPT_H, include_failed=True, include_cancelled=True, include_aborted=True
+    )
+    return pruned
 
 
 def worker_options(settings: Settings, supervisor: Supervisor) -> dict[str, Any]:

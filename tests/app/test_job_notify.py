@@ -1,7 +1,8 @@
 """The task engine on PostgreSQL (procrastinate, :mod:`app.jobs.engine`): the task is deferred
 in the transaction of the job row, cancel reaches procrastinate, the task claims exactly its
-job row (the restart policy first when a stalled attempt left it running), and a worker
-polling only every 30 s picks a job up within a second or two, woken by LISTEN/NOTIFY."""
+job row (the restart policy first when a stalled attempt left it running), the periodic sweep
+retries the tasks of silent workers only, and a worker polling only every 30 s picks a job up
+within a second or two, woken by LISTEN/NOTIFY."""
 
 from __future__ import annotations
 
@@ -14,6 +15,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from procrastinate.job_context import JobContext
+from procrastinate.jobs import Job
 from sqlalchemy import text
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -210,3 +213,44 @@ def test_a_worker_polling_every_30_s_picks_a_job_up_on_notify(
         loop.call_soon_threadsafe(worker.cancel)
         thread.join(timeout=30)
         loop.close()
+
+
+def test_retry_stalled_requeues_only_the_tasks_of_silent_workers(
+    engine_db: tuple[sessionmaker[Session], Settings],
+) -> None:
+    factory, settings = engine_db
+    dataset_id = insert_dataset(factory)
+    with session_scope(factory) as session:
+        silent_job, live_job = _submit(session, dataset_id), _submit(session, dataset_id)
+    with session_scope(factory) as session:  # both taken by a worker; one worker went silent
+        for job_id, beat in ((silent_job, "1 hour"), (live_job, "0 seconds")):
+            worker_id = session.scalar(
+                text(
+                    "INSERT INTO procrastinate_workers (last_heartbeat) "
+                    "VALUES (now() - CAST(:beat AS interval)) RETURNING id"
+                ),
+                {"beat": beat},
+            )
+            session.execute(
+                text(
+                    "UPDATE procrastinate_jobs SET status = 'doing', worker_id = :w "
+                    "WHERE queueing_lock = :j"
+                ),
+                {"w": worker_id, "j": job_id},
+            )
+
+    async def sweep() -> int:
+        with engine.tasks.replace_connector(engine.connector_for(settings)) as app:
+            async with app.open_async():
+                context = JobContext(
+                    app=app,
+                    job=Job(queue=engine.QUEUE, lock=None, queueing_lock=None, task_name="t"),
+                    start_timestamp=0.0,
+                    abort_reason=lambda: None,
+                    additional_context={"hpinn": engine.Supervisor(settings, factory)},
+                )
+                return int(await engine.retry_stalled.func(context, 0))
+
+    assert asyncio.run(sweep()) == 1
+    states = {t.job: t.status for t in _tasks(factory)}
+    assert states == {silent_job: "todo", live_job: "doing"}  # a free worker takes it again
