@@ -8,9 +8,12 @@
 #           that refuses or fails a connection is skipped for the next one (docker/nginx.conf).
 # api-a/b   `hpinn serve`: predictions, registry, datasets, job submission. HPINN_JOB_EXECUTOR
 #           is "worker", so an API process never trains: it only writes queued jobs.
-# worker    `hpinn worker` x2 (deploy.replicas): claims queued jobs from PostgreSQL (FOR UPDATE
-#           SKIP LOCKED) and runs each in a spawned child process.
-# postgres  the database: job queue, registry AND artifact store (HPINN_ARTIFACTS_URL=db).
+# worker    `hpinn worker` x2 (deploy.replicas): procrastinate's worker (HPINN_JOB_ENGINE): a
+#           job's task arrives by LISTEN/NOTIFY, the worker claims that job row and runs it in
+#           a spawned child process; a worker silent for HPINN_JOB_STALLED_AFTER_S has its jobs
+#           resumed by another. SIGTERM: the children save their state, the jobs are requeued.
+# postgres  the database: jobs and procrastinate's tasks, registry AND artifact store
+#           (HPINN_ARTIFACTS_URL=db).
 #
 # HPINN_ARTIFACTS_URL=db: model versions, datasets, job outputs and training state are stored
 # in the database (chunked, content-addressed by sha256) and fetched on first use; each
@@ -34,6 +37,7 @@ x-hpinn-common: &hpinn-common
     HPINN_DATA_DIR: /var/lib/hpinn
     HPINN_ARTIFACTS_URL: db
     HPINN_JOB_EXECUTOR: worker
+    HPINN_JOB_ENGINE: procrastinate
     HPINN_LOG_LEVEL: info
 
 x-hpinn-api: &hpinn-api
@@ -114,7 +118,10 @@ services:
         condition: service_healthy
       api-a:
         condition: service_healthy
-    # A worker serves no HTTP; its liveness is the job heartbeat in the database.
+    # time for the children to save their state on SIGTERM (the jobs then resume elsewhere)
+    stop_grace_period: 30s
+    # A worker serves no HTTP; its liveness is procrastinate's worker heartbeat in the database
+    # (procrastinate_workers.last_heartbeat), watched by the other workers.
     healthcheck:
       disable: true
 

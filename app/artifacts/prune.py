@@ -4,7 +4,8 @@ state, history) — locally and, with ``HPINN_ARTIFACTS_URL=db``, in the artifac
 A succeeded job's model lives on as its registered version (``models/...``, its own
 directory), so the job's working output is only needed while the job can still be resumed.
 ``hpinn worker`` on PostgreSQL runs :func:`prune_job_outputs` once an hour
-(``app.jobs.notify``); any process may, concurrently: every step is idempotent.
+(the periodic task ``hpinn.prune_outputs`` of ``app.jobs.engine``); any process may,
+concurrently: every step is idempotent.
 """
 
 from __future__ import annotations
