@@ -1,4 +1,5 @@
-"""`hpinn worker`: run training jobs claimed from the database (the compose 'worker')."""
+"""`hpinn worker`: run training jobs (the compose 'worker'): procrastinate's worker on PostgreSQL
+with HPINN_JOB_EXECUTOR=worker, the in-process claim loop otherwise."""
 
 from __future__ import annotations
 
@@ -10,7 +11,9 @@ __all__ = ["register", "worker"]
 
 
 def worker() -> None:
-    """Run training jobs claimed from the database until SIGTERM (the compose 'worker')."""
+    """Run training jobs until SIGTERM (the compose 'worker'): with PostgreSQL and
+    HPINN_JOB_EXECUTOR=worker procrastinate hands them out (LISTEN/NOTIFY, retries,
+    stalled-worker detection); otherwise the database is polled."""
     # in the body: `hpinn --help` must not import the service or torch
     import logging.config
 
@@ -18,7 +21,14 @@ def worker() -> None:
     from app.jobs.worker import run_worker
 
     settings = get_settings()
-    logging.config.dictConfig(service_log_config(settings.log_level))
+    config = service_log_config(settings.log_level)
+    # procrastinate logs each task at INFO (a periodic one every 10 s): its warnings only
+    config["loggers"]["procrastinate"] = {
+        "handlers": ["service"],
+        "level": "WARNING",
+        "propagate": False,
+    }
+    logging.config.dictConfig(config)
     run_worker(settings)
 
 

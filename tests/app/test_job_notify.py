@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import multiprocessing
+import os
+import signal
 import threading
 import time
 from collections.abc import Iterator
@@ -22,10 +25,17 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.core.db import session_scope
 from app.core.settings import Settings
+from app.datasets.models import Dataset
 from app.jobs import engine, service
 from app.jobs.models import JobStatus, TrainingJob
 from app.jobs.queue import JobOwner
-from tests.app.test_jobs_support import fresh_database, insert_dataset, insert_job, job_row
+from tests.app.test_jobs_support import (
+    fresh_database,
+    insert_dataset,
+    insert_job,
+    job_row,
+    write_test_dataset,
+)
 
 pytestmark = pytest.mark.postgres
 
@@ -254,3 +264,77 @@ def test_retry_stalled_requeues_only_the_tasks_of_silent_workers(
     assert asyncio.run(sweep()) == 1
     states = {t.job: t.status for t in _tasks(factory)}
     assert states == {silent_job: "todo", live_job: "doing"}  # a free worker takes it again
+
+
+def _engine_worker_main(settings: Settings) -> None:
+    from app.jobs.worker import run_worker
+
+    run_worker(settings)
+
+
+@pytest.mark.slow
+def test_sigterm_of_a_procrastinate_worker_requeues_its_job_and_the_next_worker_resumes_it(
+    engine_db: tuple[sessionmaker[Session], Settings],
+) -> None:
+    """`hpinn worker` on the task engine, end to end: SIGTERM in the middle of a job stops the
+    child (it saves its state), the job goes back to ``queued`` without using an attempt and
+    its task is deferred again; a fresh worker resumes it from the saved epoch to success."""
+    factory, settings = engine_db
+    data_file = write_test_dataset(settings.data_dir / "datasets" / "d1" / "data.parquet")
+    dataset_id = insert_dataset(factory)
+    with session_scope(factory) as session:
+        row = session.get(Dataset, dataset_id)
+        assert row is not None
+        row.path = data_file.relative_to(settings.data_dir).as_posix()
+        job = service.submit_job(
+            session=session,
+            dataset_id=dataset_id,
+            model_kind="hpinn",
+            hyperparameters={"epochs": 40, "patience": 40, "batch_size": 3, "model": {"hidden": 8}},
+            model_name="engine-sigterm",
+            promote_to=None,
+            created_by=None,
+        )
+        job_id = job.id
+    context = multiprocessing.get_context("spawn")
+
+    def wait_for(check: Any, what: str, timeout: float = 120) -> TrainingJob:
+        deadline = time.monotonic() + timeout
+        while not check(now := job_row(factory, job_id)):
+            assert time.monotonic() < deadline, f"{what}: {now.status} {now.progress} {now.error}"
+            time.sleep(0.2)
+        return now
+
+    first = context.Process(target=_engine_worker_main, args=(settings,))
+    first.start()
+    try:
+        before = wait_for(
+            lambda j: j.status == "running" and (j.progress or {}).get("epoch", 0) >= 2,
+            "never reached epoch 2",
+        )
+        assert first.pid is not None
+        os.kill(first.pid, signal.SIGTERM)
+        first.join(timeout=60)
+        assert first.exitcode == 0
+    finally:
+        if first.is_alive():
+            first.kill()
+    requeued = job_row(factory, job_id)
+    assert requeued.status == JobStatus.QUEUED.value, requeued.error
+    assert requeued.attempts == 0  # a shutdown uses no attempt
+    assert [t.status for t in _tasks(factory)] == ["succeeded", "todo"]  # deferred again
+    second = context.Process(target=_engine_worker_main, args=(settings,))
+    second.start()
+    try:
+        final = wait_for(lambda j: JobStatus(j.status).is_final, "never finished", timeout=240)
+        assert final.status == JobStatus.SUCCEEDED.value, final.error
+        assert final.attempts == 1
+        history = [h["epoch"] for h in (final.progress or {})["history"]]
+        assert history == list(range(1, len(history) + 1))  # resumed: every epoch once
+        assert len(history) > before.progress["epoch"]  # type: ignore[index]
+    finally:
+        if second.pid is not None and second.is_alive():
+            os.kill(second.pid, signal.SIGTERM)
+        second.join(timeout=60)
+        if second.is_alive():
+            second.kill()

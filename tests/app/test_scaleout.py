@@ -339,6 +339,7 @@ def test_a_job_of_a_killed_worker_resumes_elsewhere_and_ends_with_one_version(
         if w.pid != pid
     )
     assert f"fetched jobs/{job_id}" in survivor_log  # resumed from the published state
+    assert "of a stalled worker" in survivor_log  # procrastinate's heartbeats found it out
     served = _predict(deployment.b, {"name": "scale-killed", "version": f"job-{job_id}"})
     assert served["model"]["version"] == f"job-{job_id}"
 
