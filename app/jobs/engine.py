@@ -297,7 +297,9 @@ def train(context: JobContext, job_id: str) -> str | None:
     return supervisor.run(job_id, context.abort_reason)
 
 
-@tasks.periodic(cron="*/10 * * * * *", periodic_id="stalled")
+# croniter takes the seconds as the LAST of six fields ("*/10 * * * * *" would be every second
+# of every tenth minute)
+@tasks.periodic(cron="* * * * * */10", periodic_id="stalled")
 @tasks.task(
     name="hpinn.retry_stalled",
     queue=QUEUE,

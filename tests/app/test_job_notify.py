@@ -8,16 +8,19 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import multiprocessing
 import os
 import signal
 import threading
 import time
 from collections.abc import Iterator
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import pytest
+from croniter import croniter
 from procrastinate.job_context import JobContext
 from procrastinate.jobs import Job
 from sqlalchemy import text
@@ -338,3 +341,15 @@ def test_sigterm_of_a_procrastinate_worker_requeues_its_job_and_the_next_worker_
         second.join(timeout=60)
         if second.is_alive():
             second.kill()
+
+
+def test_the_periodic_tasks_run_every_10_s_and_hourly() -> None:
+    """The stalled sweep's cadence bounds how long a dead worker's job waits (cron's seconds
+    field is the last of six for croniter: an easy one to get wrong)."""
+    start = datetime(2026, 12, 16, 20, 13, 3, tzinfo=UTC)
+    gaps = {}
+    for (name, _), periodic in engine.tasks.periodic_registry.periodic_tasks.items():
+        it = croniter(periodic.cron, start)
+        ticks = [it.get_next(datetime) for _ in range(4)]
+        gaps[name] = {(b - a).total_seconds() for a, b in itertools.pairwise(ticks)}
+    assert gaps == {"hpinn.retry_stalled": {10.0}, "hpinn.prune_outputs": {3600.0}}
