@@ -114,15 +114,17 @@ def _connection(session: Session) -> psycopg.Connection[Any]:
 
 def defer_job(session: Session, job_id: str) -> None:
     """Queue the task of ``job_id`` in the session's transaction (a no-op when one is queued)."""
-    deferrer = configure_task(
-        name=TRAIN_TASK,
-        job_manager=_in_session,
-        queue=QUEUE,
-        queueing_lock=job_id,
-        connection=_connection(session),
-    )
     try:
-        deferrer.defer(job_id=job_id)
+        # in a savepoint (emitted by session.connection() inside the block): the insert that the
+        # queueing lock refuses must not abort the caller's transaction
+        with session.begin_nested():
+            configure_task(
+                name=TRAIN_TASK,
+                job_manager=_in_session,
+                queue=QUEUE,
+                queueing_lock=job_id,
+                connection=_connection(session),
+            ).defer(job_id=job_id)
     except AlreadyEnqueued:
         _log.info("job %s: a task is already queued", job_id)
 

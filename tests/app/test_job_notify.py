@@ -102,9 +102,13 @@ def test_the_task_commits_and_rolls_back_with_the_job_row(
     assert [tuple(t) for t in _tasks(factory)] == [
         (engine.TRAIN_TASK, job_id, job_id, "todo", False)
     ]
-    with session_scope(factory) as session:  # a second defer of the same job: still one
-        engine.defer_job(session, job_id)
+    with session_scope(factory) as session:  # a second defer of the same job: still one,
+        engine.defer_job(session, job_id)  # and the rest of the transaction commits
+        row = session.get(TrainingJob, job_id)
+        assert row is not None
+        row.error = "still committed"
     assert len(_tasks(factory)) == 1
+    assert job_row(factory, job_id).error == "still committed"
 
 
 def test_cancel_cancels_a_queued_task_and_aborts_a_running_one(
