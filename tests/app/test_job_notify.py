@@ -19,11 +19,13 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import attr
 import pytest
 from croniter import croniter
 from procrastinate.job_context import JobContext
 from procrastinate.jobs import Job
 from sqlalchemy import text
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.core.db import session_scope
@@ -357,3 +359,20 @@ def test_the_periodic_tasks_run_every_10_s_and_hourly() -> None:
         ticks = [it.get_next(datetime) for _ in range(4)]
         gaps[name] = {(b - a).total_seconds() for a, b in itertools.pairwise(ticks)}
     assert gaps == {"hpinn.retry_stalled": {10.0}, "hpinn.prune_outputs": {3600.0}}
+
+
+def test_the_task_is_retried_with_backoff_for_database_faults_only() -> None:
+    strategy = engine.train.retry_strategy
+    assert strategy is not None
+    job = Job(queue=engine.QUEUE, lock=None, queueing_lock=None, task_name=engine.TRAIN_TASK)
+    fault = OperationalError("SELECT 1", {}, Exception("server closed the connection"))
+    waits = []
+    for n in range(3):
+        before = datetime.now(UTC)
+        decision = strategy.get_retry_decision(exception=fault, job=attr.evolve(job, attempts=n))
+        assert decision is not None and decision.retry_at is not None
+        waits.append(round((decision.retry_at - before).total_seconds()))
+    assert waits == [2, 4, 8]  # exponential backoff
+    for not_infra in (ValueError("bad hyper-parameters"), LookupError("dataset gone")):
+        assert strategy.get_retry_decision(exception=not_infra, job=job) is None
+    assert strategy.get_retry_decision(exception=fault, job=attr.evolve(job, attempts=6)) is None
