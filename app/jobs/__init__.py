@@ -1,4 +1,5 @@
-"""Training-jobs domain: the database-backed job queue, the runners and the HTTP routes.
+"""Training-jobs domain: the job records, their dispatch (procrastinate on PostgreSQL, an
+in-process queue otherwise), the runners and the HTTP routes.
 
 Modules:
 
@@ -11,6 +12,9 @@ Modules:
 * ``records`` – JSON-safe values, clipped reasons, the backend test.
 * ``runner`` – what a spawned child process runs: one job, from dataset to registered version.
 * ``runtime`` – ``JobRuntime``: the claim loop that spawns and supervises child processes.
-* ``worker`` – ``run_worker(settings)``: the same loop as a stand-alone process.
+* ``engine`` – the task engine on PostgreSQL (procrastinate): defer, abort, the ``hpinn.train``
+  task that claims its job row and supervises the child, the periodic stalled sweep and prune.
+* ``worker`` – ``run_worker(settings)``: ``hpinn worker``, procrastinate's worker on PostgreSQL
+  or the in-process loop as a stand-alone process.
 * ``router`` – the ``/v1/training-jobs`` routes.
 """
