@@ -10,7 +10,7 @@ One module-scoped deployment on loopback ports; the tests run in order on it:
 4. ``kill -9`` of the worker running a job: procrastinate takes its silent worker for stalled,
    the task is retried on the other worker, which takes the job over (resuming the state its
    predecessor published); it ends succeeded with exactly one model version;
-5. 60 s of 32 clients spread over both replicas while replica A is killed (``kill -9``) and
+5. 60 s of 32 clients spread over both replicas while replica A is killed (``kill -9``, at 10 s) and
    restarted: every 2xx response has its stored run, no run id is answered twice, and the
    clients that retried on the other replica lost nothing.
 
@@ -346,7 +346,7 @@ def test_a_job_of_a_killed_worker_resumes_elsewhere_and_ends_with_one_version(
 
 LOAD_S = 60.0
 CLIENTS = 32
-KILL_AT_S = 15.0
+KILL_AT_S = 10.0  # leaves 50 s for the restart under load
 
 
 @dataclass
