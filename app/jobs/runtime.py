@@ -37,11 +37,20 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.core.db import session_scope
 from app.core.metrics import Metrics, observe_job_status
 from app.core.settings import Settings
-from app.jobs import service
+from app.jobs import queue
+from app.jobs.fenced import finish_job
 from app.jobs.models import JobStatus, TrainingJob
+from app.jobs.policy import DEFAULT_MAX_ATTEMPTS, RecoveryReport
 from app.jobs.runner import EXIT_SHUTDOWN, JobLaunch, run_job_process
 
-__all__ = ["JobRuntime", "RuntimeOptions", "describe_exit", "is_external_cause"]
+__all__ = [
+    "ExitOutcome",
+    "JobRuntime",
+    "RuntimeOptions",
+    "describe_exit",
+    "is_external_cause",
+    "settle_exit",
+]
 
 _log = logging.getLogger("hpinn.service.jobs")
 
@@ -71,6 +80,49 @@ def is_external_cause(code: int) -> bool:
 
 
 @dataclass(frozen=True)
+class ExitOutcome:
+    """What :func:`settle_exit` made of a child's exit.
+
+    Attributes:
+        status: the job's status afterwards when it is settled (final, or what the child left),
+            None when it must be released.
+        release: the restart policy must be applied (``release_jobs``): the child stopped for
+            a shutdown (``count_attempt`` False) or was killed from outside (True).
+        reason: why, for the job's ``error``.
+    """
+
+    status: str | None
+    release: bool = False
+    count_attempt: bool = True
+    reason: str = ""
+
+
+def settle_exit(factory: sessionmaker[Session], job_id: str, token: str, code: int) -> ExitOutcome:
+    """Settle the job of a child that exited with ``code`` (see the module docstring, step 1):
+    a job the child left ``running`` is finished ``failed`` (crash) or ``cancelled`` (asked),
+    or handed back for the restart policy (shutdown exit 3, or killed from outside)."""
+    if code == EXIT_SHUTDOWN:
+        return ExitOutcome(None, release=True, count_attempt=False, reason="stopped for a shutdown")
+    with session_scope(factory) as session:
+        job = session.get(TrainingJob, job_id, populate_existing=True)
+        if job is None or job.status != JobStatus.RUNNING.value or job.owner_token != token:
+            return ExitOutcome(job.status if job is not None else None)
+        how = describe_exit(code)
+        if not job.cancel_requested and is_external_cause(code):
+            # killed from outside (OOM killer, kill): resume from the saved state
+            _log.warning("job %s: the training process %s; retrying", job_id, how)
+            return ExitOutcome(None, release=True, reason=f"the training process {how}")
+        final = JobStatus.CANCELLED if job.cancel_requested else JobStatus.FAILED
+        error = (
+            f"cancelled: the training process {how} after the cancel request"
+            if job.cancel_requested
+            else f"the training process {how} without reporting a result"
+        )
+        finish_job(session=session, job_id=job_id, token=token, status=final, error=error)
+        return ExitOutcome(final.value)
+
+
+@dataclass(frozen=True)
 class RuntimeOptions:
     """Tuning of a :class:`JobRuntime` (the defaults suit a small machine).
 
@@ -87,8 +139,8 @@ class RuntimeOptions:
 
     torch_threads: int = 1
     heartbeat_interval_s: float = 5.0
-    stale_after_s: float = service.DEFAULT_STALE_AFTER_S
-    max_attempts: int = service.DEFAULT_MAX_ATTEMPTS
+    stale_after_s: float = queue.DEFAULT_STALE_AFTER_S
+    max_attempts: int = DEFAULT_MAX_ATTEMPTS
     recover_interval_s: float = 30.0
     cancel_grace_s: float = 30.0
     shutdown_grace_s: float = 10.0
@@ -122,7 +174,7 @@ class JobRuntime:
         self.session_factory = session_factory
         self.metrics = metrics
         self.options = options or RuntimeOptions()
-        self.owner = service.JobOwner.current()
+        self.owner = queue.JobOwner.current()
         self._context = multiprocessing.get_context("spawn")
         self._children: dict[str, _Child] = {}
         self._stop = threading.Event()
@@ -187,7 +239,7 @@ class JobRuntime:
             self._heartbeat(now)
         if now >= self._next_recover:
             self._next_recover = now + self.options.recover_interval_s
-            report = service.recover_interrupted_jobs(
+            report = queue.recover_interrupted_jobs(
                 self.session_factory,
                 owner=self.owner,
                 stale_after_s=self.options.stale_after_s,
@@ -200,7 +252,7 @@ class JobRuntime:
 
     def _claim_and_spawn(self) -> bool:
         with session_scope(self.session_factory) as session:
-            job = service.claim_next_job(session=session, owner=self.owner)
+            job = queue.claim_next_job(session=session, owner=self.owner)
             job_id = job.id if job is not None else None
         if job_id is None:
             return False
@@ -220,7 +272,7 @@ class JobRuntime:
         except Exception as exc:
             _log.exception("could not start the process of job %s", job_id)
             with session_scope(self.session_factory) as session:
-                service.finish_job(
+                finish_job(
                     session=session,
                     job_id=job_id,
                     token=self.owner.token,
@@ -232,7 +284,7 @@ class JobRuntime:
         self._children[job_id] = _Child(process=process)
         if process.pid is not None:
             with session_scope(self.session_factory) as session:
-                service.set_child_pid(
+                queue.set_child_pid(
                     session=session, job_id=job_id, owner=self.owner, child_pid=process.pid
                 )
         _log.info("job %s started in process %s", job_id, process.pid)
@@ -245,47 +297,19 @@ class JobRuntime:
                 continue
             child.process.join()
             del self._children[job_id]
-            if code == EXIT_SHUTDOWN:
-                self._release([job_id], "stopped for a shutdown", count_attempt=False)
+            outcome = settle_exit(self.session_factory, job_id, self.owner.token, code)
+            if outcome.release:
+                self._release([job_id], outcome.reason, count_attempt=outcome.count_attempt)
                 continue
-            retry = False
-            with session_scope(self.session_factory) as session:
-                job = session.get(TrainingJob, job_id, populate_existing=True)
-                status = job.status if job is not None else None
-                cancel = bool(job is not None and job.cancel_requested)
-                if job is not None and status == JobStatus.RUNNING.value:
-                    final = JobStatus.CANCELLED if cancel else JobStatus.FAILED
-                    how = describe_exit(code)
-                    retry = not cancel and is_external_cause(code)
-                    error = (
-                        f"cancelled: the training process {how} after the cancel request"
-                        if cancel
-                        else f"the training process {how} without reporting a result"
-                    )
-                if retry:
-                    status = None
-                elif job is not None and status == JobStatus.RUNNING.value:
-                    service.finish_job(
-                        session=session,
-                        job_id=job_id,
-                        token=self.owner.token,
-                        status=final,
-                        error=error,
-                    )
-                    status = final.value
-            if retry:  # killed from outside (OOM killer, kill): resume from the saved state
-                _log.warning("job %s: the training process %s; retrying", job_id, how)
-                self._release([job_id], f"the training process {how}", count_attempt=True)
-                continue
-            if status is not None:
-                self._observe(status)
-            _log.info("job %s ended: %s (exit code %s)", job_id, status, code)
+            if outcome.status is not None:
+                self._observe(outcome.status)
+            _log.info("job %s ended: %s (exit code %s)", job_id, outcome.status, code)
 
     def _heartbeat(self, now: float) -> None:
         if not self._children:
             return
         with session_scope(self.session_factory) as session:
-            cancelled = service.heartbeat(
+            cancelled = queue.heartbeat(
                 session=session, owner=self.owner, job_ids=list(self._children)
             )
         for job_id in cancelled:
@@ -323,7 +347,7 @@ class JobRuntime:
             return
         try:
             with session_scope(self.session_factory) as session:
-                report = service.release_jobs(
+                report = queue.release_jobs(
                     session=session,
                     owner=self.owner,
                     job_ids=job_ids,
@@ -340,7 +364,7 @@ class JobRuntime:
         if self.metrics is not None:
             observe_job_status(self.metrics, status)
 
-    def _observe_report(self, report: service.RecoveryReport) -> None:
+    def _observe_report(self, report: RecoveryReport) -> None:
         for status, ids in (
             (JobStatus.QUEUED, report.requeued),
             (JobStatus.FAILED, report.failed),

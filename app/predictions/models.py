@@ -75,7 +75,7 @@ class PredictionRun(Base):
     material: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     limit_exceeded: Mapped[bool | None] = mapped_column(Boolean)
     # configuration guards (the request's shovel/material against the model's; migration
-    # 0008): they apply to every window of the run; null when there were none
+    # 0009): they apply to every window of the run; null when there were none
     warnings: Mapped[list[str] | None] = mapped_column(JSON)
 
     windows: Mapped[list[PredictionWindow]] = relationship(
@@ -121,14 +121,14 @@ class PredictionWindow(Base):
     crowd_r2: Mapped[float | None] = mapped_column(Float)
     limits: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     limit_exceeded: Mapped[bool | None] = mapped_column(Boolean)
-    # the window's own guard messages (physics consistency; migration 0008); null: none
+    # the window's own guard messages (physics consistency; migration 0009); null: none
     warnings: Mapped[list[str] | None] = mapped_column(JSON)
 
     run: Mapped[PredictionRun] = relationship(back_populates="windows")
 
 
 class PredictionHourly(Base):
-    """The hourly rollup of stored runs (migration ``0007_hourly_rollup``): per UTC hour and
+    """The hourly rollup of stored runs (migration ``0008``): per UTC hour and
     model version, the sums from which the overview and ``GET /v1/predictions/summary`` read
     full hours without touching the runs (``app.predictions.rollup``). Written in the
     transaction of each stored run; ``*_windows`` count the windows whose metric is not null."""

@@ -1,6 +1,6 @@
 """The hourly rollup of stored runs: what it holds, how a run is added, how ranges split.
 
-Tables (``app.predictions.models``, migration ``0007_hourly_rollup``):
+Tables (``app.predictions.models``, migration ``0008``):
 
 * ``prediction_hourly``: per UTC hour and model version, the runs, windows, the sum of the
   runs' latencies, the windows over a drive limit, and for hoist and crowd the number of

@@ -40,8 +40,10 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.artifacts import store as artifacts
 from app.core.db import session_scope, utcnow
 from app.core.settings import Settings
+from app.jobs import fenced
 from app.jobs import service as jobs
 from app.jobs.models import JobKind, JobStatus, TrainingJob
+from app.jobs.records import jsonable
 from app.jobs.runner import StopReason
 from app.registry.models import ModelVersion
 from app.registry.runtime import ModelCache
@@ -176,7 +178,7 @@ def run_optimize_job(
             if now >= next_write:
                 next_write = now + PROGRESS_INTERVAL_S
                 with session_scope(factory) as session:
-                    ours = jobs.record_progress(
+                    ours = fenced.record_progress(
                         session=session, job_id=job_id, token=token, progress=progress(step)
                     )
                 if not ours:
@@ -226,12 +228,12 @@ def run_optimize_job(
             started=started,
         )
         body = optimize.optimize_out(outcome).model_dump(mode="json")
-        written = jobs.finish_job(
+        written = fenced.finish_job(
             session=session,
             job_id=job_id,
             token=token,
             status=JobStatus.SUCCEEDED,
-            result=jobs.JobResult(
+            result=fenced.JobResult(
                 model_name=model.ref.name,
                 model_version=model.ref.version,
                 sha256=model.ref.sha256,
@@ -245,7 +247,7 @@ def run_optimize_job(
         session.execute(
             update(TrainingJob)
             .where(TrainingJob.id == job_id)
-            .values(result=jobs.jsonable(body))
+            .values(result=jsonable(body))
             .execution_options(synchronize_session=False)
         )
 
@@ -260,7 +262,7 @@ def _finish(
     progress: dict[str, Any] | None = None,
 ) -> None:
     with session_scope(factory) as session:
-        written = jobs.finish_job(
+        written = fenced.finish_job(
             session=session,
             job_id=job_id,
             token=token,

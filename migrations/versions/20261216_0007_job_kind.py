@@ -1,6 +1,6 @@
 """job kind: optimize jobs next to training jobs (kind, nullable dataset_id, result)
 
-Revision ID: 0007_job_kind
+Revision ID: 0007
 Revises: 0006
 Create Date: 2026-12-16 20:00:00
 """
@@ -12,7 +12,7 @@ from collections.abc import Sequence
 import sqlalchemy as sa
 from alembic import op
 
-revision: str = '0007_job_kind'
+revision: str = '0007'
 down_revision: str | None = '0006'
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None

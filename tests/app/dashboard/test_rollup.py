@@ -344,7 +344,7 @@ def test_the_prediction_write_path_maintains_the_rollup(
 
 
 def _down_revision() -> str:
-    script = ScriptDirectory.from_config(alembic_config()).get_revision("0007_hourly_rollup")
+    script = ScriptDirectory.from_config(alembic_config()).get_revision("0008")
     assert script is not None and isinstance(script.down_revision, str)
     return script.down_revision
 

@@ -1,7 +1,7 @@
 """hourly_rollup: the hourly rollup of prediction runs, its latency histograms, backfilled
 
-Revision ID: 0007_hourly_rollup
-Revises: 0006
+Revision ID: 0008
+Revises: 0007
 Create Date: 2026-12-16 20:10:00
 
 The tables ``app.predictions.rollup`` maintains with every stored run (the hourly sums, the
@@ -19,8 +19,8 @@ from collections.abc import Sequence
 import sqlalchemy as sa
 from alembic import op
 
-revision: str = '0007_hourly_rollup'
-down_revision: str | None = '0007_job_kind'
+revision: str = '0008'
+down_revision: str | None = '0007'
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 

@@ -1,7 +1,7 @@
 """prediction warnings: the guards' messages stored with each run and window
 
-Revision ID: 0008_prediction_warnings
-Revises: 0007_hourly_rollup
+Revision ID: 0009
+Revises: 0008
 Create Date: 2026-12-16 20:45:00
 """
 
@@ -12,8 +12,8 @@ from collections.abc import Sequence
 import sqlalchemy as sa
 from alembic import op
 
-revision: str = '0008_prediction_warnings'
-down_revision: str | None = '0007_hourly_rollup'
+revision: str = '0009'
+down_revision: str | None = '0008'
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
