@@ -65,7 +65,9 @@ def test_smooth_motion_of_a_sequence_does_not_depend_on_the_batch(
         one = replace(mixed, **{n: getattr(mixed, n)[i : i + 1] for n in fields})
         alone = smooth_motion(one, 2.0)
         n = int(mask[i].sum())
-        torch.testing.assert_close(together.q[i, :n], alone.q[0, :n], rtol=0, atol=0)
+        # equal to float64 rounding: batched torch kernels may sum in a batch-dependent
+        # order; mixing one window's samples into another's would differ by far more
+        torch.testing.assert_close(together.q[i, :n], alone.q[0, :n], rtol=1e-10, atol=1e-10)
     assert not torch.equal(together.q[0], mixed.q[0])  # it did smooth
 
 
