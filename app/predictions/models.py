@@ -53,6 +53,9 @@ class PredictionRun(Base):
             "id",
         ),
         Index("ix_prediction_runs_latency", "latency_ms", "created_at"),
+        # at most one run per idempotency key (migration 0011): a retried request is answered
+        # with the run its first try stored
+        Index("ux_prediction_runs_idempotency_key", "idempotency_key", unique=True),
     )
 
     id: Mapped[str] = mapped_column(String(36), primary_key=True)
@@ -77,6 +80,10 @@ class PredictionRun(Base):
     # configuration guards (the request's shovel/material against the model's; migration
     # 0009): they apply to every window of the run; null when there were none
     warnings: Mapped[list[str] | None] = mapped_column(JSON)
+    # the request's Idempotency-Key, scoped by API key ("<api_key_id>:<key>"), and the sha256 of
+    # its body (a key reused for another body is refused); null without the header
+    idempotency_key: Mapped[str | None] = mapped_column(String(220))
+    request_sha256: Mapped[str | None] = mapped_column(String(64))
 
     windows: Mapped[list[PredictionWindow]] = relationship(
         back_populates="run", order_by="PredictionWindow.position", cascade="all, delete-orphan"

@@ -112,10 +112,17 @@ def get_run(
     run, rows = run_windows(
         session=session, run_id=run_id, window_offset=window_offset, window_limit=window_limit
     )
+    return run, stored_window_results(run, rows, inputs=include_arrays)
+
+
+def stored_window_results(
+    run: PredictionRun, rows: Sequence[PredictionWindow], *, inputs: bool
+) -> list[dict[str, Any]]:
+    """The stored windows ``rows`` of ``run`` as the response gave them (``WindowResult``
+    fields, the run's configuration warnings first), plus ``inputs`` (the arrays used) when
+    ``inputs``, else ``None``."""
     run_warnings = run.warnings or ()
-    return run, [
-        _stored_result(r, include_arrays=include_arrays, run_warnings=run_warnings) for r in rows
-    ]
+    return [_stored_result(r, include_arrays=inputs, run_warnings=run_warnings) for r in rows]
 
 
 def list_runs(

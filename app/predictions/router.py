@@ -9,13 +9,13 @@ import time
 from datetime import datetime
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Header, Query, Response
 from pydantic import BeforeValidator
 
 from app.core.db import commit
 from app.core.deps import MetricsDep, PredictKeyDep, SessionDep, StateDep
 from app.core.metrics import observe_warnings
-from app.predictions import queries, service
+from app.predictions import idempotency, queries, service
 from app.predictions.schemas import (
     INT32_MAX,
     TEXT_PATTERN,
@@ -104,6 +104,20 @@ def _observe(metrics: MetricsDep, outcome: service.PredictionOutcome, endpoint: 
                      len(outcome.warnings) + own)  # fmt: skip
 
 
+IdempotencyKey = Annotated[
+    str | None,
+    Header(
+        alias="Idempotency-Key",
+        min_length=1,
+        max_length=200,
+        pattern=TEXT_PATTERN,
+        description="retry-safe requests: the same key (per API key) with the same body is "
+        "answered with the run its first try stored, never predicted or stored twice; a key "
+        "sent with another body is refused (409)",
+    ),
+]
+
+
 @router.post("/predictions", response_model=PredictionOut, summary="Predict one window")
 def predict_window(
     body: PredictionRequest,
@@ -111,27 +125,13 @@ def predict_window(
     state: StateDep,
     metrics: MetricsDep,
     key: PredictKeyDep,
+    idempotency_key: IdempotencyKey = None,
 ) -> Response:
     started = time.perf_counter()
     window = WindowIn.model_validate(body.model_dump(exclude={"model", "material", "shovel"}))
-    outcome = service.predict(
-        session=session,
-        cache=state.model_cache,
-        settings=state.settings,
-        default_model_name=state.default_model_name,
-        windows=[window],
-        selector=body.model,
-        material=body.material,
-        shovel=body.shovel,
-        endpoint="single",
-        api_key_id=key.key_id,
-        started=started,
-        executor=state.executor,
+    return _predict(
+        body, [window], "single", session, state, metrics, key, idempotency_key, started
     )
-    rendered = _render(to_single_response(outcome))
-    commit(session)
-    _observe(metrics, outcome, "single")
-    return rendered
 
 
 @router.post(
@@ -145,25 +145,49 @@ def predict_batch(
     state: StateDep,
     metrics: MetricsDep,
     key: PredictKeyDep,
+    idempotency_key: IdempotencyKey = None,
 ) -> Response:
     started = time.perf_counter()
-    outcome = service.predict(
+    return _predict(
+        body, body.windows, "batch", session, state, metrics, key, idempotency_key, started
+    )
+
+
+def _predict(
+    body: PredictionRequest | BatchPredictionRequest,
+    windows: list[WindowIn],
+    endpoint: str,
+    session: SessionDep,
+    state: StateDep,
+    metrics: MetricsDep,
+    key: PredictKeyDep,
+    idempotency_key: str | None,
+    started: float,
+) -> Response:
+    """Predict, render, commit, count: the body of both prediction routes."""
+    outcome = idempotency.predict_once(
         session=session,
+        key=idempotency_key,
+        body=body,
         cache=state.model_cache,
         settings=state.settings,
         default_model_name=state.default_model_name,
-        windows=body.windows,
+        windows=windows,
         selector=body.model,
         material=body.material,
         shovel=body.shovel,
-        endpoint="batch",
+        endpoint=endpoint,
         api_key_id=key.key_id,
         started=started,
         executor=state.executor,
     )
-    rendered = _render(to_batch_response(outcome))
+    single = endpoint == "single"
+    rendered = _render(to_single_response(outcome) if single else to_batch_response(outcome))
+    if outcome.replayed:  # stored by the first try: nothing new to commit or count
+        rendered.headers["Idempotent-Replayed"] = "true"
+        return rendered
     commit(session)
-    _observe(metrics, outcome, "batch")
+    _observe(metrics, outcome, endpoint)
     return rendered
 
 

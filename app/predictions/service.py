@@ -81,6 +81,9 @@ class PredictionOutcome:
     results: list[WindowResult]
     warnings: list[str] = field(default_factory=list)
     """The run's configuration warnings (also at the head of each window's ``warnings``)."""
+    replayed: bool = False
+    """The run was stored by an earlier request with the same idempotency key (nothing new
+    was predicted or stored; ``app.predictions.idempotency``)."""
 
 
 _Prepared = PreparedWindow
@@ -240,8 +243,13 @@ def predict(
     started: float | None = None,
     executor: Executor | None = None,
     shovel: str | ShovelDescription | None = None,
+    idempotency: tuple[str, str] | None = None,
 ) -> PredictionOutcome:
     """Predict ``windows`` in one forward pass and add the run to ``session`` (flushed).
+
+    ``idempotency``: (scoped key, request sha256) stored with the run; a second run with the
+    same key fails the flush with an ``IntegrityError`` (``app.predictions.idempotency``
+    answers it with the stored run).
 
     Raises:
         InvalidInput: a window or override is invalid (the field is named, with the window
@@ -346,6 +354,8 @@ def predict(
         material=material.model_dump(exclude_none=True) if material is not None else None,
         limit_exceeded=any(flags) if flags else None,
         warnings=run_warnings or None,
+        idempotency_key=idempotency[0] if idempotency else None,
+        request_sha256=idempotency[1] if idempotency else None,
         created_at=utcnow(),
     )
     store_run(session, run=run, rows=rows)

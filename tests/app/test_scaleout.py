@@ -11,8 +11,9 @@ One module-scoped deployment on loopback ports; the tests run in order on it:
    the task is retried on the other worker, which takes the job over (resuming the state its
    predecessor published); it ends succeeded with exactly one model version;
 5. 60 s of 32 clients spread over both replicas while replica A is killed (``kill -9``, at 10 s) and
-   restarted: every 2xx response has its stored run, no run id is answered twice, and the
-   clients that retried on the other replica lost nothing.
+   restarted: every 2xx response has its stored run, no run id is answered twice, no run is
+   stored twice (each request carries an ``Idempotency-Key``), and the clients that retried on
+   the other replica lost nothing.
 
 The workers are procrastinate's (``HPINN_JOB_EXECUTOR=worker`` on PostgreSQL).
 """
@@ -382,8 +383,10 @@ def _client_loop(index: int, ports: list[int], stop: float, load: _Load) -> None
             body = {**WINDOW, "shovel_id": "scale-load", "cycle_id": tag}
             first = rng.randrange(2)
             for attempt, replica in enumerate((first, 1 - first, first, 1 - first)):
-                try:
-                    r = clients[replica].post("/v1/predictions", json=body)
+                try:  # the tag is the idempotency key: a retry never stores a second run
+                    r = clients[replica].post(
+                        "/v1/predictions", json=body, headers={"Idempotency-Key": tag}
+                    )
                 except httpx.TransportError:
                     r = None
                 if r is not None and r.status_code == 200:
@@ -446,13 +449,10 @@ def test_32_clients_over_both_replicas_while_one_is_killed_and_restarted(
     per_tag: dict[str, int] = {}
     for tag in stored.values():
         per_tag[tag] = per_tag.get(tag, 0) + 1
-    answered_first_time = {x.tag for x in load.answers if not x.retried}
     twice = {t for t, n in per_tag.items() if n > 1}
-    # a run is stored twice only when the killed replica committed it but its answer was lost
-    # and the client retried (no idempotency key in the API): never for a first-try answer,
-    # and at most one in-flight request per client at the kill
-    assert not twice & answered_first_time, sorted(twice & answered_first_time)[:5]
-    assert len(twice) <= CLIENTS, len(twice)
+    # no run is stored twice: a request whose answer was lost in the kill (the killed replica
+    # committed its run) is retried with the same Idempotency-Key and answered with that run
+    assert not twice, sorted(twice)[:5]
     retried = [x for x in load.answers if x.retried]
     assert retried, "no client had to retry: the kill did not hit any request"
     after_restart = [x for x in load.answers if x.replica == 0 and x.at > back_at]
@@ -460,6 +460,6 @@ def test_32_clients_over_both_replicas_while_one_is_killed_and_restarted(
     print(
         f"\n{len(load.answers)} answers in {LOAD_S:.0f} s by {CLIENTS} clients "
         f"({len(load.answers) / LOAD_S:.1f}/s); {len(retried)} answered on a retry, "
-        f"{load.failed_tries} failed tries, {len(twice)} runs stored twice (answer lost in the "
-        f"kill); replica A back after {back_at - killed_at:.1f} s"
+        f"{load.failed_tries} failed tries, no run stored twice; "
+        f"replica A back after {back_at - killed_at:.1f} s"
     )
