@@ -1,5 +1,8 @@
 """Service errors and their one mapping to RFC 9457 ``application/problem+json``.
 
+One module (over 400 lines): the exception tree and its handlers are the one place errors map
+to HTTP; splitting them would put the mapping in two places.
+
 Exception tree (raise these from service functions; routers never build error responses)::
 
     ServiceError                 500  base; carries detail and errors

@@ -1,5 +1,8 @@
 """One execution queue per loaded model version: micro-batching, chunking, admission, deadlines.
 
+One module (over 400 lines): the batcher thread, the admission counters and the deadline
+handling share one lock and one queue state; apart they would have to share their internals.
+
 Every prediction of the service (``POST /v1/predictions``, ``POST /v1/predictions:batch``,
 ``POST /v2/models/.../infer``) validates its windows in the request's own thread, then hands
 them to :meth:`Executor.run`, which blocks that thread (never the event loop: the handlers are

@@ -1,5 +1,9 @@
 """Prediction service functions (keyword-only, taking the session; the router commits).
 
+One module (just over 400 lines): `predict` and the per-window steps it runs in order
+(prepare, model call, numerical checks, residuals, guards, result); storage, limits, queries
+and aggregates are their own modules.
+
 Flow of a request: resolve the model selection in the registry (an alias is followed on every
 request: hot reload), validate and complete the windows (uniform ``t`` -> ``dt``; missing
 derivatives by ``hpinn.physics.differentiate``, the library's central differences, batched over

@@ -1,5 +1,8 @@
 """Registry service functions (keyword-only, taking the session; the caller commits).
 
+One module (over 400 lines): registration, aliases (promote, roll back, audit) and resolution
+share the version rows and their invariants (one alias target, digests that match the files).
+
 Storage: a version's files live in ``<data_dir>/models/<name>/<version>/<token>/``
 (``manifest.json`` and ``model.safetensors`` only; ``token`` is unique to the registration,
 the row's ``storage_path`` names the directory). :func:`register_version` first builds the
