@@ -159,3 +159,26 @@ def test_help_imports_neither_torch_nor_the_web_stack() -> None:
     )
     assert done.returncode == 0, done.stderr
     assert "IMPORTED []" in done.stdout, done.stdout[-500:]
+
+
+def test_worker_refuses_a_database_whose_schema_is_not_at_head(tmp_path: Path) -> None:
+    """A worker never migrates: on an empty database it exits 2 naming the revisions and the
+    command that upgrades; once upgraded, the check passes (the worker itself is tested in
+    tests/app/test_worker.py)."""
+    from app.cli.worker import _check_schema
+    from app.core.db import make_engine
+    from app.core.migrate import head_revision, upgrade
+    from app.core.settings import Settings
+
+    url = f"sqlite:///{tmp_path / 'w.db'}"
+    env = {"HPINN_DATABASE_URL": url, "HPINN_DATA_DIR": str(tmp_path / "var")}
+    result = CliRunner().invoke(app, ["worker"], env=env)
+    assert result.exit_code == 2, result.output
+    assert "none (empty database)" in result.output and str(head_revision()) in result.output
+    assert "hpinn db upgrade" in result.output
+    engine = make_engine(url)
+    try:
+        upgrade(engine)
+    finally:
+        engine.dispose()
+    _check_schema(Settings(database_url=url, data_dir=tmp_path / "var", _env_file=None))
