@@ -22,6 +22,7 @@ Public API:
   renamed into place).
 * `read_manifest`, `parse_manifest` – read and validate a manifest (file/directory, or
   bytes/str/dict, e.g. from an upload).
+* `set_uncertainty` – store (or remove) the latent-interval calibration in a manifest.
 * `verify`, `verify_files` – check the weights against the manifest's sha256.
 * `load_state` – the verified manifest and tensors, without building a model.
 * `load_checkpoint` (alias `load_checkpoint_dir`) – rebuild the model with
@@ -49,7 +50,15 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SerializerFunctionWrapHandler,
+    ValidationError,
+    field_validator,
+    model_serializer,
+)
 from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
@@ -73,6 +82,7 @@ __all__ = [
     "parse_manifest",
     "read_manifest",
     "save_checkpoint",
+    "set_uncertainty",
     "sha256_bytes",
     "verify",
     "verify_files",
@@ -118,6 +128,9 @@ class Manifest(BaseModel):
         created_at: UTC creation time (ISO 8601 in the file).
         hpinn_version: ``hpinn.__version__`` of the writer.
         training: hyper-parameters, seed, epochs, wall time, ... of the run.
+        uncertainty: optional latent-interval calibration (`hpinn.uncertainty.Calibration`,
+            written by ``hpinn calibrate``); absent (None) in an uncalibrated checkpoint and
+            then left out of the JSON, so an old manifest dumps, and hashes, as before.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -136,6 +149,14 @@ class Manifest(BaseModel):
     created_at: datetime
     hpinn_version: str
     training: dict[str, Any]
+    uncertainty: dict[str, Any] | None = None
+
+    @model_serializer(mode="wrap")
+    def _drop_absent_uncertainty(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        data: dict[str, Any] = handler(self)
+        if data.get("uncertainty", 0) is None:
+            del data["uncertainty"]
+        return data
 
     @field_validator("format_version")
     @classmethod
@@ -344,6 +365,28 @@ def read_manifest(path: str | os.PathLike[str]) -> Manifest:
     if not file.is_file():
         raise CheckpointError(f"{file} is missing; a checkpoint directory needs {MANIFEST_FILE}")
     return parse_manifest(file.read_bytes(), source=str(file))
+
+
+def set_uncertainty(
+    path: str | os.PathLike[str], uncertainty: Mapping[str, Any] | None
+) -> Manifest:
+    """Rewrite the manifest of the checkpoint at ``path`` with ``uncertainty`` (None removes
+    it); the weights and every other key are unchanged. Written atomically (temporary file
+    renamed into place). Returns the new manifest."""
+    current = read_manifest(path)
+    updated = current.model_copy(
+        update={
+            "uncertainty": None
+            if uncertainty is None
+            else _jsonable(dict(uncertainty), "uncertainty")
+        }
+    )
+    manifest = parse_manifest(updated.to_json(), source="uncertainty")
+    file = _directory(path) / MANIFEST_FILE
+    tmp = file.with_name(f".{MANIFEST_FILE}.{os.getpid()}")
+    tmp.write_text(manifest.to_json() + "\n", encoding="utf-8")
+    tmp.replace(file)
+    return manifest
 
 
 def verify_files(manifest: bytes | str | Mapping[str, Any] | Manifest, weights: bytes) -> Manifest:

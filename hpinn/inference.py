@@ -39,7 +39,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +53,7 @@ from hpinn.data.batching import BATCH_COLUMNS, complete_derivatives, padded_batc
 from hpinn.data.columns import DERIVATIVE_COLUMNS
 from hpinn.names import OUTPUT_NAMES
 from hpinn.types import LoadPrediction, SequenceBatch
+from hpinn.uncertainty import Calibration, Interval, calibration_of, window_intervals
 
 __all__ = [
     "MIN_WINDOW_STEPS",
@@ -124,6 +125,9 @@ class WindowPrediction:
         kinetic_energy: T (J), or None.
         potential_energy: V (J, model's own reference), or None.
         loaded_mass: m_t (kg), or None.
+        intervals: latent name -> calibrated `hpinn.uncertainty.Interval` (lower, upper
+            arrays), for the latents the model estimates; None when not asked for
+            (``predict(..., intervals=True)``) or the checkpoint is not calibrated.
     """
 
     hoist_force: FloatArray
@@ -133,6 +137,7 @@ class WindowPrediction:
     kinetic_energy: FloatArray | None = None
     potential_energy: FloatArray | None = None
     loaded_mass: FloatArray | None = None
+    intervals: dict[str, Interval] | None = None
 
     @property
     def steps(self) -> int:
@@ -296,6 +301,8 @@ class Predictor:
         self.kind = manifest.kind
         self.path = path
         self._dtype = _model_dtype(model)
+        self.calibration: Calibration | None = calibration_of(manifest)
+        """The manifest's latent-interval calibration (`hpinn.uncertainty`), or None."""
 
     @classmethod
     def from_checkpoint(
@@ -381,7 +388,12 @@ class Predictor:
         return out
 
     def predict(
-        self, windows: Sequence[WindowInput], material: Any = None, *, shovel: Any = None
+        self,
+        windows: Sequence[WindowInput],
+        material: Any = None,
+        *,
+        shovel: Any = None,
+        intervals: bool = False,
     ) -> list[WindowPrediction]:
         """Predict every window in one vectorised forward pass.
 
@@ -393,6 +405,8 @@ class Predictor:
             shovel: optional shovel the windows come from (config or file-key dict); where
                 it differs from the checkpoint's, a `hpinn.guards.ConfigurationMismatchWarning`
                 is emitted (the model still predicts with its own shovel).
+            intervals: also compute the calibrated latent intervals
+                (`predict_intervals`; K extra forward passes).
 
         Returns:
             One `WindowPrediction` per window, each as long as its window.
@@ -433,4 +447,33 @@ class Predictor:
                     loaded_mass=cut("loaded_mass"),
                 )
             )
+        if intervals:
+            return self._with_intervals(batch, out, material)
         return out
+
+    def predict_intervals(
+        self,
+        windows: Sequence[WindowInput],
+        predictions: Sequence[WindowPrediction],
+        material: Any = None,
+    ) -> list[WindowPrediction]:
+        """``predictions`` (of ``predict(windows, material)``) with their latent intervals.
+
+        The intervals are the checkpoint's calibration (`hpinn.uncertainty`, the manifest's
+        ``"uncertainty"``): one forward pass per perturbed configuration, the nominal
+        predictions are not recomputed. Unchanged predictions when the checkpoint is not
+        calibrated or the model has no latents.
+        """
+        if not windows:
+            return []
+        batch = _make_batch([_validate(w, i) for i, w in enumerate(windows)], self._dtype)
+        return self._with_intervals(batch, predictions, material)
+
+    def _with_intervals(
+        self, batch: SequenceBatch, predictions: Sequence[WindowPrediction], material: Any
+    ) -> list[WindowPrediction]:
+        if self.calibration is None:
+            return list(predictions)
+        found = window_intervals(self.model, batch, predictions, self.calibration,
+                                 material=material)  # fmt: skip
+        return [replace(p, intervals=iv or None) for p, iv in zip(predictions, found, strict=True)]

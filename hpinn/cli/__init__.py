@@ -26,6 +26,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "hpinn.cli.evaluate",
     "hpinn.cli.reproduce",
     "hpinn.cli.predict",
+    "hpinn.cli.calibrate",
     "hpinn.cli.robustness",
     "hpinn.cli.plan",
 )

@@ -1,0 +1,124 @@
+"""`hpinn calibrate`: fit the latent intervals of a checkpoint on data with the true latents.
+
+    hpinn calibrate --checkpoint DIR --data FILE [--data FILE2 ...] [--level 0.9]
+
+Stores a `hpinn.uncertainty.Calibration` in the checkpoint's manifest (key ``uncertainty``;
+the weights are unchanged): from then on `hpinn.inference`, ``hpinn predict``,
+``hpinn evaluate`` and the service give 90 % intervals on F_t, F_n and the loaded mass.
+The data must carry the true latents, i.e. be simulated (``hpinn simulate``): measured field
+data has no latent truth and cannot calibrate. Give one file per case you want covered (the
+exact configuration, and the shovel or material you are unsure of, simulated with the values
+you believe possible); with several files each file is covered at the level on its own
+(``--per-file``, the default), else the samples are pooled. A registered model's manifest is
+part of its identity: calibrate a checkpoint before registering it.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+__all__ = ["calibrate_command", "register"]
+
+
+def calibrate_command(
+    checkpoint: Annotated[
+        Path,
+        typer.Option(
+            "--checkpoint",
+            help="Checkpoint directory; its manifest gains the 'uncertainty' key.",
+            exists=True,
+            file_okay=False,
+        ),
+    ],
+    data: Annotated[
+        list[Path],
+        typer.Option(
+            "--data",
+            help="Simulated dataset file(s) with the true latents; one per case (repeat --data).",
+            exists=True,
+            dir_okay=False,
+        ),
+    ],
+    level: Annotated[float, typer.Option(help="Default nominal level of the intervals.")] = 0.9,
+    per_file: Annotated[
+        bool,
+        typer.Option(
+            "--per-file/--pooled",
+            help="Cover each file at the level (q̂ the largest "
+            "of the files') or pool every sample (marginal).",
+        ),
+    ] = True,
+    batch_size: Annotated[int, typer.Option(help="Cycles per forward pass.")] = 256,
+) -> None:
+    """Calibrate the latent intervals of a checkpoint and store them in its manifest."""
+    import numpy as np
+
+    from hpinn.checkpoint import load_checkpoint, set_uncertainty
+    from hpinn.data import load_dataset
+    from hpinn.guards import configuration_differences
+    from hpinn.uncertainty import (
+        LATENTS,
+        calibrate,
+        concatenate_batches,
+        coverage_report,
+        dataset_intervals,
+    )
+
+    if not 0.0 < level < 1.0:
+        raise typer.BadParameter("must be in (0, 1)", param_hint="--level")
+    loaded = load_checkpoint(checkpoint)
+    batches, groups, names = [], [], []
+    for path in data:
+        ds = load_dataset(path)
+        batch = ds.to_batch()
+        if any(getattr(batch, name) is None for name in LATENTS):
+            raise typer.BadParameter(
+                f"{path} has no true latents (tangential_resistance, normal_resistance, "
+                "loaded_mass): calibration needs simulated data (`hpinn simulate`); measured "
+                "data cannot calibrate the intervals",
+                param_hint="--data",
+            )
+        for message in configuration_differences(
+            loaded.manifest.shovel, loaded.manifest.material, ds.meta.shovel, ds.meta.material
+        ):
+            typer.echo(f"note: {path}: {message} (a perturbed case)", err=True)
+        batches.append(batch)
+        groups += [str(path)] * batch.batch_size
+        names.append({"file": str(path), "fingerprint": ds.fingerprint})
+    batch = concatenate_batches(batches)
+    cal = calibrate(
+        loaded.model,
+        batch,
+        level=level,
+        groups=groups if per_file else None,
+        info={"data": names, "per_file": per_file},
+        chunk_size=batch_size,
+    )
+    set_uncertainty(checkpoint, cal.to_dict())
+    report = coverage_report(
+        dataset_intervals(loaded.model, batch, cal, chunk_size=batch_size), batch
+    )
+    typer.echo(
+        json.dumps(
+            {
+                "checkpoint": str(checkpoint),
+                "level": level,
+                "quantile": {k: cal.q(k) for k in cal.quantiles},
+                "floor": dict(cal.floors),
+                "calibration_coverage": report,
+                "cycles": int(batch.batch_size),
+            },
+            default=lambda x: float(np.asarray(x)),
+        )
+    )
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``hpinn calibrate`` to ``app``."""
+    app.command("calibrate", help="Calibrate a checkpoint's latent intervals on simulated data.")(
+        calibrate_command
+    )
