@@ -85,10 +85,11 @@ _NONNEGATIVE = ("tangential_resistance", "loaded_mass")
 
 
 class Interval(NamedTuple):
-    """A two-sided interval per sample (same unit as the latent: N or kg)."""
+    """A two-sided interval per sample (same unit as the latent: N or kg) at a nominal level."""
 
     lower: FloatArray
     upper: FloatArray
+    level: float = 0.9
 
 
 @dataclass(frozen=True)
@@ -295,7 +296,7 @@ def batch_intervals(
         lower, upper = y - half, y + half
         if name in _NONNEGATIVE:
             lower = np.maximum(lower, 0.0)
-        out[name] = Interval(lower, upper)
+        out[name] = Interval(lower, upper, calibration.level if level is None else level)
     return out
 
 
@@ -478,7 +479,10 @@ def window_intervals(
     for i, p in enumerate(predictions):
         n = p.hoist_force.shape[0]
         out.append(
-            {k: Interval(v.lower[i, :n].copy(), v.upper[i, :n].copy()) for k, v in ivs.items()}
+            {
+                k: Interval(v.lower[i, :n].copy(), v.upper[i, :n].copy(), v.level)
+                for k, v in ivs.items()
+            }
         )
     return out
 

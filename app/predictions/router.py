@@ -113,7 +113,9 @@ def predict_window(
     key: PredictKeyDep,
 ) -> Response:
     started = time.perf_counter()
-    window = WindowIn.model_validate(body.model_dump(exclude={"model", "material", "shovel"}))
+    window = WindowIn.model_validate(
+        body.model_dump(exclude={"model", "material", "shovel", "intervals"})
+    )
     outcome = service.predict(
         session=session,
         cache=state.model_cache,
@@ -123,6 +125,7 @@ def predict_window(
         selector=body.model,
         material=body.material,
         shovel=body.shovel,
+        intervals=body.intervals,
         endpoint="single",
         api_key_id=key.key_id,
         started=started,
@@ -156,6 +159,7 @@ def predict_batch(
         selector=body.model,
         material=body.material,
         shovel=body.shovel,
+        intervals=body.intervals,
         endpoint="batch",
         api_key_id=key.key_id,
         started=started,

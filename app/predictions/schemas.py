@@ -17,6 +17,7 @@ __all__ = [
     "ChannelResidual",
     "DriveLimitCheck",
     "DriveLimits",
+    "LatentInterval",
     "MaterialOverrides",
     "ModelRef",
     "ModelSelector",
@@ -150,12 +151,24 @@ class WindowIn(BaseModel):
     )
 
 
+IntervalsField = Annotated[
+    bool,
+    Strict(),
+    Field(
+        description="also return the calibrated 90 % intervals of tangential_resistance, "
+        "normal_resistance and loaded_mass (the model must be calibrated: `hpinn calibrate`); "
+        "costs one extra forward pass per perturbed configuration (6 by default)",
+    ),
+]
+
+
 class PredictionRequest(WindowIn):
     """POST /v1/predictions: one window, an optional model selector and material overrides."""
 
     model: ModelSelector | None = None
     material: MaterialOverrides | None = None
     shovel: ShovelField = None
+    intervals: IntervalsField = False
 
 
 class BatchPredictionRequest(BaseModel):
@@ -168,6 +181,7 @@ class BatchPredictionRequest(BaseModel):
     model: ModelSelector | None = None
     material: MaterialOverrides | None = None
     shovel: ShovelField = None
+    intervals: IntervalsField = False
 
 
 class ModelRef(BaseModel):
@@ -210,6 +224,14 @@ class DriveLimits(BaseModel):
     checks: dict[str, DriveLimitCheck]
 
 
+class LatentInterval(BaseModel):
+    """A latent's calibrated interval, one bound per sample (hpinn.uncertainty)."""
+
+    level: float = Field(description="nominal coverage of the interval (0.9: 90 %)")
+    lower: list[float]
+    upper: list[float]
+
+
 class WindowResult(BaseModel):
     """Predicted loads of one window, one value per sample (None where the model does not
     estimate a quantity)."""
@@ -234,6 +256,15 @@ class WindowResult(BaseModel):
         description="guard messages (hpinn.guards): the request's shovel or material differs "
         "from the model's; measured motor forces that the model explains far worse than its "
         "validation data (latents not to be trusted)",
+    )
+    tangential_resistance_interval: LatentInterval | None = Field(
+        default=None, description="calibrated interval of F_t (N), when asked (intervals)"
+    )
+    normal_resistance_interval: LatentInterval | None = Field(
+        default=None, description="calibrated interval of F_n (N), when asked (intervals)"
+    )
+    loaded_mass_interval: LatentInterval | None = Field(
+        default=None, description="calibrated interval of m_t (kg), when asked (intervals)"
     )
 
 

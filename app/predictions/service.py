@@ -37,6 +37,7 @@ from app.predictions.models import PredictionRun
 from app.predictions.schemas import (
     ChannelResidual,
     DriveLimits,
+    LatentInterval,
     MaterialOverrides,
     ModelRef,
     ModelSelector,
@@ -240,8 +241,11 @@ def predict(
     started: float | None = None,
     executor: Executor | None = None,
     shovel: str | ShovelDescription | None = None,
+    intervals: bool = False,
 ) -> PredictionOutcome:
     """Predict ``windows`` in one forward pass and add the run to ``session`` (flushed).
+
+    ``intervals``: also the calibrated latent intervals (:func:`_with_intervals`).
 
     Raises:
         InvalidInput: a window or override is invalid (the field is named, with the window
@@ -297,6 +301,8 @@ def predict(
                 field_name="windows" if batch else "psi",
             )
             predictions = executor.run(loaded, inputs, mat, started=t0)
+        if intervals:
+            predictions = _with_intervals(loaded, version, inputs, predictions, mat)
     except InputError as exc:
         where = f"windows[{exc.window}]." if batch else ""
         index = f"[{exc.index}]" if exc.index is not None else ""
@@ -355,6 +361,42 @@ def predict(
     return PredictionOutcome(run=run, model=ref, results=results, warnings=run_warnings)
 
 
+def _with_intervals(
+    loaded: Any,
+    version: ModelVersion,
+    inputs: Sequence[WindowInput],
+    predictions: Sequence[WindowPrediction],
+    mat: Any,
+) -> list[WindowPrediction]:
+    """The predictions with their calibrated latent intervals (``hpinn.uncertainty``; K more
+    forward passes, under the model's lock). A 422 on ``intervals`` if the version is not
+    calibrated."""
+    if loaded.predictor.calibration is None:
+        raise InvalidInput(
+            "intervals",
+            f"model {version.model.name} version {version.version} has no interval calibration: "
+            "calibrate its checkpoint (`hpinn calibrate --checkpoint DIR --data FILE`) and "
+            "register it again, or leave intervals out",
+        )
+    with loaded.lock:
+        out: list[WindowPrediction] = loaded.predictor.predict_intervals(inputs, predictions, mat)
+        return out
+
+
+def _interval(outputs: WindowPrediction | dict[str, FloatArray], name: str) -> Any:
+    """The response record of one latent's interval, or None (not asked, not stored)."""
+    if isinstance(outputs, dict):
+        lower, upper = outputs.get(f"out_{name}_lower"), outputs.get(f"out_{name}_upper")
+        level = outputs.get("out_interval_level")
+        if lower is None or upper is None or level is None:
+            return None
+        return LatentInterval(level=float(level[0]), lower=lower.tolist(), upper=upper.tolist())
+    iv = (outputs.intervals or {}).get(name)
+    if iv is None:
+        return None
+    return LatentInterval(level=iv.level, lower=iv.lower.tolist(), upper=iv.upper.tolist())
+
+
 def window_result(
     *,
     index: int,
@@ -393,4 +435,7 @@ def window_result(
         residuals=residuals,
         drive_limits=limits,
         warnings=list(warnings),
+        tangential_resistance_interval=_interval(outputs, "tangential_resistance"),
+        normal_resistance_interval=_interval(outputs, "normal_resistance"),
+        loaded_mass_interval=_interval(outputs, "loaded_mass"),
     )

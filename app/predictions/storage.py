@@ -71,8 +71,9 @@ def decode_arrays(blob: bytes) -> dict[str, FloatArray]:
 
 
 def encode_window(prepared: PreparedWindow, pred: WindowPrediction) -> bytes:
-    """The blob of one window: its inputs, the measured forces (``measured_<name>``) and the
-    outputs (``out_<name>``)."""
+    """The blob of one window: its inputs, the measured forces (``measured_<name>``), the
+    outputs (``out_<name>``) and, when asked, the latent intervals (``out_<name>_lower``,
+    ``out_<name>_upper``, ``out_interval_level``)."""
     tensors: dict[str, FloatArray] = {
         k: np.ascontiguousarray(v) for k, v in prepared.arrays.items()
     }
@@ -82,6 +83,10 @@ def encode_window(prepared: PreparedWindow, pred: WindowPrediction) -> bytes:
         value = getattr(pred, name)
         if value is not None:
             tensors["out_" + name] = np.ascontiguousarray(value, dtype=np.float64)
+    for name, iv in (pred.intervals or {}).items():  # calibrated latent intervals, if asked
+        tensors[f"out_{name}_lower"] = np.ascontiguousarray(iv.lower, dtype=np.float64)
+        tensors[f"out_{name}_upper"] = np.ascontiguousarray(iv.upper, dtype=np.float64)
+        tensors["out_interval_level"] = np.array([iv.level], dtype=np.float64)
     return encode_arrays(tensors)
 
 

@@ -1,9 +1,14 @@
-"""`hpinn evaluate`: metrics of a checkpoint on a dataset, as JSON and a Markdown table."""
+"""`hpinn evaluate`: metrics of a checkpoint on a dataset, as JSON and a Markdown table.
+
+For a calibrated checkpoint (``hpinn calibrate``) and data with the true latents, the report
+also gives the coverage and mean width of each latent's interval (JSON ``intervals``, a
+Markdown table): F_t and F_n on the samples in the pile, the loaded mass on all.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import typer
 
@@ -92,9 +97,10 @@ def evaluate_command(
     else:
         ids = recorded.test if split == "test" else recorded.train
         used = split
+    batch = dataset.to_batch(ids)
     report = evaluate_model(
         loaded.model,
-        dataset.to_batch(ids),
+        batch,
         chunk_size=batch_size,
         info={
             "checkpoint": str(checkpoint),
@@ -104,9 +110,37 @@ def evaluate_command(
             "noise": dataset.meta.noise,
         },
     )
+    table = _interval_coverage(loaded, batch, batch_size)
+    if table is not None:
+        report.info["intervals"] = table
     json_path, md_path = write_report(report, out, title=f"Evaluation of {loaded.manifest.name}")
-    typer.echo(report.to_markdown(f"Evaluation of {loaded.manifest.name}"))
+    text = report.to_markdown(f"Evaluation of {loaded.manifest.name}")
+    if table is not None:
+        extra = _coverage_markdown(table)
+        md_path.write_text(md_path.read_text(encoding="utf-8") + "\n" + extra, encoding="utf-8")
+        text += "\n\n" + extra
+    typer.echo(text)
     typer.echo(f"wrote {json_path} and {md_path}")
+
+
+def _interval_coverage(loaded: Any, batch: Any, batch_size: int) -> dict[str, Any] | None:
+    """Coverage and mean width of the calibrated intervals (None: uncalibrated, or no truth)."""
+    from hpinn.uncertainty import calibration_of, coverage_report, dataset_intervals
+
+    cal = calibration_of(loaded.manifest)
+    if cal is None or batch.loaded_mass is None:
+        return None
+    found = dataset_intervals(loaded.model, batch, cal, chunk_size=batch_size)
+    return {"level": cal.level, "latents": coverage_report(found, batch)}
+
+
+def _coverage_markdown(table: dict[str, Any]) -> str:
+    lines = [f"### Latent intervals (nominal {table['level']:.0%})", "",
+             "| latent | coverage | mean width | samples |", "|---|---:|---:|---:|"]  # fmt: skip
+    for name, row in table["latents"].items():
+        lines.append(f"| {name} | {row['coverage']:.3f} | {row['mean_width']:.4g} | "
+                     f"{row['samples']} |")  # fmt: skip
+    return "\n".join(lines) + "\n"
 
 
 def register(app: typer.Typer) -> None:

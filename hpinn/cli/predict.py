@@ -11,7 +11,11 @@ no latents), and, when the data has measured motor forces, ``hoist_force_measure
 physics-consistency guard flags). The warnings of `hpinn.guards` (the checkpoint's shovel or
 material against the data's; cycles whose motor forces the model explains far worse than
 its validation data) go to stderr and into the Parquet key-value metadata ``hpinn_predict``
-(JSON: checkpoint, model, data, warnings). Latent intervals are not produced yet.
+(JSON: checkpoint, model, data, warnings). When the checkpoint is calibrated (``hpinn
+calibrate``, `hpinn.uncertainty`), each latent also gets ``<latent>_lower`` and
+``<latent>_upper`` columns: its calibrated interval (90 % by default, ``--level``; the
+level is in the metadata); ``--no-intervals`` skips them (they cost one forward pass per
+perturbed configuration). An uncalibrated checkpoint writes no interval columns and says so.
 """
 
 from __future__ import annotations
@@ -41,6 +45,11 @@ def predict_command(
     ],
     out: Annotated[Path, typer.Option("--out", help="Output Parquet file (one row per sample).")],
     batch_size: Annotated[int, typer.Option(help="Cycles per forward pass.")] = 256,
+    intervals: Annotated[bool, typer.Option("--intervals/--no-intervals",
+                         help="Write the latents' calibrated intervals (calibrated "
+                         "checkpoints only).")] = True,
+    level: Annotated[float | None, typer.Option(help="Interval level: one the checkpoint is "
+                     "calibrated at (0.5, 0.8, 0.9, 0.95); default its own (0.9).")] = None,
 ) -> None:  # fmt: skip
     """Predict every sample of a dataset with a checkpoint and write a Parquet table."""
     import numpy as np
@@ -79,6 +88,7 @@ def predict_command(
         value = getattr(pred, name)
         if value is not None:
             columns[name] = value.detach().double().numpy()[mask]
+    interval_info = _interval_columns(loaded, batch, mask, columns, intervals, level, batch_size)
     if batch.motor_forces is not None:
         measured = batch.motor_forces.double().numpy()
         predicted = pred.motor_forces.detach().double().numpy()
@@ -95,6 +105,7 @@ def predict_command(
         columns["crowd_force_measured"] = measured[..., 1][mask]
         columns["consistency_warning"] = flag[mask]
     info = {"checkpoint": str(checkpoint), "data": str(data), "warnings": warnings,
+            "intervals": interval_info,
             "model": f"{manifest.kind} {manifest.name} v{manifest.version}"}  # fmt: skip
     table = pa.table(columns).replace_schema_metadata({"hpinn_predict": json.dumps(info)})
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -102,6 +113,30 @@ def predict_command(
     for text in warnings:
         typer.echo(f"warning: {text}", err=True)
     typer.echo(json.dumps({"out": str(out), "rows": table.num_rows, "warnings": len(warnings)}))
+
+
+def _interval_columns(
+    loaded: Any, batch: Any, mask: Any, columns: dict[str, Any], wanted: bool,
+    level: float | None, batch_size: int,
+) -> dict[str, Any] | None:  # fmt: skip
+    """Add ``<latent>_lower`` / ``_upper`` columns; returns the metadata record (or None)."""
+    from hpinn.uncertainty import calibration_of, dataset_intervals
+
+    if not wanted:
+        return None
+    cal = calibration_of(loaded.manifest)
+    if cal is None:
+        typer.echo("note: the checkpoint is not calibrated: no interval columns (run "
+                   "`hpinn calibrate` on simulated data first)", err=True)  # fmt: skip
+        return None
+    try:
+        found = dataset_intervals(loaded.model, batch, cal, level=level, chunk_size=batch_size)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--level") from exc
+    for name, iv in found.items():
+        columns[f"{name}_lower"] = iv.lower[mask]
+        columns[f"{name}_upper"] = iv.upper[mask]
+    return {"level": cal.level if level is None else level, "latents": sorted(found)}
 
 
 def register(app: typer.Typer) -> None:
