@@ -1,0 +1,101 @@
+"""`hpinn calibrate`, and the interval columns of `hpinn predict` / coverage of `hpinn evaluate`."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from hpinn.checkpoint import default_checkpoint_path, read_manifest
+from hpinn.cli import build_app
+from hpinn.data import write_dataset
+from hpinn.physics.config import load_material, load_shovel
+from hpinn.simulate.simulator import SimulationConfig, simulate
+from hpinn.uncertainty import LATENTS, calibration_of
+
+CLI = build_app()
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("calibrate")
+    out = {}
+    for name, seed in (("cal", 40), ("test", 41)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)  # torch.func's first call
+            data = simulate(SimulationConfig(shovel=load_shovel("wk55"),
+                                             material=load_material("ore"), n_cycles=4,
+                                             noise=0.1, seed=seed)).dataset  # fmt: skip
+        out[name] = write_dataset(data, root / f"{name}.parquet")
+    ckpt = root / "ck"
+    shutil.copytree(default_checkpoint_path(), ckpt)
+    out["ckpt"] = ckpt
+    return out
+
+
+def test_predict_without_calibration_writes_no_interval_columns(
+    files: dict[str, Path], tmp_path: Path
+) -> None:
+    bare = tmp_path / "bare"
+    shutil.copytree(default_checkpoint_path(), bare)
+    out = tmp_path / "p.parquet"
+    r = CliRunner().invoke(CLI, ["predict", "--checkpoint", str(bare), "--data",
+                                 str(files["test"]), "--out", str(out)])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert "not calibrated" in r.stderr
+    assert not [c for c in pq.read_table(out).column_names if c.endswith("_lower")]
+
+
+def test_calibrate_then_predict_and_evaluate(files: dict[str, Path], tmp_path: Path) -> None:
+    runner = CliRunner()
+    r = runner.invoke(CLI, ["calibrate", "--checkpoint", str(files["ckpt"]),
+                            "--data", str(files["cal"])])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    for name in LATENTS:
+        assert summary["calibration_coverage"][name]["coverage"] >= 0.9
+    cal = calibration_of(read_manifest(files["ckpt"]))
+    assert cal is not None and cal.level == 0.9
+
+    out = tmp_path / "p.parquet"
+    r = runner.invoke(CLI, ["predict", "--checkpoint", str(files["ckpt"]), "--data",
+                            str(files["test"]), "--out", str(out)])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    table = pq.read_table(out)
+    for name in LATENTS:
+        lo, hi = table.column(f"{name}_lower").to_numpy(), table.column(f"{name}_upper").to_numpy()
+        est = table.column(name).to_numpy()
+        assert np.all(lo <= est) and np.all(est <= hi) and np.any(hi > lo)
+    info = json.loads(table.schema.metadata[b"hpinn_predict"])
+    assert info["intervals"]["level"] == 0.9
+
+    r = runner.invoke(CLI, ["predict", "--checkpoint", str(files["ckpt"]), "--data",
+                            str(files["test"]), "--out", str(tmp_path / "w.parquet"),
+                            "--level", "0.95"])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    wide = pq.read_table(tmp_path / "w.parquet")
+    width = lambda t: np.mean(t.column("loaded_mass_upper").to_numpy()  # noqa: E731
+                              - t.column("loaded_mass_lower").to_numpy())  # fmt: skip
+    assert width(wide) > width(table)
+
+    r = runner.invoke(CLI, ["evaluate", "--checkpoint", str(files["ckpt"]), "--data",
+                            str(files["test"]), "--split", "all",
+                            "--out", str(tmp_path / "rep")])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    report = json.loads((tmp_path / "rep.json").read_text())
+    rows = report["info"]["intervals"]["latents"]
+    for name in LATENTS:
+        assert 0.0 <= rows[name]["coverage"] <= 1.0 and rows[name]["mean_width"] > 0
+    assert "Latent intervals (nominal 90%)" in (tmp_path / "rep.md").read_text()
+
+
+def test_calibrate_refuses_a_level_outside_0_1(files: dict[str, Path]) -> None:
+    r = CliRunner().invoke(CLI, ["calibrate", "--checkpoint", str(files["ckpt"]), "--data",
+                                 str(files["cal"]), "--level", "1.5"])  # fmt: skip
+    assert r.exit_code != 0 and "--level" in r.output
