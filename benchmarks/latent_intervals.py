@@ -9,11 +9,13 @@ what the model believes (handle and dipper masses ×0.9 / ×1.1, sheave ±0.3 m,
 study's material ``face-true`` (c 4,000 Pa, γ 2,000 kg/m³, φ 38°) instead of ``ore``, and
 masses ×1.1 + sheave +0.3 m + face-true combined): ``--cycles`` calibration cycles per case
 (seeds 100+) and as many held-out test cycles (seeds 200+). The checkpoint is calibrated
-twice (`hpinn.uncertainty.calibrate`): per case (q̂ the largest of the cases', the
-``hpinn calibrate`` default for several files) and pooled (marginal). Printed: coverage and
-mean width of the 90 % intervals per latent and case on the test cycles, the coverage at the
-nominal levels 50/80/90/95 % (the calibration plot), and the time of `Predictor.predict`
-without and with intervals for 1 and 64 windows of 120 samples (same process, one thread).
+twice with the default perturbation pair (`hpinn.uncertainty.calibrate`): per case (q̂ the
+largest of the cases', the ``hpinn calibrate`` default for several files) and pooled
+(marginal); and per case with the six one-at-a-time perturbations (``each``) for comparison.
+Printed: coverage and mean width of the 90 % intervals per latent and case on the test
+cycles, the coverage at the nominal levels 50/80/90/95 % (the calibration plot), and the
+time of `Predictor.predict` without and with intervals for 1 and 64 windows of 120 samples
+(same process, one thread).
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from hpinn.types import SequenceBatch
 from hpinn.uncertainty import (
     LATENTS,
     LEVELS,
+    MATERIAL_EACH,
     Calibration,
     calibrate,
     concatenate_batches,
@@ -154,7 +157,7 @@ def plot(result: dict[str, Any], path: Path) -> None:
 
 def markdown(result: dict[str, Any]) -> str:
     lines = []
-    for mode in ("per_case", "pooled"):
+    for mode in ("per_case", "pooled", "per_case_each"):
         ev = result[mode]
         lines += [f"**{mode}** (90 % intervals, held-out cycles; coverage / mean width)", "",
                   "| case | F_t | F_n | m_t |", "|---|---|---|---|"]  # fmt: skip
@@ -202,12 +205,17 @@ def main() -> None:
     shutil.rmtree(ckpt, ignore_errors=True)
     shutil.copytree(default_checkpoint_path(), ckpt)
     result["cost"] = cost(ckpt, cals["per_case"], args.repeats)
+    # the six one-at-a-time material perturbations, for comparison (coverage, width, cost)
+    each = calibrate(model, joined, groups=groups, perturbations=MATERIAL_EACH)
+    result["per_case_each"] = evaluate(model, each, test)
+    result["cost_each"] = cost(ckpt, each, args.repeats)
     result["wall_s"] = time.perf_counter() - t0
     (args.out / "latent_intervals.json").write_text(json.dumps(result, indent=1) + "\n")
     if args.plot is not None:
         plot(result, args.plot)
     print(markdown(result))
-    print(json.dumps(result["cost"]))
+    print("cost (pair, the default):", json.dumps(result["cost"]))
+    print("cost (each):", json.dumps(result["cost_each"]))
     print(f"wall {result['wall_s']:.1f} s; calibrated checkpoint copy: {ckpt}")
 
 

@@ -48,7 +48,10 @@ __all__ = [
     "LATENTS",
     "LEVELS",
     "MANIFEST_KEY",
+    "MATERIAL_EACH",
+    "MATERIAL_PAIR",
     "METHOD",
+    "PERTURBATION_SETS",
     "SHOVEL_PERTURBATIONS",
     "Calibration",
     "Interval",
@@ -139,7 +142,17 @@ class Perturbation:
         )
 
 
-DEFAULT_PERTURBATIONS: tuple[Perturbation, ...] = (
+_SOFT = {"density": -0.1, "cohesion": -0.4, "internal_friction": -0.1, "external_friction": -0.1}
+
+MATERIAL_PAIR: tuple[Perturbation, ...] = (
+    Perturbation("material soft", material=_SOFT),
+    Perturbation("material hard", material={k: -v for k, v in _SOFT.items()}),
+)
+"""Two perturbations of the material, every parameter group at once: density ∓10 %, cohesion
+∓40 %, internal and external friction ∓10 % (the study's ``face-true`` differs from ``ore`` by
++11 %, −43 %, +9 %)."""
+
+MATERIAL_EACH: tuple[Perturbation, ...] = (
     Perturbation("density -10%", material={"density": -0.1}),
     Perturbation("density +10%", material={"density": 0.1}),
     Perturbation("cohesion -40%", material={"cohesion": -0.4}),
@@ -147,10 +160,7 @@ DEFAULT_PERTURBATIONS: tuple[Perturbation, ...] = (
     Perturbation("friction -10%", material={"internal_friction": -0.1, "external_friction": -0.1}),
     Perturbation("friction +10%", material={"internal_friction": 0.1, "external_friction": 0.1}),
 )
-"""The material perturbations (one parameter group at a time). The robustness study's mass
-and sheave perturbations (`SHOVEL_PERTURBATIONS`) leave the HPINN's latents unchanged at
-inference (they enter only the rigid-body dynamics and the motor-force conversion), so they
-are not in the default set: they cost a forward pass each and add nothing (docs/model.md)."""
+"""The same sizes one parameter group at a time (six passes)."""
 
 SHOVEL_PERTURBATIONS: tuple[Perturbation, ...] = (
     Perturbation("masses x0.9", mass_factor=0.9),
@@ -158,6 +168,22 @@ SHOVEL_PERTURBATIONS: tuple[Perturbation, ...] = (
     Perturbation("sheave +0.3 m", sheave_dx=0.3),
     Perturbation("sheave -0.3 m", sheave_dx=-0.3),
 )
+"""The robustness study's mass and sheave perturbations. They leave the HPINN's latents
+unchanged at inference (masses and sheave enter only its rigid-body dynamics and the
+motor-force conversion; docs/model.md), so they are in no default set: each would cost a
+forward pass and add nothing. Kept for other model kinds (``"each+shovel"``)."""
+
+PERTURBATION_SETS: dict[str, tuple[Perturbation, ...]] = {
+    "pair": MATERIAL_PAIR,
+    "each": MATERIAL_EACH,
+    "each+shovel": MATERIAL_EACH + SHOVEL_PERTURBATIONS,
+}
+"""Named perturbation sets (``hpinn calibrate --perturbations``)."""
+
+DEFAULT_PERTURBATIONS = MATERIAL_PAIR
+"""The default: the material pair, two extra forward passes. Measured against ``"each"``
+(docs/results.md): the same coverage per case within a point or two, intervals 0–10 % wider,
+a third of the extra passes."""
 
 
 @dataclass(frozen=True)

@@ -157,7 +157,7 @@ IntervalsField = Annotated[
     Field(
         description="also return the calibrated 90 % intervals of tangential_resistance, "
         "normal_resistance and loaded_mass (the model must be calibrated: `hpinn calibrate`); "
-        "costs one extra forward pass per perturbed configuration (6 by default)",
+        "costs one extra forward pass per perturbed configuration (2 by default)",
     ),
 ]
 

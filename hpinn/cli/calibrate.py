@@ -52,6 +52,14 @@ def calibrate_command(
             "of the files') or pool every sample (marginal).",
         ),
     ] = True,
+    perturbations: Annotated[
+        str,
+        typer.Option(
+            help="Perturbation set of the sensitivity: 'pair' (material soft/hard, "
+            "2 extra passes per prediction), 'each' (material parameters one at a "
+            "time, 6) or 'each+shovel' (also masses and sheave, 10)."
+        ),
+    ] = "pair",
     batch_size: Annotated[int, typer.Option(help="Cycles per forward pass.")] = 256,
 ) -> None:
     """Calibrate the latent intervals of a checkpoint and store them in its manifest."""
@@ -62,6 +70,7 @@ def calibrate_command(
     from hpinn.guards import configuration_differences
     from hpinn.uncertainty import (
         LATENTS,
+        PERTURBATION_SETS,
         calibrate,
         concatenate_batches,
         coverage_report,
@@ -70,6 +79,9 @@ def calibrate_command(
 
     if not 0.0 < level < 1.0:
         raise typer.BadParameter("must be in (0, 1)", param_hint="--level")
+    if perturbations not in PERTURBATION_SETS:
+        raise typer.BadParameter(f"one of {sorted(PERTURBATION_SETS)}",
+                                 param_hint="--perturbations")  # fmt: skip
     loaded = load_checkpoint(checkpoint)
     batches, groups, names = [], [], []
     for path in data:
@@ -95,7 +107,8 @@ def calibrate_command(
         batch,
         level=level,
         groups=groups if per_file else None,
-        info={"data": names, "per_file": per_file},
+        perturbations=PERTURBATION_SETS[perturbations],
+        info={"data": names, "per_file": per_file, "perturbation_set": perturbations},
         chunk_size=batch_size,
     )
     set_uncertainty(checkpoint, cal.to_dict())
