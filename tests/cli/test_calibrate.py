@@ -99,3 +99,24 @@ def test_calibrate_refuses_a_level_outside_0_1(files: dict[str, Path]) -> None:
     r = CliRunner().invoke(CLI, ["calibrate", "--checkpoint", str(files["ckpt"]), "--data",
                                  str(files["cal"]), "--level", "1.5"])  # fmt: skip
     assert r.exit_code != 0 and "--level" in r.output
+
+
+def test_calibrate_per_file_and_pooled(files: dict[str, Path], tmp_path: Path) -> None:
+    ckpt = tmp_path / "ck"
+    shutil.copytree(default_checkpoint_path(), ckpt)
+    args = ["calibrate", "--checkpoint", str(ckpt), "--data", str(files["cal"]),
+            "--data", str(files["test"])]  # fmt: skip
+    r = CliRunner().invoke(CLI, args)
+    assert r.exit_code == 0, r.output
+    per_file = calibration_of(read_manifest(ckpt))
+    assert per_file is not None and per_file.info["per_file"] is True
+    assert len(per_file.info["groups"]) == 2 and per_file.info["cycles"] == 8
+    r = CliRunner().invoke(CLI, [*args, "--pooled", "--perturbations", "each"])
+    assert r.exit_code == 0, r.output
+    pooled = calibration_of(read_manifest(ckpt))
+    assert pooled is not None and pooled.info["groups"] is None
+    assert len(pooled.perturbations) == 6
+    for name in LATENTS:
+        assert 0 < per_file.q(name) < np.inf and 0 < pooled.q(name) < np.inf
+    r = CliRunner().invoke(CLI, [*args, "--perturbations", "nope"])
+    assert r.exit_code != 0 and "--perturbations" in r.output
