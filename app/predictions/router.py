@@ -128,7 +128,9 @@ def predict_window(
     idempotency_key: IdempotencyKey = None,
 ) -> Response:
     started = time.perf_counter()
-    window = WindowIn.model_validate(body.model_dump(exclude={"model", "material", "shovel"}))
+    window = WindowIn.model_validate(
+        body.model_dump(exclude={"model", "material", "shovel", "intervals"})
+    )
     return _predict(
         body, [window], "single", session, state, metrics, key, idempotency_key, started
     )
@@ -176,6 +178,7 @@ def _predict(
         selector=body.model,
         material=body.material,
         shovel=body.shovel,
+        intervals=body.intervals,
         endpoint=endpoint,
         api_key_id=key.key_id,
         started=started,
