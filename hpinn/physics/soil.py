@@ -170,6 +170,66 @@ def admissible_failure_angle_max(material: MaterialConfig) -> float:
     return min(math.pi / 2.0, math.pi - beta - delta - phi)
 
 
+def _angle(value: Scalar, like: Tensor) -> Scalar:
+    """A material angle as it enters the formulas: a float stays a float (its trigonometry is
+    then done once in Python), a tensor is cast to ``like``'s dtype and device."""
+    if isinstance(value, float | int):
+        return float(value)
+    return torch.as_tensor(value, dtype=like.dtype, device=like.device)
+
+
+def _sin(x: Scalar) -> Scalar:
+    return math.sin(x) if isinstance(x, float) else torch.sin(x)
+
+
+def _cos(x: Scalar) -> Scalar:
+    return math.cos(x) if isinstance(x, float) else torch.cos(x)
+
+
+def _tan(x: Scalar) -> Scalar:
+    return math.tan(x) if isinstance(x, float) else torch.tan(x)
+
+
+class _Terms(NamedTuple):
+    """The McKyes factors of :func:`mckyes_factors` with the intermediate values that the
+    admissibility check and Eq. 4 reuse (so that each is computed once)."""
+
+    n_gamma: Tensor
+    n_c: Tensor
+    n_a: Tensor
+    e_n: Tensor
+    surcharge: Tensor
+    tan_r: Tensor
+    cot_b: Scalar
+    wedge: Tensor
+    radicand: Tensor
+    total_angle: Tensor
+    sin_total: Tensor
+
+
+def _terms(rho: Tensor, beta: Scalar, delta: Scalar, phi: Scalar) -> _Terms:
+    """The factors of :func:`mckyes_factors` (the equations are in its docstring)."""
+    beta, delta, phi = (_angle(a, rho) for a in (beta, delta, phi))
+    cot_b = 1.0 / _tan(beta)
+    tan_r = torch.tan(rho)
+    cot_r = 1.0 / tan_r
+    cot_rp = 1.0 / torch.tan(rho + phi)
+    sin_bd = _sin(beta + delta)
+    e_n = sin_bd * cot_rp + _cos(beta + delta)
+    inv_e_n = 1.0 / e_n
+    cot_sum = cot_r + cot_b
+    n_gamma = 0.5 * cot_sum * inv_e_n
+    n_c = (cot_r * cot_rp + 1.0) * inv_e_n
+    wedge = tan_r * cot_b + 1.0
+    n_a = (tan_r + cot_rp) / (e_n * wedge)
+    radicand = cot_r * cot_sum  # cot²ρ + cot β cot ρ
+    total_angle = rho + (beta + phi + delta)
+    sin_total = torch.sin(total_angle)
+    surcharge = cot_sum * sin_bd * torch.sqrt(radicand.clamp_min(0.0)) / sin_total
+    return _Terms(n_gamma, n_c, n_a, e_n, surcharge, tan_r, cot_b, wedge, radicand,
+                  total_angle, sin_total)  # fmt: skip
+
+
 def mckyes_factors(rho: Tensor, beta: Scalar, delta: Scalar, phi: Scalar) -> McKyesFactors:
     """McKyes factors N_γ, N_c, N_a, E_N and the surcharge factor at failure angle ρ (Eqs. 3, 5).
 
@@ -187,42 +247,21 @@ def mckyes_factors(rho: Tensor, beta: Scalar, delta: Scalar, phi: Scalar) -> McK
         :class:`McKyesFactors` (dimensionless). Outside the admissible range the values are
         those of the formulas (possibly negative or NaN) and ``admissible`` is False.
     """
-    beta_t = torch.as_tensor(beta, dtype=rho.dtype, device=rho.device)
-    delta_t = torch.as_tensor(delta, dtype=rho.dtype, device=rho.device)
-    phi_t = torch.as_tensor(phi, dtype=rho.dtype, device=rho.device)
-    cot_b = 1.0 / torch.tan(beta_t)
-    cot_r = 1.0 / torch.tan(rho)
-    tan_r = torch.tan(rho)
-    cot_rp = 1.0 / torch.tan(rho + phi_t)
-    e_n = torch.cos(beta_t + delta_t) + torch.sin(beta_t + delta_t) * cot_rp
-    n_gamma = 0.5 * (cot_b + cot_r) / e_n
-    n_c = (1.0 + cot_r * cot_rp) / e_n
-    wedge = 1.0 + tan_r * cot_b
-    n_a = (tan_r + cot_rp) / (e_n * wedge)
-    radicand = cot_r * cot_r + cot_b * cot_r
-    total_angle = beta_t + rho + phi_t + delta_t
-    surcharge = (
-        (cot_b + cot_r)
-        * torch.sin(beta_t + delta_t)
-        * torch.sqrt(radicand.clamp_min(0.0))
-        / torch.sin(total_angle)
-    )
+    t = _terms(rho, beta, delta, phi)
+    finite = torch.isfinite(torch.stack([t.n_gamma, t.n_c, t.n_a, t.surcharge])).all(dim=0)
     admissible = (
         (rho > 0)
-        & (total_angle < math.pi)
-        & (e_n > 0)
-        & (n_gamma > 0)
-        & (n_c > 0)
-        & (n_a > 0)
-        & (wedge > 0)
-        & (radicand >= 0)
-        & (surcharge >= 0)
-        & torch.isfinite(n_gamma)
-        & torch.isfinite(n_c)
-        & torch.isfinite(n_a)
-        & torch.isfinite(surcharge)
+        & (t.total_angle < math.pi)
+        & (t.e_n > 0)
+        & (t.n_gamma > 0)
+        & (t.n_c > 0)
+        & (t.n_a > 0)
+        & (t.wedge > 0)
+        & (t.radicand >= 0)
+        & (t.surcharge >= 0)
+        & finite
     )
-    return McKyesFactors(n_gamma, n_c, n_a, e_n, surcharge, admissible)
+    return McKyesFactors(t.n_gamma, t.n_c, t.n_a, t.e_n, t.surcharge, admissible)
 
 
 def mckyes_forces_at(
@@ -253,23 +292,25 @@ def mckyes_forces_at(
     """
     d = depth.clamp_min(0.0)
     beta, delta, phi = (
-        torch.as_tensor(a, dtype=d.dtype, device=d.device)
+        _angle(a, d)
         for a in (material.cutting_angle, material.external_friction, material.internal_friction)
     )
     gamma, c = material.density, material.cohesion
-    f = mckyes_factors(rho, beta, delta, phi)
+    f = _terms(rho, beta, delta, phi)
     v2 = speed * speed
-    cutting = width * (gamma * gravity * d * d * f.n_gamma + c * d * f.n_c + gamma * v2 * d * f.n_a)
-    # Eq. 4 as printed (identically ω γ v² d N_a, see the module docstring).
+    wd = width * d
+    cutting = wd * (gamma * gravity * d * f.n_gamma + c * f.n_c + gamma * v2 * f.n_a)
+    # Eq. 4 as printed (identically ω γ v² d N_a, see the module docstring); the denominator
+    # sin(β + δ + ρ + φ)(1 + tan ρ cot β) reuses the factors' sin_total and wedge.
+    rho_phi = rho + phi
     velocity = (
-        width
-        * d
+        wd
         * v2
         * gamma
-        * (torch.tan(rho) * torch.sin(rho + phi) + torch.cos(rho + phi))
-        / (torch.sin(beta + delta + rho + phi) * (1.0 + torch.tan(rho) / torch.tan(beta)))
+        * (f.tan_r * torch.sin(rho_phi) + torch.cos(rho_phi))
+        / (f.sin_total * f.wedge)
     )
-    surcharge = 2.0 * d * d * d * gamma * gravity * f.surcharge / 3.0
+    surcharge = (2.0 * gamma * gravity / 3.0) * d * d * d * f.surcharge
     total = cutting + velocity + surcharge
     return McKyesForces(cutting, velocity, surcharge, total, rho.expand_as(total))
 
@@ -301,32 +342,42 @@ def _failure_angle(
     with torch.no_grad():
         d = depth.clamp_min(0.0)
         gamma, c = material.density, material.cohesion
-        w = torch.as_tensor(width, dtype=d.dtype, device=d.device)
-        g = torch.as_tensor(gravity, dtype=d.dtype, device=d.device)
         v2 = speed * speed
         shape = (d + v2).shape
         d, v2 = d.expand(shape), v2.expand(shape)
-        features = torch.stack(
-            [
-                w * gamma * g * d,
-                w * c + torch.zeros_like(d),
-                2.0 * w * gamma * v2,
-                2.0 * gamma * g * d * d / 3.0,
-            ],
-            dim=-1,
-        )
         table = _wedge_table(material, search, d.dtype, d.device)
         if table is not None:  # the candidates' factors depend on the material only: cached
-            candidates, values = _search_table(table, features, search.fine_points)
+            # F_t/d = [d, 1, v², d²] · [ωγg N_γ, ωc N_c, 2ωγ N_a, ⅔γg S]: the basis times
+            # these coefficients, then one product with the wedges' factors per level.
+            coefficients = _coefficients(width, gamma, c, gravity, d)
+            basis = torch.stack([d, torch.ones_like(d), v2, d * d], dim=-1) * coefficients
+            candidates, values = _search_table(table, basis, search.fine_points)
         else:
+            w = torch.as_tensor(width, dtype=d.dtype, device=d.device)
+            g = torch.as_tensor(gravity, dtype=d.dtype, device=d.device)
+            features = torch.stack(
+                [
+                    w * gamma * g * d,
+                    w * c + torch.zeros_like(d),
+                    2.0 * w * gamma * v2,
+                    2.0 * gamma * g * d * d / 3.0,
+                ],
+                dim=-1,
+            )
             candidates, values = _search(features, material, search, d)
         f_min = values.min(dim=-1, keepdim=True).values
         scale = f_min.abs().clamp_min(torch.finfo(d.dtype).tiny) * search.temperature
-        logits = torch.where(
-            torch.isfinite(values), -(values - f_min) / scale, torch.full_like(values, -math.inf)
-        )
-        weights = torch.softmax(logits, dim=-1)
+        # inadmissible wedges (+∞) get logit −∞, weight 0
+        weights = torch.softmax((f_min - values) / scale, dim=-1)
         return (weights * candidates).sum(dim=-1)
+
+
+def _coefficients(width: Scalar, gamma: Scalar, c: Scalar, gravity: Scalar, like: Tensor) -> Tensor:
+    """[ωγg, ωc, 2ωγ, ⅔γg], the coefficients of the search basis [d, 1, v², d²], ``(4,)``."""
+    values = (width * gamma * gravity, width * c, 2.0 * width * gamma, 2.0 * gamma * gravity / 3.0)
+    if all(isinstance(v, float | int) for v in values):
+        return torch.tensor(values, dtype=like.dtype, device=like.device)
+    return torch.stack([torch.as_tensor(v, dtype=like.dtype, device=like.device) for v in values])
 
 
 class _WedgeTable(NamedTuple):
@@ -334,12 +385,13 @@ class _WedgeTable(NamedTuple):
 
     Level 0 is the coarse grid (K + 2 angles); level ℓ holds, for every wedge of level ℓ − 1
     (flat index i), its F refinement candidates at flat indices i·F … i·F + F − 1. ``factors``
-    are [N_γ, N_c, N_a, S] of each wedge, ``admissible`` its admissibility.
+    are [N_γ, N_c, N_a, S] of each wedge, zero where it is inadmissible, and ``penalty`` is 0
+    for an admissible wedge and +∞ otherwise (so F_t/d = basis · factors + penalty).
     """
 
     rho: tuple[Tensor, ...]
     factors: tuple[Tensor, ...]  # each (M_ℓ, 4)
-    admissible: tuple[Tensor, ...]
+    penalty: tuple[Tensor, ...]  # each (M_ℓ,)
 
 
 def _levels(material: MaterialConfig, search: TrialWedgeSearch, dtype: torch.dtype,
@@ -379,40 +431,39 @@ def _wedge_table(
         rhos = [grid]
         for h in spacings:
             rhos.append((rhos[-1].unsqueeze(-1) + h * offsets).clamp(lo, hi).reshape(-1))
-        factors, admissible = [], []
+        factors, penalty = [], []
         for rho in rhos:
             f = mckyes_factors(rho, *angles)
-            factors.append(torch.stack([f.n_gamma, f.n_c, f.n_a, f.surcharge], dim=-1))
-            admissible.append(f.admissible)
-    table = _WedgeTable(tuple(rhos), tuple(factors), tuple(admissible))
+            stacked = torch.stack([f.n_gamma, f.n_c, f.n_a, f.surcharge], dim=-1)
+            factors.append(torch.where(f.admissible.unsqueeze(-1), stacked, 0.0))
+            penalty.append(torch.where(f.admissible, 0.0, math.inf).to(dtype))
+    table = _WedgeTable(tuple(rhos), tuple(factors), tuple(penalty))
     if len(_TABLES) >= 16:
         _TABLES.pop(next(iter(_TABLES)))
     _TABLES[key] = table
     return table
 
 
-def _values(features: Tensor, factors: Tensor, admissible: Tensor) -> Tensor:
-    """F_t/d of :func:`_force_per_depth` from the wedges' factors ``(..., M, 4)``."""
-    value = (
-        features[..., 0:1] * factors[..., 0]
-        + features[..., 1:2] * factors[..., 1]
-        + features[..., 2:3] * factors[..., 2]
-        + features[..., 3:4] * factors[..., 3]
-    )
-    return torch.where(admissible, value, torch.full_like(value, math.inf))
-
-
-def _search_table(table: _WedgeTable, features: Tensor, fine: int) -> tuple[Tensor, Tensor]:
-    """The last level's candidates and F_t/d of :func:`_search`, by lookups in ``table``."""
-    values = _values(features, table.factors[0], table.admissible[0])  # (..., K + 2)
-    rows = torch.arange(table.rho[0].shape[0], device=features.device).expand(values.shape)
+def _search_table(table: _WedgeTable, basis: Tensor, fine: int) -> tuple[Tensor, Tensor]:
+    """The last level's candidates and F_t/d of :func:`_search`, by lookups in ``table``;
+    ``basis`` ``(..., 4)`` is [d, 1, v², d²] times the coefficients of :func:`_coefficients`."""
+    lead = basis.shape[:-1]
+    flat = basis.reshape(-1, 4)
+    values = torch.addmm(table.penalty[0], flat, table.factors[0].T)  # (N, K + 2)
     best = values.argmin(dim=-1, keepdim=True)  # index into level 0
-    span = torch.arange(fine, device=features.device)
+    span = torch.arange(fine, device=basis.device)
+    column = flat.unsqueeze(-1)  # (N, 4, 1)
     for level in range(1, len(table.rho)):
-        rows = best * fine + span  # (..., F): the refinement candidates of the best wedge
-        values = _values(features, table.factors[level][rows], table.admissible[level][rows])
+        rows = best * fine + span  # (N, F): the refinement candidates of the best wedge
+        values = torch.bmm(table.factors[level][rows], column).squeeze(-1)
+        values = values + table.penalty[level][rows]
         best = torch.gather(rows, -1, values.argmin(dim=-1, keepdim=True))
-    return table.rho[-1][rows], values
+    if len(table.rho) == 1:
+        rows = torch.arange(values.shape[-1], device=basis.device).expand_as(values)
+    return (
+        table.rho[-1][rows].reshape(*lead, -1),
+        values.reshape(*lead, -1),
+    )
 
 
 def _search(
