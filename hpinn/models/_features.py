@@ -141,8 +141,13 @@ def smooth_motion(batch: SequenceBatch, duration: float) -> SequenceBatch:
     lengths = batch.mask.sum(dim=1).tolist()
     dts = batch.dt.tolist()
     windows = [smoothing_window(duration, dt, int(n)) for dt, n in zip(dts, lengths, strict=True)]
+    distinct = sorted({w for w in windows if w is not None})
+    if len(distinct) == 1 and None not in windows:  # one window for all: no row selection
+        fused = fuse_motion(batch.q, batch.qd, batch.qdd, batch.dt, window=distinct[0],
+                            mask=batch.mask)  # fmt: skip
+        return replace(batch, q=fused.position, qd=fused.velocity, qdd=fused.acceleration)
     q, qd, qdd = batch.q.clone(), batch.qd.clone(), batch.qdd.clone()
-    for window in sorted({w for w in windows if w is not None}):
+    for window in distinct:
         rows = torch.tensor([i for i, w in enumerate(windows) if w == window], dtype=torch.long)
         fused = fuse_motion(batch.q[rows], batch.qd[rows], batch.qdd[rows], batch.dt[rows],
                             window=window, mask=batch.mask[rows])  # fmt: skip

@@ -283,32 +283,45 @@ def fuse_motion(
             positive definite: ``system`` is the index of that sequence in the batch, ``step``
             the sample, and the message carries ``at index (b, t)``.
     """
-    b, steps, channels = position.shape
+    _, steps, channels = position.shape
     dtype = position.dtype
     # float64 inside: the normal equations mix terms of very different size
     position, velocity, acceleration = (t.double() for t in (position, velocity, acceleration))
+    if mask is not None and bool(mask.all()):
+        mask = None  # no padding: every sequence is one system of `steps` samples
     # one smoothing pass for all three channels: the noise estimates and the acceleration
     stacked = torch.cat([position, velocity, acceleration], dim=-1)  # (B, T, 3C)
     smoothed = smooth(stacked, dim=1, window=window, mask=mask)
     variances = _variance(stacked, smoothed, window, mask)  # (B, 3C)
     var = [variances[:, k * channels : (k + 1) * channels] for k in range(3)]
     acc = smoothed[..., 2 * channels :]
-    lengths = (
-        mask.sum(dim=1) if mask is not None else torch.full((b,), steps, device=position.device)
-    )
-    pos_out, vel_out = position.clone(), velocity.clone()
-    for length in torch.unique(lengths).tolist():
-        rows = torch.nonzero(lengths == length).squeeze(1)
-        h = dt[rows].double().view(-1, 1, 1)  # (n, 1, 1)
+    groups: list[tuple[Tensor | None, int]] = [(None, steps)]  # (rows, length); None: all rows
+    if mask is not None:
+        lengths = mask.sum(dim=1)
+        groups = [
+            (torch.nonzero(lengths == length).squeeze(1), length)
+            for length in torch.unique(lengths).tolist()
+        ]
+    pos_out, vel_out = position, velocity
+    for rows, length in groups:
+        if rows is None:
+            pos, vel, accel, step_dt = position, velocity, acceleration, dt.double()
+            var_rows = var
+        else:
+            pos, vel, accel = (t[rows, :length] for t in (position, velocity, acceleration))
+            step_dt = dt[rows].double()
+            var_rows = [w[rows] for w in var]
+        h = step_dt.view(-1, 1, 1)  # (n, 1, 1)
+        n = pos.shape[0]
 
         def flat(t: Tensor, length: int = length) -> Tensor:  # (n, L, C) -> (n·C, L)
             return t.permute(0, 2, 1).reshape(-1, length)
 
         # Δt = 1 form: x stays, ẋ·Δt and ẍ·Δt² are per-sample differences.
-        x = flat(position[rows, :length])
-        v = flat(velocity[rows, :length] * h)
-        a = flat(acceleration[rows, :length] * h.square())
-        v0, v1, v2 = (w[rows].reshape(-1) for w in var)  # (n·C,), n-major like `flat`
+        x = flat(pos)
+        v = flat(vel * h)
+        a = flat(accel * h.square())
+        v0, v1, v2 = (w.reshape(-1) for w in var_rows)  # (n·C,), n-major like `flat`
         step = h.view(-1, 1).expand(-1, channels).reshape(-1)
         ratios = (
             (v0 / (v1 * step.square())).clamp(max=MAX_RATIO),
@@ -318,7 +331,7 @@ def fuse_motion(
             fused = _solve(x, v, a, ratios)  # (n·C, L)
         except FusionError as exc:
             window, channel = divmod(exc.system, channels)
-            index = int(rows[window])
+            index = window if rows is None else int(rows[window])
             raise FusionError(
                 f"motion fusion failed for window {index}, channel {channel} at index "
                 f"({index}, {exc.step}): {exc}; the motion lies far outside any physical range "
@@ -326,8 +339,13 @@ def fuse_motion(
                 system=index,
                 step=exc.step,
             ) from exc
-        shape = (rows.numel(), channels, length)
-        fused_rows = fused.view(shape).permute(0, 2, 1)  # (n, L, C)
-        pos_out[rows, :length] = fused_rows
-        vel_out[rows, :length] = differentiate(fused_rows, dt[rows].double(), dim=1)
+        fused_rows = fused.view(n, channels, length).permute(0, 2, 1)  # (n, L, C)
+        fused_vel = differentiate(fused_rows, step_dt, dim=1)
+        if rows is None:
+            pos_out, vel_out = fused_rows, fused_vel
+        else:
+            if pos_out is position:
+                pos_out, vel_out = position.clone(), velocity.clone()
+            pos_out[rows, :length] = fused_rows
+            vel_out[rows, :length] = fused_vel
     return FusedMotion(pos_out.to(dtype), vel_out.to(dtype), acc.to(dtype))
