@@ -105,5 +105,7 @@ class LoadModel(nn.Module, ABC):
 
 
 def zero_padding(x: Tensor, mask: Tensor) -> Tensor:
-    """Set the padded steps of a ``(B, T)`` output to zero."""
+    """Set the padded steps of a ``(B, T)`` output to zero (``x`` itself when none is padded)."""
+    if bool(mask.all()):
+        return x
     return torch.where(mask, x, torch.zeros_like(x))

@@ -66,6 +66,10 @@ def hold_padding(batch: SequenceBatch) -> SequenceBatch:
     every intermediate value finite whatever the padding held (zeros, NaN), so that masked
     losses and their gradients stay clean.
     """
+    if bool(batch.mask.all()):  # no padding to hold (the length check still applies)
+        if batch.mask.shape[1] < MIN_STEPS:
+            sequence_lengths(batch.mask)  # raises, naming the short sequence
+        return batch
     last = sequence_lengths(batch.mask) - 1
     changes: dict[str, Tensor] = {}
     for name in (
@@ -102,7 +106,8 @@ def masked_time_derivative(x: Tensor, dt: Tensor, mask: Tensor) -> Tensor:
         dt: ``(B,)`` sampling intervals (s).
         mask: ``(B, T)`` real samples (a prefix of each row).
     """
-    return differentiate(x, dt, dim=1, mask=mask)
+    full = bool(mask.all())  # no padding: the plain stencils, without the mask's checks
+    return differentiate(x, dt, dim=1, mask=None if full else mask)
 
 
 #: Polynomial degree of the motion smoother (exact on cubic motion, :func:`smooth_motion`).
