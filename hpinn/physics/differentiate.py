@@ -228,9 +228,15 @@ def _apply_stencils(
     st = _stencils(order, smooth_window, smooth_polyorder)
     device = x.device
 
+    need = max(st.interior_width, st.end_width)
     # Lengths of the real prefixes, (n_lead,).
     if mask is None:
-        lengths = torch.full((n_lead,), steps, dtype=torch.long, device=device)
+        if steps < need:
+            raise ValueError(
+                f"differentiate: sequence 0 has {steps} samples but this "
+                f"stencil (order={order}, smooth_window={smooth_window}) needs at least {need}"
+            )
+        lengths = None
     else:
         if tuple(mask.shape) != (*lead, steps) or mask.dtype != torch.bool:
             raise ValueError(
@@ -245,28 +251,41 @@ def _apply_stencils(
                 "differentiate: mask must be True on a prefix of each sequence and False on the "
                 "end padding only; cut or reorder the sequences first"
             )
-    need = max(st.interior_width, st.end_width)
-    short = lengths < need
-    if bool(short.any()):
-        bad = int(torch.nonzero(short)[0, 0])
-        raise ValueError(
-            f"differentiate: sequence {bad} has {int(lengths[bad])} samples but this "
-            f"stencil (order={order}, smooth_window={smooth_window}) needs at least {need}"
-        )
+        short = lengths < need
+        if bool(short.any()):
+            bad = int(torch.nonzero(short)[0, 0])
+            raise ValueError(
+                f"differentiate: sequence {bad} has {int(lengths[bad])} samples but this "
+                f"stencil (order={order}, smooth_window={smooth_window}) needs at least {need}"
+            )
 
     # Sequences of one length share every stencil position: one conv1d for the interior and
     # two small products for the ends per distinct length (cost O(T·W), no (T, W) gather).
+    # Series of at most _DENSE_STEPS samples instead take one product with the operator as a
+    # dense (T, T) matrix (cached; the same stencils in fewer and cheaper calls).
     xf = x.reshape(n_lead, steps, n_trail)
-    table = st.table.to(dtype=x.dtype, device=device)
-    distinct = torch.unique(lengths).tolist()
+    distinct = [steps] if lengths is None else torch.unique(lengths).tolist()
+
+    def apply(seq: Tensor) -> Tensor:  # one length; the choice depends on that length only
+        length = seq.shape[1]
+        if st.width <= _TAPS_WIDTH:
+            return _apply_taps(seq, st)
+        if length <= _DENSE_STEPS:
+            dense = _dense_operator(order, smooth_window, smooth_polyorder, length, x.dtype,
+                                    device)  # fmt: skip
+            return torch.matmul(dense, seq)
+        return _apply_to_length(seq, st.table.to(dtype=x.dtype, device=device), st)
+
     if distinct == [steps]:
-        out = _apply_to_length(xf, table, st)
+        out = apply(xf)
     else:
         out = torch.zeros_like(xf)
         for length in distinct:
             rows = torch.nonzero(lengths == length).squeeze(1)
-            out[rows, :length] = _apply_to_length(xf[rows, :length], table, st)
+            out[rows, :length] = apply(xf[rows, :length])
 
+    if order == 0:  # smoothing: nothing to divide
+        return out.reshape(x.shape)
     # Divide by Δt^k.
     dt_t = torch.as_tensor(dt, dtype=x.dtype, device=device)
     if dt_t.ndim == 0:
@@ -280,6 +299,63 @@ def _apply_stencils(
             f"got {tuple(dt_t.shape)}"
         )
     return out.reshape(x.shape)
+
+
+#: Longest series that :func:`_apply_stencils` differentiates by its dense (T, T) operator:
+#: one matrix product, cheaper than the stencil calls for a few short series (the choice
+#: depends on the length only, so a series' result never depends on the rest of the batch).
+_DENSE_STEPS = 128
+
+
+@lru_cache(maxsize=64)
+def _dense_operator(
+    order: int,
+    smooth_window: int | None,
+    polyorder: int,
+    steps: int,
+    dtype: torch.dtype,
+    device: torch.device,
+) -> Tensor:
+    """The stencil operator of one length as a dense ``(steps, steps)`` matrix (Δt = 1):
+    column j is the operator applied to the unit series e_j."""
+    with torch.inference_mode(False):  # cached: an ordinary tensor even under inference_mode
+        st = _stencils(order, smooth_window, polyorder)
+        unit = torch.eye(steps, dtype=torch.float64).unsqueeze(-1)  # (steps, L, 1): e_j rows
+        columns = _apply_to_length(unit, st.table, st)[..., 0]  # row j = S e_j
+        return columns.T.contiguous().to(dtype=dtype, device=device)
+
+
+#: Widest stencil (plain finite differences: 3 or 4 samples) applied by :func:`_apply_taps`.
+_TAPS_WIDTH = 4
+
+
+@lru_cache(maxsize=64)
+def _taps(st: _Stencils) -> tuple[tuple[float, ...], Tensor]:
+    """The interior stencil's weights as floats and the end rows ``(2h, end_width)``."""
+    h, iw, ew = st.half, st.interior_width, st.end_width
+    with torch.inference_mode(False):  # cached: an ordinary tensor even under inference_mode
+        ends = torch.cat([st.table[:h, :ew], st.table[h + 1 :, :ew]])
+    return tuple(float(c) for c in st.table[h, :iw]), ends
+
+
+def _apply_taps(seq: Tensor, st: _Stencils) -> Tensor:
+    """A short stencil on ``(n, L, C)`` in place along L: the interior as a weighted sum of
+    shifted slices (one elementwise product per tap), the ends as two small products."""
+    weights, ends = _taps(st)
+    length = seq.shape[1]
+    h, iw, ew = st.half, st.interior_width, st.end_width
+    span = length - iw + 1  # interior positions h … L−1−h
+    interior: Tensor | None = None
+    for w, c in enumerate(weights):
+        if c == 0.0:
+            continue
+        term = seq[:, w : w + span] * c
+        interior = term if interior is None else interior + term
+    assert interior is not None  # a stencil has a non-zero weight
+    ends = ends.to(dtype=seq.dtype, device=seq.device)
+    left = torch.matmul(ends[:h], seq[:, :ew])  # (n, h, C), window [0, ew)
+    right = torch.matmul(ends[h:], seq[:, length - ew :])  # window [L − ew, L)
+    return torch.cat([left, interior, right], dim=1)
 
 
 def _apply_to_length(seq: Tensor, table: Tensor, st: _Stencils) -> Tensor:
