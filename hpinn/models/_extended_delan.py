@@ -220,16 +220,11 @@ class ExtendedDeLaN(nn.Module):
         loaded = full_load * torch.nn.functional.softplus(self.mass_head(h_prev).squeeze(-1))
         rate = masked_time_derivative(loaded, dt, mask)  # ṁ_t from the series (erratum 6)
         masses = dynamics.ShovelMasses.from_config(shovel, loaded_mass=loaded)
+        rigid = dynamics.rigid_body_terms(q, qd, qdd, masses, m_d_dot=rate)
         return ExtendedDeLaNOutput(
-            generalized_force=dynamics.inverse_dynamics(q, qd, qdd, masses, m_d_dot=rate),
-            mass_matrix=dynamics.mass_matrix(
-                q[..., 1],
-                masses.handle_mass,
-                masses.handle_length,
-                masses.dipper_mass,
-                masses.dipper_length,
-            ),
-            kinetic_energy=dynamics.kinetic_energy(q, qd, masses),
-            potential_energy=dynamics.potential_energy(q, masses),
+            generalized_force=rigid.generalized_force,
+            mass_matrix=rigid.mass_matrix,
+            kinetic_energy=rigid.kinetic_energy,
+            potential_energy=rigid.potential_energy,
             loaded_mass=loaded,
         )

@@ -51,6 +51,7 @@ from hpinn.physics.kinematics import (
 
 __all__ = [
     "MotorForces",
+    "RigidBodyTerms",
     "ShovelMasses",
     "SingularConfigurationError",
     "coriolis",
@@ -67,6 +68,7 @@ __all__ = [
     "motor_generalized_force",
     "potential_energy",
     "resistance_generalized_force",
+    "rigid_body_terms",
 ]
 
 Scalar = float | Tensor
@@ -269,6 +271,63 @@ def inverse_dynamics(
     if m_d_dot is not None:
         out = out + load_gain_force(q, qd, masses, m_d_dot)
     return out
+
+
+class RigidBodyTerms(NamedTuple):
+    """Q, M, T and V of one motion (:func:`rigid_body_terms`), SI units.
+
+    Attributes:
+        generalized_force: ``(..., 2)`` Q [N·m, N]. mass_matrix: ``(..., 2, 2)`` M.
+        kinetic_energy: ``(...)`` T (J). potential_energy: ``(...)`` V (J).
+    """
+
+    generalized_force: Tensor
+    mass_matrix: Tensor
+    kinetic_energy: Tensor
+    potential_energy: Tensor
+
+
+def rigid_body_terms(
+    q: Tensor, qd: Tensor, qdd: Tensor, masses: ShovelMasses, m_d_dot: Scalar | None = None
+) -> RigidBodyTerms:
+    """:func:`inverse_dynamics`, :func:`mass_matrix`, :func:`kinetic_energy` and
+    :func:`potential_energy` of one motion in one pass, sharing I_O, I_O′ and the moment
+    (the same equations, each intermediate computed once):
+
+        I_O = m_b (r² − L_b r + L_b²/3) + m_d (r² + L_d r + L_d²/3),  m = m_b + m_d
+        I_O′ = 2 m r − (m_b L_b − m_d L_d),  μ = m_b (r − L_b/2) + m_d (r + L_d/2)
+        Q_ψ = I_O ψ̈ + I_O′ ṙ ψ̇ + g μ sin ψ + ṁ_d (r² + L_d r + L_d²/3) ψ̇
+        Q_r = m r̈ − ½ I_O′ ψ̇² − m g cos ψ + ṁ_d ṙ
+        M = diag(I_O, m),  T = ½ (m ṙ² + I_O ψ̇²),  V = −g μ cos ψ
+
+    Args:
+        q, qd, qdd: ``(..., 2)`` [ψ (rad), r (m)] and their first and second time derivatives.
+        masses: :class:`ShovelMasses` (m_d may be a tensor broadcasting with ``q[..., 0]``).
+        m_d_dot: ṁ_t (kg/s), None for a constant load.
+    """
+    psi, r = _split(q)
+    psi_dot, r_dot = _split(qd)
+    psi_ddot, r_ddot = _split(qdd)
+    m_b, L_b, m_d, L_d, g = (masses.handle_mass, masses.handle_length, masses.dipper_mass,
+                             masses.dipper_length, masses.gravity)  # fmt: skip
+    load_share = r * (r + L_d) + L_d * L_d / 3.0  # ∂I_O/∂m_d = r² + L_d r + L_d²/3
+    i_o = m_b * (r * (r - L_b) + L_b * L_b / 3.0) + m_d * load_share
+    total = m_b + m_d
+    di = 2.0 * total * r - (m_b * L_b - m_d * L_d)
+    moment = m_b * (r - L_b / 2.0) + m_d * (r + L_d / 2.0)
+    sin_psi, cos_psi = torch.sin(psi), torch.cos(psi)
+    psi_dot_sq = psi_dot * psi_dot
+    q_psi = i_o * psi_ddot + di * r_dot * psi_dot + g * sin_psi * moment
+    q_r = total * r_ddot - 0.5 * di * psi_dot_sq - total * g * cos_psi
+    if m_d_dot is not None:
+        q_psi = q_psi + m_d_dot * load_share * psi_dot
+        q_r = q_r + m_d_dot * r_dot
+    zero = torch.zeros_like(i_o)
+    m_rr = total + zero  # a tensor of the batch shape even for a float m_d
+    mass = torch.stack([i_o, zero, zero, m_rr], dim=-1).unflatten(-1, (2, 2))
+    kinetic = 0.5 * (m_rr * r_dot * r_dot + i_o * psi_dot_sq)
+    potential = -g * cos_psi * moment
+    return RigidBodyTerms(stack_pair(q_psi, q_r), mass, kinetic, potential)
 
 
 def resistance_generalized_force(

@@ -23,6 +23,7 @@ from hpinn.physics.dynamics import (
     motor_generalized_force,
     potential_energy,
     resistance_generalized_force,
+    rigid_body_terms,
 )
 
 F64 = torch.float64
@@ -275,3 +276,26 @@ def test_float32_matches_float64() -> None:
     q32 = inverse_dynamics(q.float(), qd.float(), qdd.float(), masses)
     assert q32.dtype == torch.float32
     torch.testing.assert_close(q32.double(), q64, rtol=1e-5, atol=0)
+
+
+@pytest.mark.parametrize("growing", [False, True])
+def test_rigid_body_terms_equal_the_separate_functions(growing: bool) -> None:
+    """One pass (shared intermediates) gives Q, M, T, V of the separate functions (float64)."""
+    shovel = load_shovel("wk55")
+    g = torch.Generator().manual_seed(3)
+    q = torch.stack([torch.rand(4, 50, generator=g, dtype=F64) * 1.2,
+                     8 + 4 * torch.rand(4, 50, generator=g, dtype=F64)], -1)  # fmt: skip
+    qd, qdd = (torch.randn(4, 50, 2, generator=g, dtype=F64) for _ in range(2))
+    loaded = 3e4 * torch.rand(4, 50, generator=g, dtype=F64)
+    rate = 1e4 * torch.randn(4, 50, generator=g, dtype=F64) if growing else None
+    masses = ShovelMasses.from_config(shovel, loaded_mass=loaded)
+    out = rigid_body_terms(q, qd, qdd, masses, m_d_dot=rate)
+    m = masses
+    expected = (
+        inverse_dynamics(q, qd, qdd, masses, m_d_dot=rate),
+        mass_matrix(q[..., 1], m.handle_mass, m.handle_length, m.dipper_mass, m.dipper_length),
+        kinetic_energy(q, qd, masses),
+        potential_energy(q, masses),
+    )
+    for got, want in zip(out, expected, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-9)
