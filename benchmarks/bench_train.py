@@ -3,8 +3,12 @@
 Simulates a WK-55 dataset (``--cycles``, default 1000 with the recorded 800/200 split),
 trains each kind for ``--epochs`` epochs (default 3) on the training cycles and prints the
 median epoch time (including the validation pass) and the validation R² reached.
+``--rounds N`` trains both kinds N times, alternating LSTM and HPINN, so that a change of the
+machine's load hits both alike; the ratio is that of the medians over all rounds' epochs,
+and each round's own ratio is printed too.
 
     .venv/bin/python benchmarks/bench_train.py [--cycles 1000] [--epochs 3] [--threads 2]
+        [--rounds 1]
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ def main() -> None:
     parser.add_argument("--noise", type=float, default=0.0)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--rounds", type=int, default=1, help="alternations LSTM, HPINN")
     parser.add_argument(
         "--motion-smoothing", type=float, default=2.0, help="HPINN window (s), as shipped"
     )
@@ -42,26 +47,35 @@ def main() -> None:
                              n_cycles=args.cycles, noise=args.noise, seed=0)
         ).dataset  # fmt: skip
     print(f"{ds!r}, torch threads {torch.get_num_threads()}")
-    rows = []
-    for kind in ("lstm", "hpinn"):
-        seen: list[Progress] = []
-        model = HPINNConfig(motion_smoothing=args.motion_smoothing) if kind == "hpinn" else None
-        cfg = TrainConfig(model_kind=kind, model=model, epochs=args.epochs,
-                          batch_size=args.batch_size, patience=args.epochs + 1,
-                          seed=0)  # fmt: skip
-        with tempfile.TemporaryDirectory() as tmp:
-            result = fit(cfg, ds, tmp, progress=seen.append)
-        epoch_s = statistics.median(p.epoch_s for p in seen)
-        last = seen[-1].validation
-        train_ids, val_ids, _ = split_cycles(ds, cfg)
-        rows.append((kind, epoch_s, last["hoist_r2"], last["crowd_r2"], len(train_ids)))
-        print(f"{kind}: {result.epochs_run} epochs, {len(train_ids)} training + "
-              f"{len(val_ids)} validation cycles")  # fmt: skip
+    rows: dict[str, tuple[float, float, float, int]] = {}
+    epochs: dict[str, list[float]] = {"lstm": [], "hpinn": []}
+    for round_ in range(args.rounds):
+        per_round = {}
+        for kind in ("lstm", "hpinn"):
+            seen: list[Progress] = []
+            model = HPINNConfig(motion_smoothing=args.motion_smoothing) if kind == "hpinn" else None
+            cfg = TrainConfig(model_kind=kind, model=model, epochs=args.epochs,
+                              batch_size=args.batch_size, patience=args.epochs + 1,
+                              seed=0)  # fmt: skip
+            with tempfile.TemporaryDirectory() as tmp:
+                result = fit(cfg, ds, tmp, progress=seen.append)
+            epochs[kind] += [p.epoch_s for p in seen]
+            per_round[kind] = statistics.median(p.epoch_s for p in seen)
+            last = seen[-1].validation
+            train_ids, val_ids, _ = split_cycles(ds, cfg)
+            rows[kind] = (statistics.median(epochs[kind]), last["hoist_r2"], last["crowd_r2"],
+                          len(train_ids))  # fmt: skip
+            if round_ == 0:
+                print(f"{kind}: {result.epochs_run} epochs, {len(train_ids)} training + "
+                      f"{len(val_ids)} validation cycles")  # fmt: skip
+        ratio = per_round["hpinn"] / per_round["lstm"]
+        print(f"round {round_ + 1}: LSTM {per_round['lstm']:.2f} s, HPINN "
+              f"{per_round['hpinn']:.2f} s per epoch, {ratio:.2f}x")  # fmt: skip
     print(f"{'model':<6} {'epoch (s)':>10} {'val R² hoist':>13} {'val R² crowd':>13}")
-    for kind, epoch_s, h, c, _ in rows:
+    for kind, (epoch_s, h, c, _) in rows.items():
         print(f"{kind:<6} {epoch_s:>10.2f} {h:>13.4f} {c:>13.4f}")
-    print(f"HPINN / LSTM epoch time: {rows[1][1] / rows[0][1]:.1f}x "
-          f"({rows[0][4]} training cycles per epoch)")  # fmt: skip
+    print(f"HPINN / LSTM epoch time: {rows['hpinn'][0] / rows['lstm'][0]:.2f}x "
+          f"({rows['lstm'][3]} training cycles per epoch)")  # fmt: skip
 
 
 if __name__ == "__main__":

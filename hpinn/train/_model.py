@@ -8,7 +8,8 @@ motion fusion of the whole training set, computed once per run).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any, Protocol, cast
 
 import torch
@@ -17,7 +18,14 @@ from torch import nn
 from hpinn.physics.config import MaterialConfig, ShovelConfig
 from hpinn.types import SequenceBatch
 
-__all__ = ["DefaultFactory", "LossTerms", "ModelFactory", "model_loss", "prepared_view"]
+__all__ = [
+    "DefaultFactory",
+    "LossTerms",
+    "ModelFactory",
+    "as_prepared",
+    "model_loss",
+    "prepared_view",
+]
 
 
 class LossTerms(Protocol):
@@ -35,9 +43,17 @@ def model_loss(model: nn.Module, batch: SequenceBatch, *, prepared: bool = False
     fn = cast(Callable[[SequenceBatch], LossTerms], model.loss)
     if not prepared:
         return fn(batch)
+    with as_prepared(model):
+        return fn(batch)
+
+
+@contextmanager
+def as_prepared(model: nn.Module) -> Iterator[None]:
+    """Within the block, ``model`` takes every batch as its own prepared view (the batch
+    must come from :func:`prepared_view`): its ``prepared`` step is skipped."""
     setattr(model, "prepared", _already_prepared)  # noqa: B010 (shadows the method)
     try:
-        return fn(batch)
+        yield
     finally:
         del model.prepared
 

@@ -309,6 +309,7 @@ def _train(
     assert optimizer is not None
     n = train_batch.batch_size
     train_view = _prepared_view(model, train_batch)  # the motion fusion once per dataset
+    val_view = _prepared_view(model, val_batch)  # and once for the validation cycles
     source = train_view if train_view is not None else train_batch
     callbacks.on_train_begin(state)
     for epoch in range(state.epoch + 1, config.epochs + 1):
@@ -352,7 +353,7 @@ def _train(
             state.epoch = epoch - 1
             break
         state.loss = {k: v / max(1, steps) for k, v in sums.items()}
-        state.validation = validation_figures(model, val_batch, sigma)
+        state.validation = validation_figures(model, val_batch, sigma, view=val_view)
         state.epoch_s = time.perf_counter() - t0
         state.history.append(
             {

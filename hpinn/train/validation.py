@@ -16,7 +16,7 @@ from torch import nn
 
 from hpinn.evaluate.metrics import channel_metrics
 from hpinn.evaluate.report import predict_batch
-from hpinn.train._model import model_loss
+from hpinn.train._model import as_prepared, model_loss
 from hpinn.types import LoadPrediction, SequenceBatch
 
 __all__ = ["finite_or_none", "force_sigma", "motor_figures", "validation_figures"]
@@ -32,14 +32,25 @@ def force_sigma(batch: SequenceBatch) -> torch.Tensor:
 
 
 def validation_figures(
-    model: nn.Module, batch: SequenceBatch, sigma: torch.Tensor
+    model: nn.Module,
+    batch: SequenceBatch,
+    sigma: torch.Tensor,
+    *,
+    view: SequenceBatch | None = None,
 ) -> dict[str, float]:
     """Validation figures: the score (mean RMSE/σ of hoist and crowd), R², RMSE, loss terms.
 
-    Puts ``model`` in eval mode.
+    Puts ``model`` in eval mode. ``view``: the model's prepared view of ``batch``
+    (`hpinn.train._model.prepared_view`, computed once per run), so that the motion fusion
+    of the validation cycles is not redone every epoch; the figures are the same. The loss
+    terms are values only (no graph is built).
     """
     model.eval()
-    pred = predict_batch(model, batch)
+    if view is not None:
+        with as_prepared(model):
+            pred = predict_batch(model, view)
+    else:
+        pred = predict_batch(model, batch)
     assert batch.motor_forces is not None
     report = motor_figures(pred, batch)
     err = (pred.motor_forces.double() - batch.motor_forces.double())[batch.mask]  # (N, 2)
@@ -47,8 +58,9 @@ def validation_figures(
     out = {"score": float(nrmse)}
     out.update(report)
     if callable(getattr(model, "loss", None)) and getattr(model, "requires_training", True):
-        with torch.enable_grad():
-            terms = model_loss(model, batch)
+        with torch.no_grad():
+            terms = model_loss(model, view if view is not None else batch,
+                               prepared=view is not None)  # fmt: skip
         for name, value in terms.as_dict().items():
             out[f"loss_{name}"] = value
     return out

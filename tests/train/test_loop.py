@@ -268,7 +268,9 @@ def test_motion_fused_once_per_dataset_trains_identically(
 
     monkeypatch.setattr(loop, "_prepared_view", counted)
     cached = fit(cfg, data, tmp_path / "cached")
-    assert calls == [7]  # the 7 training cycles fused once, not once per minibatch
+    # the 7 training cycles fused once, not once per minibatch, and the 2 validation cycles
+    # once, not once per epoch
+    assert calls == [7, 2]
     monkeypatch.setattr(loop, "_prepared_view", lambda model, batch: None)
     every = fit(cfg, data, tmp_path / "every")
     # The same run up to the floating-point rounding of the banded solve: LAPACK's summation
