@@ -12,6 +12,7 @@ from torch import nn
 
 from hpinn.checkpoint import FORMAT_VERSION, Manifest
 from hpinn.inference import InputError, Predictor, WindowInput
+from hpinn.names import OUTPUT_NAMES
 from hpinn.types import LoadPrediction, SequenceBatch
 
 
@@ -189,3 +190,35 @@ def test_values_that_overflow_are_an_input_error(value: list[float], index: int 
         pred.predict([bad])
     assert (info.value.window, info.value.field, info.value.index) == (0, "psi", index)
     assert "psi" in str(info.value)
+
+
+def test_shipped_model_alone_equals_padded_batch_in_float64() -> None:
+    """The no-padding paths (a window alone: no hold, no mask, dense smoothing) equal the
+    masked paths (the same window padded in a batch) on random windows, float64."""
+    import warnings
+
+    from hpinn.checkpoint import default_checkpoint_path, load_checkpoint
+    from hpinn.physics.config import load_material, load_shovel
+    from hpinn.simulate.simulator import SimulationConfig, simulate
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        ds = simulate(
+            SimulationConfig(shovel=load_shovel("wk55"), material=load_material("ore"),
+                             n_cycles=4, seed=11, duration=11.9, noise=0.05)
+        ).dataset  # fmt: skip
+    rng = np.random.default_rng(5)
+    windows = []
+    for c, n in zip(ds.cycles(), (120, 97, 64, 120), strict=True):
+        start = int(rng.integers(0, 120 - n + 1))
+        cut = {k: np.asarray(c[k])[start : start + n] for k in ("psi", "r", "depth")}
+        windows.append(WindowInput(dt=c.dt, **cut))
+    loaded = load_checkpoint(default_checkpoint_path(), dtype=torch.float64)
+    pred = Predictor(loaded.model, loaded.manifest)
+    together = pred.predict(windows)
+    for w, got in zip(windows, together, strict=True):
+        alone = pred.predict([w])[0]
+        for name in OUTPUT_NAMES:
+            a, b = getattr(got, name), getattr(alone, name)
+            scale = float(np.abs(b).max())
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * scale, err_msg=name)

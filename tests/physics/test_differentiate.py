@@ -149,3 +149,36 @@ def test_stencils_first_built_under_inference_mode_still_serve_autograd() -> Non
     y = x.clone().requires_grad_(True)
     differentiate(y, 0.1, dim=0, order=2, smooth_window=13, smooth_polyorder=4).sum().backward()
     assert y.grad is not None and bool(torch.isfinite(y.grad).all())
+
+
+@pytest.mark.parametrize(
+    ("order", "window", "polyorder"),
+    [(1, None, 3), (2, None, 3), (0, 5, 2), (1, 5, 2), (0, 21, 3), (1, 21, 3), (2, 21, 3)],
+)
+@pytest.mark.parametrize("steps", [30, 128, 300])
+def test_fast_paths_equal_the_stencil_convolution(
+    order: int, window: int | None, polyorder: int, steps: int
+) -> None:
+    """The shifted-slice taps and the dense operator equal the reference stencil convolution
+    on random series (float64), with and without padding."""
+    import importlib
+
+    module = importlib.import_module("hpinn.physics.differentiate")
+    g = torch.Generator().manual_seed(steps + order)
+    x = torch.randn(3, steps, 2, generator=g, dtype=F64)
+    dt = torch.tensor([0.1, 0.05, 0.2], dtype=F64)
+    lengths = [steps, steps - 7, steps]
+    mask = torch.arange(steps) < torch.tensor(lengths).unsqueeze(1)
+    st = module._stencils(order, window, polyorder)
+    for m in (None, mask):
+        if order == 0:
+            got = module.smooth(x, dim=1, window=window, polyorder=polyorder, mask=m)
+        else:
+            got = differentiate(x, dt, dim=1, order=order, smooth_window=window,
+                                smooth_polyorder=polyorder, mask=m)  # fmt: skip
+        for i, n in enumerate(lengths if m is not None else [steps] * 3):
+            ref = module._apply_to_length(x[i : i + 1, :n], st.table, st)[0]
+            ref = ref / dt[i] ** order if order else ref
+            torch.testing.assert_close(
+                got[i, :n], ref, rtol=1e-12, atol=1e-12 * float(ref.abs().max())
+            )

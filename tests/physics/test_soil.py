@@ -308,3 +308,34 @@ def test_forces_are_differentiable_in_tensor_material_parameters() -> None:
         minus = mckyes_forces_at(rho, depth, speed, replace(ore, **{k: getattr(ore, k) - h}), WIDTH)
         numeric = float((plus.total - minus.total) / (2 * h))
         assert float(grad) == pytest.approx(numeric, rel=1e-6), k
+
+
+def test_cached_wedge_table_equals_the_direct_search() -> None:
+    """The search by the cached per-material table (float angles) picks the wedges of the
+    direct search (angles as tensors: no cache), float64, random depths and speeds."""
+    from dataclasses import dataclass
+
+    material = load_material("ore")
+
+    @dataclass(frozen=True)
+    class TensorAngles:
+        name: str
+        density: float
+        cohesion: float
+        internal_friction: torch.Tensor
+        external_friction: torch.Tensor
+        cutting_angle: torch.Tensor
+
+    direct = TensorAngles(
+        "ore", material.density, material.cohesion,
+        *(torch.tensor(getattr(material, k), dtype=F64)
+          for k in ("internal_friction", "external_friction", "cutting_angle")),
+    )  # fmt: skip
+    g = torch.Generator().manual_seed(4)
+    depth = torch.rand(300, dtype=F64, generator=g) * 3
+    speed = torch.rand(300, dtype=F64, generator=g) * 2
+    depth[:10] = 0.0
+    cached = mckyes_resistance(depth, speed, material, WIDTH)
+    searched = mckyes_resistance(depth, speed, direct, WIDTH)  # type: ignore[arg-type]
+    torch.testing.assert_close(cached.failure_angle, searched.failure_angle, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(cached.total, searched.total, rtol=1e-12, atol=1e-9)
