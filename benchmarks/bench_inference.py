@@ -14,7 +14,8 @@ and also without derivatives: they are then computed by central differences).
 ``--before DIR`` times this checkout and the checkout at DIR side by side: one worker process
 per checkout (each imports its own ``hpinn``), asked in turn for ``--block`` calls at a time on
 one window (derivatives given), so that other load on the machine hits both alike; prints both
-p50s and the largest difference of every output of the two on the benchmark's windows
+p50s (wall time, and the calling thread's CPU time, which leaves out the time other processes
+held the core) and the largest difference of every output of the two on the benchmark's windows
 (absolute, and relative to the output's largest magnitude). ``--dtype float64`` loads the
 checkpoint in float64 (the reference for the float32 model's rounding).
 
@@ -93,9 +94,9 @@ def _worker(args: argparse.Namespace) -> None:
             continue
         times = []
         for _ in range(int(command[0])):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             pred.predict(one)
-            times.append(time.perf_counter() - t0)
+            times.append((time.perf_counter() - t0, time.thread_time() - c0))
         print(json.dumps(times), flush=True)
 
 
@@ -127,14 +128,14 @@ def _side_by_side(args: argparse.Namespace) -> None:
         workers[name] = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                          text=True, env=env, cwd=root)  # fmt: skip
 
-    def ask(name: str, line: str) -> list[float]:
+    def ask(name: str, line: str) -> list[list[float]]:
         proc = workers[name]
         assert proc.stdin is not None and proc.stdout is not None
         proc.stdin.write(line + "\n")
         proc.stdin.flush()
         return list(json.loads(proc.stdout.readline()))
 
-    times: dict[str, list[float]] = {"before": [], "after": []}
+    times: dict[str, list[list[float]]] = {"before": [], "after": []}
     for _ in range(max(1, args.repeats // args.block)):
         for name in times:
             times[name] += ask(name, str(args.block))
@@ -154,11 +155,14 @@ def _side_by_side(args: argparse.Namespace) -> None:
         assert proc.stdin is not None
         proc.stdin.close()
         proc.wait()
-    b50, a50 = (statistics.median(times[k]) * 1e3 for k in ("before", "after"))
+    b50, a50 = (statistics.median(t[0] for t in times[k]) * 1e3 for k in ("before", "after"))
+    bc, ac = (statistics.median(t[1] for t in times[k]) * 1e3 for k in ("before", "after"))
     print(f"one window of {args.steps} steps, derivatives given, {args.dtype}, "
           f"{len(times['after'])} calls each, alternating blocks of {args.block}")  # fmt: skip
     print(f"  before ({args.before}): p50 {b50:7.2f} ms   after: p50 {a50:7.2f} ms   "
           f"after/before {a50 / b50:.2f}")  # fmt: skip
+    print(f"  thread CPU time p50: before {bc:7.2f} ms   after {ac:7.2f} ms   after/before "
+          f"{ac / bc:.2f} (not counting time other processes held the core)")  # fmt: skip
     print("  largest difference after - before over 12 windows (batched and one by one):")
     for output, (d, r) in diffs.items():
         print(f"    {output:>22}: max abs {d:.3g}   max abs / max |before| {r:.3g}")

@@ -5,7 +5,9 @@ trains each kind for ``--epochs`` epochs (default 3) on the training cycles and 
 median epoch time (including the validation pass) and the validation R² reached.
 ``--rounds N`` trains both kinds N times, alternating LSTM and HPINN, so that a change of the
 machine's load hits both alike; the ratio is that of the medians over all rounds' epochs,
-and each round's own ratio is printed too.
+and each round's own ratio is printed too. Beside the wall time, the process CPU time per
+epoch (between consecutive epoch ends, so from the 2nd epoch on) is printed: on a shared
+machine it does not count the time other processes held the core.
 
     .venv/bin/python benchmarks/bench_train.py [--cycles 1000] [--epochs 3] [--threads 2]
         [--rounds 1]
@@ -14,8 +16,10 @@ and each round's own ratio is printed too.
 from __future__ import annotations
 
 import argparse
+import itertools
 import statistics
 import tempfile
+import time
 import warnings
 
 import torch
@@ -49,6 +53,7 @@ def main() -> None:
     print(f"{ds!r}, torch threads {torch.get_num_threads()}")
     rows: dict[str, tuple[float, float, float, int]] = {}
     epochs: dict[str, list[float]] = {"lstm": [], "hpinn": []}
+    cpu: dict[str, list[float]] = {"lstm": [], "hpinn": []}
     for round_ in range(args.rounds):
         per_round = {}
         for kind in ("lstm", "hpinn"):
@@ -57,9 +62,16 @@ def main() -> None:
             cfg = TrainConfig(model_kind=kind, model=model, epochs=args.epochs,
                               batch_size=args.batch_size, patience=args.epochs + 1,
                               seed=0)  # fmt: skip
+            ends: list[float] = []
+
+            def record(p: Progress, seen: list[Progress] = seen, ends: list[float] = ends) -> None:
+                seen.append(p)
+                ends.append(time.process_time())
+
             with tempfile.TemporaryDirectory() as tmp:
-                result = fit(cfg, ds, tmp, progress=seen.append)
+                result = fit(cfg, ds, tmp, progress=record)
             epochs[kind] += [p.epoch_s for p in seen]
+            cpu[kind] += [b - a for a, b in itertools.pairwise(ends)]
             per_round[kind] = statistics.median(p.epoch_s for p in seen)
             last = seen[-1].validation
             train_ids, val_ids, _ = split_cycles(ds, cfg)
@@ -76,6 +88,10 @@ def main() -> None:
         print(f"{kind:<6} {epoch_s:>10.2f} {h:>13.4f} {c:>13.4f}")
     print(f"HPINN / LSTM epoch time: {rows['hpinn'][0] / rows['lstm'][0]:.2f}x "
           f"({rows['lstm'][3]} training cycles per epoch)")  # fmt: skip
+    if cpu["lstm"] and cpu["hpinn"]:
+        c_l, c_h = (statistics.median(cpu[k]) for k in ("lstm", "hpinn"))
+        print(f"CPU time per epoch: LSTM {c_l:.2f} s, HPINN {c_h:.2f} s, HPINN / LSTM "
+              f"{c_h / c_l:.2f}x (median of {len(cpu['lstm'])} epochs each)")  # fmt: skip
 
 
 if __name__ == "__main__":
