@@ -1,5 +1,8 @@
 """Central finite-difference (optionally Savitzky–Golay filtered) numerical differentiator.
 
+One module (over 400 lines): the stencils and the three ways of applying them (convolution,
+shifted-slice taps, dense operator for short series) are one operator.
+
 The paper's "central finite difference filter-based numerical differentiator" (Section 3): time
 derivatives of sampled series, used for dT/dt in the energy loss and for the joint velocities
 and accelerations of datasets that lack them (conventions §4).
@@ -279,6 +282,7 @@ def _apply_stencils(
     if distinct == [steps]:
         out = apply(xf)
     else:
+        assert lengths is not None  # several lengths: a mask was given
         out = torch.zeros_like(xf)
         for length in distinct:
             rows = torch.nonzero(lengths == length).squeeze(1)

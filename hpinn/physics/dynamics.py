@@ -324,7 +324,7 @@ def rigid_body_terms(
         q_r = q_r + m_d_dot * r_dot
     zero = torch.zeros_like(i_o)
     m_rr = total + zero  # a tensor of the batch shape even for a float m_d
-    mass = torch.stack([i_o, zero, zero, m_rr], dim=-1).unflatten(-1, (2, 2))
+    mass = torch.stack([i_o, zero, zero, m_rr], dim=-1).view(*i_o.shape, 2, 2)
     kinetic = 0.5 * (m_rr * r_dot * r_dot + i_o * psi_dot_sq)
     potential = -g * cos_psi * moment
     return RigidBodyTerms(stack_pair(q_psi, q_r), mass, kinetic, potential)
