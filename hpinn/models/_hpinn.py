@@ -220,8 +220,10 @@ class HPINN(LoadModel):
         self, batch: SequenceBatch, material: MaterialConfig | None = None
     ) -> LoadPrediction:
         """Hoist, crowd, F_t, F_n, T, V and loaded mass per step (padded steps are zero)."""
-        out = self.evaluate(batch, material)
-        m = batch.mask
+        return self._prediction(self.evaluate(batch, material), batch.mask)
+
+    @staticmethod
+    def _prediction(out: HPINNOutput, m: Tensor) -> LoadPrediction:
         return LoadPrediction(
             hoist_force=zero_padding(out.hoist_force, m),
             crowd_force=zero_padding(out.crowd_force, m),
@@ -234,10 +236,18 @@ class HPINN(LoadModel):
 
     def loss(self, batch: SequenceBatch) -> LossTerms:
         """J = α J_d + η J_e + λΩ (+ optional supervised term), each term named."""
+        return self.loss_and_prediction(batch)[0]
+
+    def loss_and_prediction(self, batch: SequenceBatch) -> tuple[LossTerms, LoadPrediction]:
+        """:meth:`loss` and :meth:`forward` of ``batch`` from one evaluation of the model."""
         self._check_batch(batch, need_forces=True)
         held = self.prepared(batch)
         assert held.motor_forces is not None
         out = self._evaluate(held, None)
+        return self._loss_terms(batch, held, out), self._prediction(out, batch.mask)
+
+    def _loss_terms(self, batch: SequenceBatch, held: SequenceBatch, out: HPINNOutput) -> LossTerms:
+        assert held.motor_forces is not None
         measured = held.motor_forces
         q_measured = dynamics.motor_generalized_force(
             held.q, measured[..., 0], measured[..., 1], self.sheave

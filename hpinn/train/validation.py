@@ -43,10 +43,16 @@ def validation_figures(
     Puts ``model`` in eval mode. ``view``: the model's prepared view of ``batch``
     (`hpinn.train._model.prepared_view`, computed once per run), so that the motion fusion
     of the validation cycles is not redone every epoch; the figures are the same. The loss
-    terms are values only (no graph is built).
+    terms are values only (no graph is built); a model with ``loss_and_prediction`` (the
+    HPINN) gives them and the prediction from one evaluation.
     """
     model.eval()
-    if view is not None:
+    both = getattr(model, "loss_and_prediction", None)
+    terms = None
+    if callable(both) and view is not None:  # the loss and the prediction from one pass
+        with as_prepared(model), torch.no_grad():
+            terms, pred = both(view)
+    elif view is not None:
         with as_prepared(model):
             pred = predict_batch(model, view)
     else:
@@ -57,10 +63,15 @@ def validation_figures(
     nrmse = (err.square().mean(dim=0).sqrt() / sigma).mean()
     out = {"score": float(nrmse)}
     out.update(report)
-    if callable(getattr(model, "loss", None)) and getattr(model, "requires_training", True):
+    if (
+        terms is None
+        and callable(getattr(model, "loss", None))
+        and getattr(model, "requires_training", True)
+    ):
         with torch.no_grad():
             terms = model_loss(model, view if view is not None else batch,
                                prepared=view is not None)  # fmt: skip
+    if terms is not None:
         for name, value in terms.as_dict().items():
             out[f"loss_{name}"] = value
     return out
