@@ -66,6 +66,10 @@ def hold_padding(batch: SequenceBatch) -> SequenceBatch:
     every intermediate value finite whatever the padding held (zeros, NaN), so that masked
     losses and their gradients stay clean.
     """
+    if bool(batch.mask.all()):  # no padding to hold (the length check still applies)
+        if batch.mask.shape[1] < MIN_STEPS:
+            sequence_lengths(batch.mask)  # raises, naming the short sequence
+        return batch
     last = sequence_lengths(batch.mask) - 1
     changes: dict[str, Tensor] = {}
     for name in (
@@ -102,7 +106,8 @@ def masked_time_derivative(x: Tensor, dt: Tensor, mask: Tensor) -> Tensor:
         dt: ``(B,)`` sampling intervals (s).
         mask: ``(B, T)`` real samples (a prefix of each row).
     """
-    return differentiate(x, dt, dim=1, mask=mask)
+    full = bool(mask.all())  # no padding: the plain stencils, without the mask's checks
+    return differentiate(x, dt, dim=1, mask=None if full else mask)
 
 
 #: Polynomial degree of the motion smoother (exact on cubic motion, :func:`smooth_motion`).
@@ -141,8 +146,13 @@ def smooth_motion(batch: SequenceBatch, duration: float) -> SequenceBatch:
     lengths = batch.mask.sum(dim=1).tolist()
     dts = batch.dt.tolist()
     windows = [smoothing_window(duration, dt, int(n)) for dt, n in zip(dts, lengths, strict=True)]
+    distinct = sorted({w for w in windows if w is not None})
+    if len(distinct) == 1 and None not in windows:  # one window for all: no row selection
+        fused = fuse_motion(batch.q, batch.qd, batch.qdd, batch.dt, window=distinct[0],
+                            mask=batch.mask)  # fmt: skip
+        return replace(batch, q=fused.position, qd=fused.velocity, qdd=fused.acceleration)
     q, qd, qdd = batch.q.clone(), batch.qd.clone(), batch.qdd.clone()
-    for window in sorted({w for w in windows if w is not None}):
+    for window in distinct:
         rows = torch.tensor([i for i, w in enumerate(windows) if w == window], dtype=torch.long)
         fused = fuse_motion(batch.q[rows], batch.qd[rows], batch.qdd[rows], batch.dt[rows],
                             window=window, mask=batch.mask[rows])  # fmt: skip
