@@ -27,8 +27,12 @@ lint: $(STAMP)
 	$(BIN)/mypy
 	$(BIN)/lint-imports
 
+# The tests run torch (and MKL/OpenBLAS) on one thread: the test process, the servers and the
+# training children it spawns share the machine's cores, and MKL's nested OpenMP (a batched
+# torch.linalg.solve inside torch's own parallel loop) was seen spinning for minutes on an
+# oversubscribed 2-core machine. Tests that are about threads set their count explicitly.
 test: lint
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest $(PYTEST_ARGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
