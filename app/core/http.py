@@ -12,9 +12,12 @@
     text; SQLite would store it silently truncated by many readers);
   - 415 for a body that is not ``application/json`` on a JSON route of the API (paths under
     ``api_prefixes``: ``/v1/``), or not ``multipart/form-data`` on an upload route
-    (``upload_paths``); the dashboard's HTML forms (``application/x-www-form-urlencoded``) and
-    the Open Inference Protocol's ``/v2`` (JSON or its binary tensor form, often sent without a
-    Content-Type by its clients) are not checked here.
+    (``upload_paths``); a route of ``binary_paths`` also takes its binary media type
+    (``POST /v1/predictions:batch``: ``application/vnd.apache.arrow.stream``, whose body is
+    not scanned for JSON escapes); the dashboard's HTML forms
+    (``application/x-www-form-urlencoded``) and the Open Inference Protocol's ``/v2`` (JSON
+    or its binary tensor form, often sent without a Content-Type by its clients) are not
+    checked here.
 """
 
 from __future__ import annotations
@@ -39,6 +42,8 @@ _SECURITY_HEADERS = (
 _NO_STORE = (b"cache-control", b"no-store")
 _BODY_METHODS = {"POST", "PUT", "PATCH"}
 _NUL_ESCAPE = re.compile(rb"(\\+)u0000")
+BINARY_PATHS = (("/v1/predictions:batch", "application/vnd.apache.arrow.stream"),)
+"""POST routes that take a binary body beside JSON, and its media type."""
 
 
 class FieldHTTPException(HTTPException):
@@ -109,6 +114,8 @@ def _nul_parameter(scope: Scope) -> str | None:
 def _nul_in_json(data: bytes) -> bool:
     """True when ``data`` (JSON text) holds a ``\\u0000`` escape (an odd run of backslashes
     before ``u0000``; ``\\\\u0000`` is a backslash followed by text)."""
+    if b"u0000" not in data:  # the common case, without the regular expression's scan
+        return False
     return any(len(m.group(1)) % 2 == 1 for m in _NUL_ESCAPE.finditer(data))
 
 
@@ -120,6 +127,7 @@ class InputGuardMiddleware:
         upload_paths: POST targets that take ``multipart/form-data``; every other API request
             with a body takes ``application/json``.
         api_prefixes: path prefixes of the JSON API whose media type is checked.
+        binary_paths: (path, media type) of POST routes that take a binary body beside JSON.
     """
 
     def __init__(
@@ -128,8 +136,10 @@ class InputGuardMiddleware:
         *,
         upload_paths: Sequence[str],
         api_prefixes: Sequence[str] = ("/v1/",),
+        binary_paths: Sequence[tuple[str, str]] = BINARY_PATHS,
     ) -> None:
         self.app = app
+        self.binary_paths = dict(binary_paths)
         self.upload_paths = tuple(upload_paths)
         self.api_prefixes = tuple(api_prefixes)
 
@@ -163,8 +173,13 @@ class InputGuardMiddleware:
         media = _media_type(scope)
         upload = str(scope.get("path", "")).rstrip("/") in self.upload_paths and method == "POST"
         wanted = "multipart/form-data" if upload else "application/json"
+        binary = self.binary_paths.get(path.rstrip("/")) if method == "POST" else None
+        if binary is not None and media == binary:
+            await self.app(scope, receive, send)
+            return
         if media != wanted and not (not upload and media is not None and media.endswith("+json")):
-            detail = f"send the body as {wanted} (Content-Type: {media or 'none'})"
+            also = f" or {binary}" if binary is not None else ""
+            detail = f"send the body as {wanted}{also} (Content-Type: {media or 'none'})"
             response = problem_response(
                 status=415,
                 title="Unsupported media type",

@@ -146,19 +146,34 @@ _SUMS = (
 )
 
 
+_STATEMENTS: dict[tuple[str, str, tuple[str, ...], tuple[str, ...]], Any] = {}
+"""Upsert statements built once per (dialect, table, keys, columns): building one (its
+``excluded`` columns and ``SET`` clause) took ~2.5 ms, most of a single-window request's
+storage; a reused statement also hits SQLAlchemy's compiled cache."""
+
+
+def _upsert_statement(dialect: str, table: Any, keys: Sequence[str], columns: Sequence[str]) -> Any:
+    cache_key = (dialect, table.__tablename__, tuple(keys), tuple(columns))
+    stmt = _STATEMENTS.get(cache_key)
+    if stmt is None:
+        insert = postgresql.insert if dialect == "postgresql" else sqlite.insert
+        core = table.__table__  # a Core statement: no ORM bulk-insert bookkeeping per call
+        base: Any = insert(core)
+        summed = [c for c in columns if c not in keys]
+        stmt = base.on_conflict_do_update(
+            index_elements=list(keys),
+            set_={c: core.c[c] + base.excluded[c] for c in summed},
+        )
+        _STATEMENTS[cache_key] = stmt
+    return stmt
+
+
 def _upsert(session: Session, table: Any, keys: Sequence[str], rows: list[dict[str, Any]]) -> None:
     """Add ``rows`` to ``table``: insert, or on a key conflict add every other column."""
     if not rows:
         return
     dialect = session.get_bind().dialect.name
-    insert = postgresql.insert if dialect == "postgresql" else sqlite.insert
-    stmt: Any = insert(table)
-    summed = [c for c in rows[0] if c not in keys]
-    stmt = stmt.on_conflict_do_update(
-        index_elements=list(keys),
-        set_={c: getattr(table, c) + getattr(stmt.excluded, c) for c in summed},
-    )
-    session.execute(stmt, rows)
+    session.connection().execute(_upsert_statement(dialect, table, keys, list(rows[0])), rows)
 
 
 def record(

@@ -9,23 +9,29 @@ import time
 from datetime import datetime
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Depends, Query, Request, Response
+from fastapi.routing import APIRoute
 from pydantic import BeforeValidator
+from starlette.routing import Match
+from starlette.types import Scope
 
 from app.core.db import commit
 from app.core.deps import MetricsDep, PredictKeyDep, SessionDep, StateDep
 from app.core.metrics import observe_warnings
-from app.predictions import queries, service
+from app.predictions import arrow, queries, service
 from app.predictions.schemas import (
     INT32_MAX,
     TEXT_PATTERN,
     BatchPredictionOut,
     BatchPredictionRequest,
+    MaterialOverrides,
+    ModelSelector,
     PredictionList,
     PredictionOut,
     PredictionRequest,
     PredictionSummary,
     RunSummary,
+    ShovelDescription,
     StoredRun,
     StoredWindow,
     WindowIn,
@@ -87,10 +93,13 @@ def to_batch_response(outcome: service.PredictionOutcome) -> BatchPredictionOut:
     )
 
 
-def _render(body: PredictionOut | BatchPredictionOut) -> Response:
-    """The response, serialised to JSON bytes now, *before* the run is committed: a response
-    that cannot be rendered fails the request while nothing is stored yet (and pydantic's
-    encoder skips the second validation and the Python ``json`` pass of a returned model)."""
+def _render(body: PredictionOut | BatchPredictionOut, *, as_arrow: bool = False) -> Response:
+    """The response, serialised to bytes now (JSON, or the Arrow stream of
+    :mod:`app.predictions.arrow`), *before* the run is committed: a response that cannot be
+    rendered fails the request while nothing is stored yet (and pydantic's encoder skips the
+    second validation and the Python ``json`` pass of a returned model)."""
+    if as_arrow and isinstance(body, BatchPredictionOut):
+        return Response(content=arrow.write_batch(body), media_type=arrow.ARROW_MEDIA_TYPE)
     return Response(content=body.model_dump_json(), media_type="application/json")
 
 
@@ -134,12 +143,101 @@ def predict_window(
     return rendered
 
 
+class _ArrowBodyRoute(APIRoute):
+    """A route that matches only requests whose body is an Arrow IPC stream: the Arrow form
+    of ``POST /v1/predictions:batch`` is chosen by the request's media type, in front of the
+    JSON route of the same path."""
+
+    def matches(self, scope: Scope) -> tuple[Match, Scope]:
+        for name, value in scope.get("headers", ()):
+            if name == b"content-type":
+                media = value.decode("latin-1").split(";", 1)[0].strip().lower()
+                if media == arrow.ARROW_MEDIA_TYPE:
+                    return super().matches(scope)
+                break
+        return Match.NONE, {}
+
+
+async def _raw_body(request: Request) -> bytes:
+    return await request.body()
+
+
+def _batch(
+    *,
+    windows: list[WindowIn],
+    selector: ModelSelector | None,
+    material: MaterialOverrides | None,
+    shovel: str | ShovelDescription | None,
+    session: SessionDep,
+    state: StateDep,
+    metrics: MetricsDep,
+    key: PredictKeyDep,
+    as_arrow: bool,
+    started: float,
+) -> Response:
+    outcome = service.predict(
+        session=session,
+        cache=state.model_cache,
+        settings=state.settings,
+        default_model_name=state.default_model_name,
+        windows=windows,
+        selector=selector,
+        material=material,
+        shovel=shovel,
+        endpoint="batch",
+        api_key_id=key.key_id,
+        started=started,
+        executor=state.executor,
+    )
+    rendered = _render(to_batch_response(outcome), as_arrow=as_arrow)
+    commit(session)
+    _observe(metrics, outcome, "batch")
+    return rendered
+
+
+def predict_batch_arrow(
+    request: Request,
+    body: Annotated[bytes, Depends(_raw_body)],
+    session: SessionDep,
+    state: StateDep,
+    metrics: MetricsDep,
+    key: PredictKeyDep,
+) -> Response:
+    """The Arrow IPC form of the batch route (:mod:`app.predictions.arrow`)."""
+    started = time.perf_counter()
+    decoded = arrow.read_batch(body)
+    return _batch(
+        windows=decoded.windows,
+        selector=decoded.options.model,
+        material=decoded.options.material,
+        shovel=decoded.options.shovel,
+        session=session,
+        state=state,
+        metrics=metrics,
+        key=key,
+        as_arrow=arrow.wants_arrow(request.headers.get("accept")),
+        started=started,
+    )
+
+
+router.add_api_route(  # before the JSON route of the same path: matched by media type first
+    "/predictions:batch",
+    predict_batch_arrow,
+    methods=["POST"],
+    include_in_schema=False,  # documented in docs/service.md ("Arrow batches")
+    route_class_override=_ArrowBodyRoute,
+)
+
+
 @router.post(
     "/predictions:batch",
     response_model=BatchPredictionOut,
     summary="Predict many windows in one forward pass",
+    description="JSON here; the same route takes and answers Apache Arrow IPC streams "
+    f"(Content-Type / Accept: {arrow.ARROW_MEDIA_TYPE}; docs/service.md, Arrow batches).",
 )
 def predict_batch(
+    request: Request,
     body: BatchPredictionRequest,
     session: SessionDep,
     state: StateDep,
@@ -147,24 +245,18 @@ def predict_batch(
     key: PredictKeyDep,
 ) -> Response:
     started = time.perf_counter()
-    outcome = service.predict(
-        session=session,
-        cache=state.model_cache,
-        settings=state.settings,
-        default_model_name=state.default_model_name,
+    return _batch(
         windows=body.windows,
         selector=body.model,
         material=body.material,
         shovel=body.shovel,
-        endpoint="batch",
-        api_key_id=key.key_id,
+        session=session,
+        state=state,
+        metrics=metrics,
+        key=key,
+        as_arrow=arrow.wants_arrow(request.headers.get("accept")),
         started=started,
-        executor=state.executor,
     )
-    rendered = _render(to_batch_response(outcome))
-    commit(session)
-    _observe(metrics, outcome, "batch")
-    return rendered
 
 
 def _filters(
