@@ -76,6 +76,7 @@ class Case:
     path: str
     windows: int
     repeats: int
+    arrow: bool = False  # request and response as Arrow IPC streams (docs/service.md)
 
 
 @dataclass(frozen=True)
@@ -178,13 +179,52 @@ def _inputs(bodies: list[dict[str, Any]]) -> list[WindowInput]:
     ]
 
 
+ARROW = "application/vnd.apache.arrow.stream"
+
+
+def _arrow_payload(bodies: list[dict[str, Any]]) -> bytes:
+    """The long-form Arrow table of docs/service.md ("Arrow batches")."""
+    import pyarrow as pa
+
+    lengths = [len(b["psi"]) for b in bodies]
+    columns: dict[str, Any] = {"window": np.repeat(np.arange(len(bodies)), lengths)}
+    for name in ("psi", "r", "depth"):
+        columns[name] = np.concatenate([np.asarray(b[name], dtype=np.float64) for b in bodies])
+    columns["dt"] = np.repeat([float(b["dt"]) for b in bodies], lengths)
+    for name in ("shovel_id", "cycle_id"):
+        columns[name] = [b[name] for b, n in zip(bodies, lengths, strict=True) for _ in range(n)]
+    table = pa.table(columns)
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, table.schema) as writer:
+        writer.write_table(table)
+    return bytes(sink.getvalue().to_pybytes())
+
+
 def _payload(case: Case, bodies: list[dict[str, Any]]) -> bytes:
     if case.path == "/v1/predictions":
         return json.dumps(bodies[0]).encode()
+    if case.arrow:
+        return _arrow_payload(bodies[: case.windows])
     return json.dumps({"windows": bodies[: case.windows]}).encode()
 
 
-Post = Callable[[str, bytes], httpx.Response]
+def _headers(case: Case) -> dict[str, str]:
+    if case.arrow:
+        return {"content-type": ARROW, "accept": ARROW}
+    return {"content-type": "application/json"}
+
+
+def _reported(resp: httpx.Response) -> dict[str, Any]:
+    """The response's JSON body, or the ``hpinn`` metadata of an Arrow response."""
+    if resp.headers.get("content-type", "").startswith(ARROW):
+        import pyarrow as pa
+
+        table = pa.ipc.open_stream(pa.BufferReader(resp.content)).read_all()
+        return dict(json.loads(table.schema.metadata[b"hpinn"]))
+    return dict(resp.json())
+
+
+Post = Callable[[str, bytes, dict[str, str]], httpx.Response]
 
 
 @dataclass(frozen=True)
@@ -212,7 +252,7 @@ def _measure(
     bodies: list[dict[str, Any]],
     predictor: Predictor,
     model_block: list[float] | None,
-) -> Row:
+) -> Row | None:
     """Time ``case`` on the service (two warm-up calls first) and the same windows through the
     in-process Predictor: alternating with the service calls when ``model_block`` is None
     (same process: both see the same load), else ``model_block``, timed beforehand (a server in
@@ -225,8 +265,10 @@ def _measure(
     response_bytes = 0
     for i in range(case.repeats + 2):
         t0 = time.perf_counter()
-        resp = post(case.path, payload)
+        resp = post(case.path, payload, _headers(case))
         elapsed = time.perf_counter() - t0
+        if resp.status_code == 415 and case.arrow:  # a server from before the Arrow form
+            return None
         if resp.status_code != 200:
             raise SystemExit(f"{case.label}: HTTP {resp.status_code}: {resp.text[:500]}")
         own = _model_seconds(case, bodies, predictor) if model_block is None else None
@@ -234,7 +276,7 @@ def _measure(
             service.append(elapsed)
             if own is not None:
                 model.append(own)
-            out = resp.json()
+            out = _reported(resp)
             server_model_ms.append(float(out["model_ms"]))
             handler_ms.append(float(out["latency_ms"]))
             response_bytes = len(resp.content)
@@ -286,10 +328,11 @@ def _run_asgi(
     ):
         warnings.simplefilter("ignore")
 
-        def post(path: str, payload: bytes) -> httpx.Response:
-            return client.post(path, content=payload, headers=headers)
+        def post(path: str, payload: bytes, extra: dict[str, str]) -> httpx.Response:
+            return client.post(path, content=payload, headers={**headers, **extra})
 
-        return [_measure(post, case, bodies, predictor, None) for case in cases]
+        rows = [_measure(post, case, bodies, predictor, None) for case in cases]
+        return [r for r in rows if r is not None]
 
 
 def _free_port() -> int:
@@ -299,17 +342,22 @@ def _free_port() -> int:
 
 
 def _run_http(
-    cases: list[Case], bodies: list[dict[str, Any]], env: dict[str, str], predictor: Predictor
+    cases: list[Case],
+    bodies: list[dict[str, Any]],
+    env: dict[str, str],
+    predictor: Predictor,
+    root: Path = ROOT,
 ) -> list[Row]:
     blocks = {  # before the server exists (see _measure)
         case.label: [_model_seconds(case, bodies, predictor) for _ in range(case.repeats + 2)][2:]
         for case in cases
     }
     port = _free_port()
-    child_env = {**os.environ, **env, "HPINN_PORT": str(port), "PYTHONPATH": str(ROOT)}
+    child_env = {**os.environ, **env, "HPINN_PORT": str(port), "PYTHONPATH": str(root)}
     proc = subprocess.Popen(
         [sys.executable, "-m", "app.cli", "serve"],
         env=child_env,
+        cwd=root,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
@@ -331,10 +379,11 @@ def _run_http(
         headers = {"Authorization": f"Bearer {BOOTSTRAP_KEY}", "content-type": "application/json"}
         with httpx.Client(base_url=base, headers=headers, timeout=300) as client:
 
-            def post(path: str, payload: bytes) -> httpx.Response:
-                return client.post(path, content=payload)
+            def post(path: str, payload: bytes, extra: dict[str, str]) -> httpx.Response:
+                return client.post(path, content=payload, headers=extra)
 
-            return [_measure(post, case, bodies, predictor, blocks[case.label]) for case in cases]
+            rows = [_measure(post, case, bodies, predictor, blocks[case.label]) for case in cases]
+            return [r for r in rows if r is not None]
     finally:
         proc.terminate()
         proc.wait(timeout=60)
@@ -416,6 +465,7 @@ def concurrency_study(args: argparse.Namespace) -> None:
     """The closed-loop load figures (module docstring, ``--concurrency``)."""
     n = args.concurrency
     root = (args.server_root or ROOT).resolve()
+    roots = [args.before.resolve(), root] if args.before is not None else [root]
     cores = sorted(os.sched_getaffinity(0))
     server_core = str(cores[0])
     with tempfile.TemporaryDirectory(prefix="hpinn-bench-") as tmp:
@@ -436,33 +486,37 @@ def concurrency_study(args: argparse.Namespace) -> None:
         env = _settings_env(work / "data", checkpoint) | {"HPINN_TORCH_THREADS": "1"}
         env |= {"OMP_NUM_THREADS": "1"}
         load_before = os.getloadavg()[0]
-        proc, base = _start_server(env, root, pin=server_core)
-        try:
-            rows = []
-            for clients in (1, n):
-                served, lat, errors = _closed_loop(base, payload, clients, args.duration)
-                rows.append((clients, served / args.duration, Timing.of(lat), errors))
-        finally:
-            proc.terminate()
-            proc.wait(timeout=60)
+        rows = []
+        for k, server_root in enumerate(roots):
+            env_k = env | {"HPINN_DATA_DIR": str(work / f"data-{k}")}
+            proc, base = _start_server(env_k, server_root, pin=server_core)
+            try:
+                for clients in (1, n):
+                    served, lat, errors = _closed_loop(base, payload, clients, args.duration)
+                    rate = served / args.duration
+                    rows.append((server_root, clients, rate, Timing.of(lat), errors))
+            finally:
+                proc.terminate()
+                proc.wait(timeout=60)
         load_after = os.getloadavg()[0]
     raw = n / batch.p50_ms * 1e3
     print(
         f"# bench_api --concurrency {n}  {datetime.now(UTC):%Y-%m-%d %H:%M} UTC  server from "
-        f"{root}, pinned to core {server_core} (taskset), 1 torch thread; clients on the other "
-        f"cores; {args.duration:g} s per row; checkpoint {described} ({predictor.kind})"
+        f"{' then '.join(map(str, roots))}, pinned to core {server_core} (taskset), 1 torch "
+        f"thread; clients on the other cores; {args.duration:g} s per row; checkpoint "
+        f"{described} ({predictor.kind})"
     )
     print(f"# 1-min load average before {load_before:.2f}, after {load_after:.2f}")
     print(
         f"# raw model on that core: 1 window p50 {one.p50_ms:.2f} ms; batch {n} p50 "
         f"{batch.p50_ms:.1f} ms = {raw:.0f} windows/s"
     )
-    print("| clients | windows/s | of raw batch throughput | p50 ms | p99 ms | errors |")
-    print("|---:|---:|---:|---:|---:|---:|")
-    for clients, rate, t, errors in rows:
+    print("| server | clients | windows/s | of raw batch throughput | p50 ms | p99 ms | errors |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for server_root, clients, rate, t, errors in rows:
         print(
-            f"| {clients} | {rate:.0f} | {rate / raw:.0%} | {t.p50_ms:.1f} | {t.p99_ms:.1f} "
-            f"| {errors} |"
+            f"| {server_root} | {clients} | {rate:.0f} | {rate / raw:.0%} | {t.p50_ms:.1f} "
+            f"| {t.p99_ms:.1f} | {errors} |"
         )
 
 
@@ -544,6 +598,14 @@ def main() -> None:
         default=None,
         help="checkout the --concurrency server runs from (default: this one)",
     )
+    parser.add_argument(
+        "--before",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="also run the server from checkout DIR first, in the same run (before/after side "
+        "by side): --concurrency, and the http transport (asgi runs this checkout only)",
+    )
     args = parser.parse_args()
     if args.concurrency is not None:
         concurrency_study(args)
@@ -554,10 +616,13 @@ def main() -> None:
         offset_study(args.checkpoint, args.offsets)
         return
 
+    big = max(5, args.batch_repeats // 2)
     cases = [
         Case("single window", "/v1/predictions", 1, args.repeats),
         Case("batch 256", "/v1/predictions:batch", 256, args.batch_repeats),
-        Case("batch 1024", "/v1/predictions:batch", 1024, max(5, args.batch_repeats // 2)),
+        Case("batch 1024", "/v1/predictions:batch", 1024, big),
+        Case("batch 256 arrow", "/v1/predictions:batch", 256, args.batch_repeats, arrow=True),
+        Case("batch 1024 arrow", "/v1/predictions:batch", 1024, big, arrow=True),
     ]
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="hpinn-bench-") as tmp:
@@ -569,9 +634,16 @@ def main() -> None:
         transports = ["asgi", "http"] if args.transport == "both" else [args.transport]
         results: dict[str, list[Row]] = {}
         for transport in transports:
+            if transport == "http" and args.before is not None:
+                env = _settings_env(work / "data-http-before", checkpoint)
+                results["http before"] = _run_http(
+                    cases, bodies, env, predictor, args.before.resolve()
+                )
             env = _settings_env(work / f"data-{transport}", checkpoint)
-            run = _run_asgi if transport == "asgi" else _run_http
-            results[transport] = run(cases, bodies, env, predictor)
+            if transport == "asgi":
+                results[transport] = _run_asgi(cases, bodies, env, predictor)
+            else:
+                results[transport] = _run_http(cases, bodies, env, predictor)
         load_after = os.getloadavg()[0]
 
     print(

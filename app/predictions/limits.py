@@ -25,12 +25,10 @@ def _check(values: FloatArray, limit: float | None) -> DriveLimitCheck | None:
     if limit is None:
         return None
     magnitude = np.abs(values)
-    over = np.flatnonzero(magnitude > limit)
+    peak = float(magnitude.max())
+    first = int(np.argmax(magnitude > limit)) if peak > limit else None
     return DriveLimitCheck(
-        limit=float(limit),
-        peak=float(magnitude.max()),
-        exceeded=bool(over.size),
-        first_index=int(over[0]) if over.size else None,
+        limit=float(limit), peak=peak, exceeded=first is not None, first_index=first
     )
 
 

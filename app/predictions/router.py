@@ -57,6 +57,7 @@ TimeQuery = Annotated[datetime | None, BeforeValidator(_iso_time), Query()]
 __all__ = ["router", "to_batch_response", "to_single_response"]
 
 router = APIRouter(prefix="/v1", tags=["predictions"])
+_WINDOW_FIELDS = tuple(WindowIn.model_fields)
 
 
 def to_single_response(outcome: service.PredictionOutcome) -> PredictionOut:
@@ -122,7 +123,8 @@ def predict_window(
     key: PredictKeyDep,
 ) -> Response:
     started = time.perf_counter()
-    window = WindowIn.model_validate(body.model_dump(exclude={"model", "material", "shovel"}))
+    # the body is a validated WindowIn already (PredictionRequest extends it): no second pass
+    window = WindowIn.model_construct(**{name: getattr(body, name) for name in _WINDOW_FIELDS})
     outcome = service.predict(
         session=session,
         cache=state.model_cache,

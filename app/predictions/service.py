@@ -144,7 +144,7 @@ def _check_outputs(pred: WindowPrediction, *, index: int, batch: bool) -> None:
     response full of nulls must not be served, nor stored."""
     for name in _OUTPUTS:
         value = getattr(pred, name)
-        if value is None:
+        if value is None or np.isfinite(value).all():  # the common case: one pass, no index
             continue
         bad = np.flatnonzero(~np.isfinite(value))
         if bad.size:
