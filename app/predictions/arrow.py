@@ -39,6 +39,7 @@ from typing import Annotated, Any
 import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
+import pyarrow.compute as pc
 from pydantic import BaseModel, TypeAdapter, ValidationError
 
 from app.core.errors import FieldError, InvalidInput
@@ -231,19 +232,26 @@ def read_batch(body: bytes) -> ArrowBatch:
         for i in range(n_windows):
             if given[i]:
                 fields[i][name] = values[bounds[i] : bounds[i + 1]]
+    lengths = np.diff(bounds)
+    owner = np.repeat(np.arange(n_windows), lengths)
     for name in _SCALARS:
         if name not in table.column_names:
             continue
-        column = table.column(name)
-        rows = column.to_pylist()
+        column = table.column(name).combine_chunks()
+        firsts = column.take(pa.array(starts))
+        expanded = firsts.take(pa.array(owner))
+        same = pc.or_(
+            pc.fill_null(pc.equal(column, expanded), False),
+            pc.and_(pc.is_null(column), pc.is_null(expanded)),
+        )
+        if not pc.all(same).as_py():
+            row = int(np.flatnonzero(~np.asarray(same.to_numpy(zero_copy_only=False)))[0])
+            raise InvalidInput(
+                f"windows[{int(owner[row])}].{name}",
+                f"{name} must be the same on every row of a window (one value per window)",
+            )
         adapter = _scalar_adapter(name)
-        for i in range(n_windows):
-            value = rows[bounds[i]]
-            if any(v != value for v in rows[bounds[i] + 1 : bounds[i + 1]]):
-                raise InvalidInput(
-                    f"windows[{i}].{name}",
-                    f"{name} must be the same on every row of a window (one value per window)",
-                )
+        for i, value in enumerate(firsts.to_pylist()):
             if value is None:
                 continue
             try:

@@ -13,6 +13,7 @@ import json
 import struct
 from collections.abc import Sequence
 from datetime import datetime
+from functools import lru_cache
 from typing import Any, Protocol
 
 import numpy as np
@@ -46,23 +47,29 @@ def encode_arrays(arrays: dict[str, FloatArray]) -> bytes:
     writes for them (tensors ordered by name, header padded with spaces to 8 bytes), without
     its per-tensor dtype introspection (~0.1 ms per window, a tenth of a 1024-window batch).
     Read back with :func:`decode_arrays`."""
-    header: dict[str, dict[str, Any]] = {}
     chunks: list[bytes] = []
-    offset = 0
+    layout: list[tuple[str, int]] = []
     for name in sorted(arrays):
         data = np.ascontiguousarray(arrays[name], dtype="<f8")
         if data.ndim != 1:
             raise ValueError(f"encode_arrays: {name} must be 1-D, got shape {data.shape}")
-        header[name] = {
-            "dtype": "F64",
-            "shape": [int(data.shape[0])],
-            "data_offsets": [offset, offset + data.nbytes],
-        }
         chunks.append(data.tobytes())
-        offset += data.nbytes
+        layout.append((name, int(data.shape[0])))
+    return _header(tuple(layout)) + b"".join(chunks)
+
+
+@lru_cache(maxsize=256)
+def _header(layout: tuple[tuple[str, int], ...]) -> bytes:
+    """The length-prefixed safetensors header of float64 arrays of these names and lengths
+    (windows of a batch share it: built once, not once per window)."""
+    header: dict[str, dict[str, Any]] = {}
+    offset = 0
+    for name, n in layout:
+        header[name] = {"dtype": "F64", "shape": [n], "data_offsets": [offset, offset + 8 * n]}
+        offset += 8 * n
     encoded = json.dumps(header, separators=(",", ":")).encode()
     encoded += b" " * (-len(encoded) % 8)
-    return struct.pack("<Q", len(encoded)) + encoded + b"".join(chunks)
+    return struct.pack("<Q", len(encoded)) + encoded
 
 
 def decode_arrays(blob: bytes) -> dict[str, FloatArray]:
