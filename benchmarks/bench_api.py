@@ -34,7 +34,14 @@ serve`` pinned to one core (``taskset -c 0``, one torch thread), N client thread
 cores) each sending single-window ``POST /v1/predictions`` back to back for ``--duration``
 seconds: windows/s in all and p50/p99 latency, beside the raw model's throughput at batch N and
 its one-window latency on the same core, and one client alone. ``--server-root DIR`` runs the
-server from another checkout (e.g. the code before a change) for a before/after comparison.
+server from another checkout (e.g. the code before a change) for a before/after comparison;
+``--before DIR`` runs a server from DIR first and then this one in the same run (rows side by
+side; for the latency table it adds an ``http before`` transport, the asgi rows are this
+checkout's).
+
+The batch cases also run in the Arrow IPC form (``batch 256 arrow``, ``batch 1024 arrow``:
+``Content-Type`` and ``Accept: application/vnd.apache.arrow.stream``, docs/service.md); a
+server that answers them 415 (from before the Arrow form) gets no row for them.
 
 ``--offsets DATASET --checkpoint DIR`` prints instead the window-offset table of
 docs/service.md (what a window that starts inside a dig cycle costs a trained model).

@@ -35,6 +35,7 @@ from app.predictions.schemas import (
     StoredRun,
     StoredWindow,
     WindowIn,
+    WindowResult,
 )
 
 TextQuery = Annotated[str | None, Query(min_length=1, max_length=100, pattern=TEXT_PATTERN)]
@@ -63,8 +64,9 @@ _WINDOW_FIELDS = tuple(WindowIn.model_fields)
 def to_single_response(outcome: service.PredictionOutcome) -> PredictionOut:
     """The response body of a single-window prediction."""
     run = outcome.run
-    return PredictionOut(
-        **outcome.results[0].model_dump(),
+    result = outcome.results[0]
+    return PredictionOut.model_construct(  # the service's checked values: no second validation
+        **{name: getattr(result, name) for name in WindowResult.model_fields},
         id=run.id,
         created_at=run.created_at,
         model=outcome.model,

@@ -376,7 +376,8 @@ def window_result(
 
     hoist, crowd = out("hoist_force"), out("crowd_force")
     assert hoist is not None and crowd is not None
-    return WindowResult(
+    # built from the service's own checked values (finite floats, models): not validated again
+    return WindowResult.model_construct(
         index=index,
         steps=len(hoist),
         dt=dt,
