@@ -39,9 +39,11 @@ def scoped_key(key: str, api_key_id: int | None) -> str:
     return f"{api_key_id or 0}:{key}"
 
 
-def request_fingerprint(body: BaseModel) -> str:
-    """sha256 of the request body as parsed (field order and number spelling do not matter)."""
-    return hashlib.sha256(body.model_dump_json().encode()).hexdigest()
+def request_fingerprint(body: BaseModel | bytes) -> str:
+    """sha256 of the request body: a JSON body as parsed (field order and number spelling do
+    not matter), an Arrow body as sent (its bytes)."""
+    raw = body if isinstance(body, bytes) else body.model_dump_json().encode()
+    return hashlib.sha256(raw).hexdigest()
 
 
 def _stored(session: Session, key: str) -> PredictionRun | None:
@@ -69,7 +71,7 @@ def _replay(session: Session, run: PredictionRun, fingerprint: str) -> service.P
 
 
 def predict_once(
-    *, session: Session, key: str | None, body: BaseModel, **predict: Any
+    *, session: Session, key: str | None, body: BaseModel | bytes, **predict: Any
 ) -> service.PredictionOutcome:
     """:func:`app.predictions.service.predict` (``predict`` holds its keyword arguments), once
     per ``key``: without a key, a plain prediction; with one, the run stored under it when there

@@ -9,26 +9,33 @@ import time
 from datetime import datetime
 from typing import Annotated
 
-from fastapi import APIRouter, Header, Query, Response
-from pydantic import BeforeValidator
+from fastapi import APIRouter, Depends, Header, Query, Request, Response
+from fastapi.routing import APIRoute
+from pydantic import BaseModel, BeforeValidator
+from starlette.routing import Match
+from starlette.types import Scope
 
 from app.core.db import commit
 from app.core.deps import MetricsDep, PredictKeyDep, SessionDep, StateDep
 from app.core.metrics import observe_warnings
-from app.predictions import idempotency, queries, service
+from app.predictions import arrow, idempotency, queries, service
 from app.predictions.schemas import (
     INT32_MAX,
     TEXT_PATTERN,
     BatchPredictionOut,
     BatchPredictionRequest,
+    MaterialOverrides,
+    ModelSelector,
     PredictionList,
     PredictionOut,
     PredictionRequest,
     PredictionSummary,
     RunSummary,
+    ShovelDescription,
     StoredRun,
     StoredWindow,
     WindowIn,
+    WindowResult,
 )
 
 TextQuery = Annotated[str | None, Query(min_length=1, max_length=100, pattern=TEXT_PATTERN)]
@@ -51,13 +58,15 @@ TimeQuery = Annotated[datetime | None, BeforeValidator(_iso_time), Query()]
 __all__ = ["router", "to_batch_response", "to_single_response"]
 
 router = APIRouter(prefix="/v1", tags=["predictions"])
+_WINDOW_FIELDS = tuple(WindowIn.model_fields)
 
 
 def to_single_response(outcome: service.PredictionOutcome) -> PredictionOut:
     """The response body of a single-window prediction."""
     run = outcome.run
-    return PredictionOut(
-        **outcome.results[0].model_dump(),
+    result = outcome.results[0]
+    return PredictionOut.model_construct(  # the service's checked values: no second validation
+        **{name: getattr(result, name) for name in WindowResult.model_fields},
         id=run.id,
         created_at=run.created_at,
         model=outcome.model,
@@ -87,10 +96,13 @@ def to_batch_response(outcome: service.PredictionOutcome) -> BatchPredictionOut:
     )
 
 
-def _render(body: PredictionOut | BatchPredictionOut) -> Response:
-    """The response, serialised to JSON bytes now, *before* the run is committed: a response
-    that cannot be rendered fails the request while nothing is stored yet (and pydantic's
-    encoder skips the second validation and the Python ``json`` pass of a returned model)."""
+def _render(body: PredictionOut | BatchPredictionOut, *, as_arrow: bool = False) -> Response:
+    """The response, serialised to bytes now (JSON, or the Arrow stream of
+    :mod:`app.predictions.arrow`), *before* the run is committed: a response that cannot be
+    rendered fails the request while nothing is stored yet (and pydantic's encoder skips the
+    second validation and the Python ``json`` pass of a returned model)."""
+    if as_arrow and isinstance(body, BatchPredictionOut):
+        return Response(content=arrow.write_batch(body), media_type=arrow.ARROW_MEDIA_TYPE)
     return Response(content=body.model_dump_json(), media_type="application/json")
 
 
@@ -128,20 +140,139 @@ def predict_window(
     idempotency_key: IdempotencyKey = None,
 ) -> Response:
     started = time.perf_counter()
-    window = WindowIn.model_validate(
-        body.model_dump(exclude={"model", "material", "shovel", "intervals"})
-    )
+    # the body is a validated WindowIn already (PredictionRequest extends it): no second pass
+    window = WindowIn.model_construct(**{name: getattr(body, name) for name in _WINDOW_FIELDS})
     return _predict(
-        body, [window], "single", session, state, metrics, key, idempotency_key, started
+        request_body=body,
+        windows=[window],
+        endpoint="single",
+        selector=body.model,
+        material=body.material,
+        shovel=body.shovel,
+        intervals=body.intervals,
+        session=session,
+        state=state,
+        metrics=metrics,
+        key=key,
+        idempotency_key=idempotency_key,
+        as_arrow=False,
+        started=started,
     )
+
+
+class _ArrowBodyRoute(APIRoute):
+    """A route that matches only requests whose body is an Arrow IPC stream: the Arrow form
+    of ``POST /v1/predictions:batch`` is chosen by the request's media type, in front of the
+    JSON route of the same path."""
+
+    def matches(self, scope: Scope) -> tuple[Match, Scope]:
+        for name, value in scope.get("headers", ()):
+            if name == b"content-type":
+                media = value.decode("latin-1").split(";", 1)[0].strip().lower()
+                if media == arrow.ARROW_MEDIA_TYPE:
+                    return super().matches(scope)
+                break
+        return Match.NONE, {}
+
+
+async def _raw_body(request: Request) -> bytes:
+    return await request.body()
+
+
+def _predict(
+    *,
+    request_body: BaseModel | bytes,
+    windows: list[WindowIn],
+    endpoint: str,
+    selector: ModelSelector | None,
+    material: MaterialOverrides | None,
+    shovel: str | ShovelDescription | None,
+    intervals: bool,
+    session: SessionDep,
+    state: StateDep,
+    metrics: MetricsDep,
+    key: PredictKeyDep,
+    idempotency_key: str | None,
+    as_arrow: bool,
+    started: float,
+) -> Response:
+    """Predict (once per idempotency key), render, commit, count: the body of every
+    prediction route (``request_body``: what an idempotency key's fingerprint is taken of)."""
+    outcome = idempotency.predict_once(
+        session=session,
+        key=idempotency_key,
+        body=request_body,
+        cache=state.model_cache,
+        settings=state.settings,
+        default_model_name=state.default_model_name,
+        windows=windows,
+        selector=selector,
+        material=material,
+        shovel=shovel,
+        intervals=intervals,
+        endpoint=endpoint,
+        api_key_id=key.key_id,
+        started=started,
+        executor=state.executor,
+    )
+    body = to_single_response(outcome) if endpoint == "single" else to_batch_response(outcome)
+    rendered = _render(body, as_arrow=as_arrow)
+    if outcome.replayed:  # stored by the first try: nothing new to commit or count
+        rendered.headers["Idempotent-Replayed"] = "true"
+        return rendered
+    commit(session)
+    _observe(metrics, outcome, endpoint)
+    return rendered
+
+
+def predict_batch_arrow(
+    request: Request,
+    body: Annotated[bytes, Depends(_raw_body)],
+    session: SessionDep,
+    state: StateDep,
+    metrics: MetricsDep,
+    key: PredictKeyDep,
+    idempotency_key: IdempotencyKey = None,
+) -> Response:
+    """The Arrow IPC form of the batch route (:mod:`app.predictions.arrow`; no intervals)."""
+    started = time.perf_counter()
+    decoded = arrow.read_batch(body)
+    return _predict(
+        request_body=body,
+        windows=decoded.windows,
+        endpoint="batch",
+        selector=decoded.options.model,
+        material=decoded.options.material,
+        shovel=decoded.options.shovel,
+        intervals=False,
+        session=session,
+        state=state,
+        metrics=metrics,
+        key=key,
+        idempotency_key=idempotency_key,
+        as_arrow=arrow.wants_arrow(request.headers.get("accept")),
+        started=started,
+    )
+
+
+router.add_api_route(  # before the JSON route of the same path: matched by media type first
+    "/predictions:batch",
+    predict_batch_arrow,
+    methods=["POST"],
+    include_in_schema=False,  # documented in docs/service.md ("Arrow batches")
+    route_class_override=_ArrowBodyRoute,
+)
 
 
 @router.post(
     "/predictions:batch",
     response_model=BatchPredictionOut,
     summary="Predict many windows in one forward pass",
+    description="JSON here; the same route takes and answers Apache Arrow IPC streams "
+    f"(Content-Type / Accept: {arrow.ARROW_MEDIA_TYPE}; docs/service.md, Arrow batches).",
 )
 def predict_batch(
+    request: Request,
     body: BatchPredictionRequest,
     session: SessionDep,
     state: StateDep,
@@ -151,47 +282,21 @@ def predict_batch(
 ) -> Response:
     started = time.perf_counter()
     return _predict(
-        body, body.windows, "batch", session, state, metrics, key, idempotency_key, started
-    )
-
-
-def _predict(
-    body: PredictionRequest | BatchPredictionRequest,
-    windows: list[WindowIn],
-    endpoint: str,
-    session: SessionDep,
-    state: StateDep,
-    metrics: MetricsDep,
-    key: PredictKeyDep,
-    idempotency_key: str | None,
-    started: float,
-) -> Response:
-    """Predict, render, commit, count: the body of both prediction routes."""
-    outcome = idempotency.predict_once(
-        session=session,
-        key=idempotency_key,
-        body=body,
-        cache=state.model_cache,
-        settings=state.settings,
-        default_model_name=state.default_model_name,
-        windows=windows,
+        request_body=body,
+        windows=body.windows,
+        endpoint="batch",
         selector=body.model,
         material=body.material,
         shovel=body.shovel,
         intervals=body.intervals,
-        endpoint=endpoint,
-        api_key_id=key.key_id,
+        session=session,
+        state=state,
+        metrics=metrics,
+        key=key,
+        idempotency_key=idempotency_key,
+        as_arrow=arrow.wants_arrow(request.headers.get("accept")),
         started=started,
-        executor=state.executor,
     )
-    single = endpoint == "single"
-    rendered = _render(to_single_response(outcome) if single else to_batch_response(outcome))
-    if outcome.replayed:  # stored by the first try: nothing new to commit or count
-        rendered.headers["Idempotent-Replayed"] = "true"
-        return rendered
-    commit(session)
-    _observe(metrics, outcome, endpoint)
-    return rendered
 
 
 def _filters(

@@ -152,7 +152,7 @@ def _check_outputs(pred: WindowPrediction, *, index: int, batch: bool) -> None:
     response full of nulls must not be served, nor stored."""
     for name in _OUTPUTS:
         value = getattr(pred, name)
-        if value is None:
+        if value is None or np.isfinite(value).all():  # the common case: one pass, no index
             continue
         bad = np.flatnonzero(~np.isfinite(value))
         if bad.size:
@@ -431,7 +431,8 @@ def window_result(
 
     hoist, crowd = out("hoist_force"), out("crowd_force")
     assert hoist is not None and crowd is not None
-    return WindowResult(
+    # built from the service's own checked values (finite floats, models): not validated again
+    return WindowResult.model_construct(
         index=index,
         steps=len(hoist),
         dt=dt,

@@ -109,3 +109,22 @@ def test_the_loser_of_a_race_on_one_key_answers_with_the_winners_run(
     assert again.json()["id"] == first["id"] and again.headers["idempotent-replayed"] == "true"
     assert len(looked) == 2  # found nothing, predicted, lost the race, found the winner
     assert _runs_with(settings, key) == 1
+
+
+def test_an_arrow_batch_retried_with_its_key_is_answered_with_the_first_run(
+    client: TestClient, settings: Settings, predict_headers: dict[str, str]
+) -> None:
+    from app.predictions.arrow import ARROW_MEDIA_TYPE
+    from tests.app.test_arrow_batch import to_arrow
+
+    body = to_arrow([window(30), window(20, seed=1)])
+    key = f"arrow-{uuid.uuid4()}"
+    headers = {**predict_headers, "Content-Type": ARROW_MEDIA_TYPE, "Idempotency-Key": key}
+    first = client.post("/v1/predictions:batch", content=body, headers=headers)
+    again = client.post("/v1/predictions:batch", content=body, headers=headers)
+    assert first.status_code == again.status_code == 200, again.text
+    assert again.json()["id"] == first.json()["id"]
+    assert again.headers["idempotent-replayed"] == "true"
+    other = to_arrow([window(30)])
+    assert client.post("/v1/predictions:batch", content=other, headers=headers).status_code == 409
+    assert _runs_with(settings, key) == 1
