@@ -51,6 +51,7 @@ from app.predictions.schemas import (
     ShovelField,
     WindowIn,
 )
+from hpinn.names import OUTPUT_NAMES
 
 __all__ = ["ARROW_MEDIA_TYPE", "ArrowBatch", "read_batch", "wants_arrow", "write_batch"]
 
@@ -62,15 +63,8 @@ _REQUIRED = ("psi", "r", "depth")
 _OPTIONAL = ("psi_dot", "r_dot", "psi_ddot", "r_ddot", "t", "hoist_force", "crowd_force")
 _SCALARS = ("dt", "shovel_id", "cycle_id", "start_index")
 _COLUMNS = ("window", *_REQUIRED, *_OPTIONAL, *_SCALARS)
-OUTPUT_ARRAYS = (
-    "hoist_force",
-    "crowd_force",
-    "tangential_resistance",
-    "normal_resistance",
-    "kinetic_energy",
-    "potential_energy",
-    "loaded_mass",
-)
+OUTPUT_ARRAYS = OUTPUT_NAMES
+"""The per-sample outputs of a response, one column each (the library's one list)."""
 
 
 class BatchOptions(BaseModel):
