@@ -63,7 +63,7 @@ _REQUIRED = ("psi", "r", "depth")
 _OPTIONAL = ("psi_dot", "r_dot", "psi_ddot", "r_ddot", "t", "hoist_force", "crowd_force")
 _SCALARS = ("dt", "shovel_id", "cycle_id", "start_index")
 _COLUMNS = ("window", *_REQUIRED, *_OPTIONAL, *_SCALARS)
-OUTPUT_ARRAYS = OUTPUT_NAMES
+OUTPUT_ARRAYS: tuple[str, ...] = OUTPUT_NAMES
 """The per-sample outputs of a response, one column each (the library's one list)."""
 
 
