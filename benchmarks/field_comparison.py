@@ -9,6 +9,10 @@ fragments, spillage and bulking, drive friction, sensor lag) on the WK-55 with t
 split, and prints, against the clean truth of the test cycles, the hoist and crowd RMSE, the
 ratios HPINN/analytical and HPINN/LSTM, and the latent R² (mean per cycle). All runs side by
 side in one process; the machine may be loaded (figures are ratios of one run).
+
+The row ``hpinn+drives`` is the HPINN with its learned drive friction and sensor lag
+(``HPINNConfig(drive_friction=True, sensor_lag=True)``, `hpinn.models._drives`); its learned
+F_c, μ, b and τ per drive are printed. ``--kinds`` picks the rows (default: all four).
 """
 
 from __future__ import annotations
@@ -19,6 +23,9 @@ import time
 import warnings
 from pathlib import Path
 
+import torch
+
+from hpinn.models import HPINNConfig
 from hpinn.physics.config import load_material, load_shovel
 from hpinn.simulate import SimulationConfig, simulate
 from hpinn.simulate.field import FieldEffects
@@ -34,6 +41,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--classic", action="store_true", help="the classic scenario instead")
     ap.add_argument("--out", type=Path, default=Path("/tmp/field-cmp"))
+    ap.add_argument("--kinds", default="analytical,lstm,hpinn,hpinn+drives")
     args = ap.parse_args()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
@@ -43,18 +51,21 @@ def main() -> None:
         ))  # fmt: skip
     data = sim.dataset
     rows: dict[str, dict[str, float | None]] = {}
-    for kind in ("analytical", "lstm", "hpinn"):
+    drives = HPINNConfig(drive_friction=True, sensor_lag=True)
+    for row in args.kinds.split(","):
+        kind = "hpinn" if row == "hpinn+drives" else row
         t0 = time.perf_counter()
         cfg = TrainConfig(model_kind=kind, epochs=args.epochs, patience=args.patience,
-                          threads=args.threads, seed=0)  # fmt: skip
-        result = fit(cfg, data, args.out / kind)
+                          threads=args.threads, seed=0,
+                          model=drives if row == "hpinn+drives" else None)  # fmt: skip
+        result = fit(cfg, data, args.out / row)
         clean = result.metrics["test"]["metrics"]["clean"]
         noisy = result.metrics["test"]["metrics"]["noisy"]
 
         def get(block: dict[str, dict[str, float | None]], ch: str, m: str) -> float | None:
             return block.get(ch, {}).get(m)
 
-        rows[kind] = {
+        rows[row] = {
             "hoist_rmse": get(clean, "hoist_force", "rmse"),
             "crowd_rmse": get(clean, "crowd_force", "rmse"),
             "hoist_r2": get(clean, "hoist_force", "r2"),
@@ -66,17 +77,37 @@ def main() -> None:
             "still_improving": result.still_improving,
             "train_s": time.perf_counter() - t0,
         }
-        print(kind, json.dumps(rows[kind]), flush=True)
-    h, a, lstm = rows["hpinn"], rows["analytical"], rows["lstm"]
+        if row == "hpinn+drives":
+            rows[row].update(_drive_parameters(result.checkpoint_path))
+        print(row, json.dumps(rows[row]), flush=True)
     ratios = {}
-    for ch in ("hoist_rmse", "crowd_rmse"):
-        hv, av, lv = h[ch], a[ch], lstm[ch]
-        if hv is not None and av is not None and lv is not None:
-            ratios[f"{ch} hpinn/analytical"] = hv / av
-            ratios[f"{ch} hpinn/lstm"] = hv / lv
+    for name in ("hpinn", "hpinn+drives"):
+        for base in ("analytical", "lstm"):
+            if name not in rows or base not in rows:
+                continue
+            for ch in ("hoist_rmse", "crowd_rmse"):
+                hv, bv = rows[name][ch], rows[base][ch]
+                if hv is not None and bv is not None:
+                    ratios[f"{ch} {name}/{base}"] = hv / bv
     name = "classic" if args.classic else "field"
     print(json.dumps({"scenario": name, "noise": args.noise, "cycles": args.cycles,
                       "rows": rows, "ratios": ratios}, indent=1))  # fmt: skip
+
+
+def _drive_parameters(checkpoint: Path) -> dict[str, float | None]:
+    """The learned F_c (kN), μ, b (kN·s/m) and τ (s) per drive of a checkpoint."""
+    from hpinn.checkpoint import load_checkpoint
+
+    model = load_checkpoint(checkpoint).model
+    with torch.no_grad():
+        p = model.drives.parameters_si(model.norm_force_scale)
+    out: dict[str, float | None] = {}
+    for i, drive in enumerate(("hoist", "crowd")):
+        named = (("F_c_kN", p.coulomb, 1e3), ("mu", p.load, 1.0),
+                 ("b_kNs_per_m", p.viscous, 1e3), ("tau_s", p.lag, 1.0))  # fmt: skip
+        for name, value, unit in named:
+            out[f"{drive}_{name}"] = None if value is None else float(value[i]) / unit
+    return out
 
 
 if __name__ == "__main__":

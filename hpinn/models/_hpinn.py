@@ -12,6 +12,10 @@ Per step, with q = [ψ, r] (conventions §2):
 Training minimises J = α J_d + η J_e + λΩ (Eq. 15) with τ_M = Q_motor(measured F_r, F_h) +
 Q_res(F_t, F_n); see :mod:`hpinn.models._losses` for each term. An optional weak supervised
 term (MSE of the normalised predicted motor forces) is off by default.
+
+Two optional learned drive effects (``drive_friction``, ``sensor_lag``; off by default,
+:mod:`hpinn.models._drives`): the motors deliver [F_r, F_h] + F_f (gear-train friction), and
+the loss compares the first-order lag of the predicted motor forces with the measured ones.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from torch import Tensor
 
 from hpinn.models._base import LoadModel, zero_padding
 from hpinn.models._config import DictConfig
+from hpinn.models._drives import DriveEffects
 from hpinn.models._extended_delan import DynamicsStructure, ExtendedDeLaN
 from hpinn.models._features import FEATURE_NAMES
 from hpinn.models._losses import (
@@ -74,6 +79,12 @@ class HPINNConfig(DictConfig):
         eta: η, weight of J_e (Eq. 15).
         regulariser: λ of λΣw² (Eq. 11).
         supervised: weight of the optional supervised motor-force MSE (0: off, the default).
+        drive_friction: learn a friction law per drive, F_f = tanh(v/v_s)(F_c + μ|F|) + b v
+            (:mod:`hpinn.models._drives`); the predicted motor forces include it.
+        sensor_lag: learn a first-order lag τ per drive of the measured motor forces; the
+            loss compares the lagged predictions with the measurements, the predictions
+            themselves stay un-lagged.
+        friction_speed: v_s (m/s) of the friction's smooth sign tanh(v/v_s).
     """
 
     config_name: ClassVar[str] = "hpinn config"
@@ -95,12 +106,15 @@ class HPINNConfig(DictConfig):
     eta: float = 1.0
     regulariser: float = 1e-7
     supervised: float = 0.0
+    drive_friction: bool = False
+    sensor_lag: bool = False
+    friction_speed: float = 0.02
 
     def __post_init__(self) -> None:
         for name in ("hidden", "delan_lstm_layers", "head_layers", "normal_lstm_layers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"HPINNConfig.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("diagonal_shift", "gate_depth"):
+        for name in ("diagonal_shift", "gate_depth", "friction_speed"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"HPINNConfig.{name} must be > 0, got {getattr(self, name)}")
         for name in ("alpha", "eta", "regulariser", "supervised", "motion_smoothing"):
@@ -123,6 +137,9 @@ class HPINNOutput(NamedTuple):
         tangential_resistance, normal_resistance: ``(B, T)`` F_t, F_n (N).
         kinetic_energy, potential_energy: ``(B, T)`` T, V (J).
         loaded_mass: ``(B, T)`` m_t estimate (kg).
+        drive_friction: ``(B, T, 2)`` F_f of the hoist and crowd drives (N), included in
+            ``hoist_force``/``crowd_force`` (not in ``motor_force``, the mechanism's side);
+            None without the ``drive_friction`` option.
     """
 
     dynamic_force: Tensor
@@ -135,6 +152,7 @@ class HPINNOutput(NamedTuple):
     kinetic_energy: Tensor
     potential_energy: Tensor
     loaded_mass: Tensor
+    drive_friction: Tensor | None = None
 
 
 class HPINN(LoadModel):
@@ -167,6 +185,13 @@ class HPINN(LoadModel):
         self.tangential = TangentialResistance(
             material, shovel, learnable=config.learn_material, bound=config.material_bound
         )
+        self.drives: DriveEffects | None = None
+        if config.drive_friction or config.sensor_lag:
+            self.drives = DriveEffects(
+                friction=config.drive_friction,
+                lag=config.sensor_lag,
+                smoothing_speed=config.friction_speed,
+            )
 
     def evaluate(self, batch: SequenceBatch, material: MaterialConfig | None = None) -> HPINNOutput:
         """All per-step quantities of ``batch`` (held padding; see :class:`HPINNOutput`)."""
@@ -203,6 +228,14 @@ class HPINN(LoadModel):
         q_res = dynamics.resistance_generalized_force(q, qd, f_t, f_n, self.shovel.dipper_length)
         q_motor = dyn.generalized_force - q_res
         motor = dynamics.motor_forces_from_generalized(q, q_motor, self.sheave)
+        friction = None
+        if self.drives is not None and self.drives.has_friction:
+            friction = self.drives.friction(
+                q, qd, motor.hoist, motor.crowd, self.sheave, self.norm_force_scale
+            )
+            motor = dynamics.MotorForces(
+                motor.hoist + friction[..., 0], motor.crowd + friction[..., 1]
+            )
         return HPINNOutput(
             dynamic_force=dyn.generalized_force,
             resistance_force=q_res,
@@ -214,6 +247,7 @@ class HPINN(LoadModel):
             kinetic_energy=dyn.kinetic_energy,
             potential_energy=dyn.potential_energy,
             loaded_mass=dyn.loaded_mass,
+            drive_friction=friction,
         )
 
     def forward(
@@ -243,6 +277,17 @@ class HPINN(LoadModel):
             held.q, measured[..., 0], measured[..., 1], self.sheave
         )
         tau_m = q_measured + out.resistance_force  # τ_M of Eq. 11
+        sensed = None
+        if self.drives is not None:  # drive effects: τ_M − G(q)·(lag(F_motor) − F_load)
+            motors = LoadPrediction(out.hoist_force, out.crowd_force).motor_forces
+            load = motors if out.drive_friction is None else motors - out.drive_friction
+            sensed = motors
+            if self.drives.has_lag:
+                sensed = self.drives.lagged(motors, held.dt, batch.mask)
+            gap = sensed - load
+            tau_m = tau_m - dynamics.motor_generalized_force(
+                held.q, gap[..., 0], gap[..., 1], self.sheave
+            )
         mask = batch.mask
         j_d = lagrangian_loss(out.dynamic_force, tau_m, self.norm_generalized_scale, mask)
         j_e = energy_loss(held.qd, out.dynamic_force, tau_m, self.norm_power_scale, mask)
@@ -251,6 +296,7 @@ class HPINN(LoadModel):
         supervised = None
         if self.config.supervised > 0:
             predicted = LoadPrediction(out.hoist_force, out.crowd_force).motor_forces
+            predicted = predicted if sensed is None else sensed
             supervised = supervised_force_loss(
                 predicted, measured, self.norm_force_mean, self.norm_force_scale, mask
             )
