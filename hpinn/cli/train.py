@@ -20,12 +20,14 @@ __all__ = ["register", "train_command"]
 
 def _model_config(kind: str, hidden: int | None, alpha: float | None, eta: float | None,
                   regulariser: float | None, supervised: float | None,
-                  motion_smoothing: float | None) -> Any:  # fmt: skip
+                  motion_smoothing: float | None, drive_friction: bool | None = None,
+                  sensor_lag: bool | None = None) -> Any:  # fmt: skip
     """The model's config dataclass with the options given on the command line."""
     from hpinn.models import MODEL_CONFIGS  # torch: not at import
 
     given = {"hidden": hidden, "alpha": alpha, "eta": eta, "regulariser": regulariser,
-             "supervised": supervised, "motion_smoothing": motion_smoothing}  # fmt: skip
+             "supervised": supervised, "motion_smoothing": motion_smoothing,
+             "drive_friction": drive_friction, "sensor_lag": sensor_lag}  # fmt: skip
     applies = {
         "hpinn": set(given),
         "lstm": {"hidden", "regulariser"},
@@ -129,6 +131,25 @@ def train_command(
             "default: the model's own, 2.0, as the shipped checkpoint)."
         ),
     ] = None,
+    drive_friction: Annotated[
+        bool | None,
+        typer.Option(
+            "--drive-friction/--no-drive-friction",
+            help="HPINN: learn a friction law per drive, tanh(v/v_s)(F_c + mu|F|) + b v, "
+            "added to the predicted motor forces (default: off, as the shipped checkpoint).",
+            show_default=False,
+        ),
+    ] = None,
+    sensor_lag: Annotated[
+        bool | None,
+        typer.Option(
+            "--sensor-lag/--no-sensor-lag",
+            help="HPINN: learn a first-order lag tau per drive of the measured motor forces "
+            "(the loss compares the lagged predictions; predictions stay un-lagged; "
+            "default: off).",
+            show_default=False,
+        ),
+    ] = None,
     threads: Annotated[
         int | None, typer.Option(help="torch threads (default: torch's own choice).")
     ] = None,
@@ -154,7 +175,8 @@ def train_command(
 
         given = {"--alpha": alpha, "--eta": eta, "--regulariser": regulariser,
                  "--supervised": supervised, "--motion-smoothing": motion_smoothing,
-                 "--max-train-cycles": max_train_cycles}  # fmt: skip
+                 "--max-train-cycles": max_train_cycles, "--drive-friction": drive_friction,
+                 "--sensor-lag": sensor_lag}  # fmt: skip
         for option, value in given.items():
             if value is not None:
                 raise typer.BadParameter(f"{option} does not apply to --model delan",
@@ -173,7 +195,15 @@ def train_command(
         config = TrainConfig(
             model_kind=model,
             model=_model_config(
-                model, hidden, alpha, eta, regulariser, supervised, motion_smoothing
+                model,
+                hidden,
+                alpha,
+                eta,
+                regulariser,
+                supervised,
+                motion_smoothing,
+                drive_friction,
+                sensor_lag,
             ),
             epochs=epochs,
             batch_size=32 if batch_size is None else batch_size,

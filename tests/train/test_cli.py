@@ -83,11 +83,30 @@ def test_analytical_and_bad_options(data_file: Path, tmp_path: Path) -> None:
     cases = {
         "--motion-smoothing": ["--model", "lstm", "--motion-smoothing", "2"],
         "--hidden": ["--model", "analytical", "--hidden", "8"],
+        "--drive-friction": ["--model", "lstm", "--drive-friction"],
+        "--sensor-lag": ["--model", "analytical", "--sensor-lag"],
         "motion_smoothing must be >= 0": ["--model", "hpinn", "--motion-smoothing", "-1"],
     }
     for expected, bad in cases.items():
         r = runner.invoke(app, ["train", "--data", str(data_file), "--out", str(tmp_path), *bad])
         assert r.exit_code != 0 and expected in " ".join(r.output.split()), (bad, r.output)
+
+
+def test_train_with_learned_drive_friction_and_sensor_lag(data_file: Path, tmp_path: Path) -> None:
+    from hpinn.checkpoint import load_checkpoint
+
+    r = CliRunner().invoke(
+        app,
+        ["train", "--data", str(data_file), "--model", "hpinn", "--out", str(tmp_path),
+         "--epochs", "1", "--batch-size", "4", "--hidden", "8", "--drive-friction",
+         "--sensor-lag"],
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    manifest = verify(tmp_path / "checkpoint")
+    assert manifest.architecture["drive_friction"] is True
+    assert manifest.architecture["sensor_lag"] is True
+    model = load_checkpoint(tmp_path / "checkpoint").model
+    assert model.drives is not None and model.drives.has_friction and model.drives.has_lag
 
 
 def test_help_documents_every_option() -> None:
