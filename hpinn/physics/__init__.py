@@ -3,7 +3,8 @@
 Modules: ``config`` (shovel and material files), ``kinematics``, ``dynamics`` (conventions §2,
 Eq. 17), ``soil`` (McKyes trial wedge, Eqs. 2-5), ``differentiate`` (central-difference
 differentiator), ``energy`` (power balance with a growing load), ``loading`` (loaded mass from
-the swept volume). See docs/physics.md for the equations as implemented.
+the swept volume), ``friction`` (drive friction law and drive speeds), ``sensor`` (exact
+first-order sensor lag). See docs/physics.md for the equations as implemented.
 """
 
 from hpinn.physics.config import (
@@ -41,6 +42,7 @@ from hpinn.physics.dynamics import (
     resistance_generalized_force,
 )
 from hpinn.physics.energy import PowerBalance, load_gain_power, mechanical_energy, power_balance
+from hpinn.physics.friction import DriveSpeeds, drive_friction, drive_speeds
 from hpinn.physics.kinematics import (
     Joints,
     VelocityFrame,
@@ -69,6 +71,7 @@ from hpinn.physics.power import (
     rope_length,
     rope_motion,
 )
+from hpinn.physics.sensor import first_order_lag
 from hpinn.physics.soil import (
     MaterialParameters,
     McKyesFactors,
@@ -86,6 +89,7 @@ __all__ = [
     "ConfigError",
     "CycleEnergy",
     "Derivatives",
+    "DriveSpeeds",
     "Joints",
     "LoadedMass",
     "MaterialConfig",
@@ -108,6 +112,9 @@ __all__ = [
     "cycle_energy",
     "derivatives",
     "differentiate",
+    "drive_friction",
+    "drive_speeds",
+    "first_order_lag",
     "gravity_torque",
     "handle_direction",
     "handle_normal",
