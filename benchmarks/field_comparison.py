@@ -13,11 +13,14 @@ side in one process; the machine may be loaded (figures are ratios of one run).
 The row ``hpinn+drives`` is the HPINN with its learned drive friction and sensor lag
 (``HPINNConfig(drive_friction=True, sensor_lag=True)``, `hpinn.models._drives`); its learned
 F_c, μ, b and τ per drive are printed. ``--kinds`` picks the rows (default: all four).
+``--no-material-effects`` (a diagnostic) switches off the material variation along the face
+and the fragments, keeping friction, lag and the fill law: the McKyes F_t is then exact.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 import warnings
@@ -42,12 +45,19 @@ def main() -> None:
     ap.add_argument("--classic", action="store_true", help="the classic scenario instead")
     ap.add_argument("--out", type=Path, default=Path("/tmp/field-cmp"))
     ap.add_argument("--kinds", default="analytical,lstm,hpinn,hpinn+drives")
+    ap.add_argument("--no-material-effects", action="store_true",
+                    help="field scenario without the material variation and fragments")  # fmt: skip
     args = ap.parse_args()
+    effects = FieldEffects()
+    if args.no_material_effects:
+        off = {"density_level": 0.0, "density_wave": 0.0, "cohesion_level": 0.0,
+               "cohesion_wave": 0.0, "boulders": 0}  # fmt: skip
+        effects = dataclasses.replace(effects, **off)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         sim = simulate(SimulationConfig(
             shovel=load_shovel("wk55"), material=load_material("ore"), n_cycles=args.cycles,
-            noise=args.noise, seed=0, field=None if args.classic else FieldEffects(),
+            noise=args.noise, seed=0, field=None if args.classic else effects,
         ))  # fmt: skip
     data = sim.dataset
     rows: dict[str, dict[str, float | None]] = {}
@@ -90,6 +100,7 @@ def main() -> None:
                 if hv is not None and bv is not None:
                     ratios[f"{ch} {name}/{base}"] = hv / bv
     name = "classic" if args.classic else "field"
+    name += "-without-material-effects" if args.no_material_effects and not args.classic else ""
     print(json.dumps({"scenario": name, "noise": args.noise, "cycles": args.cycles,
                       "rows": rows, "ratios": ratios}, indent=1))  # fmt: skip
 
