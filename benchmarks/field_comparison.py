@@ -42,6 +42,7 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=60)
     ap.add_argument("--patience", type=int, default=15)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--seed", type=int, default=0, help="training seed (the data's is 0)")
     ap.add_argument("--classic", action="store_true", help="the classic scenario instead")
     ap.add_argument("--out", type=Path, default=Path("/tmp/field-cmp"))
     ap.add_argument("--kinds", default="analytical,lstm,hpinn,hpinn+drives")
@@ -66,7 +67,7 @@ def main() -> None:
         kind = "hpinn" if row == "hpinn+drives" else row
         t0 = time.perf_counter()
         cfg = TrainConfig(model_kind=kind, epochs=args.epochs, patience=args.patience,
-                          threads=args.threads, seed=0,
+                          threads=args.threads, seed=args.seed,
                           model=drives if row == "hpinn+drives" else None)  # fmt: skip
         result = fit(cfg, data, args.out / row)
         clean = result.metrics["test"]["metrics"]["clean"]
