@@ -12,7 +12,8 @@ side in one process; the machine may be loaded (figures are ratios of one run).
 
 The row ``hpinn+drives`` is the HPINN with its learned drive friction and sensor lag
 (``HPINNConfig(drive_friction=True, sensor_lag=True)``, `hpinn.models._drives`); its learned
-F_c, μ, b and τ per drive are printed. ``--kinds`` picks the rows (default: all four).
+F_c, μ, b and τ per drive are printed; ``hpinn+drives+material`` (not in the default rows) adds
+``learn_material=True``. ``--kinds`` picks the rows (default: the four above).
 ``--no-material-effects`` (a diagnostic) switches off the material variation along the face
 and the fragments, keeping friction, lag and the fill law: the McKyes F_t is then exact.
 """
@@ -63,12 +64,14 @@ def main() -> None:
     data = sim.dataset
     rows: dict[str, dict[str, float | None]] = {}
     drives = HPINNConfig(drive_friction=True, sensor_lag=True)
+    with_material = dataclasses.replace(drives, learn_material=True)
+    variants = {"hpinn+drives": drives, "hpinn+drives+material": with_material}
     for row in args.kinds.split(","):
-        kind = "hpinn" if row == "hpinn+drives" else row
+        kind = "hpinn" if row in variants else row
         t0 = time.perf_counter()
         cfg = TrainConfig(model_kind=kind, epochs=args.epochs, patience=args.patience,
                           threads=args.threads, seed=args.seed,
-                          model=drives if row == "hpinn+drives" else None)  # fmt: skip
+                          model=variants.get(row))  # fmt: skip
         result = fit(cfg, data, args.out / row)
         clean = result.metrics["test"]["metrics"]["clean"]
         noisy = result.metrics["test"]["metrics"]["noisy"]
@@ -88,11 +91,11 @@ def main() -> None:
             "still_improving": result.still_improving,
             "train_s": time.perf_counter() - t0,
         }
-        if row == "hpinn+drives":
+        if row in variants:
             rows[row].update(_drive_parameters(result.checkpoint_path))
         print(row, json.dumps(rows[row]), flush=True)
     ratios = {}
-    for name in ("hpinn", "hpinn+drives"):
+    for name in ("hpinn", *variants):
         for base in ("analytical", "lstm"):
             if name not in rows or base not in rows:
                 continue
