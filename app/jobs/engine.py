@@ -28,7 +28,6 @@ Used when ``Settings.uses_task_engine`` (PostgreSQL, ``HPINN_JOB_EXECUTOR=worker
 from __future__ import annotations
 
 import logging
-import multiprocessing
 import os
 import time
 from dataclasses import dataclass
@@ -47,7 +46,6 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.core.db import session_scope, utcnow
 from app.core.settings import Settings
-from app.jobs.fenced import finish_job
 from app.jobs.models import JobStatus, TrainingJob
 from app.jobs.policy import DEFAULT_MAX_ATTEMPTS, RecoveryReport, apply_restart_policy
 from app.jobs.queue import JobOwner, release_jobs, set_child_pid
@@ -192,8 +190,7 @@ class Supervisor:
 
     def run(self, job_id: str, abort_reason: Any) -> str | None:
         """Claim ``job_id``, run its child to the end, settle it; returns the job's status."""
-        from app.jobs.runner import JobLaunch, run_job_process
-        from app.jobs.runtime import settle_exit
+        from app.jobs.runtime import settle_exit, start_child
 
         owner = JobOwner.current()
         with session_scope(self.factory) as session:
@@ -205,28 +202,8 @@ class Supervisor:
         if job is None:
             _log.info("job %s: nothing to run (%s)", job_id, status or "gone")
             return status
-        launch = JobLaunch(
-            job_id=job_id,
-            owner_token=owner.token,
-            parent_pid=owner.pid,
-            settings=self.settings,
-            torch_threads=self.torch_threads,
-        )
-        process = multiprocessing.get_context("spawn").Process(
-            target=run_job_process, args=(launch,), name=f"hpinn-job-{job_id[:8]}"
-        )
-        try:
-            process.start()
-        except Exception as exc:
-            _log.exception("could not start the process of job %s", job_id)
-            with session_scope(self.factory) as session:
-                finish_job(
-                    session=session,
-                    job_id=job_id,
-                    token=owner.token,
-                    status=JobStatus.FAILED,
-                    error=f"could not start the training process: {exc}",
-                )
+        process = start_child(self.factory, job_id, owner, self.settings, self.torch_threads)
+        if process is None:
             return JobStatus.FAILED.value
         _log.info("job %s started in process %s", job_id, process.pid)
         self._record_pid(job_id, owner, process.pid)

@@ -50,6 +50,7 @@ __all__ = [
     "describe_exit",
     "is_external_cause",
     "settle_exit",
+    "start_child",
 ]
 
 _log = logging.getLogger("hpinn.service.jobs")
@@ -95,6 +96,42 @@ class ExitOutcome:
     release: bool = False
     count_attempt: bool = True
     reason: str = ""
+
+
+def start_child(
+    factory: sessionmaker[Session],
+    job_id: str,
+    owner: queue.JobOwner,
+    settings: Settings,
+    torch_threads: int,
+) -> BaseProcess | None:
+    """Start the spawned child that runs ``job_id`` (claimed by ``owner``) with the runner;
+    ``None`` when the process cannot start — the job is then failed, fenced by the owner's
+    token. Shared by the builtin runtime and procrastinate's task."""
+    launch = JobLaunch(
+        job_id=job_id,
+        owner_token=owner.token,
+        parent_pid=owner.pid,
+        settings=settings,
+        torch_threads=torch_threads,
+    )
+    process = multiprocessing.get_context("spawn").Process(
+        target=run_job_process, args=(launch,), name=f"hpinn-job-{job_id[:8]}"
+    )
+    try:
+        process.start()
+    except Exception as exc:
+        _log.exception("could not start the process of job %s", job_id)
+        with session_scope(factory) as session:
+            finish_job(
+                session=session,
+                job_id=job_id,
+                token=owner.token,
+                status=JobStatus.FAILED,
+                error=f"could not start the training process: {exc}",
+            )
+        return None
+    return process
 
 
 def settle_exit(factory: sessionmaker[Session], job_id: str, token: str, code: int) -> ExitOutcome:
@@ -175,7 +212,6 @@ class JobRuntime:
         self.metrics = metrics
         self.options = options or RuntimeOptions()
         self.owner = queue.JobOwner.current()
-        self._context = multiprocessing.get_context("spawn")
         self._children: dict[str, _Child] = {}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -257,28 +293,10 @@ class JobRuntime:
         if job_id is None:
             return False
         self._observe(JobStatus.RUNNING.value)
-        launch = JobLaunch(
-            job_id=job_id,
-            owner_token=self.owner.token,
-            parent_pid=self.owner.pid,
-            settings=self.settings,
-            torch_threads=self.options.torch_threads,
+        process = start_child(
+            self.session_factory, job_id, self.owner, self.settings, self.options.torch_threads
         )
-        process = self._context.Process(
-            target=run_job_process, args=(launch,), name=f"hpinn-job-{job_id[:8]}"
-        )
-        try:
-            process.start()
-        except Exception as exc:
-            _log.exception("could not start the process of job %s", job_id)
-            with session_scope(self.session_factory) as session:
-                finish_job(
-                    session=session,
-                    job_id=job_id,
-                    token=self.owner.token,
-                    status=JobStatus.FAILED,
-                    error=f"could not start the training process: {exc}",
-                )
+        if process is None:
             self._observe(JobStatus.FAILED.value)
             return True
         self._children[job_id] = _Child(process=process)
