@@ -11,6 +11,7 @@ motor forces fit. The prediction itself still uses the model's shovel.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 from app.core.errors import InvalidInput
@@ -30,8 +31,14 @@ def _shovel_numbers(shovel: str | ShovelDescription) -> dict[str, Any]:
             f"unknown shovel {shovel!r}: name a shipped shovel ({', '.join(SHIPPED_SHOVELS)}) "
             "or send its numbers (handle_mass, dipper_mass, sheave_x, ... in SI units)",
         )
+    return dict(_shipped_shovel(shovel))
+
+
+@functools.cache
+def _shipped_shovel(name: str) -> dict[str, Any]:
+    """A shipped shovel's file keys, read once per process (not on every request)."""
     try:
-        return load_shovel(shovel).to_dict()
+        return load_shovel(name).to_dict()
     except ConfigError as exc:  # pragma: no cover - the shipped files are tested
         raise InvalidInput("shovel", str(exc)) from exc
 
