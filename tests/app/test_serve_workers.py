@@ -11,6 +11,7 @@ import socket
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import httpx
@@ -32,6 +33,11 @@ def _free_port() -> int:
 def _healthz_count(body: str) -> float:
     pattern = r'hpinn_http_requests_total\{[^}]*route="/healthz"[^}]*status="200"[^}]*\} (\S+)'
     return sum(float(m) for m in re.findall(pattern, body))
+
+
+def _fresh_healthz(port: int) -> int:
+    with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as fresh:  # new connection
+        return fresh.get("/healthz").status_code
 
 
 def test_two_workers_answer_and_metrics_count_every_process(tmp_path: Path) -> None:
@@ -81,10 +87,17 @@ def test_two_workers_answer_and_metrics_count_every_process(tmp_path: Path) -> N
             else:
                 pytest.fail(f"two workers did not start:\n{log.read_text()[-3000:]}")
             before = _healthz_count(client.get("/metrics").text)
-            n = 40
-            for _ in range(n):
-                with httpx.Client(base_url=f"http://127.0.0.1:{port}") as fresh:  # new conn
-                    assert fresh.get("/healthz").status_code == 200
+            # Requests on new connections, 8 at a time, until both workers have answered some
+            # (each process writes its own counter_<pid>.db): the kernel hands a connection to
+            # whichever worker accepts first, so sequential requests may all reach one of them.
+            n = 0
+            deadline = time.monotonic() + 60
+            with ThreadPoolExecutor(max_workers=8) as pool:
+                while n < 40 or len(list(metrics_dir.glob("counter_*.db"))) < 2:
+                    assert time.monotonic() < deadline, (n, list(metrics_dir.iterdir()))
+                    statuses = list(pool.map(lambda _: _fresh_healthz(port), range(8)))
+                    assert statuses == [200] * 8, statuses
+                    n += 8
             counts = []
             for _ in range(8):  # new connections: the scrapes reach either worker
                 with httpx.Client(base_url=f"http://127.0.0.1:{port}") as fresh:
