@@ -1,21 +1,24 @@
 """Coverage of the calibrated latent intervals (issue 10 §2), per case, and their cost.
 
     PYTHONPATH=. OMP_NUM_THREADS=1 python benchmarks/latent_intervals.py \
-        --cycles 20 --out /tmp/intervals --plot docs/img/latent-calibration.png
+        --cycles 20 --out /tmp/intervals --plot docs/img/latent-calibration.png \
+        [--perturbations pair|each|each+rigid|each+shovel] [--noise 0.1] [--pooled]
 
 Simulates, for the shipped checkpoint (WK-55, ``ore``, trained at 10 % noise), seven cases
-at 10 % noise: the exact configuration, and data whose TRUE shovel or material differs from
-what the model believes (handle and dipper masses ×0.9 / ×1.1, sheave ±0.3 m, the robustness
-study's material ``face-true`` (c 4,000 Pa, γ 2,000 kg/m³, φ 38°) instead of ``ore``, and
-masses ×1.1 + sheave +0.3 m + face-true combined): ``--cycles`` calibration cycles per case
-(seeds 100+) and as many held-out test cycles (seeds 200+). The checkpoint is calibrated
-twice with the default perturbation pair (`hpinn.uncertainty.calibrate`): per case (q̂ the
-largest of the cases', the ``hpinn calibrate`` default for several files) and pooled
-(marginal); and per case with the six one-at-a-time perturbations (``each``) for comparison.
-Printed: coverage and mean width of the 90 % intervals per latent and case on the test
-cycles, the coverage at the nominal levels 50/80/90/95 % (the calibration plot), and the
-time of `Predictor.predict` without and with intervals for 1 and 64 windows of 120 samples
-(same process, one thread).
+at ``--noise`` (10 % by default): the exact configuration, and data whose TRUE shovel or
+material differs from what the model believes (handle and dipper masses ×0.9 / ×1.1, sheave
+±0.3 m, the robustness study's material ``face-true`` (c 4,000 Pa, γ 2,000 kg/m³, φ 38°)
+instead of ``ore``, and masses ×1.1 + sheave +0.3 m + face-true combined): ``--cycles``
+calibration cycles per case (seeds 100+) and as many held-out test cycles (seeds 200+). The
+checkpoint is calibrated with ``--perturbations`` (`hpinn.uncertainty.calibrate`) per case
+(q̂ the largest of the cases', the ``hpinn calibrate`` default for several files) and, with
+``--pooled``, also pooled (marginal). Each calibration is tested twice on the held-out
+cycles: with their measured motor forces (σ and the residual sensitivity ρ) and without
+(the calibration's ``unmeasured`` part, σ only). Printed: coverage and mean width of the
+90 % intervals per latent and case, the all-case coverage at the nominal levels
+50/80/90/95 % (the calibration plot), the chosen normalisers, and the time of
+`Predictor.predict` without and with intervals (without and with measured forces) for 1 and
+64 windows of 120 samples (same process, one thread).
 """
 
 from __future__ import annotations
@@ -40,12 +43,14 @@ from hpinn.types import SequenceBatch
 from hpinn.uncertainty import (
     LATENTS,
     LEVELS,
-    MATERIAL_EACH,
+    PERTURBATION_SETS,
     Calibration,
+    Sensitivities,
+    batch_intervals,
     calibrate,
     concatenate_batches,
     coverage_report,
-    dataset_intervals,
+    dataset_sensitivities,
 )
 
 SHORT = {"tangential_resistance": "F_t", "normal_resistance": "F_n", "loaded_mass": "m_t"}
@@ -79,23 +84,41 @@ def simulated(cycles: int, seed: int, noise: float) -> dict[str, SequenceBatch]:
     return out
 
 
-def evaluate(model: Any, cal: Calibration, test: dict[str, SequenceBatch]) -> dict[str, Any]:
-    per_case = {
-        name: coverage_report(dataset_intervals(model, b, cal), b) for name, b in test.items()
-    }
-    everything = concatenate_batches(list(test.values()))
-    levels = {
-        f"{lv:g}": coverage_report(dataset_intervals(model, everything, cal, level=lv), everything)
-        for lv in LEVELS
-    }
-    per_case_levels = {
-        name: {
-            f"{lv:g}": coverage_report(dataset_intervals(model, b, cal, level=lv), b)
+def evaluate(
+    cal: Calibration, test: dict[str, tuple[SequenceBatch, Sensitivities]], forces: bool
+) -> dict[str, Any]:
+    """Coverage per case (90 %) and over all cases (sample-weighted) at every level."""
+    per_case_levels: dict[str, dict[str, Any]] = {}
+    for name, (b, sens) in test.items():
+        rho = sens.rho if forces else None
+        per_case_levels[name] = {
+            f"{lv:g}": coverage_report(
+                batch_intervals(sens.nominal, sens.sigma, b, cal, lv, rho), b
+            )
             for lv in LEVELS
         }
-        for name, b in test.items()
-    }
+    levels: dict[str, dict[str, dict[str, float]]] = {}
+    for lv in LEVELS:
+        key = f"{lv:g}"
+        levels[key] = {}
+        for n in LATENTS:
+            reps = [t[key][n] for t in per_case_levels.values()]
+            total = sum(r["samples"] for r in reps)
+            levels[key][n] = {
+                "coverage": sum(r["coverage"] * r["samples"] for r in reps) / total,
+                "mean_width": sum(r["mean_width"] * r["samples"] for r in reps) / total,
+                "samples": total,
+            }
+    per_case = {name: t["0.9"] for name, t in per_case_levels.items()}
     return {"per_case": per_case, "levels": levels, "per_case_levels": per_case_levels}
+
+
+def scales(cal: Calibration) -> dict[str, Any]:
+    """The chosen normalisers (floor, a, b) and q̂ at 90 %, with and without forces."""
+    out: dict[str, Any] = {}
+    for label, c in (("forces", cal), ("no forces", cal.for_unmeasured())):
+        out[label] = {SHORT[n]: {**c.scale(n)._asdict(), "q90": c.q(n, 0.9)} for n in LATENTS}
+    return out
 
 
 def cost(ckpt: Path, cal: Calibration, repeats: int) -> dict[str, float]:
@@ -105,13 +128,20 @@ def cost(ckpt: Path, cal: Calibration, repeats: int) -> dict[str, float]:
     p = Predictor.from_checkpoint(ckpt)
     s = np.linspace(0.0, 1.0, 120)
     w = WindowInput(psi=0.3 + 0.5 * s, r=9.5 + 2.0 * s, depth=np.sin(np.pi * s) * 2.0, dt=0.1)
+    [ref] = p.predict([w])
+    meas = (ref.hoist_force * 1.05, ref.crowd_force * 0.95)  # any finite forces: timing only
     out: dict[str, float] = {}
     for n in (1, 64):
         ws = [w] * n
+        runs: dict[str, dict[str, Any]] = {
+            "plain": {},
+            "intervals": {"intervals": True},
+            "intervals_forces": {"intervals": True, "measured": [meas] * n},
+        }
         for _ in range(2):
-            p.predict(ws)
-            p.predict(ws, intervals=True)
-        for label, kw in (("plain", {}), ("intervals", {"intervals": True})):
+            for kw in runs.values():
+                p.predict(ws, **kw)
+        for label, kw in runs.items():
             times = []
             for _ in range(repeats):
                 t0 = time.perf_counter()
@@ -119,6 +149,7 @@ def cost(ckpt: Path, cal: Calibration, repeats: int) -> dict[str, float]:
                 times.append(time.perf_counter() - t0)
             out[f"{n}w_{label}_ms"] = float(np.median(times) * 1e3)
         out[f"{n}w_ratio"] = out[f"{n}w_intervals_ms"] / out[f"{n}w_plain_ms"]
+        out[f"{n}w_ratio_forces"] = out[f"{n}w_intervals_forces_ms"] / out[f"{n}w_plain_ms"]
     return out
 
 
@@ -128,15 +159,20 @@ def plot(result: dict[str, Any], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4.4), sharey=True)
+    modes = [m for m in ("per_case", "pooled") if m in result]
+    fig, axes = plt.subplots(1, len(modes), figsize=(5 * len(modes), 4.4), sharey=True,
+                             squeeze=False)  # fmt: skip
     nominal = np.array(LEVELS)
-    for ax, mode in zip(axes, ("per_case", "pooled"), strict=True):
-        ev = result[mode]
+    for ax, mode in zip(axes[0], modes, strict=True):
+        ev, bare = result[mode]["forces"], result[mode]["no_forces"]
         ax.plot([0.4, 1.0], [0.4, 1.0], color="0.6", lw=1, ls="--", label="ideal")
         ax.axhspan(0.85, 0.95, xmin=0, xmax=1, color="0.92")
         for name, color in zip(LATENTS, ("C0", "C1", "C2"), strict=True):
             agg = [ev["levels"][f"{lv:g}"][name]["coverage"] for lv in LEVELS]
             ax.plot(nominal, agg, "o-", color=color, lw=2, label=f"{SHORT[name]} (all cases)")
+            agg = [bare["levels"][f"{lv:g}"][name]["coverage"] for lv in LEVELS]
+            ax.plot(nominal, agg, "x:", color=color, lw=1.2,
+                    label=f"{SHORT[name]} (all cases, no forces)")  # fmt: skip
             for table in ev["per_case_levels"].values():
                 ys = [table[f"{lv:g}"][name]["coverage"] for lv in LEVELS]
                 ax.plot(nominal, ys, "-", color=color, lw=0.6, alpha=0.45)
@@ -145,10 +181,11 @@ def plot(result: dict[str, Any], path: Path) -> None:
         ax.set_xlim(0.45, 1.0)
         ax.set_ylim(0.3, 1.01)
         ax.grid(alpha=0.3)
-    axes[0].set_ylabel("coverage on held-out cycles")
-    axes[0].legend(loc="lower right", fontsize=8)
-    fig.suptitle("Latent intervals of wk55-hpinn: coverage vs nominal level "
-                 "(thin lines: the 7 cases; band 85–95 %)", fontsize=10)  # fmt: skip
+    axes[0][0].set_ylabel("coverage on held-out cycles")
+    axes[0][0].legend(loc="lower right", fontsize=7)
+    fig.suptitle(f"Latent intervals of wk55-hpinn ({result['perturbations']}, "
+                 f"{result['noise']:.0%} noise): coverage vs nominal level "
+                 "(thin: the 7 cases, with forces; band 85–95 %)", fontsize=9)  # fmt: skip
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -157,66 +194,90 @@ def plot(result: dict[str, Any], path: Path) -> None:
 
 def markdown(result: dict[str, Any]) -> str:
     lines = []
-    for mode in ("per_case", "pooled", "per_case_each"):
-        ev = result[mode]
-        lines += [f"**{mode}** (90 % intervals, held-out cycles; coverage / mean width)", "",
-                  "| case | F_t | F_n | m_t |", "|---|---|---|---|"]  # fmt: skip
-        rows = {**ev["per_case"], "all cases": ev["levels"]["0.9"]}
-        for case, rep in rows.items():
-            cells = [
-                f"{rep[n]['coverage']:.3f} / {rep[n]['mean_width'] / 1e3:.1f} "
-                f"{'t' if n == 'loaded_mass' else 'kN'}"
-                for n in LATENTS
-            ]
-            lines.append(f"| {case} | " + " | ".join(cells) + " |")
-        lines += ["", "| nominal | F_t | F_n | m_t |", "|---|---|---|---|"]
-        for lv in LEVELS:
-            rep = ev["levels"][f"{lv:g}"]
-            lines.append(
-                f"| {lv:.0%} | " + " | ".join(f"{rep[n]['coverage']:.3f}" for n in LATENTS) + " |"
-            )
+    for mode in ("per_case", "pooled"):
+        if mode not in result:
+            continue
+        for variant in ("forces", "no_forces"):
+            ev = result[mode][variant]
+            lines += [f"**{mode}, {variant.replace('_', ' ')}** (90 % intervals, held-out "
+                      "cycles; coverage / mean width)", "",
+                      "| case | F_t | F_n | m_t |", "|---|---|---|---|"]  # fmt: skip
+            rows = {**ev["per_case"], "all cases": ev["levels"]["0.9"]}
+            for case, rep in rows.items():
+                cells = [
+                    f"{rep[n]['coverage']:.3f} / {rep[n]['mean_width'] / 1e3:.1f} "
+                    f"{'t' if n == 'loaded_mass' else 'kN'}"
+                    for n in LATENTS
+                ]
+                lines.append(f"| {case} | " + " | ".join(cells) + " |")
+            lines += ["", "| nominal | F_t | F_n | m_t |", "|---|---|---|---|"]
+            for lv in LEVELS:
+                rep = ev["levels"][f"{lv:g}"]
+                lines.append(
+                    f"| {lv:.0%} | "
+                    + " | ".join(f"{rep[n]['coverage']:.3f}" for n in LATENTS)
+                    + " |"
+                )
+            lines.append("")
+        lines.append(f"normalisers ({mode}): {json.dumps(result[mode]['scales'])}")
         lines.append("")
     return "\n".join(lines)
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     ap.add_argument("--cycles", type=int, default=20, help="cycles per case and split")
     ap.add_argument("--noise", type=float, default=0.10)
-    ap.add_argument("--repeats", type=int, default=10, help="timing repeats")
+    ap.add_argument(
+        "--perturbations",
+        default="pair",
+        choices=sorted(PERTURBATION_SETS),
+        help="perturbation set of the sensitivities (hpinn calibrate's option)",
+    )
+    ap.add_argument("--pooled", action="store_true", help="also calibrate pooled (marginal)")
+    ap.add_argument("--repeats", type=int, default=10, help="timing repeats (0: no timing)")
     ap.add_argument("--out", type=Path, default=Path("/tmp/latent-intervals"))
     ap.add_argument("--plot", type=Path, default=None, help="PNG of the calibration plot")
-    args = ap.parse_args()
+    args = ap.parse_args()  # fmt: skip
     torch.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    perturbations = PERTURBATION_SETS[args.perturbations]
     calib, test = simulated(args.cycles, 100, args.noise), simulated(args.cycles, 200, args.noise)
     model = load_checkpoint(default_checkpoint_path()).model
     joined = concatenate_batches(list(calib.values()))
     groups = [name for name, b in calib.items() for _ in range(b.batch_size)]
-    result: dict[str, Any] = {"cycles_per_case": args.cycles, "noise": args.noise}
-    cals = {"per_case": calibrate(model, joined, groups=groups), "pooled": calibrate(model, joined)}
+    sens = dataset_sensitivities(model, joined, perturbations)
+    tested = {name: (b, dataset_sensitivities(model, b, perturbations)) for name, b in test.items()}
+    result: dict[str, Any] = {"cycles_per_case": args.cycles, "noise": args.noise,
+                              "perturbations": args.perturbations}  # fmt: skip
+    cals = {"per_case": calibrate(model, joined, groups=groups, perturbations=perturbations,
+                                  sensitivities=sens)}  # fmt: skip
+    if args.pooled:
+        cals["pooled"] = calibrate(model, joined, perturbations=perturbations, sensitivities=sens)
     for mode, cal in cals.items():
-        result[mode] = evaluate(model, cal, test)
-        result[mode]["calibration"] = cal.to_dict()
-    import shutil
+        result[mode] = {
+            "forces": evaluate(cal, tested, True),
+            "no_forces": evaluate(cal, tested, False),
+            "scales": scales(cal),
+            "calibration": cal.to_dict(),
+        }
+    if args.repeats > 0:
+        import shutil
 
-    ckpt = args.out / "wk55-hpinn-calibrated"
-    shutil.rmtree(ckpt, ignore_errors=True)
-    shutil.copytree(default_checkpoint_path(), ckpt)
-    result["cost"] = cost(ckpt, cals["per_case"], args.repeats)
-    # the six one-at-a-time material perturbations, for comparison (coverage, width, cost)
-    each = calibrate(model, joined, groups=groups, perturbations=MATERIAL_EACH)
-    result["per_case_each"] = evaluate(model, each, test)
-    result["cost_each"] = cost(ckpt, each, args.repeats)
+        ckpt = args.out / "wk55-hpinn-calibrated"
+        shutil.rmtree(ckpt, ignore_errors=True)
+        shutil.copytree(default_checkpoint_path(), ckpt)
+        result["cost"] = cost(ckpt, cals["per_case"], args.repeats)
     result["wall_s"] = time.perf_counter() - t0
     (args.out / "latent_intervals.json").write_text(json.dumps(result, indent=1) + "\n")
     if args.plot is not None:
         plot(result, args.plot)
     print(markdown(result))
-    print("cost (pair, the default):", json.dumps(result["cost"]))
-    print("cost (each):", json.dumps(result["cost_each"]))
-    print(f"wall {result['wall_s']:.1f} s; calibrated checkpoint copy: {ckpt}")
+    if "cost" in result:
+        print(f"cost ({args.perturbations}):", json.dumps(result["cost"]))
+    print(f"wall {result['wall_s']:.1f} s; results: {args.out / 'latent_intervals.json'}")
 
 
 if __name__ == "__main__":

@@ -394,6 +394,7 @@ class Predictor:
         *,
         shovel: Any = None,
         intervals: bool = False,
+        measured: Sequence[tuple[npt.ArrayLike, npt.ArrayLike] | None] | None = None,
     ) -> list[WindowPrediction]:
         """Predict every window in one vectorised forward pass.
 
@@ -407,6 +408,9 @@ class Predictor:
                 is emitted (the model still predicts with its own shovel).
             intervals: also compute the calibrated latent intervals
                 (`predict_intervals`; K extra forward passes).
+            measured: per window, its measured (hoist, crowd) forces (N) or None; with
+                ``intervals``, they widen the intervals where the model explains them worse
+                (`predict_intervals`).
 
         Returns:
             One `WindowPrediction` per window, each as long as its window.
@@ -448,7 +452,7 @@ class Predictor:
                 )
             )
         if intervals:
-            return self._with_intervals(batch, out, material)
+            return self._with_intervals(batch, out, material, measured)
         return out
 
     def predict_intervals(
@@ -456,6 +460,8 @@ class Predictor:
         windows: Sequence[WindowInput],
         predictions: Sequence[WindowPrediction],
         material: Any = None,
+        *,
+        measured: Sequence[tuple[npt.ArrayLike, npt.ArrayLike] | None] | None = None,
     ) -> list[WindowPrediction]:
         """``predictions`` (of ``predict(windows, material)``) with their latent intervals.
 
@@ -463,17 +469,29 @@ class Predictor:
         ``"uncertainty"``): one forward pass per perturbed configuration, the nominal
         predictions are not recomputed. Unchanged predictions when the checkpoint is not
         calibrated or the model has no latents.
+
+        Args:
+            measured: per window, its measured (hoist, crowd) forces (N; NaN where a sample
+                is not measured) or None. Given, and the calibration has a residual term,
+                a window's intervals follow the latent shift its motor-force residual
+                points at (`hpinn.uncertainty.residual_sensitivity`): they widen where the
+                model explains the measured forces worse. Without, the calibration's
+                ``unmeasured`` intervals.
         """
         if not windows:
             return []
         batch = _make_batch([_validate(w, i) for i, w in enumerate(windows)], self._dtype)
-        return self._with_intervals(batch, predictions, material)
+        return self._with_intervals(batch, predictions, material, measured)
 
     def _with_intervals(
-        self, batch: SequenceBatch, predictions: Sequence[WindowPrediction], material: Any
+        self,
+        batch: SequenceBatch,
+        predictions: Sequence[WindowPrediction],
+        material: Any,
+        measured: Sequence[tuple[npt.ArrayLike, npt.ArrayLike] | None] | None = None,
     ) -> list[WindowPrediction]:
         if self.calibration is None:
             return list(predictions)
         found = window_intervals(self.model, batch, predictions, self.calibration,
-                                 material=material)  # fmt: skip
+                                 material=material, measured=measured)  # fmt: skip
         return [replace(p, intervals=iv or None) for p, iv in zip(predictions, found, strict=True)]

@@ -1,29 +1,41 @@
 """Calibrated intervals on the latent estimates F_t, F_n and m_t (issue 10 §2).
 
-One module (over 400 lines): the perturbations, the conformal calibration and the interval
-arithmetic are one method, stored as one manifest record; half its length is documentation.
+One module (over 400 lines): the perturbations, the two sensitivities, the conformal
+calibration and the interval arithmetic are one method, stored as one manifest record; half
+its length is documentation.
 
-Method (``"perturbation-conformal"``, docs/model.md "Latent intervals"): for every sample,
+Method (``"perturbation-residual-conformal"``, docs/model.md "Latent intervals"): for every
+sample t of a window,
 
     σ(t)  = sqrt( mean_k (ŷ_k(t) − ŷ(t))² )      spread of the latent under K perturbations
                                                  of the configuration the model reads at
                                                  inference (`Perturbation`)
-    s(t)  = |y(t) − ŷ(t)| / (σ(t) + f)            nonconformity score, f the latent's floor
+    ρ(t)  = | Σ_k α_k (ŷ_k(t) − ŷ(t)) |           the latent shift the window's measured motor
+                                                 forces point at: α is the ridge fit of the
+                                                 motor-force residual on the K passes'
+                                                 motor-force changes (`residual_sensitivity`)
+    u(t)  = f + a σ(t) + b ρ(t)                  normaliser of the latent (f its floor)
+    s(t)  = |y(t) − ŷ(t)| / u(t)                  nonconformity score
     q̂_α   = the ⌈(n + 1) α⌉-th smallest s over n calibration samples      (split conformal)
-    [ŷ − q̂_α (σ + f), ŷ + q̂_α (σ + f)]          the α interval (α = 0.9 by default)
+    [ŷ − q̂_α u, ŷ + q̂_α u]                      the α interval (α = 0.9 by default)
 
 so that on data exchangeable with the calibration data the interval covers the truth with
 probability ≥ α (Vovk, Gammerman & Shafer 2005; Lei et al. 2018, "Distribution-free
-predictive inference for regression", JASA 113:1094, §5.2 locally weighted conformal). The
-floor f = c · mean|ŷ| keeps the score finite where σ = 0; c is chosen on the calibration
-data from `FLOOR_GRID` for the narrowest mean width. F_t and F_n are calibrated on the samples
-in the pile (d > 0); out of the pile they are zero by definition (conventions §1), and so is
-their interval. F_t and m_t intervals are clipped at 0 (both are ≥ 0).
+predictive inference for regression", JASA 113:1094, §5.2 locally weighted conformal),
+whatever f, a and b are. They are chosen per latent on the calibration data from
+`FLOOR_GRID` (f = c · mean|ŷ|), `SIGMA_GRID` and `RESIDUAL_GRID` for the narrowest mean width
+at the level: a latent whose error σ does not follow (F_t, exact when the material is right)
+can take a = 0 and a small floor; b > 0 only where ρ follows the error. Windows without
+measured motor forces have no ρ: they use a second calibration fitted with b = 0
+(`Calibration.unmeasured`). F_t and F_n are calibrated on the samples in the pile (d > 0);
+out of the pile they are zero by definition (conventions §1), and so is their interval. F_t
+and m_t intervals are clipped at 0 (both are ≥ 0).
 
 The calibration needs the true latents (a simulated file): `calibrate` returns a
 `Calibration`, stored in the checkpoint's manifest under ``"uncertainty"``
-(`store_calibration`, the ``hpinn calibrate`` command). A checkpoint without it gets no
-intervals (`calibration_of` returns None).
+(`hpinn.checkpoint.set_uncertainty`, the ``hpinn calibrate`` command). A checkpoint without
+it gets no intervals (`calibration_of` returns None). Records of the first method
+(``"perturbation-conformal"``: u = f + σ) still load and give the intervals they gave.
 """
 
 from __future__ import annotations
@@ -46,16 +58,23 @@ __all__ = [
     "DEFAULT_PERTURBATIONS",
     "FLOOR_GRID",
     "LATENTS",
+    "LEGACY_METHODS",
     "LEVELS",
     "MANIFEST_KEY",
     "MATERIAL_EACH",
     "MATERIAL_PAIR",
     "METHOD",
     "PERTURBATION_SETS",
+    "RESIDUAL_GRID",
+    "RESIDUAL_PRIOR",
+    "RIGID_DIRECTIONS",
     "SHOVEL_PERTURBATIONS",
+    "SIGMA_GRID",
     "Calibration",
     "Interval",
     "Perturbation",
+    "Scale",
+    "Sensitivities",
     "batch_intervals",
     "calibrate",
     "calibration_of",
@@ -63,6 +82,8 @@ __all__ = [
     "conformal_quantile",
     "coverage_report",
     "dataset_intervals",
+    "dataset_sensitivities",
+    "residual_sensitivity",
     "sensitivity",
     "window_intervals",
 ]
@@ -75,13 +96,33 @@ LATENTS = ("tangential_resistance", "normal_resistance", "loaded_mass")
 MANIFEST_KEY = "uncertainty"
 """The manifest key that holds a `Calibration` (``Manifest.uncertainty``)."""
 
-METHOD = "perturbation-conformal"
+METHOD = "perturbation-residual-conformal"
+"""The method a new calibration record names."""
+
+LEGACY_METHODS = ("perturbation-conformal",)
+"""Earlier methods whose records still load (u = f + σ, no residual term)."""
 
 LEVELS = (0.5, 0.8, 0.9, 0.95)
 """Nominal levels whose q̂ a calibration stores (0.9 is the default interval)."""
 
-FLOOR_GRID = (0.01, 0.03, 0.1, 0.3, 1.0)
-"""Candidate floors c (f = c · mean|ŷ|); the narrowest at the default level is kept."""
+FLOOR_GRID = (1e-4, 3e-4, 1e-3, 3e-3, 0.01, 0.03, 0.1, 0.3, 1.0)
+"""Candidate floors c (f = c · mean|ŷ|). The first method's grid started at 0.01: a floor of
+1 % of the mean F_t is ~100 times the F_t error where the material is right."""
+
+SIGMA_GRID = (0.0, 1.0)
+"""Candidate weights a of σ (q̂ absorbs a common scale, so 0 and 1 span the choice together
+with the floor and b)."""
+
+RESIDUAL_GRID = (0.0, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
+"""Candidate weights b of ρ (relative to a and the floor)."""
+
+_NOISE_ITERATIONS = 3
+"""Fits of `residual_sensitivity`: the first scales the noise by the raw residual, each next
+by the residual the previous fit leaves (a rigid-body misfit is not noise)."""
+
+RESIDUAL_PRIOR = 1.0
+"""Prior standard deviation of the residual fit's coefficients α_k, in units of each
+perturbation (`residual_sensitivity`)."""
 
 _IN_PILE = ("tangential_resistance", "normal_resistance")
 _NONNEGATIVE = ("tangential_resistance", "loaded_mass")
@@ -173,9 +214,15 @@ unchanged at inference (masses and sheave enter only its rigid-body dynamics and
 motor-force conversion; docs/model.md), so they are in no default set: each would cost a
 forward pass and add nothing. Kept for other model kinds (``"each+shovel"``)."""
 
+RIGID_DIRECTIONS: tuple[Perturbation, ...] = (SHOVEL_PERTURBATIONS[1], SHOVEL_PERTURBATIONS[2])
+"""One mass and one sheave perturbation: no latent moves, but their motor-force changes are
+the nuisance directions of `residual_sensitivity` that absorb a rigid-body misfit (the ±
+pairs of `SHOVEL_PERTURBATIONS` add nothing a linear fit needs)."""
+
 PERTURBATION_SETS: dict[str, tuple[Perturbation, ...]] = {
     "pair": MATERIAL_PAIR,
     "each": MATERIAL_EACH,
+    "each+rigid": MATERIAL_EACH + RIGID_DIRECTIONS,
     "each+shovel": MATERIAL_EACH + SHOVEL_PERTURBATIONS,
 }
 """Named perturbation sets (``hpinn calibrate --perturbations``)."""
@@ -190,12 +237,26 @@ a third of the extra passes."""
 class Calibration:
     """A calibrated interval method, as stored in the manifest (``"uncertainty"``).
 
+    The normaliser of latent ``name`` is u = floor + a·σ + b·ρ (module docstring), with
+    ``floors[name]``, a = ``sigma_weights.get(name, 1)`` and b = ``residual_weights.get(name,
+    0)``; its interval ŷ ± q̂ u. These are the figures for windows **with** measured motor
+    forces; `unmeasured` holds those for windows without (b = 0, its own floor, a and q̂).
+
     Attributes:
         level: the default nominal level of the intervals.
         floors: latent -> floor f (N or kg).
         quantiles: latent -> {level (str) -> q̂}.
-        perturbations: the configurations σ is computed from.
+        perturbations: the configurations σ (and the directions of ρ) are computed from.
         info: what it was calibrated on (data, fingerprint, cycles, samples, coverage).
+        sigma_weights: latent -> a, the weight of σ (absent: 1).
+        residual_weights: latent -> b, the weight of ρ (absent: 0, no residual term).
+        unmeasured: the calibration used where a window has no measured motor forces (its
+            residual weights are 0); None: this one with ρ = 0, allowed only when every
+            residual weight is 0 (a calibration of the first method, ``"perturbation-conformal"``).
+
+    Raises:
+        ValueError: a residual weight is not 0 but `unmeasured` is None, or `unmeasured` has
+            a residual weight itself.
     """
 
     level: float
@@ -203,6 +264,27 @@ class Calibration:
     quantiles: Mapping[str, Mapping[str, float]]
     perturbations: tuple[Perturbation, ...] = DEFAULT_PERTURBATIONS
     info: Mapping[str, Any] = field(default_factory=dict)
+    sigma_weights: Mapping[str, float] = field(default_factory=dict)
+    residual_weights: Mapping[str, float] = field(default_factory=dict)
+    unmeasured: Calibration | None = None
+
+    def __post_init__(self) -> None:
+        if self.uses_residual and self.unmeasured is None:
+            raise ValueError(
+                "a calibration with a residual weight needs its `unmeasured` calibration (for "
+                "windows without measured motor forces): recalibrate with `hpinn calibrate`"
+            )
+        if self.unmeasured is not None and self.unmeasured.uses_residual:
+            raise ValueError("the `unmeasured` calibration cannot have a residual weight")
+
+    @property
+    def uses_residual(self) -> bool:
+        """Whether ρ (the measured motor forces) enters the normaliser of any latent."""
+        return any(float(v) != 0.0 for v in self.residual_weights.values())
+
+    def for_unmeasured(self) -> Calibration:
+        """The calibration for windows without measured motor forces."""
+        return self if self.unmeasured is None else self.unmeasured
 
     def q(self, name: str, level: float | None = None) -> float:
         """q̂ of ``name`` at ``level`` (default: `level`); the level must be calibrated."""
@@ -212,29 +294,91 @@ class Calibration:
             raise ValueError(f"level {key} is not calibrated for {name}; calibrated: {list(table)}")
         return float(table[key])
 
+    def scale(self, name: str) -> Scale:
+        """The normaliser weights of ``name``."""
+        return Scale(
+            floor=float(self.floors[name]),
+            sigma=float(self.sigma_weights.get(name, 1.0)),
+            residual=float(self.residual_weights.get(name, 0.0)),
+        )
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "method": METHOD,
             "level": self.level,
             "floors": dict(self.floors),
             "quantiles": {k: dict(v) for k, v in self.quantiles.items()},
+            "sigma_weights": dict(self.sigma_weights),
+            "residual_weights": dict(self.residual_weights),
+            "unmeasured": None if self.unmeasured is None else _scales_dict(self.unmeasured),
             "perturbations": [p.to_dict() for p in self.perturbations],
             "info": dict(self.info),
         }
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Calibration:
-        if data.get("method") != METHOD:
-            raise ValueError(f"unknown uncertainty method {data.get('method')!r}; known: {METHOD}")
-        return cls(
-            level=float(data["level"]),
-            floors={k: float(v) for k, v in data["floors"].items()},
-            quantiles={
-                k: {str(lv): float(q) for lv, q in v.items()} for k, v in data["quantiles"].items()
-            },
-            perturbations=tuple(Perturbation.from_dict(p) for p in data["perturbations"]),
-            info=dict(data.get("info", {})),
+        """Read a manifest record: this method's, or the first method's
+        (``"perturbation-conformal"``: σ weight 1, no residual term, the same intervals as
+        before).
+
+        Raises:
+            ValueError: an unknown method, or a record without a key the method needs.
+        """
+        method = data.get("method")
+        if method not in (METHOD, *LEGACY_METHODS):
+            raise ValueError(
+                f"unknown uncertainty method {method!r}; known: "
+                f"{', '.join((METHOD, *LEGACY_METHODS))} "
+                "(recalibrate the checkpoint with `hpinn calibrate`)"
+            )
+        try:
+            perturbations = tuple(Perturbation.from_dict(p) for p in data["perturbations"])
+            level = float(data["level"])
+            own = _scales_from_dict(data)
+            raw = data.get("unmeasured") if method == METHOD else None
+            fallback = None if raw is None else _scales_from_dict(raw)
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise ValueError(
+                f"the manifest's uncertainty record ({method}) is incomplete or malformed "
+                f"({type(exc).__name__}: {exc}); recalibrate with `hpinn calibrate`"
+            ) from exc
+        unmeasured = (
+            None if fallback is None else cls(level=level, perturbations=perturbations, **fallback)
         )
+        return cls(
+            level=level,
+            perturbations=perturbations,
+            info=dict(data.get("info", {})),
+            unmeasured=unmeasured,
+            **own,
+        )
+
+
+class Scale(NamedTuple):
+    """The normaliser u = floor + sigma·σ + residual·ρ of one latent (floor in N or kg)."""
+
+    floor: float
+    sigma: float = 1.0
+    residual: float = 0.0
+
+
+def _scales_dict(cal: Calibration) -> dict[str, Any]:
+    return {
+        "floors": dict(cal.floors),
+        "quantiles": {k: dict(v) for k, v in cal.quantiles.items()},
+        "sigma_weights": dict(cal.sigma_weights),
+    }
+
+
+def _scales_from_dict(data: Mapping[str, Any]) -> dict[str, Any]:
+    return {
+        "floors": {str(k): float(v) for k, v in data["floors"].items()},
+        "quantiles": {
+            str(k): {str(lv): float(q) for lv, q in v.items()} for k, v in data["quantiles"].items()
+        },
+        "sigma_weights": {str(k): float(v) for k, v in data.get("sigma_weights", {}).items()},
+        "residual_weights": {str(k): float(v) for k, v in data.get("residual_weights", {}).items()},
+    }
 
 
 def _level_key(level: float) -> str:
@@ -242,7 +386,11 @@ def _level_key(level: float) -> str:
 
 
 def calibration_of(manifest: Any) -> Calibration | None:
-    """The manifest's calibration (``Manifest`` or dict), or None for an uncalibrated one."""
+    """The manifest's calibration (``Manifest`` or dict), or None for an uncalibrated one.
+
+    Raises:
+        ValueError: the record is of an unknown method or malformed (`Calibration.from_dict`).
+    """
     data = manifest.get(MANIFEST_KEY) if isinstance(manifest, Mapping) else manifest.uncertainty
     return None if data is None else Calibration.from_dict(data)
 
@@ -271,6 +419,44 @@ def _latents(pred: LoadPrediction) -> dict[str, FloatArray]:
     return out
 
 
+class _Pass(NamedTuple):
+    """One perturbed forward pass: its latents ``(B, T)`` and motor forces ``(B, T, 2)``."""
+
+    latents: dict[str, FloatArray]
+    forces: FloatArray
+
+
+def _perturbed_passes(
+    model: nn.Module,
+    batch: SequenceBatch,
+    perturbations: Sequence[Perturbation],
+    material: MaterialConfig | None,
+) -> list[_Pass]:
+    """Run the model once per perturbation: its ``shovel`` and ``material`` replaced on a
+    shallow copy (the weights are shared), the perturbed material passed as the McKyes
+    override."""
+    base_shovel: ShovelConfig = cast(Any, model).shovel
+    base_material = _base_material(model, material)
+    out: list[_Pass] = []
+    for p in perturbations:
+        shovel, mat = p.apply(base_shovel, base_material)
+        clone: Any = copy.copy(model)  # shares parameters and submodules
+        clone.shovel = shovel
+        clone.material = mat
+        pred = _forward(clone, batch, mat)
+        out.append(_Pass(_latents(pred), pred.motor_forces.detach().double().cpu().numpy()))
+    return out
+
+
+def _spread(nominal: Mapping[str, FloatArray], passes: Sequence[_Pass]) -> dict[str, FloatArray]:
+    total = {name: np.zeros_like(value) for name, value in nominal.items()}
+    for p in passes:
+        for name in total:
+            total[name] += (p.latents[name] - nominal[name]) ** 2
+    k = max(len(passes), 1)
+    return {name: np.sqrt(value / k) for name, value in total.items()}
+
+
 def sensitivity(
     model: nn.Module,
     batch: SequenceBatch,
@@ -283,19 +469,122 @@ def sensitivity(
     Each perturbation runs the model once with its ``shovel`` and ``material`` replaced (a
     shallow copy shares the weights) and the perturbed material passed as the McKyes override.
     """
-    base_shovel: ShovelConfig = cast(Any, model).shovel
-    base_material = _base_material(model, material)
-    total = {name: np.zeros_like(value) for name, value in nominal.items()}
-    for p in perturbations:
-        shovel, mat = p.apply(base_shovel, base_material)
-        clone: Any = copy.copy(model)  # shares parameters and submodules
-        clone.shovel = shovel
-        clone.material = mat
-        out = _latents(_forward(clone, batch, mat))
-        for name in total:
-            total[name] += (out[name] - nominal[name]) ** 2
-    k = max(len(perturbations), 1)
-    return {name: np.sqrt(value / k) for name, value in total.items()}
+    return _spread(nominal, _perturbed_passes(model, batch, perturbations, material))
+
+
+def residual_sensitivity(
+    residual: npt.ArrayLike,
+    force_changes: Sequence[npt.ArrayLike],
+    latent_changes: Mapping[str, Sequence[npt.ArrayLike]],
+    mask: npt.ArrayLike,
+    *,
+    prior: float = RESIDUAL_PRIOR,
+) -> dict[str, FloatArray]:
+    """ρ(t) per latent, ``(B, T)``: the latent shift the measured motor forces point at.
+
+    Per window b, the motor-force residual r = F_measured − F̂ (N, ``(T, 2)``: hoist,
+    crowd) is regressed on the motor-force changes X_k = F̂_k − F̂ of the K perturbed
+    passes (ridge, every channel divided by its RMS residual s_j over the window so that the
+    noise has unit scale):
+
+        α = (X̃ᵀX̃ + I/prior²)⁻¹ X̃ᵀ r̃,   X̃ = X / s,  r̃ = r / s      (α_k: dimensionless)
+        ρ_y(t) = | Σ_k α_k (ŷ_k(t) − ŷ(t)) |                        (N or kg, like y)
+
+    i.e. one Gauss-Newton step of identifying the configuration from the window's motor
+    forces, with a Gaussian prior of scale ``prior`` on α (a perturbation is one prior
+    standard deviation). Where the forces are explained as well as the noise allows, α ≈ 0
+    and ρ ≈ 0; where the model explains them worse along a direction that moves the
+    latent, ρ grows. Perturbations that change no latent (masses, sheave) act as nuisance
+    directions that absorb a rigid-body misfit.
+
+    Args:
+        residual: ``(B, T, 2)`` measured minus nominal motor forces (N); NaN where not
+            measured.
+        force_changes: K arrays ``(B, T, 2)``, F̂_k − F̂ (N).
+        latent_changes: latent -> K arrays ``(B, T)``, ŷ_k − ŷ (N or kg).
+        mask: ``(B, T)`` real samples.
+        prior: prior standard deviation of α_k (> 0).
+
+    Returns:
+        latent -> ``(B, T)``; NaN on every sample of a window with no measured force.
+    """
+    if not prior > 0:
+        raise ValueError(f"prior must be > 0, got {prior}")
+    r = np.asarray(residual, dtype=np.float64)
+    m = np.asarray(mask, dtype=bool)
+    b, t = m.shape
+    k = len(force_changes)
+    if r.shape != (b, t, 2):
+        raise ValueError(f"residual must have shape {(b, t, 2)}, got {r.shape}")
+    valid = m[..., None] & np.isfinite(r)  # (B, T, 2)
+    measured = valid.any(axis=(1, 2))
+    rz = np.where(valid, r, 0.0)
+    count = np.maximum(valid.sum(axis=1), 1)  # (B, 2)
+    x = np.zeros((b, t, 2, k))
+    for j, f in enumerate(force_changes):
+        x[..., j] = np.where(valid, np.asarray(f, dtype=np.float64), 0.0)
+    alpha = np.zeros((b, k))
+    fitted = rz
+    for _ in range(_NOISE_ITERATIONS):  # noise scale from the residual left by the fit
+        s = np.sqrt((fitted**2).sum(axis=1) / count)  # (B, 2)
+        s = np.where(s > 0, s, 1.0)[:, None, :]
+        if k == 0:
+            break
+        xs = (x / s[..., None]).reshape(b, t * 2, k)
+        gram = np.einsum("bnk,bnl->bkl", xs, xs) + np.eye(k) / prior**2
+        rhs = np.einsum("bnk,bn->bk", xs, (rz / s).reshape(b, t * 2))
+        alpha = np.linalg.solve(gram, rhs[..., None])[..., 0]
+        fitted = rz - np.einsum("btck,bk->btc", x, alpha)
+    out: dict[str, FloatArray] = {}
+    for name, changes in latent_changes.items():
+        shift = np.zeros((b, t))
+        for j, change in enumerate(changes):
+            shift += alpha[:, j, None] * np.asarray(change, dtype=np.float64)
+        out[name] = np.where(measured[:, None], np.abs(shift), np.nan)
+    return out
+
+
+class Sensitivities(NamedTuple):
+    """The nominal latents and their two sensitivities, latent -> ``(B, T)`` each.
+
+    Attributes:
+        nominal: ŷ (N or kg).
+        sigma: σ, the spread under the perturbations (`sensitivity`).
+        rho: ρ, the shift the measured motor forces point at (`residual_sensitivity`;
+            NaN on windows without measured forces), or None when not computed.
+    """
+
+    nominal: dict[str, FloatArray]
+    sigma: dict[str, FloatArray]
+    rho: dict[str, FloatArray] | None
+
+
+def _sensitivities(
+    model: nn.Module,
+    batch: SequenceBatch,
+    perturbations: Sequence[Perturbation],
+    material: MaterialConfig | None,
+    measured: FloatArray | None,
+    nominal: Mapping[str, FloatArray] | None = None,
+    nominal_forces: FloatArray | None = None,
+) -> Sensitivities:
+    """Nominal latents (computed unless given), σ and, with ``measured`` ``(B, T, 2)``
+    motor forces, ρ, for one chunk."""
+    if nominal is None or nominal_forces is None:
+        pred = _forward(model, batch, material)
+        nominal = _latents(pred)
+        nominal_forces = pred.motor_forces.detach().double().cpu().numpy()
+    passes = _perturbed_passes(model, batch, perturbations, material)
+    sigma = _spread(nominal, passes)
+    rho = None
+    if measured is not None:
+        rho = residual_sensitivity(
+            measured - nominal_forces,
+            [p.forces - nominal_forces for p in passes],
+            {name: [p.latents[name] - y for p in passes] for name, y in nominal.items()},
+            batch.mask.cpu().numpy(),
+        )
+    return Sensitivities(dict(nominal), sigma, rho)
 
 
 def _scoring_mask(name: str, batch: SequenceBatch) -> npt.NDArray[np.bool_]:
@@ -305,18 +594,40 @@ def _scoring_mask(name: str, batch: SequenceBatch) -> npt.NDArray[np.bool_]:
     return mask
 
 
+def _normaliser(s: Scale, sigma: FloatArray, rho: FloatArray | None) -> FloatArray:
+    u = s.floor + s.sigma * sigma
+    if s.residual != 0.0 and rho is not None:
+        u = u + s.residual * rho
+    return u
+
+
 def batch_intervals(
     nominal: Mapping[str, FloatArray],
     sigma: Mapping[str, FloatArray],
     batch: SequenceBatch,
     calibration: Calibration,
     level: float | None = None,
+    rho: Mapping[str, FloatArray] | None = None,
 ) -> dict[str, Interval]:
-    """The ``level`` intervals ``(B, T)`` of every latent in ``nominal`` (module docstring)."""
+    """The ``level`` intervals ``(B, T)`` of every latent in ``nominal`` (module docstring).
+
+    ``rho``: the residual sensitivity (`residual_sensitivity`); the windows where it is
+    finite use the calibration with the measured motor forces, the others (and all, when
+    None or when the calibration has no residual term) `Calibration.for_unmeasured`.
+    """
     depth = batch.depth.double().cpu().numpy()
+    fallback = calibration.for_unmeasured()
     out: dict[str, Interval] = {}
     for name, y in nominal.items():
-        half = calibration.q(name, level) * (sigma[name] + calibration.floors[name])
+        half = fallback.q(name, level) * _normaliser(fallback.scale(name), sigma[name], None)
+        r = None if rho is None or not calibration.uses_residual else rho.get(name)
+        if r is not None:
+            rows = np.isfinite(r).all(axis=1)
+            with np.errstate(invalid="ignore"):
+                own = calibration.q(name, level) * _normaliser(
+                    calibration.scale(name), sigma[name], np.nan_to_num(r)
+                )
+            half = np.where(rows[:, None], own, half)
         if name in _IN_PILE:
             half = np.where(depth > 0, half, 0.0)
         lower, upper = y - half, y + half
@@ -329,10 +640,35 @@ def batch_intervals(
 def conformal_quantile(scores: npt.ArrayLike, level: float) -> float:
     """The split-conformal quantile: the ⌈(n + 1)·level⌉-th smallest score (inf if n is too
     small for the level)."""
-    s = np.sort(np.asarray(scores, dtype=np.float64).ravel())
+    s = np.asarray(scores, dtype=np.float64).ravel()
     n = s.size
     rank = math.ceil((n + 1) * level)
-    return float("inf") if rank > n or n == 0 else float(s[rank - 1])
+    if rank > n or n == 0:
+        return float("inf")
+    return float(np.partition(s, rank - 1)[rank - 1])
+
+
+def _fit_scale(
+    err: FloatArray,
+    sigma: FloatArray,
+    rho: FloatArray | None,
+    labels: npt.NDArray[Any],
+    level: float,
+    mean_abs: float,
+) -> Scale:
+    """The (floor, a, b) of the grids with the narrowest mean interval at ``level``."""
+    best: tuple[float, Scale] | None = None  # (mean width, scale)
+    for c in FLOOR_GRID:
+        for a in SIGMA_GRID:
+            for b in RESIDUAL_GRID if rho is not None else (0.0,):
+                s = Scale(c * mean_abs, a, b)
+                u = _normaliser(s, sigma, rho)
+                q = _grouped_quantile(err / u, labels, level)
+                width = 2.0 * q * float(np.mean(u))
+                if best is None or width < best[0]:
+                    best = (width, s)
+    assert best is not None
+    return best[1]
 
 
 def calibrate(
@@ -344,14 +680,25 @@ def calibrate(
     groups: Sequence[str] | None = None,
     info: Mapping[str, Any] | None = None,
     chunk_size: int = 256,
+    residual: bool = True,
+    sensitivities: Sensitivities | None = None,
 ) -> Calibration:
-    """Fit the floors and q̂ on a batch with the true latents (synthetic data).
+    """Fit the normalisers and q̂ on a batch with the true latents (synthetic data).
+
+    Two calibrations are fitted on the same samples: one for windows with measured motor
+    forces (floor, a, b from `FLOOR_GRID` × `SIGMA_GRID` × `RESIDUAL_GRID`, the narrowest
+    mean width at ``level``) and one for windows without (b = 0), the `Calibration`'s
+    ``unmeasured``. A grid point whose normaliser does not follow the error loses on width,
+    so b = 0 is kept when ρ does not help (the calibration then stores no residual term).
 
     Args:
         groups: optional label per cycle (e.g. the file a cycle came from: one simulated
             case each). Given, q̂ is the largest of the groups' own conformal quantiles, so
             that each group is covered at the level (group-conditional, "Mondrian"
             calibration; wider in the easy groups); None pools every sample (marginal).
+        residual: fit the residual term (needs the batch's motor forces); False: σ only.
+        sensitivities: ``dataset_sensitivities(model, batch, perturbations)`` if already
+            computed (not recomputed; its ρ is used only with ``residual``).
 
     Raises:
         ValueError: the batch has no true latents, or the model estimates none, or
@@ -359,13 +706,20 @@ def calibrate(
     """
     if groups is not None and len(groups) != batch.batch_size:
         raise ValueError(f"groups has {len(groups)} labels for {batch.batch_size} cycles")
-    nominal, sigma = _nominal_and_sigma(model, batch, perturbations, None, chunk_size)
+    use_forces = residual and batch.motor_forces is not None
+    if sensitivities is None:
+        sensitivities = dataset_sensitivities(
+            model, batch, perturbations, None, chunk_size, use_forces
+        )
+    nominal, sigma, rho = sensitivities
+    if not use_forces:
+        rho = None
     if not nominal:
         raise ValueError("the model estimates no latents (F_t, F_n, m_t): nothing to calibrate")
     labels = np.asarray(groups if groups is not None else [""] * batch.batch_size, dtype=object)
     label_grid = np.broadcast_to(labels[:, None], batch.mask.shape)
-    floors: dict[str, float] = {}
-    quantiles: dict[str, dict[str, float]] = {}
+    levels = sorted({*LEVELS, level})
+    fits: dict[str, dict[str, Any]] = {"measured": {}, "unmeasured": {}}
     samples: dict[str, int] = {}
     for name, y_hat in nominal.items():
         truth = getattr(batch, name)
@@ -376,32 +730,44 @@ def calibrate(
             )
         m = _scoring_mask(name, batch)
         err = np.abs(truth.double().cpu().numpy() - y_hat)[m]
-        sig = sigma[name][m]
-        lab = label_grid[m]
-        scale = float(np.mean(np.abs(y_hat[m]))) or 1.0
-        best: tuple[float, float, float] | None = None  # (mean width, floor, q̂)
-        for c in FLOOR_GRID:
-            q = _grouped_quantile(err / (sig + c * scale), lab, level)
-            width = 2.0 * q * float(np.mean(sig + c * scale))
-            if best is None or width < best[0]:
-                best = (width, c * scale, q)
-        assert best is not None
-        floors[name] = best[1]
-        scores = err / (sig + best[1])
-        quantiles[name] = {
-            _level_key(lv): _grouped_quantile(scores, lab, lv) for lv in sorted({*LEVELS, level})
-        }
+        sig, lab = sigma[name][m], label_grid[m]
+        r = None if rho is None else np.nan_to_num(rho[name][m])
+        mean_abs = float(np.mean(np.abs(y_hat[m]))) or 1.0
+        for mode, rr in (("unmeasured", None), ("measured", r)):
+            s = _fit_scale(err, sig, rr, lab, level, mean_abs)
+            scores = err / _normaliser(s, sig, rr)
+            fits[mode][name] = (
+                s,
+                {_level_key(lv): _grouped_quantile(scores, lab, lv) for lv in levels},
+            )
         samples[name] = int(m.sum())
-    return Calibration(
-        level=level,
-        floors=floors,
-        quantiles=quantiles,
-        perturbations=tuple(perturbations),
-        info={
+
+    def build(mode: str, unmeasured: Calibration | None, extra: Mapping[str, Any]) -> Calibration:
+        table = fits[mode]
+        weights = {k: v[0].residual for k, v in table.items()}
+        return Calibration(
+            level=level,
+            floors={k: v[0].floor for k, v in table.items()},
+            quantiles={k: v[1] for k, v in table.items()},
+            perturbations=tuple(perturbations),
+            info=extra,
+            sigma_weights={k: v[0].sigma for k, v in table.items()},
+            residual_weights=weights if any(weights.values()) else {},
+            unmeasured=unmeasured if any(weights.values()) else None,
+        )
+
+    fallback = build("unmeasured", None, {})
+    if rho is None:
+        fits["measured"] = fits["unmeasured"]
+    return build(
+        "measured",
+        fallback,
+        {
             **(info or {}),
             "cycles": int(batch.batch_size),
             "samples": samples,
             "groups": sorted({str(g) for g in labels}) if groups else None,
+            "residual": rho is not None,
         },
     )
 
@@ -411,25 +777,34 @@ def _grouped_quantile(scores: FloatArray, labels: npt.NDArray[Any], level: float
     return max(conformal_quantile(scores[labels == g], level) for g in np.unique(labels))
 
 
-def _nominal_and_sigma(
+def dataset_sensitivities(
     model: nn.Module,
     batch: SequenceBatch,
-    perturbations: Sequence[Perturbation],
-    material: MaterialConfig | None,
-    chunk_size: int,
-) -> tuple[dict[str, FloatArray], dict[str, FloatArray]]:
+    perturbations: Sequence[Perturbation] = DEFAULT_PERTURBATIONS,
+    material: MaterialConfig | None = None,
+    chunk_size: int = 256,
+    use_forces: bool = True,
+) -> Sensitivities:
+    """ŷ, σ and (with ``use_forces`` and the batch's motor forces) ρ for a whole batch, in
+    chunks of ``chunk_size`` cycles; `batch_intervals` turns them into intervals for any
+    calibration with the same perturbations and any level."""
     nominal: dict[str, list[FloatArray]] = {}
     sigma: dict[str, list[FloatArray]] = {}
+    rho: dict[str, list[FloatArray]] = {}
     for start in range(0, batch.batch_size, chunk_size):
         sub = batch.select(slice(start, start + chunk_size))
-        y = _latents(_forward(model, sub, material))
-        s = sensitivity(model, sub, y, perturbations, material)
-        for name in y:
-            nominal.setdefault(name, []).append(y[name])
-            sigma.setdefault(name, []).append(s[name])
-    return (
+        forces = sub.motor_forces if use_forces else None
+        measured = None if forces is None else forces.double().cpu().numpy()
+        part = _sensitivities(model, sub, perturbations, material, measured)
+        for name in part.nominal:
+            nominal.setdefault(name, []).append(part.nominal[name])
+            sigma.setdefault(name, []).append(part.sigma[name])
+            if part.rho is not None:
+                rho.setdefault(name, []).append(part.rho[name])
+    return Sensitivities(
         {k: np.concatenate(v) for k, v in nominal.items()},
         {k: np.concatenate(v) for k, v in sigma.items()},
+        {k: np.concatenate(v) for k, v in rho.items()} if rho else None,
     )
 
 
@@ -441,12 +816,16 @@ def dataset_intervals(
     material: MaterialConfig | None = None,
     level: float | None = None,
     chunk_size: int = 256,
+    use_forces: bool = True,
 ) -> dict[str, Interval]:
-    """Nominal pass + σ + intervals ``(B, T)`` for a whole batch (``hpinn predict``)."""
-    nominal, sigma = _nominal_and_sigma(
-        model, batch, calibration.perturbations, material, chunk_size
+    """Nominal pass + σ (+ ρ from the batch's motor forces, when it has them and the
+    calibration uses them; ``use_forces=False`` leaves them out) + intervals ``(B, T)`` for
+    a whole batch (``hpinn predict``, ``hpinn evaluate``)."""
+    forces = use_forces and calibration.uses_residual and batch.motor_forces is not None
+    nominal, sigma, rho = dataset_sensitivities(
+        model, batch, calibration.perturbations, material, chunk_size, forces
     )
-    return batch_intervals(nominal, sigma, batch, calibration, level)
+    return batch_intervals(nominal, sigma, batch, calibration, level, rho)
 
 
 def coverage_report(
@@ -478,6 +857,7 @@ def window_intervals(
     *,
     material: MaterialConfig | None = None,
     level: float | None = None,
+    measured: Sequence[tuple[npt.ArrayLike, npt.ArrayLike] | None] | None = None,
 ) -> list[dict[str, Interval]]:
     """Per window, the intervals of its latents (`hpinn.inference.Predictor.predict_intervals`).
 
@@ -486,6 +866,13 @@ def window_intervals(
         batch: the padded batch of the windows (``hpinn.inference``'s).
         predictions: the nominal `WindowPrediction` of each window (not recomputed).
         calibration, material, level: as in `batch_intervals`.
+        measured: per window, its measured (hoist, crowd) forces (N; NaN: not measured) or
+            None; with them (and a calibration with a residual term) the window's intervals
+            follow ρ, without them they are the `Calibration.for_unmeasured` ones.
+
+    Raises:
+        ValueError: ``measured`` has not one entry per window, or a window's arrays are not
+            as long as the window.
     """
     b, t = batch.mask.shape
     nominal: dict[str, FloatArray] = {}
@@ -499,8 +886,16 @@ def window_intervals(
         nominal[name] = grid
     if not nominal:
         return [{} for _ in predictions]
-    sigma = sensitivity(model, batch, nominal, calibration.perturbations, material)
-    ivs = batch_intervals(nominal, sigma, batch, calibration, level)
+    forces = None
+    if measured is not None and calibration.uses_residual:
+        forces = _measured_grid(measured, predictions, b, t)
+    nominal_forces = np.zeros((b, t, 2))
+    for i, p in enumerate(predictions):
+        nominal_forces[i, : p.steps, 0] = p.hoist_force
+        nominal_forces[i, : p.steps, 1] = p.crowd_force
+    found = _sensitivities(model, batch, calibration.perturbations, material, forces,
+                           nominal, nominal_forces)  # fmt: skip
+    ivs = batch_intervals(nominal, found.sigma, batch, calibration, level, found.rho)
     out: list[dict[str, Interval]] = []
     for i, p in enumerate(predictions):
         n = p.hoist_force.shape[0]
@@ -511,6 +906,31 @@ def window_intervals(
             }
         )
     return out
+
+
+def _measured_grid(
+    measured: Sequence[tuple[npt.ArrayLike, npt.ArrayLike] | None],
+    predictions: Sequence[Any],
+    b: int,
+    t: int,
+) -> FloatArray | None:
+    if len(measured) != len(predictions):
+        raise ValueError(f"measured has {len(measured)} entries for {len(predictions)} windows")
+    grid = np.full((b, t, 2), np.nan)
+    for i, (m, p) in enumerate(zip(measured, predictions, strict=True)):
+        if m is None:
+            continue
+        for j, channel in enumerate(m):
+            if channel is None:
+                continue
+            arr = np.asarray(channel, dtype=np.float64).reshape(-1)
+            if arr.shape[0] != p.steps:
+                raise ValueError(
+                    f"window {i}: the measured {('hoist', 'crowd')[j]} force has "
+                    f"{arr.shape[0]} samples, the window {p.steps}"
+                )
+            grid[i, : p.steps, j] = arr
+    return grid if np.isfinite(grid).any() else None
 
 
 def concatenate_batches(batches: Sequence[SequenceBatch]) -> SequenceBatch:
