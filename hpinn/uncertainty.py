@@ -517,7 +517,7 @@ def residual_sensitivity(
     if r.shape != (b, t, 2):
         raise ValueError(f"residual must have shape {(b, t, 2)}, got {r.shape}")
     valid = m[..., None] & np.isfinite(r)  # (B, T, 2)
-    measured = valid.any(axis=(1, 2))
+    measured: npt.NDArray[np.bool_] = np.asarray(valid.any(axis=(1, 2)), dtype=bool)
     rz = np.where(valid, r, 0.0)
     count = np.maximum(valid.sum(axis=1), 1)  # (B, 2)
     x = np.zeros((b, t, 2, k))
@@ -622,7 +622,7 @@ def batch_intervals(
         half = fallback.q(name, level) * _normaliser(fallback.scale(name), sigma[name], None)
         r = None if rho is None or not calibration.uses_residual else rho.get(name)
         if r is not None:
-            rows = np.isfinite(r).all(axis=1)
+            rows: npt.NDArray[np.bool_] = np.asarray(np.isfinite(r).all(axis=1), dtype=bool)
             with np.errstate(invalid="ignore"):
                 own = calibration.q(name, level) * _normaliser(
                     calibration.scale(name), sigma[name], np.nan_to_num(r)
@@ -688,8 +688,12 @@ def calibrate(
     Two calibrations are fitted on the same samples: one for windows with measured motor
     forces (floor, a, b from `FLOOR_GRID` × `SIGMA_GRID` × `RESIDUAL_GRID`, the narrowest
     mean width at ``level``) and one for windows without (b = 0), the `Calibration`'s
-    ``unmeasured``. A grid point whose normaliser does not follow the error loses on width,
-    so b = 0 is kept when ρ does not help (the calibration then stores no residual term).
+    ``unmeasured``. The normaliser is chosen on every other cycle of each group and q̂ is
+    computed on the others (a group of one cycle uses it for both): choosing among the grid
+    points on the cycles that give q̂ would favour a normaliser whose q̂ is low by chance
+    and cost coverage on new data. A grid point whose normaliser does not follow the error
+    loses on width, so b = 0 is kept when ρ does not help (the calibration then stores no
+    residual term).
 
     Args:
         groups: optional label per cycle (e.g. the file a cycle came from: one simulated
@@ -718,6 +722,9 @@ def calibrate(
         raise ValueError("the model estimates no latents (F_t, F_n, m_t): nothing to calibrate")
     labels = np.asarray(groups if groups is not None else [""] * batch.batch_size, dtype=object)
     label_grid = np.broadcast_to(labels[:, None], batch.mask.shape)
+    chooser = _selection_cycles(labels)
+    both = not chooser.any()  # too few cycles to split: every cycle does both
+    select_grid = np.broadcast_to(chooser[:, None], batch.mask.shape)
     levels = sorted({*LEVELS, level})
     fits: dict[str, dict[str, Any]] = {"measured": {}, "unmeasured": {}}
     samples: dict[str, int] = {}
@@ -730,15 +737,17 @@ def calibrate(
             )
         m = _scoring_mask(name, batch)
         err = np.abs(truth.double().cpu().numpy() - y_hat)[m]
-        sig, lab = sigma[name][m], label_grid[m]
+        sig, lab, sel = sigma[name][m], label_grid[m], select_grid[m]
         r = None if rho is None else np.nan_to_num(rho[name][m])
         mean_abs = float(np.mean(np.abs(y_hat[m]))) or 1.0
         for mode, rr in (("unmeasured", None), ("measured", r)):
-            s = _fit_scale(err, sig, rr, lab, level, mean_abs)
-            scores = err / _normaliser(s, sig, rr)
+            pick, rest = (sel, ~sel) if not both else (slice(None), slice(None))
+            s = _fit_scale(err[pick], sig[pick], None if rr is None else rr[pick], lab[pick],
+                           level, mean_abs)  # fmt: skip
+            scores = err[rest] / _normaliser(s, sig[rest], None if rr is None else rr[rest])
             fits[mode][name] = (
                 s,
-                {_level_key(lv): _grouped_quantile(scores, lab, lv) for lv in levels},
+                {_level_key(lv): _grouped_quantile(scores, lab[rest], lv) for lv in levels},
             )
         samples[name] = int(m.sum())
 
@@ -770,6 +779,18 @@ def calibrate(
             "residual": rho is not None,
         },
     )
+
+
+def _selection_cycles(labels: npt.NDArray[Any]) -> npt.NDArray[np.bool_]:
+    """True on the cycles that choose the normaliser: every other cycle of each group (the
+    rest give q̂, so that the choice among the grids cannot bias the coverage). A group of
+    one cycle gives q̂ only; with no group of two cycles, None: every cycle does both."""
+    out = np.zeros(labels.shape[0], dtype=bool)
+    for g in np.unique(labels):
+        rows = np.flatnonzero(labels == g)
+        if rows.size >= 2:
+            out[rows[::2]] = True
+    return out
 
 
 def _grouped_quantile(scores: FloatArray, labels: npt.NDArray[Any], level: float) -> float:

@@ -20,19 +20,21 @@ from hpinn.checkpoint import (
 from hpinn.inference import Predictor, WindowInput
 from hpinn.physics.config import load_material, load_shovel
 from hpinn.simulate.simulator import SimulationConfig, simulate
-from hpinn.types import SequenceBatch
+from hpinn.types import LoadPrediction, SequenceBatch
 from hpinn.uncertainty import (
     DEFAULT_PERTURBATIONS,
     LATENTS,
     SHOVEL_PERTURBATIONS,
     Calibration,
     Perturbation,
+    batch_intervals,
     calibrate,
     calibration_of,
     concatenate_batches,
     conformal_quantile,
     coverage_report,
     dataset_intervals,
+    residual_sensitivity,
     sensitivity,
 )
 
@@ -107,9 +109,11 @@ def test_calibration_covers_its_data_and_intervals_contain_the_estimate(
 ) -> None:
     cal = calibrate(model, batch)
     found = dataset_intervals(model, batch, cal)
-    report = coverage_report(found, batch)
+    # the cycles that gave q̂ (every other one; the others chose the normaliser): ≥ level
+    quantile_cycles = batch.select([1, 3, 5])
+    report = coverage_report(dataset_intervals(model, quantile_cycles, cal), quantile_cycles)
     for name in LATENTS:
-        assert report[name]["coverage"] >= 0.9, (name, report[name])  # in-sample: ≥ level
+        assert report[name]["coverage"] >= 0.9, (name, report[name])
         estimate = getattr(model(batch), name).detach().double().numpy()
         iv = found[name]
         m = batch.mask.numpy()
@@ -139,8 +143,9 @@ def test_grouped_calibration_covers_every_group(model: torch.nn.Module) -> None:
     groups = ["ore"] * 4 + ["true"] * 4
     pooled, grouped = calibrate(model, both), calibrate(model, both, groups=groups)
     for name in LATENTS:
-        assert grouped.q(name) >= pooled.q(name) or grouped.floors[name] != pooled.floors[name]
+        assert grouped.q(name) >= pooled.q(name) or grouped.scale(name) != pooled.scale(name)
     for part in parts:
+        part = part.select([1, 3])  # the cycles of the group that gave its q̂
         report = coverage_report(dataset_intervals(model, part, grouped), part)
         for name in LATENTS:
             assert report[name]["coverage"] >= 0.9, (name, report[name])
@@ -176,6 +181,7 @@ def test_manifest_round_trip_and_old_checkpoints(tmp_path: Path, batch: Sequence
             getattr(with_iv, name) <= iv.upper
         )
     [again] = pred.predict_intervals([w], [plain])
+    assert again.intervals is not None
     np.testing.assert_allclose(again.intervals["loaded_mass"].upper, iv.upper)
     set_uncertainty(ckpt, None)
     assert read_manifest(ckpt).to_json() == old.to_json()
@@ -188,3 +194,206 @@ def test_calibrate_refuses_data_without_latent_truth(
 
     with pytest.raises(ValueError, match="measured data cannot calibrate"):
         calibrate(model, replace(batch, normal_resistance=None))
+
+
+# --- the residual sensitivity ρ and the normaliser u = f + a σ + b ρ --------------------------
+
+
+def test_residual_sensitivity_recovers_a_known_shift_and_ignores_nuisance_directions() -> None:
+    """Residual = 2 × direction 0 + 5 × direction 1 (a nuisance one: it moves no latent) +
+    noise: ρ ≈ |2 ΔY_0| (ridge-shrunk a little), and a window without forces is NaN."""
+    rng = np.random.default_rng(1)
+    b, t = 3, 400
+    x0 = rng.standard_normal((b, t, 2)) * 1e3
+    x1 = rng.standard_normal((b, t, 2)) * 1e3
+    dy0 = np.abs(rng.standard_normal((b, t))) * 50.0 + 10.0
+    residual = 2.0 * x0 + 5.0 * x1 + rng.standard_normal((b, t, 2)) * 100.0
+    residual[2] = np.nan  # the third window has no measured force
+    mask = np.ones((b, t), dtype=bool)
+    rho = residual_sensitivity(residual, [x0, x1], {"y": [dy0, np.zeros((b, t))]}, mask)["y"]
+    np.testing.assert_allclose(rho[:2], 2.0 * dy0[:2], rtol=0.02)
+    assert np.all(np.isnan(rho[2]))
+    # pure noise: the shift stays far below the one a real misfit gives
+    noise = rng.standard_normal((b, t, 2)) * 100.0
+    quiet = residual_sensitivity(noise, [x0, x1], {"y": [dy0, np.zeros((b, t))]}, mask)["y"]
+    assert float(np.max(quiet)) < 0.05 * float(np.min(rho[:2]))
+    # a misfit along the nuisance direction alone moves no latent
+    rigid = residual_sensitivity(7.0 * x1 + noise, [x0, x1], {"y": [dy0, np.zeros((b, t))]}, mask)[
+        "y"
+    ]
+    assert float(np.max(rigid)) < 0.05 * float(np.min(rho[:2]))
+
+
+class _ToyModel(torch.nn.Module):
+    """A model whose F_t is a McKyes-like law of the material (exact when the material is
+    right) and whose motor forces carry F_t: what the HPINN does, in closed form."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.shovel = load_shovel("wk55")
+        self.material = load_material("ore")
+
+    def forward(self, batch: SequenceBatch, material: object = None) -> LoadPrediction:
+        mat = material if material is not None else self.material
+        d = batch.depth.double()
+        ft = mat.cohesion * 4.0 * d + mat.density * 9.81 * 1.5 * d**2  # type: ignore[attr-defined]
+        fn = 0.4 * ft
+        mt = mat.density * 2.0 * torch.cummax(d, dim=1).values  # type: ignore[attr-defined]
+        hoist = 2e5 + 2.5 * ft + 9.81 * mt
+        crowd = 5e4 + 1.2 * ft - 0.8 * fn
+        return LoadPrediction(hoist_force=hoist, crowd_force=crowd, tangential_resistance=ft,
+                              normal_resistance=fn, loaded_mass=mt)  # fmt: skip
+
+
+def _toy_batch(model: _ToyModel, material: object, cycles: int, seed: int) -> SequenceBatch:
+    """Cycles whose TRUE material is ``material``: latents from the toy law with it (plus a
+    0.2 % error, so that the right material is not exact), motor forces with 2 % noise."""
+    rng = np.random.default_rng(seed)
+    t = 120
+    s = np.linspace(0.0, 1.0, t)
+    depth = np.maximum(0.0, np.sin(np.pi * s)[None, :] * rng.uniform(1.0, 2.5, (cycles, 1)))
+    zeros = torch.zeros(cycles, t, 2, dtype=torch.float64)
+    base = SequenceBatch(q=zeros, qd=zeros, qdd=zeros, depth=torch.tensor(depth),
+                         dt=torch.full((cycles,), 0.1, dtype=torch.float64),
+                         mask=torch.ones(cycles, t, dtype=torch.bool))  # fmt: skip
+    true = model(base, material)
+
+    def truth(y: torch.Tensor) -> torch.Tensor:
+        return y * (1.0 + 0.002 * torch.tensor(rng.standard_normal(tuple(y.shape))))
+
+    forces = true.motor_forces * (1.0 + 0.02 * torch.tensor(rng.standard_normal((cycles, t, 2))))
+    from dataclasses import replace
+
+    return replace(base, motor_forces=forces,
+                   tangential_resistance=truth(true.tangential_resistance),
+                   normal_resistance=truth(true.normal_resistance),
+                   loaded_mass=truth(true.loaded_mass))  # fmt: skip
+
+
+def test_residual_term_covers_a_wrong_material_and_narrows_the_right_one() -> None:
+    """A quarter of the cycles come from another material (cohesion −40 %, density +10 %)
+    that the model does not know. σ alone cannot tell the two apart: per group (the
+    ``hpinn calibrate`` default) the right material's F_t is over-covered (1.000) with an
+    interval as wide as the wrong one's; pooled, the wrong material is under-covered. With ρ
+    every group is covered near the level on held-out cycles, the right-material F_t
+    interval is a small fraction of the wrong one's, and pooled covers the wrong F_t too."""
+    from dataclasses import replace
+
+    from hpinn.uncertainty import MATERIAL_EACH
+
+    model = _ToyModel()
+    ore = model.material
+    wrong = replace(ore, cohesion=ore.cohesion * 0.6, density=ore.density * 1.1)
+    cal_batch = concatenate_batches(
+        [_toy_batch(model, ore, 60, 1), _toy_batch(model, wrong, 20, 2)]
+    )
+    groups = ["right"] * 60 + ["wrong"] * 20
+    right_test, wrong_test = _toy_batch(model, ore, 40, 3), _toy_batch(model, wrong, 40, 4)
+
+    def report(cal: Calibration, data: SequenceBatch) -> dict[str, dict[str, float]]:
+        return coverage_report(dataset_intervals(model, data, cal), data)
+
+    each = MATERIAL_EACH
+    grouped = calibrate(model, cal_batch, perturbations=each, groups=groups)
+    grouped_sigma = calibrate(model, cal_batch, perturbations=each, groups=groups, residual=False)
+    assert grouped.uses_residual and grouped.scale("tangential_resistance").residual > 0
+    assert not grouped_sigma.uses_residual and grouped_sigma.unmeasured is None
+    good, bad = report(grouped, right_test), report(grouped, wrong_test)
+    good_sigma = report(grouped_sigma, right_test)
+    for name in LATENTS:
+        assert min(good[name]["coverage"], bad[name]["coverage"]) >= 0.85, name
+    ft = "tangential_resistance"
+    assert good[ft]["coverage"] < 0.97 and good_sigma[ft]["coverage"] == 1.0
+    assert good[ft]["mean_width"] < 0.1 * bad[ft]["mean_width"]
+    assert good[ft]["mean_width"] < 0.1 * good_sigma[ft]["mean_width"]
+
+    pooled = calibrate(model, cal_batch, perturbations=each)
+    pooled_sigma = calibrate(model, cal_batch, perturbations=each, residual=False)
+    assert report(pooled_sigma, wrong_test)[ft]["coverage"] < 0.75
+    assert report(pooled, wrong_test)[ft]["coverage"] >= 0.8
+    # without the measured forces: the unmeasured calibration, i.e. the σ-only one
+    bare = dataset_intervals(model, wrong_test, grouped, use_forces=False)
+    same = dataset_intervals(model, wrong_test, grouped_sigma)
+    for name in LATENTS:
+        np.testing.assert_allclose(bare[name].upper, same[name].upper)
+
+
+def test_legacy_records_load_and_give_their_old_intervals(batch: SequenceBatch) -> None:
+    """A record of the first method (u = f + σ) gives ŷ ± q̂ (σ + f) as before, with or without
+    forces; an unknown method or a broken record fails naming `hpinn calibrate`."""
+    record = {"method": "perturbation-conformal", "level": 0.9,
+              "floors": {k: 10.0 for k in LATENTS},
+              "quantiles": {k: {"0.9": 1.5, "0.5": 0.7} for k in LATENTS},
+              "perturbations": [p.to_dict() for p in DEFAULT_PERTURBATIONS],
+              "info": {}}  # fmt: skip
+    cal = Calibration.from_dict(record)
+    assert not cal.uses_residual and cal.for_unmeasured() is cal
+    rng = np.random.default_rng(2)
+    shape = tuple(batch.mask.shape)
+    nominal = {k: rng.uniform(1e3, 2e3, shape) for k in LATENTS}
+    sigma = {k: rng.uniform(0.0, 100.0, shape) for k in LATENTS}
+    rho = {k: rng.uniform(0.0, 1e4, shape) for k in LATENTS}
+    pile = batch.depth.numpy() > 0
+    for r in (None, rho):
+        found = batch_intervals(nominal, sigma, batch, cal, rho=r)
+        for k in LATENTS:
+            half = 1.5 * (sigma[k] + 10.0)
+            if k != "loaded_mass":
+                half = np.where(pile, half, 0.0)
+            np.testing.assert_allclose(found[k].upper, nominal[k] + half)
+    assert Calibration.from_dict(cal.to_dict()) == cal
+    with pytest.raises(ValueError, match=r"unknown uncertainty method.*hpinn calibrate"):
+        Calibration.from_dict({**record, "method": "bootstrap"})
+    with pytest.raises(ValueError, match=r"malformed.*hpinn calibrate"):
+        Calibration.from_dict({k: v for k, v in record.items() if k != "floors"})
+    with pytest.raises(ValueError, match="needs its `unmeasured`"):
+        Calibration(level=0.9, floors=cal.floors, quantiles=cal.quantiles,
+                    residual_weights={"loaded_mass": 1.0})  # fmt: skip
+
+
+def test_measured_forces_widen_the_predictor_intervals(tmp_path: Path) -> None:
+    """Through `Predictor`: a calibration with a residual term gives the same intervals for
+    forces the model explains exactly (ρ = 0) as the floor-and-σ part, and wider ones for
+    forces it explains worse; no forces: the unmeasured calibration."""
+    ckpt = tmp_path / "ck"
+    shutil.copytree(default_checkpoint_path(), ckpt)
+    q = {k: {"0.9": 2.0} for k in LATENTS}
+    fallback = Calibration(level=0.9, floors={k: 1.0 for k in LATENTS},
+                           quantiles={k: {"0.9": 3.0} for k in LATENTS})  # fmt: skip
+    cal = Calibration(level=0.9, floors={k: 1.0 for k in LATENTS}, quantiles=q,
+                      sigma_weights={k: 1.0 for k in LATENTS},
+                      residual_weights={k: 1.0 for k in LATENTS}, unmeasured=fallback)  # fmt: skip
+    set_uncertainty(ckpt, cal.to_dict())
+    pred = Predictor.from_checkpoint(ckpt)
+    assert pred.calibration == cal
+    s = np.linspace(0.0, 1.0, 60)
+    w = WindowInput(psi=0.3 + 0.5 * s, r=9.5 + 2.0 * s, depth=np.sin(np.pi * s) * 2.0, dt=0.1)
+    [plain] = pred.predict([w])
+    exact = (plain.hoist_force, plain.crowd_force)
+    off = (plain.hoist_force * 1.3 + 2e5, plain.crowd_force * 0.7)
+    [a, b, c] = pred.predict_intervals([w, w, w], [plain] * 3, measured=[exact, off, None])
+    [d] = pred.predict_intervals([w], [plain])
+    assert a.intervals and b.intervals and c.intervals and d.intervals
+    sigma = sensitivity(pred.model, _one(w, pred), {k: getattr(plain, k)[None] for k in LATENTS})
+    for k in LATENTS:
+        width_a = a.intervals[k].upper - a.intervals[k].lower
+        width_b = b.intervals[k].upper - b.intervals[k].lower
+        in_pile = np.asarray(w.depth) > 0
+        np.testing.assert_allclose(
+            a.intervals[k].upper[in_pile],
+            (getattr(plain, k) + 2.0 * (1.0 + sigma[k][0]))[in_pile],
+            rtol=1e-6,
+        )
+        assert float(width_b.sum()) > 1.2 * float(width_a.sum()), k
+        np.testing.assert_allclose(c.intervals[k].upper, d.intervals[k].upper, rtol=1e-6)
+        np.testing.assert_allclose(
+            d.intervals[k].upper[in_pile],
+            (getattr(plain, k) + 3.0 * (1.0 + sigma[k][0]))[in_pile],
+            rtol=1e-6,
+        )
+
+
+def _one(w: WindowInput, pred: Predictor) -> SequenceBatch:
+    from hpinn.inference import _make_batch, _validate
+
+    return _make_batch([_validate(w, 0)], pred._dtype)

@@ -223,6 +223,14 @@ def _residuals(
     return Residuals(**channels)
 
 
+def _measured_pair(p: _Prepared) -> tuple[FloatArray, FloatArray] | None:
+    """A window's measured (hoist, crowd) forces, NaN for a channel not sent; None: neither."""
+    if not p.measured:
+        return None
+    nan = np.full(len(p.arrays["psi"]), np.nan)
+    return p.measured.get("hoist_force", nan), p.measured.get("crowd_force", nan)
+
+
 def _window_warnings(version: ModelVersion, p: _Prepared, pred: WindowPrediction) -> list[str]:
     """Physics-consistency messages of one window with measured forces (`hpinn.guards`)."""
     if not p.measured:
@@ -313,7 +321,8 @@ def predict(
             )
             predictions = executor.run(loaded, inputs, mat, started=t0)
         if intervals:
-            predictions = _with_intervals(loaded, version, inputs, predictions, mat)
+            measured = [_measured_pair(p) for p in prepared]
+            predictions = _with_intervals(loaded, version, inputs, predictions, mat, measured)
     except InputError as exc:
         where = f"windows[{exc.window}]." if batch else ""
         index = f"[{exc.index}]" if exc.index is not None else ""
@@ -380,10 +389,12 @@ def _with_intervals(
     inputs: Sequence[WindowInput],
     predictions: Sequence[WindowPrediction],
     mat: Any,
+    measured: Sequence[tuple[FloatArray, FloatArray] | None] | None = None,
 ) -> list[WindowPrediction]:
     """The predictions with their calibrated latent intervals (``hpinn.uncertainty``; K more
-    forward passes, under the model's lock). A 422 on ``intervals`` if the version is not
-    calibrated."""
+    forward passes, under the model's lock); ``measured``: per window, its measured (hoist,
+    crowd) forces (NaN where absent) or None, which widen the intervals where the model
+    explains them worse. A 422 on ``intervals`` if the version is not calibrated."""
     if loaded.predictor.calibration is None:
         raise InvalidInput(
             "intervals",
@@ -392,7 +403,9 @@ def _with_intervals(
             "register it again, or leave intervals out",
         )
     with loaded.lock:
-        out: list[WindowPrediction] = loaded.predictor.predict_intervals(inputs, predictions, mat)
+        out: list[WindowPrediction] = loaded.predictor.predict_intervals(
+            inputs, predictions, mat, measured=measured
+        )
         return out
 
 

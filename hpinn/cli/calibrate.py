@@ -9,8 +9,13 @@ The data must carry the true latents, i.e. be simulated (``hpinn simulate``): me
 data has no latent truth and cannot calibrate. Give one file per case you want covered (the
 exact configuration, and the shovel or material you are unsure of, simulated with the values
 you believe possible); with several files each file is covered at the level on its own
-(``--per-file``, the default), else the samples are pooled. A registered model's manifest is
-part of its identity: calibrate a checkpoint before registering it.
+(``--per-file``, the default), else the samples are pooled. The intervals follow two
+sensitivities (`hpinn.uncertainty`): σ, the spread of the latents under the perturbed
+configurations of ``--perturbations``, and ρ, the latent shift the window's measured motor
+forces point at along the same perturbations; their weights are calibrated here, and a
+window without measured forces gets the intervals of a second calibration without ρ
+(``--no-residual``: σ only). A registered model's manifest is part of its identity:
+calibrate a checkpoint before registering it.
 """
 
 from __future__ import annotations
@@ -55,11 +60,20 @@ def calibrate_command(
     perturbations: Annotated[
         str,
         typer.Option(
-            help="Perturbation set of the sensitivity: 'pair' (material soft/hard, "
+            help="Perturbation set of the sensitivities: 'pair' (material soft/hard, "
             "2 extra passes per prediction), 'each' (material parameters one at a "
-            "time, 6) or 'each+shovel' (also masses and sheave, 10)."
+            "time, 6), 'each+rigid' (also one mass and one sheave direction for the "
+            "residual fit, 8) or 'each+shovel' (masses and sheave both ways, 10)."
         ),
     ] = "pair",
+    residual: Annotated[
+        bool,
+        typer.Option(
+            "--residual/--no-residual",
+            help="Let the measured motor forces widen the intervals (the residual "
+            "sensitivity, weight calibrated here) or use σ only.",
+        ),
+    ] = True,
     batch_size: Annotated[int, typer.Option(help="Cycles per forward pass.")] = 256,
 ) -> None:
     """Calibrate the latent intervals of a checkpoint and store them in its manifest."""
@@ -110,8 +124,10 @@ def calibrate_command(
         perturbations=PERTURBATION_SETS[perturbations],
         info={"data": names, "per_file": per_file, "perturbation_set": perturbations},
         chunk_size=batch_size,
+        residual=residual,
     )
     set_uncertainty(checkpoint, cal.to_dict())
+    bare = cal.for_unmeasured()
     report = coverage_report(
         dataset_intervals(loaded.model, batch, cal, chunk_size=batch_size), batch
     )
@@ -122,6 +138,10 @@ def calibrate_command(
                 "level": level,
                 "quantile": {k: cal.q(k) for k in cal.quantiles},
                 "floor": dict(cal.floors),
+                "normaliser": {k: cal.scale(k)._asdict() for k in cal.quantiles},
+                "normaliser_without_forces": {
+                    k: {**bare.scale(k)._asdict(), "quantile": bare.q(k)} for k in cal.quantiles
+                },
                 "calibration_coverage": report,
                 "cycles": int(batch.batch_size),
             },
