@@ -688,12 +688,11 @@ def calibrate(
     Two calibrations are fitted on the same samples: one for windows with measured motor
     forces (floor, a, b from `FLOOR_GRID` × `SIGMA_GRID` × `RESIDUAL_GRID`, the narrowest
     mean width at ``level``) and one for windows without (b = 0), the `Calibration`'s
-    ``unmeasured``. The normaliser is chosen on every other cycle of each group and q̂ is
-    computed on the others (a group of one cycle uses it for both): choosing among the grid
-    points on the cycles that give q̂ would favour a normaliser whose q̂ is low by chance
-    and cost coverage on new data. A grid point whose normaliser does not follow the error
-    loses on width, so b = 0 is kept when ρ does not help (the calibration then stores no
-    residual term).
+    ``unmeasured``. A grid point whose normaliser does not follow the error loses on width,
+    so b = 0 is kept when ρ does not help (the calibration then stores no residual term).
+    The normaliser and q̂ come from the same cycles: choosing on half of them and computing
+    q̂ on the other half was measured (docs/results.md) and only widened the per-case
+    intervals, since the max over groups of half-size quantiles is more conservative.
 
     Args:
         groups: optional label per cycle (e.g. the file a cycle came from: one simulated
@@ -722,9 +721,6 @@ def calibrate(
         raise ValueError("the model estimates no latents (F_t, F_n, m_t): nothing to calibrate")
     labels = np.asarray(groups if groups is not None else [""] * batch.batch_size, dtype=object)
     label_grid = np.broadcast_to(labels[:, None], batch.mask.shape)
-    chooser = _selection_cycles(labels)
-    both = not chooser.any()  # too few cycles to split: every cycle does both
-    select_grid = np.broadcast_to(chooser[:, None], batch.mask.shape)
     levels = sorted({*LEVELS, level})
     fits: dict[str, dict[str, Any]] = {"measured": {}, "unmeasured": {}}
     samples: dict[str, int] = {}
@@ -737,17 +733,15 @@ def calibrate(
             )
         m = _scoring_mask(name, batch)
         err = np.abs(truth.double().cpu().numpy() - y_hat)[m]
-        sig, lab, sel = sigma[name][m], label_grid[m], select_grid[m]
+        sig, lab = sigma[name][m], label_grid[m]
         r = None if rho is None else np.nan_to_num(rho[name][m])
         mean_abs = float(np.mean(np.abs(y_hat[m]))) or 1.0
         for mode, rr in (("unmeasured", None), ("measured", r)):
-            pick, rest = (sel, ~sel) if not both else (slice(None), slice(None))
-            s = _fit_scale(err[pick], sig[pick], None if rr is None else rr[pick], lab[pick],
-                           level, mean_abs)  # fmt: skip
-            scores = err[rest] / _normaliser(s, sig[rest], None if rr is None else rr[rest])
+            s = _fit_scale(err, sig, rr, lab, level, mean_abs)
+            scores = err / _normaliser(s, sig, rr)
             fits[mode][name] = (
                 s,
-                {_level_key(lv): _grouped_quantile(scores, lab[rest], lv) for lv in levels},
+                {_level_key(lv): _grouped_quantile(scores, lab, lv) for lv in levels},
             )
         samples[name] = int(m.sum())
 
@@ -779,18 +773,6 @@ def calibrate(
             "residual": rho is not None,
         },
     )
-
-
-def _selection_cycles(labels: npt.NDArray[Any]) -> npt.NDArray[np.bool_]:
-    """True on the cycles that choose the normaliser: every other cycle of each group (the
-    rest give q̂, so that the choice among the grids cannot bias the coverage). A group of
-    one cycle gives q̂ only; with no group of two cycles, None: every cycle does both."""
-    out = np.zeros(labels.shape[0], dtype=bool)
-    for g in np.unique(labels):
-        rows = np.flatnonzero(labels == g)
-        if rows.size >= 2:
-            out[rows[::2]] = True
-    return out
 
 
 def _grouped_quantile(scores: FloatArray, labels: npt.NDArray[Any], level: float) -> float:

@@ -109,11 +109,9 @@ def test_calibration_covers_its_data_and_intervals_contain_the_estimate(
 ) -> None:
     cal = calibrate(model, batch)
     found = dataset_intervals(model, batch, cal)
-    # the cycles that gave q̂ (every other one; the others chose the normaliser): ≥ level
-    quantile_cycles = batch.select([1, 3, 5])
-    report = coverage_report(dataset_intervals(model, quantile_cycles, cal), quantile_cycles)
+    report = coverage_report(found, batch)
     for name in LATENTS:
-        assert report[name]["coverage"] >= 0.9, (name, report[name])
+        assert report[name]["coverage"] >= 0.9, (name, report[name])  # in-sample: ≥ level
         estimate = getattr(model(batch), name).detach().double().numpy()
         iv = found[name]
         m = batch.mask.numpy()
@@ -145,7 +143,6 @@ def test_grouped_calibration_covers_every_group(model: torch.nn.Module) -> None:
     for name in LATENTS:
         assert grouped.q(name) >= pooled.q(name) or grouped.scale(name) != pooled.scale(name)
     for part in parts:
-        part = part.select([1, 3])  # the cycles of the group that gave its q̂
         report = coverage_report(dataset_intervals(model, part, grouped), part)
         for name in LATENTS:
             assert report[name]["coverage"] >= 0.9, (name, report[name])
