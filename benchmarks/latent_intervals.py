@@ -113,6 +113,24 @@ def evaluate(
     return {"per_case": per_case, "levels": levels, "per_case_levels": per_case_levels}
 
 
+def diagnostics(test: dict[str, tuple[SequenceBatch, Sensitivities]]) -> dict[str, Any]:
+    """Per case and latent, RMS over the scored samples of the error |y − ŷ|, of σ and of ρ:
+    what a normaliser can follow (ρ separates the cases only where it tracks the error)."""
+    out: dict[str, Any] = {}
+    for case, (b, sens) in test.items():
+        out[case] = {}
+        for n in LATENTS:
+            m = b.mask.numpy() & ((b.depth.numpy() > 0) | (n == "loaded_mass"))
+            err = getattr(b, n).double().numpy() - sens.nominal[n]
+            rho = sens.rho[n] if sens.rho is not None else np.full_like(err, np.nan)
+            out[case][SHORT[n]] = {
+                "err": float(np.sqrt(np.mean(err[m] ** 2))),
+                "sigma": float(np.sqrt(np.mean(sens.sigma[n][m] ** 2))),
+                "rho": float(np.sqrt(np.mean(rho[m] ** 2))),
+            }
+    return out
+
+
 def scales(cal: Calibration) -> dict[str, Any]:
     """The chosen normalisers (floor, a, b) and q̂ at 90 %, with and without forces."""
     out: dict[str, Any] = {}
@@ -221,6 +239,12 @@ def markdown(result: dict[str, Any]) -> str:
             lines.append("")
         lines.append(f"normalisers ({mode}): {json.dumps(result[mode]['scales'])}")
         lines.append("")
+    lines += ["RMS error / σ / ρ on the held-out cycles (F_t, F_n in kN in the pile; m_t in t):",
+              "", "| case | F_t | F_n | m_t |", "|---|---|---|---|"]  # fmt: skip
+    for case, row in result["diagnostics"].items():
+        cells = [" / ".join(f"{row[SHORT[n]][k] / 1e3:.3g}" for k in ("err", "sigma", "rho"))
+                 for n in LATENTS]  # fmt: skip
+        lines.append(f"| {case} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -256,6 +280,7 @@ def main() -> None:
                                   sensitivities=sens)}  # fmt: skip
     if args.pooled:
         cals["pooled"] = calibrate(model, joined, perturbations=perturbations, sensitivities=sens)
+    result["diagnostics"] = diagnostics(tested)
     for mode, cal in cals.items():
         result[mode] = {
             "forces": evaluate(cal, tested, True),

@@ -75,3 +75,48 @@ def test_intervals_of_an_uncalibrated_model_are_a_422(
     bad = client.post("/v1/predictions", json={**window(30), "intervals": "yes"},
                       headers=predict_headers)  # fmt: skip
     assert bad.status_code == 422
+
+
+@pytest.fixture
+def calibrated_residual(make_client: Any, make_checkpoint: Any, tmp_path: Path) -> TestClient:
+    """A service whose default model's calibration has a residual term (hand-made)."""
+    ckpt = make_checkpoint(tmp_path / "ck", name="test-hpinn-res")
+    floors = {k: 1.0 for k in LATENTS}
+    fallback = Calibration(level=0.9, floors=floors,
+                           quantiles={k: {"0.9": 2.0} for k in LATENTS})  # fmt: skip
+    cal = Calibration(level=0.9, floors=floors, quantiles={k: {"0.9": 2.0} for k in LATENTS},
+                      perturbations=DEFAULT_PERTURBATIONS,
+                      residual_weights={k: 1.0 for k in LATENTS}, unmeasured=fallback)  # fmt: skip
+    set_uncertainty(ckpt, cal.to_dict())
+    settings = Settings(data_dir=tmp_path / "data", default_checkpoint=ckpt,
+                        job_executor="worker", bootstrap_admin_key=SecretStr(KEY),
+                        _env_file=None)  # type: ignore[call-arg]  # fmt: skip
+    client: TestClient = make_client(settings)
+    return client
+
+
+def test_measured_forces_in_the_request_widen_the_intervals(
+    calibrated_residual: TestClient,
+) -> None:
+    """The request's measured hoist/crowd forces reach the intervals: forces the model
+    explains exactly give the floor-and-σ intervals (ρ = 0), as a request without forces
+    does here (same q̂), and forces 30 % off widen them."""
+    plain = calibrated_residual.post("/v1/predictions", json=window(40), headers=HEADERS)
+    assert plain.status_code == 200, plain.text
+    hoist, crowd = np.array(plain.json()["hoist_force"]), np.array(plain.json()["crowd_force"])
+
+    def widths(**measured: Any) -> dict[str, float]:
+        body = {**window(40), "intervals": True, **measured}
+        resp = calibrated_residual.post("/v1/predictions", json=body, headers=HEADERS)
+        assert resp.status_code == 200, resp.text
+        out = resp.json()
+        return {k: float(np.sum(np.array(out[f"{k}_interval"]["upper"])
+                                - np.array(out[f"{k}_interval"]["lower"])))
+                for k in LATENTS}  # fmt: skip
+
+    none = widths()
+    exact = widths(hoist_force=hoist.tolist(), crowd_force=crowd.tolist())
+    off = widths(hoist_force=(hoist * 1.3).tolist(), crowd_force=(crowd * 0.7).tolist())
+    for k in LATENTS:
+        assert exact[k] == pytest.approx(none[k], rel=1e-6), k
+        assert off[k] > 1.05 * exact[k], k
