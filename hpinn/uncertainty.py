@@ -211,8 +211,9 @@ SHOVEL_PERTURBATIONS: tuple[Perturbation, ...] = (
 )
 """The robustness study's mass and sheave perturbations. They leave the HPINN's latents
 unchanged at inference (masses and sheave enter only its rigid-body dynamics and the
-motor-force conversion; docs/model.md), so they are in no default set: each would cost a
-forward pass and add nothing. Kept for other model kinds (``"each+shovel"``)."""
+motor-force conversion; docs/model.md): they add nothing to σ, but their motor-force changes
+are the nuisance directions of ρ (`RIGID_DIRECTIONS`, ``"each+rigid"``); all four:
+``"each+shovel"``."""
 
 RIGID_DIRECTIONS: tuple[Perturbation, ...] = (SHOVEL_PERTURBATIONS[1], SHOVEL_PERTURBATIONS[2])
 """One mass and one sheave perturbation: no latent moves, but their motor-force changes are
@@ -228,9 +229,10 @@ PERTURBATION_SETS: dict[str, tuple[Perturbation, ...]] = {
 """Named perturbation sets (``hpinn calibrate --perturbations``)."""
 
 DEFAULT_PERTURBATIONS = MATERIAL_PAIR
-"""The default: the material pair, two extra forward passes. Measured against ``"each"``
-(docs/results.md): the same coverage per case within a point or two, intervals 0–10 % wider,
-a third of the extra passes."""
+"""The default: the material pair, two extra forward passes. Measured against
+``"each+rigid"`` at 10 % noise (docs/results.md): per case 0.974 / 0.953 / 0.951 against
+0.967 / 0.930 / 0.944 all-case coverage (F_t / F_n / m_t), for a quarter of the extra
+passes; at lower noise ``"each+rigid"`` is the set whose ρ follows a wrong material."""
 
 
 @dataclass(frozen=True)
