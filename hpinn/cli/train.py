@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -150,6 +151,15 @@ def train_command(
             show_default=False,
         ),
     ] = None,
+    identify: Annotated[
+        bool,
+        typer.Option(
+            "--identify",
+            help="Identify the handle and dipper masses and the sheave from the training "
+            "cycles' samples out of the pile and train on that shovel (the checkpoint keeps "
+            "both; see `hpinn identify`).",
+        ),
+    ] = False,
     threads: Annotated[
         int | None, typer.Option(help="torch threads (default: torch's own choice).")
     ] = None,
@@ -167,7 +177,7 @@ def train_command(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from hpinn.data import load_dataset
-    from hpinn.train import TrainConfig, fit
+    from hpinn.train import IdentificationWarning, TrainConfig, fit
     from hpinn.train.config import Progress as EpochProgress
 
     if model == "delan":
@@ -176,7 +186,7 @@ def train_command(
         given = {"--alpha": alpha, "--eta": eta, "--regulariser": regulariser,
                  "--supervised": supervised, "--motion-smoothing": motion_smoothing,
                  "--max-train-cycles": max_train_cycles, "--drive-friction": drive_friction,
-                 "--sensor-lag": sensor_lag}  # fmt: skip
+                 "--sensor-lag": sensor_lag, "--identify": identify or None}  # fmt: skip
         for option, value in given.items():
             if value is not None:
                 raise typer.BadParameter(f"{option} does not apply to --model delan",
@@ -217,6 +227,7 @@ def train_command(
             max_train_cycles=max_train_cycles,
             test_split=test_split,
             test_fraction=test_fraction,
+            identify=identify,
             threads=threads,
             name=name,
             version=version,
@@ -247,9 +258,23 @@ def train_command(
             terms += f" crowd={val['crowd_r2']:.4f}" + (" *" if p.improved else "")
             bar.update(task, completed=p.epoch, terms=terms)
 
-        result = fit(config, dataset, out, progress=on_epoch, resume=resume)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", IdentificationWarning)
+            result = fit(config, dataset, out, progress=on_epoch, resume=resume)
+        for w in caught:
+            if issubclass(w.category, IdentificationWarning):
+                console.print(f"[yellow]warning:[/] {w.message}")
+            else:
+                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
         bar.update(task, completed=bar.tasks[0].total)
     test = result.metrics.get("test")
+    if identify:
+        from hpinn.checkpoint import read_manifest
+
+        record = read_manifest(result.checkpoint_path).training.get("identification", {})
+        console.print("identified shovel (trained on it): " + ", ".join(
+            f"{k} {v['believed']:.6g} -> {v['value']:.6g}" for k, v in
+            record.get("parameters", {}).items()))  # fmt: skip
     console.print(
         f"checkpoint: {result.checkpoint_path} (best epoch {result.best_epoch}, "
         f"{result.epochs_run} epochs, {'stopped early, ' if result.stopped_early else ''}"

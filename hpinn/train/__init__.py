@@ -24,9 +24,16 @@ from hpinn.train.callbacks import (
     ResumeState,
 )
 from hpinn.train.config import ModelConfig, Progress, TrainConfig, TrainResult
-from hpinn.train.loop import CHECKPOINT_DIR, ModelFactory, fit, split_cycles
+from hpinn.train.loop import (
+    CHECKPOINT_DIR,
+    IdentificationWarning,
+    ModelFactory,
+    fit,
+    split_cycles,
+)
 
 __all__ = [
+    "IdentificationWarning",
     "CHECKPOINT_DIR",
     "TRAINABLE_KINDS",
     "BestCheckpoint",

@@ -29,7 +29,7 @@ class _Data(Protocol):
 def training_info(
     config: TrainConfig, run_info: dict[str, Any], epoch: int, elapsed: float
 ) -> dict[str, Any]:
-    return {
+    out: dict[str, Any] = {
         "hyperparameters": config.to_dict(),
         "seed": config.seed,
         "best_epoch": epoch,
@@ -39,6 +39,9 @@ def training_info(
         "torch_version": torch.__version__,
         "threads": torch.get_num_threads(),
     }
+    if "identification" in run_info:  # TrainConfig.identify: believed and identified shovel
+        out["identification"] = run_info["identification"]
+    return out
 
 
 def still_improving(
@@ -62,14 +65,20 @@ def finalise(
     fac: ModelFactory,
     stopped_early: bool,
     epochs_run: int,
+    *,
+    shovel: Any = None,
 ) -> dict[str, Any]:
-    """Reload the best weights, evaluate them on the test cycles, rewrite the manifest."""
+    """Reload the best weights, evaluate them on the test cycles, rewrite the manifest.
+
+    ``shovel``: the shovel the model was trained with (the identified one under
+    ``TrainConfig.identify``); None: the dataset's."""
     from safetensors.torch import load_file
 
     manifest = read_manifest(ckpt)
     meta = dataset.meta
     model = fac.build(
-        manifest.kind, dict(manifest.architecture), meta.shovel, meta.material,
+        manifest.kind, dict(manifest.architecture), meta.shovel if shovel is None else shovel,
+        meta.material,
         dict(manifest.normalisation),
     )  # fmt: skip
     model.load_state_dict(load_file(str(ckpt / "model.safetensors")), strict=True)

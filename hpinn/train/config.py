@@ -62,6 +62,10 @@ class TrainConfig:
             the manifest and the CLI output), ``"recorded"`` (the recorded split; an error
             when the file has none) or ``"none"`` (no test set: every cycle is a training
             cycle, validation still carved from them; no test metrics).
+        identify: train on the shovel identified from the training cycles' samples out of the
+            pile (`hpinn.physics.identify.identify_shovel`: handle and dipper masses and the
+            sheave) instead of the file's; the checkpoint's ``shovel`` is then the identified
+            one and ``training.identification`` records the believed one and the fit.
         threads: ``torch.set_num_threads`` for the run (None: leave torch's setting).
         name: model name in the manifest (default ``<shovel>-<kind>``).
         version: version label in the manifest.
@@ -83,6 +87,7 @@ class TrainConfig:
     max_train_cycles: int | None = None
     test_fraction: float = 0.2
     test_split: TestSplit = "auto"
+    identify: bool = False
     threads: int | None = None
     name: str | None = None
     version: str = "1"

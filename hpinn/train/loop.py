@@ -70,7 +70,14 @@ from hpinn.train.config import Progress, TrainConfig, TrainResult
 from hpinn.train.validation import finite_or_none, force_sigma, validation_figures
 from hpinn.types import SequenceBatch
 
-__all__ = ["CHECKPOINT_DIR", "ModelFactory", "fit", "split_cycles", "test_split_source"]
+__all__ = [
+    "CHECKPOINT_DIR",
+    "IdentificationWarning",
+    "ModelFactory",
+    "fit",
+    "split_cycles",
+    "test_split_source",
+]
 
 CHECKPOINT_DIR = "checkpoint"
 _HISTORY = "history.json"
@@ -170,6 +177,10 @@ def fit(
     shovel: ShovelConfig = meta.shovel
     material: MaterialConfig = meta.material
     train_ids, val_ids, test_ids = split_cycles(dataset, config)
+    identification = None
+    if config.identify:
+        identification = _identify(dataset, train_ids, shovel)
+        shovel = identification.shovel
     train_batch = dataset.to_batch(train_ids)
     val_batch = dataset.to_batch(val_ids)
     if train_batch.motor_forces is None:
@@ -190,6 +201,8 @@ def fit(
         "cycles": {"train": len(train_ids), "validation": len(val_ids), "test": len(test_ids)},
         "split": {"source": test_split_source(dataset, config), "test": list(test_ids)},
     }
+    if identification is not None:
+        run_info["identification"] = identification.to_dict()
     optimizer: torch.optim.Optimizer | None = None
     if trains_by_gradient:
         optimizer = torch.optim.Adam(
@@ -237,7 +250,8 @@ def fit(
     metrics: dict[str, Any] = {}
     if (ckpt / "manifest.json").is_file() and not state.cancelled:
         metrics = finalise(ckpt, dataset, test_ids, config, run_info, state.best_epoch,
-                            state.elapsed(), fac, state.stopped_early, epochs_run)  # fmt: skip
+                            state.elapsed(), fac, state.stopped_early, epochs_run,
+                            shovel=shovel)  # fmt: skip
     elif (ckpt / "manifest.json").is_file():
         metrics = dict(read_manifest(ckpt).metrics)
     improving = (
@@ -257,6 +271,31 @@ def fit(
         elapsed_s=state.elapsed(),
         history=state.history,
     )
+
+
+def _identify(dataset: _Data, train_ids: tuple[str, ...], believed: ShovelConfig) -> Any:
+    """`TrainConfig.identify`: the shovel identified from the training cycles (never the test
+    cycles), with a warning naming every number the data does not pin down."""
+    import warnings
+
+    from hpinn.physics.identify import IdentificationError, identify_shovel
+
+    try:
+        result = identify_shovel(dataset.to_batch(train_ids, dtype=torch.float64), believed)
+    except IdentificationError as exc:
+        raise ValueError(f"TrainConfig.identify: {exc}; or train without identify") from exc
+    if result.problems:
+        warnings.warn(
+            "identification: " + "; ".join(result.problems) + " (those numbers keep the "
+            "file's values)",
+            IdentificationWarning,
+            stacklevel=3,
+        )
+    return result
+
+
+class IdentificationWarning(UserWarning):
+    """`fit(identify=True)`: a number of the shovel is not identified by the data."""
 
 
 def _fit_closed_form(

@@ -1,0 +1,572 @@
+"""Identification of the shovel's rigid-body parameters from the samples out of the pile.
+
+Out of the pile (depth d = 0) the teeth touch no material: F_t = F_n = 0 and the measured motor
+forces are the rigid-body dynamics alone (conventions §2, Eq. 17). Before the dipper first
+enters the pile of a cycle it is empty (m_t = 0); after it leaves the pile (or between two
+entries) it carries a load that stays constant while d = 0 (material joins only in the pile,
+ṁ_t = 0), so every such *loaded segment* has one unknown constant m_t.
+
+Linear in the masses. With q = [ψ, r], the inverse dynamics (:mod:`hpinn.physics.dynamics`)
+are Q = m_b Y_b(q, q̇, q̈) + m_d Y_d(q, q̇, q̈), with the regressors (∂Q/∂m_b, ∂Q/∂m_d)
+
+    Y_b = [(r² − L_b r + L_b²/3) ψ̈ + (2r − L_b) ṙ ψ̇ + g sin ψ (r − L_b/2),
+           r̈ − ½ (2r − L_b) ψ̇² − g cos ψ]
+    Y_d = [(r² + L_d r + L_d²/3) ψ̈ + (2r + L_d) ṙ ψ̇ + g sin ψ (r + L_d/2),
+           r̈ − ½ (2r + L_d) ψ̇² − g cos ψ]
+
+(Q_ψ in N·m, Q_r in N; m_b handle mass, kg; m_d = m_0 + m_t dipper and load, kg; L_b, L_d
+handle and dipper length, m; g gravity, m/s²). The measured side is the motors' generalised
+force Q_M = [F_r r (n·e), (u·e) F_r + F_h] (F_r hoist, F_h crowd, N), whose rope direction
+e = (S − r u)/|S − r u| depends non-linearly on the sheave S = (S_x, S_y) (m).
+
+Base parameters (robot dynamic identification: Khalil & Dombre, *Modeling, Identification and
+Control of Robots*, 2002, ch. 12; Gautier & Khalil 1990). Without the lengths, the equations of
+a constant-load segment are linear in three combinations only,
+
+    π₁ = m_b + m_d (kg),  π₂ = m_d L_d − m_b L_b (kg·m),  π₃ = (m_b L_b² + m_d L_d²)/3 (kg·m²)
+    Q_ψ = π₁ (r² ψ̈ + 2 r ṙ ψ̇ + g r sin ψ) + π₂ (r ψ̈ + ṙ ψ̇ + ½ g sin ψ) + π₃ ψ̈
+    Q_r = π₁ (r̈ − r ψ̇² − g cos ψ) − ½ π₂ ψ̇²
+
+so the four numbers m_b, L_b, m_0, L_d are identifiable only in these combinations (a
+one-parameter family of shovels moves the same). With the lengths known (geometry is measured
+far more easily than masses), π₁ and π₂ give m_b and m_0, and π₃ is a check of the lengths.
+
+Procedure (:func:`identify_shovel`): fuse the noisy motion (:func:`hpinn.physics.fusion.
+fuse_motion`), pick the out-of-pile samples, and for a sheave S solve the weighted linear
+least squares  min ‖W (Q_M(S) − A θ)‖²  in θ = [m_b, m_0, m_d,1 … m_d,K] (empty samples on
+m_0's column, loaded segment k on its own m_d,k column; W divides each coordinate by its RMS).
+The sheave is found by variable projection: a 2-D grid around the believed S, then
+Gauss-Newton (Levenberg-Marquardt) on the projected residual. Standard errors come from
+σ² (JᵀJ)⁻¹ of the full Jacobian (θ and S); they ignore the time correlation the fusion leaves
+in the residuals, so they are optimistic (a lower bound).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from hpinn.physics.config import ShovelConfig
+from hpinn.physics.dynamics import motor_generalized_force
+from hpinn.physics.kinematics import handle_direction, handle_normal, rope_direction
+from hpinn.physics.fusion import fuse_motion
+from hpinn.types import SequenceBatch
+
+__all__ = [
+    "BaseParameters",
+    "IdentificationConfig",
+    "IdentificationError",
+    "IdentificationResult",
+    "ParameterEstimate",
+    "RigidBodyRegressors",
+    "Segments",
+    "base_regressors",
+    "identify_shovel",
+    "out_of_pile_segments",
+    "rigid_body_regressors",
+]
+
+
+class IdentificationError(ValueError):
+    """The data cannot be used for identification at all (no motor forces, no sample out of
+    the pile); the message says what the data lacks."""
+
+
+@dataclass(frozen=True)
+class IdentificationConfig:
+    """Settings of :func:`identify_shovel`.
+
+    Attributes:
+        depth_tolerance: a sample is out of the pile where d ≤ this (m; 0: exactly 0).
+        motion_smoothing: window of the motion fusion (s), as the models' option of the same
+            name; 0 uses q, q̇, q̈ as given.
+        identify_sheave: search S (else it stays the believed one).
+        sheave_search: half-width of the sheave grid, a fraction of the reach L_b + L_d.
+        sheave_grid: grid points per axis (odd).
+        max_iterations: Gauss-Newton steps on S.
+        loaded_segments: also use the out-of-pile samples with a load (one unknown m_t each).
+        min_segment_samples: shortest loaded segment used (samples).
+        min_empty_samples: fewest empty-dipper samples for m_0 to count as identified.
+        max_condition: largest condition number (column-scaled regressor) still well posed.
+        max_relative_error: a mass is identified when its standard error is below this
+            fraction of its value.
+        max_sheave_error: a sheave coordinate is identified when its standard error is below
+            this fraction of the reach L_b + L_d.
+    """
+
+    depth_tolerance: float = 0.0
+    motion_smoothing: float = 2.0
+    identify_sheave: bool = True
+    sheave_search: float = 0.1
+    sheave_grid: int = 9
+    max_iterations: int = 30
+    loaded_segments: bool = True
+    min_segment_samples: int = 5
+    min_empty_samples: int = 30
+    max_condition: float = 1e4
+    max_relative_error: float = 0.05
+    max_sheave_error: float = 0.02
+
+    def __post_init__(self) -> None:
+        if self.depth_tolerance < 0 or self.motion_smoothing < 0:
+            raise ValueError("IdentificationConfig: depth_tolerance and motion_smoothing >= 0")
+        if self.sheave_grid < 1 or self.sheave_grid % 2 == 0:
+            raise ValueError(f"IdentificationConfig.sheave_grid must be odd, got {self.sheave_grid}")
+        if not 0 < self.sheave_search < 1:
+            raise ValueError("IdentificationConfig.sheave_search must lie in (0, 1)")
+
+
+class RigidBodyRegressors(NamedTuple):
+    """∂Q/∂m_b (``handle``) and ∂Q/∂m_d (``dipper``), each ``(..., 2)`` [m, m/kg·N = m/s²]."""
+
+    handle: Tensor
+    dipper: Tensor
+
+
+class Segments(NamedTuple):
+    """Out-of-pile samples: ``label`` ``(B, T)`` long, −1 unused, 0 empty dipper (before the
+    first entry), k ≥ 1 the k-th loaded segment; ``count`` K, the loaded segments."""
+
+    label: Tensor
+    count: int
+
+
+class ParameterEstimate(NamedTuple):
+    """One identified number: ``value`` and its ``standard_error`` (SI), the ``believed``
+    value, and ``identified`` (the data pins it down; else ``value`` is the believed one)."""
+
+    name: str
+    value: float
+    believed: float
+    standard_error: float
+    identified: bool
+
+
+class BaseParameters(NamedTuple):
+    """π₁ (kg), π₂ (kg·m), π₃ (kg·m²) of the empty dipper fitted without the lengths, their
+    standard errors, the condition number of that regression, and π₃ predicted from the
+    identified masses and the believed lengths (a check of the lengths)."""
+
+    values: tuple[float, float, float]
+    standard_errors: tuple[float, float, float]
+    condition_number: float
+    pi3_from_lengths: float
+
+
+@dataclass(frozen=True)
+class IdentificationResult:
+    """What :func:`identify_shovel` found.
+
+    Attributes:
+        shovel: the believed shovel with every identified number replaced.
+        believed: the shovel given.
+        parameters: handle_mass, dipper_mass, sheave_x, sheave_y estimates.
+        loaded_masses: m_t (kg) of each loaded segment used, ``(K,)``.
+        base: the length-free base parameters of the empty dipper (None: too few samples).
+        residual_rms: RMS of Q_M − A θ, (N·m, N), over the samples used.
+        relative_residual: ‖W r‖ / ‖W Q_M‖ (0: the rigid body explains every sample).
+        condition_number: of the column-scaled regressor [A, ∂r/∂S].
+        empty_samples, loaded_samples: samples used (empty dipper / loaded segments).
+        well_posed: every parameter identified and the condition number below the limit.
+        problems: why not, in words (empty when ``well_posed``).
+    """
+
+    shovel: ShovelConfig
+    believed: ShovelConfig
+    parameters: tuple[ParameterEstimate, ...]
+    loaded_masses: Tensor
+    base: BaseParameters | None
+    residual_rms: tuple[float, float]
+    relative_residual: float
+    condition_number: float
+    empty_samples: int
+    loaded_samples: int
+    well_posed: bool
+    problems: tuple[str, ...]
+
+    def parameter(self, name: str) -> ParameterEstimate:
+        """The estimate called ``name``."""
+        for p in self.parameters:
+            if p.name == name:
+                return p
+        raise KeyError(f"no identified parameter {name!r}")
+
+    def to_dict(self) -> dict[str, object]:
+        """JSON-ready record (for checkpoints and the CLI); an undefined standard error (a
+        number not fitted) is None."""
+
+        def finite(x: float) -> float | None:
+            return x if math.isfinite(x) else None
+
+        return {
+            "believed_shovel": self.believed.to_dict(),
+            "identified_shovel": self.shovel.to_dict(),
+            "parameters": {
+                p.name: {**p._asdict(), "standard_error": finite(p.standard_error)}
+                for p in self.parameters
+            },
+            "loaded_masses": [float(m) for m in self.loaded_masses],
+            "base_parameters": None if self.base is None else self.base._asdict(),
+            "residual_rms": list(self.residual_rms),
+            "relative_residual": self.relative_residual,
+            "condition_number": finite(self.condition_number),
+            "empty_samples": self.empty_samples,
+            "loaded_samples": self.loaded_samples,
+            "well_posed": self.well_posed,
+            "problems": list(self.problems),
+        }
+
+
+def rigid_body_regressors(
+    q: Tensor, qd: Tensor, qdd: Tensor, handle_length: float, dipper_length: float, gravity: float
+) -> RigidBodyRegressors:
+    """Y_b = ∂Q/∂m_b and Y_d = ∂Q/∂m_d of the constant-load inverse dynamics (module docstring).
+
+    Args:
+        q, qd, qdd: ``(..., 2)`` [ψ (rad), r (m)] and their time derivatives.
+        handle_length: L_b (m); dipper_length: L_d (m); gravity: g (m/s²).
+
+    Returns:
+        :class:`RigidBodyRegressors`, ``(..., 2)`` each: Q = m_b Y_b + m_d Y_d.
+    """
+    psi, r = q[..., 0], q[..., 1]
+    pd, rd = qd[..., 0], qd[..., 1]
+    pdd, rdd = qdd[..., 0], qdd[..., 1]
+    s, c = torch.sin(psi), torch.cos(psi)
+
+    def column(offset: float, second: float) -> Tensor:  # Y for a rod of first moment `offset`
+        q_psi = (r * r + 2 * offset * r + second) * pdd + (2 * r + 2 * offset) * rd * pd
+        q_psi = q_psi + gravity * s * (r + offset)
+        q_r = rdd - (r + offset) * pd * pd - gravity * c
+        return torch.stack([q_psi, q_r], dim=-1)
+
+    L_b, L_d = handle_length, dipper_length
+    return RigidBodyRegressors(
+        handle=column(-L_b / 2.0, L_b * L_b / 3.0), dipper=column(L_d / 2.0, L_d * L_d / 3.0)
+    )
+
+
+def base_regressors(q: Tensor, qd: Tensor, qdd: Tensor, gravity: float) -> Tensor:
+    """Regressor of the base parameters π₁, π₂, π₃ (module docstring), ``(..., 2, 3)``:
+    Q = Φ [π₁, π₂, π₃] for a constant load, without any length."""
+    psi, r = q[..., 0], q[..., 1]
+    pd, rd = qd[..., 0], qd[..., 1]
+    pdd, rdd = qdd[..., 0], qdd[..., 1]
+    s, c = torch.sin(psi), torch.cos(psi)
+    row_psi = torch.stack(
+        [r * r * pdd + 2 * r * rd * pd + gravity * r * s, r * pdd + rd * pd + 0.5 * gravity * s,
+         pdd], dim=-1,
+    )  # fmt: skip
+    row_r = torch.stack([rdd - r * pd * pd - gravity * c, -0.5 * pd * pd, torch.zeros_like(r)], -1)
+    return torch.stack([row_psi, row_r], dim=-2)
+
+
+def out_of_pile_segments(
+    depth: Tensor, mask: Tensor, *, tolerance: float = 0.0, min_samples: int = 1
+) -> Segments:
+    """Label the out-of-pile samples of a batch (module docstring).
+
+    Args:
+        depth: ``(B, T)`` d (m); mask: ``(B, T)`` bool, real samples.
+        tolerance: out of the pile where d ≤ this (m).
+        min_samples: loaded segments shorter than this are dropped (−1).
+    """
+    inside = (depth > tolerance) & mask
+    out = (~inside) & mask
+    entered = torch.cummax(inside.to(torch.int64), dim=1).values.bool()
+    label = torch.full_like(depth, -1, dtype=torch.int64)
+    label[out & ~entered] = 0
+    loaded = out & entered
+    previous = torch.zeros_like(loaded)
+    previous[:, 1:] = loaded[:, :-1]
+    starts = (loaded & ~previous).reshape(-1)
+    ids = torch.cumsum(starts.to(torch.int64), 0).reshape(loaded.shape)
+    counts = torch.bincount(ids[loaded], minlength=int(ids.max()) + 1)
+    keep = counts >= min_samples
+    keep[0] = False  # id 0: no loaded segment started yet
+    renumbered = torch.cumsum(keep.to(torch.int64), 0)  # kept segments as 1 … K
+    label = torch.where(loaded & keep[ids], renumbered[ids], label)
+    return Segments(label=label, count=int(keep.sum()))
+
+
+def _window(duration: float, dt: float, steps: int) -> int | None:
+    window = 2 * round(duration / (2.0 * dt)) + 1
+    window = min(window, steps if steps % 2 == 1 else steps - 1)
+    return window if window >= 5 else None
+
+
+def _fused(batch: SequenceBatch, duration: float) -> tuple[Tensor, Tensor, Tensor]:
+    q, qd, qdd = (t.double() for t in (batch.q, batch.qd, batch.qdd))
+    if duration <= 0:
+        return q, qd, qdd
+    shortest = int(batch.mask.sum(1).min())
+    window = _window(duration, float(batch.dt.max()), shortest)
+    if window is None:
+        return q, qd, qdd
+    f = fuse_motion(q, qd, qdd, batch.dt.double(), window=window, mask=batch.mask)
+    return f.position, f.velocity, f.acceleration
+
+
+class _Problem(NamedTuple):
+    q: Tensor  # (N, 2) selected samples
+    forces: Tensor  # (N, 2) measured [F_r, F_h]
+    regressor: Tensor  # (N, 2, P) columns [m_b, m_0, m_d,1..K] of Q
+    weights: Tensor  # (2,) 1/RMS of the measured forces
+
+
+def _design(p: _Problem, sheave: tuple[float, float]) -> Tensor:
+    """Weighted regressor of the motor forces, (2N, P): F = G(S)⁻¹ Q, with
+    G = [[r n·e, 0], [u·e, 1]] the map from [F_r, F_h] to Q_M (Eq. 17)."""
+    psi, r = p.q[:, 0], p.q[:, 1]
+    e = rope_direction(psi, r, sheave[0], sheave[1])
+    lever = (r * (handle_normal(psi) * e).sum(-1)).unsqueeze(-1)  # (N, 1)
+    along = (handle_direction(psi) * e).sum(-1).unsqueeze(-1)
+    hoist = p.regressor[:, 0] / lever  # (N, P)
+    crowd = p.regressor[:, 1] - along * hoist
+    return torch.stack([hoist * p.weights[0], crowd * p.weights[1]], 1).reshape(-1, hoist.shape[1])
+
+
+def _target(p: _Problem) -> Tensor:
+    return (p.forces * p.weights).reshape(-1)
+
+
+def _solve(p: _Problem, sheave: tuple[float, float]) -> tuple[Tensor, Tensor]:
+    """θ*(S) and the weighted force residual W(F − G(S)⁻¹ A θ*) of the linear problem.
+
+    The residual is taken on the measured motor forces, not on Q_M: Q_M(S) multiplies the
+    noisy F_r by the rope lever, and a sheave that shortens the lever would shrink the noise
+    with it (a bias of several per cent at ±5 % noise)."""
+    a, b = _design(p, sheave), _target(p)
+    theta = torch.linalg.lstsq(a, b.unsqueeze(-1), driver="gelsd").solution.squeeze(-1)
+    return theta, b - a @ theta
+
+
+def _moved(start: tuple[float, float], axes: tuple[int, ...], x: Tensor) -> tuple[float, float]:
+    out = list(start)
+    for k, axis in enumerate(axes):
+        out[axis] = float(x[k])
+    return out[0], out[1]
+
+
+def _search_sheave(p: _Problem, start: tuple[float, float], axes: tuple[int, ...], half: float,
+                   grid: int, iterations: int) -> tuple[float, float]:  # fmt: skip
+    """Grid then Levenberg-Marquardt on the projected cost ‖r(S)‖² over the free ``axes`` of S
+    (variable projection: θ*(S) is solved exactly at every S)."""
+
+    def cost(x: Tensor) -> float:
+        return float(_solve(p, _moved(start, axes, x))[1].square().sum())
+
+    offsets = torch.linspace(-half, half, grid, dtype=torch.float64)
+    mesh = torch.cartesian_prod(*([offsets] * len(axes))).reshape(-1, len(axes))
+    x0 = torch.tensor([start[a] for a in axes], dtype=torch.float64)
+    x = min((x0 + d for d in mesh), key=cost)
+    h, damping = 1e-4 * half, 1e-3
+    for _ in range(iterations):
+        r0 = _solve(p, _moved(start, axes, x))[1]
+        cols = []
+        for k in range(len(axes)):
+            e = torch.zeros_like(x)
+            e[k] = h
+            plus = _solve(p, _moved(start, axes, x + e))[1]
+            minus = _solve(p, _moved(start, axes, x - e))[1]
+            cols.append((plus - minus) / (2 * h))
+        jac = torch.stack(cols, -1)
+        jtj, jtr, cost0 = jac.T @ jac, jac.T @ r0, float(r0.square().sum())
+        step = torch.zeros_like(x)
+        while damping < 1e12:
+            step = torch.linalg.solve(jtj + damping * torch.diag(torch.diag(jtj)), -jtr)
+            if cost(x + step) < cost0:
+                x, damping = x + step, max(damping / 10, 1e-9)
+                break
+            damping *= 10
+        if damping >= 1e12 or float(step.norm()) < 1e-7 * half:
+            break
+    return _moved(start, axes, x)
+
+
+def _covariance(p: _Problem, sheave: tuple[float, float], axes: tuple[int, ...],
+                residual: Tensor) -> tuple[Tensor, float]:  # fmt: skip
+    """σ² (JᵀJ)⁻¹ of the full problem (θ and the free sheave axes) and the condition number
+    of J with unit columns."""
+    theta = _solve(p, sheave)[0]
+    jac = -_design(p, sheave)
+    h = 1e-5 * max(1.0, abs(sheave[0]) + abs(sheave[1]))
+    cols = []
+    for axis in axes:
+        plus, minus = list(sheave), list(sheave)
+        plus[axis] += h
+        minus[axis] -= h
+        up = _design(p, (plus[0], plus[1])) @ theta
+        down = _design(p, (minus[0], minus[1])) @ theta
+        cols.append(-(up - down) / (2 * h))
+    if cols:
+        jac = torch.cat([jac, torch.stack(cols, -1)], dim=-1)
+    norms = jac.norm(dim=0).clamp(min=1e-300)
+    sv = torch.linalg.svdvals(jac / norms)
+    condition = float(sv[0] / sv[-1]) if float(sv[-1]) > 0 else math.inf
+    sigma2 = float(residual.square().sum()) / max(1, jac.shape[0] - jac.shape[1])
+    return sigma2 * torch.linalg.pinv(jac.T @ jac), condition
+
+
+class _Fit(NamedTuple):
+    sheave: tuple[float, float]
+    theta: Tensor
+    residual: Tensor
+    errors: Tensor  # standard errors of θ then of the free sheave axes
+    condition: float
+
+
+def _fit(p: _Problem, start: tuple[float, float], axes: tuple[int, ...], cfg: IdentificationConfig,
+         reach: float) -> _Fit:  # fmt: skip
+    sheave = start
+    if axes:
+        sheave = _search_sheave(p, start, axes, cfg.sheave_search * reach, cfg.sheave_grid,
+                                cfg.max_iterations)  # fmt: skip
+    theta, residual = _solve(p, sheave)
+    cov, condition = _covariance(p, sheave, axes, residual)
+    return _Fit(sheave, theta, residual, cov.diagonal().clamp(min=0).sqrt(), condition)
+
+
+def identify_shovel(
+    batch: SequenceBatch, believed: ShovelConfig, config: IdentificationConfig | None = None
+) -> IdentificationResult:
+    """Identify m_b, m_0 and the sheave S from the out-of-pile samples (module docstring).
+
+    The lengths L_b, L_d and g are taken from ``believed`` (only their base-parameter
+    combinations are identifiable, see :class:`BaseParameters`); so are the sheave's start
+    point and every number that is not identified. A sheave coordinate whose standard error
+    stays above the limit is held at its believed value and the masses are refitted without
+    it (its trade-off with the masses would otherwise spoil them).
+
+    Args:
+        batch: cycles with measured motor forces (raw, noisy motion: it is fused here).
+        believed: the shovel the user believes.
+        config: :class:`IdentificationConfig` (default settings if None).
+
+    Returns:
+        :class:`IdentificationResult`; ``well_posed`` False (with ``problems``) when the data
+        does not pin every number down.
+
+    Raises:
+        IdentificationError: no motor forces, or no usable sample out of the pile.
+    """
+    cfg = config or IdentificationConfig()
+    if batch.motor_forces is None:
+        raise IdentificationError(
+            "identification needs the measured hoist_force and crowd_force columns"
+        )
+    q, qd, qdd = _fused(batch, cfg.motion_smoothing)
+    seg = out_of_pile_segments(batch.depth.double(), batch.mask, tolerance=cfg.depth_tolerance,
+                               min_samples=cfg.min_segment_samples)  # fmt: skip
+    label = seg.label if cfg.loaded_segments else torch.where(seg.label > 0, -1, seg.label)
+    k_seg = seg.count if cfg.loaded_segments else 0
+    used = label >= 0
+    n_empty, n_loaded = int((label == 0).sum()), int((label > 0).sum())
+    if n_empty + n_loaded < 3:
+        raise IdentificationError(
+            f"identification needs samples out of the pile (depth <= {cfg.depth_tolerance} m), "
+            f"the data has {n_empty + n_loaded}: give cycles that start or end outside the pile"
+        )
+    s0 = (float(believed.sheave_x), float(believed.sheave_y))
+    L_b, L_d, g = believed.handle_length, believed.dipper_length, believed.gravity
+    reg = rigid_body_regressors(q[used], qd[used], qdd[used], L_b, L_d, g)
+    lab = label[used]
+    cols = [reg.handle]
+    has_empty = n_empty > 0
+    if has_empty:
+        cols.append(reg.dipper * (lab == 0).unsqueeze(-1))
+    onehot = torch.nn.functional.one_hot(lab.clamp(min=0), k_seg + 1)[:, 1:].to(q.dtype)
+    cols.extend(reg.dipper * onehot[:, k].unsqueeze(-1) for k in range(k_seg))
+    forces = batch.motor_forces.double()[used]
+    weights = 1.0 / forces.square().mean(0).sqrt().clamp(min=1e-12)
+    problem = _Problem(q[used], forces, torch.stack(cols, -1), weights)
+    reach = L_b + L_d
+    limit = cfg.max_sheave_error * reach
+    axes: tuple[int, ...] = (0, 1) if cfg.identify_sheave else ()
+    fit = _fit(problem, s0, axes, cfg, reach)
+    n_mass = len(cols)
+    loose = tuple(a for k, a in enumerate(axes) if not float(fit.errors[n_mass + k]) < limit)
+    if loose:  # hold the loose coordinates at the believed values, refit the rest
+        axes = tuple(a for a in axes if a not in loose)
+        fit = _fit(problem, s0, axes, cfg, reach)
+    raw = fit.residual.view(-1, 2) / weights
+    rms = raw.square().mean(0).sqrt()
+    relative = float(fit.residual.norm() / _target(problem).norm())
+
+    problems: list[str] = []
+    est: list[ParameterEstimate] = []
+
+    def add(name: str, value: float, err: float, scale: float, enough: bool, why: str) -> None:
+        ok = enough and math.isfinite(err) and err < scale
+        if enough and not ok:
+            why = f"standard error {err:.3g} above the limit {scale:.4g}"
+        if not ok:
+            problems.append(f"{name} not identified: {why}")
+        est.append(ParameterEstimate(name, value if ok else float(getattr(believed, name)),
+                                     float(getattr(believed, name)), err, ok))  # fmt: skip
+
+    theta, se = fit.theta, fit.errors
+    mass_limit = cfg.max_relative_error
+    add("handle_mass", float(theta[0]), float(se[0]), mass_limit * abs(float(theta[0])), True, "")
+    m0 = float(theta[1]) if has_empty else float("nan")
+    add("dipper_mass", m0, float(se[1]) if has_empty else math.inf, mass_limit * abs(m0),
+        n_empty >= cfg.min_empty_samples,
+        f"{n_empty} empty-dipper samples (before the dipper enters the pile), fewer than "
+        f"{cfg.min_empty_samples}")  # fmt: skip
+    for axis, name in enumerate(("sheave_x", "sheave_y")):
+        err = float(se[n_mass + axes.index(axis)]) if axis in axes else math.inf
+        why = ("sheave search switched off" if not cfg.identify_sheave else
+               "its standard error in the 2-D search was above the limit; held at the believed "
+               "value (the out-of-pile motion does not separate it from the masses)")  # fmt: skip
+        add(name, fit.sheave[axis], err, limit, axis in axes, why)
+    if fit.condition > cfg.max_condition:
+        problems.append(f"ill-conditioned: condition number {fit.condition:.3g} above "
+                        f"{cfg.max_condition:g} (too little variety of motion out of the pile)")  # fmt: skip
+    changes = {p.name: p.value for p in est if p.identified}
+    empty_m0 = theta[1] if has_empty else torch.tensor(believed.dipper_mass, dtype=q.dtype)
+    loaded = theta[n_mass - k_seg : n_mass] - empty_m0
+    base = _base(q, qd, qdd, label, forces, weights, fit.sheave, g, theta, has_empty, L_b, L_d)
+    return IdentificationResult(
+        shovel=replace(believed, **changes),
+        believed=believed,
+        parameters=tuple(est),
+        loaded_masses=loaded.detach(),
+        base=base,
+        residual_rms=(float(rms[0]), float(rms[1])),
+        relative_residual=relative,
+        condition_number=fit.condition,
+        empty_samples=n_empty,
+        loaded_samples=n_loaded,
+        well_posed=not problems,
+        problems=tuple(problems),
+    )
+
+
+def _base(q: Tensor, qd: Tensor, qdd: Tensor, label: Tensor, forces: Tensor, weights: Tensor,
+          sheave: tuple[float, float], g: float, theta: Tensor, has_empty: bool, L_b: float,
+          L_d: float) -> BaseParameters | None:  # fmt: skip
+    """π₁, π₂, π₃ of the empty-dipper samples at the identified sheave (no lengths used)."""
+    empty = label == 0
+    if int(empty.sum()) < 6 or not has_empty:
+        return None
+    sel = label[label >= 0] == 0
+    sub = _Problem(q[empty], forces[sel], base_regressors(q[empty], qd[empty], qdd[empty], g),
+                   weights)  # fmt: skip
+    a, b = _design(sub, sheave), _target(sub)
+    pi = torch.linalg.lstsq(a, b.unsqueeze(-1), driver="gelsd").solution.squeeze(-1)
+    res = b - a @ pi
+    norms = a.norm(dim=0).clamp(min=1e-300)
+    sv = torch.linalg.svdvals(a / norms)
+    cov = float(res.square().sum()) / max(1, a.shape[0] - 3) * torch.linalg.pinv(a.T @ a)
+    se = cov.diagonal().clamp(min=0).sqrt()
+    m_b, m_0 = float(theta[0]), float(theta[1])
+    return BaseParameters(
+        values=(float(pi[0]), float(pi[1]), float(pi[2])),
+        standard_errors=(float(se[0]), float(se[1]), float(se[2])),
+        condition_number=float(sv[0] / sv[-1]),
+        pi3_from_lengths=(m_b * L_b * L_b + m_0 * L_d * L_d) / 3.0,
+    )
