@@ -16,7 +16,13 @@ def robustness_command(
     noise: Annotated[float, typer.Option(help="Noise fraction (0.05: ±5 %).")] = 0.05,
     epochs: Annotated[int, typer.Option(help="Most epochs per training run.")] = 60,
     patience: Annotated[int, typer.Option(help="Early-stopping patience.")] = 15,
-    kinds: Annotated[str, typer.Option(help="Comma-separated model kinds.")] = "analytical,hpinn",
+    kinds: Annotated[
+        str,
+        typer.Option(
+            help="Comma-separated model kinds; the suffix +id trains on the shovel identified "
+            "from the samples out of the pile (hpinn train --identify)."
+        ),
+    ] = "analytical,hpinn,analytical+id,hpinn+id",
     perturbations: Annotated[
         str | None, typer.Option(help="Comma-separated perturbation names (default: all).")
     ] = None,

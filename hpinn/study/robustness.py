@@ -6,7 +6,10 @@ perturbation replaces the configuration in the file's metadata — what a user b
 keeps the samples: handle and dipper masses ×0.9 / ×1.1, the sheave ±0.3 m in x, the
 material swapped for the shipped ``ore``, and all of them combined. Every listed model kind is
 trained on the perturbed file (same split, same seed) and evaluated on its test cycles
-against the truth: F_n, F_t and loaded-mass R² (mean per cycle) and hoist/crowd R² against
+against the truth. A kind with the suffix ``+id`` (``hpinn+id``, ``analytical+id``) is
+trained with ``TrainConfig.identify``: on the shovel identified from the training cycles'
+samples out of the pile (`hpinn.physics.identify`) instead of the believed one; its row
+records the identified numbers. Figures: F_n, F_t and loaded-mass R² (mean per cycle) and hoist/crowd R² against
 the clean motor forces. The ``exact`` row is the reference.
 
 ``hpinn robustness`` writes ``robustness.json`` and ``robustness.md`` under ``--out``.
@@ -24,7 +27,17 @@ from typing import Any
 
 from hpinn.physics.config import MaterialConfig, ShovelConfig, load_material, load_shovel
 
-__all__ = ["PERTURBATIONS", "TRUE_MATERIAL", "RobustnessConfig", "perturb", "run_robustness"]
+__all__ = [
+    "IDENTIFY_SUFFIX",
+    "PERTURBATIONS",
+    "TRUE_MATERIAL",
+    "RobustnessConfig",
+    "perturb",
+    "run_robustness",
+]
+
+IDENTIFY_SUFFIX = "+id"
+"""A model kind with this suffix trains on the identified shovel (``TrainConfig.identify``)."""
 
 TRUE_MATERIAL = MaterialConfig(
     name="face-true", density=2000.0, cohesion=4000.0, internal_friction=0.6632251157578453,
@@ -61,7 +74,8 @@ class RobustnessConfig:
     Attributes:
         shovel: the true shovel (a shipped name).
         n_cycles, noise, seed: of the simulated data.
-        kinds: model kinds to train on every perturbed file.
+        kinds: model kinds to train on every perturbed file; the suffix ``+id`` trains on
+            the identified shovel (`IDENTIFY_SUFFIX`).
         epochs, patience, threads: of each training run.
         perturbations: names from `PERTURBATIONS`.
     """
@@ -70,16 +84,22 @@ class RobustnessConfig:
     n_cycles: int = 200
     noise: float = 0.05
     seed: int = 0
-    kinds: tuple[str, ...] = ("analytical", "hpinn")
+    kinds: tuple[str, ...] = ("analytical", "hpinn", "analytical+id", "hpinn+id")
     epochs: int = 60
     patience: int = 15
     threads: int | None = 1
     perturbations: tuple[str, ...] = field(default_factory=lambda: tuple(PERTURBATIONS))
 
     def __post_init__(self) -> None:
+        from hpinn.names import TRAINABLE_KINDS
+
         unknown = [p for p in self.perturbations if p not in PERTURBATIONS]
         if unknown:
             raise ValueError(f"unknown perturbation(s) {unknown}; known: {list(PERTURBATIONS)}")
+        bad = [k for k in self.kinds if k.removesuffix(IDENTIFY_SUFFIX) not in TRAINABLE_KINDS]
+        if bad:
+            raise ValueError(f"unknown model kind(s) {bad}; known: {list(TRAINABLE_KINDS)}, "
+                             f"each optionally with the suffix {IDENTIFY_SUFFIX!r}")  # fmt: skip
 
 
 def perturb(
@@ -95,12 +115,24 @@ def _r2(block: dict[str, Any], channel: str) -> float | None:
     return None if value is None else float(value)
 
 
+def _identified(checkpoint: Path) -> dict[str, Any] | None:
+    """The identified numbers of a ``+id`` run's checkpoint (name -> value), else None."""
+    from hpinn.checkpoint import read_manifest
+
+    record = read_manifest(checkpoint).training.get("identification")
+    if record is None:
+        return None
+    out: dict[str, Any] = {k: v["value"] for k, v in record["parameters"].items()}
+    out["not_identified"] = [k for k, v in record["parameters"].items() if not v["identified"]]
+    return out
+
+
 def run_robustness(
     config: RobustnessConfig, out: str | Path, log: Callable[[str], None] = print
 ) -> dict[str, Any]:
     """Run the study (module docstring); returns and writes the rows."""
     from hpinn.simulate import SimulationConfig, simulate
-    from hpinn.train import TrainConfig, fit
+    from hpinn.train import IdentificationWarning, TrainConfig, fit
 
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
@@ -116,9 +148,13 @@ def run_robustness(
         believed = data.with_meta(replace(data.meta, shovel=given_shovel, material=given_material))
         for kind in config.kinds:
             t0 = time.perf_counter()
-            cfg = TrainConfig(model_kind=kind, epochs=config.epochs, patience=config.patience,
-                              threads=config.threads, seed=config.seed)  # fmt: skip
-            result = fit(cfg, believed, root / "runs" / f"{name.replace(' ', '_')}-{kind}")
+            base = kind.removesuffix(IDENTIFY_SUFFIX)
+            cfg = TrainConfig(model_kind=base, epochs=config.epochs, patience=config.patience,
+                              threads=config.threads, seed=config.seed,
+                              identify=kind != base)  # fmt: skip
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", IdentificationWarning)  # recorded in the row
+                result = fit(cfg, believed, root / "runs" / f"{name.replace(' ', '_')}-{kind}")
             test = result.metrics["test"]["metrics"]
             row = {
                 "perturbation": name, "kind": kind,
@@ -129,6 +165,7 @@ def run_robustness(
                 "crowd_r2_clean": _r2(test["clean"], "crowd_force"),
                 "epochs": result.epochs_run, "still_improving": result.still_improving,
                 "train_s": time.perf_counter() - t0,
+                "identified": _identified(result.checkpoint_path),
             }  # fmt: skip
             rows.append(row)
             log(json.dumps(row))
@@ -149,12 +186,28 @@ def _markdown(summary: dict[str, Any]) -> str:
         f"{c['epochs']} epochs (patience {c['patience']}); targets F_n ≥ 0.95, F_t ≥ 0.97, "
         "m_t ≥ 0.97, hoist/crowd ≥ 0.995 (R², clean truth)",
         "",
-        "| perturbation | model | F_n R² | F_t R² | m_t R² | hoist R² | crowd R² |",
-        "|---|---|---|---|---|---|---|",
+        "| perturbation | model | F_n R² | F_t R² | m_t R² | hoist R² | crowd R² | identified |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in summary["rows"]:
         lines.append(
             f"| {r['perturbation']} | {r['kind']} | {f(r['F_n_r2'])} | {f(r['F_t_r2'])} | "
-            f"{f(r['m_t_r2'])} | {f(r['hoist_r2_clean'])} | {f(r['crowd_r2_clean'])} |"
+            f"{f(r['m_t_r2'])} | {f(r['hoist_r2_clean'])} | {f(r['crowd_r2_clean'])} | "
+            f"{_identified_text(r.get('identified'))} |"
         )
     return "\n".join(lines)
+
+
+def _identified_text(numbers: dict[str, Any] | None) -> str:
+    """m_b, m_0 (t) and S (m) of a ``+id`` row; ``*`` marks a number the data left alone."""
+    if numbers is None:
+        return "-"
+    loose = set(numbers.get("not_identified", ()))
+
+    def mark(key: str, text: str) -> str:
+        return text + ("*" if key in loose else "")
+
+    m_b, m_0 = numbers["handle_mass"] / 1e3, numbers["dipper_mass"] / 1e3
+    s_x, s_y = numbers["sheave_x"], numbers["sheave_y"]
+    return (f"m_b {mark('handle_mass', f'{m_b:.1f} t')}, m_0 {mark('dipper_mass', f'{m_0:.1f} t')}, "
+            f"S ({mark('sheave_x', f'{s_x:.2f}')}, {mark('sheave_y', f'{s_y:.2f}')}) m")  # fmt: skip
