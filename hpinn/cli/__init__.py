@@ -27,6 +27,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "hpinn.cli.reproduce",
     "hpinn.cli.predict",
     "hpinn.cli.calibrate",
+    "hpinn.cli.identify",
     "hpinn.cli.robustness",
     "hpinn.cli.plan",
 )

@@ -33,8 +33,12 @@ far more easily than masses), π₁ and π₂ give m_b and m_0, and π₃ is a c
 
 Procedure (:func:`identify_shovel`): fuse the noisy motion (:func:`hpinn.physics.fusion.
 fuse_motion`), pick the out-of-pile samples, and for a sheave S solve the weighted linear
-least squares  min ‖W (Q_M(S) − A θ)‖²  in θ = [m_b, m_0, m_d,1 … m_d,K] (empty samples on
-m_0's column, loaded segment k on its own m_d,k column; W divides each coordinate by its RMS).
+least squares  min ‖W (F − G(S)⁻¹ A θ)‖²  in θ = [m_b, m_0, m_d,1 … m_d,K] (empty samples on
+m_0's column, loaded segment k on its own m_d,k column), with F = [F_r, F_h] the measured
+motor forces, G(S) = [[r n·e, 0], [u·e, 1]] the map Q_M = G F of Eq. 17 and W dividing each
+force by its RMS. The residual is taken on the forces, not on Q_M: Q_M(S) multiplies the noisy
+F_r by the rope's lever, so a sheave that shortens the lever would shrink the noise with it
+(with ±5 % force noise that bias moved the sheave by 0.8 m and m_0 by 8 %).
 The sheave is found by variable projection: a 2-D grid around the believed S, then
 Gauss-Newton (Levenberg-Marquardt) on the projected residual. Standard errors come from
 σ² (JᵀJ)⁻¹ of the full Jacobian (θ and S); they ignore the time correlation the fusion leaves
@@ -167,8 +171,9 @@ class IdentificationResult:
         parameters: handle_mass, dipper_mass, sheave_x, sheave_y estimates.
         loaded_masses: m_t (kg) of each loaded segment used, ``(K,)``.
         base: the length-free base parameters of the empty dipper (None: too few samples).
-        residual_rms: RMS of Q_M − A θ, (N·m, N), over the samples used.
-        relative_residual: ‖W r‖ / ‖W Q_M‖ (0: the rigid body explains every sample).
+        residual_rms: RMS of the measured minus the identified motor forces (hoist, crowd)
+            (N, N), over the samples used.
+        relative_residual: ‖W r‖ / ‖W F‖ (0: the rigid body explains every sample).
         condition_number: of the column-scaled regressor [A, ∂r/∂S].
         empty_samples, loaded_samples: samples used (empty dipper / loaded segments).
         well_posed: every parameter identified and the condition number below the limit.

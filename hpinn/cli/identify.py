@@ -1,0 +1,124 @@
+"""`hpinn identify`: the shovel's masses and sheave identified from a dataset's motor forces.
+
+    hpinn identify --data FILE [--shovel FILE_OR_NAME] [--out shovel.toml]
+
+Uses the samples out of the pile (depth 0: no resistance, the motor forces are the rigid-body
+dynamics alone; `hpinn.physics.identify`). The believed shovel is the file's metadata (or
+``--shovel``); its lengths and g are kept, its handle and dipper masses and sheave are fitted.
+Prints believed against identified with standard errors, warns on stderr where a number
+differs by more than ``--warn-above`` (relative; the sheave relative to the reach) or where
+the data does not identify it, and writes the identified shovel as TOML or JSON with ``--out``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+__all__ = ["identify_command", "register", "shovel_file_text"]
+
+
+def shovel_file_text(values: dict[str, Any], suffix: str) -> str:
+    """A shovel configuration file (``ShovelConfig.to_dict()``) as TOML (``.toml``) or JSON."""
+    if suffix == ".json":
+        return json.dumps(values, indent=2) + "\n"
+    if suffix != ".toml":
+        raise typer.BadParameter(f"write .toml or .json, not {suffix!r}", param_hint="--out")
+    lines = []
+    for key, value in values.items():
+        text = json.dumps(value) if isinstance(value, str) else repr(float(value))
+        lines.append(f"{key} = {text}")
+    return "\n".join(lines) + "\n"
+
+
+def identify_command(
+    data: Annotated[
+        Path, typer.Option("--data", help="Dataset with motor forces.", exists=True, dir_okay=False)
+    ],
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Write the identified shovel (.toml or .json).")
+    ] = None,
+    shovel: Annotated[
+        str | None,
+        typer.Option(help="Believed shovel: a shipped name or a file (default: the data's)."),
+    ] = None,
+    cycles: Annotated[
+        str, typer.Option(help="Cycles used: 'train' (the recorded split's), 'all'.")
+    ] = "all",
+    warn_above: Annotated[
+        float, typer.Option(help="Warn where identified and believed differ by more than this.")
+    ] = 0.03,
+    motion_smoothing: Annotated[
+        float, typer.Option(help="Window (s) of the motion fusion (0: off).")
+    ] = 2.0,
+) -> None:
+    """Identify the handle and dipper masses and the sheave from the samples out of the pile."""
+    import torch
+
+    from hpinn.data import load_dataset
+    from hpinn.physics.config import ConfigError, load_shovel
+    from hpinn.physics.identify import IdentificationConfig, IdentificationError, identify_shovel
+
+    dataset = load_dataset(data)
+    try:
+        believed = dataset.meta.shovel if shovel is None else load_shovel(shovel)
+    except ConfigError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--shovel") from exc
+    if cycles not in ("all", "train"):
+        raise typer.BadParameter("give 'all' or 'train'", param_hint="--cycles")
+    ids = None
+    if cycles == "train":
+        if dataset.split is None:
+            raise typer.BadParameter(f"{data} records no split; use --cycles all",
+                                     param_hint="--cycles")  # fmt: skip
+        ids = dataset.split.train
+    if not dataset.has_forces:
+        raise typer.BadParameter(f"{data} has no hoist_force/crowd_force columns",
+                                 param_hint="--data")  # fmt: skip
+    try:
+        result = identify_shovel(
+            dataset.to_batch(ids, dtype=torch.float64), believed,
+            IdentificationConfig(motion_smoothing=motion_smoothing),
+        )  # fmt: skip
+    except IdentificationError as exc:
+        typer.echo(f"error: {data}: {exc}", err=True)
+        raise typer.Exit(1) from exc
+    reach = believed.handle_length + believed.dipper_length
+    typer.echo(f"identification of {believed.name!r} from {data} "
+               f"({result.empty_samples} empty-dipper and {result.loaded_samples} loaded samples "
+               f"out of the pile)")  # fmt: skip
+    typer.echo(f"{'parameter':<12} {'believed':>12} {'identified':>12} {'std. error':>11}")
+    for p in result.parameters:
+        err = "-" if p.standard_error == float("inf") else f"{p.standard_error:.4g}"
+        flag = "" if p.identified else "  (not identified: believed kept)"
+        typer.echo(f"{p.name:<12} {p.believed:>12.6g} {p.value:>12.6g} {err:>11}{flag}")
+        scale = reach if p.name.startswith("sheave") else abs(p.believed)
+        if p.identified and abs(p.value - p.believed) > warn_above * scale:
+            typer.echo(f"warning: {p.name} identified {p.value:.6g}, believed {p.believed:.6g} "
+                       f"({(p.value - p.believed) / scale:+.1%}"
+                       f"{' of the reach' if p.name.startswith('sheave') else ''}): the file's "
+                       "shovel does not fit its own motor forces", err=True)  # fmt: skip
+    typer.echo(f"residual RMS: hoist {result.residual_rms[0] / 1e3:.4g} kN, crowd "
+               f"{result.residual_rms[1] / 1e3:.4g} kN (relative {result.relative_residual:.3g}); "
+               f"condition number {result.condition_number:.3g}")  # fmt: skip
+    if result.base is not None:
+        b = result.base
+        typer.echo(f"base parameters (no lengths): π1 {b.values[0]:.6g} kg, π2 {b.values[1]:.6g} "
+                   f"kg·m, π3 {b.values[2]:.6g} kg·m² (± {b.standard_errors[2]:.3g}; from the "
+                   f"identified masses and the believed lengths {b.pi3_from_lengths:.6g})")  # fmt: skip
+    for problem in result.problems:
+        typer.echo(f"warning: {problem}", err=True)
+    if out is not None:
+        out.write_text(shovel_file_text(result.shovel.to_dict(), out.suffix.lower()),
+                       encoding="utf-8")  # fmt: skip
+        typer.echo(f"wrote {out}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``hpinn identify`` to ``app``."""
+    app.command("identify", help="Identify the shovel's masses and sheave from a dataset.")(
+        identify_command
+    )
