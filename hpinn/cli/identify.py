@@ -106,9 +106,11 @@ def identify_command(
                f"condition number {result.condition_number:.3g}")  # fmt: skip
     if result.base is not None:
         b = result.base
-        typer.echo(f"base parameters (no lengths): π1 {b.values[0]:.6g} kg, π2 {b.values[1]:.6g} "
-                   f"kg·m, π3 {b.values[2]:.6g} kg·m² (± {b.standard_errors[2]:.3g}; from the "
-                   f"identified masses and the believed lengths {b.pi3_from_lengths:.6g})")  # fmt: skip
+        typer.echo(
+            f"base parameters (no lengths): π1 {b.values[0]:.6g} kg, π2 {b.values[1]:.6g} kg·m, "
+            f"π3 {b.values[2]:.6g} kg·m² (± {b.standard_errors[2]:.3g}; from the identified "
+            f"masses and the believed lengths {b.pi3_from_lengths:.6g})"
+        )
     for problem in result.problems:
         typer.echo(f"warning: {problem}", err=True)
     if out is not None:

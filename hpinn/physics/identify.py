@@ -49,15 +49,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
 
 from hpinn.physics.config import ShovelConfig
-from hpinn.physics.dynamics import motor_generalized_force
-from hpinn.physics.kinematics import handle_direction, handle_normal, rope_direction
 from hpinn.physics.fusion import fuse_motion
+from hpinn.physics.kinematics import handle_direction, handle_normal, rope_direction
 from hpinn.types import SequenceBatch
 
 __all__ = [
@@ -119,7 +118,9 @@ class IdentificationConfig:
         if self.depth_tolerance < 0 or self.motion_smoothing < 0:
             raise ValueError("IdentificationConfig: depth_tolerance and motion_smoothing >= 0")
         if self.sheave_grid < 1 or self.sheave_grid % 2 == 0:
-            raise ValueError(f"IdentificationConfig.sheave_grid must be odd, got {self.sheave_grid}")
+            raise ValueError(
+                f"IdentificationConfig.sheave_grid must be odd, got {self.sheave_grid}"
+            )
         if not 0 < self.sheave_search < 1:
             raise ValueError("IdentificationConfig.sheave_search must lie in (0, 1)")
 
@@ -133,10 +134,10 @@ class RigidBodyRegressors(NamedTuple):
 
 class Segments(NamedTuple):
     """Out-of-pile samples: ``label`` ``(B, T)`` long, −1 unused, 0 empty dipper (before the
-    first entry), k ≥ 1 the k-th loaded segment; ``count`` K, the loaded segments."""
+    first entry), k ≥ 1 the k-th loaded segment; ``loaded`` K, the number of loaded segments."""
 
     label: Tensor
-    count: int
+    loaded: int
 
 
 class ParameterEstimate(NamedTuple):
@@ -295,7 +296,7 @@ def out_of_pile_segments(
     keep[0] = False  # id 0: no loaded segment started yet
     renumbered = torch.cumsum(keep.to(torch.int64), 0)  # kept segments as 1 … K
     label = torch.where(loaded & keep[ids], renumbered[ids], label)
-    return Segments(label=label, count=int(keep.sum()))
+    return Segments(label=label, loaded=int(keep.sum()))
 
 
 def _window(duration: float, dt: float, steps: int) -> int | None:
@@ -468,7 +469,7 @@ def identify_shovel(
     seg = out_of_pile_segments(batch.depth.double(), batch.mask, tolerance=cfg.depth_tolerance,
                                min_samples=cfg.min_segment_samples)  # fmt: skip
     label = seg.label if cfg.loaded_segments else torch.where(seg.label > 0, -1, seg.label)
-    k_seg = seg.count if cfg.loaded_segments else 0
+    k_seg = seg.loaded if cfg.loaded_segments else 0
     used = label >= 0
     n_empty, n_loaded = int((label == 0).sum()), int((label > 0).sum())
     if n_empty + n_loaded < 3:
@@ -529,9 +530,11 @@ def identify_shovel(
                "value (the out-of-pile motion does not separate it from the masses)")  # fmt: skip
         add(name, fit.sheave[axis], err, limit, axis in axes, why)
     if fit.condition > cfg.max_condition:
-        problems.append(f"ill-conditioned: condition number {fit.condition:.3g} above "
-                        f"{cfg.max_condition:g} (too little variety of motion out of the pile)")  # fmt: skip
-    changes = {p.name: p.value for p in est if p.identified}
+        problems.append(
+            f"ill-conditioned: condition number {fit.condition:.3g} above "
+            f"{cfg.max_condition:g} (too little variety of motion out of the pile)"
+        )
+    changes: dict[str, Any] = {p.name: p.value for p in est if p.identified}
     empty_m0 = theta[1] if has_empty else torch.tensor(believed.dipper_mass, dtype=q.dtype)
     loaded = theta[n_mass - k_seg : n_mass] - empty_m0
     base = _base(q, qd, qdd, label, forces, weights, fit.sheave, g, theta, has_empty, L_b, L_d)

@@ -9,8 +9,8 @@ trained on the perturbed file (same split, same seed) and evaluated on its test 
 against the truth. A kind with the suffix ``+id`` (``hpinn+id``, ``analytical+id``) is
 trained with ``TrainConfig.identify``: on the shovel identified from the training cycles'
 samples out of the pile (`hpinn.physics.identify`) instead of the believed one; its row
-records the identified numbers. Figures: F_n, F_t and loaded-mass R² (mean per cycle) and hoist/crowd R² against
-the clean motor forces. The ``exact`` row is the reference.
+records the identified numbers. Figures: F_n, F_t and loaded-mass R² (mean per cycle) and
+hoist/crowd R² against the clean motor forces. The ``exact`` row is the reference.
 
 ``hpinn robustness`` writes ``robustness.json`` and ``robustness.md`` under ``--out``.
 """
@@ -209,5 +209,5 @@ def _identified_text(numbers: dict[str, Any] | None) -> str:
 
     m_b, m_0 = numbers["handle_mass"] / 1e3, numbers["dipper_mass"] / 1e3
     s_x, s_y = numbers["sheave_x"], numbers["sheave_y"]
-    return (f"m_b {mark('handle_mass', f'{m_b:.1f} t')}, m_0 {mark('dipper_mass', f'{m_0:.1f} t')}, "
-            f"S ({mark('sheave_x', f'{s_x:.2f}')}, {mark('sheave_y', f'{s_y:.2f}')}) m")  # fmt: skip
+    masses = f"m_b {mark('handle_mass', f'{m_b:.1f} t')}, m_0 {mark('dipper_mass', f'{m_0:.1f} t')}"
+    return f"{masses}, S ({mark('sheave_x', f'{s_x:.2f}')}, {mark('sheave_y', f'{s_y:.2f}')}) m"

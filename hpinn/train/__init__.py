@@ -33,7 +33,6 @@ from hpinn.train.loop import (
 )
 
 __all__ = [
-    "IdentificationWarning",
     "CHECKPOINT_DIR",
     "TRAINABLE_KINDS",
     "BestCheckpoint",
@@ -41,6 +40,7 @@ __all__ = [
     "CallbackList",
     "Cancellation",
     "EarlyStopping",
+    "IdentificationWarning",
     "LoopState",
     "ModelConfig",
     "ModelFactory",

@@ -39,8 +39,12 @@ def _simulate(n_cycles: int, noise: float, seed: int = 0) -> Dataset:
 
 def _wrong(shovel: ShovelConfig) -> ShovelConfig:
     """The robustness study's combined error: masses ×1.1, sheave x +0.3 m."""
-    return replace(shovel, handle_mass=shovel.handle_mass * 1.1,
-                   dipper_mass=shovel.dipper_mass * 1.1, sheave_x=shovel.sheave_x + 0.3)  # fmt: skip
+    return replace(
+        shovel,
+        handle_mass=shovel.handle_mass * 1.1,
+        dipper_mass=shovel.dipper_mass * 1.1,
+        sheave_x=shovel.sheave_x + 0.3,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +87,7 @@ def test_segments_label_empty_then_loaded_runs() -> None:
     seg = out_of_pile_segments(depth, mask, min_samples=2)
     assert seg.label.tolist() == [[0, 0, -1, -1, 1, 1, 1, -1, 2, 2],
                                   [0, -1, 3, 3, 3, 3, -1, -1, -1, -1]]  # fmt: skip
-    assert seg.count == 3
+    assert seg.loaded == 3
 
 
 def test_clean_data_recovers_masses_and_sheave_exactly(clean: Dataset) -> None:

@@ -45,3 +45,24 @@ def test_tiny_study_runs_and_the_wrong_material_shows(tmp_path: Path) -> None:
         len(doc["rows"]) == 2
         and "| material: ore | analytical |" in (tmp_path / "robustness.md").read_text()
     )
+
+
+def test_identified_kind_undoes_wrong_masses(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="unknown model kind"):
+        RobustnessConfig(kinds=("hpinn+ident",))
+    cfg = RobustnessConfig(n_cycles=40, noise=0.0, kinds=("analytical", "analytical+id"),
+                           perturbations=("masses x1.1",))  # fmt: skip
+    rows = {r["kind"]: r for r in run_robustness(cfg, tmp_path, log=lambda s: None)["rows"]}
+    assert rows["analytical"]["identified"] is None
+    found = rows["analytical+id"]["identified"]
+    truth = load_shovel("wk55")
+    assert found["handle_mass"] == pytest.approx(truth.handle_mass, rel=0.01)
+    assert found["dipper_mass"] == pytest.approx(truth.dipper_mass, rel=0.01)
+    assert (
+        rows["analytical"]["hoist_r2_clean"]
+        < 0.95
+        < 0.999
+        < rows["analytical+id"]["hoist_r2_clean"]
+    )
+    assert rows["analytical+id"]["F_n_r2"] > 0.5 > rows["analytical"]["F_n_r2"]
+    assert "| masses x1.1 | analytical+id |" in (tmp_path / "robustness.md").read_text()
