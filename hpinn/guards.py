@@ -79,14 +79,24 @@ def configuration_differences(
     material: Mapping[str, Any] | _HasToDict | None = None,
     *,
     rtol: float = 1e-6,
+    believed_shovel: Mapping[str, Any] | _HasToDict | None = None,
 ) -> list[str]:
     """Messages naming every number in which ``shovel``/``material`` differ from the trained.
 
     Each argument is a config object (``to_dict()``) or its file-key dict; a given dict may be
     partial (only its keys are compared). None skips that side. Keys present on one side
-    only (e.g. an optional drive limit) are not reported.
+    only (e.g. an optional drive limit) are not reported. ``believed_shovel``: for a
+    checkpoint trained on an identified shovel (``training.identification.believed_shovel``
+    of its manifest), the shovel its training file gave; data with exactly that shovel is
+    what the model was trained on, so its shovel is not reported.
     """
     out: list[str] = []
+    if (
+        believed_shovel is not None
+        and shovel is not None
+        and not configuration_differences(believed_shovel, None, shovel, None, rtol=rtol)
+    ):
+        shovel = None  # fmt: skip
     for what, trained, given in (("shovel", trained_shovel, shovel),
                                  ("material", trained_material, material)):  # fmt: skip
         if trained is None or given is None:
@@ -116,9 +126,12 @@ def warn_configuration(
     material: Mapping[str, Any] | _HasToDict | None = None,
     *,
     stacklevel: int = 2,
+    believed_shovel: Mapping[str, Any] | _HasToDict | None = None,
 ) -> list[str]:
     """`configuration_differences`, each emitted as a `ConfigurationMismatchWarning`."""
-    messages = configuration_differences(trained_shovel, trained_material, shovel, material)
+    messages = configuration_differences(
+        trained_shovel, trained_material, shovel, material, believed_shovel=believed_shovel
+    )
     for message in messages:
         warnings.warn(message, ConfigurationMismatchWarning, stacklevel=stacklevel + 1)
     return messages

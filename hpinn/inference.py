@@ -346,13 +346,14 @@ class Predictor:
         """
         from hpinn.guards import configuration_differences, warn_configuration
 
+        believed = (self.manifest.training.get("identification") or {}).get("believed_shovel")
         if warn:
-            return warn_configuration(
-                self.manifest.shovel, self.manifest.material, shovel, material, stacklevel=2
-            )
+            return warn_configuration(self.manifest.shovel, self.manifest.material, shovel,
+                                      material, stacklevel=2, believed_shovel=believed)  # fmt: skip
         return configuration_differences(
-            self.manifest.shovel, self.manifest.material, shovel, material
-        )
+            self.manifest.shovel, self.manifest.material, shovel, material,
+            believed_shovel=believed,
+        )  # fmt: skip
 
     def consistency_warnings(
         self,

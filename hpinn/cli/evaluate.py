@@ -75,10 +75,16 @@ def evaluate_command(
     foreign = dataset.meta.foreign_report()
     if foreign is not None:
         typer.echo(f"note: {data}: {foreign}", err=True)
+    identification = loaded.manifest.training.get("identification") or {}
     for message in configuration_differences(
-        loaded.manifest.shovel, loaded.manifest.material, dataset.meta.shovel, dataset.meta.material
-    ):
+        loaded.manifest.shovel, loaded.manifest.material, dataset.meta.shovel,
+        dataset.meta.material, believed_shovel=identification.get("believed_shovel"),
+    ):  # fmt: skip
         typer.echo(f"warning: {message}", err=True)
+    if identification:
+        typer.echo("note: the checkpoint's shovel was identified from its training data "
+                   "(hpinn train --identify); the model predicts with it, not the file's",
+                   err=True)  # fmt: skip
     recorded = dataset.meta.split
     drawn = loaded.manifest.training.get("split") or {}
     if (

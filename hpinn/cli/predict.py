@@ -74,8 +74,9 @@ def predict_command(
     if foreign is not None:
         typer.echo(f"note: {data}: {foreign}", err=True)
     warnings += configuration_differences(
-        manifest.shovel, manifest.material, dataset.meta.shovel, dataset.meta.material
-    )
+        manifest.shovel, manifest.material, dataset.meta.shovel, dataset.meta.material,
+        believed_shovel=(manifest.training.get("identification") or {}).get("believed_shovel"),
+    )  # fmt: skip
     batch = dataset.to_batch()
     pred = predict_batch(loaded.model, batch, chunk_size=batch_size)
     mask = batch.mask.numpy()

@@ -182,3 +182,16 @@ def test_training_with_identify_records_both_and_inference_uses_identified(
 
     # the identified shovel explains the clean motor forces; the believed one does not
     assert r2(ident, "hoist_force") > 0.99 > r2(plain, "hoist_force")
+
+
+def test_guard_accepts_the_believed_shovel_of_an_identified_checkpoint() -> None:
+    from hpinn.guards import configuration_differences
+
+    identified = replace(SHOVEL, handle_mass=SHOVEL.handle_mass * 0.98)
+    believed = _wrong(SHOVEL)
+    assert configuration_differences(identified, MATERIAL, believed, MATERIAL)
+    assert not configuration_differences(identified, MATERIAL, believed, MATERIAL,
+                                         believed_shovel=believed)  # fmt: skip
+    # another shovel than the one the training file gave is still reported
+    assert configuration_differences(identified, MATERIAL, SHOVEL, MATERIAL,
+                                     believed_shovel=believed)  # fmt: skip
