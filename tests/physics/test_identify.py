@@ -195,3 +195,16 @@ def test_guard_accepts_the_believed_shovel_of_an_identified_checkpoint() -> None
     # another shovel than the one the training file gave is still reported
     assert configuration_differences(identified, MATERIAL, SHOVEL, MATERIAL,
                                      believed_shovel=believed)  # fmt: skip
+
+
+def test_cli_train_identify_reports_and_records(noisy: Dataset, tmp_path: Path) -> None:
+    path = write_dataset(_believed_file(noisy, _wrong(SHOVEL), MATERIAL), tmp_path / "d.parquet")
+    r = CliRunner().invoke(CLI, ["train", "--data", str(path), "--model", "analytical",
+                                 "--identify", "--out", str(tmp_path / "run")])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert "identified shovel (trained on it)" in r.stderr
+    training = read_manifest(tmp_path / "run" / "checkpoint").training
+    assert training["hyperparameters"]["identify"] is True
+    assert (
+        training["identification"]["believed_shovel"]["handle_mass"] == _wrong(SHOVEL).handle_mass
+    )
