@@ -99,6 +99,9 @@ class IdentificationConfig:
             fraction of its value.
         max_sheave_error: a sheave coordinate is identified when its standard error is below
             this fraction of the reach L_b + L_d.
+        relative_noise: the force noise is proportional to the force (conventions §4: x(1 + ε)):
+            after a first fit each sample is weighted by 1/|F̂|, F̂ the fitted force (floored
+            at 10 % of the RMS), and the fit is repeated. False: one fit, uniform weights.
     """
 
     depth_tolerance: float = 0.0
@@ -113,6 +116,7 @@ class IdentificationConfig:
     max_condition: float = 1e4
     max_relative_error: float = 0.05
     max_sheave_error: float = 0.02
+    relative_noise: bool = True
 
     def __post_init__(self) -> None:
         if self.depth_tolerance < 0 or self.motion_smoothing < 0:
@@ -321,7 +325,7 @@ class _Problem(NamedTuple):
     q: Tensor  # (N, 2) selected samples
     forces: Tensor  # (N, 2) measured [F_r, F_h]
     regressor: Tensor  # (N, 2, P) columns [m_b, m_0, m_d,1..K] of Q
-    weights: Tensor  # (2,) 1/RMS of the measured forces
+    weights: Tensor  # (N, 2) 1/σ of each measured force (per coordinate, per sample)
 
 
 def _design(p: _Problem, sheave: tuple[float, float]) -> Tensor:
@@ -333,7 +337,8 @@ def _design(p: _Problem, sheave: tuple[float, float]) -> Tensor:
     along = (handle_direction(psi) * e).sum(-1).unsqueeze(-1)
     hoist = p.regressor[:, 0] / lever  # (N, P)
     crowd = p.regressor[:, 1] - along * hoist
-    return torch.stack([hoist * p.weights[0], crowd * p.weights[1]], 1).reshape(-1, hoist.shape[1])
+    w = p.weights.unsqueeze(-1)
+    return torch.stack([hoist * w[:, 0], crowd * w[:, 1]], 1).reshape(-1, hoist.shape[1])
 
 
 def _target(p: _Problem) -> Tensor:
@@ -488,18 +493,24 @@ def identify_shovel(
     onehot = torch.nn.functional.one_hot(lab.clamp(min=0), k_seg + 1)[:, 1:].to(q.dtype)
     cols.extend(reg.dipper * onehot[:, k].unsqueeze(-1) for k in range(k_seg))
     forces = batch.motor_forces.double()[used]
-    weights = 1.0 / forces.square().mean(0).sqrt().clamp(min=1e-12)
-    problem = _Problem(q[used], forces, torch.stack(cols, -1), weights)
+    scale = forces.square().mean(0).sqrt().clamp(min=1e-12)
+    problem = _Problem(q[used], forces, torch.stack(cols, -1), (1.0 / scale).expand_as(forces))
     reach = L_b + L_d
     limit = cfg.max_sheave_error * reach
-    axes: tuple[int, ...] = (0, 1) if cfg.identify_sheave else ()
-    fit = _fit(problem, s0, axes, cfg, reach)
+    axes: tuple[int, ...] = ()
     n_mass = len(cols)
-    loose = tuple(a for k, a in enumerate(axes) if not float(fit.errors[n_mass + k]) < limit)
-    if loose:  # hold the loose coordinates at the believed values, refit the rest
-        axes = tuple(a for a in axes if a not in loose)
+    for _ in range(2 if cfg.relative_noise else 1):
+        axes = (0, 1) if cfg.identify_sheave else ()
         fit = _fit(problem, s0, axes, cfg, reach)
-    raw = fit.residual.view(-1, 2) / weights
+        loose = tuple(a for k, a in enumerate(axes) if not float(fit.errors[n_mass + k]) < limit)
+        if loose:  # hold the loose coordinates at the believed values, refit the rest
+            axes = tuple(a for a in axes if a not in loose)
+            fit = _fit(problem, s0, axes, cfg, reach)
+        if cfg.relative_noise:  # σ ∝ |F|: weight by the fitted (not the noisy) force
+            fitted = (_design(problem, fit.sheave) @ fit.theta).view(-1, 2) / problem.weights
+            sigma = fitted.abs().clamp(min=0.1 * scale)
+            problem = problem._replace(weights=1.0 / sigma)
+    raw = fit.residual.view(-1, 2) / problem.weights
     rms = raw.square().mean(0).sqrt()
     relative = float(fit.residual.norm() / _target(problem).norm())
 
@@ -537,7 +548,8 @@ def identify_shovel(
     changes: dict[str, Any] = {p.name: p.value for p in est if p.identified}
     empty_m0 = theta[1] if has_empty else torch.tensor(believed.dipper_mass, dtype=q.dtype)
     loaded = theta[n_mass - k_seg : n_mass] - empty_m0
-    base = _base(q, qd, qdd, label, forces, weights, fit.sheave, g, theta, has_empty, L_b, L_d)
+    base = _base(q, qd, qdd, label, forces, problem.weights, fit.sheave, g, theta, has_empty,
+                 L_b, L_d)  # fmt: skip
     return IdentificationResult(
         shovel=replace(believed, **changes),
         believed=believed,
@@ -563,7 +575,7 @@ def _base(q: Tensor, qd: Tensor, qdd: Tensor, label: Tensor, forces: Tensor, wei
         return None
     sel = label[label >= 0] == 0
     sub = _Problem(q[empty], forces[sel], base_regressors(q[empty], qd[empty], qdd[empty], g),
-                   weights)  # fmt: skip
+                   weights[sel])  # fmt: skip
     a, b = _design(sub, sheave), _target(sub)
     pi = torch.linalg.lstsq(a, b.unsqueeze(-1), driver="gelsd").solution.squeeze(-1)
     res = b - a @ pi
