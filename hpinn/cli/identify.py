@@ -6,8 +6,9 @@ Uses the samples out of the pile (depth 0: no resistance, the motor forces are t
 dynamics alone; `hpinn.physics.identify`). The believed shovel is the file's metadata (or
 ``--shovel``); its lengths and g are kept, its handle and dipper masses and sheave are fitted.
 Prints believed against identified with standard errors, warns on stderr where a number
-differs by more than ``--warn-above`` (relative; the sheave relative to the reach) or where
-the data does not identify it, and writes the identified shovel as TOML or JSON with ``--out``.
+differs by more than ``--warn-above`` (masses, relative) or ``--warn-sheave`` (a fraction of
+the reach L_b + L_d) or where the data does not identify it, and writes the identified shovel
+as TOML or JSON with ``--out``.
 """
 
 from __future__ import annotations
@@ -49,8 +50,12 @@ def identify_command(
         str, typer.Option(help="Cycles used: 'train' (the recorded split's), 'all'.")
     ] = "all",
     warn_above: Annotated[
-        float, typer.Option(help="Warn where identified and believed differ by more than this.")
+        float, typer.Option(help="Warn where an identified mass differs by more than this.")
     ] = 0.03,
+    warn_sheave: Annotated[
+        float,
+        typer.Option(help="Warn where the sheave moved by more than this fraction of the reach."),
+    ] = 0.01,
     motion_smoothing: Annotated[
         float, typer.Option(help="Window (s) of the motion fusion (0: off).")
     ] = 2.0,
@@ -95,8 +100,12 @@ def identify_command(
         err = "-" if p.standard_error == float("inf") else f"{p.standard_error:.4g}"
         flag = "" if p.identified else "  (not identified: believed kept)"
         typer.echo(f"{p.name:<12} {p.believed:>12.6g} {p.value:>12.6g} {err:>11}{flag}")
-        scale = reach if p.name.startswith("sheave") else abs(p.believed)
-        if p.identified and abs(p.value - p.believed) > warn_above * scale:
+        sheave = p.name.startswith("sheave")
+        scale = reach if sheave else abs(p.believed)
+        if (
+            p.identified
+            and abs(p.value - p.believed) > (warn_sheave if sheave else warn_above) * scale
+        ):
             typer.echo(f"warning: {p.name} identified {p.value:.6g}, believed {p.believed:.6g} "
                        f"({(p.value - p.believed) / scale:+.1%}"
                        f"{' of the reach' if p.name.startswith('sheave') else ''}): the file's "
