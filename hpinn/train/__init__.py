@@ -24,7 +24,13 @@ from hpinn.train.callbacks import (
     ResumeState,
 )
 from hpinn.train.config import ModelConfig, Progress, TrainConfig, TrainResult
-from hpinn.train.loop import CHECKPOINT_DIR, ModelFactory, fit, split_cycles
+from hpinn.train.loop import (
+    CHECKPOINT_DIR,
+    IdentificationWarning,
+    ModelFactory,
+    fit,
+    split_cycles,
+)
 
 __all__ = [
     "CHECKPOINT_DIR",
@@ -34,6 +40,7 @@ __all__ = [
     "CallbackList",
     "Cancellation",
     "EarlyStopping",
+    "IdentificationWarning",
     "LoopState",
     "ModelConfig",
     "ModelFactory",
