@@ -49,14 +49,21 @@ def configuration_warnings(
     material: MaterialOverrides | None,
 ) -> list[str]:
     """Messages naming every number of the request's shovel and material that differs from
-    the model's (relative tolerance 1e-6); empty when the request names neither.
+    the model's (relative tolerance 1e-6); empty when the request names neither. A model
+    trained on an identified shovel (``hpinn train --identify``) takes the shovel its training
+    file believed as its own: a request naming that one is not warned.
 
     Raises:
         InvalidInput: (``shovel``) a name that is not a shipped shovel.
     """
     given_shovel = _shovel_numbers(shovel) if shovel is not None else None
     given_material = material.model_dump(exclude_none=True) if material is not None else None
+    identification = (manifest.get("training") or {}).get("identification") or {}
     messages = configuration_differences(
-        manifest.get("shovel"), manifest.get("material"), given_shovel, given_material or None
+        manifest.get("shovel"),
+        manifest.get("material"),
+        given_shovel,
+        given_material or None,
+        believed_shovel=identification.get("believed_shovel"),
     )
     return [m.replace("the data's", "the request's", 1) for m in messages]

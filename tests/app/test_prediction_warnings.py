@@ -132,3 +132,17 @@ def test_configuration_warnings_compare_only_the_given_numbers() -> None:
     )
     assert len(found) == 1 and "dipper_mass" in found[0] and "-10.0 %" in found[0]
     assert found[0].startswith("the request's shovel")
+
+
+def test_the_believed_shovel_of_an_identified_model_is_not_a_mismatch() -> None:
+    believed = load_shovel("wk55")
+    identified = {**believed.to_dict(), "handle_mass": believed.handle_mass * 0.9}
+    manifest = {
+        "shovel": identified,
+        "material": load_material("ore").to_dict(),
+        "training": {"identification": {"believed_shovel": believed.to_dict()}},
+    }
+    assert configuration_warnings(manifest, "wk55", None) == []
+    other = ShovelDescription(dipper_mass=believed.dipper_mass * 0.8)
+    found = configuration_warnings(manifest, other, None)
+    assert len(found) == 1 and "dipper_mass" in found[0]
