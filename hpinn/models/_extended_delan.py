@@ -152,6 +152,7 @@ class ExtendedDeLaN(nn.Module):
         mass_scale: Tensor,
         potential_scale: Tensor,
         full_load: float,
+        terms: dynamics.MotionTerms | None = None,
     ) -> ExtendedDeLaNOutput:
         """Evaluate Q_dyn and the energies of padded-and-held sequences.
 
@@ -165,12 +166,14 @@ class ExtendedDeLaN(nn.Module):
             mass_scale: ``(2,)`` [kg·m², kg] scales of H.
             potential_scale: scalar J scale of V.
             full_load: γ V_cap (kg), the scale of m̂_t (``"rigid-load"``).
+            terms: the motion's :func:`hpinn.physics.dynamics.motion_terms` (empty dipper),
+                when already computed (``"rigid-load"``; computed here otherwise).
         """
         b = x.shape[0]
         h, _ = self.lstm(x)  # (B, T, hidden)
         h_prev = torch.cat([h.new_zeros(b, 1, self.hidden), h[:, :-1]], dim=1)  # history < t
         if self.structure == "rigid-load":
-            return self._rigid_load(h_prev, q, qd, qdd, dt, mask, shovel, full_load)
+            return self._rigid_load(h_prev, q, qd, qdd, dt, mask, shovel, full_load, terms)
         head_in = torch.cat([x[..., 0:2], x[..., 6:7], h_prev], dim=-1)  # (B, T, 3 + hidden)
         out, out_jac = self.head(head_in)  # (B, T, 4), (B, T, 4, 2)
         L, dL = lower_triangular(out[..., :3], out_jac[..., :3, :], 2, self.diagonal_shift)
@@ -215,16 +218,28 @@ class ExtendedDeLaN(nn.Module):
         mask: Tensor,
         shovel: ShovelConfig,
         full_load: float,
+        terms: dynamics.MotionTerms | None,
     ) -> ExtendedDeLaNOutput:
-        """The ``"rigid-load"`` structure: rigid body with the learned loaded mass m̂_t."""
+        """The ``"rigid-load"`` structure: rigid body with the learned loaded mass m̂_t.
+
+        The rigid body is affine in m̂_t and ṁ_t (:func:`hpinn.physics.dynamics.motion_terms`),
+        so its motion-only coefficients are computed once (or given) and the terms that carry
+        the network's gradient are a few products: Q = Q₀ + m̂_t ∂Q/∂m_t + ṁ_t ∂Q/∂ṁ_t.
+        """
         loaded = full_load * torch.nn.functional.softplus(self.mass_head(h_prev).squeeze(-1))
         rate = masked_time_derivative(loaded, dt, mask)  # ṁ_t from the series (erratum 6)
-        masses = dynamics.ShovelMasses.from_config(shovel, loaded_mass=loaded)
-        rigid = dynamics.rigid_body_terms(q, qd, qdd, masses, m_d_dot=rate)
+        if terms is None:
+            terms = dynamics.motion_terms(
+                q, qd, qdd, dynamics.ShovelMasses.from_config(shovel),
+                (shovel.sheave_x, shovel.sheave_y),
+            )  # fmt: skip
+        i_o = terms.inertia + loaded * terms.load_share
+        zero = torch.zeros_like(i_o)
+        mass = torch.stack([i_o, zero, zero, loaded + terms.total_mass], dim=-1)
         return ExtendedDeLaNOutput(
-            generalized_force=rigid.generalized_force,
-            mass_matrix=rigid.mass_matrix,
-            kinetic_energy=rigid.kinetic_energy,
-            potential_energy=rigid.potential_energy,
+            generalized_force=terms.generalized_force(loaded, rate),
+            mass_matrix=mass.view(*i_o.shape, 2, 2),
+            kinetic_energy=terms.kinetic_energy + loaded * terms.kinetic_per_mass,
+            potential_energy=terms.potential_energy + loaded * terms.potential_per_mass,
             loaded_mass=loaded,
         )

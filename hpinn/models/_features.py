@@ -2,17 +2,19 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, fields, replace
 
 import torch
 from torch import Tensor
 
 from hpinn.physics.differentiate import differentiate
+from hpinn.physics.dynamics import MotionTerms
 from hpinn.physics.fusion import fuse_motion
 from hpinn.types import SequenceBatch
 
 __all__ = [
     "FEATURE_NAMES",
+    "PreparedBatch",
     "hold_padding",
     "input_features",
     "masked_time_derivative",
@@ -25,6 +27,44 @@ __all__ = [
 FEATURE_NAMES: tuple[str, ...] = ("psi", "r", "psi_dot", "r_dot", "psi_ddot", "r_ddot", "depth")
 
 MIN_STEPS = 3
+
+
+@dataclass(frozen=True)
+class PreparedBatch(SequenceBatch):
+    """A model's view of a batch (held padding, denoised motion) with what depends on that
+    motion alone, computed once: a training run cuts its minibatches from one such view of the
+    whole dataset, so the physics of the motion is not recomputed every step of every epoch.
+
+    Attributes:
+        terms: :class:`hpinn.physics.dynamics.MotionTerms` of the (denoised) motion, or None.
+        tangential: the McKyes F_t (N), ``(B, T)``, of the model's own fixed material, or None
+            (a learned material, or not computed).
+    """
+
+    terms: MotionTerms | None = None
+    tangential: Tensor | None = None
+
+    @classmethod
+    def of(
+        cls, batch: SequenceBatch, terms: MotionTerms | None, tangential: Tensor | None
+    ) -> PreparedBatch:
+        """``batch`` with ``terms`` and ``tangential`` attached."""
+        values = {f.name: getattr(batch, f.name) for f in fields(SequenceBatch)}
+        return cls(**values, terms=terms, tangential=tangential)
+
+    def select(self, index: Tensor | slice | list[int]) -> PreparedBatch:
+        """The sub-batch of the rows ``index``, its terms and F_t included."""
+        base = SequenceBatch.select(self, index)  # a PreparedBatch (dataclasses.replace)
+        terms = None if self.terms is None else self.terms.select(index)
+        assert isinstance(base, PreparedBatch)
+        return replace(base, terms=terms)  # type: ignore[call-arg]
+
+    def to(
+        self, dtype: torch.dtype | None = None, device: torch.device | str | None = None
+    ) -> SequenceBatch:
+        """The motion fields moved; the attached terms are dropped (computed again)."""
+        moved = SequenceBatch.to(self, dtype, device)
+        return replace(moved, terms=None, tangential=None)  # type: ignore[call-arg]
 
 
 def sequence_lengths(mask: Tensor) -> Tensor:

@@ -29,7 +29,7 @@ from hpinn.models._base import LoadModel, zero_padding
 from hpinn.models._config import DictConfig
 from hpinn.models._drives import DriveEffects
 from hpinn.models._extended_delan import DynamicsStructure, ExtendedDeLaN
-from hpinn.models._features import FEATURE_NAMES
+from hpinn.models._features import FEATURE_NAMES, PreparedBatch
 from hpinn.models._losses import (
     LossTerms,
     energy_loss,
@@ -42,7 +42,7 @@ from hpinn.models._nets import Activation
 from hpinn.models._normal import NormalForm, NormalResistanceNet, NormalSign
 from hpinn.models._normalisation import Normalisation
 from hpinn.models._tangential import TangentialResistance
-from hpinn.physics import dynamics, kinematics
+from hpinn.physics import dynamics
 from hpinn.physics.config import MaterialConfig, ShovelConfig
 from hpinn.types import LoadPrediction, SequenceBatch
 
@@ -195,10 +195,38 @@ class HPINN(LoadModel):
 
     def evaluate(self, batch: SequenceBatch, material: MaterialConfig | None = None) -> HPINNOutput:
         """All per-step quantities of ``batch`` (held padding; see :class:`HPINNOutput`)."""
-        return self._evaluate(self.prepared(batch), material)
+        if material is None:
+            return self._evaluate(self.prepared(batch), material)
+        # a material override: the view's F_t of the model's own material would be wasted
+        held = batch if isinstance(batch, PreparedBatch) else self._view(batch, tangential=False)
+        return self._evaluate(held, material)
+
+    def prepared(self, batch: SequenceBatch) -> PreparedBatch:
+        """The model's view of ``batch`` (:meth:`LoadModel.prepared`) with what depends on
+        its motion alone attached: the rigid-body, resistance and motor terms
+        (:func:`hpinn.physics.dynamics.motion_terms`) and, for a fixed material, the McKyes
+        F_t — a training run computes them once for the whole dataset."""
+        return self._view(batch, tangential=True)
+
+    def _view(self, batch: SequenceBatch, *, tangential: bool) -> PreparedBatch:
+        held = super().prepared(batch)
+        terms = self._motion_terms(held)
+        f_t = None
+        if tangential and not self.tangential.learnable:
+            f_t = self.tangential(held.depth, terms.speed)
+        return PreparedBatch.of(held, terms, f_t)
+
+    def _motion_terms(self, held: SequenceBatch) -> dynamics.MotionTerms:
+        masses = dynamics.ShovelMasses.from_config(self.shovel)  # the empty dipper
+        return dynamics.motion_terms(held.q, held.qd, held.qdd, masses, self.sheave)
 
     def _evaluate(self, held: SequenceBatch, material: MaterialConfig | None) -> HPINNOutput:
         """:meth:`evaluate` of a batch already :meth:`prepared`."""
+        terms, f_t = None, None
+        if isinstance(held, PreparedBatch):
+            terms, f_t = held.terms, held.tangential
+        if terms is None:
+            terms = self._motion_terms(held)
         x = self.normalised_inputs(held)
         q, qd = held.q, held.qd
         dyn = self.delan(
@@ -213,11 +241,10 @@ class HPINN(LoadModel):
             self.norm_mass_scale,
             self.norm_generalized_scale[0],
             self.material.density * self.shovel.dipper_capacity,
+            terms,
         )
-        speed = kinematics.tip_velocity(
-            q[..., 0], q[..., 1], qd[..., 0], qd[..., 1], self.shovel.dipper_length
-        ).norm(dim=-1)
-        f_t = self.tangential(held.depth, speed, material)
+        if f_t is None or material is not None:
+            f_t = self.tangential(held.depth, terms.speed, material)
         f_n = self.normal(
             x,
             held.depth,
@@ -225,9 +252,9 @@ class HPINN(LoadModel):
             self.config.gate_depth * self.shovel.dipper_length,
             f_t,
         )
-        q_res = dynamics.resistance_generalized_force(q, qd, f_t, f_n, self.shovel.dipper_length)
+        q_res = terms.resistance_force(f_t, f_n)
         q_motor = dyn.generalized_force - q_res
-        motor = dynamics.motor_forces_from_generalized(q, q_motor, self.sheave)
+        motor = terms.motor_forces(q_motor)
         friction = None
         if self.drives is not None and self.drives.has_friction:
             friction = self.drives.friction(
@@ -283,9 +310,10 @@ class HPINN(LoadModel):
     def _loss_terms(self, batch: SequenceBatch, held: SequenceBatch, out: HPINNOutput) -> LossTerms:
         assert held.motor_forces is not None
         measured = held.motor_forces
-        q_measured = dynamics.motor_generalized_force(
-            held.q, measured[..., 0], measured[..., 1], self.sheave
-        )
+        terms = held.terms if isinstance(held, PreparedBatch) else None
+        if terms is None:
+            terms = self._motion_terms(held)
+        q_measured = terms.motor_generalized_force(measured[..., 0], measured[..., 1])
         tau_m = q_measured + out.resistance_force  # τ_M of Eq. 11
         sensed = None
         if self.drives is not None:  # drive effects: τ_M − G(q)·(lag(F_motor) − F_load)
@@ -295,9 +323,7 @@ class HPINN(LoadModel):
             if self.drives.has_lag:
                 sensed = self.drives.lagged(motors, held.dt, batch.mask)
             gap = sensed - load
-            tau_m = tau_m - dynamics.motor_generalized_force(
-                held.q, gap[..., 0], gap[..., 1], self.sheave
-            )
+            tau_m = tau_m - terms.motor_generalized_force(gap[..., 0], gap[..., 1])
         mask = batch.mask
         j_d = lagrangian_loss(out.dynamic_force, tau_m, self.norm_generalized_scale, mask)
         j_e = energy_loss(held.qd, out.dynamic_force, tau_m, self.norm_power_scale, mask)

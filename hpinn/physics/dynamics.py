@@ -50,6 +50,7 @@ from hpinn.physics.kinematics import (
 )
 
 __all__ = [
+    "MotionTerms",
     "MotorForces",
     "RigidBodyTerms",
     "ShovelMasses",
@@ -65,6 +66,7 @@ __all__ = [
     "mass_matrix_load_derivative",
     "motor_forces_from_generalized",
     "motor_forces_from_motion",
+    "motion_terms",
     "motor_generalized_force",
     "potential_energy",
     "resistance_generalized_force",
@@ -466,3 +468,188 @@ def motor_forces_from_motion(
     total = inverse_dynamics(q, qd, qdd, masses, m_d_dot)
     q_res = resistance_generalized_force(q, qd, tangential, normal, masses.dipper_length, eps)
     return motor_forces_from_generalized(q, total - q_res, sheave)
+
+
+class MotionTerms(NamedTuple):
+    """What the rigid body, the resistance and the motors contribute for one motion, as affine
+    functions of the load m_t (kg), its rate ṁ_t (kg/s) and the resistance F_t, F_n (N)
+    (:func:`motion_terms`). SI units, ``(...)`` or ``(..., 2)`` [ψ, r] each.
+
+    Attributes:
+        force: Q of the empty dipper (m_t = ṁ_t = 0) [N·m, N].
+        force_per_mass: ∂Q/∂m_t [N·m/kg, N/kg]. force_per_rate: ∂Q/∂ṁ_t [N·m·s/kg, N·s/kg].
+        inertia: I_O of the empty dipper (kg·m²). load_share: ∂I_O/∂m_t (m²).
+        total_mass: m_b + m_0 of the empty front end (kg), so that M = diag(I_O, m_b + m_0 + m_t).
+        kinetic_energy, kinetic_per_mass: T at m_t = 0 (J) and ∂T/∂m_t (J/kg).
+        potential_energy, potential_per_mass: V at m_t = 0 (J) and ∂V/∂m_t (J/kg).
+        speed: |ṗ|, the tip speed (m/s).
+        tangential_force, normal_force: Q_res of a unit F_t and a unit F_n [m, 1]
+            (Q_res = F_t · tangential_force + F_n · normal_force).
+        lever: r sin ϑ = r (n·e), the hoist rope's lever on ψ (m).
+        rope_cos: u·e, the rope's share along the handle (dimensionless).
+    """
+
+    force: Tensor
+    force_per_mass: Tensor
+    force_per_rate: Tensor
+    inertia: Tensor
+    load_share: Tensor
+    total_mass: float
+    kinetic_energy: Tensor
+    kinetic_per_mass: Tensor
+    potential_energy: Tensor
+    potential_per_mass: Tensor
+    speed: Tensor
+    tangential_force: Tensor
+    normal_force: Tensor
+    lever: Tensor
+    rope_cos: Tensor
+
+    def select(self, index: Tensor | slice | list[int]) -> MotionTerms:
+        """The terms of the rows ``index`` of the leading dimension."""
+        values = [v if isinstance(v, float) else v[index] for v in self]
+        return MotionTerms(*values)  # type: ignore[arg-type]
+
+    def generalized_force(self, loaded_mass: Tensor, mass_rate: Tensor) -> Tensor:
+        """Q = force + m_t force_per_mass + ṁ_t force_per_rate, ``(..., 2)`` [N·m, N]."""
+        m, rate = loaded_mass.unsqueeze(-1), mass_rate.unsqueeze(-1)
+        return self.force + m * self.force_per_mass + rate * self.force_per_rate
+
+    def resistance_force(self, tangential: Tensor, normal: Tensor) -> Tensor:
+        """Q_res = F_t tangential_force + F_n normal_force, ``(..., 2)`` [N·m, N]."""
+        return (
+            tangential.unsqueeze(-1) * self.tangential_force
+            + normal.unsqueeze(-1) * self.normal_force
+        )
+
+    def motor_forces(self, q_motor: Tensor) -> MotorForces:
+        """F_r = Q_M,ψ / (r n·e), F_h = Q_M,r − (u·e) F_r (:func:`motor_forces_from_generalized`
+        without its singularity check; see :func:`motion_terms`)."""
+        hoist = q_motor[..., 0] / self.lever
+        return MotorForces(hoist=hoist, crowd=q_motor[..., 1] - self.rope_cos * hoist)
+
+    def motor_generalized_force(self, hoist: Tensor, crowd: Tensor) -> Tensor:
+        """Q_M = [F_r r sin ϑ, F_r (u·e) + F_h] (:func:`motor_generalized_force`), ``(..., 2)``."""
+        return torch.stack([hoist * self.lever, hoist * self.rope_cos + crowd], dim=-1)
+
+
+def motion_terms(
+    q: Tensor,
+    qd: Tensor,
+    qdd: Tensor,
+    masses: ShovelMasses,
+    sheave: tuple[float, float],
+    *,
+    eps: float = VELOCITY_EPS,
+    min_sin_rope_angle: float = 1e-6,
+) -> MotionTerms:
+    """Every term of the growing-load dynamics, the resistance and the motor inversion that
+    depends on the motion alone (conventions §2), written in the handle frame (u, n) so that
+    ψ enters only through sin ψ and cos ψ, each computed once.
+
+    With m_d = m_0 + m_t (``masses.dipper_mass`` is m_0, a float), s = r² + L_d r + L_d²/3 and
+    m = m_b + m_0, :func:`rigid_body_terms` is affine in m_t and ṁ_t:
+
+        I_O = m_b (r² − L_b r + L_b²/3) + m_0 s + m_t s
+        I_O′ = 2 m r − (m_b L_b − m_0 L_d) + m_t (2r + L_d),  μ = m_b (r − L_b/2) + m_d (r + L_d/2)
+        Q_ψ = I_O ψ̈ + I_O′ ṙ ψ̇ + g μ sin ψ + ṁ_t s ψ̇
+        Q_r = (m + m_t) r̈ − ½ I_O′ ψ̇² − (m + m_t) g cos ψ + ṁ_t ṙ
+        ∂Q/∂m_t = [s ψ̈ + (2r + L_d) ṙ ψ̇ + g (r + L_d/2) sin ψ,  r̈ − ½ (2r + L_d) ψ̇² − g cos ψ]
+        ∂Q/∂ṁ_t = [s ψ̇, ṙ],   ∂T/∂m_t = ½ (ṙ² + s ψ̇²),   ∂V/∂m_t = −g cos ψ (r + L_d/2)
+
+    The tip velocity is ṗ = ṙ u + w n with w = (r + L_d) ψ̇ (:func:`tip_velocity`), so with
+    N = √(ṙ² + w² + ε²), v̂ = (ṙ u + w n)/N and n̂ = v̂ rotated +90° = (ṙ n − w u)/N, the
+    resistance F_res = −F_t v̂ + F_n n̂ at the tip has (:func:`resistance_generalized_force`)
+
+        Q_res = F_t [−(r + L_d) w, −ṙ]/N + F_n [(r + L_d) ṙ, −w]/N.
+
+    The rope from the bail point r u to the sheave S: d = S − r u has d·u = S·u − r and
+    d·n = S·n, so with |d| = √((d·u)² + (d·n)²), r sin ϑ = r (d·n)/|d| and u·e = (d·u)/|d|
+    (:func:`motor_forces_from_generalized` and :func:`motor_generalized_force`).
+
+    Args:
+        q, qd, qdd: ``(..., 2)`` [ψ (rad), r (m)] and their time derivatives.
+        masses: :class:`ShovelMasses` of the EMPTY dipper (float m_d = m_0, kg).
+        sheave: (S_x, S_y), the boom-point sheave relative to O (m).
+        eps: velocity regulariser ε of v̂ (m/s), :func:`velocity_frame`.
+        min_sin_rope_angle: smallest admissible |sin ϑ| (see
+            :func:`motor_forces_from_generalized`).
+
+    Returns:
+        :class:`MotionTerms`.
+
+    Raises:
+        SingularConfigurationError: the rope is (nearly) parallel to the handle or r = 0
+            somewhere (the hoist force is undefined there).
+    """
+    psi, r = q.unbind(-1)
+    psi_dot, r_dot = qd.unbind(-1)
+    psi_ddot, r_ddot = qdd.unbind(-1)
+    m_b, L_b, m_0, L_d, g = (float(masses.handle_mass), float(masses.handle_length),
+                             float(masses.dipper_mass), float(masses.dipper_length),
+                             float(masses.gravity))  # fmt: skip
+    total = m_b + m_0
+    sin_psi, cos_psi = torch.sin(psi), torch.cos(psi)
+    tip = r + L_d
+    share = r * tip + L_d * L_d / 3.0  # ∂I_O/∂m_t
+    inertia = m_b * (r * (r - L_b) + L_b * L_b / 3.0) + m_0 * share
+    di_dm = r + tip  # ∂I_O′/∂m_t = 2r + L_d
+    di = (2.0 * total) * r - (m_b * L_b - m_0 * L_d)
+    arm = r + L_d / 2.0  # ∂μ/∂m_t
+    moment = m_b * (r - L_b / 2.0) + m_0 * arm
+    psi_dot_sq = psi_dot * psi_dot
+    coupled = r_dot * psi_dot
+    g_sin, g_cos = g * sin_psi, g * cos_psi
+    force = torch.stack(
+        [inertia * psi_ddot + di * coupled + g_sin * moment,
+         total * (r_ddot - g_cos) - 0.5 * di * psi_dot_sq], dim=-1,
+    )  # fmt: skip
+    per_mass = torch.stack(
+        [share * psi_ddot + di_dm * coupled + g_sin * arm,
+         r_ddot - 0.5 * di_dm * psi_dot_sq - g_cos], dim=-1,
+    )  # fmt: skip
+    per_rate = torch.stack([share * psi_dot, r_dot], dim=-1)
+    r_dot_sq = r_dot * r_dot
+    kinetic = 0.5 * (total * r_dot_sq + inertia * psi_dot_sq)
+    kinetic_per_mass = 0.5 * (r_dot_sq + share * psi_dot_sq)
+    potential = -(g_cos * moment)
+    potential_per_mass = -(g_cos * arm)
+    w = tip * psi_dot  # ṗ·n
+    # |ṗ| as a vector norm: its gradient at rest is 0 (a square root's would be infinite)
+    speed = torch.linalg.vector_norm(torch.stack([r_dot, w], dim=-1), dim=-1)
+    inv_norm = torch.rsqrt(r_dot_sq + w * w + eps * eps)
+    a, b = r_dot * inv_norm, w * inv_norm  # v̂·u, v̂·n
+    tangential = torch.stack([-(tip * b), -a], dim=-1)
+    normal = torch.stack([tip * a, -b], dim=-1)
+    s_x, s_y = float(sheave[0]), float(sheave[1])
+    along = s_x * sin_psi - s_y * cos_psi - r  # d·u
+    across = s_x * cos_psi + s_y * sin_psi  # d·n
+    inv_dist = torch.rsqrt(along * along + across * across)
+    sin_theta = across * inv_dist
+    bad = (sin_theta.abs() < min_sin_rope_angle) | (r == 0)
+    if bool(bad.any()):
+        index = tuple(int(i) for i in torch.nonzero(bad)[0].tolist())
+        raise SingularConfigurationError(
+            index,
+            "motion_terms: the hoist rope is parallel to the handle (|sin ϑ| < "
+            f"min_sin_rope_angle={min_sin_rope_angle:g}) or r = 0 at index {index} "
+            f"(psi={float(psi[index]):.6g} rad, r={float(r[index]):.6g} m): the hoist force "
+            "is undefined there; keep the motion away from the line O-S",
+        )
+    return MotionTerms(
+        force=force,
+        force_per_mass=per_mass,
+        force_per_rate=per_rate,
+        inertia=inertia,
+        load_share=share,
+        total_mass=total,
+        kinetic_energy=kinetic,
+        kinetic_per_mass=kinetic_per_mass,
+        potential_energy=potential,
+        potential_per_mass=potential_per_mass,
+        speed=speed,
+        tangential_force=tangential,
+        normal_force=normal,
+        lever=r * sin_theta,
+        rope_cos=along * inv_dist,
+    )

@@ -34,10 +34,11 @@ from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
+import numpy.typing as npt
 import torch
 from torch import Tensor
 
-from hpinn.physics.differentiate import differentiate, smooth
+from hpinn.physics.differentiate import _DENSE_STEPS, _dense_operator, differentiate, smooth
 
 __all__ = ["FusedMotion", "FusionError", "fuse_motion", "noise_variance", "savgol_gain"]
 
@@ -166,12 +167,22 @@ def _banded_cholesky_solve(band: Tensor, rhs: Tensor) -> Tensor:
         FusionError: a system is not finite or not positive definite (names the system and
             the sample).
     """
-    from scipy.linalg import lapack
-
-    n, width, steps = band.shape
     ab = band.detach().double().cpu().numpy()
     b = rhs.detach().double().cpu().numpy()
-    bad = ~(np.isfinite(ab).all(axis=(1, 2)) & np.isfinite(b).all(axis=1))
+    out = torch.from_numpy(_banded_solve_numpy(ab, b))
+    return out.to(device=rhs.device, dtype=rhs.dtype)
+
+
+def _banded_solve_numpy(ab: npt.NDArray[np.float64], b: npt.NDArray[np.float64]
+                        ) -> npt.NDArray[np.float64]:  # fmt: skip
+    """:func:`_banded_cholesky_solve` on float64 arrays: bands ``(N, p + 1, T)``, rhs ``(N, T)``."""
+    from scipy.linalg import lapack
+
+    n, width, steps = ab.shape
+    total = float(ab.sum()) + float(b.sum())  # finite: every value is (a fast check)
+    bad: npt.NDArray[np.bool_] = np.zeros(n, dtype=bool)
+    if not np.isfinite(total):
+        bad = np.asarray(~(np.isfinite(ab).all(axis=(1, 2)) & np.isfinite(b).all(axis=1)))
     if bad.any():
         system = int(np.flatnonzero(bad)[0])
         step = int(np.flatnonzero(~np.isfinite(b[system]) | ~np.isfinite(ab[system]).all(0))[0])
@@ -197,8 +208,7 @@ def _banded_cholesky_solve(band: Tensor, rhs: Tensor) -> Tensor:
     x, info = lapack.dpbtrs(chol, b.reshape(n * steps, 1), lower=1)
     if info != 0:  # pragma: no cover - dpbtrs fails only on malformed arguments
         raise ValueError(f"motion fusion: LAPACK dpbtrs failed (info {info})")
-    out = torch.from_numpy(np.ascontiguousarray(x.reshape(n, steps)))
-    return out.to(device=rhs.device, dtype=rhs.dtype)
+    return np.ascontiguousarray(x.reshape(n, steps))
 
 
 class _BandedSolve(torch.autograd.Function):
@@ -285,10 +295,19 @@ def fuse_motion(
     """
     _, steps, channels = position.shape
     dtype = position.dtype
-    # float64 inside: the normal equations mix terms of very different size
-    position, velocity, acceleration = (t.double() for t in (position, velocity, acceleration))
     if mask is not None and bool(mask.all()):
         mask = None  # no padding: every sequence is one system of `steps` samples
+    inputs = (position, velocity, acceleration, dt)
+    on_cpu = all(t.device.type == "cpu" for t in inputs)
+    graph = torch.is_grad_enabled() and any(t.requires_grad for t in inputs)
+    if steps <= _DENSE_STEPS and on_cpu and not graph:
+        if mask is None:
+            return _fuse_dense(position, velocity, acceleration, dt, window, None)
+        lengths = mask.sum(dim=1)
+        if _is_prefix(mask, lengths) and int(lengths.min()) >= window:
+            return _fuse_dense(position, velocity, acceleration, dt, window, lengths)
+    # float64 inside: the normal equations mix terms of very different size
+    position, velocity, acceleration = (t.double() for t in (position, velocity, acceleration))
     # one smoothing pass for all three channels: the noise estimates and the acceleration
     stacked = torch.cat([position, velocity, acceleration], dim=-1)  # (B, T, 3C)
     smoothed = smooth(stacked, dim=1, window=window, mask=mask)
@@ -349,3 +368,95 @@ def fuse_motion(
             pos_out[rows, :length] = fused_rows
             vel_out[rows, :length] = fused_vel
     return FusedMotion(pos_out.to(dtype), vel_out.to(dtype), acc.to(dtype))
+
+
+@lru_cache(maxsize=64)
+def _dense_arrays(steps: int, window: int) -> tuple[npt.NDArray[np.float64], ...]:
+    """For :func:`_fuse_dense`: the smoother S_W, D₁, D₂ as dense ``(T, T)`` float64 arrays
+    (Δt = 1) and the lower bands of D₁ᵀD₁, D₂ᵀD₂ ``(p + 1, T)``."""
+    smoother = _dense_operator(0, window, 3, steps, torch.float64, torch.device("cpu"))
+    d1, d2 = (_dense_operator(k, None, 3, steps, torch.float64, torch.device("cpu"))
+              for k in (1, 2))  # fmt: skip
+    k1, k2 = _gram_bands(steps)
+    return tuple(t.numpy().copy() for t in (smoother, d1, d2, k1, k2))
+
+
+def _is_prefix(mask: Tensor, lengths: Tensor) -> bool:
+    """Whether ``mask`` ``(B, T)`` is True exactly on the first ``lengths`` samples of a row."""
+    steps = torch.arange(mask.shape[1], device=mask.device)
+    return bool(torch.equal(steps < lengths.unsqueeze(1), mask))
+
+
+def _fuse_dense(position: Tensor, velocity: Tensor, acceleration: Tensor, dt: Tensor,
+                window: int, lengths: Tensor | None) -> FusedMotion:  # fmt: skip
+    """:func:`fuse_motion` of short series (T ≤ 128) without a gradient: the same equations on
+    float64 arrays, each operator a cached dense (T, T) matrix (the smoother and D₁, D₂ of
+    :mod:`hpinn.physics.differentiate`), in a few NumPy calls instead of a hundred small
+    tensor operations; equal to the tensor path to float64 rounding. Padded rows (``lengths``)
+    are fused per length, each on its real samples alone (padding returned unchanged), so a
+    series' result is the same alone or in any batch."""
+    dtype = position.dtype
+    pos, vel, acc = (t.detach().double().numpy() for t in (position, velocity, acceleration))
+    h = dt.detach().double().numpy()  # (n,)
+    with np.errstate(all="ignore"):  # an overflow is a FusionError below, as on the tensor path
+        if lengths is None:
+            return FusedMotion(*(torch.from_numpy(t).to(dtype)
+                                 for t in _fuse_arrays(pos, vel, acc, h, window)))  # fmt: skip
+        outs = [pos.copy(), vel.copy(), acc.copy()]
+        by_length = lengths.numpy()
+        for length in np.unique(by_length).tolist():
+            rows = np.flatnonzero(by_length == length)
+            part = (pos[rows, :length], vel[rows, :length], acc[rows, :length])
+            try:
+                fused = _fuse_arrays(*part, h[rows], window)
+            except FusionError as exc:
+                index = int(rows[exc.system])
+                raise FusionError(str(exc).replace(f"window {exc.system},", f"window {index},")
+                                  .replace(f"({exc.system}, ", f"({index}, "),
+                                  system=index, step=exc.step) from exc  # fmt: skip
+            for out, value in zip(outs, fused, strict=True):
+                out[rows, :length] = value
+    return FusedMotion(*(torch.from_numpy(t).to(dtype) for t in outs))
+
+
+def _fuse_arrays(pos: npt.NDArray[np.float64], vel: npt.NDArray[np.float64],
+                 acc: npt.NDArray[np.float64], h: npt.NDArray[np.float64], window: int,
+                 ) -> tuple[npt.NDArray[np.float64], ...]:  # fmt: skip
+    """The body of :func:`_fuse_dense` on float64 arrays ``(n, T, C)`` of one length and Δt
+    ``(n,)``: fused position, velocity and smoothed acceleration, ``(n, T, C)`` each."""
+    n, steps, channels = pos.shape
+    smoother, d1, d2, k1, k2 = _dense_arrays(steps, window)
+    stacked = np.concatenate([pos, vel, acc], axis=-1)  # (n, T, 3C)
+    smoothed = np.matmul(smoother, stacked)
+    mean_sq = np.square(stacked - smoothed).sum(axis=1) / steps  # (n, 3C)
+    power = np.square(stacked).sum(axis=1) / steps
+    floor = np.square(1e-12 * np.sqrt(power)) + np.finfo(np.float64).tiny
+    variances = np.maximum(mean_sq / (1.0 - savgol_gain(window)), floor)
+    v0, v1, v2 = (variances[:, k * channels : (k + 1) * channels].reshape(-1) for k in range(3))
+    step = np.repeat(h, channels)  # (n·C,), n-major like the rows below
+    ratio1 = np.minimum(v0 / (v1 * step**2), MAX_RATIO)
+    ratio2 = np.minimum(v0 / (v2 * step**4), MAX_RATIO)
+    # Δt = 1 form, rows (n·C, T): x stays, ẋ·Δt and ẍ·Δt² are per-sample differences
+    x = pos.transpose(0, 2, 1).reshape(-1, steps)
+    v = vel.transpose(0, 2, 1).reshape(-1, steps) * step[:, None]
+    a = acc.transpose(0, 2, 1).reshape(-1, steps) * np.square(step)[:, None]
+    band = ratio1[:, None, None] * k1 + ratio2[:, None, None] * k2  # (n·C, p + 1, T)
+    band[:, 0] += 1.0
+    rhs = x + ratio1[:, None] * (v @ d1) + ratio2[:, None] * (a @ d2)  # x̃ + r₁D₁ᵀẋ̃ + r₂D₂ᵀẍ̃
+    try:
+        fused = _banded_solve_numpy(band, rhs)
+    except FusionError as exc:
+        index, channel = divmod(exc.system, channels)
+        raise FusionError(
+            f"motion fusion failed for window {index}, channel {channel} at index "
+            f"({index}, {exc.step}): {exc}; the motion lies far outside any physical range "
+            "(check units and magnitudes of the positions and their derivatives)",
+            system=index,
+            step=exc.step,
+        ) from exc
+    fused_vel = (fused @ d1.T) / step[:, None]  # D₁x̂ / Δt
+
+    def rows(arr: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:  # (n·C, T) -> (n, T, C)
+        return np.ascontiguousarray(arr.reshape(n, channels, steps).transpose(0, 2, 1))
+
+    return rows(fused), rows(fused_vel), np.ascontiguousarray(smoothed[..., 2 * channels :])

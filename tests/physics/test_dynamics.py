@@ -299,3 +299,57 @@ def test_rigid_body_terms_equal_the_separate_functions(growing: bool) -> None:
     )
     for got, want in zip(out, expected, strict=True):
         torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-9)
+
+
+@pytest.mark.parametrize("growing", [False, True])
+def test_motion_terms_equal_the_direct_functions(growing: bool) -> None:
+    """The affine form in m_t, ṁ_t, F_t, F_n (handle frame, one sin/cos) gives the rigid-body
+    terms, the resistance's and the motors' generalized forces and the motor-force inversion
+    of the direct functions at any load (float64)."""
+    from hpinn.physics.dynamics import motion_terms
+    from hpinn.physics.kinematics import tip_velocity
+
+    shovel = load_shovel("wk55")
+    sheave = (shovel.sheave_x, shovel.sheave_y)
+    g = torch.Generator().manual_seed(5)
+    q = torch.stack([torch.rand(3, 40, generator=g, dtype=F64) * 1.2,
+                     8 + 4 * torch.rand(3, 40, generator=g, dtype=F64)], -1)  # fmt: skip
+    qd, qdd = (torch.randn(3, 40, 2, generator=g, dtype=F64) for _ in range(2))
+    loaded = 3e4 * torch.rand(3, 40, generator=g, dtype=F64)
+    rate = 1e4 * torch.randn(3, 40, generator=g, dtype=F64) if growing else torch.zeros_like(loaded)
+    f_t, f_n = (1e5 * torch.rand(3, 40, generator=g, dtype=F64) for _ in range(2))
+    terms = motion_terms(q, qd, qdd, ShovelMasses.from_config(shovel), sheave)
+    masses = ShovelMasses.from_config(shovel, loaded_mass=loaded)
+    direct = rigid_body_terms(q, qd, qdd, masses, m_d_dot=rate)
+
+    def close(got: torch.Tensor, want: torch.Tensor) -> None:
+        torch.testing.assert_close(got, want, rtol=1e-11, atol=1e-9 * float(want.abs().max()))
+
+    close(terms.generalized_force(loaded, rate), direct.generalized_force)
+    close(terms.kinetic_energy + loaded * terms.kinetic_per_mass, direct.kinetic_energy)
+    close(terms.potential_energy + loaded * terms.potential_per_mass, direct.potential_energy)
+    close(terms.inertia + loaded * terms.load_share, direct.mass_matrix[..., 0, 0])
+    close(terms.total_mass + loaded, direct.mass_matrix[..., 1, 1])
+    speed = tip_velocity(*q.unbind(-1), *qd.unbind(-1), shovel.dipper_length).norm(dim=-1)
+    close(terms.speed, speed)
+    close(terms.resistance_force(f_t, f_n),
+          resistance_generalized_force(q, qd, f_t, f_n, shovel.dipper_length))  # fmt: skip
+    hoist, crowd = f_t + 1e5, f_n - 5e4
+    q_m = motor_generalized_force(q, hoist, crowd, sheave)
+    close(terms.motor_generalized_force(hoist, crowd), q_m)
+    back = terms.motor_forces(q_m)
+    want = motor_forces_from_generalized(q, q_m, sheave)
+    close(back.hoist, want.hoist)
+    close(back.crowd, want.crowd)
+    assert terms.select([2]).force.shape == (1, 40, 2)
+
+
+def test_motion_terms_name_a_singular_configuration() -> None:
+    """r = 0 has no hoist lever: the same error as the motor-force inversion, with the index."""
+    from hpinn.physics.dynamics import SingularConfigurationError, motion_terms
+
+    shovel = load_shovel("wk55")
+    q = torch.tensor([[[0.3, 9.0], [0.3, 0.0]]], dtype=F64)
+    with pytest.raises(SingularConfigurationError, match=r"index \(0, 1\)"):
+        motion_terms(q, torch.zeros_like(q), torch.zeros_like(q), ShovelMasses.from_config(shovel),
+                     (shovel.sheave_x, shovel.sheave_y))  # fmt: skip

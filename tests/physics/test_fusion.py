@@ -159,3 +159,26 @@ def test_overflowing_motion_is_a_value_error_naming_the_window() -> None:
     assert err.value.system == 1
     fine = fuse_motion(x[[0, 2]], v[[0, 2]], a[[0, 2]], torch.full((2,), 0.1, dtype=F64), window=21)
     assert bool(torch.isfinite(fine.position).all())
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.05])
+def test_dense_fast_path_equals_the_tensor_path(noise: float) -> None:
+    """Short unpadded series without a gradient take the NumPy path of dense operators; the
+    tensor path (taken when a gradient is needed) gives the same fusion to float64 rounding."""
+    x, v, a = _motion(3, 120, 0.1, seed=21)
+    g = torch.Generator().manual_seed(22)
+    xn, vn, an = (_noisy(s, noise, g) if noise else s for s in (x, v, a))
+    dt = torch.tensor([0.1, 0.1, 0.1], dtype=F64)
+    with torch.no_grad():
+        fast = fuse_motion(xn, vn, an, dt, window=21)
+    with torch.enable_grad():
+        slow = fuse_motion(xn.clone().requires_grad_(True), vn, an, dt, window=21)
+    # noise-free: 1e-9 of the largest value; noisy: the variance ratios (up to 1e12) amplify
+    # the last-bit differences of the two paths' sums to ~1e-8 (the float32 model sees none)
+    tol = 1e-9 if noise == 0 else 5e-8
+    for got, want in zip(fast, slow, strict=True):
+        assert not got.requires_grad
+        scale = float(want.detach().abs().max())
+        torch.testing.assert_close(got, want.detach(), rtol=0, atol=tol * scale)
+    one = fuse_motion(xn[1:2], vn[1:2], an[1:2], dt[1:2], window=21)  # alone = in the batch
+    torch.testing.assert_close(one.position, fast.position[1:2], rtol=0, atol=1e-12)
