@@ -57,7 +57,7 @@ class PreparedBatch(SequenceBatch):
         base = SequenceBatch.select(self, index)  # a PreparedBatch (dataclasses.replace)
         terms = None if self.terms is None else self.terms.select(index)
         assert isinstance(base, PreparedBatch)
-        return replace(base, terms=terms)  # type: ignore[call-arg]
+        return replace(base, terms=terms)
 
     def to(
         self, dtype: torch.dtype | None = None, device: torch.device | str | None = None
