@@ -49,7 +49,7 @@ import torch
 from torch import nn
 
 from hpinn.checkpoint import LoadedCheckpoint, Manifest, load_checkpoint
-from hpinn.data.batching import BATCH_COLUMNS, complete_derivatives, padded_batch
+from hpinn.data.batching import BATCH_COLUMNS, complete_derivatives, pad_index
 from hpinn.data.columns import DERIVATIVE_COLUMNS
 from hpinn.names import OUTPUT_NAMES
 from hpinn.types import LoadPrediction, SequenceBatch
@@ -251,9 +251,20 @@ def _make_batch(windows: Sequence[_Window], dtype: torch.dtype) -> SequenceBatch
     full = complete_derivatives([w.arrays for w in windows], [w.dt for w in windows])
     lengths = np.array([w.steps for w in windows], dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
-    flat = {name: np.concatenate([a[name] for a in full]) for name in BATCH_COLUMNS}
     dts = np.array([w.dt for w in windows], dtype=np.float64)
-    return padded_batch(flat, starts, lengths, dts, dtype=dtype)
+    # `padded_batch`'s padding and conversion, on all seven columns at once: (B, T, 7) in
+    # BATCH_COLUMNS order [ψ, r, ψ̇, ṙ, ψ̈, r̈, d], one conversion, the fields views of it
+    flat = np.stack([np.concatenate([a[name] for a in full]) for name in BATCH_COLUMNS], axis=-1)
+    index, mask = pad_index(starts, lengths)
+    data = torch.from_numpy(flat[index]).to(dtype)
+    return SequenceBatch(
+        q=data[..., 0:2],
+        qd=data[..., 2:4],
+        qdd=data[..., 4:6],
+        depth=data[..., 6],
+        dt=torch.from_numpy(dts).to(dtype),
+        mask=torch.from_numpy(mask),
+    )
 
 
 def model_forward(model: nn.Module, batch: SequenceBatch, material: Any = None) -> LoadPrediction:
@@ -423,10 +434,10 @@ class Predictor:
         valid = [_validate(w, i) for i, w in enumerate(windows)]
         batch = _make_batch(valid, self._dtype)
         pred = model_forward(self.model, batch, material)
-        arrays: dict[str, FloatArray | None] = {}
-        for name in _OUTPUTS:
-            value = getattr(pred, name)
-            arrays[name] = None if value is None else value.detach().double().numpy()
+        present = [name for name in _OUTPUTS if getattr(pred, name) is not None]
+        stacked = torch.stack([getattr(pred, name) for name in present]).double().numpy()
+        arrays: dict[str, FloatArray | None] = dict.fromkeys(_OUTPUTS)
+        arrays.update(zip(present, stacked, strict=True))  # (B, T) views, one conversion
         out: list[WindowPrediction] = []
         for i, w in enumerate(valid):
 

@@ -171,9 +171,9 @@ class ExtendedDeLaN(nn.Module):
         """
         b = x.shape[0]
         h, _ = self.lstm(x)  # (B, T, hidden)
-        h_prev = torch.cat([h.new_zeros(b, 1, self.hidden), h[:, :-1]], dim=1)  # history < t
         if self.structure == "rigid-load":
-            return self._rigid_load(h_prev, q, qd, qdd, dt, mask, shovel, full_load, terms)
+            return self._rigid_load(h, q, qd, qdd, dt, mask, shovel, full_load, terms)
+        h_prev = torch.cat([h.new_zeros(b, 1, self.hidden), h[:, :-1]], dim=1)  # history < t
         head_in = torch.cat([x[..., 0:2], x[..., 6:7], h_prev], dim=-1)  # (B, T, 3 + hidden)
         out, out_jac = self.head(head_in)  # (B, T, 4), (B, T, 4, 2)
         L, dL = lower_triangular(out[..., :3], out_jac[..., :3, :], 2, self.diagonal_shift)
@@ -210,7 +210,7 @@ class ExtendedDeLaN(nn.Module):
 
     def _rigid_load(
         self,
-        h_prev: Tensor,
+        h: Tensor,
         q: Tensor,
         qd: Tensor,
         qdd: Tensor,
@@ -226,7 +226,17 @@ class ExtendedDeLaN(nn.Module):
         so its motion-only coefficients are computed once (or given) and the terms that carry
         the network's gradient are a few products: Q = Q₀ + m̂_t ∂Q/∂m_t + ṁ_t ∂Q/∂ṁ_t.
         """
-        loaded = full_load * torch.nn.functional.softplus(self.mass_head(h_prev).squeeze(-1))
+        # m̂_t of the history h_{t−1} (h_{−1} = 0)
+        graph = torch.is_grad_enabled() and h.requires_grad
+        start = h.new_zeros(1 if graph else h.shape[0], 1, self.hidden)
+        if graph:
+            # training: the head of each h_t is the next step's m̂, so it runs on h itself and
+            # its (B, T, 1) output is shifted, not the (B, T, hidden) input (nor its gradient)
+            first = self.mass_head(start).expand(h.shape[0], 1, 1)
+            z = torch.cat([first, self.mass_head(h)[:, :-1]], dim=1)
+        else:
+            z = self.mass_head(torch.cat([start, h[:, :-1]], dim=1))
+        loaded = full_load * torch.nn.functional.softplus(z.squeeze(-1))
         rate = masked_time_derivative(loaded, dt, mask)  # ṁ_t from the series (erratum 6)
         if terms is None:
             terms = dynamics.motion_terms(

@@ -147,8 +147,10 @@ def weight_regulariser(parameters: Iterable[nn.Parameter], weight: float) -> Ten
     params = [p for p in parameters if p.requires_grad]
     if not params:
         raise ValueError("weight_regulariser got no trainable parameter")
-    omega = torch.stack([p.square().sum() for p in params]).sum()
-    return weight * omega
+    # one flat vector and one dot product: a few kernels forward and backward instead of
+    # two per parameter tensor
+    flat = torch.cat([p.reshape(-1) for p in params])
+    return weight * torch.dot(flat, flat)
 
 
 def total_loss(

@@ -155,3 +155,38 @@ def test_analytical_fit_recovers_the_normal_ratio(wk55: ShovelConfig, ore: Mater
     torch.testing.assert_close(
         pred.motor_forces, data.batch.motor_forces, rtol=1e-5, atol=1.0
     )  # cheaper model wedge search
+
+
+def test_a_prepared_view_and_the_training_graph_give_the_plain_evaluation(
+    model_and_data: tuple[HPINN, Synthetic], wk55: ShovelConfig, ore: MaterialConfig
+) -> None:
+    """Rows cut from one prepared view of the whole batch (motion terms and McKyes F_t
+    computed once, as a training run does) give the loss and outputs of evaluating those rows
+    alone, and so does the graph-building pass (the mass head shifted on its output)."""
+    from hpinn.models._features import PreparedBatch
+    from hpinn.train._model import model_loss, prepared_view
+
+    model, data = model_and_data
+    smoothing = HPINN(replace(model.config, motion_smoothing=1.5), wk55, ore, model.normalisation)
+    smoothing.load_state_dict(model.state_dict())
+    smoothing = smoothing.double().eval()
+    view = prepared_view(smoothing, data.batch)
+    assert isinstance(view, PreparedBatch) and view.tangential is not None
+    rows = torch.tensor([2, 0])
+    sub = data.batch.select(rows)
+    with torch.no_grad():
+        plain = smoothing.loss_and_prediction(sub)
+        cut = model_loss(smoothing, view.select(rows), prepared=True)
+    graph = smoothing.loss_and_prediction(sub)  # builds the graph: the training path
+    assert graph[0].total.requires_grad
+    for got in (cut, graph[0]):
+        for key, value in plain[0].as_dict().items():
+            assert got.as_dict()[key] == pytest.approx(value, rel=1e-10), key
+    for name in ("hoist_force", "crowd_force", "loaded_mass", "normal_resistance"):
+        torch.testing.assert_close(getattr(graph[1], name).detach(), getattr(plain[1], name))
+    with torch.no_grad():  # a material override recomputes F_t from the view's motion
+        heavy = replace(ore, density=1.2 * ore.density)
+        other = smoothing.evaluate(view, heavy)
+        direct = smoothing.evaluate(data.batch, heavy)
+    torch.testing.assert_close(other.tangential_resistance, direct.tangential_resistance)
+    assert not torch.allclose(other.tangential_resistance, view.tangential)
