@@ -115,9 +115,9 @@ class TangentialResistance(nn.Module):
         """
         if material is not None or not self.learnable:
             used = material if material is not None else self.material
-            return soil.mckyes_resistance(
+            return soil.mckyes_total(
                 depth, speed, used, self.width, gravity=self.gravity, search=MODEL_WEDGE_SEARCH
-            ).total
+            )
         current = self.current_material()
         with torch.no_grad():
             rho = soil.mckyes_resistance(

@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import NamedTuple, Protocol
 
 import torch
@@ -63,6 +64,7 @@ __all__ = [
     "mckyes_factors",
     "mckyes_forces_at",
     "mckyes_resistance",
+    "mckyes_total",
 ]
 
 Scalar = float | Tensor
@@ -351,33 +353,51 @@ def _failure_angle(
             # these coefficients, then one product with the wedges' factors per level.
             coefficients = _coefficients(width, gamma, c, gravity, d)
             basis = torch.stack([d, torch.ones_like(d), v2, d * d], dim=-1) * coefficients
-            candidates, values = _search_table(table, basis, search.fine_points)
-        else:
-            w = torch.as_tensor(width, dtype=d.dtype, device=d.device)
-            g = torch.as_tensor(gravity, dtype=d.dtype, device=d.device)
-            features = torch.stack(
-                [
-                    w * gamma * g * d,
-                    w * c + torch.zeros_like(d),
-                    2.0 * w * gamma * v2,
-                    2.0 * gamma * g * d * d / 3.0,
-                ],
-                dim=-1,
-            )
-            candidates, values = _search(features, material, search, d)
-        f_min = values.min(dim=-1, keepdim=True).values
-        scale = f_min.abs().clamp_min(torch.finfo(d.dtype).tiny) * search.temperature
-        # inadmissible wedges (+∞) get logit −∞, weight 0
-        weights = torch.softmax((f_min - values) / scale, dim=-1)
-        return (weights * candidates).sum(dim=-1)
+            return _soft_min(table, basis, search)
+        w = torch.as_tensor(width, dtype=d.dtype, device=d.device)
+        g = torch.as_tensor(gravity, dtype=d.dtype, device=d.device)
+        features = torch.stack(
+            [
+                w * gamma * g * d,
+                w * c + torch.zeros_like(d),
+                2.0 * w * gamma * v2,
+                2.0 * gamma * g * d * d / 3.0,
+            ],
+            dim=-1,
+        )
+        candidates, values = _search(features, material, search, d)
+        return _soft_angle(candidates, values, search)
+
+
+def _soft_angle(candidates: Tensor, values: Tensor, search: TrialWedgeSearch) -> Tensor:
+    """ρ̂ = Σ w_i ρ_i, w = softmax(−(F_i − F_min)/(τ |F_min|)) on the last level's candidates."""
+    f_min = values.min(dim=-1, keepdim=True).values
+    scale = f_min.abs().clamp_min(torch.finfo(values.dtype).tiny) * search.temperature
+    # inadmissible wedges (+∞) get logit −∞, weight 0
+    weights = torch.softmax((f_min - values) / scale, dim=-1)
+    return (weights * candidates).sum(dim=-1)
+
+
+def _soft_min(table: _WedgeTable, basis: Tensor, search: TrialWedgeSearch) -> Tensor:
+    """ρ̂ of the cached ``table`` for ``basis`` ``(..., 4)`` (no gradient)."""
+    with torch.no_grad():
+        candidates, values = _search_table(table, basis, search.fine_points)
+        return _soft_angle(candidates, values, search)
 
 
 def _coefficients(width: Scalar, gamma: Scalar, c: Scalar, gravity: Scalar, like: Tensor) -> Tensor:
     """[ωγg, ωc, 2ωγ, ⅔γg], the coefficients of the search basis [d, 1, v², d²], ``(4,)``."""
     values = (width * gamma * gravity, width * c, 2.0 * width * gamma, 2.0 * gamma * gravity / 3.0)
     if all(isinstance(v, float | int) for v in values):
-        return torch.tensor(values, dtype=like.dtype, device=like.device)
+        return _constant(tuple(float(v) for v in values), like.dtype, like.device)
     return torch.stack([torch.as_tensor(v, dtype=like.dtype, device=like.device) for v in values])
+
+
+@lru_cache(maxsize=64)
+def _constant(values: tuple[float, ...], dtype: torch.dtype, device: torch.device) -> Tensor:
+    """A cached constant tensor (an ordinary one even when first built under inference_mode)."""
+    with torch.inference_mode(False):
+        return torch.tensor(values, dtype=dtype, device=device)
 
 
 class _WedgeTable(NamedTuple):
@@ -482,6 +502,57 @@ def _search(
         values = _force_per_depth(candidates, features, material)
         best = torch.gather(candidates, -1, values.argmin(dim=-1, keepdim=True)).squeeze(-1)
     return candidates, values
+
+
+def mckyes_total(
+    depth: Tensor,
+    speed: Tensor,
+    material: MaterialConfig,
+    width: float,
+    *,
+    gravity: float = 9.81,
+    search: TrialWedgeSearch = DEFAULT_SEARCH,
+) -> Tensor:
+    """The total F_t of :func:`mckyes_resistance` alone, in the search's own linear form.
+
+    Since F_v of Eq. 4 is identically ω γ v² d N_a (module docstring), Eqs. 2-5 at ρ̂ are
+
+        F_t = d · [ωγg d, ωc, 2ωγ v², ⅔γg d²] · [N_γ, N_c, N_a, S](ρ̂)          (N)
+
+    with the basis the search itself minimises over ρ: the same value as
+    ``mckyes_resistance(...).total`` to float rounding, differentiable in ``depth`` and
+    ``speed``, in about half the operations (the failure angle is searched once, the
+    components are not formed).
+
+    Args:
+        depth: d (m), ``(...)``; values < 0 are treated as 0.
+        speed: v (m/s), broadcasting with ``depth``.
+        material: a :class:`~hpinn.physics.config.MaterialConfig` of plain numbers (γ kg/m³,
+            c Pa, angles rad).
+        width: ω (m). gravity: g (m/s²). search: :class:`TrialWedgeSearch` settings.
+
+    Returns:
+        F_t (N), the broadcast shape of ``depth`` and ``speed``.
+    """
+    d = depth.clamp_min(0.0)
+    v2 = speed * speed
+    shape = (d + v2).shape
+    d, v2 = d.expand(shape), v2.expand(shape)
+    table = _wedge_table(material, search, d.dtype, d.device)
+    if table is None:  # angles given as tensors: the general path
+        return mckyes_resistance(depth, speed, material, width, gravity=gravity,
+                                 search=search).total  # fmt: skip
+    gamma, c = material.density, material.cohesion
+    coefficients = _coefficients(width, gamma, c, gravity, d)
+    basis = torch.stack([d, torch.ones_like(d), v2, d * d], dim=-1) * coefficients
+    rho = _soft_min(table, basis.detach(), search)
+    beta, delta, phi = (
+        float(a)
+        for a in (material.cutting_angle, material.external_friction, material.internal_friction)
+    )
+    f = _terms(rho, beta, delta, phi)
+    factors = torch.stack([f.n_gamma, f.n_c, f.n_a, f.surcharge], dim=-1)
+    return d * (basis * factors).sum(dim=-1)
 
 
 def mckyes_resistance(

@@ -339,3 +339,24 @@ def test_cached_wedge_table_equals_the_direct_search() -> None:
     searched = mckyes_resistance(depth, speed, direct, WIDTH)  # type: ignore[arg-type]
     torch.testing.assert_close(cached.failure_angle, searched.failure_angle, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(cached.total, searched.total, rtol=1e-12, atol=1e-9)
+
+
+def test_total_in_the_search_form_equals_the_sum_of_the_components() -> None:
+    """mckyes_total (F_t = d · basis · factors at ρ̂) is F_c + F_v + F_s of
+    mckyes_resistance, value and gradient in d and v, float64, depths 0–3 m (zeros included)."""
+    from hpinn.physics.soil import mckyes_total
+
+    material = load_material("ore")
+    g = torch.Generator().manual_seed(9)
+    depth = (torch.rand(200, dtype=F64, generator=g) * 3).requires_grad_(True)
+    speed = (torch.rand(200, dtype=F64, generator=g) * 2).requires_grad_(True)
+    with torch.no_grad():
+        depth[:10] = 0.0
+    total = mckyes_total(depth, speed, material, WIDTH)
+    reference = mckyes_resistance(depth, speed, material, WIDTH).total
+    torch.testing.assert_close(total, reference, rtol=1e-12, atol=1e-9)
+    assert bool((total[:10] == 0).all()) and bool((total[10:] > 0).all())
+    grads = torch.autograd.grad(total.sum(), [depth, speed])
+    expected = torch.autograd.grad(reference.sum(), [depth, speed])
+    for got, want in zip(grads, expected, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-6)
