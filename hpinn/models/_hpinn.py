@@ -285,6 +285,16 @@ class HPINN(LoadModel):
 
     @staticmethod
     def _prediction(out: HPINNOutput, m: Tensor) -> LoadPrediction:
+        if bool(m.all()):  # nothing padded: the outputs as they are (one check, not seven)
+            return LoadPrediction(
+                hoist_force=out.hoist_force,
+                crowd_force=out.crowd_force,
+                tangential_resistance=out.tangential_resistance,
+                normal_resistance=out.normal_resistance,
+                kinetic_energy=out.kinetic_energy,
+                potential_energy=out.potential_energy,
+                loaded_mass=out.loaded_mass,
+            )
         return LoadPrediction(
             hoist_force=zero_padding(out.hoist_force, m),
             crowd_force=zero_padding(out.crowd_force, m),
