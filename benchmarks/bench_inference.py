@@ -13,7 +13,8 @@ and also without derivatives: they are then computed by central differences).
 
 ``--before DIR`` times this checkout and the checkout at DIR side by side: one worker process
 per checkout (each imports its own ``hpinn``), asked in turn for ``--block`` calls at a time on
-one window (derivatives given), so that other load on the machine hits both alike; prints both
+one window (derivatives given; ``--windows N`` and ``--computed`` for a batch or for windows
+without derivatives), so that other load on the machine hits both alike; prints both
 p50s (wall time, and the calling thread's CPU time, which leaves out the time other processes
 held the core) and the largest difference of every output of the two on the benchmark's windows
 (absolute, and relative to the output's largest magnitude). ``--dtype float64`` loads the
@@ -81,7 +82,7 @@ def _time(pred: Predictor, windows: list[WindowInput], repeats: int) -> tuple[fl
 def _worker(args: argparse.Namespace) -> None:
     """Serve timing requests on stdin ("N": time N calls; "dump PATH": save the outputs)."""
     pred = _predictor(args)
-    one = _windows(1, args.steps, True)
+    one = _windows(args.windows, args.steps, not args.computed)
     for line in sys.stdin:
         command = line.split()
         if command[0] == "dump":
@@ -125,6 +126,7 @@ def _side_by_side(args: argparse.Namespace) -> None:
                "--dtype", args.dtype]  # fmt: skip
         if args.threads is not None:
             cmd += ["--threads", str(args.threads)]
+        cmd += ["--windows", str(args.windows)] + (["--computed"] if args.computed else [])
         workers[name] = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                          text=True, env=env, cwd=root)  # fmt: skip
 
@@ -157,8 +159,10 @@ def _side_by_side(args: argparse.Namespace) -> None:
         proc.wait()
     b50, a50 = (statistics.median(t[0] for t in times[k]) * 1e3 for k in ("before", "after"))
     bc, ac = (statistics.median(t[1] for t in times[k]) * 1e3 for k in ("before", "after"))
-    print(f"one window of {args.steps} steps, derivatives given, {args.dtype}, "
-          f"{len(times['after'])} calls each, alternating blocks of {args.block}")  # fmt: skip
+    given = "computed" if args.computed else "given"
+    print(f"{args.windows} window(s) of {args.steps} steps per call, derivatives {given}, "
+          f"{args.dtype}, {len(times['after'])} calls each, alternating blocks of "
+          f"{args.block}")  # fmt: skip
     print(f"  before ({args.before}): p50 {b50:7.2f} ms   after: p50 {a50:7.2f} ms   "
           f"after/before {a50 / b50:.2f}")  # fmt: skip
     print(f"  thread CPU time p50: before {bc:7.2f} ms   after {ac:7.2f} ms   after/before "
@@ -180,6 +184,10 @@ def main() -> None:
     parser.add_argument("--before", type=Path, default=None,
                         help="checkout of the old code: time both side by side")  # fmt: skip
     parser.add_argument("--block", type=int, default=10, help="calls per turn with --before")
+    parser.add_argument("--windows", type=int, default=1,
+                        help="windows per call with --before (e.g. 32: the batch row)")  # fmt: skip
+    parser.add_argument("--computed", action="store_true",
+                        help="with --before: windows without derivatives (computed)")  # fmt: skip
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
