@@ -42,7 +42,7 @@ from torch import Tensor, nn
 
 from hpinn.models._features import masked_time_derivative
 from hpinn.models._lagrangian import LagrangianTerms, euler_lagrange
-from hpinn.models._nets import Activation, JacobianMLP, lower_triangular
+from hpinn.models._nets import Activation, JacobianMLP, lower_triangular, lstm_outputs
 from hpinn.physics import dynamics
 from hpinn.physics.config import ShovelConfig
 
@@ -170,7 +170,7 @@ class ExtendedDeLaN(nn.Module):
                 when already computed (``"rigid-load"``; computed here otherwise).
         """
         b = x.shape[0]
-        h, _ = self.lstm(x)  # (B, T, hidden)
+        h = lstm_outputs(self.lstm, x)  # (B, T, hidden)
         if self.structure == "rigid-load":
             return self._rigid_load(h, q, qd, qdd, dt, mask, shovel, full_load, terms)
         h_prev = torch.cat([h.new_zeros(b, 1, self.hidden), h[:, :-1]], dim=1)  # history < t

@@ -11,6 +11,7 @@ from hpinn.models._base import LoadModel, zero_padding
 from hpinn.models._config import DictConfig
 from hpinn.models._features import FEATURE_NAMES, hold_padding
 from hpinn.models._losses import LossTerms, supervised_force_loss, weight_regulariser
+from hpinn.models._nets import lstm_outputs
 from hpinn.models._normalisation import Normalisation
 from hpinn.physics.config import MaterialConfig, ShovelConfig
 from hpinn.types import LoadPrediction, SequenceBatch
@@ -67,7 +68,7 @@ class LSTMForceModel(LoadModel):
     ) -> LoadPrediction:
         """Hoist and crowd forces (N), ``(B, T)`` each; ``material`` is ignored (no physics)."""
         held = hold_padding(batch)
-        h, _ = self.lstm(self.normalised_inputs(held))  # (B, T, hidden)
+        h = lstm_outputs(self.lstm, self.normalised_inputs(held))  # (B, T, hidden)
         forces = self.norm_force_mean + self.norm_force_scale * self.head(h)  # (B, T, 2)
         return LoadPrediction(
             hoist_force=zero_padding(forces[..., 0], batch.mask),

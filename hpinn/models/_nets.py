@@ -23,7 +23,7 @@ from typing import Literal, NamedTuple, cast
 import torch
 from torch import Tensor, nn
 
-__all__ = ["Activation", "JacobianMLP", "MLPOutput", "lower_triangular"]
+__all__ = ["Activation", "JacobianMLP", "MLPOutput", "lower_triangular", "lstm_outputs"]
 
 Activation = Literal["tanh", "softplus"]
 
@@ -147,3 +147,22 @@ def lower_triangular(
     L = torch.matmul(entries, place.T).reshape(*raw.shape[:-1], n, n)
     dL = torch.matmul(place, dentries).reshape(*raw.shape[:-1], n, n, raw_jacobian.shape[-1])
     return L, dL
+
+
+def lstm_outputs(lstm: nn.LSTM, x: Tensor) -> Tensor:
+    """``lstm(x)[0]``, the last layer's h_t of every step from a zero state, ``(B, T, hidden)``.
+
+    The same call of the fused kernel (``torch.lstm`` with the module's own weights, dropout and
+    mode) without ``nn.LSTM.forward``'s per-call argument checks and state allocation, which
+    cost about as much as a whole layer of a short window. For the models' batch-first,
+    unidirectional LSTMs without projections only.
+    """
+    if not lstm.batch_first or lstm.bidirectional or lstm.proj_size:
+        raise ValueError("lstm_outputs: needs a batch-first, unidirectional LSTM without proj_size")
+    state = x.new_zeros(lstm.num_layers, x.shape[0], lstm.hidden_size)
+    weights = cast(list[Tensor], lstm._flat_weights)  # every entry set: no projections
+    out: Tensor = torch.lstm(
+        x, (state, state), weights, lstm.bias, lstm.num_layers,
+        float(lstm.dropout), lstm.training, False, True,
+    )[0]  # fmt: skip
+    return out

@@ -7,6 +7,8 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
+from hpinn.models._nets import lstm_outputs
+
 __all__ = ["NormalForm", "NormalResistanceNet", "NormalSign", "depth_gate"]
 
 NormalSign = Literal["nonnegative", "free"]
@@ -85,7 +87,7 @@ class NormalResistanceNet(nn.Module):
             gate_depth: d₀ of :func:`depth_gate` (m) (``"scaled"``).
             tangential: ``(B, T)`` the McKyes F_t (N) (``"ratio"``).
         """
-        h, _ = self.lstm(x)  # (B, T, hidden)
+        h = lstm_outputs(self.lstm, x)  # (B, T, hidden)
         z = self.linear(h).squeeze(-1)  # (B, T)
         shaped = torch.nn.functional.softplus(z) if self.sign == "nonnegative" else z
         if self.form == "ratio":

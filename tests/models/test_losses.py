@@ -245,3 +245,21 @@ def test_baseline_losses_reach_every_parameter(
     grads = _grads(model, terms.total)
     assert all(g > 0 for g in grads.values()), grads
     assert all(math.isfinite(v) for v in terms.as_dict().values())
+
+
+@pytest.mark.parametrize("training", [False, True])
+def test_lstm_outputs_equal_the_module_call(training: bool) -> None:
+    """The models' direct call of the fused LSTM kernel gives the module's h, bit for bit, and
+    the same gradients."""
+    from hpinn.models._nets import lstm_outputs
+
+    torch.manual_seed(0)
+    lstm = torch.nn.LSTM(7, 16, 2, batch_first=True).train(training)
+    x = torch.randn(3, 25, 7, requires_grad=True)
+    got, want = lstm_outputs(lstm, x), lstm(x)[0]
+    assert torch.equal(got, want)
+    g1 = torch.autograd.grad(got.square().sum(), [x, *lstm.parameters()])
+    g2 = torch.autograd.grad(want.square().sum(), [x, *lstm.parameters()])
+    assert all(torch.equal(a, b) for a, b in zip(g1, g2, strict=True))
+    with pytest.raises(ValueError, match="batch-first"):
+        lstm_outputs(torch.nn.LSTM(7, 16, 1), x)
