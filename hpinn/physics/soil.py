@@ -475,15 +475,15 @@ def _search_table(table: _WedgeTable, basis: Tensor, fine: int) -> tuple[Tensor,
     column = flat.unsqueeze(-1)  # (N, 4, 1)
     for level in range(1, len(table.rho)):
         rows = best * fine + span  # (N, F): the refinement candidates of the best wedge
-        values = torch.bmm(table.factors[level][rows], column).squeeze(-1)
-        values = values + table.penalty[level][rows]
+        flat_rows = rows.reshape(-1)  # lookups by index_select (cheaper than advanced indexing)
+        factors = table.factors[level].index_select(0, flat_rows).view(*rows.shape, 4)
+        values = torch.bmm(factors, column).squeeze(-1)
+        values = values + table.penalty[level].index_select(0, flat_rows).view(rows.shape)
         best = torch.gather(rows, -1, values.argmin(dim=-1, keepdim=True))
     if len(table.rho) == 1:
         rows = torch.arange(values.shape[-1], device=basis.device).expand_as(values)
-    return (
-        table.rho[-1][rows].reshape(*lead, -1),
-        values.reshape(*lead, -1),
-    )
+    rho = table.rho[-1].index_select(0, rows.reshape(-1)).view(rows.shape)
+    return rho.reshape(*lead, -1), values.reshape(*lead, -1)
 
 
 def _search(
