@@ -49,6 +49,7 @@ from app.core.http import InputGuardMiddleware, SecurityHeadersMiddleware
 from app.core.limits import BodyLimitMiddleware
 from app.core.metrics import MetricsMiddleware, make_metrics
 from app.core.migrate import upgrade
+from app.core.serving import ServingCache
 from app.core.settings import Settings
 from app.core.startup_lock import startup_lock
 from app.core.state import AppState
@@ -56,6 +57,7 @@ from app.dashboard import install as install_dashboard
 from app.execution import ExecutionConfig, Executor
 from app.jobs.engine import configure as configure_task_engine
 from app.keys.service import count_keys, create_key
+from app.predictions.writer import RunWriter
 from app.registry import service as registry
 from app.registry.models import AliasEvent, ModelAlias, ModelVersion
 from app.registry.runtime import ModelCache
@@ -241,6 +243,8 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
             state.default_model_name = settings.default_model_name
     _warm_default(state)
     state.executor.open()  # one lifespan more (the same app may be started again)
+    if state.run_writer is not None:
+        state.run_writer.open()
     state.ready = not state.startup_errors
     _start_jobs(state)
     try:
@@ -249,6 +253,8 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         if state.job_runtime is not None:
             state.job_runtime.stop()
         state.executor.close()
+        if state.run_writer is not None:
+            state.run_writer.close()  # writes the runs still queued
         state.engine.dispose()
 
 
@@ -288,6 +294,8 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
         else ModelCache(capacity=settings.model_cache_size, threads=settings.torch_threads),
         executor=Executor(execution, metrics),
     )
+    state.run_writer = RunWriter(state.session_factory, metrics)
+    state.serving = ServingCache()
     configure_task_engine(state.session_factory, settings)  # submit_job defers procrastinate's
     if configure_artifacts(state.session_factory, settings.artifacts_url) == "db":
         state.model_cache.add_fetcher(

@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import socket
@@ -427,10 +428,50 @@ def _start_server(
         time.sleep(0.3)
 
 
-def _closed_loop(
-    base: str, payload: bytes, clients: int, duration: float
-) -> tuple[int, list[float], int]:
-    """``clients`` threads posting ``payload`` back to back: (windows served, latencies, errors)."""
+def _raw_request(base: str, payload: bytes) -> bytes:
+    """The whole HTTP/1.1 request of a single-window prediction, built once."""
+    host = base.removeprefix("http://")
+    head = (
+        f"POST /v1/predictions HTTP/1.1\r\nHost: {host}\r\n"
+        f"Authorization: Bearer {BOOTSTRAP_KEY}\r\nContent-Type: application/json\r\n"
+        f"Content-Length: {len(payload)}\r\n\r\n"
+    )
+    return head.encode("ascii") + payload
+
+
+def _raw_post(sock: socket.socket, request: bytes, buffer: bytearray) -> int:
+    """Send ``request`` on a keep-alive socket and read one response; its status code."""
+    sock.sendall(request)
+    while True:
+        end = buffer.find(b"\r\n\r\n")
+        if end >= 0:
+            break
+        chunk = sock.recv(65536)
+        if not chunk:
+            raise ConnectionError("the server closed the connection")
+        buffer += chunk
+    head = bytes(buffer[:end]).decode("latin-1")
+    status = int(head.split(" ", 2)[1])
+    length = 0
+    for line in head.split("\r\n")[1:]:
+        name, _, value = line.partition(":")
+        if name.strip().lower() == "content-length":
+            length = int(value)
+    total = end + 4 + length
+    while len(buffer) < total:
+        chunk = sock.recv(65536)
+        if not chunk:
+            raise ConnectionError("the server closed the connection")
+        buffer += chunk
+    del buffer[:total]
+    return status
+
+
+def _client_loop(
+    base: str, payload: bytes, clients: int, duration: float, client: str
+) -> tuple[list[float], int, float]:
+    """``clients`` threads posting ``payload`` back to back for ``duration`` s: (latencies,
+    errors, CPU seconds this process spent meanwhile)."""
     import threading
 
     headers = {"Authorization": f"Bearer {BOOTSTRAP_KEY}", "content-type": "application/json"}
@@ -439,8 +480,28 @@ def _closed_loop(
     lock = threading.Lock()
     start = threading.Barrier(clients + 1)
     stop_at = [0.0]
+    request = _raw_request(base, payload)
+    host, port = base.removeprefix("http://").rsplit(":", 1)
 
-    def client() -> None:
+    def run_raw() -> None:
+        with socket.create_connection((host, int(port))) as sock:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            buffer = bytearray()
+            _raw_post(sock, request, buffer)  # connect, warm
+            start.wait()
+            mine: list[float] = []
+            bad = 0
+            while time.perf_counter() < stop_at[0]:
+                t0 = time.perf_counter()
+                if _raw_post(sock, request, buffer) == 200:
+                    mine.append(time.perf_counter() - t0)
+                else:
+                    bad += 1
+            with lock:
+                latencies.extend(mine)
+                errors[0] += bad
+
+    def run_httpx() -> None:
         with httpx.Client(base_url=base, headers=headers, timeout=60) as c:
             c.post("/v1/predictions", content=payload)  # connect, warm
             start.wait()
@@ -457,15 +518,76 @@ def _closed_loop(
                 latencies.extend(mine)
                 errors[0] += bad
 
-    threads = [threading.Thread(target=client) for _ in range(clients)]
+    target = run_raw if client == "raw" else run_httpx
+    threads = [threading.Thread(target=target) for _ in range(clients)]
     for t in threads:
         t.start()
     stop_at[0] = time.perf_counter() + duration + 60  # until the barrier releases
     start.wait()
+    cpu0 = time.process_time()
     stop_at[0] = time.perf_counter() + duration
     for t in threads:
         t.join()
-    return len(latencies), latencies, errors[0]
+    return latencies, errors[0], time.process_time() - cpu0
+
+
+def _client_process(args: tuple[str, bytes, int, float, str]) -> tuple[list[float], int, float]:
+    return _client_loop(*args)
+
+
+def _process_cpu(pid: int) -> float:
+    """CPU seconds (user + system) process ``pid`` has used (Linux ``/proc``)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@dataclass(frozen=True)
+class LoadRow:
+    clients: int
+    windows_per_s: float
+    timing: Timing
+    errors: int
+    client_cpu: float  # share of one core the client processes used
+    server_cpu: float  # share of one core the server process used
+
+
+def _closed_loop(
+    base: str,
+    payload: bytes,
+    clients: int,
+    duration: float,
+    *,
+    client: str = "raw",
+    procs: int = 1,
+    server_pid: int | None = None,
+) -> LoadRow:
+    """``clients`` closed-loop clients (threads, spread over ``procs`` processes) posting
+    ``payload`` back to back; windows/s, latency, and the CPU the clients and the server
+    used meanwhile (to tell whether the clients, not the server, are the limit)."""
+    procs = max(1, min(procs, clients))
+    shares = [clients // procs + (1 if i < clients % procs else 0) for i in range(procs)]
+    cpu0 = _process_cpu(server_pid) if server_pid is not None else 0.0
+    t0 = time.perf_counter()
+    if procs == 1:
+        parts = [_client_loop(base, payload, clients, duration, client)]
+    else:
+        import multiprocessing
+
+        with multiprocessing.get_context("fork").Pool(procs) as pool:
+            parts = pool.map(
+                _client_process, [(base, payload, k, duration, client) for k in shares]
+            )
+    wall = time.perf_counter() - t0
+    server = (_process_cpu(server_pid) - cpu0) / wall if server_pid is not None else math.nan
+    latencies = [x for lat, _, _ in parts for x in lat]
+    return LoadRow(
+        clients=clients,
+        windows_per_s=len(latencies) / duration,
+        timing=Timing.of(latencies),
+        errors=sum(e for _, e, _ in parts),
+        client_cpu=sum(c for _, _, c in parts) / duration,
+        server_cpu=server,
+    )
 
 
 def concurrency_study(args: argparse.Namespace) -> None:
@@ -499,9 +621,16 @@ def concurrency_study(args: argparse.Namespace) -> None:
             proc, base = _start_server(env_k, server_root, pin=server_core)
             try:
                 for clients in (1, n):
-                    served, lat, errors = _closed_loop(base, payload, clients, args.duration)
-                    rate = served / args.duration
-                    rows.append((server_root, clients, rate, Timing.of(lat), errors))
+                    row = _closed_loop(
+                        base,
+                        payload,
+                        clients,
+                        args.duration,
+                        client=args.client,
+                        procs=args.client_procs,
+                        server_pid=proc.pid,
+                    )
+                    rows.append((server_root, row))
             finally:
                 proc.terminate()
                 proc.wait(timeout=60)
@@ -518,12 +647,23 @@ def concurrency_study(args: argparse.Namespace) -> None:
         f"# raw model on that core: 1 window p50 {one.p50_ms:.2f} ms; batch {n} p50 "
         f"{batch.p50_ms:.1f} ms = {raw:.0f} windows/s"
     )
-    print("| server | clients | windows/s | of raw batch throughput | p50 ms | p99 ms | errors |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
-    for server_root, clients, rate, t, errors in rows:
+    kind = "prebuilt raw HTTP/1.1 requests" if args.client == "raw" else "httpx.Client"
+    print(
+        f"# clients: {args.client} ({kind}), "
+        f"threads in {args.client_procs} process(es); CPU columns: share of one core used "
+        "by the client processes / the server process during the row"
+    )
+    print(
+        "| server | clients | windows/s | of raw batch throughput | p50 ms | p99 ms | errors "
+        "| client CPU | server CPU |"
+    )
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for server_root, r in rows:
+        t = r.timing
         print(
-            f"| {server_root} | {clients} | {rate:.0f} | {rate / raw:.0%} | {t.p50_ms:.1f} "
-            f"| {t.p99_ms:.1f} | {errors} |"
+            f"| {server_root} | {r.clients} | {r.windows_per_s:.0f} | {r.windows_per_s / raw:.0%} "
+            f"| {t.p50_ms:.1f} | {t.p99_ms:.1f} | {r.errors} | {r.client_cpu:.0%} "
+            f"| {r.server_cpu:.0%} |"
         )
 
 
@@ -599,6 +739,20 @@ def main() -> None:
         help="instead: N closed-loop single-window clients (docs/results.md)",
     )
     parser.add_argument("--duration", type=float, default=15.0, help="seconds per load row")
+    parser.add_argument(
+        "--client",
+        choices=("raw", "httpx"),
+        default="raw",
+        help="--concurrency clients: prebuilt raw HTTP/1.1 requests on keep-alive sockets "
+        "(light: the server, not the clients, is measured) or httpx.Client (as before)",
+    )
+    parser.add_argument(
+        "--client-procs",
+        type=int,
+        default=1,
+        metavar="P",
+        help="--concurrency: spread the client threads over P processes",
+    )
     parser.add_argument(
         "--server-root",
         type=Path,

@@ -10,6 +10,7 @@ start-up).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from sqlalchemy.orm import Session
 from starlette.requests import HTTPConnection
@@ -51,8 +52,14 @@ def extract_key(conn: HTTPConnection) -> str | None:
     return None
 
 
-def resolve_principal(*, session: Session, conn: HTTPConnection, auth_enabled: bool) -> Principal:
-    """Authenticate the request. Raises Unauthorized (missing, malformed, unknown or revoked)."""
+def resolve_principal(
+    *, session: Session, conn: HTTPConnection, auth_enabled: bool, cache: Any = None
+) -> Principal:
+    """Authenticate the request. Raises Unauthorized (missing, malformed, unknown or revoked).
+
+    ``cache``: the app's :class:`app.core.serving.ServingCache` (a known key costs one small
+    query, which also reads the registry's alias stamp, kept in ``conn.state.alias_stamp``).
+    """
     if not auth_enabled:
         return ANONYMOUS_ADMIN
     presented = extract_key(conn)
@@ -60,6 +67,12 @@ def resolve_principal(*, session: Session, conn: HTTPConnection, auth_enabled: b
         raise Unauthorized(
             "an API key is required: send 'Authorization: Bearer <key>' or 'X-API-Key: <key>'"
         )
+    if cache is not None:
+        principal, stamp = cache.principal(session, presented)
+        conn.state.alias_stamp = stamp
+        if principal is None:
+            raise Unauthorized("the API key is unknown or revoked")
+        return principal
     key = authenticate(session=session, presented=presented)
     if key is None:
         raise Unauthorized("the API key is unknown or revoked")

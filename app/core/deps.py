@@ -74,7 +74,10 @@ SessionDep = Annotated[Session, Depends(_session)]
 
 
 def _principal(request: Request, session: SessionDep, settings: SettingsDep) -> Principal:
-    principal = resolve_principal(session=session, conn=request, auth_enabled=settings.auth_enabled)
+    state: AppState = request.app.state.hpinn
+    principal = resolve_principal(
+        session=session, conn=request, auth_enabled=settings.auth_enabled, cache=state.serving
+    )
     request.state.principal = principal
     return principal
 

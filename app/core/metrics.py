@@ -15,6 +15,8 @@ default), so several apps in one test process do not collide. Exposed at ``GET /
   queues (``app.execution``): concurrent requests merged into one pass show as sizes > 1.
 * ``hpinn_queue_wait_seconds`` — histogram of the time from a prediction's submission to the
   execution queue to the start of its first forward pass.
+* ``hpinn_commit_runs`` — histogram of the prediction runs stored per transaction by the group
+  commits of ``app.predictions.writer`` (concurrent requests written together show as > 1).
 * ``hpinn_shed_requests_total{reason}`` — predictions refused by admission control
   (``queue_full``: 429; ``deadline``: 503).
 * ``hpinn_jobs_total{status}`` — training-job status transitions observed by this process
@@ -66,6 +68,7 @@ class Metrics:
     model_seconds: Histogram
     batch_windows: Histogram
     queue_wait: Histogram
+    commit_runs: Histogram
     shed_requests: Counter
     jobs: Counter
     jobs_by_status: Gauge
@@ -119,6 +122,12 @@ def make_metrics() -> Metrics:
             "hpinn_queue_wait_seconds",
             "Seconds from a prediction's submission to the start of its first forward pass.",
             buckets=_WAIT_BUCKETS,
+            registry=registry,
+        ),
+        commit_runs=Histogram(
+            "hpinn_commit_runs",
+            "Prediction runs stored per transaction (group commits of the run writer).",
+            buckets=_BATCH_BUCKETS,
             registry=registry,
         ),
         shed_requests=Counter(

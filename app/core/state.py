@@ -13,6 +13,7 @@ from app.core.settings import Settings
 
 if TYPE_CHECKING:
     from app.execution import Executor
+    from app.predictions.writer import RunWriter
     from app.registry.runtime import ModelCache
 
 __all__ = ["AppState"]
@@ -28,6 +29,12 @@ class AppState:
     metrics: Metrics
     model_cache: ModelCache
     executor: Executor
+    run_writer: RunWriter | None = None
+    """Group commits of prediction runs (``app.predictions.writer``); None: each request
+    commits its own run."""
+    serving: Any | None = None
+    """The request-path caches of API keys and model selections
+    (:class:`app.predictions.serving.ServingCache`)."""
     default_model_name: str | None = None
     job_runtime: Any | None = None
     ready: bool = False

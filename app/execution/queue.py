@@ -26,6 +26,11 @@ synchronous and run in the server's thread pool) until the model has predicted t
   request's windows. When a merged batch fails (a window the model refuses, a numerical
   failure), its halves are re-run apart, recursively, so only the guilty request gets the
   error, with the window index of *its* body, and the others are still served together.
+* **Derivatives completed over the merged windows.** Windows sent without ``psi_dot``,
+  ``r_dot``, ``psi_ddot``, ``r_ddot`` get them in the worker, right before the forward pass,
+  by ONE :func:`hpinn.inference.complete_derivatives` call over every window of the pass (one
+  batched differentiation per length and Δt), instead of one call per request; the request
+  gets its completed windows back with its predictions (:meth:`Executor.run_completing`).
 * **Chunks, interleaved fairly.** A request is split into chunks of at most
   ``batch_max_windows`` windows and ``batch_max_samples`` samples. A pass takes at most one
   chunk from each request, in this order: a request the previous pass left out, then requests
@@ -52,18 +57,18 @@ import time
 from collections import deque
 from collections.abc import Sequence
 from concurrent.futures import Future
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass, field, replace
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from app.core.errors import DeadlineExceeded, InvalidInput, Overloaded, ServiceUnavailable
 from app.core.metrics import Metrics
 from app.registry.runtime import LoadedModel
-from hpinn.inference import InputError, WindowInput, WindowPrediction
+from hpinn.inference import InputError, WindowInput, WindowPrediction, complete_derivatives
 from hpinn.physics.fusion import FusionError
 
-__all__ = ["ExecutionConfig", "Executor", "ModelQueue", "check_request_size"]
+__all__ = ["Executed", "ExecutionConfig", "Executor", "ModelQueue", "check_request_size"]
 
 _PAD_SLACK = 1.25
 """Most padded samples of a merged batch per real sample (windows are padded to the longest)."""
@@ -117,6 +122,45 @@ def check_request_size(samples: int, *, limit: int, field_name: str) -> None:
         )
 
 
+class Executed(NamedTuple):
+    """A request's windows as predicted (derivatives completed) and their predictions."""
+
+    inputs: list[WindowInput]
+    predictions: list[WindowPrediction]
+
+
+_DERIVATIVES = ("psi_dot", "r_dot", "psi_ddot", "r_ddot")
+
+
+def _completed(windows: Sequence[WindowInput]) -> list[WindowInput]:
+    """``windows`` with the derivatives they lack filled in: one
+    :func:`hpinn.inference.complete_derivatives` call for all of them (batched per length and
+    Δt). Windows that carry all four are returned as they are."""
+    missing = [i for i, w in enumerate(windows) if any(getattr(w, n) is None for n in _DERIVATIVES)]
+    if not missing:
+        return list(windows)
+    arrays = []
+    for i in missing:
+        w = windows[i]
+        given = {"psi": np.asarray(w.psi, dtype=np.float64), "r": np.asarray(w.r, dtype=np.float64)}
+        for name in _DERIVATIVES:
+            value = getattr(w, name)
+            if value is not None:
+                given[name] = value
+        arrays.append(given)
+    filled = complete_derivatives(arrays, [float(windows[i].dt) for i in missing])
+    out = list(windows)
+    for i, full in zip(missing, filled, strict=True):
+        out[i] = replace(
+            windows[i],
+            psi_dot=full["psi_dot"],
+            r_dot=full["r_dot"],
+            psi_ddot=full["psi_ddot"],
+            r_ddot=full["r_ddot"],
+        )
+    return out
+
+
 @dataclass
 class _Chunk:
     offset: int  # index of its first window in the request
@@ -138,8 +182,9 @@ class _Job:
     samples: int
     submitted: float
     deadline: float
-    future: Future[list[WindowPrediction]] = field(default_factory=Future)
+    future: Future[Executed] = field(default_factory=Future)
     results: list[WindowPrediction | None] = field(default_factory=list)
+    inputs: list[WindowInput | None] = field(default_factory=list)
     pending: int = 0  # chunks not yet finished
     started: bool = False
     passed: bool = False  # left out of the latest pass while it had chunks queued
@@ -252,6 +297,7 @@ class ModelQueue:
             submitted=time.perf_counter(),
             deadline=deadline,
             results=[None] * len(windows),
+            inputs=[None] * len(windows),
             pending=len(chunks),
         )
         with self._cond:
@@ -281,7 +327,7 @@ class ModelQueue:
             self._queued_samples += samples
             if not chunks:
                 job.done = True
-                job.future.set_result([])
+                job.future.set_result(Executed([], []))
             else:
                 self._jobs.append(job)
                 self._cond.notify()
@@ -415,10 +461,10 @@ class ModelQueue:
                 self._on_exit(self)
 
     def _execute(self, batch: list[tuple[_Job, _Chunk]]) -> None:
-        windows = [w for _, c in batch for w in c.windows]
         material = batch[0][0].material
         t0 = time.perf_counter()
         try:
+            windows = _completed([w for _, c in batch for w in c.windows])
             predictions = self.model.predict(windows, material)
         except Exception as exc:
             if len(batch) > 1:  # isolate the guilty request: bisect, the halves alone
@@ -445,11 +491,16 @@ class ModelQueue:
                 n = len(chunk.windows)
                 if not job.done:
                     job.results[chunk.offset : chunk.offset + n] = predictions[at : at + n]
+                    job.inputs[chunk.offset : chunk.offset + n] = windows[at : at + n]
                     job.pending -= 1
                     if job.pending == 0:
                         job.done = True
-                        out = [p for p in job.results if p is not None]
-                        job.future.set_result(out)
+                        job.future.set_result(
+                            Executed(
+                                inputs=[w for w in job.inputs if w is not None],
+                                predictions=[p for p in job.results if p is not None],
+                            )
+                        )
                 at += n
 
 
@@ -488,7 +539,21 @@ class Executor:
         *,
         started: float | None = None,
     ) -> list[WindowPrediction]:
+        """Predict ``windows`` with ``model`` through its queue; blocks the calling thread
+        (:meth:`run_completing`, the predictions only)."""
+        return self.run_completing(model, windows, material, started=started).predictions
+
+    def run_completing(
+        self,
+        model: LoadedModel,
+        windows: Sequence[WindowInput],
+        material: Any = None,
+        *,
+        started: float | None = None,
+    ) -> Executed:
         """Predict ``windows`` with ``model`` through its queue; blocks the calling thread.
+        Returns the windows as predicted (the derivatives they lacked completed, in the
+        worker, over all windows of the pass) and their predictions.
 
         Args:
             model: the loaded version.

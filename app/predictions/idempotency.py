@@ -83,6 +83,7 @@ def predict_once(
     """
     if key is None:
         return service.predict(session=session, **predict)
+    predict["defer_store"] = False  # its own transaction: the unique key decides a race
     scoped = scoped_key(key, predict.get("api_key_id"))
     fingerprint = request_fingerprint(body)
     earlier = _stored(session, scoped)

@@ -9,6 +9,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from app.core.serving import ServedVersion
 from app.predictions.schemas import DriveLimitCheck, DriveLimits
 from app.predictions.validation import PreparedWindow
 from app.registry.models import ModelVersion
@@ -72,7 +73,7 @@ def drive_limits(
     return DriveLimits(exceeded=any(c.exceeded for c in checks.values()), checks=checks)
 
 
-def serving_shovel(version: ModelVersion) -> ShovelConfig | None:
+def serving_shovel(version: ModelVersion | ServedVersion) -> ShovelConfig | None:
     """The shovel of a version's manifest, ``None`` when it has none or it is invalid."""
     try:
         return ShovelConfig.from_dict(version.manifest["shovel"], source="manifest.shovel")

@@ -4,20 +4,27 @@ before the commit stores nothing and answers with a problem document)."""
 
 from __future__ import annotations
 
+import json
 import re
 import time
+from collections.abc import Callable, Coroutine
 from datetime import datetime
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
 from fastapi.routing import APIRoute
-from pydantic import BaseModel, BeforeValidator
+from pydantic import BaseModel, BeforeValidator, ValidationError
+from sqlalchemy.orm import Session
 from starlette.routing import Match
 from starlette.types import Scope
 
-from app.core.db import commit
+from app.core.auth import Principal, authorize, resolve_principal
+from app.core.db import commit, rollback
 from app.core.deps import MetricsDep, PredictKeyDep, SessionDep, StateDep
-from app.core.metrics import observe_warnings
+from app.core.metrics import Metrics, observe_warnings
+from app.core.serving import Stamp
+from app.core.state import AppState
 from app.predictions import arrow, idempotency, queries, service
 from app.predictions.schemas import (
     INT32_MAX,
@@ -55,7 +62,7 @@ def _iso_time(value: object) -> object:
 TimeQuery = Annotated[datetime | None, BeforeValidator(_iso_time), Query()]
 """A time filter: an ISO 8601 date-time (a time zone is recommended; naive means UTC)."""
 
-__all__ = ["router", "to_batch_response", "to_single_response"]
+__all__ = ["router", "store", "to_batch_response", "to_single_response"]
 
 router = APIRouter(prefix="/v1", tags=["predictions"])
 _WINDOW_FIELDS = tuple(WindowIn.model_fields)
@@ -130,7 +137,65 @@ IdempotencyKey = Annotated[
 ]
 
 
-@router.post("/predictions", response_model=PredictionOut, summary="Predict one window")
+class _LeanWindowRoute(APIRoute):
+    """``POST /v1/predictions`` with FastAPI's per-request machinery only where it is needed.
+
+    The common request — a JSON body that validates, no ``Idempotency-Key`` — is served
+    by :func:`_predict_lean`: the body parsed and validated once (the same
+    ``PredictionRequest`` model, the same ``json`` parser as FastAPI's), then ONE hand-over
+    to the thread pool for the rest (authentication through the app's key cache, the
+    prediction, rendering, the group commit), instead of FastAPI's dependency solving with
+    a thread hop per dependency. Anything else (an invalid body, an idempotency key, another
+    media type) goes to the route as FastAPI handles it, so its answers — the 422 documents
+    included — are those of the declared route, whose OpenAPI description is unchanged."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        full = super().get_route_handler()
+
+        async def handler(request: Request) -> Response:
+            started = time.perf_counter()
+            media = request.headers.get("content-type", "")
+            if "idempotency-key" in request.headers or not media.startswith("application/json"):
+                return await full(request)
+            raw = await request.body()
+            try:
+                body = PredictionRequest.model_validate(json.loads(raw))
+            except (ValueError, ValidationError):  # not JSON, or invalid: FastAPI's answer
+                return await full(request)
+            return await run_in_threadpool(_predict_lean, request, body, started)
+
+        return handler
+
+
+def _predict_lean(request: Request, body: PredictionRequest, started: float) -> Response:
+    """The single-window prediction of :class:`_LeanWindowRoute` (in a pool thread)."""
+    state: AppState = request.app.state.hpinn
+    session = state.session_factory()
+    try:
+        principal = resolve_principal(
+            session=session,
+            conn=request,
+            auth_enabled=state.settings.auth_enabled,
+            cache=state.serving,
+        )
+        request.state.principal = principal
+        key = authorize(principal, "predict")
+        return _predict_window(
+            body,
+            session=session,
+            state=state,
+            metrics=state.metrics,
+            key=key,
+            idempotency_key=None,
+            started=started,
+            stamp=getattr(request.state, "alias_stamp", None),
+        )
+    finally:
+        if session.in_transaction():
+            rollback(session)
+        session.close()
+
+
 def predict_window(
     body: PredictionRequest,
     session: SessionDep,
@@ -139,7 +204,38 @@ def predict_window(
     key: PredictKeyDep,
     idempotency_key: IdempotencyKey = None,
 ) -> Response:
-    started = time.perf_counter()
+    return _predict_window(
+        body,
+        session=session,
+        state=state,
+        metrics=metrics,
+        key=key,
+        idempotency_key=idempotency_key,
+        started=time.perf_counter(),
+    )
+
+
+router.add_api_route(
+    "/predictions",
+    predict_window,
+    methods=["POST"],
+    response_model=PredictionOut,
+    summary="Predict one window",
+    route_class_override=_LeanWindowRoute,
+)
+
+
+def _predict_window(
+    body: PredictionRequest,
+    *,
+    session: Session,
+    state: AppState,
+    metrics: Metrics,
+    key: Principal,
+    idempotency_key: str | None,
+    started: float,
+    stamp: Stamp | None = None,
+) -> Response:
     # the body is a validated WindowIn already (PredictionRequest extends it): no second pass
     window = WindowIn.model_construct(**{name: getattr(body, name) for name in _WINDOW_FIELDS})
     return _predict(
@@ -157,6 +253,7 @@ def predict_window(
         idempotency_key=idempotency_key,
         as_arrow=False,
         started=started,
+        stamp=stamp,
     )
 
 
@@ -195,6 +292,7 @@ def _predict(
     idempotency_key: str | None,
     as_arrow: bool,
     started: float,
+    stamp: Stamp | None = None,
 ) -> Response:
     """Predict (once per idempotency key), render, commit, count: the body of every
     prediction route (``request_body``: what an idempotency key's fingerprint is taken of)."""
@@ -214,15 +312,31 @@ def _predict(
         api_key_id=key.key_id,
         started=started,
         executor=state.executor,
+        defer_store=state.run_writer is not None,
+        serving=state.serving,
+        stamp=stamp,
     )
     body = to_single_response(outcome) if endpoint == "single" else to_batch_response(outcome)
     rendered = _render(body, as_arrow=as_arrow)
     if outcome.replayed:  # stored by the first try: nothing new to commit or count
         rendered.headers["Idempotent-Replayed"] = "true"
         return rendered
-    commit(session)
+    store(state, session, outcome)
     _observe(metrics, outcome, endpoint)
     return rendered
+
+
+def store(state: AppState, session: Session, outcome: service.PredictionOutcome) -> None:
+    """Make ``outcome``'s run durable: committed with other requests' runs by the group
+    commits of :mod:`app.predictions.writer` (a run :func:`service.predict` left to the
+    caller), else the request's own session's commit. Returns once it is committed."""
+    if not outcome.stored:
+        assert state.run_writer is not None
+        if session.in_transaction():  # end the request's read transaction before the wait
+            rollback(session)
+        state.run_writer.store(outcome.run, outcome.rows)
+        return
+    commit(session)
 
 
 def predict_batch_arrow(

@@ -31,8 +31,9 @@ import numpy.typing as npt
 import torch
 from sqlalchemy.orm import Session
 
-from app.core.db import utcnow
+from app.core.db import rollback, utcnow
 from app.core.errors import FieldError, InvalidInput
+from app.core.serving import ServedVersion, ServingCache, Stamp
 from app.core.settings import Settings
 from app.execution import Executor, check_request_size
 from app.predictions.guards import configuration_warnings
@@ -60,7 +61,7 @@ from hpinn.guards import consistency_check
 from hpinn.inference import InputError, WindowInput, WindowPrediction, complete_derivatives
 from hpinn.names import OUTPUT_NAMES
 from hpinn.physics.bounds import WindowBounds
-from hpinn.physics.config import ConfigError, MaterialConfig
+from hpinn.physics.config import ConfigError, MaterialConfig, ShovelConfig
 from hpinn.physics.dynamics import SingularConfigurationError
 
 __all__ = [
@@ -75,6 +76,9 @@ __all__ = [
 
 FloatArray = npt.NDArray[np.float64]
 _OUTPUTS = OUTPUT_NAMES
+_DERIVATIVES = ("psi_dot", "r_dot", "psi_ddot", "r_ddot")
+_Version = ModelVersion | ServedVersion
+"""A registry row, or its snapshot served from the app's cache (``app.core.serving``)."""
 
 
 @dataclass(frozen=True)
@@ -89,6 +93,11 @@ class PredictionOutcome:
     replayed: bool = False
     """The run was stored by an earlier request with the same idempotency key (nothing new
     was predicted or stored; ``app.predictions.idempotency``)."""
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    """The run's window rows, when :func:`predict` was asked to leave the storing to the
+    caller (``defer_store``: the group commits of ``app.predictions.writer``)."""
+    stored: bool = True
+    """The run is in the session (flushed); False: the caller stores ``run`` and ``rows``."""
 
 
 _Prepared = PreparedWindow
@@ -165,7 +174,7 @@ def _check_outputs(pred: WindowPrediction, *, index: int, batch: bool) -> None:
             )
 
 
-def _material(version: ModelVersion, overrides: MaterialOverrides | None) -> MaterialConfig | None:
+def _material(version: _Version, overrides: MaterialOverrides | None) -> MaterialConfig | None:
     if overrides is None:
         return None
     given = overrides.model_dump(exclude_none=True)
@@ -177,6 +186,22 @@ def _material(version: ModelVersion, overrides: MaterialOverrides | None) -> Mat
     except ConfigError as exc:
         key = exc.key or next(iter(given))
         raise InvalidInput(f"material.{key}", exc.detail) from exc
+
+
+def _serving_shovel(
+    version: _Version, settings: Settings
+) -> tuple[ShovelConfig | None, WindowBounds | None]:
+    """The shovel of the version's manifest and the window bounds it sets (once per served
+    snapshot: a version row never changes)."""
+    extras = getattr(version, "extras", None)
+    if extras is not None and "serving" in extras:
+        cached: tuple[ShovelConfig | None, WindowBounds | None] = extras["serving"]
+        return cached
+    shovel = serving_shovel(version)
+    found = shovel, (bounds_for(shovel, settings) if shovel is not None else None)
+    if extras is not None:
+        extras["serving"] = found
+    return found
 
 
 def model_selection(
@@ -223,7 +248,7 @@ def _residuals(
     return Residuals(**channels)
 
 
-def _window_warnings(version: ModelVersion, p: _Prepared, pred: WindowPrediction) -> list[str]:
+def _window_warnings(version: _Version, p: _Prepared, pred: WindowPrediction) -> list[str]:
     """Physics-consistency messages of one window with measured forces (`hpinn.guards`)."""
     if not p.measured:
         return []
@@ -250,8 +275,16 @@ def predict(
     shovel: str | ShovelDescription | None = None,
     intervals: bool = False,
     idempotency: tuple[str, str] | None = None,
+    defer_store: bool = False,
+    serving: ServingCache | None = None,
+    stamp: Stamp | None = None,
 ) -> PredictionOutcome:
     """Predict ``windows`` in one forward pass and add the run to ``session`` (flushed).
+
+    ``serving``: resolve the selection through the app's cache (``app.core.serving``), under
+    alias stamp ``stamp`` (read by the request's authentication; None: read it here).
+    ``defer_store``: do not add the run to the session; the outcome carries it and its window
+    rows (``stored=False``) for the caller to store (``app.predictions.writer``).
 
     ``intervals``: also the calibrated latent intervals (:func:`_with_intervals`).
     ``idempotency``: (scoped key, request sha256) stored with the run; a second run with the
@@ -277,30 +310,46 @@ def predict(
     selection = model_selection(
         selector, default_name=default_model_name, alias=settings.default_alias
     )
-    version = resolve_version(session=session, selection=selection)
+    version: _Version
+    if serving is None:
+        version = resolve_version(session=session, selection=selection)
+    else:
+        if stamp is None:
+            stamp = serving.check(session, None).stamp
+        version = serving.version(session, selection, stamp)
     mat = _material(version, material)
-    run_warnings = configuration_warnings(version.manifest, shovel, material)
-    serving = serving_shovel(version)
-    bounds = bounds_for(serving, settings) if serving is not None else None
+    run_warnings = (
+        configuration_warnings(version.manifest, shovel, material)
+        if shovel is not None or material is not None
+        else []
+    )
+    shovel_config, bounds = _serving_shovel(version, settings)
     prepared = [
         _prepare(w, prefix=f"windows[{i}]." if batch else "", settings=settings, bounds=bounds)
         for i, w in enumerate(windows)
     ]
-    _complete_derivatives(prepared)
+    if executor is None:
+        _complete_derivatives(prepared)
+    # with the execution queue, the derivatives a window lacks are completed in the model's
+    # worker, batched over every window of the forward pass (app.execution), and come back
     inputs = [
         WindowInput(
             psi=p.arrays["psi"],
             r=p.arrays["r"],
             depth=p.arrays["depth"],
             dt=p.dt,
-            psi_dot=p.arrays["psi_dot"],
-            r_dot=p.arrays["r_dot"],
-            psi_ddot=p.arrays["psi_ddot"],
-            r_ddot=p.arrays["r_ddot"],
+            psi_dot=p.arrays.get("psi_dot"),
+            r_dot=p.arrays.get("r_dot"),
+            psi_ddot=p.arrays.get("psi_ddot"),
+            r_ddot=p.arrays.get("r_ddot"),
         )
         for p in prepared
     ]
     loaded = cache.for_version(version, settings.data_dir)
+    if defer_store and session.in_transaction():
+        # nothing of this request is in the session: give its connection back to the pool
+        # before the model's wait (the run is stored by the caller, in another transaction)
+        rollback(session)
     t_model = time.perf_counter()
     try:
         if executor is None:
@@ -311,7 +360,12 @@ def predict(
                 limit=settings.max_request_samples,
                 field_name="windows" if batch else "psi",
             )
-            predictions = executor.run(loaded, inputs, mat, started=t0)
+            executed = executor.run_completing(loaded, inputs, mat, started=t0)
+            inputs, predictions = executed.inputs, executed.predictions
+            for p, w in zip(prepared, inputs, strict=True):
+                for name in _DERIVATIVES:
+                    if name not in p.arrays:
+                        p.arrays[name] = np.asarray(getattr(w, name), dtype=np.float64)
         if intervals:
             predictions = _with_intervals(loaded, version, inputs, predictions, mat)
     except InputError as exc:
@@ -328,8 +382,8 @@ def predict(
         _check_outputs(pred, index=i, batch=batch)
 
     speeds: Sequence[FloatArray | None] = [None] * len(prepared)
-    if serving is not None and serving.hoist_speed_max is not None:
-        speeds = hoist_speeds(prepared, serving)
+    if shovel_config is not None and shovel_config.hoist_speed_max is not None:
+        speeds = hoist_speeds(prepared, shovel_config)
     run_id = str(uuid.uuid4())
     results: list[WindowResult] = []
     rows: list[dict[str, Any]] = []
@@ -341,7 +395,7 @@ def predict(
             dt=p.dt,
             outputs=pred,
             residuals=_residuals(pred, p.measured, prefix=f"windows[{i}]." if batch else ""),
-            limits=drive_limits(pred, p.arrays, serving, speed),
+            limits=drive_limits(pred, p.arrays, shovel_config, speed),
             warnings=[*run_warnings, *own],
         )
         results.append(result)
@@ -367,16 +421,20 @@ def predict(
         request_sha256=idempotency[1] if idempotency else None,
         created_at=utcnow(),
     )
-    store_run(session, run=run, rows=rows)
     ref = ModelRef(
         name=version.model.name, version=version.version, sha256=version.sha256, kind=version.kind
     )
+    if defer_store:
+        return PredictionOutcome(
+            run=run, model=ref, results=results, warnings=run_warnings, rows=rows, stored=False
+        )
+    store_run(session, run=run, rows=rows)
     return PredictionOutcome(run=run, model=ref, results=results, warnings=run_warnings)
 
 
 def _with_intervals(
     loaded: Any,
-    version: ModelVersion,
+    version: _Version,
     inputs: Sequence[WindowInput],
     predictions: Sequence[WindowPrediction],
     mat: Any,

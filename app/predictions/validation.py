@@ -20,6 +20,7 @@ r are not (they are bounded by the positions and dt).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import numpy.typing as npt
@@ -80,14 +81,20 @@ def bounds_for(shovel: ShovelConfig, settings: Settings) -> WindowBounds:
     return window_bounds(shovel, bound_factors(settings))
 
 
+@lru_cache(maxsize=4)
+def _stencil_width(order: int) -> int:
+    """Samples of the widest stencil of derivative ``order`` (a constant: computed once)."""
+    return int(stencil_table(order).shape[1])
+
+
 def min_steps(window: WindowIn) -> int:
     """Fewest samples ``window`` may have: 3 when it carries every derivative, else the width
     of the widest central-difference stencil it needs (:func:`stencil_table`)."""
     need = MIN_STEPS_WITH_DERIVATIVES
     if any(getattr(window, name) is None for name in _FIRST):
-        need = max(need, int(stencil_table(1).shape[1]))
+        need = max(need, _stencil_width(1))
     if any(getattr(window, name) is None for name in _SECOND):
-        need = max(need, int(stencil_table(2).shape[1]))
+        need = max(need, _stencil_width(2))
     return need
 
 

@@ -127,19 +127,21 @@ class ModelCache:
         """The loaded model of a registry version row (``sha256``, ``kind``, ``manifest``,
         ``storage_path`` relative to ``data_dir``)."""
         path = data_dir / version.storage_path
+        # a served snapshot (app.core.serving.ServedVersion) carries its digest: not rehashed
+        digest = getattr(version, "manifest_sha256", None) or manifest_digest(version.manifest)
+        with self._lock:  # the common case: loaded already, no file system look-up
+            entry = self._entries.get((version.sha256, version.kind, digest))
+            if entry is not None:
+                self._entries.move_to_end((version.sha256, version.kind, digest))
+                return entry
         fetch = self._fetchers.get(Path(data_dir))
         if (
             fetch is not None
             and not path.exists()
-            and not self.is_loaded(version.sha256, version.kind, manifest_digest(version.manifest))
+            and not self.is_loaded(version.sha256, version.kind, digest)
         ):
             fetch(path)
-        return self.get(
-            sha256=version.sha256,
-            kind=version.kind,
-            path=path,
-            manifest_sha256=manifest_digest(version.manifest),
-        )
+        return self.get(sha256=version.sha256, kind=version.kind, path=path, manifest_sha256=digest)
 
     def get(self, *, sha256: str, kind: str, path: Path, manifest_sha256: str) -> LoadedModel:
         """The loaded model of identity (``sha256``, ``kind``, ``manifest_sha256``), loading

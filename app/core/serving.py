@@ -1,0 +1,163 @@
+"""Request-path caches of API keys and model selections, checked against the database on
+every request with ONE small query (so a revocation or an alias move takes effect at once).
+
+Without them a prediction loads its API key row and then the model, alias and version rows
+(and their lazy relationships, the manifest's JSON) through the ORM on every request. Here:
+
+* **API keys.** A key that authenticated once is remembered by the sha256 of the presented
+  text (never the text) with its id, name and scope. Each request still asks the database
+  whether that key id is active (``revoked_at IS NULL``): a revoked key is refused on its
+  very next request, in this process or any other replica, and forgotten.
+* **Model selections.** What a selection (name and version, or name and alias) resolves to
+  is remembered as a :class:`ServedVersion` snapshot (a version row is immutable). A
+  selection by alias is valid only while the registry's alias stamp — the number of
+  ``model_alias_events`` rows and the largest id among them — is the one it was resolved
+  under. Every alias move (promotion, rollback, creation; ``app.registry.service.move_alias``)
+  adds such a row in its own transaction, so the first request that reads the committed move
+  resolves afresh: the registry never serves the version an alias has left. (The count as
+  well as the largest id: on PostgreSQL two moves may commit out of id order.)
+
+The stamp and the key's state come from one ``SELECT`` of two scalar subqueries in the
+request's own transaction (:meth:`ServingCache.check`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+from dataclasses import dataclass, field
+from typing import Any
+
+from sqlalchemy import text
+from sqlalchemy.orm import Session
+
+from app.core.auth import Principal
+from app.keys.service import authenticate
+from app.registry.models import ModelVersion
+from app.registry.runtime import manifest_digest
+from app.registry.service import ModelSelection, resolve_version
+
+__all__ = ["ModelName", "ServedVersion", "ServingCache", "Stamp"]
+
+Stamp = tuple[int, int]
+"""(number of alias events, largest alias-event id): moves when any alias moves."""
+
+_MAX_ENTRIES = 256
+
+_CHECK = text(
+    "SELECT (SELECT count(id) FROM model_alias_events), "
+    "(SELECT coalesce(max(id), 0) FROM model_alias_events), "
+    "(SELECT count(id) FROM api_keys WHERE id = :key_id AND revoked_at IS NULL)"
+)
+"""The alias stamp and whether a key is active: one statement, built once (plain SQL, the
+same on SQLite and PostgreSQL; ~0.1 ms against ~0.7 ms for the ORM select)."""
+
+
+@dataclass(frozen=True)
+class ModelName:
+    """The ``model`` of a :class:`ServedVersion` (``.name``, as ``ModelVersion.model``)."""
+
+    name: str
+
+
+@dataclass(frozen=True)
+class ServedVersion:
+    """A registry version as a request serves it: the row's values, read once (a version row
+    never changes), with what the request path derives from its manifest."""
+
+    id: int
+    model: ModelName
+    version: str
+    kind: str
+    sha256: str
+    manifest: dict[str, Any]
+    storage_path: str
+    manifest_sha256: str
+    extras: dict[str, Any] = field(default_factory=dict, compare=False)
+    """Per-version values the request path derives once (``serving shovel``, bounds)."""
+
+    @property
+    def model_name(self) -> str:
+        return self.model.name
+
+    @classmethod
+    def of(cls, row: ModelVersion) -> ServedVersion:
+        return cls(
+            id=row.id,
+            model=ModelName(row.model.name),
+            version=row.version,
+            kind=row.kind,
+            sha256=row.sha256,
+            manifest=row.manifest,
+            storage_path=row.storage_path,
+            manifest_sha256=manifest_digest(row.manifest),
+        )
+
+
+@dataclass(frozen=True)
+class _Check:
+    stamp: Stamp
+    key_active: bool
+
+
+class ServingCache:
+    """The caches of one application (module docstring); thread-safe."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._keys: dict[str, Principal] = {}
+        self._versions: dict[tuple[str, str | None, str | None], tuple[Stamp | None, Any]] = {}
+
+    @staticmethod
+    def check(session: Session, key_id: int | None) -> _Check:
+        """The alias stamp and whether key ``key_id`` is active, in one query."""
+        row = session.connection().execute(_CHECK, {"key_id": -1 if key_id is None else key_id})
+        count, last, active = row.one()
+        return _Check(stamp=(int(count), int(last)), key_active=key_id is not None and bool(active))
+
+    def principal(self, session: Session, presented: str) -> tuple[Principal | None, Stamp]:
+        """The active key ``presented`` names (None: unknown, malformed or revoked) and the
+        alias stamp read in the same query."""
+        digest = hashlib.sha256(presented.encode("utf-8")).hexdigest()
+        with self._lock:
+            known = self._keys.get(digest)
+        checked = self.check(session, known.key_id if known is not None else None)
+        if known is not None:
+            if checked.key_active:
+                return known, checked.stamp
+            with self._lock:  # revoked since: forget it, and refuse
+                self._keys.pop(digest, None)
+            return None, checked.stamp
+        key = authenticate(session=session, presented=presented)
+        if key is None:
+            return None, checked.stamp
+        principal = Principal(
+            key_id=key.id, name=key.name, scope="admin" if key.scope == "admin" else "predict"
+        )
+        with self._lock:
+            if len(self._keys) >= _MAX_ENTRIES:
+                self._keys.clear()
+            self._keys[digest] = principal
+        return principal, checked.stamp
+
+    def version(self, session: Session, selection: ModelSelection, stamp: Stamp) -> ServedVersion:
+        """What ``selection`` resolves to under alias stamp ``stamp`` (read in this session's
+        transaction by :meth:`check` or :meth:`principal`).
+
+        Raises:
+            NotFound, InvalidInput: as :func:`app.registry.service.resolve_version` (not
+                cached).
+        """
+        key = (selection.name, selection.version, selection.alias)
+        by_alias = selection.version is None
+        with self._lock:
+            hit = self._versions.get(key)
+        if hit is not None and (not by_alias or hit[0] == stamp):
+            served: ServedVersion = hit[1]
+            return served
+        served = ServedVersion.of(resolve_version(session=session, selection=selection))
+        with self._lock:
+            if len(self._versions) >= _MAX_ENTRIES:
+                self._versions.clear()
+            self._versions[key] = (stamp if by_alias else None, served)
+        return served

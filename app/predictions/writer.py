@@ -1,0 +1,193 @@
+"""Group commits of prediction runs: one writer thread stores the runs of many requests in one
+transaction (a write-behind that still answers each request only once its run is durable).
+
+A prediction request without an ``Idempotency-Key`` renders its response, then hands its run
+(the :class:`~app.predictions.models.PredictionRun` values and its window rows) to
+:meth:`RunWriter.store`, which blocks the request's thread until the run is committed. The
+writer thread takes every run handed over meanwhile (at most ``max_runs``) and stores them
+together: one ``INSERT`` executemany for the runs, one for all their windows, and one upsert
+per rollup table for their summed share (``app.predictions.rollup``), then ONE commit. While a
+transaction is being written the next runs queue up, so a loaded server groups without waiting
+and a lone request is written at once.
+
+Every request keeps its own run id and its own outcome. When a group's transaction fails, it
+is rolled back and its halves are written apart, recursively, so only a run that fails alone
+gets the error (its request answers with it, and nothing of it is stored); the others are
+committed. A request's response is returned only after its own run's commit succeeded: a run
+is stored exactly when its response is sent, as before.
+
+Requests with an ``Idempotency-Key`` keep their own transaction (the unique key's race is
+decided by their flush, :mod:`app.predictions.idempotency`). Metrics: ``hpinn_commit_runs``
+(runs per group commit).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Sequence
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from typing import Any
+
+from sqlalchemy import insert, inspect
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.core.db import commit, rollback
+from app.core.errors import ServiceUnavailable
+from app.core.metrics import Metrics
+from app.predictions import rollup
+from app.predictions.models import PredictionRun, PredictionWindow
+
+__all__ = ["RunWriter"]
+
+_log = logging.getLogger("hpinn.service.writer")
+
+_RUN_COLUMNS = tuple(attr.key for attr in inspect(PredictionRun).column_attrs)
+
+
+@dataclass(eq=False)
+class _Pending:
+    run: dict[str, Any]
+    rows: Sequence[dict[str, Any]]
+    future: Future[None] = field(default_factory=Future)
+
+
+class RunWriter:
+    """The writer thread of one application (module docstring).
+
+    Args:
+        session_factory: sessions of the service database.
+        metrics: where ``hpinn_commit_runs`` is observed (None: nowhere).
+        max_runs: most runs in one transaction.
+        max_windows: most window rows in one transaction (a group closes before a run whose
+            windows would pass it, but a single run is never split).
+    """
+
+    def __init__(
+        self,
+        session_factory: sessionmaker[Session],
+        metrics: Metrics | None = None,
+        *,
+        max_runs: int = 256,
+        max_windows: int = 4096,
+    ) -> None:
+        self._factory = session_factory
+        self._metrics = metrics
+        self.max_runs = max_runs
+        self.max_windows = max_windows
+        self._cond = threading.Condition()
+        self._pending: list[_Pending] = []
+        self._opened = 0
+        self._closed = False
+        self._thread: threading.Thread | None = None
+        self.commits = 0  # transactions committed (tests, benchmarks)
+
+    def open(self) -> None:
+        """Enter one run of the application's lifespan (the thread starts on first use)."""
+        with self._cond:
+            self._opened += 1
+            self._closed = False
+
+    def close(self) -> None:
+        """Leave one run of the lifespan; the last one writes what is queued and stops."""
+        with self._cond:
+            self._opened = max(0, self._opened - 1)
+            if self._opened > 0:
+                return
+            self._closed = True
+            thread = self._thread
+            self._cond.notify_all()
+        if thread is not None:
+            thread.join(timeout=30)
+
+    def store(self, run: PredictionRun, rows: Sequence[dict[str, Any]]) -> None:
+        """Store ``run`` (a transient ORM object, ``created_at`` set) and its window rows,
+        committed with whatever other runs are queued; returns once it is committed.
+
+        Raises:
+            whatever storing it alone raised (the database error; nothing of it is stored),
+            or ServiceUnavailable when the service is shutting down.
+        """
+        item = _Pending(run={k: getattr(run, k) for k in _RUN_COLUMNS}, rows=rows)
+        with self._cond:
+            if self._closed:
+                raise ServiceUnavailable("the service is shutting down; retry on another replica")
+            self._pending.append(item)
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(
+                    target=self._loop, name="hpinn-run-writer", daemon=True
+                )
+                self._thread.start()
+            self._cond.notify()
+        item.future.result()
+
+    def _take_locked(self) -> list[_Pending]:
+        group: list[_Pending] = []
+        windows = 0
+        while self._pending and len(group) < self.max_runs:
+            n = len(self._pending[0].rows)
+            if group and windows + n > self.max_windows:
+                break
+            group.append(self._pending.pop(0))
+            windows += n
+        return group
+
+    def _loop(self) -> None:
+        while True:
+            with self._cond:
+                while not self._pending:
+                    if self._closed:
+                        self._thread = None
+                        return
+                    self._cond.wait(timeout=1.0)
+                group = self._take_locked()
+            self._write(group)
+
+    def _write(self, group: list[_Pending]) -> None:
+        try:
+            with self._factory() as session:
+                try:
+                    self._insert(session, group)
+                    commit(session)
+                except BaseException:
+                    if session.in_transaction():
+                        rollback(session)
+                    raise
+        except Exception as exc:
+            if len(group) > 1:  # isolate the failing run: the halves apart, recursively
+                half = len(group) // 2
+                self._write(group[:half])
+                self._write(group[half:])
+                return
+            _log.warning("storing prediction run %s failed: %s", group[0].run.get("id"), exc)
+            group[0].future.set_exception(exc)
+            return
+        self.commits += 1
+        if self._metrics is not None:
+            self._metrics.commit_runs.observe(len(group))
+        for item in group:
+            item.future.set_result(None)
+
+    @staticmethod
+    def _insert(session: Session, group: Sequence[_Pending]) -> None:
+        runs = [item.run for item in group]
+        rows = [row for item in group for row in item.rows]
+        session.execute(insert(PredictionRun), runs)
+        if rows:
+            session.execute(insert(PredictionWindow), rows)
+        rollup.record(
+            session,
+            [
+                {
+                    "id": r["id"],
+                    "created_at": r["created_at"],
+                    "model_name": r["model_name"],
+                    "model_version": r["model_version"],
+                    "latency_ms": r["latency_ms"],
+                    "n_windows": r["n_windows"],
+                }
+                for r in runs
+            ],
+            rows,
+        )
