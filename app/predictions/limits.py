@@ -28,7 +28,8 @@ def _check(values: FloatArray, limit: float | None) -> DriveLimitCheck | None:
     magnitude = np.abs(values)
     peak = float(magnitude.max())
     first = int(np.argmax(magnitude > limit)) if peak > limit else None
-    return DriveLimitCheck(
+    # the values are this function's own (floats, an int or None): not validated again
+    return DriveLimitCheck.model_construct(
         limit=float(limit), peak=peak, exceeded=first is not None, first_index=first
     )
 
@@ -70,7 +71,9 @@ def drive_limits(
     checks = {k: v for k, v in candidates.items() if v is not None}
     if not checks:
         return None
-    return DriveLimits(exceeded=any(c.exceeded for c in checks.values()), checks=checks)
+    return DriveLimits.model_construct(
+        exceeded=any(c.exceeded for c in checks.values()), checks=checks
+    )
 
 
 def serving_shovel(version: ModelVersion | ServedVersion) -> ShovelConfig | None:

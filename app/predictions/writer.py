@@ -46,6 +46,20 @@ _log = logging.getLogger("hpinn.service.writer")
 _RUN_COLUMNS = tuple(attr.key for attr in inspect(PredictionRun).column_attrs)
 
 
+def _core_insert(entity: type[Any]) -> Any:
+    """The table's Core ``INSERT`` when its attribute names are its column names (rows are
+    dicts by attribute name): an executemany without the ORM's bulk-insert layer (~0.3 ms a
+    statement); else the ORM's ``insert(entity)``."""
+    attrs = inspect(entity).column_attrs
+    if all(a.key == a.columns[0].name for a in attrs):
+        return entity.__table__.insert()
+    return insert(entity)
+
+
+_INSERT_RUNS = _core_insert(PredictionRun)
+_INSERT_WINDOWS = _core_insert(PredictionWindow)
+
+
 @dataclass(eq=False)
 class _Pending:
     run: dict[str, Any]
@@ -173,9 +187,10 @@ class RunWriter:
     def _insert(session: Session, group: Sequence[_Pending]) -> None:
         runs = [item.run for item in group]
         rows = [row for item in group for row in item.rows]
-        session.execute(insert(PredictionRun), runs)
+        connection = session.connection()
+        connection.execute(_INSERT_RUNS, runs)
         if rows:
-            session.execute(insert(PredictionWindow), rows)
+            connection.execute(_INSERT_WINDOWS, rows)
         rollup.record(
             session,
             [

@@ -1,0 +1,281 @@
+"""The service path of issue 9, third round: group commits of prediction runs
+(``app.predictions.writer``), the request-path caches of keys and model selections
+(``app.core.serving``) and the lean single-window route — each keeping its contract:
+one durable run per answered request, revocations and alias moves effective at once (in
+this app and in another replica), FastAPI's own answers for invalid bodies."""
+
+from __future__ import annotations
+
+import threading
+import uuid
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import func, select
+
+from app.core.db import make_engine, make_session_factory, utcnow
+from app.core.settings import Settings
+from app.predictions.models import PredictionRun, PredictionWindow
+from app.predictions.writer import RunWriter
+from app.registry.models import ModelVersion
+
+WINDOW = {
+    "psi": [0.3 + 0.01 * i for i in range(20)],
+    "r": [9.5 + 0.05 * i for i in range(20)],
+    "depth": [0.5] * 20,
+    "dt": 0.1,
+}
+
+
+def _files(checkpoint: Path) -> dict[str, Any]:
+    return {
+        "manifest": ("manifest.json", (checkpoint / "manifest.json").read_bytes()),
+        "weights": ("model.safetensors", (checkpoint / "model.safetensors").read_bytes()),
+    }
+
+
+def _upload(
+    client: TestClient, headers: dict[str, str], checkpoint: Path, name: str, **data: str
+) -> Any:
+    resp = client.post(
+        "/v1/models", files=_files(checkpoint), data={"name": name, **data}, headers=headers
+    )
+    assert resp.status_code == 201, resp.text
+    return resp.json()
+
+
+def _run(version_id: int, run_id: str | None = None) -> PredictionRun:
+    return PredictionRun(
+        id=run_id or str(uuid.uuid4()),
+        endpoint="single",
+        model_version_id=version_id,
+        model_name="m",
+        model_version="1",
+        model_sha256="0" * 64,
+        model_kind="hpinn",
+        api_key_id=None,
+        latency_ms=1.0,
+        model_ms=0.5,
+        n_windows=1,
+        n_steps=3,
+        material=None,
+        limit_exceeded=None,
+        warnings=None,
+        idempotency_key=None,
+        request_sha256=None,
+        created_at=utcnow(),
+    )
+
+
+def _row(run_id: str) -> dict[str, Any]:
+    return dict(
+        run_id=run_id,
+        position=0,
+        shovel_id=None,
+        cycle_id=None,
+        start_index=None,
+        n_steps=3,
+        dt=0.1,
+        arrays=b"blob",
+        hoist_rmse=None,
+        hoist_mae=None,
+        hoist_r2=None,
+        crowd_rmse=None,
+        crowd_mae=None,
+        crowd_r2=None,
+        limits=None,
+        limit_exceeded=None,
+        warnings=None,
+    )
+
+
+def test_concurrent_runs_are_committed_together_and_each_is_durable_on_return(
+    client: TestClient, settings: Settings
+) -> None:
+    engine = make_engine(settings.database_url)
+    factory = make_session_factory(engine)
+    with factory() as session:
+        version_id = session.scalar(select(func.min(ModelVersion.id)))
+    assert version_id is not None
+    writer = RunWriter(factory)
+    writer.open()
+    release = threading.Event()
+    seen: dict[str, bool] = {}
+    errors: list[BaseException] = []
+
+    def request(run: PredictionRun) -> None:
+        release.wait()
+        try:
+            writer.store(run, [_row(run.id)])
+            with factory() as s:  # committed when store returns: visible to another session
+                seen[run.id] = s.get(PredictionRun, run.id) is not None
+        except BaseException as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    runs = [_run(version_id) for _ in range(24)]
+    threads = [threading.Thread(target=request, args=(r,)) for r in runs]
+    for t in threads:
+        t.start()
+    release.set()
+    for t in threads:
+        t.join()
+    writer.close()
+    assert not errors
+    assert seen == {r.id: True for r in runs}
+    assert writer.commits < len(runs)  # grouped: fewer transactions than runs
+    with factory() as s:
+        windows = s.scalar(
+            select(func.count())
+            .select_from(PredictionWindow)
+            .where(PredictionWindow.run_id.in_([r.id for r in runs]))
+        )
+    assert windows == len(runs)
+    engine.dispose()
+
+
+def test_a_failing_run_fails_alone_and_the_others_of_its_group_are_stored(
+    client: TestClient, settings: Settings
+) -> None:
+    engine = make_engine(settings.database_url)
+    factory = make_session_factory(engine)
+    with factory() as session:
+        version_id = session.scalar(select(func.min(ModelVersion.id)))
+    assert version_id is not None
+    writer = RunWriter(factory)
+    writer.open()
+    duplicate = str(uuid.uuid4())
+    good = [_run(version_id) for _ in range(6)]
+    writer.store(_run(version_id, duplicate), [_row(duplicate)])  # stored first
+    bad = _run(version_id, duplicate)  # the same primary key again: its insert must fail
+    outcome: dict[str, BaseException | None] = {}
+    release = threading.Event()
+
+    def request(run: PredictionRun, tag: str) -> None:
+        release.wait()
+        try:
+            writer.store(run, [_row(run.id)])
+            outcome[tag] = None
+        except Exception as exc:
+            outcome[tag] = exc
+
+    threads = [threading.Thread(target=request, args=(r, r.id)) for r in good]
+    threads.append(threading.Thread(target=request, args=(bad, "bad")))
+    for t in threads:
+        t.start()
+    release.set()
+    for t in threads:
+        t.join()
+    writer.close()
+    assert outcome["bad"] is not None
+    assert all(outcome[r.id] is None for r in good)
+    with factory() as s:
+        stored = s.scalars(
+            select(PredictionRun.id).where(PredictionRun.id.in_([r.id for r in good]))
+        ).all()
+    assert sorted(stored) == sorted(r.id for r in good)
+    engine.dispose()
+
+
+def test_predictions_are_stored_with_their_own_ids_and_counted_in_metrics(
+    client: TestClient, admin_headers: dict[str, str]
+) -> None:
+    answers: list[dict[str, Any]] = []
+    lock = threading.Lock()
+
+    def post() -> None:
+        resp = client.post("/v1/predictions", json=WINDOW, headers=admin_headers)
+        assert resp.status_code == 200, resp.text
+        with lock:
+            answers.append(resp.json())
+
+    threads = [threading.Thread(target=post) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    ids = {a["id"] for a in answers}
+    assert len(ids) == 8
+    for answer in answers:
+        stored = client.get(f"/v1/predictions/{answer['id']}", headers=admin_headers)
+        assert stored.status_code == 200
+        assert stored.json()["windows"][0]["hoist_force"] == pytest.approx(answer["hoist_force"])
+        # the derivatives completed in the model's worker are the ones stored
+        assert len(stored.json()["windows"][0]["inputs"]["psi_dot"]) == len(WINDOW["psi"])
+    metrics = client.get("/metrics").text
+    assert "hpinn_commit_runs_count" in metrics
+
+
+def test_revoked_key_is_refused_by_the_next_single_window_prediction(
+    client: TestClient, admin_headers: dict[str, str]
+) -> None:
+    created = client.post(
+        "/v1/keys", json={"scope": "predict", "name": "revoked soon"}, headers=admin_headers
+    ).json()
+    headers = {"Authorization": f"Bearer {created['key']}"}
+    assert client.post("/v1/predictions", json=WINDOW, headers=headers).status_code == 200
+    assert client.post("/v1/predictions", json=WINDOW, headers=headers).status_code == 200
+    assert client.delete(f"/v1/keys/{created['id']}", headers=admin_headers).status_code == 200
+    refused = client.post("/v1/predictions", json=WINDOW, headers=headers)
+    assert refused.status_code == 401
+    assert refused.json()["detail"] == "the API key is unknown or revoked"
+    wrong = {"Authorization": "Bearer hpinn_00000000_" + "x" * 40}
+    assert client.post("/v1/predictions", json=WINDOW, headers=wrong).status_code == 401
+    assert client.post("/v1/predictions", json=WINDOW).status_code == 401
+
+
+def test_alias_moved_by_another_replica_is_served_at_the_next_request(
+    client: TestClient,
+    make_client: Any,
+    settings: Settings,
+    admin_headers: dict[str, str],
+    checkpoint: Path,
+    other_checkpoint: Path,
+) -> None:
+    replica = make_client(settings)  # a second app on the same database
+    name = f"m-{uuid.uuid4().hex[:10]}"
+    _upload(client, admin_headers, checkpoint, name, version="1", aliases="production")
+    _upload(client, admin_headers, other_checkpoint, name, version="2")
+    body = {**WINDOW, "model": {"name": name}}
+    for _ in range(2):  # cached in this app now
+        assert (
+            client.post("/v1/predictions", json=body, headers=admin_headers).json()["model"][
+                "version"
+            ]
+            == "1"
+        )
+    moved = replica.put(
+        f"/v1/models/{name}/aliases/production", json={"version": "2"}, headers=admin_headers
+    )
+    assert moved.status_code == 200
+    served = client.post("/v1/predictions", json=body, headers=admin_headers).json()
+    assert served["model"]["version"] == "2"
+    batch = client.post(
+        "/v1/predictions:batch", json={"windows": [WINDOW], "model": {"name": name}},
+        headers=admin_headers,
+    )  # fmt: skip
+    assert batch.json()["model"]["version"] == "2"
+
+
+def test_invalid_bodies_get_fastapi_answers_from_the_lean_route(
+    client: TestClient, admin_headers: dict[str, str]
+) -> None:
+    bad = client.post("/v1/predictions", json={**WINDOW, "dt": "soon"}, headers=admin_headers)
+    assert bad.status_code == 422
+    assert [e["field"] for e in bad.json()["errors"]] == ["dt"], bad.json()
+    broken = client.post(
+        "/v1/predictions",
+        content=b'{"psi": [0.1,',
+        headers={**admin_headers, "content-type": "application/json"},
+    )
+    assert broken.status_code == 422
+    keyed = client.post(
+        "/v1/predictions", json=WINDOW, headers={**admin_headers, "Idempotency-Key": "k-1"}
+    )
+    again = client.post(
+        "/v1/predictions", json=WINDOW, headers={**admin_headers, "Idempotency-Key": "k-1"}
+    )
+    assert keyed.status_code == again.status_code == 200
+    assert again.headers.get("Idempotent-Replayed") == "true"
+    assert again.json()["id"] == keyed.json()["id"]
