@@ -295,7 +295,7 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
         executor=Executor(execution, metrics),
     )
     state.run_writer = RunWriter(state.session_factory, metrics)
-    state.serving = ServingCache()
+    state.serving = ServingCache(state.session_factory)
     configure_task_engine(state.session_factory, settings)  # submit_job defers procrastinate's
     if configure_artifacts(state.session_factory, settings.artifacts_url) == "db":
         state.model_cache.add_fetcher(

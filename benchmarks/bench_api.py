@@ -33,7 +33,12 @@ on a temporary SQLite database with authentication on and no job executor.
 serve`` pinned to one core (``taskset -c 0``, one torch thread), N client threads (on the other
 cores) each sending single-window ``POST /v1/predictions`` back to back for ``--duration``
 seconds: windows/s in all and p50/p99 latency, beside the raw model's throughput at batch N and
-its one-window latency on the same core, and one client alone. ``--server-root DIR`` runs the
+its one-window latency on the same core, and one client alone. The clients (``--client``) are
+by default light: each thread sends a prebuilt raw HTTP/1.1 request on a keep-alive socket
+and reads the response, so that the clients' own CPU (printed, with the server's, as a share
+of one core: ``client CPU``, ``server CPU``) stays a few percent and the server is what is
+measured; ``--client httpx`` uses ``httpx.Client`` as before (~1 ms of client CPU a request),
+and ``--client-procs P`` spreads the client threads over P processes. ``--server-root DIR`` runs the
 server from another checkout (e.g. the code before a change) for a before/after comparison;
 ``--before DIR`` runs a server from DIR first and then this one in the same run (rows side by
 side; for the latency table it adds an ``http before`` transport, the asgi rows are this

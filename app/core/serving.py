@@ -25,11 +25,12 @@ from __future__ import annotations
 
 import hashlib
 import threading
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any
 
-from sqlalchemy import text
-from sqlalchemy.orm import Session
+from sqlalchemy import bindparam, text
+from sqlalchemy.orm import Session, sessionmaker
 
 from app.core.auth import Principal
 from app.keys.service import authenticate
@@ -51,6 +52,19 @@ _CHECK = text(
 )
 """The alias stamp and whether a key is active: one statement, built once (plain SQL, the
 same on SQLite and PostgreSQL; ~0.1 ms against ~0.7 ms for the ORM select)."""
+
+_STAMP = text(
+    "SELECT (SELECT count(id) FROM model_alias_events), "
+    "(SELECT coalesce(max(id), 0) FROM model_alias_events)"
+)
+_ACTIVE = text("SELECT id FROM api_keys WHERE id IN :ids AND revoked_at IS NULL").bindparams(
+    bindparam("ids", expanding=True)
+)
+_CHECKER_IDLE_S = 60.0
+
+
+def _digest(presented: str) -> str:
+    return hashlib.sha256(presented.encode("utf-8")).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -101,12 +115,77 @@ class _Check:
 
 
 class ServingCache:
-    """The caches of one application (module docstring); thread-safe."""
+    """The caches of one application (module docstring); thread-safe.
 
-    def __init__(self) -> None:
+    Args:
+        session_factory: sessions for :meth:`check_soon` (the coalesced checks, made by a
+            thread of their own); None: each request's check is its own query (:meth:`check`).
+    """
+
+    def __init__(self, session_factory: sessionmaker[Session] | None = None) -> None:
         self._lock = threading.Lock()
         self._keys: dict[str, Principal] = {}
         self._versions: dict[tuple[str, str | None, str | None], tuple[Stamp | None, Any]] = {}
+        self._factory = session_factory
+        self._cond = threading.Condition()
+        self._waiting: list[tuple[int | None, Future[_Check]]] = []
+        self._checker: threading.Thread | None = None
+
+    # -- the coalesced checks ---------------------------------------------------------------
+
+    def check_soon(self, key_id: int | None) -> Future[_Check]:
+        """:meth:`check`, coalesced: a checker thread makes the checks, and ONE query answers
+        every request that asked before it began (so each still sees what was committed
+        before it arrived, and 32 concurrent requests cost one or two queries, not 32)."""
+        assert self._factory is not None, "ServingCache(session_factory) for check_soon"
+        future: Future[_Check] = Future()
+        with self._cond:
+            self._waiting.append((key_id, future))
+            if self._checker is None or not self._checker.is_alive():
+                self._checker = threading.Thread(
+                    target=self._check_loop, name="hpinn-serving-checks", daemon=True
+                )
+                self._checker.start()
+            self._cond.notify()
+        return future
+
+    def _check_loop(self) -> None:
+        assert self._factory is not None
+        while True:
+            with self._cond:
+                while not self._waiting:
+                    if not self._cond.wait(timeout=_CHECKER_IDLE_S) and not self._waiting:
+                        self._checker = None  # idle: ends; the next check starts another
+                        return
+                waiting, self._waiting = self._waiting, []
+            try:
+                ids = sorted({k for k, _ in waiting if k is not None})
+                with self._factory() as session:
+                    connection = session.connection()
+                    count, last = connection.execute(_STAMP).one()
+                    active = (
+                        set(connection.execute(_ACTIVE, {"ids": ids}).scalars()) if ids else set()
+                    )
+                    session.rollback()
+                stamp = (int(count), int(last))
+                for key_id, future in waiting:
+                    future.set_result(_Check(stamp=stamp, key_active=key_id in active))
+            except Exception as exc:  # the database is unreachable: each request fails alike
+                for _, future in waiting:
+                    if not future.done():
+                        future.set_exception(exc)
+
+    def cached_version(self, selection: ModelSelection, stamp: Stamp) -> ServedVersion | None:
+        """What ``selection`` resolved to under ``stamp``, if cached (never queries)."""
+        key = (selection.name, selection.version, selection.alias)
+        with self._lock:
+            hit = self._versions.get(key)
+        if hit is not None and (selection.version is not None or hit[0] == stamp):
+            served: ServedVersion = hit[1]
+            return served
+        return None
+
+    # -- the request path -------------------------------------------------------------------
 
     @staticmethod
     def check(session: Session, key_id: int | None) -> _Check:
@@ -118,10 +197,14 @@ class ServingCache:
     def principal(self, session: Session, presented: str) -> tuple[Principal | None, Stamp]:
         """The active key ``presented`` names (None: unknown, malformed or revoked) and the
         alias stamp read in the same query."""
-        digest = hashlib.sha256(presented.encode("utf-8")).hexdigest()
+        digest = _digest(presented)
         with self._lock:
             known = self._keys.get(digest)
-        checked = self.check(session, known.key_id if known is not None else None)
+        key_id = known.key_id if known is not None else None
+        if self._factory is not None:  # one query for every request waiting meanwhile
+            checked = self.check_soon(key_id).result()
+        else:
+            checked = self.check(session, key_id)
         if known is not None:
             if checked.key_active:
                 return known, checked.stamp
@@ -150,11 +233,9 @@ class ServingCache:
         """
         key = (selection.name, selection.version, selection.alias)
         by_alias = selection.version is None
-        with self._lock:
-            hit = self._versions.get(key)
-        if hit is not None and (not by_alias or hit[0] == stamp):
-            served: ServedVersion = hit[1]
-            return served
+        cached = self.cached_version(selection, stamp)
+        if cached is not None:
+            return cached
         served = ServedVersion.of(resolve_version(session=session, selection=selection))
         with self._lock:
             if len(self._versions) >= _MAX_ENTRIES:

@@ -4,6 +4,12 @@ See :mod:`app.execution.queue`: a queue and a worker thread per loaded model ver
 adaptive micro-batching, chunking of big requests, admission control and deadlines.
 """
 
-from app.execution.queue import ExecutionConfig, Executor, ModelQueue, check_request_size
+from app.execution.queue import (
+    Executed,
+    ExecutionConfig,
+    Executor,
+    ModelQueue,
+    check_request_size,
+)
 
-__all__ = ["ExecutionConfig", "Executor", "ModelQueue", "check_request_size"]
+__all__ = ["Executed", "ExecutionConfig", "Executor", "ModelQueue", "check_request_size"]

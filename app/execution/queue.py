@@ -567,6 +567,19 @@ class Executor:
             DeadlineExceeded: not done within ``deadline_s`` of ``started`` (503).
             InputError, ValueError: the model refused a window (indices of this request).
         """
+        q, job, deadline = self._submit(model, windows, material, started)
+        try:
+            return job.future.result(timeout=max(0.0, deadline - time.perf_counter()))
+        except TimeoutError:
+            return self._past_deadline(q, job)
+
+    def _submit(
+        self,
+        model: LoadedModel,
+        windows: Sequence[WindowInput],
+        material: Any,
+        started: float | None,
+    ) -> tuple[ModelQueue, _Job, float]:
         start = time.perf_counter() if started is None else started
         deadline = start + self.config.deadline_s
         q = self.queue(model)
@@ -575,20 +588,22 @@ class Executor:
         except _Retired:  # its worker just ended for idleness: a new one takes the request
             q = self.queue(model)
             job = q.submit(windows, material, started=start, deadline=deadline)
-        try:
-            return job.future.result(timeout=max(0.0, deadline - time.perf_counter()))
-        except TimeoutError:
-            q.withdraw(job)
-            if job.future.done() and job.future.exception() is None:
-                return job.future.result()
-            if self.metrics is not None:
-                self.metrics.shed_requests.labels(reason="deadline").inc()
-            raise DeadlineExceeded(
-                f"the prediction was not done within its deadline of {self.config.deadline_s:g} s "
-                "(HPINN_PREDICTION_DEADLINE_S): the model is busy; retry later or send fewer "
-                "samples",
-                retry_after=q.retry_after(),
-            ) from None
+        return q, job, deadline
+
+    def _past_deadline(self, q: ModelQueue, job: _Job) -> Executed:
+        """Withdraw ``job`` (its deadline passed) and raise DeadlineExceeded, unless it was done
+        meanwhile."""
+        q.withdraw(job)
+        if job.future.done() and job.future.exception() is None:
+            return job.future.result()
+        if self.metrics is not None:
+            self.metrics.shed_requests.labels(reason="deadline").inc()
+        raise DeadlineExceeded(
+            f"the prediction was not done within its deadline of {self.config.deadline_s:g} s "
+            "(HPINN_PREDICTION_DEADLINE_S): the model is busy; retry later or send fewer "
+            "samples",
+            retry_after=q.retry_after(),
+        ) from None
 
     def forwards(self) -> int:
         """Forward passes run by the live queues (tests)."""

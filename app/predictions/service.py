@@ -35,7 +35,7 @@ from app.core.db import rollback, utcnow
 from app.core.errors import FieldError, InvalidInput
 from app.core.serving import ServedVersion, ServingCache, Stamp
 from app.core.settings import Settings
-from app.execution import Executor, check_request_size
+from app.execution import Executed, Executor, check_request_size
 from app.predictions.guards import configuration_warnings
 from app.predictions.limits import drive_limits, hoist_speeds, serving_shovel
 from app.predictions.models import PredictionRun
@@ -66,11 +66,15 @@ from hpinn.physics.dynamics import SingularConfigurationError
 
 __all__ = [
     "PredictionOutcome",
+    "PreparedPrediction",
     "decode_arrays",
     "encode_arrays",
+    "finish_prediction",
     "model_ref",
+    "model_refusal",
     "model_selection",
     "predict",
+    "prepare_prediction",
     "window_result",
 ]
 
@@ -259,7 +263,28 @@ def _window_warnings(version: _Version, p: _Prepared, pred: WindowPrediction) ->
     return consistency_check(predicted, np.stack(measured, axis=-1), p.arrays["depth"], validation)
 
 
-def predict(
+@dataclass
+class PreparedPrediction:
+    """A request made ready for its forward pass (:func:`prepare_prediction`): the resolved
+    version, the checked windows, the model inputs, the loaded model."""
+
+    t0: float
+    batch: bool
+    endpoint: str
+    version: Any
+    mat: Any
+    material: MaterialOverrides | None
+    run_warnings: list[str]
+    shovel_config: ShovelConfig | None
+    prepared: list[_Prepared]
+    inputs: list[WindowInput]
+    loaded: Any
+    api_key_id: int | None
+    intervals: bool
+    idempotency: tuple[str, str] | None
+
+
+def prepare_prediction(
     *,
     session: Session,
     cache: ModelCache,
@@ -271,34 +296,16 @@ def predict(
     endpoint: str,
     api_key_id: int | None,
     started: float | None = None,
-    executor: Executor | None = None,
+    queued: bool = True,
     shovel: str | ShovelDescription | None = None,
     intervals: bool = False,
     idempotency: tuple[str, str] | None = None,
-    defer_store: bool = False,
     serving: ServingCache | None = None,
     stamp: Stamp | None = None,
-) -> PredictionOutcome:
-    """Predict ``windows`` in one forward pass and add the run to ``session`` (flushed).
-
-    ``serving``: resolve the selection through the app's cache (``app.core.serving``), under
-    alias stamp ``stamp`` (read by the request's authentication; None: read it here).
-    ``defer_store``: do not add the run to the session; the outcome carries it and its window
-    rows (``stored=False``) for the caller to store (``app.predictions.writer``).
-
-    ``intervals``: also the calibrated latent intervals (:func:`_with_intervals`).
-    ``idempotency``: (scoped key, request sha256) stored with the run; a second run with the
-    same key fails the flush with an ``IntegrityError`` (``app.predictions.idempotency``
-    answers it with the stored run).
-
-    Raises:
-        InvalidInput: a window or override is invalid (the field is named, with the window
-            index for a batch: ``windows[3].depth[17]``).
-        NotFound: unknown model, version or alias (``model.name``/``model.version``/
-            ``model.alias``).
-        Overloaded: the version's execution queue is full (429; with ``executor``).
-        DeadlineExceeded: not predicted within the deadline (503; with ``executor``).
-    """
+) -> PreparedPrediction:
+    """The first half of :func:`predict`: resolve the version, check the windows, build the
+    model inputs (``queued``: for the execution queue, which completes the derivatives a
+    window lacks in the model's worker; else completed here) and load the model."""
     t0 = time.perf_counter() if started is None else started
     batch = endpoint == "batch"
     if batch and len(windows) > settings.max_batch_windows:
@@ -328,7 +335,7 @@ def predict(
         _prepare(w, prefix=f"windows[{i}]." if batch else "", settings=settings, bounds=bounds)
         for i, w in enumerate(windows)
     ]
-    if executor is None:
+    if not queued:
         _complete_derivatives(prepared)
     # with the execution queue, the derivatives a window lacks are completed in the model's
     # worker, batched over every window of the forward pass (app.execution), and come back
@@ -346,41 +353,76 @@ def predict(
         for p in prepared
     ]
     loaded = cache.for_version(version, settings.data_dir)
-    if defer_store and session.in_transaction():
-        # nothing of this request is in the session: give its connection back to the pool
-        # before the model's wait (the run is stored by the caller, in another transaction)
-        rollback(session)
-    t_model = time.perf_counter()
-    try:
-        if executor is None:
-            predictions = loaded.predict(inputs, mat)
-        else:  # the version's execution queue: micro-batched, chunked, admission, deadline
-            check_request_size(
-                sum(p.arrays["psi"].shape[0] for p in prepared),
-                limit=settings.max_request_samples,
-                field_name="windows" if batch else "psi",
-            )
-            executed = executor.run_completing(loaded, inputs, mat, started=t0)
-            inputs, predictions = executed.inputs, executed.predictions
-            for p, w in zip(prepared, inputs, strict=True):
-                for name in _DERIVATIVES:
-                    if name not in p.arrays:
-                        p.arrays[name] = np.asarray(getattr(w, name), dtype=np.float64)
-        if intervals:
-            predictions = _with_intervals(loaded, version, inputs, predictions, mat)
-    except InputError as exc:
+    if queued:
+        check_request_size(
+            sum(p.arrays["psi"].shape[0] for p in prepared),
+            limit=settings.max_request_samples,
+            field_name="windows" if batch else "psi",
+        )
+    return PreparedPrediction(
+        t0=t0,
+        batch=batch,
+        endpoint=endpoint,
+        version=version,
+        mat=mat,
+        material=material,
+        run_warnings=run_warnings,
+        shovel_config=shovel_config,
+        prepared=prepared,
+        inputs=inputs,
+        loaded=loaded,
+        api_key_id=api_key_id,
+        intervals=intervals,
+        idempotency=idempotency,
+    )
+
+
+def model_refusal(plan: PreparedPrediction, exc: Exception) -> InvalidInput | None:
+    """The 422 of a model call that refused ``plan``'s windows (an ``InputError``, a numerical
+    failure: the window named), or None for another error (re-raised by the caller)."""
+    batch = plan.batch
+    if isinstance(exc, InputError):
         where = f"windows[{exc.window}]." if batch else ""
         index = f"[{exc.index}]" if exc.index is not None else ""
-        raise InvalidInput(f"{where}{exc.field}{index}", str(exc)) from exc
-    except _NUMERICAL as exc:
+        return InvalidInput(f"{where}{exc.field}{index}", str(exc))
+    if isinstance(exc, _NUMERICAL):
         refusal = _model_error(exc, batch=batch)
         if refusal is None:
-            refusal = _numerical_failure(loaded, inputs, mat, exc, batch=batch)
-        raise refusal from exc
-    model_ms = (time.perf_counter() - t_model) * 1e3
+            refusal = _numerical_failure(plan.loaded, plan.inputs, plan.mat, exc, batch=batch)
+        return refusal
+    return None
+
+
+def finish_prediction(
+    plan: PreparedPrediction,
+    executed: Executed | list[WindowPrediction],
+    *,
+    model_ms: float,
+    session: Session | None = None,
+    defer_store: bool = False,
+) -> PredictionOutcome:
+    """The second half of :func:`predict`: check the outputs, build the results and the run
+    (added to ``session``, flushed; or, with ``defer_store``, left to the caller).
+
+    ``executed``: what the execution queue returned (the windows with their completed
+    derivatives, and the predictions), or the predictions of a direct model call.
+    """
+    batch = plan.batch
+    prepared = plan.prepared
+    version = plan.version
+    if isinstance(executed, Executed):
+        predictions = executed.predictions
+        for p, w in zip(prepared, executed.inputs, strict=True):
+            for name in _DERIVATIVES:
+                if name not in p.arrays:
+                    p.arrays[name] = np.asarray(getattr(w, name), dtype=np.float64)
+    else:
+        predictions = executed
     for i, pred in enumerate(predictions):
         _check_outputs(pred, index=i, batch=batch)
 
+    shovel_config = plan.shovel_config
+    run_warnings = plan.run_warnings
     speeds: Sequence[FloatArray | None] = [None] * len(prepared)
     if shovel_config is not None and shovel_config.hoist_speed_max is not None:
         speeds = hoist_speeds(prepared, shovel_config)
@@ -401,16 +443,18 @@ def predict(
         results.append(result)
         rows.append(window_row(run_id=run_id, prepared=p, pred=pred, result=result, warnings=own))
     flags = [r.drive_limits.exceeded for r in results if r.drive_limits is not None]
+    material = plan.material
+    idempotency = plan.idempotency
     run = PredictionRun(
         id=run_id,
-        endpoint=endpoint,
+        endpoint=plan.endpoint,
         model_version_id=version.id,
         model_name=version.model.name,
         model_version=version.version,
         model_sha256=version.sha256,
         model_kind=version.kind,
-        api_key_id=api_key_id,
-        latency_ms=(time.perf_counter() - t0) * 1e3,
+        api_key_id=plan.api_key_id,
+        latency_ms=(time.perf_counter() - plan.t0) * 1e3,
         model_ms=model_ms,
         n_windows=len(results),
         n_steps=sum(r.steps for r in results),
@@ -428,8 +472,110 @@ def predict(
         return PredictionOutcome(
             run=run, model=ref, results=results, warnings=run_warnings, rows=rows, stored=False
         )
+    assert session is not None, "finish_prediction stores the run in a session"
     store_run(session, run=run, rows=rows)
     return PredictionOutcome(run=run, model=ref, results=results, warnings=run_warnings)
+
+
+def predict(
+    *,
+    session: Session,
+    cache: ModelCache,
+    settings: Settings,
+    default_model_name: str | None,
+    windows: Sequence[WindowIn],
+    selector: ModelSelector | None,
+    material: MaterialOverrides | None,
+    endpoint: str,
+    api_key_id: int | None,
+    started: float | None = None,
+    executor: Executor | None = None,
+    shovel: str | ShovelDescription | None = None,
+    intervals: bool = False,
+    idempotency: tuple[str, str] | None = None,
+    defer_store: bool = False,
+    serving: ServingCache | None = None,
+    stamp: Stamp | None = None,
+) -> PredictionOutcome:
+    """Predict ``windows`` in one forward pass and add the run to ``session`` (flushed):
+    :func:`prepare_prediction`, the model call, :func:`finish_prediction`.
+
+    ``serving``: resolve the selection through the app's cache (``app.core.serving``), under
+    alias stamp ``stamp`` (read by the request's authentication; None: read it here).
+    ``defer_store``: do not add the run to the session; the outcome carries it and its window
+    rows (``stored=False``) for the caller to store (``app.predictions.writer``).
+
+    ``intervals``: also the calibrated latent intervals (:func:`_with_intervals`).
+    ``idempotency``: (scoped key, request sha256) stored with the run; a second run with the
+    same key fails the flush with an ``IntegrityError`` (``app.predictions.idempotency``
+    answers it with the stored run).
+
+    Raises:
+        InvalidInput: a window or override is invalid (the field is named, with the window
+            index for a batch: ``windows[3].depth[17]``).
+        NotFound: unknown model, version or alias (``model.name``/``model.version``/
+            ``model.alias``).
+        Overloaded: the version's execution queue is full (429; with ``executor``).
+        DeadlineExceeded: not predicted within the deadline (503; with ``executor``).
+    """
+    plan = prepare_prediction(
+        session=session,
+        cache=cache,
+        settings=settings,
+        default_model_name=default_model_name,
+        windows=windows,
+        selector=selector,
+        material=material,
+        endpoint=endpoint,
+        api_key_id=api_key_id,
+        started=started,
+        queued=executor is not None,
+        shovel=shovel,
+        intervals=intervals,
+        idempotency=idempotency,
+        serving=serving,
+        stamp=stamp,
+    )
+    if defer_store and session.in_transaction():
+        # nothing of this request is in the session: give its connection back to the pool
+        # before the model's wait (the run is stored by the caller, in another transaction)
+        rollback(session)
+    t_model = time.perf_counter()
+    executed: Executed | list[WindowPrediction]
+    try:
+        if executor is None:
+            executed = plan.loaded.predict(plan.inputs, plan.mat)
+        else:  # the version's execution queue: micro-batched, chunked, admission, deadline
+            executed = executor.run_completing(plan.loaded, plan.inputs, plan.mat, started=plan.t0)
+        if intervals:
+            executed = with_intervals(plan, executed)
+    except Exception as exc:
+        refusal = model_refusal(plan, exc)
+        if refusal is None:
+            raise
+        raise refusal from exc
+    return finish_prediction(
+        plan,
+        executed,
+        model_ms=(time.perf_counter() - t_model) * 1e3,
+        session=session,
+        defer_store=defer_store,
+    )
+
+
+def with_intervals(
+    plan: PreparedPrediction, executed: Executed | list[WindowPrediction]
+) -> Executed | list[WindowPrediction]:
+    """``executed`` with the calibrated latent intervals of its predictions
+    (:func:`_with_intervals`)."""
+    if isinstance(executed, Executed):
+        return Executed(
+            inputs=executed.inputs,
+            predictions=_with_intervals(
+                plan.loaded, plan.version, executed.inputs, executed.predictions, plan.mat
+            ),
+        )
+    return _with_intervals(plan.loaded, plan.version, plan.inputs, executed, plan.mat)
 
 
 def _with_intervals(

@@ -123,6 +123,9 @@ class RunWriter:
             whatever storing it alone raised (the database error; nothing of it is stored),
             or ServiceUnavailable when the service is shutting down.
         """
+        self._submit(run, rows).result()
+
+    def _submit(self, run: PredictionRun, rows: Sequence[dict[str, Any]]) -> Future[None]:
         item = _Pending(run={k: getattr(run, k) for k in _RUN_COLUMNS}, rows=rows)
         with self._cond:
             if self._closed:
@@ -134,7 +137,7 @@ class RunWriter:
                 )
                 self._thread.start()
             self._cond.notify()
-        item.future.result()
+        return item.future
 
     def _take_locked(self) -> list[_Pending]:
         group: list[_Pending] = []

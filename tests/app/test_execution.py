@@ -20,7 +20,7 @@ from app.core.metrics import make_metrics, render
 from app.core.settings import Settings
 from app.execution import ExecutionConfig, Executor
 from app.registry.runtime import LoadedModel, ModelCache, manifest_digest
-from hpinn.inference import InputError, WindowInput, WindowPrediction
+from hpinn.inference import InputError, WindowInput, WindowPrediction, complete_derivatives
 from tests.app.conftest import manifest_of
 from tests.app.test_predictions import count_runs, window
 
@@ -306,3 +306,41 @@ def test_worker_threads_stop_with_the_app(
     for t in threads:
         t.join(timeout=5)
     assert not any(t.is_alive() for t in threads)
+
+
+def test_derivatives_are_completed_in_the_worker_over_the_merged_windows(
+    model_cache: ModelCache, checkpoint: Path
+) -> None:
+    """Windows sent without derivatives come back from one merged pass with the derivatives
+    the library computes for each alone (hpinn.inference.complete_derivatives), given ones
+    kept as they were, and the predictions of each window alone."""
+    model = _loaded(model_cache, checkpoint)
+    executor = Executor(ExecutionConfig(batch_max_wait_s=0.0))
+    plain = _inputs(3, seed=40) + _inputs(1, steps=55, seed=50)  # two lengths in one pass
+    given = _inputs(1, seed=60)[0]
+    psi_dot = np.full(len(np.asarray(given.psi)), 0.25)  # not what differences would give
+    with_one = WindowInput(
+        psi=given.psi, r=given.r, depth=given.depth, dt=given.dt, psi_dot=psi_dot
+    )
+    requests = [[w] for w in plain] + [[with_one]]
+    alone = [model.predict(r)[0] for r in requests]
+    try:
+        with ThreadPoolExecutor(len(requests)) as pool, _held(model):
+            first = pool.submit(executor.run_completing, model, requests[0])
+            _taken(executor, model)
+            rest = [pool.submit(executor.run_completing, model, r) for r in requests[1:]]
+            _wait_for(lambda: _queued(executor, model) == len(requests) - 1)
+        done = [first.result(10)] + [f.result(10) for f in rest]
+    finally:
+        executor.close()
+    for request, executed, expected in zip(requests, done, alone, strict=True):
+        (w,) = request
+        (got,) = executed.inputs
+        arrays = {"psi": np.asarray(w.psi, float), "r": np.asarray(w.r, float)}
+        if w.psi_dot is not None:
+            arrays["psi_dot"] = np.asarray(w.psi_dot, float)
+        (reference,) = complete_derivatives([arrays], [w.dt])
+        for name in ("psi_dot", "r_dot", "psi_ddot", "r_ddot"):
+            np.testing.assert_allclose(getattr(got, name), reference[name], rtol=1e-12, atol=1e-12)
+        _same(executed.predictions[0], expected)
+    np.testing.assert_array_equal(done[-1].inputs[0].psi_dot, psi_dot)  # given: kept
