@@ -31,6 +31,7 @@ import hpinn
 from app.artifacts.store import configure as configure_artifacts
 from app.artifacts.store import version_fetcher
 from app.core.db import (
+    WalCheckpointer,
     check_connection,
     make_engine,
     make_session_factory,
@@ -243,6 +244,8 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
             state.default_model_name = settings.default_model_name
     _warm_default(state)
     state.executor.open()  # one lifespan more (the same app may be started again)
+    if state.checkpointer is not None:
+        state.checkpointer.start()
     if state.run_writer is not None:
         state.run_writer.open()
     state.ready = not state.startup_errors
@@ -255,6 +258,8 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         state.executor.close()
         if state.run_writer is not None:
             state.run_writer.close()  # writes the runs still queued
+        if state.checkpointer is not None:
+            state.checkpointer.close()  # a last checkpoint
         state.engine.dispose()
 
 
@@ -275,7 +280,11 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
     from app.trajectories.router import router as trajectories_router
     from app.v2.router import router as v2_router
 
-    engine = make_engine(settings.database_url, connect_timeout=settings.database_connect_timeout_s)
+    engine = make_engine(
+        settings.database_url,
+        connect_timeout=settings.database_connect_timeout_s,
+        background_checkpoints=settings.is_sqlite,  # WalCheckpointer below
+    )
     metrics = make_metrics()
     execution = ExecutionConfig(
         batch_max_windows=settings.batch_max_windows,
@@ -294,7 +303,13 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
         else ModelCache(capacity=settings.model_cache_size, threads=settings.torch_threads),
         executor=Executor(execution, metrics),
     )
-    state.run_writer = RunWriter(state.session_factory, metrics)
+    if settings.is_sqlite:
+        state.checkpointer = WalCheckpointer(engine)
+    state.run_writer = RunWriter(
+        state.session_factory,
+        metrics,
+        after_commit=state.checkpointer.poke if state.checkpointer is not None else None,
+    )
     state.serving = ServingCache(state.session_factory)
     configure_task_engine(state.session_factory, settings)  # submit_job defers procrastinate's
     if configure_artifacts(state.session_factory, settings.artifacts_url) == "db":

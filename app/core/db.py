@@ -16,6 +16,8 @@ import logging
 import math
 import os
 import sqlite3
+import threading
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
@@ -31,6 +33,7 @@ __all__ = [
     "Base",
     "DatabaseUnreachable",
     "UTCDateTime",
+    "WalCheckpointer",
     "check_connection",
     "commit",
     "make_engine",
@@ -107,6 +110,85 @@ def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
         cursor.close()
 
 
+def _no_autocheckpoint(dbapi_connection: Any, _record: Any) -> None:
+    cursor = dbapi_connection.cursor()
+    try:
+        cursor.execute("PRAGMA wal_autocheckpoint=0")
+    finally:
+        cursor.close()
+
+
+class WalCheckpointer:
+    """WAL checkpoints of a SQLite database in a thread of their own.
+
+    SQLite's automatic checkpoint runs inside the commit that lets the WAL pass 1000 pages
+    (~4 MB): that commit then copies the WAL into the database file and waits for two
+    fsyncs — measured 80-90 ms added to the commit of one 256-window run (3.7 MB), ~0.5 s for
+    a 50 MB WAL. With ``make_engine(..., background_checkpoints=True)`` the service's
+    connections do not checkpoint; this thread runs ``PRAGMA wal_checkpoint(PASSIVE)`` —
+    the same checkpoint, which neither blocks nor waits for readers and writers — when
+    :meth:`poke` says a commit wrote (at most every ``min_interval_s``) and every
+    ``interval_s`` regardless, and once more at :meth:`close`. The database's durability is
+    unchanged (WAL, ``synchronous=NORMAL``: a commit is in the WAL file; checkpointing moves
+    it into the database file)."""
+
+    def __init__(
+        self, engine: Engine, *, min_interval_s: float = 0.25, interval_s: float = 10.0
+    ) -> None:
+        self._engine = engine
+        self._min_interval = min_interval_s
+        self._interval = interval_s
+        self._cond = threading.Condition()
+        self._poked = False
+        self._closed = False
+        self._thread: threading.Thread | None = None
+        self.checkpoints = 0
+
+    def start(self) -> None:
+        with self._cond:
+            self._closed = False
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(
+                    target=self._loop, name="hpinn-wal-checkpoints", daemon=True
+                )
+                self._thread.start()
+
+    def poke(self) -> None:
+        """A commit wrote to the WAL."""
+        with self._cond:
+            self._poked = True
+            self._cond.notify()
+
+    def close(self) -> None:
+        """Stop the thread after a last checkpoint."""
+        with self._cond:
+            self._closed = True
+            thread = self._thread
+            self._cond.notify()
+        if thread is not None:
+            thread.join(timeout=30)
+
+    def _loop(self) -> None:
+        while True:
+            with self._cond:
+                if not self._poked and not self._closed:
+                    self._cond.wait(timeout=self._interval)
+                closed, self._poked = self._closed, False
+            self.checkpoint()
+            if closed:
+                return
+            time.sleep(self._min_interval)  # rate limit: the pages of many commits at once
+
+    def checkpoint(self) -> None:
+        """One passive checkpoint now (a failure is logged, never raised)."""
+        try:
+            with self._engine.connect() as connection:
+                connection.exec_driver_sql("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+            self.checkpoints += 1
+        except Exception as exc:  # the next one will try again
+            _log.warning("WAL checkpoint failed: %s", exc)
+
+
 def _log2(x: float | None) -> float | None:
     return None if x is None or x <= 0 else math.log2(x)
 
@@ -158,7 +240,13 @@ class DatabaseUnreachable(RuntimeError):  # noqa: N818 (reads as a sentence)
     """The database cannot be reached at start-up; the message is one line."""
 
 
-def make_engine(url: str, *, echo: bool = False, connect_timeout: float = 10.0) -> Engine:
+def make_engine(
+    url: str,
+    *,
+    echo: bool = False,
+    connect_timeout: float = 10.0,
+    background_checkpoints: bool = False,
+) -> Engine:
     """Create (but do not connect) the engine for ``url``.
 
     Args:
@@ -168,6 +256,9 @@ def make_engine(url: str, *, echo: bool = False, connect_timeout: float = 10.0) 
         echo: log every SQL statement (debugging).
         connect_timeout: seconds a PostgreSQL connection attempt may take
             (``HPINN_DATABASE_CONNECT_TIMEOUT_S``).
+        background_checkpoints: (SQLite) no automatic WAL checkpoint in the committing
+            connection (``PRAGMA wal_autocheckpoint=0``): the caller runs a
+            :class:`WalCheckpointer`, so that no request waits for a checkpoint's fsyncs.
 
     Raises:
         ValueError: the URL names an unsupported backend (the message names the URL's scheme).
@@ -185,6 +276,8 @@ def make_engine(url: str, *, echo: bool = False, connect_timeout: float = 10.0) 
             url, echo=echo, connect_args={"check_same_thread": False, "timeout": 30}
         )
         event.listen(engine, "connect", _sqlite_pragmas)
+        if background_checkpoints:
+            event.listen(engine, "connect", _no_autocheckpoint)
         return engine
     if backend == "postgresql":
         # libpq's connect_timeout is whole seconds (at least 2 s is honoured)

@@ -32,6 +32,9 @@ class AppState:
     run_writer: RunWriter | None = None
     """Group commits of prediction runs (``app.predictions.writer``); None: each request
     commits its own run."""
+    checkpointer: Any | None = None
+    """The WAL checkpoints of a SQLite database (:class:`app.core.db.WalCheckpointer`), run
+    in a thread of their own instead of inside a request's commit; None on PostgreSQL."""
     serving: Any | None = None
     """The request-path caches of API keys and model selections
     (:class:`app.predictions.serving.ServingCache`)."""

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any
@@ -76,6 +76,7 @@ class RunWriter:
         max_runs: most runs in one transaction.
         max_windows: most window rows in one transaction (a group closes before a run whose
             windows would pass it, but a single run is never split).
+        after_commit: called after each commit (the WAL checkpointer's ``poke``).
     """
 
     def __init__(
@@ -85,11 +86,13 @@ class RunWriter:
         *,
         max_runs: int = 256,
         max_windows: int = 4096,
+        after_commit: Callable[[], None] | None = None,
     ) -> None:
         self._factory = session_factory
         self._metrics = metrics
         self.max_runs = max_runs
         self.max_windows = max_windows
+        self._after_commit = after_commit
         self._cond = threading.Condition()
         self._pending: list[_Pending] = []
         self._opened = 0
@@ -181,6 +184,8 @@ class RunWriter:
             group[0].future.set_exception(exc)
             return
         self.commits += 1
+        if self._after_commit is not None:
+            self._after_commit()
         if self._metrics is not None:
             self._metrics.commit_runs.observe(len(group))
         for item in group:

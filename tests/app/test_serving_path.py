@@ -7,6 +7,7 @@ this app and in another replica), FastAPI's own answers for invalid bodies."""
 from __future__ import annotations
 
 import threading
+import time
 import uuid
 from pathlib import Path
 from typing import Any
@@ -279,3 +280,20 @@ def test_invalid_bodies_get_fastapi_answers_from_the_lean_route(
     assert keyed.status_code == again.status_code == 200
     assert again.headers.get("Idempotent-Replayed") == "true"
     assert again.json()["id"] == keyed.json()["id"]
+
+
+def test_sqlite_wal_is_checkpointed_by_its_own_thread_not_by_commits(
+    client: TestClient, settings: Settings, admin_headers: dict[str, str]
+) -> None:
+    if not settings.is_sqlite:
+        pytest.skip("SQLite only: PostgreSQL has no WAL file of the service's")
+    state = client.app.state.hpinn  # type: ignore[attr-defined]
+    assert state.checkpointer is not None
+    with state.engine.connect() as connection:  # the service's connections do not checkpoint
+        assert connection.exec_driver_sql("PRAGMA wal_autocheckpoint").scalar() == 0
+    before = state.checkpointer.checkpoints
+    assert client.post("/v1/predictions", json=WINDOW, headers=admin_headers).status_code == 200
+    deadline = time.monotonic() + 10
+    while state.checkpointer.checkpoints == before:  # poked by the run's commit
+        assert time.monotonic() < deadline, "no checkpoint after a commit"
+        time.sleep(0.01)
