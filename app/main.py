@@ -310,7 +310,7 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
         metrics,
         after_commit=state.checkpointer.poke if state.checkpointer is not None else None,
     )
-    state.serving = ServingCache(state.session_factory)
+    state.serving = ServingCache(engine)
     configure_task_engine(state.session_factory, settings)  # submit_job defers procrastinate's
     if configure_artifacts(state.session_factory, settings.artifacts_url) == "db":
         state.model_cache.add_fetcher(

@@ -29,8 +29,8 @@ from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any
 
-from sqlalchemy import bindparam, text
-from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy import Engine, bindparam, text
+from sqlalchemy.orm import Session
 
 from app.core.auth import Principal
 from app.keys.service import authenticate
@@ -118,15 +118,15 @@ class ServingCache:
     """The caches of one application (module docstring); thread-safe.
 
     Args:
-        session_factory: sessions for :meth:`check_soon` (the coalesced checks, made by a
-            thread of their own); None: each request's check is its own query (:meth:`check`).
+        engine: the database of :meth:`check_soon` (the coalesced checks, made by a thread of
+            their own); None: each request's check is its own query (:meth:`check`).
     """
 
-    def __init__(self, session_factory: sessionmaker[Session] | None = None) -> None:
+    def __init__(self, engine: Engine | None = None) -> None:
         self._lock = threading.Lock()
         self._keys: dict[str, Principal] = {}
         self._versions: dict[tuple[str, str | None, str | None], tuple[Stamp | None, Any]] = {}
-        self._factory = session_factory
+        self._engine = engine
         self._cond = threading.Condition()
         self._waiting: list[tuple[int | None, Future[_Check]]] = []
         self._checker: threading.Thread | None = None
@@ -137,7 +137,7 @@ class ServingCache:
         """:meth:`check`, coalesced: a checker thread makes the checks, and ONE query answers
         every request that asked before it began (so each still sees what was committed
         before it arrived, and 32 concurrent requests cost one or two queries, not 32)."""
-        assert self._factory is not None, "ServingCache(session_factory) for check_soon"
+        assert self._engine is not None, "ServingCache(engine) for check_soon"
         future: Future[_Check] = Future()
         with self._cond:
             self._waiting.append((key_id, future))
@@ -150,7 +150,7 @@ class ServingCache:
         return future
 
     def _check_loop(self) -> None:
-        assert self._factory is not None
+        assert self._engine is not None
         while True:
             with self._cond:
                 while not self._waiting:
@@ -160,13 +160,15 @@ class ServingCache:
                 waiting, self._waiting = self._waiting, []
             try:
                 ids = sorted({k for k, _ in waiting if k is not None})
-                with self._factory() as session:
-                    connection = session.connection()
-                    count, last = connection.execute(_STAMP).one()
-                    active = (
-                        set(connection.execute(_ACTIVE, {"ids": ids}).scalars()) if ids else set()
-                    )
-                    session.rollback()
+                with self._engine.connect() as connection:
+                    if len(ids) <= 1:  # one statement (the common case of a lone request)
+                        count, last, alive = connection.execute(
+                            _CHECK, {"key_id": ids[0] if ids else -1}
+                        ).one()
+                        active = set(ids) if alive else set()
+                    else:
+                        count, last = connection.execute(_STAMP).one()
+                        active = set(connection.execute(_ACTIVE, {"ids": ids}).scalars())
                 stamp = (int(count), int(last))
                 for key_id, future in waiting:
                     future.set_result(_Check(stamp=stamp, key_active=key_id in active))
@@ -201,7 +203,7 @@ class ServingCache:
         with self._lock:
             known = self._keys.get(digest)
         key_id = known.key_id if known is not None else None
-        if self._factory is not None:  # one query for every request waiting meanwhile
+        if self._engine is not None:  # one query for every request waiting meanwhile
             checked = self.check_soon(key_id).result()
         else:
             checked = self.check(session, key_id)
