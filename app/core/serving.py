@@ -17,8 +17,11 @@ Without them a prediction loads its API key row and then the model, alias and ve
   resolves afresh: the registry never serves the version an alias has left. (The count as
   well as the largest id: on PostgreSQL two moves may commit out of id order.)
 
-The stamp and the key's state come from one ``SELECT`` of two scalar subqueries in the
-request's own transaction (:meth:`ServingCache.check`).
+The stamp and the key's state come from one ``SELECT`` of three scalar subqueries
+(:meth:`ServingCache.check`). With an engine, the checks are coalesced
+(:meth:`ServingCache.check_soon`): a checker thread runs them, and one query answers every
+request that asked before it began — so each request still sees everything committed before
+it arrived, and concurrent requests share one query.
 """
 
 from __future__ import annotations
@@ -226,8 +229,9 @@ class ServingCache:
         return principal, checked.stamp
 
     def version(self, session: Session, selection: ModelSelection, stamp: Stamp) -> ServedVersion:
-        """What ``selection`` resolves to under alias stamp ``stamp`` (read in this session's
-        transaction by :meth:`check` or :meth:`principal`).
+        """What ``selection`` resolves to under alias stamp ``stamp`` (read by :meth:`check` or
+        :meth:`principal` after the request arrived; on a miss the version is resolved in
+        ``session`` and remembered under that stamp).
 
         Raises:
             NotFound, InvalidInput: as :func:`app.registry.service.resolve_version` (not
