@@ -5,6 +5,7 @@ adaptive micro-batching, chunking of big requests, admission control and deadlin
 """
 
 from app.execution.queue import (
+    Derive,
     Executed,
     ExecutionConfig,
     Executor,
@@ -12,4 +13,4 @@ from app.execution.queue import (
     check_request_size,
 )
 
-__all__ = ["Executed", "ExecutionConfig", "Executor", "ModelQueue", "check_request_size"]
+__all__ = ["Derive", "Executed", "ExecutionConfig", "Executor", "ModelQueue", "check_request_size"]

@@ -55,7 +55,7 @@ import re
 import threading
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
 from typing import Any, NamedTuple
@@ -123,10 +123,18 @@ def check_request_size(samples: int, *, limit: int, field_name: str) -> None:
 
 
 class Executed(NamedTuple):
-    """A request's windows as predicted (derivatives completed) and their predictions."""
+    """A request's windows as predicted (derivatives completed), their predictions and, when
+    the request asked for it, ``derive`` of its windows computed with those of the pass."""
 
     inputs: list[WindowInput]
     predictions: list[WindowPrediction]
+    derived: list[Any] | None = None
+
+
+Derive = Callable[[Sequence[WindowInput]], Sequence[Any]]
+"""A per-window quantity of the completed windows (one value per window), computed in the
+worker over every window of a pass that asks for the same function (e.g. the rope's pay-out
+speed of the drive-limit checks: one batched call instead of one per request)."""
 
 
 _DERIVATIVES = ("psi_dot", "r_dot", "psi_ddot", "r_ddot")
@@ -161,6 +169,24 @@ def _completed(windows: Sequence[WindowInput]) -> list[WindowInput]:
     return out
 
 
+def _derived(batch: Sequence[tuple[_Job, _Chunk]], windows: Sequence[WindowInput]) -> list[Any]:
+    """Each request's ``derive`` of its windows, one call per function over all the windows
+    of the pass that ask for it (None for the windows of requests that ask for nothing)."""
+    out: list[Any] = [None] * len(windows)
+    groups: dict[int, tuple[Derive, list[int]]] = {}
+    at = 0
+    for job, chunk in batch:
+        n = len(chunk.windows)
+        if job.derive is not None:
+            groups.setdefault(id(job.derive), (job.derive, []))[1].extend(range(at, at + n))
+        at += n
+    for derive, members in groups.values():
+        values = derive([windows[i] for i in members])
+        for i, value in zip(members, values, strict=True):
+            out[i] = value
+    return out
+
+
 @dataclass
 class _Chunk:
     offset: int  # index of its first window in the request
@@ -185,6 +211,8 @@ class _Job:
     future: Future[Executed] = field(default_factory=Future)
     results: list[WindowPrediction | None] = field(default_factory=list)
     inputs: list[WindowInput | None] = field(default_factory=list)
+    derive: Derive | None = None
+    derived: list[Any] = field(default_factory=list)
     pending: int = 0  # chunks not yet finished
     started: bool = False
     passed: bool = False  # left out of the latest pass while it had chunks queued
@@ -279,7 +307,13 @@ class ModelQueue:
         return int(min(60, max(1, math.ceil(self._queued_samples / self._throughput))))
 
     def submit(
-        self, windows: Sequence[WindowInput], material: Any, *, started: float, deadline: float
+        self,
+        windows: Sequence[WindowInput],
+        material: Any,
+        *,
+        started: float,
+        deadline: float,
+        derive: Derive | None = None,
     ) -> _Job:
         """Queue a request's windows (split into chunks).
 
@@ -298,6 +332,8 @@ class ModelQueue:
             deadline=deadline,
             results=[None] * len(windows),
             inputs=[None] * len(windows),
+            derive=derive,
+            derived=[None] * len(windows),
             pending=len(chunks),
         )
         with self._cond:
@@ -327,7 +363,7 @@ class ModelQueue:
             self._queued_samples += samples
             if not chunks:
                 job.done = True
-                job.future.set_result(Executed([], []))
+                job.future.set_result(Executed([], [], [] if derive is not None else None))
             else:
                 self._jobs.append(job)
                 self._cond.notify()
@@ -466,6 +502,7 @@ class ModelQueue:
         try:
             windows = _completed([w for _, c in batch for w in c.windows])
             predictions = self.model.predict(windows, material)
+            derived = _derived(batch, windows)
         except Exception as exc:
             if len(batch) > 1:  # isolate the guilty request: bisect, the halves alone
                 half = len(batch) // 2
@@ -492,6 +529,7 @@ class ModelQueue:
                 if not job.done:
                     job.results[chunk.offset : chunk.offset + n] = predictions[at : at + n]
                     job.inputs[chunk.offset : chunk.offset + n] = windows[at : at + n]
+                    job.derived[chunk.offset : chunk.offset + n] = derived[at : at + n]
                     job.pending -= 1
                     if job.pending == 0:
                         job.done = True
@@ -499,6 +537,7 @@ class ModelQueue:
                             Executed(
                                 inputs=[w for w in job.inputs if w is not None],
                                 predictions=[p for p in job.results if p is not None],
+                                derived=job.derived if job.derive is not None else None,
                             )
                         )
                 at += n
@@ -550,10 +589,12 @@ class Executor:
         material: Any = None,
         *,
         started: float | None = None,
+        derive: Derive | None = None,
     ) -> Executed:
         """Predict ``windows`` with ``model`` through its queue; blocks the calling thread.
         Returns the windows as predicted (the derivatives they lacked completed, in the
-        worker, over all windows of the pass) and their predictions.
+        worker, over all windows of the pass), their predictions and ``derive`` of them
+        (:data:`Derive`; computed in the worker too), if given.
 
         Args:
             model: the loaded version.
@@ -567,7 +608,7 @@ class Executor:
             DeadlineExceeded: not done within ``deadline_s`` of ``started`` (503).
             InputError, ValueError: the model refused a window (indices of this request).
         """
-        q, job, deadline = self._submit(model, windows, material, started)
+        q, job, deadline = self._submit(model, windows, material, started, derive)
         try:
             return job.future.result(timeout=max(0.0, deadline - time.perf_counter()))
         except TimeoutError:
@@ -579,15 +620,16 @@ class Executor:
         windows: Sequence[WindowInput],
         material: Any,
         started: float | None,
+        derive: Derive | None = None,
     ) -> tuple[ModelQueue, _Job, float]:
         start = time.perf_counter() if started is None else started
         deadline = start + self.config.deadline_s
         q = self.queue(model)
         try:
-            job = q.submit(windows, material, started=start, deadline=deadline)
+            job = q.submit(windows, material, started=start, deadline=deadline, derive=derive)
         except _Retired:  # its worker just ended for idleness: a new one takes the request
             q = self.queue(model)
-            job = q.submit(windows, material, started=start, deadline=deadline)
+            job = q.submit(windows, material, started=start, deadline=deadline, derive=derive)
         return q, job, deadline
 
     def _past_deadline(self, q: ModelQueue, job: _Job) -> Executed:

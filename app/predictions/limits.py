@@ -13,11 +13,11 @@ from app.core.serving import ServedVersion
 from app.predictions.schemas import DriveLimitCheck, DriveLimits
 from app.predictions.validation import PreparedWindow
 from app.registry.models import ModelVersion
-from hpinn.inference import WindowPrediction
+from hpinn.inference import WindowInput, WindowPrediction
 from hpinn.physics.config import ConfigError, ShovelConfig
 from hpinn.physics.kinematics import handle_direction, handle_normal, rope_direction
 
-__all__ = ["drive_limits", "hoist_speeds", "serving_shovel"]
+__all__ = ["drive_limits", "hoist_speeds", "hoist_speeds_of_inputs", "serving_shovel"]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -37,9 +37,23 @@ def _check(values: FloatArray, limit: float | None) -> DriveLimitCheck | None:
 def hoist_speeds(prepared: Sequence[PreparedWindow], shovel: ShovelConfig) -> list[FloatArray]:
     """Rope pay-out rate d|S − P_b|/dt = −e·(ṙ u + r ψ̇ n) (m/s), P_b = r u (conventions §2), of
     every window, computed in one call on the concatenated samples."""
+    return _speeds([p.arrays for p in prepared], shovel)
 
+
+def hoist_speeds_of_inputs(
+    windows: Sequence[WindowInput], shovel: ShovelConfig
+) -> list[FloatArray]:
+    """:func:`hoist_speeds` of model inputs whose derivatives are complete (the execution
+    queue's ``derive``: computed in the model's worker over every window of a pass)."""
+    names = ("psi", "r", "psi_dot", "r_dot")
+    return _speeds(
+        [{n: np.asarray(getattr(w, n), dtype=np.float64) for n in names} for w in windows], shovel
+    )
+
+
+def _speeds(arrays: Sequence[dict[str, FloatArray]], shovel: ShovelConfig) -> list[FloatArray]:
     def flat(name: str) -> torch.Tensor:
-        return torch.from_numpy(np.concatenate([p.arrays[name] for p in prepared]))
+        return torch.from_numpy(np.concatenate([a[name] for a in arrays]))
 
     psi, r = flat("psi"), flat("r")
     e = rope_direction(psi, r, shovel.sheave_x, shovel.sheave_y)
@@ -47,7 +61,7 @@ def hoist_speeds(prepared: Sequence[PreparedWindow], shovel: ShovelConfig) -> li
         :, None
     ] * handle_normal(psi)
     speed = (-(e * velocity).sum(-1)).numpy()
-    bounds = np.cumsum([p.arrays["psi"].shape[0] for p in prepared])[:-1]
+    bounds = np.cumsum([a["psi"].shape[0] for a in arrays])[:-1]
     return np.split(speed, bounds)
 
 

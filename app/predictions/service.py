@@ -20,6 +20,7 @@ the write in ``storage``, reading runs and the summary in ``queries`` and ``aggr
 
 from __future__ import annotations
 
+import functools
 import time
 import uuid
 from collections.abc import Sequence
@@ -35,9 +36,14 @@ from app.core.db import rollback, utcnow
 from app.core.errors import FieldError, InvalidInput
 from app.core.serving import ServedVersion, ServingCache, Stamp
 from app.core.settings import Settings
-from app.execution import Executed, Executor, check_request_size
+from app.execution import Derive, Executed, Executor, check_request_size
 from app.predictions.guards import configuration_warnings
-from app.predictions.limits import drive_limits, hoist_speeds, serving_shovel
+from app.predictions.limits import (
+    drive_limits,
+    hoist_speeds,
+    hoist_speeds_of_inputs,
+    serving_shovel,
+)
 from app.predictions.models import PredictionRun
 from app.predictions.schemas import (
     ChannelResidual,
@@ -208,6 +214,19 @@ def _serving_shovel(
     return found
 
 
+def _hoist_derive(version: _Version, shovel: ShovelConfig) -> Derive:
+    """The hoist-speed ``derive`` of a version's shovel: one function object per served
+    snapshot, so that the worker computes it once for all requests of a pass."""
+    extras = getattr(version, "extras", None)
+    if extras is not None and "hoist_derive" in extras:
+        cached: Derive = extras["hoist_derive"]
+        return cached
+    derive: Derive = functools.partial(hoist_speeds_of_inputs, shovel=shovel)
+    if extras is not None:
+        extras["hoist_derive"] = derive
+    return derive
+
+
 def model_selection(
     selector: ModelSelector | None, *, default_name: str | None, alias: str
 ) -> ModelSelection:
@@ -282,6 +301,9 @@ class PreparedPrediction:
     api_key_id: int | None
     intervals: bool
     idempotency: tuple[str, str] | None
+    derive: Derive | None = None
+    """The hoist speeds of the drive-limit checks, computed in the model's worker over the
+    windows of the pass (None: the shovel has no hoist-speed limit, or no queue)."""
 
 
 def prepare_prediction(
@@ -359,7 +381,11 @@ def prepare_prediction(
             limit=settings.max_request_samples,
             field_name="windows" if batch else "psi",
         )
+    derive = None
+    if queued and shovel_config is not None and shovel_config.hoist_speed_max is not None:
+        derive = _hoist_derive(version, shovel_config)
     return PreparedPrediction(
+        derive=derive,
         t0=t0,
         batch=batch,
         endpoint=endpoint,
@@ -424,7 +450,9 @@ def finish_prediction(
     shovel_config = plan.shovel_config
     run_warnings = plan.run_warnings
     speeds: Sequence[FloatArray | None] = [None] * len(prepared)
-    if shovel_config is not None and shovel_config.hoist_speed_max is not None:
+    if isinstance(executed, Executed) and executed.derived is not None:
+        speeds = executed.derived  # computed in the model's worker (plan.derive)
+    elif shovel_config is not None and shovel_config.hoist_speed_max is not None:
         speeds = hoist_speeds(prepared, shovel_config)
     run_id = str(uuid.uuid4())
     results: list[WindowResult] = []
@@ -546,7 +574,9 @@ def predict(
         if executor is None:
             executed = plan.loaded.predict(plan.inputs, plan.mat)
         else:  # the version's execution queue: micro-batched, chunked, admission, deadline
-            executed = executor.run_completing(plan.loaded, plan.inputs, plan.mat, started=plan.t0)
+            executed = executor.run_completing(
+                plan.loaded, plan.inputs, plan.mat, started=plan.t0, derive=plan.derive
+            )
         if intervals:
             executed = with_intervals(plan, executed)
     except Exception as exc:

@@ -297,3 +297,29 @@ def test_sqlite_wal_is_checkpointed_by_its_own_thread_not_by_commits(
     while state.checkpointer.checkpoints == before:  # poked by the run's commit
         assert time.monotonic() < deadline, "no checkpoint after a commit"
         time.sleep(0.01)
+
+
+def test_hoist_speed_computed_in_the_worker_equals_the_direct_computation(
+    client: TestClient, admin_headers: dict[str, str], checkpoint: Path
+) -> None:
+    import json
+
+    import numpy as np
+
+    from app.predictions.limits import hoist_speeds
+    from app.predictions.validation import PreparedWindow
+    from hpinn.physics.config import ShovelConfig
+
+    shovel = ShovelConfig.from_dict(
+        json.loads((checkpoint / "manifest.json").read_text())["shovel"], source="test"
+    )
+    assert shovel.hoist_speed_max is not None  # the check is on: the worker computes it
+    answer = client.post("/v1/predictions", json=WINDOW, headers=admin_headers).json()
+    stored = client.get(f"/v1/predictions/{answer['id']}", headers=admin_headers).json()
+    inputs = stored["windows"][0]["inputs"]
+    arrays = {k: np.asarray(inputs[k], dtype=np.float64) for k in ("psi", "r", "psi_dot", "r_dot")}
+    (speed,) = hoist_speeds(
+        [PreparedWindow(arrays=arrays, measured={}, dt=0.1, window=None)], shovel
+    )  # type: ignore[arg-type]
+    check = answer["drive_limits"]["checks"]["hoist_speed"]
+    assert check["peak"] == pytest.approx(float(np.abs(speed).max()), rel=1e-12)
