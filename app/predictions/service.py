@@ -20,6 +20,7 @@ the write in ``storage``, reading runs and the summary in ``queries`` and ``aggr
 
 from __future__ import annotations
 
+import functools
 import time
 import uuid
 from collections.abc import Sequence
@@ -31,12 +32,18 @@ import numpy.typing as npt
 import torch
 from sqlalchemy.orm import Session
 
-from app.core.db import utcnow
+from app.core.db import rollback, utcnow
 from app.core.errors import FieldError, InvalidInput
+from app.core.serving import ServedVersion, ServingCache, Stamp
 from app.core.settings import Settings
-from app.execution import Executor, check_request_size
+from app.execution import Derive, Executed, Executor, check_request_size
 from app.predictions.guards import configuration_warnings
-from app.predictions.limits import drive_limits, hoist_speeds, serving_shovel
+from app.predictions.limits import (
+    drive_limits,
+    hoist_speeds,
+    hoist_speeds_of_inputs,
+    serving_shovel,
+)
 from app.predictions.models import PredictionRun
 from app.predictions.schemas import (
     ChannelResidual,
@@ -60,21 +67,28 @@ from hpinn.guards import consistency_check
 from hpinn.inference import InputError, WindowInput, WindowPrediction, complete_derivatives
 from hpinn.names import OUTPUT_NAMES
 from hpinn.physics.bounds import WindowBounds
-from hpinn.physics.config import ConfigError, MaterialConfig
+from hpinn.physics.config import ConfigError, MaterialConfig, ShovelConfig
 from hpinn.physics.dynamics import SingularConfigurationError
 
 __all__ = [
     "PredictionOutcome",
+    "PreparedPrediction",
     "decode_arrays",
     "encode_arrays",
+    "finish_prediction",
     "model_ref",
+    "model_refusal",
     "model_selection",
     "predict",
+    "prepare_prediction",
     "window_result",
 ]
 
 FloatArray = npt.NDArray[np.float64]
 _OUTPUTS = OUTPUT_NAMES
+_DERIVATIVES = ("psi_dot", "r_dot", "psi_ddot", "r_ddot")
+_Version = ModelVersion | ServedVersion
+"""A registry row, or its snapshot served from the app's cache (``app.core.serving``)."""
 
 
 @dataclass(frozen=True)
@@ -89,6 +103,11 @@ class PredictionOutcome:
     replayed: bool = False
     """The run was stored by an earlier request with the same idempotency key (nothing new
     was predicted or stored; ``app.predictions.idempotency``)."""
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    """The run's window rows, when :func:`predict` was asked to leave the storing to the
+    caller (``defer_store``: the group commits of ``app.predictions.writer``)."""
+    stored: bool = True
+    """The run is in the session (flushed); False: the caller stores ``run`` and ``rows``."""
 
 
 _Prepared = PreparedWindow
@@ -165,7 +184,7 @@ def _check_outputs(pred: WindowPrediction, *, index: int, batch: bool) -> None:
             )
 
 
-def _material(version: ModelVersion, overrides: MaterialOverrides | None) -> MaterialConfig | None:
+def _material(version: _Version, overrides: MaterialOverrides | None) -> MaterialConfig | None:
     if overrides is None:
         return None
     given = overrides.model_dump(exclude_none=True)
@@ -177,6 +196,35 @@ def _material(version: ModelVersion, overrides: MaterialOverrides | None) -> Mat
     except ConfigError as exc:
         key = exc.key or next(iter(given))
         raise InvalidInput(f"material.{key}", exc.detail) from exc
+
+
+def _serving_shovel(
+    version: _Version, settings: Settings
+) -> tuple[ShovelConfig | None, WindowBounds | None]:
+    """The shovel of the version's manifest and the window bounds it sets (once per served
+    snapshot: a version row never changes)."""
+    extras = getattr(version, "extras", None)
+    if extras is not None and "serving" in extras:
+        cached: tuple[ShovelConfig | None, WindowBounds | None] = extras["serving"]
+        return cached
+    shovel = serving_shovel(version)
+    found = shovel, (bounds_for(shovel, settings) if shovel is not None else None)
+    if extras is not None:
+        extras["serving"] = found
+    return found
+
+
+def _hoist_derive(version: _Version, shovel: ShovelConfig) -> Derive:
+    """The hoist-speed ``derive`` of a version's shovel: one function object per served
+    snapshot, so that the worker computes it once for all requests of a pass."""
+    extras = getattr(version, "extras", None)
+    if extras is not None and "hoist_derive" in extras:
+        cached: Derive = extras["hoist_derive"]
+        return cached
+    derive: Derive = functools.partial(hoist_speeds_of_inputs, shovel=shovel)
+    if extras is not None:
+        extras["hoist_derive"] = derive
+    return derive
 
 
 def model_selection(
@@ -231,7 +279,7 @@ def _measured_pair(p: _Prepared) -> tuple[FloatArray, FloatArray] | None:
     return p.measured.get("hoist_force", nan), p.measured.get("crowd_force", nan)
 
 
-def _window_warnings(version: ModelVersion, p: _Prepared, pred: WindowPrediction) -> list[str]:
+def _window_warnings(version: _Version, p: _Prepared, pred: WindowPrediction) -> list[str]:
     """Physics-consistency messages of one window with measured forces (`hpinn.guards`)."""
     if not p.measured:
         return []
@@ -240,6 +288,229 @@ def _window_warnings(version: ModelVersion, p: _Prepared, pred: WindowPrediction
     validation = (version.manifest.get("metrics") or {}).get("validation")
     predicted = np.stack([pred.hoist_force, pred.crowd_force], axis=-1)
     return consistency_check(predicted, np.stack(measured, axis=-1), p.arrays["depth"], validation)
+
+
+@dataclass
+class PreparedPrediction:
+    """A request made ready for its forward pass (:func:`prepare_prediction`): the resolved
+    version, the checked windows, the model inputs, the loaded model."""
+
+    t0: float
+    batch: bool
+    endpoint: str
+    version: Any
+    mat: Any
+    material: MaterialOverrides | None
+    run_warnings: list[str]
+    shovel_config: ShovelConfig | None
+    prepared: list[_Prepared]
+    inputs: list[WindowInput]
+    loaded: Any
+    api_key_id: int | None
+    intervals: bool
+    idempotency: tuple[str, str] | None
+    derive: Derive | None = None
+    """The hoist speeds of the drive-limit checks, computed in the model's worker over the
+    windows of the pass (None: the shovel has no hoist-speed limit, or no queue)."""
+
+
+def prepare_prediction(
+    *,
+    session: Session,
+    cache: ModelCache,
+    settings: Settings,
+    default_model_name: str | None,
+    windows: Sequence[WindowIn],
+    selector: ModelSelector | None,
+    material: MaterialOverrides | None,
+    endpoint: str,
+    api_key_id: int | None,
+    started: float | None = None,
+    queued: bool = True,
+    shovel: str | ShovelDescription | None = None,
+    intervals: bool = False,
+    idempotency: tuple[str, str] | None = None,
+    serving: ServingCache | None = None,
+    stamp: Stamp | None = None,
+) -> PreparedPrediction:
+    """The first half of :func:`predict`: resolve the version, check the windows, build the
+    model inputs (``queued``: for the execution queue, which completes the derivatives a
+    window lacks in the model's worker; else completed here) and load the model."""
+    t0 = time.perf_counter() if started is None else started
+    batch = endpoint == "batch"
+    if batch and len(windows) > settings.max_batch_windows:
+        raise InvalidInput(
+            "windows",
+            f"a batch holds at most {settings.max_batch_windows} windows "
+            f"(HPINN_MAX_BATCH_WINDOWS), got {len(windows)}",
+        )
+    selection = model_selection(
+        selector, default_name=default_model_name, alias=settings.default_alias
+    )
+    version: _Version
+    if serving is None:
+        version = resolve_version(session=session, selection=selection)
+    else:
+        if stamp is None:
+            stamp = serving.check(session, None).stamp
+        version = serving.version(session, selection, stamp)
+    mat = _material(version, material)
+    run_warnings = (
+        configuration_warnings(version.manifest, shovel, material)
+        if shovel is not None or material is not None
+        else []
+    )
+    shovel_config, bounds = _serving_shovel(version, settings)
+    prepared = [
+        _prepare(w, prefix=f"windows[{i}]." if batch else "", settings=settings, bounds=bounds)
+        for i, w in enumerate(windows)
+    ]
+    if not queued:
+        _complete_derivatives(prepared)
+    # with the execution queue, the derivatives a window lacks are completed in the model's
+    # worker, batched over every window of the forward pass (app.execution), and come back
+    inputs = [
+        WindowInput(
+            psi=p.arrays["psi"],
+            r=p.arrays["r"],
+            depth=p.arrays["depth"],
+            dt=p.dt,
+            psi_dot=p.arrays.get("psi_dot"),
+            r_dot=p.arrays.get("r_dot"),
+            psi_ddot=p.arrays.get("psi_ddot"),
+            r_ddot=p.arrays.get("r_ddot"),
+        )
+        for p in prepared
+    ]
+    loaded = cache.for_version(version, settings.data_dir)
+    if queued:
+        check_request_size(
+            sum(p.arrays["psi"].shape[0] for p in prepared),
+            limit=settings.max_request_samples,
+            field_name="windows" if batch else "psi",
+        )
+    derive = None
+    if queued and shovel_config is not None and shovel_config.hoist_speed_max is not None:
+        derive = _hoist_derive(version, shovel_config)
+    return PreparedPrediction(
+        derive=derive,
+        t0=t0,
+        batch=batch,
+        endpoint=endpoint,
+        version=version,
+        mat=mat,
+        material=material,
+        run_warnings=run_warnings,
+        shovel_config=shovel_config,
+        prepared=prepared,
+        inputs=inputs,
+        loaded=loaded,
+        api_key_id=api_key_id,
+        intervals=intervals,
+        idempotency=idempotency,
+    )
+
+
+def model_refusal(plan: PreparedPrediction, exc: Exception) -> InvalidInput | None:
+    """The 422 of a model call that refused ``plan``'s windows (an ``InputError``, a numerical
+    failure: the window named), or None for another error (re-raised by the caller)."""
+    batch = plan.batch
+    if isinstance(exc, InputError):
+        where = f"windows[{exc.window}]." if batch else ""
+        index = f"[{exc.index}]" if exc.index is not None else ""
+        return InvalidInput(f"{where}{exc.field}{index}", str(exc))
+    if isinstance(exc, _NUMERICAL):
+        refusal = _model_error(exc, batch=batch)
+        if refusal is None:
+            refusal = _numerical_failure(plan.loaded, plan.inputs, plan.mat, exc, batch=batch)
+        return refusal
+    return None
+
+
+def finish_prediction(
+    plan: PreparedPrediction,
+    executed: Executed | list[WindowPrediction],
+    *,
+    model_ms: float,
+    session: Session | None = None,
+    defer_store: bool = False,
+) -> PredictionOutcome:
+    """The second half of :func:`predict`: check the outputs, build the results and the run
+    (added to ``session``, flushed; or, with ``defer_store``, left to the caller).
+
+    ``executed``: what the execution queue returned (the windows with their completed
+    derivatives, and the predictions), or the predictions of a direct model call.
+    """
+    batch = plan.batch
+    prepared = plan.prepared
+    version = plan.version
+    if isinstance(executed, Executed):
+        predictions = executed.predictions
+        for p, w in zip(prepared, executed.inputs, strict=True):
+            for name in _DERIVATIVES:
+                if name not in p.arrays:
+                    p.arrays[name] = np.asarray(getattr(w, name), dtype=np.float64)
+    else:
+        predictions = executed
+    for i, pred in enumerate(predictions):
+        _check_outputs(pred, index=i, batch=batch)
+
+    shovel_config = plan.shovel_config
+    run_warnings = plan.run_warnings
+    speeds: Sequence[FloatArray | None] = [None] * len(prepared)
+    if isinstance(executed, Executed) and executed.derived is not None:
+        speeds = executed.derived  # computed in the model's worker (plan.derive)
+    elif shovel_config is not None and shovel_config.hoist_speed_max is not None:
+        speeds = hoist_speeds(prepared, shovel_config)
+    run_id = str(uuid.uuid4())
+    results: list[WindowResult] = []
+    rows: list[dict[str, Any]] = []
+    for i, (p, pred, speed) in enumerate(zip(prepared, predictions, speeds, strict=True)):
+        own = _window_warnings(version, p, pred)
+        result = window_result(
+            index=i,
+            window=p.window,
+            dt=p.dt,
+            outputs=pred,
+            residuals=_residuals(pred, p.measured, prefix=f"windows[{i}]." if batch else ""),
+            limits=drive_limits(pred, p.arrays, shovel_config, speed),
+            warnings=[*run_warnings, *own],
+        )
+        results.append(result)
+        rows.append(window_row(run_id=run_id, prepared=p, pred=pred, result=result, warnings=own))
+    flags = [r.drive_limits.exceeded for r in results if r.drive_limits is not None]
+    material = plan.material
+    idempotency = plan.idempotency
+    run = PredictionRun(
+        id=run_id,
+        endpoint=plan.endpoint,
+        model_version_id=version.id,
+        model_name=version.model.name,
+        model_version=version.version,
+        model_sha256=version.sha256,
+        model_kind=version.kind,
+        api_key_id=plan.api_key_id,
+        latency_ms=(time.perf_counter() - plan.t0) * 1e3,
+        model_ms=model_ms,
+        n_windows=len(results),
+        n_steps=sum(r.steps for r in results),
+        material=material.model_dump(exclude_none=True) if material is not None else None,
+        limit_exceeded=any(flags) if flags else None,
+        warnings=run_warnings or None,
+        idempotency_key=idempotency[0] if idempotency else None,
+        request_sha256=idempotency[1] if idempotency else None,
+        created_at=utcnow(),
+    )
+    ref = ModelRef(
+        name=version.model.name, version=version.version, sha256=version.sha256, kind=version.kind
+    )
+    if defer_store:
+        return PredictionOutcome(
+            run=run, model=ref, results=results, warnings=run_warnings, rows=rows, stored=False
+        )
+    assert session is not None, "finish_prediction stores the run in a session"
+    store_run(session, run=run, rows=rows)
+    return PredictionOutcome(run=run, model=ref, results=results, warnings=run_warnings)
 
 
 def predict(
@@ -258,8 +529,17 @@ def predict(
     shovel: str | ShovelDescription | None = None,
     intervals: bool = False,
     idempotency: tuple[str, str] | None = None,
+    defer_store: bool = False,
+    serving: ServingCache | None = None,
+    stamp: Stamp | None = None,
 ) -> PredictionOutcome:
-    """Predict ``windows`` in one forward pass and add the run to ``session`` (flushed).
+    """Predict ``windows`` in one forward pass and add the run to ``session`` (flushed):
+    :func:`prepare_prediction`, the model call, :func:`finish_prediction`.
+
+    ``serving``: resolve the selection through the app's cache (``app.core.serving``), under
+    alias stamp ``stamp`` (read by the request's authentication; None: read it here).
+    ``defer_store``: do not add the run to the session; the outcome carries it and its window
+    rows (``stored=False``) for the caller to store (``app.predictions.writer``).
 
     ``intervals``: also the calibrated latent intervals (:func:`_with_intervals`).
     ``idempotency``: (scoped key, request sha256) stored with the run; a second run with the
@@ -274,118 +554,72 @@ def predict(
         Overloaded: the version's execution queue is full (429; with ``executor``).
         DeadlineExceeded: not predicted within the deadline (503; with ``executor``).
     """
-    t0 = time.perf_counter() if started is None else started
-    batch = endpoint == "batch"
-    if batch and len(windows) > settings.max_batch_windows:
-        raise InvalidInput(
-            "windows",
-            f"a batch holds at most {settings.max_batch_windows} windows "
-            f"(HPINN_MAX_BATCH_WINDOWS), got {len(windows)}",
-        )
-    selection = model_selection(
-        selector, default_name=default_model_name, alias=settings.default_alias
+    plan = prepare_prediction(
+        session=session,
+        cache=cache,
+        settings=settings,
+        default_model_name=default_model_name,
+        windows=windows,
+        selector=selector,
+        material=material,
+        endpoint=endpoint,
+        api_key_id=api_key_id,
+        started=started,
+        queued=executor is not None,
+        shovel=shovel,
+        intervals=intervals,
+        idempotency=idempotency,
+        serving=serving,
+        stamp=stamp,
     )
-    version = resolve_version(session=session, selection=selection)
-    mat = _material(version, material)
-    run_warnings = configuration_warnings(version.manifest, shovel, material)
-    serving = serving_shovel(version)
-    bounds = bounds_for(serving, settings) if serving is not None else None
-    prepared = [
-        _prepare(w, prefix=f"windows[{i}]." if batch else "", settings=settings, bounds=bounds)
-        for i, w in enumerate(windows)
-    ]
-    _complete_derivatives(prepared)
-    inputs = [
-        WindowInput(
-            psi=p.arrays["psi"],
-            r=p.arrays["r"],
-            depth=p.arrays["depth"],
-            dt=p.dt,
-            psi_dot=p.arrays["psi_dot"],
-            r_dot=p.arrays["r_dot"],
-            psi_ddot=p.arrays["psi_ddot"],
-            r_ddot=p.arrays["r_ddot"],
-        )
-        for p in prepared
-    ]
-    loaded = cache.for_version(version, settings.data_dir)
+    if defer_store and session.in_transaction():
+        # nothing of this request is in the session: give its connection back to the pool
+        # before the model's wait (the run is stored by the caller, in another transaction)
+        rollback(session)
     t_model = time.perf_counter()
+    executed: Executed | list[WindowPrediction]
     try:
         if executor is None:
-            predictions = loaded.predict(inputs, mat)
+            executed = plan.loaded.predict(plan.inputs, plan.mat)
         else:  # the version's execution queue: micro-batched, chunked, admission, deadline
-            check_request_size(
-                sum(p.arrays["psi"].shape[0] for p in prepared),
-                limit=settings.max_request_samples,
-                field_name="windows" if batch else "psi",
+            executed = executor.run_completing(
+                plan.loaded, plan.inputs, plan.mat, started=plan.t0, derive=plan.derive
             )
-            predictions = executor.run(loaded, inputs, mat, started=t0)
         if intervals:
-            measured = [_measured_pair(p) for p in prepared]
-            predictions = _with_intervals(loaded, version, inputs, predictions, mat, measured)
-    except InputError as exc:
-        where = f"windows[{exc.window}]." if batch else ""
-        index = f"[{exc.index}]" if exc.index is not None else ""
-        raise InvalidInput(f"{where}{exc.field}{index}", str(exc)) from exc
-    except _NUMERICAL as exc:
-        refusal = _model_error(exc, batch=batch)
+            executed = with_intervals(plan, executed)
+    except Exception as exc:
+        refusal = model_refusal(plan, exc)
         if refusal is None:
-            refusal = _numerical_failure(loaded, inputs, mat, exc, batch=batch)
+            raise
         raise refusal from exc
-    model_ms = (time.perf_counter() - t_model) * 1e3
-    for i, pred in enumerate(predictions):
-        _check_outputs(pred, index=i, batch=batch)
+    return finish_prediction(
+        plan,
+        executed,
+        model_ms=(time.perf_counter() - t_model) * 1e3,
+        session=session,
+        defer_store=defer_store,
+    )
 
-    speeds: Sequence[FloatArray | None] = [None] * len(prepared)
-    if serving is not None and serving.hoist_speed_max is not None:
-        speeds = hoist_speeds(prepared, serving)
-    run_id = str(uuid.uuid4())
-    results: list[WindowResult] = []
-    rows: list[dict[str, Any]] = []
-    for i, (p, pred, speed) in enumerate(zip(prepared, predictions, speeds, strict=True)):
-        own = _window_warnings(version, p, pred)
-        result = window_result(
-            index=i,
-            window=p.window,
-            dt=p.dt,
-            outputs=pred,
-            residuals=_residuals(pred, p.measured, prefix=f"windows[{i}]." if batch else ""),
-            limits=drive_limits(pred, p.arrays, serving, speed),
-            warnings=[*run_warnings, *own],
+
+def with_intervals(
+    plan: PreparedPrediction, executed: Executed | list[WindowPrediction]
+) -> Executed | list[WindowPrediction]:
+    """``executed`` with the calibrated latent intervals of its predictions
+    (:func:`_with_intervals`)."""
+    measured = [_measured_pair(p) for p in plan.prepared]
+    if isinstance(executed, Executed):
+        return Executed(
+            inputs=executed.inputs,
+            predictions=_with_intervals(
+                plan.loaded, plan.version, executed.inputs, executed.predictions, plan.mat, measured
+            ),
         )
-        results.append(result)
-        rows.append(window_row(run_id=run_id, prepared=p, pred=pred, result=result, warnings=own))
-    flags = [r.drive_limits.exceeded for r in results if r.drive_limits is not None]
-    run = PredictionRun(
-        id=run_id,
-        endpoint=endpoint,
-        model_version_id=version.id,
-        model_name=version.model.name,
-        model_version=version.version,
-        model_sha256=version.sha256,
-        model_kind=version.kind,
-        api_key_id=api_key_id,
-        latency_ms=(time.perf_counter() - t0) * 1e3,
-        model_ms=model_ms,
-        n_windows=len(results),
-        n_steps=sum(r.steps for r in results),
-        material=material.model_dump(exclude_none=True) if material is not None else None,
-        limit_exceeded=any(flags) if flags else None,
-        warnings=run_warnings or None,
-        idempotency_key=idempotency[0] if idempotency else None,
-        request_sha256=idempotency[1] if idempotency else None,
-        created_at=utcnow(),
-    )
-    store_run(session, run=run, rows=rows)
-    ref = ModelRef(
-        name=version.model.name, version=version.version, sha256=version.sha256, kind=version.kind
-    )
-    return PredictionOutcome(run=run, model=ref, results=results, warnings=run_warnings)
+    return _with_intervals(plan.loaded, plan.version, plan.inputs, executed, plan.mat, measured)
 
 
 def _with_intervals(
     loaded: Any,
-    version: ModelVersion,
+    version: _Version,
     inputs: Sequence[WindowInput],
     predictions: Sequence[WindowPrediction],
     mat: Any,
