@@ -18,7 +18,9 @@ HELP = (
     "Simulate synthetic dig cycles and write them as a dataset file. Random ore piles and "
     "sixth-order polynomial tip paths (Eq. 16) run through the shovel's physics (inverse "
     "kinematics, McKyes resistance, swept-volume loading, inverse dynamics with the growing "
-    "load) and a hidden normal-resistance law; cycles that break a drive limit of the shovel "
+    "load) and a hidden normal-resistance law (--trajectory-family and --normal-law pick a second "
+    "family: crowd-first minimum-jerk paths of varying duration, an F_n not proportional to "
+    "F_t); cycles that break a drive limit of the shovel "
     "are resampled and the count is printed. The metadata records shovel, material, dt, noise, "
     "seed, generator version and the train/test split."
 )
@@ -95,6 +97,26 @@ def simulate_command(
             "friction, sensor lag of the motor forces: hpinn.simulate.field)."
         ),
     ] = "classic",
+    trajectory_family: Annotated[
+        str,
+        typer.Option(
+            "--trajectory-family",
+            help="Tip-path family: 'sextic' (one sextic of time per cycle, Eq. 16, every cycle "
+            "--duration long) or 'crowd-first' (minimum-jerk path through a crowd-first and a "
+            "hoist-dominant via point, each cycle 75-100 % of --duration: "
+            "hpinn.simulate.families).",
+        ),
+    ] = "sextic",
+    normal_law: Annotated[
+        str,
+        typer.Option(
+            "--normal-law",
+            help="Hidden normal-resistance law: 'fill-compaction' (F_t (0.2 + 0.6 fill) + a "
+            "compaction term) or 'lip-bearing' (cot(cutting angle) x fill x depth x (cohesion "
+            "+ weight) / (1 + Froude number), not proportional to F_t: "
+            "hpinn.simulate.families).",
+        ),
+    ] = "fill-compaction",
 ) -> None:
     """Simulate dig cycles and write them as a dataset file (see `HELP`)."""
     # in the body: `hpinn --help` must not import torch
@@ -142,9 +164,18 @@ def simulate_command(
             seed=seed,
             test_fraction=test_fraction,
             field=effects,
+            trajectory_family=trajectory_family,
+            normal_law=normal_law,
         )
     except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from exc
+        hint = (
+            "--trajectory-family"
+            if "trajectory_family" in str(exc)
+            else "--normal-law"
+            if "normal_law" in str(exc)
+            else None
+        )
+        raise typer.BadParameter(str(exc), param_hint=hint) from exc
 
     with Progress(
         "[progress.description]{task.description}",

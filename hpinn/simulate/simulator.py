@@ -34,6 +34,7 @@ level (the noise has its own generator).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -52,6 +53,7 @@ from hpinn.physics.dynamics import ShovelMasses, motor_forces_from_motion
 from hpinn.physics.kinematics import bail_point, joints_from_tip, rope_angle
 from hpinn.physics.soil import mckyes_forces_at, mckyes_resistance
 from hpinn.simulate import _hidden
+from hpinn.simulate import families as _families
 from hpinn.simulate import field as _field
 from hpinn.simulate.feasibility import DriveReport, check_cycles
 from hpinn.simulate.noise import NOISY_COLUMNS, apply_noise
@@ -99,6 +101,13 @@ class SimulationConfig:
             candidates per requested cycle (plus one block) have been rejected.
         field: the field effects (`hpinn.simulate.field.FieldEffects`; the ``field``
             scenario), or None for the classical physics.
+        trajectory_family: ``"sextic"`` (Eq. 16, every cycle ``duration`` long; default) or
+            ``"crowd-first"`` (`hpinn.simulate.families`: minimum-jerk paths through a
+            crowd-first and a hoist-dominant via point, each cycle a duration of its own of at
+            most ``duration``).
+        normal_law: the hidden F_n law, ``"fill-compaction"`` (`hpinn.simulate._hidden`;
+            default) or ``"lip-bearing"`` (`hpinn.simulate.families`, not proportional to F_t).
+        crowd_first: the ranges of the ``crowd-first`` family (unused by ``sextic``).
     """
 
     shovel: ShovelConfig
@@ -112,8 +121,23 @@ class SimulationConfig:
     scene: SceneConfig = field(default_factory=SceneConfig)
     max_candidates_per_cycle: int = 50
     field: _field.FieldEffects | None = None
+    trajectory_family: str = "sextic"
+    normal_law: str = "fill-compaction"
+    crowd_first: _families.CrowdFirstConfig = dataclasses.field(
+        default_factory=_families.CrowdFirstConfig
+    )
 
     def __post_init__(self) -> None:
+        if self.trajectory_family not in _families.TRAJECTORY_FAMILIES:
+            raise ValueError(
+                f"SimulationConfig.trajectory_family: unknown {self.trajectory_family!r}; "
+                f"choose one of {', '.join(_families.TRAJECTORY_FAMILIES)}"
+            )
+        if self.normal_law not in _families.NORMAL_LAWS:
+            raise ValueError(
+                f"SimulationConfig.normal_law: unknown {self.normal_law!r}; "
+                f"choose one of {', '.join(_families.NORMAL_LAWS)}"
+            )
         if self.n_cycles < 1:
             raise ValueError(f"SimulationConfig.n_cycles must be >= 1, got {self.n_cycles}")
         if not (math.isfinite(self.dt) and self.dt > 0):
@@ -152,7 +176,9 @@ class CycleBlock(NamedTuple):
 
     ``feasible`` (``(B,)`` bool) marks the candidates that passed every check; ``report``
     says which checks the others failed and the peak drive values of the feasible ones;
-    ``pile`` holds the candidates' pile surfaces.
+    ``pile`` holds the candidates' pile surfaces; ``samples`` (``(B,)`` int64) is each
+    cycle's own number of samples (the ``crowd-first`` family: samples after it hold the
+    cycle's last motion at rest and are not part of the cycle; ``sextic``: all ``T``).
     """
 
     t: Tensor
@@ -178,6 +204,7 @@ class CycleBlock(NamedTuple):
     feasible: Tensor
     report: DriveReport
     pile: PileSurface
+    samples: Tensor
 
 
 @dataclass(frozen=True)
@@ -271,7 +298,14 @@ def draw_paths(
 def simulate_block(config: SimulationConfig, gen: torch.Generator, n: int = BLOCK) -> CycleBlock:
     """Simulate ``n`` candidate cycles (clean, float64) and check their feasibility."""
     shovel, material = config.shovel, config.material
-    path, piles = draw_paths(n, config, gen)
+    path: _families.TipPath
+    if config.trajectory_family == "crowd-first":
+        path, piles, samples = _families.draw_crowd_first(
+            n, config.scene, config.crowd_first, shovel, config.duration, config.dt, gen
+        )
+    else:
+        path, piles = draw_paths(n, config, gen)
+        samples = torch.full((n,), config.n_samples, dtype=torch.int64)
     t = (torch.arange(config.n_samples, dtype=_DTYPE) * config.dt).expand(n, -1).contiguous()
     sheave = torch.tensor([shovel.sheave_x, shovel.sheave_y], dtype=_DTYPE)
     length_d = shovel.dipper_length
@@ -317,17 +351,30 @@ def simulate_block(config: SimulationConfig, gen: torch.Generator, n: int = BLOC
         capacity=capacity,
     )
     m_t, m_t_dot = load.mass, load.rate
-    f_n = _hidden.normal_resistance(
-        f_t,
-        depth,
-        m_t,
-        dt=config.dt,
-        density=fill_density,
-        capacity=capacity,
-        dipper_width=shovel.dipper_width,
-        dipper_length=length_d,
-        gravity=shovel.gravity,
-    )
+    if config.normal_law == "lip-bearing":
+        f_n = _families.lip_bearing_normal_resistance(
+            depth,
+            speed,
+            m_t,
+            material=material,
+            density=fill_density,
+            capacity=capacity,
+            dipper_width=shovel.dipper_width,
+            dipper_length=length_d,
+            gravity=shovel.gravity,
+        )
+    else:
+        f_n = _hidden.normal_resistance(
+            f_t,
+            depth,
+            m_t,
+            dt=config.dt,
+            density=fill_density,
+            capacity=capacity,
+            dipper_width=shovel.dipper_width,
+            dipper_length=length_d,
+            gravity=shovel.gravity,
+        )
     q = torch.stack([psi, r], dim=-1)
     qd = torch.stack([psi_d, r_d], dim=-1)
     qdd = torch.stack([psi_dd, r_dd], dim=-1)
@@ -362,21 +409,28 @@ def simulate_block(config: SimulationConfig, gen: torch.Generator, n: int = BLOC
         )
         hoist = hoist + _field.drive_friction(hoist, -rope_d, f0_h, fx)
         crowd = crowd + _field.drive_friction(crowd, r_d, f0_c, fx)
+    # the checks see each cycle's own samples only (held after its end: no new extreme)
+    last = (samples - 1).unsqueeze(-1)
+    within = torch.arange(config.n_samples).unsqueeze(0) <= last
+
+    def own(v: Tensor) -> Tensor:
+        return torch.where(within, v, torch.gather(v, 1, last))
+
     feasible, report = check_cycles(
         shovel=shovel,
         scene=config.scene,
-        x=x,
-        x_dot=xd,
-        y=y,
+        x=own(x),
+        x_dot=own(xd),
+        y=own(y),
         floor_y=float(piles.floor_y),
-        r=r,
-        sin_rope_angle=sin_rope,
-        hoist_force=hoist,
-        crowd_force=crowd,
-        hoist_speed=rope_d,
-        crowd_speed=r_d,
-        hoist_accel=rope_dd,
-        crowd_accel=r_dd,
+        r=own(r),
+        sin_rope_angle=own(sin_rope),
+        hoist_force=own(hoist),
+        crowd_force=own(crowd),
+        hoist_speed=own(rope_d),
+        crowd_speed=own(r_d),
+        hoist_accel=own(rope_dd),
+        crowd_accel=own(r_dd),
         geometry_ok=geometry_ok,
     )
     return CycleBlock(
@@ -403,6 +457,7 @@ def simulate_block(config: SimulationConfig, gen: torch.Generator, n: int = BLOC
         feasible=feasible,
         report=report,
         pile=piles,
+        samples=samples,
     )
 
 
@@ -462,6 +517,7 @@ def _simulate(
 ) -> SimulationResult:
     start_time = time.perf_counter()
     kept: dict[str, list[Tensor]] = {name: [] for name in _SAVED}
+    kept_samples: list[Tensor] = []
     have = 0
     candidates = 0
     reports: list[DriveReport] = []
@@ -490,6 +546,7 @@ def _simulate(
             reports.append(out.report)
         for name in _SAVED:
             kept[name].append(getattr(out, name)[index])
+        kept_samples.append(out.samples[index])
         have += int(index.numel())
         if progress is not None:
             progress(have, config.n_cycles)
@@ -499,13 +556,17 @@ def _simulate(
         for name in ("hoist_force", "crowd_force"):
             measured[name] = _field.first_order_lag(clean[name], config.dt, config.field.sensor_lag)
     noisy = apply_noise(measured, config.noise, block_generator(config.seed, 1, 0))
-    n, steps = config.n_cycles, config.n_samples
-    columns: dict[str, np.ndarray] = {"cycle_id": np.repeat(np.arange(n, dtype=np.int64), steps)}
+    n = config.n_cycles
+    lengths = torch.cat(kept_samples)[:n]
+    within = torch.arange(config.n_samples).unsqueeze(0) < lengths.unsqueeze(-1)  # (n, T)
+    columns: dict[str, np.ndarray] = {
+        "cycle_id": np.repeat(np.arange(n, dtype=np.int64), lengths.numpy())
+    }
     for name in _SAVED:
         source = noisy[name] if name in noisy else clean[name]
-        columns[name] = source.reshape(-1).numpy()
-    columns["hoist_force_clean"] = clean["hoist_force"].reshape(-1).numpy()
-    columns["crowd_force_clean"] = clean["crowd_force"].reshape(-1).numpy()
+        columns[name] = source[within].numpy()
+    columns["hoist_force_clean"] = clean["hoist_force"][within].numpy()
+    columns["crowd_force_clean"] = clean["crowd_force"][within].numpy()
     report = DriveReport.merge(reports)
     ids = [str(i) for i in range(n)]
     meta = DatasetMeta(
@@ -522,7 +583,21 @@ def _simulate(
             "scene": config.scene.to_dict(),
             "candidates": candidates,
             "resamples": candidates - n,
-            "hidden_normal_law": "hpinn.simulate._hidden v1",
+            "hidden_normal_law": (
+                "hpinn.simulate.families lip-bearing v1"
+                if config.normal_law == "lip-bearing"
+                else "hpinn.simulate._hidden v1"
+            ),
+            # the second family's keys only where chosen: the default files keep their bytes
+            **(
+                {}
+                if config.trajectory_family == "sextic"
+                else {
+                    "trajectory_family": config.trajectory_family,
+                    "crowd_first": config.crowd_first.to_dict(),
+                }
+            ),
+            **({} if config.normal_law == "fill-compaction" else {"normal_law": config.normal_law}),
             **(
                 {}
                 if config.field is None
