@@ -21,7 +21,7 @@ the loss compares the first-order lag of the predicted motor forces with the mea
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar, NamedTuple
+from typing import ClassVar, Literal, NamedTuple
 
 from torch import Tensor
 
@@ -47,6 +47,10 @@ from hpinn.physics.config import MaterialConfig, ShovelConfig
 from hpinn.types import LoadPrediction, SequenceBatch
 
 __all__ = ["HPINN", "HPINNConfig", "HPINNOutput"]
+
+
+NormalInputs = Literal["motion", "cut"]
+"""What the F_n network reads (`HPINNConfig.normal_inputs`)."""
 
 
 @dataclass(frozen=True)
@@ -85,6 +89,12 @@ class HPINNConfig(DictConfig):
             loss compares the lagged predictions with the measurements, the predictions
             themselves stay un-lagged.
         friction_speed: v_s (m/s) of the friction's smooth sign tanh(v/v_s).
+        normal_inputs: what the F_n network reads: ``"motion"`` (default: the whole x̃ =
+            [ψ, r, ψ̇, ṙ, ψ̈, r̈, d]) or ``"cut"`` (x̃ without the joint positions ψ, r: the
+            contact force then depends on the cut, its depth, speed and their history, not on
+            where the handle is). Under heavy noise the fused positions keep a per-cycle offset
+            (the mean of the noisy samples, σ/√N) that the velocities cannot remove; ``"cut"``
+            keeps it out of F_n (docs/results.md, "25 % noise").
     """
 
     config_name: ClassVar[str] = "hpinn config"
@@ -109,6 +119,7 @@ class HPINNConfig(DictConfig):
     drive_friction: bool = False
     sensor_lag: bool = False
     friction_speed: float = 0.02
+    normal_inputs: NormalInputs = "motion"
 
     def __post_init__(self) -> None:
         for name in ("hidden", "delan_lstm_layers", "head_layers", "normal_lstm_layers"):
@@ -120,6 +131,10 @@ class HPINNConfig(DictConfig):
         for name in ("alpha", "eta", "regulariser", "supervised", "motion_smoothing"):
             if getattr(self, name) < 0:
                 raise ValueError(f"HPINNConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.normal_inputs not in ("motion", "cut"):
+            raise ValueError(
+                f"HPINNConfig.normal_inputs must be 'motion' or 'cut', got {self.normal_inputs!r}"
+            )
         if not 0.0 < self.material_bound < 1.0:
             raise ValueError(
                 f"HPINNConfig.material_bound must be in (0, 1), got {self.material_bound}"
@@ -180,7 +195,11 @@ class HPINN(LoadModel):
             config.structure,
         )
         self.normal = NormalResistanceNet(
-            n_in, config.hidden, config.normal_lstm_layers, config.normal_sign, config.normal_form
+            n_in - (2 if config.normal_inputs == "cut" else 0),
+            config.hidden,
+            config.normal_lstm_layers,
+            config.normal_sign,
+            config.normal_form,
         )
         self.tangential = TangentialResistance(
             material, shovel, learnable=config.learn_material, bound=config.material_bound
@@ -219,7 +238,7 @@ class HPINN(LoadModel):
         ).norm(dim=-1)
         f_t = self.tangential(held.depth, speed, material)
         f_n = self.normal(
-            x,
+            x[..., 2:] if self.config.normal_inputs == "cut" else x,
             held.depth,
             self.norm_resistance_scale,
             self.config.gate_depth * self.shovel.dipper_length,

@@ -7,7 +7,7 @@ rather than the physics. This module adds a family that shares neither the path'
 normal-resistance law, selected with ``SimulationConfig(trajectory_family="crowd-first",
 normal_law="lip-bearing")`` (``hpinn simulate --trajectory-family crowd-first --normal-law
 lip-bearing``); `other_family_config` builds that configuration for a shovel (the robustness
-study's entry point). docs/physics.md §8.8 documents both.
+study's entry point). docs/physics.md §8.11 documents both.
 
 **Trajectory family ``crowd-first``** (`draw_crowd_first`). Frame of conventions §2 (m, s).
 Each cycle has its own duration T_i = Δt · round(u T / Δt), u ~ U(``duration_share``), T the
@@ -150,7 +150,7 @@ class CrowdFirstConfig:
                     f"CrowdFirstConfig.{name} must be a range (low, high) with 0 <= low <= "
                     f"high, got {(low, high)!r}"
                 )
-        if not (0.0 < self.duration_share[0] and self.duration_share[1] <= 1.0):
+        if not (self.duration_share[0] > 0.0 and self.duration_share[1] <= 1.0):
             raise ValueError("CrowdFirstConfig.duration_share must lie inside (0, 1]")
         if self.crowd_rise[1] >= 1.0:
             raise ValueError("CrowdFirstConfig.crowd_rise must stay below 1 (M₁ inside the pile)")
@@ -235,9 +235,7 @@ def fit_minimum_jerk(
     if s < 1:
         raise ValueError("fit_minimum_jerk: need at least a start and an end point")
     gaps = knots[:, 1:] - knots[:, :-1]
-    if bool((gaps <= 0).any()) or bool((knots[:, 0] != 0).any()) or bool(
-        (knots[:, -1] != 1).any()
-    ):
+    if bool((gaps <= 0).any()) or bool((knots[:, 0] != 0).any()) or bool((knots[:, -1] != 1).any()):
         raise ValueError("fit_minimum_jerk: knots must rise strictly from 0 to 1")
     if bool((durations <= 0).any()):
         raise ValueError("fit_minimum_jerk: durations must be > 0 s")
@@ -320,9 +318,7 @@ def draw_crowd_first(
     end_velocity = exit_speed.unsqueeze(-1) * torch.stack(
         [torch.cos(angle), torch.sin(angle)], dim=-1
     )
-    points = torch.stack(
-        [start, torch.stack([x1, y1], -1), torch.stack([x2, y2], -1), end], dim=1
-    )
+    points = torch.stack([start, torch.stack([x1, y1], -1), torch.stack([x2, y2], -1), end], dim=1)
     chords = torch.linalg.vector_norm(points[:, 1:] - points[:, :-1], dim=-1)  # (B, 3)
     pace = torch.stack([_uniform(family.segment_pace, n, gen) for _ in range(3)], dim=-1)
     elapsed = torch.cumsum(chords * pace, dim=-1)
@@ -358,8 +354,8 @@ def lip_bearing_normal_resistance(
     froude = speed * speed / (gravity * dipper_length)
     pressure = B_COHESION * material.cohesion + B_WEIGHT * material.density * gravity * depth
     angle = 1.0 / math.tan(material.cutting_angle)
-    return angle * (B_0 + B_FILL * fill) * dipper_width * depth * pressure / (
-        1.0 + froude / FROUDE_0
+    return (
+        angle * (B_0 + B_FILL * fill) * dipper_width * depth * pressure / (1.0 + froude / FROUDE_0)
     )
 
 

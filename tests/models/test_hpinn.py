@@ -125,6 +125,29 @@ def test_normal_resistance_forms(
         HPINN(replace(model.config, normal_form="other"), wk55, ore, model.normalisation)  # type: ignore[arg-type]
 
 
+def test_cut_inputs_keep_the_joint_positions_out_of_the_normal_ratio(
+    model_and_data: tuple[HPINN, Synthetic], wk55: ShovelConfig, ore: MaterialConfig
+) -> None:
+    """normal_inputs="cut": F_n/F_t is blind to a shift of ψ and r (the same cut elsewhere)."""
+    model, data = model_and_data
+    cut = HPINN(replace(model.config, normal_inputs="cut"), wk55, ore, model.normalisation)
+    cut = cut.double().eval()
+    assert cut.normal.lstm.input_size == model.normal.lstm.input_size - 2
+    b = data.batch
+    shifted = replace(b, q=b.q + torch.tensor([0.05, 0.4], dtype=b.q.dtype))
+    inside = b.depth > 0
+
+    def ratio(m: HPINN, batch: object) -> torch.Tensor:
+        with torch.no_grad():
+            out = m.evaluate(batch)  # type: ignore[arg-type]
+        return (out.normal_resistance / out.tangential_resistance)[inside]
+
+    torch.testing.assert_close(ratio(cut, shifted), ratio(cut, b), rtol=1e-12, atol=0)
+    assert not torch.allclose(ratio(model, shifted), ratio(model, b), rtol=1e-6)
+    with pytest.raises(ValueError, match="normal_inputs must be 'motion' or 'cut'"):
+        replace(model.config, normal_inputs="all")  # type: ignore[arg-type]
+
+
 def test_motion_smoothing_is_the_model_on_the_smoothed_batch(
     model_and_data: tuple[HPINN, Synthetic], wk55: ShovelConfig, ore: MaterialConfig
 ) -> None:

@@ -94,7 +94,9 @@ def test_simulate_rejects_an_unknown_extension(app: typer.Typer, tmp_path: Path)
 
 
 def test_help_documents_every_option(app: typer.Typer) -> None:
-    result = CliRunner().invoke(app, ["simulate", "--help"], terminal_width=200)
+    result = CliRunner().invoke(
+        app, ["simulate", "--help"], terminal_width=200, env={"COLUMNS": "200"}
+    )
     assert result.exit_code == 0
     text = _plain(result.output)
     command = typer.main.get_command(app).commands["simulate"]  # type: ignore[attr-defined]

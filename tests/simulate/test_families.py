@@ -51,8 +51,9 @@ def _random_path(n: int = 4) -> tuple[object, torch.Tensor, torch.Tensor, torch.
     gen = torch.Generator().manual_seed(1)
     points = torch.cumsum(1.0 + torch.rand((n, 4, 2), generator=gen, dtype=torch.float64), 1)
     inner = torch.sort(0.15 + 0.7 * torch.rand((n, 2), generator=gen, dtype=torch.float64))[0]
-    knots = torch.cat([torch.zeros(n, 1, dtype=torch.float64), inner,
-                       torch.ones(n, 1, dtype=torch.float64)], 1)  # fmt: skip
+    knots = torch.cat(
+        [torch.zeros(n, 1, dtype=torch.float64), inner, torch.ones(n, 1, dtype=torch.float64)], 1
+    )
     durations = 10.0 + 6.0 * torch.rand(n, generator=gen, dtype=torch.float64)
     v_end = torch.rand((n, 2), generator=gen, dtype=torch.float64)
     path = fit_minimum_jerk(points, knots, durations, torch.zeros(n, 2, dtype=torch.float64), v_end)
@@ -77,8 +78,9 @@ def test_minimum_jerk_path_meets_its_conditions_with_c4_joints() -> None:
     at = path.position(times)  # type: ignore[attr-defined]
     torch.testing.assert_close(at, points, rtol=0, atol=1e-9)
     ends = times[:, [0, 3]]
-    torch.testing.assert_close(_derivative(path, ends, 1)[:, 0], torch.zeros(n, 2, dtype=torch.float64),
-                               rtol=0, atol=1e-9)  # fmt: skip
+    torch.testing.assert_close(
+        _derivative(path, ends, 1)[:, 0], torch.zeros(n, 2, dtype=torch.float64), rtol=0, atol=1e-9
+    )
     torch.testing.assert_close(_derivative(path, ends, 1)[:, 1], v_end, rtol=0, atol=1e-9)
     for end in (0, 1):
         assert float(_derivative(path, ends, 2)[:, end].abs().max()) < 1e-9
@@ -98,8 +100,9 @@ def test_minimum_jerk_path_meets_its_conditions_with_c4_joints() -> None:
 def test_minimum_jerk_path_has_the_least_jerk() -> None:
     """Any admissible perturbation (zero at the via points, same end conditions) adds jerk."""
     path, _, times, _ = _random_path(n=2)
-    t = torch.stack([torch.linspace(0.0, float(times[i, 3]), 4001, dtype=torch.float64)
-                     for i in range(2)])  # fmt: skip
+    t = torch.stack(
+        [torch.linspace(0.0, float(times[i, 3]), 4001, dtype=torch.float64) for i in range(2)]
+    )
     tau = t / times[:, 3:]
     knots = times / times[:, 3:]
     bump = tau**3 * (1 - tau) ** 3 * (tau - knots[:, 1:2]) * (tau - knots[:, 2:3])
@@ -107,9 +110,12 @@ def test_minimum_jerk_path_has_the_least_jerk() -> None:
     def jerk_integral(extra: torch.Tensor) -> torch.Tensor:
         s = t.clone().requires_grad_(True)
         p = path.position(s)[..., 0]  # type: ignore[attr-defined]
-        bump_s = (s / times[:, 3:]) ** 3 * (1 - s / times[:, 3:]) ** 3 * (
-            s / times[:, 3:] - knots[:, 1:2]
-        ) * (s / times[:, 3:] - knots[:, 2:3])
+        bump_s = (
+            (s / times[:, 3:]) ** 3
+            * (1 - s / times[:, 3:]) ** 3
+            * (s / times[:, 3:] - knots[:, 1:2])
+            * (s / times[:, 3:] - knots[:, 2:3])
+        )
         g = p + extra * bump_s
         for _ in range(3):
             (g,) = torch.autograd.grad(g.sum(), s, create_graph=True)
@@ -137,7 +143,10 @@ def test_second_family_cycles_are_feasible_and_smooth(
             assert peaks[name] <= limit, name
     dt = float(data.meta.dt or 0.0)
     for psi, r, psi_d, r_d, psi_dd, r_dd, depth in zip(
-        *(_cycles(data, c) for c in ("psi", "r", "psi_dot", "r_dot", "psi_ddot", "r_ddot", "depth")),
+        *(
+            _cycles(data, c)
+            for c in ("psi", "r", "psi_dot", "r_dot", "psi_ddot", "r_ddot", "depth")
+        ),
         strict=True,
     ):
         # exact derivatives: the central differences agree to O(Δt²) everywhere (a kink or a
@@ -176,9 +185,20 @@ def test_recorded_motor_forces_satisfy_the_equations_of_motion(
     """F_t, m_t and the motor forces recomputed from the file's columns, cycle by cycle."""
     data = family.dataset
     dt = float(data.meta.dt or 0.0)
-    names = ("psi", "r", "psi_dot", "r_dot", "psi_ddot", "r_ddot", "depth",
-             "tangential_resistance", "normal_resistance", "loaded_mass",
-             "hoist_force_clean", "crowd_force_clean")  # fmt: skip
+    names = (
+        "psi",
+        "r",
+        "psi_dot",
+        "r_dot",
+        "psi_ddot",
+        "r_ddot",
+        "depth",
+        "tangential_resistance",
+        "normal_resistance",
+        "loaded_mass",
+        "hoist_force_clean",
+        "crowd_force_clean",
+    )
     for psi, r, psi_d, r_d, psi_dd, r_dd, depth, f_t, f_n, m_t, hoist, crowd in zip(
         *(_cycles(data, c) for c in names), strict=True
     ):
@@ -189,19 +209,37 @@ def test_recorded_motor_forces_satisfy_the_equations_of_motion(
         speed = torch.linalg.vector_norm(v, dim=-1)[None]
         mck = mckyes_resistance(depth[None], speed, ore, wk55.dipper_width, gravity=wk55.gravity)
         torch.testing.assert_close(mck.total, f_t[None], rtol=1e-9, atol=1e-6)
-        load = loading.loaded_mass(depth[None], speed, dt, width=wk55.dipper_width,
-                                   density=ore.density, capacity=wk55.dipper_capacity)  # fmt: skip
+        load = loading.loaded_mass(
+            depth[None],
+            speed,
+            dt,
+            width=wk55.dipper_width,
+            density=ore.density,
+            capacity=wk55.dipper_capacity,
+        )
         torch.testing.assert_close(load.mass, m_t[None], rtol=1e-9, atol=1e-6)
         law = lip_bearing_normal_resistance(
-            depth[None], speed, load.mass, material=ore, density=ore.density,
-            capacity=wk55.dipper_capacity, dipper_width=wk55.dipper_width,
-            dipper_length=wk55.dipper_length, gravity=wk55.gravity,
-        )  # fmt: skip
+            depth[None],
+            speed,
+            load.mass,
+            material=ore,
+            density=ore.density,
+            capacity=wk55.dipper_capacity,
+            dipper_width=wk55.dipper_width,
+            dipper_length=wk55.dipper_length,
+            gravity=wk55.gravity,
+        )
         torch.testing.assert_close(law, f_n[None], rtol=1e-12, atol=1e-9)
         forces = motor_forces_from_motion(
-            q, qd, qdd, ShovelMasses.from_config(wk55, loaded_mass=load.mass),
-            (wk55.sheave_x, wk55.sheave_y), f_t[None], f_n[None], load.rate,
-        )  # fmt: skip
+            q,
+            qd,
+            qdd,
+            ShovelMasses.from_config(wk55, loaded_mass=load.mass),
+            (wk55.sheave_x, wk55.sheave_y),
+            f_t[None],
+            f_n[None],
+            load.rate,
+        )
         torch.testing.assert_close(forces.hoist, hoist[None], rtol=1e-9, atol=1e-3)
         torch.testing.assert_close(forces.crowd, crowd[None], rtol=1e-9, atol=1e-3)
 
@@ -210,8 +248,9 @@ def test_lip_bearing_law_differs_from_the_default_and_from_k_ft(
     family: SimulationResult, wk55: ShovelConfig, ore: MaterialConfig
 ) -> None:
     data = family.dataset
-    f_t, f_n, depth = (data.column(c) for c in
-                       ("tangential_resistance", "normal_resistance", "depth"))  # fmt: skip
+    f_t, f_n, depth = (
+        data.column(c) for c in ("tangential_resistance", "normal_resistance", "depth")
+    )
     assert np.all(f_n[depth == 0.0] == 0.0) and f_n.min() >= 0.0
     k = float(f_n @ f_t / (f_t @ f_t))
     assert np.linalg.norm(f_n - k * f_t) / np.linalg.norm(f_n) > 0.25
@@ -220,11 +259,16 @@ def test_lip_bearing_law_differs_from_the_default_and_from_k_ft(
     assert np.quantile(ratio, 0.95) / np.quantile(ratio, 0.05) > 3.0
     # the default law on the same cycles is another force
     default = _hidden.normal_resistance(
-        torch.from_numpy(f_t.copy())[None], torch.from_numpy(depth.copy())[None],
-        torch.from_numpy(data.column("loaded_mass").copy())[None], dt=0.1,
-        density=ore.density, capacity=wk55.dipper_capacity, dipper_width=wk55.dipper_width,
-        dipper_length=wk55.dipper_length, gravity=wk55.gravity,
-    )[0].numpy()  # fmt: skip  (one long row: the compaction state runs over the boundaries)
+        torch.from_numpy(f_t.copy())[None],
+        torch.from_numpy(depth.copy())[None],
+        torch.from_numpy(data.column("loaded_mass").copy())[None],
+        dt=0.1,
+        density=ore.density,
+        capacity=wk55.dipper_capacity,
+        dipper_width=wk55.dipper_width,
+        dipper_length=wk55.dipper_length,
+        gravity=wk55.gravity,
+    )[0].numpy()  # one long row: the compaction state runs over the cycle boundaries
     assert np.linalg.norm(f_n - default) / np.linalg.norm(default) > 0.2
 
 
@@ -238,18 +282,29 @@ def test_lip_bearing_law_is_the_documented_formula_and_froude_consistent(
     gamma, cap, width, l_d, g = ore.density, 20.0, 4.34, 3.22, 9.81
     fill = np.clip(mass / (gamma * cap), 0.0, 1.0)
     expected = (
-        (1.0 / math.tan(ore.cutting_angle)) * (1.0 + 4.0 * fill) * width * depth
-        * (1.0 * ore.cohesion + 0.5 * gamma * g * depth) / (1.0 + speed**2 / (g * l_d) / 0.02)
-    )  # fmt: skip
+        (1.0 / math.tan(ore.cutting_angle))
+        * (1.0 + 4.0 * fill)
+        * width
+        * depth
+        * (1.0 * ore.cohesion + 0.5 * gamma * g * depth)
+        / (1.0 + speed**2 / (g * l_d) / 0.02)
+    )
     assert mass.max() > gamma * cap  # the fill clamp is exercised
 
-    def law(d: np.ndarray, v: np.ndarray, m: np.ndarray, material: MaterialConfig,
-            lam: float = 1.0) -> np.ndarray:  # fmt: skip
+    def law(
+        d: np.ndarray, v: np.ndarray, m: np.ndarray, material: MaterialConfig, lam: float = 1.0
+    ) -> np.ndarray:
         return lip_bearing_normal_resistance(
-            torch.from_numpy(d), torch.from_numpy(v), torch.from_numpy(m), material=material,
-            density=gamma, capacity=cap * lam**3, dipper_width=width * lam,
-            dipper_length=l_d * lam, gravity=g,
-        ).numpy()  # fmt: skip
+            torch.from_numpy(d),
+            torch.from_numpy(v),
+            torch.from_numpy(m),
+            material=material,
+            density=gamma,
+            capacity=cap * lam**3,
+            dipper_width=width * lam,
+            dipper_length=l_d * lam,
+            gravity=g,
+        ).numpy()
 
     np.testing.assert_allclose(law(depth, speed, mass, ore), expected, rtol=1e-12)
     lam = 7.0
@@ -259,8 +314,9 @@ def test_lip_bearing_law_is_the_documented_formula_and_froude_consistent(
     scaled = dataclasses.replace(scaled, cohesion=ore.cohesion * lam)
     np.testing.assert_allclose(
         law(depth * lam, speed * math.sqrt(lam), mass * lam**3, scaled, lam),
-        expected * lam**3, rtol=1e-12,
-    )  # fmt: skip
+        expected * lam**3,
+        rtol=1e-12,
+    )
     # slower and flatter-cut digging bears harder on the lip
     slow = law(depth, speed * 0.5, mass, ore)
     assert np.all(slow[depth > 0] > expected[depth > 0])
@@ -294,9 +350,9 @@ def test_family_and_law_are_independent_choices(wk55: ShovelConfig, ore: Materia
             assert bool((block.samples == config.n_samples).all())
         else:
             assert int(block.samples.min()) < config.n_samples
-    with pytest.raises(ValueError, match="trajectory_family.*sextic, crowd-first"):
+    with pytest.raises(ValueError, match=r"trajectory_family.*sextic, crowd-first"):
         dataclasses.replace(base, trajectory_family="spline")
-    with pytest.raises(ValueError, match="normal_law.*fill-compaction, lip-bearing"):
+    with pytest.raises(ValueError, match=r"normal_law.*fill-compaction, lip-bearing"):
         dataclasses.replace(base, normal_law="k-ft")
     with pytest.raises(ValueError, match="duration_share"):
         CrowdFirstConfig(duration_share=(0.5, 1.2))
@@ -325,15 +381,28 @@ def test_cli_selects_the_family(tmp_path: Path) -> None:
 
     simulate_cli.register(app)
     out = tmp_path / "family.parquet"
-    result = CliRunner().invoke(app, [
-        "simulate", "--cycles", "4", "--duration", "16", "--trajectory-family", "crowd-first",
-        "--normal-law", "lip-bearing", "--out", str(out),
-    ])  # fmt: skip
+    result = CliRunner().invoke(
+        app,
+        [
+            "simulate",
+            "--cycles",
+            "4",
+            "--duration",
+            "16",
+            "--trajectory-family",
+            "crowd-first",
+            "--normal-law",
+            "lip-bearing",
+            "--out",
+            str(out),
+        ],
+    )
     assert result.exit_code == 0, result.output
     data = load_dataset(out)
     assert data.meta.extra["trajectory_family"] == "crowd-first"
     assert data.meta.extra["normal_law"] == "lip-bearing"
     assert len(set(data.cycle_lengths().tolist())) > 1
-    bad = CliRunner().invoke(app, [
-        "simulate", "--cycles", "2", "--normal-law", "nope", "--out", str(out)])  # fmt: skip
+    bad = CliRunner().invoke(
+        app, ["simulate", "--cycles", "2", "--normal-law", "nope", "--out", str(out)]
+    )
     assert bad.exit_code != 0 and "normal-law" in bad.output
