@@ -21,13 +21,15 @@ __all__ = ["register", "train_command"]
 def _model_config(kind: str, hidden: int | None, alpha: float | None, eta: float | None,
                   regulariser: float | None, supervised: float | None,
                   motion_smoothing: float | None, drive_friction: bool | None = None,
-                  sensor_lag: bool | None = None) -> Any:  # fmt: skip
+                  sensor_lag: bool | None = None,
+                  normal_inputs: str | None = None) -> Any:  # fmt: skip
     """The model's config dataclass with the options given on the command line."""
     from hpinn.models import MODEL_CONFIGS  # torch: not at import
 
     given = {"hidden": hidden, "alpha": alpha, "eta": eta, "regulariser": regulariser,
              "supervised": supervised, "motion_smoothing": motion_smoothing,
-             "drive_friction": drive_friction, "sensor_lag": sensor_lag}  # fmt: skip
+             "drive_friction": drive_friction, "sensor_lag": sensor_lag,
+             "normal_inputs": normal_inputs}  # fmt: skip
     applies = {
         "hpinn": set(given),
         "lstm": {"hidden", "regulariser"},
@@ -150,6 +152,16 @@ def train_command(
             show_default=False,
         ),
     ] = None,
+    normal_inputs: Annotated[
+        str | None,
+        typer.Option(
+            "--normal-inputs",
+            help="HPINN: what the F_n network reads: 'motion' (psi, r, their derivatives and "
+            "the depth; default, as the shipped checkpoint) or 'cut' (without psi and r: "
+            "keeps the per-cycle offset of noisy positions out of F_n; F_n R2 0.776 -> 0.910 "
+            "at 25 % noise, docs/results.md).",
+        ),
+    ] = None,
     threads: Annotated[
         int | None, typer.Option(help="torch threads (default: torch's own choice).")
     ] = None,
@@ -176,7 +188,7 @@ def train_command(
         given = {"--alpha": alpha, "--eta": eta, "--regulariser": regulariser,
                  "--supervised": supervised, "--motion-smoothing": motion_smoothing,
                  "--max-train-cycles": max_train_cycles, "--drive-friction": drive_friction,
-                 "--sensor-lag": sensor_lag}  # fmt: skip
+                 "--sensor-lag": sensor_lag, "--normal-inputs": normal_inputs}  # fmt: skip
         for option, value in given.items():
             if value is not None:
                 raise typer.BadParameter(f"{option} does not apply to --model delan",
@@ -204,6 +216,7 @@ def train_command(
                 motion_smoothing,
                 drive_friction,
                 sensor_lag,
+                normal_inputs,
             ),
             epochs=epochs,
             batch_size=32 if batch_size is None else batch_size,

@@ -109,6 +109,29 @@ def test_train_with_learned_drive_friction_and_sensor_lag(data_file: Path, tmp_p
     assert model.drives is not None and model.drives.has_friction and model.drives.has_lag
 
 
+def test_train_with_normal_inputs_cut(data_file: Path, tmp_path: Path) -> None:
+    from hpinn.checkpoint import load_checkpoint
+
+    r = CliRunner().invoke(
+        app,
+        ["train", "--data", str(data_file), "--model", "hpinn", "--out", str(tmp_path),
+         "--epochs", "1", "--batch-size", "4", "--hidden", "8", "--normal-inputs", "cut"],
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    manifest = verify(tmp_path / "checkpoint")
+    assert manifest.architecture["normal_inputs"] == "cut"
+    model = load_checkpoint(tmp_path / "checkpoint").model
+    assert model.normal.lstm.input_size == 5  # psi, r left out of the 7 features
+    cases = (
+        (["--model", "lstm", "--normal-inputs", "cut"], "--normal-inputs"),
+        (["--model", "hpinn", "--normal-inputs", "all"], "'motion' or 'cut'"),
+    )
+    for bad, expected in cases:
+        r = CliRunner().invoke(app, ["train", "--data", str(data_file), "--out", str(tmp_path),
+                                     *bad])  # fmt: skip
+        assert r.exit_code != 0 and expected in " ".join(r.output.split()), (bad, r.output)
+
+
 def test_help_documents_every_option() -> None:
     runner = CliRunner()
     for command in ("train", "evaluate", "reproduce"):
