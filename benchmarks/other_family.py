@@ -10,8 +10,10 @@ the exact shovel and material (the file's metadata); they know nothing of the fa
 law. Each kind is trained by `hpinn.train.fit` on the recorded split and scored on the test
 cycles against the clean truth: F_n, F_t, m_t R² (mean per cycle) and RMSE, hoist and crowd R²
 and RMSE. The row ``k·F_t (truth)`` is the best constant ratio F_n = k F_t fitted by least
-squares on the test cycles' true F_t and F_n (a reference, not a model). ``--default-family``
-runs the same protocol on the simulator's default family (sextic paths, 16 s, default law) for
+squares on the test cycles' true F_t and F_n (a reference, not a model).
+``--normal-inputs cut`` trains the HPINN with `HPINNConfig(normal_inputs="cut")`.
+``--default-family`` runs the same protocol on the simulator's default family (sextic paths,
+16 s, default law) for
 comparison. All rows from one process; the machine may be loaded (compare figures, not times).
 """
 
@@ -26,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from hpinn.data import Dataset
+from hpinn.models import HPINNConfig
 from hpinn.physics.config import load_material, load_shovel
 from hpinn.simulate import SimulationConfig, simulate
 from hpinn.simulate.families import other_family_config
@@ -67,6 +70,7 @@ def main() -> None:
     ap.add_argument("--kinds", default="analytical,lstm,hpinn")
     ap.add_argument("--default-family", action="store_true",
                     help="the default family (sextic, default law), 16 s cycles")  # fmt: skip
+    ap.add_argument("--normal-inputs", default="motion", help="HPINNConfig.normal_inputs")
     ap.add_argument("--out", type=Path, default=Path("/tmp/other-family"))
     args = ap.parse_args()
     shovel, material = load_shovel("wk55"), load_material("ore")
@@ -86,8 +90,9 @@ def main() -> None:
     rows: dict[str, dict[str, float | int | bool | None]] = {}
     for kind in args.kinds.split(","):
         t0 = time.perf_counter()
+        model = HPINNConfig(normal_inputs=args.normal_inputs) if kind == "hpinn" else None
         cfg = TrainConfig(model_kind=kind, epochs=args.epochs, patience=args.patience,
-                          threads=args.threads, seed=args.seed)  # fmt: skip
+                          threads=args.threads, seed=args.seed, model=model)  # fmt: skip
         result = fit(cfg, data, args.out / kind)
         clean = result.metrics["test"]["metrics"]["clean"]
         row: dict[str, float | int | bool | None] = {}
