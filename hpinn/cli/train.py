@@ -158,7 +158,7 @@ def train_command(
             "--normal-inputs",
             help="HPINN: what the F_n network reads: 'motion' (psi, r, their derivatives and "
             "the depth; default, as the shipped checkpoint) or 'cut' (without psi and r: "
-            "keeps the per-cycle offset of noisy positions out of F_n; F_n R2 0.776 -> 0.910 "
+            "keeps the per-cycle offset of noisy positions out of F_n: +0.06 to +0.14 F_n R2 "
             "at 25 % noise, docs/results.md).",
         ),
     ] = None,
