@@ -8,6 +8,9 @@ and adds measurement noise. The result is a validated `hpinn.data.Dataset`.
 
 The hidden law lives in the private module ``hpinn.simulate._hidden``; nothing outside this
 package may import it (models must learn F_n, not read it).
+`hpinn.simulate.families` adds a second family (crowd-first minimum-jerk paths of varying
+duration, the lip-bearing F_n law; ``other_family_config`` builds its configuration); the
+models may not import it either (the import-linter contract covers the whole package).
 """
 
 from hpinn.simulate.feasibility import CHECKS, DRIVE_QUANTITIES, DriveReport

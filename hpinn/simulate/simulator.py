@@ -25,6 +25,11 @@ and 7 gain what the classical method does not model: material varying along the 
 fragments in F_t, a fill law with spillage and bulking, drive friction in the motor forces,
 and a sensor lag of the measured motor forces (before the noise; the clean truth is unlagged).
 
+With ``SimulationConfig.trajectory_family="crowd-first"`` step 1 draws the minimum-jerk paths of
+`hpinn.simulate.families` instead, each cycle with a duration of its own (its samples stop
+there; the checks of step 8 see only them); with ``normal_law="lip-bearing"`` step 6 is that
+module's F_n law, which is not proportional to F_t.
+
 Determinism: candidates are drawn in blocks of `BLOCK` cycles, block k from its own generator
 seeded by (seed, k); the dataset is the first ``n_cycles`` feasible candidates in order. The
 same seed therefore gives the same cycles (and the same file bytes) whatever else changes, a
