@@ -22,13 +22,15 @@ __all__ = ["register", "train_command"]
 def _model_config(kind: str, hidden: int | None, alpha: float | None, eta: float | None,
                   regulariser: float | None, supervised: float | None,
                   motion_smoothing: float | None, drive_friction: bool | None = None,
-                  sensor_lag: bool | None = None) -> Any:  # fmt: skip
+                  sensor_lag: bool | None = None,
+                  normal_inputs: str | None = None) -> Any:  # fmt: skip
     """The model's config dataclass with the options given on the command line."""
     from hpinn.models import MODEL_CONFIGS  # torch: not at import
 
     given = {"hidden": hidden, "alpha": alpha, "eta": eta, "regulariser": regulariser,
              "supervised": supervised, "motion_smoothing": motion_smoothing,
-             "drive_friction": drive_friction, "sensor_lag": sensor_lag}  # fmt: skip
+             "drive_friction": drive_friction, "sensor_lag": sensor_lag,
+             "normal_inputs": normal_inputs}  # fmt: skip
     applies = {
         "hpinn": set(given),
         "lstm": {"hidden", "regulariser"},
@@ -160,6 +162,16 @@ def train_command(
             "both; see `hpinn identify`).",
         ),
     ] = False,
+    normal_inputs: Annotated[
+        str | None,
+        typer.Option(
+            "--normal-inputs",
+            help="HPINN: what the F_n network reads: 'motion' (psi, r, their derivatives and "
+            "the depth; default, as the shipped checkpoint) or 'cut' (without psi and r: "
+            "keeps the per-cycle offset of noisy positions out of F_n: +0.06 to +0.14 F_n R2 "
+            "at 25 % noise, docs/results.md).",
+        ),
+    ] = None,
     threads: Annotated[
         int | None, typer.Option(help="torch threads (default: torch's own choice).")
     ] = None,
@@ -186,7 +198,8 @@ def train_command(
         given = {"--alpha": alpha, "--eta": eta, "--regulariser": regulariser,
                  "--supervised": supervised, "--motion-smoothing": motion_smoothing,
                  "--max-train-cycles": max_train_cycles, "--drive-friction": drive_friction,
-                 "--sensor-lag": sensor_lag, "--identify": identify or None}  # fmt: skip
+                 "--sensor-lag": sensor_lag, "--identify": identify or None,
+                 "--normal-inputs": normal_inputs}  # fmt: skip
         for option, value in given.items():
             if value is not None:
                 raise typer.BadParameter(f"{option} does not apply to --model delan",
@@ -214,6 +227,7 @@ def train_command(
                 motion_smoothing,
                 drive_friction,
                 sensor_lag,
+                normal_inputs,
             ),
             epochs=epochs,
             batch_size=32 if batch_size is None else batch_size,
