@@ -16,10 +16,12 @@ from __future__ import annotations
 from typing import Literal, get_args
 
 __all__ = [
+    "IDENTIFY_MODES",
     "LR_SCHEDULES",
     "OUTPUT_NAMES",
     "TEST_SPLITS",
     "TRAINABLE_KINDS",
+    "Identify",
     "LrSchedule",
     "OutputName",
     "TestSplit",
@@ -47,3 +49,7 @@ TestSplit = Literal["auto", "recorded", "none"]
 """Where the test cycles of a training run come from: ``auto`` (the file's recorded split, else
 a drawn test fraction), ``recorded`` (error without one) or ``none`` (train on every cycle)."""
 TEST_SPLITS: tuple[TestSplit, ...] = get_args(TestSplit)
+
+Identify = Literal["shovel", "shovel+material"]
+"""`TrainConfig.identify` beyond a bool: the rigid body, or the rigid body then the material."""
+IDENTIFY_MODES: tuple[Identify, ...] = ("shovel", "shovel+material")

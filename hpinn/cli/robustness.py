@@ -20,7 +20,9 @@ def robustness_command(
         str,
         typer.Option(
             help="Comma-separated model kinds; the suffix +id trains on the shovel identified "
-            "from the samples out of the pile (hpinn train --identify)."
+            "from the samples out of the pile (hpinn train --identify), the suffix +idm on "
+            "that shovel and the material identified from the samples in the pile (hpinn "
+            "train --identify-material)."
         ),
     ] = "analytical,hpinn,analytical+id,hpinn+id",
     perturbations: Annotated[

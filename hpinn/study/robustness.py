@@ -18,6 +18,7 @@ hoist/crowd R² against the clean motor forces. The ``exact`` row is the referen
 from __future__ import annotations
 
 import json
+import math
 import time
 import warnings
 from collections.abc import Callable
@@ -29,6 +30,7 @@ from hpinn.physics.config import MaterialConfig, ShovelConfig, load_material, lo
 
 __all__ = [
     "IDENTIFY_SUFFIX",
+    "MATERIAL_SUFFIX",
     "PERTURBATIONS",
     "TRUE_MATERIAL",
     "RobustnessConfig",
@@ -38,6 +40,18 @@ __all__ = [
 
 IDENTIFY_SUFFIX = "+id"
 """A model kind with this suffix trains on the identified shovel (``TrainConfig.identify``)."""
+MATERIAL_SUFFIX = "+idm"
+"""A model kind with this suffix trains on the identified shovel and material
+(``TrainConfig.identify="shovel+material"``)."""
+
+
+def _split_kind(kind: str) -> tuple[str, bool | str]:
+    """(model kind, ``TrainConfig.identify``) of a study kind such as ``hpinn+idm``."""
+    if kind.endswith(MATERIAL_SUFFIX):
+        return kind.removesuffix(MATERIAL_SUFFIX), "shovel+material"
+    if kind.endswith(IDENTIFY_SUFFIX):
+        return kind.removesuffix(IDENTIFY_SUFFIX), "shovel"
+    return kind, False
 
 TRUE_MATERIAL = MaterialConfig(
     name="face-true", density=2000.0, cohesion=4000.0, internal_friction=0.6632251157578453,
@@ -96,10 +110,11 @@ class RobustnessConfig:
         unknown = [p for p in self.perturbations if p not in PERTURBATIONS]
         if unknown:
             raise ValueError(f"unknown perturbation(s) {unknown}; known: {list(PERTURBATIONS)}")
-        bad = [k for k in self.kinds if k.removesuffix(IDENTIFY_SUFFIX) not in TRAINABLE_KINDS]
+        bad = [k for k in self.kinds if _split_kind(k)[0] not in TRAINABLE_KINDS]
         if bad:
             raise ValueError(f"unknown model kind(s) {bad}; known: {list(TRAINABLE_KINDS)}, "
-                             f"each optionally with the suffix {IDENTIFY_SUFFIX!r}")  # fmt: skip
+                             f"each optionally with the suffix {IDENTIFY_SUFFIX!r} or "
+                             f"{MATERIAL_SUFFIX!r}")  # fmt: skip
 
 
 def perturb(
@@ -124,6 +139,13 @@ def _identified(checkpoint: Path) -> dict[str, Any] | None:
         return None
     out: dict[str, Any] = {k: v["value"] for k, v in record["parameters"].items()}
     out["not_identified"] = [k for k, v in record["parameters"].items() if not v["identified"]]
+    material = record.get("material")
+    if material is not None:  # identify="shovel+material": γ, c, φ (the angles held are flagged)
+        for k in ("density", "cohesion", "internal_friction"):
+            v = material["parameters"][k]
+            out[k] = v["value"]
+            if not v["identified"]:
+                out["not_identified"].append(k)
     return out
 
 
@@ -148,10 +170,10 @@ def run_robustness(
         believed = data.with_meta(replace(data.meta, shovel=given_shovel, material=given_material))
         for kind in config.kinds:
             t0 = time.perf_counter()
-            base = kind.removesuffix(IDENTIFY_SUFFIX)
+            base, identify = _split_kind(kind)
             cfg = TrainConfig(model_kind=base, epochs=config.epochs, patience=config.patience,
                               threads=config.threads, seed=config.seed,
-                              identify=kind != base)  # fmt: skip
+                              identify=identify)  # fmt: skip
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", IdentificationWarning)  # recorded in the row
                 result = fit(cfg, believed, root / "runs" / f"{name.replace(' ', '_')}-{kind}")
@@ -210,4 +232,10 @@ def _identified_text(numbers: dict[str, Any] | None) -> str:
     m_b, m_0 = numbers["handle_mass"] / 1e3, numbers["dipper_mass"] / 1e3
     s_x, s_y = numbers["sheave_x"], numbers["sheave_y"]
     masses = f"m_b {mark('handle_mass', f'{m_b:.1f} t')}, m_0 {mark('dipper_mass', f'{m_0:.1f} t')}"
-    return f"{masses}, S ({mark('sheave_x', f'{s_x:.2f}')}, {mark('sheave_y', f'{s_y:.2f}')}) m"
+    text = f"{masses}, S ({mark('sheave_x', f'{s_x:.2f}')}, {mark('sheave_y', f'{s_y:.2f}')}) m"
+    if "density" in numbers:
+        gamma, c = numbers["density"], numbers["cohesion"] / 1e3
+        phi = math.degrees(numbers["internal_friction"])
+        text += (f"; γ {mark('density', f'{gamma:.0f}')} kg/m³, c {mark('cohesion', f'{c:.2f}')} "
+                 f"kPa, φ {mark('internal_friction', f'{phi:.1f}')}°")  # fmt: skip
+    return text

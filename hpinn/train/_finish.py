@@ -40,6 +40,7 @@ def training_info(
         "threads": torch.get_num_threads(),
     }
     if "identification" in run_info:  # TrainConfig.identify: believed and identified shovel
+        # (and material)
         out["identification"] = run_info["identification"]
     return out
 
@@ -67,18 +68,20 @@ def finalise(
     epochs_run: int,
     *,
     shovel: Any = None,
+    material: Any = None,
 ) -> dict[str, Any]:
     """Reload the best weights, evaluate them on the test cycles, rewrite the manifest.
 
     ``shovel``: the shovel the model was trained with (the identified one under
-    ``TrainConfig.identify``); None: the dataset's."""
+    ``TrainConfig.identify``); None: the dataset's. ``material`` likewise (the identified one
+    under ``identify="shovel+material"``)."""
     from safetensors.torch import load_file
 
     manifest = read_manifest(ckpt)
     meta = dataset.meta
     model = fac.build(
         manifest.kind, dict(manifest.architecture), meta.shovel if shovel is None else shovel,
-        meta.material,
+        meta.material if material is None else material,
         dict(manifest.normalisation),
     )  # fmt: skip
     model.load_state_dict(load_file(str(ckpt / "model.safetensors")), strict=True)

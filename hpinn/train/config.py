@@ -8,7 +8,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
-from hpinn.names import LR_SCHEDULES, TEST_SPLITS, TRAINABLE_KINDS, LrSchedule, TestSplit
+from hpinn.names import (
+    IDENTIFY_MODES,
+    LR_SCHEDULES,
+    TEST_SPLITS,
+    TRAINABLE_KINDS,
+    Identify,
+    LrSchedule,
+    TestSplit,
+)
 
 __all__ = [
     "ModelConfig",
@@ -66,6 +74,11 @@ class TrainConfig:
             pile (`hpinn.physics.identify.identify_shovel`: handle and dipper masses and the
             sheave) instead of the file's; the checkpoint's ``shovel`` is then the identified
             one and ``training.identification`` records the believed one and the fit.
+            ``"shovel"`` is the same as True; ``"shovel+material"`` then also identifies the
+            material's γ, c and φ from the training cycles' samples in the pile with that
+            shovel (`hpinn.physics.identify_material.identify_material`) and trains on it:
+            the checkpoint's ``material`` is the identified one and
+            ``training.identification`` adds ``believed_material`` and ``material`` (the fit).
         threads: ``torch.set_num_threads`` for the run (None: leave torch's setting).
         name: model name in the manifest (default ``<shovel>-<kind>``).
         version: version label in the manifest.
@@ -87,7 +100,7 @@ class TrainConfig:
     max_train_cycles: int | None = None
     test_fraction: float = 0.2
     test_split: TestSplit = "auto"
-    identify: bool = False
+    identify: bool | Identify = False
     threads: int | None = None
     name: str | None = None
     version: str = "1"
@@ -125,6 +138,15 @@ class TrainConfig:
             raise bad("max_train_cycles", "must be >= 2 (one for validation) or None")
         if self.threads is not None and self.threads < 1:
             raise bad("threads", "must be >= 1 or None")
+        if not isinstance(self.identify, bool) and self.identify not in IDENTIFY_MODES:
+            raise bad("identify", f"must be a bool or one of {', '.join(IDENTIFY_MODES)}")
+
+    @property
+    def identify_mode(self) -> Identify | None:
+        """What `identify` asks for: None, ``"shovel"`` or ``"shovel+material"``."""
+        if isinstance(self.identify, bool):
+            return "shovel" if self.identify else None
+        return self.identify
 
     def model_dict(self) -> dict[str, Any]:
         """The model config as a dict ({} = the kind's defaults)."""

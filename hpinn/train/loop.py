@@ -178,9 +178,14 @@ def fit(
     material: MaterialConfig = meta.material
     train_ids, val_ids, test_ids = split_cycles(dataset, config)
     identification = None
-    if config.identify:
+    material_identification = None
+    mode = config.identify_mode
+    if mode is not None:
         identification = _identify(dataset, train_ids, shovel)
         shovel = identification.shovel
+    if mode == "shovel+material":
+        material_identification = _identify_material(dataset, train_ids, shovel, material)
+        material = material_identification.material
     train_batch = dataset.to_batch(train_ids)
     val_batch = dataset.to_batch(val_ids)
     if train_batch.motor_forces is None:
@@ -203,6 +208,9 @@ def fit(
     }
     if identification is not None:
         run_info["identification"] = identification.to_dict()
+    if material_identification is not None:
+        run_info["identification"]["believed_material"] = material_identification.believed.to_dict()
+        run_info["identification"]["material"] = material_identification.to_dict()
     optimizer: torch.optim.Optimizer | None = None
     if trains_by_gradient:
         optimizer = torch.optim.Adam(
@@ -251,7 +259,7 @@ def fit(
     if (ckpt / "manifest.json").is_file() and not state.cancelled:
         metrics = finalise(ckpt, dataset, test_ids, config, run_info, state.best_epoch,
                             state.elapsed(), fac, state.stopped_early, epochs_run,
-                            shovel=shovel)  # fmt: skip
+                            shovel=shovel, material=material)  # fmt: skip
     elif (ckpt / "manifest.json").is_file():
         metrics = dict(read_manifest(ckpt).metrics)
     improving = (
@@ -287,6 +295,32 @@ def _identify(dataset: _Data, train_ids: tuple[str, ...], believed: ShovelConfig
     if result.problems:
         warnings.warn(
             "identification: " + "; ".join(result.problems) + " (those numbers keep the "
+            "file's values)",
+            IdentificationWarning,
+            stacklevel=3,
+        )
+    return result
+
+
+def _identify_material(dataset: _Data, train_ids: tuple[str, ...], shovel: ShovelConfig,
+                       believed: MaterialConfig) -> Any:  # fmt: skip
+    """`TrainConfig.identify="shovel+material"`: the material identified from the training
+    cycles' samples in the pile with the identified ``shovel``; a warning names every number
+    the data does not pin down (those keep the file's values)."""
+    import warnings
+
+    from hpinn.physics.identify import IdentificationError
+    from hpinn.physics.identify_material import identify_material
+
+    try:
+        result = identify_material(dataset.to_batch(train_ids, dtype=torch.float64), shovel,
+                                   believed)  # fmt: skip
+    except IdentificationError as exc:
+        raise ValueError(f"TrainConfig.identify: {exc}; or identify the shovel only") from exc
+    loose = [p for p in result.problems if not p.startswith(("external_friction", "cutting"))]
+    if loose:
+        warnings.warn(
+            "material identification: " + "; ".join(loose) + " (those numbers keep the "
             "file's values)",
             IdentificationWarning,
             stacklevel=3,
