@@ -80,6 +80,7 @@ def configuration_differences(
     *,
     rtol: float = 1e-6,
     believed_shovel: Mapping[str, Any] | _HasToDict | None = None,
+    believed_material: Mapping[str, Any] | _HasToDict | None = None,
 ) -> list[str]:
     """Messages naming every number in which ``shovel``/``material`` differ from the trained.
 
@@ -88,7 +89,9 @@ def configuration_differences(
     only (e.g. an optional drive limit) are not reported. ``believed_shovel``: for a
     checkpoint trained on an identified shovel (``training.identification.believed_shovel``
     of its manifest), the shovel its training file gave; data with exactly that shovel is
-    what the model was trained on, so its shovel is not reported.
+    what the model was trained on, so its shovel is not reported. ``believed_material``
+    likewise for a checkpoint trained on an identified material
+    (``training.identification.believed_material``, ``hpinn train --identify-material``).
     """
     out: list[str] = []
     if (
@@ -97,6 +100,12 @@ def configuration_differences(
         and not configuration_differences(believed_shovel, None, shovel, None, rtol=rtol)
     ):
         shovel = None  # fmt: skip
+    if (
+        believed_material is not None
+        and material is not None
+        and not configuration_differences(None, believed_material, None, material, rtol=rtol)
+    ):
+        material = None  # fmt: skip
     for what, trained, given in (("shovel", trained_shovel, shovel),
                                  ("material", trained_material, material)):  # fmt: skip
         if trained is None or given is None:
@@ -127,11 +136,13 @@ def warn_configuration(
     *,
     stacklevel: int = 2,
     believed_shovel: Mapping[str, Any] | _HasToDict | None = None,
+    believed_material: Mapping[str, Any] | _HasToDict | None = None,
 ) -> list[str]:
     """`configuration_differences`, each emitted as a `ConfigurationMismatchWarning`."""
     messages = configuration_differences(
-        trained_shovel, trained_material, shovel, material, believed_shovel=believed_shovel
-    )
+        trained_shovel, trained_material, shovel, material, believed_shovel=believed_shovel,
+        believed_material=believed_material,
+    )  # fmt: skip
     for message in messages:
         warnings.warn(message, ConfigurationMismatchWarning, stacklevel=stacklevel + 1)
     return messages

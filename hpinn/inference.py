@@ -346,13 +346,15 @@ class Predictor:
         """
         from hpinn.guards import configuration_differences, warn_configuration
 
-        believed = (self.manifest.training.get("identification") or {}).get("believed_shovel")
+        record = self.manifest.training.get("identification") or {}
+        believed, believed_m = record.get("believed_shovel"), record.get("believed_material")
         if warn:
             return warn_configuration(self.manifest.shovel, self.manifest.material, shovel,
-                                      material, stacklevel=2, believed_shovel=believed)  # fmt: skip
+                                      material, stacklevel=2, believed_shovel=believed,
+                                      believed_material=believed_m)  # fmt: skip
         return configuration_differences(
             self.manifest.shovel, self.manifest.material, shovel, material,
-            believed_shovel=believed,
+            believed_shovel=believed, believed_material=believed_m,
         )  # fmt: skip
 
     def consistency_warnings(

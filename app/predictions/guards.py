@@ -51,7 +51,8 @@ def configuration_warnings(
     """Messages naming every number of the request's shovel and material that differs from
     the model's (relative tolerance 1e-6); empty when the request names neither. A model
     trained on an identified shovel (``hpinn train --identify``) takes the shovel its training
-    file believed as its own: a request naming that one is not warned.
+    file believed as its own: a request naming that one is not warned; likewise the material
+    of a model trained on an identified material (``--identify-material``).
 
     Raises:
         InvalidInput: (``shovel``) a name that is not a shipped shovel.
@@ -65,5 +66,6 @@ def configuration_warnings(
         given_shovel,
         given_material or None,
         believed_shovel=identification.get("believed_shovel"),
+        believed_material=identification.get("believed_material"),
     )
     return [m.replace("the data's", "the request's", 1) for m in messages]

@@ -79,10 +79,12 @@ def evaluate_command(
     for message in configuration_differences(
         loaded.manifest.shovel, loaded.manifest.material, dataset.meta.shovel,
         dataset.meta.material, believed_shovel=identification.get("believed_shovel"),
+        believed_material=identification.get("believed_material"),
     ):  # fmt: skip
         typer.echo(f"warning: {message}", err=True)
     if identification:
-        typer.echo("note: the checkpoint's shovel was identified from its training data "
+        what = "shovel and material were" if "material" in identification else "shovel was"
+        typer.echo(f"note: the checkpoint's {what} identified from its training data "
                    "(hpinn train --identify); the model predicts with it, not the file's",
                    err=True)  # fmt: skip
     recorded = dataset.meta.split

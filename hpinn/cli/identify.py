@@ -9,6 +9,12 @@ Prints believed against identified with standard errors, warns on stderr where a
 differs by more than ``--warn-above`` (masses, relative) or ``--warn-sheave`` (a fraction of
 the reach L_b + L_d) or where the data does not identify it, and writes the identified shovel
 as TOML or JSON with ``--out``.
+
+    hpinn identify --data FILE --material [--material-out material.toml]
+
+then identifies the material's density, cohesion and internal friction from the samples IN the
+pile with the identified shovel (`hpinn.physics.identify_material`; F_n left free), against the
+file's material; external friction and cutting angle are held (flagged).
 """
 
 from __future__ import annotations
@@ -59,6 +65,19 @@ def identify_command(
     motion_smoothing: Annotated[
         float, typer.Option(help="Window (s) of the motion fusion (0: off).")
     ] = 2.0,
+    material: Annotated[
+        bool,
+        typer.Option(
+            "--material",
+            help="Then identify the material's density, cohesion and internal friction from "
+            "the samples in the pile with the identified shovel (the data's material is the "
+            "believed one; --material-out writes it).",
+        ),
+    ] = False,
+    material_out: Annotated[
+        Path | None,
+        typer.Option("--material-out", help="Write the identified material (.toml or .json)."),
+    ] = None,
 ) -> None:
     """Identify the handle and dipper masses and the sheave from the samples out of the pile."""
     import torch
@@ -124,6 +143,56 @@ def identify_command(
         typer.echo(f"warning: {problem}", err=True)
     if out is not None:
         out.write_text(shovel_file_text(result.shovel.to_dict(), out.suffix.lower()),
+                       encoding="utf-8")  # fmt: skip
+        typer.echo(f"wrote {out}")
+    if material or material_out is not None:
+        _identify_material(dataset.to_batch(ids, dtype=torch.float64), result.shovel,
+                           dataset.meta.material, motion_smoothing, warn_above, material_out,
+                           data)  # fmt: skip
+
+
+_ANGLES = ("internal_friction", "external_friction", "cutting_angle")
+
+
+def _identify_material(batch: Any, shovel: Any, believed: Any, motion_smoothing: float,
+                       warn_above: float, out: Path | None, data: Path) -> None:  # fmt: skip
+    """`hpinn identify --material`: believed against identified material (angles in degrees)."""
+    import math
+
+    from hpinn.physics.identify import IdentificationError
+    from hpinn.physics.identify_material import MaterialIdentificationConfig, identify_material
+
+    try:
+        result = identify_material(
+            batch, shovel, believed, MaterialIdentificationConfig(motion_smoothing=motion_smoothing)
+        )
+    except IdentificationError as exc:  # fmt: skip
+        typer.echo(f"error: {data}: {exc}", err=True)
+        raise typer.Exit(1) from exc
+    typer.echo(f"material identification of {believed.name!r} with the identified shovel "
+               f"({result.pile_samples} samples in the pile, {result.loaded_samples} loaded "
+               "out of it)")  # fmt: skip
+    typer.echo(f"{'parameter':<18} {'believed':>10} {'identified':>11} {'std. error':>11}")
+    for p in result.parameters:
+        deg = p.name in _ANGLES
+        k = 180.0 / math.pi if deg else 1.0
+        name = p.name + ("_deg" if deg else "")
+        err = "-" if not math.isfinite(p.standard_error) else f"{p.standard_error * k:.4g}"
+        flag = "" if p.identified else "  (not identified: believed kept)"
+        typer.echo(f"{name:<18} {p.believed * k:>10.6g} {p.value * k:>11.6g} {err:>11}{flag}")
+        if p.identified and abs(p.value - p.believed) > warn_above * abs(p.believed):
+            typer.echo(f"warning: {p.name} identified {p.value * k:.6g}, believed "
+                       f"{p.believed * k:.6g} ({p.value / p.believed - 1:+.1%}): the file's "
+                       "material does not fit its own motor forces", err=True)  # fmt: skip
+    typer.echo(
+        f"residual RMS {result.residual_rms / 1e3:.4g} kN (relative "
+        f"{result.relative_residual:.3g}, F_n projected out); condition number "
+        f"{result.condition_number:.3g}; correlation(γ, c) {result.correlation:+.2f}"
+    )
+    for problem in result.problems:  # fmt: skip
+        typer.echo(f"warning: {problem}", err=True)
+    if out is not None:
+        out.write_text(shovel_file_text(result.material.to_dict(), out.suffix.lower()),
                        encoding="utf-8")  # fmt: skip
         typer.echo(f"wrote {out}")
 

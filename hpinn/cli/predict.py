@@ -76,6 +76,8 @@ def predict_command(
     warnings += configuration_differences(
         manifest.shovel, manifest.material, dataset.meta.shovel, dataset.meta.material,
         believed_shovel=(manifest.training.get("identification") or {}).get("believed_shovel"),
+        believed_material=(manifest.training.get("identification") or {}).get(
+            "believed_material"),
     )  # fmt: skip
     batch = dataset.to_batch()
     pred = predict_batch(loaded.model, batch, chunk_size=batch_size)

@@ -160,6 +160,15 @@ def train_command(
             "both; see `hpinn identify`).",
         ),
     ] = False,
+    identify_material: Annotated[
+        bool,
+        typer.Option(
+            "--identify-material",
+            help="With --identify's shovel, also identify the material's density, cohesion "
+            "and internal friction from the training cycles' samples in the pile and train on "
+            "that material (implies --identify; see `hpinn identify --material`).",
+        ),
+    ] = False,
     threads: Annotated[
         int | None, typer.Option(help="torch threads (default: torch's own choice).")
     ] = None,
@@ -186,7 +195,8 @@ def train_command(
         given = {"--alpha": alpha, "--eta": eta, "--regulariser": regulariser,
                  "--supervised": supervised, "--motion-smoothing": motion_smoothing,
                  "--max-train-cycles": max_train_cycles, "--drive-friction": drive_friction,
-                 "--sensor-lag": sensor_lag, "--identify": identify or None}  # fmt: skip
+                 "--sensor-lag": sensor_lag, "--identify": identify or None,
+                 "--identify-material": identify_material or None}  # fmt: skip
         for option, value in given.items():
             if value is not None:
                 raise typer.BadParameter(f"{option} does not apply to --model delan",
@@ -227,7 +237,7 @@ def train_command(
             max_train_cycles=max_train_cycles,
             test_split=test_split,
             test_fraction=test_fraction,
-            identify=identify,
+            identify="shovel+material" if identify_material else identify,
             threads=threads,
             name=name,
             version=version,
@@ -268,13 +278,18 @@ def train_command(
                 warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
         bar.update(task, completed=bar.tasks[0].total)
     test = result.metrics.get("test")
-    if identify:
+    if identify or identify_material:
         from hpinn.checkpoint import read_manifest
 
         record = read_manifest(result.checkpoint_path).training.get("identification", {})
         console.print("identified shovel (trained on it): " + ", ".join(
             f"{k} {v['believed']:.6g} -> {v['value']:.6g}" for k, v in
             record.get("parameters", {}).items()))  # fmt: skip
+        if "material" in record:
+            console.print("identified material (trained on it): " + ", ".join(
+                f"{k} {v['believed']:.6g} -> {v['value']:.6g}"
+                + ("" if v["identified"] else " (not identified: believed kept)")
+                for k, v in record["material"]["parameters"].items()))  # fmt: skip
     console.print(
         f"checkpoint: {result.checkpoint_path} (best epoch {result.best_epoch}, "
         f"{result.epochs_run} epochs, {'stopped early, ' if result.stopped_early else ''}"

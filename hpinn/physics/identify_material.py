@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
@@ -213,13 +213,16 @@ def _per_unit(design: MaterialDesign, material: MaterialConfig, gamma: float, c:
     current = replace(material, density=max(gamma, 1.0), cohesion=max(c, 0.0),
                       internal_friction=phi)  # fmt: skip
     width = design.width
-    rho = soil.mckyes_resistance(design.depth, design.speed, current, width,
-                               gravity=design.gravity).failure_angle
+    rho = soil.mckyes_resistance(
+        design.depth, design.speed, current, width, gravity=design.gravity
+    ).failure_angle
     angles = (phi, material.external_friction, material.cutting_angle)
-    a = soil.mckyes_forces_at(rho, design.depth, design.speed, _Unit(1.0, 0.0, *angles), width,
-                             gravity=design.gravity)
-    b = soil.mckyes_forces_at(rho, design.depth, design.speed, _Unit(0.0, 1.0, *angles), width,
-                             gravity=design.gravity)
+    a = soil.mckyes_forces_at(
+        rho, design.depth, design.speed, _Unit(1.0, 0.0, *angles), width, gravity=design.gravity
+    )
+    b = soil.mckyes_forces_at(
+        rho, design.depth, design.speed, _Unit(0.0, 1.0, *angles), width, gravity=design.gravity
+    )
     return a.total, b.total
 
 
@@ -480,10 +483,11 @@ def identify_material(
     if fit.condition > cfg.max_condition:
         problems.append(f"ill-conditioned: condition number {fit.condition:.3g} above "
                         f"{cfg.max_condition:g}")  # fmt: skip
-    changes = {p.name: p.value for p in est if p.identified}
+    changes: dict[str, Any] = {p.name: p.value for p in est if p.identified}
     rms = float((fit.solved.residual.view(-1, 2) / weights).square().mean().sqrt())
-    target, _ = _project(design, weights, design.measured - design.rigid,
-                         design.load.unsqueeze(-1))  # fmt: skip  (the projected data)
+    target, _ = _project(
+        design, weights, design.measured - design.rigid, design.load.unsqueeze(-1)
+    )  # fmt: skip  (the projected data)
     relative = float(fit.solved.residual.norm() / target.norm().clamp_min(1e-300))
     essential = {"density", "cohesion", "internal_friction"}
     return MaterialIdentificationResult(

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from hpinn.names import Identify
 from hpinn.physics.config import MaterialConfig, ShovelConfig, load_material, load_shovel
 
 __all__ = [
@@ -45,13 +46,14 @@ MATERIAL_SUFFIX = "+idm"
 (``TrainConfig.identify="shovel+material"``)."""
 
 
-def _split_kind(kind: str) -> tuple[str, bool | str]:
+def _split_kind(kind: str) -> tuple[str, bool | Identify]:
     """(model kind, ``TrainConfig.identify``) of a study kind such as ``hpinn+idm``."""
     if kind.endswith(MATERIAL_SUFFIX):
         return kind.removesuffix(MATERIAL_SUFFIX), "shovel+material"
     if kind.endswith(IDENTIFY_SUFFIX):
         return kind.removesuffix(IDENTIFY_SUFFIX), "shovel"
     return kind, False
+
 
 TRUE_MATERIAL = MaterialConfig(
     name="face-true", density=2000.0, cohesion=4000.0, internal_friction=0.6632251157578453,
