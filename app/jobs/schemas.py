@@ -20,7 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from app.core.errors import InvalidInput
 from app.jobs.models import JobKind, JobStatus, TrainingJob
 from app.trajectories.schemas import OptimizeOut
-from hpinn.names import TRAINABLE_KINDS, LrSchedule, TestSplit, TrainableKind
+from hpinn.names import TRAINABLE_KINDS, Identify, LrSchedule, TestSplit, TrainableKind
 from hpinn.train import TrainConfig
 
 __all__ = [
@@ -120,6 +120,13 @@ class HyperParameters(BaseModel):
         description="Test cycles: 'auto' (recorded split, else test_fraction drawn with the "
         "seed and listed in the manifest's training.split), 'recorded' (error without one) "
         "or 'none' (train on every cycle, no test metrics).",
+    )
+    identify: Identify | bool = Field(
+        default=_DEFAULTS["identify"],
+        description="Train on the configuration identified from the training cycles' motor "
+        "forces: false (the file's), true or 'shovel' (masses and sheave from the samples out "
+        "of the pile), 'shovel+material' (then γ, c and φ from the samples in the pile); the "
+        "checkpoint records the believed and the identified values.",
     )
 
 
