@@ -35,7 +35,10 @@ same factors N_γ, N_c, N_a, S as φ and cannot be separated from it by two forc
 Standard errors: σ² (JᵀJ)⁻¹ of the full Jacobian in (γ, c, φ) (φ's column by central
 differences); they ignore the time correlation that the motion fusion leaves in the residuals,
 so, as for the rigid body, they are a lower bound. A number whose standard error exceeds its
-limit is held at the believed value and the others are refitted without it.
+limit is held at the believed value and the others are refitted without it; c and φ trade off
+(a larger φ does what a larger c does over the dug depths), so when either is loose both are
+held (one held at a wrong value would drag the other: at ±10 % noise c held at 7000 Pa moved
+φ to 31.6° for a true 38°).
 
 Source of the McKyes structure: McKyes, *Soil Cutting and Tillage*, Elsevier 1985, ch. 4 (via
 the paper's Eqs. 2-5); variable projection: Golub & Pereyra, SIAM J. Numer. Anal. 10 (1973).
@@ -84,8 +87,10 @@ class MaterialIdentificationConfig:
         friction_search: half-width of the φ grid (rad; default 8°).
         friction_grid: grid points of the φ search (odd).
         gauss_newton_steps: most Gauss-Newton steps on (γ, c) at one φ.
-        max_relative_error: γ and c are identified when their standard error is below this
-            fraction of their value.
+        max_relative_error: γ is identified when its standard error is below this fraction
+            of its value.
+        max_cohesion_error: c likewise (a looser default: the file's cohesion is typically
+            uncertain by far more, and an estimate to ±25 % still beats it).
         max_friction_error: φ is identified when its standard error is below this (rad; 1°).
         max_condition: largest condition number (column-scaled Jacobian) still well posed.
         relative_noise: weight each force by 1/|F̂| (F̂ the fitted force, floored at 10 % of
@@ -100,6 +105,7 @@ class MaterialIdentificationConfig:
     friction_grid: int = 9
     gauss_newton_steps: int = 8
     max_relative_error: float = 0.05
+    max_cohesion_error: float = 0.25
     max_friction_error: float = math.radians(1.0)
     max_condition: float = 1e4
     relative_noise: bool = True
@@ -453,6 +459,9 @@ def identify_material(
     errs = dict(zip([n for n, f in zip(names, free, strict=True) if f], fit.errors.tolist(),
                     strict=True))  # fmt: skip
     loose = {n for n in errs if not errs[n] < limits[n]}
+    own = {n: (errs[n], limits[n]) for n in loose}  # loose by their own standard error
+    if loose & {"cohesion", "internal_friction"}:  # c and φ trade off: one held at the
+        loose |= {"cohesion", "internal_friction"}  # file's value would bias the other
     if loose:  # hold the loose numbers at the believed values, refit the others
         free = (free[0] and "density" not in loose, free[1] and "cohesion" not in loose,
                 free[2] and "internal_friction" not in loose)  # fmt: skip
@@ -475,11 +484,21 @@ def identify_material(
                    "two motor forces cannot separate it")  # fmt: skip
         elif name == "internal_friction" and not cfg.identify_friction:
             why = "friction search switched off"
+        elif name in own:
+            why = (f"standard error {own[name][0]:.3g} above the limit {own[name][1]:.4g}; held "
+                   "at the believed value")  # fmt: skip
+        elif name in ("cohesion", "internal_friction") and cfg.identify_friction:
+            why = (
+                "held at the believed value with "
+                + ("φ" if name == "cohesion" else "c")
+                + ": c and φ trade off, one held at the file's value would bias the other"
+            )
         else:
-            why = ("its standard error in the joint fit was above the limit "
+            why = ("its standard error was above the limit "
                    f"{limits[name]:.4g}; held at the believed value")  # fmt: skip
         problems.append(f"{name} not identified: {why}")
-        est.append(ParameterEstimate(name, held, held, errs.get(name, math.inf), False))
+        se = own[name][0] if name in own else errs.get(name, math.inf)
+        est.append(ParameterEstimate(name, held, held, se, False))
     if fit.condition > cfg.max_condition:
         problems.append(f"ill-conditioned: condition number {fit.condition:.3g} above "
                         f"{cfg.max_condition:g}")  # fmt: skip
@@ -509,6 +528,6 @@ def identify_material(
 def _limits(fit: _Fit, cfg: MaterialIdentificationConfig) -> dict[str, float]:
     return {
         "density": cfg.max_relative_error * abs(float(fit.solved.theta[0])),
-        "cohesion": cfg.max_relative_error * abs(float(fit.solved.theta[1])),
+        "cohesion": cfg.max_cohesion_error * abs(float(fit.solved.theta[1])),
         "internal_friction": cfg.max_friction_error,
     }

@@ -103,7 +103,8 @@ def test_noisy_data_recovers_gamma_c_phi(noisy: Dataset) -> None:
     # with the rigid body identified from a wrong file (masses ×1.1, S_x +0.3 m): γ is
     # identified in combination with m_0 (m_d = m_0 + γ v), so m_0's error moves γ by δm_0/v
     wrong = replace(SHOVEL, handle_mass=SHOVEL.handle_mass * 1.1,
-                    dipper_mass=SHOVEL.dipper_mass * 1.1, sheave_x=SHOVEL.sheave_x + 0.3)  # fmt: skip
+                    dipper_mass=SHOVEL.dipper_mass * 1.1,
+                    sheave_x=SHOVEL.sheave_x + 0.3)  # fmt: skip
     shovel = identify_shovel(batch, wrong).shovel
     got = identify_material(batch, shovel, ORE).material
     assert _rel(got.density, TRUE_MATERIAL.density) < 0.03
@@ -116,7 +117,10 @@ def test_noisy_data_recovers_gamma_c_phi(noisy: Dataset) -> None:
 def test_too_little_digging_leaves_cohesion_unidentified(clean: Dataset) -> None:
     batch = _simulate(6, 0.10).to_batch(dtype=torch.float64)
     result = identify_material(
-        batch, SHOVEL, ORE, MaterialIdentificationConfig(max_relative_error=0.01)
+        batch,
+        SHOVEL,
+        ORE,
+        MaterialIdentificationConfig(max_relative_error=0.01, max_cohesion_error=0.01),
     )
     assert not result.well_posed
     loose = [p for p in result.parameters[:3] if not p.identified]
@@ -124,6 +128,9 @@ def test_too_little_digging_leaves_cohesion_unidentified(clean: Dataset) -> None
     for p in loose:
         assert p.value == p.believed == getattr(ORE, p.name)
         assert any(problem.startswith(p.name) for problem in result.problems)
+    # c and φ trade off: never one held at the file's value and the other fitted
+    c, phi = result.parameter("cohesion"), result.parameter("internal_friction")
+    assert c.identified == phi.identified
 
 
 def test_no_samples_in_the_pile_is_an_error(clean: Dataset) -> None:
@@ -141,7 +148,8 @@ def test_train_identify_material_records_both_and_trains_on_the_identified(
 
     path = write_dataset(_believing(noisy, ORE), tmp_path / "d.parquet")
     r = CliRunner().invoke(CLI, ["train", "--data", str(path), "--model", "analytical",
-                                 "--identify-material", "--out", str(tmp_path / "run")])  # fmt: skip
+                                 "--identify-material", "--out",
+                                 str(tmp_path / "run")])  # fmt: skip
     assert r.exit_code == 0, r.output
     assert "identified material (trained on it)" in r.stderr
     manifest = read_manifest(tmp_path / "run" / "checkpoint")
