@@ -30,8 +30,8 @@ term, so they tie γ to the load law.
 
 The internal friction φ (rad) is searched by variable projection (a grid of
 ``friction_grid`` values within ± ``friction_search`` of the believed φ, then a parabolic
-refinement), (γ, c) solved at each; δ and β are held at the believed values (they change the
-same factors N_γ, N_c, N_a, S as φ and cannot be separated from it by two forces; flagged).
+refinement), (γ, c) solved at each; δ and β are held at the believed values (they enter the
+same factors N_γ, N_c, N_a, S as φ and are not searched; flagged).
 Standard errors: σ² (JᵀJ)⁻¹ of the full Jacobian in (γ, c, φ) (φ's column by central
 differences); they ignore the time correlation that the motion fusion leaves in the residuals,
 so, as for the rigid body, they are a lower bound. A number whose standard error exceeds its
@@ -480,8 +480,8 @@ def identify_material(
             est.append(ParameterEstimate(name, values[name], held, errs[name], True))
             continue
         if name in ("external_friction", "cutting_angle"):
-            why = ("held at the believed value: it changes the same McKyes factors as φ and "
-                   "two motor forces cannot separate it")  # fmt: skip
+            why = ("held at the believed value: it enters the same McKyes factors as φ and "
+                   "is not searched")  # fmt: skip
         elif name == "internal_friction" and not cfg.identify_friction:
             why = "friction search switched off"
         elif name in own:

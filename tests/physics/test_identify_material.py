@@ -101,7 +101,8 @@ def test_noisy_data_recovers_gamma_c_phi(noisy: Dataset) -> None:
     assert -0.9 < result.correlation < 0.0  # γ and c trade off, but are separable
 
     # with the rigid body identified from a wrong file (masses ×1.1, S_x +0.3 m): γ is
-    # identified in combination with m_0 (m_d = m_0 + γ v), so m_0's error moves γ by δm_0/v
+    # identified together with the rigid body (m_d = m_0 + γ v); on these 200 cycles the
+    # rigid-body fit takes S_y 0.4 m off, and γ moves by ~2 %
     wrong = replace(SHOVEL, handle_mass=SHOVEL.handle_mass * 1.1,
                     dipper_mass=SHOVEL.dipper_mass * 1.1,
                     sheave_x=SHOVEL.sheave_x + 0.3)  # fmt: skip
