@@ -66,3 +66,17 @@ def test_identified_kind_undoes_wrong_masses(tmp_path: Path) -> None:
     )
     assert rows["analytical+id"]["F_n_r2"] > 0.5 > rows["analytical"]["F_n_r2"]
     assert "| masses x1.1 | analytical+id |" in (tmp_path / "robustness.md").read_text()
+
+
+def test_material_identified_kind_undoes_the_wrong_material(tmp_path: Path) -> None:
+    cfg = RobustnessConfig(n_cycles=20, noise=0.0, kinds=("analytical", "analytical+idm"),
+                           perturbations=("material: ore",))  # fmt: skip
+    rows = {r["kind"]: r for r in run_robustness(cfg, tmp_path, log=lambda s: None)["rows"]}
+    found = rows["analytical+idm"]["identified"]
+    assert found["density"] == pytest.approx(TRUE_MATERIAL.density, rel=0.01)
+    assert found["cohesion"] == pytest.approx(TRUE_MATERIAL.cohesion, rel=0.05)
+    assert found["internal_friction"] == pytest.approx(TRUE_MATERIAL.internal_friction, abs=0.01)
+    # F_t of the identified material is the truth's; the believed ore's is not
+    assert rows["analytical"]["F_t_r2"] < 0.99 < 0.999 < rows["analytical+idm"]["F_t_r2"]
+    assert "| material: ore | analytical+idm |" in (tmp_path / "robustness.md").read_text()
+    assert "kg/m³, c " in (tmp_path / "robustness.md").read_text()
