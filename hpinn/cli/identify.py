@@ -172,14 +172,14 @@ def _identify_material(batch: Any, shovel: Any, believed: Any, motion_smoothing:
     typer.echo(f"material identification of {believed.name!r} with the identified shovel "
                f"({result.pile_samples} samples in the pile, {result.loaded_samples} loaded "
                "out of it)")  # fmt: skip
-    typer.echo(f"{'parameter':<18} {'believed':>10} {'identified':>11} {'std. error':>11}")
+    typer.echo(f"{'parameter':<22} {'believed':>10} {'identified':>11} {'std. error':>11}")
     for p in result.parameters:
         deg = p.name in _ANGLES
         k = 180.0 / math.pi if deg else 1.0
         name = p.name + ("_deg" if deg else "")
         err = "-" if not math.isfinite(p.standard_error) else f"{p.standard_error * k:.4g}"
         flag = "" if p.identified else "  (not identified: believed kept)"
-        typer.echo(f"{name:<18} {p.believed * k:>10.6g} {p.value * k:>11.6g} {err:>11}{flag}")
+        typer.echo(f"{name:<22} {p.believed * k:>10.6g} {p.value * k:>11.6g} {err:>11}{flag}")
         if p.identified and abs(p.value - p.believed) > warn_above * abs(p.believed):
             typer.echo(f"warning: {p.name} identified {p.value * k:.6g}, believed "
                        f"{p.believed * k:.6g} ({p.value / p.believed - 1:+.1%}): the file's "
