@@ -7,7 +7,7 @@ functions, so a cycle is batched and differentiated the same way wherever it com
 * `complete_derivatives` fills in ``psi_dot, r_dot, psi_ddot, r_ddot`` that a sequence lacks
   from its ``psi`` and ``r`` with the library's differentiator
   (`hpinn.physics.differentiate.differentiate`: central differences, one-sided ends,
-  conventions §4), one batched call per (length, Δt, derivative) group of sequences.
+  conventions §4), one batched call per (length, Δt, order) group of ψ and r series.
 * `padded_batch` stacks variable-length sequences stored one after the other in flat columns
   into a ``(B, T)`` batch: each sequence is padded at the end by repeating its last sample
   (zero velocity there would be another motion, and physics evaluated on the padding stays
@@ -46,7 +46,8 @@ def complete_derivatives(
     ``psi_dot``, ``r_dot``, ``psi_ddot`` and ``r_ddot`` that a sequence does not carry are
     computed from its ``psi`` and ``r`` by the library's central differences
     (:func:`hpinn.physics.differentiate.differentiate`, conventions §4), with one batched call
-    per (length, Δt, derivative) group of sequences. Given arrays are returned unchanged.
+    per (length, Δt, order) group: ψ and r of every sequence of that length and Δt together.
+    Given arrays are returned unchanged.
 
     Args:
         arrays: per sequence, the 1-D float64 arrays by name (at least ``psi`` and ``r``).
@@ -55,16 +56,17 @@ def complete_derivatives(
             derivatives (None: plain finite differences).
     """
     done: list[dict[str, FloatArray]] = [dict(a) for a in arrays]
-    groups: dict[tuple[int, float, str], list[int]] = {}
+    # one group per (length, Δt, order): the (sequence, column) pairs lacking that derivative
+    groups: dict[tuple[int, float, int], list[tuple[int, str, str]]] = {}
     for i, (a, dt) in enumerate(zip(arrays, dts, strict=True)):
         for target in cols.DERIVATIVE_COLUMNS:
             if target not in a:
-                groups.setdefault((len(a["psi"]), dt, target), []).append(i)
-    for (_, dt, target), members in groups.items():
-        source, order = cols.DERIVATIVE_SOURCES[target]
-        x = torch.from_numpy(np.stack([arrays[i][source] for i in members]))
+                source, order = cols.DERIVATIVE_SOURCES[target]
+                groups.setdefault((len(a["psi"]), dt, order), []).append((i, source, target))
+    for (_, dt, order), members in groups.items():
+        x = torch.from_numpy(np.stack([arrays[i][source] for i, source, _ in members]))
         d = differentiate(x, dt, dim=-1, order=order, smooth_window=smooth_window).numpy()
-        for row, i in enumerate(members):
+        for row, (i, _, target) in enumerate(members):
             done[i][target] = np.ascontiguousarray(d[row], dtype=np.float64)
     return done
 
