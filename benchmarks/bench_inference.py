@@ -18,7 +18,9 @@ without derivatives), so that other load on the machine hits both alike; prints 
 p50s (wall time, and the calling thread's CPU time, which leaves out the time other processes
 held the core) and the largest difference of every output of the two on the benchmark's windows
 (absolute, and relative to the output's largest magnitude). ``--dtype float64`` loads the
-checkpoint in float64 (the reference for the float32 model's rounding).
+checkpoint in float64 (the reference for the float32 model's rounding). ``--keep-freed-memory``
+calls `hpinn.runtime.keep_freed_memory` in the "after" worker only (with ``--before .``: the
+same code with and without the allocator settings).
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_inference.py --threads 1 --batch 0 \
         --before ../main [--repeats 200 --block 10]
@@ -102,6 +104,11 @@ def _worker(args: argparse.Namespace) -> None:
 
 
 def _predictor(args: argparse.Namespace) -> Predictor:
+    if args.keep_freed_memory:
+        from hpinn.runtime import keep_freed_memory
+
+        if not keep_freed_memory():
+            raise SystemExit("--keep-freed-memory: this C library takes no mallopt settings")
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     if args.dtype == "float64":
@@ -127,6 +134,8 @@ def _side_by_side(args: argparse.Namespace) -> None:
         if args.threads is not None:
             cmd += ["--threads", str(args.threads)]
         cmd += ["--windows", str(args.windows)] + (["--computed"] if args.computed else [])
+        if name == "after" and args.keep_freed_memory:
+            cmd.append("--keep-freed-memory")
         workers[name] = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                          text=True, env=env, cwd=root)  # fmt: skip
 
@@ -163,7 +172,8 @@ def _side_by_side(args: argparse.Namespace) -> None:
     print(f"{args.windows} window(s) of {args.steps} steps per call, derivatives {given}, "
           f"{args.dtype}, {len(times['after'])} calls each, alternating blocks of "
           f"{args.block}")  # fmt: skip
-    print(f"  before ({args.before}): p50 {b50:7.2f} ms   after: p50 {a50:7.2f} ms   "
+    memory = " (keep_freed_memory)" if args.keep_freed_memory else ""
+    print(f"  before ({args.before}): p50 {b50:7.2f} ms   after{memory}: p50 {a50:7.2f} ms   "
           f"after/before {a50 / b50:.2f}")  # fmt: skip
     print(f"  thread CPU time p50: before {bc:7.2f} ms   after {ac:7.2f} ms   after/before "
           f"{ac / bc:.2f} (not counting time other processes held the core)")  # fmt: skip
@@ -188,6 +198,9 @@ def main() -> None:
                         help="windows per call with --before (e.g. 32: the batch row)")  # fmt: skip
     parser.add_argument("--computed", action="store_true",
                         help="with --before: windows without derivatives (computed)")  # fmt: skip
+    parser.add_argument("--keep-freed-memory", action="store_true",
+                        help="call hpinn.runtime.keep_freed_memory (with --before: in the "
+                        "'after' worker only)")  # fmt: skip
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:

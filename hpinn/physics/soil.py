@@ -50,6 +50,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from typing import NamedTuple, Protocol
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -544,15 +545,86 @@ def mckyes_total(
                                  search=search).total  # fmt: skip
     gamma, c = material.density, material.cohesion
     coefficients = _coefficients(width, gamma, c, gravity, d)
-    basis = torch.stack([d, torch.ones_like(d), v2, d * d], dim=-1) * coefficients
-    rho = _soft_min(table, basis.detach(), search)
     beta, delta, phi = (
         float(a)
         for a in (material.cutting_angle, material.external_friction, material.internal_friction)
     )
+    if _numpy_path(d, coefficients):
+        return _mckyes_total_numpy(d, v2, table, coefficients, (beta, delta, phi), search)
+    basis = torch.stack([d, torch.ones_like(d), v2, d * d], dim=-1) * coefficients
+    rho = _soft_min(table, basis.detach(), search)
     f = _terms(rho, beta, delta, phi)
     factors = torch.stack([f.n_gamma, f.n_c, f.n_a, f.surcharge], dim=-1)
     return d * (basis * factors).sum(dim=-1)
+
+
+NUMPY_MAX_ELEMENTS = 1024
+"""Largest no-gradient CPU input (elements) whose :func:`mckyes_total` runs in NumPy (measured
+faster up to ~2000 elements, slower at 4096: torch's kernels win once the arithmetic dominates)."""
+
+
+def _numpy_path(d: Tensor, coefficients: Tensor) -> bool:
+    """Whether :func:`mckyes_total` takes its NumPy twin: no graph wanted (inference), a small
+    CPU input (eager dispatch, ~3-10 µs a torch op, outweighs the arithmetic there; NumPy's
+    ~1 µs a call), float32/float64 and no tensor needing a gradient."""
+    return (
+        not torch.is_grad_enabled()
+        and d.numel() <= NUMPY_MAX_ELEMENTS
+        and d.device.type == "cpu"
+        and d.dtype in (torch.float32, torch.float64)
+        and not (d.requires_grad or coefficients.requires_grad)
+    )
+
+
+def _mckyes_total_numpy(
+    d: Tensor,
+    v2: Tensor,
+    table: _WedgeTable,
+    coefficients: Tensor,
+    angles: tuple[float, float, float],
+    search: TrialWedgeSearch,
+) -> Tensor:
+    """:func:`mckyes_total`'s table path (:func:`_search_table`, :func:`_soft_angle`,
+    :func:`_terms`) in NumPy on the same arrays and dtype: the same F_t to float rounding
+    (``tests/physics/test_soil.py`` compares the two). No gradient (see :func:`_numpy_path`)."""
+    dn, v2n = d.numpy(), v2.numpy()
+    lead = dn.shape
+    basis = np.stack([dn, np.ones_like(dn), v2n, dn * dn], axis=-1) * coefficients.numpy()
+    flat = basis.reshape(-1, 4)
+    factors = [f.numpy() for f in table.factors]
+    penalty = [p.numpy() for p in table.penalty]
+    values = flat @ factors[0].T + penalty[0]  # (N, K + 2)
+    rows = np.broadcast_to(np.arange(values.shape[-1]), values.shape)
+    best = values.argmin(axis=-1)[:, None]
+    span = np.arange(search.fine_points)
+    for level in range(1, len(table.rho)):
+        rows = best * search.fine_points + span  # (N, F)
+        # lookups by take (a third of the cost of fancy indexing on these small arrays)
+        found = factors[level].take(rows, axis=0)  # (N, F, 4)
+        values = np.einsum("nfk,nk->nf", found, flat) + penalty[level].take(rows)
+        best = np.take_along_axis(rows, values.argmin(axis=-1)[:, None], axis=-1)
+    candidates = table.rho[-1].numpy().take(rows)
+    # the soft minimum of _soft_angle: softmax(−(F_i − F_min)/(τ |F_min|)), its largest logit 0
+    f_min = values.min(axis=-1, keepdims=True)
+    scale = np.maximum(np.abs(f_min), np.finfo(values.dtype).tiny) * search.temperature
+    weights = np.exp((f_min - values) / scale)
+    rho = (weights * candidates).sum(axis=-1) / weights.sum(axis=-1)
+    beta, delta, phi = angles  # the factors of _terms, the material's trigonometry in Python
+    cot_b = 1.0 / math.tan(beta)
+    sin_bd, cos_bd = math.sin(beta + delta), math.cos(beta + delta)
+    tan_r = np.tan(rho)
+    cot_r = 1.0 / tan_r
+    cot_rp = 1.0 / np.tan(rho + phi)
+    e_n = sin_bd * cot_rp + cos_bd
+    inv_e_n = 1.0 / e_n
+    cot_sum = cot_r + cot_b
+    n_gamma = 0.5 * cot_sum * inv_e_n
+    n_c = (cot_r * cot_rp + 1.0) * inv_e_n
+    n_a = (tan_r + cot_rp) / (e_n * (tan_r * cot_b + 1.0))
+    radicand = np.maximum(cot_r * cot_sum, 0.0)
+    surcharge = cot_sum * sin_bd * np.sqrt(radicand) / np.sin(rho + (beta + phi + delta))
+    per_depth = basis * np.stack([n_gamma, n_c, n_a, surcharge], axis=-1).reshape(*lead, 4)
+    return torch.from_numpy(dn * per_depth.sum(axis=-1))
 
 
 def mckyes_resistance(

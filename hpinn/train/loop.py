@@ -21,7 +21,7 @@ Optimisation. Adam (learning rate 1e-3 as the paper §4.3) on ``model.loss(batch
 mini-batches of ``batch_size`` cycles reshuffled every epoch with a generator seeded by
 ``seed`` and the epoch number (so a resumed run draws the same batches as an uninterrupted
 one), optional global-norm gradient clipping and a stateless cosine schedule. A run sets the
-process's C allocator to keep freed memory for reuse (`hpinn.train._memory`: glibc's malloc
+process's C allocator to keep freed memory for reuse (`hpinn.runtime`: glibc's malloc
 would otherwise fault in the large per-step buffers anew each step; process-wide, no value
 changes).
 
@@ -55,8 +55,8 @@ from hpinn.checkpoint import read_manifest, save_checkpoint
 from hpinn.data.split import SplitSource, run_split
 from hpinn.data.split import test_split_source as _source_of
 from hpinn.physics.config import MaterialConfig, ShovelConfig
+from hpinn.runtime import keep_freed_memory
 from hpinn.train._finish import finalise, still_improving, training_info
-from hpinn.train._memory import keep_freed_memory
 from hpinn.train._model import DefaultFactory, ModelFactory, model_loss
 from hpinn.train._model import prepared_view as _prepared_view
 from hpinn.train._state import STATE_DIR, load_training_state
@@ -350,7 +350,7 @@ def _train(
     as the last finished epoch (a cancelled epoch is dropped)."""
     config, model, optimizer = state.config, state.model, state.optimizer
     assert optimizer is not None
-    keep_freed_memory()  # the step's large buffers reused, not faulted in anew (_memory.py)
+    keep_freed_memory()  # the step's large buffers reused, not faulted in anew (hpinn.runtime)
     n = train_batch.batch_size
     train_view = _prepared_view(model, train_batch)  # the motion fusion once per dataset
     val_view = _prepared_view(model, val_batch)  # and once for the validation cycles

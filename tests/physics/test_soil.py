@@ -360,3 +360,40 @@ def test_total_in_the_search_form_equals_the_sum_of_the_components() -> None:
     expected = torch.autograd.grad(reference.sum(), [depth, speed])
     for got, want in zip(grads, expected, strict=True):
         torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["ore", "ore-1to7", "steep"])
+@pytest.mark.parametrize(("dtype", "rtol"), [(torch.float64, 1e-12), (torch.float32, 2e-6)])
+def test_total_of_a_small_input_without_gradient_runs_in_numpy_with_the_same_values(
+    name: str, dtype: torch.dtype, rtol: float, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """mckyes_total's NumPy twin (no gradient, ≤ NUMPY_MAX_ELEMENTS on the CPU) gives the torch
+    path's F_t to float rounding: a (3, 40) batch of depths −0.5–3 m (negative: no force) with
+    a broadcast (3, 1) speed, each material's wedge table; the twin is the one taken."""
+    from hpinn.physics import soil
+
+    material = load_material("ore" if name == "steep" else name)
+    if name == "steep":  # another wedge table: a steeper cutting angle, more friction
+        material = replace(material, cutting_angle=1.2, internal_friction=0.8, cohesion=2e4)
+    g = torch.Generator().manual_seed(4)
+    depth = (torch.rand(3, 40, dtype=F64, generator=g) * 3.5 - 0.5).to(dtype)
+    speed = (torch.rand(3, 1, dtype=F64, generator=g) * 2).to(dtype)
+    taken: list[bool] = []
+    original = soil._mckyes_total_numpy
+
+    def spy(*args: object, **kwargs: object) -> torch.Tensor:
+        taken.append(True)
+        return original(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(soil, "_mckyes_total_numpy", spy)
+    with torch.inference_mode():
+        twin = soil.mckyes_total(depth, speed, material, WIDTH)
+    assert taken == [True]
+    monkeypatch.setattr(soil, "NUMPY_MAX_ELEMENTS", 0)
+    with torch.inference_mode():
+        reference = soil.mckyes_total(depth, speed, material, WIDTH)
+    assert taken == [True]  # the reference took the torch path
+    assert twin.dtype == dtype and twin.shape == (3, 40)
+    scale = float(reference.abs().max())
+    torch.testing.assert_close(twin, reference, rtol=rtol, atol=rtol * scale)
+    assert bool((twin[depth <= 0] == 0).all()) and bool((twin[depth > 0] > 0).all())

@@ -1,4 +1,4 @@
-"""The training process's allocator settings (hpinn.train._memory)."""
+"""The training process's allocator settings (hpinn.runtime)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from hpinn.train._memory import keep_freed_memory
+from hpinn.runtime import keep_freed_memory
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
