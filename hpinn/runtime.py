@@ -1,4 +1,8 @@
-"""The C allocator's settings for a training process: keep freed memory for the next step.
+"""Process-wide runtime settings for a process that runs the models: keep freed memory for reuse.
+
+`keep_freed_memory` is public for the service: call it once at start-up in every process that
+trains or predicts (the server's workers, a job process; ``hpinn train`` calls it itself,
+`hpinn.train.loop`). It changes no computed value.
 
 A training step on CPU allocates and frees the same large buffers every step (the oneDNN LSTM's
 forward workspaces, kept for the backward pass, and the gradients: several MB each). glibc's
@@ -11,9 +15,16 @@ graph 66-70 ms, one after the other 45 ms, in one graph with these settings 40-4
 baseline's step 31 ms either way. `keep_freed_memory` sets the mmap threshold to glibc's
 maximum (32 MiB) and the trim threshold and top pad high, so freed blocks are reused.
 
+Prediction: a long window or a large batch allocates MB-sized intermediates on every call in
+the same way; in process (``benchmarks/bench_inference.py --before . --keep-freed-memory``,
+one thread, docs/results.md "Third round: model time", second pass) one 4096-step window took
+0.80 × the wall time with the settings (73.7 -> 58.6 ms p50, load 3-5) and a 256-window batch
+of 120 steps 0.97 × (395 -> 384 ms); a single 120-step window allocates too little to gain.
+
 The settings are process-wide and stay for the life of the process (its resident memory stays
-near its peak instead of shrinking between steps); they change no computed value. Training runs
-in its own process in the service (a spawned job process) and in ``hpinn train``.
+near its peak instead of shrinking between calls, up to the trim threshold, 1 GiB, of free
+memory at the top of the heap); glibc only (elsewhere nothing is changed and the function
+returns False).
 """
 
 from __future__ import annotations

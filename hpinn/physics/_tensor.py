@@ -10,3 +10,25 @@ def stack_pair(a: Tensor, b: Tensor) -> Tensor:
     """Broadcast ``a`` and ``b`` to one shape and stack them on a new last dim, ``(..., 2)``."""
     shape = (a + b).shape  # the broadcast shape (torch.broadcast_shapes is untyped)
     return torch.stack([a.expand(shape), b.expand(shape)], dim=-1)
+
+
+NUMPY_MAX_ELEMENTS = 1024
+"""Largest no-gradient CPU input (elements) whose inference-only physics runs in NumPy: eager
+dispatch (~3-10 µs a torch op) outweighs the arithmetic on a short window, NumPy costs ~1-2 µs
+a call there; measured faster up to ~2000 elements (McKyes), slower at 4096."""
+
+
+def numpy_path(*tensors: Tensor) -> bool:
+    """Whether a physics function may run its NumPy twin on ``tensors``: no graph wanted
+    (``torch.no_grad``/``inference_mode``), none needs a gradient, all on the CPU in float32 or
+    float64, and at most `NUMPY_MAX_ELEMENTS` elements in the first."""
+    return (
+        not torch.is_grad_enabled()
+        and tensors[0].numel() <= NUMPY_MAX_ELEMENTS
+        and all(
+            t.device.type == "cpu"
+            and t.dtype in (torch.float32, torch.float64)
+            and not t.requires_grad
+            for t in tensors
+        )
+    )

@@ -31,13 +31,15 @@ All functions broadcast over leading dims, work in float32/float64 and are diffe
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from hpinn.physics._tensor import stack_pair
+from hpinn.physics._tensor import numpy_path, stack_pair
 from hpinn.physics.config import ShovelConfig
 from hpinn.physics.kinematics import (
     VELOCITY_EPS,
@@ -533,6 +535,43 @@ class MotionTerms(NamedTuple):
         return torch.stack([hoist * self.lever, hoist * self.rope_cos + crowd], dim=-1)
 
 
+class _Ops(NamedTuple):
+    """The elementary operations of :func:`motion_terms`, on torch tensors or NumPy arrays."""
+
+    sin: Callable[[Any], Any]
+    cos: Callable[[Any], Any]
+    rsqrt: Callable[[Any], Any]
+    pair: Callable[[Any, Any], Any]  # stacked on a new last dimension
+    norm: Callable[[Any, Any], Any]  # √(a² + b²)
+    first: Callable[[Any], tuple[int, ...]]  # index of the first True
+    terms: Callable[..., MotionTerms]  # MotionTerms of torch tensors
+
+
+def _numpy_terms(**fields: Any) -> MotionTerms:
+    return MotionTerms(**{k: v if isinstance(v, float) else torch.from_numpy(np.asarray(v))
+                          for k, v in fields.items()})  # fmt: skip
+
+
+_TORCH_OPS = _Ops(
+    sin=torch.sin,
+    cos=torch.cos,
+    rsqrt=torch.rsqrt,
+    pair=lambda a, b: torch.stack([a, b], dim=-1),
+    norm=lambda a, b: torch.linalg.vector_norm(torch.stack([a, b], dim=-1), dim=-1),
+    first=lambda bad: tuple(int(i) for i in torch.nonzero(bad)[0].tolist()),
+    terms=MotionTerms,
+)
+_NUMPY_OPS = _Ops(
+    sin=np.sin,
+    cos=np.cos,
+    rsqrt=lambda x: 1.0 / np.sqrt(x),
+    pair=lambda a, b: np.stack([a, b], axis=-1),
+    norm=lambda a, b: np.sqrt(a * a + b * b),
+    first=lambda bad: tuple(int(i) for i in np.argwhere(bad)[0]),
+    terms=_numpy_terms,
+)
+
+
 def motion_terms(
     q: Tensor,
     qd: Tensor,
@@ -582,14 +621,17 @@ def motion_terms(
         SingularConfigurationError: the rope is (nearly) parallel to the handle or r = 0
             somewhere (the hoist force is undefined there).
     """
-    psi, r = q.unbind(-1)
-    psi_dot, r_dot = qd.unbind(-1)
-    psi_ddot, r_ddot = qdd.unbind(-1)
+    ops = _NUMPY_OPS if numpy_path(q, qd, qdd) else _TORCH_OPS  # the same formulas either way
+    if ops is _NUMPY_OPS:
+        q, qd, qdd = q.numpy(), qd.numpy(), qdd.numpy()  # type: ignore[assignment]
+    psi, r = q[..., 0], q[..., 1]
+    psi_dot, r_dot = qd[..., 0], qd[..., 1]
+    psi_ddot, r_ddot = qdd[..., 0], qdd[..., 1]
     m_b, L_b, m_0, L_d, g = (float(masses.handle_mass), float(masses.handle_length),
                              float(masses.dipper_mass), float(masses.dipper_length),
                              float(masses.gravity))  # fmt: skip
     total = m_b + m_0
-    sin_psi, cos_psi = torch.sin(psi), torch.cos(psi)
+    sin_psi, cos_psi = ops.sin(psi), ops.cos(psi)
     tip = r + L_d
     share = r * tip + L_d * L_d / 3.0  # ∂I_O/∂m_t
     inertia = m_b * (r * (r - L_b) + L_b * L_b / 3.0) + m_0 * share
@@ -600,15 +642,15 @@ def motion_terms(
     psi_dot_sq = psi_dot * psi_dot
     coupled = r_dot * psi_dot
     g_sin, g_cos = g * sin_psi, g * cos_psi
-    force = torch.stack(
-        [inertia * psi_ddot + di * coupled + g_sin * moment,
-         total * (r_ddot - g_cos) - 0.5 * di * psi_dot_sq], dim=-1,
-    )  # fmt: skip
-    per_mass = torch.stack(
-        [share * psi_ddot + di_dm * coupled + g_sin * arm,
-         r_ddot - 0.5 * di_dm * psi_dot_sq - g_cos], dim=-1,
-    )  # fmt: skip
-    per_rate = torch.stack([share * psi_dot, r_dot], dim=-1)
+    force = ops.pair(
+        inertia * psi_ddot + di * coupled + g_sin * moment,
+        total * (r_ddot - g_cos) - 0.5 * di * psi_dot_sq,
+    )
+    per_mass = ops.pair(
+        share * psi_ddot + di_dm * coupled + g_sin * arm,
+        r_ddot - 0.5 * di_dm * psi_dot_sq - g_cos,
+    )
+    per_rate = ops.pair(share * psi_dot, r_dot)
     r_dot_sq = r_dot * r_dot
     kinetic = 0.5 * (total * r_dot_sq + inertia * psi_dot_sq)
     kinetic_per_mass = 0.5 * (r_dot_sq + share * psi_dot_sq)
@@ -616,19 +658,19 @@ def motion_terms(
     potential_per_mass = -(g_cos * arm)
     w = tip * psi_dot  # ṗ·n
     # |ṗ| as a vector norm: its gradient at rest is 0 (a square root's would be infinite)
-    speed = torch.linalg.vector_norm(torch.stack([r_dot, w], dim=-1), dim=-1)
-    inv_norm = torch.rsqrt(r_dot_sq + w * w + eps * eps)
+    speed = ops.norm(r_dot, w)
+    inv_norm = ops.rsqrt(r_dot_sq + w * w + eps * eps)
     a, b = r_dot * inv_norm, w * inv_norm  # v̂·u, v̂·n
-    tangential = torch.stack([-(tip * b), -a], dim=-1)
-    normal = torch.stack([tip * a, -b], dim=-1)
+    tangential = ops.pair(-(tip * b), -a)
+    normal = ops.pair(tip * a, -b)
     s_x, s_y = float(sheave[0]), float(sheave[1])
     along = s_x * sin_psi - s_y * cos_psi - r  # d·u
     across = s_x * cos_psi + s_y * sin_psi  # d·n
-    inv_dist = torch.rsqrt(along * along + across * across)
+    inv_dist = ops.rsqrt(along * along + across * across)
     sin_theta = across * inv_dist
-    bad = (sin_theta.abs() < min_sin_rope_angle) | (r == 0)
+    bad = (abs(sin_theta) < min_sin_rope_angle) | (r == 0)
     if bool(bad.any()):
-        index = tuple(int(i) for i in torch.nonzero(bad)[0].tolist())
+        index = ops.first(bad)
         raise SingularConfigurationError(
             index,
             "motion_terms: the hoist rope is parallel to the handle (|sin ϑ| < "
@@ -636,7 +678,7 @@ def motion_terms(
             f"(psi={float(psi[index]):.6g} rad, r={float(r[index]):.6g} m): the hoist force "
             "is undefined there; keep the motion away from the line O-S",
         )
-    return MotionTerms(
+    return ops.terms(
         force=force,
         force_per_mass=per_mass,
         force_per_rate=per_rate,

@@ -54,6 +54,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from hpinn.physics._tensor import numpy_path
 from hpinn.physics.config import MaterialConfig
 
 __all__ = [
@@ -549,31 +550,13 @@ def mckyes_total(
         float(a)
         for a in (material.cutting_angle, material.external_friction, material.internal_friction)
     )
-    if _numpy_path(d, coefficients):
+    if numpy_path(d, v2, coefficients):
         return _mckyes_total_numpy(d, v2, table, coefficients, (beta, delta, phi), search)
     basis = torch.stack([d, torch.ones_like(d), v2, d * d], dim=-1) * coefficients
     rho = _soft_min(table, basis.detach(), search)
     f = _terms(rho, beta, delta, phi)
     factors = torch.stack([f.n_gamma, f.n_c, f.n_a, f.surcharge], dim=-1)
     return d * (basis * factors).sum(dim=-1)
-
-
-NUMPY_MAX_ELEMENTS = 1024
-"""Largest no-gradient CPU input (elements) whose :func:`mckyes_total` runs in NumPy (measured
-faster up to ~2000 elements, slower at 4096: torch's kernels win once the arithmetic dominates)."""
-
-
-def _numpy_path(d: Tensor, coefficients: Tensor) -> bool:
-    """Whether :func:`mckyes_total` takes its NumPy twin: no graph wanted (inference), a small
-    CPU input (eager dispatch, ~3-10 µs a torch op, outweighs the arithmetic there; NumPy's
-    ~1 µs a call), float32/float64 and no tensor needing a gradient."""
-    return (
-        not torch.is_grad_enabled()
-        and d.numel() <= NUMPY_MAX_ELEMENTS
-        and d.device.type == "cpu"
-        and d.dtype in (torch.float32, torch.float64)
-        and not (d.requires_grad or coefficients.requires_grad)
-    )
 
 
 def _mckyes_total_numpy(
@@ -586,7 +569,8 @@ def _mckyes_total_numpy(
 ) -> Tensor:
     """:func:`mckyes_total`'s table path (:func:`_search_table`, :func:`_soft_angle`,
     :func:`_terms`) in NumPy on the same arrays and dtype: the same F_t to float rounding
-    (``tests/physics/test_soil.py`` compares the two). No gradient (see :func:`_numpy_path`)."""
+    (``tests/physics/test_soil.py`` compares the two). No gradient
+    (:func:`hpinn.physics._tensor.numpy_path`)."""
     dn, v2n = d.numpy(), v2.numpy()
     lead = dn.shape
     basis = np.stack([dn, np.ones_like(dn), v2n, dn * dn], axis=-1) * coefficients.numpy()

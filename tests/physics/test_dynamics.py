@@ -302,10 +302,12 @@ def test_rigid_body_terms_equal_the_separate_functions(growing: bool) -> None:
 
 
 @pytest.mark.parametrize("growing", [False, True])
-def test_motion_terms_equal_the_direct_functions(growing: bool) -> None:
+@pytest.mark.parametrize("graph", [True, False])
+def test_motion_terms_equal_the_direct_functions(growing: bool, graph: bool) -> None:
     """The affine form in m_t, ṁ_t, F_t, F_n (handle frame, one sin/cos) gives the rigid-body
     terms, the resistance's and the motors' generalized forces and the motor-force inversion
-    of the direct functions at any load (float64)."""
+    of the direct functions at any load (float64); without a graph (``graph=False``) a window
+    this small takes the NumPy twin of the same formulas."""
     from hpinn.physics.dynamics import motion_terms
     from hpinn.physics.kinematics import tip_velocity
 
@@ -318,7 +320,8 @@ def test_motion_terms_equal_the_direct_functions(growing: bool) -> None:
     loaded = 3e4 * torch.rand(3, 40, generator=g, dtype=F64)
     rate = 1e4 * torch.randn(3, 40, generator=g, dtype=F64) if growing else torch.zeros_like(loaded)
     f_t, f_n = (1e5 * torch.rand(3, 40, generator=g, dtype=F64) for _ in range(2))
-    terms = motion_terms(q, qd, qdd, ShovelMasses.from_config(shovel), sheave)
+    with torch.set_grad_enabled(graph):
+        terms = motion_terms(q, qd, qdd, ShovelMasses.from_config(shovel), sheave)
     masses = ShovelMasses.from_config(shovel, loaded_mass=loaded)
     direct = rigid_body_terms(q, qd, qdd, masses, m_d_dot=rate)
 
@@ -344,12 +347,44 @@ def test_motion_terms_equal_the_direct_functions(growing: bool) -> None:
     assert terms.select([2]).force.shape == (1, 40, 2)
 
 
-def test_motion_terms_name_a_singular_configuration() -> None:
-    """r = 0 has no hoist lever: the same error as the motor-force inversion, with the index."""
+@pytest.mark.parametrize("graph", [True, False])
+def test_motion_terms_name_a_singular_configuration(graph: bool) -> None:
+    """r = 0 has no hoist lever: the same error as the motor-force inversion, with the index
+    (torch and NumPy paths)."""
     from hpinn.physics.dynamics import SingularConfigurationError, motion_terms
 
     shovel = load_shovel("wk55")
     q = torch.tensor([[[0.3, 9.0], [0.3, 0.0]]], dtype=F64)
-    with pytest.raises(SingularConfigurationError, match=r"index \(0, 1\)"):
+    with (
+        torch.set_grad_enabled(graph),
+        pytest.raises(SingularConfigurationError, match=r"index \(0, 1\)"),
+    ):
         motion_terms(q, torch.zeros_like(q), torch.zeros_like(q), ShovelMasses.from_config(shovel),
                      (shovel.sheave_x, shovel.sheave_y))  # fmt: skip
+
+
+@pytest.mark.parametrize(("dtype", "rtol"), [(F64, 1e-13), (torch.float32, 1e-6)])
+def test_motion_terms_numpy_twin_gives_the_torch_values(
+    dtype: torch.dtype, rtol: float, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A small no-gradient CPU input runs motion_terms in NumPy (hpinn.physics._tensor.
+    numpy_path): every term, dtype and shape as the torch path's, to float rounding."""
+    from hpinn.physics import _tensor
+    from hpinn.physics.dynamics import motion_terms
+
+    shovel = load_shovel("wk55")
+    sheave, masses = (shovel.sheave_x, shovel.sheave_y), ShovelMasses.from_config(shovel)
+    g = torch.Generator().manual_seed(6)
+    q = torch.stack([torch.rand(2, 60, generator=g, dtype=F64) * 1.2,
+                     8 + 4 * torch.rand(2, 60, generator=g, dtype=F64)], -1).to(dtype)  # fmt: skip
+    qd, qdd = (torch.randn(2, 60, 2, generator=g, dtype=F64).to(dtype) for _ in range(2))
+    with torch.inference_mode():
+        twin = motion_terms(q, qd, qdd, masses, sheave)
+        monkeypatch.setattr(_tensor, "NUMPY_MAX_ELEMENTS", 0)
+        reference = motion_terms(q, qd, qdd, masses, sheave)
+    for name, got, want in zip(twin._fields, twin, reference, strict=True):
+        if isinstance(want, float):
+            assert got == want, name
+            continue
+        assert got.dtype == want.dtype and got.shape == want.shape, name
+        torch.testing.assert_close(got, want, rtol=rtol, atol=rtol * float(want.abs().max()))

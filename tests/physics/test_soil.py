@@ -370,7 +370,7 @@ def test_total_of_a_small_input_without_gradient_runs_in_numpy_with_the_same_val
     """mckyes_total's NumPy twin (no gradient, ≤ NUMPY_MAX_ELEMENTS on the CPU) gives the torch
     path's F_t to float rounding: a (3, 40) batch of depths −0.5–3 m (negative: no force) with
     a broadcast (3, 1) speed, each material's wedge table; the twin is the one taken."""
-    from hpinn.physics import soil
+    from hpinn.physics import _tensor, soil
 
     material = load_material("ore" if name == "steep" else name)
     if name == "steep":  # another wedge table: a steeper cutting angle, more friction
@@ -389,7 +389,7 @@ def test_total_of_a_small_input_without_gradient_runs_in_numpy_with_the_same_val
     with torch.inference_mode():
         twin = soil.mckyes_total(depth, speed, material, WIDTH)
     assert taken == [True]
-    monkeypatch.setattr(soil, "NUMPY_MAX_ELEMENTS", 0)
+    monkeypatch.setattr(_tensor, "NUMPY_MAX_ELEMENTS", 0)
     with torch.inference_mode():
         reference = soil.mckyes_total(depth, speed, material, WIDTH)
     assert taken == [True]  # the reference took the torch path
