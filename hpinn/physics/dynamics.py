@@ -548,8 +548,11 @@ class _Ops(NamedTuple):
 
 
 def _numpy_terms(**fields: Any) -> MotionTerms:
-    return MotionTerms(**{k: v if isinstance(v, float) else torch.from_numpy(np.asarray(v))
-                          for k, v in fields.items()})  # fmt: skip
+    """:class:`MotionTerms` of NumPy arrays as tensors (shared memory, no copy)."""
+    tensors: dict[str, Any] = {
+        k: v if isinstance(v, float) else torch.from_numpy(np.asarray(v)) for k, v in fields.items()
+    }
+    return MotionTerms(**tensors)
 
 
 _TORCH_OPS = _Ops(

@@ -386,5 +386,6 @@ def test_motion_terms_numpy_twin_gives_the_torch_values(
         if isinstance(want, float):
             assert got == want, name
             continue
+        assert isinstance(got, torch.Tensor) and isinstance(want, torch.Tensor), name
         assert got.dtype == want.dtype and got.shape == want.shape, name
         torch.testing.assert_close(got, want, rtol=rtol, atol=rtol * float(want.abs().max()))
