@@ -334,18 +334,21 @@ _TAPS_WIDTH = 4
 
 
 @lru_cache(maxsize=64)
-def _taps(st: _Stencils) -> tuple[tuple[float, ...], Tensor]:
-    """The interior stencil's weights as floats and the end rows ``(2h, end_width)``."""
+def _taps(
+    st: _Stencils, dtype: torch.dtype, device: torch.device
+) -> tuple[tuple[float, ...], Tensor]:
+    """The interior stencil's weights as floats and the end rows ``(2h, end_width)`` in
+    ``dtype`` on ``device`` (cached: no conversion per call)."""
     h, iw, ew = st.half, st.interior_width, st.end_width
     with torch.inference_mode(False):  # cached: an ordinary tensor even under inference_mode
-        ends = torch.cat([st.table[:h, :ew], st.table[h + 1 :, :ew]])
+        ends = torch.cat([st.table[:h, :ew], st.table[h + 1 :, :ew]]).to(dtype=dtype, device=device)
     return tuple(float(c) for c in st.table[h, :iw]), ends
 
 
 def _apply_taps(seq: Tensor, st: _Stencils) -> Tensor:
     """A short stencil on ``(n, L, C)`` in place along L: the interior as a weighted sum of
     shifted slices (one elementwise product per tap), the ends as two small products."""
-    weights, ends = _taps(st)
+    weights, ends = _taps(st, seq.dtype, seq.device)
     length = seq.shape[1]
     h, iw, ew = st.half, st.interior_width, st.end_width
     span = length - iw + 1  # interior positions h … L−1−h
@@ -356,7 +359,6 @@ def _apply_taps(seq: Tensor, st: _Stencils) -> Tensor:
         term = seq[:, w : w + span] * c
         interior = term if interior is None else interior + term
     assert interior is not None  # a stencil has a non-zero weight
-    ends = ends.to(dtype=seq.dtype, device=seq.device)
     left = torch.matmul(ends[:h], seq[:, :ew])  # (n, h, C), window [0, ew)
     right = torch.matmul(ends[h:], seq[:, length - ew :])  # window [L − ew, L)
     return torch.cat([left, interior, right], dim=1)
