@@ -63,6 +63,7 @@ from app.registry import service as registry
 from app.registry.models import AliasEvent, ModelAlias, ModelVersion
 from app.registry.runtime import ModelCache
 from hpinn.checkpoint import CheckpointError, default_checkpoint_path, read_manifest
+from hpinn.runtime import keep_freed_memory
 
 __all__ = ["UPLOAD_PATHS", "create_app", "create_app_from_environment"]
 
@@ -286,6 +287,8 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
         background_checkpoints=settings.is_sqlite,  # WalCheckpointer below
     )
     metrics = make_metrics()
+    if settings.keep_freed_memory:
+        keep_freed_memory()  # process-wide, changes no value (hpinn.runtime)
     execution = ExecutionConfig(
         batch_max_windows=settings.batch_max_windows,
         batch_max_samples=settings.batch_max_samples,

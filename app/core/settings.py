@@ -146,6 +146,12 @@ class Settings(BaseSettings):
     torch_threads: int | None = Field(
         default=None, ge=1, description="torch.set_num_threads for the API process; unset: torch's."
     )
+    keep_freed_memory: bool = Field(
+        default=True,
+        description="glibc: keep freed memory for reuse (hpinn.runtime.keep_freed_memory): "
+        "long windows and big batches stop re-faulting their buffers; the resident memory "
+        "stays near its peak.",
+    )
     job_executor: Literal["local", "worker"] = Field(
         default="local",
         description="local: the API process runs training jobs in spawned processes; worker: "

@@ -7,6 +7,8 @@ from pathlib import Path
 import pytest
 
 from app.core.settings import Settings, get_settings
+from app.main import create_app
+from app.registry.runtime import ModelCache
 
 
 def test_defaults(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -92,3 +94,20 @@ def test_readme_defaults_match_the_code(name: str) -> None:
         assert documented == f"`./{default.as_posix()}`", (name, documented)
     else:
         assert documented.split(" ")[0] == f"`{default}`", (name, documented)
+
+
+@pytest.mark.parametrize("keep", [True, False])
+def test_the_app_keeps_freed_memory_only_when_set(
+    keep: bool, settings: Settings, model_cache: ModelCache, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import app.main
+
+    calls: list[bool] = []
+
+    def record() -> bool:
+        calls.append(True)
+        return True
+
+    monkeypatch.setattr(app.main, "keep_freed_memory", record)
+    create_app(settings.model_copy(update={"keep_freed_memory": keep}), model_cache=model_cache)
+    assert calls == ([True] if keep else [])
