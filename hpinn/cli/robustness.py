@@ -30,6 +30,15 @@ def robustness_command(
     ] = None,
     threads: Annotated[int, typer.Option(help="torch threads.")] = 1,
     seed: Annotated[int, typer.Option(help="Seed of the data and the training.")] = 0,
+    family: Annotated[
+        str,
+        typer.Option(
+            help="The data's trajectory family and F_n law: 'default' (the simulator's) or "
+            "'crowd-first' (minimum-jerk crowd-first paths of varying duration and the "
+            "lip-bearing F_n law, hpinn simulate --trajectory-family crowd-first "
+            "--normal-law lip-bearing)."
+        ),
+    ] = "default",
 ) -> None:
     """Train on the same data with a perturbed shovel/material; report the latent R²."""
     from hpinn.study.robustness import PERTURBATIONS, RobustnessConfig, run_robustness
@@ -39,7 +48,8 @@ def robustness_command(
     try:
         config = RobustnessConfig(n_cycles=cycles, noise=noise, epochs=epochs, patience=patience,
                                   kinds=tuple(k.strip() for k in kinds.split(",")),
-                                  perturbations=names, threads=threads, seed=seed)  # fmt: skip
+                                  perturbations=names, threads=threads, seed=seed,
+                                  family=family)  # fmt: skip
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
     summary = run_robustness(config, out, log=lambda s: typer.echo(s, err=True))

@@ -30,6 +30,7 @@ from hpinn.names import Identify
 from hpinn.physics.config import MaterialConfig, ShovelConfig, load_material, load_shovel
 
 __all__ = [
+    "FAMILIES",
     "IDENTIFY_SUFFIX",
     "MATERIAL_SUFFIX",
     "PERTURBATIONS",
@@ -83,6 +84,10 @@ PERTURBATIONS: dict[str, tuple[Callable[[ShovelConfig], ShovelConfig], bool]] = 
 """name -> (shovel transform, swap the material for the shipped 'ore')."""
 
 
+FAMILIES = ("default", "crowd-first")
+"""Trajectory family and F_n law of the study's data (`RobustnessConfig.family`)."""
+
+
 @dataclass(frozen=True)
 class RobustnessConfig:
     """Settings of the perturbation study.
@@ -94,6 +99,10 @@ class RobustnessConfig:
             the identified shovel (`IDENTIFY_SUFFIX`).
         epochs, patience, threads: of each training run.
         perturbations: names from `PERTURBATIONS`.
+        family: the simulated data's trajectory family and F_n law: ``"default"`` (the
+            simulator's sextic paths and F_n law) or ``"crowd-first"`` (the second family,
+            `hpinn.simulate.families`: minimum-jerk crowd-first paths of varying duration and the
+            lip-bearing F_n law, not proportional to F_t).
     """
 
     shovel: str = "wk55"
@@ -105,9 +114,13 @@ class RobustnessConfig:
     patience: int = 15
     threads: int | None = 1
     perturbations: tuple[str, ...] = field(default_factory=lambda: tuple(PERTURBATIONS))
+    family: str = "default"
 
     def __post_init__(self) -> None:
         from hpinn.names import TRAINABLE_KINDS
+
+        if self.family not in FAMILIES:
+            raise ValueError(f"unknown family {self.family!r}; known: {list(FAMILIES)}")
 
         unknown = [p for p in self.perturbations if p not in PERTURBATIONS]
         if unknown:
@@ -151,11 +164,23 @@ def _identified(checkpoint: Path) -> dict[str, Any] | None:
     return out
 
 
+def _simulation(config: RobustnessConfig, shovel: ShovelConfig) -> Any:
+    """The `SimulationConfig` of the study's true data (``config.family``)."""
+    from hpinn.simulate import SimulationConfig
+    from hpinn.simulate.families import other_family_config
+
+    if config.family == "crowd-first":
+        return other_family_config(shovel, TRUE_MATERIAL, n_cycles=config.n_cycles,
+                                   noise=config.noise, seed=config.seed)  # fmt: skip
+    return SimulationConfig(shovel=shovel, material=TRUE_MATERIAL, n_cycles=config.n_cycles,
+                            noise=config.noise, seed=config.seed)  # fmt: skip
+
+
 def run_robustness(
     config: RobustnessConfig, out: str | Path, log: Callable[[str], None] = print
 ) -> dict[str, Any]:
     """Run the study (module docstring); returns and writes the rows."""
-    from hpinn.simulate import SimulationConfig, simulate
+    from hpinn.simulate import simulate
     from hpinn.train import IdentificationWarning, TrainConfig, fit
 
     root = Path(out)
@@ -163,9 +188,7 @@ def run_robustness(
     shovel = load_shovel(config.shovel)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)  # torch.func's first call (2.13)
-        data = simulate(SimulationConfig(shovel=shovel, material=TRUE_MATERIAL,
-                                         n_cycles=config.n_cycles, noise=config.noise,
-                                         seed=config.seed)).dataset  # fmt: skip
+        data = simulate(_simulation(config, shovel)).dataset
     rows: list[dict[str, Any]] = []
     for name in config.perturbations:
         given_shovel, given_material = perturb(shovel, TRUE_MATERIAL, name)
@@ -206,7 +229,8 @@ def _markdown(summary: dict[str, Any]) -> str:
 
     c = summary["config"]
     lines = [
-        f"Perturbation study: {c['shovel']}, {c['n_cycles']} cycles, noise {c['noise']}, "
+        f"Perturbation study: {c['shovel']}, {c.get('family', 'default')} family, "
+        f"{c['n_cycles']} cycles, noise {c['noise']}, "
         f"{c['epochs']} epochs (patience {c['patience']}); targets F_n ≥ 0.95, F_t ≥ 0.97, "
         "m_t ≥ 0.97, hoist/crowd ≥ 0.995 (R², clean truth)",
         "",

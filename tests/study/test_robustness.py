@@ -80,3 +80,17 @@ def test_material_identified_kind_undoes_the_wrong_material(tmp_path: Path) -> N
     assert rows["analytical"]["F_t_r2"] < 0.99 < 0.999 < rows["analytical+idm"]["F_t_r2"]
     assert "| material: ore | analytical+idm |" in (tmp_path / "robustness.md").read_text()
     assert "kg/m³, c " in (tmp_path / "robustness.md").read_text()
+
+
+def test_the_second_family_is_the_studys_data_when_asked(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="unknown family"):
+        RobustnessConfig(family="sextic")
+    rows = {}
+    for family in ("default", "crowd-first"):
+        cfg = RobustnessConfig(n_cycles=12, noise=0.0, kinds=("analytical",),
+                               perturbations=("exact",), family=family)  # fmt: skip
+        rows[family] = run_robustness(cfg, tmp_path / family, log=lambda s: None)["rows"][0]
+    assert "crowd-first family" in (tmp_path / "crowd-first" / "robustness.md").read_text()
+    # the lip-bearing F_n law is not proportional to F_t: the analytical F_n = k F_t misses it
+    assert rows["crowd-first"]["F_n_r2"] < rows["default"]["F_n_r2"] - 0.05
+    assert rows["crowd-first"]["F_t_r2"] > 0.99  # McKyes with the true material, either family
