@@ -68,6 +68,7 @@ __all__ = [
     "RigidBodyRegressors",
     "Segments",
     "base_regressors",
+    "find_estimate",
     "identify_shovel",
     "out_of_pile_segments",
     "rigid_body_regressors",
@@ -155,6 +156,16 @@ class ParameterEstimate(NamedTuple):
     identified: bool
 
 
+def find_estimate(
+    parameters: tuple[ParameterEstimate, ...], name: str, what: str
+) -> ParameterEstimate:
+    """The estimate called ``name`` among ``parameters`` (``what``: the kind, for the error)."""
+    for p in parameters:
+        if p.name == name:
+            return p
+    raise KeyError(f"no identified {what} {name!r}")
+
+
 class BaseParameters(NamedTuple):
     """π₁ (kg), π₂ (kg·m), π₃ (kg·m²) of the empty dipper fitted without the lengths, their
     standard errors, the condition number of that regression, and π₃ predicted from the
@@ -200,10 +211,7 @@ class IdentificationResult:
 
     def parameter(self, name: str) -> ParameterEstimate:
         """The estimate called ``name``."""
-        for p in self.parameters:
-            if p.name == name:
-                return p
-        raise KeyError(f"no identified parameter {name!r}")
+        return find_estimate(self.parameters, name, "parameter")
 
     def to_dict(self) -> dict[str, object]:
         """JSON-ready record (for checkpoints and the CLI); an undefined standard error (a

@@ -55,7 +55,12 @@ from torch import Tensor
 
 from hpinn.physics import dynamics, kinematics, loading, soil
 from hpinn.physics.config import MaterialConfig, ShovelConfig
-from hpinn.physics.identify import IdentificationError, ParameterEstimate, _fused
+from hpinn.physics.identify import (
+    IdentificationError,
+    ParameterEstimate,
+    _fused,
+    find_estimate,
+)
 from hpinn.types import SequenceBatch
 
 __all__ = [
@@ -346,10 +351,7 @@ class MaterialIdentificationResult(NamedTuple):
 
     def parameter(self, name: str) -> ParameterEstimate:
         """The estimate called ``name``."""
-        for p in self.parameters:
-            if p.name == name:
-                return p
-        raise KeyError(f"no identified material parameter {name!r}")
+        return find_estimate(self.parameters, name, "material parameter")
 
     def to_dict(self) -> dict[str, object]:
         """JSON-ready record (checkpoints, CLI); an undefined standard error is None."""
