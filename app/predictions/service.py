@@ -184,6 +184,23 @@ def _check_outputs(pred: WindowPrediction, *, index: int, batch: bool) -> None:
             )
 
 
+def _check_all_outputs(predictions: Sequence[WindowPrediction], *, batch: bool) -> None:
+    """:func:`_check_outputs` of every window, in one ``isfinite`` pass per output over the
+    concatenated windows (one numpy call instead of one per window and output); the windows
+    are checked one by one only when that pass finds a non-finite value, to name the first."""
+    if len(predictions) > 1:
+        for name in _OUTPUTS:
+            values = [getattr(p, name) for p in predictions]
+            if any(v is None for v in values):
+                break  # an output some windows lack: the per-window check below
+            if not np.isfinite(np.concatenate(values)).all():
+                break
+        else:
+            return
+    for i, pred in enumerate(predictions):
+        _check_outputs(pred, index=i, batch=batch)
+
+
 def _material(version: _Version, overrides: MaterialOverrides | None) -> MaterialConfig | None:
     if overrides is None:
         return None
@@ -452,8 +469,7 @@ def finish_prediction(
                     p.arrays[name] = np.asarray(getattr(w, name), dtype=np.float64)
     else:
         predictions = executed
-    for i, pred in enumerate(predictions):
-        _check_outputs(pred, index=i, batch=batch)
+    _check_all_outputs(predictions, batch=batch)
 
     shovel_config = plan.shovel_config
     run_warnings = plan.run_warnings

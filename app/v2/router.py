@@ -13,8 +13,8 @@ from fastapi import APIRouter, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
-from app.core.db import commit
 from app.core.deps import PredictKeyDep, SessionDep, StateDep
+from app.predictions.router import store
 from app.v2 import service
 
 __all__ = ["router"]
@@ -104,6 +104,8 @@ async def _infer(
             header_length=request.headers.get("inference-header-content-length"),
             api_key_id=key.key_id,
             started=started,
+            defer_store=state.run_writer is not None,
+            serving=state.serving,
         )
         content, header_length = result.body()
         headers = {}
@@ -112,7 +114,9 @@ async def _infer(
             headers["Inference-Header-Content-Length"] = str(header_length)
             media = "application/octet-stream"
         response = Response(content=content, media_type=media, headers=headers)
-        commit(session)  # stored exactly when the response is produced
+        # stored exactly when the response is produced: by the group commits of the /v1
+        # routes (app.predictions.writer), or the request's own commit without a writer
+        store(state, session, outcome)
         labels = {"model_name": outcome.model.name, "model_version": outcome.model.version}
         state.metrics.predictions.labels(**labels, endpoint="v2").inc()
         state.metrics.predicted_windows.labels(**labels).inc(len(outcome.results))

@@ -30,6 +30,7 @@ from sqlalchemy.orm import Session
 
 import hpinn
 from app.core.errors import InvalidInput
+from app.core.serving import ServingCache
 from app.core.settings import Settings
 from app.execution import Executor
 from app.predictions import service as predictions
@@ -264,12 +265,18 @@ def infer(
     header_length: str | None,
     api_key_id: int | None,
     started: float,
+    defer_store: bool = False,
+    serving: ServingCache | None = None,
 ) -> tuple[InferResult, predictions.PredictionOutcome]:
     """``POST /v2/models/{name}[/versions/{version}]/infer``: one stored prediction.
 
     Raises:
         InvalidInput: a malformed request or an invalid window (the router answers 400).
         NotFound: unknown model or version.
+
+    ``defer_store``: the run is left to the caller (``app.predictions.router.store``: the
+    group commits of ``app.predictions.writer``), as on the /v1 routes; ``serving``: the
+    model selection through the app's cache (``app.core.serving``).
     """
     request, binary = _parse_body(body, header_length)
     windows = _windows(request, binary)
@@ -287,6 +294,8 @@ def infer(
         api_key_id=api_key_id,
         started=started,
         executor=executor,
+        defer_store=defer_store,
+        serving=serving,
     )
     b, t = len(windows), len(windows[0].psi)
     outputs: list[dict[str, Any]] = []

@@ -323,3 +323,96 @@ def test_hoist_speed_computed_in_the_worker_equals_the_direct_computation(
     )  # type: ignore[arg-type]
     check = answer["drive_limits"]["checks"]["hoist_speed"]
     assert check["peak"] == pytest.approx(float(np.abs(speed).max()), rel=1e-12)
+
+
+def _v2_body(windows: int = 2) -> dict[str, Any]:
+    n = len(WINDOW["psi"])
+    return {
+        "inputs": [
+            {
+                "name": name,
+                "datatype": "FP64",
+                "shape": [windows, n],
+                "data": WINDOW[name] * windows,
+            }
+            for name in ("psi", "r", "depth")
+        ]
+        + [{"name": "dt", "datatype": "FP64", "shape": [windows], "data": [0.1] * windows}]
+    }
+
+
+def test_v2_infer_stores_its_run_through_the_group_writer(
+    client: TestClient, admin_headers: dict[str, str]
+) -> None:
+    writer = client.app.state.hpinn.run_writer  # type: ignore[attr-defined]
+    before = writer.commits
+    resp = client.post("/v2/models/test-hpinn/infer", json=_v2_body(), headers=admin_headers)
+    assert resp.status_code == 200, resp.text
+    assert writer.commits == before + 1  # committed by the run writer, as /v1's runs are
+    run_id = resp.json()["parameters"]["prediction_id"]
+    stored = client.get(f"/v1/predictions/{run_id}", headers=admin_headers)
+    assert stored.status_code == 200 and stored.json()["n_windows"] == 2
+    hoist = next(o for o in resp.json()["outputs"] if o["name"] == "hoist_force")["data"]
+    assert stored.json()["windows"][1]["hoist_force"] == pytest.approx(hoist[len(WINDOW["psi"]) :])
+
+
+def test_json_batches_are_parsed_once_by_the_lean_route_with_fastapis_answers_otherwise(
+    client: TestClient, admin_headers: dict[str, str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import app.predictions.router as routes
+
+    lean_calls: list[int] = []
+    lean = routes._predict_batch_lean
+
+    def spy(request: Any, body: Any, started: float) -> Any:
+        lean_calls.append(len(body.windows))
+        return lean(request, body, started)
+
+    monkeypatch.setattr(routes, "_predict_batch_lean", spy)
+    body = {"windows": [WINDOW, {**WINDOW, "dt": 0.2}]}
+    fast = client.post("/v1/predictions:batch", json=body, headers=admin_headers)
+    assert fast.status_code == 200, fast.text
+    assert lean_calls == [2]
+    keyed = client.post(  # an idempotency key: the declared FastAPI route
+        "/v1/predictions:batch", json=body, headers={**admin_headers, "Idempotency-Key": "b-1"}
+    )
+    assert keyed.status_code == 200 and lean_calls == [2]
+    for a, b in zip(fast.json()["windows"], keyed.json()["windows"], strict=True):
+        assert a["hoist_force"] == pytest.approx(b["hoist_force"])
+        assert a["drive_limits"] == b["drive_limits"]
+    assert fast.json()["id"] != keyed.json()["id"]
+    assert (
+        client.get(f"/v1/predictions/{fast.json()['id']}", headers=admin_headers).json()[
+            "n_windows"
+        ]
+        == 2
+    )
+    bad = client.post(
+        "/v1/predictions:batch",
+        json={"windows": [WINDOW, {**WINDOW, "dt": "soon"}]},
+        headers=admin_headers,
+    )
+    assert bad.status_code == 422 and lean_calls == [2]
+    assert [e["field"] for e in bad.json()["errors"]] == ["windows[1].dt"], bad.json()
+
+
+def test_non_finite_outputs_are_found_in_one_pass_and_the_window_is_named() -> None:
+    import numpy as np
+
+    from app.core.errors import InvalidInput
+    from app.predictions.service import _check_all_outputs
+    from hpinn.inference import WindowPrediction
+
+    def pred(bad: int | None = None, n: int = 6) -> WindowPrediction:
+        hoist = np.ones(n)
+        if bad is not None:
+            hoist[bad] = np.nan
+        return WindowPrediction(hoist_force=hoist, crowd_force=np.ones(n), loaded_mass=np.ones(n))
+
+    _check_all_outputs([pred(), pred(), pred()], batch=True)  # all finite: no error
+    with pytest.raises(InvalidInput) as caught:
+        _check_all_outputs([pred(), pred(), pred(bad=4)], batch=True)
+    assert caught.value.field == "windows[2]" and "sample 4" in str(caught.value)
+    with pytest.raises(InvalidInput) as single:
+        _check_all_outputs([pred(bad=0)], batch=False)
+    assert single.value.field == "body"
