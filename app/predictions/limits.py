@@ -17,7 +17,13 @@ from hpinn.inference import WindowInput, WindowPrediction
 from hpinn.physics.config import ConfigError, ShovelConfig
 from hpinn.physics.kinematics import handle_direction, handle_normal, rope_direction
 
-__all__ = ["drive_limits", "hoist_speeds", "hoist_speeds_of_inputs", "serving_shovel"]
+__all__ = [
+    "drive_limits",
+    "drive_limits_all",
+    "hoist_speeds",
+    "hoist_speeds_of_inputs",
+    "serving_shovel",
+]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -88,6 +94,55 @@ def drive_limits(
     return DriveLimits.model_construct(
         exceeded=any(c.exceeded for c in checks.values()), checks=checks
     )
+
+
+def drive_limits_all(
+    predictions: Sequence[WindowPrediction],
+    arrays: Sequence[dict[str, FloatArray]],
+    shovel: ShovelConfig | None,
+    speeds: Sequence[FloatArray | None],
+) -> list[DriveLimits | None]:
+    """:func:`drive_limits` of every window of a pass, each check's peaks found by one
+    ``np.maximum.reduceat`` over the concatenated samples (instead of an ``abs``, a ``max``
+    and a comparison per window and check); the first index past a limit is searched only
+    in the windows that pass it."""
+    lacking = shovel is not None and shovel.hoist_speed_max is not None
+    lacking = lacking and any(s is None for s in speeds)
+    if shovel is None or len(predictions) < 2 or lacking:
+        return [
+            drive_limits(p, a, shovel, s)
+            for p, a, s in zip(predictions, arrays, speeds, strict=True)
+        ]
+    sources: dict[str, tuple[list[FloatArray], float | None]] = {
+        "hoist_force": ([p.hoist_force for p in predictions], shovel.hoist_force_max),
+        "crowd_force": ([p.crowd_force for p in predictions], shovel.crowd_force_max),
+        "crowd_speed": ([a["r_dot"] for a in arrays], shovel.crowd_speed_max),
+        "crowd_accel": ([a["r_ddot"] for a in arrays], shovel.crowd_accel_max),
+        "hoist_speed": ([s for s in speeds if s is not None], shovel.hoist_speed_max),
+    }
+    sizes = [len(p.hoist_force) for p in predictions]
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    per_window: list[dict[str, DriveLimitCheck]] = [{} for _ in predictions]
+    for name, (values, limit) in sources.items():
+        if limit is None:
+            continue
+        magnitude = np.abs(np.concatenate(values))
+        peaks = np.maximum.reduceat(magnitude, starts).tolist()
+        for i, peak in enumerate(peaks):
+            first = None
+            if peak > limit:
+                first = int(np.argmax(magnitude[starts[i] : starts[i] + sizes[i]] > limit))
+            per_window[i][name] = DriveLimitCheck.model_construct(
+                limit=float(limit), peak=peak, exceeded=first is not None, first_index=first
+            )
+    return [
+        DriveLimits.model_construct(
+            exceeded=any(c.exceeded for c in checks.values()), checks=checks
+        )
+        if checks
+        else None
+        for checks in per_window
+    ]
 
 
 def serving_shovel(version: ModelVersion | ServedVersion) -> ShovelConfig | None:

@@ -39,7 +39,7 @@ from app.core.settings import Settings
 from app.execution import Derive, Executed, Executor, check_request_size
 from app.predictions.guards import configuration_warnings
 from app.predictions.limits import (
-    drive_limits,
+    drive_limits_all,
     hoist_speeds,
     hoist_speeds_of_inputs,
     serving_shovel,
@@ -58,7 +58,11 @@ from app.predictions.schemas import (
     WindowResult,
 )
 from app.predictions.storage import decode_arrays, encode_arrays, model_ref, store_run, window_row
-from app.predictions.validation import PreparedWindow, bounds_for, prepare_window
+from app.predictions.validation import (
+    PreparedWindow,
+    bounds_for,
+    prepare_windows,
+)
 from app.registry.models import ModelVersion
 from app.registry.runtime import ModelCache
 from app.registry.service import ModelSelection, resolve_version
@@ -111,13 +115,6 @@ class PredictionOutcome:
 
 
 _Prepared = PreparedWindow
-
-
-def _prepare(
-    window: WindowIn, *, prefix: str, settings: Settings, bounds: WindowBounds | None
-) -> _Prepared:
-    """Validate one window (:func:`app.predictions.validation.prepare_window`)."""
-    return prepare_window(window, prefix=prefix, settings=settings, bounds=bounds)
 
 
 def _complete_derivatives(prepared: Sequence[_Prepared]) -> None:
@@ -378,10 +375,7 @@ def prepare_prediction(
         else []
     )
     shovel_config, bounds = _serving_shovel(version, settings)
-    prepared = [
-        _prepare(w, prefix=f"windows[{i}]." if batch else "", settings=settings, bounds=bounds)
-        for i, w in enumerate(windows)
-    ]
+    prepared = prepare_windows(windows, batch=batch, settings=settings, bounds=bounds)
     if not queued:
         _complete_derivatives(prepared)
     # with the execution queue, the derivatives a window lacks are completed in the model's
@@ -481,7 +475,8 @@ def finish_prediction(
     run_id = str(uuid.uuid4())
     results: list[WindowResult] = []
     rows: list[dict[str, Any]] = []
-    for i, (p, pred, speed) in enumerate(zip(prepared, predictions, speeds, strict=True)):
+    limits = drive_limits_all(predictions, [p.arrays for p in prepared], shovel_config, speeds)
+    for i, (p, pred, limit) in enumerate(zip(prepared, predictions, limits, strict=True)):
         own = _window_warnings(version, p, pred)
         result = window_result(
             index=i,
@@ -489,7 +484,7 @@ def finish_prediction(
             dt=p.dt,
             outputs=pred,
             residuals=_residuals(pred, p.measured, prefix=f"windows[{i}]." if batch else ""),
-            limits=drive_limits(pred, p.arrays, shovel_config, speed),
+            limits=limit,
             warnings=[*run_warnings, *own],
         )
         results.append(result)

@@ -19,6 +19,8 @@ r are not (they are bounded by the positions and dt).
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -39,6 +41,7 @@ __all__ = [
     "bounds_for",
     "min_steps",
     "prepare_window",
+    "prepare_windows",
 ]
 
 FloatArray = npt.NDArray[np.float64]
@@ -140,6 +143,88 @@ def prepare_window(
     Raises:
         InvalidInput: naming the field and sample, e.g. ``windows[2].psi_dot[17]``.
     """
+    arrays, measured = _collect(window, prefix=prefix, settings=settings)
+    _check_geometry(arrays, prefix=prefix)
+    dt = _sampling_interval(window, prefix=prefix)
+    if bounds is not None:
+        violation = check_window({**arrays, **measured}, dt, bounds)
+        if violation is not None:
+            index = f"[{violation.index}]" if violation.index is not None else ""
+            raise InvalidInput(
+                f"{prefix}{violation.field}{index}",
+                f"{violation.message} for this model's shovel ({bounds_note(violation.field)})",
+            )
+    return PreparedWindow(arrays=arrays, measured=measured, dt=dt, window=window)
+
+
+def prepare_windows(
+    windows: Sequence[WindowIn], *, batch: bool, settings: Settings, bounds: WindowBounds | None
+) -> list[PreparedWindow]:
+    """:func:`prepare_window` of every window of a request (``batch``: fields prefixed
+    ``windows[i].``), with the sample checks — geometry and bounds — made in one numpy pass
+    over the concatenated samples of all windows instead of ~15 small passes per window
+    (every check is elementwise, so the concatenation passes exactly when each window
+    does). Only when that pass finds a bad value (or windows differ in the arrays they
+    send) are the windows checked one by one, so a refusal names the same first window,
+    field and sample as :func:`prepare_window` in order would."""
+
+    def prefix(i: int) -> str:
+        return f"windows[{i}]." if batch else ""
+
+    def one_by_one() -> list[PreparedWindow]:
+        return [
+            prepare_window(w, prefix=prefix(i), settings=settings, bounds=bounds)
+            for i, w in enumerate(windows)
+        ]
+
+    if len(windows) < 2:
+        return one_by_one()
+    try:
+        collected = [
+            _collect(w, prefix=prefix(i), settings=settings) for i, w in enumerate(windows)
+        ]
+        dts = [_sampling_interval(w, prefix=prefix(i)) for i, w in enumerate(windows)]
+    except InvalidInput:  # the first refusal in window order (a sample check may come first)
+        return one_by_one()
+    names = {(*a, *m) for a, m in collected}
+    if len(names) != 1 or not _samples_pass(collected, dts, bounds):
+        return one_by_one()
+    return [
+        PreparedWindow(arrays=a, measured=m, dt=dt, window=w)
+        for (a, m), dt, w in zip(collected, dts, windows, strict=True)
+    ]
+
+
+def _samples_pass(
+    collected: Sequence[tuple[dict[str, FloatArray], dict[str, FloatArray]]],
+    dts: Sequence[float],
+    bounds: WindowBounds | None,
+) -> bool:
+    """Whether every sample of every window passes :func:`_check_geometry` and, with
+    ``bounds``, :func:`hpinn.physics.bounds.check_window` (one pass over the concatenation)."""
+    first_arrays, first_measured = collected[0]
+    joined = {
+        name: np.concatenate([(a if name in first_arrays else m)[name] for a, m in collected])
+        for name in (*first_arrays, *first_measured)
+    }
+    with np.errstate(invalid="ignore"):
+        if (
+            (joined["r"] <= 0).any()
+            or (np.abs(joined["psi"]) > np.pi).any()
+            or (joined["depth"] < 0).any()
+        ):
+            return False
+    if bounds is None:
+        return True
+    if not all(math.isfinite(dt) and bounds.dt_min <= dt <= bounds.dt_max for dt in dts):
+        return False
+    return check_window(joined, dts[0], bounds) is None
+
+
+def _collect(
+    window: WindowIn, *, prefix: str, settings: Settings
+) -> tuple[dict[str, FloatArray], dict[str, FloatArray]]:
+    """A window's length checks and its float64 arrays: (model inputs, measured forces)."""
     n = len(window.psi)
     need = min_steps(window)
     if n < need:
@@ -174,17 +259,7 @@ def prepare_window(
             measured[name] = arr
         elif name != "t":
             arrays[name] = arr
-    _check_geometry(arrays, prefix=prefix)
-    dt = _sampling_interval(window, prefix=prefix)
-    if bounds is not None:
-        violation = check_window({**arrays, **measured}, dt, bounds)
-        if violation is not None:
-            index = f"[{violation.index}]" if violation.index is not None else ""
-            raise InvalidInput(
-                f"{prefix}{violation.field}{index}",
-                f"{violation.message} for this model's shovel ({bounds_note(violation.field)})",
-            )
-    return PreparedWindow(arrays=arrays, measured=measured, dt=dt, window=window)
+    return arrays, measured
 
 
 def bounds_note(field: str) -> str:

@@ -416,3 +416,101 @@ def test_non_finite_outputs_are_found_in_one_pass_and_the_window_is_named() -> N
     with pytest.raises(InvalidInput) as single:
         _check_all_outputs([pred(bad=0)], batch=False)
     assert single.value.field == "body"
+
+
+def _windows_in(n: int = 6, **changes: Any) -> list[Any]:
+    from app.predictions.schemas import WindowIn
+
+    windows = [dict(WINDOW, dt=0.1 + 0.01 * i) for i in range(n)]
+    for key, value in changes.items():  # "w3_psi_dot": [...] sets window 3's psi_dot
+        index, name = key[1:].split("_", 1)
+        windows[int(index)][name] = value
+    return [WindowIn.model_validate(w) for w in windows]
+
+
+def test_batch_sample_checks_run_once_over_the_batch_and_refuse_like_one_by_one(
+    settings: Settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import numpy as np
+
+    import app.predictions.validation as validation
+    from app.core.errors import InvalidInput
+    from hpinn.physics.config import load_shovel
+
+    bounds = validation.bounds_for(load_shovel("wk55"), settings)
+    calls: list[int] = []
+    check = validation.check_window
+
+    def counted(arrays: Any, dt: float, b: Any) -> Any:
+        calls.append(len(arrays["psi"]))
+        return check(arrays, dt, b)
+
+    monkeypatch.setattr(validation, "check_window", counted)
+    good = _windows_in()
+    together = validation.prepare_windows(good, batch=True, settings=settings, bounds=bounds)
+    assert calls == [6 * len(WINDOW["psi"])]  # one pass over the concatenated samples
+    for i, (p, w) in enumerate(zip(together, good, strict=True)):
+        alone = validation.prepare_window(
+            w, prefix=f"windows[{i}].", settings=settings, bounds=bounds
+        )
+        assert p.dt == alone.dt and p.arrays.keys() == alone.arrays.keys()
+        for name in p.arrays:
+            np.testing.assert_array_equal(p.arrays[name], alone.arrays[name])
+
+    n = len(WINDOW["psi"])
+    cases = [
+        # a bound broken in window 4, geometry in window 2: window 2 is named
+        (_windows_in(w4_psi_dot=[50.0] * n, w2_r=[-1.0] * n), "windows[2].r[0]"),
+        (_windows_in(w4_psi_dot=[0.0] * 5 + [50.0] * (n - 5)), "windows[4].psi_dot[5]"),
+        # a sample check of window 0 comes before the dt of window 1
+        (_windows_in(w0_depth=[1e6] * n, w1_dt=1e-9), "windows[0].depth[0]"),
+        (_windows_in(w3_dt=50.0), "windows[3].dt"),
+    ]
+    for windows, field in cases:
+        with pytest.raises(InvalidInput) as caught:
+            validation.prepare_windows(windows, batch=True, settings=settings, bounds=bounds)
+        assert caught.value.field == field
+        for i, w in enumerate(windows):  # the same refusal as checking them in order
+            try:
+                validation.prepare_window(
+                    w, prefix=f"windows[{i}].", settings=settings, bounds=bounds
+                )
+            except InvalidInput as exc:
+                assert exc.field == field and str(exc) == str(caught.value)
+                break
+
+
+def test_drive_limits_of_a_pass_equal_the_per_window_checks() -> None:
+    import numpy as np
+
+    from app.predictions.limits import drive_limits, drive_limits_all
+    from hpinn.inference import WindowPrediction
+    from hpinn.physics.config import load_shovel
+
+    shovel = load_shovel("wk55")
+    assert shovel.hoist_force_max is not None and shovel.crowd_speed_max is not None
+    rng = np.random.default_rng(3)
+    preds, arrays, speeds = [], [], []
+    for i in range(7):
+        n = 10 + i
+        scale = 1.3 if i % 3 == 0 else 0.5  # some windows past the limits, some not
+        preds.append(
+            WindowPrediction(
+                hoist_force=rng.uniform(-1, 1, n) * scale * shovel.hoist_force_max,
+                crowd_force=rng.uniform(-1, 1, n) * scale * (shovel.crowd_force_max or 1.0),
+            )
+        )
+        arrays.append(
+            {
+                "r_dot": rng.uniform(-1, 1, n) * scale * shovel.crowd_speed_max,
+                "r_ddot": rng.uniform(-1, 1, n) * scale * (shovel.crowd_accel_max or 1.0),
+            }
+        )
+        speeds.append(rng.uniform(-1, 1, n) * scale * (shovel.hoist_speed_max or 1.0))
+    together = drive_limits_all(preds, arrays, shovel, speeds)
+    alone = [drive_limits(p, a, shovel, s) for p, a, s in zip(preds, arrays, speeds, strict=True)]
+    assert [t.model_dump() if t else None for t in together] == [
+        a.model_dump() if a else None for a in alone
+    ]
+    assert any(a is not None and a.exceeded for a in alone)
+    assert any(a is not None and not a.exceeded for a in alone)
