@@ -22,7 +22,7 @@ from app.predictions.models import PredictionRun, PredictionWindow
 from app.predictions.writer import RunWriter
 from app.registry.models import ModelVersion
 
-WINDOW = {
+WINDOW: dict[str, Any] = {
     "psi": [0.3 + 0.01 * i for i in range(20)],
     "r": [9.5 + 0.05 * i for i in range(20)],
     "depth": [0.5] * 20,
@@ -318,9 +318,8 @@ def test_hoist_speed_computed_in_the_worker_equals_the_direct_computation(
     stored = client.get(f"/v1/predictions/{answer['id']}", headers=admin_headers).json()
     inputs = stored["windows"][0]["inputs"]
     arrays = {k: np.asarray(inputs[k], dtype=np.float64) for k in ("psi", "r", "psi_dot", "r_dot")}
-    (speed,) = hoist_speeds(
-        [PreparedWindow(arrays=arrays, measured={}, dt=0.1, window=None)], shovel
-    )  # type: ignore[arg-type]
+    window = PreparedWindow(arrays=arrays, measured={}, dt=0.1, window=None)  # type: ignore[arg-type]
+    (speed,) = hoist_speeds([window], shovel)
     check = answer["drive_limits"]["checks"]["hoist_speed"]
     assert check["peak"] == pytest.approx(float(np.abs(speed).max()), rel=1e-12)
 
@@ -435,11 +434,12 @@ def test_batch_sample_checks_run_once_over_the_batch_and_refuse_like_one_by_one(
 
     import app.predictions.validation as validation
     from app.core.errors import InvalidInput
+    from hpinn.physics.bounds import check_window as bounds_check_window
     from hpinn.physics.config import load_shovel
 
     bounds = validation.bounds_for(load_shovel("wk55"), settings)
     calls: list[int] = []
-    check = validation.check_window
+    check = bounds_check_window
 
     def counted(arrays: Any, dt: float, b: Any) -> Any:
         calls.append(len(arrays["psi"]))
