@@ -39,7 +39,7 @@ from app.core.settings import Settings
 from app.execution import Derive, Executed, Executor, check_request_size
 from app.predictions.guards import configuration_warnings
 from app.predictions.limits import (
-    drive_limits,
+    drive_limits_all,
     hoist_speeds,
     hoist_speeds_of_inputs,
     serving_shovel,
@@ -58,7 +58,11 @@ from app.predictions.schemas import (
     WindowResult,
 )
 from app.predictions.storage import decode_arrays, encode_arrays, model_ref, store_run, window_row
-from app.predictions.validation import PreparedWindow, bounds_for, prepare_window
+from app.predictions.validation import (
+    PreparedWindow,
+    bounds_for,
+    prepare_windows,
+)
 from app.registry.models import ModelVersion
 from app.registry.runtime import ModelCache
 from app.registry.service import ModelSelection, resolve_version
@@ -111,13 +115,6 @@ class PredictionOutcome:
 
 
 _Prepared = PreparedWindow
-
-
-def _prepare(
-    window: WindowIn, *, prefix: str, settings: Settings, bounds: WindowBounds | None
-) -> _Prepared:
-    """Validate one window (:func:`app.predictions.validation.prepare_window`)."""
-    return prepare_window(window, prefix=prefix, settings=settings, bounds=bounds)
 
 
 def _complete_derivatives(prepared: Sequence[_Prepared]) -> None:
@@ -182,6 +179,23 @@ def _check_outputs(pred: WindowPrediction, *, index: int, batch: bool) -> None:
                 "inputs lie far outside the range the model was trained on (check units: "
                 "psi in rad, r and depth in m, dt in s)",
             )
+
+
+def _check_all_outputs(predictions: Sequence[WindowPrediction], *, batch: bool) -> None:
+    """:func:`_check_outputs` of every window, in one ``isfinite`` pass per output over the
+    concatenated windows (one numpy call instead of one per window and output); the windows
+    are checked one by one only when that pass finds a non-finite value, to name the first."""
+    if len(predictions) > 1:
+        for name in _OUTPUTS:
+            values = [getattr(p, name) for p in predictions]
+            if any(v is None for v in values):
+                break  # an output some windows lack: the per-window check below
+            if not np.isfinite(np.concatenate(values)).all():
+                break
+        else:
+            return
+    for i, pred in enumerate(predictions):
+        _check_outputs(pred, index=i, batch=batch)
 
 
 def _material(version: _Version, overrides: MaterialOverrides | None) -> MaterialConfig | None:
@@ -361,10 +375,7 @@ def prepare_prediction(
         else []
     )
     shovel_config, bounds = _serving_shovel(version, settings)
-    prepared = [
-        _prepare(w, prefix=f"windows[{i}]." if batch else "", settings=settings, bounds=bounds)
-        for i, w in enumerate(windows)
-    ]
+    prepared = prepare_windows(windows, batch=batch, settings=settings, bounds=bounds)
     if not queued:
         _complete_derivatives(prepared)
     # with the execution queue, the derivatives a window lacks are completed in the model's
@@ -452,8 +463,7 @@ def finish_prediction(
                     p.arrays[name] = np.asarray(getattr(w, name), dtype=np.float64)
     else:
         predictions = executed
-    for i, pred in enumerate(predictions):
-        _check_outputs(pred, index=i, batch=batch)
+    _check_all_outputs(predictions, batch=batch)
 
     shovel_config = plan.shovel_config
     run_warnings = plan.run_warnings
@@ -465,7 +475,8 @@ def finish_prediction(
     run_id = str(uuid.uuid4())
     results: list[WindowResult] = []
     rows: list[dict[str, Any]] = []
-    for i, (p, pred, speed) in enumerate(zip(prepared, predictions, speeds, strict=True)):
+    limits = drive_limits_all(predictions, [p.arrays for p in prepared], shovel_config, speeds)
+    for i, (p, pred, limit) in enumerate(zip(prepared, predictions, limits, strict=True)):
         own = _window_warnings(version, p, pred)
         result = window_result(
             index=i,
@@ -473,7 +484,7 @@ def finish_prediction(
             dt=p.dt,
             outputs=pred,
             residuals=_residuals(pred, p.measured, prefix=f"windows[{i}]." if batch else ""),
-            limits=drive_limits(pred, p.arrays, shovel_config, speed),
+            limits=limit,
             warnings=[*run_warnings, *own],
         )
         results.append(result)

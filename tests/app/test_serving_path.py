@@ -22,7 +22,7 @@ from app.predictions.models import PredictionRun, PredictionWindow
 from app.predictions.writer import RunWriter
 from app.registry.models import ModelVersion
 
-WINDOW = {
+WINDOW: dict[str, Any] = {
     "psi": [0.3 + 0.01 * i for i in range(20)],
     "r": [9.5 + 0.05 * i for i in range(20)],
     "depth": [0.5] * 20,
@@ -318,8 +318,199 @@ def test_hoist_speed_computed_in_the_worker_equals_the_direct_computation(
     stored = client.get(f"/v1/predictions/{answer['id']}", headers=admin_headers).json()
     inputs = stored["windows"][0]["inputs"]
     arrays = {k: np.asarray(inputs[k], dtype=np.float64) for k in ("psi", "r", "psi_dot", "r_dot")}
-    (speed,) = hoist_speeds(
-        [PreparedWindow(arrays=arrays, measured={}, dt=0.1, window=None)], shovel
-    )  # type: ignore[arg-type]
+    window = PreparedWindow(arrays=arrays, measured={}, dt=0.1, window=None)  # type: ignore[arg-type]
+    (speed,) = hoist_speeds([window], shovel)
     check = answer["drive_limits"]["checks"]["hoist_speed"]
     assert check["peak"] == pytest.approx(float(np.abs(speed).max()), rel=1e-12)
+
+
+def _v2_body(windows: int = 2) -> dict[str, Any]:
+    n = len(WINDOW["psi"])
+    return {
+        "inputs": [
+            {
+                "name": name,
+                "datatype": "FP64",
+                "shape": [windows, n],
+                "data": WINDOW[name] * windows,
+            }
+            for name in ("psi", "r", "depth")
+        ]
+        + [{"name": "dt", "datatype": "FP64", "shape": [windows], "data": [0.1] * windows}]
+    }
+
+
+def test_v2_infer_stores_its_run_through_the_group_writer(
+    client: TestClient, admin_headers: dict[str, str]
+) -> None:
+    writer = client.app.state.hpinn.run_writer  # type: ignore[attr-defined]
+    before = writer.commits
+    resp = client.post("/v2/models/test-hpinn/infer", json=_v2_body(), headers=admin_headers)
+    assert resp.status_code == 200, resp.text
+    assert writer.commits == before + 1  # committed by the run writer, as /v1's runs are
+    run_id = resp.json()["parameters"]["prediction_id"]
+    stored = client.get(f"/v1/predictions/{run_id}", headers=admin_headers)
+    assert stored.status_code == 200 and stored.json()["n_windows"] == 2
+    hoist = next(o for o in resp.json()["outputs"] if o["name"] == "hoist_force")["data"]
+    assert stored.json()["windows"][1]["hoist_force"] == pytest.approx(hoist[len(WINDOW["psi"]) :])
+
+
+def test_json_batches_are_parsed_once_by_the_lean_route_with_fastapis_answers_otherwise(
+    client: TestClient, admin_headers: dict[str, str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import app.predictions.router as routes
+
+    lean_calls: list[int] = []
+    lean = routes._predict_batch_lean
+
+    def spy(request: Any, body: Any, started: float) -> Any:
+        lean_calls.append(len(body.windows))
+        return lean(request, body, started)
+
+    monkeypatch.setattr(routes, "_predict_batch_lean", spy)
+    body = {"windows": [WINDOW, {**WINDOW, "dt": 0.2}]}
+    fast = client.post("/v1/predictions:batch", json=body, headers=admin_headers)
+    assert fast.status_code == 200, fast.text
+    assert lean_calls == [2]
+    keyed = client.post(  # an idempotency key: the declared FastAPI route
+        "/v1/predictions:batch", json=body, headers={**admin_headers, "Idempotency-Key": "b-1"}
+    )
+    assert keyed.status_code == 200 and lean_calls == [2]
+    for a, b in zip(fast.json()["windows"], keyed.json()["windows"], strict=True):
+        assert a["hoist_force"] == pytest.approx(b["hoist_force"])
+        assert a["drive_limits"] == b["drive_limits"]
+    assert fast.json()["id"] != keyed.json()["id"]
+    assert (
+        client.get(f"/v1/predictions/{fast.json()['id']}", headers=admin_headers).json()[
+            "n_windows"
+        ]
+        == 2
+    )
+    bad = client.post(
+        "/v1/predictions:batch",
+        json={"windows": [WINDOW, {**WINDOW, "dt": "soon"}]},
+        headers=admin_headers,
+    )
+    assert bad.status_code == 422 and lean_calls == [2]
+    assert [e["field"] for e in bad.json()["errors"]] == ["windows[1].dt"], bad.json()
+
+
+def test_non_finite_outputs_are_found_in_one_pass_and_the_window_is_named() -> None:
+    import numpy as np
+
+    from app.core.errors import InvalidInput
+    from app.predictions.service import _check_all_outputs
+    from hpinn.inference import WindowPrediction
+
+    def pred(bad: int | None = None, n: int = 6) -> WindowPrediction:
+        hoist = np.ones(n)
+        if bad is not None:
+            hoist[bad] = np.nan
+        return WindowPrediction(hoist_force=hoist, crowd_force=np.ones(n), loaded_mass=np.ones(n))
+
+    _check_all_outputs([pred(), pred(), pred()], batch=True)  # all finite: no error
+    with pytest.raises(InvalidInput) as caught:
+        _check_all_outputs([pred(), pred(), pred(bad=4)], batch=True)
+    assert caught.value.field == "windows[2]" and "sample 4" in str(caught.value)
+    with pytest.raises(InvalidInput) as single:
+        _check_all_outputs([pred(bad=0)], batch=False)
+    assert single.value.field == "body"
+
+
+def _windows_in(n: int = 6, **changes: Any) -> list[Any]:
+    from app.predictions.schemas import WindowIn
+
+    windows = [dict(WINDOW, dt=0.1 + 0.01 * i) for i in range(n)]
+    for key, value in changes.items():  # "w3_psi_dot": [...] sets window 3's psi_dot
+        index, name = key[1:].split("_", 1)
+        windows[int(index)][name] = value
+    return [WindowIn.model_validate(w) for w in windows]
+
+
+def test_batch_sample_checks_run_once_over_the_batch_and_refuse_like_one_by_one(
+    settings: Settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import numpy as np
+
+    import app.predictions.validation as validation
+    from app.core.errors import InvalidInput
+    from hpinn.physics.bounds import check_window as bounds_check_window
+    from hpinn.physics.config import load_shovel
+
+    bounds = validation.bounds_for(load_shovel("wk55"), settings)
+    calls: list[int] = []
+    check = bounds_check_window
+
+    def counted(arrays: Any, dt: float, b: Any) -> Any:
+        calls.append(len(arrays["psi"]))
+        return check(arrays, dt, b)
+
+    monkeypatch.setattr(validation, "check_window", counted)
+    good = _windows_in()
+    together = validation.prepare_windows(good, batch=True, settings=settings, bounds=bounds)
+    assert calls == [6 * len(WINDOW["psi"])]  # one pass over the concatenated samples
+    for i, (p, w) in enumerate(zip(together, good, strict=True)):
+        alone = validation.prepare_window(
+            w, prefix=f"windows[{i}].", settings=settings, bounds=bounds
+        )
+        assert p.dt == alone.dt and p.arrays.keys() == alone.arrays.keys()
+        for name in p.arrays:
+            np.testing.assert_array_equal(p.arrays[name], alone.arrays[name])
+
+    n = len(WINDOW["psi"])
+    cases = [
+        # a bound broken in window 4, geometry in window 2: window 2 is named
+        (_windows_in(w4_psi_dot=[50.0] * n, w2_r=[-1.0] * n), "windows[2].r[0]"),
+        (_windows_in(w4_psi_dot=[0.0] * 5 + [50.0] * (n - 5)), "windows[4].psi_dot[5]"),
+        # a sample check of window 0 comes before the dt of window 1
+        (_windows_in(w0_depth=[1e6] * n, w1_dt=1e-9), "windows[0].depth[0]"),
+        (_windows_in(w3_dt=50.0), "windows[3].dt"),
+    ]
+    for windows, field in cases:
+        with pytest.raises(InvalidInput) as caught:
+            validation.prepare_windows(windows, batch=True, settings=settings, bounds=bounds)
+        assert caught.value.field == field
+        for i, w in enumerate(windows):  # the same refusal as checking them in order
+            try:
+                validation.prepare_window(
+                    w, prefix=f"windows[{i}].", settings=settings, bounds=bounds
+                )
+            except InvalidInput as exc:
+                assert exc.field == field and str(exc) == str(caught.value)
+                break
+
+
+def test_drive_limits_of_a_pass_equal_the_per_window_checks() -> None:
+    import numpy as np
+
+    from app.predictions.limits import drive_limits, drive_limits_all
+    from hpinn.inference import WindowPrediction
+    from hpinn.physics.config import load_shovel
+
+    shovel = load_shovel("wk55")
+    assert shovel.hoist_force_max is not None and shovel.crowd_speed_max is not None
+    rng = np.random.default_rng(3)
+    preds, arrays, speeds = [], [], []
+    for i in range(7):
+        n = 10 + i
+        scale = 1.3 if i % 3 == 0 else 0.5  # some windows past the limits, some not
+        preds.append(
+            WindowPrediction(
+                hoist_force=rng.uniform(-1, 1, n) * scale * shovel.hoist_force_max,
+                crowd_force=rng.uniform(-1, 1, n) * scale * (shovel.crowd_force_max or 1.0),
+            )
+        )
+        arrays.append(
+            {
+                "r_dot": rng.uniform(-1, 1, n) * scale * shovel.crowd_speed_max,
+                "r_ddot": rng.uniform(-1, 1, n) * scale * (shovel.crowd_accel_max or 1.0),
+            }
+        )
+        speeds.append(rng.uniform(-1, 1, n) * scale * (shovel.hoist_speed_max or 1.0))
+    together = drive_limits_all(preds, arrays, shovel, speeds)
+    alone = [drive_limits(p, a, shovel, s) for p, a, s in zip(preds, arrays, speeds, strict=True)]
+    assert [t.model_dump() if t else None for t in together] == [
+        a.model_dump() if a else None for a in alone
+    ]
+    assert any(a is not None and a.exceeded for a in alone)
+    assert any(a is not None and not a.exceeded for a in alone)
