@@ -13,7 +13,13 @@ side in one process; the machine may be loaded (figures are ratios of one run).
 The row ``hpinn+drives`` is the HPINN with its learned drive friction and sensor lag
 (``HPINNConfig(drive_friction=True, sensor_lag=True)``, `hpinn.models._drives`); its learned
 F_c, μ, b and τ per drive are printed; ``hpinn+drives+material`` (not in the default rows) adds
-``learn_material=True``. ``--kinds`` picks the rows (default: the four above).
+``learn_material=True``; ``hpinn+drives+cut`` reads the F_n network from the cut only
+(``normal_inputs="cut"``); a row ending in ``+id`` (``hpinn+drives+id``,
+``hpinn+drives+cut+id``, ``analytical+id``) trains on the shovel identified from the training
+cycles' samples out of the pile (``TrainConfig(identify=True)``); ``hpinn+drives+cut+oop``
+weights the samples out of the pile by ``--out-of-pile-weight`` in J_d
+(``HPINNConfig.out_of_pile_weight``). ``--kinds`` picks the rows
+(default: the four above).
 ``--no-material-effects`` (a diagnostic) switches off the material variation along the face
 and the fragments, keeping friction, lag and the fill law: the McKyes F_t is then exact.
 """
@@ -47,6 +53,8 @@ def main() -> None:
     ap.add_argument("--classic", action="store_true", help="the classic scenario instead")
     ap.add_argument("--out", type=Path, default=Path("/tmp/field-cmp"))
     ap.add_argument("--kinds", default="analytical,lstm,hpinn,hpinn+drives")
+    ap.add_argument("--out-of-pile-weight", type=float, default=5.0,
+                    help="w_o of the row hpinn+drives+cut+oop")  # fmt: skip
     ap.add_argument("--no-material-effects", action="store_true",
                     help="field scenario without the material variation and fragments")  # fmt: skip
     args = ap.parse_args()
@@ -65,12 +73,17 @@ def main() -> None:
     rows: dict[str, dict[str, float | None]] = {}
     drives = HPINNConfig(drive_friction=True, sensor_lag=True)
     with_material = dataclasses.replace(drives, learn_material=True)
-    variants = {"hpinn+drives": drives, "hpinn+drives+material": with_material}
+    cut = dataclasses.replace(drives, normal_inputs="cut")
+    variants = {"hpinn+drives": drives, "hpinn+drives+material": with_material,
+                "hpinn+drives+cut": cut, "hpinn+drives+id": drives,
+                "hpinn+drives+cut+id": cut,
+                "hpinn+drives+cut+oop": dataclasses.replace(
+                    cut, out_of_pile_weight=args.out_of_pile_weight)}  # fmt: skip
     for row in args.kinds.split(","):
-        kind = "hpinn" if row in variants else row
+        kind = "hpinn" if row in variants else row.removesuffix("+id")
         t0 = time.perf_counter()
         cfg = TrainConfig(model_kind=kind, epochs=args.epochs, patience=args.patience,
-                          threads=args.threads, seed=args.seed,
+                          threads=args.threads, seed=args.seed, identify=row.endswith("+id"),
                           model=variants.get(row))  # fmt: skip
         result = fit(cfg, data, args.out / row)
         clean = result.metrics["test"]["metrics"]["clean"]

@@ -20,9 +20,11 @@ the loss compares the first-order lag of the predicted motor forces with the mea
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import ClassVar, Literal, NamedTuple
 
+import torch
 from torch import Tensor
 
 from hpinn.models._base import LoadModel, zero_padding
@@ -95,6 +97,11 @@ class HPINNConfig(DictConfig):
             where the handle is). Under heavy noise the fused positions keep a per-cycle offset
             (the mean of the noisy samples, σ/√N) that the velocities cannot remove; ``"cut"``
             keeps it out of F_n (docs/results.md, "25 % noise").
+        out_of_pile_weight: w_o, weight of the samples out of the pile (d = 0) in J_d
+            relative to those in it (1, the default: J_d as in Eq. 11). Out of the pile F_t =
+            F_n = 0, so those samples see the rigid body, the drive friction and the lag
+            without the resistance: w_o > 1 lets them separate the load-proportional friction
+            from the loaded mass (docs/model.md, "Out-of-pile weight").
     """
 
     config_name: ClassVar[str] = "hpinn config"
@@ -120,13 +127,14 @@ class HPINNConfig(DictConfig):
     sensor_lag: bool = False
     friction_speed: float = 0.02
     normal_inputs: NormalInputs = "motion"
+    out_of_pile_weight: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("hidden", "delan_lstm_layers", "head_layers", "normal_lstm_layers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"HPINNConfig.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("diagonal_shift", "gate_depth", "friction_speed"):
-            if getattr(self, name) <= 0:
+        for name in ("diagonal_shift", "gate_depth", "friction_speed", "out_of_pile_weight"):
+            if not getattr(self, name) > 0 or not math.isfinite(getattr(self, name)):
                 raise ValueError(f"HPINNConfig.{name} must be > 0, got {getattr(self, name)}")
         for name in ("alpha", "eta", "regulariser", "supervised", "motion_smoothing"):
             if getattr(self, name) < 0:
@@ -354,7 +362,14 @@ class HPINN(LoadModel):
             gap = sensed - load
             tau_m = tau_m - terms.motor_generalized_force(gap[..., 0], gap[..., 1])
         mask = batch.mask
-        j_d = lagrangian_loss(out.dynamic_force, tau_m, self.norm_generalized_scale, mask)
+        weights = None
+        if self.config.out_of_pile_weight != 1.0:  # w_o on d = 0, 1 in the pile
+            out_of_pile = batch.depth <= 0
+            w_o = torch.tensor(self.config.out_of_pile_weight, dtype=tau_m.dtype)
+            weights = torch.where(out_of_pile, w_o, torch.ones_like(w_o))
+        j_d = lagrangian_loss(
+            out.dynamic_force, tau_m, self.norm_generalized_scale, mask, weights=weights
+        )
         j_e = energy_loss(held.qd, out.dynamic_force, tau_m, self.norm_power_scale, mask)
         reg = weight_regulariser(self.parameters(), self.config.regulariser)
         total = total_loss(j_d, j_e, reg, alpha=self.config.alpha, eta=self.config.eta)

@@ -75,7 +75,11 @@ def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
 
 
 def lagrangian_loss(
-    inverse_dynamics: Tensor, external_force: Tensor, scale: Tensor, mask: Tensor
+    inverse_dynamics: Tensor,
+    external_force: Tensor,
+    scale: Tensor,
+    mask: Tensor,
+    weights: Tensor | None = None,
 ) -> Tensor:
     """J_d, paper Eq. 11 (without λΩ, see :func:`weight_regulariser`).
 
@@ -90,10 +94,16 @@ def lagrangian_loss(
         external_force: ``(B, T, 2)`` τ_M = Q_motor(measured) + Q_res(F_t, F_n) (N·m, N).
         scale: ``(2,)`` per-coordinate scales s (N·m, N).
         mask: ``(B, T)`` real samples.
+        weights: ``(B, T)`` optional per-sample weights w_{i,t} (dimensionless, > 0):
+            J_d = mean_{i,t} w_{i,t} Σ_j (…)², the mean still over the real samples
+            (`HPINNConfig.out_of_pile_weight`); None: every w = 1.
     """
     residual = (external_force - inverse_dynamics) / scale
     residual = torch.where(mask.unsqueeze(-1), residual, torch.zeros_like(residual))
-    return masked_mean(residual.square().sum(-1), mask)
+    squared = residual.square().sum(-1)
+    if weights is not None:
+        squared = squared * weights
+    return masked_mean(squared, mask)
 
 
 def energy_loss(

@@ -213,3 +213,33 @@ def test_a_prepared_view_and_the_training_graph_give_the_plain_evaluation(
         direct = smoothing.evaluate(data.batch, heavy)
     torch.testing.assert_close(other.tangential_resistance, direct.tangential_resistance)
     assert not torch.allclose(other.tangential_resistance, view.tangential)
+
+
+def test_out_of_pile_weight_scales_only_the_out_of_pile_share_of_j_d(
+    model_and_data: tuple[HPINN, Synthetic], wk55: ShovelConfig, ore: MaterialConfig
+) -> None:
+    """J_d(w_o) = J_in + w_o J_out: affine in w_o, equal to Eq. 11 at w_o = 1, and blind to
+    w_o when every sample is in the pile; J_e does not change."""
+    model, data = model_and_data
+    b = data.batch
+    assert bool(((b.depth <= 0) & b.mask).any()) and bool(((b.depth > 0) & b.mask).any())
+
+    def terms(w: float, batch: object) -> tuple[float, float]:
+        m = HPINN(replace(model.config, out_of_pile_weight=w), wk55, ore, model.normalisation)
+        m.load_state_dict(model.state_dict())
+        with torch.no_grad():
+            loss, _ = m.double().eval().loss_and_prediction(batch)  # type: ignore[arg-type]
+        return float(loss.data), float(loss.energy)
+
+    (j1, e1), (j3, e3), (j10, e10) = terms(1.0, b), terms(3.0, b), terms(10.0, b)
+    with torch.no_grad():
+        default, _ = model.double().eval().loss_and_prediction(b)
+    assert j1 == pytest.approx(float(default.data), rel=1e-12)
+    assert j3 > j1 * (1 + 1e-6)
+    assert (j10 - j1) == pytest.approx(4.5 * (j3 - j1), rel=1e-9)
+    assert e3 == pytest.approx(e1, rel=1e-12) and e10 == pytest.approx(e1, rel=1e-12)
+    inside = replace(b, depth=b.depth.clamp(min=1e-3))
+    assert terms(10.0, inside)[0] == pytest.approx(terms(1.0, inside)[0], rel=1e-12)
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="out_of_pile_weight must be > 0"):
+            replace(model.config, out_of_pile_weight=bad)

@@ -1,0 +1,82 @@
+"""Is the identification biased by the drive friction of the ``field`` scenario?
+
+    PYTHONPATH=. OMP_NUM_THREADS=1 python benchmarks/field_identification.py --cycles 300
+
+Simulates the field scenario of `benchmarks/field_comparison.py` (WK-55, nominal ``ore``, data
+seed 0) three times — as it is, without the drive friction, and without friction and sensor
+lag (every other effect kept, the same seed) — and identifies the shovel from the training
+cycles' samples out of the pile exactly as ``TrainConfig(identify=True)`` does
+(`hpinn.physics.identify.identify_shovel` on the split `fit` uses). Prints, per variant, the
+identified handle and dipper masses and sheave against the simulator's (the shipped WK-55),
+and the identified loaded masses of the segments out of the pile against the true m_t there.
+The difference between the rows is the bias that the friction (and the lag) put into the
+identification; the true numbers are never given to the identification.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import warnings
+
+import torch
+
+from hpinn.physics.config import load_material, load_shovel
+from hpinn.physics.identify import IdentificationConfig, identify_shovel, out_of_pile_segments
+from hpinn.simulate import SimulationConfig, simulate
+from hpinn.simulate.field import FieldEffects
+from hpinn.train import TrainConfig
+from hpinn.train.loop import split_cycles
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--cycles", type=int, default=300)
+    ap.add_argument("--noise", type=float, default=0.10)
+    args = ap.parse_args()
+    shovel = load_shovel("wk55")
+    base = FieldEffects()
+    variants = {
+        "field": base,
+        "field without friction": dataclasses.replace(
+            base, friction_coulomb=0.0, friction_load=0.0
+        ),
+        "field without friction and lag": dataclasses.replace(
+            base, friction_coulomb=0.0, friction_load=0.0, sensor_lag=0.0
+        ),
+    }
+    out: dict[str, dict[str, float | int | bool | str]] = {}
+    for name, effects in variants.items():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            data = simulate(SimulationConfig(
+                shovel=shovel, material=load_material("ore"), n_cycles=args.cycles,
+                noise=args.noise, seed=0, field=effects,
+            )).dataset  # fmt: skip
+        train_ids, _, _ = split_cycles(data, TrainConfig())
+        batch = data.to_batch(train_ids, dtype=torch.float64)
+        res = identify_shovel(batch, shovel)
+        cfg = IdentificationConfig()
+        seg = out_of_pile_segments(batch.depth, batch.mask, min_samples=cfg.min_segment_samples)
+        assert batch.loaded_mass is not None
+        true_mt = torch.stack([batch.loaded_mass[seg.label == k].mean()
+                               for k in range(1, seg.loaded + 1)])  # fmt: skip
+        row: dict[str, float | int | bool | str] = {p.name: p.value for p in res.parameters}
+        row |= {f"true_{k}": float(getattr(shovel, k))
+                for k in ("handle_mass", "dipper_mass", "sheave_x", "sheave_y")}  # fmt: skip
+        if len(res.loaded_masses) == len(true_mt):
+            err = res.loaded_masses - true_mt
+            row |= {"loaded_mass_mean_kg": float(res.loaded_masses.mean()),
+                    "true_loaded_mass_mean_kg": float(true_mt.mean()),
+                    "loaded_mass_bias_kg": float(err.mean()),
+                    "loaded_mass_rel_bias": float((err / true_mt).mean())}  # fmt: skip
+        row |= {"relative_residual": res.relative_residual, "well_posed": res.well_posed,
+                "empty_samples": res.empty_samples, "loaded_samples": res.loaded_samples,
+                "problems": "; ".join(res.problems)}  # fmt: skip
+        out[name] = row
+        print(name, json.dumps(row), flush=True)
+
+
+if __name__ == "__main__":
+    main()
