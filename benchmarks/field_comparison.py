@@ -18,8 +18,9 @@ F_c, μ, b and τ per drive are printed; ``hpinn+drives+material`` (not in the d
 ``hpinn+drives+cut+id``, ``analytical+id``) trains on the shovel identified from the training
 cycles' samples out of the pile (``TrainConfig(identify=True)``); ``hpinn+drives+cut+oop``
 weights the samples out of the pile by ``--out-of-pile-weight`` in J_d
-(``HPINNConfig.out_of_pile_weight``). ``--kinds`` picks the rows
-(default: the four above).
+(``HPINNConfig.out_of_pile_weight``); ``hpinn+drives+cut+prior`` adds the swept-volume
+loaded-mass prior of weight ``--loaded-mass-prior`` (``HPINNConfig.loaded_mass_prior``).
+``--kinds`` picks the rows (default: the four above).
 ``--no-material-effects`` (a diagnostic) switches off the material variation along the face
 and the fragments, keeping friction, lag and the fill law: the McKyes F_t is then exact.
 """
@@ -55,6 +56,8 @@ def main() -> None:
     ap.add_argument("--kinds", default="analytical,lstm,hpinn,hpinn+drives")
     ap.add_argument("--out-of-pile-weight", type=float, default=5.0,
                     help="w_o of the row hpinn+drives+cut+oop")  # fmt: skip
+    ap.add_argument("--loaded-mass-prior", type=float, default=1.0,
+                    help="ε of the row hpinn+drives+cut+prior")  # fmt: skip
     ap.add_argument("--no-material-effects", action="store_true",
                     help="field scenario without the material variation and fragments")  # fmt: skip
     args = ap.parse_args()
@@ -78,7 +81,9 @@ def main() -> None:
                 "hpinn+drives+cut": cut, "hpinn+drives+id": drives,
                 "hpinn+drives+cut+id": cut,
                 "hpinn+drives+cut+oop": dataclasses.replace(
-                    cut, out_of_pile_weight=args.out_of_pile_weight)}  # fmt: skip
+                    cut, out_of_pile_weight=args.out_of_pile_weight),
+                "hpinn+drives+cut+prior": dataclasses.replace(
+                    cut, loaded_mass_prior=args.loaded_mass_prior)}  # fmt: skip
     for row in args.kinds.split(","):
         kind = "hpinn" if row in variants else row.removesuffix("+id")
         t0 = time.perf_counter()

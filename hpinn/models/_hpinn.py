@@ -36,6 +36,7 @@ from hpinn.models._losses import (
     LossTerms,
     energy_loss,
     lagrangian_loss,
+    masked_mean,
     supervised_force_loss,
     total_loss,
     weight_regulariser,
@@ -46,6 +47,7 @@ from hpinn.models._normalisation import Normalisation
 from hpinn.models._tangential import TangentialResistance
 from hpinn.physics import dynamics
 from hpinn.physics.config import MaterialConfig, ShovelConfig
+from hpinn.physics.loading import loaded_mass
 from hpinn.types import LoadPrediction, SequenceBatch
 
 __all__ = ["HPINN", "HPINNConfig", "HPINNOutput"]
@@ -102,6 +104,11 @@ class HPINNConfig(DictConfig):
             F_n = 0, so those samples see the rigid body, the drive friction and the lag
             without the resistance: w_o > 1 lets them separate the load-proportional friction
             from the loaded mass (docs/model.md, "Out-of-pile weight").
+        loaded_mass_prior: ε, weight of a prior of the learned loaded mass on the swept-volume
+            mass of the nominal material (0, the default: off): ε · mean_{i,t}((m̂_t −
+            m_t^swept)/(γ V_cap))², m_t^swept = :func:`hpinn.physics.loading.loaded_mass`
+            (ω d |v| γ integrated, capped at γ V_cap), as the analytical method's load
+            (docs/model.md, "Loaded-mass prior").
     """
 
     config_name: ClassVar[str] = "hpinn config"
@@ -128,6 +135,7 @@ class HPINNConfig(DictConfig):
     friction_speed: float = 0.02
     normal_inputs: NormalInputs = "motion"
     out_of_pile_weight: float = 1.0
+    loaded_mass_prior: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("hidden", "delan_lstm_layers", "head_layers", "normal_lstm_layers"):
@@ -136,8 +144,9 @@ class HPINNConfig(DictConfig):
         for name in ("diagonal_shift", "gate_depth", "friction_speed", "out_of_pile_weight"):
             if not getattr(self, name) > 0 or not math.isfinite(getattr(self, name)):
                 raise ValueError(f"HPINNConfig.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("alpha", "eta", "regulariser", "supervised", "motion_smoothing"):
-            if getattr(self, name) < 0:
+        for name in ("alpha", "eta", "regulariser", "supervised", "motion_smoothing",
+                     "loaded_mass_prior"):  # fmt: skip
+            if not getattr(self, name) >= 0 or not math.isfinite(getattr(self, name)):
                 raise ValueError(f"HPINNConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.normal_inputs not in ("motion", "cut"):
             raise ValueError(
@@ -381,4 +390,19 @@ class HPINN(LoadModel):
                 predicted, measured, self.norm_force_mean, self.norm_force_scale, mask
             )
             total = total + self.config.supervised * supervised
-        return LossTerms(total=total, data=j_d, energy=j_e, regulariser=reg, supervised=supervised)
+        prior = None
+        if self.config.loaded_mass_prior > 0:
+            prior = self._mass_prior(held, terms.speed, out.loaded_mass, mask)
+            total = total + self.config.loaded_mass_prior * prior
+        return LossTerms(total=total, data=j_d, energy=j_e, regulariser=reg,
+                         supervised=supervised, mass_prior=prior)  # fmt: skip
+
+    def _mass_prior(self, held: SequenceBatch, speed: Tensor, mass: Tensor, mask: Tensor) -> Tensor:
+        """mean_{i,t}((m̂_t − m_t^swept)/(γ V_cap))² (`HPINNConfig.loaded_mass_prior`), with
+        m_t^swept (kg) the swept-volume mass of the nominal material (γ kg/m³, ω m, V_cap m³)."""
+        s = self.shovel
+        density = float(self.material.density)
+        depth = torch.where(mask, held.depth, torch.zeros_like(held.depth))
+        swept = loaded_mass(depth, speed, held.dt, width=s.dipper_width, density=density,
+                            capacity=s.dipper_capacity).mass  # fmt: skip
+        return masked_mean(((mass - swept) / (density * s.dipper_capacity)).square(), mask)

@@ -44,6 +44,8 @@ class LossTerms:
         regulariser: λ Ω, the weight penalty of Eq. 11 (already multiplied by λ).
         supervised: optional MSE of normalised predicted motor forces (LSTM baseline: the only
             term; HPINN: off by default).
+        mass_prior: optional swept-volume loaded-mass prior of the HPINN, unweighted
+            (`HPINNConfig.loaded_mass_prior`; off by default).
     """
 
     total: Tensor
@@ -51,6 +53,7 @@ class LossTerms:
     energy: Tensor | None = None
     regulariser: Tensor | None = None
     supervised: Tensor | None = None
+    mass_prior: Tensor | None = None
 
     def as_dict(self) -> dict[str, float]:
         """The present terms as Python floats, for logging and progress bars."""

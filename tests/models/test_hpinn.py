@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Any
 
 import pytest
 import torch
@@ -224,16 +225,18 @@ def test_out_of_pile_weight_scales_only_the_out_of_pile_share_of_j_d(
     b = data.batch
     assert bool(((b.depth <= 0) & b.mask).any()) and bool(((b.depth > 0) & b.mask).any())
 
-    def terms(w: float, batch: object) -> tuple[float, float]:
+    def terms(w: float, batch: Any) -> tuple[float, float]:
         m = HPINN(replace(model.config, out_of_pile_weight=w), wk55, ore, model.normalisation)
         m.load_state_dict(model.state_dict())
         with torch.no_grad():
-            loss, _ = m.double().eval().loss_and_prediction(batch)  # type: ignore[arg-type]
+            loss, _ = m.double().eval().loss_and_prediction(batch)
+        assert loss.data is not None and loss.energy is not None
         return float(loss.data), float(loss.energy)
 
     (j1, e1), (j3, e3), (j10, e10) = terms(1.0, b), terms(3.0, b), terms(10.0, b)
     with torch.no_grad():
         default, _ = model.double().eval().loss_and_prediction(b)
+    assert default.data is not None
     assert j1 == pytest.approx(float(default.data), rel=1e-12)
     assert j3 > j1 * (1 + 1e-6)
     assert (j10 - j1) == pytest.approx(4.5 * (j3 - j1), rel=1e-9)
@@ -243,3 +246,48 @@ def test_out_of_pile_weight_scales_only_the_out_of_pile_share_of_j_d(
     for bad in (0.0, -1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="out_of_pile_weight must be > 0"):
             replace(model.config, out_of_pile_weight=bad)
+
+
+def test_loaded_mass_prior_is_the_squared_gap_to_the_swept_volume_mass(
+    model_and_data: tuple[HPINN, Synthetic], wk55: ShovelConfig, ore: MaterialConfig
+) -> None:
+    """loaded_mass_prior ε: total = Eq. 15 + ε·mean((m̂_t − m_t^swept)/(γV_cap))², the prior
+    computed from the swept volume of the nominal material (hpinn.physics.loading); off: no
+    term. A model whose m̂_t were the swept-volume mass would have a zero prior: the prior of a
+    shifted m̂_t grows with the square of the shift, checked against the closed form."""
+    from hpinn.physics.loading import loaded_mass
+
+    model, data = model_and_data
+    b = data.batch
+    eps = 0.7
+    prior_model = HPINN(replace(model.config, loaded_mass_prior=eps), wk55, ore,
+                        model.normalisation)  # fmt: skip
+    prior_model.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        plain, _ = model.double().eval().loss_and_prediction(b)
+        with_prior, _ = prior_model.double().eval().loss_and_prediction(b)
+        out = prior_model.evaluate(b)
+    assert plain.mass_prior is None and with_prior.mass_prior is not None
+    speed = torch.linalg.vector_norm(
+        torch.stack(
+            [
+                (b.q[..., 1] + wk55.dipper_length) * b.qd[..., 0],
+                b.qd[..., 1],
+            ],
+            -1,
+        ),
+        dim=-1,
+    )  # |ṗ| = |((r + L_d) ψ̇, ṙ)| in the handle frame
+    depth = torch.where(b.mask, b.depth, torch.zeros_like(b.depth))
+    swept = loaded_mass(depth, speed, b.dt, width=wk55.dipper_width, density=ore.density,
+                        capacity=wk55.dipper_capacity).mass  # fmt: skip
+    gap = ((out.loaded_mass - swept) / (ore.density * wk55.dipper_capacity)).square()
+    expected = gap[b.mask].mean()
+    assert float(with_prior.mass_prior) > 0
+    assert float(with_prior.mass_prior) == pytest.approx(float(expected), rel=1e-6)
+    assert float(with_prior.total) == pytest.approx(
+        float(plain.total) + eps * float(expected), rel=1e-9
+    )
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="loaded_mass_prior must be >= 0"):
+            replace(model.config, loaded_mass_prior=bad)
