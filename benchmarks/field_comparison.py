@@ -19,7 +19,7 @@ F_c, μ, b and τ per drive are printed; ``hpinn+drives+material`` (not in the d
 cycles' samples out of the pile (``TrainConfig(identify=True)``); ``hpinn+drives+cut+oop``
 weights the samples out of the pile by ``--out-of-pile-weight`` in J_d
 (``HPINNConfig.out_of_pile_weight``); ``hpinn+drives+cut+prior`` adds the swept-volume
-loaded-mass prior of weight ``--loaded-mass-prior`` (``HPINNConfig.loaded_mass_prior``).
+loaded-mass prior of weight ``--loaded-mass-prior`` (``HPINNConfig.loaded_mass_prior``); ``hpinn+drives+cut+prior+oop`` both.
 ``--kinds`` picks the rows (default: the four above).
 ``--no-material-effects`` (a diagnostic) switches off the material variation along the face
 and the fragments, keeping friction, lag and the fill law: the McKyes F_t is then exact.
@@ -83,7 +83,10 @@ def main() -> None:
                 "hpinn+drives+cut+oop": dataclasses.replace(
                     cut, out_of_pile_weight=args.out_of_pile_weight),
                 "hpinn+drives+cut+prior": dataclasses.replace(
-                    cut, loaded_mass_prior=args.loaded_mass_prior)}  # fmt: skip
+                    cut, loaded_mass_prior=args.loaded_mass_prior),
+                "hpinn+drives+cut+prior+oop": dataclasses.replace(
+                    cut, loaded_mass_prior=args.loaded_mass_prior,
+                    out_of_pile_weight=args.out_of_pile_weight)}  # fmt: skip
     for row in args.kinds.split(","):
         kind = "hpinn" if row in variants else row.removesuffix("+id")
         t0 = time.perf_counter()
