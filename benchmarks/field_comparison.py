@@ -19,7 +19,8 @@ F_c, μ, b and τ per drive are printed; ``hpinn+drives+material`` (not in the d
 cycles' samples out of the pile (``TrainConfig(identify=True)``); ``hpinn+drives+cut+oop``
 weights the samples out of the pile by ``--out-of-pile-weight`` in J_d
 (``HPINNConfig.out_of_pile_weight``); ``hpinn+drives+cut+prior`` adds the swept-volume
-loaded-mass prior of weight ``--loaded-mass-prior`` (``HPINNConfig.loaded_mass_prior``); ``hpinn+drives+cut+prior+oop`` both.
+loaded-mass prior of weight ``--loaded-mass-prior`` (``HPINNConfig.loaded_mass_prior``);
+``hpinn+drives+cut+prior+oop`` both.
 ``--kinds`` picks the rows (default: the four above).
 ``--no-material-effects`` (a diagnostic) switches off the material variation along the face
 and the fragments, keeping friction, lag and the fill law: the McKyes F_t is then exact.
