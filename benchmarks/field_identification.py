@@ -69,8 +69,7 @@ def main() -> None:
             err = res.loaded_masses - true_mt
             row |= {"loaded_mass_mean_kg": float(res.loaded_masses.mean()),
                     "true_loaded_mass_mean_kg": float(true_mt.mean()),
-                    "loaded_mass_bias_kg": float(err.mean()),
-                    "loaded_mass_rel_bias": float((err / true_mt).mean())}  # fmt: skip
+                    "loaded_mass_bias_kg": float(err.mean())}  # fmt: skip
         row |= {"relative_residual": res.relative_residual, "well_posed": res.well_posed,
                 "empty_samples": res.empty_samples, "loaded_samples": res.loaded_samples,
                 "problems": "; ".join(res.problems)}  # fmt: skip
