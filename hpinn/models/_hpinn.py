@@ -20,9 +20,11 @@ the loss compares the first-order lag of the predicted motor forces with the mea
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import ClassVar, Literal, NamedTuple
 
+import torch
 from torch import Tensor
 
 from hpinn.models._base import LoadModel, zero_padding
@@ -34,6 +36,7 @@ from hpinn.models._losses import (
     LossTerms,
     energy_loss,
     lagrangian_loss,
+    masked_mean,
     supervised_force_loss,
     total_loss,
     weight_regulariser,
@@ -44,6 +47,7 @@ from hpinn.models._normalisation import Normalisation
 from hpinn.models._tangential import TangentialResistance
 from hpinn.physics import dynamics
 from hpinn.physics.config import MaterialConfig, ShovelConfig
+from hpinn.physics.loading import loaded_mass
 from hpinn.types import LoadPrediction, SequenceBatch
 
 __all__ = ["HPINN", "HPINNConfig", "HPINNOutput"]
@@ -95,6 +99,16 @@ class HPINNConfig(DictConfig):
             where the handle is). Under heavy noise the fused positions keep a per-cycle offset
             (the mean of the noisy samples, σ/√N) that the velocities cannot remove; ``"cut"``
             keeps it out of F_n (docs/results.md, "25 % noise").
+        out_of_pile_weight: w_o, weight of the samples out of the pile (d = 0) in J_d
+            relative to those in it (1, the default: J_d as in Eq. 11). Out of the pile F_t =
+            F_n = 0, so those samples see the rigid body, the drive friction and the lag
+            without the resistance: w_o > 1 lets them separate the load-proportional friction
+            from the loaded mass (docs/model.md, "Out-of-pile weight").
+        loaded_mass_prior: ε, weight of a prior of the learned loaded mass on the swept-volume
+            mass of the nominal material (0, the default: off): ε · mean_{i,t}((m̂_t −
+            m_t^swept)/(γ V_cap))², m_t^swept = :func:`hpinn.physics.loading.loaded_mass`
+            (ω d |v| γ integrated, capped at γ V_cap), as the analytical method's load
+            (docs/model.md, "Loaded-mass prior").
     """
 
     config_name: ClassVar[str] = "hpinn config"
@@ -120,16 +134,19 @@ class HPINNConfig(DictConfig):
     sensor_lag: bool = False
     friction_speed: float = 0.02
     normal_inputs: NormalInputs = "motion"
+    out_of_pile_weight: float = 1.0
+    loaded_mass_prior: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("hidden", "delan_lstm_layers", "head_layers", "normal_lstm_layers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"HPINNConfig.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("diagonal_shift", "gate_depth", "friction_speed"):
-            if getattr(self, name) <= 0:
+        for name in ("diagonal_shift", "gate_depth", "friction_speed", "out_of_pile_weight"):
+            if not getattr(self, name) > 0 or not math.isfinite(getattr(self, name)):
                 raise ValueError(f"HPINNConfig.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("alpha", "eta", "regulariser", "supervised", "motion_smoothing"):
-            if getattr(self, name) < 0:
+        for name in ("alpha", "eta", "regulariser", "supervised", "motion_smoothing",
+                     "loaded_mass_prior"):  # fmt: skip
+            if not getattr(self, name) >= 0 or not math.isfinite(getattr(self, name)):
                 raise ValueError(f"HPINNConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.normal_inputs not in ("motion", "cut"):
             raise ValueError(
@@ -354,7 +371,14 @@ class HPINN(LoadModel):
             gap = sensed - load
             tau_m = tau_m - terms.motor_generalized_force(gap[..., 0], gap[..., 1])
         mask = batch.mask
-        j_d = lagrangian_loss(out.dynamic_force, tau_m, self.norm_generalized_scale, mask)
+        weights = None
+        if self.config.out_of_pile_weight != 1.0:  # w_o on d = 0, 1 in the pile
+            out_of_pile = batch.depth <= 0
+            w_o = torch.tensor(self.config.out_of_pile_weight, dtype=tau_m.dtype)
+            weights = torch.where(out_of_pile, w_o, torch.ones_like(w_o))
+        j_d = lagrangian_loss(
+            out.dynamic_force, tau_m, self.norm_generalized_scale, mask, weights=weights
+        )
         j_e = energy_loss(held.qd, out.dynamic_force, tau_m, self.norm_power_scale, mask)
         reg = weight_regulariser(self.parameters(), self.config.regulariser)
         total = total_loss(j_d, j_e, reg, alpha=self.config.alpha, eta=self.config.eta)
@@ -366,4 +390,19 @@ class HPINN(LoadModel):
                 predicted, measured, self.norm_force_mean, self.norm_force_scale, mask
             )
             total = total + self.config.supervised * supervised
-        return LossTerms(total=total, data=j_d, energy=j_e, regulariser=reg, supervised=supervised)
+        prior = None
+        if self.config.loaded_mass_prior > 0:
+            prior = self._mass_prior(held, terms.speed, out.loaded_mass, mask)
+            total = total + self.config.loaded_mass_prior * prior
+        return LossTerms(total=total, data=j_d, energy=j_e, regulariser=reg,
+                         supervised=supervised, mass_prior=prior)  # fmt: skip
+
+    def _mass_prior(self, held: SequenceBatch, speed: Tensor, mass: Tensor, mask: Tensor) -> Tensor:
+        """mean_{i,t}((m̂_t − m_t^swept)/(γ V_cap))² (`HPINNConfig.loaded_mass_prior`), with
+        m_t^swept (kg) the swept-volume mass of the nominal material (γ kg/m³, ω m, V_cap m³)."""
+        s = self.shovel
+        density = float(self.material.density)
+        depth = torch.where(mask, held.depth, torch.zeros_like(held.depth))
+        swept = loaded_mass(depth, speed, held.dt, width=s.dipper_width, density=density,
+                            capacity=s.dipper_capacity).mass  # fmt: skip
+        return masked_mean(((mass - swept) / (density * s.dipper_capacity)).square(), mask)
