@@ -553,9 +553,30 @@ def identify_shovel(
             f"ill-conditioned: condition number {fit.condition:.3g} above "
             f"{cfg.max_condition:g} (too little variety of motion out of the pile)"
         )
-    changes: dict[str, Any] = {p.name: p.value for p in est if p.identified}
     empty_m0 = theta[1] if has_empty else torch.tensor(believed.dipper_mass, dtype=q.dtype)
     loaded = theta[n_mass - k_seg : n_mass] - empty_m0
+    inconsistent: list[str] = []
+    if k_seg:
+        mean, mean_se = loaded.mean(), se[n_mass - k_seg : n_mass].square().sum().sqrt() / k_seg
+        if float(mean + 3.0 * mean_se) < 0:
+            inconsistent.append(f"the loaded segments' mean loaded mass is negative "
+                                f"({float(mean):.0f} ± {float(mean_se):.0f} kg)")  # fmt: skip
+    box = cfg.sheave_search * reach
+    for axis, name in enumerate(("sheave_x", "sheave_y")):
+        shift = fit.sheave[axis] - float(getattr(believed, name))
+        if axis in axes and abs(shift) > box:
+            inconsistent.append(f"{name} moved {shift:+.2f} m, outside the searched "
+                                f"±{box:.2f} m")  # fmt: skip
+    if inconsistent:
+        # the rigid body does not explain the out-of-pile forces (drive friction or sensor
+        # lag, docs/model.md "Identifiability of the rigid body"): nothing of the fit is trusted
+        problems.append(
+            "physically inconsistent: " + "; ".join(inconsistent) + ": the rigid-body model "
+            "does not explain the out-of-pile motor forces (drive friction or sensor lag?), so "
+            "the believed shovel is kept"
+        )
+        est = [p._replace(value=p.believed, identified=False) for p in est]
+    changes: dict[str, Any] = {p.name: p.value for p in est if p.identified}
     base = _base(q, qd, qdd, label, forces, problem.weights, fit.sheave, g, theta, has_empty,
                  L_b, L_d)  # fmt: skip
     return IdentificationResult(

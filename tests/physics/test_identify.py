@@ -208,3 +208,33 @@ def test_cli_train_identify_reports_and_records(noisy: Dataset, tmp_path: Path) 
     assert (
         training["identification"]["believed_shovel"]["handle_mass"] == _wrong(SHOVEL).handle_mass
     )
+
+
+def test_forces_the_rigid_body_cannot_explain_keep_the_believed_shovel() -> None:
+    # the field scenario's drive friction acts out of the pile too; the rigid-body fit then
+    # drifts (here the sheave far outside its search box): flagged, nothing of it is used
+    from hpinn.simulate.field import FieldEffects
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        config = SimulationConfig(
+            shovel=SHOVEL, material=MATERIAL, n_cycles=40, noise=0.0, seed=0, field=FieldEffects()
+        )
+        data = simulate(config).dataset
+    result = identify_shovel(data.to_batch(data.cycle_ids, dtype=torch.float64), SHOVEL)
+    assert not result.well_posed
+    assert any(p.startswith("physically inconsistent") for p in result.problems), result.problems
+    assert not any(p.identified for p in result.parameters)
+    assert result.shovel == SHOVEL
+    # the same motion without the friction is explained, and identified
+    clean_effects = replace(FieldEffects(), friction_coulomb=0.0, friction_load=0.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        config = SimulationConfig(
+            shovel=SHOVEL, material=MATERIAL, n_cycles=40, noise=0.0, seed=0, field=clean_effects
+        )
+        data = simulate(config).dataset
+    result = identify_shovel(data.to_batch(data.cycle_ids, dtype=torch.float64), SHOVEL)
+    assert not any(p.startswith("physically inconsistent") for p in result.problems)
+    assert result.parameter("dipper_mass").identified
+    assert result.parameter("dipper_mass").value == pytest.approx(SHOVEL.dipper_mass, rel=0.02)
