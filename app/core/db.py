@@ -143,6 +143,7 @@ class WalCheckpointer:
         self._closed = False
         self._thread: threading.Thread | None = None
         self.checkpoints = 0
+        self.pokes = 0  # commits reported (tests)
 
     def start(self) -> None:
         with self._cond:
@@ -157,6 +158,7 @@ class WalCheckpointer:
         """A commit wrote to the WAL."""
         with self._cond:
             self._poked = True
+            self.pokes += 1
             self._cond.notify()
 
     def close(self) -> None:

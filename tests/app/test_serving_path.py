@@ -291,10 +291,13 @@ def test_sqlite_wal_is_checkpointed_by_its_own_thread_not_by_commits(
     assert state.checkpointer is not None
     with state.engine.connect() as connection:  # the service's connections do not checkpoint
         assert connection.exec_driver_sql("PRAGMA wal_autocheckpoint").scalar() == 0
-    before = state.checkpointer.checkpoints
+    before, pokes = state.checkpointer.checkpoints, state.checkpointer.pokes
     assert client.post("/v1/predictions", json=WINDOW, headers=admin_headers).status_code == 200
-    deadline = time.monotonic() + 10
-    while state.checkpointer.checkpoints == before:  # poked by the run's commit
+    assert state.checkpointer.pokes > pokes  # the run's commit woke the checkpointer...
+    # ...which checkpoints soon (on a loaded machine its connection may first wait for the
+    # busy timeout, 30 s, behind another connection's lock)
+    deadline = time.monotonic() + 45
+    while state.checkpointer.checkpoints == before:
         assert time.monotonic() < deadline, "no checkpoint after a commit"
         time.sleep(0.01)
 
