@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import re
 import time
-from collections.abc import Callable, Coroutine
+from collections.abc import Callable, Coroutine, Iterator
+from contextlib import contextmanager
 from datetime import datetime
 from typing import Annotated, Any
 
@@ -199,12 +200,23 @@ def _lean_principal(request: Request, state: AppState, session: Session) -> Prin
     return authorize(principal, "predict")
 
 
-def _predict_lean(request: Request, body: PredictionRequest, started: float) -> Response:
-    """The single-window prediction of :class:`_LeanWindowRoute` (in a pool thread)."""
+@contextmanager
+def _lean_call(request: Request) -> Iterator[tuple[AppState, Session, Principal]]:
+    """The app state, a session of its own and the authorised key of a lean route's call (in
+    a pool thread); the session is rolled back if left in a transaction, and closed."""
     state: AppState = request.app.state.hpinn
     session = state.session_factory()
     try:
-        key = _lean_principal(request, state, session)
+        yield state, session, _lean_principal(request, state, session)
+    finally:
+        if session.in_transaction():
+            rollback(session)
+        session.close()
+
+
+def _predict_lean(request: Request, body: PredictionRequest, started: float) -> Response:
+    """The single-window prediction of :class:`_LeanWindowRoute` (in a pool thread)."""
+    with _lean_call(request) as (state, session, key):
         return _predict_window(
             body,
             session=session,
@@ -215,18 +227,11 @@ def _predict_lean(request: Request, body: PredictionRequest, started: float) -> 
             started=started,
             stamp=getattr(request.state, "alias_stamp", None),
         )
-    finally:
-        if session.in_transaction():
-            rollback(session)
-        session.close()
 
 
 def _predict_batch_lean(request: Request, body: BatchPredictionRequest, started: float) -> Response:
     """The JSON batch prediction of :class:`_LeanBatchRoute` (in a pool thread)."""
-    state: AppState = request.app.state.hpinn
-    session = state.session_factory()
-    try:
-        key = _lean_principal(request, state, session)
+    with _lean_call(request) as (state, session, key):
         return _predict_batch(
             request,
             body,
@@ -238,10 +243,6 @@ def _predict_batch_lean(request: Request, body: BatchPredictionRequest, started:
             started=started,
             stamp=getattr(request.state, "alias_stamp", None),
         )
-    finally:
-        if session.in_transaction():
-            rollback(session)
-        session.close()
 
 
 def predict_window(
