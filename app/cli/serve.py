@@ -92,6 +92,10 @@ def serve(
     )
 
 
+WORKER_HEALTHCHECK_S = 60
+"""Seconds a ``--workers`` process may take to answer uvicorn's supervisor (its ping)."""
+
+
 def _serve_workers(settings: Any, workers: int, log_level: str | None) -> None:
     """uvicorn with ``workers`` processes, each building the app from the environment."""
     import os
@@ -112,6 +116,10 @@ def _serve_workers(settings: Any, workers: int, log_level: str | None) -> None:
         "app.main:create_app_from_environment",
         factory=True,
         workers=workers,
+        # uvicorn's supervisor kills a worker that does not answer its ping within this many
+        # seconds (default 5), resetting every connection it holds; a worker busy importing
+        # torch, loading a model or predicting a big batch on a loaded machine can miss 5 s
+        timeout_worker_healthcheck=WORKER_HEALTHCHECK_S,
         host=settings.host,
         port=settings.port,
         log_level=settings.log_level,

@@ -141,12 +141,16 @@ class WalCheckpointer:
         self._cond = threading.Condition()
         self._poked = False
         self._closed = False
+        self._opened = 0
         self._thread: threading.Thread | None = None
         self.checkpoints = 0
         self.pokes = 0  # commits reported (tests)
 
     def start(self) -> None:
+        """Enter one run of the application's lifespan (the same app may be started again
+        while it runs: the thread stops when the last run closes)."""
         with self._cond:
+            self._opened += 1
             self._closed = False
             if self._thread is None or not self._thread.is_alive():
                 self._thread = threading.Thread(
@@ -162,8 +166,12 @@ class WalCheckpointer:
             self._cond.notify()
 
     def close(self) -> None:
-        """Stop the thread after a last checkpoint."""
+        """Leave one run of the lifespan; the last one stops the thread after a last
+        checkpoint."""
         with self._cond:
+            self._opened = max(0, self._opened - 1)
+            if self._opened > 0:
+                return
             self._closed = True
             thread = self._thread
             self._cond.notify()

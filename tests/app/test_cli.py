@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -182,3 +183,20 @@ def test_worker_refuses_a_database_whose_schema_is_not_at_head(tmp_path: Path) -
     finally:
         engine.dispose()
     _check_schema(Settings(database_url=url, data_dir=tmp_path / "var", _env_file=None))
+
+
+def test_serve_workers_give_uvicorns_supervisor_a_patient_health_check(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import uvicorn
+
+    from app.cli import serve
+    from app.core.settings import Settings
+
+    seen: dict[str, Any] = {}
+    monkeypatch.setattr(uvicorn, "run", lambda app, **kwargs: seen.update(kwargs, app=app))
+    monkeypatch.setenv("PROMETHEUS_MULTIPROC_DIR", str(tmp_path / "prom"))
+    serve._serve_workers(Settings(data_dir=tmp_path), 2, None)
+    assert seen["workers"] == 2 and seen["factory"] is True
+    # the default 5 s kills a worker busy loading torch or a model on a loaded machine
+    assert seen["timeout_worker_healthcheck"] == serve.WORKER_HEALTHCHECK_S >= 30

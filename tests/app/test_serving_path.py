@@ -517,3 +517,25 @@ def test_drive_limits_of_a_pass_equal_the_per_window_checks() -> None:
     ]
     assert any(a is not None and a.exceeded for a in alone)
     assert any(a is not None and not a.exceeded for a in alone)
+
+
+def test_wal_checkpointer_outlives_a_nested_lifespan_of_the_same_app(tmp_path: Path) -> None:
+    # the executor and the run writer count the lifespans of one app; so does the checkpointer
+    from sqlalchemy import create_engine
+
+    from app.core.db import WalCheckpointer
+
+    engine = create_engine(f"sqlite:///{tmp_path / 'wal.db'}")
+    checkpointer = WalCheckpointer(engine, min_interval_s=0.0)
+    checkpointer.start()
+    checkpointer.start()  # a second run of the lifespan...
+    checkpointer.close()  # ...ends: the first still runs
+    before = checkpointer.checkpoints
+    checkpointer.poke()
+    deadline = time.monotonic() + 30
+    while checkpointer.checkpoints == before:
+        assert time.monotonic() < deadline, "the checkpointer stopped with the inner lifespan"
+        time.sleep(0.01)
+    checkpointer.close()
+    assert checkpointer._thread is None or not checkpointer._thread.is_alive()
+    engine.dispose()
