@@ -29,6 +29,8 @@ from sqlalchemy.engine import Dialect, make_url
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
 from sqlalchemy.types import TypeDecorator
 
+from app.core.lifespans import LifespanCount
+
 __all__ = [
     "Base",
     "DatabaseUnreachable",
@@ -140,8 +142,7 @@ class WalCheckpointer:
         self._interval = interval_s
         self._cond = threading.Condition()
         self._poked = False
-        self._closed = False
-        self._opened = 0
+        self._life = LifespanCount()
         self._thread: threading.Thread | None = None
         self.checkpoints = 0
         self.pokes = 0  # commits reported (tests)
@@ -150,8 +151,7 @@ class WalCheckpointer:
         """Enter one run of the application's lifespan (the same app may be started again
         while it runs: the thread stops when the last run closes)."""
         with self._cond:
-            self._opened += 1
-            self._closed = False
+            self._life.enter()
             if self._thread is None or not self._thread.is_alive():
                 self._thread = threading.Thread(
                     target=self._loop, name="hpinn-wal-checkpoints", daemon=True
@@ -169,10 +169,8 @@ class WalCheckpointer:
         """Leave one run of the lifespan; the last one stops the thread after a last
         checkpoint."""
         with self._cond:
-            self._opened = max(0, self._opened - 1)
-            if self._opened > 0:
+            if not self._life.leave():
                 return
-            self._closed = True
             thread = self._thread
             self._cond.notify()
         if thread is not None:
@@ -181,9 +179,9 @@ class WalCheckpointer:
     def _loop(self) -> None:
         while True:
             with self._cond:
-                if not self._poked and not self._closed:
+                if not self._poked and not self._life.closed:
                     self._cond.wait(timeout=self._interval)
-                closed, self._poked = self._closed, False
+                closed, self._poked = self._life.closed, False
             self.checkpoint()
             if closed:
                 return

@@ -63,6 +63,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from app.core.errors import DeadlineExceeded, InvalidInput, Overloaded, ServiceUnavailable
+from app.core.lifespans import LifespanCount
 from app.core.metrics import Metrics
 from app.registry.runtime import LoadedModel
 from hpinn.inference import InputError, WindowInput, WindowPrediction, complete_derivatives
@@ -551,13 +552,12 @@ class Executor:
         self.metrics = metrics
         self._queues: dict[int, ModelQueue] = {}
         self._lock = threading.Lock()
-        self._closed = False
-        self._opened = 0
+        self._life = LifespanCount()
 
     def queue(self, model: LoadedModel) -> ModelQueue:
         """The queue of ``model``, started on first use."""
         with self._lock:
-            if self._closed:
+            if self._life.closed:
                 raise ServiceUnavailable("the service is shutting down")
             q = self._queues.get(id(model))
             if q is None or q.model is not model or not q.alive:
@@ -658,16 +658,13 @@ class Executor:
         lifespan): the executor stops only when the last of them has closed, and accepts work
         again when one starts after a shutdown (a closed queue is replaced on its next use)."""
         with self._lock:
-            self._opened += 1
-            self._closed = False
+            self._life.enter()
 
     def close(self) -> None:
         """Leave one run of the lifespan; the last one stops every worker (shutdown)."""
         with self._lock:
-            self._opened = max(0, self._opened - 1)
-            if self._opened > 0:
+            if not self._life.leave():
                 return
-            self._closed = True
             queues = list(self._queues.values())
         for q in queues:
             q.close()

@@ -35,6 +35,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.core.db import commit, rollback
 from app.core.errors import ServiceUnavailable
+from app.core.lifespans import LifespanCount
 from app.core.metrics import Metrics
 from app.predictions import rollup
 from app.predictions.models import PredictionRun, PredictionWindow
@@ -95,24 +96,20 @@ class RunWriter:
         self._after_commit = after_commit
         self._cond = threading.Condition()
         self._pending: list[_Pending] = []
-        self._opened = 0
-        self._closed = False
+        self._life = LifespanCount()
         self._thread: threading.Thread | None = None
         self.commits = 0  # transactions committed (tests, benchmarks)
 
     def open(self) -> None:
         """Enter one run of the application's lifespan (the thread starts on first use)."""
         with self._cond:
-            self._opened += 1
-            self._closed = False
+            self._life.enter()
 
     def close(self) -> None:
         """Leave one run of the lifespan; the last one writes what is queued and stops."""
         with self._cond:
-            self._opened = max(0, self._opened - 1)
-            if self._opened > 0:
+            if not self._life.leave():
                 return
-            self._closed = True
             thread = self._thread
             self._cond.notify_all()
         if thread is not None:
@@ -131,7 +128,7 @@ class RunWriter:
     def _submit(self, run: PredictionRun, rows: Sequence[dict[str, Any]]) -> Future[None]:
         item = _Pending(run={k: getattr(run, k) for k in _RUN_COLUMNS}, rows=rows)
         with self._cond:
-            if self._closed:
+            if self._life.closed:
                 raise ServiceUnavailable("the service is shutting down; retry on another replica")
             self._pending.append(item)
             if self._thread is None or not self._thread.is_alive():
@@ -157,7 +154,7 @@ class RunWriter:
         while True:
             with self._cond:
                 while not self._pending:
-                    if self._closed:
+                    if self._life.closed:
                         self._thread = None
                         return
                     self._cond.wait(timeout=1.0)

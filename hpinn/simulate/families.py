@@ -59,13 +59,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Any, Final, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Final, Literal, Protocol
 
 import torch
 from torch import Tensor
 
 from hpinn.physics.config import MaterialConfig, ShovelConfig
 from hpinn.simulate.scene import PileSurface, SceneConfig, draw_piles, reach
+
+if TYPE_CHECKING:
+    from hpinn.simulate.simulator import SimulationConfig
 
 __all__ = [
     "NORMAL_LAWS",
@@ -366,19 +369,20 @@ def other_family_config(
     n_cycles: int = 300,
     noise: float = 0.05,
     seed: int = 0,
-    **overrides: Any,
-) -> Any:
+    dt: float = 0.1,
+    duration: float | None = None,
+) -> SimulationConfig:
     """A `SimulationConfig` of the second family for ``shovel`` (the robustness study's hook).
 
-    ``trajectory_family="crowd-first"``, ``normal_law="lip-bearing"``, the longest cycle
-    12.12 √(R/g) (16.0 s on the WK-55), rounded to a whole number of the 0.1 s default Δt (or
-    of ``overrides["dt"]``); ``overrides`` go to `SimulationConfig` as they are.
+    ``trajectory_family="crowd-first"``, ``normal_law="lip-bearing"``; ``duration`` (s)
+    defaults to the longest cycle 12.12 √(R/g) (16.0 s on the WK-55), rounded to a whole
+    number of ``dt`` (s). Any other setting: ``dataclasses.replace`` on the result.
     """
     from hpinn.simulate.simulator import SimulationConfig
 
-    dt = float(overrides.pop("dt", 0.1))
-    unit = math.sqrt(reach(shovel) / shovel.gravity)
-    duration = overrides.pop("duration", round(dt * round(DURATION_UNITS * unit / dt), 9))
+    if duration is None:
+        unit = math.sqrt(reach(shovel) / shovel.gravity)
+        duration = round(dt * round(DURATION_UNITS * unit / dt), 9)
     return SimulationConfig(
         shovel=shovel,
         material=material,
@@ -389,5 +393,4 @@ def other_family_config(
         duration=duration,
         trajectory_family="crowd-first",
         normal_law="lip-bearing",
-        **overrides,
     )

@@ -84,10 +84,9 @@ def test_two_workers_answer_and_metrics_count_every_process(tmp_path: Path) -> N
                 text = log.read_text()
                 if len(re.findall(r"Application startup complete", text)) >= 2:
                     break
-                if "Application startup failed" in text:
-                    # open bug (closing note of 2026-12-17): now and then the second worker's
-                    # lifespan fails on a fresh SQLite database and uvicorn stops the server
-                    pytest.xfail(f"a worker's start-up failed (known, open):\n{text[-3000:]}")
+                # both workers migrate the fresh SQLite file: the start-up lock serialises
+                # them (app/core/startup_lock.py); a failed start-up stops the whole server
+                assert "Application startup failed" not in text, text[-3000:]
                 time.sleep(0.3)
             else:
                 pytest.fail(f"two workers did not start:\n{log.read_text()[-3000:]}")
