@@ -16,7 +16,7 @@ with the original ``id``, ``created_at``, ``latency_ms`` and ``warnings``; the r
 from __future__ import annotations
 
 import hashlib
-from typing import Any
+from dataclasses import replace
 
 from pydantic import BaseModel
 from sqlalchemy import select
@@ -71,26 +71,34 @@ def _replay(session: Session, run: PredictionRun, fingerprint: str) -> service.P
 
 
 def predict_once(
-    *, session: Session, key: str | None, body: BaseModel | bytes, **predict: Any
+    call: service.PredictionCall,
+    means: service.ServiceMeans,
+    *,
+    session: Session,
+    key: str | None,
+    body: BaseModel | bytes,
 ) -> service.PredictionOutcome:
-    """:func:`app.predictions.service.predict` (``predict`` holds its keyword arguments), once
-    per ``key``: without a key, a plain prediction; with one, the run stored under it when there
-    is one, else a new run stored under it.
+    """:func:`app.predictions.service.predict` of ``call``, once per ``key``: without a key, a
+    plain prediction; with one, the run stored under it when there is one, else a new run
+    stored under it (in the request's own transaction: the unique key decides a race).
 
     Raises:
         Conflict: ``key`` was used for a request with another body (409).
         and whatever :func:`~app.predictions.service.predict` raises.
     """
     if key is None:
-        return service.predict(session=session, **predict)
-    predict["defer_store"] = False  # its own transaction: the unique key decides a race
-    scoped = scoped_key(key, predict.get("api_key_id"))
+        return service.predict(call, means, session=session)
+    scoped = scoped_key(key, call.api_key_id)
     fingerprint = request_fingerprint(body)
     earlier = _stored(session, scoped)
     if earlier is not None:
         return _replay(session, earlier, fingerprint)
     try:
-        return service.predict(session=session, idempotency=(scoped, fingerprint), **predict)
+        return service.predict(
+            replace(call, idempotency=(scoped, fingerprint)),
+            replace(means, defer_store=False),  # its own transaction: the key decides a race
+            session=session,
+        )
     except IntegrityError:  # a concurrent try with the same key stored its run first
         rollback(session)
         winner = _stored(session, scoped)

@@ -6,22 +6,19 @@ from __future__ import annotations
 
 import re
 import time
-from collections.abc import Callable, Coroutine, Iterator
-from contextlib import contextmanager
 from datetime import datetime
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
-from fastapi.concurrency import run_in_threadpool
 from fastapi.routing import APIRoute
-from pydantic import BaseModel, BeforeValidator, ValidationError
+from pydantic import BaseModel, BeforeValidator
 from sqlalchemy.orm import Session
 from starlette.routing import Match
 from starlette.types import Scope
 
 from app.core.auth import Principal, authorize, resolve_principal
 from app.core.db import commit, rollback
-from app.core.deps import MetricsDep, PredictKeyDep, SessionDep, StateDep
+from app.core.deps import PredictKeyDep, SessionDep, StateDep
 from app.core.metrics import Metrics, observe_warnings
 from app.core.serving import Stamp
 from app.core.state import AppState
@@ -31,14 +28,11 @@ from app.predictions.schemas import (
     TEXT_PATTERN,
     BatchPredictionOut,
     BatchPredictionRequest,
-    MaterialOverrides,
-    ModelSelector,
     PredictionList,
     PredictionOut,
     PredictionRequest,
     PredictionSummary,
     RunSummary,
-    ShovelDescription,
     StoredRun,
     StoredWindow,
     WindowIn,
@@ -62,7 +56,18 @@ def _iso_time(value: object) -> object:
 TimeQuery = Annotated[datetime | None, BeforeValidator(_iso_time), Query()]
 """A time filter: an ISO 8601 date-time (a time zone is recommended; naive means UTC)."""
 
-__all__ = ["router", "store", "to_batch_response", "to_single_response"]
+__all__ = [
+    "batch_call",
+    "observe",
+    "predict_lean",
+    "render_outcome",
+    "router",
+    "service_means",
+    "store",
+    "to_batch_response",
+    "to_single_response",
+    "window_call",
+]
 
 router = APIRouter(prefix="/v1", tags=["predictions"])
 _WINDOW_FIELDS = tuple(WindowIn.model_fields)
@@ -113,7 +118,9 @@ def _render(body: PredictionOut | BatchPredictionOut, *, as_arrow: bool = False)
     return Response(content=body.model_dump_json(), media_type="application/json")
 
 
-def _observe(metrics: MetricsDep, outcome: service.PredictionOutcome, endpoint: str) -> None:
+def observe(metrics: Metrics, outcome: service.PredictionOutcome) -> None:
+    """Count a served prediction in ``/metrics``."""
+    endpoint = outcome.run.endpoint
     labels = {"model_name": outcome.model.name, "model_version": outcome.model.version}
     metrics.predictions.labels(**labels, endpoint=endpoint).inc()
     metrics.predicted_windows.labels(**labels).inc(len(outcome.results))
@@ -137,57 +144,59 @@ IdempotencyKey = Annotated[
 ]
 
 
-class _LeanWindowRoute(APIRoute):
-    """``POST /v1/predictions`` with FastAPI's per-request machinery only where it is needed.
-
-    The common request — a JSON body that validates, no ``Idempotency-Key`` — is served
-    by :attr:`lean`: the body parsed and validated once, by pydantic's own JSON parser
-    (``model_validate_json`` of the same request model: 4-5× faster than FastAPI's
-    ``json.loads`` and then validating the Python objects, ~45 ms of a 256-window batch),
-    then ONE hand-over to the thread pool for the rest (authentication through the app's
-    key cache, the prediction, rendering, the group commit), instead of FastAPI's dependency
-    solving with a thread hop per dependency. Anything else (an invalid body, an idempotency
-    key, another media type) goes to the route as FastAPI handles it, so its answers — the
-    422 documents included — are those of the declared route, whose OpenAPI description is
-    unchanged."""
-
-    body_model: type[BaseModel] = PredictionRequest
-
-    @staticmethod
-    def lean(request: Request, body: Any, started: float) -> Response:
-        return _predict_lean(request, body, started)
-
-    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
-        full = super().get_route_handler()
-        model, lean = self.body_model, self.lean
-
-        async def handler(request: Request) -> Response:
-            started = time.perf_counter()
-            media = request.headers.get("content-type", "")
-            if "idempotency-key" in request.headers or not media.startswith("application/json"):
-                return await full(request)
-            raw = await request.body()
-            try:
-                body = model.model_validate_json(raw)
-            except (ValueError, ValidationError):  # not JSON, or invalid: FastAPI's answer
-                return await full(request)
-            return await run_in_threadpool(lean, request, body, started)
-
-        return handler
+def service_means(state: AppState) -> service.ServiceMeans:
+    """What ``state``'s application lends a prediction (:class:`service.ServiceMeans`)."""
+    return service.ServiceMeans(
+        cache=state.model_cache,
+        settings=state.settings,
+        default_model_name=state.default_model_name,
+        executor=state.executor,
+        serving=state.serving,
+        defer_store=state.run_writer is not None,
+    )
 
 
-class _LeanBatchRoute(_LeanWindowRoute):
-    """``POST /v1/predictions:batch`` (JSON) the way :class:`_LeanWindowRoute` serves a
-    single window."""
+def window_call(
+    body: PredictionRequest, *, api_key_id: int | None, started: float, stamp: Stamp | None = None
+) -> service.PredictionCall:
+    """The :class:`service.PredictionCall` of a single-window request body."""
+    # the body is a validated WindowIn already (PredictionRequest extends it): no second pass
+    window = WindowIn.model_construct(**{name: getattr(body, name) for name in _WINDOW_FIELDS})
+    return service.PredictionCall(
+        windows=[window],
+        endpoint="single",
+        api_key_id=api_key_id,
+        selector=body.model,
+        material=body.material,
+        shovel=body.shovel,
+        intervals=body.intervals,
+        started=started,
+        stamp=stamp,
+    )
 
-    body_model = BatchPredictionRequest
 
-    @staticmethod
-    def lean(request: Request, body: Any, started: float) -> Response:
-        return _predict_batch_lean(request, body, started)
+def batch_call(
+    body: BatchPredictionRequest,
+    *,
+    api_key_id: int | None,
+    started: float,
+    stamp: Stamp | None = None,
+) -> service.PredictionCall:
+    """The :class:`service.PredictionCall` of a JSON batch request body."""
+    return service.PredictionCall(
+        windows=body.windows,
+        endpoint="batch",
+        api_key_id=api_key_id,
+        selector=body.model,
+        material=body.material,
+        shovel=body.shovel,
+        intervals=body.intervals,
+        started=started,
+        stamp=stamp,
+    )
 
 
-def _lean_principal(request: Request, state: AppState, session: Session) -> Principal:
+def lean_principal(request: Request, state: AppState, session: Session) -> Principal:
     """The request's authorised ``predict`` key, through the app's key cache (what
     ``PredictKeyDep`` gives the declared routes)."""
     principal = resolve_principal(
@@ -200,68 +209,47 @@ def _lean_principal(request: Request, state: AppState, session: Session) -> Prin
     return authorize(principal, "predict")
 
 
-@contextmanager
-def _lean_call(request: Request) -> Iterator[tuple[AppState, Session, Principal]]:
-    """The app state, a session of its own and the authorised key of a lean route's call (in
-    a pool thread); the session is rolled back if left in a transaction, and closed."""
+def predict_lean(
+    request: Request, body: PredictionRequest | BatchPredictionRequest, started: float
+) -> Response:
+    """A valid JSON body without ``Idempotency-Key`` of ``POST /v1/predictions`` or
+    ``POST /v1/predictions:batch``, served in the calling (pool) thread with the state, a
+    session of its own and the app's key cache instead of FastAPI's dependencies (the
+    threaded half of :mod:`app.predictions.fast`); the session is rolled back if left in a
+    transaction, and closed."""
     state: AppState = request.app.state.hpinn
     session = state.session_factory()
     try:
-        yield state, session, _lean_principal(request, state, session)
+        key = lean_principal(request, state, session)
+        stamp = getattr(request.state, "alias_stamp", None)
+        if isinstance(body, BatchPredictionRequest):
+            call = batch_call(body, api_key_id=key.key_id, started=started, stamp=stamp)
+            as_arrow = arrow.wants_arrow(request.headers.get("accept"))
+        else:
+            call = window_call(body, api_key_id=key.key_id, started=started, stamp=stamp)
+            as_arrow = False
+        return _predict(
+            call, request_body=body, session=session, state=state, idempotency_key=None,
+            as_arrow=as_arrow,
+        )  # fmt: skip
     finally:
         if session.in_transaction():
             rollback(session)
         session.close()
 
 
-def _predict_lean(request: Request, body: PredictionRequest, started: float) -> Response:
-    """The single-window prediction of :class:`_LeanWindowRoute` (in a pool thread)."""
-    with _lean_call(request) as (state, session, key):
-        return _predict_window(
-            body,
-            session=session,
-            state=state,
-            metrics=state.metrics,
-            key=key,
-            idempotency_key=None,
-            started=started,
-            stamp=getattr(request.state, "alias_stamp", None),
-        )
-
-
-def _predict_batch_lean(request: Request, body: BatchPredictionRequest, started: float) -> Response:
-    """The JSON batch prediction of :class:`_LeanBatchRoute` (in a pool thread)."""
-    with _lean_call(request) as (state, session, key):
-        return _predict_batch(
-            request,
-            body,
-            session=session,
-            state=state,
-            metrics=state.metrics,
-            key=key,
-            idempotency_key=None,
-            started=started,
-            stamp=getattr(request.state, "alias_stamp", None),
-        )
-
-
 def predict_window(
     body: PredictionRequest,
     session: SessionDep,
     state: StateDep,
-    metrics: MetricsDep,
     key: PredictKeyDep,
     idempotency_key: IdempotencyKey = None,
 ) -> Response:
-    return _predict_window(
-        body,
-        session=session,
-        state=state,
-        metrics=metrics,
-        key=key,
-        idempotency_key=idempotency_key,
-        started=time.perf_counter(),
-    )
+    call = window_call(body, api_key_id=key.key_id, started=time.perf_counter())
+    return _predict(
+        call, request_body=body, session=session, state=state, idempotency_key=idempotency_key,
+        as_arrow=False,
+    )  # fmt: skip
 
 
 router.add_api_route(
@@ -270,40 +258,7 @@ router.add_api_route(
     methods=["POST"],
     response_model=PredictionOut,
     summary="Predict one window",
-    route_class_override=_LeanWindowRoute,
 )
-
-
-def _predict_window(
-    body: PredictionRequest,
-    *,
-    session: Session,
-    state: AppState,
-    metrics: Metrics,
-    key: Principal,
-    idempotency_key: str | None,
-    started: float,
-    stamp: Stamp | None = None,
-) -> Response:
-    # the body is a validated WindowIn already (PredictionRequest extends it): no second pass
-    window = WindowIn.model_construct(**{name: getattr(body, name) for name in _WINDOW_FIELDS})
-    return _predict(
-        request_body=body,
-        windows=[window],
-        endpoint="single",
-        selector=body.model,
-        material=body.material,
-        shovel=body.shovel,
-        intervals=body.intervals,
-        session=session,
-        state=state,
-        metrics=metrics,
-        key=key,
-        idempotency_key=idempotency_key,
-        as_arrow=False,
-        started=started,
-        stamp=stamp,
-    )
 
 
 class _ArrowBodyRoute(APIRoute):
@@ -325,53 +280,33 @@ async def _raw_body(request: Request) -> bytes:
     return await request.body()
 
 
+def render_outcome(outcome: service.PredictionOutcome, *, as_arrow: bool = False) -> Response:
+    """The response of ``outcome``, rendered to bytes (:func:`_render`)."""
+    single = outcome.run.endpoint == "single"
+    body = to_single_response(outcome) if single else to_batch_response(outcome)
+    return _render(body, as_arrow=as_arrow)
+
+
 def _predict(
+    call: service.PredictionCall,
     *,
     request_body: BaseModel | bytes,
-    windows: list[WindowIn],
-    endpoint: str,
-    selector: ModelSelector | None,
-    material: MaterialOverrides | None,
-    shovel: str | ShovelDescription | None,
-    intervals: bool,
-    session: SessionDep,
-    state: StateDep,
-    metrics: MetricsDep,
-    key: PredictKeyDep,
+    session: Session,
+    state: AppState,
     idempotency_key: str | None,
     as_arrow: bool,
-    started: float,
-    stamp: Stamp | None = None,
 ) -> Response:
     """Predict (once per idempotency key), render, commit, count: the body of every
     prediction route (``request_body``: what an idempotency key's fingerprint is taken of)."""
     outcome = idempotency.predict_once(
-        session=session,
-        key=idempotency_key,
-        body=request_body,
-        cache=state.model_cache,
-        settings=state.settings,
-        default_model_name=state.default_model_name,
-        windows=windows,
-        selector=selector,
-        material=material,
-        shovel=shovel,
-        intervals=intervals,
-        endpoint=endpoint,
-        api_key_id=key.key_id,
-        started=started,
-        executor=state.executor,
-        defer_store=state.run_writer is not None,
-        serving=state.serving,
-        stamp=stamp,
+        call, service_means(state), session=session, key=idempotency_key, body=request_body
     )
-    body = to_single_response(outcome) if endpoint == "single" else to_batch_response(outcome)
-    rendered = _render(body, as_arrow=as_arrow)
+    rendered = render_outcome(outcome, as_arrow=as_arrow)
     if outcome.replayed:  # stored by the first try: nothing new to commit or count
         rendered.headers["Idempotent-Replayed"] = "true"
         return rendered
     store(state, session, outcome)
-    _observe(metrics, outcome, endpoint)
+    observe(state.metrics, outcome)
     return rendered
 
 
@@ -393,29 +328,25 @@ def predict_batch_arrow(
     body: Annotated[bytes, Depends(_raw_body)],
     session: SessionDep,
     state: StateDep,
-    metrics: MetricsDep,
     key: PredictKeyDep,
     idempotency_key: IdempotencyKey = None,
 ) -> Response:
     """The Arrow IPC form of the batch route (:mod:`app.predictions.arrow`; no intervals)."""
     started = time.perf_counter()
     decoded = arrow.read_batch(body)
-    return _predict(
-        request_body=body,
+    call = service.PredictionCall(
         windows=decoded.windows,
         endpoint="batch",
+        api_key_id=key.key_id,
         selector=decoded.options.model,
         material=decoded.options.material,
         shovel=decoded.options.shovel,
-        intervals=False,
-        session=session,
-        state=state,
-        metrics=metrics,
-        key=key,
-        idempotency_key=idempotency_key,
-        as_arrow=arrow.wants_arrow(request.headers.get("accept")),
         started=started,
     )
+    return _predict(
+        call, request_body=body, session=session, state=state, idempotency_key=idempotency_key,
+        as_arrow=arrow.wants_arrow(request.headers.get("accept")),
+    )  # fmt: skip
 
 
 router.add_api_route(  # before the JSON route of the same path: matched by media type first
@@ -432,51 +363,14 @@ def predict_batch(
     body: BatchPredictionRequest,
     session: SessionDep,
     state: StateDep,
-    metrics: MetricsDep,
     key: PredictKeyDep,
     idempotency_key: IdempotencyKey = None,
 ) -> Response:
-    return _predict_batch(
-        request,
-        body,
-        session=session,
-        state=state,
-        metrics=metrics,
-        key=key,
-        idempotency_key=idempotency_key,
-        started=time.perf_counter(),
-    )
-
-
-def _predict_batch(
-    request: Request,
-    body: BatchPredictionRequest,
-    *,
-    session: Session,
-    state: AppState,
-    metrics: Metrics,
-    key: Principal,
-    idempotency_key: str | None,
-    started: float,
-    stamp: Stamp | None = None,
-) -> Response:
+    call = batch_call(body, api_key_id=key.key_id, started=time.perf_counter())
     return _predict(
-        request_body=body,
-        windows=body.windows,
-        endpoint="batch",
-        selector=body.model,
-        material=body.material,
-        shovel=body.shovel,
-        intervals=body.intervals,
-        session=session,
-        state=state,
-        metrics=metrics,
-        key=key,
-        idempotency_key=idempotency_key,
+        call, request_body=body, session=session, state=state, idempotency_key=idempotency_key,
         as_arrow=arrow.wants_arrow(request.headers.get("accept")),
-        started=started,
-        stamp=stamp,
-    )
+    )  # fmt: skip
 
 
 router.add_api_route(
@@ -487,7 +381,6 @@ router.add_api_route(
     summary="Predict many windows in one forward pass",
     description="JSON here; the same route takes and answers Apache Arrow IPC streams "
     f"(Content-Type / Accept: {arrow.ARROW_MEDIA_TYPE}; docs/service.md, Arrow batches).",
-    route_class_override=_LeanBatchRoute,
 )
 
 

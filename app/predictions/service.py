@@ -75,8 +75,10 @@ from hpinn.physics.config import ConfigError, MaterialConfig, ShovelConfig
 from hpinn.physics.dynamics import SingularConfigurationError
 
 __all__ = [
+    "PredictionCall",
     "PredictionOutcome",
     "PreparedPrediction",
+    "ServiceMeans",
     "decode_arrays",
     "encode_arrays",
     "finish_prediction",
@@ -115,6 +117,45 @@ class PredictionOutcome:
 
 
 _Prepared = PreparedWindow
+
+
+@dataclass(frozen=True)
+class PredictionCall:
+    """What one prediction request asks for: the arguments of :func:`predict` and
+    :func:`prepare_prediction` that come from the request (built once by the route)."""
+
+    windows: Sequence[WindowIn]
+    endpoint: str
+    """``single`` or ``batch`` (how the run is stored and how errors name a window)."""
+    api_key_id: int | None
+    selector: ModelSelector | None = None
+    material: MaterialOverrides | None = None
+    shovel: str | ShovelDescription | None = None
+    intervals: bool = False
+    started: float | None = None
+    """``time.perf_counter()`` at the request's start (latency and deadline); None: now."""
+    idempotency: tuple[str, str] | None = None
+    """(scoped key, request sha256) stored with the run (``app.predictions.idempotency``)."""
+    stamp: Stamp | None = None
+    """The alias stamp read by the request's authentication (None: read it when needed)."""
+
+
+@dataclass(frozen=True)
+class ServiceMeans:
+    """What the application lends a prediction: its model cache, settings and default model,
+    and, in the service, its execution queue, request-path caches and group commits."""
+
+    cache: ModelCache
+    settings: Settings
+    default_model_name: str | None
+    executor: Executor | None = None
+    """The execution queues (micro-batching, admission, deadline); None: a direct model
+    call in the calling thread."""
+    serving: ServingCache | None = None
+    """Resolve the selection through the app's cache (``app.core.serving``)."""
+    defer_store: bool = False
+    """Leave the run to the caller (``PredictionOutcome.stored`` False:
+    ``app.predictions.writer``) instead of adding it to the session."""
 
 
 def _complete_derivatives(prepared: Sequence[_Prepared]) -> None:
@@ -329,45 +370,31 @@ class PreparedPrediction:
 
 
 def prepare_prediction(
+    call: PredictionCall,
+    means: ServiceMeans,
     *,
-    session: Session,
-    cache: ModelCache,
-    settings: Settings,
-    default_model_name: str | None,
-    windows: Sequence[WindowIn],
-    selector: ModelSelector | None,
-    material: MaterialOverrides | None,
-    endpoint: str,
-    api_key_id: int | None,
-    started: float | None = None,
-    queued: bool = True,
-    shovel: str | ShovelDescription | None = None,
-    intervals: bool = False,
-    idempotency: tuple[str, str] | None = None,
-    serving: ServingCache | None = None,
-    stamp: Stamp | None = None,
+    session: Session | None,
+    version: _Version | None = None,
 ) -> PreparedPrediction:
-    """The first half of :func:`predict`: resolve the version, check the windows, build the
-    model inputs (``queued``: for the execution queue, which completes the derivatives a
-    window lacks in the model's worker; else completed here) and load the model."""
-    t0 = time.perf_counter() if started is None else started
-    batch = endpoint == "batch"
+    """The first half of :func:`predict`: resolve the version (``version``: already resolved
+    by the caller, e.g. from the serving cache; then ``session`` may be None), check the
+    windows, build the model inputs (with an executor, for the execution queue, which
+    completes the derivatives a window lacks in the model's worker; else completed here) and
+    load the model."""
+    settings, windows = means.settings, call.windows
+    queued = means.executor is not None
+    t0 = time.perf_counter() if call.started is None else call.started
+    batch = call.endpoint == "batch"
     if batch and len(windows) > settings.max_batch_windows:
         raise InvalidInput(
             "windows",
             f"a batch holds at most {settings.max_batch_windows} windows "
             f"(HPINN_MAX_BATCH_WINDOWS), got {len(windows)}",
         )
-    selection = model_selection(
-        selector, default_name=default_model_name, alias=settings.default_alias
-    )
-    version: _Version
-    if serving is None:
-        version = resolve_version(session=session, selection=selection)
-    else:
-        if stamp is None:
-            stamp = serving.check(session, None).stamp
-        version = serving.version(session, selection, stamp)
+    if version is None:
+        assert session is not None, "prepare_prediction resolves the version in a session"
+        version = resolve_served(call, means, session)
+    material, shovel = call.material, call.shovel
     mat = _material(version, material)
     run_warnings = (
         configuration_warnings(version.manifest, shovel, material)
@@ -393,7 +420,7 @@ def prepare_prediction(
         )
         for p in prepared
     ]
-    loaded = cache.for_version(version, settings.data_dir)
+    loaded = means.cache.for_version(version, settings.data_dir)
     if queued:
         check_request_size(
             sum(p.arrays["psi"].shape[0] for p in prepared),
@@ -407,7 +434,7 @@ def prepare_prediction(
         derive=derive,
         t0=t0,
         batch=batch,
-        endpoint=endpoint,
+        endpoint=call.endpoint,
         version=version,
         mat=mat,
         material=material,
@@ -416,10 +443,29 @@ def prepare_prediction(
         prepared=prepared,
         inputs=inputs,
         loaded=loaded,
-        api_key_id=api_key_id,
-        intervals=intervals,
-        idempotency=idempotency,
+        api_key_id=call.api_key_id,
+        intervals=call.intervals,
+        idempotency=call.idempotency,
     )
+
+
+def call_selection(call: PredictionCall, means: ServiceMeans) -> ModelSelection:
+    """The registry selection ``call`` names (:func:`model_selection` with the app's default
+    model and alias)."""
+    return model_selection(
+        call.selector, default_name=means.default_model_name, alias=means.settings.default_alias
+    )
+
+
+def resolve_served(call: PredictionCall, means: ServiceMeans, session: Session) -> _Version:
+    """The version ``call`` is served by: through the app's serving cache (under the call's
+    alias stamp, read here when it has none), else from the registry."""
+    selection = call_selection(call, means)
+    serving = means.serving
+    if serving is None:
+        return resolve_version(session=session, selection=selection)
+    stamp = call.stamp if call.stamp is not None else serving.check(session, None).stamp
+    return serving.version(session, selection, stamp)
 
 
 def model_refusal(plan: PreparedPrediction, exc: Exception) -> InvalidInput | None:
@@ -524,37 +570,16 @@ def finish_prediction(
     return PredictionOutcome(run=run, model=ref, results=results, warnings=run_warnings)
 
 
-def predict(
-    *,
-    session: Session,
-    cache: ModelCache,
-    settings: Settings,
-    default_model_name: str | None,
-    windows: Sequence[WindowIn],
-    selector: ModelSelector | None,
-    material: MaterialOverrides | None,
-    endpoint: str,
-    api_key_id: int | None,
-    started: float | None = None,
-    executor: Executor | None = None,
-    shovel: str | ShovelDescription | None = None,
-    intervals: bool = False,
-    idempotency: tuple[str, str] | None = None,
-    defer_store: bool = False,
-    serving: ServingCache | None = None,
-    stamp: Stamp | None = None,
-) -> PredictionOutcome:
-    """Predict ``windows`` in one forward pass and add the run to ``session`` (flushed):
+def predict(call: PredictionCall, means: ServiceMeans, *, session: Session) -> PredictionOutcome:
+    """Predict ``call.windows`` in one forward pass and add the run to ``session`` (flushed):
     :func:`prepare_prediction`, the model call, :func:`finish_prediction`.
 
-    ``serving``: resolve the selection through the app's cache (``app.core.serving``), under
-    alias stamp ``stamp`` (read by the request's authentication; None: read it here).
-    ``defer_store``: do not add the run to the session; the outcome carries it and its window
-    rows (``stored=False``) for the caller to store (``app.predictions.writer``).
-
-    ``intervals``: also the calibrated latent intervals (:func:`_with_intervals`).
-    ``idempotency``: (scoped key, request sha256) stored with the run; a second run with the
-    same key fails the flush with an ``IntegrityError`` (``app.predictions.idempotency``
+    ``call``: the request (:class:`PredictionCall`); ``means``: the app's (:class:`ServiceMeans`;
+    with ``defer_store`` the run is not added to the session: the outcome carries it and its
+    window rows, ``stored=False``, for the caller to store, ``app.predictions.writer``).
+    ``call.intervals``: also the calibrated latent intervals (:func:`_with_intervals`).
+    ``call.idempotency``: (scoped key, request sha256) stored with the run; a second run with
+    the same key fails the flush with an ``IntegrityError`` (``app.predictions.idempotency``
     answers it with the stored run).
 
     Raises:
@@ -565,24 +590,8 @@ def predict(
         Overloaded: the version's execution queue is full (429; with ``executor``).
         DeadlineExceeded: not predicted within the deadline (503; with ``executor``).
     """
-    plan = prepare_prediction(
-        session=session,
-        cache=cache,
-        settings=settings,
-        default_model_name=default_model_name,
-        windows=windows,
-        selector=selector,
-        material=material,
-        endpoint=endpoint,
-        api_key_id=api_key_id,
-        started=started,
-        queued=executor is not None,
-        shovel=shovel,
-        intervals=intervals,
-        idempotency=idempotency,
-        serving=serving,
-        stamp=stamp,
-    )
+    plan = prepare_prediction(call, means, session=session)
+    defer_store, executor = means.defer_store, means.executor
     if defer_store and session.in_transaction():
         # nothing of this request is in the session: give its connection back to the pool
         # before the model's wait (the run is stored by the caller, in another transaction)
@@ -596,7 +605,7 @@ def predict(
             executed = executor.run_completing(
                 plan.loaded, plan.inputs, plan.mat, started=plan.t0, derive=plan.derive
             )
-        if intervals:
+        if call.intervals:
             executed = with_intervals(plan, executed)
     except Exception as exc:
         refusal = model_refusal(plan, exc)

@@ -14,7 +14,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
 from app.core.deps import PredictKeyDep, SessionDep, StateDep
-from app.predictions.router import store
+from app.predictions.router import service_means, store
 from app.v2 import service
 
 __all__ = ["router"]
@@ -94,18 +94,13 @@ async def _infer(
     def work() -> Response:
         result, outcome = service.infer(
             session=session,
-            cache=state.model_cache,
-            executor=state.executor,
-            settings=state.settings,
-            default_model_name=state.default_model_name,
+            means=service_means(state),
             name=name,
             version=version,
             body=body,
             header_length=request.headers.get("inference-header-content-length"),
             api_key_id=key.key_id,
             started=started,
-            defer_store=state.run_writer is not None,
-            serving=state.serving,
         )
         content, header_length = result.body()
         headers = {}

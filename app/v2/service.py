@@ -30,9 +30,7 @@ from sqlalchemy.orm import Session
 
 import hpinn
 from app.core.errors import InvalidInput
-from app.core.serving import ServingCache
 from app.core.settings import Settings
-from app.execution import Executor
 from app.predictions import service as predictions
 from app.predictions.schemas import ModelSelector, WindowIn
 from app.registry.models import ModelVersion
@@ -255,18 +253,13 @@ def _requested(request: dict[str, Any], produced: Sequence[str]) -> list[tuple[s
 def infer(
     *,
     session: Session,
-    cache: ModelCache,
-    executor: Executor,
-    settings: Settings,
-    default_model_name: str | None,
+    means: predictions.ServiceMeans,
     name: str,
     version: str | None,
     body: bytes,
     header_length: str | None,
     api_key_id: int | None,
     started: float,
-    defer_store: bool = False,
-    serving: ServingCache | None = None,
 ) -> tuple[InferResult, predictions.PredictionOutcome]:
     """``POST /v2/models/{name}[/versions/{version}]/infer``: one stored prediction.
 
@@ -274,29 +267,23 @@ def infer(
         InvalidInput: a malformed request or an invalid window (the router answers 400).
         NotFound: unknown model or version.
 
-    ``defer_store``: the run is left to the caller (``app.predictions.router.store``: the
-    group commits of ``app.predictions.writer``), as on the /v1 routes; ``serving``: the
-    model selection through the app's cache (``app.core.serving``).
+    ``means``: the app's cache, queue and settings; with ``defer_store`` the run is left to the
+    caller (``app.predictions.router.store``: the group commits of ``app.predictions.writer``),
+    as on the /v1 routes; with ``serving`` the model selection goes through the app's cache
+    (``app.core.serving``).
     """
     request, binary = _parse_body(body, header_length)
     windows = _windows(request, binary)
-    chosen = resolve(session=session, settings=settings, name=name, version=version)
+    chosen = resolve(session=session, settings=means.settings, name=name, version=version)
     requested = _requested(request, _outputs_of(chosen.kind))
-    outcome = predictions.predict(
-        session=session,
-        cache=cache,
-        settings=settings,
-        default_model_name=default_model_name,
+    call = predictions.PredictionCall(
         windows=windows,
-        selector=ModelSelector(name=name, version=chosen.version),
-        material=None,
         endpoint="batch",
         api_key_id=api_key_id,
+        selector=ModelSelector(name=name, version=chosen.version),
         started=started,
-        executor=executor,
-        defer_store=defer_store,
-        serving=serving,
     )
+    outcome = predictions.predict(call, means, session=session)
     b, t = len(windows), len(windows[0].psi)
     outputs: list[dict[str, Any]] = []
     chunks: list[bytes] = []
