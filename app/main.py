@@ -26,6 +26,7 @@ from pathlib import Path
 from fastapi import FastAPI
 from sqlalchemy import select
 from sqlalchemy.orm import Session
+from starlette.types import Receive, Scope, Send
 
 import hpinn
 from app.artifacts.store import configure as configure_artifacts
@@ -58,6 +59,7 @@ from app.dashboard import install as install_dashboard
 from app.execution import ExecutionConfig, Executor
 from app.jobs.engine import configure as configure_task_engine
 from app.keys.service import count_keys, create_key
+from app.predictions import fast
 from app.predictions.writer import RunWriter
 from app.registry import service as registry
 from app.registry.models import AliasEvent, ModelAlias, ModelVersion
@@ -65,7 +67,7 @@ from app.registry.runtime import ModelCache
 from hpinn.checkpoint import CheckpointError, default_checkpoint_path, read_manifest
 from hpinn.runtime import keep_freed_memory
 
-__all__ = ["UPLOAD_PATHS", "create_app", "create_app_from_environment"]
+__all__ = ["UPLOAD_PATHS", "ServiceApp", "create_app", "create_app_from_environment"]
 
 _log = logging.getLogger("hpinn.service")
 
@@ -264,6 +266,23 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         state.engine.dispose()
 
 
+class ServiceApp(FastAPI):
+    """The FastAPI application with the hot prediction routes served in front of its stack
+    (:mod:`app.predictions.fast`: a valid JSON ``POST /v1/predictions`` or ``:batch`` without
+    an idempotency key); everything else, and whatever that path leaves, is the FastAPI app's."""
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if (
+            scope["type"] == "http"
+            and scope["method"] == "POST"
+            and scope["path"] in fast.PATHS
+            and not self.root_path
+        ):
+            await fast.serve(self, scope, receive, send, super().__call__)
+            return
+        await super().__call__(scope, receive, send)
+
+
 def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> FastAPI:
     """Build the application for ``settings`` (nothing connects until the lifespan runs).
 
@@ -319,7 +338,7 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
         state.model_cache.add_fetcher(
             settings.data_dir, version_fetcher(state.session_factory, settings.data_dir)
         )
-    app = FastAPI(
+    app = ServiceApp(
         title="hpinn",
         version=hpinn.__version__,
         summary="Physics-informed load prediction for electric cable shovels",

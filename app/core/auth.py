@@ -18,7 +18,15 @@ from starlette.requests import HTTPConnection
 from app.core.errors import Forbidden, Unauthorized
 from app.keys.service import Scope, authenticate
 
-__all__ = ["ANONYMOUS_ADMIN", "Principal", "authorize", "extract_key", "resolve_principal"]
+__all__ = [
+    "ANONYMOUS_ADMIN",
+    "Principal",
+    "authorize",
+    "extract_key",
+    "missing_key",
+    "resolve_principal",
+    "unknown_key",
+]
 
 _RANK: dict[str, int] = {"predict": 1, "admin": 2}
 
@@ -64,20 +72,30 @@ def resolve_principal(
         return ANONYMOUS_ADMIN
     presented = extract_key(conn)
     if presented is None:
-        raise Unauthorized(
-            "an API key is required: send 'Authorization: Bearer <key>' or 'X-API-Key: <key>'"
-        )
+        raise missing_key()
     if cache is not None:
         principal, stamp = cache.principal(session, presented)
         conn.state.alias_stamp = stamp
         if principal is None:
-            raise Unauthorized("the API key is unknown or revoked")
+            raise unknown_key()
         return principal
     key = authenticate(session=session, presented=presented)
     if key is None:
-        raise Unauthorized("the API key is unknown or revoked")
+        raise unknown_key()
     scope: Scope = "admin" if key.scope == "admin" else "predict"
     return Principal(key_id=key.id, name=key.name, scope=scope)
+
+
+def missing_key() -> Unauthorized:
+    """The refusal of a request without a key."""
+    return Unauthorized(
+        "an API key is required: send 'Authorization: Bearer <key>' or 'X-API-Key: <key>'"
+    )
+
+
+def unknown_key() -> Unauthorized:
+    """The refusal of a key that is unknown, malformed or revoked."""
+    return Unauthorized("the API key is unknown or revoked")
 
 
 def authorize(principal: Principal, required: Scope) -> Principal:

@@ -70,6 +70,7 @@ __all__ = [
     "ServiceUnavailable",
     "Unauthorized",
     "document_problem_responses",
+    "error_response",
     "install_error_handlers",
     "problem_response",
     "problem_responses",
@@ -531,14 +532,34 @@ def document_problem_responses(app: FastAPI) -> None:
     app.openapi = openapi  # type: ignore[method-assign]
 
 
+_HANDLERS: dict[type[BaseException], Any] = {
+    ServiceError: _service_error,
+    RequestValidationError: _validation_error,
+    StarletteHTTPException: _http_error,
+    DBAPIError: _database_error,
+    PoolTimeoutError: _database_error,
+    OverflowError: _overflow_error,
+    StatementError: _overflow_error,
+}
+"""The one mapping of exceptions to responses: registered on the app
+(:func:`install_error_handlers`) and used by :func:`error_response`."""
+
+
+async def error_response(request: Request, exc: Exception) -> JSONResponse:
+    """The response the app's handlers give ``exc`` (looked up along its class's MRO, as
+    Starlette does), or the catch-all 500: for a path served outside the FastAPI stack
+    (``app.predictions.fast``), so that its errors are those of the declared routes."""
+    for cls in type(exc).__mro__:
+        handler = _HANDLERS.get(cls)
+        if handler is not None:
+            response: JSONResponse = await handler(request, exc)
+            return response
+    return _internal(request, exc)
+
+
 def install_error_handlers(app: FastAPI) -> None:
     """Register the problem+json handlers and the catch-all middleware on ``app`` (the one
     place errors are mapped). Call before adding other middleware."""
-    app.add_exception_handler(ServiceError, _service_error)
-    app.add_exception_handler(RequestValidationError, _validation_error)
-    app.add_exception_handler(StarletteHTTPException, _http_error)
-    app.add_exception_handler(DBAPIError, _database_error)
-    app.add_exception_handler(PoolTimeoutError, _database_error)
-    app.add_exception_handler(OverflowError, _overflow_error)
-    app.add_exception_handler(StatementError, _overflow_error)
+    for cls, handler in _HANDLERS.items():
+        app.add_exception_handler(cls, handler)
     app.add_middleware(CatchAllMiddleware)

@@ -23,7 +23,7 @@
 from __future__ import annotations
 
 import re
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from urllib.parse import parse_qsl
 
 from starlette.exceptions import HTTPException
@@ -31,7 +31,13 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.core.errors import FieldError, problem_response
 
-__all__ = ["FieldHTTPException", "InputGuardMiddleware", "SecurityHeadersMiddleware"]
+__all__ = [
+    "FieldHTTPException",
+    "InputGuardMiddleware",
+    "SecurityHeadersMiddleware",
+    "nul_in_json",
+    "secure_headers",
+]
 
 _SECURITY_HEADERS = (
     (b"x-content-type-options", b"nosniff"),
@@ -69,16 +75,22 @@ class SecurityHeadersMiddleware:
 
         async def send_with_headers(message: Message) -> None:
             if message["type"] == "http.response.start":
-                drop = {b"server", b"cache-control"} if api else {b"server"}
-                headers = [(k, v) for k, v in message.get("headers", []) if k.lower() not in drop]
-                present = {k.lower() for k, _ in headers}
-                headers += [h for h in _SECURITY_HEADERS if h[0] not in present]
-                if api:
-                    headers.append(_NO_STORE)
-                message = {**message, "headers": headers}
+                message = {**message, "headers": secure_headers(message.get("headers", []), api)}
             await send(message)
 
         await self.app(scope, receive, send_with_headers)
+
+
+def secure_headers(headers: Iterable[tuple[bytes, bytes]], api: bool) -> list[tuple[bytes, bytes]]:
+    """A response's headers as :class:`SecurityHeadersMiddleware` sends them (``api``: a path
+    under ``/v1``, which also gets ``Cache-Control: no-store``)."""
+    drop = {b"server", b"cache-control"} if api else {b"server"}
+    out = [(k, v) for k, v in headers if k.lower() not in drop]
+    present = {k.lower() for k, _ in out}
+    out += [h for h in _SECURITY_HEADERS if h[0] not in present]
+    if api:
+        out.append(_NO_STORE)
+    return out
 
 
 def _media_type(scope: Scope) -> str | None:
@@ -111,7 +123,7 @@ def _nul_parameter(scope: Scope) -> str | None:
     return None
 
 
-def _nul_in_json(data: bytes) -> bool:
+def nul_in_json(data: bytes) -> bool:
     """True when ``data`` (JSON text) holds a ``\\u0000`` escape (an odd run of backslashes
     before ``u0000``; ``\\\\u0000`` is a backslash followed by text)."""
     if b"u0000" not in data:  # the common case, without the regular expression's scan
@@ -200,7 +212,7 @@ class InputGuardMiddleware:
             message = await receive()
             if message["type"] == "http.request":
                 chunk = message.get("body", b"")
-                if _nul_in_json(tail + chunk):
+                if nul_in_json(tail + chunk):
                     detail = "the JSON body holds a NUL character (\\u0000) in a string; remove it"
                     raise FieldHTTPException(422, detail, [FieldError("body", detail)])
                 tail = (tail + chunk)[-64:]

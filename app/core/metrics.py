@@ -46,6 +46,7 @@ __all__ = [
     "Metrics",
     "MetricsMiddleware",
     "make_metrics",
+    "observe_http",
     "observe_job_status",
     "observe_warnings",
     "render",
@@ -209,10 +210,17 @@ class MetricsMiddleware:
         finally:
             route = scope.get("route")
             template = getattr(route, "path", None) or "<unmatched>"
-            method = str(scope.get("method", "GET"))
-            self.metrics.http_requests.labels(
-                method=method, route=template, status=str(status)
-            ).inc()
-            self.metrics.http_latency.labels(method=method, route=template).observe(
-                time.perf_counter() - start
+            observe_http(
+                self.metrics,
+                str(scope.get("method", "GET")),
+                template,
+                status,
+                time.perf_counter() - start,
             )
+
+
+def observe_http(metrics: Metrics, method: str, route: str, status: int, seconds: float) -> None:
+    """Count one HTTP request by route template and time it (:class:`MetricsMiddleware`, and
+    the paths served outside the middleware stack: ``app.predictions.fast``)."""
+    metrics.http_requests.labels(method=method, route=route, status=str(status)).inc()
+    metrics.http_latency.labels(method=method, route=route).observe(seconds)

@@ -199,23 +199,33 @@ class ServingCache:
         count, last, active = row.one()
         return _Check(stamp=(int(count), int(last)), key_active=key_id is not None and bool(active))
 
+    def known_key(self, presented: str) -> tuple[str, Principal | None]:
+        """The digest of ``presented`` and the key it authenticated as before, if remembered
+        (never queries: the key's state is still to be checked, :meth:`settle`)."""
+        digest = _digest(presented)
+        with self._lock:
+            return digest, self._keys.get(digest)
+
+    def settle(self, digest: str, known: Principal, checked: _Check) -> Principal | None:
+        """``known`` if ``checked`` says it is still active; else forget it (revoked since)
+        and return None."""
+        if checked.key_active:
+            return known
+        with self._lock:
+            self._keys.pop(digest, None)
+        return None
+
     def principal(self, session: Session, presented: str) -> tuple[Principal | None, Stamp]:
         """The active key ``presented`` names (None: unknown, malformed or revoked) and the
         alias stamp read in the same query."""
-        digest = _digest(presented)
-        with self._lock:
-            known = self._keys.get(digest)
+        digest, known = self.known_key(presented)
         key_id = known.key_id if known is not None else None
         if self._engine is not None:  # one query for every request waiting meanwhile
             checked = self.check_soon(key_id).result()
         else:
             checked = self.check(session, key_id)
         if known is not None:
-            if checked.key_active:
-                return known, checked.stamp
-            with self._lock:  # revoked since: forget it, and refuse
-                self._keys.pop(digest, None)
-            return None, checked.stamp
+            return self.settle(digest, known, checked), checked.stamp
         key = authenticate(session=session, presented=presented)
         if key is None:
             return None, checked.stamp

@@ -50,6 +50,7 @@ and ``hpinn_shed_requests_total{reason}`` (``queue_full``, ``deadline``).
 
 from __future__ import annotations
 
+import asyncio
 import math
 import re
 import threading
@@ -611,6 +612,27 @@ class Executor:
         q, job, deadline = self._submit(model, windows, material, started, derive)
         try:
             return job.future.result(timeout=max(0.0, deadline - time.perf_counter()))
+        except TimeoutError:
+            return self._past_deadline(q, job)
+
+    async def run_async(
+        self,
+        model: LoadedModel,
+        windows: Sequence[WindowInput],
+        material: Any = None,
+        *,
+        started: float | None = None,
+        derive: Derive | None = None,
+    ) -> Executed:
+        """:meth:`run_completing` for a coroutine: the request waits on the event loop
+        (the worker's completion reaches it through ``loop.call_soon_threadsafe``) instead of
+        blocking a thread; the same queue, admission and deadline."""
+        q, job, deadline = self._submit(model, windows, material, started, derive)
+        waiting = asyncio.wrap_future(job.future)
+        try:
+            return await asyncio.wait_for(
+                asyncio.shield(waiting), timeout=max(0.0, deadline - time.perf_counter())
+            )
         except TimeoutError:
             return self._past_deadline(q, job)
 

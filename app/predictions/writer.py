@@ -123,9 +123,15 @@ class RunWriter:
             whatever storing it alone raised (the database error; nothing of it is stored),
             or ServiceUnavailable when the service is shutting down.
         """
-        self._submit(run, rows).result()
+        self.submit(run, rows).result()
 
-    def _submit(self, run: PredictionRun, rows: Sequence[dict[str, Any]]) -> Future[None]:
+    def submit(self, run: PredictionRun, rows: Sequence[dict[str, Any]]) -> Future[None]:
+        """:meth:`store` without the wait: the future is done once the run is committed (or
+        holds the error of storing it alone).
+
+        Raises:
+            ServiceUnavailable: the service is shutting down.
+        """
         item = _Pending(run={k: getattr(run, k) for k in _RUN_COLUMNS}, rows=rows)
         with self._cond:
             if self._life.closed:

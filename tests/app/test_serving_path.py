@@ -358,19 +358,19 @@ def test_v2_infer_stores_its_run_through_the_group_writer(
     assert stored.json()["windows"][1]["hoist_force"] == pytest.approx(hoist[len(WINDOW["psi"]) :])
 
 
-def test_json_batches_are_parsed_once_by_the_lean_route_with_fastapis_answers_otherwise(
+def test_json_batches_are_parsed_once_by_the_fast_path_with_fastapis_answers_otherwise(
     client: TestClient, admin_headers: dict[str, str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import app.predictions.router as routes
+    import app.predictions.fast as fast_path
 
     lean_calls: list[int] = []
-    lean = routes._predict_batch_lean
+    lean = fast_path._predict
 
-    def spy(request: Any, body: Any, started: float) -> Any:
+    async def spy(state: Any, request: Any, body: Any, started: float) -> Any:
         lean_calls.append(len(body.windows))
-        return lean(request, body, started)
+        return await lean(state, request, body, started)
 
-    monkeypatch.setattr(routes, "_predict_batch_lean", spy)
+    monkeypatch.setattr(fast_path, "_predict", spy)
     body = {"windows": [WINDOW, {**WINDOW, "dt": 0.2}]}
     fast = client.post("/v1/predictions:batch", json=body, headers=admin_headers)
     assert fast.status_code == 200, fast.text

@@ -1,0 +1,232 @@
+"""The hot prediction routes served outside the FastAPI stack, as the outermost ASGI layer.
+
+``POST /v1/predictions`` and ``POST /v1/predictions:batch`` with a JSON body that validates and
+no ``Idempotency-Key`` — nearly every prediction request — are served by :func:`serve`, called
+by the application object itself (``app.main``) before Starlette's routing and middleware
+stack: the body is read and parsed once by pydantic's JSON parser (``model_validate_json`` of
+the declared request model), and the request then runs as a coroutine on the event loop:
+
+* its key and the alias stamp are checked by the app's coalesced check (``app.core.serving``),
+  awaited, not waited for in a thread;
+* its windows are checked and its inputs built (``service.prepare_prediction``) on the loop;
+* it is queued for the model (``Executor.run_async``): the worker thread completes the
+  request's future, and the loop learns of it through ``loop.call_soon_threadsafe``;
+* its results are built and its response rendered, then its run is handed to the group
+  commits (``RunWriter.submit``) and the response is sent once that commit is done.
+
+So a single-window request costs no pool thread and no thread hop of its own: the 32 pool
+threads of the former route each took the GIL in turn for every step. A request that the loop
+should not carry — an unknown key or a model selection not in the serving cache (a database
+read), a model not loaded yet, calibrated intervals (more forward passes under the model's
+lock), a batch of more than :data:`LOOP_MAX_WINDOWS` windows (its per-window checks and
+results would hold the loop for others), no group commits — is served in a pool thread by
+:func:`app.predictions.router.predict_lean`, as before.
+
+What the middleware stack does for these requests is done here with the same functions: the
+security headers (``app.core.http.secure_headers``), the request metrics by route template
+(``app.core.metrics.observe_http``), and errors answered by the app's one mapping
+(``app.core.errors.error_response``). Anything else — another media type, an idempotency key,
+a query string, a body over the limit, a ``\\u0000`` escape, a body that does not parse or
+validate — goes to the full application with the body replayed, so its answers (the 422
+documents, 413, 415) are those of the declared routes, whose OpenAPI description is unchanged.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Awaitable, Callable
+from typing import TYPE_CHECKING, Any
+
+from fastapi.concurrency import run_in_threadpool
+from pydantic import BaseModel, ValidationError
+from starlette.requests import Request
+from starlette.responses import Response
+from starlette.types import Message, Receive, Scope, Send
+
+from app.core.auth import ANONYMOUS_ADMIN, authorize, extract_key, missing_key, unknown_key
+from app.core.errors import error_response
+from app.core.http import nul_in_json, secure_headers
+from app.core.metrics import observe_http
+from app.core.serving import Stamp
+from app.core.state import AppState
+from app.predictions import arrow, service
+from app.predictions.router import (
+    batch_call,
+    observe,
+    predict_lean,
+    render_outcome,
+    service_means,
+    window_call,
+)
+from app.predictions.schemas import BatchPredictionRequest, PredictionRequest
+
+if TYPE_CHECKING:
+    from app.core.auth import Principal
+
+__all__ = ["LOOP_MAX_WINDOWS", "PATHS", "serve"]
+
+ASGIFallback = Callable[[Scope, Receive, Send], Awaitable[None]]
+
+PATHS: dict[str, type[BaseModel]] = {
+    "/v1/predictions": PredictionRequest,
+    "/v1/predictions:batch": BatchPredictionRequest,
+}
+"""The paths served here (POST), with their declared request models; also their route
+templates in ``hpinn_http_requests_total``."""
+
+LOOP_MAX_WINDOWS = 8
+"""Largest batch served on the event loop; bigger ones run in a pool thread."""
+
+_JSON = b"application/json"
+
+
+def _replaying(messages: list[Message], receive: Receive) -> Receive:
+    """``receive`` that first gives back ``messages`` (the body read here)."""
+    pending = list(messages)
+
+    async def replay() -> Message:
+        if pending:
+            return pending.pop(0)
+        return await receive()
+
+    return replay
+
+
+async def serve(app: Any, scope: Scope, receive: Receive, send: Send, full: ASGIFallback) -> None:
+    """Serve a ``POST`` to one of :data:`PATHS` (module docstring); ``full``: the whole
+    application, for everything this path does not answer itself."""
+    started = time.perf_counter()
+    state: AppState = app.state.hpinn
+    model = PATHS[scope["path"]]
+    media = b""
+    declared = 0
+    keyed = False
+    for name, value in scope["headers"]:
+        if name == b"content-type":
+            media = value
+        elif name == b"content-length":
+            declared = int(value) if value.isdigit() else -1
+        elif name == b"idempotency-key":
+            keyed = True
+    limit = state.settings.max_body_bytes
+    if (
+        keyed
+        or scope.get("query_string")
+        or declared < 0
+        or declared > limit
+        or media.split(b";", 1)[0].strip().lower() != _JSON
+    ):
+        await full(scope, receive, send)
+        return
+    messages: list[Message] = []
+    chunks: list[bytes] = []
+    size = 0
+    while True:
+        message = await receive()
+        messages.append(message)
+        if message["type"] != "http.request":  # a disconnect: the full app's answer
+            await full(scope, _replaying(messages, receive), send)
+            return
+        chunk = message.get("body", b"")
+        chunks.append(chunk)
+        size += len(chunk)
+        if size > limit:  # the body limit's 413, from the full app
+            await full(scope, _replaying(messages, receive), send)
+            return
+        if not message.get("more_body", False):
+            break
+    raw = b"".join(chunks)
+    try:
+        if nul_in_json(raw):
+            raise ValueError("a \\u0000 escape: the input guard's 422")
+        body = model.model_validate_json(raw)
+    except (ValueError, ValidationError):  # not JSON, or invalid: the declared route's answer
+        await full(scope, _replaying(messages, receive), send)
+        return
+    scope["app"] = app
+    request = Request(scope, receive)
+    try:
+        response = await _predict(state, request, body, started)
+    except Exception as exc:
+        response = await error_response(request, exc)
+    await send(
+        {
+            "type": "http.response.start",
+            "status": response.status_code,
+            "headers": secure_headers(response.raw_headers, api=True),
+        }
+    )
+    await send({"type": "http.response.body", "body": response.body})
+    observe_http(
+        state.metrics, "POST", scope["path"], response.status_code, time.perf_counter() - started
+    )
+
+
+async def _principal(state: AppState, request: Request) -> tuple[Principal, Stamp] | None:
+    """The request's key and the alias stamp from the coalesced check, awaited; None when the
+    key is not in the app's cache (its first request: looked up in a pool thread)."""
+    serving = state.serving
+    if not state.settings.auth_enabled:
+        checked = await asyncio.wrap_future(serving.check_soon(None))
+        return ANONYMOUS_ADMIN, checked.stamp
+    presented = extract_key(request)
+    if presented is None:
+        raise missing_key()
+    digest, known = serving.known_key(presented)
+    if known is None:
+        return None
+    checked = await asyncio.wrap_future(serving.check_soon(known.key_id))
+    principal = serving.settle(digest, known, checked)
+    if principal is None:
+        raise unknown_key()
+    return principal, checked.stamp
+
+
+async def _predict(state: AppState, request: Request, body: BaseModel, started: float) -> Response:
+    """The prediction of a parsed body: on the loop where it may, else in a pool thread."""
+    batch = isinstance(body, BatchPredictionRequest)
+    writer, serving = state.run_writer, state.serving
+    if (
+        writer is None
+        or serving is None
+        or getattr(body, "intervals", False)
+        or (batch and len(body.windows) > LOOP_MAX_WINDOWS)
+    ):
+        return await run_in_threadpool(predict_lean, request, body, started)
+    found = await _principal(state, request)
+    if found is None:
+        return await run_in_threadpool(predict_lean, request, body, started)
+    principal, stamp = found
+    request.state.principal = principal
+    key = authorize(principal, "predict")
+    if isinstance(body, BatchPredictionRequest):
+        call = batch_call(body, api_key_id=key.key_id, started=started, stamp=stamp)
+    else:
+        assert isinstance(body, PredictionRequest)
+        call = window_call(body, api_key_id=key.key_id, started=started, stamp=stamp)
+    means = service_means(state)
+    version = serving.cached_version(service.call_selection(call, means), stamp)
+    if version is None or not state.model_cache.is_loaded(
+        version.sha256, version.kind, version.manifest_sha256
+    ):  # a registry read or a model load: not on the loop
+        return await run_in_threadpool(predict_lean, request, body, started)
+    plan = service.prepare_prediction(call, means, session=None, version=version)
+    t_model = time.perf_counter()
+    try:
+        executed = await state.executor.run_async(
+            plan.loaded, plan.inputs, plan.mat, started=plan.t0, derive=plan.derive
+        )
+    except Exception as exc:
+        refusal = await run_in_threadpool(service.model_refusal, plan, exc)
+        if refusal is None:
+            raise
+        raise refusal from exc
+    outcome = service.finish_prediction(
+        plan, executed, model_ms=(time.perf_counter() - t_model) * 1e3, defer_store=True
+    )
+    as_arrow = batch and arrow.wants_arrow(request.headers.get("accept"))
+    response = render_outcome(outcome, as_arrow=as_arrow)
+    await asyncio.wrap_future(writer.submit(outcome.run, outcome.rows))
+    observe(state.metrics, outcome)
+    return response
