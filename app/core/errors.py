@@ -532,7 +532,7 @@ def document_problem_responses(app: FastAPI) -> None:
     app.openapi = openapi  # type: ignore[method-assign]
 
 
-_HANDLERS: dict[type[BaseException], Any] = {
+_HANDLERS: dict[type[Exception], Any] = {
     ServiceError: _service_error,
     RequestValidationError: _validation_error,
     StarletteHTTPException: _http_error,

@@ -36,7 +36,7 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Awaitable, Callable
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, ValidationError
@@ -48,7 +48,7 @@ from app.core.auth import ANONYMOUS_ADMIN, authorize, extract_key, missing_key, 
 from app.core.errors import error_response
 from app.core.http import nul_in_json, secure_headers
 from app.core.metrics import observe_http
-from app.core.serving import Stamp
+from app.core.serving import ServingCache, Stamp
 from app.core.state import AppState
 from app.predictions import arrow, service
 from app.predictions.router import (
@@ -67,6 +67,7 @@ if TYPE_CHECKING:
 __all__ = ["LOOP_MAX_WINDOWS", "PATHS", "serve"]
 
 ASGIFallback = Callable[[Scope, Receive, Send], Awaitable[None]]
+_Body = PredictionRequest | BatchPredictionRequest
 
 PATHS: dict[str, type[BaseModel]] = {
     "/v1/predictions": PredictionRequest,
@@ -140,7 +141,7 @@ async def serve(app: Any, scope: Scope, receive: Receive, send: Send, full: ASGI
     try:
         if nul_in_json(raw):
             raise ValueError("a \\u0000 escape: the input guard's 422")
-        body = model.model_validate_json(raw)
+        body = cast(_Body, model.model_validate_json(raw))
     except (ValueError, ValidationError):  # not JSON, or invalid: the declared route's answer
         await full(scope, _replaying(messages, receive), send)
         return
@@ -163,10 +164,11 @@ async def serve(app: Any, scope: Scope, receive: Receive, send: Send, full: ASGI
     )
 
 
-async def _principal(state: AppState, request: Request) -> tuple[Principal, Stamp] | None:
+async def _principal(
+    state: AppState, serving: ServingCache, request: Request
+) -> tuple[Principal, Stamp] | None:
     """The request's key and the alias stamp from the coalesced check, awaited; None when the
     key is not in the app's cache (its first request: looked up in a pool thread)."""
-    serving = state.serving
     if not state.settings.auth_enabled:
         checked = await asyncio.wrap_future(serving.check_soon(None))
         return ANONYMOUS_ADMIN, checked.stamp
@@ -183,18 +185,18 @@ async def _principal(state: AppState, request: Request) -> tuple[Principal, Stam
     return principal, checked.stamp
 
 
-async def _predict(state: AppState, request: Request, body: BaseModel, started: float) -> Response:
+async def _predict(state: AppState, request: Request, body: _Body, started: float) -> Response:
     """The prediction of a parsed body: on the loop where it may, else in a pool thread."""
     batch = isinstance(body, BatchPredictionRequest)
     writer, serving = state.run_writer, state.serving
     if (
         writer is None
         or serving is None
-        or getattr(body, "intervals", False)
-        or (batch and len(body.windows) > LOOP_MAX_WINDOWS)
+        or body.intervals
+        or (isinstance(body, BatchPredictionRequest) and len(body.windows) > LOOP_MAX_WINDOWS)
     ):
         return await run_in_threadpool(predict_lean, request, body, started)
-    found = await _principal(state, request)
+    found = await _principal(state, serving, request)
     if found is None:
         return await run_in_threadpool(predict_lean, request, body, started)
     principal, stamp = found
@@ -203,7 +205,6 @@ async def _predict(state: AppState, request: Request, body: BaseModel, started: 
     if isinstance(body, BatchPredictionRequest):
         call = batch_call(body, api_key_id=key.key_id, started=started, stamp=stamp)
     else:
-        assert isinstance(body, PredictionRequest)
         call = window_call(body, api_key_id=key.key_id, started=started, stamp=stamp)
     means = service_means(state)
     version = serving.cached_version(service.call_selection(call, means), stamp)

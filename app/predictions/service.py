@@ -57,7 +57,14 @@ from app.predictions.schemas import (
     WindowIn,
     WindowResult,
 )
-from app.predictions.storage import decode_arrays, encode_arrays, model_ref, store_run, window_row
+from app.predictions.storage import (
+    RunRecord,
+    decode_arrays,
+    encode_arrays,
+    model_ref,
+    store_run,
+    window_row,
+)
 from app.predictions.validation import (
     PreparedWindow,
     bounds_for,
@@ -101,7 +108,8 @@ _Version = ModelVersion | ServedVersion
 class PredictionOutcome:
     """A stored (flushed, not yet committed) run and the per-window results to return."""
 
-    run: PredictionRun
+    run: PredictionRun | RunRecord
+    """The run: the ORM row added to the session, or (``stored`` False) its values."""
     model: ModelRef
     results: list[WindowResult]
     warnings: list[str] = field(default_factory=list)
@@ -538,7 +546,7 @@ def finish_prediction(
     flags = [r.drive_limits.exceeded for r in results if r.drive_limits is not None]
     material = plan.material
     idempotency = plan.idempotency
-    run = PredictionRun(
+    record = RunRecord(
         id=run_id,
         endpoint=plan.endpoint,
         model_version_id=version.id,
@@ -561,12 +569,12 @@ def finish_prediction(
     ref = ModelRef(
         name=version.model.name, version=version.version, sha256=version.sha256, kind=version.kind
     )
-    if defer_store:
+    if defer_store:  # the group commits insert the values: no ORM object
         return PredictionOutcome(
-            run=run, model=ref, results=results, warnings=run_warnings, rows=rows, stored=False
+            run=record, model=ref, results=results, warnings=run_warnings, rows=rows, stored=False
         )
     assert session is not None, "finish_prediction stores the run in a session"
-    store_run(session, run=run, rows=rows)
+    run = store_run(session, run=record.orm(), rows=rows)
     return PredictionOutcome(run=run, model=ref, results=results, warnings=run_warnings)
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import struct
 from collections.abc import Sequence
+from dataclasses import dataclass
 from datetime import datetime
 from functools import lru_cache
 from typing import Any, Protocol
@@ -30,6 +31,7 @@ from hpinn.inference import WindowPrediction
 from hpinn.names import OUTPUT_NAMES
 
 __all__ = [
+    "RunRecord",
     "decode_arrays",
     "encode_arrays",
     "encode_window",
@@ -128,6 +130,41 @@ def window_row(
         limit_exceeded=result.drive_limits.exceeded if result.drive_limits else None,
         warnings=list(warnings) or None,
     )
+
+
+@dataclass
+class RunRecord:
+    """A prediction run's column values before it is stored, one attribute per column of
+    :class:`PredictionRun` (``tests/app/test_serving_path.py`` checks they are the same): the
+    group commits insert :meth:`columns` as they are, with no ORM object built per request;
+    :meth:`orm` gives the row for a session's own insert."""
+
+    id: str
+    created_at: datetime
+    endpoint: str
+    model_version_id: int
+    model_name: str
+    model_version: str
+    model_sha256: str
+    model_kind: str
+    api_key_id: int | None
+    latency_ms: float
+    model_ms: float
+    n_windows: int
+    n_steps: int
+    material: dict[str, Any] | None
+    limit_exceeded: bool | None
+    warnings: list[str] | None
+    idempotency_key: str | None
+    request_sha256: str | None
+
+    def columns(self) -> dict[str, Any]:
+        """The values by column name (a new dict)."""
+        return dict(self.__dict__)
+
+    def orm(self) -> PredictionRun:
+        """A transient :class:`PredictionRun` of these values."""
+        return PredictionRun(**self.__dict__)
 
 
 def store_run(

@@ -39,6 +39,7 @@ from app.core.lifespans import LifespanCount
 from app.core.metrics import Metrics
 from app.predictions import rollup
 from app.predictions.models import PredictionRun, PredictionWindow
+from app.predictions.storage import RunRecord
 
 __all__ = ["RunWriter"]
 
@@ -115,8 +116,9 @@ class RunWriter:
         if thread is not None:
             thread.join(timeout=30)
 
-    def store(self, run: PredictionRun, rows: Sequence[dict[str, Any]]) -> None:
-        """Store ``run`` (a transient ORM object, ``created_at`` set) and its window rows,
+    def store(self, run: PredictionRun | RunRecord, rows: Sequence[dict[str, Any]]) -> None:
+        """Store ``run`` (its values, or a transient ORM object; ``created_at`` set) and its
+        window rows,
         committed with whatever other runs are queued; returns once it is committed.
 
         Raises:
@@ -125,14 +127,21 @@ class RunWriter:
         """
         self.submit(run, rows).result()
 
-    def submit(self, run: PredictionRun, rows: Sequence[dict[str, Any]]) -> Future[None]:
+    def submit(
+        self, run: PredictionRun | RunRecord, rows: Sequence[dict[str, Any]]
+    ) -> Future[None]:
         """:meth:`store` without the wait: the future is done once the run is committed (or
         holds the error of storing it alone).
 
         Raises:
             ServiceUnavailable: the service is shutting down.
         """
-        item = _Pending(run={k: getattr(run, k) for k in _RUN_COLUMNS}, rows=rows)
+        values = (
+            run.columns()
+            if isinstance(run, RunRecord)
+            else {k: getattr(run, k) for k in _RUN_COLUMNS}
+        )
+        item = _Pending(run=values, rows=rows)
         with self._cond:
             if self._life.closed:
                 raise ServiceUnavailable("the service is shutting down; retry on another replica")
