@@ -22,7 +22,7 @@ from app.core.deps import PredictKeyDep, SessionDep, StateDep
 from app.core.metrics import Metrics, observe_warnings
 from app.core.serving import Stamp
 from app.core.state import AppState
-from app.predictions import arrow, idempotency, queries, service
+from app.predictions import arrow, idempotency, queries, render, service
 from app.predictions.schemas import (
     INT32_MAX,
     TEXT_PATTERN,
@@ -111,11 +111,11 @@ def to_batch_response(outcome: service.PredictionOutcome) -> BatchPredictionOut:
 def _render(body: PredictionOut | BatchPredictionOut, *, as_arrow: bool = False) -> Response:
     """The response, serialised to bytes now (JSON, or the Arrow stream of
     :mod:`app.predictions.arrow`), *before* the run is committed: a response that cannot be
-    rendered fails the request while nothing is stored yet (and pydantic's encoder skips the
-    second validation and the Python ``json`` pass of a returned model)."""
+    rendered fails the request while nothing is stored yet. JSON by :func:`render.dumps`: the
+    text of ``model_dump_json``, written from the results' numpy arrays."""
     if as_arrow and isinstance(body, BatchPredictionOut):
         return Response(content=arrow.write_batch(body), media_type=arrow.ARROW_MEDIA_TYPE)
-    return Response(content=body.model_dump_json(), media_type="application/json")
+    return Response(content=render.dumps(body), media_type="application/json")
 
 
 def observe(metrics: Metrics, outcome: service.PredictionOutcome) -> None:

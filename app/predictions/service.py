@@ -540,6 +540,7 @@ def finish_prediction(
             residuals=_residuals(pred, p.measured, prefix=f"windows[{i}]." if batch else ""),
             limits=limit,
             warnings=[*run_warnings, *own],
+            as_arrays=True,
         )
         results.append(result)
         rows.append(window_row(run_id=run_id, prepared=p, pred=pred, result=result, warnings=own))
@@ -697,12 +698,19 @@ def window_result(
     shovel_id: str | None = None,
     cycle_id: str | None = None,
     start_index: int | None = None,
+    as_arrays: bool = False,
 ) -> WindowResult:
-    """Assemble the response record of one window."""
+    """Assemble the response record of one window (``as_arrays``: its output series as
+    float64 numpy arrays, for :func:`app.predictions.render.dumps` and the Arrow form; else
+    Python lists)."""
 
-    def out(name: str) -> list[float] | None:
+    def out(name: str) -> Any:
         value = outputs.get("out_" + name) if isinstance(outputs, dict) else getattr(outputs, name)
-        return None if value is None else np.asarray(value).tolist()
+        if value is None:
+            return None
+        if as_arrays:
+            return np.ascontiguousarray(value, dtype=np.float64)
+        return np.asarray(value).tolist()
 
     hoist, crowd = out("hoist_force"), out("crowd_force")
     assert hoist is not None and crowd is not None

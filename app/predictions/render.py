@@ -1,0 +1,63 @@
+"""JSON bodies of prediction responses, written by orjson straight from numpy arrays.
+
+The response records of a prediction (:class:`~app.predictions.schemas.WindowResult` and the
+models around it) are built from the service's own checked values with ``model_construct``;
+their output series may be float64 numpy arrays (``service.window_result(as_arrays=True)``)
+instead of Python lists. :func:`dumps` writes such a record as pydantic's ``model_dump_json``
+writes the same record with lists — the same fields in the same order, the same text for every
+value: floats in their shortest round-trip form (``1e+16``, ``-0.0``), a ``float`` field given
+an integer as ``1.0``, UTC date-times with ``Z``, non-finite numbers as ``null``
+(``tests/app/test_serving_path.py`` compares the bytes) — without a Python float object and a
+pydantic serializer call per sample.
+"""
+
+from __future__ import annotations
+
+import types
+import typing
+from functools import lru_cache
+from typing import Any
+
+import orjson
+from pydantic import BaseModel
+
+__all__ = ["dumps"]
+
+_OPTIONS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_UTC_Z
+
+
+def _is_float(annotation: Any) -> bool:
+    """``float`` or ``float | None``: a scalar field pydantic writes as a float."""
+    if annotation is float:
+        return True
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(annotation) if a is not type(None)]
+        return args == [float]
+    return False
+
+
+@lru_cache(maxsize=64)
+def _fields(cls: type[BaseModel]) -> tuple[tuple[str, bool], ...]:
+    """The fields of ``cls`` in order, each with whether it is a scalar float."""
+    return tuple((name, _is_float(f.annotation)) for name, f in cls.model_fields.items())
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, BaseModel):
+        out: dict[str, Any] = {}
+        for name, is_float in _fields(type(value)):
+            v = getattr(value, name)
+            out[name] = float(v) if is_float and v is not None else _plain(v)
+        return out
+    if isinstance(value, list):
+        if value and isinstance(value[0], BaseModel | dict | list):
+            return [_plain(v) for v in value]
+        return value  # numbers or text: as they are
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    return value
+
+
+def dumps(model: BaseModel) -> bytes:
+    """``model`` as JSON, the text of ``model_dump_json`` (module docstring)."""
+    return orjson.dumps(_plain(model), option=_OPTIONS)
