@@ -16,12 +16,12 @@ from __future__ import annotations
 import types
 import typing
 from functools import lru_cache
-from typing import Any
+from typing import Any, TypeVar
 
 import orjson
 from pydantic import BaseModel
 
-__all__ = ["dumps"]
+__all__ = ["construct", "dumps"]
 
 _OPTIONS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_UTC_Z
 
@@ -56,6 +56,25 @@ def _plain(value: Any) -> Any:
     if isinstance(value, dict):
         return {k: _plain(v) for k, v in value.items()}
     return value
+
+
+_M = TypeVar("_M", bound=BaseModel)
+
+
+def construct(cls: type[_M], **values: Any) -> _M:
+    """``cls.model_construct(**values)`` for values that name every field of ``cls`` (the
+    service's own checked values, not validated): the same instance — fields set, no extra, no
+    private attributes — without ``model_construct``'s per-field default handling (~15 µs a
+    window record; ``tests/app/test_fast_path.py`` compares the two)."""
+    if len(values) != len(cls.model_fields):
+        return cls.model_construct(**values)  # some fields left to their defaults
+    model = cls.__new__(cls)
+    ordered = {name: values[name] for name in cls.model_fields}
+    object.__setattr__(model, "__dict__", ordered)
+    object.__setattr__(model, "__pydantic_fields_set__", set(ordered))
+    object.__setattr__(model, "__pydantic_extra__", None)
+    object.__setattr__(model, "__pydantic_private__", None)
+    return model
 
 
 def dumps(model: BaseModel) -> bytes:

@@ -77,7 +77,8 @@ def to_single_response(outcome: service.PredictionOutcome) -> PredictionOut:
     """The response body of a single-window prediction."""
     run = outcome.run
     result = outcome.results[0]
-    return PredictionOut.model_construct(  # the service's checked values: no second validation
+    return render.construct(  # the service's checked values: no second validation
+        PredictionOut,
         **{name: getattr(result, name) for name in WindowResult.model_fields},
         id=run.id,
         created_at=run.created_at,
@@ -90,7 +91,8 @@ def to_single_response(outcome: service.PredictionOutcome) -> PredictionOut:
 def to_batch_response(outcome: service.PredictionOutcome) -> BatchPredictionOut:
     """The response body of a batch prediction."""
     run = outcome.run
-    return BatchPredictionOut(
+    return render.construct(  # the service's checked values: no second validation
+        BatchPredictionOut,
         id=run.id,
         created_at=run.created_at,
         model=outcome.model,

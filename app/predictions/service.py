@@ -45,6 +45,7 @@ from app.predictions.limits import (
     serving_shovel,
 )
 from app.predictions.models import PredictionRun
+from app.predictions.render import construct
 from app.predictions.schemas import (
     ChannelResidual,
     DriveLimits,
@@ -715,7 +716,8 @@ def window_result(
     hoist, crowd = out("hoist_force"), out("crowd_force")
     assert hoist is not None and crowd is not None
     # built from the service's own checked values (finite floats, models): not validated again
-    return WindowResult.model_construct(
+    return construct(
+        WindowResult,
         index=index,
         steps=len(hoist),
         dt=dt,

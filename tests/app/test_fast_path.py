@@ -232,3 +232,17 @@ def test_orjson_rendering_writes_the_bytes_pydantic_writes(microsecond: int) -> 
     batch_a = BatchPredictionOut.model_construct(**meta, windows=arrays, warnings=["w"])
     batch_b = BatchPredictionOut.model_construct(**meta, windows=lists, warnings=["w"])
     assert render.dumps(batch_a) == batch_b.model_dump_json().encode()
+
+
+def test_construct_builds_what_model_construct_builds() -> None:
+    from app.predictions.render import construct
+
+    values = _result(False, np.random.default_rng(3), 1).__dict__
+    fast_built = construct(WindowResult, **values)
+    reference = WindowResult.model_construct(**values)
+    assert fast_built == reference
+    assert fast_built.model_fields_set == reference.model_fields_set
+    assert list(fast_built.__dict__) == list(WindowResult.model_fields)
+    assert fast_built.model_dump_json() == reference.model_dump_json()
+    partial = construct(ModelRef, name="m", version="1", sha256="0", kind="hpinn")
+    assert partial == ModelRef(name="m", version="1", sha256="0", kind="hpinn")
