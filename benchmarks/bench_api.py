@@ -37,7 +37,9 @@ its one-window latency on the same core, and one client alone. The clients (``--
 by default light: each thread sends a prebuilt raw HTTP/1.1 request on a keep-alive socket
 and reads the response, so that the clients' own CPU (printed, with the server's, as a share
 of one core: ``client CPU``, ``server CPU``) stays a few percent and the server is what is
-measured; ``--client httpx`` uses ``httpx.Client`` as before (~1 ms of client CPU a request),
+measured; ``server CPU ms / window`` is the server's CPU over its throughput (what a window
+costs the server, which the machine's other load moves less than windows/s; the header gives
+the raw model's thread CPU per window at batch N beside it); ``--client httpx`` uses ``httpx.Client`` as before (~1 ms of client CPU a request),
 and ``--client-procs P`` spreads the client threads over P processes. ``--server-root DIR`` runs the
 server from another checkout (e.g. the code before a change) for a before/after comparison;
 ``--before DIR`` runs a server from DIR first and then this one in the same run (rows side by
@@ -257,6 +259,15 @@ def _model_seconds(case: Case, bodies: list[dict[str, Any]], predictor: Predicto
     t0 = time.perf_counter()
     predictor.predict(_inputs(bodies[: case.windows]))
     return time.perf_counter() - t0
+
+
+def _model_cpu_seconds(n: int, bodies: list[dict[str, Any]], predictor: Predictor) -> float:
+    """Thread CPU seconds of one forward pass of ``n`` windows (the model's own cost, which
+    the machine's other load inflates less than the wall time)."""
+    inputs = _inputs(bodies[:n])
+    t0 = time.thread_time()
+    predictor.predict(inputs)
+    return time.thread_time() - t0
 
 
 def _measure(
@@ -616,6 +627,7 @@ def concurrency_study(args: argparse.Namespace) -> None:
         batch = Timing.of(
             [_model_seconds(Case("", "", n, 0), bodies, predictor) for _ in range(10)]
         )
+        batch_cpu = Timing.of([_model_cpu_seconds(n, bodies, predictor) for _ in range(10)])
         os.sched_setaffinity(0, set(cores[1:]) or set(cores))
         env = _settings_env(work / "data", checkpoint) | {"HPINN_TORCH_THREADS": "1"}
         env |= {"OMP_NUM_THREADS": "1"}
@@ -650,7 +662,8 @@ def concurrency_study(args: argparse.Namespace) -> None:
     print(f"# 1-min load average before {load_before:.2f}, after {load_after:.2f}")
     print(
         f"# raw model on that core: 1 window p50 {one.p50_ms:.2f} ms; batch {n} p50 "
-        f"{batch.p50_ms:.1f} ms = {raw:.0f} windows/s"
+        f"{batch.p50_ms:.1f} ms = {raw:.0f} windows/s; batch {n} thread CPU p50 "
+        f"{batch_cpu.p50_ms:.1f} ms = {batch_cpu.p50_ms / n:.3f} ms CPU / window"
     )
     kind = "prebuilt raw HTTP/1.1 requests" if args.client == "raw" else "httpx.Client"
     print(
@@ -660,15 +673,15 @@ def concurrency_study(args: argparse.Namespace) -> None:
     )
     print(
         "| server | clients | windows/s | of raw batch throughput | p50 ms | p99 ms | errors "
-        "| client CPU | server CPU |"
+        "| client CPU | server CPU | server CPU ms / window |"
     )
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for server_root, r in rows:
         t = r.timing
         print(
             f"| {server_root} | {r.clients} | {r.windows_per_s:.0f} | {r.windows_per_s / raw:.0%} "
             f"| {t.p50_ms:.1f} | {t.p99_ms:.1f} | {r.errors} | {r.client_cpu:.0%} "
-            f"| {r.server_cpu:.0%} |"
+            f"| {r.server_cpu:.0%} | {r.server_cpu / max(r.windows_per_s, 1e-9) * 1e3:.2f} |"
         )
 
 
