@@ -39,7 +39,8 @@ and reads the response, so that the clients' own CPU (printed, with the server's
 of one core: ``client CPU``, ``server CPU``) stays a few percent and the server is what is
 measured; ``server CPU ms / window`` is the server's CPU over its throughput (what a window
 costs the server, which the machine's other load moves less than windows/s; the header gives
-the raw model's thread CPU per window at batch N beside it); ``--client httpx`` uses ``httpx.Client`` as before (~1 ms of client CPU a request),
+the raw model's thread CPU per window at batch N beside it); ``--client httpx`` uses
+``httpx.Client`` as before (~1 ms of client CPU a request),
 and ``--client-procs P`` spreads the client threads over P processes. ``--server-root DIR`` runs the
 server from another checkout (e.g. the code before a change) for a before/after comparison;
 ``--before DIR`` runs a server from DIR first and then this one in the same run (rows side by
