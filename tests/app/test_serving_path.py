@@ -1,6 +1,7 @@
 """The service path of issue 9, third round: group commits of prediction runs
 (``app.predictions.writer``), the request-path caches of keys and model selections
-(``app.core.serving``) and the lean single-window route — each keeping its contract:
+(``app.core.serving``) and the JSON routes served in front of the stack
+(``app.predictions.fast``; more in ``test_fast_path.py``) — each keeping its contract:
 one durable run per answered request, revocations and alias moves effective at once (in
 this app and in another replica), FastAPI's own answers for invalid bodies."""
 
