@@ -36,7 +36,7 @@ from dataclasses import dataclass, replace
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import ColumnElement, Integer, cast, func
+from sqlalchemy import ColumnElement, Connection, Integer, cast, func
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
@@ -168,22 +168,26 @@ def _upsert_statement(dialect: str, table: Any, keys: Sequence[str], columns: Se
     return stmt
 
 
-def _upsert(session: Session, table: Any, keys: Sequence[str], rows: list[dict[str, Any]]) -> None:
+def _upsert(
+    session: Session | Connection, table: Any, keys: Sequence[str], rows: list[dict[str, Any]]
+) -> None:
     """Add ``rows`` to ``table``: insert, or on a key conflict add every other column."""
     if not rows:
         return
-    dialect = session.get_bind().dialect.name
-    session.connection().execute(_upsert_statement(dialect, table, keys, list(rows[0])), rows)
+    connection = session if isinstance(session, Connection) else session.connection()
+    statement = _upsert_statement(connection.dialect.name, table, keys, list(rows[0]))
+    connection.execute(statement, rows)
 
 
 def record(
-    session: Session,
+    session: Session | Connection,
     runs: Iterable[Mapping[str, Any]],
     windows: Iterable[Mapping[str, Any]],
     *,
     sign: int = 1,
 ) -> None:
-    """Add runs being stored in this transaction (and their window rows) to the rollup.
+    """Add runs being stored in this transaction (and their window rows) to the rollup
+    (``session``: the transaction's session, or its Core connection).
 
     ``runs``: mappings with ``id``, ``created_at`` (aware), ``model_name``, ``model_version``,
     ``latency_ms``, ``n_windows``; ``windows``: the window rows (``run_id``, the residual

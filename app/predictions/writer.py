@@ -30,10 +30,9 @@ from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any
 
-from sqlalchemy import insert, inspect
+from sqlalchemy import Connection, Engine, insert, inspect
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.core.db import commit, rollback
 from app.core.errors import ServiceUnavailable
 from app.core.lifespans import LifespanCount
 from app.core.metrics import Metrics
@@ -91,6 +90,7 @@ class RunWriter:
         after_commit: Callable[[], None] | None = None,
     ) -> None:
         self._factory = session_factory
+        self._engine: Engine = session_factory.kw["bind"]
         self._metrics = metrics
         self.max_runs = max_runs
         self.max_windows = max_windows
@@ -178,14 +178,10 @@ class RunWriter:
 
     def _write(self, group: list[_Pending]) -> None:
         try:
-            with self._factory() as session:
-                try:
-                    self._insert(session, group)
-                    commit(session)
-                except BaseException:
-                    if session.in_transaction():
-                        rollback(session)
-                    raise
+            # a Core transaction (no ORM session per group: ~0.1-0.2 ms of a lone run), committed
+            # on exit and rolled back on an error
+            with self._engine.begin() as connection:
+                self._insert(connection, group)
         except Exception as exc:
             if len(group) > 1:  # isolate the failing run: the halves apart, recursively
                 half = len(group) // 2
@@ -204,15 +200,14 @@ class RunWriter:
             item.future.set_result(None)
 
     @staticmethod
-    def _insert(session: Session, group: Sequence[_Pending]) -> None:
+    def _insert(connection: Connection, group: Sequence[_Pending]) -> None:
         runs = [item.run for item in group]
         rows = [row for item in group for row in item.rows]
-        connection = session.connection()
         connection.execute(_INSERT_RUNS, runs)
         if rows:
             connection.execute(_INSERT_WINDOWS, rows)
         rollup.record(
-            session,
+            connection,
             [
                 {
                     "id": r["id"],
