@@ -30,15 +30,15 @@ from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any
 
-from sqlalchemy import insert, inspect
+from sqlalchemy import Connection, Engine, insert, inspect
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.core.db import commit, rollback
 from app.core.errors import ServiceUnavailable
 from app.core.lifespans import LifespanCount
 from app.core.metrics import Metrics
 from app.predictions import rollup
 from app.predictions.models import PredictionRun, PredictionWindow
+from app.predictions.storage import RunRecord
 
 __all__ = ["RunWriter"]
 
@@ -90,6 +90,7 @@ class RunWriter:
         after_commit: Callable[[], None] | None = None,
     ) -> None:
         self._factory = session_factory
+        self._engine: Engine = session_factory.kw["bind"]
         self._metrics = metrics
         self.max_runs = max_runs
         self.max_windows = max_windows
@@ -115,18 +116,32 @@ class RunWriter:
         if thread is not None:
             thread.join(timeout=30)
 
-    def store(self, run: PredictionRun, rows: Sequence[dict[str, Any]]) -> None:
-        """Store ``run`` (a transient ORM object, ``created_at`` set) and its window rows,
+    def store(self, run: PredictionRun | RunRecord, rows: Sequence[dict[str, Any]]) -> None:
+        """Store ``run`` (its values, or a transient ORM object; ``created_at`` set) and its
+        window rows,
         committed with whatever other runs are queued; returns once it is committed.
 
         Raises:
             whatever storing it alone raised (the database error; nothing of it is stored),
             or ServiceUnavailable when the service is shutting down.
         """
-        self._submit(run, rows).result()
+        self.submit(run, rows).result()
 
-    def _submit(self, run: PredictionRun, rows: Sequence[dict[str, Any]]) -> Future[None]:
-        item = _Pending(run={k: getattr(run, k) for k in _RUN_COLUMNS}, rows=rows)
+    def submit(
+        self, run: PredictionRun | RunRecord, rows: Sequence[dict[str, Any]]
+    ) -> Future[None]:
+        """:meth:`store` without the wait: the future is done once the run is committed (or
+        holds the error of storing it alone).
+
+        Raises:
+            ServiceUnavailable: the service is shutting down.
+        """
+        values = (
+            run.columns()
+            if isinstance(run, RunRecord)
+            else {k: getattr(run, k) for k in _RUN_COLUMNS}
+        )
+        item = _Pending(run=values, rows=rows)
         with self._cond:
             if self._life.closed:
                 raise ServiceUnavailable("the service is shutting down; retry on another replica")
@@ -163,14 +178,10 @@ class RunWriter:
 
     def _write(self, group: list[_Pending]) -> None:
         try:
-            with self._factory() as session:
-                try:
-                    self._insert(session, group)
-                    commit(session)
-                except BaseException:
-                    if session.in_transaction():
-                        rollback(session)
-                    raise
+            # a Core transaction (no ORM session per group: ~0.1-0.2 ms of a lone run), committed
+            # on exit and rolled back on an error
+            with self._engine.begin() as connection:
+                self._insert(connection, group)
         except Exception as exc:
             if len(group) > 1:  # isolate the failing run: the halves apart, recursively
                 half = len(group) // 2
@@ -189,15 +200,14 @@ class RunWriter:
             item.future.set_result(None)
 
     @staticmethod
-    def _insert(session: Session, group: Sequence[_Pending]) -> None:
+    def _insert(connection: Connection, group: Sequence[_Pending]) -> None:
         runs = [item.run for item in group]
         rows = [row for item in group for row in item.rows]
-        connection = session.connection()
         connection.execute(_INSERT_RUNS, runs)
         if rows:
             connection.execute(_INSERT_WINDOWS, rows)
         rollup.record(
-            session,
+            connection,
             [
                 {
                     "id": r["id"],
