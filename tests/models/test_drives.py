@@ -47,7 +47,10 @@ def test_shipped_checkpoint_has_no_drive_effects_and_predicts_as_before(
         out = model.evaluate(batch)
     assert out.drive_friction is None
     for name, expected in SHIPPED.items():
-        assert float(getattr(p, name).abs().sum()) == pytest.approx(expected, rel=1e-9), name
+        # 1e-7: the motion fusion amplifies last-bit differences of the float64 arithmetic
+        # (numpy/BLAS versions, operation order) to ~1e-9 relative; any effect of an option
+        # is orders larger
+        assert float(getattr(p, name).abs().sum()) == pytest.approx(expected, rel=1e-7), name
 
 
 def test_config_round_trip_and_defaults_off() -> None:
