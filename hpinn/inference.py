@@ -250,13 +250,18 @@ def _make_batch(windows: Sequence[_Window], dtype: torch.dtype) -> SequenceBatch
     real samples), as dataset cycles are (`hpinn.data.batching`)."""
     full = complete_derivatives([w.arrays for w in windows], [w.dt for w in windows])
     lengths = np.array([w.steps for w in windows], dtype=np.int64)
-    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
     dts = np.array([w.dt for w in windows], dtype=np.float64)
     # `padded_batch`'s padding and conversion, on all seven columns at once: (B, T, 7) in
     # BATCH_COLUMNS order [ψ, r, ψ̇, ṙ, ψ̈, r̈, d], one conversion, the fields views of it
-    flat = np.stack([np.concatenate([a[name] for a in full]) for name in BATCH_COLUMNS], axis=-1)
-    index, mask = pad_index(starts, lengths)
-    data = torch.from_numpy(flat[index]).to(dtype)
+    if bool((lengths == lengths[0]).all()):  # one length (a single window): nothing to pad
+        stacked = np.stack([np.stack([a[name] for name in BATCH_COLUMNS], -1) for a in full])
+        data = torch.from_numpy(stacked).to(dtype)
+        mask = np.ones(stacked.shape[:2], dtype=np.bool_)
+    else:
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+        flat = np.stack([np.concatenate([a[name] for a in full]) for name in BATCH_COLUMNS], -1)
+        index, mask = pad_index(starts, lengths)
+        data = torch.from_numpy(flat[index]).to(dtype)
     return SequenceBatch(
         q=data[..., 0:2],
         qd=data[..., 2:4],

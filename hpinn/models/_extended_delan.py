@@ -37,13 +37,22 @@ from __future__ import annotations
 
 from typing import Literal, NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
 from hpinn.models._features import masked_time_derivative
 from hpinn.models._lagrangian import LagrangianTerms, euler_lagrange
-from hpinn.models._nets import Activation, JacobianMLP, lower_triangular, lstm_outputs
+from hpinn.models._nets import (
+    Activation,
+    JacobianMLP,
+    lower_triangular,
+    lstm_outputs,
+    sequential_numpy,
+    softplus_numpy,
+)
 from hpinn.physics import dynamics
+from hpinn.physics._tensor import numpy_path
 from hpinn.physics.config import ShovelConfig
 
 __all__ = ["DynamicsStructure", "ExtendedDeLaN", "ExtendedDeLaNOutput", "history_euler_lagrange"]
@@ -228,15 +237,20 @@ class ExtendedDeLaN(nn.Module):
         """
         # m̂_t of the history h_{t−1} (h_{−1} = 0)
         graph = torch.is_grad_enabled() and h.requires_grad
-        start = h.new_zeros(1 if graph else h.shape[0], 1, self.hidden)
         if graph:
             # training: the head of each h_t is the next step's m̂, so it runs on h itself and
             # its (B, T, 1) output is shifted, not the (B, T, hidden) input (nor its gradient)
-            first = self.mass_head(start).expand(h.shape[0], 1, 1)
+            first = self.mass_head(h.new_zeros(1, 1, self.hidden)).expand(h.shape[0], 1, 1)
             z = torch.cat([first, self.mass_head(h)[:, :-1]], dim=1)
+            loaded = full_load * torch.nn.functional.softplus(z.squeeze(-1))
+        elif numpy_path(dt, h, elements=h.shape[0] * h.shape[1]):  # a short window: NumPy
+            past = np.concatenate([np.zeros_like(h.numpy()[:, :1]), h.numpy()[:, :-1]], axis=1)
+            z_np = sequential_numpy(self.mass_head, past)[..., 0]
+            loaded = torch.from_numpy(z_np.dtype.type(full_load) * softplus_numpy(z_np))
         else:
+            start = h.new_zeros(h.shape[0], 1, self.hidden)
             z = self.mass_head(torch.cat([start, h[:, :-1]], dim=1))
-        loaded = full_load * torch.nn.functional.softplus(z.squeeze(-1))
+            loaded = full_load * torch.nn.functional.softplus(z.squeeze(-1))
         rate = masked_time_derivative(loaded, dt, mask)  # ṁ_t from the series (erratum 6)
         if terms is None:
             terms = dynamics.motion_terms(

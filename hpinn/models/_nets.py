@@ -20,10 +20,20 @@ from __future__ import annotations
 
 from typing import Literal, NamedTuple, cast
 
+import numpy as np
+import numpy.typing as npt
 import torch
 from torch import Tensor, nn
 
-__all__ = ["Activation", "JacobianMLP", "MLPOutput", "lower_triangular", "lstm_outputs"]
+__all__ = [
+    "Activation",
+    "JacobianMLP",
+    "MLPOutput",
+    "lower_triangular",
+    "lstm_outputs",
+    "sequential_numpy",
+    "softplus_numpy",
+]
 
 Activation = Literal["tanh", "softplus"]
 
@@ -166,3 +176,33 @@ def lstm_outputs(lstm: nn.LSTM, x: Tensor) -> Tensor:
         float(lstm.dropout), lstm.training, False, True,
     )[0]  # fmt: skip
     return out
+
+
+def sequential_numpy(net: nn.Module, x: npt.NDArray[np.floating]) -> npt.NDArray[np.floating]:
+    """``net(x)`` of an ``nn.Linear`` (or an ``nn.Sequential`` of ``nn.Linear`` and ``nn.Tanh``)
+    on a NumPy array ``(..., in)``, in the weights' dtype: y = x Wᵀ + b per layer, as
+    ``torch.nn.functional.linear`` computes it, to float rounding. For the inference-only
+    NumPy path of short windows (:func:`hpinn.physics._tensor.numpy_path`: no graph, CPU), where
+    each module call and tensor operation costs more than its arithmetic.
+
+    Raises:
+        TypeError: a module other than ``nn.Linear`` or ``nn.Tanh``.
+    """
+    layers = list(net) if isinstance(net, nn.Sequential) else [net]
+    a = x
+    for layer in layers:
+        if isinstance(layer, nn.Linear):
+            a = a @ layer.weight.detach().numpy().T
+            if layer.bias is not None:
+                a += layer.bias.detach().numpy()
+        elif isinstance(layer, nn.Tanh):
+            np.tanh(a, out=a)
+        else:
+            raise TypeError(f"sequential_numpy: no NumPy form of {type(layer).__name__}")
+    return a
+
+
+def softplus_numpy(x: npt.NDArray[np.floating]) -> npt.NDArray[np.floating]:
+    """softplus(x) = log(1 + eˣ) in x's dtype, ``torch.nn.functional.softplus`` to float
+    rounding (its x > 20 branch returns x; so does log(eˣ + 1) there, to float32 rounding)."""
+    return np.logaddexp(x.dtype.type(0.0), x)

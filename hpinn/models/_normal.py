@@ -7,7 +7,8 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from hpinn.models._nets import lstm_outputs
+from hpinn.models._nets import lstm_outputs, sequential_numpy, softplus_numpy
+from hpinn.physics._tensor import numpy_path
 
 __all__ = ["NormalForm", "NormalResistanceNet", "NormalSign", "depth_gate"]
 
@@ -88,6 +89,10 @@ class NormalResistanceNet(nn.Module):
             tangential: ``(B, T)`` the McKyes F_t (N) (``"ratio"``).
         """
         h = lstm_outputs(self.lstm, x)  # (B, T, hidden)
+        if self.sign == "nonnegative" and self.form == "ratio" and numpy_path(tangential, h):
+            # a short window without a graph: the head in NumPy (same values to float rounding)
+            k = softplus_numpy(sequential_numpy(self.linear, h.numpy())[..., 0])
+            return torch.from_numpy(tangential.numpy() * k)
         z = self.linear(h).squeeze(-1)  # (B, T)
         shaped = torch.nn.functional.softplus(z) if self.sign == "nonnegative" else z
         if self.form == "ratio":

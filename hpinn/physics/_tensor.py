@@ -18,13 +18,15 @@ dispatch (~3-10 µs a torch op) outweighs the arithmetic on a short window, NumP
 a call there; measured faster up to ~2000 elements (McKyes), slower at 4096."""
 
 
-def numpy_path(*tensors: Tensor) -> bool:
+def numpy_path(*tensors: Tensor, elements: int | None = None) -> bool:
     """Whether a physics function may run its NumPy twin on ``tensors``: no graph wanted
     (``torch.no_grad``/``inference_mode``), none needs a gradient, all on the CPU in float32 or
-    float64, and at most `NUMPY_MAX_ELEMENTS` elements in the first."""
+    float64, and at most `NUMPY_MAX_ELEMENTS` elements in the first (or ``elements``, when
+    given: e.g. the number of time steps B·T of a network's ``(B, T, hidden)`` output)."""
+    size = tensors[0].numel() if elements is None else elements
     return (
         not torch.is_grad_enabled()
-        and tensors[0].numel() <= NUMPY_MAX_ELEMENTS
+        and size <= NUMPY_MAX_ELEMENTS
         and all(
             t.device.type == "cpu"
             and t.dtype in (torch.float32, torch.float64)

@@ -36,8 +36,12 @@ import math
 from functools import lru_cache
 from typing import NamedTuple
 
+import numpy as np
+import numpy.typing as npt
 import torch
 from torch import Tensor
+
+from hpinn.physics._tensor import numpy_path
 
 __all__ = ["Derivatives", "derivatives", "differentiate", "smooth", "stencil_table"]
 
@@ -269,6 +273,11 @@ def _apply_stencils(
     xf = x.reshape(n_lead, steps, n_trail)
     distinct = [steps] if lengths is None else torch.unique(lengths).tolist()
 
+    if distinct == [steps] and st.width <= _TAPS_WIDTH and order and _numpy_dt(x, dt, lead):
+        # a short series without a graph (e.g. ṁ_t of one window): the taps in NumPy
+        return torch.from_numpy(_apply_taps_numpy(x.numpy().reshape(n_lead, steps, n_trail),
+                                                  dt, order, st).reshape(x.shape))  # fmt: skip
+
     def apply(seq: Tensor) -> Tensor:  # one length; the choice depends on that length only
         length = seq.shape[1]
         if st.width <= _TAPS_WIDTH:
@@ -362,6 +371,49 @@ def _apply_taps(seq: Tensor, st: _Stencils) -> Tensor:
     left = torch.matmul(ends[:h], seq[:, :ew])  # (n, h, C), window [0, ew)
     right = torch.matmul(ends[h:], seq[:, length - ew :])  # window [L − ew, L)
     return torch.cat([left, interior, right], dim=1)
+
+
+def _numpy_dt(x: Tensor, dt: float | Tensor, lead: tuple[int, ...]) -> bool:
+    """Whether :func:`_apply_taps_numpy` may take ``x``: `numpy_path`, and ``dt`` a float or
+    a CPU tensor of x's dtype, a scalar or one interval per sequence (shape ``lead``)."""
+    if isinstance(dt, Tensor):
+        shape_ok = dt.ndim == 0 or tuple(dt.shape) == lead
+        return shape_ok and dt.dtype == x.dtype and numpy_path(x, dt)
+    return isinstance(dt, float | int) and numpy_path(x)
+
+
+def _apply_taps_numpy(
+    seq: npt.NDArray[np.floating], dt: float | Tensor, order: int, st: _Stencils
+) -> npt.NDArray[np.floating]:
+    """:func:`_apply_taps` and the division by Δt^k of :func:`_apply_stencils` on a NumPy
+    array ``(n, L, C)`` of one length (the same products and sums, in the same order and
+    dtype; ``tests/physics/test_differentiate.py`` compares the two)."""
+    weights, ends_t = _taps(st, torch.float64 if seq.dtype == np.float64 else torch.float32,
+                            torch.device("cpu"))  # fmt: skip
+    ends = ends_t.numpy()
+    length = seq.shape[1]
+    h, iw, ew = st.half, st.interior_width, st.end_width
+    span = length - iw + 1
+    out = np.empty_like(seq)
+    interior = out[:, h : h + span]
+    first = True
+    for w, c in enumerate(weights):
+        if c == 0.0:
+            continue
+        if first:
+            np.multiply(seq[:, w : w + span], c, out=interior)
+            first = False
+        else:
+            interior += seq[:, w : w + span] * c
+    np.matmul(ends[:h], seq[:, :ew], out=out[:, :h])
+    np.matmul(ends[h:], seq[:, length - ew :], out=out[:, length - h :])
+    if isinstance(dt, Tensor):
+        step = dt.numpy()
+        scale = step**order if step.ndim == 0 else step.reshape(-1, 1, 1) ** order
+    else:
+        scale = seq.dtype.type(dt) ** order
+    out /= scale
+    return out
 
 
 def _apply_to_length(seq: Tensor, table: Tensor, st: _Stencils) -> Tensor:

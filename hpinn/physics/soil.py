@@ -578,7 +578,8 @@ def _mckyes_total_numpy(
     factors = [f.numpy() for f in table.factors]
     penalty = [p.numpy() for p in table.penalty]
     values = flat @ factors[0].T + penalty[0]  # (N, K + 2)
-    rows = np.broadcast_to(np.arange(values.shape[-1]), values.shape)
+    if len(table.rho) == 1:  # no refinement: the candidates are the grid
+        rows = np.broadcast_to(np.arange(values.shape[-1]), values.shape)
     best = values.argmin(axis=-1)[:, None]
     span = np.arange(search.fine_points)
     for level in range(1, len(table.rho)):
