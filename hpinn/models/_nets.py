@@ -18,6 +18,7 @@ loss on ∂y/∂x trains the network with ordinary backpropagation.
 
 from __future__ import annotations
 
+import weakref
 from typing import Literal, NamedTuple, cast
 
 import numpy as np
@@ -192,14 +193,40 @@ def sequential_numpy(net: nn.Module, x: npt.NDArray[np.floating]) -> npt.NDArray
     a = x
     for layer in layers:
         if isinstance(layer, nn.Linear):
-            a = a @ layer.weight.detach().numpy().T
-            if layer.bias is not None:
-                a += layer.bias.detach().numpy()
+            weight_t, bias = _numpy_weights(layer)
+            a = a @ weight_t
+            if bias is not None:
+                a += bias
         elif isinstance(layer, nn.Tanh):
             np.tanh(a, out=a)
         else:
             raise TypeError(f"sequential_numpy: no NumPy form of {type(layer).__name__}")
     return a
+
+
+_CachedWeights = tuple[
+    Tensor, Tensor | None, tuple[int, int | None],
+    npt.NDArray[np.floating], npt.NDArray[np.floating] | None,
+]  # fmt: skip
+_NUMPY_WEIGHTS: weakref.WeakKeyDictionary[nn.Linear, _CachedWeights] = weakref.WeakKeyDictionary()
+
+
+def _numpy_weights(
+    layer: nn.Linear,
+) -> tuple[npt.NDArray[np.floating], npt.NDArray[np.floating] | None]:
+    """Wᵀ (contiguous: a third cheaper to multiply by than the transposed view) and b of
+    ``layer`` as NumPy copies, cached while weight and bias are the same tensors at the same
+    versions (an in-place change — an optimiser step, ``load_state_dict`` — bumps a version;
+    ``.to`` makes new tensors)."""
+    weight, bias = layer.weight, layer.bias
+    versions = (weight._version, None if bias is None else bias._version)
+    cached = _NUMPY_WEIGHTS.get(layer)
+    if cached is not None and cached[0] is weight and cached[1] is bias and cached[2] == versions:
+        return cached[3], cached[4]
+    weight_t = np.ascontiguousarray(weight.detach().numpy().T)
+    bias_np = None if bias is None else bias.detach().numpy().copy()
+    _NUMPY_WEIGHTS[layer] = (weight, bias, versions, weight_t, bias_np)
+    return weight_t, bias_np
 
 
 def softplus_numpy(x: npt.NDArray[np.floating]) -> npt.NDArray[np.floating]:

@@ -51,6 +51,7 @@ class FusedMotion(NamedTuple):
     acceleration: Tensor
 
 
+@lru_cache(maxsize=64)
 def savgol_gain(window: int, polyorder: int = 3) -> float:
     """Centre gain g_W of the degree-p Savitzky–Golay smoother: its white-noise variance ratio.
 
@@ -396,11 +397,13 @@ def _fuse_dense(position: Tensor, velocity: Tensor, acceleration: Tensor, dt: Te
     are fused per length, each on its real samples alone (padding returned unchanged), so a
     series' result is the same alone or in any batch."""
     dtype = position.dtype
-    pos, vel, acc = (t.detach().double().numpy() for t in (position, velocity, acceleration))
-    h = dt.detach().double().numpy()  # (n,)
+    # float64 copies (NumPy's conversion costs half of torch's on these small arrays)
+    pos, vel, acc = (t.detach().numpy().astype(np.float64) for t in (position, velocity,
+                                                                      acceleration))  # fmt: skip
+    h = dt.detach().numpy().astype(np.float64)  # (n,)
     with np.errstate(all="ignore"):  # an overflow is a FusionError below, as on the tensor path
         if lengths is None:
-            return FusedMotion(*(torch.from_numpy(t).to(dtype)
+            return FusedMotion(*(_to_tensor(t, dtype)
                                  for t in _fuse_arrays(pos, vel, acc, h, window)))  # fmt: skip
         outs = [pos.copy(), vel.copy(), acc.copy()]
         by_length = lengths.numpy()
@@ -416,7 +419,14 @@ def _fuse_dense(position: Tensor, velocity: Tensor, acceleration: Tensor, dt: Te
                                   system=index, step=exc.step) from exc  # fmt: skip
             for out, value in zip(outs, fused, strict=True):
                 out[rows, :length] = value
-    return FusedMotion(*(torch.from_numpy(t).to(dtype) for t in outs))
+    return FusedMotion(*(_to_tensor(t, dtype) for t in outs))
+
+
+def _to_tensor(arr: npt.NDArray[np.float64], dtype: torch.dtype) -> Tensor:
+    """``torch.from_numpy(arr).to(dtype)``, converted by NumPy for float32 (half the cost)."""
+    if dtype == torch.float32:
+        return torch.from_numpy(arr.astype(np.float32))
+    return torch.from_numpy(arr).to(dtype)
 
 
 def _fuse_arrays(pos: npt.NDArray[np.float64], vel: npt.NDArray[np.float64],

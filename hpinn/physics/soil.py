@@ -573,7 +573,9 @@ def _mckyes_total_numpy(
     (:func:`hpinn.physics._tensor.numpy_path`)."""
     dn, v2n = d.numpy(), v2.numpy()
     lead = dn.shape
-    basis = np.stack([dn, np.ones_like(dn), v2n, dn * dn], axis=-1) * coefficients.numpy()
+    basis = np.empty((*lead, 4), dtype=dn.dtype)  # [d, 1, v², d²] (np.stack costs twice this)
+    basis[..., 0], basis[..., 1], basis[..., 2], basis[..., 3] = dn, 1.0, v2n, dn * dn
+    basis *= coefficients.numpy()
     flat = basis.reshape(-1, 4)
     factors = [f.numpy() for f in table.factors]
     penalty = [p.numpy() for p in table.penalty]
@@ -587,7 +589,7 @@ def _mckyes_total_numpy(
         # lookups by take (a third of the cost of fancy indexing on these small arrays)
         found = factors[level].take(rows, axis=0)  # (N, F, 4)
         values = np.einsum("nfk,nk->nf", found, flat) + penalty[level].take(rows)
-        best = np.take_along_axis(rows, values.argmin(axis=-1)[:, None], axis=-1)
+        best = best * search.fine_points + values.argmin(axis=-1)[:, None]  # rows[argmin]
     candidates = table.rho[-1].numpy().take(rows)
     # the soft minimum of _soft_angle: softmax(−(F_i − F_min)/(τ |F_min|)), its largest logit 0
     f_min = values.min(axis=-1, keepdims=True)
@@ -608,8 +610,11 @@ def _mckyes_total_numpy(
     n_a = (tan_r + cot_rp) / (e_n * (tan_r * cot_b + 1.0))
     radicand = np.maximum(cot_r * cot_sum, 0.0)
     surcharge = cot_sum * sin_bd * np.sqrt(radicand) / np.sin(rho + (beta + phi + delta))
-    per_depth = basis * np.stack([n_gamma, n_c, n_a, surcharge], axis=-1).reshape(*lead, 4)
-    return torch.from_numpy(dn * per_depth.sum(axis=-1))
+    factor = np.empty_like(basis)
+    factor[..., 0], factor[..., 1], factor[..., 2], factor[..., 3] = (
+        a.reshape(lead) for a in (n_gamma, n_c, n_a, surcharge)
+    )
+    return torch.from_numpy(dn * (basis * factor).sum(axis=-1))
 
 
 def mckyes_resistance(
