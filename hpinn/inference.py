@@ -179,8 +179,7 @@ def _as_1d(value: npt.ArrayLike, *, window: int, field: str) -> FloatArray:
             window=window,
             field=field,
         )
-    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported below
-        total = arr.sum()
+    total = arr.sum()  # under _validate's np.errstate: an overflow is reported below
     if np.isfinite(total):  # fast path: a finite sum means every value is finite
         return arr
     bad = np.flatnonzero(~np.isfinite(arr))
@@ -212,11 +211,12 @@ def _validate(w: WindowInput, window: int) -> _Window:
             field="dt",
         )
     arrays: dict[str, FloatArray] = {}
-    for name in _REQUIRED + _DERIVATIVES:
-        value = getattr(w, name)
-        if value is None:
-            continue
-        arrays[name] = _as_1d(value, window=window, field=name)
+    with np.errstate(over="ignore", invalid="ignore"):  # once for the seven sums of _as_1d
+        for name in _REQUIRED + _DERIVATIVES:
+            value = getattr(w, name)
+            if value is None:
+                continue
+            arrays[name] = _as_1d(value, window=window, field=name)
     steps = arrays["psi"].shape[0]
     for name, arr in arrays.items():
         if arr.shape[0] != steps:

@@ -5,12 +5,14 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from typing import Any, ClassVar
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
 from hpinn.models._features import hold_padding, input_features, smooth_motion
 from hpinn.models._losses import LossTerms
 from hpinn.models._normalisation import Normalisation
+from hpinn.physics._tensor import numpy_path
 from hpinn.physics.config import MaterialConfig, ShovelConfig
 from hpinn.types import LoadPrediction, SequenceBatch
 
@@ -73,7 +75,17 @@ class LoadModel(nn.Module, ABC):
 
     def normalised_inputs(self, batch: SequenceBatch) -> Tensor:
         """x̃ = (x − mean) / scale for x = [ψ, r, ψ̇, ṙ, ψ̈, r̈, d], ``(B, T, 7)``."""
-        return (input_features(batch) - self.norm_input_mean) / self.norm_input_scale
+        mean, scale = self.norm_input_mean, self.norm_input_scale
+        fields = (batch.q, batch.qd, batch.qdd, batch.depth)
+        if numpy_path(batch.depth, *fields[:3], mean, scale) and all(
+            t.dtype == mean.dtype for t in (*fields, scale)
+        ):  # a short window without a graph: the same three operations in NumPy
+            q, qd, qdd, depth = (t.numpy() for t in fields)
+            x = np.concatenate([q, qd, qdd, depth[..., None]], axis=-1)
+            x -= mean.numpy()
+            x /= scale.numpy()
+            return torch.from_numpy(x)
+        return (input_features(batch) - mean) / scale
 
     @staticmethod
     def _check_batch(batch: SequenceBatch, *, need_forces: bool) -> None:

@@ -183,7 +183,8 @@ def smooth_motion(batch: SequenceBatch, duration: float) -> SequenceBatch:
     """
     if duration <= 0:
         return batch
-    lengths = batch.mask.sum(dim=1).tolist()
+    b, steps = batch.mask.shape
+    lengths = [steps] * b if bool(batch.mask.all()) else batch.mask.sum(dim=1).tolist()
     dts = batch.dt.tolist()
     windows = [smoothing_window(duration, dt, int(n)) for dt, n in zip(dts, lengths, strict=True)]
     distinct = sorted({w for w in windows if w is not None})
