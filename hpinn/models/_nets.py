@@ -170,13 +170,44 @@ def lstm_outputs(lstm: nn.LSTM, x: Tensor) -> Tensor:
     """
     if not lstm.batch_first or lstm.bidirectional or lstm.proj_size:
         raise ValueError("lstm_outputs: needs a batch-first, unidirectional LSTM without proj_size")
-    state = x.new_zeros(lstm.num_layers, x.shape[0], lstm.hidden_size)
     weights = cast(list[Tensor], lstm._flat_weights)  # every entry set: no projections
+    if _onednn_layers(lstm, x, weights):
+        # what torch.lstm runs here (its oneDNN path, one aten.mkldnn_rnn_layer per layer; the
+        # same output bit for bit), without its per-call dispatch, state stacking and copies
+        zero = x.new_zeros(x.shape[0], lstm.hidden_size)
+        seq = x.transpose(0, 1).contiguous()  # (T, B, F): time-major, as torch.lstm runs it
+        step = 4 if lstm.bias else 2
+        for layer in range(lstm.num_layers):
+            w = weights[layer * step : (layer + 1) * step]
+            w_ih, w_hh = w[0], w[1]
+            b_ih, b_hh = (w[2], w[3]) if lstm.bias else (zero.new_zeros(0), zero.new_zeros(0))
+            seq = torch.ops.aten.mkldnn_rnn_layer(
+                seq, w_ih, w_hh, b_ih, b_hh, zero, zero, False, [], 2, lstm.hidden_size, 1,
+                lstm.bias, False, False, False,
+            )[0]  # fmt: skip
+        return seq.transpose(0, 1)
+    state = x.new_zeros(lstm.num_layers, x.shape[0], lstm.hidden_size)
     out: Tensor = torch.lstm(
         x, (state, state), weights, lstm.bias, lstm.num_layers,
         float(lstm.dropout), lstm.training, False, True,
     )[0]  # fmt: skip
     return out
+
+
+def _onednn_layers(lstm: nn.LSTM, x: Tensor, weights: list[Tensor]) -> bool:
+    """Whether :func:`lstm_outputs` may call oneDNN's LSTM layer itself: inference (no graph,
+    eval mode, no dropout), float32 on the CPU, and oneDNN enabled — where ``torch.lstm``
+    itself takes that path (``use_mkldnn`` of ATen's RNN.cpp)."""
+    return (
+        not torch.is_grad_enabled()
+        and not lstm.training
+        and x.dtype == torch.float32
+        and x.device.type == "cpu"
+        and x.numel() > 0
+        and torch.backends.mkldnn.is_available()
+        and torch._C._get_mkldnn_enabled()
+        and all(w.dtype == torch.float32 and w.device.type == "cpu" for w in weights)
+    )
 
 
 def sequential_numpy(net: nn.Module, x: npt.NDArray[np.floating]) -> npt.NDArray[np.floating]:
