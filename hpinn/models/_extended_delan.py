@@ -244,9 +244,7 @@ class ExtendedDeLaN(nn.Module):
             z = torch.cat([first, self.mass_head(h)[:, :-1]], dim=1)
             loaded = full_load * torch.nn.functional.softplus(z.squeeze(-1))
         elif numpy_path(dt, h, elements=h.shape[0] * h.shape[1]):  # a short window: NumPy
-            past = np.concatenate([np.zeros_like(h.numpy()[:, :1]), h.numpy()[:, :-1]], axis=1)
-            z_np = sequential_numpy(self.mass_head, past)[..., 0]
-            loaded = torch.from_numpy(z_np.dtype.type(full_load) * softplus_numpy(z_np))
+            return self._rigid_load_numpy(h, q, qd, qdd, dt, mask, shovel, full_load, terms)
         else:
             start = h.new_zeros(h.shape[0], 1, self.hidden)
             z = self.mass_head(torch.cat([start, h[:, :-1]], dim=1))
@@ -266,4 +264,44 @@ class ExtendedDeLaN(nn.Module):
             kinetic_energy=terms.kinetic_energy + loaded * terms.kinetic_per_mass,
             potential_energy=terms.potential_energy + loaded * terms.potential_per_mass,
             loaded_mass=loaded,
+        )
+
+    def _rigid_load_numpy(
+        self,
+        h: Tensor,
+        q: Tensor,
+        qd: Tensor,
+        qdd: Tensor,
+        dt: Tensor,
+        mask: Tensor,
+        shovel: ShovelConfig,
+        full_load: float,
+        terms: dynamics.MotionTerms | None,
+    ) -> ExtendedDeLaNOutput:
+        """:meth:`_rigid_load` without a graph on a short window, in NumPy: the same mass head,
+        softplus and affine terms (``MotionTerms`` methods on array views), to float rounding
+        (``tests/models/test_hpinn.py`` compares the two paths)."""
+        if terms is None:
+            terms = dynamics.motion_terms(
+                q, qd, qdd, dynamics.ShovelMasses.from_config(shovel),
+                (shovel.sheave_x, shovel.sheave_y),
+            )  # fmt: skip
+        past = np.concatenate([np.zeros_like(h.numpy()[:, :1]), h.numpy()[:, :-1]], axis=1)
+        z = sequential_numpy(self.mass_head, past)[..., 0]  # m̂_t of h_{t−1} (h_{−1} = 0)
+        loaded = z.dtype.type(full_load) * softplus_numpy(z)
+        rate = masked_time_derivative(torch.from_numpy(loaded), dt, mask).numpy()
+        arrays = terms.arrays()
+        mass = np.zeros((*loaded.shape, 2, 2), dtype=loaded.dtype)
+        mass[..., 0, 0] = arrays.inertia + loaded * arrays.load_share
+        mass[..., 1, 1] = loaded + arrays.total_mass
+        return ExtendedDeLaNOutput(
+            generalized_force=torch.from_numpy(arrays.generalized_force(loaded, rate)),
+            mass_matrix=torch.from_numpy(mass),
+            kinetic_energy=torch.from_numpy(
+                arrays.kinetic_energy + loaded * arrays.kinetic_per_mass
+            ),
+            potential_energy=torch.from_numpy(
+                arrays.potential_energy + loaded * arrays.potential_per_mass
+            ),
+            loaded_mass=torch.from_numpy(loaded),
         )

@@ -46,6 +46,7 @@ from hpinn.models._normal import NormalForm, NormalResistanceNet, NormalSign
 from hpinn.models._normalisation import Normalisation
 from hpinn.models._tangential import TangentialResistance
 from hpinn.physics import dynamics
+from hpinn.physics._tensor import numpy_path
 from hpinn.physics.config import MaterialConfig, ShovelConfig
 from hpinn.physics.loading import loaded_mass
 from hpinn.types import LoadPrediction, SequenceBatch
@@ -288,9 +289,17 @@ class HPINN(LoadModel):
             self.config.gate_depth * self.shovel.dipper_length,
             f_t,
         )
-        q_res = terms.resistance_force(f_t, f_n)
-        q_motor = dyn.generalized_force - q_res
-        motor = terms.motor_forces(q_motor)
+        if numpy_path(f_t, f_n, dyn.generalized_force):  # a short window: the tail in NumPy
+            arrays = terms.arrays()
+            q_res_np = arrays.resistance_force(f_t.numpy(), f_n.numpy())
+            q_motor_np = dyn.generalized_force.numpy() - q_res_np
+            motor_np = arrays.motor_forces(q_motor_np)
+            q_res, q_motor = torch.from_numpy(q_res_np), torch.from_numpy(q_motor_np)
+            motor = dynamics.MotorForces(*(torch.from_numpy(f) for f in motor_np))
+        else:
+            q_res = terms.resistance_force(f_t, f_n)
+            q_motor = dyn.generalized_force - q_res
+            motor = terms.motor_forces(q_motor)
         friction = None
         if self.drives is not None and self.drives.has_friction:
             friction = self.drives.friction(

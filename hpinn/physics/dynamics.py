@@ -512,17 +512,24 @@ class MotionTerms(NamedTuple):
         values = [v if isinstance(v, float) else v[index] for v in self]
         return MotionTerms(*values)  # type: ignore[arg-type]
 
+    def arrays(self) -> MotionTerms:
+        """The same terms as NumPy views of these CPU tensors (no copy), for the NumPy paths of
+        short windows: :meth:`generalized_force`, :meth:`resistance_force` and
+        :meth:`motor_forces` then take and return arrays."""
+        views: list[Any] = [
+            v if isinstance(v, float) else (v.detach() if v.requires_grad else v).numpy()
+            for v in self
+        ]
+        return MotionTerms(*views)
+
     def generalized_force(self, loaded_mass: Tensor, mass_rate: Tensor) -> Tensor:
         """Q = force + m_t force_per_mass + ṁ_t force_per_rate, ``(..., 2)`` [N·m, N]."""
-        m, rate = loaded_mass.unsqueeze(-1), mass_rate.unsqueeze(-1)
+        m, rate = loaded_mass[..., None], mass_rate[..., None]
         return self.force + m * self.force_per_mass + rate * self.force_per_rate
 
     def resistance_force(self, tangential: Tensor, normal: Tensor) -> Tensor:
         """Q_res = F_t tangential_force + F_n normal_force, ``(..., 2)`` [N·m, N]."""
-        return (
-            tangential.unsqueeze(-1) * self.tangential_force
-            + normal.unsqueeze(-1) * self.normal_force
-        )
+        return tangential[..., None] * self.tangential_force + normal[..., None] * self.normal_force
 
     def motor_forces(self, q_motor: Tensor) -> MotorForces:
         """F_r = Q_M,ψ / (r n·e), F_h = Q_M,r − (u·e) F_r (:func:`motor_forces_from_generalized`
