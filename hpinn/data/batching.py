@@ -65,7 +65,8 @@ def complete_derivatives(
                 groups.setdefault((len(a["psi"]), dt, order), []).append((i, source, target))
     for (_, dt, order), members in groups.items():
         x = torch.from_numpy(np.stack([arrays[i][source] for i, source, _ in members]))
-        d = differentiate(x, dt, dim=-1, order=order, smooth_window=smooth_window).numpy()
+        with torch.no_grad():  # arrays in and out: no graph (short series then run in NumPy)
+            d = differentiate(x, dt, dim=-1, order=order, smooth_window=smooth_window).numpy()
         for row, (i, _, target) in enumerate(members):
             done[i][target] = np.ascontiguousarray(d[row], dtype=np.float64)
     return done

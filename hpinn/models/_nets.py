@@ -206,7 +206,8 @@ def _onednn_layers(lstm: nn.LSTM, x: Tensor, weights: list[Tensor]) -> bool:
         and x.numel() > 0
         and torch.backends.mkldnn.is_available()
         and torch._C._get_mkldnn_enabled()
-        and all(w.dtype == torch.float32 and w.device.type == "cpu" for w in weights)
+        and weights[0].dtype == torch.float32  # an nn.LSTM's weights share dtype and device
+        and weights[0].device.type == "cpu"
     )
 
 
