@@ -291,3 +291,111 @@ def test_loaded_mass_prior_is_the_squared_gap_to_the_swept_volume_mass(
     for bad in (-0.1, float("nan")):
         with pytest.raises(ValueError, match="loaded_mass_prior must be >= 0"):
             replace(model.config, loaded_mass_prior=bad)
+
+
+@pytest.mark.parametrize(("dtype", "rtol"), [(torch.float64, 1e-11), (torch.float32, 2e-5)])
+@pytest.mark.parametrize("padded", [False, True])
+def test_inference_numpy_paths_give_the_tensor_path_outputs(
+    wk55: ShovelConfig,
+    ore: MaterialConfig,
+    dtype: torch.dtype,
+    rtol: float,
+    padded: bool,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """An inference pass on short windows (the service's single windows) runs the heads, the
+    affine dynamics, the inputs' normalisation and the motor inversion in NumPy; every output
+    equals the tensor path's (every NumPy path off: NUMPY_MAX_ELEMENTS = 0) to float rounding,
+    with and without padding, and each NumPy twin is the path taken."""
+    from hpinn.models import _extended_delan, _normal
+    from hpinn.physics import _tensor
+
+    torch.manual_seed(3)
+    data = make_cycles(wk55, ore, batch=2, steps=50, seed=5)
+    batch = data.batch
+    if padded:  # the second window 9 samples shorter: padding paths
+        mask = batch.mask.clone()
+        mask[1, 41:] = False
+        batch = replace(batch, mask=mask)
+    norm = Normalisation.from_batch(data.batch, wk55, ore)
+    model = build_model("hpinn", HPINNConfig().to_dict(), wk55, ore, norm).eval()
+    with torch.no_grad():  # weights away from their initial values: the heads matter
+        for p in model.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    model = model.to(dtype)
+    batch = batch.to(dtype)
+    taken: list[str] = []
+    spied = [(_extended_delan, "sequential_numpy"), (_normal, "sequential_numpy")]
+    for module, name in spied:
+        original = getattr(module, name)
+
+        def spy(*args: Any, _original: Any = original, _name: str = module.__name__) -> Any:
+            taken.append(_name)
+            return _original(*args)
+
+        monkeypatch.setattr(module, name, spy)
+    with torch.inference_mode():
+        twin = model(batch)
+        out_twin = model.evaluate(batch)
+    assert sorted(set(taken)) == ["hpinn.models._extended_delan", "hpinn.models._normal"]
+    taken.clear()
+    monkeypatch.setattr(_tensor, "NUMPY_MAX_ELEMENTS", 0)
+    with torch.inference_mode():
+        reference = model(batch)
+        out_ref = model.evaluate(batch)
+    assert taken == []  # the reference took the tensor paths
+    for name in ("hoist_force", "crowd_force", "tangential_resistance", "normal_resistance",
+                 "kinetic_energy", "potential_energy", "loaded_mass"):  # fmt: skip
+        got, want = getattr(twin, name), getattr(reference, name)
+        assert got.dtype == dtype and got.shape == want.shape, name
+        torch.testing.assert_close(got, want, rtol=rtol, atol=rtol * float(want.abs().max()))
+    for name in ("dynamic_force", "resistance_force", "motor_force"):
+        got, want = getattr(out_twin, name), getattr(out_ref, name)
+        torch.testing.assert_close(got, want, rtol=rtol, atol=rtol * float(want.abs().max()))
+    assert float(reference.loaded_mass.abs().max()) > 0  # a head that does something
+
+
+@pytest.mark.parametrize("layers", [1, 2])
+@pytest.mark.parametrize("shape", [(1, 120), (3, 50)])
+def test_lstm_outputs_at_inference_equal_the_module_bit_for_bit(
+    layers: int, shape: tuple[int, int]
+) -> None:
+    """lstm_outputs calls oneDNN's LSTM layer itself at float32 inference: the same output as
+    nn.LSTM (torch.lstm's own oneDNN path) bit for bit, one window or a batch; float64 and
+    the training graph keep torch.lstm."""
+    from hpinn.models._nets import lstm_outputs
+
+    torch.manual_seed(layers)
+    lstm = torch.nn.LSTM(7, 64, num_layers=layers, batch_first=True).eval()
+    x = torch.randn(*shape, 7)
+    with torch.inference_mode():
+        got, want = lstm_outputs(lstm, x), lstm(x)[0]
+        assert torch.equal(got, want)
+        lstm64 = lstm.double()
+        torch.testing.assert_close(lstm_outputs(lstm64, x.double()), lstm64(x.double())[0])
+    lstm = lstm.float().train()
+    graph = lstm_outputs(lstm, x)
+    assert graph.requires_grad
+    torch.testing.assert_close(graph.detach(), want)
+
+
+def test_numpy_heads_follow_changes_of_the_weights() -> None:
+    """sequential_numpy (the heads' NumPy path) equals the module, also after the weights or
+    the bias change in place (an optimiser step) or the module changes dtype (new tensors)."""
+    from hpinn.models._nets import sequential_numpy
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(8, 8), torch.nn.Tanh(), torch.nn.Linear(8, 1))
+    x = torch.randn(3, 5, 8)
+    with torch.no_grad():
+        for change in ("none", "weight", "bias", "float64"):
+            if change == "weight":
+                net[0].weight.add_(0.5)
+            elif change == "bias":
+                net[2].bias.add_(1.0)
+            elif change == "float64":
+                net = net.double()
+                x = x.double()
+            got, want = sequential_numpy(net, x.numpy()), net(x).numpy()
+            assert got.dtype == want.dtype, change
+            assert abs(got - want).max() <= 1e-6 * abs(want).max(), change

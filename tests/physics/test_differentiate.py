@@ -182,3 +182,47 @@ def test_fast_paths_equal_the_stencil_convolution(
             torch.testing.assert_close(
                 got[i, :n], ref, rtol=1e-12, atol=1e-12 * float(ref.abs().max())
             )
+
+
+@pytest.mark.parametrize(("dtype", "rtol"), [(torch.float64, 1e-13), (torch.float32, 1e-6)])
+@pytest.mark.parametrize("order", [1, 2])
+@pytest.mark.parametrize("dt_form", ["float", "scalar tensor", "per sequence"])
+def test_short_series_without_a_graph_take_the_numpy_taps_with_the_same_values(
+    dtype: torch.dtype, rtol: float, order: int, dt_form: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Plain differences of a short series under inference_mode run in NumPy
+    (``_apply_taps_numpy``) and equal the tensor path (NUMPY_MAX_ELEMENTS = 0) to float
+    rounding, in x's dtype and shape, for every form of Δt; a Δt of the wrong shape is still
+    refused."""
+    import importlib
+
+    from hpinn.physics import _tensor
+
+    module = importlib.import_module("hpinn.physics.differentiate")
+    g = torch.Generator().manual_seed(order)
+    x = torch.randn(3, 40, 2, generator=g, dtype=F64).to(dtype)
+    dt: float | torch.Tensor = {
+        "float": 0.1,
+        "scalar tensor": torch.tensor(0.05, dtype=dtype),
+        "per sequence": torch.tensor([0.1, 0.05, 0.2], dtype=dtype),
+    }[dt_form]
+    taken: list[bool] = []
+    original = module._apply_taps_numpy
+
+    def spy(*args: object) -> object:
+        taken.append(True)
+        return original(*args)
+
+    monkeypatch.setattr(module, "_apply_taps_numpy", spy)
+    with torch.inference_mode():
+        twin = differentiate(x, dt, dim=1, order=order)
+        assert taken == [True]
+        monkeypatch.setattr(_tensor, "NUMPY_MAX_ELEMENTS", 0)
+        reference = differentiate(x, dt, dim=1, order=order)
+        assert taken == [True]  # the reference took the tensor path
+        monkeypatch.setattr(_tensor, "NUMPY_MAX_ELEMENTS", 1024)
+        with pytest.raises(ValueError, match="dt must be a scalar or have shape"):
+            differentiate(x, torch.ones(2, dtype=dtype), dim=1, order=order)
+    assert twin.dtype == dtype and twin.shape == x.shape
+    scale = float(reference.abs().max())
+    torch.testing.assert_close(twin, reference, rtol=rtol, atol=rtol * scale)
