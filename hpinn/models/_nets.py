@@ -194,6 +194,9 @@ def lstm_outputs(lstm: nn.LSTM, x: Tensor) -> Tensor:
     return out
 
 
+_MKLDNN_BUILT: bool = bool(torch.backends.mkldnn.is_available())  # type: ignore[no-untyped-call]
+
+
 def _onednn_layers(lstm: nn.LSTM, x: Tensor, weights: list[Tensor]) -> bool:
     """Whether :func:`lstm_outputs` may call oneDNN's LSTM layer itself: inference (no graph,
     eval mode, no dropout), float32 on the CPU, and oneDNN enabled — where ``torch.lstm``
@@ -204,7 +207,7 @@ def _onednn_layers(lstm: nn.LSTM, x: Tensor, weights: list[Tensor]) -> bool:
         and x.dtype == torch.float32
         and x.device.type == "cpu"
         and x.numel() > 0
-        and torch.backends.mkldnn.is_available()
+        and _MKLDNN_BUILT
         and torch._C._get_mkldnn_enabled()
         and weights[0].dtype == torch.float32  # an nn.LSTM's weights share dtype and device
         and weights[0].device.type == "cpu"

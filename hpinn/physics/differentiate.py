@@ -407,6 +407,7 @@ def _apply_taps_numpy(
             interior += seq[:, w : w + span] * c
     np.matmul(ends[:h], seq[:, :ew], out=out[:, :h])
     np.matmul(ends[h:], seq[:, length - ew :], out=out[:, length - h :])
+    scale: npt.NDArray[np.floating] | np.floating
     if isinstance(dt, Tensor):
         step = dt.numpy()
         scale = step**order if step.ndim == 0 else step.reshape(-1, 1, 1) ** order

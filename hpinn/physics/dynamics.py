@@ -512,10 +512,10 @@ class MotionTerms(NamedTuple):
         values = [v if isinstance(v, float) else v[index] for v in self]
         return MotionTerms(*values)  # type: ignore[arg-type]
 
-    def arrays(self) -> MotionTerms:
-        """The same terms as NumPy views of these CPU tensors (no copy), for the NumPy paths of
-        short windows: :meth:`generalized_force`, :meth:`resistance_force` and
-        :meth:`motor_forces` then take and return arrays."""
+    def arrays(self) -> Any:
+        """A ``MotionTerms`` of NumPy views of these CPU tensors (no copy; typed ``Any``: its
+        fields are arrays), for the NumPy paths of short windows: :meth:`generalized_force`,
+        :meth:`resistance_force` and :meth:`motor_forces` then take and return arrays."""
         views: list[Any] = [
             v if isinstance(v, float) else (v.detach() if v.requires_grad else v).numpy()
             for v in self
@@ -571,6 +571,8 @@ _TORCH_OPS = _Ops(
     first=lambda bad: tuple(int(i) for i in torch.nonzero(bad)[0].tolist()),
     terms=MotionTerms,
 )
+
+
 def _numpy_pair(a: Any, b: Any) -> Any:
     """``np.stack([a, b], axis=-1)``, a third of its cost for two arrays of one shape and dtype."""
     if a.shape != b.shape or a.dtype != b.dtype:
