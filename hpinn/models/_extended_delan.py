@@ -290,7 +290,9 @@ class ExtendedDeLaN(nn.Module):
         z = sequential_numpy(self.mass_head, past)[..., 0]  # m̂_t of h_{t−1} (h_{−1} = 0)
         loaded = z.dtype.type(full_load) * softplus_numpy(z)
         rate = masked_time_derivative(torch.from_numpy(loaded), dt, mask).numpy()
-        arrays = terms.arrays()
+        arrays = terms.arrays(("force", "force_per_mass", "force_per_rate", "inertia",
+                               "load_share", "kinetic_energy", "kinetic_per_mass",
+                               "potential_energy", "potential_per_mass"))  # fmt: skip
         mass = np.zeros((*loaded.shape, 2, 2), dtype=loaded.dtype)
         mass[..., 0, 0] = arrays.inertia + loaded * arrays.load_share
         mass[..., 1, 1] = loaded + arrays.total_mass

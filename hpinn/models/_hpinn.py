@@ -290,7 +290,7 @@ class HPINN(LoadModel):
             f_t,
         )
         if numpy_path(f_t, f_n, dyn.generalized_force):  # a short window: the tail in NumPy
-            arrays = terms.arrays()
+            arrays = terms.arrays(("tangential_force", "normal_force", "lever", "rope_cos"))
             q_res_np = arrays.resistance_force(f_t.numpy(), f_n.numpy())
             q_motor_np = dyn.generalized_force.numpy() - q_res_np
             motor_np = arrays.motor_forces(q_motor_np)

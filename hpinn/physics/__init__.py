@@ -7,9 +7,10 @@ the swept volume), ``friction`` (drive friction law and drive speeds), ``sensor`
 first-order sensor lag). See docs/physics.md for the equations as implemented.
 
 Inference of short windows: without a graph (``torch.inference_mode``/``no_grad``) and on small
-CPU inputs, ``dynamics.motion_terms``, ``soil.mckyes_total`` and the motion fusion run their
-arithmetic in NumPy (``_tensor.numpy_path``; eager dispatch dominates there), returning the
-same tensors to float rounding; with a graph, or above the size limit, the torch path runs.
+CPU inputs, ``dynamics.motion_terms``, ``soil.mckyes_total``, the motion fusion and the plain
+differences of ``differentiate`` run their arithmetic in NumPy (``_tensor.numpy_path``; eager
+dispatch dominates there), returning the same tensors to float rounding; with a graph, or above
+the size limit, the torch path runs.
 """
 
 from hpinn.physics.config import (

@@ -512,15 +512,18 @@ class MotionTerms(NamedTuple):
         values = [v if isinstance(v, float) else v[index] for v in self]
         return MotionTerms(*values)  # type: ignore[arg-type]
 
-    def arrays(self) -> Any:
-        """A ``MotionTerms`` of NumPy views of these CPU tensors (no copy; typed ``Any``: its
-        fields are arrays), for the NumPy paths of short windows: :meth:`generalized_force`,
-        :meth:`resistance_force` and :meth:`motor_forces` then take and return arrays."""
-        views: list[Any] = [
-            v if isinstance(v, float) else (v.detach() if v.requires_grad else v).numpy()
-            for v in self
-        ]
-        return MotionTerms(*views)
+    def arrays(self, names: tuple[str, ...]) -> Any:
+        """A ``MotionTerms`` whose fields ``names`` are NumPy views of these CPU tensors (no
+        copy; the others as they are; typed ``Any``), for the NumPy paths of short windows:
+        :meth:`generalized_force`, :meth:`resistance_force` and :meth:`motor_forces` then take
+        and return arrays (given the fields they read)."""
+        views: dict[str, Any] = {}
+        for name in names:
+            v = getattr(self, name)
+            views[name] = (
+                v if isinstance(v, float) else (v.detach() if v.requires_grad else v).numpy()
+            )
+        return self._replace(**views)
 
     def generalized_force(self, loaded_mass: Tensor, mass_rate: Tensor) -> Tensor:
         """Q = force + m_t force_per_mass + ṁ_t force_per_rate, ``(..., 2)`` [N·m, N]."""
