@@ -76,12 +76,11 @@ class LoadModel(nn.Module, ABC):
     def normalised_inputs(self, batch: SequenceBatch) -> Tensor:
         """x̃ = (x − mean) / scale for x = [ψ, r, ψ̇, ṙ, ψ̈, r̈, d], ``(B, T, 7)``."""
         mean, scale = self.norm_input_mean, self.norm_input_scale
-        fields = (batch.q, batch.qd, batch.qdd, batch.depth)
-        if numpy_path(batch.depth, *fields[:3], mean, scale) and all(
-            t.dtype == mean.dtype for t in (*fields, scale)
-        ):  # a short window without a graph: the same three operations in NumPy
-            q, qd, qdd, depth = (t.numpy() for t in fields)
-            x = np.concatenate([q, qd, qdd, depth[..., None]], axis=-1)
+        q, qd, qdd, depth = batch.q, batch.qd, batch.qdd, batch.depth
+        one_dtype = q.dtype == qd.dtype == qdd.dtype == depth.dtype == scale.dtype == mean.dtype
+        if one_dtype and numpy_path(depth, q, qd, qdd, mean, scale):
+            # a short window without a graph: the same three operations in NumPy
+            x = np.concatenate([q.numpy(), qd.numpy(), qdd.numpy(), depth.numpy()[..., None]], -1)
             x -= mean.numpy()
             x /= scale.numpy()
             return torch.from_numpy(x)

@@ -23,14 +23,14 @@ def numpy_path(*tensors: Tensor, elements: int | None = None) -> bool:
     (``torch.no_grad``/``inference_mode``), none needs a gradient, all on the CPU in float32 or
     float64, and at most `NUMPY_MAX_ELEMENTS` elements in the first (or ``elements``, when
     given: e.g. the number of time steps B·T of a network's ``(B, T, hidden)`` output)."""
-    size = tensors[0].numel() if elements is None else elements
-    return (
-        not torch.is_grad_enabled()
-        and size <= NUMPY_MAX_ELEMENTS
-        and all(
-            t.device.type == "cpu"
-            and t.dtype in (torch.float32, torch.float64)
-            and not t.requires_grad
-            for t in tensors
-        )
-    )
+    if torch.is_grad_enabled():
+        return False
+    if (tensors[0].numel() if elements is None else elements) > NUMPY_MAX_ELEMENTS:
+        return False
+    for t in tensors:  # a loop, not all(generator): this runs a dozen times per window
+        if t.requires_grad or t.dtype not in _NUMPY_DTYPES or t.device.type != "cpu":
+            return False
+    return True
+
+
+_NUMPY_DTYPES = (torch.float32, torch.float64)
