@@ -51,6 +51,7 @@ from functools import lru_cache
 from typing import NamedTuple, Protocol
 
 import numpy as np
+import numpy.typing as npt
 import torch
 from torch import Tensor
 
@@ -536,6 +537,17 @@ def mckyes_total(
     Returns:
         F_t (N), the broadcast shape of ``depth`` and ``speed``.
     """
+    if depth.shape == speed.shape and depth.dtype == speed.dtype and numpy_path(depth, speed):
+        # a short input without a graph (one window): the whole F_t in NumPy
+        table = _wedge_table(material, search, depth.dtype, depth.device)
+        coefficients = _coefficients(width, material.density, material.cohesion, gravity, depth)
+        if table is not None and numpy_path(coefficients):
+            dn, sn = depth.numpy(), speed.numpy()
+            angles = (float(material.cutting_angle), float(material.external_friction),
+                      float(material.internal_friction))  # fmt: skip
+            return _mckyes_total_numpy(
+                np.maximum(dn, dn.dtype.type(0.0)), sn * sn, table, coefficients, angles, search
+            )
     d = depth.clamp_min(0.0)
     v2 = speed * speed
     shape = (d + v2).shape
@@ -551,7 +563,8 @@ def mckyes_total(
         for a in (material.cutting_angle, material.external_friction, material.internal_friction)
     )
     if numpy_path(d, v2, coefficients):
-        return _mckyes_total_numpy(d, v2, table, coefficients, (beta, delta, phi), search)
+        return _mckyes_total_numpy(d.numpy(), v2.numpy(), table, coefficients,
+                                   (beta, delta, phi), search)  # fmt: skip
     basis = torch.stack([d, torch.ones_like(d), v2, d * d], dim=-1) * coefficients
     rho = _soft_min(table, basis.detach(), search)
     f = _terms(rho, beta, delta, phi)
@@ -560,8 +573,8 @@ def mckyes_total(
 
 
 def _mckyes_total_numpy(
-    d: Tensor,
-    v2: Tensor,
+    dn: npt.NDArray[np.floating],
+    v2n: npt.NDArray[np.floating],
     table: _WedgeTable,
     coefficients: Tensor,
     angles: tuple[float, float, float],
@@ -570,8 +583,8 @@ def _mckyes_total_numpy(
     """:func:`mckyes_total`'s table path (:func:`_search_table`, :func:`_soft_angle`,
     :func:`_terms`) in NumPy on the same arrays and dtype: the same F_t to float rounding
     (``tests/physics/test_soil.py`` compares the two). No gradient
-    (:func:`hpinn.physics._tensor.numpy_path`)."""
-    dn, v2n = d.numpy(), v2.numpy()
+    (:func:`hpinn.physics._tensor.numpy_path`). ``dn`` = max(d, 0) and ``v2n`` = v², of one
+    shape."""
     lead = dn.shape
     basis = np.empty((*lead, 4), dtype=dn.dtype)  # [d, 1, v², d²] (np.stack costs twice this)
     basis[..., 0], basis[..., 1], basis[..., 2], basis[..., 3] = dn, 1.0, v2n, dn * dn

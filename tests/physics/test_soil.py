@@ -364,12 +364,14 @@ def test_total_in_the_search_form_equals_the_sum_of_the_components() -> None:
 
 @pytest.mark.parametrize("name", ["ore", "ore-1to7", "steep"])
 @pytest.mark.parametrize(("dtype", "rtol"), [(torch.float64, 1e-12), (torch.float32, 2e-6)])
+@pytest.mark.parametrize("speeds", [1, 40])
 def test_total_of_a_small_input_without_gradient_runs_in_numpy_with_the_same_values(
-    name: str, dtype: torch.dtype, rtol: float, monkeypatch: pytest.MonkeyPatch
+    name: str, dtype: torch.dtype, rtol: float, speeds: int, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """mckyes_total's NumPy twin (no gradient, ≤ NUMPY_MAX_ELEMENTS on the CPU) gives the torch
     path's F_t to float rounding: a (3, 40) batch of depths −0.5–3 m (negative: no force) with
-    a broadcast (3, 1) speed, each material's wedge table; the twin is the one taken."""
+    a broadcast (3, 1) speed or a (3, 40) one (the models' case), each material's wedge table;
+    the twin is the one taken."""
     from hpinn.physics import _tensor, soil
 
     material = load_material("ore" if name == "steep" else name)
@@ -377,7 +379,7 @@ def test_total_of_a_small_input_without_gradient_runs_in_numpy_with_the_same_val
         material = replace(material, cutting_angle=1.2, internal_friction=0.8, cohesion=2e4)
     g = torch.Generator().manual_seed(4)
     depth = (torch.rand(3, 40, dtype=F64, generator=g) * 3.5 - 0.5).to(dtype)
-    speed = (torch.rand(3, 1, dtype=F64, generator=g) * 2).to(dtype)
+    speed = (torch.rand(3, speeds, dtype=F64, generator=g) * 2).to(dtype)
     taken: list[bool] = []
     original = soil._mckyes_total_numpy
 
