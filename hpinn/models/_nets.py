@@ -254,6 +254,9 @@ def _numpy_weights(
     versions (an in-place change — an optimiser step, ``load_state_dict`` — bumps a version;
     ``.to`` makes new tensors)."""
     weight, bias = layer.weight, layer.bias
+    if weight.is_inference() or (bias is not None and bias.is_inference()):
+        # built under inference_mode: no version counter to tell a change, so no cache
+        return weight.detach().numpy().T, None if bias is None else bias.detach().numpy()
     versions = (weight._version, None if bias is None else bias._version)
     cached = _NUMPY_WEIGHTS.get(layer)
     if cached is not None and cached[0] is weight and cached[1] is bias and cached[2] == versions:

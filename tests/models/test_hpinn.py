@@ -399,3 +399,10 @@ def test_numpy_heads_follow_changes_of_the_weights() -> None:
             got, want = sequential_numpy(net, x.numpy()), net(x).numpy()
             assert got.dtype == want.dtype, change
             assert abs(got - want).max() <= 1e-6 * abs(want).max(), change
+    with torch.inference_mode():  # inference tensors (no version counter): not cached
+        made = torch.nn.Sequential(torch.nn.Linear(8, 1))
+        x = torch.randn(3, 5, 8)
+        first = sequential_numpy(made, x.numpy())
+        made[0].weight.add_(1.0)
+        assert abs(sequential_numpy(made, x.numpy()) - made(x).numpy()).max() <= 1e-5
+        assert abs(first - made(x).numpy()).max() > 0.1
