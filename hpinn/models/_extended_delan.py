@@ -37,13 +37,22 @@ from __future__ import annotations
 
 from typing import Literal, NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
 from hpinn.models._features import masked_time_derivative
 from hpinn.models._lagrangian import LagrangianTerms, euler_lagrange
-from hpinn.models._nets import Activation, JacobianMLP, lower_triangular, lstm_outputs
+from hpinn.models._nets import (
+    Activation,
+    JacobianMLP,
+    lower_triangular,
+    lstm_outputs,
+    sequential_numpy,
+    softplus_numpy,
+)
 from hpinn.physics import dynamics
+from hpinn.physics._tensor import numpy_path
 from hpinn.physics.config import ShovelConfig
 
 __all__ = ["DynamicsStructure", "ExtendedDeLaN", "ExtendedDeLaNOutput", "history_euler_lagrange"]
@@ -228,15 +237,18 @@ class ExtendedDeLaN(nn.Module):
         """
         # m̂_t of the history h_{t−1} (h_{−1} = 0)
         graph = torch.is_grad_enabled() and h.requires_grad
-        start = h.new_zeros(1 if graph else h.shape[0], 1, self.hidden)
         if graph:
             # training: the head of each h_t is the next step's m̂, so it runs on h itself and
             # its (B, T, 1) output is shifted, not the (B, T, hidden) input (nor its gradient)
-            first = self.mass_head(start).expand(h.shape[0], 1, 1)
+            first = self.mass_head(h.new_zeros(1, 1, self.hidden)).expand(h.shape[0], 1, 1)
             z = torch.cat([first, self.mass_head(h)[:, :-1]], dim=1)
+            loaded = full_load * torch.nn.functional.softplus(z.squeeze(-1))
+        elif numpy_path(dt, h, elements=h.shape[0] * h.shape[1]):  # a short window: NumPy
+            return self._rigid_load_numpy(h, q, qd, qdd, dt, mask, shovel, full_load, terms)
         else:
+            start = h.new_zeros(h.shape[0], 1, self.hidden)
             z = self.mass_head(torch.cat([start, h[:, :-1]], dim=1))
-        loaded = full_load * torch.nn.functional.softplus(z.squeeze(-1))
+            loaded = full_load * torch.nn.functional.softplus(z.squeeze(-1))
         rate = masked_time_derivative(loaded, dt, mask)  # ṁ_t from the series (erratum 6)
         if terms is None:
             terms = dynamics.motion_terms(
@@ -252,4 +264,46 @@ class ExtendedDeLaN(nn.Module):
             kinetic_energy=terms.kinetic_energy + loaded * terms.kinetic_per_mass,
             potential_energy=terms.potential_energy + loaded * terms.potential_per_mass,
             loaded_mass=loaded,
+        )
+
+    def _rigid_load_numpy(
+        self,
+        h: Tensor,
+        q: Tensor,
+        qd: Tensor,
+        qdd: Tensor,
+        dt: Tensor,
+        mask: Tensor,
+        shovel: ShovelConfig,
+        full_load: float,
+        terms: dynamics.MotionTerms | None,
+    ) -> ExtendedDeLaNOutput:
+        """:meth:`_rigid_load` without a graph on a short window, in NumPy: the same mass head,
+        softplus and affine terms (``MotionTerms`` methods on array views), to float rounding
+        (``tests/models/test_hpinn.py`` compares the two paths)."""
+        if terms is None:
+            terms = dynamics.motion_terms(
+                q, qd, qdd, dynamics.ShovelMasses.from_config(shovel),
+                (shovel.sheave_x, shovel.sheave_y),
+            )  # fmt: skip
+        past = np.concatenate([np.zeros_like(h.numpy()[:, :1]), h.numpy()[:, :-1]], axis=1)
+        z = sequential_numpy(self.mass_head, past)[..., 0]  # m̂_t of h_{t−1} (h_{−1} = 0)
+        loaded = z.dtype.type(full_load) * softplus_numpy(z)
+        rate = masked_time_derivative(torch.from_numpy(loaded), dt, mask).numpy()
+        arrays = terms.arrays(("force", "force_per_mass", "force_per_rate", "inertia",
+                               "load_share", "kinetic_energy", "kinetic_per_mass",
+                               "potential_energy", "potential_per_mass"))  # fmt: skip
+        mass = np.zeros((*loaded.shape, 2, 2), dtype=loaded.dtype)
+        mass[..., 0, 0] = arrays.inertia + loaded * arrays.load_share
+        mass[..., 1, 1] = loaded + arrays.total_mass
+        return ExtendedDeLaNOutput(
+            generalized_force=torch.from_numpy(arrays.generalized_force(loaded, rate)),
+            mass_matrix=torch.from_numpy(mass),
+            kinetic_energy=torch.from_numpy(
+                arrays.kinetic_energy + loaded * arrays.kinetic_per_mass
+            ),
+            potential_energy=torch.from_numpy(
+                arrays.potential_energy + loaded * arrays.potential_per_mass
+            ),
+            loaded_mass=torch.from_numpy(loaded),
         )

@@ -18,12 +18,23 @@ loss on ∂y/∂x trains the network with ordinary backpropagation.
 
 from __future__ import annotations
 
+import weakref
 from typing import Literal, NamedTuple, cast
 
+import numpy as np
+import numpy.typing as npt
 import torch
 from torch import Tensor, nn
 
-__all__ = ["Activation", "JacobianMLP", "MLPOutput", "lower_triangular", "lstm_outputs"]
+__all__ = [
+    "Activation",
+    "JacobianMLP",
+    "MLPOutput",
+    "lower_triangular",
+    "lstm_outputs",
+    "sequential_numpy",
+    "softplus_numpy",
+]
 
 Activation = Literal["tanh", "softplus"]
 
@@ -159,10 +170,104 @@ def lstm_outputs(lstm: nn.LSTM, x: Tensor) -> Tensor:
     """
     if not lstm.batch_first or lstm.bidirectional or lstm.proj_size:
         raise ValueError("lstm_outputs: needs a batch-first, unidirectional LSTM without proj_size")
-    state = x.new_zeros(lstm.num_layers, x.shape[0], lstm.hidden_size)
     weights = cast(list[Tensor], lstm._flat_weights)  # every entry set: no projections
+    if _onednn_layers(lstm, x, weights):
+        # what torch.lstm runs here (its oneDNN path, one aten.mkldnn_rnn_layer per layer; the
+        # same output bit for bit), without its per-call dispatch, state stacking and copies
+        zero = x.new_zeros(x.shape[0], lstm.hidden_size)
+        seq = x.transpose(0, 1).contiguous()  # (T, B, F): time-major, as torch.lstm runs it
+        step = 4 if lstm.bias else 2
+        for layer in range(lstm.num_layers):
+            w = weights[layer * step : (layer + 1) * step]
+            w_ih, w_hh = w[0], w[1]
+            b_ih, b_hh = (w[2], w[3]) if lstm.bias else (zero.new_zeros(0), zero.new_zeros(0))
+            seq = torch.ops.aten.mkldnn_rnn_layer(
+                seq, w_ih, w_hh, b_ih, b_hh, zero, zero, False, [], 2, lstm.hidden_size, 1,
+                lstm.bias, False, False, False,
+            )[0]  # fmt: skip
+        return seq.transpose(0, 1)
+    state = x.new_zeros(lstm.num_layers, x.shape[0], lstm.hidden_size)
     out: Tensor = torch.lstm(
         x, (state, state), weights, lstm.bias, lstm.num_layers,
         float(lstm.dropout), lstm.training, False, True,
     )[0]  # fmt: skip
     return out
+
+
+_MKLDNN_BUILT: bool = bool(torch.backends.mkldnn.is_available())  # type: ignore[no-untyped-call]
+
+
+def _onednn_layers(lstm: nn.LSTM, x: Tensor, weights: list[Tensor]) -> bool:
+    """Whether :func:`lstm_outputs` may call oneDNN's LSTM layer itself: inference (no graph,
+    eval mode, no dropout), float32 on the CPU, and oneDNN enabled — where ``torch.lstm``
+    itself takes that path (``use_mkldnn`` of ATen's RNN.cpp)."""
+    return (
+        not torch.is_grad_enabled()
+        and not lstm.training
+        and x.dtype == torch.float32
+        and x.device.type == "cpu"
+        and x.numel() > 0
+        and _MKLDNN_BUILT
+        and torch._C._get_mkldnn_enabled()
+        and weights[0].dtype == torch.float32  # an nn.LSTM's weights share dtype and device
+        and weights[0].device.type == "cpu"
+    )
+
+
+def sequential_numpy(net: nn.Module, x: npt.NDArray[np.floating]) -> npt.NDArray[np.floating]:
+    """``net(x)`` of an ``nn.Linear`` (or an ``nn.Sequential`` of ``nn.Linear`` and ``nn.Tanh``)
+    on a NumPy array ``(..., in)``, in the weights' dtype: y = x Wᵀ + b per layer, as
+    ``torch.nn.functional.linear`` computes it, to float rounding. For the inference-only
+    NumPy path of short windows (:func:`hpinn.physics._tensor.numpy_path`: no graph, CPU), where
+    each module call and tensor operation costs more than its arithmetic.
+
+    Raises:
+        TypeError: a module other than ``nn.Linear`` or ``nn.Tanh``.
+    """
+    layers = list(net) if isinstance(net, nn.Sequential) else [net]
+    a = x
+    for layer in layers:
+        if isinstance(layer, nn.Linear):
+            weight_t, bias = _numpy_weights(layer)
+            a = a @ weight_t
+            if bias is not None:
+                a += bias
+        elif isinstance(layer, nn.Tanh):
+            np.tanh(a, out=a)
+        else:
+            raise TypeError(f"sequential_numpy: no NumPy form of {type(layer).__name__}")
+    return a
+
+
+_CachedWeights = tuple[
+    Tensor, Tensor | None, tuple[int, int | None],
+    npt.NDArray[np.floating], npt.NDArray[np.floating] | None,
+]  # fmt: skip
+_NUMPY_WEIGHTS: weakref.WeakKeyDictionary[nn.Linear, _CachedWeights] = weakref.WeakKeyDictionary()
+
+
+def _numpy_weights(
+    layer: nn.Linear,
+) -> tuple[npt.NDArray[np.floating], npt.NDArray[np.floating] | None]:
+    """Wᵀ (contiguous: a third cheaper to multiply by than the transposed view) and b of
+    ``layer`` as NumPy copies, cached while weight and bias are the same tensors at the same
+    versions (an in-place change — an optimiser step, ``load_state_dict`` — bumps a version;
+    ``.to`` makes new tensors)."""
+    weight, bias = layer.weight, layer.bias
+    if weight.is_inference() or (bias is not None and bias.is_inference()):
+        # built under inference_mode: no version counter to tell a change, so no cache
+        return weight.detach().numpy().T, None if bias is None else bias.detach().numpy()
+    versions = (weight._version, None if bias is None else bias._version)
+    cached = _NUMPY_WEIGHTS.get(layer)
+    if cached is not None and cached[0] is weight and cached[1] is bias and cached[2] == versions:
+        return cached[3], cached[4]
+    weight_t = np.ascontiguousarray(weight.detach().numpy().T)
+    bias_np = None if bias is None else bias.detach().numpy().copy()
+    _NUMPY_WEIGHTS[layer] = (weight, bias, versions, weight_t, bias_np)
+    return weight_t, bias_np
+
+
+def softplus_numpy(x: npt.NDArray[np.floating]) -> npt.NDArray[np.floating]:
+    """softplus(x) = log(1 + eˣ) in x's dtype, ``torch.nn.functional.softplus`` to float
+    rounding (its x > 20 branch returns x; so does log(eˣ + 1) there, to float32 rounding)."""
+    return np.logaddexp(x.dtype.type(0.0), x)

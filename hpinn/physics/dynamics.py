@@ -512,17 +512,27 @@ class MotionTerms(NamedTuple):
         values = [v if isinstance(v, float) else v[index] for v in self]
         return MotionTerms(*values)  # type: ignore[arg-type]
 
+    def arrays(self, names: tuple[str, ...]) -> Any:
+        """A ``MotionTerms`` whose fields ``names`` are NumPy views of these CPU tensors (no
+        copy; the others as they are; typed ``Any``), for the NumPy paths of short windows:
+        :meth:`generalized_force`, :meth:`resistance_force` and :meth:`motor_forces` then take
+        and return arrays (given the fields they read)."""
+        views: dict[str, Any] = {}
+        for name in names:
+            v = getattr(self, name)
+            views[name] = (
+                v if isinstance(v, float) else (v.detach() if v.requires_grad else v).numpy()
+            )
+        return self._replace(**views)
+
     def generalized_force(self, loaded_mass: Tensor, mass_rate: Tensor) -> Tensor:
         """Q = force + m_t force_per_mass + ṁ_t force_per_rate, ``(..., 2)`` [N·m, N]."""
-        m, rate = loaded_mass.unsqueeze(-1), mass_rate.unsqueeze(-1)
+        m, rate = loaded_mass[..., None], mass_rate[..., None]
         return self.force + m * self.force_per_mass + rate * self.force_per_rate
 
     def resistance_force(self, tangential: Tensor, normal: Tensor) -> Tensor:
         """Q_res = F_t tangential_force + F_n normal_force, ``(..., 2)`` [N·m, N]."""
-        return (
-            tangential.unsqueeze(-1) * self.tangential_force
-            + normal.unsqueeze(-1) * self.normal_force
-        )
+        return tangential[..., None] * self.tangential_force + normal[..., None] * self.normal_force
 
     def motor_forces(self, q_motor: Tensor) -> MotorForces:
         """F_r = Q_M,ψ / (r n·e), F_h = Q_M,r − (u·e) F_r (:func:`motor_forces_from_generalized`
@@ -564,11 +574,22 @@ _TORCH_OPS = _Ops(
     first=lambda bad: tuple(int(i) for i in torch.nonzero(bad)[0].tolist()),
     terms=MotionTerms,
 )
+
+
+def _numpy_pair(a: Any, b: Any) -> Any:
+    """``np.stack([a, b], axis=-1)``, a third of its cost for two arrays of one shape and dtype."""
+    if a.shape != b.shape or a.dtype != b.dtype:
+        return np.stack([a, b], axis=-1)
+    out = np.empty((*a.shape, 2), dtype=a.dtype)
+    out[..., 0], out[..., 1] = a, b
+    return out
+
+
 _NUMPY_OPS = _Ops(
     sin=np.sin,
     cos=np.cos,
     rsqrt=lambda x: 1.0 / np.sqrt(x),
-    pair=lambda a, b: np.stack([a, b], axis=-1),
+    pair=_numpy_pair,
     norm=lambda a, b: np.sqrt(a * a + b * b),
     first=lambda bad: tuple(int(i) for i in np.argwhere(bad)[0]),
     terms=_numpy_terms,
