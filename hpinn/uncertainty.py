@@ -510,6 +510,49 @@ def residual_sensitivity(
     Returns:
         latent -> ``(B, T)``; NaN on every sample of a window with no measured force.
     """
+    fit = residual_fit(residual, force_changes, latent_changes, mask, prior=prior)
+    return {name: np.abs(shift) for name, shift in fit.shift.items()}
+
+
+class ResidualFit(NamedTuple):
+    """The latent shift the measured motor forces point at, and its posterior spread.
+
+    Attributes:
+        shift: latent -> ``(B, T)``, Σ_k α_k (ŷ_k(t) − ŷ(t)) (signed; N or kg); NaN on the
+            windows without a measured force.
+        sd: latent -> ``(B, T)``, sqrt(J(t)ᵀ Σ_α J(t)) with J_k(t) = ŷ_k(t) − ŷ(t) and Σ_α
+            the posterior covariance of α: the part of the shift the noise alone would give.
+    """
+
+    shift: dict[str, FloatArray]
+    sd: dict[str, FloatArray]
+
+
+def residual_fit(
+    residual: npt.ArrayLike,
+    force_changes: Sequence[npt.ArrayLike],
+    latent_changes: Mapping[str, Sequence[npt.ArrayLike]],
+    mask: npt.ArrayLike,
+    *,
+    prior: float = RESIDUAL_PRIOR,
+    blocks: npt.ArrayLike | None = None,
+) -> ResidualFit:
+    """The ridge fit of `residual_sensitivity`, over single windows or blocks of windows.
+
+    With ``blocks`` (one label per window), the windows with the same label share one α:
+    the normal equations are summed over them (each window keeps its own noise scale s_j),
+
+        α = (Σ_b X̃_bᵀX̃_b + I/prior²)⁻¹ Σ_b X̃_bᵀ r̃_b,   Σ_α = (Σ_b X̃_bᵀX̃_b + I/prior²)⁻¹
+
+    so that a bias common to the windows of one shovel (a wrong material) adds up while the
+    measurement noise averages out: Σ_α shrinks about as 1/N over N windows. Σ_α is the
+    posterior covariance of α under the Gaussian model with unit noise after the scaling;
+    ``sd`` maps it to the latent. None: one block per window (`residual_sensitivity`).
+
+    Raises:
+        ValueError: ``prior`` ≤ 0, a shape mismatch, or ``blocks`` has not one label per
+            window.
+    """
     if not prior > 0:
         raise ValueError(f"prior must be > 0, got {prior}")
     r = np.asarray(residual, dtype=np.float64)
@@ -518,6 +561,11 @@ def residual_sensitivity(
     k = len(force_changes)
     if r.shape != (b, t, 2):
         raise ValueError(f"residual must have shape {(b, t, 2)}, got {r.shape}")
+    labels = np.arange(b) if blocks is None else np.asarray(blocks).reshape(-1)
+    if labels.shape[0] != b:
+        raise ValueError(f"blocks has {labels.shape[0]} labels for {b} windows")
+    _, block = np.unique(labels, return_inverse=True)  # (B,) block index per window
+    n_blocks = int(block.max()) + 1 if b else 0
     valid = m[..., None] & np.isfinite(r)  # (B, T, 2)
     measured: npt.NDArray[np.bool_] = np.asarray(valid.any(axis=(1, 2)), dtype=bool)
     rz = np.where(valid, r, 0.0)
@@ -526,6 +574,7 @@ def residual_sensitivity(
     for j, f in enumerate(force_changes):
         x[..., j] = np.where(valid, np.asarray(f, dtype=np.float64), 0.0)
     alpha = np.zeros((b, k))
+    cov = np.broadcast_to(np.eye(k) * prior**2, (b, k, k))
     fitted = rz
     for _ in range(_NOISE_ITERATIONS):  # noise scale from the residual left by the fit
         s = np.sqrt((fitted**2).sum(axis=1) / count)  # (B, 2)
@@ -533,17 +582,27 @@ def residual_sensitivity(
         if k == 0:
             break
         xs = (x / s[..., None]).reshape(b, t * 2, k)
-        gram = np.einsum("bnk,bnl->bkl", xs, xs) + np.eye(k) / prior**2
-        rhs = np.einsum("bnk,bn->bk", xs, (rz / s).reshape(b, t * 2))
-        alpha = np.linalg.solve(gram, rhs[..., None])[..., 0]
+        gram_w = np.einsum("bnk,bnl->bkl", xs, xs)
+        rhs_w = np.einsum("bnk,bn->bk", xs, (rz / s).reshape(b, t * 2))
+        gram = np.zeros((n_blocks, k, k))
+        rhs = np.zeros((n_blocks, k))
+        np.add.at(gram, block, gram_w)
+        np.add.at(rhs, block, rhs_w)
+        gram += np.eye(k) / prior**2
+        alpha_blocks = np.linalg.solve(gram, rhs[..., None])[..., 0]
+        alpha, cov = alpha_blocks[block], np.linalg.inv(gram)[block]
         fitted = rz - np.einsum("btck,bk->btc", x, alpha)
-    out: dict[str, FloatArray] = {}
+    shift_out: dict[str, FloatArray] = {}
+    sd_out: dict[str, FloatArray] = {}
     for name, changes in latent_changes.items():
-        shift = np.zeros((b, t))
+        jac = np.zeros((b, t, k))
         for j, change in enumerate(changes):
-            shift += alpha[:, j, None] * np.asarray(change, dtype=np.float64)
-        out[name] = np.where(measured[:, None], np.abs(shift), np.nan)
-    return out
+            jac[..., j] = np.asarray(change, dtype=np.float64)
+        shift = np.einsum("btk,bk->bt", jac, alpha)
+        var = np.einsum("btk,bkl,btl->bt", jac, cov, jac)
+        shift_out[name] = np.where(measured[:, None], shift, np.nan)
+        sd_out[name] = np.where(measured[:, None], np.sqrt(np.maximum(var, 0.0)), np.nan)
+    return ResidualFit(shift_out, sd_out)
 
 
 class Sensitivities(NamedTuple):
