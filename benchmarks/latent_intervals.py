@@ -41,6 +41,7 @@ from hpinn.simulate import SimulationConfig, simulate
 from hpinn.study.robustness import TRUE_MATERIAL
 from hpinn.types import SequenceBatch
 from hpinn.uncertainty import (
+    DEFAULT_BLOCK_WINDOWS,
     LATENTS,
     LEVELS,
     PERTURBATION_SETS,
@@ -84,16 +85,22 @@ def simulated(cycles: int, seed: int, noise: float) -> dict[str, SequenceBatch]:
     return out
 
 
+VARIANTS = ("dataset", "forces", "no_forces")
+"""How the test cycles are given: as one file per case (with forces, the residual fitted in
+blocks, `Calibration.dataset`), window by window with forces (per-window ρ), without forces."""
+
+
 def evaluate(
-    cal: Calibration, test: dict[str, tuple[SequenceBatch, Sensitivities]], forces: bool
+    cal: Calibration, test: dict[str, tuple[SequenceBatch, Sensitivities]], variant: str
 ) -> dict[str, Any]:
     """Coverage per case (90 %) and over all cases (sample-weighted) at every level."""
     per_case_levels: dict[str, dict[str, Any]] = {}
     for name, (b, sens) in test.items():
-        rho = sens.rho if forces else None
+        rho = sens.rho if variant != "no_forces" else None
+        rho_block = sens.rho_block if variant == "dataset" else None
         per_case_levels[name] = {
             f"{lv:g}": coverage_report(
-                batch_intervals(sens.nominal, sens.sigma, b, cal, lv, rho), b
+                batch_intervals(sens.nominal, sens.sigma, b, cal, lv, rho, rho_block), b
             )
             for lv in LEVELS
         }
@@ -123,10 +130,12 @@ def diagnostics(test: dict[str, tuple[SequenceBatch, Sensitivities]]) -> dict[st
             m = b.mask.numpy() & ((b.depth.numpy() > 0) | (n == "loaded_mass"))
             err = getattr(b, n).double().numpy() - sens.nominal[n]
             rho = sens.rho[n] if sens.rho is not None else np.full_like(err, np.nan)
+            block = sens.rho_block[n] if sens.rho_block is not None else np.full_like(err, np.nan)
             out[case][SHORT[n]] = {
                 "err": float(np.sqrt(np.mean(err[m] ** 2))),
                 "sigma": float(np.sqrt(np.mean(sens.sigma[n][m] ** 2))),
                 "rho": float(np.sqrt(np.mean(rho[m] ** 2))),
+                "rho_block": float(np.sqrt(np.nanmean(block[m] ** 2))),
             }
     return out
 
@@ -134,8 +143,13 @@ def diagnostics(test: dict[str, tuple[SequenceBatch, Sensitivities]]) -> dict[st
 def scales(cal: Calibration) -> dict[str, Any]:
     """The chosen normalisers (floor, a, b) and q̂ at 90 %, with and without forces."""
     out: dict[str, Any] = {}
-    for label, c in (("forces", cal), ("no forces", cal.for_unmeasured())):
-        out[label] = {SHORT[n]: {**c.scale(n)._asdict(), "q90": c.q(n, 0.9)} for n in LATENTS}
+    for label, c in (
+        ("dataset", cal.dataset),
+        ("forces", cal),
+        ("no forces", cal.for_unmeasured()),
+    ):
+        if c is not None:
+            out[label] = {SHORT[n]: {**c.scale(n)._asdict(), "q90": c.q(n, 0.9)} for n in LATENTS}
     return out
 
 
@@ -171,6 +185,39 @@ def cost(ckpt: Path, cal: Calibration, repeats: int) -> dict[str, float]:
     return out
 
 
+def dataset_cost(
+    model: Any, batch: SequenceBatch, cal: Calibration, repeats: int
+) -> dict[str, float]:
+    """`dataset_intervals` (the ``hpinn predict`` path) on a batch, with forces (blocks) and
+    without, against the plain forward pass of the same batch (ms, median; one process)."""
+    from hpinn.uncertainty import dataset_intervals
+
+    def plain() -> None:
+        with torch.inference_mode():
+            model(batch)
+
+    def bare() -> None:
+        dataset_intervals(model, batch, cal, use_forces=False)
+
+    def blocks() -> None:
+        dataset_intervals(model, batch, cal)
+
+    runs = {"plain": plain, "intervals": bare, "intervals_blocks": blocks}
+    for f in runs.values():
+        f()
+    out: dict[str, float] = {"windows": float(batch.batch_size)}
+    for label, f in runs.items():
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            f()
+            times.append(time.perf_counter() - t0)
+        out[f"{label}_ms"] = float(np.median(times) * 1e3)
+    out["ratio"] = out["intervals_ms"] / out["plain_ms"]
+    out["ratio_blocks"] = out["intervals_blocks_ms"] / out["plain_ms"]
+    return out
+
+
 def plot(result: dict[str, Any], path: Path) -> None:
     import matplotlib
 
@@ -182,15 +229,16 @@ def plot(result: dict[str, Any], path: Path) -> None:
                              squeeze=False)  # fmt: skip
     nominal = np.array(LEVELS)
     for ax, mode in zip(axes[0], modes, strict=True):
-        ev, bare = result[mode]["forces"], result[mode]["no_forces"]
+        ev, win = result[mode]["dataset"], result[mode]["forces"]
         ax.plot([0.4, 1.0], [0.4, 1.0], color="0.6", lw=1, ls="--", label="ideal")
         ax.axhspan(0.85, 0.95, xmin=0, xmax=1, color="0.92")
         for name, color in zip(LATENTS, ("C0", "C1", "C2"), strict=True):
             agg = [ev["levels"][f"{lv:g}"][name]["coverage"] for lv in LEVELS]
-            ax.plot(nominal, agg, "o-", color=color, lw=2, label=f"{SHORT[name]} (all cases)")
-            agg = [bare["levels"][f"{lv:g}"][name]["coverage"] for lv in LEVELS]
+            ax.plot(nominal, agg, "o-", color=color, lw=2,
+                    label=f"{SHORT[name]} (all cases, dataset)")  # fmt: skip
+            agg = [win["levels"][f"{lv:g}"][name]["coverage"] for lv in LEVELS]
             ax.plot(nominal, agg, "x:", color=color, lw=1.2,
-                    label=f"{SHORT[name]} (all cases, no forces)")  # fmt: skip
+                    label=f"{SHORT[name]} (all cases, per window)")  # fmt: skip
             for table in ev["per_case_levels"].values():
                 ys = [table[f"{lv:g}"][name]["coverage"] for lv in LEVELS]
                 ax.plot(nominal, ys, "-", color=color, lw=0.6, alpha=0.45)
@@ -203,7 +251,7 @@ def plot(result: dict[str, Any], path: Path) -> None:
     axes[0][0].legend(loc="lower right", fontsize=7)
     fig.suptitle(f"Latent intervals of wk55-hpinn ({result['perturbations']}, "
                  f"{result['noise']:.0%} noise): coverage vs nominal level "
-                 "(thin: the 7 cases, with forces; band 85–95 %)", fontsize=9)  # fmt: skip
+                 "(thin: the 7 cases, dataset; band 85–95 %)", fontsize=9)  # fmt: skip
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -215,7 +263,7 @@ def markdown(result: dict[str, Any]) -> str:
     for mode in ("per_case", "pooled"):
         if mode not in result:
             continue
-        for variant in ("forces", "no_forces"):
+        for variant in VARIANTS:
             ev = result[mode][variant]
             lines += [f"**{mode}, {variant.replace('_', ' ')}** (90 % intervals, held-out "
                       "cycles; coverage / mean width)", "",
@@ -239,10 +287,12 @@ def markdown(result: dict[str, Any]) -> str:
             lines.append("")
         lines.append(f"normalisers ({mode}): {json.dumps(result[mode]['scales'])}")
         lines.append("")
-    lines += ["RMS error / σ / ρ on the held-out cycles (F_t, F_n in kN in the pile; m_t in t):",
+    lines += ["RMS error / σ / ρ / block ρ on the held-out cycles (F_t, F_n in kN in the pile; "
+              "m_t in t):",
               "", "| case | F_t | F_n | m_t |", "|---|---|---|---|"]  # fmt: skip
     for case, row in result["diagnostics"].items():
-        cells = [" / ".join(f"{row[SHORT[n]][k] / 1e3:.3g}" for k in ("err", "sigma", "rho"))
+        cells = [" / ".join(f"{row[SHORT[n]][k] / 1e3:.3g}"
+                            for k in ("err", "sigma", "rho", "rho_block"))
                  for n in LATENTS]  # fmt: skip
         lines.append(f"| {case} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -260,6 +310,8 @@ def main() -> None:
         help="perturbation set of the sensitivities (hpinn calibrate's option)",
     )
     ap.add_argument("--pooled", action="store_true", help="also calibrate pooled (marginal)")
+    ap.add_argument("--block-windows", type=int, default=DEFAULT_BLOCK_WINDOWS,
+                    help="windows per block of the dataset calibration's residual fit")  # fmt: skip
     ap.add_argument("--repeats", type=int, default=10, help="timing repeats (0: no timing)")
     ap.add_argument("--out", type=Path, default=Path("/tmp/latent-intervals"))
     ap.add_argument("--plot", type=Path, default=None, help="PNG of the calibration plot")
@@ -272,19 +324,21 @@ def main() -> None:
     model = load_checkpoint(default_checkpoint_path()).model
     joined = concatenate_batches(list(calib.values()))
     groups = [name for name, b in calib.items() for _ in range(b.batch_size)]
-    sens = dataset_sensitivities(model, joined, perturbations)
-    tested = {name: (b, dataset_sensitivities(model, b, perturbations)) for name, b in test.items()}
+    n = args.block_windows
+    sens = dataset_sensitivities(model, joined, perturbations, block_windows=n, cases=groups)
+    tested = {name: (b, dataset_sensitivities(model, b, perturbations, block_windows=n))
+              for name, b in test.items()}  # fmt: skip
     result: dict[str, Any] = {"cycles_per_case": args.cycles, "noise": args.noise,
-                              "perturbations": args.perturbations}  # fmt: skip
+                              "perturbations": args.perturbations, "block_windows": n}  # fmt: skip
     cals = {"per_case": calibrate(model, joined, groups=groups, perturbations=perturbations,
-                                  sensitivities=sens)}  # fmt: skip
+                                  sensitivities=sens, block_windows=n)}  # fmt: skip
     if args.pooled:
-        cals["pooled"] = calibrate(model, joined, perturbations=perturbations, sensitivities=sens)
+        cals["pooled"] = calibrate(model, joined, perturbations=perturbations, sensitivities=sens,
+                                   block_windows=n, cases=groups)  # fmt: skip
     result["diagnostics"] = diagnostics(tested)
     for mode, cal in cals.items():
         result[mode] = {
-            "forces": evaluate(cal, tested, True),
-            "no_forces": evaluate(cal, tested, False),
+            **{variant: evaluate(cal, tested, variant) for variant in VARIANTS},
             "scales": scales(cal),
             "calibration": cal.to_dict(),
         }
@@ -295,6 +349,9 @@ def main() -> None:
         shutil.rmtree(ckpt, ignore_errors=True)
         shutil.copytree(default_checkpoint_path(), ckpt)
         result["cost"] = cost(ckpt, cals["per_case"], args.repeats)
+        first = next(iter(test.values()))
+        big = first.select(slice(0, 64))
+        result["dataset_cost"] = dataset_cost(model, big, cals["per_case"], args.repeats)
     result["wall_s"] = time.perf_counter() - t0
     (args.out / "latent_intervals.json").write_text(json.dumps(result, indent=1) + "\n")
     if args.plot is not None:
@@ -302,6 +359,7 @@ def main() -> None:
     print(markdown(result))
     if "cost" in result:
         print(f"cost ({args.perturbations}):", json.dumps(result["cost"]))
+        print(f"dataset cost ({args.perturbations}):", json.dumps(result["dataset_cost"]))
     print(f"wall {result['wall_s']:.1f} s; results: {args.out / 'latent_intervals.json'}")
 
 

@@ -55,6 +55,7 @@ from hpinn.physics.config import MaterialConfig, ShovelConfig
 from hpinn.types import LoadPrediction, SequenceBatch
 
 __all__ = [
+    "DEFAULT_BLOCK_WINDOWS",
     "DEFAULT_PERTURBATIONS",
     "FLOOR_GRID",
     "LATENTS",
@@ -73,6 +74,7 @@ __all__ = [
     "Calibration",
     "Interval",
     "Perturbation",
+    "ResidualFit",
     "Scale",
     "Sensitivities",
     "batch_intervals",
@@ -83,8 +85,10 @@ __all__ = [
     "coverage_report",
     "dataset_intervals",
     "dataset_sensitivities",
+    "residual_fit",
     "residual_sensitivity",
     "sensitivity",
+    "window_blocks",
     "window_intervals",
 ]
 
@@ -115,6 +119,11 @@ with the floor and b)."""
 
 RESIDUAL_GRID = (0.0, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
 """Candidate weights b of ρ (relative to a and the floor)."""
+
+DEFAULT_BLOCK_WINDOWS = 20
+"""Windows per block of the dataset calibration's residual fit (`Calibration.dataset`):
+measured at 10 % noise over 160 test cycles per case (docs/results.md, "Second round"),
+10 to 40 give similar per-case coverage, 20 the best mix of F_n and m_t."""
 
 _NOISE_ITERATIONS = 3
 """Fits of `residual_sensitivity`: the first scales the noise by the raw residual, each next
@@ -255,6 +264,12 @@ class Calibration:
         unmeasured: the calibration used where a window has no measured motor forces (its
             residual weights are 0); None: this one with ρ = 0, allowed only when every
             residual weight is 0 (a calibration of the first method, ``"perturbation-conformal"``).
+        block_windows: the windows whose residual is fitted together (1: each window alone,
+            the per-window calibration; n > 1: ρ from blocks of n consecutive windows of one
+            dataset, `residual_fit`).
+        dataset: the calibration used for the windows of a dataset (one shovel) fitted in
+            blocks (its own ``block_windows`` > 1, `dataset_intervals`); None: none (a
+            calibration of an earlier version, or one where the blocks did not help).
 
     Raises:
         ValueError: a residual weight is not 0 but `unmeasured` is None, or `unmeasured` has
@@ -269,8 +284,16 @@ class Calibration:
     sigma_weights: Mapping[str, float] = field(default_factory=dict)
     residual_weights: Mapping[str, float] = field(default_factory=dict)
     unmeasured: Calibration | None = None
+    block_windows: int = 1
+    dataset: Calibration | None = None
 
     def __post_init__(self) -> None:
+        if self.block_windows < 1:
+            raise ValueError(f"block_windows must be >= 1, got {self.block_windows}")
+        if self.dataset is not None and (
+            self.dataset.block_windows < 2 or self.dataset.dataset is not None
+        ):
+            raise ValueError("the `dataset` calibration needs block_windows >= 2 and no own one")
         if self.uses_residual and self.unmeasured is None:
             raise ValueError(
                 "a calibration with a residual weight needs its `unmeasured` calibration (for "
@@ -313,6 +336,7 @@ class Calibration:
             "sigma_weights": dict(self.sigma_weights),
             "residual_weights": dict(self.residual_weights),
             "unmeasured": None if self.unmeasured is None else _scales_dict(self.unmeasured),
+            "dataset": None if self.dataset is None else _dataset_dict(self.dataset),
             "perturbations": [p.to_dict() for p in self.perturbations],
             "info": dict(self.info),
         }
@@ -339,6 +363,9 @@ class Calibration:
             own = _scales_from_dict(data)
             raw = data.get("unmeasured") if method == METHOD else None
             fallback = None if raw is None else _scales_from_dict(raw)
+            raw_blocks = data.get("dataset") if method == METHOD else None
+            blocks = None if raw_blocks is None else _scales_from_dict(raw_blocks)
+            block_windows = None if raw_blocks is None else int(raw_blocks["block_windows"])
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise ValueError(
                 f"the manifest's uncertainty record ({method}) is incomplete or malformed "
@@ -347,11 +374,16 @@ class Calibration:
         unmeasured = (
             None if fallback is None else cls(level=level, perturbations=perturbations, **fallback)
         )
+        dataset = None
+        if blocks is not None and block_windows is not None:
+            dataset = cls(level=level, perturbations=perturbations, unmeasured=unmeasured,
+                          block_windows=block_windows, **blocks)  # fmt: skip
         return cls(
             level=level,
             perturbations=perturbations,
             info=dict(data.get("info", {})),
             unmeasured=unmeasured,
+            dataset=dataset,
             **own,
         )
 
@@ -369,6 +401,14 @@ def _scales_dict(cal: Calibration) -> dict[str, Any]:
         "floors": dict(cal.floors),
         "quantiles": {k: dict(v) for k, v in cal.quantiles.items()},
         "sigma_weights": dict(cal.sigma_weights),
+    }
+
+
+def _dataset_dict(cal: Calibration) -> dict[str, Any]:
+    return {
+        **_scales_dict(cal),
+        "residual_weights": dict(cal.residual_weights),
+        "block_windows": cal.block_windows,
     }
 
 
@@ -573,9 +613,9 @@ def residual_fit(
     x = np.zeros((b, t, 2, k))
     for j, f in enumerate(force_changes):
         x[..., j] = np.where(valid, np.asarray(f, dtype=np.float64), 0.0)
-    alpha = np.zeros((b, k))
-    cov = np.broadcast_to(np.eye(k) * prior**2, (b, k, k))
-    fitted = rz
+    alpha: FloatArray = np.zeros((b, k))
+    cov: FloatArray = np.broadcast_to(np.eye(k) * prior**2, (b, k, k))
+    fitted: FloatArray = rz
     for _ in range(_NOISE_ITERATIONS):  # noise scale from the residual left by the fit
         s = np.sqrt((fitted**2).sum(axis=1) / count)  # (B, 2)
         s = np.where(s > 0, s, 1.0)[:, None, :]
@@ -590,7 +630,8 @@ def residual_fit(
         np.add.at(rhs, block, rhs_w)
         gram += np.eye(k) / prior**2
         alpha_blocks = np.linalg.solve(gram, rhs[..., None])[..., 0]
-        alpha, cov = alpha_blocks[block], np.linalg.inv(gram)[block]
+        alpha = np.asarray(alpha_blocks[block], dtype=np.float64)
+        cov = np.asarray(np.linalg.inv(gram)[block], dtype=np.float64)
         fitted = rz - np.einsum("btck,bk->btc", x, alpha)
     shift_out: dict[str, FloatArray] = {}
     sd_out: dict[str, FloatArray] = {}
@@ -613,11 +654,49 @@ class Sensitivities(NamedTuple):
         sigma: σ, the spread under the perturbations (`sensitivity`).
         rho: ρ, the shift the measured motor forces point at (`residual_sensitivity`;
             NaN on windows without measured forces), or None when not computed.
+        rho_block: ρ from the residual fitted over blocks of windows (`residual_fit` with
+            `window_blocks`; NaN on windows without measured forces or outside a block), or
+            None when not computed.
     """
 
     nominal: dict[str, FloatArray]
     sigma: dict[str, FloatArray]
     rho: dict[str, FloatArray] | None
+    rho_block: dict[str, FloatArray] | None = None
+
+
+def window_blocks(
+    n_windows: int, block_windows: int, cases: Sequence[Any] | None = None
+) -> npt.NDArray[np.int64]:
+    """Block label per window for the block fit of the residual (`residual_fit`).
+
+    Within each case (a run of equal labels in ``cases``: one shovel, e.g. one file; None:
+    all windows are one case), consecutive windows form blocks of ``block_windows``; the
+    remainder joins the case's last block (a block has ``block_windows`` to
+    2·``block_windows`` − 1 windows). A case with fewer than ``block_windows`` windows gets
+    no block: label −1 (its windows use the per-window calibration).
+
+    Raises:
+        ValueError: ``block_windows`` < 1, or ``cases`` has not one label per window.
+    """
+    if block_windows < 1:
+        raise ValueError(f"block_windows must be >= 1, got {block_windows}")
+    labels = list(cases) if cases is not None else [0] * n_windows
+    if len(labels) != n_windows:
+        raise ValueError(f"cases has {len(labels)} labels for {n_windows} windows")
+    out = np.full(n_windows, -1, dtype=np.int64)
+    start, next_label = 0, 0
+    while start < n_windows:
+        end = start
+        while end < n_windows and labels[end] == labels[start]:
+            end += 1
+        n_full = (end - start) // block_windows
+        if n_full > 0:
+            idx = np.minimum(np.arange(end - start) // block_windows, n_full - 1)
+            out[start:end] = next_label + idx
+            next_label += n_full
+        start = end
+    return out
 
 
 def _sensitivities(
@@ -628,24 +707,34 @@ def _sensitivities(
     measured: FloatArray | None,
     nominal: Mapping[str, FloatArray] | None = None,
     nominal_forces: FloatArray | None = None,
+    blocks: npt.NDArray[np.int64] | None = None,
 ) -> Sensitivities:
     """Nominal latents (computed unless given), σ and, with ``measured`` ``(B, T, 2)``
-    motor forces, ρ, for one chunk."""
+    motor forces, ρ, for one chunk; with ``blocks`` (`window_blocks` labels of the chunk's
+    windows, whole blocks only) also the block ρ."""
     if nominal is None or nominal_forces is None:
         pred = _forward(model, batch, material)
         nominal = _latents(pred)
         nominal_forces = pred.motor_forces.detach().double().cpu().numpy()
     passes = _perturbed_passes(model, batch, perturbations, material)
     sigma = _spread(nominal, passes)
-    rho = None
+    rho = rho_block = None
     if measured is not None:
-        rho = residual_sensitivity(
+        args = (
             measured - nominal_forces,
             [p.forces - nominal_forces for p in passes],
             {name: [p.latents[name] - y for p in passes] for name, y in nominal.items()},
             batch.mask.cpu().numpy(),
         )
-    return Sensitivities(dict(nominal), sigma, rho)
+        rho = residual_sensitivity(*args)
+        if blocks is not None:
+            alone = blocks < 0  # outside a block: a label of its own, then NaN
+            labels = np.where(alone, -1 - np.arange(blocks.shape[0]), blocks)
+            fit = residual_fit(*args, blocks=labels)
+            rho_block = {
+                k: np.where(alone[:, None], np.nan, np.abs(v)) for k, v in fit.shift.items()
+            }
+    return Sensitivities(dict(nominal), sigma, rho, rho_block)
 
 
 def _scoring_mask(name: str, batch: SequenceBatch) -> npt.NDArray[np.bool_]:
@@ -669,12 +758,16 @@ def batch_intervals(
     calibration: Calibration,
     level: float | None = None,
     rho: Mapping[str, FloatArray] | None = None,
+    rho_block: Mapping[str, FloatArray] | None = None,
 ) -> dict[str, Interval]:
     """The ``level`` intervals ``(B, T)`` of every latent in ``nominal`` (module docstring).
 
     ``rho``: the residual sensitivity (`residual_sensitivity`); the windows where it is
     finite use the calibration with the measured motor forces, the others (and all, when
     None or when the calibration has no residual term) `Calibration.for_unmeasured`.
+    ``rho_block``: the block residual (`Sensitivities.rho_block`, fitted with the
+    ``block_windows`` of `Calibration.dataset`); the windows where it is finite use
+    `Calibration.dataset` (when the calibration has one).
     """
     depth = batch.depth.double().cpu().numpy()
     fallback = calibration.for_unmeasured()
@@ -688,6 +781,14 @@ def batch_intervals(
                 own = calibration.q(name, level) * _normaliser(
                     calibration.scale(name), sigma[name], np.nan_to_num(r)
                 )
+            half = np.where(rows[:, None], own, half)
+        rb = None if rho_block is None or calibration.dataset is None else rho_block.get(name)
+        if rb is not None and calibration.dataset is not None:
+            rows = np.asarray(np.isfinite(rb).all(axis=1), dtype=bool)
+            blocked = calibration.dataset
+            own = blocked.q(name, level) * _normaliser(
+                blocked.scale(name), sigma[name], np.nan_to_num(rb)
+            )
             half = np.where(rows[:, None], own, half)
         if name in _IN_PILE:
             half = np.where(depth > 0, half, 0.0)
@@ -743,6 +844,8 @@ def calibrate(
     chunk_size: int = 256,
     residual: bool = True,
     sensitivities: Sensitivities | None = None,
+    block_windows: int | None = DEFAULT_BLOCK_WINDOWS,
+    cases: Sequence[str] | None = None,
 ) -> Calibration:
     """Fit the normalisers and q̂ on a batch with the true latents (synthetic data).
 
@@ -762,7 +865,14 @@ def calibrate(
             calibration; wider in the easy groups); None pools every sample (marginal).
         residual: fit the residual term (needs the batch's motor forces); False: σ only.
         sensitivities: ``dataset_sensitivities(model, batch, perturbations)`` if already
-            computed (not recomputed; its ρ is used only with ``residual``).
+            computed (not recomputed; its ρ is used only with ``residual``, its block ρ
+            only when computed with ``block_windows`` and ``cases`` as given here).
+        block_windows: also fit `Calibration.dataset`, for datasets whose residual is
+            fitted in blocks of this many consecutive windows of one case (`residual_fit`);
+            None (or ``residual=False``): no dataset calibration. It is kept only where the
+            block ρ narrows some latent's interval (a residual weight ≠ 0).
+        cases: label per cycle of the shovel it comes from (one simulated case each);
+            blocks never mix cases. None: ``groups``, or else the batch is one case.
 
     Raises:
         ValueError: the batch has no true latents, or the model estimates none, or
@@ -771,19 +881,23 @@ def calibrate(
     if groups is not None and len(groups) != batch.batch_size:
         raise ValueError(f"groups has {len(groups)} labels for {batch.batch_size} cycles")
     use_forces = residual and batch.motor_forces is not None
+    blocked = block_windows if use_forces else None
     if sensitivities is None:
         sensitivities = dataset_sensitivities(
-            model, batch, perturbations, None, chunk_size, use_forces
-        )
-    nominal, sigma, rho = sensitivities
+            model, batch, perturbations, None, chunk_size, use_forces, blocked,
+            cases if cases is not None else groups,
+        )  # fmt: skip
+    nominal, sigma, rho, rho_block = sensitivities
     if not use_forces:
-        rho = None
+        rho = rho_block = None
+    if blocked is None:
+        rho_block = None
     if not nominal:
         raise ValueError("the model estimates no latents (F_t, F_n, m_t): nothing to calibrate")
     labels = np.asarray(groups if groups is not None else [""] * batch.batch_size, dtype=object)
     label_grid = np.broadcast_to(labels[:, None], batch.mask.shape)
     levels = sorted({*LEVELS, level})
-    fits: dict[str, dict[str, Any]] = {"measured": {}, "unmeasured": {}}
+    fits: dict[str, dict[str, Any]] = {"measured": {}, "unmeasured": {}, "dataset": {}}
     samples: dict[str, int] = {}
     for name, y_hat in nominal.items():
         truth = getattr(batch, name)
@@ -804,9 +918,26 @@ def calibrate(
                 s,
                 {_level_key(lv): _grouped_quantile(scores, lab, lv) for lv in levels},
             )
+        if rho_block is not None:
+            rb = rho_block[name][m]
+            inside = np.isfinite(rb)
+            if inside.any():
+                e, sg, lb, rr = err[inside], sig[inside], lab[inside], rb[inside]
+                s = _fit_scale(e, sg, rr, lb, level, mean_abs)
+                scores = e / _normaliser(s, sg, rr)
+                fits["dataset"][name] = (
+                    s,
+                    {_level_key(lv): _grouped_quantile(scores, lb, lv) for lv in levels},
+                )
         samples[name] = int(m.sum())
 
-    def build(mode: str, unmeasured: Calibration | None, extra: Mapping[str, Any]) -> Calibration:
+    def build(
+        mode: str,
+        unmeasured: Calibration | None,
+        extra: Mapping[str, Any],
+        dataset: Calibration | None = None,
+        windows: int = 1,
+    ) -> Calibration:
         table = fits[mode]
         weights = {k: v[0].residual for k, v in table.items()}
         return Calibration(
@@ -817,12 +948,22 @@ def calibrate(
             info=extra,
             sigma_weights={k: v[0].sigma for k, v in table.items()},
             residual_weights=weights if any(weights.values()) else {},
-            unmeasured=unmeasured if any(weights.values()) else None,
+            unmeasured=unmeasured if any(weights.values()) or dataset is not None else None,
+            block_windows=windows,
+            dataset=dataset,
         )
 
     fallback = build("unmeasured", None, {})
     if rho is None:
         fits["measured"] = fits["unmeasured"]
+    dataset = None
+    if (
+        blocked is not None
+        and blocked > 1
+        and set(fits["dataset"]) == set(nominal)
+        and any(v[0].residual != 0.0 for v in fits["dataset"].values())
+    ):
+        dataset = build("dataset", fallback, {}, windows=blocked)
     return build(
         "measured",
         fallback,
@@ -832,7 +973,9 @@ def calibrate(
             "samples": samples,
             "groups": sorted({str(g) for g in labels}) if groups else None,
             "residual": rho is not None,
+            "block_windows": None if dataset is None else blocked,
         },
+        dataset,
     )
 
 
@@ -848,28 +991,58 @@ def dataset_sensitivities(
     material: MaterialConfig | None = None,
     chunk_size: int = 256,
     use_forces: bool = True,
+    block_windows: int | None = None,
+    cases: Sequence[Any] | None = None,
 ) -> Sensitivities:
     """ŷ, σ and (with ``use_forces`` and the batch's motor forces) ρ for a whole batch, in
-    chunks of ``chunk_size`` cycles; `batch_intervals` turns them into intervals for any
-    calibration with the same perturbations and any level."""
+    chunks of about ``chunk_size`` cycles; `batch_intervals` turns them into intervals for
+    any calibration with the same perturbations and any level.
+
+    With ``block_windows``, also the block ρ (`Sensitivities.rho_block`): the residual
+    fitted over blocks of that many consecutive windows of each case (``cases``: one label
+    per window, e.g. its file; None: the batch is one case), `window_blocks`. A chunk never
+    splits a block."""
+    blocks = None
+    if block_windows is not None and use_forces and batch.motor_forces is not None:
+        blocks = window_blocks(batch.batch_size, block_windows, cases)
     nominal: dict[str, list[FloatArray]] = {}
     sigma: dict[str, list[FloatArray]] = {}
     rho: dict[str, list[FloatArray]] = {}
-    for start in range(0, batch.batch_size, chunk_size):
-        sub = batch.select(slice(start, start + chunk_size))
+    rho_block: dict[str, list[FloatArray]] = {}
+    for chunk in _chunks(batch.batch_size, chunk_size, blocks):
+        sub = batch.select(chunk)
         forces = sub.motor_forces if use_forces else None
         measured = None if forces is None else forces.double().cpu().numpy()
-        part = _sensitivities(model, sub, perturbations, material, measured)
+        own = None if blocks is None else blocks[chunk]
+        part = _sensitivities(model, sub, perturbations, material, measured, blocks=own)
         for name in part.nominal:
             nominal.setdefault(name, []).append(part.nominal[name])
             sigma.setdefault(name, []).append(part.sigma[name])
             if part.rho is not None:
                 rho.setdefault(name, []).append(part.rho[name])
+            if part.rho_block is not None:
+                rho_block.setdefault(name, []).append(part.rho_block[name])
     return Sensitivities(
         {k: np.concatenate(v) for k, v in nominal.items()},
         {k: np.concatenate(v) for k, v in sigma.items()},
         {k: np.concatenate(v) for k, v in rho.items()} if rho else None,
+        {k: np.concatenate(v) for k, v in rho_block.items()} if rho_block else None,
     )
+
+
+def _chunks(n: int, size: int, blocks: npt.NDArray[np.int64] | None) -> list[slice]:
+    """Slices of about ``size`` windows; with ``blocks``, cut only between two blocks."""
+    if blocks is None:
+        return [slice(start, start + size) for start in range(0, n, size)]
+    out: list[slice] = []
+    start = 0
+    while start < n:
+        end = min(start + size, n)
+        while end < n and blocks[end] >= 0 and blocks[end] == blocks[end - 1]:
+            end += 1
+        out.append(slice(start, end))
+        start = end
+    return out
 
 
 def dataset_intervals(
@@ -881,15 +1054,29 @@ def dataset_intervals(
     level: float | None = None,
     chunk_size: int = 256,
     use_forces: bool = True,
+    cases: Sequence[Any] | None = None,
 ) -> dict[str, Interval]:
     """Nominal pass + σ (+ ρ from the batch's motor forces, when it has them and the
     calibration uses them; ``use_forces=False`` leaves them out) + intervals ``(B, T)`` for
-    a whole batch (``hpinn predict``, ``hpinn evaluate``)."""
-    forces = use_forces and calibration.uses_residual and batch.motor_forces is not None
-    nominal, sigma, rho = dataset_sensitivities(
-        model, batch, calibration.perturbations, material, chunk_size, forces
+    a whole batch (``hpinn predict``, ``hpinn evaluate``).
+
+    With a `Calibration.dataset`, the batch's windows are taken as one shovel (``cases``:
+    one label per window where it holds several; consecutive windows of a label), their
+    residual fitted in blocks of its ``block_windows`` consecutive windows and the
+    intervals are that calibration's; a case with fewer windows gets the per-window ones."""
+    blocked = calibration.dataset
+    forces = (
+        use_forces
+        and batch.motor_forces is not None
+        and (calibration.uses_residual or blocked is not None)
     )
-    return batch_intervals(nominal, sigma, batch, calibration, level, rho)
+    sens = dataset_sensitivities(
+        model, batch, calibration.perturbations, material, chunk_size, forces,
+        None if blocked is None else blocked.block_windows, cases,
+    )  # fmt: skip
+    return batch_intervals(
+        sens.nominal, sens.sigma, batch, calibration, level, sens.rho, sens.rho_block
+    )
 
 
 def coverage_report(
