@@ -34,8 +34,10 @@ from hpinn.uncertainty import (
     conformal_quantile,
     coverage_report,
     dataset_intervals,
+    residual_fit,
     residual_sensitivity,
     sensitivity,
+    window_blocks,
 )
 
 
@@ -242,9 +244,12 @@ class _ToyModel(torch.nn.Module):
                               normal_resistance=fn, loaded_mass=mt)  # fmt: skip
 
 
-def _toy_batch(model: _ToyModel, material: object, cycles: int, seed: int) -> SequenceBatch:
+def _toy_batch(
+    model: _ToyModel, material: object, cycles: int, seed: int, noise: float = 0.02
+) -> SequenceBatch:
     """Cycles whose TRUE material is ``material``: latents from the toy law with it (plus a
-    0.2 % error, so that the right material is not exact), motor forces with 2 % noise."""
+    0.2 % error, so that the right material is not exact), motor forces with ``noise``
+    (relative, Gaussian; 2 % by default)."""
     rng = np.random.default_rng(seed)
     t = 120
     s = np.linspace(0.0, 1.0, t)
@@ -258,7 +263,7 @@ def _toy_batch(model: _ToyModel, material: object, cycles: int, seed: int) -> Se
     def truth(y: torch.Tensor) -> torch.Tensor:
         return y * (1.0 + 0.002 * torch.tensor(rng.standard_normal(tuple(y.shape))))
 
-    forces = true.motor_forces * (1.0 + 0.02 * torch.tensor(rng.standard_normal((cycles, t, 2))))
+    forces = true.motor_forces * (1.0 + noise * torch.tensor(rng.standard_normal((cycles, t, 2))))
     from dataclasses import replace
 
     return replace(base, motor_forces=forces,
@@ -313,6 +318,102 @@ def test_residual_term_covers_a_wrong_material_and_narrows_the_right_one() -> No
     same = dataset_intervals(model, wrong_test, grouped_sigma)
     for name in LATENTS:
         np.testing.assert_allclose(bare[name].upper, same[name].upper)
+
+
+# --- the dataset calibration: the residual fitted over blocks of windows -------------------
+
+
+def test_window_blocks_split_each_case_into_whole_blocks() -> None:
+    """Blocks of n consecutive windows per case, the remainder joins the last block, a case
+    shorter than n gets no block (−1), and blocks never mix cases."""
+    np.testing.assert_array_equal(window_blocks(7, 3), [0, 0, 0, 1, 1, 1, 1])
+    np.testing.assert_array_equal(window_blocks(2, 3), [-1, -1])
+    cases = ["a"] * 4 + ["b"] * 2 + ["c"] * 6
+    np.testing.assert_array_equal(
+        window_blocks(12, 3, cases), [0, 0, 0, 0, -1, -1, 1, 1, 1, 2, 2, 2]
+    )
+    with pytest.raises(ValueError, match="labels for"):
+        window_blocks(3, 2, ["a"])
+
+
+def test_block_fit_finds_a_shift_one_window_cannot() -> None:
+    """A shift common to 40 windows, buried in noise 30 times the force change of one unit
+    of α: each window alone shrinks it toward the prior's 0, the block fit finds it within
+    its posterior sd, and that sd shrinks as the information adds up. Without blocks,
+    `residual_fit` is `residual_sensitivity`."""
+    rng = np.random.default_rng(5)
+    b, t = 40, 100
+    x0 = rng.standard_normal((b, t, 2)) * 1e3
+    x1 = rng.standard_normal((b, t, 2)) * 1e3
+    dy0 = np.full((b, t), 100.0)
+    noise = rng.standard_normal((b, t, 2)) * 3e4
+    residual = 1.5 * x0 + 4.0 * x1 + noise
+    mask = np.ones((b, t), dtype=bool)
+    changes = {"y": [dy0, np.zeros((b, t))]}
+    alone = residual_fit(residual, [x0, x1], changes, mask)
+    blocked = residual_fit(residual, [x0, x1], changes, mask, blocks=np.zeros(b))
+    np.testing.assert_allclose(
+        np.abs(alone.shift["y"]), residual_sensitivity(residual, [x0, x1], changes, mask)["y"]
+    )
+    shift = blocked.shift["y"][0, 0]
+    assert abs(shift - 150.0) < 3.0 * blocked.sd["y"][0, 0] < 100.0, (shift, blocked.sd["y"][0, 0])
+    assert np.allclose(blocked.shift["y"], shift)  # one α per block
+    assert float(np.median(np.abs(alone.shift["y"][:, 0]))) < 0.5 * 150.0
+    ratio = float(np.median(alone.sd["y"][:, 0])) / float(blocked.sd["y"][0, 0])
+    # sqrt((1 + 40 I) / (1 + I)) with I ≈ 0.22 the information of one window: ≈ 2.8 here
+    assert 2.0 < ratio < math.sqrt(40.0), ratio
+    halves = residual_fit(residual, [x0, x1], changes, mask, blocks=np.arange(b) // 20)
+    assert np.all(np.isfinite(halves.shift["y"])) and halves.shift["y"][0, 0] != shift
+
+
+def test_dataset_calibration_separates_a_wrong_material_one_window_cannot() -> None:
+    """The toy at 30 % force noise, where one window cannot tell the materials apart: per
+    window (grouped), the right material's F_t interval is nearly as wide as the wrong one's
+    (and covers 1.000); pooled, the wrong material is under-covered. With the residual fitted
+    over blocks of 10 windows (`Calibration.dataset`, what `dataset_intervals` uses), every
+    group is covered, the right material's F_t interval shrinks to a fraction of the wrong
+    one's, and pooled covers the wrong one. The record round-trips."""
+    from dataclasses import replace
+
+    from hpinn.uncertainty import MATERIAL_EACH
+
+    model = _ToyModel()
+    ore = model.material
+    wrong = replace(ore, cohesion=ore.cohesion * 0.6, density=ore.density * 1.1)
+    cal_batch = concatenate_batches(
+        [_toy_batch(model, ore, 200, 1, 0.3), _toy_batch(model, wrong, 100, 2, 0.3)]
+    )
+    groups = ["right"] * 200 + ["wrong"] * 100
+    right_test, wrong_test = (
+        _toy_batch(model, ore, 200, 3, 0.3),
+        _toy_batch(model, wrong, 200, 4, 0.3),
+    )
+    ft, fn = "tangential_resistance", "normal_resistance"
+
+    def report(cal: Calibration, data: SequenceBatch) -> dict[str, dict[str, float]]:
+        return coverage_report(dataset_intervals(model, data, cal), data)
+
+    each = MATERIAL_EACH
+    grouped = calibrate(model, cal_batch, perturbations=each, groups=groups, block_windows=10)
+    assert grouped.dataset is not None and grouped.dataset.block_windows == 10
+    assert Calibration.from_dict(grouped.to_dict()) == grouped
+    window = replace(grouped, dataset=None)  # the per-window calibration alone
+    good, bad = report(grouped, right_test), report(grouped, wrong_test)
+    good_w, bad_w = report(window, right_test), report(window, wrong_test)
+    for name in (ft, fn):
+        assert min(good[name]["coverage"], bad[name]["coverage"]) >= 0.85, name
+    assert (
+        good_w[ft]["coverage"] == 1.0 and good_w[ft]["mean_width"] > 0.5 * bad_w[ft]["mean_width"]
+    )
+    assert good[ft]["mean_width"] < 0.25 * bad[ft]["mean_width"]
+    pooled = calibrate(model, cal_batch, perturbations=each, cases=groups, block_windows=10)
+    assert pooled.dataset is not None
+    assert report(replace(pooled, dataset=None), wrong_test)[ft]["coverage"] < 0.8
+    assert report(pooled, wrong_test)[ft]["coverage"] >= 0.85
+    # a dataset shorter than one block gets the per-window intervals
+    short = wrong_test.select(slice(0, 5))
+    a, b = dataset_intervals(model, short, grouped), dataset_intervals(model, short, window)
+    np.testing.assert_allclose(a[ft].upper, b[ft].upper)
 
 
 def test_legacy_records_load_and_give_their_old_intervals(batch: SequenceBatch) -> None:
