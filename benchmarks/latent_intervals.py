@@ -90,17 +90,21 @@ VARIANTS = ("dataset", "forces", "no_forces")
 blocks, `Calibration.dataset`), window by window with forces (per-window ρ), without forces."""
 
 
-def evaluate(
-    cal: Calibration, test: dict[str, tuple[SequenceBatch, Sensitivities]], variant: str
-) -> dict[str, Any]:
+Tested = dict[str, tuple[SequenceBatch, Sensitivities, Sensitivities]]
+"""Per case: the test batch, its per-window sensitivities (``--perturbations``) and its block
+ones (``--dataset-perturbations``, blocks of ``--block-windows``)."""
+
+
+def evaluate(cal: Calibration, test: Tested, variant: str) -> dict[str, Any]:
     """Coverage per case (90 %) and over all cases (sample-weighted) at every level."""
     per_case_levels: dict[str, dict[str, Any]] = {}
-    for name, (b, sens) in test.items():
+    for name, (b, sens, block) in test.items():
         rho = sens.rho if variant != "no_forces" else None
-        rho_block = sens.rho_block if variant == "dataset" else None
+        rho_block = block.rho_block if variant == "dataset" else None
         per_case_levels[name] = {
             f"{lv:g}": coverage_report(
-                batch_intervals(sens.nominal, sens.sigma, b, cal, lv, rho, rho_block), b
+                batch_intervals(sens.nominal, sens.sigma, b, cal, lv, rho, rho_block, block.sigma),
+                b,
             )
             for lv in LEVELS
         }
@@ -120,17 +124,19 @@ def evaluate(
     return {"per_case": per_case, "levels": levels, "per_case_levels": per_case_levels}
 
 
-def diagnostics(test: dict[str, tuple[SequenceBatch, Sensitivities]]) -> dict[str, Any]:
+def diagnostics(test: Tested) -> dict[str, Any]:
     """Per case and latent, RMS over the scored samples of the error |y − ŷ|, of σ and of ρ:
     what a normaliser can follow (ρ separates the cases only where it tracks the error)."""
     out: dict[str, Any] = {}
-    for case, (b, sens) in test.items():
+    for case, (b, sens, blocks) in test.items():
         out[case] = {}
         for n in LATENTS:
             m = b.mask.numpy() & ((b.depth.numpy() > 0) | (n == "loaded_mass"))
             err = getattr(b, n).double().numpy() - sens.nominal[n]
             rho = sens.rho[n] if sens.rho is not None else np.full_like(err, np.nan)
-            block = sens.rho_block[n] if sens.rho_block is not None else np.full_like(err, np.nan)
+            block = (
+                blocks.rho_block[n] if blocks.rho_block is not None else np.full_like(err, np.nan)
+            )
             out[case][SHORT[n]] = {
                 "err": float(np.sqrt(np.mean(err[m] ** 2))),
                 "sigma": float(np.sqrt(np.mean(sens.sigma[n][m] ** 2))),
@@ -310,6 +316,12 @@ def main() -> None:
         help="perturbation set of the sensitivities (hpinn calibrate's option)",
     )
     ap.add_argument("--pooled", action="store_true", help="also calibrate pooled (marginal)")
+    ap.add_argument(
+        "--dataset-perturbations",
+        default="each+rigid",
+        choices=sorted(PERTURBATION_SETS),
+        help="perturbation set of the dataset calibration (blocks of windows)",
+    )
     ap.add_argument("--block-windows", type=int, default=DEFAULT_BLOCK_WINDOWS,
                     help="windows per block of the dataset calibration's residual fit")  # fmt: skip
     ap.add_argument("--repeats", type=int, default=10, help="timing repeats (0: no timing)")
@@ -324,17 +336,23 @@ def main() -> None:
     model = load_checkpoint(default_checkpoint_path()).model
     joined = concatenate_batches(list(calib.values()))
     groups = [name for name, b in calib.items() for _ in range(b.batch_size)]
-    n = args.block_windows
-    sens = dataset_sensitivities(model, joined, perturbations, block_windows=n, cases=groups)
-    tested = {name: (b, dataset_sensitivities(model, b, perturbations, block_windows=n))
-              for name, b in test.items()}  # fmt: skip
+    n, block_set = args.block_windows, PERTURBATION_SETS[args.dataset_perturbations]
+    sens = dataset_sensitivities(model, joined, perturbations)
+    bsens = dataset_sensitivities(model, joined, block_set, block_windows=n, cases=groups)
+    tested: Tested = {
+        name: (b, dataset_sensitivities(model, b, perturbations),
+               dataset_sensitivities(model, b, block_set, block_windows=n))
+        for name, b in test.items()
+    }  # fmt: skip
     result: dict[str, Any] = {"cycles_per_case": args.cycles, "noise": args.noise,
-                              "perturbations": args.perturbations, "block_windows": n}  # fmt: skip
-    cals = {"per_case": calibrate(model, joined, groups=groups, perturbations=perturbations,
-                                  sensitivities=sens, block_windows=n)}  # fmt: skip
+                              "perturbations": args.perturbations, "block_windows": n,
+                              "dataset_perturbations": args.dataset_perturbations}  # fmt: skip
+    common = {"perturbations": perturbations, "sensitivities": sens, "block_windows": n,
+              "cases": groups, "dataset_perturbations": block_set,
+              "block_sensitivities": bsens}  # fmt: skip
+    cals = {"per_case": calibrate(model, joined, groups=groups, **common)}
     if args.pooled:
-        cals["pooled"] = calibrate(model, joined, perturbations=perturbations, sensitivities=sens,
-                                   block_windows=n, cases=groups)  # fmt: skip
+        cals["pooled"] = calibrate(model, joined, **common)
     result["diagnostics"] = diagnostics(tested)
     for mode, cal in cals.items():
         result[mode] = {

@@ -31,6 +31,14 @@ measured motor forces have no ρ: they use a second calibration fitted with b = 
 out of the pile they are zero by definition (conventions §1), and so is their interval. F_t
 and m_t intervals are clipped at 0 (both are ≥ 0).
 
+Per file (one shovel: ``hpinn predict``, ``hpinn evaluate``), a second normaliser serves
+the windows: ρ from the residual fitted over blocks of `DEFAULT_BLOCK_WINDOWS` consecutive
+windows (`residual_fit` with `window_blocks`), where a wrong material's bias adds up and the
+noise averages out, calibrated the same way on calibration files cut into the same blocks
+(`Calibration.dataset`, perturbations `DATASET_PERTURBATIONS`); one window at 10 % noise
+cannot show a wrong material, a block of 20 can (docs/results.md). Single windows (the
+library's `Predictor`, the API) keep the per-window calibration.
+
 The calibration needs the true latents (a simulated file): `calibrate` returns a
 `Calibration`, stored in the checkpoint's manifest under ``"uncertainty"``
 (`hpinn.checkpoint.set_uncertainty`, the ``hpinn calibrate`` command). A checkpoint without
@@ -55,6 +63,7 @@ from hpinn.physics.config import MaterialConfig, ShovelConfig
 from hpinn.types import LoadPrediction, SequenceBatch
 
 __all__ = [
+    "DATASET_PERTURBATIONS",
     "DEFAULT_BLOCK_WINDOWS",
     "DEFAULT_PERTURBATIONS",
     "FLOOR_GRID",
@@ -243,6 +252,11 @@ DEFAULT_PERTURBATIONS = MATERIAL_PAIR
 0.967 / 0.930 / 0.944 all-case coverage (F_t / F_n / m_t), for a quarter of the extra
 passes; at lower noise ``"each+rigid"`` is the set whose ρ follows a wrong material."""
 
+DATASET_PERTURBATIONS = PERTURBATION_SETS["each+rigid"]
+"""The default perturbations of the dataset calibration (`Calibration.dataset`): its block
+fit needs directions that represent a wrong material (one group at a time: the pair cannot
+represent ``face-true``) and absorb a rigid-body misfit (measured, docs/results.md)."""
+
 
 @dataclass(frozen=True)
 class Calibration:
@@ -366,6 +380,11 @@ class Calibration:
             raw_blocks = data.get("dataset") if method == METHOD else None
             blocks = None if raw_blocks is None else _scales_from_dict(raw_blocks)
             block_windows = None if raw_blocks is None else int(raw_blocks["block_windows"])
+            block_set = (
+                perturbations
+                if raw_blocks is None or "perturbations" not in raw_blocks
+                else tuple(Perturbation.from_dict(p) for p in raw_blocks["perturbations"])
+            )
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise ValueError(
                 f"the manifest's uncertainty record ({method}) is incomplete or malformed "
@@ -376,7 +395,7 @@ class Calibration:
         )
         dataset = None
         if blocks is not None and block_windows is not None:
-            dataset = cls(level=level, perturbations=perturbations, unmeasured=unmeasured,
+            dataset = cls(level=level, perturbations=block_set, unmeasured=unmeasured,
                           block_windows=block_windows, **blocks)  # fmt: skip
         return cls(
             level=level,
@@ -409,6 +428,7 @@ def _dataset_dict(cal: Calibration) -> dict[str, Any]:
         **_scales_dict(cal),
         "residual_weights": dict(cal.residual_weights),
         "block_windows": cal.block_windows,
+        "perturbations": [p.to_dict() for p in cal.perturbations],
     }
 
 
@@ -759,6 +779,7 @@ def batch_intervals(
     level: float | None = None,
     rho: Mapping[str, FloatArray] | None = None,
     rho_block: Mapping[str, FloatArray] | None = None,
+    sigma_block: Mapping[str, FloatArray] | None = None,
 ) -> dict[str, Interval]:
     """The ``level`` intervals ``(B, T)`` of every latent in ``nominal`` (module docstring).
 
@@ -767,7 +788,8 @@ def batch_intervals(
     None or when the calibration has no residual term) `Calibration.for_unmeasured`.
     ``rho_block``: the block residual (`Sensitivities.rho_block`, fitted with the
     ``block_windows`` of `Calibration.dataset`); the windows where it is finite use
-    `Calibration.dataset` (when the calibration has one).
+    `Calibration.dataset` (when the calibration has one), with σ ``sigma_block`` (from the
+    dataset calibration's perturbations; None: ``sigma``).
     """
     depth = batch.depth.double().cpu().numpy()
     fallback = calibration.for_unmeasured()
@@ -786,9 +808,8 @@ def batch_intervals(
         if rb is not None and calibration.dataset is not None:
             rows = np.asarray(np.isfinite(rb).all(axis=1), dtype=bool)
             blocked = calibration.dataset
-            own = blocked.q(name, level) * _normaliser(
-                blocked.scale(name), sigma[name], np.nan_to_num(rb)
-            )
+            sb = sigma[name] if sigma_block is None else sigma_block[name]
+            own = blocked.q(name, level) * _normaliser(blocked.scale(name), sb, np.nan_to_num(rb))
             half = np.where(rows[:, None], own, half)
         if name in _IN_PILE:
             half = np.where(depth > 0, half, 0.0)
@@ -846,6 +867,8 @@ def calibrate(
     sensitivities: Sensitivities | None = None,
     block_windows: int | None = DEFAULT_BLOCK_WINDOWS,
     cases: Sequence[str] | None = None,
+    dataset_perturbations: Sequence[Perturbation] | None = None,
+    block_sensitivities: Sensitivities | None = None,
 ) -> Calibration:
     """Fit the normalisers and q̂ on a batch with the true latents (synthetic data).
 
@@ -873,6 +896,12 @@ def calibrate(
             block ρ narrows some latent's interval (a residual weight ≠ 0).
         cases: label per cycle of the shovel it comes from (one simulated case each);
             blocks never mix cases. None: ``groups``, or else the batch is one case.
+        dataset_perturbations: the perturbations of the dataset calibration (None:
+            `DATASET_PERTURBATIONS`, ``each+rigid``: the directions that represent a wrong
+            material and absorb a rigid-body misfit; the per-window calibration keeps
+            ``perturbations``, so that a single window's cost is unchanged).
+        block_sensitivities: ``dataset_sensitivities(model, batch, dataset_perturbations,
+            block_windows=block_windows, cases=cases)`` if already computed.
 
     Raises:
         ValueError: the batch has no true latents, or the model estimates none, or
@@ -881,17 +910,31 @@ def calibrate(
     if groups is not None and len(groups) != batch.batch_size:
         raise ValueError(f"groups has {len(groups)} labels for {batch.batch_size} cycles")
     use_forces = residual and batch.motor_forces is not None
-    blocked = block_windows if use_forces else None
+    blocked = (
+        block_windows if use_forces and block_windows is not None and block_windows > 1 else None
+    )
+    block_set = tuple(
+        DATASET_PERTURBATIONS if dataset_perturbations is None else dataset_perturbations
+    )
+    case_labels = cases if cases is not None else groups
     if sensitivities is None:
         sensitivities = dataset_sensitivities(
-            model, batch, perturbations, None, chunk_size, use_forces, blocked,
-            cases if cases is not None else groups,
+            model, batch, perturbations, None, chunk_size, use_forces,
+            blocked if block_set == tuple(perturbations) else None, case_labels,
         )  # fmt: skip
-    nominal, sigma, rho, rho_block = sensitivities
+    nominal, sigma, rho, _ = sensitivities
     if not use_forces:
-        rho = rho_block = None
-    if blocked is None:
-        rho_block = None
+        rho = None
+    rho_block = sigma_block = None
+    if blocked is not None:
+        if block_sensitivities is None:
+            if block_set == tuple(perturbations) and sensitivities.rho_block is not None:
+                block_sensitivities = sensitivities
+            else:
+                block_sensitivities = dataset_sensitivities(
+                    model, batch, block_set, None, chunk_size, True, blocked, case_labels
+                )
+        rho_block, sigma_block = block_sensitivities.rho_block, block_sensitivities.sigma
     if not nominal:
         raise ValueError("the model estimates no latents (F_t, F_n, m_t): nothing to calibrate")
     labels = np.asarray(groups if groups is not None else [""] * batch.batch_size, dtype=object)
@@ -918,11 +961,12 @@ def calibrate(
                 s,
                 {_level_key(lv): _grouped_quantile(scores, lab, lv) for lv in levels},
             )
-        if rho_block is not None:
+        if rho_block is not None and sigma_block is not None:
             rb = rho_block[name][m]
             inside = np.isfinite(rb)
             if inside.any():
-                e, sg, lb, rr = err[inside], sig[inside], lab[inside], rb[inside]
+                sg = sigma_block[name][m][inside]
+                e, lb, rr = err[inside], lab[inside], rb[inside]
                 s = _fit_scale(e, sg, rr, lb, level, mean_abs)
                 scores = e / _normaliser(s, sg, rr)
                 fits["dataset"][name] = (
@@ -944,7 +988,7 @@ def calibrate(
             level=level,
             floors={k: v[0].floor for k, v in table.items()},
             quantiles={k: v[1] for k, v in table.items()},
-            perturbations=tuple(perturbations),
+            perturbations=block_set if mode == "dataset" else tuple(perturbations),
             info=extra,
             sigma_weights={k: v[0].sigma for k, v in table.items()},
             residual_weights=weights if any(weights.values()) else {},
@@ -959,7 +1003,6 @@ def calibrate(
     dataset = None
     if (
         blocked is not None
-        and blocked > 1
         and set(fits["dataset"]) == set(nominal)
         and any(v[0].residual != 0.0 for v in fits["dataset"].values())
     ):
@@ -974,6 +1017,7 @@ def calibrate(
             "groups": sorted({str(g) for g in labels}) if groups else None,
             "residual": rho is not None,
             "block_windows": None if dataset is None else blocked,
+            "dataset_perturbations": None if dataset is None else [p.name for p in block_set],
         },
         dataset,
     )
@@ -1065,18 +1109,33 @@ def dataset_intervals(
     residual fitted in blocks of its ``block_windows`` consecutive windows and the
     intervals are that calibration's; a case with fewer windows gets the per-window ones."""
     blocked = calibration.dataset
-    forces = (
-        use_forces
-        and batch.motor_forces is not None
-        and (calibration.uses_residual or blocked is not None)
+    forces = use_forces and batch.motor_forces is not None
+    block = None
+    if (
+        forces
+        and blocked is not None
+        and (window_blocks(batch.batch_size, blocked.block_windows, cases) >= 0).any()
+    ):
+        block = dataset_sensitivities(
+            model, batch, blocked.perturbations, material, chunk_size, True,
+            blocked.block_windows, cases,
+        )  # fmt: skip
+    covered = (
+        block is not None
+        and block.rho_block is not None
+        and all(bool(np.isfinite(v).all()) for v in block.rho_block.values())
     )
-    sens = dataset_sensitivities(
-        model, batch, calibration.perturbations, material, chunk_size, forces,
-        None if blocked is None else blocked.block_windows, cases,
-    )  # fmt: skip
+    if covered and block is not None:  # every window in a block: no per-window pass needed
+        sens = block
+    else:
+        sens = dataset_sensitivities(
+            model, batch, calibration.perturbations, material, chunk_size,
+            forces and calibration.uses_residual,
+        )  # fmt: skip
     return batch_intervals(
-        sens.nominal, sens.sigma, batch, calibration, level, sens.rho, sens.rho_block
-    )
+        sens.nominal, sens.sigma, batch, calibration, level, sens.rho,
+        None if block is None else block.rho_block, None if block is None else block.sigma,
+    )  # fmt: skip
 
 
 def coverage_report(

@@ -14,7 +14,11 @@ sensitivities (`hpinn.uncertainty`): σ, the spread of the latents under the per
 configurations of ``--perturbations``, and ρ, the latent shift the window's measured motor
 forces point at along the same perturbations; their weights are calibrated here, and a
 window without measured forces gets the intervals of a second calibration without ρ
-(``--no-residual``: σ only). A registered model's manifest is part of its identity:
+(``--no-residual``: σ only). A third calibration serves whole files (``hpinn predict``,
+``hpinn evaluate``: a file is one shovel): ρ fitted over blocks of 20 consecutive cycles,
+where a wrong material shows although one window at 10 % noise cannot show it (kept only
+where it narrows an interval; ``--perturbations each+rigid`` is the set where it does, see
+docs/model.md "Latent intervals"). A registered model's manifest is part of its identity:
 calibrate a checkpoint before registering it.
 """
 
@@ -121,6 +125,7 @@ def calibrate_command(
         batch,
         level=level,
         groups=groups if per_file else None,
+        cases=groups,
         perturbations=PERTURBATION_SETS[perturbations],
         info={"data": names, "per_file": per_file, "perturbation_set": perturbations},
         chunk_size=batch_size,
@@ -129,7 +134,7 @@ def calibrate_command(
     set_uncertainty(checkpoint, cal.to_dict())
     bare = cal.for_unmeasured()
     report = coverage_report(
-        dataset_intervals(loaded.model, batch, cal, chunk_size=batch_size), batch
+        dataset_intervals(loaded.model, batch, cal, chunk_size=batch_size, cases=groups), batch
     )
     typer.echo(
         json.dumps(
