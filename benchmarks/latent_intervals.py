@@ -255,9 +255,10 @@ def plot(result: dict[str, Any], path: Path) -> None:
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("coverage on held-out cycles")
     axes[0][0].legend(loc="lower right", fontsize=7)
-    fig.suptitle(f"Latent intervals of wk55-hpinn ({result['perturbations']}, "
-                 f"{result['noise']:.0%} noise): coverage vs nominal level "
-                 "(thin: the 7 cases, dataset; band 85–95 %)", fontsize=9)  # fmt: skip
+    fig.suptitle(f"Latent intervals of wk55-hpinn ({result['noise']:.0%} noise; per window: "
+                 f"{result['perturbations']}; dataset: {result['dataset_perturbations']}, blocks "
+                 f"of {result['block_windows']}): coverage vs nominal level\n(thin: the 7 cases, "
+                 "dataset; band 85–95 %)", fontsize=9)  # fmt: skip
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
