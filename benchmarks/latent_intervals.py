@@ -9,7 +9,8 @@ at ``--noise`` (10 % by default): the exact configuration, and data whose TRUE s
 material differs from what the model believes (handle and dipper masses ×0.9 / ×1.1, sheave
 ±0.3 m, the robustness study's material ``face-true`` (c 4,000 Pa, γ 2,000 kg/m³, φ 38°)
 instead of ``ore``, and masses ×1.1 + sheave +0.3 m + face-true combined): ``--cycles``
-calibration cycles per case (seeds 100+) and as many held-out test cycles (seeds 200+). The
+calibration cycles per case (seeds 100+) and as many held-out test cycles (seeds 200+, or
+``--test-seed``). The
 checkpoint is calibrated with ``--perturbations`` (`hpinn.uncertainty.calibrate`) per case
 (q̂ the largest of the cases', the ``hpinn calibrate`` default for several files) and, with
 ``--pooled``, also pooled (marginal). Each calibration is tested twice on the held-out
@@ -325,6 +326,8 @@ def main() -> None:
     )
     ap.add_argument("--block-windows", type=int, default=DEFAULT_BLOCK_WINDOWS,
                     help="windows per block of the dataset calibration's residual fit")  # fmt: skip
+    ap.add_argument("--test-seed", type=int, default=200,
+                    help="first seed of the held-out cycles (calibration: 100)")  # fmt: skip
     ap.add_argument("--repeats", type=int, default=10, help="timing repeats (0: no timing)")
     ap.add_argument("--out", type=Path, default=Path("/tmp/latent-intervals"))
     ap.add_argument("--plot", type=Path, default=None, help="PNG of the calibration plot")
@@ -333,7 +336,8 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     perturbations = PERTURBATION_SETS[args.perturbations]
-    calib, test = simulated(args.cycles, 100, args.noise), simulated(args.cycles, 200, args.noise)
+    calib = simulated(args.cycles, 100, args.noise)
+    test = simulated(args.cycles, args.test_seed, args.noise)
     model = load_checkpoint(default_checkpoint_path()).model
     joined = concatenate_batches(list(calib.values()))
     groups = [name for name, b in calib.items() for _ in range(b.batch_size)]
