@@ -728,10 +728,11 @@ def _sensitivities(
     nominal: Mapping[str, FloatArray] | None = None,
     nominal_forces: FloatArray | None = None,
     blocks: npt.NDArray[np.int64] | None = None,
+    window_rho: bool = True,
 ) -> Sensitivities:
     """Nominal latents (computed unless given), σ and, with ``measured`` ``(B, T, 2)``
-    motor forces, ρ, for one chunk; with ``blocks`` (`window_blocks` labels of the chunk's
-    windows, whole blocks only) also the block ρ."""
+    motor forces, ρ (unless not ``window_rho``), for one chunk; with ``blocks``
+    (`window_blocks` labels of the chunk's windows, whole blocks only) also the block ρ."""
     if nominal is None or nominal_forces is None:
         pred = _forward(model, batch, material)
         nominal = _latents(pred)
@@ -746,7 +747,7 @@ def _sensitivities(
             {name: [p.latents[name] - y for p in passes] for name, y in nominal.items()},
             batch.mask.cpu().numpy(),
         )
-        rho = residual_sensitivity(*args)
+        rho = residual_sensitivity(*args) if window_rho or blocks is None else None
         if blocks is not None:
             alone = blocks < 0  # outside a block: a label of its own, then NaN
             labels = np.where(alone, -1 - np.arange(blocks.shape[0]), blocks)
@@ -1037,6 +1038,7 @@ def dataset_sensitivities(
     use_forces: bool = True,
     block_windows: int | None = None,
     cases: Sequence[Any] | None = None,
+    window_rho: bool = True,
 ) -> Sensitivities:
     """ŷ, σ and (with ``use_forces`` and the batch's motor forces) ρ for a whole batch, in
     chunks of about ``chunk_size`` cycles; `batch_intervals` turns them into intervals for
@@ -1045,7 +1047,8 @@ def dataset_sensitivities(
     With ``block_windows``, also the block ρ (`Sensitivities.rho_block`): the residual
     fitted over blocks of that many consecutive windows of each case (``cases``: one label
     per window, e.g. its file; None: the batch is one case), `window_blocks`. A chunk never
-    splits a block."""
+    splits a block. ``window_rho=False`` skips the per-window ρ where the block one is
+    computed (`dataset_intervals`)."""
     blocks = None
     if block_windows is not None and use_forces and batch.motor_forces is not None:
         blocks = window_blocks(batch.batch_size, block_windows, cases)
@@ -1058,7 +1061,9 @@ def dataset_sensitivities(
         forces = sub.motor_forces if use_forces else None
         measured = None if forces is None else forces.double().cpu().numpy()
         own = None if blocks is None else blocks[chunk]
-        part = _sensitivities(model, sub, perturbations, material, measured, blocks=own)
+        part = _sensitivities(
+            model, sub, perturbations, material, measured, blocks=own, window_rho=window_rho
+        )
         for name in part.nominal:
             nominal.setdefault(name, []).append(part.nominal[name])
             sigma.setdefault(name, []).append(part.sigma[name])
@@ -1118,7 +1123,7 @@ def dataset_intervals(
     ):
         block = dataset_sensitivities(
             model, batch, blocked.perturbations, material, chunk_size, True,
-            blocked.block_windows, cases,
+            blocked.block_windows, cases, window_rho=False,
         )  # fmt: skip
     covered = (
         block is not None
