@@ -326,6 +326,8 @@ def main() -> None:
     )
     ap.add_argument("--block-windows", type=int, default=DEFAULT_BLOCK_WINDOWS,
                     help="windows per block of the dataset calibration's residual fit")  # fmt: skip
+    ap.add_argument("--calibration-cycles", type=int, default=None,
+                    help="calibration cycles per case (default: --cycles)")  # fmt: skip
     ap.add_argument("--test-seed", type=int, default=200,
                     help="first seed of the held-out cycles (calibration: 100)")  # fmt: skip
     ap.add_argument("--repeats", type=int, default=10, help="timing repeats (0: no timing)")
@@ -336,7 +338,7 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     perturbations = PERTURBATION_SETS[args.perturbations]
-    calib = simulated(args.cycles, 100, args.noise)
+    calib = simulated(args.calibration_cycles or args.cycles, 100, args.noise)
     test = simulated(args.cycles, args.test_seed, args.noise)
     model = load_checkpoint(default_checkpoint_path()).model
     joined = concatenate_batches(list(calib.values()))

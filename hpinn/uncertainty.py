@@ -36,7 +36,7 @@ the windows: ρ from the residual fitted over blocks of `DEFAULT_BLOCK_WINDOWS` 
 windows (`residual_fit` with `window_blocks`), where a wrong material's bias adds up and the
 noise averages out, calibrated the same way on calibration files cut into the same blocks
 (`Calibration.dataset`, perturbations `DATASET_PERTURBATIONS`); one window at 10 % noise
-cannot show a wrong material, a block of 20 can (docs/results.md). Single windows (the
+cannot show a wrong material, a block of 40 can (docs/results.md). Single windows (the
 library's `Predictor`, the API) keep the per-window calibration.
 
 The calibration needs the true latents (a simulated file): `calibrate` returns a
@@ -129,10 +129,12 @@ with the floor and b)."""
 RESIDUAL_GRID = (0.0, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
 """Candidate weights b of ρ (relative to a and the floor)."""
 
-DEFAULT_BLOCK_WINDOWS = 20
+DEFAULT_BLOCK_WINDOWS = 40
 """Windows per block of the dataset calibration's residual fit (`Calibration.dataset`):
-measured at 10 % noise over 160 test cycles per case (docs/results.md, "Second round"),
-10 to 40 give similar per-case coverage, 20 the best mix of F_n and m_t."""
+measured at 10 % noise, 160 calibration and 160 test cycles per case, two test seeds
+(docs/results.md, "Second round"): blocks of 10 and 20 leave a wrong material's F_t at
+0.79–0.84 in some case, blocks of 40 at 0.88 or more. A file needs at least 40 cycles;
+a shorter one gets the per-window intervals."""
 
 _NOISE_ITERATIONS = 3
 """Fits of `residual_sensitivity`: the first scales the noise by the raw residual, each next
