@@ -414,6 +414,13 @@ def test_dataset_calibration_separates_a_wrong_material_one_window_cannot() -> N
     short = wrong_test.select(slice(0, 5))
     a, b = dataset_intervals(model, short, grouped), dataset_intervals(model, short, window)
     np.testing.assert_allclose(a[ft].upper, b[ft].upper)
+    # a record of the first round (no "dataset" key) loads and gives the per-window intervals
+    record = grouped.to_dict()
+    del record["dataset"]
+    old = Calibration.from_dict(record)
+    assert old.dataset is None
+    c, d = dataset_intervals(model, wrong_test, old), dataset_intervals(model, wrong_test, window)
+    np.testing.assert_allclose(c[ft].upper, d[ft].upper)
 
 
 def test_legacy_records_load_and_give_their_old_intervals(batch: SequenceBatch) -> None:
