@@ -896,7 +896,9 @@ def calibrate(
         block_windows: also fit `Calibration.dataset`, for datasets whose residual is
             fitted in blocks of this many consecutive windows of one case (`residual_fit`);
             None (or ``residual=False``): no dataset calibration. It is kept only where the
-            block ρ narrows some latent's interval (a residual weight ≠ 0).
+            block ρ narrows some latent's interval (a residual weight ≠ 0), and only when
+            every case has at least ``block_windows`` cycles (a case without a block would
+            be missing from its calibration).
         cases: label per cycle of the shovel it comes from (one simulated case each);
             blocks never mix cases. None: ``groups``, or else the batch is one case.
         dataset_perturbations: the perturbations of the dataset calibration (None:
@@ -967,7 +969,7 @@ def calibrate(
         if rho_block is not None and sigma_block is not None:
             rb = rho_block[name][m]
             inside = np.isfinite(rb)
-            if inside.any():
+            if inside.all():  # every case has a block: a case left out would not be covered
                 sg = sigma_block[name][m][inside]
                 e, lb, rr = err[inside], lab[inside], rb[inside]
                 s = _fit_scale(e, sg, rr, lb, level, mean_abs)

@@ -408,6 +408,15 @@ def test_dataset_calibration_separates_a_wrong_material_one_window_cannot() -> N
     assert good[ft]["mean_width"] < 0.25 * bad[ft]["mean_width"]
     pooled = calibrate(model, cal_batch, perturbations=each, cases=groups, block_windows=10)
     assert pooled.dataset is not None
+    # a case with fewer cycles than one block: no dataset calibration (it would miss that case)
+    short_case = concatenate_batches(
+        [cal_batch.select(slice(0, 200)), wrong_test.select(slice(0, 5))]
+    )
+    labels = ["right"] * 200 + ["wrong"] * 5
+    assert (
+        calibrate(model, short_case, perturbations=each, groups=labels, block_windows=10).dataset
+        is None
+    )
     assert report(replace(pooled, dataset=None), wrong_test)[ft]["coverage"] < 0.8
     assert report(pooled, wrong_test)[ft]["coverage"] >= 0.85
     # a dataset shorter than one block gets the per-window intervals

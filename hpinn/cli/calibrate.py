@@ -16,9 +16,9 @@ forces point at along the same perturbations; their weights are calibrated here,
 window without measured forces gets the intervals of a second calibration without ρ
 (``--no-residual``: σ only). A third calibration serves whole files (``hpinn predict``,
 ``hpinn evaluate``: a file is one shovel): ρ fitted over blocks of 40 consecutive cycles,
-where a wrong material shows although one window at 10 % noise cannot show it (kept only
-where it narrows an interval; ``--perturbations each+rigid`` is the set where it does, see
-docs/model.md "Latent intervals"). A registered model's manifest is part of its identity:
+where a wrong material shows although one window at 10 % noise cannot show it (its own
+perturbations, ``each+rigid``; kept only where it narrows an interval; files of at least 40
+cycles; docs/model.md "Latent intervals"). A registered model's manifest is part of its identity:
 calibrate a checkpoint before registering it.
 """
 
