@@ -114,6 +114,15 @@ def train_command(
     grad_clip: Annotated[
         float, typer.Option(help="Clip the gradient norm to this; 0 disables clipping.")
     ] = 1.0,
+    weight_average_epochs: Annotated[
+        float,
+        typer.Option(
+            help="Validate, early-stop on and save an exponential moving average of the "
+            "weights with this time constant in epochs (0: off, the last step's weights). "
+            "Takes the mini-batch gradient noise of heavily noisy targets out of the "
+            "checkpoint (docs/model.md, 'Weight averaging')."
+        ),
+    ] = 0.0,
     hidden: Annotated[
         int | None, typer.Option(help="LSTM/head width of the model (default: model's own).")
     ] = None,
@@ -209,6 +218,7 @@ def train_command(
                  "--max-train-cycles": max_train_cycles, "--drive-friction": drive_friction,
                  "--sensor-lag": sensor_lag, "--identify": identify or None,
                  "--normal-inputs": normal_inputs,
+                 "--weight-average-epochs": weight_average_epochs or None,
                  "--identify-material": identify_material or None}  # fmt: skip
         for option, value in given.items():
             if value is not None:
@@ -245,6 +255,7 @@ def train_command(
             lr_schedule=lr_schedule,
             weight_decay=weight_decay,
             grad_clip=grad_clip if grad_clip > 0 else None,
+            weight_average_epochs=weight_average_epochs,
             seed=seed,
             patience=patience,
             validation_fraction=validation_fraction,

@@ -5,6 +5,8 @@
 * ``model.safetensors`` – the weights after the last finished epoch,
 * ``optimizer.safetensors`` – every tensor of the optimiser state, keyed
   ``state.<param index>.<name>`` (e.g. Adam's ``exp_avg``, ``exp_avg_sq``, ``step``),
+* ``averaged.safetensors`` – the moving average of the weights, only with
+  ``TrainConfig.weight_average_epochs`` (`hpinn.train._averaging`),
 * ``state.json`` – the loop's counters and the optimiser's non-tensor state
   (``param_groups``, scalar entries), written last, atomically: its presence marks a
   complete state.
@@ -23,12 +25,13 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-__all__ = ["STATE_DIR", "load_training_state", "save_training_state"]
+__all__ = ["STATE_DIR", "load_averaged", "load_training_state", "save_training_state"]
 
 STATE_DIR = "state"
 _MODEL = "model.safetensors"
 _OPTIM = "optimizer.safetensors"
 _JSON = "state.json"
+_AVERAGED = "averaged.safetensors"
 
 
 def _flatten_optimizer(
@@ -57,13 +60,21 @@ def _unflatten_optimizer(tensors: dict[str, torch.Tensor], meta: dict[str, Any])
 
 
 def save_training_state(
-    out_dir: Path, model: nn.Module, optimizer: torch.optim.Optimizer | None, loop: dict[str, Any]
+    out_dir: Path,
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer | None,
+    loop: dict[str, Any],
+    *,
+    extra: dict[str, torch.Tensor] | None = None,
 ) -> None:
-    """Write the resume state of a run under ``out_dir/state``."""
+    """Write the resume state of a run under ``out_dir/state`` (``extra``: the averaged
+    weights, `hpinn.train._averaging.WeightAverage.tensors`)."""
     d = out_dir / STATE_DIR
     d.mkdir(parents=True, exist_ok=True)
     weights = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
     save_file(weights, str(d / _MODEL))
+    if extra is not None:
+        save_file(extra, str(d / _AVERAGED))
     optim_meta: dict[str, Any] | None = None
     if optimizer is not None:
         tensors, optim_meta = _flatten_optimizer(optimizer)
@@ -91,3 +102,9 @@ def load_training_state(
         optimizer.load_state_dict(_unflatten_optimizer(tensors, payload["optimizer"]))
     loop: dict[str, Any] = payload["loop"]
     return loop
+
+
+def load_averaged(out_dir: Path) -> dict[str, torch.Tensor] | None:
+    """The averaged weights of ``out_dir/state`` (None when the run kept none)."""
+    path = out_dir / STATE_DIR / _AVERAGED
+    return load_file(str(path)) if path.is_file() else None

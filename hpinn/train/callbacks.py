@@ -35,6 +35,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from hpinn.train._averaging import WeightAverage
 from hpinn.train._state import save_training_state
 from hpinn.train.config import Progress, TrainConfig
 
@@ -75,6 +76,8 @@ class LoopState:
         history: one record per finished epoch (what ``history.json`` holds).
         elapsed_before: wall time of earlier, resumed parts of the run (s).
         started: ``time.perf_counter()`` when this part started.
+        averaging: the moving average of the weights (`TrainConfig.weight_average_epochs`),
+            None when off; validation and the checkpoint then use its weights.
     """
 
     config: TrainConfig
@@ -96,6 +99,7 @@ class LoopState:
     history: list[dict[str, Any]] = field(default_factory=list)
     elapsed_before: float = 0.0
     started: float = field(default_factory=time.perf_counter)
+    averaging: WeightAverage | None = None
 
     def elapsed(self) -> float:
         """Wall time of the whole run so far (s), earlier resumed parts included."""
@@ -199,21 +203,22 @@ class ResumeState(Callback):
     """Writes ``<out>/state`` (weights, optimiser, counters, history) after every epoch."""
 
     def on_epoch_end(self, state: LoopState) -> None:
-        save_training_state(
-            state.out_dir,
-            state.model,
-            state.optimizer,
-            {
-                "run": state.run_info,
-                "epoch": state.epoch,
-                "best_score": state.best_score,
-                "best_epoch": state.best_epoch,
-                "bad_epochs": state.bad_epochs,
-                "elapsed_s": state.elapsed(),
-                "history": state.history,
-                "stopped_early": state.stopped_early,
-            },
-        )
+        averaging = state.averaging
+        loop: dict[str, Any] = {
+            "run": state.run_info,
+            "epoch": state.epoch,
+            "best_score": state.best_score,
+            "best_epoch": state.best_epoch,
+            "bad_epochs": state.bad_epochs,
+            "elapsed_s": state.elapsed(),
+            "history": state.history,
+            "stopped_early": state.stopped_early,
+        }
+        extra = None
+        if averaging is not None:
+            loop["averaged_updates"] = averaging.updates
+            extra = averaging.tensors()
+        save_training_state(state.out_dir, state.model, state.optimizer, loop, extra=extra)
 
 
 class ProgressReporter(Callback):

@@ -53,6 +53,10 @@ class TrainConfig:
             paper's Ω; this is an alternative knob).
         grad_clip: clip the global gradient norm to this (None: no clipping); 1.0 keeps the
             first steps of the LSTM stable when the forces are far from their mean.
+        weight_average_epochs: τ > 0 validates, early-stops on and saves an exponential
+            moving average of the weights with a time constant of τ epochs instead of the last
+            step's weights (`hpinn.train._averaging`: the mini-batch gradient noise of heavily
+            noisy targets averaged out of the checkpoint); 0 (the default): off.
         seed: seeds torch (weights) and every shuffle; the same seed and data give the same
             checkpoint.
         patience: stop after this many epochs without a better validation score.
@@ -93,6 +97,7 @@ class TrainConfig:
     min_lr_fraction: float = 0.05
     weight_decay: float = 0.0
     grad_clip: float | None = 1.0
+    weight_average_epochs: float = 0.0
     seed: int = 0
     patience: int = 20
     min_delta: float = 1e-4
@@ -124,6 +129,8 @@ class TrainConfig:
             raise bad("min_lr_fraction", "must be in (0, 1]")
         if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
             raise bad("weight_decay", "must be >= 0")
+        if not (math.isfinite(self.weight_average_epochs) and self.weight_average_epochs >= 0):
+            raise bad("weight_average_epochs", "must be >= 0 (0: off)")
         if self.grad_clip is not None and not self.grad_clip > 0:
             raise bad("grad_clip", "must be > 0 or None")
         if not 0 <= self.min_delta < 1:
@@ -157,6 +164,8 @@ class TrainConfig:
         out: dict[str, Any] = {}
         for f in dataclasses.fields(self):
             out[f.name] = getattr(self, f.name)
+        if self.weight_average_epochs == 0:  # off: the manifests and resume states as before
+            del out["weight_average_epochs"]
         out["model"] = self.model_dict()
         return out
 

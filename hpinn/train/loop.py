@@ -25,6 +25,11 @@ process's C allocator to keep freed memory for reuse (`hpinn.runtime`: glibc's m
 would otherwise fault in the large per-step buffers anew each step; process-wide, no value
 changes).
 
+Weight averaging (``weight_average_epochs`` > 0, `hpinn.train._averaging`): an exponential
+moving average of the weights follows every optimiser step; validation, early stopping and the
+saved checkpoint use the averaged weights, the optimiser the trained ones (both in the resume
+state).
+
 Early stopping. After every epoch the model predicts the validation cycles and gets a score
 (`hpinn.train.validation`: mean RMSE / σ of hoist and crowd, lower is better); the checkpoint
 is the best-scoring epoch's and the run stops after ``patience`` epochs without a better one.
@@ -44,7 +49,8 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -56,10 +62,11 @@ from hpinn.data.split import SplitSource, run_split
 from hpinn.data.split import test_split_source as _source_of
 from hpinn.physics.config import MaterialConfig, ShovelConfig
 from hpinn.runtime import keep_freed_memory
+from hpinn.train._averaging import WeightAverage
 from hpinn.train._finish import finalise, still_improving, training_info
 from hpinn.train._model import DefaultFactory, ModelFactory, model_loss
 from hpinn.train._model import prepared_view as _prepared_view
-from hpinn.train._state import STATE_DIR, load_training_state
+from hpinn.train._state import STATE_DIR, load_averaged, load_training_state
 from hpinn.train.callbacks import (
     BestCheckpoint,
     Callback,
@@ -221,8 +228,15 @@ def fit(
             model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
         )
     state = LoopState(config, model, optimizer, out, run_info, started=started)
+    if trains_by_gradient and config.weight_average_epochs > 0:
+        steps = math.ceil(train_batch.batch_size / config.batch_size)
+        state.averaging = WeightAverage(model, config.weight_average_epochs, steps)
 
     def save_best(s: LoopState) -> None:
+        with _averaged(s):
+            _save(s)
+
+    def _save(s: LoopState) -> None:
         save_checkpoint(
             model,
             out / CHECKPOINT_DIR,
@@ -355,6 +369,13 @@ def _fit_closed_form(
     save_best(state)
 
 
+@contextmanager
+def _averaged(state: LoopState) -> Iterator[None]:
+    """The model holding its averaged weights inside the block, when the run averages."""
+    with state.averaging.applied(state.model) if state.averaging is not None else nullcontext():
+        yield
+
+
 def _restore(state: LoopState, loop: dict[str, Any] | None) -> None:
     """Continue from a saved resume state (model and optimiser already restored)."""
     if loop is None:
@@ -371,6 +392,11 @@ def _restore(state: LoopState, loop: dict[str, Any] | None) -> None:
     state.elapsed_before = float(loop["elapsed_s"])
     state.history = list(loop["history"])
     state.stopped_early = bool(loop.get("stopped_early", False))
+    if state.averaging is not None:
+        tensors = load_averaged(state.out_dir)
+        if tensors is None:
+            raise ValueError(f"{state.out_dir / STATE_DIR} holds no averaged weights")
+        state.averaging.restore(tensors, int(loop["averaged_updates"]))
 
 
 def _train(
@@ -421,6 +447,8 @@ def _train(
             if config.grad_clip is not None:
                 nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
             optimizer.step()
+            if state.averaging is not None:
+                state.averaging.update(model)
             for key, value in terms.as_dict().items():
                 sums[key] = sums.get(key, 0.0) + value
             steps += 1
@@ -431,7 +459,8 @@ def _train(
             state.epoch = epoch - 1
             break
         state.loss = {k: v / max(1, steps) for k, v in sums.items()}
-        state.validation = validation_figures(model, val_batch, sigma, view=val_view)
+        with _averaged(state):
+            state.validation = validation_figures(model, val_batch, sigma, view=val_view)
         state.epoch_s = time.perf_counter() - t0
         state.history.append(
             {
