@@ -17,6 +17,14 @@ The rows say which channel's error reaches F_n and how much of it is a per-cycle
 (``cut`` is short for ``{"normal_inputs": "cut"}``), optionally ``@`` followed by a JSON object
 of `TrainConfig` fields; it prints the test split's F_n, m_t, hoist and crowd figures against
 the clean truth, one line per variant (one torch thread each, run one after the other).
+
+``ensemble`` predicts the data's test split with each ``--checkpoint`` and with the mean of
+their predictions (a seed ensemble), and prints the same figures for each.
+
+``offset`` asks whether the per-cycle position offset can be estimated from the cycle's own
+samples out of the pile (F_t = F_n = 0 there): with the file's rigid body and the measured
+motor forces, one Gauss–Newton step for a constant δψ, δr per cycle (maximum a posteriori
+with the offset's known prior σ/√N), compared with the true offset of the fused positions.
 """
 
 from __future__ import annotations
@@ -128,6 +136,93 @@ def train(args: argparse.Namespace) -> None:
         }), flush=True)  # fmt: skip
 
 
+def offset(args: argparse.Namespace) -> None:
+    """Can a cycle's own out-of-pile samples identify its position offset? (module doc)"""
+    from hpinn.models._features import hold_padding, smooth_motion
+    from hpinn.simulate import SimulationConfig, simulate
+
+    torch.set_num_threads(1)
+    shovel, ore = load_shovel("wk55"), load_material("ore")
+    sets = {}
+    for a in (0.0, args.noise):
+        cfg = SimulationConfig(shovel=shovel, material=ore, n_cycles=args.cycles, noise=a, seed=0)
+        sets[a] = simulate(cfg).dataset.to_batch(dtype=torch.float64)
+    clean, noisy = sets[0.0], sets[args.noise]
+    assert noisy.motor_forces is not None
+    fused = smooth_motion(hold_padding(noisy), args.window)
+    mask, depth = clean.mask, clean.depth
+    steps = torch.arange(depth.shape[1])
+    inside = (depth > 0) & mask
+    first = torch.where(inside, steps, depth.shape[1]).min(1).values
+    empty = (steps < first[:, None]) & mask  # before the first contact: F = 0, no load
+    masses = ShovelMasses.from_config(shovel)
+    zero = torch.zeros_like(depth)
+
+    def motors(q: torch.Tensor) -> torch.Tensor:
+        f = motor_forces_from_motion(q, fused.qd, fused.qdd, masses,
+                                     (shovel.sheave_x, shovel.sheave_y), zero, zero)  # fmt: skip
+        return torch.stack([f.hoist, f.crowd], -1)
+
+    f0 = motors(fused.q)
+    sigma = args.noise / 3**0.5 * f0.abs().clamp(min=1e3)  # U(−a, a) noise: σ = a|F|/√3
+    res = (noisy.motor_forces - f0) / sigma
+    jac = []
+    for k, h in ((0, 1e-4), (1, 1e-3)):
+        dq = torch.zeros(2, dtype=torch.float64)
+        dq[k] = h
+        jac.append((motors(fused.q + dq) - f0) / sigma / h)
+    j = torch.stack(jac, -1) * empty[..., None, None]
+    info = torch.einsum("btck,btcl->bkl", j, j)
+    true = ((fused.q - clean.q) * mask[..., None]).sum(1) / mask.sum(1, keepdim=True)
+    prior_sd = true.pow(2).mean(0).sqrt()
+    est = -torch.linalg.solve(info + torch.diag(prior_sd.pow(-2)),
+                              torch.einsum("btck,btc->bk", j, res))  # fmt: skip
+    print(f"noise ±{100 * args.noise:g} %, {args.cycles} cycles, window {args.window} s; "
+          f"samples out of the pile before contact per cycle: "
+          f"{empty.sum(1).double().mean():.1f}")  # fmt: skip
+    print("| joint | true offset RMS | information / prior precision (median) | estimate RMS "
+          "| corr(estimate, truth) | offset RMS after correction |")  # fmt: skip
+    print("|---|---|---|---|---|---|")
+    for k, name in enumerate(("ψ (rad)", "r (m)")):
+        ratio = info[:, k, k].median() * prior_sd[k] ** 2
+        corr = torch.corrcoef(torch.stack([est[:, k], true[:, k]]))[0, 1]
+        after = (true[:, k] - est[:, k]).pow(2).mean().sqrt()
+        print(f"| {name} | {prior_sd[k]:.4f} | {ratio:.3f} | {est[:, k].pow(2).mean().sqrt():.4f} "
+              f"| {corr:.2f} | {after:.4f} |")  # fmt: skip
+
+
+def ensemble(args: argparse.Namespace) -> None:
+    """Each checkpoint alone, then the mean of their predictions, on the data's test split."""
+    from hpinn.checkpoint import load_checkpoint
+    from hpinn.data import load_dataset
+    from hpinn.evaluate.report import evaluate_prediction, predict_batch
+    from hpinn.types import LoadPrediction
+
+    torch.set_num_threads(1)
+    data = load_dataset(args.data)
+    assert data.meta.split is not None
+    batch = data.to_batch(data.meta.split.test)
+    preds = []
+
+    def line(label: str, pred: LoadPrediction) -> None:
+        c = evaluate_prediction(pred, batch).to_dict()["metrics"]["clean"]
+        print(json.dumps({"model": label, "F_n_r2": round(c["normal_resistance"]["r2"], 4),
+                          "F_n_rmse_kN": round(c["normal_resistance"]["rmse"] / 1e3, 2),
+                          "m_t_r2": round(c["loaded_mass"]["r2"], 4),
+                          "hoist_rmse_kN": round(c["hoist_force"]["rmse"] / 1e3, 2),
+                          "crowd_rmse_kN": round(c["crowd_force"]["rmse"] / 1e3, 2)}),
+              flush=True)  # fmt: skip
+
+    for path in args.checkpoint:
+        pred = predict_batch(load_checkpoint(path).model, batch)
+        preds.append(pred)
+        line(str(path), pred)
+    mean = {name: torch.stack([getattr(p, name) for p in preds]).mean(0)
+            for name in ("hoist_force", "crowd_force", "tangential_resistance",
+                         "normal_resistance", "loaded_mass")}  # fmt: skip
+    line(f"mean of {len(preds)}", LoadPrediction(**mean))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -140,9 +235,20 @@ def main() -> None:
     t.add_argument("--variant", action="append", default=None)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--out", type=Path, default=Path("/tmp/fn-under-noise"))
+    o = sub.add_parser("offset")
+    o.add_argument("--noise", type=float, default=0.25)
+    o.add_argument("--cycles", type=int, default=200)
+    o.add_argument("--window", type=float, default=2.0)
+    e = sub.add_parser("ensemble")
+    e.add_argument("--data", type=Path, required=True)
+    e.add_argument("--checkpoint", type=Path, action="append", required=True)
     args = ap.parse_args()
     if args.command == "diagnose":
         diagnose(args)
+    elif args.command == "offset":
+        offset(args)
+    elif args.command == "ensemble":
+        ensemble(args)
     else:
         args.variant = args.variant or ["default"]
         train(args)
