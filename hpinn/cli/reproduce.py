@@ -10,6 +10,28 @@ import typer
 __all__ = ["register", "reproduce_command"]
 
 
+def _noise_options(text: str) -> tuple[object, ...]:
+    """``--noise-options`` JSON -> a tuple of `hpinn.study.NoiseOptions`."""
+    import json
+
+    from hpinn.study import NoiseOptions
+
+    hint = "--noise-options"
+    try:
+        given = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise typer.BadParameter(f"not JSON: {exc}", param_hint=hint) from exc
+    if not isinstance(given, dict):
+        raise typer.BadParameter("a JSON object {noise: {options}}", param_hint=hint)
+    out = []
+    for noise, fields in given.items():
+        try:
+            out.append(NoiseOptions(noise=float(noise), **fields))
+        except (TypeError, ValueError) as exc:
+            raise typer.BadParameter(f"{noise}: {exc}", param_hint=hint) from exc
+    return tuple(out)
+
+
 def reproduce_command(
     out: Annotated[
         Path | None,
@@ -37,6 +59,16 @@ def reproduce_command(
     patience: Annotated[int | None, typer.Option(help="Early-stopping patience.")] = None,
     threads: Annotated[int | None, typer.Option(help="torch threads.")] = None,
     seed: Annotated[int | None, typer.Option(help="Training seed (default 0).")] = None,
+    noise_options: Annotated[
+        str | None,
+        typer.Option(
+            "--noise-options",
+            help='The HPINN\'s own options at some noise levels, as JSON: {"0.25": '
+            '{"hpinn": {HPINNConfig fields}, "epochs": N, "batch_size": N, '
+            '"lr_schedule": S, "patience": N, "weight_average_epochs": T}} '
+            "(hpinn.study.NoiseOptions; default: the same options at every level).",
+        ),
+    ] = None,
     motion_smoothing: Annotated[
         float | None,
         typer.Option(
@@ -73,7 +105,12 @@ def reproduce_command(
         if motion_smoothing < 0:
             raise typer.BadParameter("must be >= 0", param_hint="--motion-smoothing")
         changes["motion_smoothing"] = motion_smoothing
-    config = dataclasses.replace(config, **changes)  # type: ignore[arg-type]
+    if noise_options is not None:
+        changes["noise_options"] = _noise_options(noise_options)
+    try:
+        config = dataclasses.replace(config, **changes)  # type: ignore[arg-type]
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from exc
     if out is None:
         out = Path("reports/_quick") if quick else Path("reports")
     result = run_study(config, out, log=typer.echo)

@@ -16,8 +16,9 @@ Outputs under ``out``: ``data/`` (the datasets), ``runs/<kind>-<tag>/`` (``hpinn
 run directories with their checkpoints), ``study.json`` (every figure), ``README.md`` (the
 tables, beside the paper's numbers), ``*.png``. The study is restartable: a dataset file or
 a finished run (checkpoint with test metrics) already in ``out`` is reused, not redone.
-Nothing here looks at the simulator's hidden law; the test cycles are never used for
-training or model selection.
+`StudyConfig.noise_options` (`NoiseOptions`) gives the HPINN its own options at chosen noise
+levels (``hpinn reproduce --noise-options``). Nothing here looks at the simulator's hidden
+law; the test cycles are never used for training or model selection.
 
 Modules: `hpinn.study.config` (`StudyConfig`, `StudyResult`), `hpinn.study.runner` (the
 dataset cache, the runs, `run_study`), `hpinn.study.tables` (the Markdown tables beside the
@@ -26,8 +27,15 @@ The study is the top layer of the library: it uses simulate, data, train, evalua
 models; nothing in the library imports it.
 """
 
-from hpinn.study.config import StudyConfig, StudyResult
+from hpinn.study.config import NoiseOptions, StudyConfig, StudyResult
 from hpinn.study.runner import run_study
 from hpinn.study.tables import PAPER_TABLE5, PAPER_TABLES
 
-__all__ = ["PAPER_TABLE5", "PAPER_TABLES", "StudyConfig", "StudyResult", "run_study"]
+__all__ = [
+    "PAPER_TABLE5",
+    "PAPER_TABLES",
+    "NoiseOptions",
+    "StudyConfig",
+    "StudyResult",
+    "run_study",
+]

@@ -7,7 +7,31 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["StudyConfig", "StudyResult"]
+__all__ = ["NoiseOptions", "StudyConfig", "StudyResult"]
+
+
+@dataclass(frozen=True)
+class NoiseOptions:
+    """The HPINN's own options at one noise level of the noise study.
+
+    Every field but ``noise`` and ``hpinn`` is None (or 0) to keep the study's setting.
+
+    Attributes:
+        noise: the noise level a (a fraction, one of `StudyConfig.noise_levels`).
+        hpinn: `hpinn.models.HPINNConfig` fields over `StudyConfig.hpinn` at this level
+            (e.g. ``{"normal_inputs": "cut"}``).
+        epochs, batch_size, lr_schedule, patience: over the study's ``hpinn_epochs``,
+            ``batch_size``, ``lr_schedule`` and ``patience`` at this level.
+        weight_average_epochs: `hpinn.train.TrainConfig.weight_average_epochs` (0: off).
+    """
+
+    noise: float
+    hpinn: dict[str, Any] = field(default_factory=dict)
+    epochs: int | None = None
+    batch_size: int | None = None
+    lr_schedule: str | None = None
+    patience: int | None = None
+    weight_average_epochs: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -31,6 +55,10 @@ class StudyConfig:
         batch_size, learning_rate, lr_schedule: as `hpinn.train.TrainConfig`.
         hpinn, lstm, analytical: model config dicts (``{}``: the models' defaults, with
             ``motion_smoothing`` below for the two physics models).
+        noise_options: the HPINN's own options at some noise levels (`NoiseOptions`; ()
+            by default: the same options at every level). They apply to the noise study's run
+            at that level (and so to the comparison's HPINN when it is the comparison noise),
+            not to the sample-efficiency runs.
         motion_smoothing: Savitzky–Golay window (s) of the HPINN's and the analytical method's
             motion smoother (``HPINNConfig.motion_smoothing``), the same at every noise level.
         threads: torch threads for the whole study.
@@ -57,8 +85,27 @@ class StudyConfig:
     hpinn: dict[str, Any] = field(default_factory=dict)
     lstm: dict[str, Any] = field(default_factory=dict)
     analytical: dict[str, Any] = field(default_factory=dict)
+    noise_options: tuple[NoiseOptions, ...] = ()
     motion_smoothing: float = 2.0
     threads: int | None = None
+
+    def __post_init__(self) -> None:
+        seen: set[float] = set()
+        for opt in self.noise_options:
+            if not isinstance(opt, NoiseOptions):
+                raise ValueError(f"StudyConfig.noise_options holds NoiseOptions, got {opt!r}")
+            if opt.noise not in self.noise_levels:
+                raise ValueError(
+                    f"StudyConfig.noise_options: noise {opt.noise} is not one of the noise "
+                    f"levels {self.noise_levels}"
+                )
+            if opt.noise in seen:
+                raise ValueError(f"StudyConfig.noise_options: noise {opt.noise} given twice")
+            seen.add(opt.noise)
+
+    def options_at(self, noise: float) -> NoiseOptions | None:
+        """The `NoiseOptions` of ``noise`` (None: the study's own options)."""
+        return next((o for o in self.noise_options if o.noise == noise), None)
 
     @classmethod
     def quick(cls) -> StudyConfig:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import shutil
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -16,7 +18,7 @@ from hpinn.evaluate.metrics import noise_ceiling
 from hpinn.models import MODEL_CONFIGS
 from hpinn.physics.config import load_material, load_shovel
 from hpinn.simulate.simulator import SimulationConfig, simulate
-from hpinn.study.config import StudyConfig, StudyResult
+from hpinn.study.config import NoiseOptions, StudyConfig, StudyResult
 from hpinn.study.plots import write_plots
 from hpinn.study.tables import comparison_table, short, study_markdown
 from hpinn.train import TrainConfig, fit
@@ -83,17 +85,11 @@ class _Study:
         ckpt = run_dir / "checkpoint"
         summary_file = run_dir / "summary.json"
         smoothing = {"motion_smoothing": self.c.motion_smoothing}
-        options = {"hpinn": {**smoothing, **self.c.hpinn}, "lstm": dict(self.c.lstm),
+        level = self.c.options_at(noise) if kind == "hpinn" and size is None else None
+        own = {} if level is None else level.hpinn
+        options = {"hpinn": {**smoothing, **self.c.hpinn, **own}, "lstm": dict(self.c.lstm),
                    "analytical": {**smoothing, **self.c.analytical}}[kind]  # fmt: skip
         model_cfg = MODEL_CONFIGS[kind].from_dict(options)
-        if summary_file.is_file() and (ckpt / "manifest.json").is_file():
-            summary: dict[str, Any] = json.loads(summary_file.read_text())
-            manifest = read_manifest(ckpt)
-            if (
-                manifest.data_fingerprint == ds.fingerprint
-                and manifest.architecture == model_cfg.to_dict()
-            ):
-                return summary
         base_epochs = self.c.hpinn_epochs if kind == "hpinn" else self.c.lstm_epochs
         factor = 1.0 if size is None else min(self.c.small_epochs_factor, full / size)
         config = TrainConfig(
@@ -109,6 +105,22 @@ class _Study:
             threads=self.c.threads,
             name=f"{self.c.shovel}-{kind}",
         )
+        if level is not None:
+            config = _with_level(config, level)
+        if summary_file.is_file() and (ckpt / "manifest.json").is_file():
+            summary: dict[str, Any] = json.loads(summary_file.read_text())
+            manifest = read_manifest(ckpt)
+            if (
+                manifest.data_fingerprint == ds.fingerprint
+                and manifest.architecture == model_cfg.to_dict()
+                and _same_training(manifest.training.get("hyperparameters", {}), config)
+            ):
+                return summary
+            # a finished run made with other options: retrain it from scratch (its resume
+            # state belongs to the old options; an interrupted run's is left to fit to check)
+            shutil.rmtree(run_dir / "state", ignore_errors=True)
+            summary_file.unlink()
+            self.log(f"retraining {name}: its data or options changed")
         t0 = time.perf_counter()
         result = fit(config, ds, run_dir, resume=True)
         epoch_times = [h["epoch_s"] for h in result.history if h.get("epoch", 0) > 0]
@@ -130,6 +142,33 @@ class _Study:
             + short(summary["test"])
         )
         return summary
+
+
+_LEVEL_FIELDS = ("epochs", "batch_size", "lr_schedule", "patience", "weight_average_epochs")
+"""The `TrainConfig` fields a `NoiseOptions` can set: a cached run is reused only when its
+manifest's are the same."""
+
+
+def _with_level(config: TrainConfig, level: NoiseOptions) -> TrainConfig:
+    """``config`` with the training options of a noise level (`NoiseOptions`) over it."""
+    changes: dict[str, Any] = {
+        name: getattr(level, name)
+        for name in ("epochs", "batch_size", "lr_schedule", "patience")
+        if getattr(level, name) is not None
+    }
+    return dataclasses.replace(config, weight_average_epochs=level.weight_average_epochs, **changes)
+
+
+def _same_training(recorded: dict[str, Any], config: TrainConfig) -> bool:
+    """Whether a cached run's hyper-parameters match ``config`` on `_LEVEL_FIELDS` (a field
+    missing from an older manifest counts as its default)."""
+    wanted = config.to_dict()
+    defaults = TrainConfig().to_dict()
+    for name in _LEVEL_FIELDS:
+        default = defaults.get(name, 0.0)
+        if recorded.get(name, default) != wanted.get(name, default):
+            return False
+    return True
 
 
 def run_study(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -200,6 +201,15 @@ def sample_table(curve: dict[str, list[dict[str, Any]]]) -> list[str]:
     return lines
 
 
+def _level_notes(config: StudyConfig) -> list[str]:
+    """One line per noise level with its own HPINN options (`StudyConfig.noise_options`)."""
+    lines = []
+    for opt in config.noise_options:
+        given = {k: v for k, v in opt.__dict__.items() if k != "noise" and v not in (None, {}, 0.0)}
+        lines.append(f"HPINN options at {round(opt.noise * 100):d} % noise: `{json.dumps(given)}`.")
+    return [*lines, ""] if lines else []
+
+
 def study_markdown(
     config: StudyConfig,
     *,
@@ -223,6 +233,7 @@ def study_markdown(
         f"training seed {config.train_seed}, {threads} torch thread(s), "
         f"{elapsed_s / 60:.1f} min in total. Figures: study.json.",
         "",
+        *_level_notes(config),
         *noise_tables(config, noise_runs, ceilings),
         *comparison_lines,
         *sample_table(curve),
