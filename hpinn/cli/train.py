@@ -23,14 +23,16 @@ def _model_config(kind: str, hidden: int | None, alpha: float | None, eta: float
                   regulariser: float | None, supervised: float | None,
                   motion_smoothing: float | None, drive_friction: bool | None = None,
                   sensor_lag: bool | None = None,
-                  normal_inputs: str | None = None) -> Any:  # fmt: skip
+                  normal_inputs: str | None = None,
+                  loaded_mass_prior: float | None = None) -> Any:  # fmt: skip
     """The model's config dataclass with the options given on the command line."""
     from hpinn.models import MODEL_CONFIGS  # torch: not at import
 
     given = {"hidden": hidden, "alpha": alpha, "eta": eta, "regulariser": regulariser,
              "supervised": supervised, "motion_smoothing": motion_smoothing,
              "drive_friction": drive_friction, "sensor_lag": sensor_lag,
-             "normal_inputs": normal_inputs}  # fmt: skip
+             "normal_inputs": normal_inputs,
+             "loaded_mass_prior": loaded_mass_prior}  # fmt: skip
     applies = {
         "hpinn": set(given),
         "lstm": {"hidden", "regulariser"},
@@ -181,6 +183,16 @@ def train_command(
             "at 25 % noise, docs/results.md).",
         ),
     ] = None,
+    loaded_mass_prior: Annotated[
+        float | None,
+        typer.Option(
+            "--loaded-mass-prior",
+            help="HPINN: weight of a prior pulling the learned loaded mass towards the "
+            "swept-volume mass of the nominal material (0: off, the default; docs/model.md, "
+            "'Loaded-mass prior'). With --normal-inputs cut it keeps the loaded mass from "
+            "trading with F_n under heavy noise (docs/results.md, '25 % noise').",
+        ),
+    ] = None,
     identify_material: Annotated[
         bool,
         typer.Option(
@@ -217,7 +229,7 @@ def train_command(
                  "--supervised": supervised, "--motion-smoothing": motion_smoothing,
                  "--max-train-cycles": max_train_cycles, "--drive-friction": drive_friction,
                  "--sensor-lag": sensor_lag, "--identify": identify or None,
-                 "--normal-inputs": normal_inputs,
+                 "--normal-inputs": normal_inputs, "--loaded-mass-prior": loaded_mass_prior,
                  "--weight-average-epochs": weight_average_epochs or None,
                  "--identify-material": identify_material or None}  # fmt: skip
         for option, value in given.items():
@@ -248,6 +260,7 @@ def train_command(
                 drive_friction,
                 sensor_lag,
                 normal_inputs,
+                loaded_mass_prior,
             ),
             epochs=epochs,
             batch_size=32 if batch_size is None else batch_size,
