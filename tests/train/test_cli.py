@@ -138,3 +138,25 @@ def test_help_documents_every_option() -> None:
         r = runner.invoke(app, [command, "--help"], terminal_width=200)
         assert r.exit_code == 0
         assert "--out" in r.output and "--help" in r.output
+
+
+def test_train_with_loaded_mass_prior_and_weight_averaging(data_file: Path, tmp_path: Path) -> None:
+    r = CliRunner().invoke(
+        app,
+        ["train", "--data", str(data_file), "--model", "hpinn", "--out", str(tmp_path),
+         "--epochs", "1", "--batch-size", "4", "--hidden", "8", "--normal-inputs", "cut",
+         "--loaded-mass-prior", "1", "--weight-average-epochs", "2"],
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    manifest = verify(tmp_path / "checkpoint")
+    assert manifest.architecture["loaded_mass_prior"] == 1.0
+    assert manifest.training["hyperparameters"]["weight_average_epochs"] == 2.0
+    assert (tmp_path / "state" / "averaged.safetensors").is_file()
+    cases = (
+        (["--model", "lstm", "--loaded-mass-prior", "1"], "--loaded-mass-prior"),
+        (["--model", "hpinn", "--weight-average-epochs", "-1"], "weight_average_epochs"),
+    )
+    for bad, expected in cases:
+        r = CliRunner().invoke(app, ["train", "--data", str(data_file), "--out", str(tmp_path),
+                                     *bad])  # fmt: skip
+        assert r.exit_code != 0 and expected in " ".join(r.output.split()), (bad, r.output)
