@@ -19,7 +19,10 @@ of `TrainConfig` fields; it prints the test split's F_n, m_t, hoist and crowd fi
 the clean truth, one line per variant (one torch thread each, run one after the other).
 
 ``ensemble`` predicts the data's test split with each ``--checkpoint`` and with the mean of
-their predictions (a seed ensemble), and prints the same figures for each.
+their predictions (a seed ensemble; ``--subsets K``: also every ensemble of K members), and
+prints the same figures for each, with the per-cycle F_n R² behind the mean (the median
+cycle, the cycles below 0.5, the mean without the five worst, and those five with the rank of
+their F_n variance among the test cycles, 0 the smallest).
 
 ``offset`` asks whether the per-cycle position offset can be estimated from the cycle's own
 samples out of the pile (F_t = F_n = 0 there): with the file's rigid body and the measured
@@ -204,23 +207,48 @@ def ensemble(args: argparse.Namespace) -> None:
     batch = data.to_batch(data.meta.split.test)
     preds = []
 
+    assert batch.normal_resistance is not None
+    truth, w = batch.normal_resistance.double(), batch.mask.double()
+    mean_t = (truth * w).sum(1) / w.sum(1)
+    sst = (((truth - mean_t[:, None]) * w) ** 2).sum(1)  # per cycle, as channel_metrics
+    rank = sst.argsort().argsort()  # 0: the cycle with the smallest F_n variance
+
     def line(label: str, pred: LoadPrediction) -> None:
         c = evaluate_prediction(pred, batch).to_dict()["metrics"]["clean"]
+        assert pred.normal_resistance is not None
+        r2 = 1 - (((pred.normal_resistance.double() - truth) * w) ** 2).sum(1) / sst
+        worst = r2.argsort()[:5]
         print(json.dumps({"model": label, "F_n_r2": round(c["normal_resistance"]["r2"], 4),
                           "F_n_rmse_kN": round(c["normal_resistance"]["rmse"] / 1e3, 2),
                           "m_t_r2": round(c["loaded_mass"]["r2"], 4),
                           "hoist_rmse_kN": round(c["hoist_force"]["rmse"] / 1e3, 2),
-                          "crowd_rmse_kN": round(c["crowd_force"]["rmse"] / 1e3, 2)}),
+                          "crowd_rmse_kN": round(c["crowd_force"]["rmse"] / 1e3, 2),
+                          "F_n_r2_median_cycle": round(float(r2.median()), 3),
+                          "cycles_below_0.5": int((r2 < 0.5).sum()),
+                          "F_n_r2_without_worst_5": round(float(r2.sort().values[5:].mean()), 4),
+                          "worst_5": {"cycle_index": worst.tolist(),
+                                      "r2": [round(float(x), 2) for x in r2[worst]],
+                                      "variance_rank": rank[worst].tolist()}}),
               flush=True)  # fmt: skip
+
+    def average(members: list[LoadPrediction]) -> LoadPrediction:
+        out = {}
+        for name in ("hoist_force", "crowd_force", "tangential_resistance",
+                     "normal_resistance", "loaded_mass"):  # fmt: skip
+            values = [getattr(p, name) for p in members]
+            out[name] = torch.stack(values).mean(0)
+        return LoadPrediction(**out)
 
     for path in args.checkpoint:
         pred = predict_batch(load_checkpoint(path).model, batch)
         preds.append(pred)
         line(str(path), pred)
-    mean = {name: torch.stack([getattr(p, name) for p in preds]).mean(0)
-            for name in ("hoist_force", "crowd_force", "tangential_resistance",
-                         "normal_resistance", "loaded_mass")}  # fmt: skip
-    line(f"mean of {len(preds)}", LoadPrediction(**mean))
+    if args.subsets:
+        import itertools
+
+        for combo in itertools.combinations(range(len(preds)), args.subsets):
+            line(f"mean of members {list(combo)}", average([preds[i] for i in combo]))
+    line(f"mean of {len(preds)}", average(preds))
 
 
 def main() -> None:
@@ -242,6 +270,7 @@ def main() -> None:
     e = sub.add_parser("ensemble")
     e.add_argument("--data", type=Path, required=True)
     e.add_argument("--checkpoint", type=Path, action="append", required=True)
+    e.add_argument("--subsets", type=int, default=0, help="also every ensemble of this size")
     args = ap.parse_args()
     if args.command == "diagnose":
         diagnose(args)
