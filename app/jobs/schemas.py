@@ -88,6 +88,13 @@ class HyperParameters(BaseModel):
         allow_inf_nan=False,
         description="Clip the global gradient norm (null: no clipping).",
     )
+    weight_average_epochs: float = Field(
+        default=_DEFAULTS["weight_average_epochs"],
+        ge=0,
+        allow_inf_nan=False,
+        description="Validate, early-stop on and save an exponential moving average of the "
+        "weights with this time constant in epochs (0: off).",
+    )
     seed: int = Field(default=_DEFAULTS["seed"], description="Seed of weights and shuffles.")
     patience: int = Field(
         default=_DEFAULTS["patience"], ge=1, description="Epochs without improvement to stop."
