@@ -23,14 +23,16 @@ def _model_config(kind: str, hidden: int | None, alpha: float | None, eta: float
                   regulariser: float | None, supervised: float | None,
                   motion_smoothing: float | None, drive_friction: bool | None = None,
                   sensor_lag: bool | None = None,
-                  normal_inputs: str | None = None) -> Any:  # fmt: skip
+                  normal_inputs: str | None = None,
+                  loaded_mass_prior: float | None = None) -> Any:  # fmt: skip
     """The model's config dataclass with the options given on the command line."""
     from hpinn.models import MODEL_CONFIGS  # torch: not at import
 
     given = {"hidden": hidden, "alpha": alpha, "eta": eta, "regulariser": regulariser,
              "supervised": supervised, "motion_smoothing": motion_smoothing,
              "drive_friction": drive_friction, "sensor_lag": sensor_lag,
-             "normal_inputs": normal_inputs}  # fmt: skip
+             "normal_inputs": normal_inputs,
+             "loaded_mass_prior": loaded_mass_prior}  # fmt: skip
     applies = {
         "hpinn": set(given),
         "lstm": {"hidden", "regulariser"},
@@ -114,6 +116,15 @@ def train_command(
     grad_clip: Annotated[
         float, typer.Option(help="Clip the gradient norm to this; 0 disables clipping.")
     ] = 1.0,
+    weight_average_epochs: Annotated[
+        float,
+        typer.Option(
+            help="Validate, early-stop on and save an exponential moving average of the "
+            "weights with this time constant in epochs (0: off, the last step's weights). "
+            "Takes the mini-batch gradient noise of heavily noisy targets out of the "
+            "checkpoint (docs/model.md, 'Weight averaging')."
+        ),
+    ] = 0.0,
     hidden: Annotated[
         int | None, typer.Option(help="LSTM/head width of the model (default: model's own).")
     ] = None,
@@ -172,6 +183,16 @@ def train_command(
             "at 25 % noise, docs/results.md).",
         ),
     ] = None,
+    loaded_mass_prior: Annotated[
+        float | None,
+        typer.Option(
+            "--loaded-mass-prior",
+            help="HPINN: weight of a prior pulling the learned loaded mass towards the "
+            "swept-volume mass of the nominal material (0: off, the default; docs/model.md, "
+            "'Loaded-mass prior'). With --normal-inputs cut it keeps the loaded mass from "
+            "trading with F_n under heavy noise (docs/results.md, '25 % noise').",
+        ),
+    ] = None,
     identify_material: Annotated[
         bool,
         typer.Option(
@@ -208,7 +229,8 @@ def train_command(
                  "--supervised": supervised, "--motion-smoothing": motion_smoothing,
                  "--max-train-cycles": max_train_cycles, "--drive-friction": drive_friction,
                  "--sensor-lag": sensor_lag, "--identify": identify or None,
-                 "--normal-inputs": normal_inputs,
+                 "--normal-inputs": normal_inputs, "--loaded-mass-prior": loaded_mass_prior,
+                 "--weight-average-epochs": weight_average_epochs or None,
                  "--identify-material": identify_material or None}  # fmt: skip
         for option, value in given.items():
             if value is not None:
@@ -238,6 +260,7 @@ def train_command(
                 drive_friction,
                 sensor_lag,
                 normal_inputs,
+                loaded_mass_prior,
             ),
             epochs=epochs,
             batch_size=32 if batch_size is None else batch_size,
@@ -245,6 +268,7 @@ def train_command(
             lr_schedule=lr_schedule,
             weight_decay=weight_decay,
             grad_clip=grad_clip if grad_clip > 0 else None,
+            weight_average_epochs=weight_average_epochs,
             seed=seed,
             patience=patience,
             validation_fraction=validation_fraction,
