@@ -20,7 +20,10 @@ cycles' samples out of the pile (``TrainConfig(identify=True)``); ``hpinn+drives
 weights the samples out of the pile by ``--out-of-pile-weight`` in J_d
 (``HPINNConfig.out_of_pile_weight``); ``hpinn+drives+cut+prior`` adds the swept-volume
 loaded-mass prior of weight ``--loaded-mass-prior`` (``HPINNConfig.loaded_mass_prior``);
-``hpinn+drives+cut+prior+oop`` both.
+``hpinn+drives+cut+prior+oop`` both; ``hpinn+drives+cut+prior+oop+ftc`` adds the learned
+correction of the McKyes F_t, F̃_t = (1 + b tanh z) F_t with b = ``--tangential-correction``
+and its prior's weight ``--tangential-correction-prior``
+(``HPINNConfig.tangential_correction``, `hpinn.models._tangential_correction`).
 ``--kinds`` picks the rows (default: the four above).
 ``--no-material-effects`` (a diagnostic) switches off the material variation along the face
 and the fragments, keeping friction, lag and the fill law: the McKyes F_t is then exact.
@@ -59,6 +62,10 @@ def main() -> None:
                     help="w_o of the row hpinn+drives+cut+oop")  # fmt: skip
     ap.add_argument("--loaded-mass-prior", type=float, default=1.0,
                     help="ε of the row hpinn+drives+cut+prior")  # fmt: skip
+    ap.add_argument("--tangential-correction", type=float, default=0.5,
+                    help="b of the row hpinn+drives+cut+prior+oop+ftc")  # fmt: skip
+    ap.add_argument("--tangential-correction-prior", type=float, default=0.0,
+                    help="prior weight of the F_t correction of the +ftc row")  # fmt: skip
     ap.add_argument("--no-material-effects", action="store_true",
                     help="field scenario without the material variation and fragments")  # fmt: skip
     args = ap.parse_args()
@@ -87,7 +94,12 @@ def main() -> None:
                     cut, loaded_mass_prior=args.loaded_mass_prior),
                 "hpinn+drives+cut+prior+oop": dataclasses.replace(
                     cut, loaded_mass_prior=args.loaded_mass_prior,
-                    out_of_pile_weight=args.out_of_pile_weight)}  # fmt: skip
+                    out_of_pile_weight=args.out_of_pile_weight),
+                "hpinn+drives+cut+prior+oop+ftc": dataclasses.replace(
+                    cut, loaded_mass_prior=args.loaded_mass_prior,
+                    out_of_pile_weight=args.out_of_pile_weight,
+                    tangential_correction=args.tangential_correction,
+                    tangential_correction_prior=args.tangential_correction_prior)}  # fmt: skip
     for row in args.kinds.split(","):
         kind = "hpinn" if row in variants else row.removesuffix("+id")
         t0 = time.perf_counter()

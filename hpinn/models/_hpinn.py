@@ -45,8 +45,10 @@ from hpinn.models._nets import Activation
 from hpinn.models._normal import NormalForm, NormalResistanceNet, NormalSign
 from hpinn.models._normalisation import Normalisation
 from hpinn.models._tangential import TangentialResistance
+from hpinn.models._tangential_correction import TangentialCorrectionNet
 from hpinn.physics import dynamics
 from hpinn.physics.config import MaterialConfig, ShovelConfig
+from hpinn.physics.correction import corrected_tangential, correction_prior
 from hpinn.physics.loading import loaded_mass
 from hpinn.types import LoadPrediction, SequenceBatch
 
@@ -109,6 +111,15 @@ class HPINNConfig(DictConfig):
             m_t^swept)/(γ V_cap))², m_t^swept = :func:`hpinn.physics.loading.loaded_mass`
             (ω d |v| γ integrated, capped at γ V_cap), as the analytical method's load
             (docs/model.md, "Loaded-mass prior").
+        tangential_correction: b, the bound of a learned correction of the McKyes F_t (0, the
+            default: off): F̃_t = k F_t^McKyes, k = 1 + b tanh(z) ∈ (1 − b, 1 + b) from a causal
+            LSTM over the cut inputs [ψ̇, ṙ, ψ̈, r̈, d] that starts at k = 1
+            (:mod:`hpinn.models._tangential_correction`,
+            :func:`hpinn.physics.correction.bounded_factor`); in [0, 1). The model's F_t, the
+            base of the ``"ratio"`` F_n and Q_res all use F̃_t (docs/model.md, "Tangential
+            correction").
+        tangential_correction_prior: weight of ε_k · mean_{d>0}((k − 1)²) in J, which keeps the
+            factor near 1 where the data do not ask for more (0, the default).
     """
 
     config_name: ClassVar[str] = "hpinn config"
@@ -136,6 +147,8 @@ class HPINNConfig(DictConfig):
     normal_inputs: NormalInputs = "motion"
     out_of_pile_weight: float = 1.0
     loaded_mass_prior: float = 0.0
+    tangential_correction: float = 0.0  # off: F_t is the McKyes force of the material
+    tangential_correction_prior: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("hidden", "delan_lstm_layers", "head_layers", "normal_lstm_layers"):
@@ -145,12 +158,17 @@ class HPINNConfig(DictConfig):
             if not getattr(self, name) > 0 or not math.isfinite(getattr(self, name)):
                 raise ValueError(f"HPINNConfig.{name} must be > 0, got {getattr(self, name)}")
         for name in ("alpha", "eta", "regulariser", "supervised", "motion_smoothing",
-                     "loaded_mass_prior"):  # fmt: skip
+                     "loaded_mass_prior", "tangential_correction_prior"):  # fmt: skip
             if not getattr(self, name) >= 0 or not math.isfinite(getattr(self, name)):
                 raise ValueError(f"HPINNConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.normal_inputs not in ("motion", "cut"):
             raise ValueError(
                 f"HPINNConfig.normal_inputs must be 'motion' or 'cut', got {self.normal_inputs!r}"
+            )
+        if not 0.0 <= self.tangential_correction < 1.0:
+            raise ValueError(
+                "HPINNConfig.tangential_correction must be in [0, 1), got "
+                f"{self.tangential_correction}"
             )
         if not 0.0 < self.material_bound < 1.0:
             raise ValueError(
@@ -172,6 +190,8 @@ class HPINNOutput(NamedTuple):
         drive_friction: ``(B, T, 2)`` F_f of the hoist and crowd drives (N), included in
             ``hoist_force``/``crowd_force`` (not in ``motor_force``, the mechanism's side);
             None without the ``drive_friction`` option.
+        tangential_factor: ``(B, T)`` k of the learned F_t correction (F_t = k F_t^McKyes);
+            None without the ``tangential_correction`` option.
     """
 
     dynamic_force: Tensor
@@ -185,6 +205,7 @@ class HPINNOutput(NamedTuple):
     potential_energy: Tensor
     loaded_mass: Tensor
     drive_friction: Tensor | None = None
+    tangential_factor: Tensor | None = None
 
 
 class HPINN(LoadModel):
@@ -221,6 +242,11 @@ class HPINN(LoadModel):
         self.tangential = TangentialResistance(
             material, shovel, learnable=config.learn_material, bound=config.material_bound
         )
+        self.tangential_correction: TangentialCorrectionNet | None = None
+        if config.tangential_correction > 0:
+            self.tangential_correction = TangentialCorrectionNet(
+                n_in - 2, config.hidden, config.tangential_correction
+            )
         self.drives: DriveEffects | None = None
         if config.drive_friction or config.sensor_lag:
             self.drives = DriveEffects(
@@ -281,6 +307,10 @@ class HPINN(LoadModel):
         )
         if f_t is None or material is not None:
             f_t = self.tangential(held.depth, terms.speed, material)
+        factor = None
+        if self.tangential_correction is not None:  # F̃_t = k F_t^McKyes, k from the cut
+            factor = self.tangential_correction(x[..., 2:])
+            f_t = corrected_tangential(f_t, factor)
         f_n = self.normal(
             x[..., 2:] if self.config.normal_inputs == "cut" else x,
             held.depth,
@@ -311,6 +341,7 @@ class HPINN(LoadModel):
             potential_energy=dyn.potential_energy,
             loaded_mass=dyn.loaded_mass,
             drive_friction=friction,
+            tangential_factor=factor,
         )
 
     def forward(
@@ -394,8 +425,13 @@ class HPINN(LoadModel):
         if self.config.loaded_mass_prior > 0:
             prior = self._mass_prior(held, terms.speed, out.loaded_mass, mask)
             total = total + self.config.loaded_mass_prior * prior
+        correction = None
+        if out.tangential_factor is not None and self.config.tangential_correction_prior > 0:
+            correction = correction_prior(out.tangential_factor, batch.depth, mask)
+            total = total + self.config.tangential_correction_prior * correction
         return LossTerms(total=total, data=j_d, energy=j_e, regulariser=reg,
-                         supervised=supervised, mass_prior=prior)  # fmt: skip
+                         supervised=supervised, mass_prior=prior,
+                         correction_prior=correction)  # fmt: skip
 
     def _mass_prior(self, held: SequenceBatch, speed: Tensor, mass: Tensor, mask: Tensor) -> Tensor:
         """mean_{i,t}((m̂_t − m_t^swept)/(γ V_cap))² (`HPINNConfig.loaded_mass_prior`), with

@@ -46,6 +46,8 @@ class LossTerms:
             term; HPINN: off by default).
         mass_prior: optional swept-volume loaded-mass prior of the HPINN, unweighted
             (`HPINNConfig.loaded_mass_prior`; off by default).
+        correction_prior: optional prior of the learned F_t correction factor k towards 1,
+            unweighted (`HPINNConfig.tangential_correction_prior`; off by default).
     """
 
     total: Tensor
@@ -54,6 +56,7 @@ class LossTerms:
     regulariser: Tensor | None = None
     supervised: Tensor | None = None
     mass_prior: Tensor | None = None
+    correction_prior: Tensor | None = None
 
     def as_dict(self) -> dict[str, float]:
         """The present terms as Python floats, for logging and progress bars."""

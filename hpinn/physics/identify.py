@@ -43,6 +43,25 @@ The sheave is found by variable projection: a 2-D grid around the believed S, th
 Gauss-Newton (Levenberg-Marquardt) on the projected residual. Standard errors come from
 σ² (JᵀJ)⁻¹ of the full Jacobian (θ and S); they ignore the time correlation the fusion leaves
 in the residuals, so they are optimistic (a lower bound).
+
+Drive friction (``IdentificationConfig(drive_friction=True)``; off by default). Out of the pile
+the drives still carry their gear-train friction (:mod:`hpinn.physics.friction`): the motor
+delivers F = F_load + F_f with, per drive j ∈ {hoist, crowd},
+
+    F_f,j = tanh(v_j / v_s) (F_c,j + μ_j |F_load,j|) + b_j v_j                          (N)
+
+(v_j the drive speed, :func:`hpinn.physics.friction.drive_speeds`, m/s; F_c,j N, μ_j
+dimensionless, b_j N·s/m; v_s m/s). F_c,j and b_j enter linearly, so their columns
+[tanh(v_j/v_s), v_j] join the mass columns (on force j's row only). The load part is linear
+in μ_j once |F_load,j| is known; it is linearised at the previous pass's fitted load-side
+force, |F_load,j| ≈ |F̂_load,j| = |(G(S)⁻¹ A θ_masses)_j| (a fixed point: the first pass has
+no μ column, every later pass refits with |F̂_load| of the one before). The noisy measured
+force is never used as that regressor: its noise, proportional to |F| (conventions §4), would
+sit on both sides of the regression and bias μ. Source: the friction columns of robot
+dynamic identification (Coulomb + viscous joint friction as extra base parameters, Khalil &
+Dombre 2002, §12.3; Gautier & Khalil 1990); the load-dependent term linearised about the
+fitted torque as in gear-friction identification (B. Armstrong-Hélouvry, *Control of
+machines with friction*, 1991). A first-order sensor lag of the forces is not modelled here.
 """
 
 from __future__ import annotations
@@ -55,6 +74,7 @@ import torch
 from torch import Tensor
 
 from hpinn.physics.config import ShovelConfig
+from hpinn.physics.friction import drive_speeds
 from hpinn.physics.fusion import fuse_motion
 from hpinn.physics.kinematics import handle_direction, handle_normal, rope_direction
 from hpinn.types import SequenceBatch
@@ -66,6 +86,7 @@ __all__ = [
     "IdentificationResult",
     "ParameterEstimate",
     "RigidBodyRegressors",
+    "FrictionEstimate",
     "Segments",
     "base_regressors",
     "find_estimate",
@@ -103,6 +124,11 @@ class IdentificationConfig:
         relative_noise: the force noise is proportional to the force (conventions §4: x(1 + ε)):
             after a first fit each sample is weighted by 1/|F̂|, F̂ the fitted force (floored
             at 10 % of the RMS), and the fit is repeated. False: one fit, uniform weights.
+        drive_friction: also fit a drive friction per drive, tanh(v/v_s)(F_c + μ|F|) + b v
+            (module docstring; off by default: the rigid body alone, as before).
+        friction_speed: v_s (m/s) of the friction's smooth sign (the models' default).
+        friction_passes: passes of the fixed point of the load-proportional term (≥ 2: the
+            first fits F_c and b only).
     """
 
     depth_tolerance: float = 0.0
@@ -118,6 +144,9 @@ class IdentificationConfig:
     max_relative_error: float = 0.05
     max_sheave_error: float = 0.02
     relative_noise: bool = True
+    drive_friction: bool = False
+    friction_speed: float = 0.02
+    friction_passes: int = 4
 
     def __post_init__(self) -> None:
         if self.depth_tolerance < 0 or self.motion_smoothing < 0:
@@ -128,6 +157,10 @@ class IdentificationConfig:
             )
         if not 0 < self.sheave_search < 1:
             raise ValueError("IdentificationConfig.sheave_search must lie in (0, 1)")
+        if not self.friction_speed > 0 or self.friction_passes < 2:
+            raise ValueError(
+                "IdentificationConfig: friction_speed must be > 0 and friction_passes >= 2"
+            )
 
 
 class RigidBodyRegressors(NamedTuple):
@@ -177,6 +210,17 @@ class BaseParameters(NamedTuple):
     pi3_from_lengths: float
 
 
+class FrictionEstimate(NamedTuple):
+    """The identified drive friction (module docstring), each a (hoist, crowd) pair: Coulomb
+    F_c (N), load-proportional μ (dimensionless), viscous b (N·s/m), and their standard
+    errors in the same order (``standard_errors``: F_c, μ, b, each a pair)."""
+
+    coulomb: tuple[float, float]
+    load: tuple[float, float]
+    viscous: tuple[float, float]
+    standard_errors: tuple[tuple[float, float], tuple[float, float], tuple[float, float]]
+
+
 @dataclass(frozen=True)
 class IdentificationResult:
     """What :func:`identify_shovel` found.
@@ -194,6 +238,8 @@ class IdentificationResult:
         empty_samples, loaded_samples: samples used (empty dipper / loaded segments).
         well_posed: every parameter identified and the condition number below the limit.
         problems: why not, in words (empty when ``well_posed``).
+        friction: the identified drive friction (None unless
+            ``IdentificationConfig.drive_friction``).
     """
 
     shovel: ShovelConfig
@@ -208,6 +254,7 @@ class IdentificationResult:
     loaded_samples: int
     well_posed: bool
     problems: tuple[str, ...]
+    friction: FrictionEstimate | None = None
 
     def parameter(self, name: str) -> ParameterEstimate:
         """The estimate called ``name``."""
@@ -220,7 +267,7 @@ class IdentificationResult:
         def finite(x: float) -> float | None:
             return x if math.isfinite(x) else None
 
-        return {
+        out: dict[str, object] = {
             "believed_shovel": self.believed.to_dict(),
             "identified_shovel": self.shovel.to_dict(),
             "parameters": {
@@ -237,6 +284,9 @@ class IdentificationResult:
             "well_posed": self.well_posed,
             "problems": list(self.problems),
         }
+        if self.friction is not None:
+            out["drive_friction"] = self.friction._asdict()
+        return out
 
 
 def rigid_body_regressors(
@@ -334,10 +384,13 @@ class _Problem(NamedTuple):
     forces: Tensor  # (N, 2) measured [F_r, F_h]
     regressor: Tensor  # (N, 2, P) columns [m_b, m_0, m_d,1..K] of Q
     weights: Tensor  # (N, 2) 1/σ of each measured force (per coordinate, per sample)
+    qd: Tensor | None = None  # (N, 2) joint velocities: drive friction columns when given
+    friction_speed: float = 0.02  # v_s (m/s)
+    load: Tensor | None = None  # (N, 2) |F̂_load| of the last pass: the μ columns when given
 
 
-def _design(p: _Problem, sheave: tuple[float, float]) -> Tensor:
-    """Weighted regressor of the motor forces, (2N, P): F = G(S)⁻¹ Q, with
+def _mass_forces(p: _Problem, sheave: tuple[float, float]) -> Tensor:
+    """The unweighted mass columns in force space, (N, 2, P): F_load = G(S)⁻¹ A θ_masses, with
     G = [[r n·e, 0], [u·e, 1]] the map from [F_r, F_h] to Q_M (Eq. 17)."""
     psi, r = p.q[:, 0], p.q[:, 1]
     e = rope_direction(psi, r, sheave[0], sheave[1])
@@ -345,8 +398,32 @@ def _design(p: _Problem, sheave: tuple[float, float]) -> Tensor:
     along = (handle_direction(psi) * e).sum(-1).unsqueeze(-1)
     hoist = p.regressor[:, 0] / lever  # (N, P)
     crowd = p.regressor[:, 1] - along * hoist
-    w = p.weights.unsqueeze(-1)
-    return torch.stack([hoist * w[:, 0], crowd * w[:, 1]], 1).reshape(-1, hoist.shape[1])
+    return torch.stack([hoist, crowd], 1)
+
+
+def _friction_forces(p: _Problem, sheave: tuple[float, float]) -> Tensor | None:
+    """The friction columns in force space, (N, 2, P_f) (module docstring): [F_c,h, F_c,c,
+    b_h, b_c] and, once |F̂_load| is known, [μ_h, μ_c]; None without friction."""
+    if p.qd is None:
+        return None
+    v = drive_speeds(p.q, p.qd, sheave)
+    speed = torch.stack([v.hoist, v.crowd], -1)  # (N, 2)
+    sign = torch.tanh(speed / p.friction_speed)
+    eye = torch.eye(2, dtype=speed.dtype)  # column j acts on force j only
+    cols = [sign.unsqueeze(-1) * eye, speed.unsqueeze(-1) * eye]
+    if p.load is not None:
+        cols.append((sign * p.load).unsqueeze(-1) * eye)
+    return torch.cat(cols, -1)
+
+
+def _design(p: _Problem, sheave: tuple[float, float]) -> Tensor:
+    """Weighted regressor of the motor forces, (2N, P [+ P_f]): the mass columns
+    (:func:`_mass_forces`) then the friction columns (:func:`_friction_forces`)."""
+    cols = _mass_forces(p, sheave)
+    friction = _friction_forces(p, sheave)
+    if friction is not None:
+        cols = torch.cat([cols, friction], -1)
+    return (cols * p.weights.unsqueeze(-1)).reshape(-1, cols.shape[-1])
 
 
 def _target(p: _Problem) -> Tensor:
@@ -502,15 +579,20 @@ def identify_shovel(
     cols.extend(reg.dipper * onehot[:, k].unsqueeze(-1) for k in range(k_seg))
     forces = batch.motor_forces.double()[used]
     scale = forces.square().mean(0).sqrt().clamp(min=1e-12)
-    problem = _Problem(q[used], forces, torch.stack(cols, -1), (1.0 / scale).expand_as(forces))
+    problem = _Problem(q[used], forces, torch.stack(cols, -1), (1.0 / scale).expand_as(forces),
+                       qd[used] if cfg.drive_friction else None, cfg.friction_speed)  # fmt: skip
     reach = L_b + L_d
     limit = cfg.max_sheave_error * reach
     axes: tuple[int, ...] = ()
     n_mass = len(cols)
-    for _ in range(2 if cfg.relative_noise else 1):
+    passes = max(2 if cfg.relative_noise else 1, cfg.friction_passes if cfg.drive_friction else 1)
+    fitted_with = problem  # the problem (weights, |F̂_load|) the last fit solved
+    for _ in range(passes):
+        n_theta = _design(problem, s0).shape[-1]  # masses, then the friction columns
+        fitted_with = problem
         axes = (0, 1) if cfg.identify_sheave else ()
         fit = _fit(problem, s0, axes, cfg, reach)
-        loose = tuple(a for k, a in enumerate(axes) if not float(fit.errors[n_mass + k]) < limit)
+        loose = tuple(a for k, a in enumerate(axes) if not float(fit.errors[n_theta + k]) < limit)
         if loose:  # hold the loose coordinates at the believed values, refit the rest
             axes = tuple(a for a in axes if a not in loose)
             fit = _fit(problem, s0, axes, cfg, reach)
@@ -518,6 +600,16 @@ def identify_shovel(
             fitted = (_design(problem, fit.sheave) @ fit.theta).view(-1, 2) / problem.weights
             sigma = fitted.abs().clamp(min=0.1 * scale)
             problem = problem._replace(weights=1.0 / sigma)
+        if cfg.drive_friction:  # the load part's regressor: |F̂_load| of this pass
+            load = (_mass_forces(problem, fit.sheave) @ fit.theta[:n_mass]).abs()
+            problem = problem._replace(load=load)
+    friction, friction_force = None, torch.zeros_like(forces)
+    if cfg.drive_friction:  # the last fit's friction, with the |F̂_load| that fit used
+        columns = _friction_forces(fitted_with, fit.sheave)
+        assert columns is not None
+        friction_force = columns @ fit.theta[n_mass:n_theta]
+        friction = _friction_estimate(fit.theta[n_mass:n_theta], fit.errors[n_mass:n_theta])
+    problem = fitted_with
     raw = fit.residual.view(-1, 2) / problem.weights
     rms = raw.square().mean(0).sqrt()
     relative = float(fit.residual.norm() / _target(problem).norm())
@@ -543,7 +635,7 @@ def identify_shovel(
         f"{n_empty} empty-dipper samples (before the dipper enters the pile), fewer than "
         f"{cfg.min_empty_samples}")  # fmt: skip
     for axis, name in enumerate(("sheave_x", "sheave_y")):
-        err = float(se[n_mass + axes.index(axis)]) if axis in axes else math.inf
+        err = float(se[n_theta + axes.index(axis)]) if axis in axes else math.inf
         why = ("sheave search switched off" if not cfg.identify_sheave else
                "its standard error in the 2-D search was above the limit; held at the believed "
                "value (the out-of-pile motion does not separate it from the masses)")  # fmt: skip
@@ -577,8 +669,8 @@ def identify_shovel(
         )
         est = [p._replace(value=p.believed, identified=False) for p in est]
     changes: dict[str, Any] = {p.name: p.value for p in est if p.identified}
-    base = _base(q, qd, qdd, label, forces, problem.weights, fit.sheave, g, theta, has_empty,
-                 L_b, L_d)  # fmt: skip
+    base = _base(q, qd, qdd, label, forces - friction_force, problem.weights, fit.sheave, g,
+                 theta, has_empty, L_b, L_d)  # fmt: skip
     return IdentificationResult(
         shovel=replace(believed, **changes),
         believed=believed,
@@ -592,7 +684,21 @@ def identify_shovel(
         loaded_samples=n_loaded,
         well_posed=not problems,
         problems=tuple(problems),
+        friction=friction,
     )
+
+
+def _friction_estimate(values: Tensor, errors: Tensor) -> FrictionEstimate:
+    """:class:`FrictionEstimate` from the friction part of θ, [F_c,h, F_c,c, b_h, b_c(, μ_h,
+    μ_c)], and its standard errors (μ = 0, error ∞, when the fit had no μ columns)."""
+    v = [float(x) for x in values]
+    e = [float(x) for x in errors]
+    if len(v) == 4:
+        v, e = v + [0.0, 0.0], e + [math.inf, math.inf]
+    return FrictionEstimate(
+        coulomb=(v[0], v[1]), load=(v[4], v[5]), viscous=(v[2], v[3]),
+        standard_errors=((e[0], e[1]), (e[4], e[5]), (e[2], e[3])),
+    )  # fmt: skip
 
 
 def _base(q: Tensor, qd: Tensor, qdd: Tensor, label: Tensor, forces: Tensor, weights: Tensor,
