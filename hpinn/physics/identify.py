@@ -61,7 +61,16 @@ sit on both sides of the regression and bias μ. Source: the friction columns of
 dynamic identification (Coulomb + viscous joint friction as extra base parameters, Khalil &
 Dombre 2002, §12.3; Gautier & Khalil 1990); the load-dependent term linearised about the
 fitted torque as in gear-friction identification (B. Armstrong-Hélouvry, *Control of
-machines with friction*, 1991). A first-order sensor lag of the forces is not modelled here.
+machines with friction*, 1991).
+
+Sensor lag (``IdentificationConfig(sensor_lag=τ)``, τ in s; 0 by default). Where the measured
+forces are a first-order lag of the delivered ones, y_k = y_{k−1} + a (F_k − y_{k−1}),
+a = Δt/(τ + Δt), y_0 = F_0 (the simulator's form, `hpinn.simulate.field.first_order_lag`),
+the regression is still linear in θ: each force-space column is lagged along its cycle the
+same way (the lag is linear and time-invariant), y = lag(G⁻¹ A) θ + lag(F_f columns) θ_f. The
+columns are known only out of the pile, so the samples whose lag still remembers the pile
+(the lagged indicator of the in-pile samples above ``lag_contamination``) are left out. τ is
+given, not searched (a sensor's filter time constant is usually known).
 """
 
 from __future__ import annotations
@@ -129,6 +138,10 @@ class IdentificationConfig:
         friction_speed: v_s (m/s) of the friction's smooth sign (the models' default).
         friction_passes: passes of the fixed point of the load-proportional term (≥ 2: the
             first fits F_c and b only).
+        sensor_lag: τ (s) of a first-order lag of the measured forces, modelled in the
+            regression (module docstring; 0: none, as before).
+        lag_contamination: with a lag, a sample out of the pile is used only where the lagged
+            in-pile indicator is below this (the pile's forces, not modelled, have decayed).
     """
 
     depth_tolerance: float = 0.0
@@ -147,6 +160,8 @@ class IdentificationConfig:
     drive_friction: bool = False
     friction_speed: float = 0.02
     friction_passes: int = 4
+    sensor_lag: float = 0.0
+    lag_contamination: float = 0.02
 
     def __post_init__(self) -> None:
         if self.depth_tolerance < 0 or self.motion_smoothing < 0:
@@ -157,6 +172,12 @@ class IdentificationConfig:
             )
         if not 0 < self.sheave_search < 1:
             raise ValueError("IdentificationConfig.sheave_search must lie in (0, 1)")
+        if not (self.sensor_lag >= 0 and math.isfinite(self.sensor_lag)):
+            raise ValueError(
+                f"IdentificationConfig.sensor_lag must be >= 0 s, got {self.sensor_lag}"
+            )
+        if not 0 < self.lag_contamination < 1:
+            raise ValueError("IdentificationConfig.lag_contamination must lie in (0, 1)")
         if not self.friction_speed > 0 or self.friction_passes < 2:
             raise ValueError(
                 "IdentificationConfig: friction_speed must be > 0 and friction_passes >= 2"
@@ -379,6 +400,39 @@ def _fused(batch: SequenceBatch, duration: float) -> tuple[Tensor, Tensor, Tenso
     return f.position, f.velocity, f.acceleration
 
 
+def _lag(x: Tensor, gain: Tensor) -> Tensor:
+    """y_k = y_{k−1} + a (x_k − y_{k−1}), y_0 = x_0, along dim 1 of ``x`` ``(B, T, ...)``, with
+    ``gain`` a ``(B,)`` (the sensor-lag form of the module docstring)."""
+    a = gain.reshape(-1, *([1] * (x.ndim - 2)))
+    steps = [x[:, 0]]
+    for k in range(1, x.shape[1]):
+        steps.append(steps[-1] + a * (x[:, k] - steps[-1]))
+    return torch.stack(steps, 1)
+
+
+def _fill_back(label: Tensor, out: Tensor) -> Tensor:
+    """``label`` ``(B, T)`` with each out-of-pile sample (``out``) before a labelled one of
+    the same run out of the pile given that label (the samples the lag cut from a segment)."""
+    filled = label.clone()
+    for k in range(label.shape[1] - 2, -1, -1):
+        take = (filled[:, k] < 0) & out[:, k] & out[:, k + 1] & (filled[:, k + 1] >= 0)
+        filled[:, k] = torch.where(take, filled[:, k + 1], filled[:, k])
+    return filled
+
+
+class _LagGrid(NamedTuple):
+    """The full (B, T) grid a lagged regression needs (module docstring, "Sensor lag")."""
+
+    q: Tensor  # (B, T, 2) fused motion
+    qd: Tensor  # (B, T, 2)
+    columns: Tensor  # (B, T, 2, 2) [Y_handle, Y_dipper] of Q, zero where the sample is not used
+    used: Tensor  # (B, T) bool, the samples of the problem (row-major order)
+    known: Tensor  # (B, T) bool, the out-of-pile samples of the used segments (columns known)
+    gain: Tensor  # (B,) a = Δt/(τ + Δt)
+    assign: Tensor  # (N, P − 1) which mass column the dipper term of a used sample goes to
+    masses: tuple[Tensor, Tensor] | None = None  # last pass: m_b (), m_d per sample (B, T)
+
+
 class _Problem(NamedTuple):
     q: Tensor  # (N, 2) selected samples
     forces: Tensor  # (N, 2) measured [F_r, F_h]
@@ -387,18 +441,32 @@ class _Problem(NamedTuple):
     qd: Tensor | None = None  # (N, 2) joint velocities: drive friction columns when given
     friction_speed: float = 0.02  # v_s (m/s)
     load: Tensor | None = None  # (N, 2) |F̂_load| of the last pass: the μ columns when given
+    grid: _LagGrid | None = None  # a sensor lag: the columns are lagged on the full grid
+
+
+def _to_forces(q: Tensor, columns: Tensor, sheave: tuple[float, float]) -> Tensor:
+    """G(S)⁻¹ applied to Q-space columns ``(..., 2, P)`` at ``q`` ``(..., 2)``: the force-space
+    columns (hoist, crowd), G = [[r n·e, 0], [u·e, 1]] the map from [F_r, F_h] to Q_M
+    (Eq. 17)."""
+    psi, r = q[..., 0], q[..., 1]
+    e = rope_direction(psi, r, sheave[0], sheave[1])
+    lever = (r * (handle_normal(psi) * e).sum(-1)).unsqueeze(-1)  # (..., 1)
+    along = (handle_direction(psi) * e).sum(-1).unsqueeze(-1)
+    hoist = columns[..., 0, :] / lever
+    crowd = columns[..., 1, :] - along * hoist
+    return torch.stack([hoist, crowd], -2)
 
 
 def _mass_forces(p: _Problem, sheave: tuple[float, float]) -> Tensor:
     """The unweighted mass columns in force space, (N, 2, P): F_load = G(S)⁻¹ A θ_masses, with
-    G = [[r n·e, 0], [u·e, 1]] the map from [F_r, F_h] to Q_M (Eq. 17)."""
-    psi, r = p.q[:, 0], p.q[:, 1]
-    e = rope_direction(psi, r, sheave[0], sheave[1])
-    lever = (r * (handle_normal(psi) * e).sum(-1)).unsqueeze(-1)  # (N, 1)
-    along = (handle_direction(psi) * e).sum(-1).unsqueeze(-1)
-    hoist = p.regressor[:, 0] / lever  # (N, P)
-    crowd = p.regressor[:, 1] - along * hoist
-    return torch.stack([hoist, crowd], 1)
+    G = [[r n·e, 0], [u·e, 1]] the map from [F_r, F_h] to Q_M (Eq. 17); with a sensor lag,
+    the lagged columns lag(G⁻¹ A)."""
+    if p.grid is None:
+        return _to_forces(p.q, p.regressor, sheave)
+    g = p.grid
+    lagged = _lag(_to_forces(g.q, g.columns, sheave), g.gain)[g.used]  # (N, 2, 2)
+    handle, dipper = lagged[..., :1], lagged[..., 1:]
+    return torch.cat([handle, dipper * g.assign.unsqueeze(1)], -1)
 
 
 def _friction_forces(p: _Problem, sheave: tuple[float, float]) -> Tensor | None:
@@ -406,14 +474,24 @@ def _friction_forces(p: _Problem, sheave: tuple[float, float]) -> Tensor | None:
     b_h, b_c] and, once |F̂_load| is known, [μ_h, μ_c]; None without friction."""
     if p.qd is None:
         return None
-    v = drive_speeds(p.q, p.qd, sheave)
-    speed = torch.stack([v.hoist, v.crowd], -1)  # (N, 2)
+    g = p.grid
+    q, qd, load = (p.q, p.qd, p.load) if g is None else (g.q, g.qd, None)
+    v = drive_speeds(q, qd, sheave)
+    speed = torch.stack([v.hoist, v.crowd], -1)  # (..., 2)
     sign = torch.tanh(speed / p.friction_speed)
     eye = torch.eye(2, dtype=speed.dtype)  # column j acts on force j only
     cols = [sign.unsqueeze(-1) * eye, speed.unsqueeze(-1) * eye]
-    if p.load is not None:
-        cols.append((sign * p.load).unsqueeze(-1) * eye)
-    return torch.cat(cols, -1)
+    if g is not None and g.masses is not None:  # |F̂_load| on the grid, from the last masses
+        m_b, m_d = g.masses
+        forces = _to_forces(g.q, g.columns, sheave)  # (B, T, 2, 2)
+        load = (forces[..., 0] * m_b + forces[..., 1] * m_d.unsqueeze(-1)).abs()
+    if load is not None:
+        cols.append((sign * load).unsqueeze(-1) * eye)
+    out = torch.cat(cols, -1)
+    if g is None:
+        return out
+    out = torch.where(g.known.unsqueeze(-1).unsqueeze(-1), out, torch.zeros_like(out))
+    return _lag(out, g.gain)[g.used]
 
 
 def _design(p: _Problem, sheave: tuple[float, float]) -> Tensor:
@@ -556,7 +634,13 @@ def identify_shovel(
             "identification needs the measured hoist_force and crowd_force columns"
         )
     q, qd, qdd = _fused(batch, cfg.motion_smoothing)
-    seg = out_of_pile_segments(batch.depth.double(), batch.mask, tolerance=cfg.depth_tolerance,
+    depth, gain = batch.depth.double(), None
+    if cfg.sensor_lag > 0:  # the samples whose lagged force still remembers the pile count
+        dt = batch.dt.double()  # as in it (their segments are then cut to what is left)
+        gain = dt / (cfg.sensor_lag + dt)
+        memory = _lag((depth > cfg.depth_tolerance).to(torch.float64), gain)
+        depth = torch.where(memory < cfg.lag_contamination, depth, depth.new_tensor(math.inf))
+    seg = out_of_pile_segments(depth, batch.mask, tolerance=cfg.depth_tolerance,
                                min_samples=cfg.min_segment_samples)  # fmt: skip
     label = seg.label if cfg.loaded_segments else torch.where(seg.label > 0, -1, seg.label)
     k_seg = seg.loaded if cfg.loaded_segments else 0
@@ -581,6 +665,18 @@ def identify_shovel(
     scale = forces.square().mean(0).sqrt().clamp(min=1e-12)
     problem = _Problem(q[used], forces, torch.stack(cols, -1), (1.0 / scale).expand_as(forces),
                        qd[used] if cfg.drive_friction else None, cfg.friction_speed)  # fmt: skip
+    if gain is not None:  # every out-of-pile sample enters the lag of the later ones
+        out = (batch.depth.double() <= cfg.depth_tolerance) & batch.mask
+        label_grid = _fill_back(label, out)
+        full = rigid_body_regressors(q, qd, qdd, L_b, L_d, g)
+        keep = (label_grid >= 0).unsqueeze(-1).unsqueeze(-1)
+        grid_cols = torch.stack([full.handle, full.dipper], -1) * keep
+        assign = torch.nn.functional.one_hot(lab.clamp(min=0), k_seg + 1).to(q.dtype)
+        assign = assign if has_empty else assign[:, 1:]  # columns [m_0,] m_d,1 … m_d,K
+        problem = problem._replace(
+            qd=qd[used] if cfg.drive_friction else None,
+            grid=_LagGrid(q, qd, grid_cols, used, label_grid >= 0, gain, assign),
+        )
     reach = L_b + L_d
     limit = cfg.max_sheave_error * reach
     axes: tuple[int, ...] = ()
@@ -600,9 +696,15 @@ def identify_shovel(
             fitted = (_design(problem, fit.sheave) @ fit.theta).view(-1, 2) / problem.weights
             sigma = fitted.abs().clamp(min=0.1 * scale)
             problem = problem._replace(weights=1.0 / sigma)
-        if cfg.drive_friction:  # the load part's regressor: |F̂_load| of this pass
+        if cfg.drive_friction and problem.grid is None:  # the load part: |F̂_load| of this pass
             load = (_mass_forces(problem, fit.sheave) @ fit.theta[:n_mass]).abs()
             problem = problem._replace(load=load)
+        elif cfg.drive_friction and problem.grid is not None:  # the same on the whole grid
+            lg = label_grid
+            col = torch.where(lg >= 0, lg if has_empty else lg - 1, 0)
+            dipper_mass = torch.where(lg >= 0, fit.theta[1:n_mass][col], 0.0)
+            masses = (fit.theta[0], dipper_mass)
+            problem = problem._replace(grid=problem.grid._replace(masses=masses))
     friction, friction_force = None, torch.zeros_like(forces)
     if cfg.drive_friction:  # the last fit's friction, with the |F̂_load| that fit used
         columns = _friction_forces(fitted_with, fit.sheave)
