@@ -11,6 +11,13 @@ identified handle and dipper masses and sheave against the simulator's (the ship
 and the identified loaded masses of the segments out of the pile against the true m_t there.
 The difference between the rows is the bias that the friction (and the lag) put into the
 identification; the true numbers are never given to the identification.
+
+Each variant is identified twice: ``rigid body`` (``IdentificationConfig()``, the default:
+no friction, no lag) and ``friction + lag`` (``IdentificationConfig(drive_friction=True,
+sensor_lag=τ)``, the drive-friction regressors and the sensor's lag τ modelled; τ is the
+sensor's time constant, given as known: 0.2 s where the variant has the lag, else 0). The
+second also prints the identified friction per drive (F_c kN, μ, b kN·s/m).
+``--only-rigid`` skips the second (the first round's table).
 """
 
 from __future__ import annotations
@@ -22,18 +29,25 @@ import warnings
 
 import torch
 
-from hpinn.physics.config import load_material, load_shovel
-from hpinn.physics.identify import IdentificationConfig, identify_shovel, out_of_pile_segments
+from hpinn.physics.config import ShovelConfig, load_material, load_shovel
+from hpinn.physics.identify import (
+    IdentificationConfig,
+    identify_shovel,
+    lag_free_depth,
+    out_of_pile_segments,
+)
 from hpinn.simulate import SimulationConfig, simulate
 from hpinn.simulate.field import FieldEffects
 from hpinn.train import TrainConfig
 from hpinn.train.loop import split_cycles
+from hpinn.types import SequenceBatch
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--cycles", type=int, default=300)
     ap.add_argument("--noise", type=float, default=0.10)
+    ap.add_argument("--only-rigid", action="store_true", help="only the rigid-body regression")
     args = ap.parse_args()
     shovel = load_shovel("wk55")
     base = FieldEffects()
@@ -56,25 +70,44 @@ def main() -> None:
             )).dataset  # fmt: skip
         train_ids, _, _ = split_cycles(data, TrainConfig())
         batch = data.to_batch(train_ids, dtype=torch.float64)
-        res = identify_shovel(batch, shovel)
-        cfg = IdentificationConfig()
-        seg = out_of_pile_segments(batch.depth, batch.mask, min_samples=cfg.min_segment_samples)
-        assert batch.loaded_mass is not None
-        true_mt = torch.stack([batch.loaded_mass[seg.label == k].mean()
-                               for k in range(1, seg.loaded + 1)])  # fmt: skip
-        row: dict[str, float | int | bool | str] = {p.name: p.value for p in res.parameters}
-        row |= {f"true_{k}": float(getattr(shovel, k))
-                for k in ("handle_mass", "dipper_mass", "sheave_x", "sheave_y")}  # fmt: skip
-        if len(res.loaded_masses) == len(true_mt):
-            err = res.loaded_masses - true_mt
-            row |= {"loaded_mass_mean_kg": float(res.loaded_masses.mean()),
-                    "true_loaded_mass_mean_kg": float(true_mt.mean()),
-                    "loaded_mass_bias_kg": float(err.mean())}  # fmt: skip
-        row |= {"relative_residual": res.relative_residual, "well_posed": res.well_posed,
-                "empty_samples": res.empty_samples, "loaded_samples": res.loaded_samples,
-                "problems": "; ".join(res.problems)}  # fmt: skip
-        out[name] = row
-        print(name, json.dumps(row), flush=True)
+        configs = {"rigid body": IdentificationConfig()}
+        if not args.only_rigid:
+            configs["friction + lag"] = IdentificationConfig(
+                drive_friction=True, sensor_lag=effects.sensor_lag
+            )
+        for how, cfg in configs.items():
+            out[f"{name}, {how}"] = _row(batch, shovel, cfg)
+            print(f"{name}, {how}", json.dumps(out[f"{name}, {how}"]), flush=True)
+
+
+def _row(
+    batch: SequenceBatch, shovel: ShovelConfig, cfg: IdentificationConfig
+) -> dict[str, float | int | bool | str]:
+    """The identified numbers of one identification against the simulator's."""
+    res = identify_shovel(batch, shovel, cfg)
+    depth = lag_free_depth(batch.depth, batch.dt, cfg)  # the segments it used
+    seg = out_of_pile_segments(depth, batch.mask, min_samples=cfg.min_segment_samples)
+    assert batch.loaded_mass is not None
+    true_mt = torch.stack([batch.loaded_mass[seg.label == k].mean()
+                           for k in range(1, seg.loaded + 1)])  # fmt: skip
+    row: dict[str, float | int | bool | str] = {p.name: p.value for p in res.parameters}
+    row |= {f"{p.name}_identified": p.identified for p in res.parameters}
+    row |= {f"true_{k}": float(getattr(shovel, k))
+            for k in ("handle_mass", "dipper_mass", "sheave_x", "sheave_y")}  # fmt: skip
+    if len(res.loaded_masses) == len(true_mt):
+        err = res.loaded_masses - true_mt
+        row |= {"loaded_mass_mean_kg": float(res.loaded_masses.mean()),
+                "true_loaded_mass_mean_kg": float(true_mt.mean()),
+                "loaded_mass_bias_kg": float(err.mean())}  # fmt: skip
+    row |= {"relative_residual": res.relative_residual, "well_posed": res.well_posed,
+            "empty_samples": res.empty_samples, "loaded_samples": res.loaded_samples,
+            "problems": "; ".join(res.problems)}  # fmt: skip
+    if res.friction is not None:
+        f = res.friction
+        for i, drive in enumerate(("hoist", "crowd")):
+            row |= {f"{drive}_F_c_kN": f.coulomb[i] / 1e3, f"{drive}_mu": f.load[i],
+                    f"{drive}_b_kNs_per_m": f.viscous[i] / 1e3}  # fmt: skip
+    return row
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["bounded_factor", "correction_prior", "corrected_tangential"]
+__all__ = ["bounded_factor", "corrected_tangential", "correction_prior"]
 
 
 def bounded_factor(z: Tensor, bound: float) -> Tensor:

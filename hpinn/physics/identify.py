@@ -76,6 +76,7 @@ given, not searched (a sensor's filter time constant is usually known).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any, NamedTuple
 
@@ -90,16 +91,17 @@ from hpinn.types import SequenceBatch
 
 __all__ = [
     "BaseParameters",
+    "FrictionEstimate",
     "IdentificationConfig",
     "IdentificationError",
     "IdentificationResult",
     "ParameterEstimate",
     "RigidBodyRegressors",
-    "FrictionEstimate",
     "Segments",
     "base_regressors",
     "find_estimate",
     "identify_shovel",
+    "lag_free_depth",
     "out_of_pile_segments",
     "rigid_body_regressors",
 ]
@@ -135,7 +137,11 @@ class IdentificationConfig:
             at 10 % of the RMS), and the fit is repeated. False: one fit, uniform weights.
         drive_friction: also fit a drive friction per drive, tanh(v/v_s)(F_c + μ|F|) + b v
             (module docstring; off by default: the rigid body alone, as before).
-        friction_speed: v_s (m/s) of the friction's smooth sign (the models' default).
+        friction_speed: v_s (m/s) of the friction's smooth sign; None (the default) picks it
+            from ``friction_speeds``: the one whose fit at the believed sheave leaves the
+            smallest force residual (the fit is sensitive to it: on the field scenario's
+            friction, v_s = 0.05 m/s, a fixed 0.02 m/s moved the sheave by metres).
+        friction_speeds: the candidates for v_s (m/s) when ``friction_speed`` is None.
         friction_passes: passes of the fixed point of the load-proportional term (≥ 2: the
             first fits F_c and b only).
         sensor_lag: τ (s) of a first-order lag of the measured forces, modelled in the
@@ -158,10 +164,11 @@ class IdentificationConfig:
     max_sheave_error: float = 0.02
     relative_noise: bool = True
     drive_friction: bool = False
-    friction_speed: float = 0.02
+    friction_speed: float | None = None
+    friction_speeds: tuple[float, ...] = (0.01, 0.02, 0.05, 0.1, 0.2)
     friction_passes: int = 4
     sensor_lag: float = 0.0
-    lag_contamination: float = 0.02
+    lag_contamination: float = 0.005
 
     def __post_init__(self) -> None:
         if self.depth_tolerance < 0 or self.motion_smoothing < 0:
@@ -178,7 +185,8 @@ class IdentificationConfig:
             )
         if not 0 < self.lag_contamination < 1:
             raise ValueError("IdentificationConfig.lag_contamination must lie in (0, 1)")
-        if not self.friction_speed > 0 or self.friction_passes < 2:
+        speeds = (self.friction_speed,) if self.friction_speed is not None else self.friction_speeds
+        if not speeds or not all(v > 0 for v in speeds) or self.friction_passes < 2:
             raise ValueError(
                 "IdentificationConfig: friction_speed must be > 0 and friction_passes >= 2"
             )
@@ -234,12 +242,14 @@ class BaseParameters(NamedTuple):
 class FrictionEstimate(NamedTuple):
     """The identified drive friction (module docstring), each a (hoist, crowd) pair: Coulomb
     F_c (N), load-proportional μ (dimensionless), viscous b (N·s/m), and their standard
-    errors in the same order (``standard_errors``: F_c, μ, b, each a pair)."""
+    errors in the same order (``standard_errors``: F_c, μ, b, each a pair), and the v_s (m/s)
+    of the smooth sign used (``smoothing_speed``)."""
 
     coulomb: tuple[float, float]
     load: tuple[float, float]
     viscous: tuple[float, float]
     standard_errors: tuple[tuple[float, float], tuple[float, float], tuple[float, float]]
+    smoothing_speed: float
 
 
 @dataclass(frozen=True)
@@ -408,6 +418,18 @@ def _lag(x: Tensor, gain: Tensor) -> Tensor:
     for k in range(1, x.shape[1]):
         steps.append(steps[-1] + a * (x[:, k] - steps[-1]))
     return torch.stack(steps, 1)
+
+
+def lag_free_depth(depth: Tensor, dt: Tensor, config: IdentificationConfig) -> Tensor:
+    """``depth`` ``(B, T)`` (m) with every sample whose lagged force still remembers the pile
+    set to +∞ (in the pile): the lagged in-pile indicator, with the lag τ =
+    ``config.sensor_lag`` and ``dt`` ``(B,)`` (s), is ≥ ``config.lag_contamination`` there
+    (module docstring, "Sensor lag"). Unchanged when τ = 0."""
+    if config.sensor_lag <= 0:
+        return depth
+    gain = dt / (config.sensor_lag + dt)
+    memory = _lag((depth > config.depth_tolerance).to(depth.dtype), gain)
+    return torch.where(memory < config.lag_contamination, depth, depth.new_tensor(math.inf))
 
 
 def _fill_back(label: Tensor, out: Tensor) -> Tensor:
@@ -638,8 +660,7 @@ def identify_shovel(
     if cfg.sensor_lag > 0:  # the samples whose lagged force still remembers the pile count
         dt = batch.dt.double()  # as in it (their segments are then cut to what is left)
         gain = dt / (cfg.sensor_lag + dt)
-        memory = _lag((depth > cfg.depth_tolerance).to(torch.float64), gain)
-        depth = torch.where(memory < cfg.lag_contamination, depth, depth.new_tensor(math.inf))
+        depth = lag_free_depth(depth, dt, cfg)
     seg = out_of_pile_segments(depth, batch.mask, tolerance=cfg.depth_tolerance,
                                min_samples=cfg.min_segment_samples)  # fmt: skip
     label = seg.label if cfg.loaded_segments else torch.where(seg.label > 0, -1, seg.label)
@@ -664,7 +685,8 @@ def identify_shovel(
     forces = batch.motor_forces.double()[used]
     scale = forces.square().mean(0).sqrt().clamp(min=1e-12)
     problem = _Problem(q[used], forces, torch.stack(cols, -1), (1.0 / scale).expand_as(forces),
-                       qd[used] if cfg.drive_friction else None, cfg.friction_speed)  # fmt: skip
+                       qd[used] if cfg.drive_friction else None)  # fmt: skip
+    label_grid = label
     if gain is not None:  # every out-of-pile sample enters the lag of the later ones
         out = (batch.depth.double() <= cfg.depth_tolerance) & batch.mask
         label_grid = _fill_back(label, out)
@@ -681,6 +703,22 @@ def identify_shovel(
     limit = cfg.max_sheave_error * reach
     axes: tuple[int, ...] = ()
     n_mass = len(cols)
+
+    def with_load(pr: _Problem, theta: Tensor, sheave: tuple[float, float]) -> _Problem:
+        """``pr`` with the load part's regressor |F̂_load| of the masses in ``theta``."""
+        if pr.grid is None:
+            return pr._replace(load=(_mass_forces(pr, sheave) @ theta[:n_mass]).abs())
+        lg = label_grid
+        col = torch.where(lg >= 0, lg if has_empty else lg - 1, 0)
+        dipper_mass = torch.where(lg >= 0, theta[1:n_mass][col], 0.0)
+        return pr._replace(grid=pr.grid._replace(masses=(theta[0], dipper_mass)))
+
+    if cfg.drive_friction:
+        v_s = cfg.friction_speed
+        if v_s is None:
+            v_s = min(cfg.friction_speeds,
+                      key=lambda v: _friction_cost(problem, s0, v, with_load))  # fmt: skip
+        problem = problem._replace(friction_speed=v_s)
     passes = max(2 if cfg.relative_noise else 1, cfg.friction_passes if cfg.drive_friction else 1)
     fitted_with = problem  # the problem (weights, |F̂_load|) the last fit solved
     for _ in range(passes):
@@ -696,21 +734,15 @@ def identify_shovel(
             fitted = (_design(problem, fit.sheave) @ fit.theta).view(-1, 2) / problem.weights
             sigma = fitted.abs().clamp(min=0.1 * scale)
             problem = problem._replace(weights=1.0 / sigma)
-        if cfg.drive_friction and problem.grid is None:  # the load part: |F̂_load| of this pass
-            load = (_mass_forces(problem, fit.sheave) @ fit.theta[:n_mass]).abs()
-            problem = problem._replace(load=load)
-        elif cfg.drive_friction and problem.grid is not None:  # the same on the whole grid
-            lg = label_grid
-            col = torch.where(lg >= 0, lg if has_empty else lg - 1, 0)
-            dipper_mass = torch.where(lg >= 0, fit.theta[1:n_mass][col], 0.0)
-            masses = (fit.theta[0], dipper_mass)
-            problem = problem._replace(grid=problem.grid._replace(masses=masses))
+        if cfg.drive_friction:  # the load part's regressor: |F̂_load| of this pass
+            problem = with_load(problem, fit.theta, fit.sheave)
     friction, friction_force = None, torch.zeros_like(forces)
     if cfg.drive_friction:  # the last fit's friction, with the |F̂_load| that fit used
         columns = _friction_forces(fitted_with, fit.sheave)
         assert columns is not None
         friction_force = columns @ fit.theta[n_mass:n_theta]
-        friction = _friction_estimate(fit.theta[n_mass:n_theta], fit.errors[n_mass:n_theta])
+        friction = _friction_estimate(fit.theta[n_mass:n_theta], fit.errors[n_mass:n_theta],
+                                      fitted_with.friction_speed)  # fmt: skip
     problem = fitted_with
     raw = fit.residual.view(-1, 2) / problem.weights
     rms = raw.square().mean(0).sqrt()
@@ -790,16 +822,27 @@ def identify_shovel(
     )
 
 
-def _friction_estimate(values: Tensor, errors: Tensor) -> FrictionEstimate:
+def _friction_cost(p: _Problem, sheave: tuple[float, float], speed: float,
+                   with_load: Callable[[_Problem, Tensor, tuple[float, float]], _Problem]
+                   ) -> float:  # fmt: skip
+    """‖W r‖² of the friction fit at ``sheave`` with v_s = ``speed`` (the RMS weights of ``p``)
+    after two passes of the load part's fixed point (``with_load``): what picks v_s."""
+    p = p._replace(friction_speed=speed)
+    for _ in range(2):
+        p = with_load(p, _solve(p, sheave)[0], sheave)
+    return float(_solve(p, sheave)[1].square().sum())
+
+
+def _friction_estimate(values: Tensor, errors: Tensor, speed: float) -> FrictionEstimate:
     """:class:`FrictionEstimate` from the friction part of θ, [F_c,h, F_c,c, b_h, b_c(, μ_h,
     μ_c)], and its standard errors (μ = 0, error ∞, when the fit had no μ columns)."""
     v = [float(x) for x in values]
     e = [float(x) for x in errors]
     if len(v) == 4:
-        v, e = v + [0.0, 0.0], e + [math.inf, math.inf]
+        v, e = [*v, 0.0, 0.0], [*e, math.inf, math.inf]
     return FrictionEstimate(
         coulomb=(v[0], v[1]), load=(v[4], v[5]), viscous=(v[2], v[3]),
-        standard_errors=((e[0], e[1]), (e[4], e[5]), (e[2], e[3])),
+        standard_errors=((e[0], e[1]), (e[4], e[5]), (e[2], e[3])), smoothing_speed=speed,
     )  # fmt: skip
 
 

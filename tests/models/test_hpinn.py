@@ -291,3 +291,58 @@ def test_loaded_mass_prior_is_the_squared_gap_to_the_swept_volume_mass(
     for bad in (-0.1, float("nan")):
         with pytest.raises(ValueError, match="loaded_mass_prior must be >= 0"):
             replace(model.config, loaded_mass_prior=bad)
+
+
+def test_tangential_correction_starts_at_mckyes_and_stays_within_its_bound(
+    model_and_data: tuple[HPINN, Synthetic], wk55: ShovelConfig, ore: MaterialConfig
+) -> None:
+    """tangential_correction b: F_t = k F_t^McKyes with k = 1 + b tanh(z) from a causal LSTM
+    over the cut inputs; k = 1 at initialisation (the model is the plain one), k ∈ (1 − b,
+    1 + b) whatever the weights, F_n's ratio form and the motor forces use the corrected F_t,
+    and the prior adds ε mean_{d>0}(k − 1)²; off (b = 0): no module, no new state."""
+    from hpinn.physics.correction import correction_prior
+
+    model, data = model_and_data
+    b = data.batch
+    cfg = replace(model.config, tangential_correction=0.4, tangential_correction_prior=2.0)
+    corrected = HPINN(cfg, wk55, ore, model.normalisation).double().eval()
+    missing = corrected.load_state_dict(model.state_dict(), strict=False).missing_keys
+    assert missing and all(k.startswith("tangential_correction.") for k in missing)
+    assert not any(k.startswith("tangential_correction") for k in model.state_dict())
+    with torch.no_grad():
+        plain = model.evaluate(b)
+        start = corrected.evaluate(b)
+    assert plain.tangential_factor is None and start.tangential_factor is not None
+    assert bool((start.tangential_factor == 1.0).all())
+    torch.testing.assert_close(start.tangential_resistance, plain.tangential_resistance)
+    torch.testing.assert_close(start.hoist_force, plain.hoist_force)
+    net = corrected.tangential_correction
+    assert net is not None
+    with torch.no_grad():  # a trained-looking correction: large output weights
+        net.linear.weight.normal_(0.0, 30.0, generator=torch.Generator().manual_seed(1))
+        net.linear.bias.fill_(0.5)
+        out = corrected.evaluate(b)
+        loss, _ = corrected.loss_and_prediction(b)
+    k = out.tangential_factor
+    assert k is not None
+    assert bool((k >= 0.6).all()) and bool((k <= 1.4).all()) and float((k - 1).abs().max()) > 0.1
+    torch.testing.assert_close(out.tangential_resistance, k * plain.tangential_resistance)
+    ratio = torch.where(out.tangential_resistance > 0,
+                        out.normal_resistance / out.tangential_resistance.clamp(min=1e-9), 0.0)
+    base = torch.where(plain.tangential_resistance > 0,
+                       plain.normal_resistance / plain.tangential_resistance.clamp(min=1e-9), 0.0)
+    torch.testing.assert_close(ratio, base)  # same F_n network: F_n scales with F_t
+    assert not torch.allclose(out.hoist_force, plain.hoist_force)
+    expected = correction_prior(k, b.depth, b.mask)
+    assert loss.correction_prior is not None and float(expected) > 0
+    assert float(loss.correction_prior) == pytest.approx(float(expected), rel=1e-12)
+    no_prior = HPINN(replace(cfg, tangential_correction_prior=0.0), wk55, ore, model.normalisation)
+    no_prior.load_state_dict(corrected.state_dict())
+    with torch.no_grad():
+        loss0, _ = no_prior.double().eval().loss_and_prediction(b)
+    assert loss0.correction_prior is None
+    assert float(loss.total) == pytest.approx(float(loss0.total) + 2.0 * float(expected), rel=1e-9)
+    assert HPINNConfig.from_dict(cfg.to_dict()) == cfg
+    for bad in (-0.1, 1.0, float("nan")):
+        with pytest.raises(ValueError, match="tangential_correction must be in"):
+            replace(model.config, tangential_correction=bad)

@@ -24,6 +24,7 @@ from hpinn.physics.identify import (
     rigid_body_regressors,
 )
 from hpinn.simulate import SimulationConfig, simulate
+from hpinn.types import SequenceBatch
 
 CLI = build_app()
 SHOVEL = load_shovel("wk55")
@@ -238,3 +239,49 @@ def test_forces_the_rigid_body_cannot_explain_keep_the_believed_shovel() -> None
     assert not any(p.startswith("physically inconsistent") for p in result.problems)
     assert result.parameter("dipper_mass").identified
     assert result.parameter("dipper_mass").value == pytest.approx(SHOVEL.dipper_mass, rel=0.02)
+
+
+def test_drive_friction_and_lag_regressors_recover_the_shovel_under_field_friction() -> None:
+    # the field scenario's drive friction tanh(v/v₀)(F₀ + μ|F|) (F₀ = 2 % of the rating,
+    # μ = 0.06, v₀ = 0.05 m/s), motion and forces clean, from the robustness study's wrong
+    # belief: the rigid body alone is inconsistent (test above); with the friction columns
+    # the masses, the sheave and the friction itself come back, v_s picked from the grid
+    from hpinn.simulate.field import FieldEffects
+
+    def batch(effects: FieldEffects) -> SequenceBatch:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            data = simulate(SimulationConfig(shovel=SHOVEL, material=MATERIAL, n_cycles=40,
+                                             noise=0.0, seed=0, field=effects)).dataset  # fmt: skip
+        return data.to_batch(data.cycle_ids, dtype=torch.float64)
+
+    no_lag = batch(replace(FieldEffects(), sensor_lag=0.0))
+    result = identify_shovel(no_lag, _wrong(SHOVEL), IdentificationConfig(drive_friction=True))
+    assert result.well_posed, result.problems
+    assert _relative(result.parameter("handle_mass").value, SHOVEL.handle_mass) < 0.01
+    assert _relative(result.parameter("dipper_mass").value, SHOVEL.dipper_mass) < 0.005
+    assert abs(result.parameter("sheave_x").value - SHOVEL.sheave_x) < 0.05
+    assert abs(result.parameter("sheave_y").value - SHOVEL.sheave_y) < 0.15
+    f = result.friction
+    assert f is not None and f.smoothing_speed == 0.05
+    assert SHOVEL.hoist_force_max is not None and SHOVEL.crowd_force_max is not None
+    assert f.coulomb[0] == pytest.approx(0.02 * SHOVEL.hoist_force_max, rel=0.1)
+    assert f.coulomb[1] == pytest.approx(0.02 * SHOVEL.crowd_force_max, rel=0.1)
+    assert f.load == pytest.approx((0.06, 0.06), abs=0.003)
+    assert "drive_friction" in result.to_dict()
+    assert "drive_friction" not in identify_shovel(no_lag, SHOVEL).to_dict()
+    # with the field's 0.2 s sensor lag too, given: close, not exact (the in-pile forces the
+    # lag carries out of the pile are left out only down to lag_contamination)
+    lagged = batch(FieldEffects())
+    config = IdentificationConfig(drive_friction=True, sensor_lag=0.2)
+    result = identify_shovel(lagged, _wrong(SHOVEL), config)
+    assert not any(p.startswith("physically inconsistent") for p in result.problems)
+    assert _relative(result.parameter("handle_mass").value, SHOVEL.handle_mass) < 0.05
+    assert _relative(result.parameter("dipper_mass").value, SHOVEL.dipper_mass) < 0.02
+    assert abs(result.parameter("sheave_x").value - SHOVEL.sheave_x) < 0.1
+    assert result.friction is not None
+    assert result.friction.load == pytest.approx((0.06, 0.06), abs=0.01)
+    # the same data without the lag modelled: the friction fit drifts far more
+    unlagged = identify_shovel(lagged, _wrong(SHOVEL), IdentificationConfig(drive_friction=True))
+    assert unlagged.friction is not None
+    assert abs(unlagged.friction.load[0] - 0.06) > 0.02
