@@ -327,10 +327,16 @@ def test_tangential_correction_starts_at_mckyes_and_stays_within_its_bound(
     assert k is not None
     assert bool((k >= 0.6).all()) and bool((k <= 1.4).all()) and float((k - 1).abs().max()) > 0.1
     torch.testing.assert_close(out.tangential_resistance, k * plain.tangential_resistance)
-    ratio = torch.where(out.tangential_resistance > 0,
-                        out.normal_resistance / out.tangential_resistance.clamp(min=1e-9), 0.0)
-    base = torch.where(plain.tangential_resistance > 0,
-                       plain.normal_resistance / plain.tangential_resistance.clamp(min=1e-9), 0.0)
+    ratio = torch.where(
+        out.tangential_resistance > 0,
+        out.normal_resistance / out.tangential_resistance.clamp(min=1e-9),
+        0.0,
+    )
+    base = torch.where(
+        plain.tangential_resistance > 0,
+        plain.normal_resistance / plain.tangential_resistance.clamp(min=1e-9),
+        0.0,
+    )
     torch.testing.assert_close(ratio, base)  # same F_n network: F_n scales with F_t
     assert not torch.allclose(out.hoist_force, plain.hoist_force)
     expected = correction_prior(k, b.depth, b.mask)
