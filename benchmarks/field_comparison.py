@@ -24,6 +24,8 @@ loaded-mass prior of weight ``--loaded-mass-prior`` (``HPINNConfig.loaded_mass_p
 correction of the McKyes F_t, F̃_t = (1 + b tanh z) F_t with b = ``--tangential-correction``
 and its prior's weight ``--tangential-correction-prior``
 (``HPINNConfig.tangential_correction``, `hpinn.models._tangential_correction`).
+``--friction-speed`` sets v_s of the learned friction of every HPINN row (the default is
+``HPINNConfig``'s 0.02 m/s; `benchmarks/field_identification.py` picks v_s from the data).
 ``--kinds`` picks the rows (default: the four above).
 ``--no-material-effects`` (a diagnostic) switches off the material variation along the face
 and the fragments, keeping friction, lag and the fill law: the McKyes F_t is then exact.
@@ -66,6 +68,8 @@ def main() -> None:
                     help="b of the row hpinn+drives+cut+prior+oop+ftc")  # fmt: skip
     ap.add_argument("--tangential-correction-prior", type=float, default=0.0,
                     help="prior weight of the F_t correction of the +ftc row")  # fmt: skip
+    ap.add_argument("--friction-speed", type=float, default=None,
+                    help="v_s (m/s) of every HPINN row's drive friction")  # fmt: skip
     ap.add_argument("--no-material-effects", action="store_true",
                     help="field scenario without the material variation and fragments")  # fmt: skip
     args = ap.parse_args()
@@ -83,6 +87,8 @@ def main() -> None:
     data = sim.dataset
     rows: dict[str, dict[str, float | None]] = {}
     drives = HPINNConfig(drive_friction=True, sensor_lag=True)
+    if args.friction_speed is not None:
+        drives = dataclasses.replace(drives, friction_speed=args.friction_speed)
     with_material = dataclasses.replace(drives, learn_material=True)
     cut = dataclasses.replace(drives, normal_inputs="cut")
     variants = {"hpinn+drives": drives, "hpinn+drives+material": with_material,
