@@ -16,6 +16,9 @@ term (MSE of the normalised predicted motor forces) is off by default.
 Two optional learned drive effects (``drive_friction``, ``sensor_lag``; off by default,
 :mod:`hpinn.models._drives`): the motors deliver [F_r, F_h] + F_f (gear-train friction), and
 the loss compares the first-order lag of the predicted motor forces with the measured ones.
+An optional learned factor on the McKyes force (``tangential_correction``, off by default,
+:mod:`hpinn.models._tangential_correction`): F_t = (1 + b tanh z) McKyes(d, |v_tip|), z from
+the cut inputs' history.
 """
 
 from __future__ import annotations
