@@ -43,11 +43,40 @@ The sheave is found by variable projection: a 2-D grid around the believed S, th
 Gauss-Newton (Levenberg-Marquardt) on the projected residual. Standard errors come from
 σ² (JᵀJ)⁻¹ of the full Jacobian (θ and S); they ignore the time correlation the fusion leaves
 in the residuals, so they are optimistic (a lower bound).
+
+Drive friction (``IdentificationConfig(drive_friction=True)``; off by default). Out of the pile
+the drives still carry their gear-train friction (:mod:`hpinn.physics.friction`): the motor
+delivers F = F_load + F_f with, per drive j ∈ {hoist, crowd},
+
+    F_f,j = tanh(v_j / v_s) (F_c,j + μ_j |F_load,j|) + b_j v_j                          (N)
+
+(v_j the drive speed, :func:`hpinn.physics.friction.drive_speeds`, m/s; F_c,j N, μ_j
+dimensionless, b_j N·s/m; v_s m/s). F_c,j and b_j enter linearly, so their columns
+[tanh(v_j/v_s), v_j] join the mass columns (on force j's row only). The load part is linear
+in μ_j once |F_load,j| is known; it is linearised at the previous pass's fitted load-side
+force, |F_load,j| ≈ |F̂_load,j| = |(G(S)⁻¹ A θ_masses)_j| (a fixed point: the first pass has
+no μ column, every later pass refits with |F̂_load| of the one before). The noisy measured
+force is never used as that regressor: its noise, proportional to |F| (conventions §4), would
+sit on both sides of the regression and bias μ. Source: the friction columns of robot
+dynamic identification (Coulomb + viscous joint friction as extra base parameters, Khalil &
+Dombre 2002, §12.3; Gautier & Khalil 1990); the load-dependent term linearised about the
+fitted torque as in gear-friction identification (B. Armstrong-Hélouvry, *Control of
+machines with friction*, 1991).
+
+Sensor lag (``IdentificationConfig(sensor_lag=τ)``, τ in s; 0 by default). Where the measured
+forces are a first-order lag of the delivered ones, y_k = y_{k−1} + a (F_k − y_{k−1}),
+a = Δt/(τ + Δt), y_0 = F_0 (the simulator's form, `hpinn.simulate.field.first_order_lag`),
+the regression is still linear in θ: each force-space column is lagged along its cycle the
+same way (the lag is linear and time-invariant), y = lag(G⁻¹ A) θ + lag(F_f columns) θ_f. The
+columns are known only out of the pile, so the samples whose lag still remembers the pile
+(the lagged indicator of the in-pile samples above ``lag_contamination``) are left out. τ is
+given, not searched (a sensor's filter time constant is usually known).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any, NamedTuple
 
@@ -55,12 +84,14 @@ import torch
 from torch import Tensor
 
 from hpinn.physics.config import ShovelConfig
+from hpinn.physics.friction import drive_speeds
 from hpinn.physics.fusion import fuse_motion
 from hpinn.physics.kinematics import handle_direction, handle_normal, rope_direction
 from hpinn.types import SequenceBatch
 
 __all__ = [
     "BaseParameters",
+    "FrictionEstimate",
     "IdentificationConfig",
     "IdentificationError",
     "IdentificationResult",
@@ -70,6 +101,7 @@ __all__ = [
     "base_regressors",
     "find_estimate",
     "identify_shovel",
+    "lag_free_depth",
     "out_of_pile_segments",
     "rigid_body_regressors",
 ]
@@ -103,6 +135,19 @@ class IdentificationConfig:
         relative_noise: the force noise is proportional to the force (conventions §4: x(1 + ε)):
             after a first fit each sample is weighted by 1/|F̂|, F̂ the fitted force (floored
             at 10 % of the RMS), and the fit is repeated. False: one fit, uniform weights.
+        drive_friction: also fit a drive friction per drive, tanh(v/v_s)(F_c + μ|F|) + b v
+            (module docstring; off by default: the rigid body alone, as before).
+        friction_speed: v_s (m/s) of the friction's smooth sign; None (the default) picks it
+            from ``friction_speeds``: the one whose fit at the believed sheave leaves the
+            smallest force residual (the fit is sensitive to it: on the field scenario's
+            friction, v_s = 0.05 m/s, a fixed 0.02 m/s moved the sheave by metres).
+        friction_speeds: the candidates for v_s (m/s) when ``friction_speed`` is None.
+        friction_passes: passes of the fixed point of the load-proportional term (≥ 2: the
+            first fits F_c and b only).
+        sensor_lag: τ (s) of a first-order lag of the measured forces, modelled in the
+            regression (module docstring; 0: none, as before).
+        lag_contamination: with a lag, a sample out of the pile is used only where the lagged
+            in-pile indicator is below this (the pile's forces, not modelled, have decayed).
     """
 
     depth_tolerance: float = 0.0
@@ -118,6 +163,12 @@ class IdentificationConfig:
     max_relative_error: float = 0.05
     max_sheave_error: float = 0.02
     relative_noise: bool = True
+    drive_friction: bool = False
+    friction_speed: float | None = None
+    friction_speeds: tuple[float, ...] = (0.01, 0.02, 0.05, 0.1, 0.2)
+    friction_passes: int = 4
+    sensor_lag: float = 0.0
+    lag_contamination: float = 0.005
 
     def __post_init__(self) -> None:
         if self.depth_tolerance < 0 or self.motion_smoothing < 0:
@@ -128,6 +179,17 @@ class IdentificationConfig:
             )
         if not 0 < self.sheave_search < 1:
             raise ValueError("IdentificationConfig.sheave_search must lie in (0, 1)")
+        if not (self.sensor_lag >= 0 and math.isfinite(self.sensor_lag)):
+            raise ValueError(
+                f"IdentificationConfig.sensor_lag must be >= 0 s, got {self.sensor_lag}"
+            )
+        if not 0 < self.lag_contamination < 1:
+            raise ValueError("IdentificationConfig.lag_contamination must lie in (0, 1)")
+        speeds = (self.friction_speed,) if self.friction_speed is not None else self.friction_speeds
+        if not speeds or not all(v > 0 for v in speeds) or self.friction_passes < 2:
+            raise ValueError(
+                "IdentificationConfig: friction_speed must be > 0 and friction_passes >= 2"
+            )
 
 
 class RigidBodyRegressors(NamedTuple):
@@ -177,6 +239,19 @@ class BaseParameters(NamedTuple):
     pi3_from_lengths: float
 
 
+class FrictionEstimate(NamedTuple):
+    """The identified drive friction (module docstring), each a (hoist, crowd) pair: Coulomb
+    F_c (N), load-proportional μ (dimensionless), viscous b (N·s/m), and their standard
+    errors in the same order (``standard_errors``: F_c, μ, b, each a pair), and the v_s (m/s)
+    of the smooth sign used (``smoothing_speed``)."""
+
+    coulomb: tuple[float, float]
+    load: tuple[float, float]
+    viscous: tuple[float, float]
+    standard_errors: tuple[tuple[float, float], tuple[float, float], tuple[float, float]]
+    smoothing_speed: float
+
+
 @dataclass(frozen=True)
 class IdentificationResult:
     """What :func:`identify_shovel` found.
@@ -194,6 +269,8 @@ class IdentificationResult:
         empty_samples, loaded_samples: samples used (empty dipper / loaded segments).
         well_posed: every parameter identified and the condition number below the limit.
         problems: why not, in words (empty when ``well_posed``).
+        friction: the identified drive friction (None unless
+            ``IdentificationConfig.drive_friction``).
     """
 
     shovel: ShovelConfig
@@ -208,6 +285,7 @@ class IdentificationResult:
     loaded_samples: int
     well_posed: bool
     problems: tuple[str, ...]
+    friction: FrictionEstimate | None = None
 
     def parameter(self, name: str) -> ParameterEstimate:
         """The estimate called ``name``."""
@@ -220,7 +298,7 @@ class IdentificationResult:
         def finite(x: float) -> float | None:
             return x if math.isfinite(x) else None
 
-        return {
+        out: dict[str, object] = {
             "believed_shovel": self.believed.to_dict(),
             "identified_shovel": self.shovel.to_dict(),
             "parameters": {
@@ -237,6 +315,9 @@ class IdentificationResult:
             "well_posed": self.well_posed,
             "problems": list(self.problems),
         }
+        if self.friction is not None:
+            out["drive_friction"] = self.friction._asdict()
+        return out
 
 
 def rigid_body_regressors(
@@ -329,24 +410,120 @@ def _fused(batch: SequenceBatch, duration: float) -> tuple[Tensor, Tensor, Tenso
     return f.position, f.velocity, f.acceleration
 
 
+def _lag(x: Tensor, gain: Tensor) -> Tensor:
+    """y_k = y_{k−1} + a (x_k − y_{k−1}), y_0 = x_0, along dim 1 of ``x`` ``(B, T, ...)``, with
+    ``gain`` a ``(B,)`` (the sensor-lag form of the module docstring)."""
+    a = gain.reshape(-1, *([1] * (x.ndim - 2)))
+    steps = [x[:, 0]]
+    for k in range(1, x.shape[1]):
+        steps.append(steps[-1] + a * (x[:, k] - steps[-1]))
+    return torch.stack(steps, 1)
+
+
+def lag_free_depth(depth: Tensor, dt: Tensor, config: IdentificationConfig) -> Tensor:
+    """``depth`` ``(B, T)`` (m) with every sample whose lagged force still remembers the pile
+    set to +∞ (in the pile): the lagged in-pile indicator, with the lag τ =
+    ``config.sensor_lag`` and ``dt`` ``(B,)`` (s), is ≥ ``config.lag_contamination`` there
+    (module docstring, "Sensor lag"). Unchanged when τ = 0."""
+    if config.sensor_lag <= 0:
+        return depth
+    gain = dt / (config.sensor_lag + dt)
+    memory = _lag((depth > config.depth_tolerance).to(depth.dtype), gain)
+    return torch.where(memory < config.lag_contamination, depth, depth.new_tensor(math.inf))
+
+
+def _fill_back(label: Tensor, out: Tensor) -> Tensor:
+    """``label`` ``(B, T)`` with each out-of-pile sample (``out``) before a labelled one of
+    the same run out of the pile given that label (the samples the lag cut from a segment)."""
+    filled = label.clone()
+    for k in range(label.shape[1] - 2, -1, -1):
+        take = (filled[:, k] < 0) & out[:, k] & out[:, k + 1] & (filled[:, k + 1] >= 0)
+        filled[:, k] = torch.where(take, filled[:, k + 1], filled[:, k])
+    return filled
+
+
+class _LagGrid(NamedTuple):
+    """The full (B, T) grid a lagged regression needs (module docstring, "Sensor lag")."""
+
+    q: Tensor  # (B, T, 2) fused motion
+    qd: Tensor  # (B, T, 2)
+    columns: Tensor  # (B, T, 2, 2) [Y_handle, Y_dipper] of Q, zero where the sample is not used
+    used: Tensor  # (B, T) bool, the samples of the problem (row-major order)
+    known: Tensor  # (B, T) bool, the out-of-pile samples of the used segments (columns known)
+    gain: Tensor  # (B,) a = Δt/(τ + Δt)
+    assign: Tensor  # (N, P − 1) which mass column the dipper term of a used sample goes to
+    masses: tuple[Tensor, Tensor] | None = None  # last pass: m_b (), m_d per sample (B, T)
+
+
 class _Problem(NamedTuple):
     q: Tensor  # (N, 2) selected samples
     forces: Tensor  # (N, 2) measured [F_r, F_h]
     regressor: Tensor  # (N, 2, P) columns [m_b, m_0, m_d,1..K] of Q
     weights: Tensor  # (N, 2) 1/σ of each measured force (per coordinate, per sample)
+    qd: Tensor | None = None  # (N, 2) joint velocities: drive friction columns when given
+    friction_speed: float = 0.02  # v_s (m/s)
+    load: Tensor | None = None  # (N, 2) |F̂_load| of the last pass: the μ columns when given
+    grid: _LagGrid | None = None  # a sensor lag: the columns are lagged on the full grid
+
+
+def _to_forces(q: Tensor, columns: Tensor, sheave: tuple[float, float]) -> Tensor:
+    """G(S)⁻¹ applied to Q-space columns ``(..., 2, P)`` at ``q`` ``(..., 2)``: the force-space
+    columns (hoist, crowd), G = [[r n·e, 0], [u·e, 1]] the map from [F_r, F_h] to Q_M
+    (Eq. 17)."""
+    psi, r = q[..., 0], q[..., 1]
+    e = rope_direction(psi, r, sheave[0], sheave[1])
+    lever = (r * (handle_normal(psi) * e).sum(-1)).unsqueeze(-1)  # (..., 1)
+    along = (handle_direction(psi) * e).sum(-1).unsqueeze(-1)
+    hoist = columns[..., 0, :] / lever
+    crowd = columns[..., 1, :] - along * hoist
+    return torch.stack([hoist, crowd], -2)
+
+
+def _mass_forces(p: _Problem, sheave: tuple[float, float]) -> Tensor:
+    """The unweighted mass columns in force space, (N, 2, P): F_load = G(S)⁻¹ A θ_masses, with
+    G = [[r n·e, 0], [u·e, 1]] the map from [F_r, F_h] to Q_M (Eq. 17); with a sensor lag,
+    the lagged columns lag(G⁻¹ A)."""
+    if p.grid is None:
+        return _to_forces(p.q, p.regressor, sheave)
+    g = p.grid
+    lagged = _lag(_to_forces(g.q, g.columns, sheave), g.gain)[g.used]  # (N, 2, 2)
+    handle, dipper = lagged[..., :1], lagged[..., 1:]
+    return torch.cat([handle, dipper * g.assign.unsqueeze(1)], -1)
+
+
+def _friction_forces(p: _Problem, sheave: tuple[float, float]) -> Tensor | None:
+    """The friction columns in force space, (N, 2, P_f) (module docstring): [F_c,h, F_c,c,
+    b_h, b_c] and, once |F̂_load| is known, [μ_h, μ_c]; None without friction."""
+    if p.qd is None:
+        return None
+    g = p.grid
+    q, qd, load = (p.q, p.qd, p.load) if g is None else (g.q, g.qd, None)
+    v = drive_speeds(q, qd, sheave)
+    speed = torch.stack([v.hoist, v.crowd], -1)  # (..., 2)
+    sign = torch.tanh(speed / p.friction_speed)
+    eye = torch.eye(2, dtype=speed.dtype)  # column j acts on force j only
+    cols = [sign.unsqueeze(-1) * eye, speed.unsqueeze(-1) * eye]
+    if g is not None and g.masses is not None:  # |F̂_load| on the grid, from the last masses
+        m_b, m_d = g.masses
+        forces = _to_forces(g.q, g.columns, sheave)  # (B, T, 2, 2)
+        load = (forces[..., 0] * m_b + forces[..., 1] * m_d.unsqueeze(-1)).abs()
+    if load is not None:
+        cols.append((sign * load).unsqueeze(-1) * eye)
+    out = torch.cat(cols, -1)
+    if g is None:
+        return out
+    out = torch.where(g.known.unsqueeze(-1).unsqueeze(-1), out, torch.zeros_like(out))
+    return _lag(out, g.gain)[g.used]
 
 
 def _design(p: _Problem, sheave: tuple[float, float]) -> Tensor:
-    """Weighted regressor of the motor forces, (2N, P): F = G(S)⁻¹ Q, with
-    G = [[r n·e, 0], [u·e, 1]] the map from [F_r, F_h] to Q_M (Eq. 17)."""
-    psi, r = p.q[:, 0], p.q[:, 1]
-    e = rope_direction(psi, r, sheave[0], sheave[1])
-    lever = (r * (handle_normal(psi) * e).sum(-1)).unsqueeze(-1)  # (N, 1)
-    along = (handle_direction(psi) * e).sum(-1).unsqueeze(-1)
-    hoist = p.regressor[:, 0] / lever  # (N, P)
-    crowd = p.regressor[:, 1] - along * hoist
-    w = p.weights.unsqueeze(-1)
-    return torch.stack([hoist * w[:, 0], crowd * w[:, 1]], 1).reshape(-1, hoist.shape[1])
+    """Weighted regressor of the motor forces, (2N, P [+ P_f]): the mass columns
+    (:func:`_mass_forces`) then the friction columns (:func:`_friction_forces`)."""
+    cols = _mass_forces(p, sheave)
+    friction = _friction_forces(p, sheave)
+    if friction is not None:
+        cols = torch.cat([cols, friction], -1)
+    return (cols * p.weights.unsqueeze(-1)).reshape(-1, cols.shape[-1])
 
 
 def _target(p: _Problem) -> Tensor:
@@ -479,7 +656,12 @@ def identify_shovel(
             "identification needs the measured hoist_force and crowd_force columns"
         )
     q, qd, qdd = _fused(batch, cfg.motion_smoothing)
-    seg = out_of_pile_segments(batch.depth.double(), batch.mask, tolerance=cfg.depth_tolerance,
+    depth, gain = batch.depth.double(), None
+    if cfg.sensor_lag > 0:  # the samples whose lagged force still remembers the pile count
+        dt = batch.dt.double()  # as in it (their segments are then cut to what is left)
+        gain = dt / (cfg.sensor_lag + dt)
+        depth = lag_free_depth(depth, dt, cfg)
+    seg = out_of_pile_segments(depth, batch.mask, tolerance=cfg.depth_tolerance,
                                min_samples=cfg.min_segment_samples)  # fmt: skip
     label = seg.label if cfg.loaded_segments else torch.where(seg.label > 0, -1, seg.label)
     k_seg = seg.loaded if cfg.loaded_segments else 0
@@ -502,15 +684,49 @@ def identify_shovel(
     cols.extend(reg.dipper * onehot[:, k].unsqueeze(-1) for k in range(k_seg))
     forces = batch.motor_forces.double()[used]
     scale = forces.square().mean(0).sqrt().clamp(min=1e-12)
-    problem = _Problem(q[used], forces, torch.stack(cols, -1), (1.0 / scale).expand_as(forces))
+    problem = _Problem(q[used], forces, torch.stack(cols, -1), (1.0 / scale).expand_as(forces),
+                       qd[used] if cfg.drive_friction else None)  # fmt: skip
+    label_grid = label
+    if gain is not None:  # every out-of-pile sample enters the lag of the later ones
+        out = (batch.depth.double() <= cfg.depth_tolerance) & batch.mask
+        label_grid = _fill_back(label, out)
+        full = rigid_body_regressors(q, qd, qdd, L_b, L_d, g)
+        keep = (label_grid >= 0).unsqueeze(-1).unsqueeze(-1)
+        grid_cols = torch.stack([full.handle, full.dipper], -1) * keep
+        assign = torch.nn.functional.one_hot(lab.clamp(min=0), k_seg + 1).to(q.dtype)
+        assign = assign if has_empty else assign[:, 1:]  # columns [m_0,] m_d,1 … m_d,K
+        problem = problem._replace(
+            qd=qd[used] if cfg.drive_friction else None,
+            grid=_LagGrid(q, qd, grid_cols, used, label_grid >= 0, gain, assign),
+        )
     reach = L_b + L_d
     limit = cfg.max_sheave_error * reach
     axes: tuple[int, ...] = ()
     n_mass = len(cols)
-    for _ in range(2 if cfg.relative_noise else 1):
+
+    def with_load(pr: _Problem, theta: Tensor, sheave: tuple[float, float]) -> _Problem:
+        """``pr`` with the load part's regressor |F̂_load| of the masses in ``theta``."""
+        if pr.grid is None:
+            return pr._replace(load=(_mass_forces(pr, sheave) @ theta[:n_mass]).abs())
+        lg = label_grid
+        col = torch.where(lg >= 0, lg if has_empty else lg - 1, 0)
+        dipper_mass = torch.where(lg >= 0, theta[1:n_mass][col], 0.0)
+        return pr._replace(grid=pr.grid._replace(masses=(theta[0], dipper_mass)))
+
+    if cfg.drive_friction:
+        v_s = cfg.friction_speed
+        if v_s is None:
+            v_s = min(cfg.friction_speeds,
+                      key=lambda v: _friction_cost(problem, s0, v, with_load))  # fmt: skip
+        problem = problem._replace(friction_speed=v_s)
+    passes = max(2 if cfg.relative_noise else 1, cfg.friction_passes if cfg.drive_friction else 1)
+    fitted_with = problem  # the problem (weights, |F̂_load|) the last fit solved
+    for _ in range(passes):
+        n_theta = _design(problem, s0).shape[-1]  # masses, then the friction columns
+        fitted_with = problem
         axes = (0, 1) if cfg.identify_sheave else ()
         fit = _fit(problem, s0, axes, cfg, reach)
-        loose = tuple(a for k, a in enumerate(axes) if not float(fit.errors[n_mass + k]) < limit)
+        loose = tuple(a for k, a in enumerate(axes) if not float(fit.errors[n_theta + k]) < limit)
         if loose:  # hold the loose coordinates at the believed values, refit the rest
             axes = tuple(a for a in axes if a not in loose)
             fit = _fit(problem, s0, axes, cfg, reach)
@@ -518,6 +734,16 @@ def identify_shovel(
             fitted = (_design(problem, fit.sheave) @ fit.theta).view(-1, 2) / problem.weights
             sigma = fitted.abs().clamp(min=0.1 * scale)
             problem = problem._replace(weights=1.0 / sigma)
+        if cfg.drive_friction:  # the load part's regressor: |F̂_load| of this pass
+            problem = with_load(problem, fit.theta, fit.sheave)
+    friction, friction_force = None, torch.zeros_like(forces)
+    if cfg.drive_friction:  # the last fit's friction, with the |F̂_load| that fit used
+        columns = _friction_forces(fitted_with, fit.sheave)
+        assert columns is not None
+        friction_force = columns @ fit.theta[n_mass:n_theta]
+        friction = _friction_estimate(fit.theta[n_mass:n_theta], fit.errors[n_mass:n_theta],
+                                      fitted_with.friction_speed)  # fmt: skip
+    problem = fitted_with
     raw = fit.residual.view(-1, 2) / problem.weights
     rms = raw.square().mean(0).sqrt()
     relative = float(fit.residual.norm() / _target(problem).norm())
@@ -543,7 +769,7 @@ def identify_shovel(
         f"{n_empty} empty-dipper samples (before the dipper enters the pile), fewer than "
         f"{cfg.min_empty_samples}")  # fmt: skip
     for axis, name in enumerate(("sheave_x", "sheave_y")):
-        err = float(se[n_mass + axes.index(axis)]) if axis in axes else math.inf
+        err = float(se[n_theta + axes.index(axis)]) if axis in axes else math.inf
         why = ("sheave search switched off" if not cfg.identify_sheave else
                "its standard error in the 2-D search was above the limit; held at the believed "
                "value (the out-of-pile motion does not separate it from the masses)")  # fmt: skip
@@ -577,8 +803,8 @@ def identify_shovel(
         )
         est = [p._replace(value=p.believed, identified=False) for p in est]
     changes: dict[str, Any] = {p.name: p.value for p in est if p.identified}
-    base = _base(q, qd, qdd, label, forces, problem.weights, fit.sheave, g, theta, has_empty,
-                 L_b, L_d)  # fmt: skip
+    base = _base(q, qd, qdd, label, forces - friction_force, problem.weights, fit.sheave, g,
+                 theta, has_empty, L_b, L_d)  # fmt: skip
     return IdentificationResult(
         shovel=replace(believed, **changes),
         believed=believed,
@@ -592,7 +818,32 @@ def identify_shovel(
         loaded_samples=n_loaded,
         well_posed=not problems,
         problems=tuple(problems),
+        friction=friction,
     )
+
+
+def _friction_cost(p: _Problem, sheave: tuple[float, float], speed: float,
+                   with_load: Callable[[_Problem, Tensor, tuple[float, float]], _Problem]
+                   ) -> float:  # fmt: skip
+    """‖W r‖² of the friction fit at ``sheave`` with v_s = ``speed`` (the RMS weights of ``p``)
+    after two passes of the load part's fixed point (``with_load``): what picks v_s."""
+    p = p._replace(friction_speed=speed)
+    for _ in range(2):
+        p = with_load(p, _solve(p, sheave)[0], sheave)
+    return float(_solve(p, sheave)[1].square().sum())
+
+
+def _friction_estimate(values: Tensor, errors: Tensor, speed: float) -> FrictionEstimate:
+    """:class:`FrictionEstimate` from the friction part of θ, [F_c,h, F_c,c, b_h, b_c(, μ_h,
+    μ_c)], and its standard errors (μ = 0, error ∞, when the fit had no μ columns)."""
+    v = [float(x) for x in values]
+    e = [float(x) for x in errors]
+    if len(v) == 4:
+        v, e = [*v, 0.0, 0.0], [*e, math.inf, math.inf]
+    return FrictionEstimate(
+        coulomb=(v[0], v[1]), load=(v[4], v[5]), viscous=(v[2], v[3]),
+        standard_errors=((e[0], e[1]), (e[4], e[5]), (e[2], e[3])), smoothing_speed=speed,
+    )  # fmt: skip
 
 
 def _base(q: Tensor, qd: Tensor, qdd: Tensor, label: Tensor, forces: Tensor, weights: Tensor,
