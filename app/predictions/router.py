@@ -164,17 +164,7 @@ def window_call(
     """The :class:`service.PredictionCall` of a single-window request body."""
     # the body is a validated WindowIn already (PredictionRequest extends it): no second pass
     window = WindowIn.model_construct(**{name: getattr(body, name) for name in _WINDOW_FIELDS})
-    return service.PredictionCall(
-        windows=[window],
-        endpoint="single",
-        api_key_id=api_key_id,
-        selector=body.model,
-        material=body.material,
-        shovel=body.shovel,
-        intervals=body.intervals,
-        started=started,
-        stamp=stamp,
-    )
+    return _call(body, [window], "single", api_key_id=api_key_id, started=started, stamp=stamp)
 
 
 def batch_call(
@@ -185,9 +175,21 @@ def batch_call(
     stamp: Stamp | None = None,
 ) -> service.PredictionCall:
     """The :class:`service.PredictionCall` of a JSON batch request body."""
+    return _call(body, body.windows, "batch", api_key_id=api_key_id, started=started, stamp=stamp)
+
+
+def _call(
+    body: PredictionRequest | BatchPredictionRequest,
+    windows: list[WindowIn],
+    endpoint: str,
+    *,
+    api_key_id: int | None,
+    started: float,
+    stamp: Stamp | None,
+) -> service.PredictionCall:
     return service.PredictionCall(
-        windows=body.windows,
-        endpoint="batch",
+        windows=windows,
+        endpoint=endpoint,
         api_key_id=api_key_id,
         selector=body.model,
         material=body.material,
