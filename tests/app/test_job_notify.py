@@ -299,7 +299,12 @@ def test_sigterm_of_a_procrastinate_worker_requeues_its_job_and_the_next_worker_
             session=session,
             dataset_id=dataset_id,
             model_kind="hpinn",
-            hyperparameters={"epochs": 300, "patience": 300, "batch_size": 3, "model": {"hidden": 8}},
+            hyperparameters={
+                "epochs": 300,
+                "patience": 300,
+                "batch_size": 3,
+                "model": {"hidden": 8},
+            },
             model_name="engine-sigterm",
             promote_to=None,
             created_by=None,
