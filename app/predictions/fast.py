@@ -52,12 +52,11 @@ from app.core.serving import ServingCache, Stamp
 from app.core.state import AppState
 from app.predictions import arrow, service
 from app.predictions.router import (
-    batch_call,
+    body_call,
     observe,
     predict_lean,
     render_outcome,
     service_means,
-    window_call,
 )
 from app.predictions.schemas import BatchPredictionRequest, PredictionRequest
 
@@ -202,10 +201,7 @@ async def _predict(state: AppState, request: Request, body: _Body, started: floa
     principal, stamp = found
     request.state.principal = principal
     key = authorize(principal, "predict")
-    if isinstance(body, BatchPredictionRequest):
-        call = batch_call(body, api_key_id=key.key_id, started=started, stamp=stamp)
-    else:
-        call = window_call(body, api_key_id=key.key_id, started=started, stamp=stamp)
+    call = body_call(body, api_key_id=key.key_id, started=started, stamp=stamp)
     means = service_means(state)
     version = serving.cached_version(service.call_selection(call, means), stamp)
     if version is None or not state.model_cache.is_loaded(

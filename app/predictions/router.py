@@ -57,7 +57,7 @@ TimeQuery = Annotated[datetime | None, BeforeValidator(_iso_time), Query()]
 """A time filter: an ISO 8601 date-time (a time zone is recommended; naive means UTC)."""
 
 __all__ = [
-    "batch_call",
+    "body_call",
     "observe",
     "predict_lean",
     "render_outcome",
@@ -66,7 +66,6 @@ __all__ = [
     "store",
     "to_batch_response",
     "to_single_response",
-    "window_call",
 ]
 
 router = APIRouter(prefix="/v1", tags=["predictions"])
@@ -158,35 +157,20 @@ def service_means(state: AppState) -> service.ServiceMeans:
     )
 
 
-def window_call(
-    body: PredictionRequest, *, api_key_id: int | None, started: float, stamp: Stamp | None = None
-) -> service.PredictionCall:
-    """The :class:`service.PredictionCall` of a single-window request body."""
-    # the body is a validated WindowIn already (PredictionRequest extends it): no second pass
-    window = WindowIn.model_construct(**{name: getattr(body, name) for name in _WINDOW_FIELDS})
-    return _call(body, [window], "single", api_key_id=api_key_id, started=started, stamp=stamp)
-
-
-def batch_call(
-    body: BatchPredictionRequest,
+def body_call(
+    body: PredictionRequest | BatchPredictionRequest,
     *,
     api_key_id: int | None,
     started: float,
     stamp: Stamp | None = None,
 ) -> service.PredictionCall:
-    """The :class:`service.PredictionCall` of a JSON batch request body."""
-    return _call(body, body.windows, "batch", api_key_id=api_key_id, started=started, stamp=stamp)
-
-
-def _call(
-    body: PredictionRequest | BatchPredictionRequest,
-    windows: list[WindowIn],
-    endpoint: str,
-    *,
-    api_key_id: int | None,
-    started: float,
-    stamp: Stamp | None,
-) -> service.PredictionCall:
+    """The :class:`service.PredictionCall` of a single-window or JSON batch request body."""
+    if isinstance(body, BatchPredictionRequest):
+        windows, endpoint = body.windows, "batch"
+    else:
+        # a validated WindowIn already (PredictionRequest extends it): no second pass
+        fields = {name: getattr(body, name) for name in _WINDOW_FIELDS}
+        windows, endpoint = [WindowIn.model_construct(**fields)], "single"
     return service.PredictionCall(
         windows=windows,
         endpoint=endpoint,
@@ -226,12 +210,9 @@ def predict_lean(
     try:
         key = lean_principal(request, state, session)
         stamp = getattr(request.state, "alias_stamp", None)
-        if isinstance(body, BatchPredictionRequest):
-            call = batch_call(body, api_key_id=key.key_id, started=started, stamp=stamp)
-            as_arrow = arrow.wants_arrow(request.headers.get("accept"))
-        else:
-            call = window_call(body, api_key_id=key.key_id, started=started, stamp=stamp)
-            as_arrow = False
+        call = body_call(body, api_key_id=key.key_id, started=started, stamp=stamp)
+        batch = isinstance(body, BatchPredictionRequest)
+        as_arrow = batch and arrow.wants_arrow(request.headers.get("accept"))
         return _predict(
             call, request_body=body, session=session, state=state, idempotency_key=None,
             as_arrow=as_arrow,
@@ -249,7 +230,7 @@ def predict_window(
     key: PredictKeyDep,
     idempotency_key: IdempotencyKey = None,
 ) -> Response:
-    call = window_call(body, api_key_id=key.key_id, started=time.perf_counter())
+    call = body_call(body, api_key_id=key.key_id, started=time.perf_counter())
     return _predict(
         call, request_body=body, session=session, state=state, idempotency_key=idempotency_key,
         as_arrow=False,
@@ -370,7 +351,7 @@ def predict_batch(
     key: PredictKeyDep,
     idempotency_key: IdempotencyKey = None,
 ) -> Response:
-    call = batch_call(body, api_key_id=key.key_id, started=time.perf_counter())
+    call = body_call(body, api_key_id=key.key_id, started=time.perf_counter())
     return _predict(
         call, request_body=body, session=session, state=state, idempotency_key=idempotency_key,
         as_arrow=arrow.wants_arrow(request.headers.get("accept")),
