@@ -328,7 +328,7 @@ def create_app(settings: Settings, *, model_cache: ModelCache | None = None) -> 
     if settings.is_sqlite:
         state.checkpointer = WalCheckpointer(engine)
     state.run_writer = RunWriter(
-        state.session_factory,
+        engine,
         metrics,
         after_commit=state.checkpointer.poke if state.checkpointer is not None else None,
     )

@@ -31,7 +31,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from sqlalchemy import Connection, Engine, insert, inspect
-from sqlalchemy.orm import Session, sessionmaker
 
 from app.core.errors import ServiceUnavailable
 from app.core.lifespans import LifespanCount
@@ -72,7 +71,7 @@ class RunWriter:
     """The writer thread of one application (module docstring).
 
     Args:
-        session_factory: sessions of the service database.
+        engine: the service database (each group is one Core transaction on it).
         metrics: where ``hpinn_commit_runs`` is observed (None: nowhere).
         max_runs: most runs in one transaction.
         max_windows: most window rows in one transaction (a group closes before a run whose
@@ -82,15 +81,14 @@ class RunWriter:
 
     def __init__(
         self,
-        session_factory: sessionmaker[Session],
+        engine: Engine,
         metrics: Metrics | None = None,
         *,
         max_runs: int = 256,
         max_windows: int = 4096,
         after_commit: Callable[[], None] | None = None,
     ) -> None:
-        self._factory = session_factory
-        self._engine: Engine = session_factory.kw["bind"]
+        self._engine = engine
         self._metrics = metrics
         self.max_runs = max_runs
         self.max_windows = max_windows

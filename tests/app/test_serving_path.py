@@ -101,7 +101,7 @@ def test_concurrent_runs_are_committed_together_and_each_is_durable_on_return(
     with factory() as session:
         version_id = session.scalar(select(func.min(ModelVersion.id)))
     assert version_id is not None
-    writer = RunWriter(factory)
+    writer = RunWriter(engine)
     writer.open()
     release = threading.Event()
     seen: dict[str, bool] = {}
@@ -145,7 +145,7 @@ def test_a_failing_run_fails_alone_and_the_others_of_its_group_are_stored(
     with factory() as session:
         version_id = session.scalar(select(func.min(ModelVersion.id)))
     assert version_id is not None
-    writer = RunWriter(factory)
+    writer = RunWriter(engine)
     writer.open()
     duplicate = str(uuid.uuid4())
     good = [_run(version_id) for _ in range(6)]
