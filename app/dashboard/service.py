@@ -15,10 +15,9 @@ from sqlalchemy import Select, func, select
 from sqlalchemy.orm import Session, aliased
 
 from app.keys.models import ApiKey
-from app.predictions.aggregates import Bucket, aggregate, parse_bucket, time_bucket
+from app.predictions.aggregates import Bucket, Totals, aggregate, totals
 from app.predictions.filters import RunFilter, filtered
 from app.predictions.models import PredictionRun, PredictionWindow
-from app.predictions.queries import optional_float
 from app.registry.models import AliasEvent, ModelVersion, RegisteredModel
 
 __all__ = [
@@ -268,12 +267,6 @@ def previous_version(*, session: Session, model_id: int, alias: str) -> str | No
     return None if earlier is None else earlier.version
 
 
-def _day(value: Any) -> str:
-    stamp = parse_bucket(value)
-    assert stamp is not None
-    return stamp.date().isoformat()
-
-
 @dataclass(frozen=True)
 class HealthRow:
     """One model version's daily residuals beside its validation residuals."""
@@ -282,7 +275,8 @@ class HealthRow:
     days: list[str]
     hoist_rmse: list[float | None]
     crowd_rmse: list[float | None]
-    windows: list[int]
+    hoist_windows: list[int]
+    crowd_windows: list[int]
     hoist_reference: float | None
     crowd_reference: float | None
     hoist_recent: float | None
@@ -299,40 +293,40 @@ def _reference(manifest: dict[str, Any], channel: str) -> float | None:
 def model_health(
     *, session: Session, since: datetime | None, multiple: float = HEALTH_MULTIPLE
 ) -> list[HealthRow]:
-    """Per model version and UTC day: the mean hoist and crowd residual RMSE of windows sent
-    with measured forces (one ``GROUP BY`` query); flagged when the most recent day's mean
-    exceeds ``multiple`` x the version's validation RMSE from its manifest."""
-    dialect = session.get_bind().dialect.name
-    day = time_bucket(PredictionRun.created_at, "day", dialect).label("day")
-    stmt = (
-        select(
-            PredictionRun.model_version_id,
-            day,
-            func.avg(PredictionWindow.hoist_rmse),
-            func.avg(PredictionWindow.crowd_rmse),
-            func.count(),
-        )
-        .join(PredictionWindow, PredictionWindow.run_id == PredictionRun.id)
-        .where(
-            (PredictionWindow.hoist_rmse.is_not(None)) | (PredictionWindow.crowd_rmse.is_not(None))
-        )
-        .group_by(PredictionRun.model_version_id, day)
-        .order_by(PredictionRun.model_version_id, day)
-    )
-    if since is not None:
-        stmt = stmt.where(PredictionRun.created_at >= since)
-    by_version: dict[int, list[Any]] = {}
-    for row in session.execute(stmt).all():
-        by_version.setdefault(int(row[0]), []).append(row)
-    out: list[HealthRow] = []
-    for version_id, rows in by_version.items():
-        version = session.get(ModelVersion, version_id)
-        if version is None:
+    """Per model version and UTC day: the mean hoist and crowd residual RMSE of the windows
+    sent with measured forces; flagged when the most recent day's mean exceeds ``multiple`` x
+    the version's validation RMSE from its manifest.
+
+    Read by :func:`app.predictions.aggregates.totals`, the summary's computation: the full
+    hours from the hourly rollup (its per-channel window counts and RMSE sums), a partial
+    hour at ``since`` from the raw windows; the page's 30 days are whole days, so it reads no
+    window row.
+    """
+    groups = totals(session=session, filters=RunFilter(created_after=since), bucket="day")
+    by_model: dict[tuple[str, str], list[tuple[datetime, Totals]]] = {}
+    for (day, name, version), t in sorted(groups.items(), key=lambda kv: (kv[0][1:], kv[0][0])):
+        if day is None or not (t.hoist_windows or t.crowd_windows):
             continue
-        hoist_ref = _reference(version.manifest, "hoist")
-        crowd_ref = _reference(version.manifest, "crowd")
-        hoist = [optional_float(r[2]) for r in rows]
-        crowd = [optional_float(r[3]) for r in rows]
+        by_model.setdefault((name, version), []).append((day, t))
+    if not by_model:
+        return []
+    manifests = {
+        (name, version): manifest
+        for name, version, manifest in session.execute(
+            select(RegisteredModel.name, ModelVersion.version, ModelVersion.manifest)
+            .join(RegisteredModel, RegisteredModel.id == ModelVersion.model_id)
+            .where(RegisteredModel.name.in_({name for name, _ in by_model}))
+        ).all()
+    }
+    out: list[HealthRow] = []
+    for (name, version), rows in by_model.items():
+        manifest = manifests.get((name, version))
+        if manifest is None:  # runs of a version no longer registered
+            continue
+        hoist_ref = _reference(manifest, "hoist")
+        crowd_ref = _reference(manifest, "crowd")
+        hoist = [t.mean("hoist_rmse") for _, t in rows]
+        crowd = [t.mean("crowd_rmse") for _, t in rows]
         hoist_recent = next((v for v in reversed(hoist) if v is not None), None)
         crowd_recent = next((v for v in reversed(crowd) if v is not None), None)
         flags = []
@@ -346,11 +340,12 @@ def model_health(
                 )
         out.append(
             HealthRow(
-                model=f"{version.model.name}:{version.version}",
-                days=[_day(r[1]) for r in rows],
+                model=f"{name}:{version}",
+                days=[day.date().isoformat() for day, _ in rows],
                 hoist_rmse=hoist,
                 crowd_rmse=crowd,
-                windows=[int(r[4]) for r in rows],
+                hoist_windows=[t.hoist_windows for _, t in rows],
+                crowd_windows=[t.crowd_windows for _, t in rows],
                 hoist_reference=hoist_ref,
                 crowd_reference=crowd_ref,
                 hoist_recent=hoist_recent,

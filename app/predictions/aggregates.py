@@ -44,6 +44,7 @@ __all__ = [
     "latency_quantiles",
     "parse_bucket",
     "time_bucket",
+    "totals",
 ]
 
 Bucket = Literal["hour", "day"]
@@ -367,6 +368,14 @@ def latency_quantiles(
 ) -> dict[Key, Quantiles]:
     """The latency percentiles alone of :func:`aggregate`'s groups."""
     return _quantiles(session, filters, rollup.split_range(filters), bucket, by_version)
+
+
+def totals(
+    *, session: Session, filters: RunFilter, bucket: Bucket | None = None
+) -> dict[Key, Totals]:
+    """The totals alone of :func:`aggregate`'s per-version groups (no latency histogram):
+    full hours from the rollup, the partial hours at the edges from the raw rows."""
+    return _totals(session, filters, rollup.split_range(filters), bucket, True)
 
 
 def aggregate(

@@ -452,6 +452,86 @@ def test_health_rule(settings: Settings, client: TestClient) -> None:
     assert measured and all(r.flags and "hoist residual" in r.flags[0] for r in measured)
 
 
+def _raw_daily_residuals(session: Any, since: Any) -> dict[tuple[str, str], Any]:
+    """The model-health figures straight from the window rows (the page's former query)."""
+    from sqlalchemy import func
+
+    from app.predictions.aggregates import parse_bucket, time_bucket
+    from app.predictions.models import PredictionWindow
+
+    day = time_bucket(PredictionRun.created_at, "day", session.get_bind().dialect.name)
+    stmt = (
+        select(
+            PredictionRun.model_name,
+            PredictionRun.model_version,
+            day,
+            func.avg(PredictionWindow.hoist_rmse),
+            func.avg(PredictionWindow.crowd_rmse),
+            func.count(PredictionWindow.hoist_rmse),
+        )
+        .join(PredictionWindow, PredictionWindow.run_id == PredictionRun.id)
+        .where(PredictionWindow.hoist_rmse.is_not(None) | PredictionWindow.crowd_rmse.is_not(None))
+        .group_by(PredictionRun.model_name, PredictionRun.model_version, day)
+        .order_by(day)
+    )
+    if since is not None:
+        stmt = stmt.where(PredictionRun.created_at >= since)
+    out: dict[tuple[str, str], Any] = {}
+    for name, version, d, hoist, crowd, n in session.execute(stmt).all():
+        stamp = parse_bucket(d)
+        assert stamp is not None
+        out.setdefault((name, version), []).append((stamp.date().isoformat(), hoist, crowd, n))
+    return out
+
+
+def test_health_reads_the_rollup_and_agrees_with_the_window_rows(
+    client: TestClient, predict_key: str, settings: Settings
+) -> None:
+    from app.dashboard.service import model_health
+
+    headers = {"Authorization": f"Bearer {predict_key}"}
+    body = window(30, shovel_id="health-rollup")
+    out = client.post("/v1/predictions", json=body, headers=headers).json()
+    body["hoist_force"] = (np.asarray(out["hoist_force"]) + 2e4).tolist()
+    second = client.post("/v1/predictions", json=body, headers=headers)
+    assert second.status_code == 200, second.text
+    engine = make_engine(settings.database_url)
+    try:
+        with make_session_factory(engine)() as session:
+            # since=None: every hour from the rollup; since 10 min ago: the partial hour raw
+            for since in (None, utcnow() - timedelta(minutes=10)):
+                rows = {r.model: r for r in model_health(session=session, since=since)}
+                expected = _raw_daily_residuals(session, since)
+                assert expected, "the runs above have measured forces"
+                for (name, version), days in expected.items():
+                    row = rows[f"{name}:{version}"]
+                    hoist = [h for _, h, _, _ in days]
+                    crowd = [c for _, _, c, _ in days]
+                    assert row.days == [d for d, *_ in days]
+                    for got, want in zip(
+                        row.hoist_rmse + row.crowd_rmse, hoist + crowd, strict=True
+                    ):
+                        assert (got is None and want is None) or got == pytest.approx(
+                            want, rel=1e-9
+                        )
+                    assert row.hoist_windows == [n for *_, n in days]
+            # the full hours come from the rollup, not from the windows: doubling its sums in
+            # this (rolled back) transaction doubles the figures read without ``since``
+            before = {r.model: r.hoist_recent for r in model_health(session=session, since=None)}
+            session.execute(
+                PredictionHourly.__table__.update().values(
+                    hoist_rmse_sum=PredictionHourly.hoist_rmse_sum * 2
+                )
+            )
+            after = {r.model: r.hoist_recent for r in model_health(session=session, since=None)}
+            session.rollback()
+    finally:
+        engine.dispose()
+    assert after.keys() == before.keys()
+    for model, value in before.items():
+        assert value is not None and after[model] == pytest.approx(2 * value, rel=1e-9)
+
+
 def test_jobs_page_and_progress_json(
     client: TestClient, admin_key: str, predict_key: str, tmp_path_factory: pytest.TempPathFactory
 ) -> None:
