@@ -63,6 +63,7 @@ from hpinn.physics.config import MaterialConfig, ShovelConfig
 from hpinn.types import LoadPrediction, SequenceBatch
 
 __all__ = [
+    "CASE_SPLIT_RATIO",
     "DATASET_PERTURBATIONS",
     "DEFAULT_BLOCK_WINDOWS",
     "DEFAULT_PERTURBATIONS",
@@ -89,6 +90,8 @@ __all__ = [
     "batch_intervals",
     "calibrate",
     "calibration_of",
+    "case_split",
+    "case_statistic",
     "concatenate_batches",
     "conformal_quantile",
     "coverage_report",
@@ -135,6 +138,13 @@ measured at 10 % noise, 160 calibration and 160 test cycles per case, two test s
 (docs/results.md, "Second round"): blocks of 10 and 20 leave a wrong material's F_t at
 0.79–0.84 in some case, blocks of 40 at 0.88 or more. A file needs at least 40 cycles;
 a shorter one gets the per-window intervals."""
+
+CASE_SPLIT_RATIO = 1.5
+"""The dataset calibration splits its cases into a quiet and a biased type where two
+consecutive case statistics Z (sorted) differ by at least this factor (the largest such gap;
+`calibrate`). Under noise alone Z ≈ 1–2.8 (measured, right material, 10 % noise, blocks of
+40; docs/results.md); with the wrong material 3.9–6.6: a gap of 1.4–2.4×. Cases whose Z
+differ by less are one type."""
 
 _NOISE_ITERATIONS = 3
 """Fits of `residual_sensitivity`: the first scales the noise by the raw residual, each next
@@ -286,10 +296,16 @@ class Calibration:
         dataset: the calibration used for the windows of a dataset (one shovel) fitted in
             blocks (its own ``block_windows`` > 1, `dataset_intervals`); None: none (a
             calibration of an earlier version, or one where the blocks did not help).
+        gates: on a dataset calibration, latent -> threshold z₀ of the case statistic Z
+            (`case_statistic`): a case (file) with Z > z₀ is of the "biased" type and takes
+            `biased`'s floor, a and q̂ for that latent, one with Z ≤ z₀ this calibration's
+            (the "quiet" type); absent: one type (records before the case types).
+        biased: the scales (floor, a, q̂; no residual term) of the biased case type, for the
+            latents in ``gates``.
 
     Raises:
         ValueError: a residual weight is not 0 but `unmeasured` is None, or `unmeasured` has
-            a residual weight itself.
+            a residual weight itself, or a gated latent has no biased scale.
     """
 
     level: float
@@ -302,8 +318,12 @@ class Calibration:
     unmeasured: Calibration | None = None
     block_windows: int = 1
     dataset: Calibration | None = None
+    gates: Mapping[str, float] = field(default_factory=dict)
+    biased: Calibration | None = None
 
     def __post_init__(self) -> None:
+        if self.gates and (self.biased is None or not set(self.gates) <= set(self.biased.floors)):
+            raise ValueError("a gated latent needs the scale of its biased case type")
         if self.block_windows < 1:
             raise ValueError(f"block_windows must be >= 1, got {self.block_windows}")
         if self.dataset is not None and (
@@ -334,6 +354,16 @@ class Calibration:
         if key not in table:
             raise ValueError(f"level {key} is not calibrated for {name}; calibrated: {list(table)}")
         return float(table[key])
+
+    def for_case(self, name: str, z: float | None) -> Calibration:
+        """The calibration of latent ``name`` for a case with statistic ``z``
+        (`case_statistic`; None: unknown, taken as biased, the wider type): `biased` where
+        ``name`` is gated and z > its z₀ (or unknown), else this one."""
+        if name not in self.gates or self.biased is None:
+            return self
+        if z is None or not math.isfinite(z) or z > float(self.gates[name]):
+            return self.biased
+        return self
 
     def scale(self, name: str) -> Scale:
         """The normaliser weights of ``name``."""
@@ -387,6 +417,13 @@ class Calibration:
                 if raw_blocks is None or "perturbations" not in raw_blocks
                 else tuple(Perturbation.from_dict(p) for p in raw_blocks["perturbations"])
             )
+            raw_gates = {} if raw_blocks is None else raw_blocks.get("gates") or {}
+            gates = {str(k): float(v) for k, v in raw_gates.items()}
+            biased = None
+            if gates:
+                biased = _scales_from_dict(raw_blocks["biased"])
+                if any(biased["residual_weights"].values()):
+                    raise ValueError("the biased case type has no residual term")
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise ValueError(
                 f"the manifest's uncertainty record ({method}) is incomplete or malformed "
@@ -397,8 +434,13 @@ class Calibration:
         )
         dataset = None
         if blocks is not None and block_windows is not None:
+            kind = None
+            if biased is not None:
+                kind = cls(level=level, perturbations=block_set, block_windows=block_windows,
+                           **biased)  # fmt: skip
             dataset = cls(level=level, perturbations=block_set, unmeasured=unmeasured,
-                          block_windows=block_windows, **blocks)  # fmt: skip
+                          block_windows=block_windows, gates=gates, biased=kind,
+                          **blocks)  # fmt: skip
         return cls(
             level=level,
             perturbations=perturbations,
@@ -426,12 +468,16 @@ def _scales_dict(cal: Calibration) -> dict[str, Any]:
 
 
 def _dataset_dict(cal: Calibration) -> dict[str, Any]:
-    return {
+    out = {
         **_scales_dict(cal),
         "residual_weights": dict(cal.residual_weights),
         "block_windows": cal.block_windows,
         "perturbations": [p.to_dict() for p in cal.perturbations],
     }
+    if cal.gates and cal.biased is not None:  # absent otherwise: records as before
+        out["gates"] = {k: float(v) for k, v in cal.gates.items()}
+        out["biased"] = _scales_dict(cal.biased)
+    return out
 
 
 def _scales_from_dict(data: Mapping[str, Any]) -> dict[str, Any]:
@@ -679,12 +725,19 @@ class Sensitivities(NamedTuple):
         rho_block: ρ from the residual fitted over blocks of windows (`residual_fit` with
             `window_blocks`; NaN on windows without measured forces or outside a block), or
             None when not computed.
+        block_sd: the block fit's posterior sd of the same shift (`ResidualFit.sd`: what
+            the noise alone would give), with ``rho_block``.
+        case_z: latent -> ``(B,)``, the case statistic Z of each window's case
+            (`case_statistic`; NaN outside a block), with ``rho_block`` where the cases are
+            known (`dataset_sensitivities`).
     """
 
     nominal: dict[str, FloatArray]
     sigma: dict[str, FloatArray]
     rho: dict[str, FloatArray] | None
     rho_block: dict[str, FloatArray] | None = None
+    block_sd: dict[str, FloatArray] | None = None
+    case_z: dict[str, FloatArray] | None = None
 
 
 def window_blocks(
@@ -703,21 +756,67 @@ def window_blocks(
     """
     if block_windows < 1:
         raise ValueError(f"block_windows must be >= 1, got {block_windows}")
-    labels = list(cases) if cases is not None else [0] * n_windows
-    if len(labels) != n_windows:
-        raise ValueError(f"cases has {len(labels)} labels for {n_windows} windows")
     out = np.full(n_windows, -1, dtype=np.int64)
-    start, next_label = 0, 0
-    while start < n_windows:
-        end = start
-        while end < n_windows and labels[end] == labels[start]:
-            end += 1
+    next_label = 0
+    for start, end in _case_runs(n_windows, cases):
         n_full = (end - start) // block_windows
         if n_full > 0:
             idx = np.minimum(np.arange(end - start) // block_windows, n_full - 1)
             out[start:end] = next_label + idx
             next_label += n_full
+    return out
+
+
+def _case_runs(n_windows: int, cases: Sequence[Any] | None) -> list[tuple[int, int]]:
+    """(start, end) of each run of equal labels in ``cases`` (None: one run)."""
+    labels = list(cases) if cases is not None else [0] * n_windows
+    if len(labels) != n_windows:
+        raise ValueError(f"cases has {len(labels)} labels for {n_windows} windows")
+    runs: list[tuple[int, int]] = []
+    start = 0
+    while start < n_windows:
+        end = start
+        while end < n_windows and labels[end] == labels[start]:
+            end += 1
+        runs.append((start, end))
         start = end
+    return runs
+
+
+def case_statistic(
+    block_z2: npt.ArrayLike, blocks: npt.ArrayLike, cases: Sequence[Any] | None = None
+) -> FloatArray:
+    """The case statistic Z per window: over the blocks of the window's case (a run of
+    equal labels in ``cases``; None: one case),
+
+        Z² = mean_blocks Z_b²,   Z_b² = Σ_t shift(t)² / Σ_t sd(t)²   (the block's samples)
+
+    with shift and sd the block fit's latent shift and its noise-only posterior sd
+    (`residual_fit`): Z_b ≈ 1 where the block's motor forces are explained as well as the
+    noise allows along the directions that move the latent, and grows with a bias common to
+    the block's windows (a wrong material). The mean over blocks (not one fit over the
+    case) keeps Z's expected value independent of the file's length: a long file gives a
+    steadier Z, not a larger one.
+
+    Args:
+        block_z2: ``(B,)`` Z_b² of each window's block (NaN outside a block).
+        blocks: ``(B,)`` `window_blocks` labels (−1: outside a block).
+        cases: label per window, as given to `window_blocks`.
+
+    Returns:
+        ``(B,)`` Z of the window's case; NaN for a case without a block.
+    """
+    z2 = np.asarray(block_z2, dtype=np.float64).reshape(-1)
+    lab = np.asarray(blocks).reshape(-1)
+    out = np.full(z2.shape[0], np.nan)
+    for start, end in _case_runs(z2.shape[0], cases):
+        own = lab[start:end]
+        inside = own >= 0
+        if not inside.any():
+            continue
+        _, first = np.unique(own[inside], return_index=True)
+        values = z2[start:end][inside][first]
+        out[start:end] = math.sqrt(float(np.mean(values)))
     return out
 
 
@@ -734,14 +833,16 @@ def _sensitivities(
 ) -> Sensitivities:
     """Nominal latents (computed unless given), σ and, with ``measured`` ``(B, T, 2)``
     motor forces, ρ (unless not ``window_rho``), for one chunk; with ``blocks``
-    (`window_blocks` labels of the chunk's windows, whole blocks only) also the block ρ."""
+    (`window_blocks` labels of the chunk's windows, whole blocks only) also the block ρ, its
+    sd and, in ``case_z``, each window's block Z_b² (`dataset_sensitivities` turns it into
+    the case statistic, `case_statistic`)."""
     if nominal is None or nominal_forces is None:
         pred = _forward(model, batch, material)
         nominal = _latents(pred)
         nominal_forces = pred.motor_forces.detach().double().cpu().numpy()
     passes = _perturbed_passes(model, batch, perturbations, material)
     sigma = _spread(nominal, passes)
-    rho = rho_block = None
+    rho = rho_block = block_sd = block_z2 = None
     if measured is not None:
         args = (
             measured - nominal_forces,
@@ -757,7 +858,29 @@ def _sensitivities(
             rho_block = {
                 k: np.where(alone[:, None], np.nan, np.abs(v)) for k, v in fit.shift.items()
             }
-    return Sensitivities(dict(nominal), sigma, rho, rho_block)
+            block_sd = {k: np.where(alone[:, None], np.nan, v) for k, v in fit.sd.items()}
+            block_z2 = _block_z2(fit, labels, batch.mask.cpu().numpy(), alone)
+    return Sensitivities(dict(nominal), sigma, rho, rho_block, block_sd, block_z2)
+
+
+def _block_z2(
+    fit: ResidualFit,
+    labels: npt.NDArray[np.int64],
+    mask: npt.NDArray[np.bool_],
+    alone: npt.NDArray[np.bool_],
+) -> dict[str, FloatArray]:
+    """Z_b² (`case_statistic`) of each window's block, latent -> ``(B,)`` (NaN alone)."""
+    _, index = np.unique(labels, return_inverse=True)
+    out: dict[str, FloatArray] = {}
+    for name, shift in fit.shift.items():
+        num = np.zeros(int(index.max()) + 1 if index.size else 0)
+        den = np.zeros_like(num)
+        np.add.at(num, index, np.where(mask, np.nan_to_num(shift) ** 2, 0.0).sum(axis=1))
+        np.add.at(den, index, np.where(mask, np.nan_to_num(fit.sd[name]) ** 2, 0.0).sum(axis=1))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            z2 = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)[index]
+        out[name] = np.where(alone, np.nan, z2)
+    return out
 
 
 def _scoring_mask(name: str, batch: SequenceBatch) -> npt.NDArray[np.bool_]:
@@ -783,6 +906,7 @@ def batch_intervals(
     rho: Mapping[str, FloatArray] | None = None,
     rho_block: Mapping[str, FloatArray] | None = None,
     sigma_block: Mapping[str, FloatArray] | None = None,
+    case_z: Mapping[str, FloatArray] | None = None,
 ) -> dict[str, Interval]:
     """The ``level`` intervals ``(B, T)`` of every latent in ``nominal`` (module docstring).
 
@@ -792,7 +916,10 @@ def batch_intervals(
     ``rho_block``: the block residual (`Sensitivities.rho_block`, fitted with the
     ``block_windows`` of `Calibration.dataset`); the windows where it is finite use
     `Calibration.dataset` (when the calibration has one), with σ ``sigma_block`` (from the
-    dataset calibration's perturbations; None: ``sigma``).
+    dataset calibration's perturbations; None: ``sigma``). ``case_z``: latent -> ``(B,)``
+    the case statistic of each window (`Sensitivities.case_z`); where the dataset
+    calibration gates a latent, a window whose Z exceeds the gate (or without Z) takes the
+    biased case type's scale (`Calibration.for_case`).
     """
     depth = batch.depth.double().cpu().numpy()
     fallback = calibration.for_unmeasured()
@@ -813,6 +940,13 @@ def batch_intervals(
             blocked = calibration.dataset
             sb = sigma[name] if sigma_block is None else sigma_block[name]
             own = blocked.q(name, level) * _normaliser(blocked.scale(name), sb, np.nan_to_num(rb))
+            if name in blocked.gates and blocked.biased is not None:
+                z = None if case_z is None else case_z.get(name)
+                zs = np.full(rows.shape[0], np.nan) if z is None else np.asarray(z)
+                kind = [blocked.for_case(name, float(v)) is blocked.biased for v in zs]
+                other = blocked.biased
+                wide = other.q(name, level) * _normaliser(other.scale(name), sb, None)
+                own = np.where(np.asarray(kind, dtype=bool)[:, None], wide, own)
             half = np.where(rows[:, None], own, half)
         if name in _IN_PILE:
             half = np.where(depth > 0, half, 0.0)
@@ -872,6 +1006,7 @@ def calibrate(
     cases: Sequence[str] | None = None,
     dataset_perturbations: Sequence[Perturbation] | None = None,
     block_sensitivities: Sensitivities | None = None,
+    case_types: bool = True,
 ) -> Calibration:
     """Fit the normalisers and q̂ on a batch with the true latents (synthetic data).
 
@@ -907,6 +1042,11 @@ def calibrate(
             ``perturbations``, so that a single window's cost is unchanged).
         block_sensitivities: ``dataset_sensitivities(model, batch, dataset_perturbations,
             block_windows=block_windows, cases=cases)`` if already computed.
+        case_types: in the dataset calibration, split the cases by their statistic Z
+            (`case_statistic`) into a quiet and a biased type where their Z show a gap of
+            `CASE_SPLIT_RATIO` (`Calibration.gates`), each type with its own floor, a and
+            q̂ and no residual term; False (or no gap): one type, u = f + a σ + b ρ_block
+            (the second round's method).
 
     Raises:
         ValueError: the batch has no true latents, or the model estimates none, or
@@ -927,10 +1067,10 @@ def calibrate(
             model, batch, perturbations, None, chunk_size, use_forces,
             blocked if block_set == tuple(perturbations) else None, case_labels,
         )  # fmt: skip
-    nominal, sigma, rho, _ = sensitivities
+    nominal, sigma, rho = sensitivities.nominal, sensitivities.sigma, sensitivities.rho
     if not use_forces:
         rho = None
-    rho_block = sigma_block = None
+    rho_block = sigma_block = case_z = None
     if blocked is not None:
         if block_sensitivities is None:
             if block_set == tuple(perturbations) and sensitivities.rho_block is not None:
@@ -940,12 +1080,19 @@ def calibrate(
                     model, batch, block_set, None, chunk_size, True, blocked, case_labels
                 )
         rho_block, sigma_block = block_sensitivities.rho_block, block_sensitivities.sigma
+        case_z = block_sensitivities.case_z if case_types else None
     if not nominal:
         raise ValueError("the model estimates no latents (F_t, F_n, m_t): nothing to calibrate")
     labels = np.asarray(groups if groups is not None else [""] * batch.batch_size, dtype=object)
     label_grid = np.broadcast_to(labels[:, None], batch.mask.shape)
     levels = sorted({*LEVELS, level})
-    fits: dict[str, dict[str, Any]] = {"measured": {}, "unmeasured": {}, "dataset": {}}
+    fits: dict[str, dict[str, Any]] = {
+        "measured": {},
+        "unmeasured": {},
+        "dataset": {},
+        "biased": {},
+    }
+    gates: dict[str, float] = {}
     samples: dict[str, int] = {}
     for name, y_hat in nominal.items():
         truth = getattr(batch, name)
@@ -972,12 +1119,30 @@ def calibrate(
             if inside.all():  # every case has a block: a case left out would not be covered
                 sg = sigma_block[name][m][inside]
                 e, lb, rr = err[inside], lab[inside], rb[inside]
-                s = _fit_scale(e, sg, rr, lb, level, mean_abs)
-                scores = e / _normaliser(s, sg, rr)
-                fits["dataset"][name] = (
-                    s,
-                    {_level_key(lv): _grouped_quantile(scores, lb, lv) for lv in levels},
-                )
+                zc = None
+                if case_z is not None:
+                    zc = np.broadcast_to(case_z[name][:, None], batch.mask.shape)[m][inside]
+                gate = None if zc is None else case_split(zc)
+                if gate is None:
+                    s = _fit_scale(e, sg, rr, lb, level, mean_abs)
+                    scores = e / _normaliser(s, sg, rr)
+                    fits["dataset"][name] = (
+                        s,
+                        {_level_key(lv): _grouped_quantile(scores, lb, lv) for lv in levels},
+                    )
+                else:
+                    assert zc is not None
+                    gates[name] = gate
+                    for kind, part in (("dataset", zc <= gate), ("biased", zc > gate)):
+                        s = _fit_scale(e[part], sg[part], None, lb[part], level, mean_abs)
+                        scores = e[part] / _normaliser(s, sg[part], None)
+                        fits[kind][name] = (
+                            s,
+                            {
+                                _level_key(lv): _grouped_quantile(scores, lb[part], lv)
+                                for lv in levels
+                            },
+                        )
         samples[name] = int(m.sum())
 
     def build(
@@ -989,6 +1154,16 @@ def calibrate(
     ) -> Calibration:
         table = fits[mode]
         weights = {k: v[0].residual for k, v in table.items()}
+        kind = None
+        if mode == "dataset" and gates:
+            kind = Calibration(
+                level=level,
+                floors={k: v[0].floor for k, v in fits["biased"].items()},
+                quantiles={k: v[1] for k, v in fits["biased"].items()},
+                perturbations=block_set,
+                sigma_weights={k: v[0].sigma for k, v in fits["biased"].items()},
+                block_windows=windows,
+            )
         return Calibration(
             level=level,
             floors={k: v[0].floor for k, v in table.items()},
@@ -997,9 +1172,15 @@ def calibrate(
             info=extra,
             sigma_weights={k: v[0].sigma for k, v in table.items()},
             residual_weights=weights if any(weights.values()) else {},
-            unmeasured=unmeasured if any(weights.values()) or dataset is not None else None,
+            unmeasured=(
+                unmeasured
+                if any(weights.values()) or dataset is not None or mode == "dataset"
+                else None
+            ),
             block_windows=windows,
             dataset=dataset,
+            gates=dict(gates) if kind is not None else {},
+            biased=kind,
         )
 
     fallback = build("unmeasured", None, {})
@@ -1009,7 +1190,7 @@ def calibrate(
     if (
         blocked is not None
         and set(fits["dataset"]) == set(nominal)
-        and any(v[0].residual != 0.0 for v in fits["dataset"].values())
+        and (gates or any(v[0].residual != 0.0 for v in fits["dataset"].values()))
     ):
         dataset = build("dataset", fallback, {}, windows=blocked)
     return build(
@@ -1023,9 +1204,27 @@ def calibrate(
             "residual": rho is not None,
             "block_windows": None if dataset is None else blocked,
             "dataset_perturbations": None if dataset is None else [p.name for p in block_set],
+            "case_gates": None if dataset is None else dict(gates) or None,
         },
         dataset,
     )
+
+
+def case_split(z: npt.ArrayLike, ratio: float = CASE_SPLIT_RATIO) -> float | None:
+    """The gate z₀ between a quiet and a biased case type, from the calibration cases'
+    statistics ``z`` (`case_statistic`; one value per case, repeated per sample is fine):
+    the largest ratio between two consecutive distinct values, if it is at least ``ratio``,
+    gives z₀ = their geometric mean (mid-way on a log scale: the largest margin to both
+    types); None where no gap is that large (one type)."""
+    values = np.unique(np.asarray(z, dtype=np.float64)[np.isfinite(np.asarray(z, float))])
+    values = values[values > 0]
+    if values.size < 2:
+        return None
+    gaps = values[1:] / values[:-1]
+    i = int(np.argmax(gaps))
+    if gaps[i] < ratio:
+        return None
+    return float(math.sqrt(values[i] * values[i + 1]))
 
 
 def _grouped_quantile(scores: FloatArray, labels: npt.NDArray[Any], level: float) -> float:
@@ -1060,6 +1259,8 @@ def dataset_sensitivities(
     sigma: dict[str, list[FloatArray]] = {}
     rho: dict[str, list[FloatArray]] = {}
     rho_block: dict[str, list[FloatArray]] = {}
+    block_sd: dict[str, list[FloatArray]] = {}
+    block_z2: dict[str, list[FloatArray]] = {}
     for chunk in _chunks(batch.batch_size, chunk_size, blocks):
         sub = batch.select(chunk)
         forces = sub.motor_forces if use_forces else None
@@ -1073,13 +1274,21 @@ def dataset_sensitivities(
             sigma.setdefault(name, []).append(part.sigma[name])
             if part.rho is not None:
                 rho.setdefault(name, []).append(part.rho[name])
-            if part.rho_block is not None:
+            if part.rho_block is not None and part.block_sd is not None:
                 rho_block.setdefault(name, []).append(part.rho_block[name])
+                block_sd.setdefault(name, []).append(part.block_sd[name])
+            if part.case_z is not None:
+                block_z2.setdefault(name, []).append(part.case_z[name])
+    case_z = None
+    if blocks is not None and block_z2:
+        case_z = {k: case_statistic(np.concatenate(v), blocks, cases) for k, v in block_z2.items()}
     return Sensitivities(
         {k: np.concatenate(v) for k, v in nominal.items()},
         {k: np.concatenate(v) for k, v in sigma.items()},
         {k: np.concatenate(v) for k, v in rho.items()} if rho else None,
         {k: np.concatenate(v) for k, v in rho_block.items()} if rho_block else None,
+        {k: np.concatenate(v) for k, v in block_sd.items()} if block_sd else None,
+        case_z,
     )
 
 
@@ -1144,6 +1353,7 @@ def dataset_intervals(
     return batch_intervals(
         sens.nominal, sens.sigma, batch, calibration, level, sens.rho,
         None if block is None else block.rho_block, None if block is None else block.sigma,
+        None if block is None else block.case_z,
     )  # fmt: skip
 
 
