@@ -53,7 +53,13 @@ from hpinn.data.batching import BATCH_COLUMNS, complete_derivatives, pad_index
 from hpinn.data.columns import DERIVATIVE_COLUMNS
 from hpinn.names import OUTPUT_NAMES
 from hpinn.types import LoadPrediction, SequenceBatch
-from hpinn.uncertainty import Calibration, Interval, calibration_of, window_intervals
+from hpinn.uncertainty import (
+    Calibration,
+    Interval,
+    calibration_of,
+    file_intervals,
+    window_intervals,
+)
 
 __all__ = [
     "MIN_WINDOW_STEPS",
@@ -414,6 +420,7 @@ class Predictor:
         shovel: Any = None,
         intervals: bool = False,
         measured: Sequence[tuple[npt.ArrayLike, npt.ArrayLike] | None] | None = None,
+        one_shovel: bool = False,
     ) -> list[WindowPrediction]:
         """Predict every window in one vectorised forward pass.
 
@@ -430,6 +437,9 @@ class Predictor:
             measured: per window, its measured (hoist, crowd) forces (N) or None; with
                 ``intervals``, they widen the intervals where the model explains them worse
                 (`predict_intervals`).
+            one_shovel: with ``intervals`` and ``measured``: the windows are consecutive
+                whole dig cycles of one shovel and material, like a file; then the per-file
+                calibration applies (`predict_intervals`).
 
         Returns:
             One `WindowPrediction` per window, each as long as its window.
@@ -471,7 +481,7 @@ class Predictor:
                 )
             )
         if intervals:
-            return self._with_intervals(batch, out, material, measured)
+            return self._with_intervals(batch, out, material, measured, one_shovel)
         return out
 
     def predict_intervals(
@@ -481,6 +491,7 @@ class Predictor:
         material: Any = None,
         *,
         measured: Sequence[tuple[npt.ArrayLike, npt.ArrayLike] | None] | None = None,
+        one_shovel: bool = False,
     ) -> list[WindowPrediction]:
         """``predictions`` (of ``predict(windows, material)``) with their latent intervals.
 
@@ -496,11 +507,24 @@ class Predictor:
                 points at (`hpinn.uncertainty.residual_sensitivity`): they widen where the
                 model explains the measured forces worse. Without, the calibration's
                 ``unmeasured`` intervals.
+            one_shovel: declare that the windows are consecutive whole dig cycles of one
+                shovel and one material, as the cycles of a file are. Then, with
+                ``measured`` and a calibration with a per-file part
+                (`hpinn.uncertainty.Calibration.dataset`), the intervals are the per-file
+                ones (`hpinn.uncertainty.dataset_intervals`: the residual fitted over
+                blocks of its ``block_windows`` windows, the case type from all of them),
+                what ``hpinn predict`` gives on a file; with fewer windows than one block,
+                the per-window ones. Not the default: a window's interval then depends on
+                the other windows of the call, and covers at the calibrated level only
+                when they are like the calibration files' cycles (one shovel, one
+                material, whole cycles in order); a call that mixes shovels would be
+                covered as if it were one. False: each window on its own, whatever the
+                call holds.
         """
         if not windows:
             return []
         batch = _make_batch([_validate(w, i) for i, w in enumerate(windows)], self._dtype)
-        return self._with_intervals(batch, predictions, material, measured)
+        return self._with_intervals(batch, predictions, material, measured, one_shovel)
 
     def _with_intervals(
         self,
@@ -508,9 +532,14 @@ class Predictor:
         predictions: Sequence[WindowPrediction],
         material: Any,
         measured: Sequence[tuple[npt.ArrayLike, npt.ArrayLike] | None] | None = None,
+        one_shovel: bool = False,
     ) -> list[WindowPrediction]:
         if self.calibration is None:
             return list(predictions)
-        found = window_intervals(self.model, batch, predictions, self.calibration,
-                                 material=material, measured=measured)  # fmt: skip
+        if one_shovel and measured is not None and self.calibration.dataset is not None:
+            found = file_intervals(self.model, batch, predictions, self.calibration,
+                                   material=material, measured=measured)  # fmt: skip
+        else:
+            found = window_intervals(self.model, batch, predictions, self.calibration,
+                                     material=material, measured=measured)  # fmt: skip
         return [replace(p, intervals=iv or None) for p, iv in zip(predictions, found, strict=True)]

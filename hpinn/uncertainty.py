@@ -63,7 +63,9 @@ from hpinn.physics.config import MaterialConfig, ShovelConfig
 from hpinn.types import LoadPrediction, SequenceBatch
 
 __all__ = [
+    "CASE_MIN_BLOCKS",
     "CASE_SPLIT_RATIO",
+    "CASE_Z_MIN",
     "DATASET_PERTURBATIONS",
     "DEFAULT_BLOCK_WINDOWS",
     "DEFAULT_PERTURBATIONS",
@@ -97,6 +99,7 @@ __all__ = [
     "coverage_report",
     "dataset_intervals",
     "dataset_sensitivities",
+    "file_intervals",
     "residual_fit",
     "residual_sensitivity",
     "sensitivity",
@@ -145,6 +148,16 @@ consecutive case statistics Z (sorted) differ by at least this factor (the large
 `calibrate`). Under noise alone Z ≈ 1–2.8 (measured, right material, 10 % noise, blocks of
 40; docs/results.md); with the wrong material 3.9–6.6: a gap of 1.4–2.4×. Cases whose Z
 differ by less are one type."""
+
+CASE_Z_MIN = 2.0
+"""The smallest Z a biased case type can start at (`case_split`): under noise alone Z ≈ 1,
+and ratios between small Z (0.6 and 1.3, say) are noise, not a type."""
+
+CASE_MIN_BLOCKS = 4
+"""Blocks every calibration case needs for the case types (`calibrate`): Z of one block
+overlaps between the materials (measured, blocks of 40 at 10 % noise: right 0.1–3.5, wrong
+2.9–6.9), the mean over 4 blocks does not (right ≤ 2.8, wrong ≥ 3.9; docs/results.md), and
+the gate is placed on the calibration cases' Z."""
 
 _NOISE_ITERATIONS = 3
 """Fits of `residual_sensitivity`: the first scales the noise by the raw residual, each next
@@ -1045,8 +1058,9 @@ def calibrate(
         case_types: in the dataset calibration, split the cases by their statistic Z
             (`case_statistic`) into a quiet and a biased type where their Z show a gap of
             `CASE_SPLIT_RATIO` (`Calibration.gates`), each type with its own floor, a and
-            q̂ and no residual term; False (or no gap): one type, u = f + a σ + b ρ_block
-            (the second round's method).
+            q̂ and no residual term; False (or no gap, or a case with fewer than
+            `CASE_MIN_BLOCKS` blocks): one type, u = f + a σ + b ρ_block (the second
+            round's method).
 
     Raises:
         ValueError: the batch has no true latents, or the model estimates none, or
@@ -1081,6 +1095,11 @@ def calibrate(
                 )
         rho_block, sigma_block = block_sensitivities.rho_block, block_sensitivities.sigma
         case_z = block_sensitivities.case_z if case_types else None
+        labels_b = window_blocks(batch.batch_size, blocked, case_labels)
+        runs = _case_runs(batch.batch_size, case_labels)
+        fewest = min(len(np.unique(labels_b[a:b][labels_b[a:b] >= 0])) for a, b in runs)
+        if fewest < CASE_MIN_BLOCKS:
+            case_z = None  # a case's Z from fewer blocks is too noisy to place the gate
     if not nominal:
         raise ValueError("the model estimates no latents (F_t, F_n, m_t): nothing to calibrate")
     labels = np.asarray(groups if groups is not None else [""] * batch.batch_size, dtype=object)
@@ -1210,17 +1229,20 @@ def calibrate(
     )
 
 
-def case_split(z: npt.ArrayLike, ratio: float = CASE_SPLIT_RATIO) -> float | None:
+def case_split(
+    z: npt.ArrayLike, ratio: float = CASE_SPLIT_RATIO, minimum: float = CASE_Z_MIN
+) -> float | None:
     """The gate z₀ between a quiet and a biased case type, from the calibration cases'
     statistics ``z`` (`case_statistic`; one value per case, repeated per sample is fine):
-    the largest ratio between two consecutive distinct values, if it is at least ``ratio``,
-    gives z₀ = their geometric mean (mid-way on a log scale: the largest margin to both
-    types); None where no gap is that large (one type)."""
-    values = np.unique(np.asarray(z, dtype=np.float64)[np.isfinite(np.asarray(z, float))])
-    values = values[values > 0]
+    of the gaps between two consecutive distinct values whose upper value is at least
+    ``minimum``, the largest ratio, if it is at least ``ratio``, gives z₀ = their geometric
+    mean (mid-way on a log scale: the largest margin to both types); None where no gap
+    qualifies (one type)."""
+    arr = np.asarray(z, dtype=np.float64).reshape(-1)
+    values = np.unique(arr[np.isfinite(arr) & (arr > 0)])
     if values.size < 2:
         return None
-    gaps = values[1:] / values[:-1]
+    gaps = np.where(values[1:] >= minimum, values[1:] / values[:-1], 0.0)
     i = int(np.argmax(gaps))
     if gaps[i] < ratio:
         return None
@@ -1432,6 +1454,44 @@ def window_intervals(
             {
                 k: Interval(v.lower[i, :n].copy(), v.upper[i, :n].copy(), v.level)
                 for k, v in ivs.items()
+            }
+        )
+    return out
+
+
+def file_intervals(
+    model: nn.Module,
+    batch: SequenceBatch,
+    predictions: Sequence[Any],
+    calibration: Calibration,
+    *,
+    material: MaterialConfig | None = None,
+    level: float | None = None,
+    measured: Sequence[tuple[npt.ArrayLike, npt.ArrayLike] | None],
+) -> list[dict[str, Interval]]:
+    """Per window, its intervals with the windows taken as one file (one shovel, one
+    material, consecutive whole cycles): `dataset_intervals` on the padded batch with the
+    measured forces (NaN where a window or channel is not measured), cut per window
+    (`hpinn.inference.Predictor.predict_intervals` with ``one_shovel=True``).
+
+    Raises:
+        ValueError: as `window_intervals` for ``measured``.
+    """
+    b, t = batch.mask.shape
+    forces = _measured_grid(measured, predictions, b, t)
+    if forces is None:
+        return window_intervals(model, batch, predictions, calibration, material=material,
+                                level=level)  # fmt: skip
+    data = replace(batch, motor_forces=torch.from_numpy(forces).to(batch.depth.dtype))
+    ivs = dataset_intervals(model, data, calibration, material=material, level=level)
+    out: list[dict[str, Interval]] = []
+    for i, p in enumerate(predictions):
+        n = p.hoist_force.shape[0]
+        out.append(
+            {
+                k: Interval(v.lower[i, :n].copy(), v.upper[i, :n].copy(), v.level)
+                for k, v in ivs.items()
+                if getattr(p, k, None) is not None
             }
         )
     return out

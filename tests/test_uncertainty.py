@@ -30,6 +30,8 @@ from hpinn.uncertainty import (
     batch_intervals,
     calibrate,
     calibration_of,
+    case_split,
+    case_statistic,
     concatenate_batches,
     conformal_quantile,
     coverage_report,
@@ -511,3 +513,190 @@ def _one(w: WindowInput, pred: Predictor) -> SequenceBatch:
     from hpinn.inference import _make_batch, _validate
 
     return _make_batch([_validate(w, 0)], pred._dtype)
+
+
+# --- case types: the per-file calibration split by the case statistic Z ---------------------
+
+
+def test_case_statistic_is_the_mean_over_each_cases_blocks() -> None:
+    """Z² is the mean of the blocks' Z_b² (each block once, whatever its length), per case;
+    a case without a block is NaN."""
+    cases = ["a"] * 7 + ["b"] * 3 + ["c"] * 2
+    blocks = window_blocks(12, 3, cases)  # a: blocks 0 (3) and 1 (4); b: 2; c: none
+    z2 = np.array([4.0] * 3 + [16.0] * 4 + [9.0] * 3 + [np.nan] * 2)
+    z = case_statistic(z2, blocks, cases)
+    np.testing.assert_allclose(z[:7], math.sqrt(10.0))  # (4 + 16) / 2, not window-weighted
+    np.testing.assert_allclose(z[7:10], 3.0)
+    assert np.all(np.isnan(z[10:]))
+
+
+def test_case_split_needs_a_gap() -> None:
+    """The gate sits mid-way (geometric) in the largest ratio gap, only if ≥ the ratio and
+    the biased side starts at `CASE_Z_MIN` or more."""
+    z = [1.1, 1.3, 1.6, 1.9, 4.5, 5.6]
+    assert case_split(z) == pytest.approx(math.sqrt(1.9 * 4.5))
+    assert case_split([1.1, 1.3, 1.6, 1.9, 2.4]) is None  # noise alone: no type
+    assert case_split([2.0]) is None and case_split([]) is None
+    assert case_split([0.6, 1.3, 1.4, 2.3, 2.8]) == pytest.approx(math.sqrt(1.4 * 2.3))
+    assert case_split([0.5, 1.2, 1.4]) is None  # a gap under CASE_Z_MIN is noise
+    assert case_split(np.repeat(z, 50)) == case_split(z)  # one value per sample is fine
+
+
+def _toy_files(
+    model: _ToyModel, cycles: int, seed: int, noise: float
+) -> tuple[list[SequenceBatch], list[str]]:
+    """Three right-material files and two wrong-material ones (cohesion −40 %, density
+    +10 %), ``cycles`` each."""
+    from dataclasses import replace
+
+    ore = model.material
+    wrong = replace(ore, cohesion=ore.cohesion * 0.6, density=ore.density * 1.1)
+    mats = [ore, ore, ore, wrong, wrong]
+    names = ["right 1", "right 2", "right 3", "wrong 1", "wrong 2"]
+    return [_toy_batch(model, m, cycles, seed + i, noise) for i, m in enumerate(mats)], names
+
+
+def test_case_types_cover_right_and_wrong_material_files_near_the_level() -> None:
+    """The toy at 30 % force noise, files of 40 cycles (4 blocks of 10): with one type (the
+    second round), the right material's F_t is over-covered (> 0.95 in some file); with the
+    case types every held-out file's F_t, F_n and m_t are covered at 0.85–0.95 and the
+    right-material F_t interval is a small fraction of the one-type one. The record
+    round-trips; without its gates (a record of the second round) it gives the one-type
+    intervals."""
+    from dataclasses import replace
+
+    from hpinn.uncertainty import MATERIAL_EACH
+
+    model = _ToyModel()
+    cal_files, names = _toy_files(model, 40, 10, 0.3)
+    cal_batch = concatenate_batches(cal_files)
+    groups = [n for n, b in zip(names, cal_files, strict=True) for _ in range(b.batch_size)]
+    kw = {"perturbations": MATERIAL_EACH, "groups": groups, "block_windows": 10,
+          "dataset_perturbations": MATERIAL_EACH}  # fmt: skip
+    typed = calibrate(model, cal_batch, **kw)
+    one = calibrate(model, cal_batch, case_types=False, **kw)
+    assert typed.dataset is not None and one.dataset is not None
+    ft = "tangential_resistance"
+    assert ft in typed.dataset.gates and not one.dataset.gates
+    assert Calibration.from_dict(typed.to_dict()) == typed
+    test_files, _ = _toy_files(model, 40, 50, 0.3)
+    over = []
+    for i, data in enumerate(test_files):
+        new = coverage_report(dataset_intervals(model, data, typed), data)
+        old = coverage_report(dataset_intervals(model, data, one), data)
+        for name in LATENTS:
+            assert 0.85 <= new[name]["coverage"] <= 0.95, (i, name, new[name])
+        if i < 3:  # right material
+            over.append(old[ft]["coverage"])
+            assert new[ft]["mean_width"] < 0.2 * old[ft]["mean_width"], (new[ft], old[ft])
+    assert max(over) > 0.95, over
+    record = typed.to_dict()
+    del record["dataset"]["gates"], record["dataset"]["biased"]
+    legacy = Calibration.from_dict(record)
+    assert legacy.dataset is not None and not legacy.dataset.gates
+    data = test_files[0]
+    a = dataset_intervals(model, data, legacy)[ft]
+    b = dataset_intervals(model, data, replace(typed, dataset=replace(typed.dataset, gates={},
+                                                                     biased=None)))[ft]  # fmt: skip
+    np.testing.assert_allclose(a.upper, b.upper)
+    # a gate without the biased scale is a malformed record
+    record = typed.to_dict()
+    del record["dataset"]["biased"]
+    with pytest.raises(ValueError, match=r"malformed.*hpinn calibrate"):
+        Calibration.from_dict(record)
+
+
+def test_case_types_need_enough_blocks_per_case() -> None:
+    """With fewer than `CASE_MIN_BLOCKS` blocks in some calibration case, one type."""
+    from hpinn.uncertainty import CASE_MIN_BLOCKS, MATERIAL_EACH
+
+    model = _ToyModel()
+    files, names = _toy_files(model, 10 * (CASE_MIN_BLOCKS - 1), 10, 0.3)
+    groups = [n for n, b in zip(names, files, strict=True) for _ in range(b.batch_size)]
+    cal = calibrate(model, concatenate_batches(files), perturbations=MATERIAL_EACH,
+                    groups=groups, block_windows=10,
+                    dataset_perturbations=MATERIAL_EACH)  # fmt: skip
+    assert cal.dataset is None or not cal.dataset.gates
+
+
+def test_gated_latent_without_a_statistic_takes_the_biased_type(batch: SequenceBatch) -> None:
+    """`batch_intervals` with a block residual but no case statistic: the wider, biased
+    type (not the quiet one); with Z under the gate, the quiet one."""
+    floors = {k: 10.0 for k in LATENTS}
+    fallback = Calibration(level=0.9, floors=floors, quantiles={k: {"0.9": 1.0} for k in LATENTS})
+    biased = Calibration(level=0.9, floors=floors, quantiles={k: {"0.9": 9.0} for k in LATENTS},
+                         block_windows=2)  # fmt: skip
+    dataset = Calibration(level=0.9, floors=floors, quantiles={k: {"0.9": 2.0} for k in LATENTS},
+                          unmeasured=fallback, block_windows=2, gates={k: 3.0 for k in LATENTS},
+                          biased=biased)  # fmt: skip
+    cal = replace_dataset(fallback, dataset)
+    shape = tuple(batch.mask.shape)
+    nominal = {k: np.full(shape, 1e3) for k in LATENTS}
+    sigma = {k: np.zeros(shape) for k in LATENTS}
+    rb = {k: np.ones(shape) for k in LATENTS}
+    m = "loaded_mass"
+    unknown = batch_intervals(nominal, sigma, batch, cal, rho_block=rb)[m]
+    quiet = batch_intervals(nominal, sigma, batch, cal, rho_block=rb,
+                            case_z={k: np.full(shape[0], 2.0) for k in LATENTS})[m]  # fmt: skip
+    wide = batch_intervals(nominal, sigma, batch, cal, rho_block=rb,
+                           case_z={k: np.full(shape[0], 4.0) for k in LATENTS})[m]  # fmt: skip
+    np.testing.assert_allclose(unknown.upper, 1e3 + 90.0)
+    np.testing.assert_allclose(wide.upper, 1e3 + 90.0)
+    np.testing.assert_allclose(quiet.upper, 1e3 + 20.0)
+    with pytest.raises(ValueError, match="biased case type"):
+        Calibration(level=0.9, floors=floors, quantiles=dataset.quantiles, block_windows=2,
+                    gates={m: 1.0})  # fmt: skip
+
+
+def replace_dataset(cal: Calibration, dataset: Calibration) -> Calibration:
+    from dataclasses import replace
+
+    return replace(cal, dataset=dataset)
+
+
+def test_predictor_one_shovel_gives_the_per_file_intervals(tmp_path: Path) -> None:
+    """`Predictor.predict(..., one_shovel=True)` with measured forces gives, per window,
+    the intervals `dataset_intervals` gives on the same windows as a file; without it (the
+    default), or with fewer windows than a block, the per-window ones."""
+    from dataclasses import replace
+
+    ckpt = tmp_path / "ck"
+    shutil.copytree(default_checkpoint_path(), ckpt)
+    floors = {k: 1.0 for k in LATENTS}
+    fallback = Calibration(level=0.9, floors=floors, quantiles={k: {"0.9": 3.0} for k in LATENTS})
+    biased = Calibration(level=0.9, floors=floors, quantiles={k: {"0.9": 5.0} for k in LATENTS},
+                         block_windows=4)  # fmt: skip
+    dataset = Calibration(level=0.9, floors=floors, quantiles={k: {"0.9": 0.5} for k in LATENTS},
+                          unmeasured=fallback, block_windows=4, biased=biased,
+                          gates={"tangential_resistance": 1e9},
+                          residual_weights={"loaded_mass": 1.0})  # fmt: skip
+    cal = replace(fallback, unmeasured=fallback, dataset=dataset)
+    set_uncertainty(ckpt, cal.to_dict())
+    assert Predictor.from_checkpoint(ckpt).calibration == cal
+    pred = Predictor.from_checkpoint(ckpt)
+    s = np.linspace(0.0, 1.0, 60)
+    windows = [
+        WindowInput(psi=0.3 + 0.5 * s, r=9.5 + (1.5 + 0.1 * i) * s,
+                    depth=np.sin(np.pi * s) * (1.5 + 0.1 * i), dt=0.1)
+        for i in range(6)
+    ]  # fmt: skip
+    plain = pred.predict(windows)
+    measured = [(p.hoist_force * 1.05, p.crowd_force * 0.97) for p in plain]
+    got = pred.predict(windows, intervals=True, measured=measured, one_shovel=True)
+    default = pred.predict(windows, intervals=True, measured=measured)
+    from hpinn.inference import _make_batch, _validate
+
+    batch = _make_batch([_validate(w, i) for i, w in enumerate(windows)], pred._dtype)
+    forces = np.stack([np.stack(m, axis=-1) for m in measured])
+    ref = dataset_intervals(pred.model, replace(batch, motor_forces=torch.tensor(forces)), cal)
+    for i, (g, d) in enumerate(zip(got, default, strict=True)):
+        assert g.intervals and d.intervals
+        for k in LATENTS:
+            np.testing.assert_allclose(g.intervals[k].upper, ref[k].upper[i], rtol=1e-5)
+        assert not np.allclose(g.intervals[k].upper, d.intervals[k].upper)
+    short = pred.predict(windows[:3], intervals=True, measured=measured[:3], one_shovel=True)
+    alone = pred.predict(windows[:3], intervals=True, measured=measured[:3])
+    for a, b in zip(short, alone, strict=True):
+        assert a.intervals and b.intervals
+        for k in LATENTS:
+            np.testing.assert_allclose(a.intervals[k].upper, b.intervals[k].upper, rtol=1e-6)

@@ -18,7 +18,12 @@ window without measured forces gets the intervals of a second calibration withou
 ``hpinn evaluate``: a file is one shovel): ρ fitted over blocks of 40 consecutive cycles,
 where a wrong material shows although one window at 10 % noise cannot show it (its own
 perturbations, ``each+rigid``; kept only where it narrows an interval; files of at least 40
-cycles; docs/model.md "Latent intervals"). A registered model's manifest is part of its identity:
+cycles). Per file, the files are also split into two case types by a statistic of that block
+fit (Z, about 1 where the forces are explained as well as the noise allows, larger with a
+wrong material): a "quiet" type with narrow intervals and a "biased" one with wide
+intervals, each calibrated on its own files, where the files' Z show a gap and every file
+has at least 4 blocks (``--one-type``: no split; docs/model.md "Latent intervals"). A
+registered model's manifest is part of its identity:
 calibrate a checkpoint before registering it.
 """
 
@@ -78,6 +83,16 @@ def calibrate_command(
             "sensitivity, weight calibrated here) or use σ only.",
         ),
     ] = True,
+    case_types: Annotated[
+        bool,
+        typer.Option(
+            "--case-types/--one-type",
+            help="Per file: split the files into a quiet and a biased case type by the "
+            "block residual's statistic Z, each with its own interval scale (where their Z "
+            "show a gap; files of >= 160 cycles), or one type whose width follows the block "
+            "residual (the second round's method).",
+        ),
+    ] = True,
     batch_size: Annotated[int, typer.Option(help="Cycles per forward pass.")] = 256,
 ) -> None:
     """Calibrate the latent intervals of a checkpoint and store them in its manifest."""
@@ -130,6 +145,7 @@ def calibrate_command(
         info={"data": names, "per_file": per_file, "perturbation_set": perturbations},
         chunk_size=batch_size,
         residual=residual,
+        case_types=case_types,
     )
     set_uncertainty(checkpoint, cal.to_dict())
     bare = cal.for_unmeasured()
@@ -148,6 +164,7 @@ def calibrate_command(
                     k: {**bare.scale(k)._asdict(), "quantile": bare.q(k)} for k in cal.quantiles
                 },
                 "calibration_coverage": report,
+                "case_gates": None if cal.dataset is None else dict(cal.dataset.gates) or None,
                 "cycles": int(batch.batch_size),
             },
             default=lambda x: float(np.asarray(x)),
