@@ -145,9 +145,10 @@ a shorter one gets the per-window intervals."""
 CASE_SPLIT_RATIO = 1.5
 """The dataset calibration splits its cases into a quiet and a biased type where two
 consecutive case statistics Z (sorted) differ by at least this factor (the largest such gap;
-`calibrate`). Under noise alone Z ≈ 1–2.8 (measured, right material, 10 % noise, blocks of
-40; docs/results.md); with the wrong material 3.9–6.6: a gap of 1.4–2.4×. Cases whose Z
-differ by less are one type."""
+`calibrate`). Measured on files of 160 cycles at 10 % noise, blocks of 40
+(``benchmarks/case_statistic.py``, docs/results.md): F_t's Z 0.8–2.8 with the right material,
+4.0–6.0 with the wrong one (m_t: ≤ 2.8 and ≥ 6.6). Cases whose Z differ by less are one
+type."""
 
 CASE_Z_MIN = 2.0
 """The smallest Z a biased case type can start at (`case_split`): under noise alone Z ≈ 1,

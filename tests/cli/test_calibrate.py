@@ -120,3 +120,20 @@ def test_calibrate_per_file_and_pooled(files: dict[str, Path], tmp_path: Path) -
         assert 0 < per_file.q(name) < np.inf and 0 < pooled.q(name) < np.inf
     r = CliRunner().invoke(CLI, [*args, "--perturbations", "nope"])
     assert r.exit_code != 0 and "--perturbations" in r.output
+
+
+def test_calibrate_reports_the_case_gates_and_takes_one_type(
+    files: dict[str, Path], tmp_path: Path
+) -> None:
+    """The summary names the case types' gates (none here: 4-cycle files have no block of
+    40); ``--one-type`` is accepted and stores a calibration as well."""
+    ckpt = tmp_path / "ck"
+    shutil.copytree(default_checkpoint_path(), ckpt)
+    for flag in ("--case-types", "--one-type"):
+        r = CliRunner().invoke(CLI, ["calibrate", "--checkpoint", str(ckpt), "--data",
+                                     str(files["cal"]), flag])  # fmt: skip
+        assert r.exit_code == 0, r.output
+        summary = json.loads(r.stdout.strip().splitlines()[-1])
+        assert "case_gates" in summary and summary["case_gates"] is None
+        cal = calibration_of(read_manifest(ckpt))
+        assert cal is not None and (cal.dataset is None or not cal.dataset.gates)
