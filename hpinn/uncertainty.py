@@ -434,7 +434,7 @@ class Calibration:
             raw_gates = {} if raw_blocks is None else raw_blocks.get("gates") or {}
             gates = {str(k): float(v) for k, v in raw_gates.items()}
             biased = None
-            if gates:
+            if gates and raw_blocks is not None:
                 biased = _scales_from_dict(raw_blocks["biased"])
                 if any(biased["residual_weights"].values()):
                     raise ValueError("the biased case type has no residual term")
