@@ -84,6 +84,8 @@ __all__ = [
     "SHOVEL_PERTURBATIONS",
     "SIGMA_GRID",
     "Calibration",
+    "CaseType",
+    "DatasetIntervals",
     "Interval",
     "Perturbation",
     "ResidualFit",
@@ -98,6 +100,7 @@ __all__ = [
     "conformal_quantile",
     "coverage_report",
     "dataset_intervals",
+    "dataset_report",
     "dataset_sensitivities",
     "file_intervals",
     "residual_fit",
@@ -1330,6 +1333,32 @@ def _chunks(n: int, size: int, blocks: npt.NDArray[np.int64] | None) -> list[sli
     return out
 
 
+class CaseType(NamedTuple):
+    """The case type a file's latent was given (`dataset_report`).
+
+    Attributes:
+        kind: ``"quiet"`` (the narrow type: the motor forces are explained as well as the
+            noise allows along the directions that move the latent) or ``"biased"`` (they
+            point at a latent shift common to the file's blocks: a configuration, e.g. a
+            material, unlike the model's).
+        z: the file's case statistic Z (`case_statistic`).
+        gate: the calibration's z₀ for the latent.
+    """
+
+    kind: str
+    z: float
+    gate: float
+
+
+class DatasetIntervals(NamedTuple):
+    """`dataset_report`'s result: the intervals and, per gated latent, the type of each
+    case (file) in the batch (one entry per case, in order; empty where the calibration
+    has no case types or the file no block)."""
+
+    intervals: dict[str, Interval]
+    case_types: dict[str, list[CaseType]]
+
+
 def dataset_intervals(
     model: nn.Module,
     batch: SequenceBatch,
@@ -1348,7 +1377,29 @@ def dataset_intervals(
     With a `Calibration.dataset`, the batch's windows are taken as one shovel (``cases``:
     one label per window where it holds several; consecutive windows of a label), their
     residual fitted in blocks of its ``block_windows`` consecutive windows and the
-    intervals are that calibration's; a case with fewer windows gets the per-window ones."""
+    intervals are that calibration's (of the case type its statistic Z picks, where the
+    calibration has case types); a case with fewer windows gets the per-window ones.
+    `dataset_report` also returns the case types."""
+    return dataset_report(
+        model, batch, calibration, material=material, level=level, chunk_size=chunk_size,
+        use_forces=use_forces, cases=cases,
+    ).intervals  # fmt: skip
+
+
+def dataset_report(
+    model: nn.Module,
+    batch: SequenceBatch,
+    calibration: Calibration,
+    *,
+    material: MaterialConfig | None = None,
+    level: float | None = None,
+    chunk_size: int = 256,
+    use_forces: bool = True,
+    cases: Sequence[Any] | None = None,
+) -> DatasetIntervals:
+    """`dataset_intervals`, with the case type each case (file) was given per gated latent
+    (`DatasetIntervals`): a ``"biased"`` type says that the file's motor forces point at a
+    latent shift common to its blocks (``hpinn predict`` and ``hpinn evaluate`` report it)."""
     blocked = calibration.dataset
     forces = use_forces and batch.motor_forces is not None
     block = None
@@ -1373,11 +1424,23 @@ def dataset_intervals(
             model, batch, calibration.perturbations, material, chunk_size,
             forces and calibration.uses_residual,
         )  # fmt: skip
-    return batch_intervals(
+    ivs = batch_intervals(
         sens.nominal, sens.sigma, batch, calibration, level, sens.rho,
         None if block is None else block.rho_block, None if block is None else block.sigma,
         None if block is None else block.case_z,
     )  # fmt: skip
+    types: dict[str, list[CaseType]] = {}
+    if block is not None and block.case_z is not None and blocked is not None:
+        for name, gate in blocked.gates.items():
+            z = block.case_z.get(name)
+            if z is None:
+                continue
+            for start, _ in _case_runs(batch.batch_size, cases):
+                value = float(z[start])
+                if math.isfinite(value):
+                    kind = "biased" if value > float(gate) else "quiet"
+                    types.setdefault(name, []).append(CaseType(kind, value, float(gate)))
+    return DatasetIntervals(ivs, types)
 
 
 def coverage_report(

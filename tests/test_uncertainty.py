@@ -590,6 +590,15 @@ def test_case_types_cover_right_and_wrong_material_files_near_the_level() -> Non
             over.append(old[ft]["coverage"])
             assert new[ft]["mean_width"] < 0.2 * old[ft]["mean_width"], (new[ft], old[ft])
     assert max(over) > 0.95, over
+    # the type each file was given (what `hpinn predict` reports; a biased one on stderr)
+    from hpinn.uncertainty import dataset_report
+
+    for i, data in enumerate(test_files):
+        [kind] = dataset_report(model, data, typed).case_types[ft]
+        assert (
+            kind.kind == ("quiet" if i < 3 else "biased") and kind.gate == typed.dataset.gates[ft]
+        )
+    assert dataset_report(model, test_files[0], one).case_types == {}
     record = typed.to_dict()
     del record["dataset"]["gates"], record["dataset"]["biased"]
     legacy = Calibration.from_dict(record)

@@ -133,13 +133,16 @@ def evaluate_command(
 
 def _interval_coverage(loaded: Any, batch: Any, batch_size: int) -> dict[str, Any] | None:
     """Coverage and mean width of the calibrated intervals (None: uncalibrated, or no truth)."""
-    from hpinn.uncertainty import calibration_of, coverage_report, dataset_intervals
+    from hpinn.cli.predict import case_type_record
+    from hpinn.uncertainty import calibration_of, coverage_report, dataset_report
 
     cal = calibration_of(loaded.manifest)
     if cal is None or batch.loaded_mass is None:
         return None
-    found = dataset_intervals(loaded.model, batch, cal, chunk_size=batch_size)
-    return {"level": cal.level, "latents": coverage_report(found, batch)}
+    report = dataset_report(loaded.model, batch, cal, chunk_size=batch_size)
+    types = case_type_record(report.case_types)
+    return {"level": cal.level, "latents": coverage_report(report.intervals, batch),
+            **({"case_types": types} if types else {})}  # fmt: skip
 
 
 def _coverage_markdown(table: dict[str, Any]) -> str:

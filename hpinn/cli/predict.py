@@ -123,7 +123,7 @@ def _interval_columns(
     level: float | None, batch_size: int,
 ) -> dict[str, Any] | None:  # fmt: skip
     """Add ``<latent>_lower`` / ``_upper`` columns; returns the metadata record (or None)."""
-    from hpinn.uncertainty import calibration_of, dataset_intervals
+    from hpinn.uncertainty import calibration_of, dataset_report
 
     if not wanted:
         return None
@@ -133,13 +133,34 @@ def _interval_columns(
                    "`hpinn calibrate` on simulated data first)", err=True)  # fmt: skip
         return None
     try:
-        found = dataset_intervals(loaded.model, batch, cal, level=level, chunk_size=batch_size)
+        report = dataset_report(loaded.model, batch, cal, level=level, chunk_size=batch_size)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--level") from exc
+    found = report.intervals
     for name, iv in found.items():
         columns[f"{name}_lower"] = iv.lower[mask]
         columns[f"{name}_upper"] = iv.upper[mask]
-    return {"level": cal.level if level is None else level, "latents": sorted(found)}
+    types = case_type_record(report.case_types)
+    return {"level": cal.level if level is None else level, "latents": sorted(found),
+            **({"case_types": types} if types else {})}  # fmt: skip
+
+
+def case_type_record(case_types: dict[str, Any]) -> dict[str, Any]:
+    """The file's case type per gated latent (`hpinn.uncertainty.dataset_report`, one case:
+    the file), as JSON; a ``biased`` one is also noted on stderr: the data's motor forces
+    point at a latent shift that the model's configuration does not explain."""
+    out: dict[str, Any] = {}
+    for name, found in case_types.items():
+        if not found:
+            continue
+        kind, z, gate = found[0]
+        out[name] = {"type": kind, "z": z, "gate": gate}
+        if kind == "biased":
+            typer.echo(f"note: {name}: the file's motor forces point at a shift of this latent "
+                       f"that the model's shovel and material do not explain (case statistic "
+                       f"Z = {z:.2f} > {gate:.2f}): its intervals are the calibration's wide, "
+                       "'biased' ones", err=True)  # fmt: skip
+    return out
 
 
 def register(app: typer.Typer) -> None:

@@ -137,3 +137,38 @@ def test_calibrate_reports_the_case_gates_and_takes_one_type(
         assert "case_gates" in summary and summary["case_gates"] is None
         cal = calibration_of(read_manifest(ckpt))
         assert cal is not None and (cal.dataset is None or not cal.dataset.gates)
+
+
+def test_predict_reports_a_biased_case_type(files: dict[str, Path], tmp_path: Path) -> None:
+    """A calibration whose gate every file exceeds: `hpinn predict` says so on stderr and
+    records the file's type, Z and gate in the table's metadata; `hpinn evaluate` too."""
+    from hpinn.checkpoint import set_uncertainty
+    from hpinn.uncertainty import MATERIAL_PAIR, Calibration
+
+    ckpt = tmp_path / "ck"
+    shutil.copytree(default_checkpoint_path(), ckpt)
+    floors = {k: 1.0 for k in LATENTS}
+    q = {k: {"0.9": 2.0} for k in LATENTS}
+    fallback = Calibration(level=0.9, floors=floors, quantiles=q)
+    biased = Calibration(level=0.9, floors=floors, quantiles=q, block_windows=2,
+                         perturbations=MATERIAL_PAIR)  # fmt: skip
+    dataset = Calibration(level=0.9, floors=floors, quantiles=q, block_windows=2,
+                          perturbations=MATERIAL_PAIR, unmeasured=fallback,
+                          gates={"loaded_mass": 1e-9}, biased=biased)  # fmt: skip
+    cal = Calibration(level=0.9, floors=floors, quantiles=q, unmeasured=fallback,
+                      dataset=dataset)  # fmt: skip
+    set_uncertainty(ckpt, cal.to_dict())
+    out = tmp_path / "p.parquet"
+    r = CliRunner().invoke(CLI, ["predict", "--checkpoint", str(ckpt), "--data",
+                                 str(files["test"]), "--out", str(out)])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert "loaded_mass: the file's motor forces point at a shift" in r.stderr
+    info = json.loads(pq.read_table(out).schema.metadata[b"hpinn_predict"])
+    row = info["intervals"]["case_types"]["loaded_mass"]
+    assert row["type"] == "biased" and row["z"] > row["gate"] == 1e-9
+    r = CliRunner().invoke(CLI, ["evaluate", "--checkpoint", str(ckpt), "--data",
+                                 str(files["test"]), "--split", "all",
+                                 "--out", str(tmp_path / "rep")])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    report = json.loads((tmp_path / "rep.json").read_text())
+    assert report["info"]["intervals"]["case_types"]["loaded_mass"]["type"] == "biased"
