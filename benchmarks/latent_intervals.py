@@ -137,7 +137,10 @@ WRONG = ("material face-true", "combined")
 
 def _auc(wrong: np.ndarray, right: np.ndarray) -> float:
     """P(a wrong-material value > a right-material one) (ties count half): 1 separates."""
-    w, r = np.asarray(wrong)[:, None], np.asarray(right)[None, :]
+    w, r = np.asarray(wrong), np.asarray(right)
+    w, r = w[np.isfinite(w)][:, None], r[np.isfinite(r)][None, :]
+    if w.size == 0 or r.size == 0:
+        return math.nan
     return float(np.mean((w > r) + 0.5 * (w == r)))
 
 

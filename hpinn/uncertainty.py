@@ -36,8 +36,15 @@ the windows: ρ from the residual fitted over blocks of `DEFAULT_BLOCK_WINDOWS` 
 windows (`residual_fit` with `window_blocks`), where a wrong material's bias adds up and the
 noise averages out, calibrated the same way on calibration files cut into the same blocks
 (`Calibration.dataset`, perturbations `DATASET_PERTURBATIONS`); one window at 10 % noise
-cannot show a wrong material, a block of 40 can (docs/results.md). Single windows (the
-library's `Predictor`, the API) keep the per-window calibration.
+cannot show a wrong material, a block of 40 can (docs/results.md). There the block fit
+decides a case type rather than a width: the file's statistic Z (`case_statistic`, the
+fitted latent shift over its noise-only sd, averaged over the file's blocks) against a gate
+placed in the calibration files' gap (`case_split`) picks a "quiet" or a "biased" type, each
+with its own floor, σ weight and q̂ (`Calibration.gates`, `Calibration.biased`): the right
+material's exact F_t and the wrong material's shared bias then each get an interval of
+their own size. Single windows (the library's `Predictor`, the API) keep the per-window
+calibration (one window cannot see the bias); `Predictor(..., one_shovel=True)` treats a
+call's windows as one file.
 
 The calibration needs the true latents (a simulated file): `calibrate` returns a
 `Calibration`, stored in the checkpoint's manifest under ``"uncertainty"``
