@@ -32,20 +32,25 @@ on a temporary SQLite database with authentication on and no job executor.
 ``--concurrency N`` prints instead the closed-loop load figures of docs/results.md: ``hpinn
 serve`` pinned to one core (``taskset -c 0``, one torch thread), N client threads (on the other
 cores) each sending single-window ``POST /v1/predictions`` back to back for ``--duration``
-seconds: windows/s in all and p50/p99 latency, beside the raw model's throughput at batch N and
-its one-window latency on the same core, and one client alone. The clients (``--client``) are
-by default light: each thread sends a prebuilt raw HTTP/1.1 request on a keep-alive socket
-and reads the response, so that the clients' own CPU (printed, with the server's, as a share
-of one core: ``client CPU``, ``server CPU``) stays a few percent and the server is what is
-measured; ``server CPU ms / window`` is the server's CPU over its throughput (what a window
-costs the server, which the machine's other load moves less than windows/s; the header gives
-the raw model's thread CPU per window at batch N beside it); ``--client httpx`` uses
-``httpx.Client`` as before (~1 ms of client CPU a request),
-and ``--client-procs P`` spreads the client threads over P processes. ``--server-root DIR`` runs the
-server from another checkout (e.g. the code before a change) for a before/after comparison;
-``--before DIR`` runs a server from DIR first and then this one in the same run (rows side by
-side; for the latency table it adds an ``http before`` transport, the asgi rows are this
-checkout's).
+seconds: windows/s in all, p50/p99 latency and the mean windows per forward pass (from
+``hpinn_batch_windows``), beside the raw model's throughput at batch N and its one-window
+latency on the same core, and one client alone. The lone client alternates, in
+``--lone-rounds`` rounds, between that server (default settings: batching on) and a second
+server of the same checkout with batching off (``HPINN_BATCH_MAX_WINDOWS=1``,
+``HPINN_BATCH_MAX_WAIT_MS=0``), with a block of raw one-window model calls on the server's core
+in each round: the printout ends with what batching adds to a lone client's p50 (on − off) and
+the request over the raw model call (on − raw), each the median of the rounds' differences. The
+clients (``--client``) are by default light: each thread sends a prebuilt raw HTTP/1.1 request
+on a keep-alive socket and reads the response, so that the clients' own CPU (printed, with the
+server's, as a share of one core: ``client CPU``, ``server CPU``) stays a few percent and the
+server is what is measured; ``server CPU ms / window`` is the server's CPU over its throughput
+(what a window costs the server, which the machine's other load moves less than windows/s; the
+header gives the raw model's thread CPU per window at batch N beside it); ``--client httpx``
+uses ``httpx.Client`` as before (~1 ms of client CPU a request), and ``--client-procs P``
+spreads the client threads over P processes. ``--server-root DIR`` runs the server from another
+checkout (e.g. the code before a change) for a before/after comparison; ``--before DIR`` runs a
+server from DIR first and then this one in the same run (rows side by side; for the latency
+table it adds an ``http before`` transport, the asgi rows are this checkout's).
 
 The batch cases also run in the Arrow IPC form (``batch 256 arrow``, ``batch 1024 arrow``:
 ``Content-Type`` and ``Accept: application/vnd.apache.arrow.stream``, docs/service.md); a
@@ -566,6 +571,8 @@ class LoadRow:
     errors: int
     client_cpu: float  # share of one core the client processes used
     server_cpu: float  # share of one core the server process used
+    latencies: tuple[float, ...] = ()  # seconds, one per answered request
+    pass_windows: float = math.nan  # mean windows per forward pass (hpinn_batch_windows)
 
 
 def _closed_loop(
@@ -583,6 +590,7 @@ def _closed_loop(
     used meanwhile (to tell whether the clients, not the server, are the limit)."""
     procs = max(1, min(procs, clients))
     shares = [clients // procs + (1 if i < clients % procs else 0) for i in range(procs)]
+    passes0 = _passes(base)
     cpu0 = _process_cpu(server_pid) if server_pid is not None else 0.0
     t0 = time.perf_counter()
     if procs == 1:
@@ -596,6 +604,7 @@ def _closed_loop(
             )
     wall = time.perf_counter() - t0
     server = (_process_cpu(server_pid) - cpu0) / wall if server_pid is not None else math.nan
+    passes1 = _passes(base)
     latencies = [x for lat, _, _ in parts for x in lat]
     return LoadRow(
         clients=clients,
@@ -604,6 +613,96 @@ def _closed_loop(
         errors=sum(e for _, e, _ in parts),
         client_cpu=sum(c for _, _, c in parts) / duration,
         server_cpu=server,
+        latencies=tuple(latencies),
+        pass_windows=(passes1[0] - passes0[0]) / max(passes1[1] - passes0[1], 1e-9),
+    )
+
+
+def _passes(base: str) -> tuple[float, float]:
+    """(windows, forward passes) so far: ``hpinn_batch_windows``' sum and count in
+    ``/metrics``."""
+    text = httpx.get(
+        f"{base}/metrics", headers={"Authorization": f"Bearer {BOOTSTRAP_KEY}"}, timeout=30
+    ).text
+    found = {"sum": 0.0, "count": 0.0}
+    for line in text.splitlines():
+        for part in found:
+            if line.startswith(f"hpinn_batch_windows_{part} "):
+                found[part] = float(line.split()[-1])
+    return found["sum"], found["count"]
+
+
+BATCHING_OFF = {"HPINN_BATCH_MAX_WINDOWS": "1", "HPINN_BATCH_MAX_WAIT_MS": "0"}
+"""The settings of a server without micro-batching (README: one window per forward pass, no
+wait): the lone client's reference for what the micro-batcher adds."""
+
+
+@dataclass(frozen=True)
+class LoneRows:
+    on: LoadRow  # the server with the default (batching) settings
+    off: LoadRow  # the same checkout with BATCHING_OFF
+    raw: Timing  # the raw one-window model call on the server's core, in the same rounds
+    paired_ms: float  # median over rounds of (p50 on - p50 off)
+    paired_raw_ms: float  # median over rounds of (p50 on - raw p50)
+
+
+def _merged(rows: list[LoadRow], duration: float) -> LoadRow:
+    latencies = [x for r in rows for x in r.latencies]
+    passes = [r.pass_windows for r in rows if not math.isnan(r.pass_windows)]
+    return LoadRow(
+        clients=rows[0].clients,
+        windows_per_s=len(latencies) / duration,
+        timing=Timing.of(latencies),
+        errors=sum(r.errors for r in rows),
+        client_cpu=statistics.fmean(r.client_cpu for r in rows),
+        server_cpu=statistics.fmean(r.server_cpu for r in rows),
+        latencies=tuple(latencies),
+        pass_windows=statistics.fmean(passes) if passes else math.nan,
+    )
+
+
+def _lone(
+    on: tuple[subprocess.Popen[str], str],
+    off: tuple[subprocess.Popen[str], str],
+    payload: bytes,
+    raw_call: Callable[[], float],
+    args: argparse.Namespace,
+    cores: tuple[set[int], set[int]],
+) -> LoneRows:
+    """A lone client, alternating in ``--lone-rounds`` rounds between the server with
+    batching on and the same checkout with batching off, with a block of raw one-window model
+    calls on the server's core in each round (``cores``: the server's, the clients')."""
+    block = args.duration / args.lone_rounds
+    on_rows, off_rows, raw_s, diffs, diffs_raw = [], [], [], [], []
+    for _ in range(args.lone_rounds):
+        got = {}
+        for name, (proc, base) in (("on", on), ("off", off)):
+            got[name] = _closed_loop(
+                base,
+                payload,
+                1,
+                block,
+                client=args.client,
+                procs=1,
+                server_pid=proc.pid,
+            )
+        os.sched_setaffinity(0, cores[0])
+        end, calls = time.perf_counter() + block, []
+        while time.perf_counter() < end:
+            calls.append(raw_call())
+        os.sched_setaffinity(0, cores[1])
+        on_rows.append(got["on"])
+        off_rows.append(got["off"])
+        raw_s.extend(calls)
+        raw_p50 = statistics.median(calls) * 1e3
+        diffs.append(got["on"].timing.p50_ms - got["off"].timing.p50_ms)
+        diffs_raw.append(got["on"].timing.p50_ms - raw_p50)
+    return LoneRows(
+        on=_merged(on_rows, args.duration),
+        off=_merged(off_rows, args.duration),
+        raw=Timing.of(raw_s),
+        paired_ms=statistics.median(diffs),
+        paired_raw_ms=statistics.median(diffs_raw),
     )
 
 
@@ -614,6 +713,7 @@ def concurrency_study(args: argparse.Namespace) -> None:
     roots = [args.before.resolve(), root] if args.before is not None else [root]
     cores = sorted(os.sched_getaffinity(0))
     server_core = str(cores[0])
+    client_cores = set(cores[1:]) or set(cores)
     with tempfile.TemporaryDirectory(prefix="hpinn-bench-") as tmp:
         work = Path(tmp)
         checkpoint, described = _checkpoint(args.checkpoint, work)
@@ -624,21 +724,44 @@ def concurrency_study(args: argparse.Namespace) -> None:
         torch.set_num_threads(1)
         predictor = Predictor.from_checkpoint(checkpoint)
         predictor.warmup(steps=args.steps)
-        one = Timing.of([_model_seconds(Case("", "", 1, 0), bodies, predictor) for _ in range(50)])
+        one_case = Case("", "", 1, 0)
+        one = Timing.of([_model_seconds(one_case, bodies, predictor) for _ in range(50)])
         batch = Timing.of(
             [_model_seconds(Case("", "", n, 0), bodies, predictor) for _ in range(10)]
         )
         batch_cpu = Timing.of([_model_cpu_seconds(n, bodies, predictor) for _ in range(10)])
-        os.sched_setaffinity(0, set(cores[1:]) or set(cores))
+        os.sched_setaffinity(0, client_cores)
         env = _settings_env(work / "data", checkpoint) | {"HPINN_TORCH_THREADS": "1"}
         env |= {"OMP_NUM_THREADS": "1"}
         load_before = os.getloadavg()[0]
-        rows = []
+        rows: list[tuple[Path, str, LoadRow]] = []
+        lones: list[tuple[Path, LoneRows]] = []
         for k, server_root in enumerate(roots):
             env_k = env | {"HPINN_DATA_DIR": str(work / f"data-{k}")}
             proc, base = _start_server(env_k, server_root, pin=server_core)
+            off = None
             try:
-                for clients in (1, n):
+                if args.lone_rounds > 0:
+                    env_off = env_k | {"HPINN_DATA_DIR": str(work / f"data-{k}-off")}
+                    off = _start_server(env_off | BATCHING_OFF, server_root, pin=server_core)
+                    for server in ((proc, base), off):  # connect, load the model
+                        _closed_loop(server[1], payload, 1, 1.0, client=args.client)
+                    lone = _lone(
+                        (proc, base),
+                        off,
+                        payload,
+                        lambda: _model_seconds(one_case, bodies, predictor),
+                        args,
+                        ({cores[0]}, client_cores),
+                    )
+                    lones.append((server_root, lone))
+                    rows.append((server_root, "on", lone.on))
+                    rows.append((server_root, "off", lone.off))
+                    off[0].terminate()
+                    off[0].wait(timeout=60)
+                    off = None
+                clients_rows = [n] if args.lone_rounds > 0 else [1, n]
+                for clients in clients_rows:
                     row = _closed_loop(
                         base,
                         payload,
@@ -648,10 +771,12 @@ def concurrency_study(args: argparse.Namespace) -> None:
                         procs=args.client_procs,
                         server_pid=proc.pid,
                     )
-                    rows.append((server_root, row))
+                    rows.append((server_root, "on", row))
             finally:
-                proc.terminate()
-                proc.wait(timeout=60)
+                for p in (proc, off[0] if off is not None else None):
+                    if p is not None:
+                        p.terminate()
+                        p.wait(timeout=60)
         load_after = os.getloadavg()[0]
     raw = n / batch.p50_ms * 1e3
     print(
@@ -670,19 +795,30 @@ def concurrency_study(args: argparse.Namespace) -> None:
     print(
         f"# clients: {args.client} ({kind}), "
         f"threads in {args.client_procs} process(es); CPU columns: share of one core used "
-        "by the client processes / the server process during the row"
+        "by the client processes / the server process during the row; batching: on = the "
+        "default settings, off = HPINN_BATCH_MAX_WINDOWS=1, HPINN_BATCH_MAX_WAIT_MS=0"
     )
     print(
-        "| server | clients | windows/s | of raw batch throughput | p50 ms | p99 ms | errors "
-        "| client CPU | server CPU | server CPU ms / window |"
+        "| server | batching | clients | windows/s | of raw batch throughput | p50 ms | p99 ms "
+        "| errors | client CPU | server CPU | server CPU ms / window | windows / pass |"
     )
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for server_root, r in rows:
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for server_root, batching, r in rows:
         t = r.timing
         print(
-            f"| {server_root} | {r.clients} | {r.windows_per_s:.0f} | {r.windows_per_s / raw:.0%} "
-            f"| {t.p50_ms:.1f} | {t.p99_ms:.1f} | {r.errors} | {r.client_cpu:.0%} "
-            f"| {r.server_cpu:.0%} | {r.server_cpu / max(r.windows_per_s, 1e-9) * 1e3:.2f} |"
+            f"| {server_root} | {batching} | {r.clients} | {r.windows_per_s:.0f} "
+            f"| {r.windows_per_s / raw:.0%} | {t.p50_ms:.1f} | {t.p99_ms:.1f} | {r.errors} "
+            f"| {r.client_cpu:.0%} | {r.server_cpu:.0%} "
+            f"| {r.server_cpu / max(r.windows_per_s, 1e-9) * 1e3:.2f} | {r.pass_windows:.1f} |"
+        )
+    for server_root, lone in lones:
+        print(
+            f"# lone client, {server_root}: p50 batching on {lone.on.timing.p50_ms:.2f} ms, off "
+            f"{lone.off.timing.p50_ms:.2f} ms, raw one-window model call "
+            f"{lone.raw.p50_ms:.2f} ms ({args.lone_rounds} alternating rounds of "
+            f"{args.duration / args.lone_rounds:g} s each); what batching adds (on - off, median "
+            f"of the rounds' p50 differences) {lone.paired_ms:+.2f} ms; on - raw model "
+            f"{lone.paired_raw_ms:+.2f} ms"
         )
 
 
@@ -758,6 +894,16 @@ def main() -> None:
         help="instead: N closed-loop single-window clients (docs/results.md)",
     )
     parser.add_argument("--duration", type=float, default=15.0, help="seconds per load row")
+    parser.add_argument(
+        "--lone-rounds",
+        type=int,
+        default=5,
+        metavar="R",
+        help="--concurrency: the lone client alternates in R rounds between the server with "
+        "batching on (default settings) and off (HPINN_BATCH_MAX_WINDOWS=1, "
+        "HPINN_BATCH_MAX_WAIT_MS=0) and the raw one-window model call (0: one lone row, "
+        "batching on only)",
+    )
     parser.add_argument(
         "--client",
         choices=("raw", "httpx"),

@@ -98,10 +98,11 @@ class Settings(BaseSettings):
         "request's chunks hold at most this many (a lone longer window is its own chunk).",
     )
     batch_max_wait_ms: float = Field(
-        default=2.0,
+        default=20.0,
         ge=0,
-        description="Longest a forward pass waits for more requests to merge; it waits only "
-        "while requests arrive faster than this.",
+        description="Longest a forward pass waits for more requests to merge, from the moment "
+        "the worker is free for it; it waits only while requests arrive faster than this and "
+        "requests the latest passes answered have not come back (a lone client never waits).",
     )
     queue_max_samples: int = Field(
         default=1048576,

@@ -16,12 +16,21 @@ synchronous and run in the server's thread pool) until the model has predicted t
   the same material override, lengths close enough that padding costs ≤ 25 %) and runs them
   as ONE ``predict`` call. While a forward pass runs, new requests queue up and form the next
   batch, so a loaded server batches without waiting. When the batch is not full the worker
-  waits for more only if requests arrive faster than ``batch_max_wait_ms`` apart (an
-  exponentially weighted mean of the gaps between arrivals and the latest gap both shorter,
-  and no silence of twice the mean gap since the latest arrival), and at most that long after
-  the first request of the batch arrived: a lone client, whose requests are further apart than
-  the wait (a request and its response take longer than the default 2 ms), never waits (the
-  hand-over to the worker costs tens of µs).
+  waits for more while (a) requests arrive faster than ``batch_max_wait_ms`` apart (an
+  exponentially weighted mean of the gaps between arrivals), (b) windows answered by the
+  latest passes have not been matched by as many new arrivals (clients in a closed loop send
+  their next request once answered; answered windows are forgotten ``_HORIZON_WAITS`` waits
+  later) and (c) at most ``batch_max_wait_ms`` after the worker was free for this batch (the
+  end of the previous pass, or the batch's first arrival when the worker was idle). Without
+  (b), the requests one pass answers come back while the next pass runs, so 32 closed-loop
+  clients split into two alternating halves of ~15 windows a pass; with it a pass holds the
+  ~32 (a window costs the model less in a bigger pass). A lone client, whose one answered
+  window is matched by its next request, never waits. A waiting worker is woken when the
+  windows it expects have arrived (or the queue fills a pass), not by every arrival.
+* **One wake-up per pass for the coroutines.** :meth:`Executor.run_async` (the requests
+  served on the event loop) waits on a loop future that the worker resolves with one
+  ``loop.call_soon_threadsafe`` for all the requests of a pass (``asyncio.wrap_future`` would
+  wake the loop once per request); the deadline is a timer on the loop.
 * **Each request keeps its own result.** A batch's predictions are cut back into each
   request's windows. When a merged batch fails (a window the model refuses, a numerical
   failure), its halves are re-run apart, recursively, so only the guilty request gets the
@@ -51,6 +60,8 @@ and ``hpinn_shed_requests_total{reason}`` (``queue_full``, ``deadline``).
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import gc
 import math
 import re
 import threading
@@ -74,6 +85,10 @@ __all__ = ["Executed", "ExecutionConfig", "Executor", "ModelQueue", "check_reque
 
 _PAD_SLACK = 1.25
 """Most padded samples of a merged batch per real sample (windows are padded to the longest)."""
+
+_HORIZON_WAITS = 5
+"""Answered windows are expected back for this many ``batch_max_wait_s`` (a closed-loop
+client answers within a few passes; one that left is forgotten after it)."""
 
 _GAP_WEIGHT = 0.2
 """Weight of the newest gap in the mean gap between arrivals."""
@@ -105,7 +120,7 @@ class ExecutionConfig:
 
     batch_max_windows: int = 64
     batch_max_samples: int = 16384
-    batch_max_wait_s: float = 0.002
+    batch_max_wait_s: float = 0.020
     queue_max_samples: int = 1 << 20
     deadline_s: float = 30.0
 
@@ -200,6 +215,23 @@ class _Chunk:
         return sum(self.lengths)
 
 
+_Waiter = tuple[asyncio.AbstractEventLoop, "asyncio.Future[None]"]
+"""The event loop of a coroutine waiting for a request and the future it awaits: resolved on
+that loop, for every request of a pass at once, once the request's result is set."""
+
+
+def _wake(jobs: list[_Job]) -> None:
+    """On the waiters' loop: wake the coroutines of ``jobs`` (their results are set)."""
+    for job in jobs:
+        if job.waiter is not None and not job.waiter[1].done():
+            job.waiter[1].set_result(None)
+
+
+def _expire(waiter: asyncio.Future[None]) -> None:
+    if not waiter.done():
+        waiter.set_result(None)
+
+
 @dataclass(eq=False)
 class _Job:
     """One request's work: its chunks, results and the future its thread waits on."""
@@ -215,6 +247,7 @@ class _Job:
     inputs: list[WindowInput | None] = field(default_factory=list)
     derive: Derive | None = None
     derived: list[Any] = field(default_factory=list)
+    waiter: _Waiter | None = None  # a coroutine's wake-up (Executor.run_async)
     pending: int = 0  # chunks not yet finished
     started: bool = False
     passed: bool = False  # left out of the latest pass while it had chunks queued
@@ -284,9 +317,15 @@ class ModelQueue:
         self._jobs: deque[_Job] = deque()
         self._queued_samples = 0
         self._gap = math.inf  # mean gap between arrivals (s)
-        self._last_gap = math.inf
         self._last_arrival: float | None = None
         self._throughput = 0.0  # samples per second of the forward passes (EWMA)
+        # windows answered and not yet matched by an arrival: [answered at, windows] (the
+        # clients of a closed loop send their next request once answered)
+        self._expected: deque[list[Any]] = deque()
+        self._expected_windows = 0
+        self._free_since: float | None = None  # end of the latest pass (the worker's free)
+        self._settled: list[_Job] = []  # done jobs whose coroutines are still to be woken
+        self._waiting = False  # a pass waits for the expected windows (arrivals do not wake it)
         self._closed = False
         self._retired = False
         self.forwards = 0  # forward passes run (tests, benchmarks)
@@ -316,6 +355,7 @@ class ModelQueue:
         started: float,
         deadline: float,
         derive: Derive | None = None,
+        waiter: _Waiter | None = None,
     ) -> _Job:
         """Queue a request's windows (split into chunks).
 
@@ -336,6 +376,7 @@ class ModelQueue:
             inputs=[None] * len(windows),
             derive=derive,
             derived=[None] * len(windows),
+            waiter=waiter,
             pending=len(chunks),
         )
         with self._cond:
@@ -355,7 +396,6 @@ class ModelQueue:
             now = job.submitted
             if self._last_arrival is not None:
                 gap = now - self._last_arrival
-                self._last_gap = gap
                 self._gap = (
                     gap
                     if math.isinf(self._gap)
@@ -368,13 +408,18 @@ class ModelQueue:
                 job.future.set_result(Executed([], [], [] if derive is not None else None))
             else:
                 self._jobs.append(job)
-                self._cond.notify()
+                self._arrived_locked(len(windows))
+                # a pass waiting for more is woken once the windows it expects are there, not
+                # by every arrival (each wake-up is a thread switch and a GIL hand-over)
+                if not self._waiting or self._expected_windows <= 0 or self._full_queue_locked():
+                    self._cond.notify()
         return job
 
     def withdraw(self, job: _Job) -> None:
         """Drop the chunks of ``job`` not yet started (its deadline passed)."""
         with self._cond:
             self._finish_locked(job)
+        self._wake_settled()
 
     def close(self) -> None:
         """Stop the worker; queued requests get 503."""
@@ -383,6 +428,7 @@ class ModelQueue:
             for job in list(self._jobs):
                 self._finish_locked(job, ServiceUnavailable("the service is shutting down"))
             self._cond.notify_all()
+        self._wake_settled()
 
     @property
     def alive(self) -> bool:
@@ -400,6 +446,23 @@ class ModelQueue:
             self._jobs.remove(job)
         if exc is not None and not job.future.done():
             job.future.set_exception(exc)
+            if job.waiter is not None:
+                self._settled.append(job)
+
+    def _wake_settled(self) -> None:
+        """Wake the coroutines of the jobs settled meanwhile: one ``call_soon_threadsafe`` per
+        event loop for all of them (a pass of 32 requests wakes the loop once, not 32 times)."""
+        with self._cond:
+            if not self._settled:
+                return
+            settled, self._settled = self._settled, []
+        by_loop: dict[int, tuple[asyncio.AbstractEventLoop, list[_Job]]] = {}
+        for job in settled:
+            assert job.waiter is not None
+            by_loop.setdefault(id(job.waiter[0]), (job.waiter[0], []))[1].append(job)
+        for loop, jobs in by_loop.values():
+            with contextlib.suppress(RuntimeError):  # a closed loop: nobody waits any more
+                loop.call_soon_threadsafe(_wake, jobs)
 
     def _fits(self, batch: list[tuple[_Job, _Chunk]], job: _Job, chunk: _Chunk) -> bool:
         if not batch:
@@ -452,7 +515,46 @@ class ModelQueue:
             job.passed = job.started and id(job) not in chosen
 
     def _full(self, batch: list[tuple[_Job, _Chunk]]) -> bool:
-        return sum(len(c.lengths) for _, c in batch) >= self.config.batch_max_windows
+        """No more windows fit: ``batch_max_windows``, or one more of the longest length would
+        exceed ``batch_max_samples`` (a chunk of long windows does not wait for more)."""
+        n = self._windows(batch)
+        longest = max((max(c.lengths) for _, c in batch if c.lengths), default=0)
+        return (
+            n >= self.config.batch_max_windows or (n + 1) * longest > self.config.batch_max_samples
+        )
+
+    def _arrived_locked(self, windows: int) -> None:
+        """An arrival of ``windows`` windows: it matches the oldest answered windows."""
+        while windows > 0 and self._expected:
+            entry = self._expected[0]
+            used = min(windows, entry[1])
+            entry[1] -= used
+            windows -= used
+            self._expected_windows -= used
+            if entry[1] == 0:
+                self._expected.popleft()
+
+    def _answered_locked(self, windows: int, now: float) -> None:
+        if windows > 0:
+            self._expected.append([now, windows])
+            self._expected_windows += windows
+
+    def _expecting_locked(self, now: float) -> bool:
+        """Answered windows whose next request may still come: answered within the horizon
+        (``_HORIZON_WAITS`` waits) and not yet matched by an arrival."""
+        horizon = now - _HORIZON_WAITS * self.config.batch_max_wait_s
+        while self._expected and self._expected[0][0] < horizon:
+            self._expected_windows -= self._expected.popleft()[1]
+        return self._expected_windows > 0
+
+    def _full_queue_locked(self) -> bool:
+        """The queued windows fill a pass (the waiting worker should take them now)."""
+        n = 0
+        for job in self._jobs:
+            n += len(job.chunks[0].lengths) if job.chunks else 0
+            if n >= self.config.batch_max_windows:
+                return True
+        return False
 
     def _next_batch(self) -> list[tuple[_Job, _Chunk]] | None:
         with self._cond:
@@ -467,25 +569,36 @@ class ModelQueue:
                 self._take_locked(batch)
                 if not batch:  # only requests past their deadline: let their threads act
                     self._cond.wait(timeout=0.001)
+            # the wait counts from the moment the worker was free for this batch: the end of
+            # the latest pass, or the first arrival when it had been idle
             first = min(j.submitted for j, _ in batch)
-            until = first + self.config.batch_max_wait_s
-            # wait for more only while requests arrive faster than the wait (adaptive): the
-            # mean gap and the latest gap both shorter than it, and no silence of twice the
-            # mean gap since the latest arrival
-            while not self._full(batch) and self._expect_more():
+            free = self._free_since
+            start = first if free is None else max(first, free)
+            until = start + self.config.batch_max_wait_s
+            # wait for more only while requests arrive faster than the wait apart (adaptive)
+            # and requests answered by the latest passes have not come back yet (a closed
+            # loop of clients sends its next requests once answered)
+            while not self._full(batch) and self._fast_arrivals():
                 now = time.perf_counter()
-                if now + self._gap > until:
+                if now >= until or not self._expecting_locked(now):
                     break
-                self._cond.wait(timeout=until - now)
+                self._waiting = True
+                try:
+                    self._cond.wait(timeout=until - now)
+                finally:
+                    self._waiting = False
                 self._take_locked(batch)
             self._mark_passed(batch)
             return batch
 
-    def _expect_more(self) -> bool:
-        wait = self.config.batch_max_wait_s
-        if not (self._gap < wait and self._last_gap < wait) or self._last_arrival is None:
-            return False
-        return time.perf_counter() - self._last_arrival < 2 * self._gap
+    @staticmethod
+    def _windows(batch: list[tuple[_Job, _Chunk]]) -> int:
+        return sum(len(c.lengths) for _, c in batch)
+
+    def _fast_arrivals(self) -> bool:
+        """Requests arrive faster than ``batch_max_wait_s`` apart (the exponentially weighted
+        mean gap between arrivals is shorter)."""
+        return self._gap < self.config.batch_max_wait_s
 
     def _loop(self) -> None:
         try:
@@ -513,12 +626,17 @@ class ModelQueue:
                 return
             job, chunk = batch[0]
             with self._cond:
+                if not job.done:
+                    self._answered_locked(job.n_windows, time.perf_counter())
                 self._finish_locked(job, _shifted(exc, chunk.offset))
+                self._free_since = time.perf_counter()
+            self._wake_settled()
             return
         elapsed = time.perf_counter() - t0
         samples = sum(c.samples for _, c in batch)
         if self.metrics is not None:
             self.metrics.batch_windows.observe(len(windows))
+        answered = 0
         with self._cond:
             self.forwards += 1
             rate = samples / max(elapsed, 1e-6)
@@ -528,6 +646,8 @@ class ModelQueue:
             at = 0
             for job, chunk in batch:
                 n = len(chunk.windows)
+                if not job.done and job.pending == 1:
+                    answered += job.n_windows
                 if not job.done:
                     job.results[chunk.offset : chunk.offset + n] = predictions[at : at + n]
                     job.inputs[chunk.offset : chunk.offset + n] = windows[at : at + n]
@@ -542,7 +662,31 @@ class ModelQueue:
                                 derived=job.derived if job.derive is not None else None,
                             )
                         )
+                        if job.waiter is not None:
+                            self._settled.append(job)
                 at += n
+            self._free_since = now = time.perf_counter()
+            self._answered_locked(answered, now)
+        self._wake_settled()
+
+
+_heap_frozen = False
+_heap_lock = threading.Lock()
+
+
+def _freeze_heap_once() -> None:
+    """Move every object alive when the first model worker of the process starts (the app,
+    the loaded model, torch, SQLAlchemy, pydantic) out of the cyclic garbage collector's
+    generations (``gc.freeze``), once: a full collection then scans what the requests
+    allocated, not the whole heap. Measured under 32 closed-loop clients: full collections of
+    150-480 ms, each stalling every request in flight (the GIL is held), were the tail of the
+    latency (docs/results.md, fifth round). Once per process, so that the garbage cycles alive
+    at that moment (never collected afterwards) are those of one moment only."""
+    global _heap_frozen
+    with _heap_lock:
+        if not _heap_frozen:
+            _heap_frozen = True
+            gc.freeze()
 
 
 class Executor:
@@ -564,6 +708,7 @@ class Executor:
             if q is None or q.model is not model or not q.alive:
                 q = ModelQueue(model, self.config, self.metrics, on_exit=self._forget)
                 self._queues[id(model)] = q
+                _freeze_heap_once()
             return q
 
     def _forget(self, q: ModelQueue) -> None:
@@ -625,16 +770,24 @@ class Executor:
         derive: Derive | None = None,
     ) -> Executed:
         """:meth:`run_completing` for a coroutine: the request waits on the event loop
-        (the worker's completion reaches it through ``loop.call_soon_threadsafe``) instead of
-        blocking a thread; the same queue, admission and deadline."""
-        q, job, deadline = self._submit(model, windows, material, started, derive)
-        waiting = asyncio.wrap_future(job.future)
-        try:
-            return await asyncio.wait_for(
-                asyncio.shield(waiting), timeout=max(0.0, deadline - time.perf_counter())
+        instead of blocking a thread; the same queue, admission and deadline. The worker
+        wakes the coroutines of a pass together, with one ``loop.call_soon_threadsafe`` per
+        pass (not one per request, as ``asyncio.wrap_future`` would); the deadline is a timer
+        on the loop."""
+        loop = asyncio.get_running_loop()
+        waiter: asyncio.Future[None] = loop.create_future()
+        q, job, deadline = self._submit(model, windows, material, started, derive, (loop, waiter))
+        if not job.future.done():
+            timer = loop.call_at(
+                loop.time() + max(0.0, deadline - time.perf_counter()), _expire, waiter
             )
-        except TimeoutError:
-            return self._past_deadline(q, job)
+            try:
+                await waiter
+            finally:
+                timer.cancel()
+        if job.future.done():
+            return job.future.result()
+        return self._past_deadline(q, job)
 
     def _submit(
         self,
@@ -643,15 +796,20 @@ class Executor:
         material: Any,
         started: float | None,
         derive: Derive | None = None,
+        waiter: _Waiter | None = None,
     ) -> tuple[ModelQueue, _Job, float]:
         start = time.perf_counter() if started is None else started
         deadline = start + self.config.deadline_s
         q = self.queue(model)
         try:
-            job = q.submit(windows, material, started=start, deadline=deadline, derive=derive)
+            job = q.submit(
+                windows, material, started=start, deadline=deadline, derive=derive, waiter=waiter
+            )
         except _Retired:  # its worker just ended for idleness: a new one takes the request
             q = self.queue(model)
-            job = q.submit(windows, material, started=start, deadline=deadline, derive=derive)
+            job = q.submit(
+                windows, material, started=start, deadline=deadline, derive=derive, waiter=waiter
+            )
         return q, job, deadline
 
     def _past_deadline(self, q: ModelQueue, job: _Job) -> Executed:

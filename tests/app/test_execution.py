@@ -3,6 +3,8 @@ chunks interleaved fairly, request-size bound, load shedding (429) and deadlines
 
 from __future__ import annotations
 
+import asyncio
+import gc
 import json
 import re
 import time
@@ -16,6 +18,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from app.core.errors import DeadlineExceeded
 from app.core.metrics import make_metrics, render
 from app.core.settings import Settings
 from app.execution import ExecutionConfig, Executor
@@ -344,3 +347,158 @@ def test_derivatives_are_completed_in_the_worker_over_the_merged_windows(
             np.testing.assert_allclose(getattr(got, name), reference[name], rtol=1e-12, atol=1e-12)
         _same(executed.predictions[0], expected)
     np.testing.assert_array_equal(done[-1].inputs[0].psi_dot, psi_dot)  # given: kept
+
+
+def _pass_sizes(metrics: Any) -> tuple[float, float]:
+    """(windows, forward passes) counted by ``hpinn_batch_windows``."""
+    text = render(metrics).decode()
+    found = {
+        m.group(1): float(m.group(2))
+        for m in re.finditer(r"^hpinn_batch_windows_(sum|count) (\S+)$", text, re.MULTILINE)
+    }
+    return found["sum"], found["count"]
+
+
+def test_a_pass_waits_for_the_requests_the_latest_pass_answered(
+    model_cache: ModelCache, checkpoint: Path
+) -> None:
+    """Closed-loop clients: the pass after one that answered a request waits for that
+    request's client to come back (up to the wait), so the passes fill up instead of halving."""
+    model = _loaded(model_cache, checkpoint)
+    metrics = make_metrics()
+    executor = Executor(ExecutionConfig(batch_max_wait_s=60.0), metrics)  # never reached
+    requests = [_inputs(1, seed=10 * i) for i in range(4)]
+    alone = [model.predict(r)[0] for r in requests]
+    try:
+        with ThreadPoolExecutor(4) as pool:
+            with _held(model):
+                first = pool.submit(executor.run, model, requests[0])
+                _taken(executor, model)  # pass 1: request 0, waiting on the held lock
+                queued = [pool.submit(executor.run, model, r) for r in requests[1:3]]
+                _wait_for(lambda: _queued(executor, model) == 2)
+            first.result(30)
+            # pass 1 answered one request with two queued: the next pass takes the two and
+            # waits for one more (the answered client's next request) instead of running
+            _taken(executor, model, 3)
+            assert executor.queue(model).forwards == 1
+            back = pool.submit(executor.run, model, requests[3])
+            results = [first.result(30)] + [f.result(30) for f in queued] + [back.result(30)]
+    finally:
+        executor.close()
+    assert _pass_sizes(metrics) == (4.0, 2.0)  # passes of 1 and 3 windows, not 1, 2, 1
+    for got, expected in zip(results, alone, strict=True):
+        _same(got[0], expected)
+
+
+def test_a_lone_client_back_to_back_never_waits_and_a_missing_client_costs_the_wait(
+    model_cache: ModelCache, checkpoint: Path
+) -> None:
+    """A lone client's requests (each sent once the previous one is answered, so they arrive
+    far faster than the wait) are predicted at once: the pass expects no one else. A pass
+    whose expected request never comes runs once the wait is over."""
+    model = _loaded(model_cache, checkpoint)
+    metrics = make_metrics()
+    executor = Executor(ExecutionConfig(batch_max_wait_s=60.0), metrics)
+    try:
+        with ThreadPoolExecutor(1) as pool:
+            for i in range(5):  # a 60 s wait would time these out
+                pool.submit(executor.run, model, _inputs(1, seed=i)).result(30)
+    finally:
+        executor.close()
+    assert _pass_sizes(metrics) == (5.0, 5.0)
+
+    metrics = make_metrics()
+    executor = Executor(ExecutionConfig(batch_max_wait_s=0.2), metrics)
+    try:
+        with ThreadPoolExecutor(3) as pool:
+            with _held(model):
+                first = pool.submit(executor.run, model, _inputs(1, seed=1))
+                _taken(executor, model)
+                queued = [pool.submit(executor.run, model, _inputs(1, seed=s)) for s in (2, 3)]
+                _wait_for(lambda: _queued(executor, model) == 2)
+            # request 1's client does not come back: the pass of 2 runs after the wait
+            assert all(len(f.result(30)) == 1 for f in [first, *queued])
+    finally:
+        executor.close()
+    assert _pass_sizes(metrics) == (3.0, 2.0)
+
+
+def test_coroutines_are_woken_once_per_pass_with_their_own_results(
+    model_cache: ModelCache, checkpoint: Path
+) -> None:
+    """``run_async``: the worker wakes the event loop once per pass for all its requests
+    (one ``call_soon_threadsafe``), each coroutine gets its own result or its own error, and
+    a request past its deadline is 503 while the others are served."""
+    model = _loaded(model_cache, checkpoint)
+    executor = Executor(ExecutionConfig(batch_max_wait_s=0.0, deadline_s=30.0))
+    requests = [_inputs(1, seed=10 * i) for i in range(6)]
+    bad = _inputs(1, seed=7)
+    bad[0] = WindowInput(psi=bad[0].psi, r=bad[0].r, depth=[-1.0] * 40, dt=0.1)
+    alone = [model.predict(r)[0] for r in requests]
+    wakes: list[int] = []
+
+    async def main() -> list[Any]:
+        loop = asyncio.get_running_loop()
+        plain = loop.call_soon_threadsafe
+
+        def counted(callback: Any, *args: Any, **kwargs: Any) -> Any:
+            if args and isinstance(args[0], list):  # the executor's (not asyncio's own)
+                wakes.append(len(args[0]))
+            return plain(callback, *args, **kwargs)
+
+        loop.call_soon_threadsafe = counted  # type: ignore[method-assign]
+        model.lock.acquire()
+        try:
+            first = asyncio.ensure_future(executor.run_async(model, requests[0]))
+            await asyncio.to_thread(_taken, executor, model)
+            rest = [asyncio.ensure_future(executor.run_async(model, r)) for r in requests[1:]]
+            rest.append(asyncio.ensure_future(executor.run_async(model, bad)))
+            await asyncio.to_thread(_wait_for, lambda: _queued(executor, model) == 6)
+            wakes.clear()  # asyncio.to_thread's own wake-ups
+        finally:
+            model.lock.release()
+        return list(await asyncio.gather(first, *rest, return_exceptions=True))
+
+    try:
+        results = asyncio.run(main())
+    finally:
+        executor.close()
+    # pass 1 (request 0) and pass 2 (the six queued: fails, bisected: 3 + 3, then 1 + 2, ...)
+    assert wakes[0] == 1 and sum(wakes) == 7 and len(wakes) < 7
+    assert isinstance(results[-1], InputError) and results[-1].window == 0
+    for got, expected in zip(results[:-1], alone, strict=True):
+        _same(got.predictions[0], expected)
+
+    executor = Executor(ExecutionConfig(batch_max_wait_s=0.0, deadline_s=0.2))
+
+    async def late() -> Any:
+        with _held(model):
+            return await asyncio.gather(
+                executor.run_async(model, requests[0]), return_exceptions=True
+            )
+
+    try:
+        (outcome,) = asyncio.run(late())
+        served = executor.run(model, requests[1])  # the queue works on
+    finally:
+        executor.close()
+    assert isinstance(outcome, DeadlineExceeded) and outcome.retry_after >= 1
+    _same(served[0], alone[1])
+
+
+def test_the_heap_is_frozen_once_the_first_worker_starts(
+    model_cache: ModelCache, checkpoint: Path
+) -> None:
+    """The objects alive when a model worker first starts (the app, the model) are moved out
+    of the collector's generations, so a full collection scans only what requests allocate."""
+    model = _loaded(model_cache, checkpoint)
+    executor = Executor(ExecutionConfig(batch_max_wait_s=0.0))
+    try:
+        executor.run(model, _inputs(1))
+        frozen = gc.get_freeze_count()
+        executor.close()
+        executor = Executor(ExecutionConfig(batch_max_wait_s=0.0))
+        executor.run(model, _inputs(1))  # a second worker does not freeze again
+    finally:
+        executor.close()
+    assert frozen > 1000 and gc.get_freeze_count() <= frozen
