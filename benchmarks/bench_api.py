@@ -39,7 +39,8 @@ latency on the same core, and one client alone. The lone client alternates, in
 server of the same checkout with batching off (``HPINN_BATCH_MAX_WINDOWS=1``,
 ``HPINN_BATCH_MAX_WAIT_MS=0``), with a block of raw one-window model calls on the server's core
 in each round: the printout ends with what batching adds to a lone client's p50 (on − off) and
-the request over the raw model call (on − raw), each the median of the rounds' differences. The
+the request over the raw model call (on − raw), each the median of the rounds' differences,
+and the same by CPU (the server's CPU per request against the raw call's thread CPU). The
 clients (``--client``) are by default light: each thread sends a prebuilt raw HTTP/1.1 request
 on a keep-alive socket and reads the response, so that the clients' own CPU (printed, with the
 server's, as a share of one core: ``client CPU``, ``server CPU``) stays a few percent and the
@@ -642,6 +643,7 @@ class LoneRows:
     on: LoadRow  # the server with the default (batching) settings
     off: LoadRow  # the same checkout with BATCHING_OFF
     raw: Timing  # the raw one-window model call on the server's core, in the same rounds
+    raw_cpu: Timing  # its thread CPU time
     paired_ms: float  # median over rounds of (p50 on - p50 off)
     paired_raw_ms: float  # median over rounds of (p50 on - raw p50)
 
@@ -673,7 +675,7 @@ def _lone(
     batching on and the same checkout with batching off, with a block of raw one-window model
     calls on the server's core in each round (``cores``: the server's, the clients')."""
     block = args.duration / args.lone_rounds
-    on_rows, off_rows, raw_s, diffs, diffs_raw = [], [], [], [], []
+    on_rows, off_rows, raw_s, raw_cpu, diffs, diffs_raw = [], [], [], [], [], []
     for _ in range(args.lone_rounds):
         got = {}
         for name, (proc, base) in (("on", on), ("off", off)):
@@ -689,7 +691,9 @@ def _lone(
         os.sched_setaffinity(0, cores[0])
         end, calls = time.perf_counter() + block, []
         while time.perf_counter() < end:
+            c0 = time.thread_time()
             calls.append(raw_call())
+            raw_cpu.append(time.thread_time() - c0)
         os.sched_setaffinity(0, cores[1])
         on_rows.append(got["on"])
         off_rows.append(got["off"])
@@ -701,6 +705,7 @@ def _lone(
         on=_merged(on_rows, args.duration),
         off=_merged(off_rows, args.duration),
         raw=Timing.of(raw_s),
+        raw_cpu=Timing.of(raw_cpu),
         paired_ms=statistics.median(diffs),
         paired_raw_ms=statistics.median(diffs_raw),
     )
@@ -818,8 +823,16 @@ def concurrency_study(args: argparse.Namespace) -> None:
             f"{lone.raw.p50_ms:.2f} ms ({args.lone_rounds} alternating rounds of "
             f"{args.duration / args.lone_rounds:g} s each); what batching adds (on - off, median "
             f"of the rounds' p50 differences) {lone.paired_ms:+.2f} ms; on - raw model "
-            f"{lone.paired_raw_ms:+.2f} ms"
+            f"{lone.paired_raw_ms:+.2f} ms; by CPU: the server's per request on "
+            f"{_per_request_ms(lone.on):.2f} ms, off {_per_request_ms(lone.off):.2f} ms, the raw "
+            f"call's thread CPU p50 {lone.raw_cpu.p50_ms:.2f} ms: on - raw "
+            f"{_per_request_ms(lone.on) - lone.raw_cpu.p50_ms:+.2f} ms"
         )
+
+
+def _per_request_ms(row: LoadRow) -> float:
+    """The server's CPU per answered request (ms)."""
+    return row.server_cpu / max(row.windows_per_s, 1e-9) * 1e3
 
 
 def offset_study(checkpoint: Path, dataset: Path, n_cycles: int = 100) -> None:
