@@ -535,6 +535,7 @@ class ModelQueue:
                 self._expected.popleft()
 
     def _answered_locked(self, windows: int, now: float) -> None:
+        self._expecting_locked(now)  # forget the old ones: the deque stays short
         if windows > 0:
             self._expected.append([now, windows])
             self._expected_windows += windows

@@ -502,3 +502,27 @@ def test_the_heap_is_frozen_once_the_first_worker_starts(
     finally:
         executor.close()
     assert frozen > 1000 and gc.get_freeze_count() <= frozen
+
+
+def test_answered_windows_are_matched_by_arrivals_and_forgotten_after_the_horizon(
+    model_cache: ModelCache, checkpoint: Path
+) -> None:
+    """The expected returns: an arrival matches the oldest answered windows; windows answered
+    more than five waits ago are no longer waited for (a client that left costs one wait)."""
+    model = _loaded(model_cache, checkpoint)
+    executor = Executor(ExecutionConfig(batch_max_wait_s=0.02))
+    try:
+        q = executor.queue(model)
+        now = time.perf_counter()
+        with q._cond:
+            q._answered_locked(3, now - 0.2)  # beyond 5 x 20 ms
+            assert not q._expecting_locked(now)
+            q._answered_locked(2, now - 0.05)
+            q._answered_locked(1, now)
+            assert q._expecting_locked(now)
+            q._arrived_locked(2)  # matches the older entry
+            assert q._expecting_locked(now) and q._expected_windows == 1
+            q._arrived_locked(5)  # more than expected: nothing left, never negative
+            assert not q._expecting_locked(now) and q._expected_windows == 0
+    finally:
+        executor.close()
