@@ -15,11 +15,20 @@ from the responses: "model in service" (``model_ms``, the model call inside the 
 "handler" (``latency_ms``, from the route's start to the stored run, before JSON encoding);
 the rest of the service time is reading and parsing the request body and writing the response.
 
-Transports (``--transport``):
+Transports (``--transport``), each timed by a client that adds nothing of its own to the time
+(the body is read as bytes and decoded only after the request was timed):
 
-* ``asgi``: the app in this process through Starlette's TestClient (no sockets);
-* ``http``: ``hpinn serve`` (uvicorn) in a child process, called over loopback HTTP with a
-  keep-alive ``httpx.Client`` — what a client on the same host sees.
+* ``asgi``: the app in this process, each request handed to the ASGI application directly on
+  the app's event loop (the loop of Starlette's TestClient, which runs the lifespan) and timed
+  there, from the call to the last body message;
+* ``http``: ``hpinn serve`` (uvicorn) in a child process, called over loopback HTTP on one
+  keep-alive socket (:class:`RawClient`: a request built once, the response read by its
+  ``Content-Length``) — what a lean client on the same host sees.
+
+"Overhead (in request, old client)" is the same ratio for the clients of the earlier rounds,
+one request after each timed one: Starlette's TestClient (asgi) and a keep-alive
+``httpx.Client`` (http), whose own request building and response parsing (~0.5-3 ms a
+request, more for a 12 MB body) were counted as service time.
 
 The windows are whole simulated WK-55 dig cycles of ``--steps`` samples (psi, r, depth, dt;
 no derivatives, so the service differentiates them). The checkpoint is the shipped default
@@ -230,17 +239,171 @@ def _headers(case: Case) -> dict[str, str]:
     return {"content-type": "application/json"}
 
 
-def _reported(resp: httpx.Response) -> dict[str, Any]:
-    """The response's JSON body, or the ``hpinn`` metadata of an Arrow response."""
-    if resp.headers.get("content-type", "").startswith(ARROW):
+@dataclass(frozen=True)
+class Reply:
+    """One answered request as a client saw it: the status, the media type and the body
+    (not decoded), and the request's wall time as that client measured it."""
+
+    status_code: int
+    content_type: str
+    content: bytes
+    seconds: float
+
+
+def _reported(reply: Reply) -> dict[str, Any]:
+    """The response's JSON body, or the ``hpinn`` metadata of an Arrow response (decoded
+    after the request was timed)."""
+    if reply.content_type.startswith(ARROW):
         import pyarrow as pa
 
-        table = pa.ipc.open_stream(pa.BufferReader(resp.content)).read_all()
+        table = pa.ipc.open_stream(pa.BufferReader(reply.content)).read_all()
         return dict(json.loads(table.schema.metadata[b"hpinn"]))
-    return dict(resp.json())
+    return dict(json.loads(reply.content))
 
 
-Post = Callable[[str, bytes, dict[str, str]], httpx.Response]
+Post = Callable[[str, bytes, dict[str, str]], Reply]
+
+
+def _httpx_post(client: httpx.Client, extra_headers: dict[str, str]) -> Post:
+    """The former client of the latency table (``httpx.Client`` or Starlette's TestClient):
+    the time includes its request building, response parsing and reading of the body."""
+
+    def post(path: str, payload: bytes, headers: dict[str, str]) -> Reply:
+        t0 = time.perf_counter()
+        resp = client.post(path, content=payload, headers={**extra_headers, **headers})
+        resp.read()
+        elapsed = time.perf_counter() - t0
+        return Reply(resp.status_code, resp.headers.get("content-type", ""), resp.content, elapsed)
+
+    return post
+
+
+class RawClient:
+    """A keep-alive HTTP/1.1 client on one socket that sends a request built once per
+    (path, body, headers) and reads the response by its ``Content-Length`` into a buffer,
+    without parsing more than the status line and headers: the time it measures is the
+    server's (and loopback's), not a client library's."""
+
+    def __init__(self, base: str, headers: dict[str, str]) -> None:
+        host, port = base.removeprefix("http://").rsplit(":", 1)
+        self.host = f"{host}:{port}"
+        self.headers = headers
+        self.sock = socket.create_connection((host, int(port)))
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._built: dict[tuple[str, int, tuple[tuple[str, str], ...]], bytes] = {}
+        self._buffer = bytearray(1 << 16)
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def _request(self, path: str, payload: bytes, headers: dict[str, str]) -> bytes:
+        key = (path, id(payload), tuple(sorted(headers.items())))
+        built = self._built.get(key)
+        if built is None:
+            lines = [f"POST {path} HTTP/1.1", f"Host: {self.host}"]
+            lines += [f"{k}: {v}" for k, v in {**self.headers, **headers}.items()]
+            lines.append(f"Content-Length: {len(payload)}")
+            built = ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1") + payload
+            self._built = {key: built}  # one request kept (the payload of the case)
+        return built
+
+    def post(self, path: str, payload: bytes, headers: dict[str, str]) -> Reply:
+        request = self._request(path, payload, headers)
+        sock, buffer = self.sock, self._buffer
+        t0 = time.perf_counter()
+        sock.sendall(request)
+        have = 0
+        while True:  # the head
+            if have == len(buffer):
+                buffer.extend(bytes(len(buffer)))
+            got = sock.recv_into(memoryview(buffer)[have:])
+            if not got:
+                raise ConnectionError("the server closed the connection")
+            have += got
+            end = buffer.find(b"\r\n\r\n", 0, have)
+            if end >= 0:
+                break
+        head = bytes(buffer[:end]).decode("latin-1").split("\r\n")
+        fields = {}
+        for line in head[1:]:
+            name, _, value = line.partition(":")
+            fields[name.strip().lower()] = value.strip()
+        total = end + 4 + int(fields.get("content-length", "0"))
+        if total > len(buffer):
+            buffer.extend(bytes(total - len(buffer)))
+        view = memoryview(buffer)
+        while have < total:
+            got = sock.recv_into(view[have:total])
+            if not got:
+                raise ConnectionError("the server closed the connection")
+            have += got
+        elapsed = time.perf_counter() - t0
+        body = bytes(view[end + 4 : total])
+        view.release()
+        return Reply(int(head[0].split(" ", 2)[1]), fields.get("content-type", ""), body, elapsed)
+
+
+def _asgi_post(app: Any, portal: Any, extra_headers: dict[str, str]) -> Post:
+    """A request handed to the ASGI app directly on the app's event loop (the TestClient's
+    portal thread), timed inside that loop from the call to the last body message: no HTTP
+    client library and no hop between threads in the time."""
+
+    async def call(path: str, payload: bytes, headers: dict[str, str]) -> Reply:
+        import asyncio
+
+        pairs = [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in headers.items()]
+        pairs.append((b"content-length", str(len(payload)).encode()))
+        scope = {
+            "type": "http",
+            "asgi": {"version": "3.0"},
+            "http_version": "1.1",
+            "method": "POST",
+            "scheme": "http",
+            "path": path,
+            "raw_path": path.encode(),
+            "query_string": b"",
+            "root_path": "",
+            "headers": [(b"host", b"testserver"), *pairs],
+            "client": ("127.0.0.1", 50000),
+            "server": ("testserver", 80),
+            "state": {},
+        }
+        done = asyncio.Event()
+        sent = [False]
+
+        async def receive() -> dict[str, Any]:
+            if not sent[0]:
+                sent[0] = True
+                return {"type": "http.request", "body": payload, "more_body": False}
+            await done.wait()
+            return {"type": "http.disconnect"}
+
+        status = [0]
+        media = [""]
+        chunks: list[bytes] = []
+
+        async def send(message: dict[str, Any]) -> None:
+            if message["type"] == "http.response.start":
+                status[0] = message["status"]
+                for name, value in message.get("headers", ()):
+                    if name.lower() == b"content-type":
+                        media[0] = value.decode("latin-1")
+            elif message["type"] == "http.response.body":
+                chunks.append(message.get("body", b""))
+                if not message.get("more_body", False):
+                    done.set()
+
+        t0 = time.perf_counter()
+        await app(scope, receive, send)
+        elapsed = time.perf_counter() - t0
+        done.set()
+        return Reply(status[0], media[0], b"".join(chunks), elapsed)
+
+    def post(path: str, payload: bytes, headers: dict[str, str]) -> Reply:
+        reply: Reply = portal.call(call, path, payload, {**extra_headers, **headers})
+        return reply
+
+    return post
 
 
 @dataclass(frozen=True)
@@ -252,6 +415,7 @@ class Row:
     handler_ms: float
     paired_ratio: float | None
     in_request_ratio: float
+    old_client_ratio: float | None
     request_bytes: int
     response_bytes: int
 
@@ -277,34 +441,39 @@ def _measure(
     bodies: list[dict[str, Any]],
     predictor: Predictor,
     model_block: list[float] | None,
+    old_post: Post | None = None,
 ) -> Row | None:
     """Time ``case`` on the service (two warm-up calls first) and the same windows through the
     in-process Predictor: alternating with the service calls when ``model_block`` is None
     (same process: both see the same load), else ``model_block``, timed beforehand (a server in
-    another process: its idle OpenMP threads would slow calls made right after its own)."""
+    another process: its idle OpenMP threads would slow calls made right after its own).
+    ``old_post``: the former client, one call after each of ``post``'s, for the column of
+    its in-request ratio."""
     payload = _payload(case, bodies)
     service: list[float] = []
     model: list[float] = []
     server_model_ms: list[float] = []
     handler_ms: list[float] = []
+    old_ratios: list[float] = []
     response_bytes = 0
     for i in range(case.repeats + 2):
-        t0 = time.perf_counter()
         resp = post(case.path, payload, _headers(case))
-        elapsed = time.perf_counter() - t0
         if resp.status_code == 415 and case.arrow:  # a server from before the Arrow form
             return None
         if resp.status_code != 200:
-            raise SystemExit(f"{case.label}: HTTP {resp.status_code}: {resp.text[:500]}")
+            raise SystemExit(f"{case.label}: HTTP {resp.status_code}: {resp.content[:500]!r}")
+        old = old_post(case.path, payload, _headers(case)) if old_post is not None else None
         own = _model_seconds(case, bodies, predictor) if model_block is None else None
         if i >= 2:
-            service.append(elapsed)
+            service.append(resp.seconds)
             if own is not None:
                 model.append(own)
             out = _reported(resp)
             server_model_ms.append(float(out["model_ms"]))
             handler_ms.append(float(out["latency_ms"]))
             response_bytes = len(resp.content)
+            if old is not None:
+                old_ratios.append(old.seconds / (float(_reported(old)["model_ms"]) / 1e3))
     paired = None
     if model_block is None:
         paired = statistics.median(a / b for a, b in zip(service, model, strict=True))
@@ -318,6 +487,7 @@ def _measure(
         in_request_ratio=statistics.median(
             a / (m / 1e3) for a, m in zip(service, server_model_ms, strict=True)
         ),
+        old_client_ratio=statistics.median(old_ratios) if old_ratios else None,
         request_bytes=len(payload),
         response_bytes=response_bytes,
     )
@@ -346,17 +516,16 @@ def _run_asgi(
 
     fields = {k.removeprefix("HPINN_").lower(): v for k, v in env.items()}
     settings = Settings.model_validate(fields)
-    headers = {"Authorization": f"Bearer {BOOTSTRAP_KEY}", "content-type": "application/json"}
+    auth = {"Authorization": f"Bearer {BOOTSTRAP_KEY}"}
+    app = create_app(settings)
     with (
         warnings.catch_warnings(),
-        TestClient(create_app(settings)) as client,
+        TestClient(app) as client,
     ):
         warnings.simplefilter("ignore")
-
-        def post(path: str, payload: bytes, extra: dict[str, str]) -> httpx.Response:
-            return client.post(path, content=payload, headers={**headers, **extra})
-
-        rows = [_measure(post, case, bodies, predictor, None) for case in cases]
+        post = _asgi_post(app, client.portal, auth)
+        old = _httpx_post(client, auth)
+        rows = [_measure(post, case, bodies, predictor, None, old) for case in cases]
         return [r for r in rows if r is not None]
 
 
@@ -401,14 +570,18 @@ def _run_http(
             if time.monotonic() > deadline:
                 raise SystemExit("hpinn serve did not become ready in 120 s")
             time.sleep(0.3)
-        headers = {"Authorization": f"Bearer {BOOTSTRAP_KEY}", "content-type": "application/json"}
-        with httpx.Client(base_url=base, headers=headers, timeout=300) as client:
-
-            def post(path: str, payload: bytes, extra: dict[str, str]) -> httpx.Response:
-                return client.post(path, content=payload, headers=extra)
-
-            rows = [_measure(post, case, bodies, predictor, blocks[case.label]) for case in cases]
-            return [r for r in rows if r is not None]
+        auth = {"Authorization": f"Bearer {BOOTSTRAP_KEY}"}
+        raw = RawClient(base, auth)
+        try:
+            with httpx.Client(base_url=base, headers=auth, timeout=300) as client:
+                old = _httpx_post(client, {})
+                rows = [
+                    _measure(raw.post, case, bodies, predictor, blocks[case.label], old)
+                    for case in cases
+                ]
+                return [r for r in rows if r is not None]
+        finally:
+            raw.close()
     finally:
         proc.terminate()
         proc.wait(timeout=60)
@@ -840,18 +1013,19 @@ def main() -> None:
     print(
         "| transport | request | windows | service p50 ms | service p99 ms | model p50 ms "
         "| model p99 ms | overhead (p50/p50) | overhead (paired) | overhead (in request) "
-        "| service windows/s "
+        "| overhead (in request, old client) | service windows/s "
         "| model in service p50 ms | handler p50 ms | request MB | response MB |"
     )
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for transport, rows in results.items():
         for row in rows:
             sv, m = row.service, row.model
             paired = "-" if row.paired_ratio is None else f"{row.paired_ratio:.2f}"
+            old = "-" if row.old_client_ratio is None else f"{row.old_client_ratio:.2f}"
             print(
                 f"| {transport} | {row.case.label} | {row.case.windows} | {sv.p50_ms:.1f} "
                 f"| {sv.p99_ms:.1f} | {m.p50_ms:.1f} | {m.p99_ms:.1f} "
-                f"| {sv.p50_ms / m.p50_ms:.2f} | {paired} | {row.in_request_ratio:.2f} "
+                f"| {sv.p50_ms / m.p50_ms:.2f} | {paired} | {row.in_request_ratio:.2f} | {old} "
                 f"| {row.case.windows / sv.p50_ms * 1e3:.0f} "
                 f"| {row.server_model_ms:.1f} | {row.handler_ms:.1f} "
                 f"| {row.request_bytes / 1e6:.2f} "

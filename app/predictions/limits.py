@@ -10,6 +10,7 @@ import numpy.typing as npt
 import torch
 
 from app.core.serving import ServedVersion
+from app.predictions.render import construct
 from app.predictions.schemas import DriveLimitCheck, DriveLimits
 from app.predictions.validation import PreparedWindow
 from app.registry.models import ModelVersion
@@ -35,8 +36,12 @@ def _check(values: FloatArray, limit: float | None) -> DriveLimitCheck | None:
     peak = float(magnitude.max())
     first = int(np.argmax(magnitude > limit)) if peak > limit else None
     # the values are this function's own (floats, an int or None): not validated again
-    return DriveLimitCheck.model_construct(
-        limit=float(limit), peak=peak, exceeded=first is not None, first_index=first
+    return construct(
+        DriveLimitCheck,
+        limit=float(limit),
+        peak=peak,
+        exceeded=first is not None,
+        first_index=first,
     )
 
 
@@ -91,9 +96,7 @@ def drive_limits(
     checks = {k: v for k, v in candidates.items() if v is not None}
     if not checks:
         return None
-    return DriveLimits.model_construct(
-        exceeded=any(c.exceeded for c in checks.values()), checks=checks
-    )
+    return construct(DriveLimits, exceeded=any(c.exceeded for c in checks.values()), checks=checks)
 
 
 def drive_limits_all(
@@ -132,13 +135,15 @@ def drive_limits_all(
             first = None
             if peak > limit:
                 first = int(np.argmax(magnitude[starts[i] : starts[i] + sizes[i]] > limit))
-            per_window[i][name] = DriveLimitCheck.model_construct(
-                limit=float(limit), peak=peak, exceeded=first is not None, first_index=first
+            per_window[i][name] = construct(
+                DriveLimitCheck,
+                limit=float(limit),
+                peak=peak,
+                exceeded=first is not None,
+                first_index=first,
             )
     return [
-        DriveLimits.model_construct(
-            exceeded=any(c.exceeded for c in checks.values()), checks=checks
-        )
+        construct(DriveLimits, exceeded=any(c.exceeded for c in checks.values()), checks=checks)
         if checks
         else None
         for checks in per_window

@@ -60,20 +60,35 @@ def _plain(value: Any) -> Any:
 
 _M = TypeVar("_M", bound=BaseModel)
 
+_setattr = object.__setattr__
+
+_NAMES: dict[type[BaseModel], tuple[str, ...]] = {}
+"""The field names of each model class :func:`construct` built (``cls.model_fields`` is a
+deprecation-checking descriptor of ~0.5 µs a read; read once per class)."""
+
+
+def _names(cls: type[BaseModel]) -> tuple[str, ...]:
+    names = _NAMES.get(cls)
+    if names is None:
+        names = _NAMES[cls] = tuple(cls.__pydantic_fields__)
+    return names
+
 
 def construct(cls: type[_M], **values: Any) -> _M:
     """``cls.model_construct(**values)`` for values that name every field of ``cls`` (the
     service's own checked values, not validated): the same instance — fields set, no extra, no
-    private attributes — without ``model_construct``'s per-field default handling (~15 µs a
-    window record; ``tests/app/test_fast_path.py`` compares the two)."""
-    if len(values) != len(cls.model_fields):
+    private attributes — without ``model_construct``'s per-field default handling (~1.5 µs
+    instead of ~3 µs for a 4-field record, ~15 µs less for a window record;
+    ``tests/app/test_fast_path.py`` compares the two)."""
+    names = _names(cls)
+    if len(values) != len(names):
         return cls.model_construct(**values)  # some fields left to their defaults
     model = cls.__new__(cls)
-    ordered = {name: values[name] for name in cls.model_fields}
-    object.__setattr__(model, "__dict__", ordered)
-    object.__setattr__(model, "__pydantic_fields_set__", set(ordered))
-    object.__setattr__(model, "__pydantic_extra__", None)
-    object.__setattr__(model, "__pydantic_private__", None)
+    ordered = {name: values[name] for name in names}
+    _setattr(model, "__dict__", ordered)
+    _setattr(model, "__pydantic_fields_set__", set(names))
+    _setattr(model, "__pydantic_extra__", None)
+    _setattr(model, "__pydantic_private__", None)
     return model
 
 
