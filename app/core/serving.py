@@ -22,26 +22,47 @@ The stamp and the key's state come from one ``SELECT`` of three scalar subquerie
 (:meth:`ServingCache.check_soon`): a checker thread runs them, and one query answers every
 request that asked before it began — so each request still sees everything committed before
 it arrived, and concurrent requests share one query.
+
+**Verified at the commit.** A request whose key is remembered and whose model selection is
+cached under the latest stamp read (:meth:`ServingCache.presume`) need not wait for a check
+before its prediction: it is served *presuming* that the key is still active and the stamp
+unchanged, and the group commit that stores its run verifies both in its own transaction,
+before its inserts (:meth:`ServingCache.verify`, the same one statement per group, made by
+``app.predictions.writer``). A run whose key was revoked or whose alias stamp moved is not
+stored; its request is answered as a checked request would be (401 for the revoked key, the
+prediction of the version the alias names now). The check is made later than before — after
+the prediction, not before it — so it still sees everything committed before the request
+arrived: a revocation or an alias move takes effect on the very next request, as before,
+and a lone request saves the check's round trip to the checker thread and the database.
 """
 
 from __future__ import annotations
 
 import hashlib
 import threading
+from collections.abc import Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any
 
-from sqlalchemy import Engine, bindparam, text
+from sqlalchemy import Connection, Engine, bindparam, text
 from sqlalchemy.orm import Session
 
-from app.core.auth import Principal
+from app.core.auth import ANONYMOUS_ADMIN, Principal
 from app.keys.service import authenticate
 from app.registry.models import ModelVersion
 from app.registry.runtime import manifest_digest
 from app.registry.service import ModelSelection, resolve_version
 
-__all__ = ["ModelName", "ServedVersion", "ServingCache", "Stamp"]
+__all__ = [
+    "AliasMoved",
+    "KeyRevoked",
+    "ModelName",
+    "Presumed",
+    "ServedVersion",
+    "ServingCache",
+    "Stamp",
+]
 
 Stamp = tuple[int, int]
 """(number of alias events, largest alias-event id): moves when any alias moves."""
@@ -117,6 +138,29 @@ class _Check:
     key_active: bool
 
 
+class KeyRevoked(Exception):  # noqa: N818
+    """The key a request was served under presumption was found inactive at its commit."""
+
+
+class AliasMoved(Exception):  # noqa: N818
+    """The alias stamp a request was served under presumption had moved at its commit."""
+
+
+@dataclass(frozen=True, eq=False)
+class Presumed:
+    """What a request served without a check before its prediction presumed
+    (:meth:`ServingCache.presume`), verified by the group commit of its run
+    (:meth:`ServingCache.verify`)."""
+
+    cache: ServingCache
+    key_id: int | None
+    """The key that must still be active (None: authentication is off)."""
+    stamp: Stamp
+    """The alias stamp its model selection was cached under."""
+    by_alias: bool
+    """The selection follows an alias (a pinned version does not depend on the stamp)."""
+
+
 class ServingCache:
     """The caches of one application (module docstring); thread-safe.
 
@@ -133,6 +177,10 @@ class ServingCache:
         self._cond = threading.Condition()
         self._waiting: list[tuple[int | None, Future[_Check]]] = []
         self._checker: threading.Thread | None = None
+        self._stamp: Stamp | None = None  # the latest alias stamp a check read
+
+    def _saw(self, stamp: Stamp) -> None:
+        self._stamp = stamp
 
     # -- the coalesced checks ---------------------------------------------------------------
 
@@ -173,6 +221,7 @@ class ServingCache:
                         count, last = connection.execute(_STAMP).one()
                         active = set(connection.execute(_ACTIVE, {"ids": ids}).scalars())
                 stamp = (int(count), int(last))
+                self._saw(stamp)
                 for key_id, future in waiting:
                     future.set_result(_Check(stamp=stamp, key_active=key_id in active))
             except Exception as exc:  # the database is unreachable: each request fails alike
@@ -198,6 +247,68 @@ class ServingCache:
         row = session.connection().execute(_CHECK, {"key_id": -1 if key_id is None else key_id})
         count, last, active = row.one()
         return _Check(stamp=(int(count), int(last)), key_active=key_id is not None and bool(active))
+
+    # -- served under presumption, verified at the commit ---------------------------------
+
+    def presume(
+        self, presented: str | None, selection: ModelSelection
+    ) -> tuple[Principal, Presumed] | None:
+        """The remembered key ``presented`` names (``None``: authentication is off, the
+        anonymous admin) and what a request presumes when ``selection`` is cached under the
+        latest stamp read — or None when either is not known without a query (a first use, a
+        selection not cached, no check made yet): then the request is checked before its
+        prediction, as before."""
+        stamp = self._stamp
+        if stamp is None:
+            return None
+        principal: Principal | None = None
+        if presented is not None:
+            with self._lock:
+                principal = self._keys.get(_digest(presented))
+            if principal is None:
+                return None
+        if self.cached_version(selection, stamp) is None:
+            return None
+        presumed = Presumed(
+            cache=self,
+            key_id=principal.key_id if principal is not None else None,
+            stamp=stamp,
+            by_alias=selection.version is None,
+        )
+        return principal or ANONYMOUS_ADMIN, presumed
+
+    def verify(
+        self, connection: Connection, presumed: Sequence[Presumed]
+    ) -> list[Exception | None]:
+        """Whether each presumption still holds, read in ``connection`` (the group commit's
+        transaction, before its inserts) by one statement of the stamp and the keys' states:
+        per presumption None, :class:`KeyRevoked` or :class:`AliasMoved`. A revoked key is
+        forgotten."""
+        ids = sorted({p.key_id for p in presumed if p.key_id is not None})
+        if len(ids) <= 1:
+            count, last, alive = connection.execute(_CHECK, {"key_id": ids[0] if ids else -1}).one()
+            active = set(ids) if alive else set()
+        else:
+            count, last = connection.execute(_STAMP).one()
+            active = set(connection.execute(_ACTIVE, {"ids": ids}).scalars())
+        stamp = (int(count), int(last))
+        self._saw(stamp)
+        verdicts: list[Exception | None] = []
+        for p in presumed:
+            if p.key_id is not None and p.key_id not in active:
+                verdicts.append(KeyRevoked(f"API key {p.key_id} is no longer active"))
+                self.forget_key(p.key_id)
+            elif p.by_alias and p.stamp != stamp:
+                verdicts.append(AliasMoved(f"the alias stamp moved from {p.stamp} to {stamp}"))
+            else:
+                verdicts.append(None)
+        return verdicts
+
+    def forget_key(self, key_id: int) -> None:
+        """Forget every remembered presentation of key ``key_id`` (revoked)."""
+        with self._lock:
+            for digest in [d for d, p in self._keys.items() if p.key_id == key_id]:
+                del self._keys[digest]
 
     def known_key(self, presented: str) -> tuple[str, Principal | None]:
         """The digest of ``presented`` and the key it authenticated as before, if remembered

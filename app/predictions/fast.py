@@ -45,10 +45,10 @@ from starlette.responses import Response
 from starlette.types import Message, Receive, Scope, Send
 
 from app.core.auth import ANONYMOUS_ADMIN, authorize, extract_key, missing_key, unknown_key
-from app.core.errors import error_response
+from app.core.errors import InvalidInput, error_response
 from app.core.http import nul_in_json, secure_headers
 from app.core.metrics import observe_http
-from app.core.serving import ServingCache, Stamp
+from app.core.serving import AliasMoved, Presumed, ServingCache, Stamp
 from app.core.state import AppState
 from app.predictions import arrow, service
 from app.predictions.router import (
@@ -185,8 +185,14 @@ async def _principal(
 
 
 async def _predict(state: AppState, request: Request, body: _Body, started: float) -> Response:
-    """The prediction of a parsed body: on the loop where it may, else in a pool thread."""
-    batch = isinstance(body, BatchPredictionRequest)
+    """The prediction of a parsed body: on the loop where it may, else in a pool thread.
+
+    A request whose key is remembered and whose model selection is cached under the latest
+    alias stamp is served presuming both still hold, verified by its run's group commit
+    (``app.core.serving``, "Verified at the commit"); if the verification refuses it, or its
+    prediction fails, it is checked as any other request (the check awaited: a revoked key's
+    401 comes first, as before) and served again only if the stamp has moved (the version or
+    its bounds may differ), else answered with its own error."""
     writer, serving = state.run_writer, state.serving
     if (
         writer is None
@@ -195,10 +201,65 @@ async def _predict(state: AppState, request: Request, body: _Body, started: floa
         or (isinstance(body, BatchPredictionRequest) and len(body.windows) > LOOP_MAX_WINDOWS)
     ):
         return await run_in_threadpool(predict_lean, request, body, started)
+    means = service_means(state)
+    presented = extract_key(request) if state.settings.auth_enabled else None
+    if state.settings.auth_enabled and presented is None:
+        raise missing_key()
+    try:
+        selection = service.model_selection(
+            body.model, default_name=means.default_model_name, alias=means.settings.default_alias
+        )
+    except InvalidInput:  # no model named and none configured: answered after the check
+        presumption = None
+    else:
+        presumption = serving.presume(presented, selection)
+    if presumption is not None:
+        principal, presumed = presumption
+        try:
+            return await _serve(
+                state, request, body, started, principal, presumed.stamp, presumed=presumed
+            )
+        except Exception as exc:
+            found = await _principal(state, serving, request)  # 401 if the key was revoked
+            if found is None:  # forgotten meanwhile: the key is looked up in a pool thread
+                return await run_in_threadpool(predict_lean, request, body, started)
+            if found[1] == presumed.stamp and not isinstance(exc, AliasMoved):
+                raise  # the request's own error: a check would not have changed it
+            return await _checked(state, request, body, started, found)
     found = await _principal(state, serving, request)
     if found is None:
         return await run_in_threadpool(predict_lean, request, body, started)
+    return await _checked(state, request, body, started, found)
+
+
+async def _checked(
+    state: AppState,
+    request: Request,
+    body: _Body,
+    started: float,
+    found: tuple[Principal, Stamp],
+) -> Response:
+    """A request served after its key and stamp were checked (:func:`_principal`)."""
     principal, stamp = found
+    return await _serve(state, request, body, started, principal, stamp, presumed=None)
+
+
+async def _serve(
+    state: AppState,
+    request: Request,
+    body: _Body,
+    started: float,
+    principal: Principal,
+    stamp: Stamp,
+    *,
+    presumed: Presumed | None,
+) -> Response:
+    """Predict, render, store a request on the loop (or hand it to a pool thread when its
+    version is not cached and loaded), its key ``principal`` and the alias stamp ``stamp``
+    checked, or ``presumed`` (then verified by the group commit)."""
+    writer, serving = state.run_writer, state.serving
+    assert writer is not None and serving is not None
+    batch = isinstance(body, BatchPredictionRequest)
     request.state.principal = principal
     key = authorize(principal, "predict")
     call = body_call(body, api_key_id=key.key_id, started=started, stamp=stamp)
@@ -224,6 +285,6 @@ async def _predict(state: AppState, request: Request, body: _Body, started: floa
     )
     as_arrow = batch and arrow.wants_arrow(request.headers.get("accept"))
     response = render_outcome(outcome, as_arrow=as_arrow)
-    await asyncio.wrap_future(writer.submit(outcome.run, outcome.rows))
+    await asyncio.wrap_future(writer.submit(outcome.run, outcome.rows, presumed=presumed))
     observe(state.metrics, outcome)
     return response

@@ -16,6 +16,12 @@ gets the error (its request answers with it, and nothing of it is stored); the o
 committed. A request's response is returned only after its own run's commit succeeded: a run
 is stored exactly when its response is sent, as before.
 
+A run handed over with a presumption (``app.core.serving.Presumed``: its request was served
+without checking its key and alias stamp first) is verified in the group's transaction before
+the inserts, by one statement for the whole group (``ServingCache.verify``): a run whose key
+was revoked or whose alias moved is left out of the group and its future holds the verdict
+(``KeyRevoked``, ``AliasMoved``), the others are stored.
+
 Requests with an ``Idempotency-Key`` keep their own transaction (the unique key's race is
 decided by their flush, :mod:`app.predictions.idempotency`). Metrics: ``hpinn_commit_runs``
 (runs per group commit).
@@ -35,6 +41,7 @@ from sqlalchemy import Connection, Engine, insert, inspect
 from app.core.errors import ServiceUnavailable
 from app.core.lifespans import LifespanCount
 from app.core.metrics import Metrics
+from app.core.serving import Presumed
 from app.predictions import rollup
 from app.predictions.models import PredictionRun, PredictionWindow
 from app.predictions.storage import RunRecord
@@ -64,6 +71,7 @@ _INSERT_WINDOWS = _core_insert(PredictionWindow)
 class _Pending:
     run: dict[str, Any]
     rows: Sequence[dict[str, Any]]
+    presumed: Presumed | None = None
     future: Future[None] = field(default_factory=Future)
 
 
@@ -126,10 +134,16 @@ class RunWriter:
         self.submit(run, rows).result()
 
     def submit(
-        self, run: PredictionRun | RunRecord, rows: Sequence[dict[str, Any]]
+        self,
+        run: PredictionRun | RunRecord,
+        rows: Sequence[dict[str, Any]],
+        *,
+        presumed: Presumed | None = None,
     ) -> Future[None]:
         """:meth:`store` without the wait: the future is done once the run is committed (or
-        holds the error of storing it alone).
+        holds the error of storing it alone). ``presumed``: what the run's request presumed,
+        verified before the inserts (module docstring); a presumption that no longer holds
+        leaves the run out, its future holding ``KeyRevoked`` or ``AliasMoved``.
 
         Raises:
             ServiceUnavailable: the service is shutting down.
@@ -139,7 +153,7 @@ class RunWriter:
             if isinstance(run, RunRecord)
             else {k: getattr(run, k) for k in _RUN_COLUMNS}
         )
-        item = _Pending(run=values, rows=rows)
+        item = _Pending(run=values, rows=rows, presumed=presumed)
         with self._cond:
             if self._life.closed:
                 raise ServiceUnavailable("the service is shutting down; retry on another replica")
@@ -175,11 +189,14 @@ class RunWriter:
             self._write(group)
 
     def _write(self, group: list[_Pending]) -> None:
+        refused: list[tuple[_Pending, Exception]] = []
         try:
             # a Core transaction (no ORM session per group: ~0.1-0.2 ms of a lone run), committed
             # on exit and rolled back on an error
             with self._engine.begin() as connection:
-                self._insert(connection, group)
+                stored, refused = self._verified(connection, group)
+                if stored:
+                    self._insert(connection, stored)
         except Exception as exc:
             if len(group) > 1:  # isolate the failing run: the halves apart, recursively
                 half = len(group) // 2
@@ -189,13 +206,38 @@ class RunWriter:
             _log.warning("storing prediction run %s failed: %s", group[0].run.get("id"), exc)
             group[0].future.set_exception(exc)
             return
+        for item, verdict in refused:
+            item.future.set_exception(verdict)
+        if not stored:
+            return
         self.commits += 1
         if self._after_commit is not None:
             self._after_commit()
         if self._metrics is not None:
-            self._metrics.commit_runs.observe(len(group))
-        for item in group:
+            self._metrics.commit_runs.observe(len(stored))
+        for item in stored:
             item.future.set_result(None)
+
+    @staticmethod
+    def _verified(
+        connection: Connection, group: list[_Pending]
+    ) -> tuple[list[_Pending], list[tuple[_Pending, Exception]]]:
+        """The runs of ``group`` to store and those refused with their verdicts: the
+        presumptions of the group's runs verified in ``connection``, one statement per
+        serving cache (module docstring)."""
+        by_cache: dict[int, list[tuple[_Pending, Presumed]]] = {}
+        for item in group:
+            if item.presumed is not None:
+                by_cache.setdefault(id(item.presumed.cache), []).append((item, item.presumed))
+        if not by_cache:
+            return group, []
+        verdicts: dict[int, Exception | None] = {}
+        for pairs in by_cache.values():
+            found = pairs[0][1].cache.verify(connection, [p for _, p in pairs])
+            verdicts.update((id(item), v) for (item, _), v in zip(pairs, found, strict=True))
+        stored = [item for item in group if verdicts.get(id(item)) is None]
+        refused = [(item, v) for item in group if (v := verdicts.get(id(item))) is not None]
+        return stored, refused
 
     @staticmethod
     def _insert(connection: Connection, group: Sequence[_Pending]) -> None:

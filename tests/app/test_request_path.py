@@ -1,0 +1,217 @@
+"""The request path of the prediction routes (issue 9, fifth round): a request whose key and
+model selection are cached is served presuming them, verified by its run's group commit
+(``app.core.serving``, "Verified at the commit") — revocations and alias moves still take
+effect at the very next request, and each request gets its own answer and stored run."""
+
+from __future__ import annotations
+
+import uuid
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import func, select
+
+from app.core.db import make_engine, make_session_factory, utcnow
+from app.core.serving import AliasMoved, KeyRevoked, Presumed, ServingCache
+from app.core.settings import Settings
+from app.predictions.models import PredictionRun
+from app.predictions.writer import RunWriter
+from app.registry.models import ModelVersion
+
+WINDOW: dict[str, Any] = {
+    "psi": [0.3 + 0.01 * i for i in range(20)],
+    "r": [9.5 + 0.05 * i for i in range(20)],
+    "depth": [0.5] * 20,
+    "dt": 0.1,
+}
+
+
+def _files(checkpoint: Path) -> dict[str, Any]:
+    return {
+        "manifest": ("manifest.json", (checkpoint / "manifest.json").read_bytes()),
+        "weights": ("model.safetensors", (checkpoint / "model.safetensors").read_bytes()),
+    }
+
+
+def _upload(
+    client: TestClient, headers: dict[str, str], checkpoint: Path, name: str, **data: str
+) -> None:
+    resp = client.post(
+        "/v1/models", files=_files(checkpoint), data={"name": name, **data}, headers=headers
+    )
+    assert resp.status_code == 201, resp.text
+
+
+@pytest.fixture
+def checks(monkeypatch: pytest.MonkeyPatch) -> dict[str, int]:
+    """Counts of the checks made before a prediction and of the verifications at commits."""
+    calls = {"before": 0, "verified": 0}
+    check_soon, verify = ServingCache.check_soon, ServingCache.verify
+
+    def spy_check(self: ServingCache, key_id: int | None) -> Any:
+        calls["before"] += 1
+        return check_soon(self, key_id)
+
+    def spy_verify(self: ServingCache, connection: Any, presumed: Any) -> Any:
+        calls["verified"] += len(presumed)
+        return verify(self, connection, presumed)
+
+    monkeypatch.setattr(ServingCache, "check_soon", spy_check)
+    monkeypatch.setattr(ServingCache, "verify", spy_verify)
+    return calls
+
+
+def _runs(client: TestClient, key_id: int) -> int:
+    state = client.app.state.hpinn  # type: ignore[attr-defined]
+    with state.session_factory() as session:
+        count = session.scalar(
+            select(func.count())
+            .select_from(PredictionRun)
+            .where(PredictionRun.api_key_id == key_id)
+        )
+    return int(count or 0)
+
+
+def test_a_known_key_and_cached_selection_are_verified_at_the_commit_not_before(
+    client: TestClient, admin_headers: dict[str, str], checks: dict[str, int]
+) -> None:
+    created = client.post(
+        "/v1/keys", json={"scope": "predict", "name": "presumed"}, headers=admin_headers
+    ).json()
+    headers = {"Authorization": f"Bearer {created['key']}"}
+    assert client.post("/v1/predictions", json=WINDOW, headers=headers).status_code == 200
+    before = dict(checks)
+    for _ in range(3):
+        one = client.post("/v1/predictions", json=WINDOW, headers=headers)
+        assert one.status_code == 200
+        batch = client.post(
+            "/v1/predictions:batch", json={"windows": [WINDOW] * 2}, headers=headers
+        )
+        assert batch.status_code == 200
+    assert checks["before"] == before["before"]  # no check before these predictions
+    assert checks["verified"] == before["verified"] + 6  # each verified at its commit
+    assert _runs(client, created["id"]) == 7  # each answered request has its own stored run
+
+
+def test_a_key_revoked_after_its_use_is_refused_at_the_next_request_and_stores_nothing(
+    client: TestClient, admin_headers: dict[str, str], checks: dict[str, int]
+) -> None:
+    created = client.post(
+        "/v1/keys", json={"scope": "predict", "name": "revoked soon"}, headers=admin_headers
+    ).json()
+    headers = {"Authorization": f"Bearer {created['key']}"}
+    for _ in range(2):
+        assert client.post("/v1/predictions", json=WINDOW, headers=headers).status_code == 200
+    assert client.delete(f"/v1/keys/{created['id']}", headers=admin_headers).status_code == 200
+    verified = checks["verified"]
+    refused = client.post("/v1/predictions", json=WINDOW, headers=headers)
+    assert refused.status_code == 401
+    assert refused.json()["detail"] == "the API key is unknown or revoked"
+    assert checks["verified"] == verified + 1  # it was served presuming the key, then refused
+    assert _runs(client, created["id"]) == 2  # nothing stored for the refused request
+
+
+def test_a_revoked_key_with_an_invalid_body_gets_401_first(
+    client: TestClient, admin_headers: dict[str, str]
+) -> None:
+    created = client.post(
+        "/v1/keys", json={"scope": "predict", "name": "revoked, bad body"}, headers=admin_headers
+    ).json()
+    headers = {"Authorization": f"Bearer {created['key']}"}
+    assert client.post("/v1/predictions", json=WINDOW, headers=headers).status_code == 200
+    bad = {**WINDOW, "r": [-1.0] * 20}  # valid JSON, refused by the window checks (422)
+    assert client.post("/v1/predictions", json=bad, headers=headers).status_code == 422
+    assert client.delete(f"/v1/keys/{created['id']}", headers=admin_headers).status_code == 200
+    refused = client.post("/v1/predictions", json=bad, headers=headers)
+    assert refused.status_code == 401
+
+
+def test_an_alias_moved_by_another_replica_serves_the_new_version_and_stores_one_run(
+    client: TestClient,
+    make_client: Any,
+    settings: Settings,
+    admin_headers: dict[str, str],
+    checkpoint: Path,
+    other_checkpoint: Path,
+) -> None:
+    replica = make_client(settings)  # a second app on the same database
+    name = f"m-{uuid.uuid4().hex[:10]}"
+    _upload(client, admin_headers, checkpoint, name, version="1", aliases="production")
+    _upload(client, admin_headers, other_checkpoint, name, version="2")
+    body = {**WINDOW, "model": {"name": name}}
+    first = client.post("/v1/predictions", json=body, headers=admin_headers).json()
+    assert first["model"]["version"] == "1"
+    moved = replica.put(
+        f"/v1/models/{name}/aliases/production", json={"version": "2"}, headers=admin_headers
+    )
+    assert moved.status_code == 200
+    served = client.post("/v1/predictions", json=body, headers=admin_headers).json()
+    assert served["model"]["version"] == "2"
+    state = client.app.state.hpinn  # type: ignore[attr-defined]
+    with state.session_factory() as session:
+        stored = session.scalars(
+            select(PredictionRun.model_version).where(PredictionRun.model_name == name)
+        ).all()
+    assert sorted(stored) == ["1", "2"]  # one run each: the presumed try was not stored
+
+
+def _record(version_id: int, key_id: int | None) -> PredictionRun:
+    return PredictionRun(
+        id=str(uuid.uuid4()), endpoint="single", model_version_id=version_id, model_name="m",
+        model_version="1", model_sha256="0" * 64, model_kind="hpinn", api_key_id=key_id,
+        latency_ms=1.0, model_ms=0.5, n_windows=0, n_steps=0, material=None,
+        limit_exceeded=None, warnings=None, idempotency_key=None, request_sha256=None,
+        created_at=utcnow(),
+    )  # fmt: skip
+
+
+def test_the_group_commit_leaves_out_only_the_runs_whose_presumption_fails(
+    client: TestClient, settings: Settings, admin_headers: dict[str, str]
+) -> None:
+    engine = make_engine(settings.database_url)
+    factory = make_session_factory(engine)
+    created = client.post(
+        "/v1/keys", json={"scope": "predict", "name": "group"}, headers=admin_headers
+    ).json()
+    revoked = client.post(
+        "/v1/keys", json={"scope": "predict", "name": "group, revoked"}, headers=admin_headers
+    ).json()
+    assert client.delete(f"/v1/keys/{revoked['id']}", headers=admin_headers).status_code == 200
+    cache = ServingCache(engine)
+    with factory() as session:
+        version_id = session.scalar(select(func.min(ModelVersion.id)))
+        stamp = ServingCache.check(session, None).stamp
+    assert version_id is not None
+    old = (stamp[0] - 1, stamp[1] - 1)  # a stamp the registry has moved past
+    cases = [
+        (Presumed(cache, created["id"], stamp, by_alias=True), None),
+        (Presumed(cache, revoked["id"], stamp, by_alias=True), KeyRevoked),
+        (Presumed(cache, created["id"], old, by_alias=True), AliasMoved),
+        (Presumed(cache, created["id"], old, by_alias=False), None),  # a pinned version
+        (None, None),
+    ]
+    writer = RunWriter(engine)
+    writer.open()
+    runs = [_record(version_id, created["id"]) for _ in cases]
+    # queued together before the writer thread starts: one group, one verification
+    with writer._cond:
+        futures = [
+            writer.submit(run, [], presumed=p) for run, (p, _) in zip(runs, cases, strict=True)
+        ]
+    for future, (_, expected) in zip(futures, cases, strict=True):
+        if expected is None:
+            assert future.result(timeout=30) is None
+        else:
+            with pytest.raises(expected):
+                future.result(timeout=30)
+    writer.close()
+    with factory() as session:
+        stored = set(
+            session.scalars(
+                select(PredictionRun.id).where(PredictionRun.id.in_([r.id for r in runs]))
+            )
+        )
+    assert stored == {r.id for r, (_, e) in zip(runs, cases, strict=True) if e is None}
+    engine.dispose()
