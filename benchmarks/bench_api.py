@@ -52,9 +52,10 @@ the raw model's thread CPU per window at batch N beside it); ``--client httpx`` 
 ``httpx.Client`` as before (~1 ms of client CPU a request),
 and ``--client-procs P`` spreads the client threads over P processes. ``--server-root DIR`` runs the
 server from another checkout (e.g. the code before a change) for a before/after comparison;
-``--before DIR`` runs a server from DIR first and then this one in the same run (rows side by
-side; for the latency table it adds an ``http before`` transport, the asgi rows are this
-checkout's).
+``--before DIR`` runs a server from DIR beside this one in the same run (rows side by side;
+for the latency table it adds an ``http before`` transport: both servers run at once and
+their requests alternate, one to each in turn, so that both see the same load of a shared
+machine; the asgi rows are this checkout's).
 
 The batch cases also run in the Arrow IPC form (``batch 256 arrow``, ``batch 1024 arrow``:
 ``Content-Type`` and ``Accept: application/vnd.apache.arrow.stream``, docs/service.md); a
@@ -79,7 +80,7 @@ import tempfile
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -435,62 +436,82 @@ def _model_cpu_seconds(n: int, bodies: list[dict[str, Any]], predictor: Predicto
     return time.thread_time() - t0
 
 
+@dataclass
+class _Samples:
+    service: list[float] = field(default_factory=list)
+    server_model_ms: list[float] = field(default_factory=list)
+    handler_ms: list[float] = field(default_factory=list)
+    old_ratios: list[float] = field(default_factory=list)
+    response_bytes: int = 0
+    refused: bool = False  # 415 for an Arrow case: a server from before the Arrow form
+
+
 def _measure(
-    post: Post,
+    targets: list[tuple[Post, Post | None]],
     case: Case,
     bodies: list[dict[str, Any]],
     predictor: Predictor,
     model_block: list[float] | None,
-    old_post: Post | None = None,
-) -> Row | None:
-    """Time ``case`` on the service (two warm-up calls first) and the same windows through the
-    in-process Predictor: alternating with the service calls when ``model_block`` is None
-    (same process: both see the same load), else ``model_block``, timed beforehand (a server in
-    another process: its idle OpenMP threads would slow calls made right after its own).
-    ``old_post``: the former client, one call after each of ``post``'s, for the column of
-    its in-request ratio."""
+) -> list[Row | None]:
+    """Time ``case`` on each service of ``targets`` (two warm-up calls first), the services'
+    requests alternating (before, after, before, ...: both see the same load), and the same
+    windows through the in-process Predictor: alternating with the service calls when
+    ``model_block`` is None (same process: both see the same load), else ``model_block``,
+    timed beforehand (a server in another process: its idle OpenMP threads would slow calls
+    made right after its own). Each target is (client, former client or None): the former
+    client makes one call after each of the client's, for the column of its in-request
+    ratio. A row per target (None: the server refused an Arrow case with 415)."""
     payload = _payload(case, bodies)
-    service: list[float] = []
+    samples = [_Samples() for _ in targets]
     model: list[float] = []
-    server_model_ms: list[float] = []
-    handler_ms: list[float] = []
-    old_ratios: list[float] = []
-    response_bytes = 0
     for i in range(case.repeats + 2):
-        resp = post(case.path, payload, _headers(case))
-        if resp.status_code == 415 and case.arrow:  # a server from before the Arrow form
-            return None
-        if resp.status_code != 200:
-            raise SystemExit(f"{case.label}: HTTP {resp.status_code}: {resp.content[:500]!r}")
-        old = old_post(case.path, payload, _headers(case)) if old_post is not None else None
+        for (post, old_post), got in zip(targets, samples, strict=True):
+            if got.refused:
+                continue
+            resp = post(case.path, payload, _headers(case))
+            if resp.status_code == 415 and case.arrow:
+                got.refused = True
+                continue
+            if resp.status_code != 200:
+                raise SystemExit(f"{case.label}: HTTP {resp.status_code}: {resp.content[:500]!r}")
+            old = old_post(case.path, payload, _headers(case)) if old_post is not None else None
+            if i >= 2:
+                got.service.append(resp.seconds)
+                out = _reported(resp)
+                got.server_model_ms.append(float(out["model_ms"]))
+                got.handler_ms.append(float(out["latency_ms"]))
+                got.response_bytes = len(resp.content)
+                if old is not None:
+                    ratio = old.seconds / (float(_reported(old)["model_ms"]) / 1e3)
+                    got.old_ratios.append(ratio)
         own = _model_seconds(case, bodies, predictor) if model_block is None else None
-        if i >= 2:
-            service.append(resp.seconds)
-            if own is not None:
-                model.append(own)
-            out = _reported(resp)
-            server_model_ms.append(float(out["model_ms"]))
-            handler_ms.append(float(out["latency_ms"]))
-            response_bytes = len(resp.content)
-            if old is not None:
-                old_ratios.append(old.seconds / (float(_reported(old)["model_ms"]) / 1e3))
-    paired = None
-    if model_block is None:
-        paired = statistics.median(a / b for a, b in zip(service, model, strict=True))
-    return Row(
-        case=case,
-        service=Timing.of(service),
-        model=Timing.of(model if model_block is None else model_block),
-        server_model_ms=statistics.median(server_model_ms),
-        handler_ms=statistics.median(handler_ms),
-        paired_ratio=paired,
-        in_request_ratio=statistics.median(
-            a / (m / 1e3) for a, m in zip(service, server_model_ms, strict=True)
-        ),
-        old_client_ratio=statistics.median(old_ratios) if old_ratios else None,
-        request_bytes=len(payload),
-        response_bytes=response_bytes,
-    )
+        if i >= 2 and own is not None:
+            model.append(own)
+    rows: list[Row | None] = []
+    for got in samples:
+        if got.refused:
+            rows.append(None)
+            continue
+        paired = None
+        if model_block is None:
+            paired = statistics.median(a / b for a, b in zip(got.service, model, strict=True))
+        rows.append(
+            Row(
+                case=case,
+                service=Timing.of(got.service),
+                model=Timing.of(model if model_block is None else model_block),
+                server_model_ms=statistics.median(got.server_model_ms),
+                handler_ms=statistics.median(got.handler_ms),
+                paired_ratio=paired,
+                in_request_ratio=statistics.median(
+                    a / (m / 1e3) for a, m in zip(got.service, got.server_model_ms, strict=True)
+                ),
+                old_client_ratio=statistics.median(got.old_ratios) if got.old_ratios else None,
+                request_bytes=len(payload),
+                response_bytes=got.response_bytes,
+            )
+        )
+    return rows
 
 
 def _settings_env(data_dir: Path, checkpoint: Path) -> dict[str, str]:
@@ -525,7 +546,7 @@ def _run_asgi(
         warnings.simplefilter("ignore")
         post = _asgi_post(app, client.portal, auth)
         old = _httpx_post(client, auth)
-        rows = [_measure(post, case, bodies, predictor, None, old) for case in cases]
+        rows = [_measure([(post, old)], case, bodies, predictor, None)[0] for case in cases]
         return [r for r in rows if r is not None]
 
 
@@ -538,53 +559,44 @@ def _free_port() -> int:
 def _run_http(
     cases: list[Case],
     bodies: list[dict[str, Any]],
-    env: dict[str, str],
+    servers: list[tuple[dict[str, str], Path]],
     predictor: Predictor,
-    root: Path = ROOT,
-) -> list[Row]:
-    blocks = {  # before the server exists (see _measure)
+) -> list[list[Row]]:
+    """The http rows of each server (settings, checkout), all started before the first
+    request and measured side by side (:func:`_measure`: their requests alternate)."""
+    blocks = {  # before the servers exist (see _measure)
         case.label: [_model_seconds(case, bodies, predictor) for _ in range(case.repeats + 2)][2:]
         for case in cases
     }
-    port = _free_port()
-    child_env = {**os.environ, **env, "HPINN_PORT": str(port), "PYTHONPATH": str(root)}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "serve"],
-        env=child_env,
-        cwd=root,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    base = f"http://127.0.0.1:{port}"
+    started: list[subprocess.Popen[str]] = []
+    clients: list[tuple[RawClient, httpx.Client]] = []
+    auth = {"Authorization": f"Bearer {BOOTSTRAP_KEY}"}
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            if proc.poll() is not None:
-                raise SystemExit(f"hpinn serve exited: {proc.stderr.read() if proc.stderr else ''}")
-            try:
-                if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline:
-                raise SystemExit("hpinn serve did not become ready in 120 s")
-            time.sleep(0.3)
-        auth = {"Authorization": f"Bearer {BOOTSTRAP_KEY}"}
-        raw = RawClient(base, auth)
-        try:
-            with httpx.Client(base_url=base, headers=auth, timeout=300) as client:
-                old = _httpx_post(client, {})
-                rows = [
-                    _measure(raw.post, case, bodies, predictor, blocks[case.label], old)
-                    for case in cases
-                ]
-                return [r for r in rows if r is not None]
-        finally:
-            raw.close()
+        for env, root in servers:
+            proc, base = _start_server(env, root, pin=None)
+            started.append(proc)
+            clients.append(
+                (RawClient(base, auth), httpx.Client(base_url=base, headers=auth, timeout=300))
+            )
+        targets: list[tuple[Post, Post | None]] = [
+            (raw.post, _httpx_post(client, {})) for raw, client in clients
+        ]
+        measured = [
+            _measure(targets, case, bodies, predictor, blocks[case.label]) for case in cases
+        ]
+        per_server: list[list[Row]] = [[] for _ in servers]
+        for rows in measured:
+            for k, row in enumerate(rows):
+                if row is not None:
+                    per_server[k].append(row)
+        return per_server
     finally:
-        proc.terminate()
-        proc.wait(timeout=60)
+        for raw, client in clients:
+            raw.close()
+            client.close()
+        for proc in started:
+            proc.terminate()
+            proc.wait(timeout=60)
 
 
 def _start_server(
@@ -956,8 +968,9 @@ def main() -> None:
         type=Path,
         default=None,
         metavar="DIR",
-        help="also run the server from checkout DIR first, in the same run (before/after side "
-        "by side): --concurrency, and the http transport (asgi runs this checkout only)",
+        help="also run the server from checkout DIR in the same run (before/after side by "
+        "side): --concurrency runs it first; the http transport runs both servers at once, "
+        "their requests alternating (asgi runs this checkout only)",
     )
     args = parser.parse_args()
     if args.concurrency is not None:
@@ -987,16 +1000,20 @@ def main() -> None:
         transports = ["asgi", "http"] if args.transport == "both" else [args.transport]
         results: dict[str, list[Row]] = {}
         for transport in transports:
-            if transport == "http" and args.before is not None:
-                env = _settings_env(work / "data-http-before", checkpoint)
-                results["http before"] = _run_http(
-                    cases, bodies, env, predictor, args.before.resolve()
-                )
-            env = _settings_env(work / f"data-{transport}", checkpoint)
             if transport == "asgi":
-                results[transport] = _run_asgi(cases, bodies, env, predictor)
-            else:
-                results[transport] = _run_http(cases, bodies, env, predictor)
+                env = _settings_env(work / "data-asgi", checkpoint)
+                results["asgi"] = _run_asgi(cases, bodies, env, predictor)
+                continue
+            servers = [(_settings_env(work / "data-http", checkpoint), ROOT)]
+            labels = ["http"]
+            if args.before is not None:
+                env = _settings_env(work / "data-http-before", checkpoint)
+                servers.insert(0, (env, args.before.resolve()))
+                labels.insert(0, "http before")
+            for label, rows in zip(
+                labels, _run_http(cases, bodies, servers, predictor), strict=True
+            ):
+                results[label] = rows
         load_after = os.getloadavg()[0]
 
     print(

@@ -13,7 +13,7 @@ record batches), with the columns
   the same on every row of a window, null for "not given");
 
 and, in the schema's metadata under the key ``hpinn``, an optional JSON object with the
-request's ``model``, ``material`` and ``shovel`` (as in the JSON body).
+request's ``model``, ``material``, ``shovel`` and ``intervals`` (as in the JSON body).
 
 The windows become the same :class:`WindowIn` objects the JSON body gives and go through the
 same checks (:mod:`app.predictions.validation`), the same forward pass and the same stored run;
@@ -24,9 +24,11 @@ Response (``Accept: application/vnd.apache.arrow.stream``): an Arrow IPC stream 
 one row per sample: ``window`` (int32) and the output arrays of
 :class:`~app.predictions.schemas.WindowResult` (``hoist_force``, ``crowd_force``, and each of
 ``tangential_resistance``, ``normal_resistance``, ``kinetic_energy``, ``potential_energy``,
-``loaded_mass`` that the model estimates); the rest of the JSON response (id, model,
-latencies, warnings, each window's index, steps, dt, tags, residuals and drive limits) is the
-schema's ``hpinn`` metadata, a JSON object.
+``loaded_mass`` that the model estimates), and with ``intervals`` the calibrated 90 %
+intervals of F_t, F_n and m_t as ``<latent>_lower`` and ``<latent>_upper`` columns
+(:data:`INTERVAL_LATENTS`); the rest of the JSON response (id, model, latencies, warnings,
+each window's index, steps, dt, tags, residuals, drive limits and each interval's ``level``)
+is the schema's ``hpinn`` metadata, a JSON object.
 """
 
 from __future__ import annotations
@@ -46,6 +48,7 @@ from app.core.errors import FieldError, InvalidInput
 from app.predictions.schemas import (
     _STRICT,
     BatchPredictionOut,
+    IntervalsField,
     MaterialOverrides,
     ModelSelector,
     ShovelField,
@@ -65,6 +68,9 @@ _SCALARS = ("dt", "shovel_id", "cycle_id", "start_index")
 _COLUMNS = ("window", *_REQUIRED, *_OPTIONAL, *_SCALARS)
 OUTPUT_ARRAYS: tuple[str, ...] = OUTPUT_NAMES
 """The per-sample outputs of a response, one column each (the library's one list)."""
+INTERVAL_LATENTS = ("tangential_resistance", "normal_resistance", "loaded_mass")
+"""The latents whose calibrated intervals a response carries when asked (``intervals``):
+columns ``<latent>_lower`` and ``<latent>_upper``, the level in the metadata."""
 
 
 class BatchOptions(BaseModel):
@@ -76,6 +82,7 @@ class BatchOptions(BaseModel):
     model: ModelSelector | None = None
     material: MaterialOverrides | None = None
     shovel: ShovelField = None
+    intervals: IntervalsField = False
 
 
 @dataclass(frozen=True)
@@ -257,6 +264,23 @@ def read_batch(body: bytes) -> ArrowBatch:
     return ArrowBatch(windows=windows, options=options)
 
 
+def _column(values: Sequence[Any], lengths: Sequence[int]) -> pa.Array | None:
+    """One float64 column of per-window series (null rows for a window without it), or None
+    when no window has it."""
+    if all(v is None for v in values):
+        return None
+    if any(v is None for v in values):
+        flat = np.concatenate(
+            [
+                np.full(n, np.nan) if v is None else np.asarray(v, dtype=np.float64)
+                for v, n in zip(values, lengths, strict=True)
+            ]
+        )
+        mask = np.repeat([v is None for v in values], lengths)
+        return pa.array(flat, mask=mask)
+    return pa.array(np.concatenate([np.asarray(v, dtype=np.float64) for v in values]))
+
+
 def write_batch(out: BatchPredictionOut) -> bytes:
     """The Arrow response of a batch (module docstring)."""
     lengths = [w.steps for w in out.windows]
@@ -264,23 +288,20 @@ def write_batch(out: BatchPredictionOut) -> bytes:
         "window": pa.array(np.repeat(np.arange(len(lengths), dtype=np.int32), lengths))
     }
     for name in OUTPUT_ARRAYS:
-        values = [getattr(w, name) for w in out.windows]
-        if all(v is None for v in values):
-            continue
-        if any(v is None for v in values):
-            flat = np.concatenate(
-                [
-                    np.full(n, np.nan) if v is None else np.asarray(v)
-                    for v, n in zip(values, lengths, strict=True)
-                ]
+        column = _column([getattr(w, name) for w in out.windows], lengths)
+        if column is not None:
+            columns[name] = column
+    for name in INTERVAL_LATENTS:
+        intervals = [getattr(w, f"{name}_interval") for w in out.windows]
+        for side in ("lower", "upper"):
+            column = _column(
+                [None if iv is None else getattr(iv, side) for iv in intervals], lengths
             )
-            mask = np.repeat([v is None for v in values], lengths)
-            columns[name] = pa.array(flat, mask=mask)
-        else:
-            columns[name] = pa.array(
-                np.concatenate([np.asarray(v, dtype=np.float64) for v in values])
-            )
-    meta = out.model_dump_json(exclude={"windows": {"__all__": set(OUTPUT_ARRAYS)}})
+            if column is not None:
+                columns[f"{name}_{side}"] = column
+    excluded: dict[str, Any] = dict.fromkeys(OUTPUT_ARRAYS, True)
+    excluded |= {f"{name}_interval": {"lower", "upper"} for name in INTERVAL_LATENTS}
+    meta = out.model_dump_json(exclude={"windows": {"__all__": excluded}})
     table = pa.table(columns).replace_schema_metadata({METADATA_KEY: meta.encode()})
     sink = pa.BufferOutputStream()
     with pa.ipc.new_stream(sink, table.schema) as writer:

@@ -316,7 +316,7 @@ def predict_batch_arrow(
     key: PredictKeyDep,
     idempotency_key: IdempotencyKey = None,
 ) -> Response:
-    """The Arrow IPC form of the batch route (:mod:`app.predictions.arrow`; no intervals)."""
+    """The Arrow IPC form of the batch route (:mod:`app.predictions.arrow`)."""
     started = time.perf_counter()
     decoded = arrow.read_batch(body)
     call = service.PredictionCall(
@@ -326,6 +326,7 @@ def predict_batch_arrow(
         selector=decoded.options.model,
         material=decoded.options.material,
         shovel=decoded.options.shovel,
+        intervals=decoded.options.intervals,
         started=started,
     )
     return _predict(

@@ -83,6 +83,7 @@ from hpinn.physics.config import ConfigError, MaterialConfig, ShovelConfig
 from hpinn.physics.dynamics import SingularConfigurationError
 
 __all__ = [
+    "MissingSession",
     "PredictionCall",
     "PredictionOutcome",
     "PreparedPrediction",
@@ -103,6 +104,12 @@ _OUTPUTS = OUTPUT_NAMES
 _DERIVATIVES = ("psi_dot", "r_dot", "psi_ddot", "r_ddot")
 _Version = ModelVersion | ServedVersion
 """A registry row, or its snapshot served from the app's cache (``app.core.serving``)."""
+
+
+class MissingSession(TypeError):  # noqa: N818
+    """A service function was called without the session it needs (a programming error of
+    the caller, not of the request): :func:`prepare_prediction` without a session and
+    without a resolved version, :func:`finish_prediction` storing without a session."""
 
 
 @dataclass(frozen=True)
@@ -389,7 +396,12 @@ def prepare_prediction(
     by the caller, e.g. from the serving cache; then ``session`` may be None), check the
     windows, build the model inputs (with an executor, for the execution queue, which
     completes the derivatives a window lacks in the model's worker; else completed here) and
-    load the model."""
+    load the model.
+
+    Raises:
+        MissingSession: neither ``session`` nor ``version`` given.
+        InvalidInput, NotFound: as :func:`predict`.
+    """
     settings, windows = means.settings, call.windows
     queued = means.executor is not None
     t0 = time.perf_counter() if call.started is None else call.started
@@ -401,7 +413,11 @@ def prepare_prediction(
             f"(HPINN_MAX_BATCH_WINDOWS), got {len(windows)}",
         )
     if version is None:
-        assert session is not None, "prepare_prediction resolves the version in a session"
+        if session is None:
+            raise MissingSession(
+                "prepare_prediction needs a session to resolve the model version, or the "
+                "version already resolved (version=...)"
+            )
         version = resolve_served(call, means, session)
     material, shovel = call.material, call.shovel
     mat = _material(version, material)
@@ -575,7 +591,11 @@ def finish_prediction(
         return PredictionOutcome(
             run=record, model=ref, results=results, warnings=run_warnings, rows=rows, stored=False
         )
-    assert session is not None, "finish_prediction stores the run in a session"
+    if session is None:
+        raise MissingSession(
+            "finish_prediction stores the run in a session: pass session=..., or "
+            "defer_store=True to leave the run to the caller"
+        )
     run = store_run(session, run=record.orm(), rows=rows)
     return PredictionOutcome(run=run, model=ref, results=results, warnings=run_warnings)
 

@@ -120,3 +120,43 @@ def test_measured_forces_in_the_request_widen_the_intervals(
     for k in LATENTS:
         assert exact[k] == pytest.approx(none[k], rel=1e-6), k
         assert off[k] > 1.05 * exact[k], k
+
+
+def test_arrow_batches_carry_the_intervals_json_batches_carry(calibrated: TestClient) -> None:
+    from app.predictions.arrow import ARROW_MEDIA_TYPE, INTERVAL_LATENTS
+    from tests.app.test_arrow_batch import from_arrow, to_arrow
+
+    assert set(INTERVAL_LATENTS) == set(LATENTS)
+    windows = [window(30), window(20, seed=1)]
+    arrow_headers = {**HEADERS, "content-type": ARROW_MEDIA_TYPE, "accept": ARROW_MEDIA_TYPE}
+    as_json = calibrated.post(
+        "/v1/predictions:batch", json={"windows": windows, "intervals": True}, headers=HEADERS
+    )
+    assert as_json.status_code == 200, as_json.text
+    for options in ({"intervals": True}, None):
+        resp = calibrated.post(
+            "/v1/predictions:batch", content=to_arrow(windows, options), headers=arrow_headers
+        )
+        assert resp.status_code == 200, resp.text
+        table, meta = from_arrow(resp.content)
+        owner = np.asarray(table.column("window"))
+        for i, expected in enumerate(as_json.json()["windows"]):
+            rows = owner == i
+            for name in LATENTS:
+                interval = meta["windows"][i][f"{name}_interval"]
+                if options is None:  # not asked: no columns, null in the metadata
+                    assert f"{name}_lower" not in table.column_names and interval is None
+                    continue
+                assert interval == {"level": expected[f"{name}_interval"]["level"]}
+                for side in ("lower", "upper"):
+                    got = np.asarray(table.column(f"{name}_{side}"))[rows]
+                    want = np.asarray(expected[f"{name}_interval"][side])
+                    np.testing.assert_allclose(got, want, rtol=1e-12, atol=0.0)
+                estimate = np.asarray(table.column(name))[rows]
+                assert np.all(np.asarray(table.column(f"{name}_lower"))[rows] <= estimate + 1e-9)
+    bad = calibrated.post(
+        "/v1/predictions:batch",
+        content=to_arrow(windows, {"intervals": "yes"}),
+        headers=arrow_headers,
+    )
+    assert bad.status_code == 422 and "intervals" in bad.text

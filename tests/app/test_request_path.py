@@ -215,3 +215,34 @@ def test_the_group_commit_leaves_out_only_the_runs_whose_presumption_fails(
         )
     assert stored == {r.id for r, (_, e) in zip(runs, cases, strict=True) if e is None}
     engine.dispose()
+
+
+def test_prepare_and_finish_without_a_session_raise_a_typed_error(client: TestClient) -> None:
+    from app.predictions import service
+    from app.predictions.router import service_means
+    from app.predictions.schemas import WindowIn
+
+    means = service_means(client.app.state.hpinn)  # type: ignore[attr-defined]
+    call = service.PredictionCall(
+        windows=[WindowIn.model_validate(WINDOW)], endpoint="single", api_key_id=None
+    )
+    with pytest.raises(service.MissingSession, match="needs a session"):
+        service.prepare_prediction(call, means, session=None)
+    assert issubclass(service.MissingSession, TypeError)
+    with pytest.raises(service.MissingSession, match="stores the run in a session"):
+        service.finish_prediction(_plan_stub(), [], model_ms=0.0, session=None, defer_store=False)
+
+
+def _plan_stub() -> Any:
+    """A prepared prediction of no windows (what finish_prediction reads of it)."""
+    from app.predictions.service import PreparedPrediction
+
+    version = type(
+        "V", (), {"id": 1, "model": type("M", (), {"name": "m"})(), "version": "1",
+                  "sha256": "0" * 64, "kind": "hpinn", "manifest": {}},
+    )()  # fmt: skip
+    return PreparedPrediction(
+        t0=0.0, batch=True, endpoint="batch", version=version, mat=None, material=None,
+        run_warnings=[], shovel_config=None, prepared=[], inputs=[], loaded=None,
+        api_key_id=None, intervals=False, idempotency=None,
+    )  # fmt: skip
