@@ -288,14 +288,22 @@ class RawClient:
     def __init__(self, base: str, headers: dict[str, str]) -> None:
         host, port = base.removeprefix("http://").rsplit(":", 1)
         self.host = f"{host}:{port}"
+        self._address = (host, int(port))
         self.headers = headers
-        self.sock = socket.create_connection((host, int(port)))
-        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.sock: socket.socket | None = None
         self._built: dict[tuple[str, int, tuple[tuple[str, str], ...]], bytes] = {}
         self._buffer = bytearray(1 << 16)
 
+    def _connect(self) -> socket.socket:
+        self.close()
+        self.sock = socket.create_connection(self._address)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        return self.sock
+
     def close(self) -> None:
-        self.sock.close()
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None
 
     def _request(self, path: str, payload: bytes, headers: dict[str, str]) -> bytes:
         key = (path, id(payload), tuple(sorted(headers.items())))
@@ -310,20 +318,33 @@ class RawClient:
 
     def post(self, path: str, payload: bytes, headers: dict[str, str]) -> Reply:
         request = self._request(path, payload, headers)
-        sock, buffer = self.sock, self._buffer
-        t0 = time.perf_counter()
-        sock.sendall(request)
+        try:
+            return self._exchange(self.sock or self._connect(), request)
+        except (
+            _IdleClosedError
+        ):  # the server closed the idle keep-alive connection (uvicorn: after 5 s)
+            return self._exchange(self._connect(), request)
+
+    def _exchange(self, sock: socket.socket, request: bytes) -> Reply:
+        buffer = self._buffer
         have = 0
-        while True:  # the head
-            if have == len(buffer):
-                buffer.extend(bytes(len(buffer)))
-            got = sock.recv_into(memoryview(buffer)[have:])
-            if not got:
-                raise ConnectionError("the server closed the connection")
-            have += got
-            end = buffer.find(b"\r\n\r\n", 0, have)
-            if end >= 0:
-                break
+        t0 = time.perf_counter()
+        try:
+            sock.sendall(request)
+            while True:  # the head
+                if have == len(buffer):
+                    buffer.extend(bytes(len(buffer)))
+                got = sock.recv_into(memoryview(buffer)[have:])
+                if not got:
+                    raise ConnectionError("the server closed the connection")
+                have += got
+                end = buffer.find(b"\r\n\r\n", 0, have)
+                if end >= 0:
+                    break
+        except ConnectionError as exc:  # BrokenPipeError and ConnectionResetError too
+            if have == 0:
+                raise _IdleClosedError from exc
+            raise
         head = bytes(buffer[:end]).decode("latin-1").split("\r\n")
         fields = {}
         for line in head[1:]:
@@ -342,6 +363,10 @@ class RawClient:
         body = bytes(view[end + 4 : total])
         view.release()
         return Reply(int(head[0].split(" ", 2)[1]), fields.get("content-type", ""), body, elapsed)
+
+
+class _IdleClosedError(Exception):
+    """The keep-alive connection was closed before any byte of the response came."""
 
 
 def _asgi_post(app: Any, portal: Any, extra_headers: dict[str, str]) -> Post:

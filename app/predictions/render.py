@@ -83,9 +83,10 @@ def construct(cls: type[_M], **values: Any) -> _M:
     names = _names(cls)
     if len(values) != len(names):
         return cls.model_construct(**values)  # some fields left to their defaults
+    if tuple(values) != names:  # the fields in declaration order, as model_construct sets them
+        values = {name: values[name] for name in names}
     model = cls.__new__(cls)
-    ordered = {name: values[name] for name in names}
-    _setattr(model, "__dict__", ordered)
+    _setattr(model, "__dict__", values)
     _setattr(model, "__pydantic_fields_set__", set(names))
     _setattr(model, "__pydantic_extra__", None)
     _setattr(model, "__pydantic_private__", None)

@@ -83,18 +83,17 @@ def encode_window(prepared: PreparedWindow, pred: WindowPrediction) -> bytes:
     """The blob of one window: its inputs, the measured forces (``measured_<name>``), the
     outputs (``out_<name>``) and, when asked, the latent intervals (``out_<name>_lower``,
     ``out_<name>_upper``, ``out_interval_level``)."""
-    tensors: dict[str, FloatArray] = {
-        k: np.ascontiguousarray(v) for k, v in prepared.arrays.items()
-    }
+    # encode_arrays makes each array contiguous little-endian float64 (one conversion, not two)
+    tensors: dict[str, FloatArray] = dict(prepared.arrays)
     for name, arr in prepared.measured.items():
-        tensors[_MEASURED_PREFIX + name] = np.ascontiguousarray(arr)
+        tensors[_MEASURED_PREFIX + name] = arr
     for name in OUTPUT_NAMES:
         value = getattr(pred, name)
         if value is not None:
-            tensors["out_" + name] = np.ascontiguousarray(value, dtype=np.float64)
+            tensors["out_" + name] = value
     for name, iv in (pred.intervals or {}).items():  # calibrated latent intervals, if asked
-        tensors[f"out_{name}_lower"] = np.ascontiguousarray(iv.lower, dtype=np.float64)
-        tensors[f"out_{name}_upper"] = np.ascontiguousarray(iv.upper, dtype=np.float64)
+        tensors[f"out_{name}_lower"] = iv.lower
+        tensors[f"out_{name}_upper"] = iv.upper
         tensors["out_interval_level"] = np.array([iv.level], dtype=np.float64)
     return encode_arrays(tensors)
 

@@ -9,6 +9,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
@@ -246,3 +247,51 @@ def _plan_stub() -> Any:
         run_warnings=[], shovel_config=None, prepared=[], inputs=[], loaded=None,
         api_key_id=None, intervals=False, idempotency=None,
     )  # fmt: skip
+
+
+def test_a_window_blob_is_what_safetensors_writes_for_its_float64_arrays() -> None:
+    from safetensors.numpy import save
+
+    from app.predictions.schemas import WindowIn
+    from app.predictions.storage import encode_window
+    from app.predictions.validation import PreparedWindow
+    from hpinn.inference import WindowPrediction
+    from hpinn.uncertainty import Interval
+
+    rng = np.random.default_rng(5)
+    n = 9
+    arrays = {name: rng.normal(size=n) for name in ("psi", "r", "depth", "psi_dot")}
+    arrays["r_dot"] = rng.normal(size=2 * n)[::2]  # not contiguous
+    window = WindowIn.model_construct(psi=[0.0] * n, r=[1.0] * n, depth=[0.0] * n, dt=0.1)
+    prepared = PreparedWindow(
+        arrays=arrays, measured={"hoist_force": rng.normal(size=n)}, dt=0.1, window=window
+    )
+    pred = WindowPrediction(
+        hoist_force=rng.normal(size=n).astype(np.float32),  # widened exactly
+        crowd_force=rng.normal(size=n),
+        loaded_mass=rng.normal(size=n),
+        intervals={"loaded_mass": Interval(lower=rng.normal(size=n), upper=rng.normal(size=n))},
+    )
+    expected = {k: np.ascontiguousarray(v, dtype=np.float64) for k, v in arrays.items()}
+    expected["measured_hoist_force"] = prepared.measured["hoist_force"]
+    expected |= {
+        "out_hoist_force": pred.hoist_force.astype(np.float64),
+        "out_crowd_force": pred.crowd_force,
+        "out_loaded_mass": pred.loaded_mass,
+        "out_loaded_mass_lower": pred.intervals["loaded_mass"].lower,  # type: ignore[index]
+        "out_loaded_mass_upper": pred.intervals["loaded_mass"].upper,  # type: ignore[index]
+        "out_interval_level": np.array([0.9]),
+    }
+    assert encode_window(prepared, pred) == save(expected)
+
+
+def test_construct_sets_the_fields_in_declaration_order_whatever_the_call_order() -> None:
+    from app.predictions.render import construct
+    from app.predictions.schemas import DriveLimitCheck
+
+    values = {"peak": 2.0, "first_index": 3, "limit": 1.0, "exceeded": True}
+    built = construct(DriveLimitCheck, **values)
+    reference = DriveLimitCheck.model_construct(**values)
+    assert built == reference and list(built.__dict__) == list(DriveLimitCheck.model_fields)
+    assert built.model_fields_set == reference.model_fields_set
+    assert built.model_dump_json() == reference.model_dump_json()
