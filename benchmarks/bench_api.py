@@ -586,9 +586,11 @@ def _run_http(
     bodies: list[dict[str, Any]],
     servers: list[tuple[dict[str, str], Path]],
     predictor: Predictor,
+    pin: str | None = None,
 ) -> list[list[Row]]:
     """The http rows of each server (settings, checkout), all started before the first
-    request and measured side by side (:func:`_measure`: their requests alternate)."""
+    request and measured side by side (:func:`_measure`: their requests alternate);
+    ``pin``: the CPU list every server is pinned to (``taskset -c``), None: not pinned."""
     blocks = {  # before the servers exist (see _measure)
         case.label: [_model_seconds(case, bodies, predictor) for _ in range(case.repeats + 2)][2:]
         for case in cases
@@ -598,7 +600,7 @@ def _run_http(
     auth = {"Authorization": f"Bearer {BOOTSTRAP_KEY}"}
     try:
         for env, root in servers:
-            proc, base = _start_server(env, root, pin=None)
+            proc, base = _start_server(env, root, pin=pin)
             started.append(proc)
             clients.append(
                 (RawClient(base, auth), httpx.Client(base_url=base, headers=auth, timeout=300))
@@ -997,6 +999,13 @@ def main() -> None:
         "side): --concurrency runs it first; the http transport runs both servers at once, "
         "their requests alternating (asgi runs this checkout only)",
     )
+    parser.add_argument(
+        "--server-core",
+        default=None,
+        metavar="CPUS",
+        help="latency table: pin the http servers (both with --before) to these CPUs "
+        "(taskset -c CPUS), so that before and after share the same core's load",
+    )
     args = parser.parse_args()
     if args.concurrency is not None:
         concurrency_study(args)
@@ -1036,7 +1045,7 @@ def main() -> None:
                 servers.insert(0, (env, args.before.resolve()))
                 labels.insert(0, "http before")
             for label, rows in zip(
-                labels, _run_http(cases, bodies, servers, predictor), strict=True
+                labels, _run_http(cases, bodies, servers, predictor, args.server_core), strict=True
             ):
                 results[label] = rows
         load_after = os.getloadavg()[0]
