@@ -12,7 +12,8 @@ the declared request model), and the request then runs as a coroutine on the eve
 * it is queued for the model (``Executor.run_async``): the worker thread completes the
   request's future, and the loop learns of it through ``loop.call_soon_threadsafe``;
 * its results are built and its response rendered, then its run is handed to the group
-  commits (``RunWriter.submit``) and the response is sent once that commit is done.
+  commits (``RunWriter.store_now``: a lone request on SQLite writes it itself) and the
+  response is sent once that commit is done.
 
 So a single-window request costs no pool thread and no thread hop of its own: the 32 pool
 threads of the former route each took the GIL in turn for every step. A request that the loop
@@ -146,8 +147,13 @@ async def serve(app: Any, scope: Scope, receive: Receive, send: Send, full: ASGI
         return
     scope["app"] = app
     request = Request(scope, receive)
+    writer = state.run_writer
     try:
-        response = await _predict(state, request, body, started)
+        if writer is None:
+            response = await _predict(state, request, body, started)
+        else:
+            with writer.expecting():  # counted: only a lone request writes its own run
+                response = await _predict(state, request, body, started)
     except Exception as exc:
         response = await error_response(request, exc)
     await send(
@@ -285,6 +291,7 @@ async def _serve(
     )
     as_arrow = batch and arrow.wants_arrow(request.headers.get("accept"))
     response = render_outcome(outcome, as_arrow=as_arrow)
-    await asyncio.wrap_future(writer.submit(outcome.run, outcome.rows, presumed=presumed))
+    # a lone request writes its own run here (SQLite), else the writer thread groups it
+    await asyncio.wrap_future(writer.store_now(outcome.run, outcome.rows, presumed=presumed))
     observe(state.metrics, outcome)
     return response

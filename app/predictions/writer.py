@@ -22,6 +22,14 @@ the inserts, by one statement for the whole group (``ServingCache.verify``): a r
 was revoked or whose alias moved is left out of the group and its future holds the verdict
 (``KeyRevoked``, ``AliasMoved``), the others are stored.
 
+A lone request writes its own run (:meth:`RunWriter.store_now`): when it is the only request
+on its way to a commit (:meth:`RunWriter.expecting` counts them), nothing is queued and no
+transaction is being written, and the database is SQLite (a local file: the commit takes a
+fraction of a millisecond), the run is written by the calling thread — the same transaction,
+verification and failure handling — without the two hand-overs to the writer thread and
+back. Whenever another request is on its way, the runs go to the writer thread and are
+grouped as before.
+
 Requests with an ``Idempotency-Key`` keep their own transaction (the unique key's race is
 decided by their flush, :mod:`app.predictions.idempotency`). Metrics: ``hpinn_commit_runs``
 (runs per group commit).
@@ -31,8 +39,9 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -105,7 +114,11 @@ class RunWriter:
         self._pending: list[_Pending] = []
         self._life = LifespanCount()
         self._thread: threading.Thread | None = None
+        self._busy = False  # a transaction is being written (by the thread or a caller)
+        self._expected = 0  # requests on their way to a run (expecting)
+        self._inline = engine.dialect.name == "sqlite"
         self.commits = 0  # transactions committed (tests, benchmarks)
+        self.inline_commits = 0  # of which written by the calling thread (store_now)
 
     def open(self) -> None:
         """Enter one run of the application's lifespan (the thread starts on first use)."""
@@ -166,6 +179,56 @@ class RunWriter:
             self._cond.notify()
         return item.future
 
+    @contextmanager
+    def expecting(self) -> Iterator[None]:
+        """Count a request on its way to a run of this writer while in the block (only a
+        lone one may write its own, :meth:`store_now`)."""
+        with self._cond:
+            self._expected += 1
+        try:
+            yield
+        finally:
+            with self._cond:
+                self._expected -= 1
+
+    def store_now(
+        self,
+        run: PredictionRun | RunRecord,
+        rows: Sequence[dict[str, Any]],
+        *,
+        presumed: Presumed | None = None,
+    ) -> Future[None]:
+        """:meth:`submit`, written by the calling thread when its request is alone (module
+        docstring): the future is then done on return; else the run is handed to the writer
+        thread as by :meth:`submit`.
+
+        Raises:
+            ServiceUnavailable: the service is shutting down.
+        """
+        with self._cond:
+            alone = self._inline and self._expected <= 1 and not self._pending
+            if self._life.closed or not alone or self._busy:
+                alone = False
+            else:
+                self._busy = True
+        if not alone:
+            return self.submit(run, rows, presumed=presumed)
+        values = (
+            run.columns()
+            if isinstance(run, RunRecord)
+            else {k: getattr(run, k) for k in _RUN_COLUMNS}
+        )
+        item = _Pending(run=values, rows=rows, presumed=presumed)
+        try:
+            self._write([item])
+            if item.future.done() and item.future.exception() is None:
+                self.inline_commits += 1
+        finally:
+            with self._cond:
+                self._busy = False
+                self._cond.notify_all()  # runs queued meanwhile: the thread takes them
+        return item.future
+
     def _take_locked(self) -> list[_Pending]:
         group: list[_Pending] = []
         windows = 0
@@ -180,13 +243,18 @@ class RunWriter:
     def _loop(self) -> None:
         while True:
             with self._cond:
-                while not self._pending:
-                    if self._life.closed:
+                while not self._pending or self._busy:
+                    if not self._pending and self._life.closed:
                         self._thread = None
                         return
                     self._cond.wait(timeout=1.0)
                 group = self._take_locked()
-            self._write(group)
+                self._busy = True
+            try:
+                self._write(group)
+            finally:
+                with self._cond:
+                    self._busy = False
 
     def _write(self, group: list[_Pending]) -> None:
         refused: list[tuple[_Pending, Exception]] = []

@@ -295,3 +295,38 @@ def test_construct_sets_the_fields_in_declaration_order_whatever_the_call_order(
     assert built == reference and list(built.__dict__) == list(DriveLimitCheck.model_fields)
     assert built.model_fields_set == reference.model_fields_set
     assert built.model_dump_json() == reference.model_dump_json()
+
+
+def test_a_lone_request_writes_its_own_run_and_concurrent_ones_are_grouped(
+    client: TestClient, settings: Settings, admin_headers: dict[str, str]
+) -> None:
+    state = client.app.state.hpinn  # type: ignore[attr-defined]
+    writer = state.run_writer
+    assert client.post("/v1/predictions", json=WINDOW, headers=admin_headers).status_code == 200
+    inline, commits = writer.inline_commits, writer.commits
+    answer = client.post("/v1/predictions", json=WINDOW, headers=admin_headers)
+    assert answer.status_code == 200
+    sqlite = settings.database_url.startswith("sqlite")
+    assert writer.inline_commits == inline + (1 if sqlite else 0)
+    assert writer.commits == commits + 1
+    with state.session_factory() as session:  # committed before it was answered
+        assert session.get(PredictionRun, answer.json()["id"]) is not None
+
+    engine = make_engine(settings.database_url)
+    factory = make_session_factory(engine)
+    with factory() as session:
+        version_id = session.scalar(select(func.min(ModelVersion.id)))
+    assert version_id is not None
+    own = RunWriter(engine)
+    own.open()
+    with own.expecting(), own.expecting():  # another request on its way: the thread writes
+        future = own.store_now(_record(version_id, None), [])
+        assert future.result(timeout=30) is None
+    assert own.inline_commits == 0 and own.commits == 1
+    with own.expecting():
+        lone = own.store_now(_record(version_id, None), [])
+        assert lone.done() is sqlite  # written by this thread on SQLite
+        assert lone.result(timeout=30) is None
+    assert own.inline_commits == (1 if sqlite else 0) and own.commits == 2
+    own.close()
+    engine.dispose()
