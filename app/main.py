@@ -51,7 +51,7 @@ from app.core.http import InputGuardMiddleware, SecurityHeadersMiddleware
 from app.core.limits import BodyLimitMiddleware
 from app.core.metrics import MetricsMiddleware, make_metrics
 from app.core.migrate import upgrade
-from app.core.serving import ServingCache
+from app.core.serving import ServingCache, settle_heap
 from app.core.settings import Settings
 from app.core.startup_lock import startup_lock
 from app.core.state import AppState
@@ -246,6 +246,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         else:
             state.default_model_name = settings.default_model_name
     _warm_default(state)
+    settle_heap()  # the start-up's objects out of the garbage collector's way (once)
     state.executor.open()  # one lifespan more (the same app may be started again)
     if state.checkpointer is not None:
         state.checkpointer.start()

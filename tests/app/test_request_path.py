@@ -330,3 +330,14 @@ def test_a_lone_request_writes_its_own_run_and_concurrent_ones_are_grouped(
     assert own.inline_commits == (1 if sqlite else 0) and own.commits == 2
     own.close()
     engine.dispose()
+
+
+def test_the_start_up_heap_is_frozen_once_per_process(client: TestClient) -> None:
+    import gc
+
+    from app.core.serving import settle_heap
+
+    assert gc.get_freeze_count() > 0  # the app's start-up froze what it had allocated
+    frozen = gc.get_freeze_count()
+    assert settle_heap() is False  # once per process: later starts leave it
+    assert gc.get_freeze_count() == frozen
