@@ -10,7 +10,8 @@ inputs (``service.prepare_prediction``), the model's queue (``Executor.run_async
 loop, ``Executor.run_completing`` in a pool thread), the results (``service.finish_prediction``;
 inside it ``drive_limits_all``, ``window_result``, ``window_row``), the rendering
 (``render_outcome``), the stored run (``RunWriter.store_now`` / ``RunWriter.store``; inside
-them each SQL statement, ``Connection.execute``, and the commit). Printed: per stage the
+them each SQL statement, ``Connection.execute``, and the commit), and the garbage
+collector's passes (``gc.callbacks``, in any thread: the model's too). Printed: per stage the
 median over requests of its wall time per request and its share of the request's wall time,
 beside the request's wall time and the model time it reports (``model_ms``).
 
@@ -23,6 +24,7 @@ from __future__ import annotations
 import argparse
 import collections
 import functools
+import gc
 import os
 import statistics
 import sys
@@ -131,6 +133,16 @@ def _instrument(timings: Timings) -> None:
         return future
 
     writer.RunWriter.submit = submitted  # type: ignore[method-assign]
+    started: list[float] = []
+
+    def collected(phase: str, info: dict[str, Any]) -> None:  # in whichever thread collects
+        if phase == "start":
+            started.append(time.perf_counter())
+        elif started:
+            label = f"garbage collection, generation {info['generation']} (any thread)"
+            timings[label].append(time.perf_counter() - started.pop())
+
+    gc.callbacks.append(collected)
 
 
 def main() -> None:
