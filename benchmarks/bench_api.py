@@ -15,11 +15,20 @@ from the responses: "model in service" (``model_ms``, the model call inside the 
 "handler" (``latency_ms``, from the route's start to the stored run, before JSON encoding);
 the rest of the service time is reading and parsing the request body and writing the response.
 
-Transports (``--transport``):
+Transports (``--transport``), each timed by a client that adds nothing of its own to the time
+(the body is read as bytes and decoded only after the request was timed):
 
-* ``asgi``: the app in this process through Starlette's TestClient (no sockets);
-* ``http``: ``hpinn serve`` (uvicorn) in a child process, called over loopback HTTP with a
-  keep-alive ``httpx.Client`` — what a client on the same host sees.
+* ``asgi``: the app in this process, each request handed to the ASGI application directly on
+  the app's event loop (the loop of Starlette's TestClient, which runs the lifespan) and timed
+  there, from the call to the last body message;
+* ``http``: ``hpinn serve`` (uvicorn) in a child process, called over loopback HTTP on one
+  keep-alive socket (:class:`RawClient`: a request built once, the response read by its
+  ``Content-Length``) — what a lean client on the same host sees.
+
+"Overhead (in request, old client)" is the same ratio for the clients of the earlier rounds,
+one request after each timed one: Starlette's TestClient (asgi) and a keep-alive
+``httpx.Client`` (http), whose own request building and response parsing (~0.5-3 ms a
+request, more for a 12 MB body) were counted as service time.
 
 The windows are whole simulated WK-55 dig cycles of ``--steps`` samples (psi, r, depth, dt;
 no derivatives, so the service differentiates them). The checkpoint is the shipped default
@@ -49,9 +58,12 @@ server is what is measured; ``server CPU ms / window`` is the server's CPU over 
 header gives the raw model's thread CPU per window at batch N beside it); ``--client httpx``
 uses ``httpx.Client`` as before (~1 ms of client CPU a request), and ``--client-procs P``
 spreads the client threads over P processes. ``--server-root DIR`` runs the server from another
-checkout (e.g. the code before a change) for a before/after comparison; ``--before DIR`` runs a
-server from DIR first and then this one in the same run (rows side by side; for the latency
-table it adds an ``http before`` transport, the asgi rows are this checkout's).
+checkout (e.g. the code before a change) for a before/after comparison; ``--before DIR``
+runs a server from DIR beside this one in the same run (rows side by side): with
+``--concurrency`` first the server from DIR and then this one; for the latency table it adds
+an ``http before`` transport, both servers running at once and their requests alternating,
+one to each in turn, so that both see the same load of a shared machine (the asgi rows are
+this checkout's).
 
 The batch cases also run in the Arrow IPC form (``batch 256 arrow``, ``batch 1024 arrow``:
 ``Content-Type`` and ``Accept: application/vnd.apache.arrow.stream``, docs/service.md); a
@@ -76,7 +88,7 @@ import tempfile
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -236,17 +248,196 @@ def _headers(case: Case) -> dict[str, str]:
     return {"content-type": "application/json"}
 
 
-def _reported(resp: httpx.Response) -> dict[str, Any]:
-    """The response's JSON body, or the ``hpinn`` metadata of an Arrow response."""
-    if resp.headers.get("content-type", "").startswith(ARROW):
+@dataclass(frozen=True)
+class Reply:
+    """One answered request as a client saw it: the status, the media type and the body
+    (not decoded), and the request's wall time as that client measured it."""
+
+    status_code: int
+    content_type: str
+    content: bytes
+    seconds: float
+
+
+def _reported(reply: Reply) -> dict[str, Any]:
+    """The response's JSON body, or the ``hpinn`` metadata of an Arrow response (decoded
+    after the request was timed)."""
+    if reply.content_type.startswith(ARROW):
         import pyarrow as pa
 
-        table = pa.ipc.open_stream(pa.BufferReader(resp.content)).read_all()
+        table = pa.ipc.open_stream(pa.BufferReader(reply.content)).read_all()
         return dict(json.loads(table.schema.metadata[b"hpinn"]))
-    return dict(resp.json())
+    return dict(json.loads(reply.content))
 
 
-Post = Callable[[str, bytes, dict[str, str]], httpx.Response]
+Post = Callable[[str, bytes, dict[str, str]], Reply]
+
+
+def _httpx_post(client: httpx.Client, extra_headers: dict[str, str]) -> Post:
+    """The former client of the latency table (``httpx.Client`` or Starlette's TestClient):
+    the time includes its request building, response parsing and reading of the body."""
+
+    def post(path: str, payload: bytes, headers: dict[str, str]) -> Reply:
+        t0 = time.perf_counter()
+        resp = client.post(path, content=payload, headers={**extra_headers, **headers})
+        resp.read()
+        elapsed = time.perf_counter() - t0
+        return Reply(resp.status_code, resp.headers.get("content-type", ""), resp.content, elapsed)
+
+    return post
+
+
+class RawClient:
+    """A keep-alive HTTP/1.1 client on one socket that sends a request built once per
+    (path, body, headers) and reads the response by its ``Content-Length`` into a buffer,
+    without parsing more than the status line and headers: the time it measures is the
+    server's (and loopback's), not a client library's."""
+
+    def __init__(self, base: str, headers: dict[str, str]) -> None:
+        host, port = base.removeprefix("http://").rsplit(":", 1)
+        self.host = f"{host}:{port}"
+        self._address = (host, int(port))
+        self.headers = headers
+        self.sock: socket.socket | None = None
+        self._built: dict[tuple[str, int, tuple[tuple[str, str], ...]], bytes] = {}
+        self._buffer = bytearray(1 << 16)
+
+    def _connect(self) -> socket.socket:
+        self.close()
+        self.sock = socket.create_connection(self._address)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        return self.sock
+
+    def close(self) -> None:
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None
+
+    def _request(self, path: str, payload: bytes, headers: dict[str, str]) -> bytes:
+        key = (path, id(payload), tuple(sorted(headers.items())))
+        built = self._built.get(key)
+        if built is None:
+            lines = [f"POST {path} HTTP/1.1", f"Host: {self.host}"]
+            lines += [f"{k}: {v}" for k, v in {**self.headers, **headers}.items()]
+            lines.append(f"Content-Length: {len(payload)}")
+            built = ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1") + payload
+            self._built = {key: built}  # one request kept (the payload of the case)
+        return built
+
+    def post(self, path: str, payload: bytes, headers: dict[str, str]) -> Reply:
+        request = self._request(path, payload, headers)
+        try:
+            return self._exchange(self.sock or self._connect(), request)
+        except (
+            _IdleClosedError
+        ):  # the server closed the idle keep-alive connection (uvicorn: after 5 s)
+            return self._exchange(self._connect(), request)
+
+    def _exchange(self, sock: socket.socket, request: bytes) -> Reply:
+        buffer = self._buffer
+        have = 0
+        t0 = time.perf_counter()
+        try:
+            sock.sendall(request)
+            while True:  # the head
+                if have == len(buffer):
+                    buffer.extend(bytes(len(buffer)))
+                got = sock.recv_into(memoryview(buffer)[have:])
+                if not got:
+                    raise ConnectionError("the server closed the connection")
+                have += got
+                end = buffer.find(b"\r\n\r\n", 0, have)
+                if end >= 0:
+                    break
+        except ConnectionError as exc:  # BrokenPipeError and ConnectionResetError too
+            if have == 0:
+                raise _IdleClosedError from exc
+            raise
+        head = bytes(buffer[:end]).decode("latin-1").split("\r\n")
+        fields = {}
+        for line in head[1:]:
+            name, _, value = line.partition(":")
+            fields[name.strip().lower()] = value.strip()
+        total = end + 4 + int(fields.get("content-length", "0"))
+        if total > len(buffer):
+            buffer.extend(bytes(total - len(buffer)))
+        view = memoryview(buffer)
+        while have < total:
+            got = sock.recv_into(view[have:total])
+            if not got:
+                raise ConnectionError("the server closed the connection")
+            have += got
+        elapsed = time.perf_counter() - t0
+        body = bytes(view[end + 4 : total])
+        view.release()
+        return Reply(int(head[0].split(" ", 2)[1]), fields.get("content-type", ""), body, elapsed)
+
+
+class _IdleClosedError(Exception):
+    """The keep-alive connection was closed before any byte of the response came."""
+
+
+def _asgi_post(app: Any, portal: Any, extra_headers: dict[str, str]) -> Post:
+    """A request handed to the ASGI app directly on the app's event loop (the TestClient's
+    portal thread), timed inside that loop from the call to the last body message: no HTTP
+    client library and no hop between threads in the time."""
+
+    async def call(path: str, payload: bytes, headers: dict[str, str]) -> Reply:
+        import asyncio
+
+        pairs = [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in headers.items()]
+        pairs.append((b"content-length", str(len(payload)).encode()))
+        scope = {
+            "type": "http",
+            "asgi": {"version": "3.0"},
+            "http_version": "1.1",
+            "method": "POST",
+            "scheme": "http",
+            "path": path,
+            "raw_path": path.encode(),
+            "query_string": b"",
+            "root_path": "",
+            "headers": [(b"host", b"testserver"), *pairs],
+            "client": ("127.0.0.1", 50000),
+            "server": ("testserver", 80),
+            "state": {},
+        }
+        done = asyncio.Event()
+        sent = [False]
+
+        async def receive() -> dict[str, Any]:
+            if not sent[0]:
+                sent[0] = True
+                return {"type": "http.request", "body": payload, "more_body": False}
+            await done.wait()
+            return {"type": "http.disconnect"}
+
+        status = [0]
+        media = [""]
+        chunks: list[bytes] = []
+
+        async def send(message: dict[str, Any]) -> None:
+            if message["type"] == "http.response.start":
+                status[0] = message["status"]
+                for name, value in message.get("headers", ()):
+                    if name.lower() == b"content-type":
+                        media[0] = value.decode("latin-1")
+            elif message["type"] == "http.response.body":
+                chunks.append(message.get("body", b""))
+                if not message.get("more_body", False):
+                    done.set()
+
+        t0 = time.perf_counter()
+        await app(scope, receive, send)
+        elapsed = time.perf_counter() - t0
+        done.set()
+        return Reply(status[0], media[0], b"".join(chunks), elapsed)
+
+    def post(path: str, payload: bytes, headers: dict[str, str]) -> Reply:
+        reply: Reply = portal.call(call, path, payload, {**extra_headers, **headers})
+        return reply
+
+    return post
 
 
 @dataclass(frozen=True)
@@ -258,6 +449,7 @@ class Row:
     handler_ms: float
     paired_ratio: float | None
     in_request_ratio: float
+    old_client_ratio: float | None
     request_bytes: int
     response_bytes: int
 
@@ -277,56 +469,82 @@ def _model_cpu_seconds(n: int, bodies: list[dict[str, Any]], predictor: Predicto
     return time.thread_time() - t0
 
 
+@dataclass
+class _Samples:
+    service: list[float] = field(default_factory=list)
+    server_model_ms: list[float] = field(default_factory=list)
+    handler_ms: list[float] = field(default_factory=list)
+    old_ratios: list[float] = field(default_factory=list)
+    response_bytes: int = 0
+    refused: bool = False  # 415 for an Arrow case: a server from before the Arrow form
+
+
 def _measure(
-    post: Post,
+    targets: list[tuple[Post, Post | None]],
     case: Case,
     bodies: list[dict[str, Any]],
     predictor: Predictor,
     model_block: list[float] | None,
-) -> Row | None:
-    """Time ``case`` on the service (two warm-up calls first) and the same windows through the
-    in-process Predictor: alternating with the service calls when ``model_block`` is None
-    (same process: both see the same load), else ``model_block``, timed beforehand (a server in
-    another process: its idle OpenMP threads would slow calls made right after its own)."""
+) -> list[Row | None]:
+    """Time ``case`` on each service of ``targets`` (two warm-up calls first), the services'
+    requests alternating (before, after, before, ...: both see the same load), and the same
+    windows through the in-process Predictor: alternating with the service calls when
+    ``model_block`` is None (same process: both see the same load), else ``model_block``,
+    timed beforehand (a server in another process: its idle OpenMP threads would slow calls
+    made right after its own). Each target is (client, former client or None): the former
+    client makes one call after each of the client's, for the column of its in-request
+    ratio. A row per target (None: the server refused an Arrow case with 415)."""
     payload = _payload(case, bodies)
-    service: list[float] = []
+    samples = [_Samples() for _ in targets]
     model: list[float] = []
-    server_model_ms: list[float] = []
-    handler_ms: list[float] = []
-    response_bytes = 0
     for i in range(case.repeats + 2):
-        t0 = time.perf_counter()
-        resp = post(case.path, payload, _headers(case))
-        elapsed = time.perf_counter() - t0
-        if resp.status_code == 415 and case.arrow:  # a server from before the Arrow form
-            return None
-        if resp.status_code != 200:
-            raise SystemExit(f"{case.label}: HTTP {resp.status_code}: {resp.text[:500]}")
+        for (post, old_post), got in zip(targets, samples, strict=True):
+            if got.refused:
+                continue
+            resp = post(case.path, payload, _headers(case))
+            if resp.status_code == 415 and case.arrow:
+                got.refused = True
+                continue
+            if resp.status_code != 200:
+                raise SystemExit(f"{case.label}: HTTP {resp.status_code}: {resp.content[:500]!r}")
+            old = old_post(case.path, payload, _headers(case)) if old_post is not None else None
+            if i >= 2:
+                got.service.append(resp.seconds)
+                out = _reported(resp)
+                got.server_model_ms.append(float(out["model_ms"]))
+                got.handler_ms.append(float(out["latency_ms"]))
+                got.response_bytes = len(resp.content)
+                if old is not None:
+                    ratio = old.seconds / (float(_reported(old)["model_ms"]) / 1e3)
+                    got.old_ratios.append(ratio)
         own = _model_seconds(case, bodies, predictor) if model_block is None else None
-        if i >= 2:
-            service.append(elapsed)
-            if own is not None:
-                model.append(own)
-            out = _reported(resp)
-            server_model_ms.append(float(out["model_ms"]))
-            handler_ms.append(float(out["latency_ms"]))
-            response_bytes = len(resp.content)
-    paired = None
-    if model_block is None:
-        paired = statistics.median(a / b for a, b in zip(service, model, strict=True))
-    return Row(
-        case=case,
-        service=Timing.of(service),
-        model=Timing.of(model if model_block is None else model_block),
-        server_model_ms=statistics.median(server_model_ms),
-        handler_ms=statistics.median(handler_ms),
-        paired_ratio=paired,
-        in_request_ratio=statistics.median(
-            a / (m / 1e3) for a, m in zip(service, server_model_ms, strict=True)
-        ),
-        request_bytes=len(payload),
-        response_bytes=response_bytes,
-    )
+        if i >= 2 and own is not None:
+            model.append(own)
+    rows: list[Row | None] = []
+    for got in samples:
+        if got.refused:
+            rows.append(None)
+            continue
+        paired = None
+        if model_block is None:
+            paired = statistics.median(a / b for a, b in zip(got.service, model, strict=True))
+        rows.append(
+            Row(
+                case=case,
+                service=Timing.of(got.service),
+                model=Timing.of(model if model_block is None else model_block),
+                server_model_ms=statistics.median(got.server_model_ms),
+                handler_ms=statistics.median(got.handler_ms),
+                paired_ratio=paired,
+                in_request_ratio=statistics.median(
+                    a / (m / 1e3) for a, m in zip(got.service, got.server_model_ms, strict=True)
+                ),
+                old_client_ratio=statistics.median(got.old_ratios) if got.old_ratios else None,
+                request_bytes=len(payload),
+                response_bytes=got.response_bytes,
+            )
+        )
+    return rows
 
 
 def _settings_env(data_dir: Path, checkpoint: Path) -> dict[str, str]:
@@ -352,17 +570,16 @@ def _run_asgi(
 
     fields = {k.removeprefix("HPINN_").lower(): v for k, v in env.items()}
     settings = Settings.model_validate(fields)
-    headers = {"Authorization": f"Bearer {BOOTSTRAP_KEY}", "content-type": "application/json"}
+    auth = {"Authorization": f"Bearer {BOOTSTRAP_KEY}"}
+    app = create_app(settings)
     with (
         warnings.catch_warnings(),
-        TestClient(create_app(settings)) as client,
+        TestClient(app) as client,
     ):
         warnings.simplefilter("ignore")
-
-        def post(path: str, payload: bytes, extra: dict[str, str]) -> httpx.Response:
-            return client.post(path, content=payload, headers={**headers, **extra})
-
-        rows = [_measure(post, case, bodies, predictor, None) for case in cases]
+        post = _asgi_post(app, client.portal, auth)
+        old = _httpx_post(client, auth)
+        rows = [_measure([(post, old)], case, bodies, predictor, None)[0] for case in cases]
         return [r for r in rows if r is not None]
 
 
@@ -375,49 +592,46 @@ def _free_port() -> int:
 def _run_http(
     cases: list[Case],
     bodies: list[dict[str, Any]],
-    env: dict[str, str],
+    servers: list[tuple[dict[str, str], Path]],
     predictor: Predictor,
-    root: Path = ROOT,
-) -> list[Row]:
-    blocks = {  # before the server exists (see _measure)
+    pin: str | None = None,
+) -> list[list[Row]]:
+    """The http rows of each server (settings, checkout), all started before the first
+    request and measured side by side (:func:`_measure`: their requests alternate);
+    ``pin``: the CPU list every server is pinned to (``taskset -c``), None: not pinned."""
+    blocks = {  # before the servers exist (see _measure)
         case.label: [_model_seconds(case, bodies, predictor) for _ in range(case.repeats + 2)][2:]
         for case in cases
     }
-    port = _free_port()
-    child_env = {**os.environ, **env, "HPINN_PORT": str(port), "PYTHONPATH": str(root)}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "serve"],
-        env=child_env,
-        cwd=root,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    base = f"http://127.0.0.1:{port}"
+    started: list[subprocess.Popen[str]] = []
+    clients: list[tuple[RawClient, httpx.Client]] = []
+    auth = {"Authorization": f"Bearer {BOOTSTRAP_KEY}"}
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            if proc.poll() is not None:
-                raise SystemExit(f"hpinn serve exited: {proc.stderr.read() if proc.stderr else ''}")
-            try:
-                if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline:
-                raise SystemExit("hpinn serve did not become ready in 120 s")
-            time.sleep(0.3)
-        headers = {"Authorization": f"Bearer {BOOTSTRAP_KEY}", "content-type": "application/json"}
-        with httpx.Client(base_url=base, headers=headers, timeout=300) as client:
-
-            def post(path: str, payload: bytes, extra: dict[str, str]) -> httpx.Response:
-                return client.post(path, content=payload, headers=extra)
-
-            rows = [_measure(post, case, bodies, predictor, blocks[case.label]) for case in cases]
-            return [r for r in rows if r is not None]
+        for env, root in servers:
+            proc, base = _start_server(env, root, pin=pin)
+            started.append(proc)
+            clients.append(
+                (RawClient(base, auth), httpx.Client(base_url=base, headers=auth, timeout=300))
+            )
+        targets: list[tuple[Post, Post | None]] = [
+            (raw.post, _httpx_post(client, {})) for raw, client in clients
+        ]
+        measured = [
+            _measure(targets, case, bodies, predictor, blocks[case.label]) for case in cases
+        ]
+        per_server: list[list[Row]] = [[] for _ in servers]
+        for rows in measured:
+            for k, row in enumerate(rows):
+                if row is not None:
+                    per_server[k].append(row)
+        return per_server
     finally:
-        proc.terminate()
-        proc.wait(timeout=60)
+        for raw, client in clients:
+            raw.close()
+            client.close()
+        for proc in started:
+            proc.terminate()
+            proc.wait(timeout=60)
 
 
 def _start_server(
@@ -942,8 +1156,16 @@ def main() -> None:
         type=Path,
         default=None,
         metavar="DIR",
-        help="also run the server from checkout DIR first, in the same run (before/after side "
-        "by side): --concurrency, and the http transport (asgi runs this checkout only)",
+        help="also run the server from checkout DIR in the same run (before/after side by "
+        "side): --concurrency runs it first; the http transport runs both servers at once, "
+        "their requests alternating (asgi runs this checkout only)",
+    )
+    parser.add_argument(
+        "--server-core",
+        default=None,
+        metavar="CPUS",
+        help="latency table: pin the http servers (both with --before) to these CPUs "
+        "(taskset -c CPUS), so that before and after share the same core's load",
     )
     args = parser.parse_args()
     if args.concurrency is not None:
@@ -973,16 +1195,20 @@ def main() -> None:
         transports = ["asgi", "http"] if args.transport == "both" else [args.transport]
         results: dict[str, list[Row]] = {}
         for transport in transports:
-            if transport == "http" and args.before is not None:
-                env = _settings_env(work / "data-http-before", checkpoint)
-                results["http before"] = _run_http(
-                    cases, bodies, env, predictor, args.before.resolve()
-                )
-            env = _settings_env(work / f"data-{transport}", checkpoint)
             if transport == "asgi":
-                results[transport] = _run_asgi(cases, bodies, env, predictor)
-            else:
-                results[transport] = _run_http(cases, bodies, env, predictor)
+                env = _settings_env(work / "data-asgi", checkpoint)
+                results["asgi"] = _run_asgi(cases, bodies, env, predictor)
+                continue
+            servers = [(_settings_env(work / "data-http", checkpoint), ROOT)]
+            labels = ["http"]
+            if args.before is not None:
+                env = _settings_env(work / "data-http-before", checkpoint)
+                servers.insert(0, (env, args.before.resolve()))
+                labels.insert(0, "http before")
+            for label, rows in zip(
+                labels, _run_http(cases, bodies, servers, predictor, args.server_core), strict=True
+            ):
+                results[label] = rows
         load_after = os.getloadavg()[0]
 
     print(
@@ -999,18 +1225,19 @@ def main() -> None:
     print(
         "| transport | request | windows | service p50 ms | service p99 ms | model p50 ms "
         "| model p99 ms | overhead (p50/p50) | overhead (paired) | overhead (in request) "
-        "| service windows/s "
+        "| overhead (in request, old client) | service windows/s "
         "| model in service p50 ms | handler p50 ms | request MB | response MB |"
     )
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for transport, rows in results.items():
         for row in rows:
             sv, m = row.service, row.model
             paired = "-" if row.paired_ratio is None else f"{row.paired_ratio:.2f}"
+            old = "-" if row.old_client_ratio is None else f"{row.old_client_ratio:.2f}"
             print(
                 f"| {transport} | {row.case.label} | {row.case.windows} | {sv.p50_ms:.1f} "
                 f"| {sv.p99_ms:.1f} | {m.p50_ms:.1f} | {m.p99_ms:.1f} "
-                f"| {sv.p50_ms / m.p50_ms:.2f} | {paired} | {row.in_request_ratio:.2f} "
+                f"| {sv.p50_ms / m.p50_ms:.2f} | {paired} | {row.in_request_ratio:.2f} | {old} "
                 f"| {row.case.windows / sv.p50_ms * 1e3:.0f} "
                 f"| {row.server_model_ms:.1f} | {row.handler_ms:.1f} "
                 f"| {row.request_bytes / 1e6:.2f} "

@@ -61,7 +61,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import gc
 import math
 import re
 import threading
@@ -671,25 +670,6 @@ class ModelQueue:
         self._wake_settled()
 
 
-_heap_frozen = False
-_heap_lock = threading.Lock()
-
-
-def _freeze_heap_once() -> None:
-    """Move every object alive when the first model worker of the process starts (the app,
-    the loaded model, torch, SQLAlchemy, pydantic) out of the cyclic garbage collector's
-    generations (``gc.freeze``), once: a full collection then scans what the requests
-    allocated, not the whole heap. Measured under 32 closed-loop clients: full collections of
-    150-480 ms, each stalling every request in flight (the GIL is held), were the tail of the
-    latency (docs/results.md, fifth round). Once per process, so that the garbage cycles alive
-    at that moment (never collected afterwards) are those of one moment only."""
-    global _heap_frozen
-    with _heap_lock:
-        if not _heap_frozen:
-            _heap_frozen = True
-            gc.freeze()
-
-
 class Executor:
     """The execution queues of one application: one :class:`ModelQueue` per loaded version."""
 
@@ -709,7 +689,6 @@ class Executor:
             if q is None or q.model is not model or not q.alive:
                 q = ModelQueue(model, self.config, self.metrics, on_exit=self._forget)
                 self._queues[id(model)] = q
-                _freeze_heap_once()
             return q
 
     def _forget(self, q: ModelQueue) -> None:

@@ -4,7 +4,6 @@ chunks interleaved fairly, request-size bound, load shedding (429) and deadlines
 from __future__ import annotations
 
 import asyncio
-import gc
 import json
 import re
 import time
@@ -484,24 +483,6 @@ def test_coroutines_are_woken_once_per_pass_with_their_own_results(
         executor.close()
     assert isinstance(outcome, DeadlineExceeded) and outcome.retry_after >= 1
     _same(served[0], alone[1])
-
-
-def test_the_heap_is_frozen_once_the_first_worker_starts(
-    model_cache: ModelCache, checkpoint: Path
-) -> None:
-    """The objects alive when a model worker first starts (the app, the model) are moved out
-    of the collector's generations, so a full collection scans only what requests allocate."""
-    model = _loaded(model_cache, checkpoint)
-    executor = Executor(ExecutionConfig(batch_max_wait_s=0.0))
-    try:
-        executor.run(model, _inputs(1))
-        frozen = gc.get_freeze_count()
-        executor.close()
-        executor = Executor(ExecutionConfig(batch_max_wait_s=0.0))
-        executor.run(model, _inputs(1))  # a second worker does not freeze again
-    finally:
-        executor.close()
-    assert frozen > 1000 and gc.get_freeze_count() <= frozen
 
 
 def test_answered_windows_are_matched_by_arrivals_and_forgotten_after_the_horizon(
