@@ -36,8 +36,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 import time
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -46,7 +48,7 @@ from hpinn.models import HPINNConfig
 from hpinn.physics.config import load_material, load_shovel
 from hpinn.simulate import SimulationConfig, simulate
 from hpinn.simulate.field import FieldEffects
-from hpinn.train import TrainConfig, fit
+from hpinn.train import Progress, TrainConfig, fit
 
 
 def main() -> None:
@@ -56,6 +58,11 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=60)
     ap.add_argument("--patience", type=int, default=15)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--batch-size", type=int, default=32, help="TrainConfig.batch_size")
+    ap.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant",
+                    help="TrainConfig.lr_schedule (cosine: decay over --epochs)")  # fmt: skip
+    ap.add_argument("--weight-average-epochs", type=float, default=0.0,
+                    help="TrainConfig.weight_average_epochs (0: off)")  # fmt: skip
     ap.add_argument("--seed", type=int, default=0, help="training seed (the data's is 0)")
     ap.add_argument("--classic", action="store_true", help="the classic scenario instead")
     ap.add_argument("--out", type=Path, default=Path("/tmp/field-cmp"))
@@ -111,8 +118,10 @@ def main() -> None:
         t0 = time.perf_counter()
         cfg = TrainConfig(model_kind=kind, epochs=args.epochs, patience=args.patience,
                           threads=args.threads, seed=args.seed, identify=row.endswith("+id"),
-                          model=variants.get(row))  # fmt: skip
-        result = fit(cfg, data, args.out / row)
+                          model=variants.get(row), batch_size=args.batch_size,
+                          lr_schedule=args.lr_schedule,
+                          weight_average_epochs=args.weight_average_epochs)  # fmt: skip
+        result = fit(cfg, data, args.out / row, progress=_progress(row))
         clean = result.metrics["test"]["metrics"]["clean"]
         noisy = result.metrics["test"]["metrics"]["noisy"]
 
@@ -128,6 +137,7 @@ def main() -> None:
             "F_t_r2": get(noisy, "tangential_resistance", "r2"),
             "m_t_r2": get(noisy, "loaded_mass", "r2"),
             "epochs": result.epochs_run,
+            "best_epoch": result.best_epoch,
             "still_improving": result.still_improving,
             "train_s": time.perf_counter() - t0,
         }
@@ -147,6 +157,16 @@ def main() -> None:
     name += "-without-material-effects" if args.no_material_effects and not args.classic else ""
     print(json.dumps({"scenario": name, "noise": args.noise, "cycles": args.cycles,
                       "rows": rows, "ratios": ratios}, indent=1))  # fmt: skip
+
+
+def _progress(row: str) -> Callable[[Progress], None]:
+    """One line per epoch on stderr (the run's pace and its validation score)."""
+
+    def report(p: Progress) -> None:
+        print(f"{row} epoch {p.epoch}/{p.epochs} score {p.validation['score']:.5f} "
+              f"best {p.best_epoch} {p.epoch_s:.1f}s", file=sys.stderr, flush=True)  # fmt: skip
+
+    return report
 
 
 def _drive_parameters(checkpoint: Path) -> dict[str, float | None]:

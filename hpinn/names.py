@@ -7,6 +7,7 @@
   service's training jobs). ``delan``, the generic n-DOF core, is a model kind
   (`hpinn.models.MODEL_FACTORIES`) but not one of these.
 * `LR_SCHEDULES` – the learning-rate schedules of `hpinn.train.TrainConfig`.
+* `SELECTIONS` – what `hpinn.train.TrainConfig.selection` scores the validation forces on.
 
 The command line reads these for its choices, so this module imports nothing heavy.
 """
@@ -19,11 +20,13 @@ __all__ = [
     "IDENTIFY_MODES",
     "LR_SCHEDULES",
     "OUTPUT_NAMES",
+    "SELECTIONS",
     "TEST_SPLITS",
     "TRAINABLE_KINDS",
     "Identify",
     "LrSchedule",
     "OutputName",
+    "Selection",
     "TestSplit",
     "TrainableKind",
 ]
@@ -44,6 +47,9 @@ TRAINABLE_KINDS: tuple[TrainableKind, ...] = get_args(TrainableKind)
 
 LrSchedule = Literal["constant", "cosine"]
 LR_SCHEDULES: tuple[LrSchedule, ...] = get_args(LrSchedule)
+
+Selection = Literal["motor", "sensed"]
+SELECTIONS: tuple[Selection, ...] = get_args(Selection)
 
 TestSplit = Literal["auto", "recorded", "none"]
 """Where the test cycles of a training run come from: ``auto`` (the file's recorded split, else

@@ -9,7 +9,7 @@ from typing import Annotated, Any, Literal
 
 import typer
 
-from hpinn.names import LrSchedule, TestSplit
+from hpinn.names import LrSchedule, Selection, TestSplit
 
 TrainKind = Literal["hpinn", "lstm", "analytical", "delan"]
 """``hpinn train --model``: `hpinn.names.TRAINABLE_KINDS` plus ``delan``, the generic n-joint
@@ -89,6 +89,27 @@ def train_command(
     patience: Annotated[
         int, typer.Option(help="Stop after this many epochs without a better validation score.")
     ] = 20,
+    min_epochs: Annotated[
+        int, typer.Option(help="Never stop early before this many epochs (0: no floor).")
+    ] = 0,
+    selection: Annotated[
+        Selection,
+        typer.Option(
+            help="What the validation score (early stopping, the saved checkpoint) compares "
+            "with the measured motor forces: 'motor' (the predicted forces) or 'sensed' (what "
+            "the model's sensors read: with --sensor-lag, its learned lag of the predicted "
+            "forces; the same as 'motor' without it). 'motor' with --sensor-lag favours "
+            "epochs whose learned lag is too small (docs/model.md, 'Model selection')."
+        ),
+    ] = "motor",
+    selection_smoothing: Annotated[
+        float,
+        typer.Option(
+            help="Window (s) of a moving average of each cycle's force error before the "
+            "validation score (0: off): averages the per-sample measurement noise out of the "
+            "score, keeps the model's smooth error (docs/model.md, 'Model selection')."
+        ),
+    ] = 0.0,
     validation_fraction: Annotated[
         float, typer.Option(help="Share of the training cycles held out for early stopping.")
     ] = 0.1,
@@ -193,6 +214,25 @@ def train_command(
             "trading with F_n under heavy noise (docs/results.md, '25 % noise').",
         ),
     ] = None,
+    identify_drive_friction: Annotated[
+        bool,
+        typer.Option(
+            "--identify-drive-friction",
+            help="With --identify / --identify-material: fit a friction law per drive, "
+            "tanh(v/v_s)(F_c + mu|F|) + b v, with the masses and the sheave (data whose "
+            "drives carry friction: without it the rigid-body fit is physically inconsistent; "
+            "docs/model.md, 'Identifiability of the rigid body').",
+        ),
+    ] = False,
+    identify_sensor_lag: Annotated[
+        float,
+        typer.Option(
+            "--identify-sensor-lag",
+            help="With --identify / --identify-material: the time constant (s) of a "
+            "first-order lag of the measured forces, modelled in the identification (the "
+            "sensor's, given, not fitted; 0: none).",
+        ),
+    ] = 0.0,
     identify_material: Annotated[
         bool,
         typer.Option(
@@ -231,7 +271,12 @@ def train_command(
                  "--sensor-lag": sensor_lag, "--identify": identify or None,
                  "--normal-inputs": normal_inputs, "--loaded-mass-prior": loaded_mass_prior,
                  "--weight-average-epochs": weight_average_epochs or None,
-                 "--identify-material": identify_material or None}  # fmt: skip
+                 "--identify-material": identify_material or None,
+                 "--identify-drive-friction": identify_drive_friction or None,
+                 "--identify-sensor-lag": identify_sensor_lag or None,
+                 "--selection": None if selection == "motor" else selection,
+                 "--selection-smoothing": selection_smoothing or None,
+                 "--min-epochs": min_epochs or None}  # fmt: skip
         for option, value in given.items():
             if value is not None:
                 raise typer.BadParameter(f"{option} does not apply to --model delan",
@@ -246,6 +291,20 @@ def train_command(
     if time_limit is not None:
         raise typer.BadParameter("applies to --model delan only", param_hint="--time-limit")
     console = Console(stderr=True)
+    identification = None
+    if identify_drive_friction or identify_sensor_lag:
+        from hpinn.physics.identify import IdentificationConfig
+
+        if not (identify or identify_material):
+            option = "--identify-drive-friction" if identify_drive_friction else (
+                "--identify-sensor-lag")  # fmt: skip
+            raise typer.BadParameter("applies with --identify or --identify-material",
+                                     param_hint=option)  # fmt: skip
+        try:
+            identification = IdentificationConfig(drive_friction=identify_drive_friction,
+                                                  sensor_lag=identify_sensor_lag)  # fmt: skip
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--identify-sensor-lag") from exc
     try:
         config = TrainConfig(
             model_kind=model,
@@ -276,6 +335,10 @@ def train_command(
             test_split=test_split,
             test_fraction=test_fraction,
             identify="shovel+material" if identify_material else identify,
+            identification=identification,
+            selection=selection,
+            selection_smoothing=selection_smoothing,
+            min_epochs=min_epochs,
             threads=threads,
             name=name,
             version=version,

@@ -64,8 +64,12 @@ fitted torque as in gear-friction identification (B. Armstrong-Hélouvry, *Contr
 machines with friction*, 1991).
 
 Sensor lag (``IdentificationConfig(sensor_lag=τ)``, τ in s; 0 by default). Where the measured
-forces are a first-order lag of the delivered ones, y_k = y_{k−1} + a (F_k − y_{k−1}),
-a = Δt/(τ + Δt), y_0 = F_0 (the simulator's form, `hpinn.simulate.field.first_order_lag`),
+forces are a first-order lag of the delivered ones, τ ẏ + y = F with y_0 = F_0 (the
+first-order instrument; integrated exactly for a piecewise-linear input by the library's
+:func:`hpinn.physics.sensor.first_order_lag`, the filter the models' learned lag uses too;
+the simulator's `hpinn.simulate.field.first_order_lag` is the backward-Euler step of the same
+equation, y_k = y_{k−1} + Δt/(τ + Δt)(F_k − y_{k−1}), whose pole 1/(1 + Δt/τ) is the exact
+filter's e^{−Δt/τ'} at τ' = Δt / ln(1 + Δt/τ): 0.247 s for τ = 0.2 s, Δt = 0.1 s),
 the regression is still linear in θ: each force-space column is lagged along its cycle the
 same way (the lag is linear and time-invariant), y = lag(G⁻¹ A) θ + lag(F_f columns) θ_f. The
 columns are known only out of the pile, so the samples whose lag still remembers the pile
@@ -87,6 +91,7 @@ from hpinn.physics.config import ShovelConfig
 from hpinn.physics.friction import drive_speeds
 from hpinn.physics.fusion import fuse_motion
 from hpinn.physics.kinematics import handle_direction, handle_normal, rope_direction
+from hpinn.physics.sensor import first_order_lag
 from hpinn.types import SequenceBatch
 
 __all__ = [
@@ -410,14 +415,13 @@ def _fused(batch: SequenceBatch, duration: float) -> tuple[Tensor, Tensor, Tenso
     return f.position, f.velocity, f.acceleration
 
 
-def _lag(x: Tensor, gain: Tensor) -> Tensor:
-    """y_k = y_{k−1} + a (x_k − y_{k−1}), y_0 = x_0, along dim 1 of ``x`` ``(B, T, ...)``, with
-    ``gain`` a ``(B,)`` (the sensor-lag form of the module docstring)."""
-    a = gain.reshape(-1, *([1] * (x.ndim - 2)))
-    steps = [x[:, 0]]
-    for k in range(1, x.shape[1]):
-        steps.append(steps[-1] + a * (x[:, k] - steps[-1]))
-    return torch.stack(steps, 1)
+def _lag(x: Tensor, tau: float, dt: Tensor) -> Tensor:
+    """The sensor's first-order lag τ ẏ + y = x along dim 1 of ``x`` ``(B, T, ...)``, ``dt``
+    ``(B,)`` (s): the library's exact filter (:func:`hpinn.physics.sensor.first_order_lag`,
+    block-vectorised, y_0 = x_0), the trailing dimensions flattened into its channels."""
+    b, t = x.shape[:2]
+    flat = x.reshape(b, t, -1)
+    return first_order_lag(flat, tau, dt).reshape(x.shape)
 
 
 def lag_free_depth(depth: Tensor, dt: Tensor, config: IdentificationConfig) -> Tensor:
@@ -427,8 +431,7 @@ def lag_free_depth(depth: Tensor, dt: Tensor, config: IdentificationConfig) -> T
     (module docstring, "Sensor lag"). Unchanged when τ = 0."""
     if config.sensor_lag <= 0:
         return depth
-    gain = dt / (config.sensor_lag + dt)
-    memory = _lag((depth > config.depth_tolerance).to(depth.dtype), gain)
+    memory = _lag((depth > config.depth_tolerance).to(depth.dtype), config.sensor_lag, dt)
     return torch.where(memory < config.lag_contamination, depth, depth.new_tensor(math.inf))
 
 
@@ -450,7 +453,8 @@ class _LagGrid(NamedTuple):
     columns: Tensor  # (B, T, 2, 2) [Y_handle, Y_dipper] of Q, zero where the sample is not used
     used: Tensor  # (B, T) bool, the samples of the problem (row-major order)
     known: Tensor  # (B, T) bool, the out-of-pile samples of the used segments (columns known)
-    gain: Tensor  # (B,) a = Δt/(τ + Δt)
+    tau: float  # τ (s) of the sensor lag
+    dt: Tensor  # (B,) Δt (s)
     assign: Tensor  # (N, P − 1) which mass column the dipper term of a used sample goes to
     masses: tuple[Tensor, Tensor] | None = None  # last pass: m_b (), m_d per sample (B, T)
 
@@ -486,7 +490,7 @@ def _mass_forces(p: _Problem, sheave: tuple[float, float]) -> Tensor:
     if p.grid is None:
         return _to_forces(p.q, p.regressor, sheave)
     g = p.grid
-    lagged = _lag(_to_forces(g.q, g.columns, sheave), g.gain)[g.used]  # (N, 2, 2)
+    lagged = _lag(_to_forces(g.q, g.columns, sheave), g.tau, g.dt)[g.used]  # (N, 2, 2)
     handle, dipper = lagged[..., :1], lagged[..., 1:]
     return torch.cat([handle, dipper * g.assign.unsqueeze(1)], -1)
 
@@ -513,7 +517,7 @@ def _friction_forces(p: _Problem, sheave: tuple[float, float]) -> Tensor | None:
     if g is None:
         return out
     out = torch.where(g.known.unsqueeze(-1).unsqueeze(-1), out, torch.zeros_like(out))
-    return _lag(out, g.gain)[g.used]
+    return _lag(out, g.tau, g.dt)[g.used]
 
 
 def _design(p: _Problem, sheave: tuple[float, float]) -> Tensor:
@@ -656,11 +660,9 @@ def identify_shovel(
             "identification needs the measured hoist_force and crowd_force columns"
         )
     q, qd, qdd = _fused(batch, cfg.motion_smoothing)
-    depth, gain = batch.depth.double(), None
+    depth, dt = batch.depth.double(), batch.dt.double()
     if cfg.sensor_lag > 0:  # the samples whose lagged force still remembers the pile count
-        dt = batch.dt.double()  # as in it (their segments are then cut to what is left)
-        gain = dt / (cfg.sensor_lag + dt)
-        depth = lag_free_depth(depth, dt, cfg)
+        depth = lag_free_depth(depth, dt, cfg)  # as in it (their segments are then cut)
     seg = out_of_pile_segments(depth, batch.mask, tolerance=cfg.depth_tolerance,
                                min_samples=cfg.min_segment_samples)  # fmt: skip
     label = seg.label if cfg.loaded_segments else torch.where(seg.label > 0, -1, seg.label)
@@ -687,7 +689,7 @@ def identify_shovel(
     problem = _Problem(q[used], forces, torch.stack(cols, -1), (1.0 / scale).expand_as(forces),
                        qd[used] if cfg.drive_friction else None)  # fmt: skip
     label_grid = label
-    if gain is not None:  # every out-of-pile sample enters the lag of the later ones
+    if cfg.sensor_lag > 0:  # every out-of-pile sample enters the lag of the later ones
         out = (batch.depth.double() <= cfg.depth_tolerance) & batch.mask
         label_grid = _fill_back(label, out)
         full = rigid_body_regressors(q, qd, qdd, L_b, L_d, g)
@@ -697,7 +699,7 @@ def identify_shovel(
         assign = assign if has_empty else assign[:, 1:]  # columns [m_0,] m_d,1 … m_d,K
         problem = problem._replace(
             qd=qd[used] if cfg.drive_friction else None,
-            grid=_LagGrid(q, qd, grid_cols, used, label_grid >= 0, gain, assign),
+            grid=_LagGrid(q, qd, grid_cols, used, label_grid >= 0, cfg.sensor_lag, dt, assign),
         )
     reach = L_b + L_d
     limit = cfg.max_sheave_error * reach

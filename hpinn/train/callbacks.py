@@ -165,12 +165,14 @@ class EarlyStopping(Callback):
     An epoch *improves* when its ``score`` is below ``best_score · (1 − min_delta)``; it
     then becomes ``state.best_score`` / ``best_epoch`` and the patience counter
     ``bad_epochs`` restarts. The run stops early (``state.stopped_early``) when
-    ``bad_epochs`` reaches ``patience`` before the last epoch of the run.
+    ``bad_epochs`` reaches ``patience`` before the last epoch of the run, and not before
+    epoch ``min_epochs`` (`TrainConfig.min_epochs`; 0: no such floor).
     """
 
-    def __init__(self, patience: int, min_delta: float) -> None:
+    def __init__(self, patience: int, min_delta: float, min_epochs: int = 0) -> None:
         self.patience = patience
         self.min_delta = min_delta
+        self.min_epochs = min_epochs
 
     def on_epoch_end(self, state: LoopState) -> None:
         score = state.validation["score"]
@@ -180,7 +182,8 @@ class EarlyStopping(Callback):
         else:
             state.bad_epochs += 1
         state.stopped_early = (
-            state.bad_epochs >= self.patience and state.epoch < state.config.epochs
+            state.bad_epochs >= self.patience
+            and self.min_epochs <= state.epoch < state.config.epochs
         )
 
 

@@ -6,17 +6,22 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 from hpinn.names import (
     IDENTIFY_MODES,
     LR_SCHEDULES,
+    SELECTIONS,
     TEST_SPLITS,
     TRAINABLE_KINDS,
     Identify,
     LrSchedule,
+    Selection,
     TestSplit,
 )
+
+if TYPE_CHECKING:  # torch only where an identification runs (`hpinn --help` imports none)
+    from hpinn.physics.identify import IdentificationConfig
 
 __all__ = [
     "ModelConfig",
@@ -59,6 +64,25 @@ class TrainConfig:
             noisy targets averaged out of the checkpoint); 0 (the default): off.
         seed: seeds torch (weights) and every shuffle; the same seed and data give the same
             checkpoint.
+        selection: what the validation score (early stopping and the saved checkpoint)
+            compares with the measured motor forces: ``"motor"`` (the default, as before:
+            the predicted motor forces) or ``"sensed"`` (what the model's force sensors read:
+            its learned first-order lag of the predicted forces, `hpinn.models._drives`,
+            `hpinn.train.validation.sensed_forces`). The same for a model without a learned
+            sensor lag. With one, ``"motor"`` scores the un-lagged prediction against lagged
+            measurements, so it favours the epochs whose learned τ is too small (a model
+            that lags through its networks instead of its sensor); ``"sensed"`` compares
+            like with like (docs/model.md, "Model selection with a sensor lag").
+        selection_smoothing: a window (s) over which the validation score first averages
+            the force error of each cycle (a centred moving average of prediction −
+            measurement, `hpinn.train.validation.moving_average`; 0: off, the default, as
+            before). The measurement noise is independent per sample (conventions §4) while
+            the forces and a model's error are smooth over a second, so the average divides
+            the noise's share of the score by about the window's sample count and leaves the
+            model's error: under ±10 % noise the plain score moves by 0.3 % while the
+            model's hoist error falls by 20 % (docs/results.md, "Field-like scenario").
+        min_epochs: early stopping never stops a run before this many epochs (0: the
+            default, as before); the best-scoring epoch is still the checkpoint.
         patience: stop after this many epochs without a better validation score.
         min_delta: relative improvement of the validation score that counts as better
             (1e-4: a score must drop by 0.01 % to reset the patience counter).
@@ -83,6 +107,15 @@ class TrainConfig:
             shovel (`hpinn.physics.identify_material.identify_material`) and trains on it:
             the checkpoint's ``material`` is the identified one and
             ``training.identification`` adds ``believed_material`` and ``material`` (the fit).
+        identification: the settings of that identification of the shovel
+            (`hpinn.physics.identify.IdentificationConfig`; None: its defaults, the rigid body
+            alone). ``IdentificationConfig(drive_friction=True, sensor_lag=τ)`` adds the
+            drives' friction columns and a given first-order sensor lag τ (s) to the
+            regression: on data whose drives carry friction (the ``field`` scenario) the
+            rigid-body regression alone is physically inconsistent (docs/model.md,
+            "Identifiability of the rigid body"). Only with ``identify``; recorded in the
+            manifest's ``training.hyperparameters`` and, with the fitted friction, in
+            ``training.identification``.
         threads: ``torch.set_num_threads`` for the run (None: leave torch's setting).
         name: model name in the manifest (default ``<shovel>-<kind>``).
         version: version label in the manifest.
@@ -99,6 +132,9 @@ class TrainConfig:
     grad_clip: float | None = 1.0
     weight_average_epochs: float = 0.0
     seed: int = 0
+    selection: Selection = "motor"
+    selection_smoothing: float = 0.0
+    min_epochs: int = 0
     patience: int = 20
     min_delta: float = 1e-4
     validation_fraction: float = 0.1
@@ -106,6 +142,7 @@ class TrainConfig:
     test_fraction: float = 0.2
     test_split: TestSplit = "auto"
     identify: bool | Identify = False
+    identification: IdentificationConfig | None = None
     threads: int | None = None
     name: str | None = None
     version: str = "1"
@@ -131,6 +168,12 @@ class TrainConfig:
             raise bad("weight_decay", "must be >= 0")
         if not (math.isfinite(self.weight_average_epochs) and self.weight_average_epochs >= 0):
             raise bad("weight_average_epochs", "must be >= 0 (0: off)")
+        if self.selection not in SELECTIONS:
+            raise bad("selection", f"must be one of {', '.join(SELECTIONS)}")
+        if not (math.isfinite(self.selection_smoothing) and self.selection_smoothing >= 0):
+            raise bad("selection_smoothing", "must be >= 0 s (0: off)")
+        if not isinstance(self.min_epochs, int) or self.min_epochs < 0:
+            raise bad("min_epochs", "must be an integer >= 0")
         if self.grad_clip is not None and not self.grad_clip > 0:
             raise bad("grad_clip", "must be > 0 or None")
         if not 0 <= self.min_delta < 1:
@@ -147,6 +190,13 @@ class TrainConfig:
             raise bad("threads", "must be >= 1 or None")
         if not isinstance(self.identify, bool) and self.identify not in IDENTIFY_MODES:
             raise bad("identify", f"must be a bool or one of {', '.join(IDENTIFY_MODES)}")
+        if self.identification is not None:
+            from hpinn.physics.identify import IdentificationConfig
+
+            if not isinstance(self.identification, IdentificationConfig):
+                raise bad("identification", "must be an IdentificationConfig or None")
+            if self.identify_mode is None:
+                raise bad("identification", "applies only with identify (set identify=True)")
 
     @property
     def identify_mode(self) -> Identify | None:
@@ -164,8 +214,18 @@ class TrainConfig:
         out: dict[str, Any] = {}
         for f in dataclasses.fields(self):
             out[f.name] = getattr(self, f.name)
-        if self.weight_average_epochs == 0:  # off: the manifests and resume states as before
-            del out["weight_average_epochs"]
+        # options at their defaults (off) are left out: manifests and resume states as before
+        for name, off in (("weight_average_epochs", 0), ("selection", "motor"),
+                          ("selection_smoothing", 0), ("min_epochs", 0)):  # fmt: skip
+            if out[name] == off:
+                del out[name]
+        if self.identification is None:  # the default settings: as before
+            del out["identification"]
+        else:
+            out["identification"] = {
+                k: list(v) if isinstance(v, tuple) else v
+                for k, v in dataclasses.asdict(self.identification).items()
+            }
         out["model"] = self.model_dict()
         return out
 

@@ -192,7 +192,7 @@ def fit(
     material_identification = None
     mode = config.identify_mode
     if mode is not None:
-        identification = _identify(dataset, train_ids, shovel)
+        identification = _identify(dataset, train_ids, shovel, config)
         shovel = identification.shovel
     if mode == "shovel+material":
         material_identification = _identify_material(dataset, train_ids, shovel, material)
@@ -260,7 +260,7 @@ def fit(
             _restore(state, load_training_state(out, model, optimizer))
         run = CallbackList(
             [
-                EarlyStopping(config.patience, config.min_delta),
+                EarlyStopping(config.patience, config.min_delta, config.min_epochs),
                 BestCheckpoint(save_best),
                 ResumeState(),
                 *callbacks,
@@ -299,15 +299,18 @@ def fit(
     )
 
 
-def _identify(dataset: _Data, train_ids: tuple[str, ...], believed: ShovelConfig) -> Any:
+def _identify(dataset: _Data, train_ids: tuple[str, ...], believed: ShovelConfig,
+              config: TrainConfig) -> Any:  # fmt: skip
     """`TrainConfig.identify`: the shovel identified from the training cycles (never the test
-    cycles), with a warning naming every number the data does not pin down."""
+    cycles) with the settings `TrainConfig.identification` (friction, sensor lag), with a
+    warning naming every number the data does not pin down."""
     import warnings
 
     from hpinn.physics.identify import IdentificationError, identify_shovel
 
     try:
-        result = identify_shovel(dataset.to_batch(train_ids, dtype=torch.float64), believed)
+        result = identify_shovel(dataset.to_batch(train_ids, dtype=torch.float64), believed,
+                                 config.identification)  # fmt: skip
     except IdentificationError as exc:
         raise ValueError(f"TrainConfig.identify: {exc}; or train without identify") from exc
     if result.problems:
@@ -362,7 +365,9 @@ def _fit_closed_form(
     if not callable(fit_fn):
         raise ValueError(f"model kind {state.config.model_kind!r} has neither gradients nor fit()")
     fit_fn(train_batch)
-    state.validation = validation_figures(state.model, val_batch, sigma)
+    state.validation = validation_figures(state.model, val_batch, sigma,
+                                          sensed=state.config.selection == "sensed",
+                                          smoothing=state.config.selection_smoothing)  # fmt: skip
     state.best_score, state.best_epoch = state.validation["score"], 0
     state.history.append({"epoch": 0, "loss": {}, "validation": finite_or_none(state.validation),
                           "epoch_s": state.elapsed()})  # fmt: skip
@@ -460,7 +465,9 @@ def _train(
             break
         state.loss = {k: v / max(1, steps) for k, v in sums.items()}
         with _averaged(state):
-            state.validation = validation_figures(model, val_batch, sigma, view=val_view)
+            state.validation = validation_figures(model, val_batch, sigma, view=val_view,
+                                                  sensed=config.selection == "sensed",
+                                                  smoothing=config.selection_smoothing)  # fmt: skip
         state.epoch_s = time.perf_counter() - t0
         state.history.append(
             {
