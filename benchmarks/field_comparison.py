@@ -26,7 +26,12 @@ and its prior's weight ``--tangential-correction-prior``
 (``HPINNConfig.tangential_correction``, `hpinn.models._tangential_correction`).
 ``--friction-speed`` sets v_s of the learned friction of every HPINN row (the default is
 ``HPINNConfig``'s 0.02 m/s; `benchmarks/field_identification.py` picks v_s from the data).
-``--kinds`` picks the rows (default: the four above).
+``--kinds`` picks the rows (default: the four above). The ``+id`` rows identify with the
+rigid body alone unless ``--identify-drive-friction`` / ``--identify-sensor-lag τ`` add the
+friction columns and a given lag (``TrainConfig.identification``). ``--selection``,
+``--selection-smoothing``, ``--min-epochs``, ``--lr-schedule``, ``--batch-size`` and
+``--weight-average-epochs`` are the `TrainConfig` fields of every trained row (docs/model.md,
+"Model selection"); each row prints its best (saved) epoch.
 ``--no-material-effects`` (a diagnostic) switches off the material variation along the face
 and the fragments, keeping friction, lag and the fill law: the McKyes F_t is then exact.
 """
@@ -40,15 +45,19 @@ import sys
 import time
 import warnings
 from collections.abc import Callable
+from contextlib import nullcontext
 from pathlib import Path
+from typing import Any
 
 import torch
 
+from hpinn.evaluate.report import evaluate_model
 from hpinn.models import HPINNConfig
 from hpinn.physics.config import load_material, load_shovel
+from hpinn.physics.identify import IdentificationConfig
 from hpinn.simulate import SimulationConfig, simulate
 from hpinn.simulate.field import FieldEffects
-from hpinn.train import Progress, TrainConfig, fit
+from hpinn.train import Callback, LoopState, Progress, TrainConfig, fit, split_cycles
 
 
 def main() -> None:
@@ -63,6 +72,18 @@ def main() -> None:
                     help="TrainConfig.lr_schedule (cosine: decay over --epochs)")  # fmt: skip
     ap.add_argument("--weight-average-epochs", type=float, default=0.0,
                     help="TrainConfig.weight_average_epochs (0: off)")  # fmt: skip
+    ap.add_argument("--selection", choices=("motor", "sensed"), default="motor",
+                    help="TrainConfig.selection of every row")  # fmt: skip
+    ap.add_argument("--selection-smoothing", type=float, default=0.0,
+                    help="TrainConfig.selection_smoothing (s) of every row")  # fmt: skip
+    ap.add_argument("--min-epochs", type=int, default=0, help="TrainConfig.min_epochs")
+    ap.add_argument("--trace", type=int, default=0,
+                    help="every N epochs print the test cycles' clean hoist RMSE and F_n "
+                    "R² (a diagnostic; never used for selection; 0: off)")  # fmt: skip
+    ap.add_argument("--identify-drive-friction", action="store_true",
+                    help="the +id rows identify with drive friction columns")  # fmt: skip
+    ap.add_argument("--identify-sensor-lag", type=float, default=0.0,
+                    help="the +id rows identify with this given sensor lag (s)")  # fmt: skip
     ap.add_argument("--seed", type=int, default=0, help="training seed (the data's is 0)")
     ap.add_argument("--classic", action="store_true", help="the classic scenario instead")
     ap.add_argument("--out", type=Path, default=Path("/tmp/field-cmp"))
@@ -113,6 +134,12 @@ def main() -> None:
                     out_of_pile_weight=args.out_of_pile_weight,
                     tangential_correction=args.tangential_correction,
                     tangential_correction_prior=args.tangential_correction_prior)}  # fmt: skip
+    for name in list(variants):  # every row also with the identified shovel: ROW+id
+        variants.setdefault(f"{name}+id", variants[name])
+    identification = None
+    if args.identify_drive_friction or args.identify_sensor_lag > 0:
+        identification = IdentificationConfig(drive_friction=args.identify_drive_friction,
+                                              sensor_lag=args.identify_sensor_lag)  # fmt: skip
     for row in args.kinds.split(","):
         kind = "hpinn" if row in variants else row.removesuffix("+id")
         t0 = time.perf_counter()
@@ -120,8 +147,14 @@ def main() -> None:
                           threads=args.threads, seed=args.seed, identify=row.endswith("+id"),
                           model=variants.get(row), batch_size=args.batch_size,
                           lr_schedule=args.lr_schedule,
-                          weight_average_epochs=args.weight_average_epochs)  # fmt: skip
-        result = fit(cfg, data, args.out / row, progress=_progress(row))
+                          weight_average_epochs=args.weight_average_epochs,
+                          selection=args.selection,
+                          selection_smoothing=args.selection_smoothing,
+                          min_epochs=args.min_epochs,
+                          identification=identification if row.endswith("+id") else None,
+                          )  # fmt: skip
+        trace = _Trace(row, args.trace, data, split_cycles(data, cfg)[2])
+        result = fit(cfg, data, args.out / row, progress=_progress(row), callbacks=[trace])
         clean = result.metrics["test"]["metrics"]["clean"]
         noisy = result.metrics["test"]["metrics"]["noisy"]
 
@@ -141,6 +174,8 @@ def main() -> None:
             "still_improving": result.still_improving,
             "train_s": time.perf_counter() - t0,
         }
+        if trace.points:
+            rows[row]["trace"] = trace.points  # type: ignore[assignment]
         if row in variants:
             rows[row].update(_drive_parameters(result.checkpoint_path))
         print(row, json.dumps(rows[row]), flush=True)
@@ -157,6 +192,32 @@ def main() -> None:
     name += "-without-material-effects" if args.no_material_effects and not args.classic else ""
     print(json.dumps({"scenario": name, "noise": args.noise, "cycles": args.cycles,
                       "rows": rows, "ratios": ratios}, indent=1))  # fmt: skip
+
+
+class _Trace(Callback):
+    """``--trace N``: every N epochs, the test cycles' clean hoist RMSE (kN) and F_n R² of the
+    weights as they are (the averaged ones under weight averaging), printed on stderr. A
+    diagnostic of the trajectory with the truth; the run's selection never sees it."""
+
+    def __init__(self, row: str, every: int, data: Any, test_ids: tuple[str, ...]) -> None:
+        self.row, self.every = row, every
+        self.points: list[list[float | None]] = []
+        self.batch = data.to_batch(test_ids) if every > 0 and test_ids else None
+
+    def on_epoch_end(self, state: LoopState) -> None:
+        if self.batch is None or state.epoch % self.every:
+            return
+        held = state.averaging.applied(state.model) if state.averaging else nullcontext()
+        with held:
+            report = evaluate_model(state.model, self.batch).to_dict()["metrics"]
+        state.model.train()
+        hoist = report["clean"]["hoist_force"]["rmse"] / 1e3
+        f_n = report["noisy"].get("normal_resistance", {}).get("r2")
+        point = [state.epoch, round(hoist, 2), None if f_n is None else round(f_n, 4),
+                 round(state.validation["score"], 6)]  # fmt: skip
+        self.points.append(point)
+        print(f"{self.row} trace epoch {point[0]}: hoist {point[1]} kN, F_n R² {point[2]}, "
+              f"score {point[3]}", file=sys.stderr, flush=True)  # fmt: skip
 
 
 def _progress(row: str) -> Callable[[Progress], None]:

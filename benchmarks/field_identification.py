@@ -16,7 +16,10 @@ Each variant is identified twice: ``rigid body`` (``IdentificationConfig()``, th
 no friction, no lag) and ``friction + lag`` (``IdentificationConfig(drive_friction=True,
 sensor_lag=τ)``, the drive-friction regressors and the sensor's lag τ modelled; τ is the
 sensor's time constant, given as known: 0.2 s where the variant has the lag, else 0). The
-second also prints the identified friction per drive (F_c kN, μ, b kN·s/m).
+second also prints the identified friction per drive (F_c kN, μ, b kN·s/m). The regression's
+lag is the library's exact first-order filter (`hpinn.physics.sensor.first_order_lag`); the
+simulator lags with its backward-Euler step, which the exact filter matches at
+τ' = Δt / ln(1 + Δt/τ) (0.247 s for 0.2 s): ``--given-lag 0.247`` gives that τ instead.
 ``--only-rigid`` skips the second (the first round's table).
 """
 
@@ -48,6 +51,9 @@ def main() -> None:
     ap.add_argument("--cycles", type=int, default=300)
     ap.add_argument("--noise", type=float, default=0.10)
     ap.add_argument("--only-rigid", action="store_true", help="only the rigid-body regression")
+    ap.add_argument("--given-lag", type=float, default=None,
+                    help="τ (s) given to the friction + lag regression where the variant "
+                    "has a lag (default: the simulator's, 0.2 s)")  # fmt: skip
     args = ap.parse_args()
     shovel = load_shovel("wk55")
     base = FieldEffects()
@@ -72,9 +78,10 @@ def main() -> None:
         batch = data.to_batch(train_ids, dtype=torch.float64)
         configs = {"rigid body": IdentificationConfig()}
         if not args.only_rigid:
-            configs["friction + lag"] = IdentificationConfig(
-                drive_friction=True, sensor_lag=effects.sensor_lag
-            )
+            given = effects.sensor_lag
+            if args.given_lag is not None and given > 0:
+                given = args.given_lag
+            configs["friction + lag"] = IdentificationConfig(drive_friction=True, sensor_lag=given)
         for how, cfg in configs.items():
             out[f"{name}, {how}"] = _row(batch, shovel, cfg)
             print(f"{name}, {how}", json.dumps(out[f"{name}, {how}"]), flush=True)
