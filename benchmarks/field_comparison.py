@@ -68,6 +68,10 @@ def main() -> None:
     ap.add_argument("--patience", type=int, default=15)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--batch-size", type=int, default=32, help="TrainConfig.batch_size")
+    ap.add_argument("--lr", type=float, default=1e-3, help="TrainConfig.learning_rate")
+    ap.add_argument("--hpinn-options", type=json.loads, default={},
+                    help="JSON object of HPINNConfig fields set on every HPINN row, e.g. "
+                    "'{\"eta\": 3}' (a screening aid)")  # fmt: skip
     ap.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant",
                     help="TrainConfig.lr_schedule (cosine: decay over --epochs)")  # fmt: skip
     ap.add_argument("--weight-average-epochs", type=float, default=0.0,
@@ -114,7 +118,7 @@ def main() -> None:
         ))  # fmt: skip
     data = sim.dataset
     rows: dict[str, dict[str, float | None]] = {}
-    drives = HPINNConfig(drive_friction=True, sensor_lag=True)
+    drives = HPINNConfig(drive_friction=True, sensor_lag=True, **args.hpinn_options)
     if args.friction_speed is not None:
         drives = dataclasses.replace(drives, friction_speed=args.friction_speed)
     with_material = dataclasses.replace(drives, learn_material=True)
@@ -146,6 +150,7 @@ def main() -> None:
         cfg = TrainConfig(model_kind=kind, epochs=args.epochs, patience=args.patience,
                           threads=args.threads, seed=args.seed, identify=row.endswith("+id"),
                           model=variants.get(row), batch_size=args.batch_size,
+                          learning_rate=args.lr,
                           lr_schedule=args.lr_schedule,
                           weight_average_epochs=args.weight_average_epochs,
                           selection=args.selection,

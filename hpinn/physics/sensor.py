@@ -83,18 +83,25 @@ def first_order_lag(
     pieces = [y0.unsqueeze(1)]
     prev = y0
     steps = torch.arange(min(block, max(t - 1, 1)), dtype=x.dtype, device=x.device)
+    # one h/τ for every sequence and channel, no gradient (e.g. a given sensor lag applied to
+    # many regressor columns): the powers are one (l, l) matrix, not one per (B, C)
+    first = ratio.reshape(-1)[:1]
+    uniform = not ratio.requires_grad and bool((ratio == first).all())
     for start in range(0, t - 1, block):
         wb = w[:, start : start + block].transpose(1, 2)  # (B, C, l)
         n = wb.shape[-1]
         lag = steps[:n].unsqueeze(1) - steps[:n].unsqueeze(0)  # i − j
         lower = lag >= 0
+        r = first.reshape(()) if uniform else ratio[..., None, None]
         powers = torch.where(
-            lower,
-            torch.exp(-ratio[..., None, None] * lag.clamp_min(0)),
-            torch.zeros((), dtype=x.dtype),
-        )  # a^{i−j}, (B, C, l, l)
-        carry = torch.exp(-ratio.unsqueeze(-1) * (steps[:n] + 1))  # a^{i+1}, (B, C, l)
-        yb = (powers @ wb.unsqueeze(-1)).squeeze(-1) + carry * prev.unsqueeze(-1)
+            lower, torch.exp(-r * lag.clamp_min(0)), torch.zeros((), dtype=x.dtype)
+        )  # a^{i−j}, (B, C, l, l), or (l, l) when uniform
+        if uniform:
+            carry = torch.exp(-r * (steps[:n] + 1))  # a^{i+1}, (l,)
+            yb = wb @ powers.transpose(0, 1) + carry * prev.unsqueeze(-1)
+        else:
+            carry = torch.exp(-ratio.unsqueeze(-1) * (steps[:n] + 1))  # a^{i+1}, (B, C, l)
+            yb = (powers @ wb.unsqueeze(-1)).squeeze(-1) + carry * prev.unsqueeze(-1)
         pieces.append(yb.transpose(1, 2))
         prev = yb[..., -1]
     y = torch.cat(pieces, dim=1)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import replace
 from pathlib import Path
@@ -20,9 +21,11 @@ from hpinn.physics.identify import (
     IdentificationError,
     base_regressors,
     identify_shovel,
+    lag_free_depth,
     out_of_pile_segments,
     rigid_body_regressors,
 )
+from hpinn.physics.sensor import first_order_lag
 from hpinn.simulate import SimulationConfig, simulate
 from hpinn.types import SequenceBatch
 
@@ -285,3 +288,25 @@ def test_drive_friction_and_lag_regressors_recover_the_shovel_under_field_fricti
     unlagged = identify_shovel(lagged, _wrong(SHOVEL), IdentificationConfig(drive_friction=True))
     assert unlagged.friction is not None
     assert abs(unlagged.friction.load[0] - 0.06) > 0.02
+
+
+def test_lag_free_depth_uses_the_exact_first_order_lag() -> None:
+    # the in-pile indicator (1 for 10 samples, then 0) lagged by τ ẏ + y = x exactly
+    # (hpinn.physics.sensor.first_order_lag, first-order hold): after the exit at sample k₀
+    # y = c a^j, a = e^{−Δt/τ}, c = (τ/Δt)(1 − a); at τ = 0.2 s, Δt = 0.1 s it stays at or
+    # above 0.005 for j = 0…10: 11 samples are still "in the pile" (the backward-Euler step
+    # y_k = y_{k−1} + Δt/(τ + Δt)(x_k − y_{k−1}) would keep 13)
+    depth = torch.zeros(1, 40, dtype=torch.float64)
+    depth[0, :10] = 0.5
+    dt = torch.tensor([0.1], dtype=torch.float64)
+    out = lag_free_depth(depth, dt, IdentificationConfig(sensor_lag=0.2))
+    contaminated = torch.isinf(out[0, 10:]).nonzero().flatten().tolist()
+    a = math.exp(-0.5)
+    c = 2.0 * (1.0 - a)
+    expected = [j for j in range(30) if c * a**j >= 0.005]
+    assert contaminated == expected == list(range(11))
+    memory = first_order_lag((depth > 0).double(), 0.2, dt)
+    assert memory[0, 10].item() == pytest.approx(c, rel=1e-12)
+    assert torch.equal(out[0, :10], torch.full((10,), math.inf, dtype=torch.float64))
+    assert torch.equal(out[0, 21:], depth[0, 21:])  # free of the pile: the depth as it was
+    assert torch.equal(lag_free_depth(depth, dt, IdentificationConfig()), depth)  # τ = 0

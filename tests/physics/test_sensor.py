@@ -62,3 +62,26 @@ def test_bad_shapes_are_refused() -> None:
         first_order_lag(torch.zeros(5, dtype=F64), 0.1, 0.1)
     with pytest.raises(ValueError, match="block must be >= 1"):
         first_order_lag(torch.zeros(1, 5, dtype=F64), 0.1, 0.1, block=0)
+
+
+def test_one_tau_for_every_channel_without_gradient_equals_the_general_path() -> None:
+    # one h/τ everywhere and no gradient (a given lag on many regressor columns) takes the
+    # shared-powers path; it must equal the per-(B, C) path (taken when τ needs a gradient)
+    # and the step response e^{−kh/τ} of (2)
+    gen = torch.Generator().manual_seed(0)
+    u = torch.randn(5, 150, 12, generator=gen, dtype=torch.float64)
+    dt = torch.full((5,), 0.1, dtype=torch.float64)
+    shared = first_order_lag(u, 0.2, dt, block=16)
+    tau = torch.tensor(0.2, dtype=torch.float64, requires_grad=True)
+    general = first_order_lag(u, tau, dt, block=16)
+    assert general.requires_grad
+    assert torch.allclose(shared, general.detach(), rtol=0, atol=1e-13)
+    step = torch.ones(2, 40, dtype=torch.float64)
+    step[:, 0] = 0.0
+    y = first_order_lag(step, 0.25, 0.05, initial=torch.zeros(2, dtype=torch.float64))
+    k = torch.arange(40, dtype=torch.float64)
+    # from rest, a unit step held from sample 1 on: 1 − a^k (k ≥ 1) with the hold's ramp first
+    a = torch.exp(torch.tensor(-0.05 / 0.25, dtype=torch.float64))
+    c = (0.25 / 0.05) * (1 - a)
+    expected = torch.where(k >= 1, 1 - c * a ** (k - 1), torch.zeros_like(k))
+    assert torch.allclose(y[0], expected, rtol=0, atol=1e-14)

@@ -160,3 +160,44 @@ def test_train_with_loaded_mass_prior_and_weight_averaging(data_file: Path, tmp_
         r = CliRunner().invoke(app, ["train", "--data", str(data_file), "--out", str(tmp_path),
                                      *bad])  # fmt: skip
         assert r.exit_code != 0 and expected in " ".join(r.output.split()), (bad, r.output)
+
+
+def test_train_identify_with_friction_and_lag_settings(data_file: Path, tmp_path: Path) -> None:
+    from hpinn.checkpoint import read_manifest
+
+    runner = CliRunner()
+    r = runner.invoke(app, ["train", "--data", str(data_file), "--model", "analytical",
+                            "--out", str(tmp_path / "a"), "--identify-drive-friction"])  # fmt: skip
+    assert r.exit_code != 0 and "--identify" in r.output
+    r = runner.invoke(
+        app,
+        ["train", "--data", str(data_file), "--model", "analytical", "--out", str(tmp_path / "b"),
+         "--identify", "--identify-drive-friction", "--identify-sensor-lag", "0.2"],
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    training = read_manifest(tmp_path / "b" / "checkpoint").training
+    settings = training["hyperparameters"]["identification"]
+    assert settings["drive_friction"] is True and settings["sensor_lag"] == 0.2
+    assert "drive_friction" in training["identification"]  # the fitted friction
+    r = runner.invoke(app, ["train", "--data", str(data_file), "--model", "analytical",
+                            "--out", str(tmp_path / "c"), "--identify",
+                            "--identify-sensor-lag", "-1"])  # fmt: skip
+    assert r.exit_code != 0 and "sensor_lag" in r.output
+
+
+def test_train_selection_options(data_file: Path, tmp_path: Path) -> None:
+    from hpinn.checkpoint import read_manifest
+
+    r = CliRunner().invoke(
+        app,
+        ["train", "--data", str(data_file), "--model", "hpinn", "--out", str(tmp_path),
+         "--epochs", "2", "--batch-size", "4", "--hidden", "8", "--sensor-lag",
+         "--selection", "sensed", "--selection-smoothing", "1.0", "--min-epochs", "2"],
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    hyper = read_manifest(tmp_path / "checkpoint").training["hyperparameters"]
+    assert (hyper["selection"], hyper["selection_smoothing"], hyper["min_epochs"]) == (
+        "sensed", 1.0, 2)  # fmt: skip
+    r = CliRunner().invoke(app, ["train", "--data", str(data_file), "--out", str(tmp_path),
+                                 "--selection", "noisy"])  # fmt: skip
+    assert r.exit_code != 0

@@ -200,3 +200,47 @@ def test_fit_identifies_with_the_given_friction_and_lag_settings(tmp_path: Path)
     # consistent with friction and lag modelled (the rigid body alone is not: test_identify)
     assert not any(p.startswith("physically inconsistent") for p in record["problems"])
     assert abs(direct.shovel.dipper_mass / shovel.dipper_mass - 1) < 0.02
+
+
+class _Terms:
+    def __init__(self, total: Tensor) -> None:
+        self.total = total
+
+    def as_dict(self) -> dict[str, float]:
+        return {"total": float(self.total.detach())}
+
+
+class _LagOnly(_Exact):
+    """`_Exact` whose only parameter is its learned lag, trained on the lagged measurements."""
+
+    def loss(self, batch: SequenceBatch) -> _Terms:
+        assert batch.motor_forces is not None
+        f = _delivered(batch)
+        sensed = self.drives.lagged(f, batch.dt.double(), batch.mask)
+        err = (sensed - batch.motor_forces.double()) / 1e5
+        return _Terms(err[batch.mask].square().mean())
+
+
+class _LagFactory:
+    def normalisation(self, batch: SequenceBatch, shovel: Any, material: Any) -> dict[str, Any]:
+        return {}
+
+    def build(self, kind: str, config: dict[str, Any], shovel: Any, material: Any,
+              normalisation: dict[str, Any]) -> nn.Module:  # fmt: skip
+        return _LagOnly(_TAU)  # starts at the true lag
+
+    def architecture(self, model: nn.Module) -> dict[str, Any]:
+        return {}
+
+
+def test_fit_selects_on_the_sensed_score_when_asked(tmp_path: Path) -> None:
+    data = _lagged_dataset(n_cycles=10)
+    runs = {}
+    for selection in ("motor", "sensed"):
+        cfg = TrainConfig(model_kind="lstm", epochs=2, batch_size=4, learning_rate=1e-4,
+                          patience=5, selection=selection, test_split="none")  # fmt: skip
+        runs[selection] = fit(cfg, data, tmp_path / selection, factory=_LagFactory())
+    score = {k: r.history[-1]["validation"]["score"] for k, r in runs.items()}
+    # the same weights (τ at the truth, moved by a few small steps): the sensed score sees the
+    # near-exact fit, the motor one the lag between the delivered prediction and the data
+    assert score["sensed"] < 1e-3 < 0.05 < score["motor"]
