@@ -72,15 +72,16 @@ class TrainConfig:
             sensor lag. With one, ``"motor"`` scores the un-lagged prediction against lagged
             measurements, so it favours the epochs whose learned τ is too small (a model
             that lags through its networks instead of its sensor); ``"sensed"`` compares
-            like with like (docs/model.md, "Model selection with a sensor lag").
+            like with like (docs/model.md, "Model selection").
         selection_smoothing: a window (s) over which the validation score first averages
             the force error of each cycle (a centred moving average of prediction −
             measurement, `hpinn.train.validation.moving_average`; 0: off, the default, as
             before). The measurement noise is independent per sample (conventions §4) while
             the forces and a model's error are smooth over a second, so the average divides
             the noise's share of the score by about the window's sample count and leaves the
-            model's error: under ±10 % noise the plain score moves by 0.3 % while the
-            model's hoist error falls by 20 % (docs/results.md, "Field-like scenario").
+            model's error (on the field scenario at ±10 % noise the plain score rose by 0.3 %
+            over epochs in which the clean hoist error fell by 18 %; docs/results.md,
+            "Field-like scenario", fourth round).
         min_epochs: early stopping never stops a run before this many epochs (0: the
             default, as before); the best-scoring epoch is still the checkpoint.
         patience: stop after this many epochs without a better validation score.
