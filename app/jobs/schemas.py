@@ -20,7 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from app.core.errors import InvalidInput
 from app.jobs.models import JobKind, JobStatus, TrainingJob
 from app.trajectories.schemas import OptimizeOut
-from hpinn.names import TRAINABLE_KINDS, Identify, LrSchedule, TestSplit, TrainableKind
+from hpinn.names import TRAINABLE_KINDS, Identify, LrSchedule, Selection, TestSplit, TrainableKind
 from hpinn.train import TrainConfig
 
 __all__ = [
@@ -96,6 +96,22 @@ class HyperParameters(BaseModel):
         "weights with this time constant in epochs (0: off).",
     )
     seed: int = Field(default=_DEFAULTS["seed"], description="Seed of weights and shuffles.")
+    selection: Selection = Field(
+        default=_DEFAULTS["selection"],
+        description="What the validation score compares with the measured motor forces: "
+        "'motor' (the predicted forces) or 'sensed' (the model's learned sensor lag of them; "
+        "the same without a learned lag).",
+    )
+    selection_smoothing: float = Field(
+        default=_DEFAULTS["selection_smoothing"],
+        ge=0,
+        allow_inf_nan=False,
+        description="Window (s) of a moving average of each cycle's force error before the "
+        "validation score (0: off).",
+    )
+    min_epochs: int = Field(
+        default=_DEFAULTS["min_epochs"], ge=0, description="Never stop early before this epoch."
+    )
     patience: int = Field(
         default=_DEFAULTS["patience"], ge=1, description="Epochs without improvement to stop."
     )
@@ -134,6 +150,12 @@ class HyperParameters(BaseModel):
         "forces: false (the file's), true or 'shovel' (masses and sheave from the samples out "
         "of the pile), 'shovel+material' (then γ, c and φ from the samples in the pile); the "
         "checkpoint records the believed and the identified values.",
+    )
+    identification: dict[str, Any] | None = Field(
+        default=_DEFAULTS["identification"],
+        description="Settings of that identification (hpinn.physics.identify."
+        'IdentificationConfig fields, e.g. {"drive_friction": true, "sensor_lag": 0.2}); '
+        "null: its defaults (the rigid body alone). Only with identify.",
     )
 
 
@@ -364,6 +386,8 @@ def build_train_config(
 
     params = HyperParameters.model_validate(hyperparameters).model_dump()
     model_dict = params.pop("model")
+    if params["identification"] is not None:
+        params["identification"] = _identification(params["identification"])
     model_config = None
     if model_dict is not None:
         config_cls = MODEL_CONFIGS.get(model_kind) if model_kind in TRAINABLE_KINDS else None
@@ -387,6 +411,26 @@ def build_train_config(
         )
     except (TypeError, ValueError) as exc:
         raise InvalidInput("hyperparameters", str(exc)) from exc
+
+
+def _identification(settings: dict[str, Any]) -> Any:
+    """``hyperparameters.identification`` as an ``IdentificationConfig`` (lists become tuples).
+
+    Raises:
+        InvalidInput: an unknown key or a value the config rejects.
+    """
+    from hpinn.physics.identify import IdentificationConfig  # torch-heavy
+
+    names = {f.name for f in dataclasses.fields(IdentificationConfig)}
+    unknown = sorted(set(settings) - names)
+    if unknown:
+        raise InvalidInput("hyperparameters.identification",
+                           f"unknown key(s) {unknown}; valid keys: {sorted(names)}")  # fmt: skip
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in settings.items()}
+    try:
+        return IdentificationConfig(**values)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInput("hyperparameters.identification", str(exc)) from exc
 
 
 def validate_hyperparameters(request: TrainingJobCreate) -> dict[str, Any]:

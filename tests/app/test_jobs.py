@@ -71,6 +71,28 @@ def test_hyperparameters_mirror_train_config() -> None:
         assert value == train_fields[name].default, name
 
 
+def test_hyperparameters_carry_the_selection_and_identification_settings() -> None:
+    from app.core.errors import InvalidInput
+    from app.jobs.schemas import build_train_config
+    from hpinn.physics.identify import IdentificationConfig
+
+    def build(**hyper: Any) -> TrainConfig:
+        return build_train_config(model_kind="hpinn", hyperparameters=hyper, model_name=None,
+                                  version="v", threads=None)  # fmt: skip
+
+    cfg = build(identify=True, identification={"drive_friction": True, "sensor_lag": 0.2,
+                                               "friction_speeds": [0.02, 0.05]},
+                selection="sensed", selection_smoothing=2.0, min_epochs=10)  # fmt: skip
+    assert cfg.identification == IdentificationConfig(drive_friction=True, sensor_lag=0.2,
+                                                      friction_speeds=(0.02, 0.05))  # fmt: skip
+    assert (cfg.selection, cfg.selection_smoothing, cfg.min_epochs) == ("sensed", 2.0, 10)
+    for bad in ({"identify": True, "identification": {"sensor_lagg": 0.2}},
+                {"identify": True, "identification": {"sensor_lag": -1.0}},
+                {"identification": {"drive_friction": True}}):  # fmt: skip
+        with pytest.raises(InvalidInput):
+            build(**bad)
+
+
 def test_a_job_trains_registers_a_version_and_promotes_nothing(
     client: TestClient,
     settings: Settings,
