@@ -426,7 +426,9 @@ def _identification(settings: dict[str, Any]) -> Any:
     if unknown:
         raise InvalidInput("hyperparameters.identification",
                            f"unknown key(s) {unknown}; valid keys: {sorted(names)}")  # fmt: skip
-    values = {k: tuple(v) if isinstance(v, list) else v for k, v in settings.items()}
+    values: dict[str, Any] = {
+        k: tuple(v) if isinstance(v, list) else v for k, v in settings.items()
+    }
     try:
         return IdentificationConfig(**values)
     except (TypeError, ValueError) as exc:
