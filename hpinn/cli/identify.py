@@ -1,6 +1,7 @@
 """`hpinn identify`: the shovel's masses and sheave identified from a dataset's motor forces.
 
     hpinn identify --data FILE [--shovel FILE_OR_NAME] [--out shovel.toml]
+                   [--drive-friction] [--sensor-lag TAU]
 
 Uses the samples out of the pile (depth 0: no resistance, the motor forces are the rigid-body
 dynamics alone; `hpinn.physics.identify`). The believed shovel is the file's metadata (or
@@ -8,7 +9,9 @@ dynamics alone; `hpinn.physics.identify`). The believed shovel is the file's met
 Prints believed against identified with standard errors, warns on stderr where a number
 differs by more than ``--warn-above`` (masses, relative) or ``--warn-sheave`` (a fraction of
 the reach L_b + L_d) or where the data does not identify it, and writes the identified shovel
-as TOML or JSON with ``--out``.
+as TOML or JSON with ``--out``. ``--drive-friction`` fits a friction law per drive with them
+(printed) and ``--sensor-lag TAU`` models a known first-order lag of the measured forces, as
+``hpinn train --identify-drive-friction / --identify-sensor-lag`` do.
 
     hpinn identify --data FILE --material [--material-out material.toml]
 
@@ -65,6 +68,23 @@ def identify_command(
     motion_smoothing: Annotated[
         float, typer.Option(help="Window (s) of the motion fusion (0: off).")
     ] = 2.0,
+    drive_friction: Annotated[
+        bool,
+        typer.Option(
+            "--drive-friction",
+            help="Also fit a friction law per drive, tanh(v/v_s)(F_c + mu|F|) + b v, with the "
+            "masses and the sheave (data whose drives carry friction: without it the rigid-body "
+            "fit is physically inconsistent; docs/model.md, 'Identifiability of the rigid body').",
+        ),
+    ] = False,
+    sensor_lag: Annotated[
+        float,
+        typer.Option(
+            "--sensor-lag",
+            help="The time constant (s) of a first-order lag of the measured forces, modelled "
+            "in the regression (the sensor's, given, not fitted; 0: none).",
+        ),
+    ] = 0.0,
     material: Annotated[
         bool,
         typer.Option(
@@ -103,10 +123,13 @@ def identify_command(
         raise typer.BadParameter(f"{data} has no hoist_force/crowd_force columns",
                                  param_hint="--data")  # fmt: skip
     try:
-        result = identify_shovel(
-            dataset.to_batch(ids, dtype=torch.float64), believed,
-            IdentificationConfig(motion_smoothing=motion_smoothing),
-        )  # fmt: skip
+        settings = IdentificationConfig(
+            motion_smoothing=motion_smoothing, drive_friction=drive_friction, sensor_lag=sensor_lag
+        )
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--sensor-lag") from exc
+    try:
+        result = identify_shovel(dataset.to_batch(ids, dtype=torch.float64), believed, settings)
     except IdentificationError as exc:
         typer.echo(f"error: {data}: {exc}", err=True)
         raise typer.Exit(1) from exc
@@ -132,6 +155,14 @@ def identify_command(
     typer.echo(f"residual RMS: hoist {result.residual_rms[0] / 1e3:.4g} kN, crowd "
                f"{result.residual_rms[1] / 1e3:.4g} kN (relative {result.relative_residual:.3g}); "
                f"condition number {result.condition_number:.3g}")  # fmt: skip
+    if result.friction is not None:
+        f = result.friction
+        for i, drive in enumerate(("hoist", "crowd")):
+            typer.echo(
+                f"{drive} friction: F_c {f.coulomb[i]:.4g} N (± {f.standard_errors[0][i]:.3g}), "
+                f"mu {f.load[i]:.4g} (± {f.standard_errors[1][i]:.3g}), b {f.viscous[i]:.4g} "
+                f"N·s/m (± {f.standard_errors[2][i]:.3g}); v_s {f.smoothing_speed:g} m/s"
+            )
     if result.base is not None:
         b = result.base
         typer.echo(

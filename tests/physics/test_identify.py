@@ -310,3 +310,31 @@ def test_lag_free_depth_uses_the_exact_first_order_lag() -> None:
     assert torch.equal(out[0, :10], torch.full((10,), math.inf, dtype=torch.float64))
     assert torch.equal(out[0, 21:], depth[0, 21:])  # free of the pile: the depth as it was
     assert torch.equal(lag_free_depth(depth, dt, IdentificationConfig()), depth)  # τ = 0
+
+
+def test_cli_identify_fits_the_drive_friction_and_refuses_a_negative_lag(tmp_path: Path) -> None:
+    # the field scenario's friction without lag (the test above): the rigid body alone is
+    # biased by the friction; --drive-friction identifies the masses and prints the friction
+    from hpinn.simulate.field import FieldEffects
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        effects = replace(FieldEffects(), sensor_lag=0.0)
+        config = SimulationConfig(shovel=SHOVEL, material=MATERIAL, n_cycles=40, noise=0.0,
+                                  seed=0, field=effects)  # fmt: skip
+        data = simulate(config).dataset
+    path = write_dataset(_believed_file(data, _wrong(SHOVEL), MATERIAL), tmp_path / "f.parquet")
+    out = tmp_path / "identified.toml"
+    rigid = tmp_path / "rigid.toml"
+    plain = CliRunner().invoke(CLI, ["identify", "--data", str(path), "--out", str(rigid)])
+    assert plain.exit_code == 0, plain.output
+    assert "friction:" not in plain.stdout
+    assert _relative(load_shovel(rigid).dipper_mass, SHOVEL.dipper_mass) > 0.02
+    r = CliRunner().invoke(CLI, ["identify", "--data", str(path), "--drive-friction",
+                                 "--out", str(out)])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert "hoist friction: F_c" in r.stdout and "crowd friction: F_c" in r.stdout
+    got = load_shovel(out)
+    assert _relative(got.dipper_mass, SHOVEL.dipper_mass) < 0.005
+    bad = CliRunner().invoke(CLI, ["identify", "--data", str(path), "--sensor-lag", "-1"])
+    assert bad.exit_code == 2 and "sensor_lag" in bad.output
