@@ -20,29 +20,7 @@ from app.core.settings import Settings
 from app.predictions.models import PredictionRun
 from app.predictions.writer import RunWriter
 from app.registry.models import ModelVersion
-
-WINDOW: dict[str, Any] = {
-    "psi": [0.3 + 0.01 * i for i in range(20)],
-    "r": [9.5 + 0.05 * i for i in range(20)],
-    "depth": [0.5] * 20,
-    "dt": 0.1,
-}
-
-
-def _files(checkpoint: Path) -> dict[str, Any]:
-    return {
-        "manifest": ("manifest.json", (checkpoint / "manifest.json").read_bytes()),
-        "weights": ("model.safetensors", (checkpoint / "model.safetensors").read_bytes()),
-    }
-
-
-def _upload(
-    client: TestClient, headers: dict[str, str], checkpoint: Path, name: str, **data: str
-) -> None:
-    resp = client.post(
-        "/v1/models", files=_files(checkpoint), data={"name": name, **data}, headers=headers
-    )
-    assert resp.status_code == 201, resp.text
+from tests.app.test_serving_path import WINDOW, _upload
 
 
 @pytest.fixture
