@@ -50,6 +50,7 @@ from sqlalchemy import Connection, Engine, bindparam, text
 from sqlalchemy.orm import Session
 
 from app.core.auth import ANONYMOUS_ADMIN, Principal
+from app.core.dbapi import fetch_one
 from app.keys.service import authenticate
 from app.registry.models import ModelVersion
 from app.registry.runtime import manifest_digest
@@ -307,7 +308,8 @@ class ServingCache:
         forgotten."""
         ids = sorted({p.key_id for p in presumed if p.key_id is not None})
         if len(ids) <= 1:
-            count, last, alive = connection.execute(_CHECK, {"key_id": ids[0] if ids else -1}).one()
+            # SQLite: on the DB-API cursor, the same statement (app.core.dbapi)
+            count, last, alive = fetch_one(connection, _CHECK, {"key_id": ids[0] if ids else -1})
             active = set(ids) if alive else set()
         else:
             count, last = connection.execute(_STAMP).one()

@@ -40,6 +40,7 @@ from sqlalchemy import ColumnElement, Connection, Integer, cast, func
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
+from app.core.dbapi import execute_many
 from app.predictions.filters import RunFilter
 from app.predictions.models import (
     PredictionHourly,
@@ -176,7 +177,7 @@ def _upsert(
         return
     connection = session if isinstance(session, Connection) else session.connection()
     statement = _upsert_statement(connection.dialect.name, table, keys, list(rows[0]))
-    connection.execute(statement, rows)
+    execute_many(connection, statement, rows)  # SQLite: on the DB-API cursor (app.core.dbapi)
 
 
 def record(

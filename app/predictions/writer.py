@@ -47,6 +47,7 @@ from typing import Any
 
 from sqlalchemy import Connection, Engine, insert, inspect
 
+from app.core.dbapi import execute_many
 from app.core.errors import ServiceUnavailable
 from app.core.lifespans import LifespanCount
 from app.core.metrics import Metrics
@@ -311,9 +312,9 @@ class RunWriter:
     def _insert(connection: Connection, group: Sequence[_Pending]) -> None:
         runs = [item.run for item in group]
         rows = [row for item in group for row in item.rows]
-        connection.execute(_INSERT_RUNS, runs)
-        if rows:
-            connection.execute(_INSERT_WINDOWS, rows)
+        # on SQLite on the DB-API cursor: the same statements and values (app.core.dbapi)
+        execute_many(connection, _INSERT_RUNS, runs)
+        execute_many(connection, _INSERT_WINDOWS, rows)
         rollup.record(
             connection,
             [

@@ -1,0 +1,197 @@
+"""The run writer's statements on SQLite's DB-API cursor (``app.core.dbapi``): the same rows,
+byte for byte, as SQLAlchemy's own ``Connection.execute`` of the same statements, in the same
+transaction (a failed group stores nothing); the verification reads the same answer."""
+
+from __future__ import annotations
+
+import uuid
+from datetime import UTC, datetime
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import Connection, func, select, text
+
+from app.core import dbapi
+from app.core.db import make_engine, make_session_factory
+from app.core.settings import Settings
+from app.predictions import rollup
+from app.predictions import writer as writer_module
+from app.predictions.models import PredictionRun
+from app.predictions.writer import RunWriter
+from app.registry.models import ModelVersion
+
+_TABLES = ("prediction_hourly", "prediction_latency_hourly", "prediction_latency_daily")
+
+
+def _run(version_id: int, run_id: str, created_at: datetime, name: str) -> dict[str, Any]:
+    return dict(
+        id=run_id,
+        endpoint="batch",
+        model_version_id=version_id,
+        model_name=name,
+        model_version="7",
+        model_sha256="0" * 64,
+        model_kind="hpinn",
+        api_key_id=None,
+        latency_ms=3.25,
+        model_ms=2.125,
+        n_windows=2,
+        n_steps=240,
+        material={"cohesion": 1500.0, "name": "é"},
+        limit_exceeded=True,
+        warnings=["a warning"],
+        idempotency_key=None,
+        request_sha256=None,
+        created_at=created_at,
+    )
+
+
+def _row(run_id: str, position: int) -> dict[str, Any]:
+    return dict(
+        run_id=run_id,
+        position=position,
+        shovel_id="s1" if position else None,
+        cycle_id=None,
+        start_index=position * 120,
+        n_steps=120,
+        dt=0.1,
+        arrays=bytes(range(256)) * 3,
+        hoist_rmse=0.1 + position,
+        hoist_mae=None if position else 0.05,
+        hoist_r2=0.9,
+        crowd_rmse=None,
+        crowd_mae=None,
+        crowd_r2=None,
+        limits={"checks": {"hoist_force": {"peak": 1.0e6, "exceeded": bool(position)}}},
+        limit_exceeded=bool(position),
+        warnings=None if position else ["w"],
+    )
+
+
+def _stored(connection: Connection, run_id: str) -> tuple[Any, list[Any]]:
+    """The raw stored values (no result processing) of a run and its windows, ids left out."""
+    run = connection.execute(
+        text("SELECT * FROM prediction_runs WHERE id = :id"), {"id": run_id}
+    ).one()
+    windows = connection.execute(
+        text("SELECT * FROM prediction_windows WHERE run_id = :id ORDER BY position"),
+        {"id": run_id},
+    ).all()
+    keys = list(connection.execute(text("SELECT * FROM prediction_runs LIMIT 0")).keys())
+    run_values = tuple(v for k, v in zip(keys, run, strict=True) if k != "id")
+    wkeys = list(connection.execute(text("SELECT * FROM prediction_windows LIMIT 0")).keys())
+    rows = [
+        tuple(v for k, v in zip(wkeys, w, strict=True) if k not in ("id", "run_id"))
+        for w in windows
+    ]
+    return run_values, rows
+
+
+def _rollups(connection: Connection, name: str) -> dict[str, list[dict[str, Any]]]:
+    """The rollup rows of model ``name`` (raw stored values)."""
+    return {
+        t: [
+            dict(r._mapping)
+            for r in connection.execute(
+                text(f"SELECT * FROM {t} WHERE model_name = :name"), {"name": name}
+            ).all()
+        ]
+        for t in _TABLES
+    }
+
+
+def _through_sqlalchemy(
+    connection: Connection, statement: Any, rows: Any
+) -> None:  # the former path
+    if rows:
+        connection.execute(statement, list(rows))
+
+
+def test_runs_written_on_the_cursor_equal_those_written_by_sqlalchemy(
+    client: TestClient, settings: Settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    engine = make_engine(settings.database_url)
+    factory = make_session_factory(engine)
+    with factory() as session:
+        version_id = session.scalar(select(func.min(ModelVersion.id)))
+    assert version_id is not None
+    created = datetime(2026, 12, 17, 6, 30, 15, 123456, tzinfo=UTC)
+    name = f"dbapi-{uuid.uuid4().hex[:8]}"
+    writer = RunWriter(engine)
+    writer.open()
+    fast_id, slow_id = str(uuid.uuid4()), str(uuid.uuid4())
+    writer.store_now(
+        PredictionRun(**_run(version_id, fast_id, created, name)),
+        [_row(fast_id, 0), _row(fast_id, 1)],
+    ).result()
+    with engine.connect() as c:
+        after_fast = _rollups(c, name)
+    with monkeypatch.context() as patched:  # the same run again, through Connection.execute
+        patched.setattr(writer_module, "execute_many", _through_sqlalchemy)
+        patched.setattr(rollup, "execute_many", _through_sqlalchemy)
+        writer.store_now(
+            PredictionRun(**_run(version_id, slow_id, created, name)),
+            [_row(slow_id, 0), _row(slow_id, 1)],
+        ).result()
+    with engine.connect() as c:
+        after_slow = _rollups(c, name)
+        assert _stored(c, fast_id) == _stored(c, slow_id)
+    writer.close()
+    if engine.dialect.name == "sqlite":  # the cursor path was taken
+        assert any(key[0] == id(writer_module._INSERT_RUNS) for key in dbapi._COMPILED)
+    # each write added the same to every rollup table: the first one created its rows, the
+    # second doubled every sum of them
+    for table in _TABLES:
+        assert len(after_fast[table]) == len(after_slow[table]) == 1
+        first, second = after_fast[table][0], after_slow[table][0]
+        assert first.keys() == second.keys()
+        for column, value in first.items():
+            if column in ("id", "hour", "day", "model_name", "model_version", "bucket"):
+                assert second[column] == value
+            else:
+                assert second[column] == 2 * value, (table, column)
+    engine.dispose()
+
+
+def test_a_failing_cursor_write_rolls_back_the_whole_run(
+    client: TestClient, settings: Settings
+) -> None:
+    engine = make_engine(settings.database_url)
+    factory = make_session_factory(engine)
+    with factory() as session:
+        version_id = session.scalar(select(func.min(ModelVersion.id)))
+    assert version_id is not None
+    writer = RunWriter(engine)
+    writer.open()
+    run_id = str(uuid.uuid4())
+    created = datetime(2026, 12, 17, 7, 0, 0, tzinfo=UTC)
+    bad = _row(run_id, 0)
+    bad["position"] = None  # NOT NULL: the window insert fails after the run's insert
+    future = writer.store_now(
+        PredictionRun(**_run(version_id, run_id, created, "dbapi-failing")), [bad]
+    )
+    assert future.exception() is not None
+    writer.close()
+    with engine.connect() as c:
+        assert (
+            c.execute(
+                text("SELECT count(*) FROM prediction_runs WHERE id = :id"), {"id": run_id}
+            ).scalar()
+            == 0
+        )
+    engine.dispose()
+
+
+def test_fetch_one_reads_what_sqlalchemy_reads(client: TestClient, settings: Settings) -> None:
+    from app.core.serving import _CHECK
+
+    engine = make_engine(settings.database_url)
+    with engine.connect() as c:
+        for key_id in (-1, 1):
+            assert dbapi.fetch_one(c, _CHECK, {"key_id": key_id}) == tuple(
+                c.execute(_CHECK, {"key_id": key_id}).one()
+            )
+        with pytest.raises(Exception, match="row"):
+            dbapi.fetch_one(c, text("SELECT 1 WHERE 1 = :x"), {"x": 0})
+    engine.dispose()
