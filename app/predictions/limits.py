@@ -16,7 +16,7 @@ from app.predictions.validation import PreparedWindow
 from app.registry.models import ModelVersion
 from hpinn.inference import WindowInput, WindowPrediction
 from hpinn.physics.config import ConfigError, ShovelConfig
-from hpinn.physics.kinematics import handle_direction, handle_normal, rope_direction
+from hpinn.physics.power import rope_payout_speed
 
 __all__ = [
     "drive_limits",
@@ -66,12 +66,10 @@ def _speeds(arrays: Sequence[dict[str, FloatArray]], shovel: ShovelConfig) -> li
     def flat(name: str) -> torch.Tensor:
         return torch.from_numpy(np.concatenate([a[name] for a in arrays]))
 
-    psi, r = flat("psi"), flat("r")
-    e = rope_direction(psi, r, shovel.sheave_x, shovel.sheave_y)
-    velocity = flat("r_dot")[:, None] * handle_direction(psi) + (r * flat("psi_dot"))[
-        :, None
-    ] * handle_normal(psi)
-    speed = (-(e * velocity).sum(-1)).numpy()
+    with torch.no_grad():  # values only (a short pass runs the NumPy twin)
+        speed = rope_payout_speed(
+            flat("psi"), flat("r"), flat("psi_dot"), flat("r_dot"), shovel.sheave_x, shovel.sheave_y
+        ).numpy()
     bounds = np.cumsum([a["psi"].shape[0] for a in arrays])[:-1]
     return np.split(speed, bounds)
 

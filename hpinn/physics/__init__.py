@@ -76,6 +76,7 @@ from hpinn.physics.power import (
     hoist_power,
     rope_length,
     rope_motion,
+    rope_payout_speed,
 )
 from hpinn.physics.sensor import first_order_lag
 from hpinn.physics.soil import (
@@ -153,6 +154,7 @@ __all__ = [
     "rope_direction",
     "rope_length",
     "rope_motion",
+    "rope_payout_speed",
     "saturate",
     "smooth",
     "stencil_table",

@@ -20,11 +20,13 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numpy as np
+import numpy.typing as npt
 import torch
 from torch import Tensor
 
-from hpinn.physics._tensor import stack_pair
-from hpinn.physics.kinematics import bail_point, handle_direction, handle_normal
+from hpinn.physics._tensor import numpy_path, stack_pair
+from hpinn.physics.kinematics import bail_point, handle_direction, handle_normal, rope_direction
 
 __all__ = [
     "CycleEnergy",
@@ -34,6 +36,7 @@ __all__ = [
     "hoist_power",
     "rope_length",
     "rope_motion",
+    "rope_payout_speed",
 ]
 
 Scalar = float | Tensor
@@ -163,3 +166,58 @@ def cycle_energy(power: Tensor, dt: Scalar, mask: Tensor | None = None) -> Cycle
         return (0.5 * (p[..., 1:] + p[..., :-1]) * pair).sum(-1) * step
 
     return CycleEnergy(energy=trapezoid(positive), net_energy=trapezoid(power))
+
+
+def rope_payout_speed(
+    psi: Tensor, r: Tensor, psi_dot: Tensor, r_dot: Tensor, sheave_x: float, sheave_y: float
+) -> Tensor:
+    """Pay-out speed of the hoist rope alone, ℓ̇ = d|S − P_b|/dt = −e·Ṗ_b (m/s; conventions §2).
+
+    :func:`rope_motion`'s ℓ̇ without the length and acceleration: with the bail point
+    P_b = r u(ψ), Ṗ_b = ṙ u + r ψ̇ n (n = du/dψ) and the rope direction e = (S − P_b)/|S − P_b|
+    (`hpinn.physics.kinematics.rope_direction`), positive while the rope pays out. The
+    service's drive-limit check compares its magnitude with the hoist's rope-speed limit.
+
+    Without a graph (``torch.no_grad``/``inference_mode``) on a short CPU input
+    (`hpinn.physics._tensor.numpy_path`) the same expression runs in NumPy (eager dispatch
+    of the ~20 torch operations outweighs their arithmetic there); the values agree to
+    rounding (float64: ~1e-16 relative).
+
+    Args:
+        psi: ψ (rad); r: r (m); psi_dot: ψ̇ (rad/s); r_dot: ṙ (m/s); all ``(...)``, one shape.
+        sheave_x, sheave_y: boom-point sheave S relative to O (m).
+
+    Returns:
+        d|S − P_b|/dt (m/s), ``(...)``.
+    """
+    if numpy_path(psi, r, psi_dot, r_dot):
+        out = _rope_payout_speed_numpy(
+            psi.numpy(), r.numpy(), psi_dot.numpy(), r_dot.numpy(), sheave_x, sheave_y
+        )
+        return torch.from_numpy(out)
+    e = rope_direction(psi, r, sheave_x, sheave_y)
+    velocity = r_dot.unsqueeze(-1) * handle_direction(psi) + (r * psi_dot).unsqueeze(
+        -1
+    ) * handle_normal(psi)
+    return -(e * velocity).sum(-1)
+
+
+def _rope_payout_speed_numpy(
+    psi: npt.NDArray[np.floating],
+    r: npt.NDArray[np.floating],
+    psi_dot: npt.NDArray[np.floating],
+    r_dot: npt.NDArray[np.floating],
+    sx: float,
+    sy: float,
+) -> npt.NDArray[np.floating]:
+    """:func:`rope_payout_speed` in NumPy, term by term as the torch path (x and y apart)."""
+    sin, cos = np.sin(psi), np.cos(psi)
+    dx = sx - r * sin  # S − P_b, P_b = r u = r (sin ψ, −cos ψ)
+    dy = sy - r * -cos
+    norm = np.sqrt(dx * dx + dy * dy)
+    ex, ey = dx / norm, dy / norm
+    radial = r * psi_dot
+    vx = r_dot * sin + radial * cos  # Ṗ_b = ṙ u + r ψ̇ n, n = (cos ψ, sin ψ)
+    vy = r_dot * -cos + radial * sin
+    out: npt.NDArray[np.floating] = -(ex * vx + ey * vy)
+    return out

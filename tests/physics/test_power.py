@@ -13,6 +13,7 @@ from hpinn.physics.power import (
     hoist_power,
     rope_length,
     rope_motion,
+    rope_payout_speed,
 )
 
 SX, SY = 10.5, 10.5
@@ -46,6 +47,34 @@ def test_rope_speed_and_acceleration_are_the_time_derivatives_of_the_length() ->
     assert torch.allclose(m.length, length, atol=1e-12)
     assert torch.allclose(m.speed, speed, atol=1e-10)
     assert torch.allclose(m.accel, accel, atol=1e-10)
+
+
+def test_rope_payout_speed_is_the_time_derivative_of_the_length_on_both_paths() -> None:
+    # autograd of ℓ(t) along an analytic motion is the oracle; the torch path (a graph is
+    # wanted, or the input is long) and the NumPy twin (no graph, short input) both match it
+    t = torch.linspace(0.0, 3.0, 31, dtype=torch.float64).requires_grad_(True)
+    psi, r = _motion(t)
+    (speed,) = torch.autograd.grad(rope_length(psi, r, SX, SY).sum(), t)
+    td = t.detach()
+    psi_d, r_d = 0.28 * torch.cos(0.7 * td), 2.0 - 0.6 * td
+    args = (psi.detach(), r.detach(), psi_d, r_d, SX, SY)
+    graph = rope_payout_speed(*args)  # grad mode on: the torch path
+    with torch.no_grad():
+        twin = rope_payout_speed(*args)
+        long = rope_payout_speed(*(a.repeat(40) for a in args[:4]), SX, SY)  # 1240 > 1024
+    assert graph.dtype == twin.dtype == torch.float64 and twin.shape == speed.shape
+    assert torch.allclose(graph, speed, rtol=0, atol=1e-12)
+    assert torch.allclose(twin, speed, rtol=0, atol=1e-12)
+    assert torch.allclose(long[:31], graph, rtol=1e-15, atol=0)
+    assert torch.allclose(twin, graph, rtol=1e-14, atol=0)
+    # the sign: positive while the rope pays out (bail point moving away from the sheave)
+    still = torch.zeros(1, dtype=torch.float64)
+    with torch.no_grad():
+        away = rope_payout_speed(torch.tensor([0.2], dtype=torch.float64),
+                                 torch.tensor([9.0], dtype=torch.float64), still,
+                                 torch.tensor([1.0], dtype=torch.float64), SX, SY)  # fmt: skip
+    # ψ = 0.2: the handle points down, the sheave is above: extending it moves P_b away
+    assert float(away) > 0
 
 
 def test_hoist_power_is_positive_while_the_rope_is_wound_in_under_tension() -> None:
