@@ -13,7 +13,9 @@ inside it ``drive_limits_all``, ``window_result``, ``window_row``), the renderin
 them each SQL statement, ``Connection.execute``, and the commit), and the garbage
 collector's passes (``gc.callbacks``, in any thread: the model's too). Printed: per stage the
 median over requests of its wall time per request and its share of the request's wall time,
-beside the request's wall time and the model time it reports (``model_ms``).
+beside the request's wall time, the model time it reports (``model_ms``) and the process's CPU
+time per request (all its threads: the loop's, the model worker's, the benchmark's own call;
+less moved by other processes' load than the wall time).
 
     OMP_NUM_THREADS=1 python benchmarks/bench_request_path.py [--windows 1 256 1024] [--repeats N]
         [--app-root DIR]
@@ -191,17 +193,24 @@ def main() -> None:
                 timings.clear()
                 walls: list[float] = []
                 models: list[float] = []
+                cpus: list[float] = []
                 for _ in range(repeats):
+                    c0 = time.process_time()
                     reply = post(path, payload, _headers(case))
+                    cpus.append(time.process_time() - c0)
                     assert reply.status_code == 200, reply.content[:300]
                     walls.append(reply.seconds)
                     models.append(float(_reported(reply)["model_ms"]) / 1e3)
                 wall = statistics.median(walls)
+                in_request = statistics.median(w / m for w, m in zip(walls, models, strict=True))
+                cpu = statistics.median(cpus)
                 lines.append(
                     f"| {n} | request wall time | {wall * 1e3:.3f} | 100 % | |\n"
                     f"| {n} | model_ms reported | {statistics.median(models) * 1e3:.3f} "
                     f"| {statistics.median(models) / wall:.0%} | in request "
-                    f"{statistics.median(w / m for w, m in zip(walls, models, strict=True)):.2f} |"
+                    f"{in_request:.2f} |\n"
+                    f"| {n} | request CPU time (all threads of the process) | "
+                    f"{cpu * 1e3:.3f} | {cpu / wall:.0%} | |"
                 )
                 for label, seconds in timings.items():
                     k = len(seconds) // repeats

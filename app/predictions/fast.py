@@ -292,6 +292,10 @@ async def _serve(
     as_arrow = batch and arrow.wants_arrow(request.headers.get("accept"))
     response = render_outcome(outcome, as_arrow=as_arrow)
     # a lone request writes its own run here (SQLite), else the writer thread groups it
-    await asyncio.wrap_future(writer.store_now(outcome.run, outcome.rows, presumed=presumed))
+    stored = writer.store_now(outcome.run, outcome.rows, presumed=presumed)
+    if stored.done():  # written here: no hop through the loop's self-pipe (wrap_future's)
+        stored.result()
+    else:
+        await asyncio.wrap_future(stored)
     observe(state.metrics, outcome)
     return response
