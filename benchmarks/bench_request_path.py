@@ -15,7 +15,9 @@ collector's passes (``gc.callbacks``, in any thread: the model's too). Printed: 
 median over requests of its wall time per request and its share of the request's wall time,
 beside the request's wall time, the model time it reports (``model_ms``) and the process's CPU
 time per request (all its threads: the loop's, the model worker's, the benchmark's own call;
-less moved by other processes' load than the wall time).
+less moved by other processes' load than the wall time), and the raw model call of the same
+windows (``hpinn.inference.Predictor.predict`` of the checkpoint, in the benchmark's thread,
+one after each request) with the ratio of the request's wall time to it.
 
     OMP_NUM_THREADS=1 python benchmarks/bench_request_path.py [--windows 1 256 1024] [--repeats N]
         [--app-root DIR]
@@ -47,6 +49,7 @@ from benchmarks.bench_api import (
     _checkpoint,
     _cycles,
     _headers,
+    _inputs,
     _payload,
     _reported,
     _settings_env,
@@ -168,6 +171,7 @@ def main() -> None:
 
     from app.core.settings import Settings
     from app.main import create_app
+    from hpinn.inference import Predictor
 
     timings: Timings = collections.defaultdict(list)
     _instrument(timings)
@@ -180,6 +184,7 @@ def main() -> None:
         env = _settings_env(work / "data", checkpoint)
         fields = {k.removeprefix("HPINN_").lower(): v for k, v in env.items()}
         app = create_app(Settings.model_validate(fields))
+        predictor = Predictor.from_checkpoint(checkpoint)  # the raw model call, this thread
         with warnings.catch_warnings(), TestClient(app) as client:
             warnings.simplefilter("ignore")
             post = _asgi_post(app, client.portal, {"Authorization": f"Bearer {BOOTSTRAP_KEY}"})
@@ -194,23 +199,33 @@ def main() -> None:
                 walls: list[float] = []
                 models: list[float] = []
                 cpus: list[float] = []
+                raws: list[float] = []
+                inputs = _inputs(bodies[:n])
+                for _ in range(3):
+                    predictor.predict(inputs)
                 for _ in range(repeats):
                     c0 = time.process_time()
                     reply = post(path, payload, _headers(case))
                     cpus.append(time.process_time() - c0)
+                    t0 = time.perf_counter()  # the raw model call, alternating with requests
+                    predictor.predict(inputs)
+                    raws.append(time.perf_counter() - t0)
                     assert reply.status_code == 200, reply.content[:300]
                     walls.append(reply.seconds)
                     models.append(float(_reported(reply)["model_ms"]) / 1e3)
                 wall = statistics.median(walls)
                 in_request = statistics.median(w / m for w, m in zip(walls, models, strict=True))
                 cpu = statistics.median(cpus)
+                raw = statistics.median(raws)
                 lines.append(
                     f"| {n} | request wall time | {wall * 1e3:.3f} | 100 % | |\n"
                     f"| {n} | model_ms reported | {statistics.median(models) * 1e3:.3f} "
                     f"| {statistics.median(models) / wall:.0%} | in request "
                     f"{in_request:.2f} |\n"
                     f"| {n} | request CPU time (all threads of the process) | "
-                    f"{cpu * 1e3:.3f} | {cpu / wall:.0%} | |"
+                    f"{cpu * 1e3:.3f} | {cpu / wall:.0%} | |\n"
+                    f"| {n} | raw model call (Predictor.predict, alternating) | "
+                    f"{raw * 1e3:.3f} | {raw / wall:.0%} | request / raw {wall / raw:.2f} |"
                 )
                 for label, seconds in timings.items():
                     k = len(seconds) // repeats
