@@ -101,6 +101,16 @@ def _rollups(connection: Connection, name: str) -> dict[str, list[dict[str, Any]
     }
 
 
+def _remove(engine: Any, run_ids: list[str], name: str) -> None:
+    """Delete what a test stored (other tests read every run and rollup row)."""
+    with engine.begin() as c:
+        for run_id in run_ids:
+            c.execute(text("DELETE FROM prediction_windows WHERE run_id = :id"), {"id": run_id})
+            c.execute(text("DELETE FROM prediction_runs WHERE id = :id"), {"id": run_id})
+        for table in _TABLES:
+            c.execute(text(f"DELETE FROM {table} WHERE model_name = :name"), {"name": name})
+
+
 def _through_sqlalchemy(
     connection: Connection, statement: Any, rows: Any
 ) -> None:  # the former path
@@ -136,8 +146,10 @@ def test_runs_written_on_the_cursor_equal_those_written_by_sqlalchemy(
         ).result()
     with engine.connect() as c:
         after_slow = _rollups(c, name)
-        assert _stored(c, fast_id) == _stored(c, slow_id)
+        stored = _stored(c, fast_id), _stored(c, slow_id)
     writer.close()
+    _remove(engine, [fast_id, slow_id], name)  # the session's database is shared
+    assert stored[0] == stored[1]
     if engine.dialect.name == "sqlite":  # the cursor path was taken
         assert any(key[0] == id(writer_module._INSERT_RUNS) for key in dbapi._COMPILED)
     # each write added the same to every rollup table: the first one created its rows, the
