@@ -6,7 +6,9 @@ A prediction request without an ``Idempotency-Key`` renders its response, then h
 :meth:`RunWriter.store`, which blocks the request's thread until the run is committed. The
 writer thread takes every run handed over meanwhile (at most ``max_runs``) and stores them
 together: one ``INSERT`` executemany for the runs, one for all their windows, and one upsert
-per rollup table for their summed share (``app.predictions.rollup``), then ONE commit. While a
+per rollup table for their summed share (``app.predictions.rollup``), then ONE commit. On
+SQLite these statements run on the transaction's DB-API cursor, compiled once by SQLAlchemy
+(``app.core.dbapi``: the same SQL and bound values, ~0.05 ms a statement less). While a
 transaction is being written the next runs queue up, so a loaded server groups without waiting
 and a lone request is written at once.
 
