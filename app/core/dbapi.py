@@ -17,7 +17,7 @@ through ``Connection.execute`` as before.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from sqlalchemy import Connection
@@ -42,7 +42,11 @@ def _compile(statement: Any, connection: Connection, keys: tuple[str, ...]) -> _
         or set(names) - set(keys)
     ):
         return None
-    processors = compiled._bind_processors  # the processors Core applies
+    # the processors Core applies: a private attribute of SQLAlchemy 2.0's compiler; a
+    # release without it sends every statement through ``Connection.execute`` again
+    processors = getattr(compiled, "_bind_processors", None)
+    if not isinstance(processors, Mapping):
+        return None
     return str(compiled), tuple(names), tuple(processors.get(n) for n in names)
 
 
