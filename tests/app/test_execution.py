@@ -131,26 +131,28 @@ def test_a_big_request_is_chunked_and_a_small_one_overtakes_it(
     model = _loaded(model_cache, checkpoint)
     executor = Executor(ExecutionConfig(batch_max_windows=64, batch_max_samples=80))
     big, small = _inputs(10, seed=20), _inputs(1, seed=40)
-    finished: list[tuple[str, int]] = []
+    q = executor.queue(model)
+    passes: list[list[int]] = []  # per forward pass, the size of each request served in it
+    execute = q._execute
+
+    def logged(batch: Any) -> None:
+        passes.append([job.n_windows for job, _ in batch])
+        execute(batch)
+
+    q._execute = logged  # type: ignore[method-assign]
     try:
         with ThreadPoolExecutor(2) as pool, _held(model):
             f_big = pool.submit(executor.run, model, big)  # 5 chunks of 2 windows x 40
             _taken(executor, model)
             f_small = pool.submit(executor.run, model, small)
             _wait_for(lambda: _queued(executor, model) == 2)
-            q = executor.queue(model)
-
-            def record(name: str) -> Callable[[Any], None]:
-                return lambda _: finished.append((name, q.forwards))
-
-            f_big.add_done_callback(record("big"))
-            f_small.add_done_callback(record("small"))
         big_out, small_out = f_big.result(10), f_small.result(10)
     finally:
         executor.close()
-    # passes: big 1 (in flight when small came), small (not served yet: first), big 2 ... 5
-    assert [n for n, _ in finished] == ["small", "big"]
-    assert dict(finished)["small"] == 2 and dict(finished)["big"] == 6
+    # passes: big 1 (in flight when small came), small (not served yet: first), big 2 ... 5.
+    # (Read from the passes, not from the pool futures' callbacks: a pool thread may return
+    # a few passes after its request was served.)
+    assert passes == [[10], [1], [10], [10], [10], [10]]
     assert len(big_out) == 10
     for g, w in zip(big_out + small_out, big + small, strict=True):
         _same(g, model.predict([w])[0])
