@@ -90,6 +90,19 @@ _ACTIVE = text("SELECT id FROM api_keys WHERE id IN :ids AND revoked_at IS NULL"
 _CHECKER_IDLE_S = 60.0
 
 
+def _read_state(connection: Connection, ids: Sequence[int]) -> tuple[tuple[int, int], set[int]]:
+    """The alias stamp and which of the key ids ``ids`` are active, read in ``connection``:
+    one statement for at most one key (the common case of a lone request; on SQLite on the
+    DB-API cursor, the same statement: ``app.core.dbapi``), else two."""
+    if len(ids) <= 1:
+        count, last, alive = fetch_one(connection, _CHECK, {"key_id": ids[0] if ids else -1})
+        active = set(ids) if alive else set()
+    else:
+        count, last = connection.execute(_STAMP).one()
+        active = set(connection.execute(_ACTIVE, {"ids": ids}).scalars())
+    return (int(count), int(last)), active
+
+
 _HEAP_SETTLED = threading.Event()
 
 
@@ -234,15 +247,7 @@ class ServingCache:
             try:
                 ids = sorted({k for k, _ in waiting if k is not None})
                 with self._engine.connect() as connection:
-                    if len(ids) <= 1:  # one statement (the common case of a lone request)
-                        count, last, alive = connection.execute(
-                            _CHECK, {"key_id": ids[0] if ids else -1}
-                        ).one()
-                        active = set(ids) if alive else set()
-                    else:
-                        count, last = connection.execute(_STAMP).one()
-                        active = set(connection.execute(_ACTIVE, {"ids": ids}).scalars())
-                stamp = (int(count), int(last))
+                    stamp, active = _read_state(connection, ids)
                 self._saw(stamp)
                 for key_id, future in waiting:
                     future.set_result(_Check(stamp=stamp, key_active=key_id in active))
@@ -307,14 +312,7 @@ class ServingCache:
         per presumption None, :class:`KeyRevoked` or :class:`AliasMoved`. A revoked key is
         forgotten."""
         ids = sorted({p.key_id for p in presumed if p.key_id is not None})
-        if len(ids) <= 1:
-            # SQLite: on the DB-API cursor, the same statement (app.core.dbapi)
-            count, last, alive = fetch_one(connection, _CHECK, {"key_id": ids[0] if ids else -1})
-            active = set(ids) if alive else set()
-        else:
-            count, last = connection.execute(_STAMP).one()
-            active = set(connection.execute(_ACTIVE, {"ids": ids}).scalars())
-        stamp = (int(count), int(last))
+        stamp, active = _read_state(connection, ids)
         self._saw(stamp)
         verdicts: list[Exception | None] = []
         for p in presumed:
