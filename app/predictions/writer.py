@@ -87,6 +87,16 @@ class _Pending:
     future: Future[None] = field(default_factory=Future)
 
 
+def _pending(
+    run: PredictionRun | RunRecord, rows: Sequence[dict[str, Any]], presumed: Presumed | None
+) -> _Pending:
+    """A run handed to the writer: its column values, window rows and presumption."""
+    values = (
+        run.columns() if isinstance(run, RunRecord) else {k: getattr(run, k) for k in _RUN_COLUMNS}
+    )
+    return _Pending(run=values, rows=rows, presumed=presumed)
+
+
 class RunWriter:
     """The writer thread of one application (module docstring).
 
@@ -164,12 +174,7 @@ class RunWriter:
         Raises:
             ServiceUnavailable: the service is shutting down.
         """
-        values = (
-            run.columns()
-            if isinstance(run, RunRecord)
-            else {k: getattr(run, k) for k in _RUN_COLUMNS}
-        )
-        item = _Pending(run=values, rows=rows, presumed=presumed)
+        item = _pending(run, rows, presumed)
         with self._cond:
             if self._life.closed:
                 raise ServiceUnavailable("the service is shutting down; retry on another replica")
@@ -209,19 +214,18 @@ class RunWriter:
             ServiceUnavailable: the service is shutting down.
         """
         with self._cond:
-            alone = self._inline and self._expected <= 1 and not self._pending
-            if self._life.closed or not alone or self._busy:
-                alone = False
-            else:
+            alone = (
+                self._inline
+                and self._expected <= 1
+                and not self._pending
+                and not self._busy
+                and not self._life.closed
+            )
+            if alone:
                 self._busy = True
         if not alone:
             return self.submit(run, rows, presumed=presumed)
-        values = (
-            run.columns()
-            if isinstance(run, RunRecord)
-            else {k: getattr(run, k) for k in _RUN_COLUMNS}
-        )
-        item = _Pending(run=values, rows=rows, presumed=presumed)
+        item = _pending(run, rows, presumed)
         try:
             self._write([item])
             if item.future.done() and item.future.exception() is None:
