@@ -10,7 +10,7 @@ import numpy.typing as npt
 import torch
 
 from app.core.serving import ServedVersion
-from app.predictions.render import construct
+from app.predictions.render import construct, record
 from app.predictions.schemas import DriveLimitCheck, DriveLimits
 from app.predictions.validation import PreparedWindow
 from app.registry.models import ModelVersion
@@ -124,27 +124,25 @@ def drive_limits_all(
     sizes = [len(p.hoist_force) for p in predictions]
     starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
     per_window: list[dict[str, DriveLimitCheck]] = [{} for _ in predictions]
+    exceeded = [False] * len(predictions)
     for name, (values, limit) in sources.items():
         if limit is None:
             continue
+        limit = float(limit)
         magnitude = np.abs(np.concatenate(values))
         peaks = np.maximum.reduceat(magnitude, starts).tolist()
         for i, peak in enumerate(peaks):
             first = None
             if peak > limit:
                 first = int(np.argmax(magnitude[starts[i] : starts[i] + sizes[i]] > limit))
-            per_window[i][name] = construct(
+                exceeded[i] = True
+            per_window[i][name] = record(  # in DriveLimitCheck's field order
                 DriveLimitCheck,
-                limit=float(limit),
-                peak=peak,
-                exceeded=first is not None,
-                first_index=first,
+                {"limit": limit, "peak": peak, "exceeded": first is not None, "first_index": first},
             )
     return [
-        construct(DriveLimits, exceeded=any(c.exceeded for c in checks.values()), checks=checks)
-        if checks
-        else None
-        for checks in per_window
+        record(DriveLimits, {"exceeded": flag, "checks": checks}) if checks else None
+        for checks, flag in zip(per_window, exceeded, strict=True)
     ]
 
 

@@ -21,7 +21,7 @@ from typing import Any, TypeVar
 import orjson
 from pydantic import BaseModel
 
-__all__ = ["construct", "dumps"]
+__all__ = ["construct", "dumps", "record"]
 
 _OPTIONS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_UTC_Z
 
@@ -42,20 +42,33 @@ def _fields(cls: type[BaseModel]) -> tuple[tuple[str, bool], ...]:
     return tuple((name, _is_float(f.annotation)) for name, f in cls.model_fields.items())
 
 
-def _plain(value: Any) -> Any:
-    if isinstance(value, BaseModel):
-        out: dict[str, Any] = {}
-        for name, is_float in _fields(type(value)):
-            v = getattr(value, name)
-            out[name] = float(v) if is_float and v is not None else _plain(v)
-        return out
-    if isinstance(value, list):
-        if value and isinstance(value[0], BaseModel | dict | list):
-            return [_plain(v) for v in value]
-        return value  # numbers or text: as they are
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    return value
+@lru_cache(maxsize=64)
+def _plan(cls: type[BaseModel]) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """The field names of ``cls`` in order, and those of its scalar float fields."""
+    fields = _fields(cls)
+    return tuple(name for name, _ in fields), tuple(name for name, f in fields if f)
+
+
+def _record(value: Any) -> dict[str, Any]:
+    """orjson's ``default``: a record's fields in declaration order (its ``__dict__`` as it is
+    when that holds exactly them, as :func:`construct` and validation build it; else copied in
+    order), a scalar float field given another number type as a ``float`` (pydantic writes
+    ``1`` in a float field as ``1.0``). orjson writes the values itself — numpy arrays, lists,
+    nested records through this function again — in one C pass over the tree."""
+    if not isinstance(value, BaseModel):
+        raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+    names, floats = _plan(type(value))
+    out = value.__dict__
+    if tuple(out) != names:
+        out = {name: getattr(value, name) for name in names}
+    copied = out is not value.__dict__
+    for name in floats:
+        v = out[name]
+        if v is not None and type(v) is not float:
+            if not copied:
+                out, copied = dict(out), True
+            out[name] = float(v)
+    return out
 
 
 _M = TypeVar("_M", bound=BaseModel)
@@ -93,6 +106,17 @@ def construct(cls: type[_M], **values: Any) -> _M:
     return model
 
 
+def record(cls: type[_M], values: dict[str, Any]) -> _M:
+    """:func:`construct` of ``values`` that hold every field of ``cls`` in declaration order,
+    as the caller guarantees (not checked: for the records built per window of a batch)."""
+    model = cls.__new__(cls)
+    _setattr(model, "__dict__", values)
+    _setattr(model, "__pydantic_fields_set__", set(values))
+    _setattr(model, "__pydantic_extra__", None)
+    _setattr(model, "__pydantic_private__", None)
+    return model
+
+
 def dumps(model: BaseModel) -> bytes:
     """``model`` as JSON, the text of ``model_dump_json`` (module docstring)."""
-    return orjson.dumps(_plain(model), option=_OPTIONS)
+    return orjson.dumps(model, default=_record, option=_OPTIONS)

@@ -4,8 +4,12 @@ before the commit stores nothing and answers with a problem document)."""
 
 from __future__ import annotations
 
+import gc
 import re
+import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from datetime import datetime
 from typing import Annotated
 
@@ -145,6 +149,57 @@ IdempotencyKey = Annotated[
 ]
 
 
+PAUSE_COLLECTIONS_WINDOWS = 64
+"""Requests of at least this many windows are served with the cyclic garbage collector paused
+(:func:`collections_paused`)."""
+
+
+class _CollectorPause:
+    """Pauses of the garbage collector, counted over threads: the first pause disables it (if it
+    was enabled), the last one to end enables it again."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._active = 0
+        self._disabled = False
+
+    @contextmanager
+    def paused(self) -> Iterator[None]:
+        with self._lock:
+            if self._active == 0:
+                self._disabled = gc.isenabled()
+                if self._disabled:
+                    gc.disable()
+            self._active += 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._active -= 1
+                if self._active == 0 and self._disabled:
+                    self._disabled = False
+                    gc.enable()
+
+
+_PAUSE = _CollectorPause()
+
+
+@contextmanager
+def collections_paused(windows: int) -> Iterator[None]:
+    """The block with Python's cyclic garbage collector paused when the request holds at least
+    :data:`PAUSE_COLLECTIONS_WINDOWS` windows. A big batch allocates ~10^5 container objects
+    (records, dicts, arrays' owners) that all live until its response is sent: without the
+    pause they trigger ~100 young-generation collections per 1024 windows, each traversing
+    what the request built so far, and all of it freed by reference counting at the end
+    anyway. Process-wide (other threads' cyclic garbage waits for the end of the pause, a
+    second at most); nested and concurrent pauses are counted."""
+    if windows < PAUSE_COLLECTIONS_WINDOWS:
+        yield
+        return
+    with _PAUSE.paused():
+        yield
+
+
 def service_means(state: AppState) -> service.ServiceMeans:
     """What ``state``'s application lends a prediction (:class:`service.ServiceMeans`)."""
     return service.ServiceMeans(
@@ -213,10 +268,11 @@ def predict_lean(
         call = body_call(body, api_key_id=key.key_id, started=started, stamp=stamp)
         batch = isinstance(body, BatchPredictionRequest)
         as_arrow = batch and arrow.wants_arrow(request.headers.get("accept"))
-        return _predict(
-            call, request_body=body, session=session, state=state, idempotency_key=None,
-            as_arrow=as_arrow,
-        )  # fmt: skip
+        with collections_paused(len(call.windows)):
+            return _predict(
+                call, request_body=body, session=session, state=state, idempotency_key=None,
+                as_arrow=as_arrow,
+            )  # fmt: skip
     finally:
         if session.in_transaction():
             rollback(session)
@@ -318,6 +374,19 @@ def predict_batch_arrow(
 ) -> Response:
     """The Arrow IPC form of the batch route (:mod:`app.predictions.arrow`)."""
     started = time.perf_counter()
+    with collections_paused(PAUSE_COLLECTIONS_WINDOWS):  # the table's size is not known yet
+        return _predict_arrow(request, body, session, state, key, idempotency_key, started)
+
+
+def _predict_arrow(
+    request: Request,
+    body: bytes,
+    session: Session,
+    state: AppState,
+    key: Principal,
+    idempotency_key: str | None,
+    started: float,
+) -> Response:
     decoded = arrow.read_batch(body)
     call = service.PredictionCall(
         windows=decoded.windows,
@@ -353,10 +422,12 @@ def predict_batch(
     idempotency_key: IdempotencyKey = None,
 ) -> Response:
     call = body_call(body, api_key_id=key.key_id, started=time.perf_counter())
-    return _predict(
-        call, request_body=body, session=session, state=state, idempotency_key=idempotency_key,
-        as_arrow=arrow.wants_arrow(request.headers.get("accept")),
-    )  # fmt: skip
+    with collections_paused(len(call.windows)):
+        return _predict(
+            call, request_body=body, session=session, state=state,
+            idempotency_key=idempotency_key,
+            as_arrow=arrow.wants_arrow(request.headers.get("accept")),
+        )  # fmt: skip
 
 
 router.add_api_route(

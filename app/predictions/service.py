@@ -62,6 +62,7 @@ from app.predictions.storage import (
     RunRecord,
     decode_arrays,
     encode_arrays,
+    encode_windows,
     model_ref,
     store_run,
     window_row,
@@ -547,7 +548,10 @@ def finish_prediction(
     results: list[WindowResult] = []
     rows: list[dict[str, Any]] = []
     limits = drive_limits_all(predictions, [p.arrays for p in prepared], shovel_config, speeds)
-    for i, (p, pred, limit) in enumerate(zip(prepared, predictions, limits, strict=True)):
+    blobs = encode_windows(prepared, predictions)  # together: one buffer for a batch's blobs
+    for i, (p, pred, limit, blob) in enumerate(
+        zip(prepared, predictions, limits, blobs, strict=True)
+    ):
         own = _window_warnings(version, p, pred)
         result = window_result(
             index=i,
@@ -560,7 +564,9 @@ def finish_prediction(
             as_arrays=True,
         )
         results.append(result)
-        rows.append(window_row(run_id=run_id, prepared=p, pred=pred, result=result, warnings=own))
+        rows.append(
+            window_row(run_id=run_id, prepared=p, pred=pred, result=result, warnings=own, blob=blob)
+        )
     flags = [r.drive_limits.exceeded for r in results if r.drive_limits is not None]
     material = plan.material
     idempotency = plan.idempotency

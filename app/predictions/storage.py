@@ -25,7 +25,7 @@ from sqlalchemy.orm import Session
 
 from app.predictions import rollup
 from app.predictions.models import PredictionRun, PredictionWindow
-from app.predictions.schemas import ModelRef, WindowResult
+from app.predictions.schemas import DriveLimits, ModelRef, WindowResult
 from app.predictions.validation import PreparedWindow
 from hpinn.inference import WindowPrediction
 from hpinn.names import OUTPUT_NAMES
@@ -35,6 +35,8 @@ __all__ = [
     "decode_arrays",
     "encode_arrays",
     "encode_window",
+    "encode_windows",
+    "limits_value",
     "model_ref",
     "store_run",
     "window_row",
@@ -84,18 +86,61 @@ def encode_window(prepared: PreparedWindow, pred: WindowPrediction) -> bytes:
     outputs (``out_<name>``) and, when asked, the latent intervals (``out_<name>_lower``,
     ``out_<name>_upper``, ``out_interval_level``)."""
     # encode_arrays makes each array contiguous little-endian float64 (one conversion, not two)
-    tensors: dict[str, FloatArray] = dict(prepared.arrays)
+    tensors = _window_tensors(prepared, pred)
+    for name, iv in (pred.intervals or {}).items():  # calibrated latent intervals, if asked
+        tensors[f"out_{name}_lower"] = iv.lower
+        tensors[f"out_{name}_upper"] = iv.upper
+        tensors["out_interval_level"] = np.array([iv.level], dtype=np.float64)
+    return encode_arrays(tensors)
+
+
+def _window_tensors(prepared: PreparedWindow, pred: WindowPrediction) -> dict[str, Any]:
+    """The arrays :func:`encode_window` stores for one window, by stored name (unconverted)."""
+    tensors: dict[str, Any] = dict(prepared.arrays)
     for name, arr in prepared.measured.items():
         tensors[_MEASURED_PREFIX + name] = arr
     for name in OUTPUT_NAMES:
         value = getattr(pred, name)
         if value is not None:
             tensors["out_" + name] = value
-    for name, iv in (pred.intervals or {}).items():  # calibrated latent intervals, if asked
-        tensors[f"out_{name}_lower"] = iv.lower
-        tensors[f"out_{name}_upper"] = iv.upper
-        tensors["out_interval_level"] = np.array([iv.level], dtype=np.float64)
-    return encode_arrays(tensors)
+    return tensors
+
+
+def encode_windows(
+    prepared: Sequence[PreparedWindow], predictions: Sequence[WindowPrediction]
+) -> list[bytes]:
+    """:func:`encode_window` of every window of a pass, the same bytes. When the windows store
+    the same arrays of the same length (a batch of one layout, no intervals), the blobs are
+    written together: one ``(windows, blob bytes)`` buffer with the shared header in front of
+    each row and one strided copy per stored array (a stacked ``(windows, samples)`` column),
+    then one ``tobytes`` per window — instead of a conversion, a ``tobytes`` and a join per
+    array and window."""
+    pairs = list(zip(prepared, predictions, strict=True))
+    if len(pairs) < 2 or any(w.intervals for _, w in pairs):
+        return [encode_window(p, w) for p, w in pairs]
+    tensors = [_window_tensors(p, w) for p, w in pairs]
+    names = sorted(tensors[0])
+    if any(len(t) != len(names) or any(n not in t for n in names) for t in tensors[1:]):
+        return [encode_window(p, w) for p, w in pairs]  # windows store different arrays
+    columns: list[FloatArray] = []
+    for name in names:
+        try:
+            stacked = np.stack([t[name] for t in tensors])
+        except ValueError:  # lengths differ: window by window
+            return [encode_window(p, w) for p, w in pairs]
+        if stacked.ndim != 2:
+            raise ValueError(f"encode_arrays: {name} must be 1-D, got shape {stacked.shape[1:]}")
+        columns.append(stacked)
+    header = _header(tuple((name, int(c.shape[1])) for name, c in zip(names, columns, strict=True)))
+    width = len(header) + sum(8 * int(c.shape[1]) for c in columns)
+    buffer = np.empty((len(pairs), width), dtype=np.uint8)
+    buffer[:, : len(header)] = np.frombuffer(header, dtype=np.uint8)
+    offset = len(header)
+    for column in columns:  # each array converted to little-endian float64, as encode_arrays
+        size = 8 * int(column.shape[1])
+        buffer[:, offset : offset + size].view("<f8")[...] = column
+        offset += size
+    return [row.tobytes() for row in buffer]
 
 
 def window_row(
@@ -105,30 +150,52 @@ def window_row(
     pred: WindowPrediction,
     result: WindowResult,
     warnings: Sequence[str] = (),
+    blob: bytes | None = None,
 ) -> dict[str, Any]:
     """The ``prediction_windows`` row of one predicted window (``warnings``: the window's own
-    guard messages; the run's configuration warnings are stored with the run)."""
-    hoist = result.residuals.hoist_force if result.residuals else None
-    crowd = result.residuals.crowd_force if result.residuals else None
-    return dict(
-        run_id=run_id,
-        position=result.index,
-        shovel_id=prepared.window.shovel_id,
-        cycle_id=prepared.window.cycle_id,
-        start_index=prepared.window.start_index,
-        n_steps=result.steps,
-        dt=prepared.dt,
-        arrays=encode_window(prepared, pred),
-        hoist_rmse=hoist.rmse if hoist else None,
-        hoist_mae=hoist.mae if hoist else None,
-        hoist_r2=hoist.r2 if hoist else None,
-        crowd_rmse=crowd.rmse if crowd else None,
-        crowd_mae=crowd.mae if crowd else None,
-        crowd_r2=crowd.r2 if crowd else None,
-        limits=result.drive_limits.model_dump() if result.drive_limits else None,
-        limit_exceeded=result.drive_limits.exceeded if result.drive_limits else None,
-        warnings=list(warnings) or None,
-    )
+    guard messages; the run's configuration warnings are stored with the run; ``blob``: its
+    :func:`encode_window`, when already written by :func:`encode_windows`)."""
+    residuals = result.residuals
+    hoist = residuals.hoist_force if residuals else None
+    crowd = residuals.crowd_force if residuals else None
+    limits = result.drive_limits
+    window = prepared.window
+    return {
+        "run_id": run_id,
+        "position": result.index,
+        "shovel_id": window.shovel_id,
+        "cycle_id": window.cycle_id,
+        "start_index": window.start_index,
+        "n_steps": result.steps,
+        "dt": prepared.dt,
+        "arrays": encode_window(prepared, pred) if blob is None else blob,
+        "hoist_rmse": hoist.rmse if hoist else None,
+        "hoist_mae": hoist.mae if hoist else None,
+        "hoist_r2": hoist.r2 if hoist else None,
+        "crowd_rmse": crowd.rmse if crowd else None,
+        "crowd_mae": crowd.mae if crowd else None,
+        "crowd_r2": crowd.r2 if crowd else None,
+        "limits": limits_value(limits) if limits else None,
+        "limit_exceeded": limits.exceeded if limits else None,
+        "warnings": list(warnings) or None,
+    }
+
+
+def limits_value(limits: DriveLimits) -> dict[str, Any]:
+    """The stored ``limits`` value of a window: ``limits.model_dump()`` of the service's
+    records, read from their fields (~1 µs instead of ~10 µs of the serializer per window)."""
+    return {
+        "exceeded": limits.exceeded,
+        "checks": {
+            name: {
+                "limit": c.limit,
+                "peak": c.peak,
+                "exceeded": c.exceeded,
+                "first_index": c.first_index,
+            }
+            for name, c in limits.checks.items()
+        },
+    }
 
 
 @dataclass
