@@ -45,14 +45,17 @@ import pyarrow.compute as pc
 from pydantic import BaseModel, TypeAdapter, ValidationError
 
 from app.core.errors import FieldError, InvalidInput
+from app.predictions import render
 from app.predictions.schemas import (
     _STRICT,
     BatchPredictionOut,
     IntervalsField,
+    LatentInterval,
     MaterialOverrides,
     ModelSelector,
     ShovelField,
     WindowIn,
+    WindowResult,
 )
 from hpinn.names import OUTPUT_NAMES
 
@@ -66,6 +69,7 @@ _REQUIRED = ("psi", "r", "depth")
 _OPTIONAL = ("psi_dot", "r_dot", "psi_ddot", "r_ddot", "t", "hoist_force", "crowd_force")
 _SCALARS = ("dt", "shovel_id", "cycle_id", "start_index")
 _COLUMNS = ("window", *_REQUIRED, *_OPTIONAL, *_SCALARS)
+_WINDOW_FIELDS = tuple(WindowIn.model_fields)
 OUTPUT_ARRAYS: tuple[str, ...] = OUTPUT_NAMES
 """The per-sample outputs of a response, one column each (the library's one list)."""
 INTERVAL_LATENTS = ("tangential_resistance", "normal_resistance", "loaded_mass")
@@ -260,7 +264,11 @@ def read_batch(body: bytes) -> ArrowBatch:
             except ValidationError as exc:
                 message = str(exc.errors(include_url=False)[0]["msg"])
                 raise InvalidInput(f"windows[{i}].{name}", message) from None
-    windows = [WindowIn.model_construct(**f) for f in fields]
+    # WindowIn.model_construct(**f) of each window (the values checked above), without its
+    # per-field default handling: ~25 µs a window
+    windows = [
+        render.record(WindowIn, {name: f.get(name) for name in _WINDOW_FIELDS}, f) for f in fields
+    ]
     return ArrowBatch(windows=windows, options=options)
 
 
@@ -281,6 +289,13 @@ def _column(values: Sequence[Any], lengths: Sequence[int]) -> pa.Array | None:
     return pa.array(np.concatenate([np.asarray(v, dtype=np.float64) for v in values]))
 
 
+_METADATA_OMITS: dict[type[BaseModel], frozenset[str]] = {
+    WindowResult: frozenset(OUTPUT_ARRAYS),
+    LatentInterval: frozenset({"lower", "upper"}),
+}
+"""What the response's metadata leaves out: the series (the table's columns)."""
+
+
 def write_batch(out: BatchPredictionOut) -> bytes:
     """The Arrow response of a batch (module docstring)."""
     lengths = [w.steps for w in out.windows]
@@ -299,10 +314,9 @@ def write_batch(out: BatchPredictionOut) -> bytes:
             )
             if column is not None:
                 columns[f"{name}_{side}"] = column
-    excluded: dict[str, Any] = dict.fromkeys(OUTPUT_ARRAYS, True)
-    excluded |= {f"{name}_interval": {"lower", "upper"} for name in INTERVAL_LATENTS}
-    meta = out.model_dump_json(exclude={"windows": {"__all__": excluded}})
-    table = pa.table(columns).replace_schema_metadata({METADATA_KEY: meta.encode()})
+    # the text of out.model_dump_json(exclude=...) of the series and the intervals' bounds
+    meta = render.dumps(out, omit=_METADATA_OMITS)
+    table = pa.table(columns).replace_schema_metadata({METADATA_KEY: meta})
     sink = pa.BufferOutputStream()
     with pa.ipc.new_stream(sink, table.schema) as writer:
         writer.write_table(table)

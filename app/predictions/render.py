@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import types
 import typing
+from collections.abc import Collection, Iterable, Mapping
 from functools import lru_cache
 from typing import Any, TypeVar
 
@@ -106,17 +107,31 @@ def construct(cls: type[_M], **values: Any) -> _M:
     return model
 
 
-def record(cls: type[_M], values: dict[str, Any]) -> _M:
+def record(cls: type[_M], values: dict[str, Any], fields_set: Iterable[str] | None = None) -> _M:
     """:func:`construct` of ``values`` that hold every field of ``cls`` in declaration order,
-    as the caller guarantees (not checked: for the records built per window of a batch)."""
+    as the caller guarantees (not checked: for the records built per window of a batch);
+    ``fields_set``: the fields given (``model_construct``'s ``model_fields_set``; default
+    all)."""
     model = cls.__new__(cls)
     _setattr(model, "__dict__", values)
-    _setattr(model, "__pydantic_fields_set__", set(values))
+    _setattr(model, "__pydantic_fields_set__", set(values if fields_set is None else fields_set))
     _setattr(model, "__pydantic_extra__", None)
     _setattr(model, "__pydantic_private__", None)
     return model
 
 
-def dumps(model: BaseModel) -> bytes:
-    """``model`` as JSON, the text of ``model_dump_json`` (module docstring)."""
-    return orjson.dumps(model, default=_record, option=_OPTIONS)
+def dumps(
+    model: BaseModel, *, omit: Mapping[type[BaseModel], Collection[str]] | None = None
+) -> bytes:
+    """``model`` as JSON, the text of ``model_dump_json`` (module docstring); ``omit``: per
+    record class, fields left out (``model_dump_json(exclude=...)`` of those fields of every
+    record of the class)."""
+    if not omit:
+        return orjson.dumps(model, default=_record, option=_OPTIONS)
+
+    def default(value: Any) -> dict[str, Any]:
+        out = _record(value)
+        left_out = omit.get(type(value))
+        return {k: v for k, v in out.items() if k not in left_out} if left_out else out
+
+    return orjson.dumps(model, default=default, option=_OPTIONS)

@@ -124,13 +124,17 @@ def encode_windows(
         return [encode_window(p, w) for p, w in pairs]  # windows store different arrays
     columns: list[FloatArray] = []
     for name in names:
-        try:
-            stacked = np.stack([t[name] for t in tensors])
-        except ValueError:  # lengths differ: window by window
+        arrays = [t[name] for t in tensors]
+        steps = len(arrays[0])
+        joined = None
+        if all(len(a) == steps for a in arrays):
+            try:
+                joined = np.concatenate(arrays)
+            except ValueError:  # arrays of other dimensions: encode_arrays refuses them
+                joined = None
+        if joined is None or joined.ndim != 1:  # lengths differ, or not 1-D: one by one
             return [encode_window(p, w) for p, w in pairs]
-        if stacked.ndim != 2:
-            raise ValueError(f"encode_arrays: {name} must be 1-D, got shape {stacked.shape[1:]}")
-        columns.append(stacked)
+        columns.append(joined.reshape(len(arrays), steps))  # 1-D arrays of one length
     header = _header(tuple((name, int(c.shape[1])) for name, c in zip(names, columns, strict=True)))
     width = len(header) + sum(8 * int(c.shape[1]) for c in columns)
     buffer = np.empty((len(pairs), width), dtype=np.uint8)

@@ -179,13 +179,17 @@ def prepare_windows(
 
     if len(windows) < 2:
         return one_by_one()
-    try:
-        collected = [
-            _collect(w, prefix=prefix(i), settings=settings) for i, w in enumerate(windows)
-        ]
-        dts = [_sampling_interval(w, prefix=prefix(i)) for i, w in enumerate(windows)]
-    except InvalidInput:  # the first refusal in window order (a sample check may come first)
-        return one_by_one()
+    uniform = _collect_uniform(windows, settings)
+    if uniform is not None:
+        collected, dts = uniform
+    else:
+        try:
+            collected = [
+                _collect(w, prefix=prefix(i), settings=settings) for i, w in enumerate(windows)
+            ]
+            dts = [_sampling_interval(w, prefix=prefix(i)) for i, w in enumerate(windows)]
+        except InvalidInput:  # the first refusal in window order (a sample check may be first)
+            return one_by_one()
     names = {(*a, *m) for a, m in collected}
     if len(names) != 1 or not _samples_pass(collected, dts, bounds):
         return one_by_one()
@@ -193,6 +197,56 @@ def prepare_windows(
         PreparedWindow(arrays=a, measured=m, dt=dt, window=w)
         for (a, m), dt, w in zip(collected, dts, windows, strict=True)
     ]
+
+
+_SAMPLED = (*ARRAY_FIELDS, "hoist_force", "crowd_force", "t")
+
+
+def _collect_uniform(
+    windows: Sequence[WindowIn], settings: Settings
+) -> tuple[list[tuple[dict[str, FloatArray], dict[str, FloatArray]]], list[float]] | None:
+    """What :func:`_collect` and :func:`_sampling_interval` give for every window, for a batch
+    whose windows all send the same arrays and ``dt`` (not ``t``) and pass the length checks:
+    one tight loop over the windows' field values, the fields to read and the fewest samples
+    found once from the first window. None when any window differs or fails a check (the
+    caller then checks them one by one, naming the first refusal)."""
+    first = windows[0].__dict__
+    if first.get("dt") is None:
+        return None
+    given = tuple(name for name in _SAMPLED if first.get(name) is not None)
+    absent = tuple(name for name in _SAMPLED if name not in given)
+    inputs = tuple(name for name in given if name in ARRAY_FIELDS)
+    measured = tuple(name for name in given if name not in ARRAY_FIELDS)
+    if "t" in given:
+        return None
+    need, most = min_steps(windows[0]), settings.max_window_steps
+    collected: list[tuple[dict[str, FloatArray], dict[str, FloatArray]]] = []
+    dts: list[float] = []
+    asarray, f64 = np.asarray, np.float64
+    for window in windows:
+        values = window.__dict__
+        dt = values.get("dt")
+        psi = values.get("psi")
+        if dt is None or psi is None or any(values.get(name) is not None for name in absent):
+            return None
+        n = len(psi)
+        if n < need or n > most:
+            return None
+        arrays: dict[str, FloatArray] = {}
+        for name in inputs:
+            value = values.get(name)
+            if value is None or len(value) != n:
+                return None
+            arrays[name] = asarray(value, dtype=f64)
+        forces: dict[str, FloatArray] = {}
+        for name in measured:
+            value = values.get(name)
+            if value is None or len(value) != n:
+                return None
+            forces[name] = asarray(value, dtype=f64)
+        collected.append((arrays, forces))
+        dts.append(float(dt))
+    return collected, dts
 
 
 def _samples_pass(

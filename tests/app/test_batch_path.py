@@ -91,3 +91,85 @@ def test_stored_limits_are_the_records_model_dump() -> None:
     assert all(lim is not None for lim in limits)
     stored = [limits_value(lim) for lim in limits if lim]
     assert stored == [lim.model_dump() for lim in limits if lim]
+
+
+def test_arrow_metadata_is_the_text_of_model_dump_json_without_the_series() -> None:
+    from datetime import UTC, datetime
+
+    from app.predictions import arrow, render
+    from app.predictions.schemas import BatchPredictionOut, ModelRef
+    from tests.app.test_fast_path import _result
+
+    created = datetime(2026, 12, 17, 2, 1, 2, 5, tzinfo=UTC)
+    model = ModelRef(name="m", version="1", sha256="0" * 64, kind="hpinn")
+    windows = [_result(True, np.random.default_rng(i), i) for i in range(3)]
+    out = BatchPredictionOut.model_construct(
+        id="run-1", created_at=created, model=model, latency_ms=3, model_ms=1.5,
+        windows=windows, warnings=["w"],
+    )  # fmt: skip
+    excluded: dict[str, Any] = dict.fromkeys(arrow.OUTPUT_ARRAYS, True)
+    excluded |= {f"{name}_interval": {"lower", "upper"} for name in arrow.INTERVAL_LATENTS}
+    reference = out.model_dump_json(exclude={"windows": {"__all__": excluded}}).encode()
+    assert render.dumps(out, omit=arrow._METADATA_OMITS) == reference
+    assert b'"loaded_mass_interval":{"level":0.9}' in reference  # the level is kept
+
+
+def test_arrow_windows_are_what_model_construct_builds() -> None:
+    import pyarrow as pa
+
+    from app.predictions import arrow
+    from benchmarks.bench_api import _arrow_payload
+
+    rng = np.random.default_rng(4)
+    bodies = [
+        {"psi": rng.uniform(0.2, 0.5, 9).tolist(), "r": rng.uniform(1, 2, 9).tolist(),
+         "depth": rng.uniform(0, 1, 9).tolist(), "dt": 0.1, "shovel_id": "s", "cycle_id": f"c{i}"}
+        for i in range(3)
+    ]  # fmt: skip
+    decoded = arrow.read_batch(_arrow_payload(bodies))
+    for window, body in zip(decoded.windows, bodies, strict=True):
+        given = {k: np.asarray(v) if isinstance(v, list) else v for k, v in body.items()}
+        reference = WindowIn.model_construct(**given)
+        assert list(window.__dict__) == list(reference.__dict__)
+        assert window.model_fields_set == reference.model_fields_set
+        assert window.__pydantic_extra__ == reference.__pydantic_extra__
+        assert window.__pydantic_private__ == reference.__pydantic_private__
+        for name, value in reference.__dict__.items():
+            np.testing.assert_array_equal(window.__dict__[name], value)
+    assert pa is not None
+
+
+def test_uniform_windows_are_collected_as_one_by_one(settings: Any) -> None:
+    from app.core.errors import InvalidInput
+    from app.predictions import validation
+
+    rng = np.random.default_rng(8)
+    n = 12
+
+    def body(i: int, **changes: Any) -> WindowIn:
+        values = {
+            "psi": rng.uniform(0.2, 0.5, n).tolist(), "r": rng.uniform(1, 2, n).tolist(),
+            "depth": rng.uniform(0, 1, n).tolist(), "dt": 0.1, "start_index": i,
+            "hoist_force": rng.uniform(1e5, 2e5, n).tolist(),
+        }  # fmt: skip
+        return WindowIn.model_validate({**values, **changes})
+
+    windows = [body(i) for i in range(5)]
+    uniform = validation._collect_uniform(windows, settings)
+    assert uniform is not None
+    collected, dts = uniform
+    for (arrays, forces), dt, w in zip(collected, dts, windows, strict=True):
+        alone = validation._collect(w, prefix="", settings=settings)
+        assert arrays.keys() == alone[0].keys() and forces.keys() == alone[1].keys()
+        for name in arrays:
+            np.testing.assert_array_equal(arrays[name], alone[0][name])
+        np.testing.assert_array_equal(forces["hoist_force"], alone[1]["hoist_force"])
+        assert dt == validation._sampling_interval(w, prefix="")
+    # anything else is left to the one-by-one checks, which name the first refusal
+    short = [*windows[:2], body(2, psi=[0.3] * 3, r=[1.0] * 3, depth=[0.0] * 3, hoist_force=None)]
+    assert validation._collect_uniform(short, settings) is None
+    timed = [*windows[:2], body(2, dt=None, t=[0.1 * k for k in range(n)])]
+    assert validation._collect_uniform(timed, settings) is None
+    with pytest.raises(InvalidInput) as caught:
+        validation.prepare_windows(short, batch=True, settings=settings, bounds=None)
+    assert caught.value.field == "windows[2].psi"
