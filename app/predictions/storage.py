@@ -119,9 +119,10 @@ def encode_windows(
     if len(pairs) < 2 or any(w.intervals for _, w in pairs):
         return [encode_window(p, w) for p, w in pairs]
     tensors = [_window_tensors(p, w) for p, w in pairs]
-    names = sorted(tensors[0])
-    if any(len(t) != len(names) or any(n not in t for n in names) for t in tensors[1:]):
+    keys = tensors[0].keys()
+    if any(t.keys() != keys for t in tensors[1:]):
         return [encode_window(p, w) for p, w in pairs]  # windows store different arrays
+    names = sorted(keys)
     columns: list[FloatArray] = []
     for name in names:
         arrays = [t[name] for t in tensors]
