@@ -110,6 +110,7 @@ def _instrument(timings: Timings) -> None:
         (service, "finish_prediction", "finish (results, window rows)"),
         (service, "drive_limits_all", "  of which drive limits"),
         (service, "window_result", "  of which window records"),
+        (service, "encode_windows", "  of which window blobs (together)"),
         (service, "window_row", "  of which window rows (blobs)"),
         (fast, "render_outcome", "render"),
         (router, "render_outcome", "render"),

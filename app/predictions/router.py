@@ -62,6 +62,8 @@ TimeQuery = Annotated[datetime | None, BeforeValidator(_iso_time), Query()]
 
 __all__ = [
     "body_call",
+    "body_collections_paused",
+    "collections_paused",
     "observe",
     "predict_lean",
     "render_outcome",
@@ -152,6 +154,10 @@ IdempotencyKey = Annotated[
 PAUSE_COLLECTIONS_WINDOWS = 64
 """Requests of at least this many windows are served with the cyclic garbage collector paused
 (:func:`collections_paused`)."""
+PAUSE_COLLECTIONS_BYTES = 512 * 1024
+"""Prediction requests whose body is at least this long (about 70 JSON windows of 120
+samples) are served with the collector paused from the body's first byte on
+(:func:`body_collections_paused`)."""
 
 
 class _CollectorPause:
@@ -194,6 +200,24 @@ def collections_paused(windows: int) -> Iterator[None]:
     anyway. Process-wide (other threads' cyclic garbage waits for the end of the pause, a
     second at most); nested and concurrent pauses are counted."""
     if windows < PAUSE_COLLECTIONS_WINDOWS:
+        yield
+        return
+    with _PAUSE.paused():
+        yield
+
+
+@contextmanager
+def body_collections_paused(scope: Scope) -> Iterator[None]:
+    """:func:`collections_paused` for a whole prediction request — reading and parsing its
+    body, the prediction, the response — when its declared ``Content-Length`` is at least
+    :data:`PAUSE_COLLECTIONS_BYTES` (a JSON parse of a big batch alone builds ~10^4 lists and
+    records: ~40 young-generation collections per 1024 windows without the pause)."""
+    declared = 0
+    for name, value in scope.get("headers", ()):
+        if name == b"content-length":
+            declared = int(value) if value.isdigit() else 0
+            break
+    if declared < PAUSE_COLLECTIONS_BYTES:
         yield
         return
     with _PAUSE.paused():
@@ -374,7 +398,8 @@ def predict_batch_arrow(
 ) -> Response:
     """The Arrow IPC form of the batch route (:mod:`app.predictions.arrow`)."""
     started = time.perf_counter()
-    with collections_paused(PAUSE_COLLECTIONS_WINDOWS):  # the table's size is not known yet
+    pause = PAUSE_COLLECTIONS_WINDOWS if len(body) >= PAUSE_COLLECTIONS_BYTES else 0
+    with collections_paused(pause):  # the table's window count is not known yet: its size
         return _predict_arrow(request, body, session, state, key, idempotency_key, started)
 
 

@@ -173,3 +173,61 @@ def test_uniform_windows_are_collected_as_one_by_one(settings: Any) -> None:
     with pytest.raises(InvalidInput) as caught:
         validation.prepare_windows(short, batch=True, settings=settings, bounds=None)
     assert caught.value.field == "windows[2].psi"
+
+
+def test_collector_pauses_are_counted_and_restore_the_collector() -> None:
+    import gc
+
+    from app.predictions.router import PAUSE_COLLECTIONS_WINDOWS, collections_paused
+
+    assert gc.isenabled()
+    with collections_paused(PAUSE_COLLECTIONS_WINDOWS - 1):
+        assert gc.isenabled()  # a small request: not paused
+    with collections_paused(PAUSE_COLLECTIONS_WINDOWS):
+        assert not gc.isenabled()
+        with collections_paused(1024):  # nested (another thread's big request): counted
+            assert not gc.isenabled()
+        assert not gc.isenabled()  # the outer pause still holds
+    assert gc.isenabled()
+    gc.disable()  # disabled by someone else: left disabled
+    try:
+        with collections_paused(1024):
+            assert not gc.isenabled()
+        assert not gc.isenabled()
+    finally:
+        gc.enable()
+
+
+def test_a_big_batch_is_parsed_and_served_with_the_collector_paused(
+    client: Any, admin_headers: dict[str, str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import gc
+
+    from app.predictions import router, service
+    from app.predictions.schemas import BatchPredictionRequest
+    from tests.app.test_serving_path import WINDOW
+
+    seen: dict[str, list[bool]] = {"parse": [], "finish": []}
+    parse = BatchPredictionRequest.model_validate_json.__func__  # type: ignore[attr-defined]
+    finish = service.finish_prediction
+
+    def parsed(cls: Any, *args: Any, **kwargs: Any) -> Any:
+        seen["parse"].append(gc.isenabled())
+        return parse(cls, *args, **kwargs)
+
+    def finished(*args: Any, **kwargs: Any) -> Any:
+        seen["finish"].append(gc.isenabled())
+        return finish(*args, **kwargs)
+
+    monkeypatch.setattr(BatchPredictionRequest, "model_validate_json", classmethod(parsed))
+    monkeypatch.setattr(service, "finish_prediction", finished)
+    body = {"windows": [WINDOW] * router.PAUSE_COLLECTIONS_WINDOWS}
+    small = client.post("/v1/predictions:batch", json={"windows": [WINDOW] * 9},
+                        headers=admin_headers)  # fmt: skip
+    assert small.status_code == 200, small.text
+    assert seen == {"parse": [True], "finish": [True]}  # below both thresholds: not paused
+    monkeypatch.setattr(router, "PAUSE_COLLECTIONS_BYTES", 1024)
+    big = client.post("/v1/predictions:batch", json=body, headers=admin_headers)
+    assert big.status_code == 200, big.text
+    assert seen == {"parse": [True, False], "finish": [True, False]}
+    assert gc.isenabled()
