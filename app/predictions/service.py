@@ -45,7 +45,7 @@ from app.predictions.limits import (
     serving_shovel,
 )
 from app.predictions.models import PredictionRun
-from app.predictions.render import construct
+from app.predictions.render import record
 from app.predictions.schemas import (
     ChannelResidual,
     DriveLimits,
@@ -731,8 +731,11 @@ def window_result(
     float64 numpy arrays, for :func:`app.predictions.render.dumps` and the Arrow form; else
     Python lists)."""
 
+    stored = outputs if isinstance(outputs, dict) else None
+    predicted = outputs if not isinstance(outputs, dict) else None
+
     def out(name: str) -> Any:
-        value = outputs.get("out_" + name) if isinstance(outputs, dict) else getattr(outputs, name)
+        value = stored.get("out_" + name) if stored is not None else getattr(predicted, name)
         if value is None:
             return None
         if as_arrays:
@@ -741,26 +744,34 @@ def window_result(
 
     hoist, crowd = out("hoist_force"), out("crowd_force")
     assert hoist is not None and crowd is not None
-    # built from the service's own checked values (finite floats, models): not validated again
-    return construct(
+    asked = stored is not None or (predicted is not None and bool(predicted.intervals))
+    # built from the service's own checked values (finite floats, models): not validated
+    # again; every field of WindowResult, in its declaration order
+    return record(
         WindowResult,
-        index=index,
-        steps=len(hoist),
-        dt=dt,
-        shovel_id=window.shovel_id if window is not None else shovel_id,
-        cycle_id=window.cycle_id if window is not None else cycle_id,
-        start_index=window.start_index if window is not None else start_index,
-        hoist_force=hoist,
-        crowd_force=crowd,
-        tangential_resistance=out("tangential_resistance"),
-        normal_resistance=out("normal_resistance"),
-        kinetic_energy=out("kinetic_energy"),
-        potential_energy=out("potential_energy"),
-        loaded_mass=out("loaded_mass"),
-        residuals=residuals,
-        drive_limits=limits,
-        warnings=list(warnings),
-        tangential_resistance_interval=_interval(outputs, "tangential_resistance"),
-        normal_resistance_interval=_interval(outputs, "normal_resistance"),
-        loaded_mass_interval=_interval(outputs, "loaded_mass"),
+        {
+            "index": index,
+            "steps": len(hoist),
+            "dt": dt,
+            "shovel_id": window.shovel_id if window is not None else shovel_id,
+            "cycle_id": window.cycle_id if window is not None else cycle_id,
+            "start_index": window.start_index if window is not None else start_index,
+            "hoist_force": hoist,
+            "crowd_force": crowd,
+            "tangential_resistance": out("tangential_resistance"),
+            "normal_resistance": out("normal_resistance"),
+            "kinetic_energy": out("kinetic_energy"),
+            "potential_energy": out("potential_energy"),
+            "loaded_mass": out("loaded_mass"),
+            "residuals": residuals,
+            "drive_limits": limits,
+            "warnings": list(warnings),
+            "tangential_resistance_interval": (
+                _interval(outputs, "tangential_resistance") if asked else None
+            ),
+            "normal_resistance_interval": _interval(outputs, "normal_resistance")
+            if asked
+            else None,
+            "loaded_mass_interval": _interval(outputs, "loaded_mass") if asked else None,
+        },
     )

@@ -231,3 +231,17 @@ def test_a_big_batch_is_parsed_and_served_with_the_collector_paused(
     assert big.status_code == 200, big.text
     assert seen == {"parse": [True, False], "finish": [True, False]}
     assert gc.isenabled()
+
+
+def test_window_records_are_what_model_construct_builds() -> None:
+    from app.predictions.schemas import WindowResult
+    from tests.app.test_fast_path import _result
+
+    for as_arrays in (True, False):
+        built = _result(as_arrays, np.random.default_rng(1), 2)
+        reference = WindowResult.model_construct(**built.__dict__)
+        assert list(built.__dict__) == list(WindowResult.model_fields)
+        assert built.model_fields_set == reference.model_fields_set
+        from app.predictions import render
+
+        assert render.dumps(built) == render.dumps(reference)
