@@ -8,10 +8,12 @@ run (nothing else is changed): the body's parsing (``model_validate_json`` of th
 model), the presumption of key and selection (``ServingCache.presume``), the checks and model
 inputs (``service.prepare_prediction``), the model's queue (``Executor.run_async`` on the
 loop, ``Executor.run_completing`` in a pool thread), the results (``service.finish_prediction``;
-inside it ``drive_limits_all``, ``window_result``, ``window_row``), the rendering
+inside it ``drive_limits_all``, ``encode_windows`` (the blobs of a batch, written together),
+``window_result``, ``window_row``), the rendering
 (``render_outcome``), the stored run (``RunWriter.store_now`` / ``RunWriter.store``; inside
 them each SQL statement, ``Connection.execute``, and the commit), and the garbage
-collector's passes (``gc.callbacks``, in any thread: the model's too). Printed: per stage the
+collector's passes (``gc.callbacks``, in any thread: the model's, and the raw model calls'
+between the requests too). Printed: per stage the
 median over requests of its wall time per request and its share of the request's wall time,
 beside the request's wall time, the model time it reports (``model_ms``) and the process's CPU
 time per request (all its threads: the loop's, the model worker's, the benchmark's own call;

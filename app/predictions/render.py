@@ -8,7 +8,8 @@ writes the same record with lists — the same fields in the same order, the sam
 value: floats in their shortest round-trip form (``1e+16``, ``-0.0``), a ``float`` field given
 an integer as ``1.0``, UTC date-times with ``Z``, non-finite numbers as ``null``
 (``tests/app/test_serving_path.py`` compares the bytes) — without a Python float object and a
-pydantic serializer call per sample.
+pydantic serializer call per sample; orjson walks the records itself, its ``default`` hook
+giving each record's fields (:func:`_record`).
 """
 
 from __future__ import annotations
