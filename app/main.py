@@ -60,7 +60,7 @@ from app.execution import ExecutionConfig, Executor
 from app.jobs.engine import configure as configure_task_engine
 from app.keys.service import count_keys, create_key
 from app.predictions import fast
-from app.predictions.router import body_collections_paused
+from app.predictions.router import BodyPause
 from app.predictions.writer import RunWriter
 from app.registry import service as registry
 from app.registry.models import AliasEvent, ModelAlias, ModelVersion
@@ -280,8 +280,10 @@ class ServiceApp(FastAPI):
             and scope["path"] in fast.PATHS
             and not self.root_path
         ):
-            with body_collections_paused(scope):  # a big batch: no collections while served
-                await fast.serve(self, scope, receive, send, super().__call__)
+            with BodyPause(scope) as pause:  # a big batch: no collections while computed
+                await fast.serve(
+                    self, scope, pause.receive(receive), pause.send(send), super().__call__
+                )
             return
         await super().__call__(scope, receive, send)
 

@@ -9,7 +9,7 @@ import re
 import threading
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from datetime import datetime
 from typing import Annotated
 
@@ -18,7 +18,7 @@ from fastapi.routing import APIRoute
 from pydantic import BaseModel, BeforeValidator
 from sqlalchemy.orm import Session
 from starlette.routing import Match
-from starlette.types import Scope
+from starlette.types import Message, Receive, Scope, Send
 
 from app.core.auth import Principal, authorize, resolve_principal
 from app.core.db import commit, rollback
@@ -61,8 +61,8 @@ TimeQuery = Annotated[datetime | None, BeforeValidator(_iso_time), Query()]
 """A time filter: an ISO 8601 date-time (a time zone is recommended; naive means UTC)."""
 
 __all__ = [
+    "BodyPause",
     "body_call",
-    "body_collections_paused",
     "collections_paused",
     "observe",
     "predict_lean",
@@ -156,8 +156,8 @@ PAUSE_COLLECTIONS_WINDOWS = 64
 (:func:`collections_paused`)."""
 PAUSE_COLLECTIONS_BYTES = 512 * 1024
 """Prediction requests whose body is at least this long (about 70 JSON windows of 120
-samples) are served with the collector paused from the body's first byte on
-(:func:`body_collections_paused`)."""
+samples) are served with the collector paused from the body's last byte to the response
+(:class:`BodyPause`)."""
 
 
 class _CollectorPause:
@@ -206,22 +206,63 @@ def collections_paused(windows: int) -> Iterator[None]:
         yield
 
 
-@contextmanager
-def body_collections_paused(scope: Scope) -> Iterator[None]:
-    """:func:`collections_paused` for a whole prediction request — reading and parsing its
-    body, the prediction, the response — when its declared ``Content-Length`` is at least
+class BodyPause:
+    """:func:`collections_paused` for the part of one prediction request that only computes —
+    from its body's last byte to the start of its response: parsing, the prediction, the
+    rendering — when its declared ``Content-Length`` is at least
     :data:`PAUSE_COLLECTIONS_BYTES` (a JSON parse of a big batch alone builds ~10^4 lists and
-    records: ~40 young-generation collections per 1024 windows without the pause)."""
-    declared = 0
-    for name, value in scope.get("headers", ()):
-        if name == b"content-length":
-            declared = int(value) if value.isdigit() else 0
-            break
-    if declared < PAUSE_COLLECTIONS_BYTES:
-        yield
-        return
-    with _PAUSE.paused():
-        yield
+    records: ~40 young-generation collections per 1024 windows without the pause). Neither a
+    slow upload nor a slow reader of the response holds the pause. Use: ``with
+    BodyPause(scope) as pause:`` then the app called with ``pause.receive(receive)`` and
+    ``pause.send(send)``; the pause ends at the latest with the block."""
+
+    def __init__(self, scope: Scope) -> None:
+        declared = 0
+        for name, value in scope.get("headers", ()):
+            if name == b"content-length":
+                declared = int(value) if value.isdigit() else 0
+                break
+        self.big = declared >= PAUSE_COLLECTIONS_BYTES
+        self._held: AbstractContextManager[None] | None = None
+
+    def __enter__(self) -> BodyPause:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._end()
+
+    def _end(self) -> None:
+        held, self._held = self._held, None
+        if held is not None:
+            held.__exit__(None, None, None)
+
+    def receive(self, receive: Receive) -> Receive:
+        """``receive`` that starts the pause once the whole body has arrived."""
+        if not self.big:
+            return receive
+
+        async def received() -> Message:
+            message = await receive()
+            last = message["type"] == "http.request" and not message.get("more_body", False)
+            if last and self._held is None:
+                held = _PAUSE.paused()
+                held.__enter__()
+                self._held = held
+            return message
+
+        return received
+
+    def send(self, send: Send) -> Send:
+        """``send`` that ends the pause when the response starts."""
+        if not self.big:
+            return send
+
+        async def sending(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                self._end()
+            await send(message)
+
+        return sending
 
 
 def service_means(state: AppState) -> service.ServiceMeans:

@@ -245,3 +245,45 @@ def test_window_records_are_what_model_construct_builds() -> None:
         from app.predictions import render
 
         assert render.dumps(built) == render.dumps(reference)
+
+
+def test_a_big_requests_pause_lasts_from_its_body_to_its_response() -> None:
+    import asyncio
+    import gc
+
+    from app.predictions.router import PAUSE_COLLECTIONS_BYTES, BodyPause
+
+    def scope(size: int) -> dict[str, Any]:
+        return {"headers": [(b"content-length", str(size).encode())]}
+
+    seen: list[tuple[str, bool]] = []
+
+    async def receive_from(chunks: list[dict[str, Any]]) -> dict[str, Any]:
+        return chunks.pop(0)
+
+    async def send(message: dict[str, Any]) -> None:
+        seen.append((message["type"], gc.isenabled()))
+
+    async def request(size: int) -> None:
+        chunks = [
+            {"type": "http.request", "body": b"a", "more_body": True},
+            {"type": "http.request", "body": b"b", "more_body": False},
+        ]
+        with BodyPause(scope(size)) as pause:
+            receive, sending = pause.receive(lambda: receive_from(chunks)), pause.send(send)
+            await receive()
+            seen.append(("first chunk", gc.isenabled()))  # a slow upload: not paused yet
+            await receive()
+            seen.append(("whole body", gc.isenabled()))
+            await sending({"type": "http.response.start"})
+            await sending({"type": "http.response.body"})  # a slow reader: not paused
+        seen.append(("after", gc.isenabled()))
+
+    asyncio.run(request(PAUSE_COLLECTIONS_BYTES))
+    assert seen == [
+        ("first chunk", True), ("whole body", False), ("http.response.start", True),
+        ("http.response.body", True), ("after", True),
+    ]  # fmt: skip
+    seen.clear()
+    asyncio.run(request(PAUSE_COLLECTIONS_BYTES - 1))  # a small body: never paused
+    assert all(enabled for _, enabled in seen)
