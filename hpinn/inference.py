@@ -48,6 +48,7 @@ import numpy.typing as npt
 import torch
 from torch import nn
 
+from hpinn.case_history import CaseHistory, shovel_intervals
 from hpinn.checkpoint import LoadedCheckpoint, Manifest, load_checkpoint
 from hpinn.data.batching import BATCH_COLUMNS, complete_derivatives, pad_index
 from hpinn.data.columns import DERIVATIVE_COLUMNS
@@ -55,6 +56,7 @@ from hpinn.names import OUTPUT_NAMES
 from hpinn.types import LoadPrediction, SequenceBatch
 from hpinn.uncertainty import (
     Calibration,
+    CaseType,
     Interval,
     calibration_of,
     file_intervals,
@@ -134,6 +136,9 @@ class WindowPrediction:
         intervals: latent name -> calibrated `hpinn.uncertainty.Interval` (lower, upper
             arrays), for the latents the model estimates; None when not asked for
             (``predict(..., intervals=True)``) or the checkpoint is not calibrated.
+        case_types: latent name -> the `hpinn.uncertainty.CaseType` whose interval the
+            latent got from its shovel's history (``predict(..., histories=...)``,
+            `hpinn.case_history`); None where every interval is the per-window one.
     """
 
     hoist_force: FloatArray
@@ -144,6 +149,7 @@ class WindowPrediction:
     potential_energy: FloatArray | None = None
     loaded_mass: FloatArray | None = None
     intervals: dict[str, Interval] | None = None
+    case_types: dict[str, CaseType] | None = None
 
     @property
     def steps(self) -> int:
@@ -421,6 +427,7 @@ class Predictor:
         intervals: bool = False,
         measured: Sequence[tuple[npt.ArrayLike, npt.ArrayLike] | None] | None = None,
         one_shovel: bool = False,
+        histories: Sequence[CaseHistory | None] | None = None,
     ) -> list[WindowPrediction]:
         """Predict every window in one vectorised forward pass.
 
@@ -440,6 +447,8 @@ class Predictor:
             one_shovel: with ``intervals`` and ``measured``: the windows are consecutive
                 whole dig cycles of one shovel and material, like a file; then the per-file
                 calibration applies (`predict_intervals`).
+            histories: with ``intervals``: per window, its shovel's
+                `hpinn.case_history.CaseHistory` (or None); see `predict_intervals`.
 
         Returns:
             One `WindowPrediction` per window, each as long as its window.
@@ -481,7 +490,7 @@ class Predictor:
                 )
             )
         if intervals:
-            return self._with_intervals(batch, out, material, measured, one_shovel)
+            return self._with_intervals(batch, out, material, measured, one_shovel, histories)
         return out
 
     def predict_intervals(
@@ -492,6 +501,7 @@ class Predictor:
         *,
         measured: Sequence[tuple[npt.ArrayLike, npt.ArrayLike] | None] | None = None,
         one_shovel: bool = False,
+        histories: Sequence[CaseHistory | None] | None = None,
     ) -> list[WindowPrediction]:
         """``predictions`` (of ``predict(windows, material)``) with their latent intervals.
 
@@ -520,11 +530,24 @@ class Predictor:
                 material, whole cycles in order); a call that mixes shovels would be
                 covered as if it were one. False: each window on its own, whatever the
                 call holds.
+            histories: per window, the `hpinn.case_history.CaseHistory` of its shovel (one
+                object per shovel, kept by the caller across calls; None: no history), for
+                single windows streamed one call at a time. A window with a history and
+                ``measured`` forces is added to it; once its history holds one whole block
+                (the dataset calibration's ``block_windows`` measured windows), each gated
+                latent gets the interval of the case type its shovel's Z picks
+                (`hpinn.case_history.shovel_intervals`; the type in
+                `WindowPrediction.case_types`), the per-file method spread over calls.
+                Before that, and without forces, the per-window intervals. Ignored with
+                ``one_shovel``, and where the calibration has no case types.
+
+        Raises:
+            ValueError: ``histories`` has not one entry per window.
         """
         if not windows:
             return []
         batch = _make_batch([_validate(w, i) for i, w in enumerate(windows)], self._dtype)
-        return self._with_intervals(batch, predictions, material, measured, one_shovel)
+        return self._with_intervals(batch, predictions, material, measured, one_shovel, histories)
 
     def _with_intervals(
         self,
@@ -533,12 +556,26 @@ class Predictor:
         material: Any,
         measured: Sequence[tuple[npt.ArrayLike, npt.ArrayLike] | None] | None = None,
         one_shovel: bool = False,
+        histories: Sequence[CaseHistory | None] | None = None,
     ) -> list[WindowPrediction]:
         if self.calibration is None:
             return list(predictions)
+        if histories is not None and len(histories) != len(predictions):
+            raise ValueError(
+                f"histories has {len(histories)} entries for {len(predictions)} windows"
+            )
         if one_shovel and measured is not None and self.calibration.dataset is not None:
             found = file_intervals(self.model, batch, predictions, self.calibration,
                                    material=material, measured=measured)  # fmt: skip
+        elif histories is not None and any(h is not None for h in histories):
+            streamed = shovel_intervals(self.model, batch, predictions, self.calibration,
+                                        material=material, measured=measured,
+                                        histories=histories)  # fmt: skip
+            return [
+                replace(p, intervals=iv or None, case_types=kinds or None)
+                for p, iv, kinds in zip(predictions, streamed.intervals, streamed.case_types,
+                                        strict=True)
+            ]  # fmt: skip
         else:
             found = window_intervals(self.model, batch, predictions, self.calibration,
                                      material=material, measured=measured)  # fmt: skip

@@ -654,10 +654,155 @@ class ResidualFit(NamedTuple):
             windows without a measured force.
         sd: latent -> ``(B, T)``, sqrt(J(t)ᵀ Σ_α J(t)) with J_k(t) = ŷ_k(t) − ŷ(t) and Σ_α
             the posterior covariance of α: the part of the shift the noise alone would give.
+        alpha: ``(B, K)`` the α of each window's block (dimensionless), or None.
+        cov: ``(B, K, K)`` the Σ_α of each window's block, or None.
     """
 
     shift: dict[str, FloatArray]
     sd: dict[str, FloatArray]
+    alpha: FloatArray | None = None
+    cov: FloatArray | None = None
+
+
+class ResidualStats(NamedTuple):
+    """Per window and channel (hoist, crowd), the sufficient statistics of the residual fit
+    (`residual_fit`) over the channel's measured samples: everything the fit of a block
+    needs from a window, ``2 (K² + K + 2)`` numbers whatever its length (`residual_stats`;
+    what a shovel's history keeps per window, `hpinn.case_history`).
+
+    Attributes:
+        xtx: ``(B, 2, K, K)`` Σ_t X_k(t) X_l(t), X_k = F̂_k − F̂ (N²).
+        xtr: ``(B, 2, K)`` Σ_t X_k(t) r(t), r = F_measured − F̂ (N²).
+        rtr: ``(B, 2)`` Σ_t r(t)² (N²).
+        samples: ``(B, 2)`` measured samples (at least 1).
+        measured: ``(B,)`` whether the window has any measured sample.
+    """
+
+    xtx: FloatArray
+    xtr: FloatArray
+    rtr: FloatArray
+    samples: FloatArray
+    measured: npt.NDArray[np.bool_]
+
+    def select(self, rows: npt.ArrayLike) -> ResidualStats:
+        """The statistics of some windows (an index or a boolean mask over B)."""
+        idx = np.asarray(rows)
+        return ResidualStats(self.xtx[idx], self.xtr[idx], self.rtr[idx], self.samples[idx],
+                             self.measured[idx])  # fmt: skip
+
+
+def residual_stats(
+    residual: npt.ArrayLike, force_changes: Sequence[npt.ArrayLike], mask: npt.ArrayLike
+) -> ResidualStats:
+    """`ResidualStats` of each window: ``residual`` ``(B, T, 2)`` measured minus nominal
+    motor forces (NaN where not measured), ``force_changes`` K arrays ``(B, T, 2)``,
+    ``mask`` ``(B, T)`` real samples.
+
+    Raises:
+        ValueError: a shape mismatch.
+    """
+    r = np.asarray(residual, dtype=np.float64)
+    m = np.asarray(mask, dtype=bool)
+    b, t = m.shape
+    k = len(force_changes)
+    if r.shape != (b, t, 2):
+        raise ValueError(f"residual must have shape {(b, t, 2)}, got {r.shape}")
+    valid = m[..., None] & np.isfinite(r)  # (B, T, 2)
+    measured: npt.NDArray[np.bool_] = np.asarray(valid.any(axis=(1, 2)), dtype=bool)
+    rz = np.where(valid, r, 0.0)
+    count = np.maximum(valid.sum(axis=1), 1).astype(np.float64)  # (B, 2)
+    x = np.zeros((b, t, 2, k))
+    for j, f in enumerate(force_changes):
+        x[..., j] = np.where(valid, np.asarray(f, dtype=np.float64), 0.0)
+    return ResidualStats(
+        xtx=np.einsum("btck,btcl->bckl", x, x),
+        xtr=np.einsum("btck,btc->bck", x, rz),
+        rtr=np.einsum("btc,btc->bc", rz, rz),
+        samples=count,
+        measured=measured,
+    )
+
+
+def fit_blocks(
+    stats: ResidualStats,
+    blocks: npt.ArrayLike | None = None,
+    *,
+    prior: float = RESIDUAL_PRIOR,
+) -> tuple[FloatArray, FloatArray]:
+    """α and Σ_α of each window's block (``(B, K)``, ``(B, K, K)``) from the windows'
+    `ResidualStats`: the ridge fit of `residual_fit`, the normal equations summed over the
+    windows of a block (``blocks``: one label per window; None: each window alone), each
+    window and channel divided by its noise scale s_j = the RMS residual the previous fit
+    leaves (`_NOISE_ITERATIONS` fits; the first s_j is the raw residual's)::
+
+        s_j² = (rᵀr − 2 αᵀXᵀr + αᵀXᵀXα) / n_j
+        α = (Σ_b Σ_j XᵀX / s_j² + I/prior²)⁻¹ Σ_b Σ_j Xᵀr / s_j²,   Σ_α = (…)⁻¹
+
+    Raises:
+        ValueError: ``prior`` ≤ 0, or ``blocks`` has not one label per window.
+    """
+    if not prior > 0:
+        raise ValueError(f"prior must be > 0, got {prior}")
+    b, k = stats.xtr.shape[0], stats.xtr.shape[2]
+    labels = np.arange(b) if blocks is None else np.asarray(blocks).reshape(-1)
+    if labels.shape[0] != b:
+        raise ValueError(f"blocks has {labels.shape[0]} labels for {b} windows")
+    _, block = np.unique(labels, return_inverse=True)  # (B,) block index per window
+    block = block.reshape(-1)
+    n_blocks = int(block.max()) + 1 if b else 0
+    alpha: FloatArray = np.zeros((b, k))
+    cov: FloatArray = np.broadcast_to(np.eye(k) * prior**2, (b, k, k)).copy()
+    for _ in range(_NOISE_ITERATIONS):  # noise scale from the residual left by the fit
+        left = (
+            stats.rtr
+            - 2.0 * np.einsum("bck,bk->bc", stats.xtr, alpha)
+            + np.einsum("bckl,bk,bl->bc", stats.xtx, alpha, alpha)
+        )
+        s2 = np.maximum(left, 0.0) / stats.samples  # (B, 2)
+        s2 = np.where(s2 > 0, s2, 1.0)
+        if k == 0:
+            break
+        gram_w = np.einsum("bckl,bc->bkl", stats.xtx, 1.0 / s2)
+        rhs_w = np.einsum("bck,bc->bk", stats.xtr, 1.0 / s2)
+        gram = np.zeros((n_blocks, k, k))
+        rhs = np.zeros((n_blocks, k))
+        np.add.at(gram, block, gram_w)
+        np.add.at(rhs, block, rhs_w)
+        gram += np.eye(k) / prior**2
+        alpha_blocks = np.linalg.solve(gram, rhs[..., None])[..., 0]
+        alpha = np.asarray(alpha_blocks[block], dtype=np.float64)
+        cov = np.asarray(np.linalg.inv(gram)[block], dtype=np.float64)
+    return alpha, cov
+
+
+def latent_grams(
+    latent_changes: Mapping[str, Sequence[npt.ArrayLike]],
+    mask: npt.ArrayLike,
+    measured: npt.ArrayLike | None = None,
+) -> dict[str, FloatArray]:
+    """Per latent, ``(B, K, K)`` G = Σ_t J(t) J(t)ᵀ over each window's real samples, with
+    J_k(t) = ŷ_k(t) − ŷ(t) (zero for a window not ``measured``): with a block's α and Σ_α,
+    Σ_t shift(t)² = αᵀ G α and Σ_t sd(t)² = tr(Σ_α G) (`block_z2`)."""
+    m = np.asarray(mask, dtype=bool)
+    keep = np.ones(m.shape[0], dtype=bool) if measured is None else np.asarray(measured, bool)
+    out: dict[str, FloatArray] = {}
+    for name, changes in latent_changes.items():
+        jac = np.zeros((*m.shape, len(changes)))
+        for j, change in enumerate(changes):
+            jac[..., j] = np.where(m, np.asarray(change, dtype=np.float64), 0.0)
+        gram = np.einsum("btk,btl->bkl", jac, jac)
+        out[name] = np.where(keep[:, None, None], gram, 0.0)
+    return out
+
+
+def block_z2(alpha: FloatArray, cov: FloatArray, gram: FloatArray) -> FloatArray:
+    """Z_b² = Σ_t shift(t)² / Σ_t sd(t)² = αᵀGα / tr(Σ_α G) per block (`case_statistic`),
+    from the block's α ``(N, K)``, Σ_α ``(N, K, K)`` and summed `latent_grams` ``(N, K, K)``;
+    0 where the denominator is 0 (no measured sample)."""
+    num = np.einsum("nk,nkl,nl->n", alpha, gram, alpha)
+    den = np.einsum("nkl,nlk->n", cov, gram)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.asarray(np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0))
 
 
 def residual_fit(
@@ -680,6 +825,8 @@ def residual_fit(
     measurement noise averages out: Σ_α shrinks about as 1/N over N windows. Σ_α is the
     posterior covariance of α under the Gaussian model with unit noise after the scaling;
     ``sd`` maps it to the latent. None: one block per window (`residual_sensitivity`).
+    Computed from each window's `ResidualStats` (`residual_stats`, `fit_blocks`): the fit
+    of a shovel's streamed windows (`hpinn.case_history`) is the same arithmetic.
 
     Raises:
         ValueError: ``prior`` ≤ 0, a shape mismatch, or ``blocks`` has not one label per
@@ -687,44 +834,10 @@ def residual_fit(
     """
     if not prior > 0:
         raise ValueError(f"prior must be > 0, got {prior}")
-    r = np.asarray(residual, dtype=np.float64)
-    m = np.asarray(mask, dtype=bool)
-    b, t = m.shape
+    stats = residual_stats(residual, force_changes, mask)
+    alpha, cov = fit_blocks(stats, blocks, prior=prior)
+    b, t = np.asarray(mask).shape
     k = len(force_changes)
-    if r.shape != (b, t, 2):
-        raise ValueError(f"residual must have shape {(b, t, 2)}, got {r.shape}")
-    labels = np.arange(b) if blocks is None else np.asarray(blocks).reshape(-1)
-    if labels.shape[0] != b:
-        raise ValueError(f"blocks has {labels.shape[0]} labels for {b} windows")
-    _, block = np.unique(labels, return_inverse=True)  # (B,) block index per window
-    n_blocks = int(block.max()) + 1 if b else 0
-    valid = m[..., None] & np.isfinite(r)  # (B, T, 2)
-    measured: npt.NDArray[np.bool_] = np.asarray(valid.any(axis=(1, 2)), dtype=bool)
-    rz = np.where(valid, r, 0.0)
-    count = np.maximum(valid.sum(axis=1), 1)  # (B, 2)
-    x = np.zeros((b, t, 2, k))
-    for j, f in enumerate(force_changes):
-        x[..., j] = np.where(valid, np.asarray(f, dtype=np.float64), 0.0)
-    alpha: FloatArray = np.zeros((b, k))
-    cov: FloatArray = np.broadcast_to(np.eye(k) * prior**2, (b, k, k))
-    fitted: FloatArray = rz
-    for _ in range(_NOISE_ITERATIONS):  # noise scale from the residual left by the fit
-        s = np.sqrt((fitted**2).sum(axis=1) / count)  # (B, 2)
-        s = np.where(s > 0, s, 1.0)[:, None, :]
-        if k == 0:
-            break
-        xs = (x / s[..., None]).reshape(b, t * 2, k)
-        gram_w = np.einsum("bnk,bnl->bkl", xs, xs)
-        rhs_w = np.einsum("bnk,bn->bk", xs, (rz / s).reshape(b, t * 2))
-        gram = np.zeros((n_blocks, k, k))
-        rhs = np.zeros((n_blocks, k))
-        np.add.at(gram, block, gram_w)
-        np.add.at(rhs, block, rhs_w)
-        gram += np.eye(k) / prior**2
-        alpha_blocks = np.linalg.solve(gram, rhs[..., None])[..., 0]
-        alpha = np.asarray(alpha_blocks[block], dtype=np.float64)
-        cov = np.asarray(np.linalg.inv(gram)[block], dtype=np.float64)
-        fitted = rz - np.einsum("btck,bk->btc", x, alpha)
     shift_out: dict[str, FloatArray] = {}
     sd_out: dict[str, FloatArray] = {}
     for name, changes in latent_changes.items():
@@ -733,9 +846,9 @@ def residual_fit(
             jac[..., j] = np.asarray(change, dtype=np.float64)
         shift = np.einsum("btk,bk->bt", jac, alpha)
         var = np.einsum("btk,bkl,btl->bt", jac, cov, jac)
-        shift_out[name] = np.where(measured[:, None], shift, np.nan)
-        sd_out[name] = np.where(measured[:, None], np.sqrt(np.maximum(var, 0.0)), np.nan)
-    return ResidualFit(shift_out, sd_out)
+        shift_out[name] = np.where(stats.measured[:, None], shift, np.nan)
+        sd_out[name] = np.where(stats.measured[:, None], np.sqrt(np.maximum(var, 0.0)), np.nan)
+    return ResidualFit(shift_out, sd_out, alpha, cov)
 
 
 class Sensitivities(NamedTuple):
@@ -866,7 +979,7 @@ def _sensitivities(
         nominal_forces = pred.motor_forces.detach().double().cpu().numpy()
     passes = _perturbed_passes(model, batch, perturbations, material)
     sigma = _spread(nominal, passes)
-    rho = rho_block = block_sd = block_z2 = None
+    rho = rho_block = block_sd = z2_blocks = None
     if measured is not None:
         args = (
             measured - nominal_forces,
@@ -883,26 +996,32 @@ def _sensitivities(
                 k: np.where(alone[:, None], np.nan, np.abs(v)) for k, v in fit.shift.items()
             }
             block_sd = {k: np.where(alone[:, None], np.nan, v) for k, v in fit.sd.items()}
-            block_z2 = _block_z2(fit, labels, batch.mask.cpu().numpy(), alone)
-    return Sensitivities(dict(nominal), sigma, rho, rho_block, block_sd, block_z2)
+            z2_blocks = _block_z2(fit, labels, args[2], batch.mask.cpu().numpy(), alone)
+    return Sensitivities(dict(nominal), sigma, rho, rho_block, block_sd, z2_blocks)
 
 
 def _block_z2(
     fit: ResidualFit,
     labels: npt.NDArray[np.int64],
+    latent_changes: Mapping[str, Sequence[npt.ArrayLike]],
     mask: npt.NDArray[np.bool_],
     alone: npt.NDArray[np.bool_],
 ) -> dict[str, FloatArray]:
-    """Z_b² (`case_statistic`) of each window's block, latent -> ``(B,)`` (NaN alone)."""
+    """Z_b² (`case_statistic`, `block_z2`) of each window's block, latent -> ``(B,)`` (NaN
+    alone)."""
+    assert fit.alpha is not None and fit.cov is not None
     _, index = np.unique(labels, return_inverse=True)
+    index = index.reshape(-1)
+    n = int(index.max()) + 1 if index.size else 0
+    first = np.zeros(n, dtype=np.int64)
+    first[index[::-1]] = np.arange(index.size)[::-1]  # a window of each block
+    k = fit.alpha.shape[1]
     out: dict[str, FloatArray] = {}
-    for name, shift in fit.shift.items():
-        num = np.zeros(int(index.max()) + 1 if index.size else 0)
-        den = np.zeros_like(num)
-        np.add.at(num, index, np.where(mask, np.nan_to_num(shift) ** 2, 0.0).sum(axis=1))
-        np.add.at(den, index, np.where(mask, np.nan_to_num(fit.sd[name]) ** 2, 0.0).sum(axis=1))
-        with np.errstate(invalid="ignore", divide="ignore"):
-            z2 = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)[index]
+    for name, gram in latent_grams(latent_changes, mask).items():
+        measured = np.asarray(np.isfinite(fit.shift[name]).all(axis=1), dtype=bool)
+        summed = np.zeros((n, k, k))
+        np.add.at(summed, index, np.where(measured[:, None, None], gram, 0.0))
+        z2 = block_z2(fit.alpha[first], fit.cov[first], summed)[index]
         out[name] = np.where(alone, np.nan, z2)
     return out
 
@@ -967,18 +1086,46 @@ def batch_intervals(
             if name in blocked.gates and blocked.biased is not None:
                 z = None if case_z is None else case_z.get(name)
                 zs = np.full(rows.shape[0], np.nan) if z is None else np.asarray(z)
-                kind = [blocked.for_case(name, float(v)) is blocked.biased for v in zs]
-                other = blocked.biased
-                wide = other.q(name, level) * _normaliser(other.scale(name), sb, None)
-                own = np.where(np.asarray(kind, dtype=bool)[:, None], wide, own)
+                rr = np.nan_to_num(rb)
+                for i, v in enumerate(zs):  # per row: its case's type
+                    own[i] = typed_half(blocked, name, float(v), sb[i], level, rr[i])
             half = np.where(rows[:, None], own, half)
-        if name in _IN_PILE:
-            half = np.where(depth > 0, half, 0.0)
-        lower, upper = y - half, y + half
-        if name in _NONNEGATIVE:
-            lower = np.maximum(lower, 0.0)
-        out[name] = Interval(lower, upper, calibration.level if level is None else level)
+        out[name] = latent_interval(
+            name, y, half, depth, calibration.level if level is None else level
+        )
     return out
+
+
+def typed_half(
+    dataset: Calibration,
+    name: str,
+    z: float | None,
+    sigma: FloatArray,
+    level: float | None = None,
+    rho: FloatArray | None = None,
+) -> FloatArray:
+    """The half-width q̂ u of latent ``name`` for a case with statistic ``z`` under a
+    dataset calibration with case types (`Calibration.for_case`: the biased type's floor, a
+    and q̂ above the gate or for an unknown z, else the quiet type's), with σ ``sigma`` from
+    the dataset calibration's perturbations; ``rho``: the block ρ, used only by a quiet type
+    with a residual weight (`calibrate` fits none)."""
+    kind = dataset.for_case(name, z)
+    return kind.q(name, level) * _normaliser(
+        kind.scale(name), sigma, rho if kind is dataset else None
+    )
+
+
+def latent_interval(
+    name: str, nominal: FloatArray, half: FloatArray, depth: FloatArray, level: float
+) -> Interval:
+    """ŷ ± half, with F_t and F_n zero out of the pile (depth ≤ 0: their interval [0, 0])
+    and the F_t and m_t bounds clipped at 0 (both are ≥ 0)."""
+    if name in _IN_PILE:
+        half = np.where(depth > 0, half, 0.0)
+    lower, upper = nominal - half, nominal + half
+    if name in _NONNEGATIVE:
+        lower = np.maximum(lower, 0.0)
+    return Interval(lower, upper, level)
 
 
 def conformal_quantile(scores: npt.ArrayLike, level: float) -> float:

@@ -230,6 +230,16 @@ class LatentInterval(BaseModel):
     level: float = Field(description="nominal coverage of the interval (0.9: 90 %)")
     lower: list[float]
     upper: list[float]
+    case_type: str | None = Field(
+        default=None,
+        description="'quiet' or 'biased': the case type whose interval this is, decided by the "
+        "window's shovel's history (the window's shovel_id and measured forces, after one "
+        "block of such windows to this model version in this process); null: the "
+        "per-window interval",
+    )
+    case_z: float | None = Field(
+        default=None, description="the shovel's case statistic Z that chose case_type"
+    )
 
 
 class WindowResult(BaseModel):

@@ -58,6 +58,7 @@ from app.predictions.schemas import (
     WindowIn,
     WindowResult,
 )
+from app.predictions.shovel_cases import shovel_histories
 from app.predictions.storage import (
     RunRecord,
     decode_arrays,
@@ -74,6 +75,7 @@ from app.predictions.validation import (
 from app.registry.models import ModelVersion
 from app.registry.runtime import ModelCache
 from app.registry.service import ModelSelection, resolve_version
+from hpinn.case_history import CaseHistory
 from hpinn.evaluate.metrics import channel_metrics
 from hpinn.guards import consistency_check
 from hpinn.inference import InputError, WindowInput, WindowPrediction, complete_derivatives
@@ -655,16 +657,17 @@ def with_intervals(
     plan: PreparedPrediction, executed: Executed | list[WindowPrediction]
 ) -> Executed | list[WindowPrediction]:
     """``executed`` with the calibrated latent intervals of its predictions
-    (:func:`_with_intervals`)."""
+    (:func:`_with_intervals`), with its shovels' case histories (``shovel_cases``)."""
     measured = [_measured_pair(p) for p in plan.prepared]
+    histories = shovel_histories(plan.version, plan.loaded, plan.prepared, measured)
     if isinstance(executed, Executed):
         return Executed(
             inputs=executed.inputs,
-            predictions=_with_intervals(
-                plan.loaded, plan.version, executed.inputs, executed.predictions, plan.mat, measured
-            ),
-        )
-    return _with_intervals(plan.loaded, plan.version, plan.inputs, executed, plan.mat, measured)
+            predictions=_with_intervals(plan.loaded, plan.version, executed.inputs,
+                                        executed.predictions, plan.mat, measured, histories),
+        )  # fmt: skip
+    return _with_intervals(plan.loaded, plan.version, plan.inputs, executed, plan.mat, measured,
+                           histories)  # fmt: skip
 
 
 def _with_intervals(
@@ -674,6 +677,7 @@ def _with_intervals(
     predictions: Sequence[WindowPrediction],
     mat: Any,
     measured: Sequence[tuple[FloatArray, FloatArray] | None] | None = None,
+    histories: Sequence[CaseHistory | None] | None = None,
 ) -> list[WindowPrediction]:
     """The predictions with their calibrated latent intervals (``hpinn.uncertainty``; K more
     forward passes, under the model's lock); ``measured``: per window, its measured (hoist,
@@ -688,7 +692,7 @@ def _with_intervals(
         )
     with loaded.lock:
         out: list[WindowPrediction] = loaded.predictor.predict_intervals(
-            inputs, predictions, mat, measured=measured
+            inputs, predictions, mat, measured=measured, histories=histories
         )
         return out
 
@@ -704,7 +708,10 @@ def _interval(outputs: WindowPrediction | dict[str, FloatArray], name: str) -> A
     iv = (outputs.intervals or {}).get(name)
     if iv is None:
         return None
-    return LatentInterval(level=iv.level, lower=iv.lower.tolist(), upper=iv.upper.tolist())
+    kind = (outputs.case_types or {}).get(name)  # from the shovel's history, if any
+    return LatentInterval(level=iv.level, lower=iv.lower.tolist(), upper=iv.upper.tolist(),
+                          case_type=None if kind is None else kind.kind,
+                          case_z=None if kind is None else kind.z)  # fmt: skip
 
 
 def window_result(
