@@ -147,7 +147,10 @@ def test_arrow_batches_carry_the_intervals_json_batches_carry(calibrated: TestCl
                 if options is None:  # not asked: no columns, null in the metadata
                     assert f"{name}_lower" not in table.column_names and interval is None
                     continue
-                assert interval == {"level": expected[f"{name}_interval"]["level"]}
+                # the record less its bounds (in the columns): level and the case type
+                want = {k: v for k, v in expected[f"{name}_interval"].items()
+                        if k not in ("lower", "upper")}  # fmt: skip
+                assert interval == want and set(want) == {"level", "case_type", "case_z"}
                 for side in ("lower", "upper"):
                     got = np.asarray(table.column(f"{name}_{side}"))[rows]
                     want = np.asarray(expected[f"{name}_interval"][side])
@@ -160,3 +163,114 @@ def test_arrow_batches_carry_the_intervals_json_batches_carry(calibrated: TestCl
         headers=arrow_headers,
     )
     assert bad.status_code == 422 and "intervals" in bad.text
+
+
+# --- single windows with their shovel's history (app.predictions.shovel_cases) -------------
+
+
+def _typed_calibration() -> Calibration:
+    """A hand-made calibration with case types, blocks of 2 windows: per window q̂ = 3, the
+    quiet type q̂ = 0.5 (the gates are high: every shovel is quiet), the biased one 5."""
+    floors = {k: 1.0 for k in LATENTS}
+    fallback = Calibration(level=0.9, floors=floors, quantiles={k: {"0.9": 3.0} for k in LATENTS})
+    biased = Calibration(level=0.9, floors=floors, quantiles={k: {"0.9": 5.0} for k in LATENTS},
+                         block_windows=2)  # fmt: skip
+    dataset = Calibration(level=0.9, floors=floors, quantiles={k: {"0.9": 0.5} for k in LATENTS},
+                          unmeasured=fallback, block_windows=2, biased=biased,
+                          gates={k: 1e9 for k in LATENTS})  # fmt: skip
+    return Calibration(level=0.9, floors=floors, quantiles={k: {"0.9": 3.0} for k in LATENTS},
+                       unmeasured=fallback, dataset=dataset)  # fmt: skip
+
+
+@pytest.fixture
+def calibrated_typed(
+    make_client: Any, make_checkpoint: Any, tmp_path: Path
+) -> tuple[TestClient, Path]:
+    """A service whose default model's calibration has case types (hand-made)."""
+    ckpt = make_checkpoint(tmp_path / "ck", name="test-hpinn-typed")
+    set_uncertainty(ckpt, _typed_calibration().to_dict())
+    settings = Settings(data_dir=tmp_path / "data", default_checkpoint=ckpt,
+                        job_executor="worker", bootstrap_admin_key=SecretStr(KEY),
+                        _env_file=None)  # type: ignore[call-arg]  # fmt: skip
+    client: TestClient = make_client(settings)
+    return client, ckpt
+
+
+def test_shovel_histories_type_single_windows_and_keep_shovels_apart(
+    calibrated_typed: tuple[TestClient, Path],
+) -> None:
+    """One window per request, each with its shovel_id and measured forces: a shovel's
+    first window gets the per-window interval (no case type), its second (one block of 2)
+    its type's, the interval the library gives with a history of the same windows; a second
+    shovel starts its own history (its first window untyped after the first shovel's
+    block); a window without shovel_id, or without forces, is never typed."""
+    import uuid
+
+    from hpinn.case_history import CaseHistory
+    from hpinn.inference import Predictor, WindowInput
+
+    client, ckpt = calibrated_typed
+    a, b = f"shovel-a-{uuid.uuid4().hex}", f"shovel-b-{uuid.uuid4().hex}"  # fresh histories
+    bodies = [window(40, seed=i) for i in range(3)]
+    plain = [client.post("/v1/predictions", json=w, headers=HEADERS).json() for w in bodies]
+
+    def off(values: list[float], k: float) -> list[float]:  # within the service's bounds
+        return np.clip(np.array(values) * k, -9e6, 9e6).tolist()  # type: ignore[no-any-return]
+
+    forces = [{"hoist_force": off(p["hoist_force"], 1.05),
+               "crowd_force": off(p["crowd_force"], 0.97)} for p in plain]  # fmt: skip
+
+    def post(i: int, **extra: Any) -> dict[str, Any]:
+        resp = client.post("/v1/predictions", headers=HEADERS,
+                           json={**bodies[i], "intervals": True, **extra})  # fmt: skip
+        assert resp.status_code == 200, resp.text
+        out: dict[str, Any] = resp.json()
+        return out
+
+    ft = "tangential_resistance_interval"
+    first_a = post(0, shovel_id=a, **forces[0])
+    assert first_a[ft]["case_type"] is None and first_a[ft]["case_z"] is None
+    first_b = post(0, shovel_id=b, **forces[0])  # another shovel: its own, empty history
+    second_a = post(1, shovel_id=a, **forces[1])
+    assert first_b[ft]["case_type"] is None
+    assert second_a[ft]["case_type"] == "quiet" and np.isfinite(second_a[ft]["case_z"])
+    second_b = post(1, shovel_id=b, **forces[1])
+    assert second_b[ft]["case_type"] == "quiet"
+    assert post(2, **forces[2])[ft]["case_type"] is None  # no shovel_id: no history
+    assert post(2, shovel_id=a)[ft]["case_type"] is None  # no forces: per-window, not counted
+    # the library with one history of the same two windows gives the same typed intervals
+    pred = Predictor.from_checkpoint(ckpt)
+    assert pred.calibration is not None
+    history = CaseHistory.for_calibration(pred.calibration)
+    for i, expected in ((0, first_a), (1, second_a)):
+        w = WindowInput(psi=bodies[i]["psi"], r=bodies[i]["r"], depth=bodies[i]["depth"],
+                        dt=bodies[i]["dt"])  # fmt: skip
+        measured = (np.array(forces[i]["hoist_force"]), np.array(forces[i]["crowd_force"]))
+        [got] = pred.predict([w], intervals=True, measured=[measured], histories=[history])
+        assert got.intervals is not None
+        for name in LATENTS:
+            want = expected[f"{name}_interval"]["upper"]
+            np.testing.assert_allclose(got.intervals[name].upper, want, rtol=1e-6)
+    # the typed interval is the quiet type's (q̂ 0.5), narrower than the per-window one (3)
+    width = np.mean(np.subtract(second_a[ft]["upper"], second_a[ft]["lower"]))
+    untyped = post(1, **forces[1])
+    assert width < 0.5 * np.mean(np.subtract(untyped[ft]["upper"], untyped[ft]["lower"]))
+
+
+def test_shovel_histories_are_bounded_and_least_recently_used_go_first() -> None:
+    """At most ``max_histories`` histories: the least recently used is dropped (and starts
+    empty when its shovel comes back); a calibration without case types keeps none."""
+    from app.predictions.shovel_cases import ShovelCases
+
+    cal = _typed_calibration()
+    cases = ShovelCases(max_histories=2)
+    h1, h2 = cases.get("v1", "s1", cal), cases.get("v1", "s2", cal)
+    assert cases.get("v1", "s1", cal) is h1  # s1 used again: s2 is now the oldest
+    h3 = cases.get("v2", "s1", cal)  # another version: its own history; s2 dropped
+    assert len(cases) == 2 and h3 is not h1
+    assert cases.get("v1", "s1", cal) is h1 and cases.get("v2", "s1", cal) is h3
+    assert cases.get("v1", "s2", cal) is not h2 and len(cases) == 2  # back, empty
+    untyped = Calibration(level=0.9, floors=cal.floors, quantiles=cal.quantiles)
+    assert cases.histories("v1", untyped, ["s1"], [object()]) is None
+    got = cases.histories("v1", cal, ["s2", None, "s2"], [object(), object(), None])
+    assert got is not None and got[0] is cases.get("v1", "s2", cal) and got[1:] == [None, None]
