@@ -42,9 +42,14 @@ fitted latent shift over its noise-only sd, averaged over the file's blocks) aga
 placed in the calibration files' gap (`case_split`) picks a "quiet" or a "biased" type, each
 with its own floor, σ weight and q̂ (`Calibration.gates`, `Calibration.biased`): the right
 material's exact F_t and the wrong material's shared bias then each get an interval of
-their own size. Single windows (the library's `Predictor`, the API) keep the per-window
-calibration (one window cannot see the bias); `Predictor(..., one_shovel=True)` treats a
-call's windows as one file.
+their own size. A single window cannot see the bias; `Predictor(..., one_shovel=True)`
+treats a call's windows as one file, and a shovel that streams its windows one call at a
+time gets the same blocks from its history (`hpinn.case_history.CaseHistory`,
+``Predictor.predict(..., histories=...)``, the API's ``shovel_id``): each measured window
+adds its `ResidualStats` to its shovel's block in progress, and once the shovel has one
+whole block its windows get the case type of its Z (`fit_blocks`, `block_z2` and
+`case_statistic`: this module's arithmetic, shared by both paths). Without a history, or
+before its first block, single windows keep the per-window calibration.
 
 The calibration needs the true latents (a simulated file): `calibrate` returns a
 `Calibration`, stored in the checkpoint's manifest under ``"uncertainty"``
@@ -96,9 +101,11 @@ __all__ = [
     "Interval",
     "Perturbation",
     "ResidualFit",
+    "ResidualStats",
     "Scale",
     "Sensitivities",
     "batch_intervals",
+    "block_z2",
     "calibrate",
     "calibration_of",
     "case_split",
@@ -110,9 +117,14 @@ __all__ = [
     "dataset_report",
     "dataset_sensitivities",
     "file_intervals",
+    "fit_blocks",
+    "latent_grams",
+    "latent_interval",
     "residual_fit",
     "residual_sensitivity",
+    "residual_stats",
     "sensitivity",
+    "typed_half",
     "window_blocks",
     "window_intervals",
 ]
