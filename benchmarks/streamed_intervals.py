@@ -111,11 +111,14 @@ def stream_case(
     history = CaseHistory.for_calibration(cal, max_blocks=max_blocks)
     tallies = {"all": Tally(), "first_block": Tally(), "after": Tally()}
     typed_windows = 0
+    biased = dict.fromkeys(LATENTS, 0)
     t0 = time.perf_counter()
     for i, (w, m) in enumerate(zip(windows, measured, strict=True)):
         [p] = pred.predict([w], intervals=True, measured=[m], histories=[history])
         assert p.intervals is not None
         typed_windows += bool(p.case_types)
+        for name, kind in (p.case_types or {}).items():
+            biased[name] += kind.kind == "biased"
         depth = np.asarray(w.depth)
         part = "first_block" if i < block - 1 else "after"
         for name in LATENTS:
@@ -131,6 +134,7 @@ def stream_case(
             SHORT[n]: (k.kind if (k := history.case(n, cal)) else None) for n in LATENTS
         },
         "typed_windows": typed_windows,
+        "biased_windows": {SHORT[n]: v for n, v in biased.items()},
         "ms_per_window": seconds / len(windows) * 1e3,
     }
 
@@ -216,6 +220,7 @@ def main() -> None:
                 "file_z": {SHORT[k]: v[0].z for k, v in report.case_types.items()},
                 "file_kind": {SHORT[k]: v[0].kind for k, v in report.case_types.items()},
                 "typed_windows": s["typed_windows"],
+                "biased_windows": s["biased_windows"],
                 "ms_per_window": s["ms_per_window"],
             }
         rows["all cases"] = {k: t.report() for k, t in totals.items()}
@@ -233,16 +238,19 @@ def main() -> None:
                   f"(no whole block yet: per-window intervals) and the windows from the "
                   f"{n}th on (typed); coverage at 90 %", "",
                   "| case | first block: F_t | F_n | m_t | from the block on: F_t | F_n | m_t "
-                  "| type at the end (stream / file), F_t | Z (stream / file), F_t |",
-                  "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+                  "| type at the end (stream / file), F_t | Z (stream / file), F_t "
+                  "| windows typed biased: F_t | F_n | m_t |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for case, r in rows.items():
             cells = [f"{r[k][nm]['coverage']:.3f}" for k in ("first_block", "after")
                      for nm in LATENTS]  # fmt: skip
             if "stream_kind" in r:
                 cells += [f"{r['stream_kind']['F_t']} / {r['file_kind']['F_t']}",
                           f"{r['stream_z']['F_t']:.3f} / {r['file_z']['F_t']:.3f}"]  # fmt: skip
+                cells += [f"{r['biased_windows'][SHORT[nm]]} of {r['typed_windows']}"
+                          for nm in LATENTS]  # fmt: skip
             else:
-                cells += ["", ""]
+                cells += [""] * 5
             lines.append(f"| {case} | " + " | ".join(cells) + " |")
         agree = all(r["stream_kind"] == r["file_kind"] for c, r in rows.items() if c != "all cases")
         ms = [r["ms_per_window"] for c, r in rows.items() if c != "all cases"]
