@@ -139,6 +139,31 @@ def stream_case(
     }
 
 
+def cost(pred: Predictor, batch: SequenceBatch, block: int, repeats: int) -> dict[str, float]:
+    """Median ms of one single-window call over ``repeats`` windows after the first block:
+    plain (no intervals), per-window intervals with forces (no history), and with the
+    shovel's history (typed); same process, same windows, interleaved."""
+    cal = pred.calibration
+    assert cal is not None
+    windows, measured = windows_of(batch)
+    history = CaseHistory.for_calibration(cal)
+    for w, m in zip(windows[:block], measured[:block], strict=True):
+        pred.predict([w], intervals=True, measured=[m], histories=[history])
+    runs: dict[str, list[float]] = {"plain": [], "per_window": [], "history": []}
+    for w, m in zip(windows[block : block + repeats], measured[block : block + repeats],
+                    strict=True):  # fmt: skip
+        for label, kw in (("plain", {}), ("per_window", {"intervals": True, "measured": [m]}),
+                          ("history", {"intervals": True, "measured": [m],
+                                       "histories": [history]})):  # fmt: skip
+            t = time.perf_counter()
+            pred.predict([w], **kw)  # type: ignore[arg-type]
+            runs[label].append((time.perf_counter() - t) * 1e3)
+    out = {f"{k}_ms": float(np.median(v)) for k, v in runs.items()}
+    out["ratio_per_window"] = out["per_window_ms"] / out["plain_ms"]
+    out["ratio_history"] = out["history_ms"] / out["plain_ms"]
+    return out
+
+
 def batch_tally(intervals: dict[str, Any], batch: SequenceBatch) -> Tally:
     """The intervals ``(B, T)`` of a whole case scored as `stream_case` scores them."""
     out = Tally()
@@ -166,6 +191,8 @@ def main() -> None:
                     help="blocks a history keeps (CaseHistory max_blocks)")  # fmt: skip
     ap.add_argument("--calibration", type=Path, default=None,
                     help="a calibration record (JSON) of an earlier run: not refitted")  # fmt: skip
+    ap.add_argument("--repeats", type=int, default=0,
+                    help="timed windows of the cost comparison (0: none)")  # fmt: skip
     ap.add_argument("--out", type=Path, default=Path("/tmp/streamed-intervals"))
     args = ap.parse_args()
     from latent_intervals import simulated  # the same cases and seeds
@@ -257,6 +284,11 @@ def main() -> None:
         lines += ["", f"types at the end of each stream equal the per-file types (F_t, F_n, "
                   f"m_t, all cases): {agree}; streamed call {min(ms):.0f}–{max(ms):.0f} ms "
                   "per window (one thread)", ""]  # fmt: skip
+    if args.repeats > 0:
+        first = simulated(args.cycles, seeds[0], args.noise)["exact"]
+        result["cost"] = cost(pred, first, n, args.repeats)
+        lines.append(f"cost of one single-window call (exact, seeds {seeds[0]}+, median of "
+                     f"{args.repeats}, one thread): {json.dumps(result['cost'])}")  # fmt: skip
     result["wall_s"] = time.perf_counter() - t0
     (args.out / "streamed_intervals.json").write_text(json.dumps(result, indent=1) + "\n")
     print("\n".join(lines))
