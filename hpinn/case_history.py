@@ -53,6 +53,7 @@ from hpinn.physics.config import MaterialConfig
 from hpinn.types import SequenceBatch
 from hpinn.uncertainty import (
     CASE_MIN_BLOCKS,
+    LATENTS,
     RESIDUAL_PRIOR,
     Calibration,
     CaseType,
@@ -278,9 +279,11 @@ def shovel_intervals(
     ]  # fmt: skip
     types: list[dict[str, CaseType]] = [{} for _ in predictions]
     typed: dict[int, dict[str, Interval]] = {}
-    if rows and data is not None and forces is not None:
+    names = [] if not rows else [
+        n for n in gated if all(getattr(predictions[i], n, None) is not None for i in rows)
+    ]  # fmt: skip
+    if names and data is not None and forces is not None:
         sub = batch.select(rows)
-        names = [n for n in gated if getattr(predictions[rows[0]], n, None) is not None]
         nominal = {n: _grid([getattr(predictions[i], n) for i in rows], t) for n in names}
         nominal_forces = np.stack(
             [_grid([getattr(predictions[i], c) for i in rows], t) for c in ("hoist_force",
@@ -309,11 +312,7 @@ def shovel_intervals(
                 half = typed_half(data, n, kind.z, sigma[n][j, :steps], level)
                 iv = latent_interval(n, nominal[n][j, :steps], half, depth[j, :steps], lv)
                 typed.setdefault(i, {})[n] = iv
-    present = [
-        {n for n in ("tangential_resistance", "normal_resistance", "loaded_mass")
-         if getattr(p, n, None) is not None}
-        for p in predictions
-    ]  # fmt: skip
+    present = [{n for n in LATENTS if getattr(p, n, None) is not None} for p in predictions]
     rest = [i for i in range(len(predictions)) if set(typed.get(i, {})) != present[i]]
     out: list[dict[str, Interval]] = [dict(typed.get(i, {})) for i in range(len(predictions))]
     if rest:
