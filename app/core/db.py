@@ -40,6 +40,7 @@ __all__ = [
     "commit",
     "make_engine",
     "make_session_factory",
+    "new_uuid",
     "on_rollback",
     "private_dir",
     "rollback",
@@ -69,6 +70,20 @@ class Base(DeclarativeBase):
 def utcnow() -> datetime:
     """The current time as a timezone-aware UTC datetime."""
     return datetime.now(UTC)
+
+
+_V4_CLEAR = ~((0xF000 << 64) | (0xC000 << 48))
+_V4_SET = (0x4000 << 64) | (0x8000 << 48)
+
+
+def new_uuid() -> str:
+    """A random (version 4, RFC 4122 variant) UUID in its canonical text form: what
+    ``str(uuid.uuid4())`` returns — 16 bytes of ``os.urandom``, the version and variant bits
+    set — without building a ``uuid.UUID`` object (~4 µs instead of ~12 µs: one per
+    prediction run)."""
+    n = (int.from_bytes(os.urandom(16), "big") & _V4_CLEAR) | _V4_SET
+    h = f"{n:032x}"
+    return f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:]}"
 
 
 class UTCDateTime(TypeDecorator[datetime]):

@@ -30,7 +30,8 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 from prometheus_client import (
     CollectorRegistry,
@@ -48,6 +49,7 @@ __all__ = [
     "make_metrics",
     "observe_http",
     "observe_job_status",
+    "observe_prediction",
     "observe_warnings",
     "render",
 ]
@@ -74,6 +76,21 @@ class Metrics:
     jobs: Counter
     jobs_by_status: Gauge
     prediction_warnings: Counter
+    children: dict[tuple[int, tuple[str, ...]], Any] = field(
+        default_factory=dict, compare=False, repr=False
+    )
+    """The labelled children handed out by :meth:`child` (by collector and label values)."""
+
+    def child(self, collector: Any, *values: str) -> Any:
+        """``collector.labels(*values)``, remembered: prometheus-client's ``labels`` checks
+        the names and values and takes the collector's lock on every call (~6 µs; a
+        prediction request counts itself in five labelled collectors). The labels of the
+        hot paths are few (route templates, status codes, model versions, endpoints)."""
+        key = (id(collector), values)
+        found = self.children.get(key)
+        if found is None:
+            found = self.children[key] = collector.labels(*values)
+        return found
 
 
 def make_metrics() -> Metrics:
@@ -222,5 +239,24 @@ class MetricsMiddleware:
 def observe_http(metrics: Metrics, method: str, route: str, status: int, seconds: float) -> None:
     """Count one HTTP request by route template and time it (:class:`MetricsMiddleware`, and
     the paths served outside the middleware stack: ``app.predictions.fast``)."""
-    metrics.http_requests.labels(method=method, route=route, status=str(status)).inc()
-    metrics.http_latency.labels(method=method, route=route).observe(seconds)
+    metrics.child(metrics.http_requests, method, route, str(status)).inc()
+    metrics.child(metrics.http_latency, method, route).observe(seconds)
+
+
+def observe_prediction(
+    metrics: Metrics,
+    model_name: str,
+    model_version: str,
+    endpoint: str,
+    *,
+    windows: int,
+    model_seconds: float,
+    warnings: int,
+) -> None:
+    """Count one served prediction request of ``windows`` windows (``endpoint``: single or
+    batch), its model time and the guard warnings it returned."""
+    metrics.child(metrics.predictions, model_name, model_version, endpoint).inc()
+    metrics.child(metrics.predicted_windows, model_name, model_version).inc(windows)
+    metrics.child(metrics.model_seconds, endpoint).observe(model_seconds)
+    if warnings > 0:
+        metrics.child(metrics.prediction_warnings, model_name, model_version).inc(warnings)

@@ -10,7 +10,16 @@ from app.execution.queue import (
     ExecutionConfig,
     Executor,
     ModelQueue,
+    Settle,
     check_request_size,
 )
 
-__all__ = ["Derive", "Executed", "ExecutionConfig", "Executor", "ModelQueue", "check_request_size"]
+__all__ = [
+    "Derive",
+    "Executed",
+    "ExecutionConfig",
+    "Executor",
+    "ModelQueue",
+    "Settle",
+    "check_request_size",
+]

@@ -61,6 +61,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import math
 import re
 import threading
@@ -80,7 +81,16 @@ from app.registry.runtime import LoadedModel
 from hpinn.inference import InputError, WindowInput, WindowPrediction, complete_derivatives
 from hpinn.physics.fusion import FusionError
 
-__all__ = ["Executed", "ExecutionConfig", "Executor", "ModelQueue", "check_request_size"]
+__all__ = [
+    "Executed",
+    "ExecutionConfig",
+    "Executor",
+    "ModelQueue",
+    "Settle",
+    "check_request_size",
+]
+
+_log = logging.getLogger("hpinn.service.execution")
 
 _PAD_SLACK = 1.25
 """Most padded samples of a merged batch per real sample (windows are padded to the longest)."""
@@ -140,11 +150,13 @@ def check_request_size(samples: int, *, limit: int, field_name: str) -> None:
 
 class Executed(NamedTuple):
     """A request's windows as predicted (derivatives completed), their predictions and, when
-    the request asked for it, ``derive`` of its windows computed with those of the pass."""
+    the request asked for it, ``derive`` of its windows computed with those of the pass, and
+    what ``settle`` made of it (:data:`Settle`; None: not settled)."""
 
     inputs: list[WindowInput]
     predictions: list[WindowPrediction]
     derived: list[Any] | None = None
+    settled: Any = None
 
 
 Derive = Callable[[Sequence[WindowInput]], Sequence[Any]]
@@ -152,6 +164,14 @@ Derive = Callable[[Sequence[WindowInput]], Sequence[Any]]
 worker over every window of a pass that asks for the same function (e.g. the rope's pay-out
 speed of the drive-limit checks: one batched call instead of one per request)."""
 
+
+Settle = Callable[[Sequence[Any], Sequence["Executed"]], Sequence[Any]]
+"""What the coroutines of a pass make of their results (:meth:`Executor.run_async`), done
+once for all the requests of the pass that give the same function, on their event loop,
+before they are woken: called with each request's ``context`` and :class:`Executed`, it
+returns one value per request (not None), handed back as ``Executed.settled`` (e.g. the
+service's results and runs of a whole pass, their checks made over all its windows at once).
+If it raises, nothing is settled and each request makes its own."""
 
 _DERIVATIVES = ("psi_dot", "r_dot", "psi_ddot", "r_ddot")
 
@@ -220,7 +240,28 @@ that loop, for every request of a pass at once, once the request's result is set
 
 
 def _wake(jobs: list[_Job]) -> None:
-    """On the waiters' loop: wake the coroutines of ``jobs`` (their results are set)."""
+    """On the waiters' loop: settle the jobs that ask for it (:data:`Settle`, once per
+    function for all of them), then wake the coroutines of ``jobs`` (their results are set)."""
+    groups: dict[int, tuple[Settle, list[_Job]]] = {}
+    for job in jobs:
+        if (
+            job.settle is not None
+            and job.waiter is not None
+            and not job.waiter[1].done()
+            and job.future.done()
+            and job.future.exception() is None
+        ):
+            groups.setdefault(id(job.settle), (job.settle, []))[1].append(job)
+    for settle, members in groups.values():
+        try:
+            values = settle([j.context for j in members], [j.future.result() for j in members])
+            if len(values) != len(members):
+                raise ValueError(f"settle gave {len(values)} values for {len(members)} requests")
+        except Exception:  # the function's own fault: each coroutine makes its own
+            _log.exception("settling a pass of %d requests failed", len(members))
+            continue
+        for job, value in zip(members, values, strict=True):
+            job.settled = value
     for job in jobs:
         if job.waiter is not None and not job.waiter[1].done():
             job.waiter[1].set_result(None)
@@ -247,6 +288,9 @@ class _Job:
     derive: Derive | None = None
     derived: list[Any] = field(default_factory=list)
     waiter: _Waiter | None = None  # a coroutine's wake-up (Executor.run_async)
+    settle: Settle | None = None  # made of the result on the waiter's loop (run_async)
+    context: Any = None  # the request's argument of ``settle``
+    settled: Any = None  # what ``settle`` made of it (None: nothing)
     pending: int = 0  # chunks not yet finished
     started: bool = False
     passed: bool = False  # left out of the latest pass while it had chunks queued
@@ -355,8 +399,10 @@ class ModelQueue:
         deadline: float,
         derive: Derive | None = None,
         waiter: _Waiter | None = None,
+        settle: tuple[Settle, Any] | None = None,
     ) -> _Job:
-        """Queue a request's windows (split into chunks).
+        """Queue a request's windows (split into chunks); ``settle``: the function and the
+        request's context of :data:`Settle`.
 
         Raises:
             Overloaded: the queued samples would exceed ``queue_max_samples``.
@@ -376,6 +422,8 @@ class ModelQueue:
             derive=derive,
             derived=[None] * len(windows),
             waiter=waiter,
+            settle=settle[0] if settle is not None else None,
+            context=settle[1] if settle is not None else None,
             pending=len(chunks),
         )
         with self._cond:
@@ -748,15 +796,28 @@ class Executor:
         *,
         started: float | None = None,
         derive: Derive | None = None,
+        settle: Settle | None = None,
+        context: Any = None,
     ) -> Executed:
         """:meth:`run_completing` for a coroutine: the request waits on the event loop
         instead of blocking a thread; the same queue, admission and deadline. The worker
         wakes the coroutines of a pass together, with one ``loop.call_soon_threadsafe`` per
         pass (not one per request, as ``asyncio.wrap_future`` would); the deadline is a timer
-        on the loop."""
+        on the loop. ``settle``: what to make of the result, once for every request of the
+        pass that gives it (:data:`Settle`, called with ``context``), before they are woken:
+        ``Executed.settled`` (None when it was not settled: a request that was not predicted
+        in a pass, or a ``settle`` that failed)."""
         loop = asyncio.get_running_loop()
         waiter: asyncio.Future[None] = loop.create_future()
-        q, job, deadline = self._submit(model, windows, material, started, derive, (loop, waiter))
+        q, job, deadline = self._submit(
+            model,
+            windows,
+            material,
+            started,
+            derive,
+            (loop, waiter),
+            (settle, context) if settle is not None else None,
+        )
         if not job.future.done():
             timer = loop.call_at(
                 loop.time() + max(0.0, deadline - time.perf_counter()), _expire, waiter
@@ -766,7 +827,10 @@ class Executor:
             finally:
                 timer.cancel()
         if job.future.done():
-            return job.future.result()
+            executed = job.future.result()
+            if job.settled is not None:
+                return executed._replace(settled=job.settled)
+            return executed
         return self._past_deadline(q, job)
 
     def _submit(
@@ -777,19 +841,27 @@ class Executor:
         started: float | None,
         derive: Derive | None = None,
         waiter: _Waiter | None = None,
+        settle: tuple[Settle, Any] | None = None,
     ) -> tuple[ModelQueue, _Job, float]:
         start = time.perf_counter() if started is None else started
         deadline = start + self.config.deadline_s
         q = self.queue(model)
-        try:
-            job = q.submit(
-                windows, material, started=start, deadline=deadline, derive=derive, waiter=waiter
-            )
-        except _Retired:  # its worker just ended for idleness: a new one takes the request
-            q = self.queue(model)
-            job = q.submit(
-                windows, material, started=start, deadline=deadline, derive=derive, waiter=waiter
-            )
+        for attempt in (1, 2):
+            try:
+                job = q.submit(
+                    windows,
+                    material,
+                    started=start,
+                    deadline=deadline,
+                    derive=derive,
+                    waiter=waiter,
+                    settle=settle,
+                )
+                break
+            except _Retired:  # its worker just ended for idleness: a new one takes it
+                if attempt == 2:
+                    raise
+                q = self.queue(model)
         return q, job, deadline
 
     def _past_deadline(self, q: ModelQueue, job: _Job) -> Executed:

@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Sequence
 from typing import TYPE_CHECKING, Any, cast
 
 from fastapi.concurrency import run_in_threadpool
@@ -51,6 +51,7 @@ from app.core.http import nul_in_json, secure_headers
 from app.core.metrics import observe_http
 from app.core.serving import AliasMoved, Presumed, ServingCache, Stamp
 from app.core.state import AppState
+from app.execution import Executed
 from app.predictions import arrow, service
 from app.predictions.router import (
     body_call,
@@ -169,6 +170,21 @@ async def serve(app: Any, scope: Scope, receive: Receive, send: Send, full: ASGI
     )
 
 
+def _settle_pass(
+    contexts: Sequence[tuple[service.PreparedPrediction, float]],
+    executed: Sequence[Executed],
+) -> list[service.PredictionOutcome | Exception]:
+    """The results and runs of the requests of one forward pass served here, made once for
+    all of them on the loop before they are woken (``Executor.run_async``'s ``settle``):
+    :func:`service.finish_predictions`, each request's outcome or its own error."""
+    now = time.perf_counter()
+    return service.finish_predictions(
+        [plan for plan, _ in contexts],
+        executed,
+        model_ms=[(now - t_model) * 1e3 for _, t_model in contexts],
+    )
+
+
 async def _principal(
     state: AppState, serving: ServingCache, request: Request
 ) -> tuple[Principal, Stamp] | None:
@@ -279,23 +295,37 @@ async def _serve(
     t_model = time.perf_counter()
     try:
         executed = await state.executor.run_async(
-            plan.loaded, plan.inputs, plan.mat, started=plan.t0, derive=plan.derive
+            plan.loaded,
+            plan.inputs,
+            plan.mat,
+            started=plan.t0,
+            derive=plan.derive,
+            settle=_settle_pass,
+            context=(plan, t_model),
         )
     except Exception as exc:
         refusal = await run_in_threadpool(service.model_refusal, plan, exc)
         if refusal is None:
             raise
         raise refusal from exc
-    outcome = service.finish_prediction(
-        plan, executed, model_ms=(time.perf_counter() - t_model) * 1e3, defer_store=True
-    )
+    outcome = executed.settled  # finished with the other requests of its pass
+    if outcome is None:
+        outcome = service.finish_prediction(
+            plan, executed, model_ms=(time.perf_counter() - t_model) * 1e3, defer_store=True
+        )
+    elif isinstance(outcome, Exception):
+        raise outcome
     as_arrow = batch and arrow.wants_arrow(request.headers.get("accept"))
     response = render_outcome(outcome, as_arrow=as_arrow)
-    # a lone request writes its own run here (SQLite), else the writer thread groups it
-    stored = writer.store_now(outcome.run, outcome.rows, presumed=presumed)
-    if stored.done():  # written here: no hop through the loop's self-pipe (wrap_future's)
-        stored.result()
-    else:
+    # a lone request writes its own run here (SQLite), else the writer thread groups it and
+    # wakes the coroutines of a group commit together (one self-pipe write per group)
+    loop = asyncio.get_running_loop()
+    waiter: asyncio.Future[None] = loop.create_future()
+    stored = writer.store_now(outcome.run, outcome.rows, presumed=presumed, waiter=(loop, waiter))
+    if not stored.done():
+        await waiter
+    if not stored.done():  # woken without a verdict (the writer thread ended): wait for it
         await asyncio.wrap_future(stored)
+    stored.result()
     observe(state.metrics, outcome)
     return response

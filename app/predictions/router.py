@@ -19,7 +19,7 @@ from starlette.types import Scope
 from app.core.auth import Principal, authorize, resolve_principal
 from app.core.db import commit, rollback
 from app.core.deps import PredictKeyDep, SessionDep, StateDep
-from app.core.metrics import Metrics, observe_warnings
+from app.core.metrics import Metrics, observe_prediction
 from app.core.serving import Stamp
 from app.core.state import AppState
 from app.predictions import arrow, idempotency, queries, render, service
@@ -121,14 +121,16 @@ def _render(body: PredictionOut | BatchPredictionOut, *, as_arrow: bool = False)
 
 def observe(metrics: Metrics, outcome: service.PredictionOutcome) -> None:
     """Count a served prediction in ``/metrics``."""
-    endpoint = outcome.run.endpoint
-    labels = {"model_name": outcome.model.name, "model_version": outcome.model.version}
-    metrics.predictions.labels(**labels, endpoint=endpoint).inc()
-    metrics.predicted_windows.labels(**labels).inc(len(outcome.results))
-    metrics.model_seconds.labels(endpoint=endpoint).observe(outcome.run.model_ms / 1e3)
     own = sum(len(r.warnings) - len(outcome.warnings) for r in outcome.results)
-    observe_warnings(metrics, outcome.model.name, outcome.model.version,
-                     len(outcome.warnings) + own)  # fmt: skip
+    observe_prediction(
+        metrics,
+        outcome.model.name,
+        outcome.model.version,
+        outcome.run.endpoint,
+        windows=len(outcome.results),
+        model_seconds=outcome.run.model_ms / 1e3,
+        warnings=len(outcome.warnings) + own,
+    )
 
 
 IdempotencyKey = Annotated[

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import functools
 import time
-import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -32,7 +31,7 @@ import numpy.typing as npt
 import torch
 from sqlalchemy.orm import Session
 
-from app.core.db import rollback, utcnow
+from app.core.db import new_uuid, rollback, utcnow
 from app.core.errors import FieldError, InvalidInput
 from app.core.serving import ServedVersion, ServingCache, Stamp
 from app.core.settings import Settings
@@ -91,6 +90,7 @@ __all__ = [
     "decode_arrays",
     "encode_arrays",
     "finish_prediction",
+    "finish_predictions",
     "model_ref",
     "model_refusal",
     "model_selection",
@@ -242,17 +242,25 @@ def _check_all_outputs(predictions: Sequence[WindowPrediction], *, batch: bool) 
     """:func:`_check_outputs` of every window, in one ``isfinite`` pass per output over the
     concatenated windows (one numpy call instead of one per window and output); the windows
     are checked one by one only when that pass finds a non-finite value, to name the first."""
-    if len(predictions) > 1:
-        for name in _OUTPUTS:
-            values = [getattr(p, name) for p in predictions]
-            if any(v is None for v in values):
-                break  # an output some windows lack: the per-window check below
-            if not np.isfinite(np.concatenate(values)).all():
-                break
-        else:
-            return
+    if len(predictions) > 1 and _outputs_finite(predictions):
+        return
     for i, pred in enumerate(predictions):
         _check_outputs(pred, index=i, batch=batch)
+
+
+def _outputs_finite(predictions: Sequence[WindowPrediction]) -> bool:
+    """Every output of every window is finite, by one ``isfinite`` pass per output over the
+    concatenated windows (False also when an output is missing from some windows: they are
+    then checked one by one)."""
+    if not predictions:
+        return True
+    for name in _OUTPUTS:
+        values = [getattr(p, name) for p in predictions]
+        if any(v is None for v in values):
+            return False
+        if not np.isfinite(np.concatenate(values)).all():
+            return False
+    return True
 
 
 def _material(version: _Version, overrides: MaterialOverrides | None) -> MaterialConfig | None:
@@ -523,30 +531,115 @@ def finish_prediction(
     ``executed``: what the execution queue returned (the windows with their completed
     derivatives, and the predictions), or the predictions of a direct model call.
     """
+    predictions = _absorbed(plan, executed)
+    _check_all_outputs(predictions, batch=plan.batch)
+    speeds = _speeds_of(plan, executed)
+    limits = drive_limits_all(
+        predictions, [p.arrays for p in plan.prepared], plan.shovel_config, speeds
+    )
+    return _finished(
+        plan, predictions, limits, model_ms=model_ms, session=session, defer_store=defer_store
+    )
+
+
+def finish_predictions(
+    plans: Sequence[PreparedPrediction],
+    executed: Sequence[Executed],
+    *,
+    model_ms: Sequence[float],
+) -> list[PredictionOutcome | Exception]:
+    """:func:`finish_prediction` (``defer_store``) of the requests of one forward pass,
+    each with its own outcome or its own error (the exception :func:`finish_prediction`
+    would raise for it, returned in its place), as if each were finished alone — but with the
+    output checks and the drive limits made once over the windows of all of them: one
+    ``isfinite`` pass per output over every window (a request whose windows are not all
+    finite is checked alone, to name its window and sample) and one
+    :func:`~app.predictions.limits.drive_limits_all` per shovel (every check is per window:
+    the same values as one call per request)."""
+    predictions = [_absorbed(p, e) for p, e in zip(plans, executed, strict=True)]
+    flat = [w for ws in predictions for w in ws]
+    finite = _outputs_finite(flat)
+    speeds = [_speeds_of(p, e) for p, e in zip(plans, executed, strict=True)]
+    limits: list[list[DriveLimits | None] | None] = [None] * len(plans)
+    groups: dict[int, list[int]] = {}
+    for k, plan in enumerate(plans):
+        groups.setdefault(id(plan.shovel_config), []).append(k)
+    for members in groups.values():
+        shovel = plans[members[0]].shovel_config
+        found = drive_limits_all(
+            [w for k in members for w in predictions[k]],
+            [p.arrays for k in members for p in plans[k].prepared],
+            shovel,
+            [s for k in members for s in speeds[k]],
+        )
+        at = 0
+        for k in members:
+            n = len(predictions[k])
+            limits[k] = found[at : at + n]
+            at += n
+    out: list[PredictionOutcome | Exception] = []
+    for k, plan in enumerate(plans):
+        try:
+            if not finite:
+                _check_all_outputs(predictions[k], batch=plan.batch)
+            window_limits = limits[k]
+            assert window_limits is not None
+            out.append(
+                _finished(
+                    plan, predictions[k], window_limits, model_ms=model_ms[k], defer_store=True
+                )
+            )
+        except Exception as exc:  # this request's own error (a 422), the others are served
+            out.append(exc)
+    return out
+
+
+def _absorbed(
+    plan: PreparedPrediction, executed: Executed | list[WindowPrediction]
+) -> list[WindowPrediction]:
+    """The predictions of ``executed``; the derivatives the model's worker completed are
+    put into the plan's window arrays (they are stored with the run)."""
+    if not isinstance(executed, Executed):
+        return executed
+    for p, w in zip(plan.prepared, executed.inputs, strict=True):
+        for name in _DERIVATIVES:
+            if name not in p.arrays:
+                p.arrays[name] = np.asarray(getattr(w, name), dtype=np.float64)
+    return executed.predictions
+
+
+def _speeds_of(
+    plan: PreparedPrediction, executed: Executed | list[WindowPrediction]
+) -> Sequence[FloatArray | None]:
+    """The hoist rope speeds of the plan's windows for the drive limits (None each: no
+    hoist-speed limit)."""
+    shovel_config = plan.shovel_config
+    if isinstance(executed, Executed) and executed.derived is not None:
+        speeds: Sequence[FloatArray | None] = executed.derived  # computed in the worker
+        return speeds
+    if shovel_config is not None and shovel_config.hoist_speed_max is not None:
+        return hoist_speeds(plan.prepared, shovel_config)
+    return [None] * len(plan.prepared)
+
+
+def _finished(
+    plan: PreparedPrediction,
+    predictions: Sequence[WindowPrediction],
+    limits: Sequence[DriveLimits | None],
+    *,
+    model_ms: float,
+    session: Session | None = None,
+    defer_store: bool = False,
+) -> PredictionOutcome:
+    """The results and the run of a plan whose outputs are checked and whose drive limits
+    are ``limits`` (:func:`finish_prediction`)."""
     batch = plan.batch
     prepared = plan.prepared
     version = plan.version
-    if isinstance(executed, Executed):
-        predictions = executed.predictions
-        for p, w in zip(prepared, executed.inputs, strict=True):
-            for name in _DERIVATIVES:
-                if name not in p.arrays:
-                    p.arrays[name] = np.asarray(getattr(w, name), dtype=np.float64)
-    else:
-        predictions = executed
-    _check_all_outputs(predictions, batch=batch)
-
-    shovel_config = plan.shovel_config
     run_warnings = plan.run_warnings
-    speeds: Sequence[FloatArray | None] = [None] * len(prepared)
-    if isinstance(executed, Executed) and executed.derived is not None:
-        speeds = executed.derived  # computed in the model's worker (plan.derive)
-    elif shovel_config is not None and shovel_config.hoist_speed_max is not None:
-        speeds = hoist_speeds(prepared, shovel_config)
-    run_id = str(uuid.uuid4())
+    run_id = new_uuid()
     results: list[WindowResult] = []
     rows: list[dict[str, Any]] = []
-    limits = drive_limits_all(predictions, [p.arrays for p in prepared], shovel_config, speeds)
     for i, (p, pred, limit) in enumerate(zip(prepared, predictions, limits, strict=True)):
         own = _window_warnings(version, p, pred)
         result = window_result(

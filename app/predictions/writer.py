@@ -39,6 +39,8 @@ decided by their flush, :mod:`app.predictions.idempotency`). Metrics: ``hpinn_co
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import logging
 import threading
 from collections.abc import Callable, Iterator, Sequence
@@ -79,22 +81,53 @@ _INSERT_RUNS = _core_insert(PredictionRun)
 _INSERT_WINDOWS = _core_insert(PredictionWindow)
 
 
+Waiter = tuple[asyncio.AbstractEventLoop, "asyncio.Future[None]"]
+"""A coroutine's event loop and the loop future it awaits for a run handed to the writer
+(:meth:`RunWriter.submit`'s ``waiter``): resolved once the run's future is done, for every
+run of a group commit at once."""
+
+
 @dataclass(eq=False)
 class _Pending:
     run: dict[str, Any]
     rows: Sequence[dict[str, Any]]
     presumed: Presumed | None = None
     future: Future[None] = field(default_factory=Future)
+    waiter: Waiter | None = None
 
 
 def _pending(
-    run: PredictionRun | RunRecord, rows: Sequence[dict[str, Any]], presumed: Presumed | None
+    run: PredictionRun | RunRecord,
+    rows: Sequence[dict[str, Any]],
+    presumed: Presumed | None,
+    waiter: Waiter | None = None,
 ) -> _Pending:
     """A run handed to the writer: its column values, window rows and presumption."""
     values = (
         run.columns() if isinstance(run, RunRecord) else {k: getattr(run, k) for k in _RUN_COLUMNS}
     )
-    return _Pending(run=values, rows=rows, presumed=presumed)
+    return _Pending(run=values, rows=rows, presumed=presumed, waiter=waiter)
+
+
+def _wake(waiters: list[asyncio.Future[None]]) -> None:
+    """On the waiters' loop: wake the coroutines of a group's runs (their futures are done)."""
+    for waiter in waiters:
+        if not waiter.done():
+            waiter.set_result(None)
+
+
+def _wake_group(group: Sequence[_Pending]) -> None:
+    """Wake the coroutines waiting for the runs of ``group`` (done): one
+    ``call_soon_threadsafe`` per event loop for all of them, not one per run (as
+    ``asyncio.wrap_future`` would: a self-pipe write and a loop wake-up each)."""
+    by_loop: dict[int, tuple[asyncio.AbstractEventLoop, list[asyncio.Future[None]]]] = {}
+    for item in group:
+        if item.waiter is not None:
+            loop, waiter = item.waiter
+            by_loop.setdefault(id(loop), (loop, []))[1].append(waiter)
+    for loop, waiters in by_loop.values():
+        with contextlib.suppress(RuntimeError):  # a closed loop: nobody waits any more
+            loop.call_soon_threadsafe(_wake, waiters)
 
 
 class RunWriter:
@@ -165,16 +198,19 @@ class RunWriter:
         rows: Sequence[dict[str, Any]],
         *,
         presumed: Presumed | None = None,
+        waiter: Waiter | None = None,
     ) -> Future[None]:
         """:meth:`store` without the wait: the future is done once the run is committed (or
         holds the error of storing it alone). ``presumed``: what the run's request presumed,
         verified before the inserts (module docstring); a presumption that no longer holds
-        leaves the run out, its future holding ``KeyRevoked`` or ``AliasMoved``.
+        leaves the run out, its future holding ``KeyRevoked`` or ``AliasMoved``. ``waiter``:
+        a coroutine's loop future, resolved (on its loop) once the future is done, with
+        those of the other runs of the group commit (:data:`Waiter`).
 
         Raises:
             ServiceUnavailable: the service is shutting down.
         """
-        item = _pending(run, rows, presumed)
+        item = _pending(run, rows, presumed, waiter)
         with self._cond:
             if self._life.closed:
                 raise ServiceUnavailable("the service is shutting down; retry on another replica")
@@ -205,10 +241,11 @@ class RunWriter:
         rows: Sequence[dict[str, Any]],
         *,
         presumed: Presumed | None = None,
+        waiter: Waiter | None = None,
     ) -> Future[None]:
         """:meth:`submit`, written by the calling thread when its request is alone (module
-        docstring): the future is then done on return; else the run is handed to the writer
-        thread as by :meth:`submit`.
+        docstring): the future is then done on return (``waiter`` is not used); else the run
+        is handed to the writer thread as by :meth:`submit`.
 
         Raises:
             ServiceUnavailable: the service is shutting down.
@@ -224,7 +261,7 @@ class RunWriter:
             if alone:
                 self._busy = True
         if not alone:
-            return self.submit(run, rows, presumed=presumed)
+            return self.submit(run, rows, presumed=presumed, waiter=waiter)
         item = _pending(run, rows, presumed)
         try:
             self._write([item])
@@ -262,6 +299,7 @@ class RunWriter:
             finally:
                 with self._cond:
                     self._busy = False
+                _wake_group(group)
 
     def _write(self, group: list[_Pending]) -> None:
         refused: list[tuple[_Pending, Exception]] = []
