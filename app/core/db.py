@@ -76,12 +76,24 @@ _V4_CLEAR = ~((0xF000 << 64) | (0xC000 << 48))
 _V4_SET = (0x4000 << 64) | (0x8000 << 48)
 
 
+_RANDOM_IDS = 256
+"""UUIDs' worth of ``os.urandom`` bytes read at once by :func:`new_uuid`."""
+_random = bytearray()
+_random_lock = threading.Lock()
+
+
 def new_uuid() -> str:
     """A random (version 4, RFC 4122 variant) UUID in its canonical text form: what
     ``str(uuid.uuid4())`` returns — 16 bytes of ``os.urandom``, the version and variant bits
-    set — without building a ``uuid.UUID`` object (~4 µs instead of ~12 µs: one per
-    prediction run)."""
-    n = (int.from_bytes(os.urandom(16), "big") & _V4_CLEAR) | _V4_SET
+    set — without building a ``uuid.UUID`` object and with the random bytes read for
+    :data:`_RANDOM_IDS` ids at once (one ``getrandom`` system call per 256 prediction runs, not
+    per run; ~2 µs instead of ~12 µs). Thread-safe; no byte is handed out twice."""
+    with _random_lock:
+        if not _random:
+            _random.extend(os.urandom(16 * _RANDOM_IDS))
+        raw = bytes(_random[-16:])
+        del _random[-16:]
+    n = (int.from_bytes(raw, "big") & _V4_CLEAR) | _V4_SET
     h = f"{n:032x}"
     return f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:]}"
 

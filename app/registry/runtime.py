@@ -126,14 +126,14 @@ class ModelCache:
     def for_version(self, version: Any, data_dir: Path) -> LoadedModel:
         """The loaded model of a registry version row (``sha256``, ``kind``, ``manifest``,
         ``storage_path`` relative to ``data_dir``)."""
-        path = data_dir / version.storage_path
         # a served snapshot (app.core.serving.ServedVersion) carries its digest: not rehashed
         digest = getattr(version, "manifest_sha256", None) or manifest_digest(version.manifest)
-        with self._lock:  # the common case: loaded already, no file system look-up
+        with self._lock:  # the common case: loaded already, no path built, no look-up
             entry = self._entries.get((version.sha256, version.kind, digest))
             if entry is not None:
                 self._entries.move_to_end((version.sha256, version.kind, digest))
                 return entry
+        path = data_dir / version.storage_path
         fetch = self._fetchers.get(Path(data_dir))
         if (
             fetch is not None
