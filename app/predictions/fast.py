@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+import weakref
 from collections.abc import Awaitable, Callable, Sequence
 from typing import TYPE_CHECKING, Any, cast
 
@@ -170,6 +171,69 @@ async def serve(app: Any, scope: Scope, receive: Receive, send: Send, full: ASGI
     )
 
 
+class _Preparer:
+    """The requests of one event loop whose checks and model inputs are still to be made:
+    those that reach this point in the same loop iteration (a burst of requests read from
+    the sockets together) are prepared together by one call soon after
+    (:func:`service.prepare_predictions`: their windows checked in one numpy pass), each
+    getting its own plan or its own error."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self.loop = loop
+        self.waiting: list[tuple[Any, Any, Any, asyncio.Future[Any]]] = []
+
+    def add(
+        self, call: Any, means: Any, version: Any
+    ) -> asyncio.Future[service.PreparedPrediction]:
+        future: asyncio.Future[service.PreparedPrediction] = self.loop.create_future()
+        if not self.waiting:
+            self.loop.call_soon(self.flush)
+        self.waiting.append((call, means, version, future))
+        return future
+
+    def flush(self) -> None:
+        waiting, self.waiting = self.waiting, []
+        groups: dict[tuple[int, int], list[tuple[Any, Any, Any, asyncio.Future[Any]]]] = {}
+        for item in waiting:  # one group per model version and settings
+            groups.setdefault((id(item[2]), id(item[1].settings)), []).append(item)
+        for members in groups.values():
+            _, means, version, _ = members[0]
+            calls = [call for call, _, _, _ in members]
+            try:
+                plans: Sequence[Any] = service.prepare_predictions(calls, means, version=version)
+            except Exception:  # each alone: its own plan or error
+                plans = [_prepare_alone(call, means, version) for call in calls]
+            for (_, _, _, future), plan in zip(members, plans, strict=True):
+                if future.done():  # its request was cancelled meanwhile
+                    continue
+                if isinstance(plan, Exception):
+                    future.set_exception(plan)
+                else:
+                    future.set_result(plan)
+
+
+def _prepare_alone(call: Any, means: Any, version: Any) -> service.PreparedPrediction | Exception:
+    try:
+        return service.prepare_prediction(call, means, session=None, version=version)
+    except Exception as exc:
+        return exc
+
+
+_PREPARERS: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, _Preparer] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+async def _prepared(call: Any, means: Any, version: Any) -> service.PreparedPrediction:
+    """``service.prepare_prediction(call, means, session=None, version=version)``, made with
+    the other requests of this loop iteration (:class:`_Preparer`)."""
+    loop = asyncio.get_running_loop()
+    preparer = _PREPARERS.get(loop)
+    if preparer is None:
+        preparer = _PREPARERS[loop] = _Preparer(loop)
+    return await preparer.add(call, means, version)
+
+
 def _settle_pass(
     contexts: Sequence[tuple[service.PreparedPrediction, float]],
     executed: Sequence[Executed],
@@ -291,7 +355,7 @@ async def _serve(
         version.sha256, version.kind, version.manifest_sha256
     ):  # a registry read or a model load: not on the loop
         return await run_in_threadpool(predict_lean, request, body, started)
-    plan = service.prepare_prediction(call, means, session=None, version=version)
+    plan = await _prepared(call, means, version)
     t_model = time.perf_counter()
     try:
         executed = await state.executor.run_async(

@@ -96,6 +96,7 @@ __all__ = [
     "model_selection",
     "predict",
     "prepare_prediction",
+    "prepare_predictions",
     "window_result",
 ]
 
@@ -440,19 +441,7 @@ def prepare_prediction(
         _complete_derivatives(prepared)
     # with the execution queue, the derivatives a window lacks are completed in the model's
     # worker, batched over every window of the forward pass (app.execution), and come back
-    inputs = [
-        WindowInput(
-            psi=p.arrays["psi"],
-            r=p.arrays["r"],
-            depth=p.arrays["depth"],
-            dt=p.dt,
-            psi_dot=p.arrays.get("psi_dot"),
-            r_dot=p.arrays.get("r_dot"),
-            psi_ddot=p.arrays.get("psi_ddot"),
-            r_ddot=p.arrays.get("r_ddot"),
-        )
-        for p in prepared
-    ]
+    inputs = [_window_input(p) for p in prepared]
     loaded = means.cache.for_version(version, settings.data_dir)
     if queued:
         check_request_size(
@@ -480,6 +469,92 @@ def prepare_prediction(
         intervals=call.intervals,
         idempotency=call.idempotency,
     )
+
+
+def _window_input(p: _Prepared) -> WindowInput:
+    """The model input of a checked window (the derivatives it carries; the others None)."""
+    return WindowInput(
+        psi=p.arrays["psi"],
+        r=p.arrays["r"],
+        depth=p.arrays["depth"],
+        dt=p.dt,
+        psi_dot=p.arrays.get("psi_dot"),
+        r_dot=p.arrays.get("r_dot"),
+        psi_ddot=p.arrays.get("psi_ddot"),
+        r_ddot=p.arrays.get("r_ddot"),
+    )
+
+
+def prepare_predictions(
+    calls: Sequence[PredictionCall], means: ServiceMeans, *, version: _Version
+) -> list[PreparedPrediction | Exception]:
+    """:func:`prepare_prediction` (``session=None``, ``version`` resolved) of each of
+    ``calls`` — requests that arrived together — each with its own plan or its own error (the
+    exception :func:`prepare_prediction` would raise for it, returned in its place). The
+    single-window requests without material or shovel overrides are checked together: one
+    :func:`~app.predictions.validation.prepare_windows` over all their windows (its sample
+    checks one numpy pass over the concatenation: every check is per sample, so it passes
+    exactly when each window does); when it refuses any window, each request is prepared
+    alone, so each gets its own error. Needs the execution queue (``means.executor``: the
+    derivatives are completed in the model's worker); without it each is prepared alone."""
+    out: list[PreparedPrediction | Exception | None] = [None] * len(calls)
+    plain = [
+        k
+        for k, c in enumerate(calls)
+        if c.endpoint == "single"
+        and len(c.windows) == 1
+        and c.material is None
+        and c.shovel is None
+        and not c.intervals
+    ]
+    if len(plain) >= 2 and means.executor is not None:
+        settings = means.settings
+        shovel_config, bounds = _serving_shovel(version, settings)
+        try:
+            prepared = prepare_windows(
+                [calls[k].windows[0] for k in plain], batch=True, settings=settings, bounds=bounds
+            )
+        except InvalidInput:  # a refusal: each request alone, its own answer
+            prepared = []
+        loaded = means.cache.for_version(version, settings.data_dir) if prepared else None
+        derive = None
+        if shovel_config is not None and shovel_config.hoist_speed_max is not None:
+            derive = _hoist_derive(version, shovel_config)
+        for k, p in zip(plain, prepared, strict=False):
+            call = calls[k]
+            try:
+                check_request_size(
+                    p.arrays["psi"].shape[0], limit=settings.max_request_samples, field_name="psi"
+                )
+            except InvalidInput as exc:
+                out[k] = exc
+                continue
+            out[k] = PreparedPrediction(
+                derive=derive,
+                t0=time.perf_counter() if call.started is None else call.started,
+                batch=False,
+                endpoint=call.endpoint,
+                version=version,
+                mat=None,
+                material=None,
+                run_warnings=[],
+                shovel_config=shovel_config,
+                prepared=[p],
+                inputs=[_window_input(p)],
+                loaded=loaded,
+                api_key_id=call.api_key_id,
+                intervals=False,
+                idempotency=call.idempotency,
+            )
+    done: list[PreparedPrediction | Exception] = []
+    for call, plan in zip(calls, out, strict=True):
+        if plan is None:
+            try:
+                plan = prepare_prediction(call, means, session=None, version=version)
+            except Exception as exc:  # this request's own error; the others are served
+                plan = exc
+        done.append(plan)
+    return done
 
 
 def call_selection(call: PredictionCall, means: ServiceMeans) -> ModelSelection:
