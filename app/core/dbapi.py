@@ -6,8 +6,9 @@ result object); a lone prediction request stores its run with five such writes (
 three rollup upserts). :func:`execute_many` runs the *same* statement, compiled once per
 (statement, parameter names) by the connection's dialect, on the connection's DB-API cursor
 in the connection's transaction, each value passed through the bind processor SQLAlchemy
-would apply (its type's, e.g. a timezone-aware ``DateTime`` to SQLite's text form): the same
-SQL, the same values, the same rows.
+would apply (its type's, e.g. a timezone-aware ``DateTime`` to SQLite's text form; what a
+processor makes of None is computed once per compiled statement, so a NULL JSON or date-time
+value costs no call): the same SQL, the same values, the same rows.
 
 Used only where that is the whole of what SQLAlchemy would do: the SQLite dialect, a
 statement without ``RETURNING``, rows that give every parameter of the compiled statement
@@ -25,7 +26,10 @@ from sqlalchemy.exc import MultipleResultsFound, NoResultFound
 
 __all__ = ["execute_many", "fetch_one"]
 
-_Compiled = tuple[str, tuple[str, ...], tuple[Callable[[Any], Any] | None, ...]]
+_Processed = tuple[tuple[int, Callable[[Any], Any], Any], ...]
+"""Per column with a bind processor: its position, the processor, and what it makes of None
+(computed once: a NULL JSON or date-time column costs no call)."""
+_Compiled = tuple[str, tuple[str, ...], tuple[Callable[[Any], Any] | None, ...], _Processed]
 
 _COMPILED: dict[tuple[int, str, tuple[str, ...]], tuple[Any, _Compiled | None]] = {}
 """Per (statement, dialect, parameter names): the statement (kept alive, so its id is not
@@ -47,7 +51,28 @@ def _compile(statement: Any, connection: Connection, keys: tuple[str, ...]) -> _
     processors = getattr(compiled, "_bind_processors", None)
     if not isinstance(processors, Mapping):
         return None
-    return str(compiled), tuple(names), tuple(processors.get(n) for n in names)
+    per_name = tuple(processors.get(n) for n in names)
+    processed: list[tuple[int, Callable[[Any], Any], Any]] = []
+    for i, p in enumerate(per_name):
+        if p is not None:
+            try:
+                none = p(None)
+            except Exception:  # a processor that refuses None: the generic path below
+                return None
+            processed.append((i, p, none))
+    return str(compiled), tuple(names), per_name, tuple(processed)
+
+
+def _bound(
+    row: Mapping[str, Any], names: tuple[str, ...], processed: _Processed
+) -> tuple[Any, ...]:
+    """The positional values of ``row`` for the compiled statement: each through its
+    column's bind processor (None as the processor makes it, computed once)."""
+    values = [row[n] for n in names]
+    for i, p, none in processed:
+        v = values[i]
+        values[i] = none if v is None else p(v)
+    return tuple(values)
 
 
 def execute_many(connection: Connection, statement: Any, rows: Sequence[dict[str, Any]]) -> None:
@@ -65,9 +90,8 @@ def execute_many(connection: Connection, statement: Any, rows: Sequence[dict[str
     if compiled is None or any(tuple(row) != keys for row in rows[1:]):
         connection.execute(statement, list(rows))
         return
-    sql, names, processors = compiled
-    pairs = tuple(zip(names, processors, strict=True))
-    values = [tuple([row[n] if p is None else p(row[n]) for n, p in pairs]) for row in rows]
+    sql, names, _, processed = compiled
+    values = [_bound(row, names, processed) for row in rows]
     cursor = connection.connection.dbapi_connection.cursor()  # type: ignore[union-attr]
     try:
         if len(values) == 1:
@@ -102,9 +126,8 @@ def fetch_one(connection: Connection, statement: Any, params: dict[str, Any]) ->
     )
     if compiled is None:
         return tuple(connection.execute(statement, params).one())
-    sql, names, processors = compiled
-    pairs = zip(names, processors, strict=True)
-    values = tuple([params[n] if p is None else p(params[n]) for n, p in pairs])
+    sql, names, _, processed = compiled
+    values = _bound(params, names, processed)
     cursor = connection.connection.dbapi_connection.cursor()  # type: ignore[union-attr]
     try:
         rows = cursor.execute(sql, values).fetchmany(2)

@@ -42,3 +42,6 @@ class AppState:
     job_runtime: Any | None = None
     ready: bool = False
     startup_errors: list[str] = field(default_factory=list)
+    hot_means: tuple[tuple[Any, ...], Any] | None = field(default=None, repr=False, compare=False)
+    """What the hot prediction path lends its requests (``ServiceMeans``) with what it was
+    made of, built once (``app.predictions.fast``)."""

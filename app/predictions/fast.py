@@ -194,8 +194,8 @@ class _Preparer:
     def flush(self) -> None:
         waiting, self.waiting = self.waiting, []
         groups: dict[tuple[int, int], list[tuple[Any, Any, Any, asyncio.Future[Any]]]] = {}
-        for item in waiting:  # one group per model version and settings
-            groups.setdefault((id(item[2]), id(item[1].settings)), []).append(item)
+        for item in waiting:  # one group per model version and app (its ServiceMeans)
+            groups.setdefault((id(item[2]), id(item[1])), []).append(item)
         for members in groups.values():
             _, means, version, _ = members[0]
             calls = [call for call, _, _, _ in members]
@@ -249,6 +249,26 @@ def _settle_pass(
     )
 
 
+def _means(state: AppState) -> service.ServiceMeans:
+    """``service_means(state)``, built again only when what it is made of has changed (the
+    default model is named at start-up; the rest is fixed for the app's life)."""
+    made_of = (
+        state.model_cache,
+        state.settings,
+        state.default_model_name,
+        state.executor,
+        state.serving,
+        state.run_writer is not None,
+    )
+    found = state.hot_means
+    if found is not None and all(a is b for a, b in zip(found[0], made_of, strict=True)):
+        means: service.ServiceMeans = found[1]
+        return means
+    means = service_means(state)
+    state.hot_means = (made_of, means)
+    return means
+
+
 async def _principal(
     state: AppState, serving: ServingCache, request: Request
 ) -> tuple[Principal, Stamp] | None:
@@ -287,7 +307,7 @@ async def _predict(state: AppState, request: Request, body: _Body, started: floa
         or (isinstance(body, BatchPredictionRequest) and len(body.windows) > LOOP_MAX_WINDOWS)
     ):
         return await run_in_threadpool(predict_lean, request, body, started)
-    means = service_means(state)
+    means = _means(state)
     presented = extract_key(request) if state.settings.auth_enabled else None
     if state.settings.auth_enabled and presented is None:
         raise missing_key()
@@ -349,7 +369,7 @@ async def _serve(
     request.state.principal = principal
     key = authorize(principal, "predict")
     call = body_call(body, api_key_id=key.key_id, started=started, stamp=stamp)
-    means = service_means(state)
+    means = _means(state)
     version = serving.cached_version(service.call_selection(call, means), stamp)
     if version is None or not state.model_cache.is_loaded(
         version.sha256, version.kind, version.manifest_sha256
