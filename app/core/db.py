@@ -18,6 +18,7 @@ import os
 import sqlite3
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
@@ -78,8 +79,8 @@ _V4_SET = (0x4000 << 64) | (0x8000 << 48)
 
 _RANDOM_IDS = 256
 """UUIDs' worth of ``os.urandom`` bytes read at once by :func:`new_uuid`."""
-_random = bytearray()
-_random_lock = threading.Lock()
+_random: deque[bytes] = deque()
+os.register_at_fork(after_in_child=_random.clear)  # a forked child reads its own bytes
 
 
 def new_uuid() -> str:
@@ -87,12 +88,16 @@ def new_uuid() -> str:
     ``str(uuid.uuid4())`` returns — 16 bytes of ``os.urandom``, the version and variant bits
     set — without building a ``uuid.UUID`` object and with the random bytes read for
     :data:`_RANDOM_IDS` ids at once (one ``getrandom`` system call per 256 prediction runs, not
-    per run; ~2 µs instead of ~12 µs). Thread-safe; no byte is handed out twice."""
-    with _random_lock:
-        if not _random:
-            _random.extend(os.urandom(16 * _RANDOM_IDS))
-        raw = bytes(_random[-16:])
-        del _random[-16:]
+    per run; ~3 µs instead of ~12 µs). Thread-safe without a lock (a deque's ``popleft`` and
+    ``extend`` are atomic; two threads that find it empty each read their own bytes) and
+    fork-safe (a child forgets the bytes read before the fork): no byte is handed out
+    twice."""
+    try:
+        raw = _random.popleft()
+    except IndexError:
+        block = os.urandom(16 * _RANDOM_IDS)
+        _random.extend(block[i : i + 16] for i in range(16, len(block), 16))
+        raw = block[:16]
     n = (int.from_bytes(raw, "big") & _V4_CLEAR) | _V4_SET
     h = f"{n:032x}"
     return f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:]}"
