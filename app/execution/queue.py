@@ -68,7 +68,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future
+from concurrent.futures import Future, InvalidStateError
 from dataclasses import dataclass, field, replace
 from typing import Any, NamedTuple
 
@@ -272,6 +272,41 @@ def _expire(waiter: asyncio.Future[None]) -> None:
         waiter.set_result(None)
 
 
+class _Outcome:
+    """A coroutine's job result (:meth:`Executor.run_async`): set by the worker, read on the
+    loop once the worker has woken it — a ``concurrent.futures.Future`` without the condition
+    and lock it builds for threads that block on it (none does here)."""
+
+    __slots__ = ("_done", "_error", "_value")
+
+    def __init__(self) -> None:
+        self._done = False
+        self._value: Executed | None = None
+        self._error: BaseException | None = None
+
+    def done(self) -> bool:
+        return self._done
+
+    def set_result(self, value: Executed) -> None:
+        self._value = value
+        self._done = True
+
+    def set_exception(self, exc: BaseException) -> None:
+        self._error = exc
+        self._done = True
+
+    def exception(self) -> BaseException | None:
+        return self._error
+
+    def result(self, timeout: float | None = None) -> Executed:
+        if not self._done:
+            raise InvalidStateError("the job is not done")
+        if self._error is not None:
+            raise self._error
+        assert self._value is not None
+        return self._value
+
+
 @dataclass(eq=False)
 class _Job:
     """One request's work: its chunks, results and the future its thread waits on."""
@@ -282,7 +317,7 @@ class _Job:
     samples: int
     submitted: float
     deadline: float
-    future: Future[Executed] = field(default_factory=Future)
+    future: Future[Executed] | _Outcome = field(default_factory=Future)
     results: list[WindowPrediction | None] = field(default_factory=list)
     inputs: list[WindowInput | None] = field(default_factory=list)
     derive: Derive | None = None
@@ -422,6 +457,7 @@ class ModelQueue:
             derive=derive,
             derived=[None] * len(windows),
             waiter=waiter,
+            future=Future() if waiter is None else _Outcome(),  # a coroutine's: no lock
             settle=settle[0] if settle is not None else None,
             context=settle[1] if settle is not None else None,
             pending=len(chunks),
