@@ -30,7 +30,10 @@ synchronous and run in the server's thread pool) until the model has predicted t
 * **One wake-up per pass for the coroutines.** :meth:`Executor.run_async` (the requests
   served on the event loop) waits on a loop future that the worker resolves with one
   ``loop.call_soon_threadsafe`` for all the requests of a pass (``asyncio.wrap_future`` would
-  wake the loop once per request); the deadline is a timer on the loop.
+  wake the loop once per request); the deadline is a timer on the loop. Before they are
+  woken, what they make of their results can be made once for the whole pass (``settle``:
+  the service's results and runs of every request of the pass, checked over all its windows
+  at once), each keeping its own outcome or error.
 * **Each request keeps its own result.** A batch's predictions are cut back into each
   request's windows. When a merged batch fails (a window the model refuses, a numerical
   failure), its halves are re-run apart, recursively, so only the guilty request gets the

@@ -8,12 +8,19 @@ the declared request model), and the request then runs as a coroutine on the eve
 
 * its key and the alias stamp are checked by the app's coalesced check (``app.core.serving``),
   awaited, not waited for in a thread;
-* its windows are checked and its inputs built (``service.prepare_prediction``) on the loop;
+* its windows are checked and its inputs built on the loop, together with the other
+  requests that reach this step in the same loop iteration (a burst read from the sockets
+  together: ``service.prepare_predictions``, one numpy pass over all their windows; a
+  refusal: each alone, with its own error);
 * it is queued for the model (``Executor.run_async``): the worker thread completes the
-  request's future, and the loop learns of it through ``loop.call_soon_threadsafe``;
-* its results are built and its response rendered, then its run is handed to the group
-  commits (``RunWriter.store_now``: a lone request on SQLite writes it itself) and the
-  response is sent once that commit is done.
+  request's future, and the loop learns of it through ``loop.call_soon_threadsafe``, once
+  per pass;
+* its results are built with those of the other requests of its pass, once for the pass,
+  before they are woken (``run_async``'s ``settle``: ``service.finish_predictions``, the
+  output checks and drive limits over all the pass's windows at once), its response is
+  rendered, then its run is handed to the group commits (``RunWriter.store_now``: a lone
+  request on SQLite writes it itself; the writer wakes the coroutines of a group commit
+  once) and the response is sent once that commit is done.
 
 So a single-window request costs no pool thread and no thread hop of its own: the 32 pool
 threads of the former route each took the GIL in turn for every step. A request that the loop

@@ -32,6 +32,11 @@ verification and failure handling — without the two hand-overs to the writer t
 back. Whenever another request is on its way, the runs go to the writer thread and are
 grouped as before.
 
+A coroutine (``app.predictions.fast``) hands its run over with a loop future (``waiter``):
+the writer thread resolves the futures of a group commit's runs with one
+``loop.call_soon_threadsafe`` per event loop, not one per run as ``asyncio.wrap_future``
+would.
+
 Requests with an ``Idempotency-Key`` keep their own transaction (the unique key's race is
 decided by their flush, :mod:`app.predictions.idempotency`). Metrics: ``hpinn_commit_runs``
 (runs per group commit).
