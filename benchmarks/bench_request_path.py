@@ -7,7 +7,8 @@ transport does, and timed there. The service's own functions are wrapped by time
 run (nothing else is changed): the body's parsing (``model_validate_json`` of the request
 model), the presumption of key and selection (``ServingCache.presume``), the checks and model
 inputs (``service.prepare_prediction``), the model's queue (``Executor.run_async`` on the
-loop, ``Executor.run_completing`` in a pool thread), the results (``service.finish_prediction``;
+loop, ``Executor.run_completing`` in a pool thread), the results (``service.finish_prediction``, or
+``service.finish_predictions`` for the requests of a pass on the loop;
 inside it ``drive_limits_all``, ``window_result``, ``window_row``), the rendering
 (``render_outcome``), the stored run (``RunWriter.store_now`` / ``RunWriter.store``; inside
 them each SQL statement, ``Connection.execute``, and the commit), and the garbage
@@ -108,6 +109,7 @@ def _instrument(timings: Timings) -> None:
         (service, "prepare_prediction", "prepare (checks, model inputs)"),
         (Executor, "run_completing", "model queue (pool thread)"),
         (service, "finish_prediction", "finish (results, window rows)"),
+        (service, "finish_predictions", "finish (results, window rows)"),
         (service, "drive_limits_all", "  of which drive limits"),
         (service, "window_result", "  of which window records"),
         (service, "window_row", "  of which window rows (blobs)"),
