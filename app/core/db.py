@@ -18,6 +18,7 @@ import os
 import sqlite3
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
@@ -40,6 +41,7 @@ __all__ = [
     "commit",
     "make_engine",
     "make_session_factory",
+    "new_uuid",
     "on_rollback",
     "private_dir",
     "rollback",
@@ -69,6 +71,36 @@ class Base(DeclarativeBase):
 def utcnow() -> datetime:
     """The current time as a timezone-aware UTC datetime."""
     return datetime.now(UTC)
+
+
+_V4_CLEAR = ~((0xF000 << 64) | (0xC000 << 48))
+_V4_SET = (0x4000 << 64) | (0x8000 << 48)
+
+
+_RANDOM_IDS = 256
+"""UUIDs' worth of ``os.urandom`` bytes read at once by :func:`new_uuid`."""
+_random: deque[bytes] = deque()
+os.register_at_fork(after_in_child=_random.clear)  # a forked child reads its own bytes
+
+
+def new_uuid() -> str:
+    """A random (version 4, RFC 4122 variant) UUID in its canonical text form: what
+    ``str(uuid.uuid4())`` returns — 16 bytes of ``os.urandom``, the version and variant bits
+    set — without building a ``uuid.UUID`` object and with the random bytes read for
+    :data:`_RANDOM_IDS` ids at once (one ``getrandom`` system call per 256 prediction runs, not
+    per run; ~3 µs instead of ~12 µs). Thread-safe without a lock (a deque's ``popleft`` and
+    ``extend`` are atomic; two threads that find it empty each read their own bytes) and
+    fork-safe (a child forgets the bytes read before the fork): no byte is handed out
+    twice."""
+    try:
+        raw = _random.popleft()
+    except IndexError:
+        block = os.urandom(16 * _RANDOM_IDS)
+        _random.extend(block[i : i + 16] for i in range(16, len(block), 16))
+        raw = block[:16]
+    n = (int.from_bytes(raw, "big") & _V4_CLEAR) | _V4_SET
+    h = f"{n:032x}"
+    return f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:]}"
 
 
 class UTCDateTime(TypeDecorator[datetime]):

@@ -8,12 +8,19 @@ the declared request model), and the request then runs as a coroutine on the eve
 
 * its key and the alias stamp are checked by the app's coalesced check (``app.core.serving``),
   awaited, not waited for in a thread;
-* its windows are checked and its inputs built (``service.prepare_prediction``) on the loop;
+* its windows are checked and its inputs built on the loop, together with the other
+  requests that reach this step in the same loop iteration (a burst read from the sockets
+  together: ``service.prepare_predictions``, one numpy pass over all their windows; a
+  refusal: each alone, with its own error);
 * it is queued for the model (``Executor.run_async``): the worker thread completes the
-  request's future, and the loop learns of it through ``loop.call_soon_threadsafe``;
-* its results are built and its response rendered, then its run is handed to the group
-  commits (``RunWriter.store_now``: a lone request on SQLite writes it itself) and the
-  response is sent once that commit is done.
+  request's future, and the loop learns of it through ``loop.call_soon_threadsafe``, once
+  per pass;
+* its results are built with those of the other requests of its pass, once for the pass,
+  before they are woken (``run_async``'s ``settle``: ``service.finish_predictions``, the
+  output checks and drive limits over all the pass's windows at once), its response is
+  rendered, then its run is handed to the group commits (``RunWriter.store_now``: a lone
+  request on SQLite writes it itself; the writer wakes the coroutines of a group commit
+  once) and the response is sent once that commit is done.
 
 So a single-window request costs no pool thread and no thread hop of its own: the 32 pool
 threads of the former route each took the GIL in turn for every step. A request that the loop
@@ -36,7 +43,8 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Awaitable, Callable
+import weakref
+from collections.abc import Awaitable, Callable, Sequence
 from typing import TYPE_CHECKING, Any, cast
 
 from fastapi.concurrency import run_in_threadpool
@@ -51,6 +59,7 @@ from app.core.http import nul_in_json, secure_headers
 from app.core.metrics import observe_http
 from app.core.serving import AliasMoved, Presumed, ServingCache, Stamp
 from app.core.state import AppState
+from app.execution import Executed
 from app.predictions import arrow, service
 from app.predictions.router import (
     body_call,
@@ -169,6 +178,104 @@ async def serve(app: Any, scope: Scope, receive: Receive, send: Send, full: ASGI
     )
 
 
+class _Preparer:
+    """The requests of one event loop whose checks and model inputs are still to be made:
+    those that reach this point in the same loop iteration (a burst of requests read from
+    the sockets together) are prepared together by one call soon after
+    (:func:`service.prepare_predictions`: their windows checked in one numpy pass), each
+    getting its own plan or its own error."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self.loop = loop
+        self.waiting: list[tuple[Any, Any, Any, asyncio.Future[Any]]] = []
+
+    def add(
+        self, call: Any, means: Any, version: Any
+    ) -> asyncio.Future[service.PreparedPrediction]:
+        future: asyncio.Future[service.PreparedPrediction] = self.loop.create_future()
+        if not self.waiting:
+            self.loop.call_soon(self.flush)
+        self.waiting.append((call, means, version, future))
+        return future
+
+    def flush(self) -> None:
+        waiting, self.waiting = self.waiting, []
+        groups: dict[tuple[int, int], list[tuple[Any, Any, Any, asyncio.Future[Any]]]] = {}
+        for item in waiting:  # one group per model version and app (its ServiceMeans)
+            groups.setdefault((id(item[2]), id(item[1])), []).append(item)
+        for members in groups.values():
+            _, means, version, _ = members[0]
+            calls = [call for call, _, _, _ in members]
+            try:
+                plans: Sequence[Any] = service.prepare_predictions(calls, means, version=version)
+            except Exception:  # each alone: its own plan or error
+                plans = [_prepare_alone(call, means, version) for call in calls]
+            for (_, _, _, future), plan in zip(members, plans, strict=True):
+                if future.done():  # its request was cancelled meanwhile
+                    continue
+                if isinstance(plan, Exception):
+                    future.set_exception(plan)
+                else:
+                    future.set_result(plan)
+
+
+def _prepare_alone(call: Any, means: Any, version: Any) -> service.PreparedPrediction | Exception:
+    try:
+        return service.prepare_prediction(call, means, session=None, version=version)
+    except Exception as exc:
+        return exc
+
+
+_PREPARERS: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, _Preparer] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+async def _prepared(call: Any, means: Any, version: Any) -> service.PreparedPrediction:
+    """``service.prepare_prediction(call, means, session=None, version=version)``, made with
+    the other requests of this loop iteration (:class:`_Preparer`)."""
+    loop = asyncio.get_running_loop()
+    preparer = _PREPARERS.get(loop)
+    if preparer is None:
+        preparer = _PREPARERS[loop] = _Preparer(loop)
+    return await preparer.add(call, means, version)
+
+
+def _settle_pass(
+    contexts: Sequence[tuple[service.PreparedPrediction, float]],
+    executed: Sequence[Executed],
+) -> list[service.PredictionOutcome | Exception]:
+    """The results and runs of the requests of one forward pass served here, made once for
+    all of them on the loop before they are woken (``Executor.run_async``'s ``settle``):
+    :func:`service.finish_predictions`, each request's outcome or its own error."""
+    now = time.perf_counter()
+    return service.finish_predictions(
+        [plan for plan, _ in contexts],
+        executed,
+        model_ms=[(now - t_model) * 1e3 for _, t_model in contexts],
+    )
+
+
+def _means(state: AppState) -> service.ServiceMeans:
+    """``service_means(state)``, built again only when what it is made of has changed (the
+    default model is named at start-up; the rest is fixed for the app's life)."""
+    made_of = (
+        state.model_cache,
+        state.settings,
+        state.default_model_name,
+        state.executor,
+        state.serving,
+        state.run_writer is not None,
+    )
+    found = state.hot_means
+    if found is not None and all(a is b for a, b in zip(found[0], made_of, strict=True)):
+        means: service.ServiceMeans = found[1]
+        return means
+    means = service_means(state)
+    state.hot_means = (made_of, means)
+    return means
+
+
 async def _principal(
     state: AppState, serving: ServingCache, request: Request
 ) -> tuple[Principal, Stamp] | None:
@@ -207,7 +314,7 @@ async def _predict(state: AppState, request: Request, body: _Body, started: floa
         or (isinstance(body, BatchPredictionRequest) and len(body.windows) > LOOP_MAX_WINDOWS)
     ):
         return await run_in_threadpool(predict_lean, request, body, started)
-    means = service_means(state)
+    means = _means(state)
     presented = extract_key(request) if state.settings.auth_enabled else None
     if state.settings.auth_enabled and presented is None:
         raise missing_key()
@@ -269,33 +376,47 @@ async def _serve(
     request.state.principal = principal
     key = authorize(principal, "predict")
     call = body_call(body, api_key_id=key.key_id, started=started, stamp=stamp)
-    means = service_means(state)
+    means = _means(state)
     version = serving.cached_version(service.call_selection(call, means), stamp)
     if version is None or not state.model_cache.is_loaded(
         version.sha256, version.kind, version.manifest_sha256
     ):  # a registry read or a model load: not on the loop
         return await run_in_threadpool(predict_lean, request, body, started)
-    plan = service.prepare_prediction(call, means, session=None, version=version)
+    plan = await _prepared(call, means, version)
     t_model = time.perf_counter()
     try:
         executed = await state.executor.run_async(
-            plan.loaded, plan.inputs, plan.mat, started=plan.t0, derive=plan.derive
+            plan.loaded,
+            plan.inputs,
+            plan.mat,
+            started=plan.t0,
+            derive=plan.derive,
+            settle=_settle_pass,
+            context=(plan, t_model),
         )
     except Exception as exc:
         refusal = await run_in_threadpool(service.model_refusal, plan, exc)
         if refusal is None:
             raise
         raise refusal from exc
-    outcome = service.finish_prediction(
-        plan, executed, model_ms=(time.perf_counter() - t_model) * 1e3, defer_store=True
-    )
+    outcome = executed.settled  # finished with the other requests of its pass
+    if outcome is None:
+        outcome = service.finish_prediction(
+            plan, executed, model_ms=(time.perf_counter() - t_model) * 1e3, defer_store=True
+        )
+    elif isinstance(outcome, Exception):
+        raise outcome
     as_arrow = batch and arrow.wants_arrow(request.headers.get("accept"))
     response = render_outcome(outcome, as_arrow=as_arrow)
-    # a lone request writes its own run here (SQLite), else the writer thread groups it
-    stored = writer.store_now(outcome.run, outcome.rows, presumed=presumed)
-    if stored.done():  # written here: no hop through the loop's self-pipe (wrap_future's)
-        stored.result()
-    else:
+    # a lone request writes its own run here (SQLite), else the writer thread groups it and
+    # wakes the coroutines of a group commit together (one self-pipe write per group)
+    loop = asyncio.get_running_loop()
+    waiter: asyncio.Future[None] = loop.create_future()
+    stored = writer.store_now(outcome.run, outcome.rows, presumed=presumed, waiter=(loop, waiter))
+    if not stored.done():
+        await waiter
+    if not stored.done():  # woken without a verdict (the writer thread ended): wait for it
         await asyncio.wrap_future(stored)
+    stored.result()
     observe(state.metrics, outcome)
     return response

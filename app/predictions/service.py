@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import functools
 import time
-import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -32,7 +31,7 @@ import numpy.typing as npt
 import torch
 from sqlalchemy.orm import Session
 
-from app.core.db import rollback, utcnow
+from app.core.db import new_uuid, rollback, utcnow
 from app.core.errors import FieldError, InvalidInput
 from app.core.serving import ServedVersion, ServingCache, Stamp
 from app.core.settings import Settings
@@ -58,6 +57,7 @@ from app.predictions.schemas import (
     WindowIn,
     WindowResult,
 )
+from app.predictions.shovel_cases import shovel_histories
 from app.predictions.storage import (
     RunRecord,
     decode_arrays,
@@ -75,6 +75,7 @@ from app.predictions.validation import (
 from app.registry.models import ModelVersion
 from app.registry.runtime import ModelCache
 from app.registry.service import ModelSelection, resolve_version
+from hpinn.case_history import CaseHistory
 from hpinn.evaluate.metrics import channel_metrics
 from hpinn.guards import consistency_check
 from hpinn.inference import InputError, WindowInput, WindowPrediction, complete_derivatives
@@ -92,11 +93,13 @@ __all__ = [
     "decode_arrays",
     "encode_arrays",
     "finish_prediction",
+    "finish_predictions",
     "model_ref",
     "model_refusal",
     "model_selection",
     "predict",
     "prepare_prediction",
+    "prepare_predictions",
     "window_result",
 ]
 
@@ -243,17 +246,25 @@ def _check_all_outputs(predictions: Sequence[WindowPrediction], *, batch: bool) 
     """:func:`_check_outputs` of every window, in one ``isfinite`` pass per output over the
     concatenated windows (one numpy call instead of one per window and output); the windows
     are checked one by one only when that pass finds a non-finite value, to name the first."""
-    if len(predictions) > 1:
-        for name in _OUTPUTS:
-            values = [getattr(p, name) for p in predictions]
-            if any(v is None for v in values):
-                break  # an output some windows lack: the per-window check below
-            if not np.isfinite(np.concatenate(values)).all():
-                break
-        else:
-            return
+    if len(predictions) > 1 and _outputs_finite(predictions):
+        return
     for i, pred in enumerate(predictions):
         _check_outputs(pred, index=i, batch=batch)
+
+
+def _outputs_finite(predictions: Sequence[WindowPrediction]) -> bool:
+    """Every output of every window is finite, by one ``isfinite`` pass per output over the
+    concatenated windows (False also when an output is missing from some windows: they are
+    then checked one by one)."""
+    if not predictions:
+        return True
+    for name in _OUTPUTS:
+        values = [getattr(p, name) for p in predictions]
+        if any(v is None for v in values):
+            return False
+        if not np.isfinite(np.concatenate(values)).all():
+            return False
+    return True
 
 
 def _material(version: _Version, overrides: MaterialOverrides | None) -> MaterialConfig | None:
@@ -433,19 +444,7 @@ def prepare_prediction(
         _complete_derivatives(prepared)
     # with the execution queue, the derivatives a window lacks are completed in the model's
     # worker, batched over every window of the forward pass (app.execution), and come back
-    inputs = [
-        WindowInput(
-            psi=p.arrays["psi"],
-            r=p.arrays["r"],
-            depth=p.arrays["depth"],
-            dt=p.dt,
-            psi_dot=p.arrays.get("psi_dot"),
-            r_dot=p.arrays.get("r_dot"),
-            psi_ddot=p.arrays.get("psi_ddot"),
-            r_ddot=p.arrays.get("r_ddot"),
-        )
-        for p in prepared
-    ]
+    inputs = [_window_input(p) for p in prepared]
     loaded = means.cache.for_version(version, settings.data_dir)
     if queued:
         check_request_size(
@@ -473,6 +472,92 @@ def prepare_prediction(
         intervals=call.intervals,
         idempotency=call.idempotency,
     )
+
+
+def _window_input(p: _Prepared) -> WindowInput:
+    """The model input of a checked window (the derivatives it carries; the others None)."""
+    return WindowInput(
+        psi=p.arrays["psi"],
+        r=p.arrays["r"],
+        depth=p.arrays["depth"],
+        dt=p.dt,
+        psi_dot=p.arrays.get("psi_dot"),
+        r_dot=p.arrays.get("r_dot"),
+        psi_ddot=p.arrays.get("psi_ddot"),
+        r_ddot=p.arrays.get("r_ddot"),
+    )
+
+
+def prepare_predictions(
+    calls: Sequence[PredictionCall], means: ServiceMeans, *, version: _Version
+) -> list[PreparedPrediction | Exception]:
+    """:func:`prepare_prediction` (``session=None``, ``version`` resolved) of each of
+    ``calls`` — requests that arrived together — each with its own plan or its own error (the
+    exception :func:`prepare_prediction` would raise for it, returned in its place). The
+    single-window requests without material or shovel overrides are checked together: one
+    :func:`~app.predictions.validation.prepare_windows` over all their windows (its sample
+    checks one numpy pass over the concatenation: every check is per sample, so it passes
+    exactly when each window does); when it refuses any window, each request is prepared
+    alone, so each gets its own error. Needs the execution queue (``means.executor``: the
+    derivatives are completed in the model's worker); without it each is prepared alone."""
+    out: list[PreparedPrediction | Exception | None] = [None] * len(calls)
+    plain = [
+        k
+        for k, c in enumerate(calls)
+        if c.endpoint == "single"
+        and len(c.windows) == 1
+        and c.material is None
+        and c.shovel is None
+        and not c.intervals
+    ]
+    if len(plain) >= 2 and means.executor is not None:
+        settings = means.settings
+        shovel_config, bounds = _serving_shovel(version, settings)
+        try:
+            prepared = prepare_windows(
+                [calls[k].windows[0] for k in plain], batch=True, settings=settings, bounds=bounds
+            )
+        except InvalidInput:  # a refusal: each request alone, its own answer
+            prepared = []
+        loaded = means.cache.for_version(version, settings.data_dir) if prepared else None
+        derive = None
+        if shovel_config is not None and shovel_config.hoist_speed_max is not None:
+            derive = _hoist_derive(version, shovel_config)
+        for k, p in zip(plain, prepared, strict=False):
+            call = calls[k]
+            try:
+                check_request_size(
+                    p.arrays["psi"].shape[0], limit=settings.max_request_samples, field_name="psi"
+                )
+            except InvalidInput as exc:
+                out[k] = exc
+                continue
+            out[k] = PreparedPrediction(
+                derive=derive,
+                t0=time.perf_counter() if call.started is None else call.started,
+                batch=False,
+                endpoint=call.endpoint,
+                version=version,
+                mat=None,
+                material=None,
+                run_warnings=[],
+                shovel_config=shovel_config,
+                prepared=[p],
+                inputs=[_window_input(p)],
+                loaded=loaded,
+                api_key_id=call.api_key_id,
+                intervals=False,
+                idempotency=call.idempotency,
+            )
+    done: list[PreparedPrediction | Exception] = []
+    for call, plan in zip(calls, out, strict=True):
+        if plan is None:
+            try:
+                plan = prepare_prediction(call, means, session=None, version=version)
+            except Exception as exc:  # this request's own error; the others are served
+                plan = exc
+        done.append(plan)
+    return done
 
 
 def call_selection(call: PredictionCall, means: ServiceMeans) -> ModelSelection:
@@ -524,30 +609,115 @@ def finish_prediction(
     ``executed``: what the execution queue returned (the windows with their completed
     derivatives, and the predictions), or the predictions of a direct model call.
     """
+    predictions = _absorbed(plan, executed)
+    _check_all_outputs(predictions, batch=plan.batch)
+    speeds = _speeds_of(plan, executed)
+    limits = drive_limits_all(
+        predictions, [p.arrays for p in plan.prepared], plan.shovel_config, speeds
+    )
+    return _finished(
+        plan, predictions, limits, model_ms=model_ms, session=session, defer_store=defer_store
+    )
+
+
+def finish_predictions(
+    plans: Sequence[PreparedPrediction],
+    executed: Sequence[Executed],
+    *,
+    model_ms: Sequence[float],
+) -> list[PredictionOutcome | Exception]:
+    """:func:`finish_prediction` (``defer_store``) of the requests of one forward pass,
+    each with its own outcome or its own error (the exception :func:`finish_prediction`
+    would raise for it, returned in its place), as if each were finished alone — but with the
+    output checks and the drive limits made once over the windows of all of them: one
+    ``isfinite`` pass per output over every window (a request whose windows are not all
+    finite is checked alone, to name its window and sample) and one
+    :func:`~app.predictions.limits.drive_limits_all` per shovel (every check is per window:
+    the same values as one call per request)."""
+    predictions = [_absorbed(p, e) for p, e in zip(plans, executed, strict=True)]
+    flat = [w for ws in predictions for w in ws]
+    finite = _outputs_finite(flat)
+    speeds = [_speeds_of(p, e) for p, e in zip(plans, executed, strict=True)]
+    limits: list[list[DriveLimits | None] | None] = [None] * len(plans)
+    groups: dict[int, list[int]] = {}
+    for k, plan in enumerate(plans):
+        groups.setdefault(id(plan.shovel_config), []).append(k)
+    for members in groups.values():
+        shovel = plans[members[0]].shovel_config
+        found = drive_limits_all(
+            [w for k in members for w in predictions[k]],
+            [p.arrays for k in members for p in plans[k].prepared],
+            shovel,
+            [s for k in members for s in speeds[k]],
+        )
+        at = 0
+        for k in members:
+            n = len(predictions[k])
+            limits[k] = found[at : at + n]
+            at += n
+    out: list[PredictionOutcome | Exception] = []
+    for k, plan in enumerate(plans):
+        try:
+            if not finite:
+                _check_all_outputs(predictions[k], batch=plan.batch)
+            window_limits = limits[k]
+            assert window_limits is not None
+            out.append(
+                _finished(
+                    plan, predictions[k], window_limits, model_ms=model_ms[k], defer_store=True
+                )
+            )
+        except Exception as exc:  # this request's own error (a 422), the others are served
+            out.append(exc)
+    return out
+
+
+def _absorbed(
+    plan: PreparedPrediction, executed: Executed | list[WindowPrediction]
+) -> list[WindowPrediction]:
+    """The predictions of ``executed``; the derivatives the model's worker completed are
+    put into the plan's window arrays (they are stored with the run)."""
+    if not isinstance(executed, Executed):
+        return executed
+    for p, w in zip(plan.prepared, executed.inputs, strict=True):
+        for name in _DERIVATIVES:
+            if name not in p.arrays:
+                p.arrays[name] = np.asarray(getattr(w, name), dtype=np.float64)
+    return executed.predictions
+
+
+def _speeds_of(
+    plan: PreparedPrediction, executed: Executed | list[WindowPrediction]
+) -> Sequence[FloatArray | None]:
+    """The hoist rope speeds of the plan's windows for the drive limits (None each: no
+    hoist-speed limit)."""
+    shovel_config = plan.shovel_config
+    if isinstance(executed, Executed) and executed.derived is not None:
+        speeds: Sequence[FloatArray | None] = executed.derived  # computed in the worker
+        return speeds
+    if shovel_config is not None and shovel_config.hoist_speed_max is not None:
+        return hoist_speeds(plan.prepared, shovel_config)
+    return [None] * len(plan.prepared)
+
+
+def _finished(
+    plan: PreparedPrediction,
+    predictions: Sequence[WindowPrediction],
+    limits: Sequence[DriveLimits | None],
+    *,
+    model_ms: float,
+    session: Session | None = None,
+    defer_store: bool = False,
+) -> PredictionOutcome:
+    """The results and the run of a plan whose outputs are checked and whose drive limits
+    are ``limits`` (:func:`finish_prediction`)."""
     batch = plan.batch
     prepared = plan.prepared
     version = plan.version
-    if isinstance(executed, Executed):
-        predictions = executed.predictions
-        for p, w in zip(prepared, executed.inputs, strict=True):
-            for name in _DERIVATIVES:
-                if name not in p.arrays:
-                    p.arrays[name] = np.asarray(getattr(w, name), dtype=np.float64)
-    else:
-        predictions = executed
-    _check_all_outputs(predictions, batch=batch)
-
-    shovel_config = plan.shovel_config
     run_warnings = plan.run_warnings
-    speeds: Sequence[FloatArray | None] = [None] * len(prepared)
-    if isinstance(executed, Executed) and executed.derived is not None:
-        speeds = executed.derived  # computed in the model's worker (plan.derive)
-    elif shovel_config is not None and shovel_config.hoist_speed_max is not None:
-        speeds = hoist_speeds(prepared, shovel_config)
-    run_id = str(uuid.uuid4())
+    run_id = new_uuid()
     results: list[WindowResult] = []
     rows: list[dict[str, Any]] = []
-    limits = drive_limits_all(predictions, [p.arrays for p in prepared], shovel_config, speeds)
     blobs = encode_windows(prepared, predictions)  # together: one buffer for a batch's blobs
     for i, (p, pred, limit, blob) in enumerate(
         zip(prepared, predictions, limits, blobs, strict=True)
@@ -661,16 +831,17 @@ def with_intervals(
     plan: PreparedPrediction, executed: Executed | list[WindowPrediction]
 ) -> Executed | list[WindowPrediction]:
     """``executed`` with the calibrated latent intervals of its predictions
-    (:func:`_with_intervals`)."""
+    (:func:`_with_intervals`), with its shovels' case histories (``shovel_cases``)."""
     measured = [_measured_pair(p) for p in plan.prepared]
+    histories = shovel_histories(plan.version, plan.loaded, plan.prepared, measured)
     if isinstance(executed, Executed):
         return Executed(
             inputs=executed.inputs,
-            predictions=_with_intervals(
-                plan.loaded, plan.version, executed.inputs, executed.predictions, plan.mat, measured
-            ),
-        )
-    return _with_intervals(plan.loaded, plan.version, plan.inputs, executed, plan.mat, measured)
+            predictions=_with_intervals(plan.loaded, plan.version, executed.inputs,
+                                        executed.predictions, plan.mat, measured, histories),
+        )  # fmt: skip
+    return _with_intervals(plan.loaded, plan.version, plan.inputs, executed, plan.mat, measured,
+                           histories)  # fmt: skip
 
 
 def _with_intervals(
@@ -680,6 +851,7 @@ def _with_intervals(
     predictions: Sequence[WindowPrediction],
     mat: Any,
     measured: Sequence[tuple[FloatArray, FloatArray] | None] | None = None,
+    histories: Sequence[CaseHistory | None] | None = None,
 ) -> list[WindowPrediction]:
     """The predictions with their calibrated latent intervals (``hpinn.uncertainty``; K more
     forward passes, under the model's lock); ``measured``: per window, its measured (hoist,
@@ -694,7 +866,7 @@ def _with_intervals(
         )
     with loaded.lock:
         out: list[WindowPrediction] = loaded.predictor.predict_intervals(
-            inputs, predictions, mat, measured=measured
+            inputs, predictions, mat, measured=measured, histories=histories
         )
         return out
 
@@ -710,7 +882,10 @@ def _interval(outputs: WindowPrediction | dict[str, FloatArray], name: str) -> A
     iv = (outputs.intervals or {}).get(name)
     if iv is None:
         return None
-    return LatentInterval(level=iv.level, lower=iv.lower.tolist(), upper=iv.upper.tolist())
+    kind = (outputs.case_types or {}).get(name)  # from the shovel's history, if any
+    return LatentInterval(level=iv.level, lower=iv.lower.tolist(), upper=iv.upper.tolist(),
+                          case_type=None if kind is None else kind.kind,
+                          case_z=None if kind is None else kind.z)  # fmt: skip
 
 
 def window_result(

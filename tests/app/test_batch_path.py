@@ -111,7 +111,7 @@ def test_arrow_metadata_is_the_text_of_model_dump_json_without_the_series() -> N
     excluded |= {f"{name}_interval": {"lower", "upper"} for name in arrow.INTERVAL_LATENTS}
     reference = out.model_dump_json(exclude={"windows": {"__all__": excluded}}).encode()
     assert render.dumps(out, omit=arrow._METADATA_OMITS) == reference
-    assert b'"loaded_mass_interval":{"level":0.9}' in reference  # the level is kept
+    assert b'"loaded_mass_interval":{"level":0.9,' in reference  # the level is kept
 
 
 def test_arrow_windows_are_what_model_construct_builds() -> None:
