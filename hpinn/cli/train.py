@@ -24,7 +24,9 @@ def _model_config(kind: str, hidden: int | None, alpha: float | None, eta: float
                   motion_smoothing: float | None, drive_friction: bool | None = None,
                   sensor_lag: bool | None = None,
                   normal_inputs: str | None = None,
-                  loaded_mass_prior: float | None = None) -> Any:  # fmt: skip
+                  loaded_mass_prior: float | None = None,
+                  loaded_mass_prior_efficiency: float | None = None,
+                  friction_viscous: bool | None = None) -> Any:  # fmt: skip
     """The model's config dataclass with the options given on the command line."""
     from hpinn.models import MODEL_CONFIGS  # torch: not at import
 
@@ -32,7 +34,9 @@ def _model_config(kind: str, hidden: int | None, alpha: float | None, eta: float
              "supervised": supervised, "motion_smoothing": motion_smoothing,
              "drive_friction": drive_friction, "sensor_lag": sensor_lag,
              "normal_inputs": normal_inputs,
-             "loaded_mass_prior": loaded_mass_prior}  # fmt: skip
+             "loaded_mass_prior": loaded_mass_prior,
+             "loaded_mass_prior_efficiency": loaded_mass_prior_efficiency,
+             "friction_viscous": friction_viscous}  # fmt: skip
     applies = {
         "hpinn": set(given),
         "lstm": {"hidden", "regulariser"},
@@ -214,6 +218,24 @@ def train_command(
             "trading with F_n under heavy noise (docs/results.md, '25 % noise').",
         ),
     ] = None,
+    loaded_mass_prior_efficiency: Annotated[
+        float | None,
+        typer.Option(
+            "--loaded-mass-prior-efficiency",
+            help="HPINN: with --loaded-mass-prior, the share (0, 1] of the swept material the "
+            "prior assumes stays in the dipper (the fill efficiency; 1, the default: all of "
+            "it; docs/model.md, 'Loaded-mass prior').",
+        ),
+    ] = None,
+    friction_viscous: Annotated[
+        bool | None,
+        typer.Option(
+            "--friction-viscous/--no-friction-viscous",
+            help="HPINN: with --drive-friction, learn the viscous part b v of the friction "
+            "law (default: on); --no-friction-viscous keeps tanh(v/v_s)(F_c + mu|F|) only.",
+            show_default=False,
+        ),
+    ] = None,
     identify_drive_friction: Annotated[
         bool,
         typer.Option(
@@ -270,6 +292,8 @@ def train_command(
                  "--max-train-cycles": max_train_cycles, "--drive-friction": drive_friction,
                  "--sensor-lag": sensor_lag, "--identify": identify or None,
                  "--normal-inputs": normal_inputs, "--loaded-mass-prior": loaded_mass_prior,
+                 "--loaded-mass-prior-efficiency": loaded_mass_prior_efficiency,
+                 "--friction-viscous": friction_viscous,
                  "--weight-average-epochs": weight_average_epochs or None,
                  "--identify-material": identify_material or None,
                  "--identify-drive-friction": identify_drive_friction or None,
@@ -320,6 +344,8 @@ def train_command(
                 sensor_lag,
                 normal_inputs,
                 loaded_mass_prior,
+                loaded_mass_prior_efficiency,
+                friction_viscous,
             ),
             epochs=epochs,
             batch_size=32 if batch_size is None else batch_size,

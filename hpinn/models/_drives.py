@@ -66,19 +66,25 @@ class DriveEffects(nn.Module):
             ``friction_load``, ``friction_viscous``).
         lag: learn the sensors' time constants (parameter ``sensor_lag``).
         smoothing_speed: v_s (m/s) of the friction's smooth sign.
+        viscous: learn the viscous part b (True, the default); False: b = 0, the law is
+            tanh(v/v_s)(F_c + μ|F|) and there is no ``friction_viscous`` parameter.
     """
 
-    def __init__(self, *, friction: bool, lag: bool, smoothing_speed: float) -> None:
+    def __init__(
+        self, *, friction: bool, lag: bool, smoothing_speed: float, viscous: bool = True
+    ) -> None:
         super().__init__()
         if not smoothing_speed > 0:
             raise ValueError(f"DriveEffects: smoothing_speed must be > 0, got {smoothing_speed}")
         self.has_friction = friction
         self.has_lag = lag
+        self.has_viscous = friction and viscous
         self.smoothing_speed = smoothing_speed
         if friction:
             self.friction_coulomb = _raw()
             self.friction_load = _raw()
-            self.friction_viscous = _raw()
+            if viscous:
+                self.friction_viscous = _raw()
         if lag:
             self.sensor_lag = _raw()
 
@@ -94,7 +100,11 @@ class DriveEffects(nn.Module):
         else:
             coulomb = force_scale * self._value(self.friction_coulomb)
             load = self._value(self.friction_load)
-            viscous = force_scale * self._value(self.friction_viscous)  # per 1 m/s
+            viscous = (
+                force_scale * self._value(self.friction_viscous)  # per 1 m/s
+                if self.has_viscous
+                else torch.zeros_like(coulomb)
+            )
         lag = self._value(self.sensor_lag) if self.has_lag else None
         return DriveParameters(coulomb=coulomb, load=load, viscous=viscous, lag=lag)
 

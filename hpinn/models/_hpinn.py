@@ -99,6 +99,11 @@ class HPINNConfig(DictConfig):
             loss compares the lagged predictions with the measurements, the predictions
             themselves stay un-lagged.
         friction_speed: v_s (m/s) of the friction's smooth sign tanh(v/v_s).
+        friction_viscous: learn the viscous part b v of the drive friction (True, the
+            default); False: b = 0, F_f = tanh(v/v_s)(F_c + μ|F|) — a Coulomb + gear-mesh law
+            without the viscous term that can take over load-proportional friction while the
+            hoist winds in at a near-constant speed (docs/model.md, "Drive friction and sensor
+            lag"; docs/results.md, "Field-like scenario", fifth round).
         normal_inputs: what the F_n network reads: ``"motion"`` (default: the whole x̃ =
             [ψ, r, ψ̇, ṙ, ψ̈, r̈, d]) or ``"cut"`` (x̃ without the joint positions ψ, r: the
             contact force then depends on the cut, its depth, speed and their history, not on
@@ -115,6 +120,12 @@ class HPINNConfig(DictConfig):
             m_t^swept)/(γ V_cap))², m_t^swept = :func:`hpinn.physics.loading.loaded_mass`
             (ω d |v| γ integrated, capped at γ V_cap), as the analytical method's load
             (docs/model.md, "Loaded-mass prior").
+        loaded_mass_prior_efficiency: e_p ∈ (0, 1], the share of the swept material that the
+            prior assumes stays in the dipper (1, the default: all of it): m_t^swept is then
+            the swept-volume mass at density e_p γ, capped at γ V_cap as before. A dipper
+            spills part of what it cuts (fill efficiency, a handbook figure of the material
+            and the shovel), so e_p = 1 makes the prior, and with it the loaded mass, heavy by
+            1/e (docs/results.md, "Field-like scenario", fifth round).
         tangential_correction: b, the bound of a learned correction of the McKyes F_t (0, the
             default: off): F̃_t = k F_t^McKyes, k = 1 + b tanh(z) ∈ (1 − b, 1 + b) from a causal
             LSTM over the cut inputs [ψ̇, ṙ, ψ̈, r̈, d] that starts at k = 1
@@ -148,9 +159,11 @@ class HPINNConfig(DictConfig):
     drive_friction: bool = False
     sensor_lag: bool = False
     friction_speed: float = 0.02
+    friction_viscous: bool = True
     normal_inputs: NormalInputs = "motion"
     out_of_pile_weight: float = 1.0
     loaded_mass_prior: float = 0.0
+    loaded_mass_prior_efficiency: float = 1.0
     tangential_correction: float = 0.0  # off: F_t is the McKyes force of the material
     tangential_correction_prior: float = 0.0
 
@@ -168,6 +181,11 @@ class HPINNConfig(DictConfig):
         if self.normal_inputs not in ("motion", "cut"):
             raise ValueError(
                 f"HPINNConfig.normal_inputs must be 'motion' or 'cut', got {self.normal_inputs!r}"
+            )
+        if not 0.0 < self.loaded_mass_prior_efficiency <= 1.0:
+            raise ValueError(
+                "HPINNConfig.loaded_mass_prior_efficiency must be in (0, 1], got "
+                f"{self.loaded_mass_prior_efficiency}"
             )
         if not 0.0 <= self.tangential_correction < 1.0:
             raise ValueError(
@@ -257,6 +275,7 @@ class HPINN(LoadModel):
                 friction=config.drive_friction,
                 lag=config.sensor_lag,
                 smoothing_speed=config.friction_speed,
+                viscous=config.friction_viscous,
             )
 
     def evaluate(self, batch: SequenceBatch, material: MaterialConfig | None = None) -> HPINNOutput:
@@ -447,10 +466,13 @@ class HPINN(LoadModel):
 
     def _mass_prior(self, held: SequenceBatch, speed: Tensor, mass: Tensor, mask: Tensor) -> Tensor:
         """mean_{i,t}((m̂_t − m_t^swept)/(γ V_cap))² (`HPINNConfig.loaded_mass_prior`), with
-        m_t^swept (kg) the swept-volume mass of the nominal material (γ kg/m³, ω m, V_cap m³)."""
+        m_t^swept (kg) the swept-volume mass of the nominal material (γ kg/m³, ω m, V_cap m³)
+        at the fill efficiency e_p (`loaded_mass_prior_efficiency`: density e_p γ, capacity
+        V_cap / e_p, so the cap stays γ V_cap)."""
         s = self.shovel
         density = float(self.material.density)
+        e_p = self.config.loaded_mass_prior_efficiency
         depth = torch.where(mask, held.depth, torch.zeros_like(held.depth))
-        swept = loaded_mass(depth, speed, held.dt, width=s.dipper_width, density=density,
-                            capacity=s.dipper_capacity).mass  # fmt: skip
+        swept = loaded_mass(depth, speed, held.dt, width=s.dipper_width, density=e_p * density,
+                            capacity=s.dipper_capacity / e_p).mass  # fmt: skip
         return masked_mean(((mass - swept) / (density * s.dipper_capacity)).square(), mask)

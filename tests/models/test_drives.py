@@ -128,3 +128,44 @@ def test_loss_is_zero_on_measurements_made_with_the_known_friction_and_lag(
     for name in ("friction_coulomb", "friction_load", "friction_viscous", "sensor_lag"):
         grad = getattr(fresh.drives, name).grad
         assert grad is not None and bool((grad != 0).all()), name
+
+
+def test_friction_without_viscous_part_is_coulomb_plus_load_and_exact_on_such_data(
+    wk55: ShovelConfig, ore: MaterialConfig
+) -> None:
+    """friction_viscous=False: no b parameter, F_f = tanh(v/v_s)(F_c + μ|F|); on measurements
+    made with that law (b = 0) and the known lag the losses vanish (float64), while the model
+    with the viscous part at a positive b does not fit them."""
+    plain, known, _, data = _models(wk55, ore)
+    config = replace(known.config, friction_viscous=False)
+    assert HPINNConfig.from_dict(config.to_dict()) == config
+    assert HPINNConfig().friction_viscous  # the default keeps b
+    no_b = HPINN(config, wk55, ore, known.normalisation).double().eval()
+    missing, unexpected = no_b.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and "drives.friction_viscous" not in missing
+    assert no_b.drives is not None and not hasattr(no_b.drives, "friction_viscous")
+    known_no_b = {k: v for k, v in KNOWN.items() if k != "viscous"}
+    no_b.drives.set_parameters(no_b.norm_force_scale, **known_no_b)
+    with pytest.raises(ValueError, match="friction_viscous is not learned here"):
+        no_b.drives.set_parameters(no_b.norm_force_scale, viscous=KNOWN["viscous"])
+    with torch.no_grad():
+        p = no_b.drives.parameters_si(no_b.norm_force_scale)
+    assert p.viscous is not None and bool((p.viscous == 0).all())
+    b = data.batch
+    with torch.no_grad():
+        base, out = plain.evaluate(b), no_b.evaluate(b)
+    assert out.drive_friction is not None
+    v = drive_speeds(b.q, b.qd, plain.sheave)
+    for i, (speed, load) in enumerate(((v.hoist, base.hoist_force), (v.crowd, base.crowd_force))):
+        law = drive_friction(speed, load, KNOWN["coulomb"][i], KNOWN["load"][i], 0.0,
+                             config.friction_speed)  # fmt: skip
+        torch.testing.assert_close(out.drive_friction[..., i], law)
+    with torch.no_grad():
+        truth = torch.stack([out.hoist_force, out.crowd_force], dim=-1)
+        measured = first_order_lag(truth, KNOWN["lag"], b.dt, b.mask)
+    batch = replace(b, motor_forces=measured)
+    with torch.no_grad():
+        exact, with_b = no_b.loss(batch), known.loss(batch)
+    assert exact.data is not None and exact.energy is not None and with_b.data is not None
+    assert float(exact.data) < 1e-18 and float(exact.energy) < 1e-18
+    assert float(with_b.data) > 1e-6

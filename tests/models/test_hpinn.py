@@ -293,6 +293,47 @@ def test_loaded_mass_prior_is_the_squared_gap_to_the_swept_volume_mass(
             replace(model.config, loaded_mass_prior=bad)
 
 
+def test_loaded_mass_prior_efficiency_scales_the_swept_volume_mass(
+    model_and_data: tuple[HPINN, Synthetic], wk55: ShovelConfig, ore: MaterialConfig
+) -> None:
+    """loaded_mass_prior_efficiency e_p: the prior's mass is the swept volume at density e_p γ
+    (capacity V_cap/e_p, the cap γ V_cap kept); e_p = 1 is the default prior to the bit; below
+    the cap the prior is mean(((m̂_t − e_p m_t^swept)/(γ V_cap))²), checked in closed form."""
+    from hpinn.physics.loading import loaded_mass
+
+    model, data = model_and_data
+    b = data.batch
+    base = replace(model.config, loaded_mass_prior=1.0)
+    assert HPINNConfig().loaded_mass_prior_efficiency == 1.0
+    one = HPINN(replace(base, loaded_mass_prior_efficiency=1.0), wk55, ore, model.normalisation)
+    default = HPINN(base, wk55, ore, model.normalisation)
+    e_p = 0.8
+    scaled = HPINN(replace(base, loaded_mass_prior_efficiency=e_p), wk55, ore,
+                   model.normalisation)  # fmt: skip
+    for m in (one, default, scaled):
+        m.load_state_dict(model.state_dict())
+        m.double().eval()
+    with torch.no_grad():
+        l_one, l_default, l_scaled = (m.loss(b) for m in (one, default, scaled))
+        out = scaled.evaluate(b)
+        held = scaled.prepared(b)
+    assert l_one.mass_prior is not None and l_default.mass_prior is not None
+    assert float(l_one.mass_prior) == float(l_default.mass_prior)
+    assert held.terms is not None
+    depth = torch.where(b.mask, b.depth, torch.zeros_like(b.depth))
+    full = ore.density * wk55.dipper_capacity
+    swept = loaded_mass(depth, held.terms.speed, b.dt, width=wk55.dipper_width,
+                        density=ore.density, capacity=wk55.dipper_capacity).mass  # fmt: skip
+    assert float(swept.max()) < 0.5 * full  # far below the cap: the prior's mass is e_p × swept
+    expected = (((out.loaded_mass - e_p * swept) / full).square())[b.mask].mean()
+    assert l_scaled.mass_prior is not None
+    assert float(l_scaled.mass_prior) == pytest.approx(float(expected), rel=1e-6)
+    assert float(l_scaled.mass_prior) != pytest.approx(float(l_one.mass_prior), rel=1e-3)
+    for bad in (0.0, -0.5, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="loaded_mass_prior_efficiency must be in"):
+            replace(model.config, loaded_mass_prior_efficiency=bad)
+
+
 @pytest.mark.parametrize(("dtype", "rtol"), [(torch.float64, 1e-11), (torch.float32, 2e-5)])
 @pytest.mark.parametrize("padded", [False, True])
 def test_inference_numpy_paths_give_the_tensor_path_outputs(

@@ -162,6 +162,31 @@ def test_train_with_loaded_mass_prior_and_weight_averaging(data_file: Path, tmp_
         assert r.exit_code != 0 and expected in " ".join(r.output.split()), (bad, r.output)
 
 
+def test_train_with_prior_efficiency_and_without_viscous_friction(
+    data_file: Path, tmp_path: Path
+) -> None:
+    r = CliRunner().invoke(
+        app,
+        ["train", "--data", str(data_file), "--model", "hpinn", "--out", str(tmp_path),
+         "--epochs", "1", "--batch-size", "4", "--hidden", "8", "--drive-friction",
+         "--no-friction-viscous", "--loaded-mass-prior", "1",
+         "--loaded-mass-prior-efficiency", "0.85"],
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    manifest = verify(tmp_path / "checkpoint")
+    assert manifest.architecture["loaded_mass_prior_efficiency"] == 0.85
+    assert manifest.architecture["friction_viscous"] is False
+    cases = (
+        (["--model", "lstm", "--no-friction-viscous"], "--friction-viscous"),
+        (["--model", "hpinn", "--loaded-mass-prior-efficiency", "1.5"],
+         "loaded_mass_prior_efficiency"),
+    )  # fmt: skip
+    for bad, expected in cases:
+        r = CliRunner().invoke(app, ["train", "--data", str(data_file), "--out", str(tmp_path),
+                                     *bad])  # fmt: skip
+        assert r.exit_code != 0 and expected in " ".join(r.output.split()), (bad, r.output)
+
+
 def test_train_identify_with_friction_and_lag_settings(data_file: Path, tmp_path: Path) -> None:
     from hpinn.checkpoint import read_manifest
 
