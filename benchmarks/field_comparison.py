@@ -72,8 +72,12 @@ def main() -> None:
     ap.add_argument("--hpinn-options", type=json.loads, default={},
                     help="JSON object of HPINNConfig fields set on every HPINN row, e.g. "
                     "'{\"eta\": 3}' (a screening aid)")  # fmt: skip
-    ap.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant",
-                    help="TrainConfig.lr_schedule (cosine: decay over --epochs)")  # fmt: skip
+    ap.add_argument("--lr-schedule", choices=("constant", "cosine", "step"), default="constant",
+                    help="TrainConfig.lr_schedule (cosine: decay over --epochs; step: the "
+                    "last --lr-step-epochs at --min-lr-fraction of --lr)")  # fmt: skip
+    ap.add_argument("--min-lr-fraction", type=float, default=0.05,
+                    help="TrainConfig.min_lr_fraction")  # fmt: skip
+    ap.add_argument("--lr-step-epochs", type=int, default=10, help="TrainConfig.lr_step_epochs")
     ap.add_argument("--weight-average-epochs", type=float, default=0.0,
                     help="TrainConfig.weight_average_epochs (0: off)")  # fmt: skip
     ap.add_argument("--selection", choices=("motor", "sensed"), default="motor",
@@ -152,6 +156,8 @@ def main() -> None:
                           model=variants.get(row), batch_size=args.batch_size,
                           learning_rate=args.lr,
                           lr_schedule=args.lr_schedule,
+                          min_lr_fraction=args.min_lr_fraction,
+                          lr_step_epochs=args.lr_step_epochs,
                           weight_average_epochs=args.weight_average_epochs,
                           selection=args.selection,
                           selection_smoothing=args.selection_smoothing,

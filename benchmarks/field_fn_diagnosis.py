@@ -244,10 +244,11 @@ def main() -> None:
     # per cycle: what the gain follows
     from hpinn.physics.loading import loaded_mass
 
+    e_p = float(model.config.loaded_mass_prior_efficiency)  # the model's prior, as in training
     dens = float(model.material.density)
     swept = loaded_mass(torch.where(mask, held.depth, torch.zeros_like(held.depth)),
-                        terms_m.speed, held.dt, width=shovel.dipper_width, density=dens,
-                        capacity=shovel.dipper_capacity).mass  # fmt: skip
+                        terms_m.speed, held.dt, width=shovel.dipper_width, density=e_p * dens,
+                        capacity=shovel.dipper_capacity / e_p).mass  # fmt: skip
     feats: dict[str, list[float]] = {"mass ratio m̂/m": [], "prior ratio swept/m": [],
                                      "F_t ratio F̂_t/F_t": [], "hoist friction error kN": []}  # fmt: skip
     kept = []
@@ -267,7 +268,7 @@ def main() -> None:
               f"{np.percentile(vals, 75):.3f}); corr with the F_n gain {c:+.3f}")  # fmt: skip
     sw = (swept - m)[sel]
     print(f"the loaded-mass prior's own error in the pile (swept-volume mass of the nominal "
-          f"material − true m_t): RMS {float(sw.square().mean().sqrt()):.0f} kg, mean "
+          f"material at e_p = {e_p:g} − true m_t): RMS {float(sw.square().mean().sqrt()):.0f} kg, mean "
           f"{float(sw.mean()):+.0f} kg; true m_t in the pile mean {float(m[sel].mean()):.0f} kg, "
           f"max {float(m.max()):.0f} kg (γV_cap {dens * shovel.dipper_capacity:.0f} kg)")  # fmt: skip
     # the worst cycles' R²

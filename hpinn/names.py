@@ -45,7 +45,7 @@ OUTPUT_NAMES: tuple[OutputName, ...] = get_args(OutputName)
 TrainableKind = Literal["hpinn", "lstm", "analytical"]
 TRAINABLE_KINDS: tuple[TrainableKind, ...] = get_args(TrainableKind)
 
-LrSchedule = Literal["constant", "cosine"]
+LrSchedule = Literal["constant", "cosine", "step"]
 LR_SCHEDULES: tuple[LrSchedule, ...] = get_args(LrSchedule)
 
 Selection = Literal["motor", "sensed"]

@@ -88,8 +88,16 @@ def train_command(
     ] = None,
     lr: Annotated[float, typer.Option(help="Adam learning rate (paper: 1e-3).")] = 1e-3,
     lr_schedule: Annotated[
-        LrSchedule, typer.Option(help="'constant' (paper) or 'cosine' decay to 5 % of --lr.")
+        LrSchedule,
+        typer.Option(help="'constant' (paper), 'cosine' decay to --min-lr-fraction of --lr, or "
+                     "'step': --lr, then --min-lr-fraction of it for the last --lr-step-epochs."),
     ] = "constant",
+    min_lr_fraction: Annotated[
+        float, typer.Option(help="Final fraction of --lr of the cosine and step schedules.")
+    ] = 0.05,
+    lr_step_epochs: Annotated[
+        int, typer.Option(help="--lr-schedule step: the last epochs at the low rate.")
+    ] = 10,
     patience: Annotated[
         int, typer.Option(help="Stop after this many epochs without a better validation score.")
     ] = 20,
@@ -299,6 +307,8 @@ def train_command(
                  "--identify-drive-friction": identify_drive_friction or None,
                  "--identify-sensor-lag": identify_sensor_lag or None,
                  "--selection": None if selection == "motor" else selection,
+                 "--min-lr-fraction": None if min_lr_fraction == 0.05 else min_lr_fraction,
+                 "--lr-step-epochs": None if lr_step_epochs == 10 else lr_step_epochs,
                  "--selection-smoothing": selection_smoothing or None,
                  "--min-epochs": min_epochs or None}  # fmt: skip
         for option, value in given.items():
@@ -351,6 +361,8 @@ def train_command(
             batch_size=32 if batch_size is None else batch_size,
             learning_rate=lr,
             lr_schedule=lr_schedule,
+            min_lr_fraction=min_lr_fraction,
+            lr_step_epochs=lr_step_epochs,
             weight_decay=weight_decay,
             grad_clip=grad_clip if grad_clip > 0 else None,
             weight_average_epochs=weight_average_epochs,

@@ -51,9 +51,14 @@ class TrainConfig:
             stops improving well before on the WK-55 sets; early stopping ends sooner).
         batch_size: cycles per optimiser step (32: 25 steps per epoch on 800 cycles).
         learning_rate: Adam's step size (1e-3, as the paper §4.3).
-        lr_schedule: ``"constant"`` (the paper) or ``"cosine"`` (decay to
-            ``min_lr_fraction`` × learning_rate over ``epochs``; stateless, so resumable).
-        min_lr_fraction: the final learning-rate fraction of the cosine schedule.
+        lr_schedule: ``"constant"`` (the paper), ``"cosine"`` (decay to
+            ``min_lr_fraction`` × learning_rate over ``epochs``) or ``"step"`` (learning_rate,
+            then ``min_lr_fraction`` × learning_rate for the last ``lr_step_epochs`` of
+            ``epochs``: the fast fit first, the epoch-to-epoch jitter of the latents taken
+            out at the end); stateless, so resumable.
+        min_lr_fraction: the final learning-rate fraction of the cosine and step schedules.
+        lr_step_epochs: the number of last epochs the ``"step"`` schedule runs at the low
+            rate (10; must be < ``epochs``; unused by the other schedules).
         weight_decay: Adam's L2 weight decay (0: the model's own regulariser λΣw² is the
             paper's Ω; this is an alternative knob).
         grad_clip: clip the global gradient norm to this (None: no clipping); 1.0 keeps the
@@ -129,6 +134,7 @@ class TrainConfig:
     learning_rate: float = 1e-3
     lr_schedule: LrSchedule = "constant"
     min_lr_fraction: float = 0.05
+    lr_step_epochs: int = 10
     weight_decay: float = 0.0
     grad_clip: float | None = 1.0
     weight_average_epochs: float = 0.0
@@ -165,6 +171,11 @@ class TrainConfig:
             raise bad("lr_schedule", f"must be one of {', '.join(LR_SCHEDULES)}")
         if not 0 < self.min_lr_fraction <= 1:
             raise bad("min_lr_fraction", "must be in (0, 1]")
+        if not isinstance(self.lr_step_epochs, int) or self.lr_step_epochs < 1:
+            raise bad("lr_step_epochs", "must be an integer >= 1")
+        if self.lr_schedule == "step" and self.lr_step_epochs >= self.epochs:
+            raise bad("lr_step_epochs", f"must be < epochs ({self.epochs}) with lr_schedule "
+                      "'step' (else no epoch runs at the full rate)")  # fmt: skip
         if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
             raise bad("weight_decay", "must be >= 0")
         if not (math.isfinite(self.weight_average_epochs) and self.weight_average_epochs >= 0):

@@ -139,6 +139,9 @@ def _lr(config: TrainConfig, epoch: int) -> float:
     """Learning rate of the 1-based ``epoch``."""
     if config.lr_schedule == "constant":
         return config.learning_rate
+    if config.lr_schedule == "step":  # the last lr_step_epochs at the low rate
+        low = epoch > config.epochs - config.lr_step_epochs
+        return config.learning_rate * (config.min_lr_fraction if low else 1.0)
     frac = config.min_lr_fraction + (1 - config.min_lr_fraction) * 0.5 * (
         1 + math.cos(math.pi * (epoch - 1) / max(1, config.epochs - 1))
     )

@@ -201,6 +201,25 @@ def test_config_errors_name_the_field() -> None:
         TrainConfig(max_train_cycles=1)
 
 
+def test_step_schedule_lowers_the_rate_for_the_last_epochs_only() -> None:
+    """lr_schedule="step": learning_rate for epochs 1 … E − N, min_lr_fraction × it for the
+    last N; the constant schedule is unchanged by the new fields."""
+    from hpinn.train.loop import _lr
+
+    config = TrainConfig(epochs=12, learning_rate=2e-3, lr_schedule="step", lr_step_epochs=3,
+                         min_lr_fraction=0.1)  # fmt: skip
+    rates = [_lr(config, e) for e in range(1, 13)]
+    assert rates[:9] == [2e-3] * 9
+    assert rates[9:] == pytest.approx([2e-4] * 3, rel=1e-15)
+    constant = replace(config, lr_schedule="constant")
+    assert [_lr(constant, e) for e in range(1, 13)] == [2e-3] * 12
+    with pytest.raises(ValueError, match="lr_step_epochs must be < epochs"):
+        replace(config, lr_step_epochs=12)
+    with pytest.raises(ValueError, match="lr_step_epochs must be an integer >= 1"):
+        TrainConfig(lr_step_epochs=0)
+    TrainConfig(epochs=5, lr_step_epochs=10)  # unused by the constant schedule: no error
+
+
 def test_test_split_option_says_what_is_held_out(tmp_path: Path) -> None:
     recorded = _dataset(n_cycles=10)
     unsplit = recorded.with_meta(replace(recorded.meta, split=None))
