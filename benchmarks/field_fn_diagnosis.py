@@ -52,6 +52,7 @@ from hpinn.models._features import masked_time_derivative
 from hpinn.physics import dynamics
 from hpinn.physics.config import load_material, load_shovel
 from hpinn.physics.friction import drive_speeds
+from hpinn.physics.loading import loaded_mass
 from hpinn.simulate import SimulationConfig, simulate
 from hpinn.simulate.field import FieldEffects
 from hpinn.train import TrainConfig, split_cycles
@@ -162,14 +163,25 @@ def main() -> None:
             "model closing": out.normal_resistance - model_m,
         }
     err = out.normal_resistance - f_n
-    in_pile = mask & (batch.depth > 0)
-    sel = in_pile
+    sel = mask & (batch.depth > 0)  # the samples in the pile
+    out_pile = mask & (batch.depth <= 0)
     e = err[sel]
+    f_n_hat = out.normal_resistance
+
+    def rms(x: Tensor, where: Tensor = sel) -> float:
+        return float(x[where].square().mean().sqrt())
+
+    def mean(x: Tensor, where: Tensor = sel) -> float:
+        return float(x[where].mean())
+
+    def r2_without(c: Tensor) -> float:
+        return per_cycle_r2(f_n_hat - torch.where(mask, c, torch.zeros_like(c)), f_n, mask)
+
     print(f"test cycles {len(test)}, samples in the pile {int(sel.sum())}")
-    print(f"F_n R² {per_cycle_r2(out.normal_resistance, f_n, mask):.4f}; F_n RMS (pile) "
-          f"{float(f_n[sel].square().mean().sqrt()) / 1e3:.1f} kN; error RMS "
-          f"{float(e.square().mean().sqrt()) / 1e3:.2f} kN, mean {float(e.mean()) / 1e3:+.2f} kN")  # fmt: skip
+    print(f"F_n R² {per_cycle_r2(f_n_hat, f_n, mask):.4f}; F_n RMS (pile) {rms(f_n) / 1e3:.1f} "
+          f"kN; error RMS {rms(err) / 1e3:.2f} kN, mean {mean(err) / 1e3:+.2f} kN")  # fmt: skip
     total = sum(parts.values())
+    assert isinstance(total, Tensor)
     print(f"budget closes to {float((total - err)[sel].abs().max()) / 1e3:.3g} kN (max)")
     rows = {}
     var = float(((e - e.mean()) ** 2).mean())
@@ -178,106 +190,99 @@ def main() -> None:
     for name, c in parts.items():
         cs = c[sel]
         share = float(((cs - cs.mean()) * (e - e.mean())).mean()) / var
-        r2 = per_cycle_r2(out.normal_resistance - torch.where(mask, c, torch.zeros_like(c)), f_n, mask)
-        rows[name] = {"rms_kN": float(cs.square().mean().sqrt()) / 1e3,
-                      "mean_kN": float(cs.mean()) / 1e3, "share": share, "r2_without": r2}  # fmt: skip
+        rows[name] = {"rms_kN": rms(c) / 1e3, "mean_kN": mean(c) / 1e3, "share": share,
+                      "r2_without": r2_without(c)}  # fmt: skip
         print(f"| {name} | {rows[name]['rms_kN']:.2f} | {rows[name]['mean_kN']:+.2f} | "
-              f"{share:+.3f} | {r2:.4f} |")  # fmt: skip
-    # pairs: friction + mass (the trade), motor total
+              f"{share:+.3f} | {rows[name]['r2_without']:.4f} |")  # fmt: skip
     for combo in (("mass", "friction hoist", "friction crowd"), ("motor hoist", "motor crowd"),
                   ("friction hoist", "friction crowd"), ("mass", "tangential")):  # fmt: skip
         c = sum(parts[k] for k in combo)
-        r2 = per_cycle_r2(out.normal_resistance - torch.where(mask, c, torch.zeros_like(c)), f_n, mask)
-        print(f"without {' + '.join(combo)}: F_n R² {r2:.4f}, RMS {float(c[sel].square().mean().sqrt()) / 1e3:.2f} kN")
-    # errors themselves
-    dm = (m_hat - m)[sel]
-    print(f"m_t error RMS {float(dm.square().mean().sqrt()):.0f} kg, mean {float(dm.mean()):+.0f} kg; "
-          f"F_t error RMS {float((out.tangential_resistance - f_t)[sel].square().mean().sqrt()) / 1e3:.1f} kN; "
-          f"friction error RMS hoist / crowd {float(df[..., 0][sel].square().mean().sqrt()) / 1e3:.1f} / "
-          f"{float(df[..., 1][sel].square().mean().sqrt()) / 1e3:.1f} kN, mean "
-          f"{float(df[..., 0][sel].mean()) / 1e3:+.1f} / {float(df[..., 1][sel].mean()) / 1e3:+.1f} kN; "
-          f"true friction in the pile RMS hoist / crowd {float(f_f[..., 0][sel].square().mean().sqrt()) / 1e3:.1f} / "
-          f"{float(f_f[..., 1][sel].square().mean().sqrt()) / 1e3:.1f} kN")  # fmt: skip
-    out_pile = mask & (batch.depth <= 0)
+        assert isinstance(c, Tensor)
+        print(f"without {' + '.join(combo)}: F_n R² {r2_without(c):.4f}, RMS "
+              f"{rms(c) / 1e3:.2f} kN")  # fmt: skip
+    dm, dft = m_hat - m, out.tangential_resistance - f_t
+    print(f"in the pile: m_t error RMS {rms(dm):.0f} kg, mean {mean(dm):+.0f} kg; F_t error RMS "
+          f"{rms(dft) / 1e3:.1f} kN; friction error RMS hoist / crowd {rms(df[..., 0]) / 1e3:.1f}"
+          f" / {rms(df[..., 1]) / 1e3:.1f} kN, mean {mean(df[..., 0]) / 1e3:+.1f} / "
+          f"{mean(df[..., 1]) / 1e3:+.1f} kN; true friction RMS hoist / crowd "
+          f"{rms(f_f[..., 0]) / 1e3:.1f} / {rms(f_f[..., 1]) / 1e3:.1f} kN")  # fmt: skip
     print(f"out of the pile: friction error RMS hoist / crowd "
-          f"{float(df[..., 0][out_pile].square().mean().sqrt()) / 1e3:.1f} / "
-          f"{float(df[..., 1][out_pile].square().mean().sqrt()) / 1e3:.1f} kN; m_t error RMS "
-          f"{float((m_hat - m)[out_pile].square().mean().sqrt()):.0f} kg")  # fmt: skip
-    for name, x in (("m_t error", m_hat - m), ("F_t error", out.tangential_resistance - f_t),
-                    ("hoist friction error", df[..., 0]), ("crowd friction error", df[..., 1]),
-                    ("hoist motor error", dmot[..., 0]), ("crowd motor error", dmot[..., 1])):  # fmt: skip
-        xs = x[sel]
-        corr = float(np.corrcoef(xs.numpy(), e.numpy())[0, 1])
+          f"{rms(df[..., 0], out_pile) / 1e3:.1f} / {rms(df[..., 1], out_pile) / 1e3:.1f} kN; "
+          f"m_t error RMS {rms(dm, out_pile):.0f} kg")  # fmt: skip
+    for name, x in (("m_t error", dm), ("F_t error", dft), ("hoist friction error", df[..., 0]),
+                    ("crowd friction error", df[..., 1]), ("hoist motor error", dmot[..., 0]),
+                    ("crowd motor error", dmot[..., 1])):  # fmt: skip
+        corr = float(np.corrcoef(x[sel].numpy(), e.numpy())[0, 1])
         print(f"corr(F_n error, {name}) = {corr:+.3f}")
-    # per cycle: gain, offset, lag; phase
-    gains, offsets, r2s, r2_aff, lags = [], [], [], [], []
-    phase_err = np.zeros((5, 3))
-    for i in range(len(test)):
-        s = sel[i]
-        y, p = f_n[i][s].numpy(), out.normal_resistance[i][s].numpy()
-        if len(y) < 5:
-            continue
-        a, b = np.polyfit(y, p, 1)
-        gains.append(a)
-        offsets.append(b / 1e3)
-        full_y, full_p = f_n[i][mask[i]].numpy(), out.normal_resistance[i][mask[i]].numpy()
-        ss = ((full_y - full_y.mean()) ** 2).sum()
-        r2s.append(1 - ((full_p - full_y) ** 2).sum() / ss)
-        fitted = np.where(s[mask[i]].numpy(), (full_p - b) / a, full_p)
-        r2_aff.append(1 - ((fitted - full_y) ** 2).sum() / ss)
-        best = max(range(-5, 6), key=lambda k: -(((np.roll(full_p, -k) - full_y) ** 2).sum()))
-        lags.append(best)
-        idx = np.nonzero(s.numpy())[0]
-        frac = (idx - idx[0]) / max(1, idx[-1] - idx[0])
-        ei = (p - y)
-        for k in range(5):
-            inb = (frac >= k / 5) & (frac < (k + 1) / 5 if k < 4 else frac <= 1)
-            phase_err[k] += [np.square(ei[inb]).sum(), ei[inb].sum(), inb.sum()]
-    print(f"per cycle: gain F̂_n/F_n median {np.median(gains):.3f} (IQR {np.percentile(gains, 25):.3f}–"
-          f"{np.percentile(gains, 75):.3f}), offset median {np.median(offsets):+.1f} kN; "
-          f"R² mean {np.mean(r2s):.4f}, with each cycle's gain and offset removed {np.mean(r2_aff):.4f}; "
-          f"best lag (samples, + = model late) {dict(zip(*np.unique(lags, return_counts=True)))}")  # fmt: skip
-    print("phase of the dig (fifths of the time in the pile): RMS / mean error (kN)")
-    for k in range(5):
-        sq, sm, n = phase_err[k]
-        print(f"  {k / 5:.1f}–{(k + 1) / 5:.1f}: {math.sqrt(sq / n) / 1e3:.1f} / {sm / n / 1e3:+.1f}")
-    # per cycle: what the gain follows
-    from hpinn.physics.loading import loaded_mass
-
+    # per cycle: gain, offset, lag, the phase of the dig; and what the gain follows
     e_p = float(model.config.loaded_mass_prior_efficiency)  # the model's prior, as in training
     dens = float(model.material.density)
     swept = loaded_mass(torch.where(mask, held.depth, torch.zeros_like(held.depth)),
                         terms_m.speed, held.dt, width=shovel.dipper_width, density=e_p * dens,
                         capacity=shovel.dipper_capacity / e_p).mass  # fmt: skip
+    gains, offsets, r2s, r2_aff, lags = [], [], [], [], []
     feats: dict[str, list[float]] = {"mass ratio m̂/m": [], "prior ratio swept/m": [],
-                                     "F_t ratio F̂_t/F_t": [], "hoist friction error kN": []}  # fmt: skip
-    kept = []
+                                     "F_t ratio F̂_t/F_t": [], "hoist friction error kN": [],
+                                     "crowd friction error kN": []}  # fmt: skip
+    phase_err = np.zeros((5, 3))
     for i in range(len(test)):
         s = sel[i]
-        if int(s.sum()) < 5:
+        y, p = f_n[i][s].numpy(), f_n_hat[i][s].numpy()
+        if len(y) < 5:
             continue
-        kept.append(i)
+        a, b = np.polyfit(y, p, 1)
+        gains.append(a)
+        offsets.append(b / 1e3)
+        full_y, full_p = f_n[i][mask[i]].numpy(), f_n_hat[i][mask[i]].numpy()
+        ss = ((full_y - full_y.mean()) ** 2).sum()
+        r2s.append(1 - ((full_p - full_y) ** 2).sum() / ss)
+        fitted = np.where(s[mask[i]].numpy(), (full_p - b) / a, full_p)
+        r2_aff.append(1 - ((fitted - full_y) ** 2).sum() / ss)
+        lags.append(
+            max(range(-5, 6), key=lambda k: -float(((np.roll(full_p, -k) - full_y) ** 2).sum()))
+        )
+        idx = np.nonzero(s.numpy())[0]
+        frac = (idx - idx[0]) / max(1, idx[-1] - idx[0])
+        for k in range(5):
+            inb = (frac >= k / 5) & ((frac < (k + 1) / 5) if k < 4 else (frac <= 1))
+            phase_err[k] += [np.square((p - y)[inb]).sum(), (p - y)[inb].sum(), inb.sum()]
         mm = float(m[i][s].mean())
         feats["mass ratio m̂/m"].append(float(m_hat[i][s].mean()) / mm)
         feats["prior ratio swept/m"].append(float(swept[i][s].mean()) / mm)
-        feats["F_t ratio F̂_t/F_t"].append(float(out.tangential_resistance[i][s].sum() / f_t[i][s].sum()))
+        feats["F_t ratio F̂_t/F_t"].append(float(out.tangential_resistance[i][s].sum()
+                                               / f_t[i][s].sum()))  # fmt: skip
         feats["hoist friction error kN"].append(float(df[i, :, 0][s].mean()) / 1e3)
+        feats["crowd friction error kN"].append(float(df[i, :, 1][s].mean()) / 1e3)
+
+    def iqr(x: list[float]) -> str:
+        return f"{np.percentile(x, 25):.3f}–{np.percentile(x, 75):.3f}"
+
+    lag_counts = {int(k): int(n) for k, n in zip(*np.unique(lags, return_counts=True), strict=True)}
+    print(f"per cycle: gain F̂_n/F_n median {np.median(gains):.3f} (IQR {iqr(gains)}), offset "
+          f"median {np.median(offsets):+.1f} kN; R² mean {np.mean(r2s):.4f}, with each cycle's "
+          f"gain and offset removed {np.mean(r2_aff):.4f}; best lag (samples, + = model late) "
+          f"{lag_counts}")  # fmt: skip
     for name, vals in feats.items():
         c = float(np.corrcoef(vals, gains)[0, 1])
-        print(f"per cycle: {name} median {np.median(vals):.3f} (IQR {np.percentile(vals, 25):.3f}–"
-              f"{np.percentile(vals, 75):.3f}); corr with the F_n gain {c:+.3f}")  # fmt: skip
-    sw = (swept - m)[sel]
+        print(f"per cycle: {name} median {np.median(vals):.3f} (IQR {iqr(vals)}); corr with the "
+              f"F_n gain {c:+.3f}")  # fmt: skip
+    print("phase of the dig (fifths of the time in the pile): RMS / mean error (kN)")
+    for k in range(5):
+        sq, sm, n = phase_err[k]
+        print(f"  {k / 5:.1f}–{(k + 1) / 5:.1f}: {math.sqrt(sq / n) / 1e3:.1f} / "
+              f"{sm / n / 1e3:+.1f}")  # fmt: skip
+    sw = swept - m
     print(f"the loaded-mass prior's own error in the pile (swept-volume mass of the nominal "
-          f"material at e_p = {e_p:g} − true m_t): RMS {float(sw.square().mean().sqrt()):.0f} kg, mean "
-          f"{float(sw.mean()):+.0f} kg; true m_t in the pile mean {float(m[sel].mean()):.0f} kg, "
-          f"max {float(m.max()):.0f} kg (γV_cap {dens * shovel.dipper_capacity:.0f} kg)")  # fmt: skip
-    # the worst cycles' R²
-    order = np.argsort(r2s)
-    print("worst cycles' R²:", [round(float(r2s[j]), 3) for j in order[:8]])
-    with torch.no_grad():
-        p = model.drives.parameters_si(model.norm_force_scale)
-    print("learned drives:", {k: [round(float(x), 4) for x in v] for k, v in p._asdict().items()
-                              if v is not None})  # fmt: skip
+          f"material at e_p = {e_p:g} − true m_t): RMS {rms(sw):.0f} kg, mean {mean(sw):+.0f} kg; "
+          f"true m_t in the pile mean {mean(m):.0f} kg, max {float(m.max()):.0f} kg "
+          f"(γV_cap {dens * shovel.dipper_capacity:.0f} kg)")  # fmt: skip
+    print("worst cycles' R²:", [round(float(r2s[j]), 3) for j in np.argsort(r2s)[:8]])
+    if model.drives is not None:
+        with torch.no_grad():
+            d = model.drives.parameters_si(model.norm_force_scale)
+        learned = {k: [round(float(x), 4) for x in v] for k, v in d._asdict().items()
+                   if v is not None}  # fmt: skip
+        print("learned drives [hoist, crowd]:", learned)
     print(json.dumps({"parts": rows}))
 
 
