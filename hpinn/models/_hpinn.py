@@ -78,8 +78,10 @@ class HPINNConfig(DictConfig):
             :mod:`hpinn.models._extended_delan`).
         normal_lstm_layers: LSTM layers of the F_n network (2, paper §4.3).
         normal_sign: ``"nonnegative"`` (F_n ≥ 0 along n̂, conventions §2) or ``"free"``.
-        normal_form: ``"ratio"`` (F_n = F_t · k(history), the default) or ``"scaled"`` (F_n =
-            F_scale · gate(d) · net, the paper's direct form); see
+        normal_form: ``"ratio"`` (F_n = F_t · k(history), the default), ``"scaled"`` (F_n =
+            F_scale · gate(d) · net, the paper's direct form) or ``"ratio+bearing"`` (F_n =
+            F_t · k₀ + ω γ g L_d d · k₁, a cutting part and a bearing part that does not scale
+            with F_t; docs/model.md, "Normal resistance"); see
             :class:`hpinn.models._normal.NormalResistanceNet`.
         gate_depth: d₀ of the F_n contact gate tanh(d/d₀), as a fraction of the dipper length.
         motion_smoothing: window (s) of the motion denoiser applied to the measured ψ, r and
@@ -334,12 +336,18 @@ class HPINN(LoadModel):
         if self.tangential_correction is not None:  # F̃_t = k F_t^McKyes, k from the cut
             factor = self.tangential_correction(x[..., 2:])
             f_t = corrected_tangential(f_t, factor)
+        bearing = None
+        if self.config.normal_form == "ratio+bearing":  # P_b = ω γ g L_d d (N)
+            s = self.shovel
+            column = s.dipper_width * float(self.material.density) * s.gravity * s.dipper_length
+            bearing = column * held.depth.clamp(min=0.0)
         f_n = self.normal(
             x[..., 2:] if self.config.normal_inputs == "cut" else x,
             held.depth,
             self.norm_resistance_scale,
             self.config.gate_depth * self.shovel.dipper_length,
             f_t,
+            bearing,
         )
         if numpy_path(f_t, f_n, dyn.generalized_force):  # a short window: the tail in NumPy
             arrays = terms.arrays(("tangential_force", "normal_force", "lever", "rope_cos"))

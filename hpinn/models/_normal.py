@@ -13,7 +13,8 @@ from hpinn.physics._tensor import numpy_path
 __all__ = ["NormalForm", "NormalResistanceNet", "NormalSign", "depth_gate"]
 
 NormalSign = Literal["nonnegative", "free"]
-NormalForm = Literal["scaled", "ratio"]
+NormalForm = Literal["scaled", "ratio", "ratio+bearing"]
+NORMAL_FORMS: tuple[str, ...] = ("scaled", "ratio", "ratio+bearing")
 
 
 def depth_gate(depth: Tensor, gate_depth: float) -> Tensor:
@@ -52,6 +53,16 @@ class NormalResistanceNet(nn.Module):
       (``Normalisation.resistance_scale``): F_n is of the order of F_t (classically k F_t with
       k ≈ 0.2–1), so the network's output is O(1).
 
+    ``form="ratio+bearing"`` adds a second, F_t-independent channel:
+    F_n = F_t · φ(z₀) + P_b · φ(z₁), P_b = ω γ g L_d d (N) the weight of a column of the nominal
+    material of the dipper's width and length and the depth d (the bearing pressure γ g d of the
+    material under the dipper's bottom on its area ω L_d; bearing capacity grows with the
+    overburden γ g d, Terzaghi's q N_q term). The cutting part scales with the McKyes force, the
+    bearing part does not: where the material's cohesion differs from the nominal one (F_t
+    wrong by tens of per cent), the ratio form carries that error into all of F_n, this form
+    only into its first part. Zero out of the pile (F_t = 0 and d = 0 there), ≥ 0 (φ = softplus;
+    the form needs ``sign="nonnegative"``).
+
     Inputs are the normalised x̃ = [ψ, r, ψ̇, ṙ, ψ̈, r̈, d] of the whole sequence; the LSTM is
     causal, so F_n at step t depends on x₀ … x_t only (paper Eq. 6).
     """
@@ -69,15 +80,25 @@ class NormalResistanceNet(nn.Module):
             raise ValueError(
                 f"normal-resistance sign must be 'nonnegative' or 'free', got {sign!r}"
             )
-        if form not in ("scaled", "ratio"):
-            raise ValueError(f"normal-resistance form must be 'scaled' or 'ratio', got {form!r}")
+        if form not in NORMAL_FORMS:
+            raise ValueError(
+                f"normal-resistance form must be one of {', '.join(NORMAL_FORMS)}, got {form!r}"
+            )
+        if form == "ratio+bearing" and sign != "nonnegative":
+            raise ValueError("normal-resistance form 'ratio+bearing' needs sign 'nonnegative'")
         self.sign: NormalSign = sign
         self.form: NormalForm = form
         self.lstm = nn.LSTM(in_features, hidden, num_layers=layers, batch_first=True)
-        self.linear = nn.Linear(hidden, 1)
+        self.linear = nn.Linear(hidden, 2 if form == "ratio+bearing" else 1)
 
     def forward(
-        self, x: Tensor, depth: Tensor, scale: Tensor, gate_depth: float, tangential: Tensor
+        self,
+        x: Tensor,
+        depth: Tensor,
+        scale: Tensor,
+        gate_depth: float,
+        tangential: Tensor,
+        bearing: Tensor | None = None,
     ) -> Tensor:
         """F_n (N), ``(B, T)``.
 
@@ -86,9 +107,15 @@ class NormalResistanceNet(nn.Module):
             depth: ``(B, T)`` depth d (m).
             scale: scalar force scale (N) (``"scaled"``).
             gate_depth: d₀ of :func:`depth_gate` (m) (``"scaled"``).
-            tangential: ``(B, T)`` the McKyes F_t (N) (``"ratio"``).
+            tangential: ``(B, T)`` the McKyes F_t (N) (``"ratio"``, ``"ratio+bearing"``).
+            bearing: ``(B, T)`` P_b = ω γ g L_d d (N) (``"ratio+bearing"`` only).
         """
         h = lstm_outputs(self.lstm, x)  # (B, T, hidden)
+        if self.form == "ratio+bearing":
+            if bearing is None:
+                raise ValueError("the 'ratio+bearing' F_n form needs the bearing force P_b")
+            k = torch.nn.functional.softplus(self.linear(h))  # (B, T, 2)
+            return tangential * k[..., 0] + bearing * k[..., 1]
         if self.sign == "nonnegative" and self.form == "ratio" and numpy_path(tangential, h):
             # a short window without a graph: the head in NumPy (same values to float rounding)
             k = softplus_numpy(sequential_numpy(self.linear, h.numpy())[..., 0])

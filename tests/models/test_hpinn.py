@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from typing import Any
 
@@ -122,8 +123,54 @@ def test_normal_resistance_forms(
         other = scaled.double().eval().evaluate(data.batch)
     assert bool((other.normal_resistance[out_of_pile] == 0).all())
     assert not torch.allclose(other.normal_resistance, out.normal_resistance)
-    with pytest.raises(ValueError, match="form must be 'scaled' or 'ratio'"):
+    with pytest.raises(ValueError, match="form must be one of scaled, ratio, ratio\\+bearing"):
         HPINN(replace(model.config, normal_form="other"), wk55, ore, model.normalisation)  # type: ignore[arg-type]
+
+
+def _bearing_model(shovel: ShovelConfig, material: MaterialConfig, k0: float, k1: float) -> tuple[
+    HPINN, Synthetic
+]:  # fmt: skip
+    """An HPINN with ``normal_form="ratio+bearing"`` whose F_n head outputs the constants
+    softplus(z) = k0, k1 (zero weights, biases softplus⁻¹(k)), on cycles of that shovel."""
+    torch.manual_seed(0)
+    data = make_cycles(shovel, material, steps=40)
+    norm = Normalisation.from_batch(data.batch, shovel, material)
+    config = HPINNConfig(hidden=16, motion_smoothing=0.0, normal_form="ratio+bearing")
+    model = HPINN(config, shovel, material, norm).double().eval()
+    inverse = [k + math.log(-math.expm1(-k)) for k in (k0, k1)]  # softplus⁻¹
+    with torch.no_grad():
+        model.normal.linear.weight.zero_()
+        model.normal.linear.bias.copy_(torch.tensor(inverse, dtype=torch.float64))
+    return model, data
+
+
+def test_ratio_plus_bearing_is_the_cutting_part_plus_the_weight_of_the_column(
+    wk55: ShovelConfig, ore: MaterialConfig
+) -> None:
+    """normal_form="ratio+bearing": F_n = k0 F_t + k1 ω γ g L_d d (float64, the head at
+    constants): zero out of the pile, and the bearing part independent of F_t (a material of
+    another cohesion changes F_t, and only the first part of F_n)."""
+    k0, k1 = 0.3, 0.45
+    model, data = _bearing_model(wk55, ore, k0, k1)
+    b = data.batch
+    with torch.no_grad():
+        out = model.evaluate(b)
+    column = wk55.dipper_width * ore.density * wk55.gravity * wk55.dipper_length
+    expected = k0 * out.tangential_resistance + k1 * column * b.depth
+    torch.testing.assert_close(out.normal_resistance, expected, rtol=1e-12, atol=1e-9)
+    out_of_pile = b.depth == 0
+    assert bool(out_of_pile.any()) and bool((out.normal_resistance[out_of_pile] == 0).all())
+    assert float((k1 * column * b.depth).max()) > 0.1 * float(out.normal_resistance.max())
+    stiffer = replace(ore, cohesion=2.0 * ore.cohesion)
+    with torch.no_grad():
+        other = model.evaluate(b, stiffer)
+    torch.testing.assert_close(
+        other.normal_resistance - k0 * other.tangential_resistance,
+        out.normal_resistance - k0 * out.tangential_resistance, rtol=1e-12, atol=1e-9,
+    )  # fmt: skip
+    assert not torch.allclose(other.tangential_resistance, out.tangential_resistance)
+    with pytest.raises(ValueError, match="needs sign 'nonnegative'"):
+        HPINN(replace(model.config, normal_sign="free"), wk55, ore, model.normalisation)
 
 
 def test_cut_inputs_keep_the_joint_positions_out_of_the_normal_ratio(
