@@ -89,8 +89,10 @@ def train_command(
     lr: Annotated[float, typer.Option(help="Adam learning rate (paper: 1e-3).")] = 1e-3,
     lr_schedule: Annotated[
         LrSchedule,
-        typer.Option(help="'constant' (paper), 'cosine' decay to --min-lr-fraction of --lr, or "
-                     "'step': --lr, then --min-lr-fraction of it for the last --lr-step-epochs."),
+        typer.Option(
+            help="'constant' (paper), 'cosine' decay to --min-lr-fraction of --lr, or "
+            "'step': --lr, then --min-lr-fraction of it for the last --lr-step-epochs."
+        ),
     ] = "constant",
     min_lr_fraction: Annotated[
         float, typer.Option(help="Final fraction of --lr of the cosine and step schedules.")
