@@ -114,8 +114,8 @@ class NormalResistanceNet(nn.Module):
         if self.form == "ratio+bearing":
             if bearing is None:
                 raise ValueError("the 'ratio+bearing' F_n form needs the bearing force P_b")
-            k = torch.nn.functional.softplus(self.linear(h))  # (B, T, 2)
-            return tangential * k[..., 0] + bearing * k[..., 1]
+            parts = torch.nn.functional.softplus(self.linear(h))  # (B, T, 2): k₀, k₁
+            return tangential * parts[..., 0] + bearing * parts[..., 1]
         if self.sign == "nonnegative" and self.form == "ratio" and numpy_path(tangential, h):
             # a short window without a graph: the head in NumPy (same values to float rounding)
             k = softplus_numpy(sequential_numpy(self.linear, h.numpy())[..., 0])
