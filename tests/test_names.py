@@ -29,7 +29,7 @@ def test_lr_schedules_are_what_train_accepts() -> None:
     for schedule in LR_SCHEDULES:
         assert TrainConfig(lr_schedule=schedule).lr_schedule == schedule
     with pytest.raises(ValueError, match="lr_schedule"):
-        TrainConfig(lr_schedule="step")  # type: ignore[arg-type]
+        TrainConfig(lr_schedule="linear")  # type: ignore[arg-type]
 
 
 def test_every_model_kind_has_its_config_class() -> None:

@@ -77,7 +77,13 @@ class HyperParameters(BaseModel):
         default=_DEFAULTS["min_lr_fraction"],
         gt=0,
         le=1,
-        description="Final learning-rate fraction of the cosine schedule.",
+        description="Final learning-rate fraction of the cosine and step schedules.",
+    )
+    lr_step_epochs: int = Field(
+        default=_DEFAULTS["lr_step_epochs"],
+        ge=1,
+        description="The 'step' schedule: the last epochs at min_lr_fraction of the rate "
+        "(must be < epochs).",
     )
     weight_decay: float = Field(
         default=_DEFAULTS["weight_decay"], ge=0, allow_inf_nan=False, description="Adam L2 decay."
