@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from typing import Any
 
@@ -122,8 +123,54 @@ def test_normal_resistance_forms(
         other = scaled.double().eval().evaluate(data.batch)
     assert bool((other.normal_resistance[out_of_pile] == 0).all())
     assert not torch.allclose(other.normal_resistance, out.normal_resistance)
-    with pytest.raises(ValueError, match="form must be 'scaled' or 'ratio'"):
+    with pytest.raises(ValueError, match="form must be one of scaled, ratio, ratio\\+bearing"):
         HPINN(replace(model.config, normal_form="other"), wk55, ore, model.normalisation)  # type: ignore[arg-type]
+
+
+def _bearing_model(shovel: ShovelConfig, material: MaterialConfig, k0: float, k1: float) -> tuple[
+    HPINN, Synthetic
+]:  # fmt: skip
+    """An HPINN with ``normal_form="ratio+bearing"`` whose F_n head outputs the constants
+    softplus(z) = k0, k1 (zero weights, biases softplus⁻¹(k)), on cycles of that shovel."""
+    torch.manual_seed(0)
+    data = make_cycles(shovel, material, steps=40)
+    norm = Normalisation.from_batch(data.batch, shovel, material)
+    config = HPINNConfig(hidden=16, motion_smoothing=0.0, normal_form="ratio+bearing")
+    model = HPINN(config, shovel, material, norm).double().eval()
+    inverse = [k + math.log(-math.expm1(-k)) for k in (k0, k1)]  # softplus⁻¹
+    with torch.no_grad():
+        model.normal.linear.weight.zero_()
+        model.normal.linear.bias.copy_(torch.tensor(inverse, dtype=torch.float64))
+    return model, data
+
+
+def test_ratio_plus_bearing_is_the_cutting_part_plus_the_weight_of_the_column(
+    wk55: ShovelConfig, ore: MaterialConfig
+) -> None:
+    """normal_form="ratio+bearing": F_n = k0 F_t + k1 ω γ g L_d d (float64, the head at
+    constants): zero out of the pile, and the bearing part independent of F_t (a material of
+    another cohesion changes F_t, and only the first part of F_n)."""
+    k0, k1 = 0.3, 0.45
+    model, data = _bearing_model(wk55, ore, k0, k1)
+    b = data.batch
+    with torch.no_grad():
+        out = model.evaluate(b)
+    column = wk55.dipper_width * ore.density * wk55.gravity * wk55.dipper_length
+    expected = k0 * out.tangential_resistance + k1 * column * b.depth
+    torch.testing.assert_close(out.normal_resistance, expected, rtol=1e-12, atol=1e-9)
+    out_of_pile = b.depth == 0
+    assert bool(out_of_pile.any()) and bool((out.normal_resistance[out_of_pile] == 0).all())
+    assert float((k1 * column * b.depth).max()) > 0.1 * float(out.normal_resistance.max())
+    stiffer = replace(ore, cohesion=2.0 * ore.cohesion)
+    with torch.no_grad():
+        other = model.evaluate(b, stiffer)
+    torch.testing.assert_close(
+        other.normal_resistance - k0 * other.tangential_resistance,
+        out.normal_resistance - k0 * out.tangential_resistance, rtol=1e-12, atol=1e-9,
+    )  # fmt: skip
+    assert not torch.allclose(other.tangential_resistance, out.tangential_resistance)
+    with pytest.raises(ValueError, match="needs sign 'nonnegative'"):
+        HPINN(replace(model.config, normal_sign="free"), wk55, ore, model.normalisation)
 
 
 def test_cut_inputs_keep_the_joint_positions_out_of_the_normal_ratio(
@@ -291,6 +338,47 @@ def test_loaded_mass_prior_is_the_squared_gap_to_the_swept_volume_mass(
     for bad in (-0.1, float("nan")):
         with pytest.raises(ValueError, match="loaded_mass_prior must be >= 0"):
             replace(model.config, loaded_mass_prior=bad)
+
+
+def test_loaded_mass_prior_efficiency_scales_the_swept_volume_mass(
+    model_and_data: tuple[HPINN, Synthetic], wk55: ShovelConfig, ore: MaterialConfig
+) -> None:
+    """loaded_mass_prior_efficiency e_p: the prior's mass is the swept volume at density e_p γ
+    (capacity V_cap/e_p, the cap γ V_cap kept); e_p = 1 is the default prior to the bit; below
+    the cap the prior is mean(((m̂_t − e_p m_t^swept)/(γ V_cap))²), checked in closed form."""
+    from hpinn.physics.loading import loaded_mass
+
+    model, data = model_and_data
+    b = data.batch
+    base = replace(model.config, loaded_mass_prior=1.0)
+    assert HPINNConfig().loaded_mass_prior_efficiency == 1.0
+    one = HPINN(replace(base, loaded_mass_prior_efficiency=1.0), wk55, ore, model.normalisation)
+    default = HPINN(base, wk55, ore, model.normalisation)
+    e_p = 0.8
+    scaled = HPINN(replace(base, loaded_mass_prior_efficiency=e_p), wk55, ore,
+                   model.normalisation)  # fmt: skip
+    for m in (one, default, scaled):
+        m.load_state_dict(model.state_dict())
+        m.double().eval()
+    with torch.no_grad():
+        l_one, l_default, l_scaled = (m.loss(b) for m in (one, default, scaled))
+        out = scaled.evaluate(b)
+        held = scaled.prepared(b)
+    assert l_one.mass_prior is not None and l_default.mass_prior is not None
+    assert float(l_one.mass_prior) == float(l_default.mass_prior)
+    assert held.terms is not None
+    depth = torch.where(b.mask, b.depth, torch.zeros_like(b.depth))
+    full = ore.density * wk55.dipper_capacity
+    swept = loaded_mass(depth, held.terms.speed, b.dt, width=wk55.dipper_width,
+                        density=ore.density, capacity=wk55.dipper_capacity).mass  # fmt: skip
+    assert float(swept.max()) < 0.5 * full  # far below the cap: the prior's mass is e_p × swept
+    expected = (((out.loaded_mass - e_p * swept) / full).square())[b.mask].mean()
+    assert l_scaled.mass_prior is not None
+    assert float(l_scaled.mass_prior) == pytest.approx(float(expected), rel=1e-6)
+    assert float(l_scaled.mass_prior) != pytest.approx(float(l_one.mass_prior), rel=1e-3)
+    for bad in (0.0, -0.5, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="loaded_mass_prior_efficiency must be in"):
+            replace(model.config, loaded_mass_prior_efficiency=bad)
 
 
 @pytest.mark.parametrize(("dtype", "rtol"), [(torch.float64, 1e-11), (torch.float32, 2e-5)])
