@@ -32,6 +32,8 @@ friction columns and a given lag (``TrainConfig.identification``). ``--selection
 ``--selection-smoothing``, ``--min-epochs``, ``--lr-schedule``, ``--batch-size`` and
 ``--weight-average-epochs`` are the `TrainConfig` fields of every trained row (docs/model.md,
 "Model selection"); each row prints its best (saved) epoch.
+``--normal-law lip-bearing`` simulates the field data with the second hidden F_n law
+(`hpinn.simulate.families`, not proportional to F_t).
 ``--no-material-effects`` (a diagnostic) switches off the material variation along the face
 and the fragments, keeping friction, lag and the fill law: the McKyes F_t is then exact.
 """
@@ -108,6 +110,9 @@ def main() -> None:
                     help="v_s (m/s) of every HPINN row's drive friction")  # fmt: skip
     ap.add_argument("--no-material-effects", action="store_true",
                     help="field scenario without the material variation and fragments")  # fmt: skip
+    ap.add_argument("--normal-law", default="fill-compaction",
+                    help="the simulator's hidden F_n law (SimulationConfig.normal_law): "
+                    "fill-compaction (default) or lip-bearing")  # fmt: skip
     args = ap.parse_args()
     effects = FieldEffects()
     if args.no_material_effects:
@@ -119,6 +124,7 @@ def main() -> None:
         sim = simulate(SimulationConfig(
             shovel=load_shovel("wk55"), material=load_material("ore"), n_cycles=args.cycles,
             noise=args.noise, seed=0, field=None if args.classic else effects,
+            normal_law=args.normal_law,
         ))  # fmt: skip
     data = sim.dataset
     rows: dict[str, dict[str, float | None]] = {}
