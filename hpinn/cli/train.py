@@ -19,24 +19,11 @@ DeLaN on a robot table (`hpinn.robot`)."""
 __all__ = ["register", "train_command"]
 
 
-def _model_config(kind: str, hidden: int | None, alpha: float | None, eta: float | None,
-                  regulariser: float | None, supervised: float | None,
-                  motion_smoothing: float | None, drive_friction: bool | None = None,
-                  sensor_lag: bool | None = None,
-                  normal_inputs: str | None = None,
-                  loaded_mass_prior: float | None = None,
-                  loaded_mass_prior_efficiency: float | None = None,
-                  friction_viscous: bool | None = None) -> Any:  # fmt: skip
-    """The model's config dataclass with the options given on the command line."""
+def _model_config(kind: str, given: dict[str, Any]) -> Any:
+    """The model's config dataclass with the options given on the command line (``given``:
+    the config field of each model option, None where the option was not given)."""
     from hpinn.models import MODEL_CONFIGS  # torch: not at import
 
-    given = {"hidden": hidden, "alpha": alpha, "eta": eta, "regulariser": regulariser,
-             "supervised": supervised, "motion_smoothing": motion_smoothing,
-             "drive_friction": drive_friction, "sensor_lag": sensor_lag,
-             "normal_inputs": normal_inputs,
-             "loaded_mass_prior": loaded_mass_prior,
-             "loaded_mass_prior_efficiency": loaded_mass_prior_efficiency,
-             "friction_viscous": friction_viscous}  # fmt: skip
     applies = {
         "hpinn": set(given),
         "lstm": {"hidden", "regulariser"},
@@ -246,6 +233,39 @@ def train_command(
             show_default=False,
         ),
     ] = None,
+    normal_form: Annotated[
+        str | None,
+        typer.Option(
+            "--normal-form",
+            help="HPINN: the form of F_n: 'ratio' (F_t k(history), the default), 'scaled' or "
+            "'ratio+bearing' (a cutting part F_t k0 plus a bearing part that does not scale "
+            "with F_t; docs/model.md, 'Cutting part plus bearing part').",
+        ),
+    ] = None,
+    friction_speed: Annotated[
+        float | None,
+        typer.Option(
+            "--friction-speed",
+            help="HPINN: with --drive-friction, v_s (m/s) of the friction's smooth sign "
+            "tanh(v/v_s) (default 0.02).",
+        ),
+    ] = None,
+    out_of_pile_weight: Annotated[
+        float | None,
+        typer.Option(
+            "--out-of-pile-weight",
+            help="HPINN: weight of the samples out of the pile (d = 0) in the Lagrangian loss "
+            "(default 1; the field recipe: 10).",
+        ),
+    ] = None,
+    tangential_correction: Annotated[
+        float | None,
+        typer.Option(
+            "--tangential-correction",
+            help="HPINN: bound b in [0, 1) of a learned correction (1 + b tanh z) of the McKyes "
+            "F_t (0, the default: off; the field recipe: 0.5).",
+        ),
+    ] = None,
     identify_drive_friction: Annotated[
         bool,
         typer.Option(
@@ -303,7 +323,9 @@ def train_command(
                  "--sensor-lag": sensor_lag, "--identify": identify or None,
                  "--normal-inputs": normal_inputs, "--loaded-mass-prior": loaded_mass_prior,
                  "--loaded-mass-prior-efficiency": loaded_mass_prior_efficiency,
-                 "--friction-viscous": friction_viscous,
+                 "--friction-viscous": friction_viscous, "--normal-form": normal_form,
+                 "--friction-speed": friction_speed, "--out-of-pile-weight": out_of_pile_weight,
+                 "--tangential-correction": tangential_correction,
                  "--weight-average-epochs": weight_average_epochs or None,
                  "--identify-material": identify_material or None,
                  "--identify-drive-friction": identify_drive_friction or None,
@@ -341,24 +363,21 @@ def train_command(
                                                   sensor_lag=identify_sensor_lag)  # fmt: skip
         except ValueError as exc:
             raise typer.BadParameter(str(exc), param_hint="--identify-sensor-lag") from exc
+    model_options = {
+        "hidden": hidden, "alpha": alpha, "eta": eta, "regulariser": regulariser,
+        "supervised": supervised, "motion_smoothing": motion_smoothing,
+        "drive_friction": drive_friction, "sensor_lag": sensor_lag,
+        "normal_inputs": normal_inputs, "normal_form": normal_form,
+        "loaded_mass_prior": loaded_mass_prior,
+        "loaded_mass_prior_efficiency": loaded_mass_prior_efficiency,
+        "friction_viscous": friction_viscous, "friction_speed": friction_speed,
+        "out_of_pile_weight": out_of_pile_weight,
+        "tangential_correction": tangential_correction,
+    }  # fmt: skip
     try:
         config = TrainConfig(
             model_kind=model,
-            model=_model_config(
-                model,
-                hidden,
-                alpha,
-                eta,
-                regulariser,
-                supervised,
-                motion_smoothing,
-                drive_friction,
-                sensor_lag,
-                normal_inputs,
-                loaded_mass_prior,
-                loaded_mass_prior_efficiency,
-                friction_viscous,
-            ),
+            model=_model_config(model, model_options),
             epochs=epochs,
             batch_size=32 if batch_size is None else batch_size,
             learning_rate=lr,

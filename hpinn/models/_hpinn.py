@@ -45,7 +45,7 @@ from hpinn.models._losses import (
     weight_regulariser,
 )
 from hpinn.models._nets import Activation
-from hpinn.models._normal import NormalForm, NormalResistanceNet, NormalSign
+from hpinn.models._normal import NORMAL_FORMS, NormalForm, NormalResistanceNet, NormalSign
 from hpinn.models._normalisation import Normalisation
 from hpinn.models._tangential import TangentialResistance
 from hpinn.models._tangential_correction import TangentialCorrectionNet
@@ -183,6 +183,11 @@ class HPINNConfig(DictConfig):
         if self.normal_inputs not in ("motion", "cut"):
             raise ValueError(
                 f"HPINNConfig.normal_inputs must be 'motion' or 'cut', got {self.normal_inputs!r}"
+            )
+        if self.normal_form not in NORMAL_FORMS:
+            raise ValueError(
+                f"HPINNConfig.normal_form must be one of {', '.join(NORMAL_FORMS)}, "
+                f"got {self.normal_form!r}"
             )
         if not 0.0 < self.loaded_mass_prior_efficiency <= 1.0:
             raise ValueError(

@@ -187,6 +187,30 @@ def test_train_with_prior_efficiency_and_without_viscous_friction(
         assert r.exit_code != 0 and expected in " ".join(r.output.split()), (bad, r.output)
 
 
+def test_train_with_the_field_recipe_options(data_file: Path, tmp_path: Path) -> None:
+    r = CliRunner().invoke(
+        app,
+        ["train", "--data", str(data_file), "--model", "hpinn", "--out", str(tmp_path),
+         "--epochs", "1", "--batch-size", "4", "--hidden", "8", "--drive-friction",
+         "--normal-form", "ratio+bearing", "--friction-speed", "0.05",
+         "--out-of-pile-weight", "10", "--tangential-correction", "0.5"],
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    arch = verify(tmp_path / "checkpoint").architecture
+    assert arch["normal_form"] == "ratio+bearing" and arch["friction_speed"] == 0.05
+    assert arch["out_of_pile_weight"] == 10 and arch["tangential_correction"] == 0.5
+    cases = (
+        (["--model", "lstm", "--normal-form", "ratio"], "--normal-form"),
+        (["--model", "hpinn", "--normal-form", "bearing"], "normal_form must be one of"),
+        (["--model", "hpinn", "--tangential-correction", "1"], "tangential_correction"),
+        (["--model", "delan", "--out-of-pile-weight", "2"], "--out-of-pile-weight"),
+    )  # fmt: skip
+    for bad, expected in cases:
+        r = CliRunner().invoke(app, ["train", "--data", str(data_file), "--out", str(tmp_path),
+                                     *bad])  # fmt: skip
+        assert r.exit_code != 0 and expected in " ".join(r.output.split()), (bad, r.output)
+
+
 def test_train_identify_with_friction_and_lag_settings(data_file: Path, tmp_path: Path) -> None:
     from hpinn.checkpoint import read_manifest
 
