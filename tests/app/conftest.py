@@ -28,18 +28,22 @@ import warnings
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack
 from pathlib import Path
+from typing import NamedTuple
 
 import pytest
 import torch
-from sqlalchemy import create_engine, text
+from sqlalchemy import Engine, create_engine, func, select, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import OperationalError
+from sqlalchemy.orm import Session, sessionmaker
 from starlette.exceptions import StarletteDeprecationWarning
 
 from app.core.db import make_engine, make_session_factory, session_scope
 from app.core.settings import Settings
 from app.keys.service import create_key
 from app.main import create_app
+from app.predictions.writer import RunWriter
+from app.registry.models import ModelVersion
 from app.registry.runtime import ModelCache
 from hpinn.checkpoint import Manifest, save_checkpoint
 from hpinn.models import Normalisation, build_model, model_config_dict
@@ -231,3 +235,31 @@ def predict_headers(predict_key: str) -> dict[str, str]:
 def manifest_of(path: Path) -> Manifest:
     """The manifest of a checkpoint directory (helper for tests)."""
     return Manifest.model_validate_json((path / "manifest.json").read_text(encoding="utf-8"))
+
+
+class RunStore(NamedTuple):
+    """A run writer of a test's own on the session's database (:func:`run_store`)."""
+
+    engine: Engine
+    factory: sessionmaker[Session]
+    version_id: int  # the first registered model version (the client's start-up registers it)
+    writer: RunWriter
+
+
+@pytest.fixture
+def run_store(client: TestClient, settings: Settings) -> Iterator[RunStore]:
+    """An engine, its session factory, the first model version's id and an open `RunWriter`
+    of their own; the writer is closed (again: closing twice is harmless) and the engine
+    disposed after the test."""
+    engine = make_engine(settings.database_url)
+    factory = make_session_factory(engine)
+    with factory() as session:
+        version_id = session.scalar(select(func.min(ModelVersion.id)))
+    assert version_id is not None
+    writer = RunWriter(engine)
+    writer.open()
+    try:
+        yield RunStore(engine, factory, version_id, writer)
+    finally:
+        writer.close()
+        engine.dispose()

@@ -10,16 +10,15 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import Connection, func, select, text
+from sqlalchemy import Connection, text
 
 from app.core import dbapi
-from app.core.db import make_engine, make_session_factory
+from app.core.db import make_engine
 from app.core.settings import Settings
 from app.predictions import rollup
 from app.predictions import writer as writer_module
 from app.predictions.models import PredictionRun
-from app.predictions.writer import RunWriter
-from app.registry.models import ModelVersion
+from tests.app.conftest import RunStore
 
 _TABLES = ("prediction_hourly", "prediction_latency_hourly", "prediction_latency_daily")
 
@@ -119,17 +118,11 @@ def _through_sqlalchemy(
 
 
 def test_runs_written_on_the_cursor_equal_those_written_by_sqlalchemy(
-    client: TestClient, settings: Settings, monkeypatch: pytest.MonkeyPatch
+    run_store: RunStore, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    engine = make_engine(settings.database_url)
-    factory = make_session_factory(engine)
-    with factory() as session:
-        version_id = session.scalar(select(func.min(ModelVersion.id)))
-    assert version_id is not None
+    engine, _, version_id, writer = run_store
     created = datetime(2026, 12, 17, 6, 30, 15, 123456, tzinfo=UTC)
     name = f"dbapi-{uuid.uuid4().hex[:8]}"
-    writer = RunWriter(engine)
-    writer.open()
     fast_id, slow_id = str(uuid.uuid4()), str(uuid.uuid4())
     writer.store_now(
         PredictionRun(**_run(version_id, fast_id, created, name)),
@@ -163,19 +156,10 @@ def test_runs_written_on_the_cursor_equal_those_written_by_sqlalchemy(
                 assert second[column] == value
             else:
                 assert second[column] == 2 * value, (table, column)
-    engine.dispose()
 
 
-def test_a_failing_cursor_write_rolls_back_the_whole_run(
-    client: TestClient, settings: Settings
-) -> None:
-    engine = make_engine(settings.database_url)
-    factory = make_session_factory(engine)
-    with factory() as session:
-        version_id = session.scalar(select(func.min(ModelVersion.id)))
-    assert version_id is not None
-    writer = RunWriter(engine)
-    writer.open()
+def test_a_failing_cursor_write_rolls_back_the_whole_run(run_store: RunStore) -> None:
+    engine, _, version_id, writer = run_store
     run_id = str(uuid.uuid4())
     created = datetime(2026, 12, 17, 7, 0, 0, tzinfo=UTC)
     bad = _row(run_id, 0)
@@ -192,7 +176,6 @@ def test_a_failing_cursor_write_rolls_back_the_whole_run(
             ).scalar()
             == 0
         )
-    engine.dispose()
 
 
 def test_fetch_one_reads_what_sqlalchemy_reads(client: TestClient, settings: Settings) -> None:

@@ -20,6 +20,7 @@ from app.core.settings import Settings
 from app.predictions.models import PredictionRun
 from app.predictions.writer import RunWriter
 from app.registry.models import ModelVersion
+from tests.app.conftest import RunStore
 from tests.app.test_serving_path import WINDOW, _upload
 
 
@@ -276,7 +277,7 @@ def test_construct_sets_the_fields_in_declaration_order_whatever_the_call_order(
 
 
 def test_a_lone_request_writes_its_own_run_and_concurrent_ones_are_grouped(
-    client: TestClient, settings: Settings, admin_headers: dict[str, str]
+    client: TestClient, settings: Settings, admin_headers: dict[str, str], run_store: RunStore
 ) -> None:
     state = client.app.state.hpinn  # type: ignore[attr-defined]
     writer = state.run_writer
@@ -290,13 +291,7 @@ def test_a_lone_request_writes_its_own_run_and_concurrent_ones_are_grouped(
     with state.session_factory() as session:  # committed before it was answered
         assert session.get(PredictionRun, answer.json()["id"]) is not None
 
-    engine = make_engine(settings.database_url)
-    factory = make_session_factory(engine)
-    with factory() as session:
-        version_id = session.scalar(select(func.min(ModelVersion.id)))
-    assert version_id is not None
-    own = RunWriter(engine)
-    own.open()
+    version_id, own = run_store.version_id, run_store.writer
     with own.expecting(), own.expecting():  # another request on its way: the thread writes
         future = own.store_now(_record(version_id, None), [])
         assert future.result(timeout=30) is None
@@ -306,8 +301,6 @@ def test_a_lone_request_writes_its_own_run_and_concurrent_ones_are_grouped(
         assert lone.done() is sqlite  # written by this thread on SQLite
         assert lone.result(timeout=30) is None
     assert own.inline_commits == (1 if sqlite else 0) and own.commits == 2
-    own.close()
-    engine.dispose()
 
 
 def test_the_start_up_heap_is_frozen_once_per_process(client: TestClient) -> None:

@@ -17,11 +17,10 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
-from app.core.db import make_engine, make_session_factory, utcnow
+from app.core.db import utcnow
 from app.core.settings import Settings
 from app.predictions.models import PredictionRun, PredictionWindow
-from app.predictions.writer import RunWriter
-from app.registry.models import ModelVersion
+from tests.app.conftest import RunStore
 
 WINDOW: dict[str, Any] = {
     "psi": [0.3 + 0.01 * i for i in range(20)],
@@ -94,15 +93,9 @@ def _row(run_id: str) -> dict[str, Any]:
 
 
 def test_concurrent_runs_are_committed_together_and_each_is_durable_on_return(
-    client: TestClient, settings: Settings
+    run_store: RunStore,
 ) -> None:
-    engine = make_engine(settings.database_url)
-    factory = make_session_factory(engine)
-    with factory() as session:
-        version_id = session.scalar(select(func.min(ModelVersion.id)))
-    assert version_id is not None
-    writer = RunWriter(engine)
-    writer.open()
+    _, factory, version_id, writer = run_store
     release = threading.Event()
     seen: dict[str, bool] = {}
     errors: list[BaseException] = []
@@ -134,19 +127,12 @@ def test_concurrent_runs_are_committed_together_and_each_is_durable_on_return(
             .where(PredictionWindow.run_id.in_([r.id for r in runs]))
         )
     assert windows == len(runs)
-    engine.dispose()
 
 
 def test_a_failing_run_fails_alone_and_the_others_of_its_group_are_stored(
-    client: TestClient, settings: Settings
+    run_store: RunStore,
 ) -> None:
-    engine = make_engine(settings.database_url)
-    factory = make_session_factory(engine)
-    with factory() as session:
-        version_id = session.scalar(select(func.min(ModelVersion.id)))
-    assert version_id is not None
-    writer = RunWriter(engine)
-    writer.open()
+    _, factory, version_id, writer = run_store
     duplicate = str(uuid.uuid4())
     good = [_run(version_id) for _ in range(6)]
     writer.store(_run(version_id, duplicate), [_row(duplicate)])  # stored first
@@ -177,7 +163,6 @@ def test_a_failing_run_fails_alone_and_the_others_of_its_group_are_stored(
             select(PredictionRun.id).where(PredictionRun.id.in_([r.id for r in good]))
         ).all()
     assert sorted(stored) == sorted(r.id for r in good)
-    engine.dispose()
 
 
 def test_predictions_are_stored_with_their_own_ids_and_counted_in_metrics(
