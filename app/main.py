@@ -47,11 +47,12 @@ from app.core.errors import (
     document_problem_responses,
     install_error_handlers,
 )
+from app.core.heap import BodyPause, settle_heap
 from app.core.http import InputGuardMiddleware, SecurityHeadersMiddleware
 from app.core.limits import BodyLimitMiddleware
 from app.core.metrics import MetricsMiddleware, make_metrics
 from app.core.migrate import upgrade
-from app.core.serving import ServingCache, settle_heap
+from app.core.serving import ServingCache
 from app.core.settings import Settings
 from app.core.startup_lock import startup_lock
 from app.core.state import AppState
@@ -60,7 +61,6 @@ from app.execution import ExecutionConfig, Executor
 from app.jobs.engine import configure as configure_task_engine
 from app.keys.service import count_keys, create_key
 from app.predictions import fast
-from app.predictions.router import BodyPause
 from app.predictions.writer import RunWriter
 from app.registry import service as registry
 from app.registry.models import AliasEvent, ModelAlias, ModelVersion

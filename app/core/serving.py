@@ -38,7 +38,6 @@ and a lone request saves the check's round trip to the checker thread and the da
 
 from __future__ import annotations
 
-import gc
 import hashlib
 import threading
 from collections.abc import Sequence
@@ -64,7 +63,6 @@ __all__ = [
     "ServedVersion",
     "ServingCache",
     "Stamp",
-    "settle_heap",
 ]
 
 Stamp = tuple[int, int]
@@ -101,25 +99,6 @@ def _read_state(connection: Connection, ids: Sequence[int]) -> tuple[tuple[int, 
         count, last = connection.execute(_STAMP).one()
         active = set(connection.execute(_ACTIVE, {"ids": ids}).scalars())
     return (int(count), int(last)), active
-
-
-_HEAP_SETTLED = threading.Event()
-
-
-def settle_heap() -> bool:
-    """Move the objects of the process's start-up (the web stack, the ORM, the loaded model:
-    a few hundred thousand) out of the garbage collector's way, once per process:
-    ``gc.collect()``, then ``gc.freeze()``. Python's full collections traverse every tracked
-    object; one of them came every few 1024-window batches and took ~0.3 s, ~17 ms once the
-    start-up's objects are frozen (docs/results.md, "Fifth round"). Frozen objects are never
-    collected, so the garbage of the start-up is collected first. True when this call
-    settled it (the first one)."""
-    if _HEAP_SETTLED.is_set():
-        return False
-    _HEAP_SETTLED.set()
-    gc.collect()
-    gc.freeze()
-    return True
 
 
 def _digest(presented: str) -> str:

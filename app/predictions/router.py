@@ -4,12 +4,8 @@ before the commit stores nothing and answers with a problem document)."""
 
 from __future__ import annotations
 
-import gc
 import re
-import threading
 import time
-from collections.abc import Iterator
-from contextlib import AbstractContextManager, contextmanager
 from datetime import datetime
 from typing import Annotated
 
@@ -18,11 +14,13 @@ from fastapi.routing import APIRoute
 from pydantic import BaseModel, BeforeValidator
 from sqlalchemy.orm import Session
 from starlette.routing import Match
-from starlette.types import Message, Receive, Scope, Send
+from starlette.types import Scope
 
+from app.core import heap
 from app.core.auth import Principal, authorize, resolve_principal
 from app.core.db import commit, rollback
 from app.core.deps import PredictKeyDep, SessionDep, StateDep
+from app.core.heap import collections_paused
 from app.core.metrics import Metrics, observe_prediction
 from app.core.serving import Stamp
 from app.core.state import AppState
@@ -61,9 +59,7 @@ TimeQuery = Annotated[datetime | None, BeforeValidator(_iso_time), Query()]
 """A time filter: an ISO 8601 date-time (a time zone is recommended; naive means UTC)."""
 
 __all__ = [
-    "BodyPause",
     "body_call",
-    "collections_paused",
     "observe",
     "predict_lean",
     "render_outcome",
@@ -151,120 +147,6 @@ IdempotencyKey = Annotated[
         "sent with another body is refused (409)",
     ),
 ]
-
-
-PAUSE_COLLECTIONS_WINDOWS = 64
-"""Requests of at least this many windows are served with the cyclic garbage collector paused
-(:func:`collections_paused`)."""
-PAUSE_COLLECTIONS_BYTES = 512 * 1024
-"""Prediction requests whose body is at least this long (about 70 JSON windows of 120
-samples) are served with the collector paused from the body's last byte to the response
-(:class:`BodyPause`)."""
-
-
-class _CollectorPause:
-    """Pauses of the garbage collector, counted over threads: the first pause disables it (if it
-    was enabled), the last one to end enables it again."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._active = 0
-        self._disabled = False
-
-    @contextmanager
-    def paused(self) -> Iterator[None]:
-        with self._lock:
-            if self._active == 0:
-                self._disabled = gc.isenabled()
-                if self._disabled:
-                    gc.disable()
-            self._active += 1
-        try:
-            yield
-        finally:
-            with self._lock:
-                self._active -= 1
-                if self._active == 0 and self._disabled:
-                    self._disabled = False
-                    gc.enable()
-
-
-_PAUSE = _CollectorPause()
-
-
-@contextmanager
-def collections_paused(windows: int) -> Iterator[None]:
-    """The block with Python's cyclic garbage collector paused when the request holds at least
-    :data:`PAUSE_COLLECTIONS_WINDOWS` windows. A big batch allocates ~10^5 container objects
-    (records, dicts, arrays' owners) that all live until its response is sent: without the
-    pause they trigger ~100 young-generation collections per 1024 windows, each traversing
-    what the request built so far, and all of it freed by reference counting at the end
-    anyway. Process-wide (other threads' cyclic garbage waits for the end of the pause, a
-    second at most); nested and concurrent pauses are counted."""
-    if windows < PAUSE_COLLECTIONS_WINDOWS:
-        yield
-        return
-    with _PAUSE.paused():
-        yield
-
-
-class BodyPause:
-    """:func:`collections_paused` for the part of one prediction request that only computes —
-    from its body's last byte to the start of its response: parsing, the prediction, the
-    rendering — when its declared ``Content-Length`` is at least
-    :data:`PAUSE_COLLECTIONS_BYTES` (a JSON parse of a big batch alone builds ~10^4 lists and
-    records: ~40 young-generation collections per 1024 windows without the pause). Neither a
-    slow upload nor a slow reader of the response holds the pause. Use: ``with
-    BodyPause(scope) as pause:`` then the app called with ``pause.receive(receive)`` and
-    ``pause.send(send)``; the pause ends at the latest with the block."""
-
-    def __init__(self, scope: Scope) -> None:
-        declared = 0
-        for name, value in scope.get("headers", ()):
-            if name == b"content-length":
-                declared = int(value) if value.isdigit() else 0
-                break
-        self.big = declared >= PAUSE_COLLECTIONS_BYTES
-        self._held: AbstractContextManager[None] | None = None
-
-    def __enter__(self) -> BodyPause:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._end()
-
-    def _end(self) -> None:
-        held, self._held = self._held, None
-        if held is not None:
-            held.__exit__(None, None, None)
-
-    def receive(self, receive: Receive) -> Receive:
-        """``receive`` that starts the pause once the whole body has arrived."""
-        if not self.big:
-            return receive
-
-        async def received() -> Message:
-            message = await receive()
-            last = message["type"] == "http.request" and not message.get("more_body", False)
-            if last and self._held is None:
-                held = _PAUSE.paused()
-                held.__enter__()
-                self._held = held
-            return message
-
-        return received
-
-    def send(self, send: Send) -> Send:
-        """``send`` that ends the pause when the response starts."""
-        if not self.big:
-            return send
-
-        async def sending(message: Message) -> None:
-            if message["type"] == "http.response.start":
-                self._end()
-            await send(message)
-
-        return sending
 
 
 def service_means(state: AppState) -> service.ServiceMeans:
@@ -441,7 +323,7 @@ def predict_batch_arrow(
 ) -> Response:
     """The Arrow IPC form of the batch route (:mod:`app.predictions.arrow`)."""
     started = time.perf_counter()
-    pause = PAUSE_COLLECTIONS_WINDOWS if len(body) >= PAUSE_COLLECTIONS_BYTES else 0
+    pause = heap.PAUSE_COLLECTIONS_WINDOWS if len(body) >= heap.PAUSE_COLLECTIONS_BYTES else 0
     with collections_paused(pause):  # the table's window count is not known yet: its size
         return _predict_arrow(request, body, session, state, key, idempotency_key, started)
 

@@ -452,17 +452,52 @@ def prepare_prediction(
             limit=settings.max_request_samples,
             field_name="windows" if batch else "psi",
         )
-    derive = None
-    if queued and shovel_config is not None and shovel_config.hoist_speed_max is not None:
-        derive = _hoist_derive(version, shovel_config)
+    return _plan(
+        call,
+        version,
+        prepared,
+        t0=t0,
+        inputs=inputs,
+        mat=mat,
+        run_warnings=run_warnings,
+        shovel_config=shovel_config,
+        loaded=loaded,
+        derive=_queued_derive(version, shovel_config) if queued else None,
+    )
+
+
+def _queued_derive(version: _Version, shovel_config: ShovelConfig | None) -> Derive | None:
+    """The hoist-speed ``derive`` the model's worker computes for a plan of ``version``
+    (None: the shovel has no hoist-speed limit)."""
+    if shovel_config is not None and shovel_config.hoist_speed_max is not None:
+        return _hoist_derive(version, shovel_config)
+    return None
+
+
+def _plan(
+    call: PredictionCall,
+    version: _Version,
+    prepared: list[_Prepared],
+    *,
+    t0: float,
+    inputs: list[WindowInput],
+    mat: Any,
+    run_warnings: list[str],
+    shovel_config: ShovelConfig | None,
+    loaded: Any,
+    derive: Derive | None,
+) -> PreparedPrediction:
+    """The plan of ``call`` once its windows are checked (``prepared``) and its model
+    loaded (``t0``: the request's start): what :func:`prepare_prediction` and
+    :func:`prepare_predictions` both build."""
     return PreparedPrediction(
         derive=derive,
         t0=t0,
-        batch=batch,
+        batch=call.endpoint == "batch",
         endpoint=call.endpoint,
         version=version,
         mat=mat,
-        material=material,
+        material=call.material,
         run_warnings=run_warnings,
         shovel_config=shovel_config,
         prepared=prepared,
@@ -520,9 +555,7 @@ def prepare_predictions(
         except InvalidInput:  # a refusal: each request alone, its own answer
             prepared = []
         loaded = means.cache.for_version(version, settings.data_dir) if prepared else None
-        derive = None
-        if shovel_config is not None and shovel_config.hoist_speed_max is not None:
-            derive = _hoist_derive(version, shovel_config)
+        derive = _queued_derive(version, shovel_config)
         for k, p in zip(plain, prepared, strict=False):
             call = calls[k]
             try:
@@ -532,22 +565,17 @@ def prepare_predictions(
             except InvalidInput as exc:
                 out[k] = exc
                 continue
-            out[k] = PreparedPrediction(
-                derive=derive,
+            out[k] = _plan(
+                call,
+                version,
+                [p],
                 t0=time.perf_counter() if call.started is None else call.started,
-                batch=False,
-                endpoint=call.endpoint,
-                version=version,
+                inputs=[_window_input(p)],
                 mat=None,
-                material=None,
                 run_warnings=[],
                 shovel_config=shovel_config,
-                prepared=[p],
-                inputs=[_window_input(p)],
                 loaded=loaded,
-                api_key_id=call.api_key_id,
-                intervals=False,
-                idempotency=call.idempotency,
+                derive=derive,
             )
     done: list[PreparedPrediction | Exception] = []
     for call, plan in zip(calls, out, strict=True):

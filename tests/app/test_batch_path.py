@@ -178,7 +178,7 @@ def test_uniform_windows_are_collected_as_one_by_one(settings: Any) -> None:
 def test_collector_pauses_are_counted_and_restore_the_collector() -> None:
     import gc
 
-    from app.predictions.router import PAUSE_COLLECTIONS_WINDOWS, collections_paused
+    from app.core.heap import PAUSE_COLLECTIONS_WINDOWS, collections_paused
 
     assert gc.isenabled()
     with collections_paused(PAUSE_COLLECTIONS_WINDOWS - 1):
@@ -203,7 +203,8 @@ def test_a_big_batch_is_parsed_and_served_with_the_collector_paused(
 ) -> None:
     import gc
 
-    from app.predictions import router, service
+    from app.core import heap
+    from app.predictions import service
     from app.predictions.schemas import BatchPredictionRequest
     from tests.app.test_serving_path import WINDOW
 
@@ -221,12 +222,12 @@ def test_a_big_batch_is_parsed_and_served_with_the_collector_paused(
 
     monkeypatch.setattr(BatchPredictionRequest, "model_validate_json", classmethod(parsed))
     monkeypatch.setattr(service, "finish_prediction", finished)
-    body = {"windows": [WINDOW] * router.PAUSE_COLLECTIONS_WINDOWS}
+    body = {"windows": [WINDOW] * heap.PAUSE_COLLECTIONS_WINDOWS}
     small = client.post("/v1/predictions:batch", json={"windows": [WINDOW] * 9},
                         headers=admin_headers)  # fmt: skip
     assert small.status_code == 200, small.text
     assert seen == {"parse": [True], "finish": [True]}  # below both thresholds: not paused
-    monkeypatch.setattr(router, "PAUSE_COLLECTIONS_BYTES", 1024)
+    monkeypatch.setattr(heap, "PAUSE_COLLECTIONS_BYTES", 1024)
     big = client.post("/v1/predictions:batch", json=body, headers=admin_headers)
     assert big.status_code == 200, big.text
     assert seen == {"parse": [True, False], "finish": [True, False]}
@@ -251,7 +252,7 @@ def test_a_big_requests_pause_lasts_from_its_body_to_its_response() -> None:
     import asyncio
     import gc
 
-    from app.predictions.router import PAUSE_COLLECTIONS_BYTES, BodyPause
+    from app.core.heap import PAUSE_COLLECTIONS_BYTES, BodyPause
 
     def scope(size: int) -> dict[str, Any]:
         return {"headers": [(b"content-length", str(size).encode())]}

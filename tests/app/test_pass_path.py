@@ -126,7 +126,6 @@ def test_a_pass_is_settled_once_on_the_loop_and_a_failing_settle_settles_nothing
     """``run_async(settle=...)``: one call per pass for all its requests (with each one's
     context and result), before they are woken; if it raises, each gets its plain result."""
     model = _loaded(model_cache, checkpoint)
-    executor = Executor(ExecutionConfig(batch_max_wait_s=0.0, deadline_s=30.0))
     requests = [_inputs(1, seed=10 * i) for i in range(4)]
     calls: list[list[Any]] = []
 
@@ -138,7 +137,10 @@ def test_a_pass_is_settled_once_on_the_loop_and_a_failing_settle_settles_nothing
     def broken(contexts: Any, executed: Any) -> list[Any]:
         raise RuntimeError("a settle that fails")
 
-    async def main(fn: Any) -> list[Any]:
+    async def main(fn: Any, executor: Executor) -> list[Any]:
+        # an executor of its own per run: its worker's ``taken`` counts this run's chunks only
+        # (with one executor for both runs, the second run's ``_taken`` held from the start
+        # and the worker could take all four requests in one pass: never three queued)
         with _held(model):
             first = asyncio.ensure_future(
                 executor.run_async(model, requests[0], settle=fn, context=0)
@@ -151,11 +153,14 @@ def test_a_pass_is_settled_once_on_the_loop_and_a_failing_settle_settles_nothing
             await asyncio.to_thread(_wait_for, lambda: _queued(executor, model) == 3)
         return list(await asyncio.gather(first, *rest))
 
-    try:
-        done = asyncio.run(main(settle))
-        plain = asyncio.run(main(broken))
-    finally:
-        executor.close()
+    outcomes = []
+    for fn in (settle, broken):
+        executor = Executor(ExecutionConfig(batch_max_wait_s=0.0, deadline_s=30.0))
+        try:
+            outcomes.append(asyncio.run(main(fn, executor)))
+        finally:
+            executor.close()
+    done, plain = outcomes
     assert calls == [[0], [1, 2, 3]]  # one call per pass: the first alone, then the three
     assert [d.settled for d in done] == [("settled", k, 1) for k in range(4)]
     assert all(d.settled is None and len(d.predictions) == 1 for d in plain)

@@ -306,7 +306,7 @@ def test_a_lone_request_writes_its_own_run_and_concurrent_ones_are_grouped(
 def test_the_start_up_heap_is_frozen_once_per_process(client: TestClient) -> None:
     import gc
 
-    from app.core.serving import settle_heap
+    from app.core.heap import settle_heap
 
     assert gc.get_freeze_count() > 0  # the app's start-up froze what it had allocated
     frozen = gc.get_freeze_count()
