@@ -6,7 +6,6 @@ effect at the very next request, and each request gets its own answer and stored
 from __future__ import annotations
 
 import uuid
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -21,7 +20,7 @@ from app.predictions.models import PredictionRun
 from app.predictions.writer import RunWriter
 from app.registry.models import ModelVersion
 from tests.app.conftest import RunStore
-from tests.app.test_serving_path import WINDOW, _upload
+from tests.app.test_serving_path import WINDOW
 
 
 @pytest.fixture
@@ -106,35 +105,6 @@ def test_a_revoked_key_with_an_invalid_body_gets_401_first(
     assert client.delete(f"/v1/keys/{created['id']}", headers=admin_headers).status_code == 200
     refused = client.post("/v1/predictions", json=bad, headers=headers)
     assert refused.status_code == 401
-
-
-def test_an_alias_moved_by_another_replica_serves_the_new_version_and_stores_one_run(
-    client: TestClient,
-    make_client: Any,
-    settings: Settings,
-    admin_headers: dict[str, str],
-    checkpoint: Path,
-    other_checkpoint: Path,
-) -> None:
-    replica = make_client(settings)  # a second app on the same database
-    name = f"m-{uuid.uuid4().hex[:10]}"
-    _upload(client, admin_headers, checkpoint, name, version="1", aliases="production")
-    _upload(client, admin_headers, other_checkpoint, name, version="2")
-    body = {**WINDOW, "model": {"name": name}}
-    first = client.post("/v1/predictions", json=body, headers=admin_headers).json()
-    assert first["model"]["version"] == "1"
-    moved = replica.put(
-        f"/v1/models/{name}/aliases/production", json={"version": "2"}, headers=admin_headers
-    )
-    assert moved.status_code == 200
-    served = client.post("/v1/predictions", json=body, headers=admin_headers).json()
-    assert served["model"]["version"] == "2"
-    state = client.app.state.hpinn  # type: ignore[attr-defined]
-    with state.session_factory() as session:
-        stored = session.scalars(
-            select(PredictionRun.model_version).where(PredictionRun.model_name == name)
-        ).all()
-    assert sorted(stored) == ["1", "2"]  # one run each: the presumed try was not stored
 
 
 def _record(version_id: int, key_id: int | None) -> PredictionRun:

@@ -212,7 +212,7 @@ def test_revoked_key_is_refused_by_the_next_single_window_prediction(
     assert client.post("/v1/predictions", json=WINDOW).status_code == 401
 
 
-def test_alias_moved_by_another_replica_is_served_at_the_next_request(
+def test_an_alias_moved_by_another_replica_is_served_at_the_next_request_and_stored_once(
     client: TestClient,
     make_client: Any,
     settings: Settings,
@@ -243,6 +243,13 @@ def test_alias_moved_by_another_replica_is_served_at_the_next_request(
         headers=admin_headers,
     )  # fmt: skip
     assert batch.json()["model"]["version"] == "2"
+    state = client.app.state.hpinn  # type: ignore[attr-defined]
+    with state.session_factory() as session:
+        stored = session.scalars(
+            select(PredictionRun.model_version).where(PredictionRun.model_name == name)
+        ).all()
+    # one run per answered request: the try presumed on the old version was not stored
+    assert sorted(stored) == ["1", "1", "2", "2"]
 
 
 def test_invalid_bodies_get_fastapi_answers_from_the_lean_route(
