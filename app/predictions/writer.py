@@ -275,7 +275,10 @@ class RunWriter:
         finally:
             with self._cond:
                 self._busy = False
-                self._cond.notify_all()  # runs queued meanwhile: the thread takes them
+                if self._pending:  # runs queued meanwhile: the thread takes them
+                    self._cond.notify_all()
+                # else the thread is not woken: it would find nothing to take (a lone write
+                # that woke it each time paid a context switch and a GIL hand-over)
         return item.future
 
     def _take_locked(self) -> list[_Pending]:
