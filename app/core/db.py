@@ -3,8 +3,12 @@
 * :class:`Base` is the one ``DeclarativeBase`` of the service; its metadata carries a naming
   convention so that constraint names are identical on SQLite and PostgreSQL (and in Alembic).
 * :func:`make_engine` and :func:`make_session_factory` are factories: nothing connects at import.
-  SQLite gets foreign keys on, WAL journaling and a busy timeout; ``postgresql://`` URLs use
-  psycopg 3.
+  SQLite gets foreign keys on, WAL journaling and a busy timeout, and a pool that hands out the
+  connection returned last (LIFO): consecutive transactions of one thread run on one
+  connection, whose page cache stays valid (SQLite discards a connection's whole page cache
+  when another connection wrote since its last transaction: with the pool's default FIFO
+  order, two pooled connections alternated and every lone prediction run's write re-read the
+  ~35 pages it touches); ``postgresql://`` URLs use psycopg 3.
 * :func:`session_scope` commits on success and rolls back on error; callbacks registered with
   :func:`on_rollback` (e.g. "delete the files I just wrote") run when the transaction rolls back,
   so that files and rows are stored together or not at all.
@@ -313,7 +317,10 @@ def make_engine(
         if database and database != ":memory:" and not database.startswith("file:"):
             _private_file(Path(database).expanduser())
         engine = create_engine(
-            url, echo=echo, connect_args={"check_same_thread": False, "timeout": 30}
+            url,
+            echo=echo,
+            connect_args={"check_same_thread": False, "timeout": 30},
+            pool_use_lifo=True,
         )
         event.listen(engine, "connect", _sqlite_pragmas)
         if background_checkpoints:

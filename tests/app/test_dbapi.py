@@ -4,13 +4,14 @@ transaction (a failed group stores nothing); the verification reads the same ans
 
 from __future__ import annotations
 
+import time
 import uuid
 from datetime import UTC, datetime
 from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import Connection, text
+from sqlalchemy import Connection, event, text
 
 from app.core import dbapi
 from app.core.db import make_engine
@@ -190,3 +191,93 @@ def test_fetch_one_reads_what_sqlalchemy_reads(client: TestClient, settings: Set
         with pytest.raises(Exception, match="row"):
             dbapi.fetch_one(c, text("SELECT 1 WHERE 1 = :x"), {"x": 0})
     engine.dispose()
+
+
+def test_lone_writes_reuse_the_connection_returned_last(run_store: RunStore) -> None:
+    """SQLite's pool hands out the connection returned last (LIFO): consecutive lone writes
+    run on one connection, whose page cache stays valid (a connection that another one wrote
+    after re-reads every page it touches). With the pool's default FIFO order, two
+    connections in the pool alternate: every write would get the one not used last."""
+    engine, _, version_id, writer = run_store
+    if engine.dialect.name != "sqlite":
+        pytest.skip("the pool order is set for SQLite only")
+    first, second = engine.raw_connection(), engine.raw_connection()  # two in the pool
+    spare, last = first.dbapi_connection, second.dbapi_connection
+    first.close()
+    second.close()  # returned last
+    used: list[Any] = []
+    event.listen(engine, "checkout", lambda dbapi_conn, *_: used.append(dbapi_conn))
+    created = datetime(2026, 12, 17, 8, 0, 0, tzinfo=UTC)
+    name = f"dbapi-lifo-{uuid.uuid4().hex[:8]}"
+    ids = [str(uuid.uuid4()) for _ in range(3)]
+    for run_id in ids:
+        writer.store_now(
+            PredictionRun(**_run(version_id, run_id, created, name)), [_row(run_id, 0)]
+        ).result()
+    writer.close()
+    _remove(engine, ids, name)
+    assert used[:3] == [last, last, last]
+    assert last is not spare
+
+
+def test_a_lone_write_does_not_wake_the_writer_thread(
+    run_store: RunStore, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A run written by its own request (``store_now``) with nothing queued meanwhile leaves
+    the writer thread asleep (waking it cost a context switch and a GIL hand-over per lone
+    run); a run queued during a lone write is still taken by the thread."""
+    engine, _, version_id, writer = run_store
+    if engine.dialect.name != "sqlite":
+        pytest.skip("a lone request writes its own run on SQLite only")
+    created = datetime(2026, 12, 17, 8, 30, 0, tzinfo=UTC)
+    name = f"dbapi-wake-{uuid.uuid4().hex[:8]}"
+    ids = [str(uuid.uuid4()) for _ in range(5)]
+    # the thread runs and waits (a run handed over by submit started it)
+    writer.submit(PredictionRun(**_run(version_id, ids[0], created, name)), [_row(ids[0], 0)])
+    writer.submit(
+        PredictionRun(**_run(version_id, ids[1], created, name)), [_row(ids[1], 0)]
+    ).result()
+    deadline = time.monotonic() + 30
+    while True:  # the thread done with its group (its future is set before that)
+        with writer._cond:
+            if not writer._busy and not writer._pending:
+                break
+        assert time.monotonic() < deadline
+        time.sleep(0.001)
+    wakes: list[str] = []
+    cond = writer._cond
+    for method in ("notify", "notify_all"):
+        original = getattr(cond, method)
+
+        def counted(*args: Any, _original: Any = original, _name: str = method) -> None:
+            wakes.append(_name)
+            _original(*args)
+
+        monkeypatch.setattr(cond, method, counted)
+    inline = writer.inline_commits
+    writer.store_now(
+        PredictionRun(**_run(version_id, ids[2], created, name)), [_row(ids[2], 0)]
+    ).result()
+    assert writer.inline_commits == inline + 1  # written by this thread
+    assert wakes == []
+    # a run submitted while the lone write is busy: the lone write's end wakes the thread
+    queued: list[Any] = []
+    write = writer._write
+
+    def write_and_queue(group: Any) -> None:
+        if not queued:
+            queued.append(
+                writer.submit(
+                    PredictionRun(**_run(version_id, ids[3], created, name)), [_row(ids[3], 0)]
+                )
+            )
+        write(group)
+
+    monkeypatch.setattr(writer, "_write", write_and_queue)
+    writer.store_now(
+        PredictionRun(**_run(version_id, ids[4], created, name)), [_row(ids[4], 0)]
+    ).result()
+    queued[0].result(timeout=30)
+    assert "notify_all" in wakes
+    writer.close()
+    _remove(engine, ids, name)
