@@ -29,8 +29,15 @@ on its way to a commit (:meth:`RunWriter.expecting` counts them), nothing is que
 transaction is being written, and the database is SQLite (a local file: the commit takes a
 fraction of a millisecond), the run is written by the calling thread — the same transaction,
 verification and failure handling — without the two hand-overs to the writer thread and
-back. Whenever another request is on its way, the runs go to the writer thread and are
-grouped as before.
+back (and without waking the thread, unless runs were queued meanwhile). Whenever another
+request is on its way, the runs go to the writer thread and are grouped as before.
+
+On SQLite every group, the thread's or a lone caller's, is written on one connection the
+writer holds (checked out once, kept until :meth:`RunWriter.close` or a failed transaction):
+SQLite discards a connection's whole page cache when another connection wrote since its
+last transaction, so a connection of the pool per group (shared with the WAL checkpointer
+and the request path's reads) re-read the pages a run touches; no pool check-out and return
+per group either. PostgreSQL takes a connection of the pool per group, as before.
 
 A coroutine (``app.predictions.fast``) hands its run over with a loop future (``waiter``):
 the writer thread resolves the futures of a group commit's runs with one
@@ -168,6 +175,7 @@ class RunWriter:
         self._busy = False  # a transaction is being written (by the thread or a caller)
         self._expected = 0  # requests on their way to a run (expecting)
         self._inline = engine.dialect.name == "sqlite"
+        self._held: Connection | None = None  # SQLite: the connection every group is written on
         self.commits = 0  # transactions committed (tests, benchmarks)
         self.inline_commits = 0  # of which written by the calling thread (store_now)
 
@@ -185,6 +193,12 @@ class RunWriter:
             self._cond.notify_all()
         if thread is not None:
             thread.join(timeout=30)
+        with self._cond:
+            while self._busy:  # a lone write still running in its caller's thread
+                self._cond.wait(timeout=1.0)
+            held, self._held = self._held, None
+        if held is not None:
+            held.close()
 
     def store(self, run: PredictionRun | RunRecord, rows: Sequence[dict[str, Any]]) -> None:
         """Store ``run`` (its values, or a transient ORM object; ``created_at`` set) and its
@@ -275,8 +289,8 @@ class RunWriter:
         finally:
             with self._cond:
                 self._busy = False
-                if self._pending:  # runs queued meanwhile: the thread takes them
-                    self._cond.notify_all()
+                if self._pending or self._life.closed:  # runs queued meanwhile: the thread
+                    self._cond.notify_all()  # takes them (closing: close() waits for this)
                 # else the thread is not woken: it would find nothing to take (a lone write
                 # that woke it each time paid a context switch and a GIL hand-over)
         return item.future
@@ -307,6 +321,7 @@ class RunWriter:
             finally:
                 with self._cond:
                     self._busy = False
+                    self._cond.notify_all()  # a close() waiting for the write (no one else)
                 _wake_group(group)
 
     def _write(self, group: list[_Pending]) -> None:
@@ -314,7 +329,7 @@ class RunWriter:
         try:
             # a Core transaction (no ORM session per group: ~0.1-0.2 ms of a lone run), committed
             # on exit and rolled back on an error
-            with self._engine.begin() as connection:
+            with self._begin() as connection:
                 stored, refused = self._verified(connection, group)
                 if stored:
                     self._insert(connection, stored)
@@ -338,6 +353,30 @@ class RunWriter:
             self._metrics.commit_runs.observe(len(stored))
         for item in stored:
             item.future.set_result(None)
+
+    @contextmanager
+    def _begin(self) -> Iterator[Connection]:
+        """A group's transaction (committed at the end of the block, rolled back on an
+        error). SQLite: on the connection this writer holds (checked out of the pool once and
+        kept until :meth:`close`, or until a transaction on it fails): its page cache stays
+        valid from one group to the next, and no pool check-out and return per group; only
+        one group is written at a time (``_busy``), by the thread or a lone caller. Otherwise
+        a connection of the pool per group (``engine.begin()``)."""
+        if not self._inline:
+            with self._engine.begin() as connection:
+                yield connection
+            return
+        connection = self._held
+        if connection is None:
+            connection = self._held = self._engine.connect()
+        try:
+            with connection.begin():
+                yield connection
+        except BaseException:
+            self._held = None  # a fresh connection for the next group
+            with contextlib.suppress(Exception):
+                connection.close()
+            raise
 
     @staticmethod
     def _verified(

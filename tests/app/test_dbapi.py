@@ -4,6 +4,7 @@ transaction (a failed group stores nothing); the verification reads the same ans
 
 from __future__ import annotations
 
+import contextlib
 import time
 import uuid
 from datetime import UTC, datetime
@@ -193,31 +194,70 @@ def test_fetch_one_reads_what_sqlalchemy_reads(client: TestClient, settings: Set
     engine.dispose()
 
 
-def test_lone_writes_reuse_the_connection_returned_last(run_store: RunStore) -> None:
-    """SQLite's pool hands out the connection returned last (LIFO): consecutive lone writes
-    run on one connection, whose page cache stays valid (a connection that another one wrote
-    after re-reads every page it touches). With the pool's default FIFO order, two
-    connections in the pool alternate: every write would get the one not used last."""
-    engine, _, version_id, writer = run_store
+def test_sqlite_pool_hands_out_the_connection_returned_last(run_store: RunStore) -> None:
+    """SQLite's pool is LIFO: a thread's consecutive transactions run on one connection
+    (with the pool's default FIFO order two pooled connections alternate)."""
+    engine = run_store.engine
     if engine.dialect.name != "sqlite":
         pytest.skip("the pool order is set for SQLite only")
-    first, second = engine.raw_connection(), engine.raw_connection()  # two in the pool
-    spare, last = first.dbapi_connection, second.dbapi_connection
+    first, second = engine.raw_connection(), engine.raw_connection()
+    last = second.dbapi_connection
     first.close()
     second.close()  # returned last
-    used: list[Any] = []
-    event.listen(engine, "checkout", lambda dbapi_conn, *_: used.append(dbapi_conn))
+    for _ in range(3):
+        again = engine.raw_connection()
+        assert again.dbapi_connection is last
+        again.close()
+
+
+def test_the_writer_writes_every_group_on_one_connection(run_store: RunStore) -> None:
+    """On SQLite the run writer writes its groups — lone ones and the thread's — on one
+    connection of its own (its page cache stays valid: SQLite discards it when another
+    connection wrote in between), whatever else is checked out of the pool meanwhile; after a
+    failed transaction it takes a fresh one and goes on."""
+    engine, _, version_id, writer = run_store
+    if engine.dialect.name != "sqlite":
+        pytest.skip("the writer holds a connection on SQLite only")
+    first, second = engine.raw_connection(), engine.raw_connection()  # two in the pool
+    first.close()
+    second.close()
+    committed: list[Any] = []
+    event.listen(
+        engine, "commit", lambda conn: committed.append(conn.connection.dbapi_connection)
+    )
     created = datetime(2026, 12, 17, 8, 0, 0, tzinfo=UTC)
-    name = f"dbapi-lifo-{uuid.uuid4().hex[:8]}"
-    ids = [str(uuid.uuid4()) for _ in range(3)]
-    for run_id in ids:
-        writer.store_now(
-            PredictionRun(**_run(version_id, run_id, created, name)), [_row(run_id, 0)]
-        ).result()
+    name = f"dbapi-held-{uuid.uuid4().hex[:8]}"
+    ids = [str(uuid.uuid4()) for _ in range(5)]
+    for i, run_id in enumerate(ids[:4]):
+        run = PredictionRun(**_run(version_id, run_id, created, name))
+        # some groups written while a connection is checked out elsewhere (the WAL
+        # checkpointer's, say): a connection of the pool per group would change, in FIFO
+        # order as in LIFO order
+        with contextlib.ExitStack() as elsewhere:
+            if i in (0, 3):
+                elsewhere.enter_context(engine.connect()).exec_driver_sql("SELECT 1").fetchall()
+            if i == 2:  # by the writer thread
+                writer.submit(run, [_row(run_id, 0)]).result()
+            else:
+                writer.store_now(run, [_row(run_id, 0)]).result()
+    writes = committed[:]
+    bad = _row(ids[4], 0)
+    bad["position"] = None  # NOT NULL: the transaction fails
+    failed = writer.store_now(PredictionRun(**_run(version_id, ids[4], created, name)), [bad])
+    assert failed.exception() is not None
+    again = str(uuid.uuid4())
+    writer.store_now(
+        PredictionRun(**_run(version_id, again, created, name)), [_row(again, 0)]
+    ).result()
     writer.close()
-    _remove(engine, ids, name)
-    assert used[:3] == [last, last, last]
-    assert last is not spare
+    with engine.connect() as c:
+        stored = c.execute(
+            text("SELECT count(*) FROM prediction_runs WHERE model_name = :n"), {"n": name}
+        ).scalar()
+    _remove(engine, [*ids[:4], again], name)
+    assert len(writes) == 4
+    assert all(w is writes[0] for w in writes), "the groups alternated between connections"
+    assert stored == 5  # the four, and the one after the failure
 
 
 def test_a_lone_write_does_not_wake_the_writer_thread(
