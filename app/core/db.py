@@ -32,6 +32,7 @@ from typing import Any
 from sqlalchemy import DateTime, Engine, MetaData, create_engine, event
 from sqlalchemy.engine import Dialect, make_url
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
+from sqlalchemy.pool import QueuePool
 from sqlalchemy.types import TypeDecorator
 
 from app.core.lifespans import LifespanCount
@@ -316,11 +317,14 @@ def make_engine(
         database = parsed.database
         if database and database != ":memory:" and not database.startswith("file:"):
             _private_file(Path(database).expanduser())
+        # a file's pool (QueuePool) hands out the connection returned last (module docstring);
+        # an in-memory database has one connection per thread (SingletonThreadPool)
+        pooled = issubclass(parsed.get_dialect().get_pool_class(parsed), QueuePool)
         engine = create_engine(
             url,
             echo=echo,
             connect_args={"check_same_thread": False, "timeout": 30},
-            pool_use_lifo=True,
+            **({"pool_use_lifo": True} if pooled else {}),
         )
         event.listen(engine, "connect", _sqlite_pragmas)
         if background_checkpoints:
