@@ -319,7 +319,8 @@ def make_engine(
             _private_file(Path(database).expanduser())
         # a file's pool (QueuePool) hands out the connection returned last (module docstring);
         # an in-memory database has one connection per thread (SingletonThreadPool)
-        pooled = issubclass(parsed.get_dialect().get_pool_class(parsed), QueuePool)
+        dialect: Any = parsed.get_dialect()  # pysqlite's: QueuePool for a file
+        pooled = issubclass(dialect.get_pool_class(parsed), QueuePool)
         engine = create_engine(
             url,
             echo=echo,

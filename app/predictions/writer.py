@@ -363,19 +363,19 @@ class RunWriter:
         one group is written at a time (``_busy``), by the thread or a lone caller. Otherwise
         a connection of the pool per group (``engine.begin()``)."""
         if not self._inline:
-            with self._engine.begin() as connection:
-                yield connection
+            with self._engine.begin() as pooled:
+                yield pooled
             return
-        connection = self._held
-        if connection is None:
-            connection = self._held = self._engine.connect()
+        held = self._held
+        if held is None:
+            held = self._held = self._engine.connect()
         try:
-            with connection.begin():
-                yield connection
+            with held.begin():
+                yield held
         except BaseException:
             self._held = None  # a fresh connection for the next group
             with contextlib.suppress(Exception):
-                connection.close()
+                held.close()
             raise
 
     @staticmethod

@@ -222,9 +222,7 @@ def test_the_writer_writes_every_group_on_one_connection(run_store: RunStore) ->
     first.close()
     second.close()
     committed: list[Any] = []
-    event.listen(
-        engine, "commit", lambda conn: committed.append(conn.connection.dbapi_connection)
-    )
+    event.listen(engine, "commit", lambda conn: committed.append(conn.connection.dbapi_connection))
     created = datetime(2026, 12, 17, 8, 0, 0, tzinfo=UTC)
     name = f"dbapi-held-{uuid.uuid4().hex[:8]}"
     ids = [str(uuid.uuid4()) for _ in range(5)]
