@@ -4,13 +4,15 @@ transaction (a failed group stores nothing); the verification reads the same ans
 
 from __future__ import annotations
 
+import contextlib
+import time
 import uuid
 from datetime import UTC, datetime
 from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import Connection, text
+from sqlalchemy import Connection, event, text
 
 from app.core import dbapi
 from app.core.db import make_engine
@@ -190,3 +192,130 @@ def test_fetch_one_reads_what_sqlalchemy_reads(client: TestClient, settings: Set
         with pytest.raises(Exception, match="row"):
             dbapi.fetch_one(c, text("SELECT 1 WHERE 1 = :x"), {"x": 0})
     engine.dispose()
+
+
+def test_sqlite_pool_hands_out_the_connection_returned_last(run_store: RunStore) -> None:
+    """SQLite's pool is LIFO: a thread's consecutive transactions run on one connection
+    (with the pool's default FIFO order two pooled connections alternate)."""
+    engine = run_store.engine
+    if engine.dialect.name != "sqlite":
+        pytest.skip("the pool order is set for SQLite only")
+    first, second = engine.raw_connection(), engine.raw_connection()
+    last = second.dbapi_connection
+    first.close()
+    second.close()  # returned last
+    for _ in range(3):
+        again = engine.raw_connection()
+        assert again.dbapi_connection is last
+        again.close()
+
+
+def test_the_writer_writes_every_group_on_one_connection(run_store: RunStore) -> None:
+    """On SQLite the run writer writes its groups — lone ones and the thread's — on one
+    connection of its own (its page cache stays valid: SQLite discards it when another
+    connection wrote in between), whatever else is checked out of the pool meanwhile; after a
+    failed transaction it takes a fresh one and goes on."""
+    engine, _, version_id, writer = run_store
+    if engine.dialect.name != "sqlite":
+        pytest.skip("the writer holds a connection on SQLite only")
+    first, second = engine.raw_connection(), engine.raw_connection()  # two in the pool
+    first.close()
+    second.close()
+    committed: list[Any] = []
+    event.listen(engine, "commit", lambda conn: committed.append(conn.connection.dbapi_connection))
+    created = datetime(2026, 12, 17, 8, 0, 0, tzinfo=UTC)
+    name = f"dbapi-held-{uuid.uuid4().hex[:8]}"
+    ids = [str(uuid.uuid4()) for _ in range(5)]
+    for i, run_id in enumerate(ids[:4]):
+        run = PredictionRun(**_run(version_id, run_id, created, name))
+        # some groups written while a connection is checked out elsewhere (the WAL
+        # checkpointer's, say): a connection of the pool per group would change, in FIFO
+        # order as in LIFO order
+        with contextlib.ExitStack() as elsewhere:
+            if i in (0, 3):
+                elsewhere.enter_context(engine.connect()).exec_driver_sql("SELECT 1").fetchall()
+            if i == 2:  # by the writer thread
+                writer.submit(run, [_row(run_id, 0)]).result()
+            else:
+                writer.store_now(run, [_row(run_id, 0)]).result()
+    writes = committed[:]
+    bad = _row(ids[4], 0)
+    bad["position"] = None  # NOT NULL: the transaction fails
+    failed = writer.store_now(PredictionRun(**_run(version_id, ids[4], created, name)), [bad])
+    assert failed.exception() is not None
+    again = str(uuid.uuid4())
+    writer.store_now(
+        PredictionRun(**_run(version_id, again, created, name)), [_row(again, 0)]
+    ).result()
+    writer.close()
+    with engine.connect() as c:
+        stored = c.execute(
+            text("SELECT count(*) FROM prediction_runs WHERE model_name = :n"), {"n": name}
+        ).scalar()
+    _remove(engine, [*ids[:4], again], name)
+    assert len(writes) == 4
+    assert all(w is writes[0] for w in writes), "the groups alternated between connections"
+    assert stored == 5  # the four, and the one after the failure
+
+
+def test_a_lone_write_does_not_wake_the_writer_thread(
+    run_store: RunStore, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A run written by its own request (``store_now``) with nothing queued meanwhile leaves
+    the writer thread asleep (waking it cost a context switch and a GIL hand-over per lone
+    run); a run queued during a lone write is still taken by the thread."""
+    engine, _, version_id, writer = run_store
+    if engine.dialect.name != "sqlite":
+        pytest.skip("a lone request writes its own run on SQLite only")
+    created = datetime(2026, 12, 17, 8, 30, 0, tzinfo=UTC)
+    name = f"dbapi-wake-{uuid.uuid4().hex[:8]}"
+    ids = [str(uuid.uuid4()) for _ in range(5)]
+    # the thread runs and waits (a run handed over by submit started it)
+    writer.submit(PredictionRun(**_run(version_id, ids[0], created, name)), [_row(ids[0], 0)])
+    writer.submit(
+        PredictionRun(**_run(version_id, ids[1], created, name)), [_row(ids[1], 0)]
+    ).result()
+    deadline = time.monotonic() + 30
+    while True:  # the thread done with its group (its future is set before that)
+        with writer._cond:
+            if not writer._busy and not writer._pending:
+                break
+        assert time.monotonic() < deadline
+        time.sleep(0.001)
+    wakes: list[str] = []
+    cond = writer._cond
+    for method in ("notify", "notify_all"):
+        original = getattr(cond, method)
+
+        def counted(*args: Any, _original: Any = original, _name: str = method) -> None:
+            wakes.append(_name)
+            _original(*args)
+
+        monkeypatch.setattr(cond, method, counted)
+    inline = writer.inline_commits
+    writer.store_now(
+        PredictionRun(**_run(version_id, ids[2], created, name)), [_row(ids[2], 0)]
+    ).result()
+    assert writer.inline_commits == inline + 1  # written by this thread
+    assert wakes == []
+    # a run submitted while the lone write is busy: the lone write's end wakes the thread
+    queued: list[Any] = []
+    write = writer._write
+
+    def write_and_queue(group: Any) -> None:
+        if not queued:
+            queued.append(
+                writer.submit(
+                    PredictionRun(**_run(version_id, ids[3], created, name)), [_row(ids[3], 0)]
+                )
+            )
+        write(group)
+
+    monkeypatch.setattr(writer, "_write", write_and_queue)
+    writer.store_now(
+        PredictionRun(**_run(version_id, ids[4], created, name)), [_row(ids[4], 0)]
+    ).result()
+    queued[0].result(timeout=30)
+    assert "notify_all" in wakes
+    writer.close()
+    _remove(engine, ids, name)
