@@ -9,8 +9,10 @@ from app.execution.queue import (
     Executed,
     ExecutionConfig,
     Executor,
+    HandedOn,
     ModelQueue,
     Settle,
+    Ticket,
     check_request_size,
 )
 
@@ -19,7 +21,9 @@ __all__ = [
     "Executed",
     "ExecutionConfig",
     "Executor",
+    "HandedOn",
     "ModelQueue",
     "Settle",
+    "Ticket",
     "check_request_size",
 ]

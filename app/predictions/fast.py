@@ -45,7 +45,9 @@ import asyncio
 import time
 import weakref
 from collections.abc import Awaitable, Callable, Sequence
-from typing import TYPE_CHECKING, Any, cast
+from concurrent.futures import Future
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, NamedTuple, cast
 
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, ValidationError
@@ -59,7 +61,7 @@ from app.core.http import nul_in_json, secure_headers
 from app.core.metrics import observe_http
 from app.core.serving import AliasMoved, Presumed, ServingCache, Stamp
 from app.core.state import AppState
-from app.execution import Executed
+from app.execution import Executed, HandedOn, Ticket
 from app.predictions import arrow, service
 from app.predictions.router import (
     body_call,
@@ -72,6 +74,8 @@ from app.predictions.schemas import BatchPredictionRequest, PredictionRequest
 
 if TYPE_CHECKING:
     from app.core.auth import Principal
+    from app.predictions.writer import RunWriter
+    from app.registry.service import ModelSelection
 
 __all__ = ["LOOP_MAX_WINDOWS", "PATHS", "serve"]
 
@@ -178,45 +182,117 @@ async def serve(app: Any, scope: Scope, receive: Receive, send: Send, full: ASGI
     )
 
 
+@dataclass(eq=False)
+class _Request:
+    """A request served on the loop, on its way from its checks to its response: what the
+    preparer, the model's queue and the pass's settle need of it (``future``: the one loop
+    future its coroutine awaits, resolved by whichever step ends its way through them)."""
+
+    call: service.PredictionCall
+    means: service.ServiceMeans
+    version: Any
+    future: asyncio.Future[None]
+    writer: RunWriter
+    as_arrow: bool
+    presumed: Presumed | None
+    plan: service.PreparedPrediction | None = None  # set once its checks passed
+    ticket: Ticket | None = None  # set once it is queued for the model
+    t_model: float = 0.0
+
+
+class _Handed(NamedTuple):
+    """A request of a pass settled, rendered and handed to the group commits by the pass's
+    settle (:func:`_settle_pass`); its coroutine is woken once its run is committed."""
+
+    outcome: service.PredictionOutcome
+    response: Response
+    stored: Future[None]
+
+
 class _Preparer:
     """The requests of one event loop whose checks and model inputs are still to be made:
     those that reach this point in the same loop iteration (a burst of requests read from
     the sockets together) are prepared together by one call soon after
     (:func:`service.prepare_predictions`: their windows checked in one numpy pass), each
-    getting its own plan or its own error."""
+    getting its own plan or its own error, and those prepared are queued for the model one
+    after the other in the same call (they reach the worker together; each request's
+    future is then its waiter in the queue: its coroutine is woken once, by its pass)."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
         self.loop = loop
-        self.waiting: list[tuple[Any, Any, Any, asyncio.Future[Any]]] = []
+        self.waiting: list[_Request] = []
 
-    def add(
-        self, call: Any, means: Any, version: Any
-    ) -> asyncio.Future[service.PreparedPrediction]:
-        future: asyncio.Future[service.PreparedPrediction] = self.loop.create_future()
+    def add(self, item: _Request) -> asyncio.Future[None]:
         if not self.waiting:
             self.loop.call_soon(self.flush)
-        self.waiting.append((call, means, version, future))
-        return future
+        self.waiting.append(item)
+        return item.future
 
     def flush(self) -> None:
         waiting, self.waiting = self.waiting, []
-        groups: dict[tuple[int, int], list[tuple[Any, Any, Any, asyncio.Future[Any]]]] = {}
+        groups: dict[tuple[int, int], list[_Request]] = {}
         for item in waiting:  # one group per model version and app (its ServiceMeans)
-            groups.setdefault((id(item[2]), id(item[1])), []).append(item)
+            groups.setdefault((id(item.version), id(item.means)), []).append(item)
         for members in groups.values():
-            _, means, version, _ = members[0]
-            calls = [call for call, _, _, _ in members]
+            means, version = members[0].means, members[0].version
+            calls = [item.call for item in members]
             try:
                 plans: Sequence[Any] = service.prepare_predictions(calls, means, version=version)
             except Exception:  # each alone: its own plan or error
                 plans = [_prepare_alone(call, means, version) for call in calls]
-            for (_, _, _, future), plan in zip(members, plans, strict=True):
-                if future.done():  # its request was cancelled meanwhile
-                    continue
-                if isinstance(plan, Exception):
-                    future.set_exception(plan)
-                else:
-                    future.set_result(plan)
+            self._queue(members, plans, means.executor)
+
+    def _queue(self, members: list[_Request], plans: Sequence[Any], executor: Any) -> None:
+        """Queue the prepared requests for the model (``Executor.submit_async``, the request's
+        future its waiter) and set a timer for their deadlines; the others get their error."""
+        loop = self.loop
+        due: list[tuple[float, asyncio.Future[None]]] = []
+        for item, plan in zip(members, plans, strict=True):
+            future = item.future
+            if future.done():  # its request was cancelled meanwhile
+                continue
+            if isinstance(plan, Exception):
+                future.set_exception(plan)
+                continue
+            item.plan = plan
+            item.t_model = time.perf_counter()
+            try:
+                ticket = executor.submit_async(
+                    plan.loaded,
+                    plan.inputs,
+                    plan.mat,
+                    started=plan.t0,
+                    derive=plan.derive,
+                    waiter=(loop, future),
+                    settle=_settle_pass,
+                    context=item,
+                )
+            except Exception as exc:  # shed (429) or shutting down: the model's answer
+                future.set_exception(exc)
+                continue
+            item.ticket = ticket
+            if not ticket.job.future.done():
+                due.append((ticket.deadline, future))
+        if due:
+            _expire_due(loop, due)
+
+
+def _expire_due(loop: asyncio.AbstractEventLoop, due: list[tuple[float, Any]]) -> None:
+    """Wake the requests of ``due`` ((deadline, future) of a group queued together) whose
+    deadline (a ``time.perf_counter()`` time) has passed, and set one timer for the next
+    deadline of the others (not one timer per request)."""
+    now = time.perf_counter()
+    left = []
+    for deadline, future in due:
+        if future.done():
+            continue
+        if deadline <= now:
+            future.set_result(None)  # its coroutine withdraws it: DeadlineExceeded
+        else:
+            left.append((deadline, future))
+    if left:
+        first = min(deadline for deadline, _ in left)
+        loop.call_at(loop.time() + (first - now), _expire_due, loop, left)
 
 
 def _prepare_alone(call: Any, means: Any, version: Any) -> service.PreparedPrediction | Exception:
@@ -231,29 +307,51 @@ _PREPARERS: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, _Preparer] = (
 )
 
 
-async def _prepared(call: Any, means: Any, version: Any) -> service.PreparedPrediction:
-    """``service.prepare_prediction(call, means, session=None, version=version)``, made with
-    the other requests of this loop iteration (:class:`_Preparer`)."""
-    loop = asyncio.get_running_loop()
+def _preparer(loop: asyncio.AbstractEventLoop) -> _Preparer:
     preparer = _PREPARERS.get(loop)
     if preparer is None:
         preparer = _PREPARERS[loop] = _Preparer(loop)
-    return await preparer.add(call, means, version)
+    return preparer
 
 
 def _settle_pass(
-    contexts: Sequence[tuple[service.PreparedPrediction, float]],
-    executed: Sequence[Executed],
-) -> list[service.PredictionOutcome | Exception]:
+    contexts: Sequence[_Request], executed: Sequence[Executed]
+) -> list[service.PredictionOutcome | Exception | HandedOn]:
     """The results and runs of the requests of one forward pass served here, made once for
     all of them on the loop before they are woken (``Executor.run_async``'s ``settle``):
-    :func:`service.finish_predictions`, each request's outcome or its own error."""
+    :func:`service.finish_predictions`, each request's outcome or its own error. With more
+    than one request in the pass, each one's response is rendered here too and its run
+    handed to the group commits (``RunWriter.submit``, which ``store_now`` does for a
+    request that is not alone), its future handed on as the run's waiter: its coroutine is
+    woken once, when its run is committed (a request whose rendering or hand-over fails
+    gets that error, nothing of it stored). A lone request renders and stores its own
+    (``store_now``: it may write its run itself)."""
     now = time.perf_counter()
-    return service.finish_predictions(
-        [plan for plan, _ in contexts],
+    outcomes = service.finish_predictions(
+        [c.plan for c in contexts],  # type: ignore[misc]
         executed,
-        model_ms=[(now - t_model) * 1e3 for _, t_model in contexts],
+        model_ms=[(now - c.t_model) * 1e3 for c in contexts],
     )
+    if len(contexts) < 2:
+        return outcomes
+    out: list[service.PredictionOutcome | Exception | HandedOn] = []
+    for item, outcome in zip(contexts, outcomes, strict=True):
+        if isinstance(outcome, Exception):
+            out.append(outcome)
+            continue
+        try:
+            response = render_outcome(outcome, as_arrow=item.as_arrow)
+            stored = item.writer.submit(
+                outcome.run,
+                outcome.rows,
+                presumed=item.presumed,
+                waiter=(item.future.get_loop(), item.future),
+            )
+        except Exception as exc:  # its own error, nothing of it stored
+            out.append(exc)
+            continue
+        out.append(HandedOn(_Handed(outcome, response, stored)))
+    return out
 
 
 def _means(state: AppState) -> service.ServiceMeans:
@@ -323,14 +421,22 @@ async def _predict(state: AppState, request: Request, body: _Body, started: floa
             body.model, default_name=means.default_model_name, alias=means.settings.default_alias
         )
     except InvalidInput:  # no model named and none configured: answered after the check
-        presumption = None
+        presumption, selection = None, None
     else:
         presumption = serving.presume(presented, selection)
     if presumption is not None:
         principal, presumed = presumption
         try:
             return await _serve(
-                state, request, body, started, principal, presumed.stamp, presumed=presumed
+                state,
+                request,
+                body,
+                started,
+                principal,
+                presumed.stamp,
+                presumed=presumed,
+                means=means,
+                selection=selection,
             )
         except Exception as exc:
             found = await _principal(state, serving, request)  # 401 if the key was revoked
@@ -366,56 +472,86 @@ async def _serve(
     stamp: Stamp,
     *,
     presumed: Presumed | None,
+    means: service.ServiceMeans | None = None,
+    selection: ModelSelection | None = None,
 ) -> Response:
     """Predict, render, store a request on the loop (or hand it to a pool thread when its
     version is not cached and loaded), its key ``principal`` and the alias stamp ``stamp``
-    checked, or ``presumed`` (then verified by the group commit)."""
+    checked, or ``presumed`` (then verified by the group commit); ``means`` and
+    ``selection``: the app's means and the body's model selection, when already made."""
     writer, serving = state.run_writer, state.serving
     assert writer is not None and serving is not None
     batch = isinstance(body, BatchPredictionRequest)
     request.state.principal = principal
     key = authorize(principal, "predict")
     call = body_call(body, api_key_id=key.key_id, started=started, stamp=stamp)
-    means = _means(state)
-    version = serving.cached_version(service.call_selection(call, means), stamp)
+    if means is None:
+        means = _means(state)
+    if selection is None:
+        selection = service.call_selection(call, means)
+    version = serving.cached_version(selection, stamp)
     if version is None or not state.model_cache.is_loaded(
         version.sha256, version.kind, version.manifest_sha256
     ):  # a registry read or a model load: not on the loop
         return await run_in_threadpool(predict_lean, request, body, started)
-    plan = await _prepared(call, means, version)
-    t_model = time.perf_counter()
-    try:
-        executed = await state.executor.run_async(
-            plan.loaded,
-            plan.inputs,
-            plan.mat,
-            started=plan.t0,
-            derive=plan.derive,
-            settle=_settle_pass,
-            context=(plan, t_model),
-        )
-    except Exception as exc:
-        refusal = await run_in_threadpool(service.model_refusal, plan, exc)
-        if refusal is None:
-            raise
-        raise refusal from exc
-    outcome = executed.settled  # finished with the other requests of its pass
-    if outcome is None:
-        outcome = service.finish_prediction(
-            plan, executed, model_ms=(time.perf_counter() - t_model) * 1e3, defer_store=True
-        )
-    elif isinstance(outcome, Exception):
-        raise outcome
-    as_arrow = batch and arrow.wants_arrow(request.headers.get("accept"))
-    response = render_outcome(outcome, as_arrow=as_arrow)
-    # a lone request writes its own run here (SQLite), else the writer thread groups it and
-    # wakes the coroutines of a group commit together (one self-pipe write per group)
     loop = asyncio.get_running_loop()
-    waiter: asyncio.Future[None] = loop.create_future()
-    stored = writer.store_now(outcome.run, outcome.rows, presumed=presumed, waiter=(loop, waiter))
-    if not stored.done():
-        await waiter
-    if not stored.done():  # woken without a verdict (the writer thread ended): wait for it
+    item = _Request(
+        call=call,
+        means=means,
+        version=version,
+        future=loop.create_future(),
+        writer=writer,
+        as_arrow=batch and arrow.wants_arrow(request.headers.get("accept")),
+        presumed=presumed,
+    )
+    error: Exception | None = None
+    try:  # checked with its burst, queued, predicted and settled with its pass
+        await _preparer(loop).add(item)
+    except Exception as exc:
+        if item.plan is None:  # its checks' own error
+            raise
+        error = exc  # the queue's refusal (shed, shutting down)
+    # the job holds the request (its settle's context): forget the job, no reference cycle
+    # (the request's objects are then freed by their reference counts, not the collector)
+    plan, ticket, item.ticket = item.plan, item.ticket, None
+    assert plan is not None
+    if error is None:
+        assert ticket is not None
+        try:
+            executed = state.executor.collect(ticket)
+        except Exception as exc:
+            error = exc
+        del ticket
+    if error is not None:
+        refusal = await run_in_threadpool(service.model_refusal, plan, error)
+        if refusal is None:
+            raise error
+        raise refusal from error
+    settled = executed.settled  # finished with the other requests of its pass
+    if isinstance(settled, _Handed):  # rendered, its run handed to the group commits
+        outcome, response, stored = settled
+    else:
+        if settled is None:
+            outcome = service.finish_prediction(
+                plan,
+                executed,
+                model_ms=(time.perf_counter() - item.t_model) * 1e3,
+                defer_store=True,
+            )
+        elif isinstance(settled, Exception):
+            raise settled
+        else:
+            outcome = settled
+        response = render_outcome(outcome, as_arrow=item.as_arrow)
+        # a lone request writes its own run here (SQLite), else the writer thread groups it
+        # and wakes the coroutines of a group commit together (one self-pipe write per group)
+        waiter: asyncio.Future[None] = loop.create_future()
+        stored = writer.store_now(
+            outcome.run, outcome.rows, presumed=presumed, waiter=(loop, waiter)
+        )
+        if not stored.done():
+            await waiter
+    if not stored.done():  # woken without a verdict (a deadline, the writer ended): wait
         await asyncio.wrap_future(stored)
     stored.result()
     observe(state.metrics, outcome)
