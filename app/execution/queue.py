@@ -33,7 +33,11 @@ synchronous and run in the server's thread pool) until the model has predicted t
   wake the loop once per request); the deadline is a timer on the loop. Before they are
   woken, what they make of their results can be made once for the whole pass (``settle``:
   the service's results and runs of every request of the pass, checked over all its windows
-  at once), each keeping its own outcome or error.
+  at once), each keeping its own outcome or error; a settled value given as
+  :class:`HandedOn` leaves its coroutine's wake-up to whoever ``settle`` handed the waiter
+  to (the service: the group commit of the request's run). :meth:`Executor.submit_async`
+  and :meth:`Executor.collect` are ``run_async``'s two halves, for a caller that queues a
+  burst of requests at once and waits on futures of its own.
 * **Each request keeps its own result.** A batch's predictions are cut back into each
   request's windows. When a merged batch fails (a window the model refuses, a numerical
   failure), its halves are re-run apart, recursively, so only the guilty request gets the

@@ -11,16 +11,19 @@ the declared request model), and the request then runs as a coroutine on the eve
 * its windows are checked and its inputs built on the loop, together with the other
   requests that reach this step in the same loop iteration (a burst read from the sockets
   together: ``service.prepare_predictions``, one numpy pass over all their windows; a
-  refusal: each alone, with its own error);
-* it is queued for the model (``Executor.run_async``): the worker thread completes the
-  request's future, and the loop learns of it through ``loop.call_soon_threadsafe``, once
-  per pass;
-* its results are built with those of the other requests of its pass, once for the pass,
-  before they are woken (``run_async``'s ``settle``: ``service.finish_predictions``, the
-  output checks and drive limits over all the pass's windows at once), its response is
-  rendered, then its run is handed to the group commits (``RunWriter.store_now``: a lone
-  request on SQLite writes it itself; the writer wakes the coroutines of a group commit
-  once) and the response is sent once that commit is done.
+  refusal: each alone, with its own error), and, in the same call, the burst is queued for
+  the model (``Executor.submit_async``, one request after the other: they reach the worker
+  together) with one timer for the burst's deadlines;
+* the request's coroutine awaits one loop future for all that follows: the worker thread
+  completes its job and the loop learns of it through ``loop.call_soon_threadsafe``, once
+  per pass; its results are built with those of the other requests of its pass, once for
+  the pass (the queue's ``settle``: ``service.finish_predictions``, the output checks and
+  drive limits over all the pass's windows at once); in a pass of more than one request the
+  settle also renders each response and hands each run to the group commits
+  (``RunWriter.submit``) with the request's future as its waiter (``HandedOn``): the
+  coroutine is woken once, when its run is committed, and sends its response. A lone
+  request is woken by its pass, renders its response and stores its run itself
+  (``RunWriter.store_now``: on SQLite it writes it in the loop, no thread hop).
 
 So a single-window request costs no pool thread and no thread hop of its own: the 32 pool
 threads of the former route each took the GIL in turn for every step. A request that the loop
