@@ -319,9 +319,9 @@ def _preparer(loop: asyncio.AbstractEventLoop) -> _Preparer:
 
 def _settle_pass(
     contexts: Sequence[_Request], executed: Sequence[Executed]
-) -> list[service.PredictionOutcome | Exception | HandedOn]:
+) -> Sequence[service.PredictionOutcome | Exception | HandedOn]:
     """The results and runs of the requests of one forward pass served here, made once for
-    all of them on the loop before they are woken (``Executor.run_async``'s ``settle``):
+    all of them on the loop before they are woken (the queue's ``settle``):
     :func:`service.finish_predictions`, each request's outcome or its own error. With more
     than one request in the pass, each one's response is rendered here too and its run
     handed to the group commits (``RunWriter.submit``, which ``store_now`` does for a
