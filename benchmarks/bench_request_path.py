@@ -128,25 +128,6 @@ def _instrument(timings: Timings) -> None:
     Executor.run_async = _timed_async(  # type: ignore[method-assign]
         timings, "model queue (on the loop)", Executor.run_async
     )
-    if hasattr(Executor, "submit_async"):  # the fast path queues and collects apart
-        submit_async, collect = Executor.submit_async, Executor.collect
-        queued_at: dict[int, float] = {}
-
-        def queued(self: Any, *args: Any, **kwargs: Any) -> Any:
-            ticket = submit_async(self, *args, **kwargs)
-            queued_at[id(ticket.job)] = time.perf_counter()
-            return ticket
-
-        def collected_job(self: Any, ticket: Any) -> Any:
-            t0 = queued_at.pop(id(ticket.job), None)
-            try:
-                return collect(self, ticket)
-            finally:
-                if t0 is not None:
-                    timings["model queue (on the loop)"].append(time.perf_counter() - t0)
-
-        Executor.submit_async = queued  # type: ignore[method-assign]
-        Executor.collect = collected_job  # type: ignore[method-assign]
     fast._principal = _timed_async(  # type: ignore[attr-defined]
         timings,
         "key and stamp check (awaited)",

@@ -9,10 +9,8 @@ from app.execution.queue import (
     Executed,
     ExecutionConfig,
     Executor,
-    HandedOn,
     ModelQueue,
     Settle,
-    Ticket,
     check_request_size,
 )
 
@@ -21,9 +19,7 @@ __all__ = [
     "Executed",
     "ExecutionConfig",
     "Executor",
-    "HandedOn",
     "ModelQueue",
     "Settle",
-    "Ticket",
     "check_request_size",
 ]

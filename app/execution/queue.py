@@ -33,11 +33,7 @@ synchronous and run in the server's thread pool) until the model has predicted t
   wake the loop once per request); the deadline is a timer on the loop. Before they are
   woken, what they make of their results can be made once for the whole pass (``settle``:
   the service's results and runs of every request of the pass, checked over all its windows
-  at once), each keeping its own outcome or error; a settled value given as
-  :class:`HandedOn` leaves its coroutine's wake-up to whoever ``settle`` handed the waiter
-  to (the service: the group commit of the request's run). :meth:`Executor.submit_async`
-  and :meth:`Executor.collect` are ``run_async``'s two halves, for a caller that queues a
-  burst of requests at once and waits on futures of its own.
+  at once), each keeping its own outcome or error.
 * **Each request keeps its own result.** A batch's predictions are cut back into each
   request's windows. When a merged batch fails (a window the model refuses, a numerical
   failure), its halves are re-run apart, recursively, so only the guilty request gets the
@@ -92,10 +88,8 @@ __all__ = [
     "Executed",
     "ExecutionConfig",
     "Executor",
-    "HandedOn",
     "ModelQueue",
     "Settle",
-    "Ticket",
     "check_request_size",
 ]
 
@@ -180,26 +174,7 @@ once for all the requests of the pass that give the same function, on their even
 before they are woken: called with each request's ``context`` and :class:`Executed`, it
 returns one value per request (not None), handed back as ``Executed.settled`` (e.g. the
 service's results and runs of a whole pass, their checks made over all its windows at once).
-If it raises, nothing is settled and each request makes its own. A value given as
-:class:`HandedOn` hands the request's waiter on: its coroutine is not woken with the others
-but by whoever ``settle`` gave the waiter to (e.g. the group commit its run was handed to)."""
-
-
-class HandedOn(NamedTuple):
-    """A value of :data:`Settle` whose request's waiter (the loop future its coroutine
-    awaits) ``settle`` handed on to be resolved elsewhere: the pass's wake-up leaves it."""
-
-    value: Any
-
-
-class Ticket(NamedTuple):
-    """A coroutine's request in a queue (:meth:`Executor.submit_async`): what
-    :meth:`Executor.collect` needs once its waiter is resolved."""
-
-    queue: ModelQueue
-    job: _Job
-    deadline: float
-
+If it raises, nothing is settled and each request makes its own."""
 
 _DERIVATIVES = ("psi_dot", "r_dot", "psi_ddot", "r_ddot")
 
@@ -289,12 +264,9 @@ def _wake(jobs: list[_Job]) -> None:
             _log.exception("settling a pass of %d requests failed", len(members))
             continue
         for job, value in zip(members, values, strict=True):
-            if isinstance(value, HandedOn):  # its coroutine is woken by whom it went to
-                job.settled, job.handed = value.value, True
-            else:
-                job.settled = value
+            job.settled = value
     for job in jobs:
-        if job.waiter is not None and not job.handed and not job.waiter[1].done():
+        if job.waiter is not None and not job.waiter[1].done():
             job.waiter[1].set_result(None)
 
 
@@ -357,7 +329,6 @@ class _Job:
     settle: Settle | None = None  # made of the result on the waiter's loop (run_async)
     context: Any = None  # the request's argument of ``settle``
     settled: Any = None  # what ``settle`` made of it (None: nothing)
-    handed: bool = False  # ``settle`` handed the waiter on (HandedOn): not woken with the pass
     pending: int = 0  # chunks not yet finished
     started: bool = False
     passed: bool = False  # left out of the latest pass while it had chunks queued
@@ -877,76 +848,29 @@ class Executor:
         in a pass, or a ``settle`` that failed)."""
         loop = asyncio.get_running_loop()
         waiter: asyncio.Future[None] = loop.create_future()
-        ticket = self.submit_async(
-            model,
-            windows,
-            material,
-            started=started,
-            derive=derive,
-            waiter=(loop, waiter),
-            settle=settle,
-            context=context,
-        )
-        if not ticket.job.future.done():
-            timer = loop.call_at(
-                loop.time() + max(0.0, ticket.deadline - time.perf_counter()), _expire, waiter
-            )
-            try:
-                await waiter
-            finally:
-                timer.cancel()
-        return self.collect(ticket)
-
-    def submit_async(
-        self,
-        model: LoadedModel,
-        windows: Sequence[WindowInput],
-        material: Any = None,
-        *,
-        started: float | None = None,
-        derive: Derive | None = None,
-        waiter: _Waiter,
-        settle: Settle | None = None,
-        context: Any = None,
-    ) -> Ticket:
-        """The submission of :meth:`run_async`, without its wait: the request is queued and
-        ``waiter`` (a coroutine's loop and the loop future it awaits) resolved once its pass
-        is done (with the other requests of the pass, after ``settle``, unless ``settle``
-        handed it on: :class:`HandedOn`). The caller waits for it itself (the deadline:
-        ``Ticket.deadline``, a ``time.perf_counter()`` time), then calls :meth:`collect`.
-        Requests submitted one after the other by the loop, with nothing awaited between
-        them, reach the worker together (one wake-up).
-
-        Raises:
-            Overloaded, ServiceUnavailable: as :meth:`run_completing`.
-        """
         q, job, deadline = self._submit(
             model,
             windows,
             material,
             started,
             derive,
-            waiter,
+            (loop, waiter),
             (settle, context) if settle is not None else None,
         )
-        return Ticket(q, job, deadline)
-
-    def collect(self, ticket: Ticket) -> Executed:
-        """The result of a request of :meth:`submit_async` once its waiter is resolved: its
-        :class:`Executed` (``settled``: what ``settle`` made of it, None when it was not
-        settled), its error, or, when it is not done (its deadline passed), the request
-        withdrawn and ``DeadlineExceeded``.
-
-        Raises:
-            DeadlineExceeded, InputError, ValueError: as :meth:`run_completing`.
-        """
-        job = ticket.job
+        if not job.future.done():
+            timer = loop.call_at(
+                loop.time() + max(0.0, deadline - time.perf_counter()), _expire, waiter
+            )
+            try:
+                await waiter
+            finally:
+                timer.cancel()
         if job.future.done():
             executed = job.future.result()
             if job.settled is not None:
                 return executed._replace(settled=job.settled)
             return executed
-        return self._past_deadline(ticket.queue, job)
+        return self._past_deadline(q, job)
 
     def _submit(
         self,

@@ -11,19 +11,16 @@ the declared request model), and the request then runs as a coroutine on the eve
 * its windows are checked and its inputs built on the loop, together with the other
   requests that reach this step in the same loop iteration (a burst read from the sockets
   together: ``service.prepare_predictions``, one numpy pass over all their windows; a
-  refusal: each alone, with its own error), and, in the same call, the burst is queued for
-  the model (``Executor.submit_async``, one request after the other: they reach the worker
-  together) with one timer for the burst's deadlines;
-* the request's coroutine awaits one loop future for all that follows: the worker thread
-  completes its job and the loop learns of it through ``loop.call_soon_threadsafe``, once
-  per pass; its results are built with those of the other requests of its pass, once for
-  the pass (the queue's ``settle``: ``service.finish_predictions``, the output checks and
-  drive limits over all the pass's windows at once); in a pass of more than one request the
-  settle also renders each response and hands each run to the group commits
-  (``RunWriter.submit``) with the request's future as its waiter (``HandedOn``): the
-  coroutine is woken once, when its run is committed, and sends its response. A lone
-  request is woken by its pass, renders its response and stores its run itself
-  (``RunWriter.store_now``: on SQLite it writes it in the loop, no thread hop).
+  refusal: each alone, with its own error);
+* it is queued for the model (``Executor.run_async``): the worker thread completes the
+  request's future, and the loop learns of it through ``loop.call_soon_threadsafe``, once
+  per pass;
+* its results are built with those of the other requests of its pass, once for the pass,
+  before they are woken (``run_async``'s ``settle``: ``service.finish_predictions``, the
+  output checks and drive limits over all the pass's windows at once), its response is
+  rendered, then its run is handed to the group commits (``RunWriter.store_now``: a lone
+  request on SQLite writes it itself; the writer wakes the coroutines of a group commit
+  once) and the response is sent once that commit is done.
 
 So a single-window request costs no pool thread and no thread hop of its own: the 32 pool
 threads of the former route each took the GIL in turn for every step. A request that the loop
@@ -48,9 +45,7 @@ import asyncio
 import time
 import weakref
 from collections.abc import Awaitable, Callable, Sequence
-from concurrent.futures import Future
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, NamedTuple, cast
+from typing import TYPE_CHECKING, Any, cast
 
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, ValidationError
@@ -64,7 +59,7 @@ from app.core.http import nul_in_json, secure_headers
 from app.core.metrics import observe_http
 from app.core.serving import AliasMoved, Presumed, ServingCache, Stamp
 from app.core.state import AppState
-from app.execution import Executed, HandedOn, Ticket
+from app.execution import Executed
 from app.predictions import arrow, service
 from app.predictions.router import (
     body_call,
@@ -77,7 +72,6 @@ from app.predictions.schemas import BatchPredictionRequest, PredictionRequest
 
 if TYPE_CHECKING:
     from app.core.auth import Principal
-    from app.predictions.writer import RunWriter
     from app.registry.service import ModelSelection
 
 __all__ = ["LOOP_MAX_WINDOWS", "PATHS", "serve"]
@@ -185,117 +179,45 @@ async def serve(app: Any, scope: Scope, receive: Receive, send: Send, full: ASGI
     )
 
 
-@dataclass(eq=False)
-class _Request:
-    """A request served on the loop, on its way from its checks to its response: what the
-    preparer, the model's queue and the pass's settle need of it (``future``: the one loop
-    future its coroutine awaits, resolved by whichever step ends its way through them)."""
-
-    call: service.PredictionCall
-    means: service.ServiceMeans
-    version: Any
-    future: asyncio.Future[None]
-    writer: RunWriter
-    as_arrow: bool
-    presumed: Presumed | None
-    plan: service.PreparedPrediction | None = None  # set once its checks passed
-    ticket: Ticket | None = None  # set once it is queued for the model
-    t_model: float = 0.0
-
-
-class _Handed(NamedTuple):
-    """A request of a pass settled, rendered and handed to the group commits by the pass's
-    settle (:func:`_settle_pass`); its coroutine is woken once its run is committed."""
-
-    outcome: service.PredictionOutcome
-    response: Response
-    stored: Future[None]
-
-
 class _Preparer:
     """The requests of one event loop whose checks and model inputs are still to be made:
     those that reach this point in the same loop iteration (a burst of requests read from
     the sockets together) are prepared together by one call soon after
     (:func:`service.prepare_predictions`: their windows checked in one numpy pass), each
-    getting its own plan or its own error, and those prepared are queued for the model one
-    after the other in the same call (they reach the worker together; each request's
-    future is then its waiter in the queue: its coroutine is woken once, by its pass)."""
+    getting its own plan or its own error."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
         self.loop = loop
-        self.waiting: list[_Request] = []
+        self.waiting: list[tuple[Any, Any, Any, asyncio.Future[Any]]] = []
 
-    def add(self, item: _Request) -> asyncio.Future[None]:
+    def add(
+        self, call: Any, means: Any, version: Any
+    ) -> asyncio.Future[service.PreparedPrediction]:
+        future: asyncio.Future[service.PreparedPrediction] = self.loop.create_future()
         if not self.waiting:
             self.loop.call_soon(self.flush)
-        self.waiting.append(item)
-        return item.future
+        self.waiting.append((call, means, version, future))
+        return future
 
     def flush(self) -> None:
         waiting, self.waiting = self.waiting, []
-        groups: dict[tuple[int, int], list[_Request]] = {}
+        groups: dict[tuple[int, int], list[tuple[Any, Any, Any, asyncio.Future[Any]]]] = {}
         for item in waiting:  # one group per model version and app (its ServiceMeans)
-            groups.setdefault((id(item.version), id(item.means)), []).append(item)
+            groups.setdefault((id(item[2]), id(item[1])), []).append(item)
         for members in groups.values():
-            means, version = members[0].means, members[0].version
-            calls = [item.call for item in members]
+            _, means, version, _ = members[0]
+            calls = [call for call, _, _, _ in members]
             try:
                 plans: Sequence[Any] = service.prepare_predictions(calls, means, version=version)
             except Exception:  # each alone: its own plan or error
                 plans = [_prepare_alone(call, means, version) for call in calls]
-            self._queue(members, plans, means.executor)
-
-    def _queue(self, members: list[_Request], plans: Sequence[Any], executor: Any) -> None:
-        """Queue the prepared requests for the model (``Executor.submit_async``, the request's
-        future its waiter) and set a timer for their deadlines; the others get their error."""
-        loop = self.loop
-        due: list[tuple[float, asyncio.Future[None]]] = []
-        for item, plan in zip(members, plans, strict=True):
-            future = item.future
-            if future.done():  # its request was cancelled meanwhile
-                continue
-            if isinstance(plan, Exception):
-                future.set_exception(plan)
-                continue
-            item.plan = plan
-            item.t_model = time.perf_counter()
-            try:
-                ticket = executor.submit_async(
-                    plan.loaded,
-                    plan.inputs,
-                    plan.mat,
-                    started=plan.t0,
-                    derive=plan.derive,
-                    waiter=(loop, future),
-                    settle=_settle_pass,
-                    context=item,
-                )
-            except Exception as exc:  # shed (429) or shutting down: the model's answer
-                future.set_exception(exc)
-                continue
-            item.ticket = ticket
-            if not ticket.job.future.done():
-                due.append((ticket.deadline, future))
-        if due:
-            _expire_due(loop, due)
-
-
-def _expire_due(loop: asyncio.AbstractEventLoop, due: list[tuple[float, Any]]) -> None:
-    """Wake the requests of ``due`` ((deadline, future) of a group queued together) whose
-    deadline (a ``time.perf_counter()`` time) has passed, and set one timer for the next
-    deadline of the others (not one timer per request)."""
-    now = time.perf_counter()
-    left = []
-    for deadline, future in due:
-        if future.done():
-            continue
-        if deadline <= now:
-            future.set_result(None)  # its coroutine withdraws it: DeadlineExceeded
-        else:
-            left.append((deadline, future))
-    if left:
-        first = min(deadline for deadline, _ in left)
-        loop.call_at(loop.time() + (first - now), _expire_due, loop, left)
+            for (_, _, _, future), plan in zip(members, plans, strict=True):
+                if future.done():  # its request was cancelled meanwhile
+                    continue
+                if isinstance(plan, Exception):
+                    future.set_exception(plan)
+                else:
+                    future.set_result(plan)
 
 
 def _prepare_alone(call: Any, means: Any, version: Any) -> service.PreparedPrediction | Exception:
@@ -310,51 +232,29 @@ _PREPARERS: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, _Preparer] = (
 )
 
 
-def _preparer(loop: asyncio.AbstractEventLoop) -> _Preparer:
+async def _prepared(call: Any, means: Any, version: Any) -> service.PreparedPrediction:
+    """``service.prepare_prediction(call, means, session=None, version=version)``, made with
+    the other requests of this loop iteration (:class:`_Preparer`)."""
+    loop = asyncio.get_running_loop()
     preparer = _PREPARERS.get(loop)
     if preparer is None:
         preparer = _PREPARERS[loop] = _Preparer(loop)
-    return preparer
+    return await preparer.add(call, means, version)
 
 
 def _settle_pass(
-    contexts: Sequence[_Request], executed: Sequence[Executed]
-) -> Sequence[service.PredictionOutcome | Exception | HandedOn]:
+    contexts: Sequence[tuple[service.PreparedPrediction, float]],
+    executed: Sequence[Executed],
+) -> list[service.PredictionOutcome | Exception]:
     """The results and runs of the requests of one forward pass served here, made once for
-    all of them on the loop before they are woken (the queue's ``settle``):
-    :func:`service.finish_predictions`, each request's outcome or its own error. With more
-    than one request in the pass, each one's response is rendered here too and its run
-    handed to the group commits (``RunWriter.submit``, which ``store_now`` does for a
-    request that is not alone), its future handed on as the run's waiter: its coroutine is
-    woken once, when its run is committed (a request whose rendering or hand-over fails
-    gets that error, nothing of it stored). A lone request renders and stores its own
-    (``store_now``: it may write its run itself)."""
+    all of them on the loop before they are woken (``Executor.run_async``'s ``settle``):
+    :func:`service.finish_predictions`, each request's outcome or its own error."""
     now = time.perf_counter()
-    outcomes = service.finish_predictions(
-        [c.plan for c in contexts],  # type: ignore[misc]
+    return service.finish_predictions(
+        [plan for plan, _ in contexts],
         executed,
-        model_ms=[(now - c.t_model) * 1e3 for c in contexts],
+        model_ms=[(now - t_model) * 1e3 for _, t_model in contexts],
     )
-    if len(contexts) < 2:
-        return outcomes
-    out: list[service.PredictionOutcome | Exception | HandedOn] = []
-    for item, outcome in zip(contexts, outcomes, strict=True):
-        if isinstance(outcome, Exception):
-            out.append(outcome)
-            continue
-        try:
-            response = render_outcome(outcome, as_arrow=item.as_arrow)
-            stored = item.writer.submit(
-                outcome.run,
-                outcome.rows,
-                presumed=item.presumed,
-                waiter=(item.future.get_loop(), item.future),
-            )
-        except Exception as exc:  # its own error, nothing of it stored
-            out.append(exc)
-            continue
-        out.append(HandedOn(_Handed(outcome, response, stored)))
-    return out
 
 
 def _means(state: AppState) -> service.ServiceMeans:
@@ -497,64 +397,40 @@ async def _serve(
         version.sha256, version.kind, version.manifest_sha256
     ):  # a registry read or a model load: not on the loop
         return await run_in_threadpool(predict_lean, request, body, started)
-    loop = asyncio.get_running_loop()
-    item = _Request(
-        call=call,
-        means=means,
-        version=version,
-        future=loop.create_future(),
-        writer=writer,
-        as_arrow=batch and arrow.wants_arrow(request.headers.get("accept")),
-        presumed=presumed,
-    )
-    error: Exception | None = None
-    try:  # checked with its burst, queued, predicted and settled with its pass
-        await _preparer(loop).add(item)
-    except Exception as exc:
-        if item.plan is None:  # its checks' own error
-            raise
-        error = exc  # the queue's refusal (shed, shutting down)
-    # the job holds the request (its settle's context): forget the job, no reference cycle
-    # (the request's objects are then freed by their reference counts, not the collector)
-    plan, ticket, item.ticket = item.plan, item.ticket, None
-    assert plan is not None
-    if error is None:
-        assert ticket is not None
-        try:
-            executed = state.executor.collect(ticket)
-        except Exception as exc:
-            error = exc
-        del ticket
-    if error is not None:
-        refusal = await run_in_threadpool(service.model_refusal, plan, error)
-        if refusal is None:
-            raise error
-        raise refusal from error
-    settled = executed.settled  # finished with the other requests of its pass
-    if isinstance(settled, _Handed):  # rendered, its run handed to the group commits
-        outcome, response, stored = settled
-    else:
-        if settled is None:
-            outcome = service.finish_prediction(
-                plan,
-                executed,
-                model_ms=(time.perf_counter() - item.t_model) * 1e3,
-                defer_store=True,
-            )
-        elif isinstance(settled, Exception):
-            raise settled
-        else:
-            outcome = settled
-        response = render_outcome(outcome, as_arrow=item.as_arrow)
-        # a lone request writes its own run here (SQLite), else the writer thread groups it
-        # and wakes the coroutines of a group commit together (one self-pipe write per group)
-        waiter: asyncio.Future[None] = loop.create_future()
-        stored = writer.store_now(
-            outcome.run, outcome.rows, presumed=presumed, waiter=(loop, waiter)
+    plan = await _prepared(call, means, version)
+    t_model = time.perf_counter()
+    try:
+        executed = await state.executor.run_async(
+            plan.loaded,
+            plan.inputs,
+            plan.mat,
+            started=plan.t0,
+            derive=plan.derive,
+            settle=_settle_pass,
+            context=(plan, t_model),
         )
-        if not stored.done():
-            await waiter
-    if not stored.done():  # woken without a verdict (a deadline, the writer ended): wait
+    except Exception as exc:
+        refusal = await run_in_threadpool(service.model_refusal, plan, exc)
+        if refusal is None:
+            raise
+        raise refusal from exc
+    outcome = executed.settled  # finished with the other requests of its pass
+    if outcome is None:
+        outcome = service.finish_prediction(
+            plan, executed, model_ms=(time.perf_counter() - t_model) * 1e3, defer_store=True
+        )
+    elif isinstance(outcome, Exception):
+        raise outcome
+    as_arrow = batch and arrow.wants_arrow(request.headers.get("accept"))
+    response = render_outcome(outcome, as_arrow=as_arrow)
+    # a lone request writes its own run here (SQLite), else the writer thread groups it and
+    # wakes the coroutines of a group commit together (one self-pipe write per group)
+    loop = asyncio.get_running_loop()
+    waiter: asyncio.Future[None] = loop.create_future()
+    stored = writer.store_now(outcome.run, outcome.rows, presumed=presumed, waiter=(loop, waiter))
+    if not stored.done():
+        await waiter
+    if not stored.done():  # woken without a verdict (the writer thread ended): wait for it
         await asyncio.wrap_future(stored)
     stored.result()
     observe(state.metrics, outcome)

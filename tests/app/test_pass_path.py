@@ -21,13 +21,12 @@ from fastapi.testclient import TestClient
 from app import main
 from app.core.db import new_uuid
 from app.core.errors import InvalidInput
-from app.core.settings import Settings
-from app.execution import Executed, ExecutionConfig, Executor, HandedOn
+from app.execution import Executed, ExecutionConfig, Executor
 from app.predictions import fast, router, service
 from app.predictions.schemas import PredictionRequest
 from app.registry.runtime import ModelCache
 from tests.app.test_execution import _held, _inputs, _loaded, _queued, _taken, _wait_for
-from tests.app.test_predictions import count_runs, window
+from tests.app.test_predictions import window
 
 
 def _calls(client: TestClient, headers: dict[str, str], bodies: list[dict[str, Any]]) -> Any:
@@ -233,172 +232,30 @@ def test_the_fast_path_builds_its_service_means_once(
     assert fast._means(state) is first and first.executor is state.executor
 
 
-# -- eighth round: one wake-up per request (the queue's and the run's waiter handed on) -------
-
-
-def test_a_waiter_handed_on_by_settle_is_left_to_whom_it_was_handed(
-    model_cache: ModelCache, checkpoint: Path
-) -> None:
-    """``settle`` returning ``HandedOn(value)``: the request gets ``value`` as its settled
-    value and its waiter is not resolved by the pass's wake-up (whoever it was handed to
-    resolves it); a request settled plainly is woken with the pass."""
-    model = _loaded(model_cache, checkpoint)
-    seen: dict[str, bool] = {}
-
-    async def main(executor: Executor) -> list[Any]:
-        loop = asyncio.get_running_loop()
-        waiters = {k: loop.create_future() for k in ("kept", "handed")}
-
-        def settle(contexts: Any, executed: Any) -> list[Any]:
-            def after_the_wake_up() -> None:  # runs once the pass's wake-up has returned
-                seen.update({c: waiters[c].done() for c in contexts})
-                if "handed" in contexts:
-                    waiters["handed"].set_result(None)  # what the one it went to does
-
-            loop.call_soon(after_the_wake_up)
-            return [HandedOn(("by", c)) if c == "handed" else ("plain", c) for c in contexts]
-
-        tickets = {
-            k: executor.submit_async(
-                model, _inputs(1, seed=i), waiter=(loop, waiters[k]), settle=settle, context=k
-            )
-            for i, k in enumerate(("kept", "handed"))
-        }
-        await asyncio.gather(*waiters.values())
-        return [executor.collect(tickets[k]).settled for k in ("kept", "handed")]
-
-    executor = Executor(ExecutionConfig(batch_max_wait_s=0.0, deadline_s=30.0))
-    try:
-        done = asyncio.run(main(executor))
-    finally:
-        executor.close()
-    assert done == [("plain", "kept"), ("by", "handed")]
-    assert seen == {"kept": True, "handed": False}
-
-
-async def _queued_then_released(coro: Any, executor: Executor, model: Any, n: int) -> Any:
-    """Run ``coro`` while the caller holds the model's lock (``_held``): once its ``n``
-    requests are all queued or taken (the worker waits on the lock), release the lock so the
-    worker runs them, in one or two passes; the lock is taken again before returning (the
-    caller's hold releases it)."""
-    task = asyncio.ensure_future(coro)
-    queue = executor.queue(model)
-    await asyncio.to_thread(_wait_for, lambda: len(queue._jobs) + queue.taken >= n)
-    model.lock.release()  # the worker runs the pass with all of them
-    try:
-        return await task
-    finally:
-        model.lock.acquire()  # given back to the caller's ``_held``, which releases it
-
-
-def test_expire_due_wakes_the_requests_past_their_deadline_and_sets_one_timer() -> None:
-    async def main() -> tuple[list[bool], int]:
-        loop = asyncio.get_running_loop()
-        futures = [loop.create_future() for _ in range(3)]
-        now = time.perf_counter()
-        fast._expire_due(loop, [(now - 1.0, futures[0]), (now + 600, futures[1]),
-                                (now + 900, futures[2])])  # fmt: skip
-        timers = [h for h in loop._scheduled if not h.cancelled()]  # type: ignore[attr-defined]
-        done = [f.done() for f in futures]
-        for h in timers:
-            h.cancel()
-        return done, len(timers)
-
-    done, timers = asyncio.run(main())
-    assert done == [True, False, False] and timers == 1
-
-
-def test_a_pass_of_the_fast_path_hands_its_runs_on_and_each_keeps_its_answer_and_run(
-    client: TestClient,
-    admin_headers: dict[str, str],
-    monkeypatch: pytest.MonkeyPatch,
-    model_cache: ModelCache,
-    checkpoint: Path,
-) -> None:
-    """Six requests queued while the model is held run in at most two passes: a pass of more
-    than one request renders its responses and hands its runs (and the requests' waiters) to
-    the group commits in its settle; a lone request's pass does not (it stores its own run).
-    Each is answered with its own window's results and its own stored run."""
-    flags: list[list[bool]] = []
-    settle = fast._settle_pass
-
-    def counting(contexts: Any, executed: Any) -> Any:
-        out = settle(contexts, executed)
-        flags.append([isinstance(v, HandedOn) for v in out])
-        return out
-
-    monkeypatch.setattr(fast, "_settle_pass", counting)
-    bodies = [window(40, seed=s) for s in range(6)]
-    alone = [client.post("/v1/predictions", json=b, headers=admin_headers).json() for b in bodies]
-    assert flags and all(f == [False] for f in flags)  # one request a pass: not handed
-    flags.clear()
-    app, model = client.app, _loaded(model_cache, checkpoint)
-    executor = client.app.state.hpinn.executor  # type: ignore[attr-defined]
-
-    async def together() -> list[Any]:
-        import httpx
-
-        transport = httpx.ASGITransport(app=app)
-        async with httpx.AsyncClient(transport=transport, base_url="http://t") as c:
-            posts = [c.post("/v1/predictions", json=b, headers=admin_headers) for b in bodies]
-            return list(await asyncio.gather(*posts))
-
-    async def held() -> list[Any]:
-        model.lock.acquire()
-        try:
-            return list(await _queued_then_released(together(), executor, model, 6))
-        finally:
-            model.lock.release()
-
-    answers = client.portal.call(held)  # type: ignore[union-attr]
-    assert [a.status_code for a in answers] == [200] * 6
-    assert sum(len(f) for f in flags) == 6 and len(flags) <= 2
-    assert all(all(f) if len(f) > 1 else f == [False] for f in flags)
-    assert any(len(f) > 1 for f in flags)
-    assert len({a.json()["id"] for a in answers}) == 6
-    for got, one in zip(answers, alone, strict=True):
-        np.testing.assert_allclose(got.json()["hoist_force"], one["hoist_force"], rtol=1e-9)
-        assert got.json()["cycle_id"] == one["cycle_id"]
-        stored = client.get(f"/v1/predictions/{got.json()['id']}", headers=admin_headers)
-        assert stored.status_code == 200 and stored.json()["n_windows"] == 1
-
-
-def test_a_fast_path_request_past_its_deadline_is_503_and_stores_nothing(
-    make_client: Any,
-    settings: Settings,
-    predict_headers: dict[str, str],
-    model_cache: ModelCache,
-    checkpoint: Path,
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    """The deadline of a request queued by the preparer (its group's timer,
-    ``fast._expire_due``): 503 with ``Retry-After``, nothing stored; the next one is served."""
-    expired: list[int] = []
-    expire = fast._expire_due
-
-    def counting(loop: Any, due: Any) -> None:
-        expired.append(len(due))
-        expire(loop, due)
-
-    monkeypatch.setattr(fast, "_expire_due", counting)
-    client = make_client(settings.model_copy(update={"prediction_deadline_s": 0.3}))
-    assert client.post("/v1/predictions", json=window(40), headers=predict_headers).status_code
-    assert client.post("/v1/predictions", json=window(40), headers=predict_headers).status_code
-    expired.clear()
-    before = count_runs(settings)
-    with _held(_loaded(model_cache, checkpoint)):
-        resp = client.post("/v1/predictions", json=window(40), headers=predict_headers)
-    assert resp.status_code == 503 and int(resp.headers["retry-after"]) >= 1
-    assert "HPINN_PREDICTION_DEADLINE_S" in resp.json()["detail"]
-    # its group's timer set, then fired (again if the loop's clock fired it a tick early)
-    assert expired[0] == 1 and len(expired) >= 2
-    assert count_runs(settings) == before
-    ok = client.post("/v1/predictions", json=window(40), headers=predict_headers)
-    assert ok.status_code == 200
-
-
 def test_serving_collects_the_young_generation_after_more_objects(client: TestClient) -> None:
     """The started app (its lifespan settled the heap) raised the young generation's
     threshold from Python's 700 (``app.main._serving_collections``)."""
     assert client.get("/readyz").status_code == 200
     assert gc.get_threshold()[0] >= main.YOUNG_COLLECTION_THRESHOLD > 700
+
+
+def test_the_fast_path_makes_the_model_selection_once_per_request(
+    client: TestClient, admin_headers: dict[str, str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A request served on the loop under its presumption makes its model selection once
+    (``service.model_selection``: in the presumption; ``_serve`` reuses it), and is answered
+    as before."""
+    body = window(40, seed=3)
+    first = client.post("/v1/predictions", json=body, headers=admin_headers)
+    assert first.status_code == 200  # the key and the selection are cached now
+    made: list[Any] = []
+    selection = service.model_selection
+
+    def counted(*args: Any, **kwargs: Any) -> Any:
+        made.append(args)
+        return selection(*args, **kwargs)
+
+    monkeypatch.setattr(service, "model_selection", counted)
+    again = client.post("/v1/predictions", json=body, headers=admin_headers)
+    assert again.status_code == 200 and len(made) == 1
+    np.testing.assert_allclose(again.json()["hoist_force"], first.json()["hoist_force"])
