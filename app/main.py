@@ -234,7 +234,7 @@ def _serving_collections() -> None:
     requests' objects are freed by their reference counts (no reference cycles on the hot
     path), so a collection finds nothing to free; but 32 concurrent requests hold ~10^4
     records, dicts and lists at any time, and with the default threshold every burst of
-    requests crossed it: ~25 young and ~2 middle collections per second under 32 clients,
+    requests crossed it: ~23 young and ~2 middle collections per second under 32 clients,
     each traversing what the requests in flight hold (~0.1 ms of CPU per request in all,
     docs/results.md, "Eighth round: 32 concurrent clients"). With this threshold such
     bursts stay below it; cyclic garbage (an error's traceback) waits at most until
