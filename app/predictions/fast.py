@@ -72,6 +72,7 @@ from app.predictions.schemas import BatchPredictionRequest, PredictionRequest
 
 if TYPE_CHECKING:
     from app.core.auth import Principal
+    from app.registry.service import ModelSelection
 
 __all__ = ["LOOP_MAX_WINDOWS", "PATHS", "serve"]
 
@@ -323,14 +324,22 @@ async def _predict(state: AppState, request: Request, body: _Body, started: floa
             body.model, default_name=means.default_model_name, alias=means.settings.default_alias
         )
     except InvalidInput:  # no model named and none configured: answered after the check
-        presumption = None
+        presumption, selection = None, None
     else:
         presumption = serving.presume(presented, selection)
     if presumption is not None:
         principal, presumed = presumption
         try:
             return await _serve(
-                state, request, body, started, principal, presumed.stamp, presumed=presumed
+                state,
+                request,
+                body,
+                started,
+                principal,
+                presumed.stamp,
+                presumed=presumed,
+                means=means,
+                selection=selection,
             )
         except Exception as exc:
             found = await _principal(state, serving, request)  # 401 if the key was revoked
@@ -366,18 +375,24 @@ async def _serve(
     stamp: Stamp,
     *,
     presumed: Presumed | None,
+    means: service.ServiceMeans | None = None,
+    selection: ModelSelection | None = None,
 ) -> Response:
     """Predict, render, store a request on the loop (or hand it to a pool thread when its
     version is not cached and loaded), its key ``principal`` and the alias stamp ``stamp``
-    checked, or ``presumed`` (then verified by the group commit)."""
+    checked, or ``presumed`` (then verified by the group commit); ``means`` and
+    ``selection``: the app's means and the body's model selection, when already made."""
     writer, serving = state.run_writer, state.serving
     assert writer is not None and serving is not None
     batch = isinstance(body, BatchPredictionRequest)
     request.state.principal = principal
     key = authorize(principal, "predict")
     call = body_call(body, api_key_id=key.key_id, started=started, stamp=stamp)
-    means = _means(state)
-    version = serving.cached_version(service.call_selection(call, means), stamp)
+    if means is None:
+        means = _means(state)
+    if selection is None:
+        selection = service.call_selection(call, means)
+    version = serving.cached_version(selection, stamp)
     if version is None or not state.model_cache.is_loaded(
         version.sha256, version.kind, version.manifest_sha256
     ):  # a registry read or a model load: not on the loop

@@ -7,6 +7,7 @@ still with its own outcome or its own error, the same as when it is handled alon
 from __future__ import annotations
 
 import asyncio
+import gc
 import time
 import uuid
 from dataclasses import replace
@@ -17,6 +18,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from app import main
 from app.core.db import new_uuid
 from app.core.errors import InvalidInput
 from app.execution import Executed, ExecutionConfig, Executor
@@ -228,3 +230,32 @@ def test_the_fast_path_builds_its_service_means_once(
     state = client.app.state.hpinn  # type: ignore[attr-defined]
     first = fast._means(state)
     assert fast._means(state) is first and first.executor is state.executor
+
+
+def test_serving_collects_the_young_generation_after_more_objects(client: TestClient) -> None:
+    """The started app (its lifespan settled the heap) raised the young generation's
+    threshold from Python's 700 (``app.main._serving_collections``)."""
+    assert client.get("/readyz").status_code == 200
+    assert gc.get_threshold()[0] >= main.YOUNG_COLLECTION_THRESHOLD > 700
+
+
+def test_the_fast_path_makes_the_model_selection_once_per_request(
+    client: TestClient, admin_headers: dict[str, str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A request served on the loop under its presumption makes its model selection once
+    (``service.model_selection``: in the presumption; ``_serve`` reuses it), and is answered
+    as before."""
+    body = window(40, seed=3)
+    first = client.post("/v1/predictions", json=body, headers=admin_headers)
+    assert first.status_code == 200  # the key and the selection are cached now
+    made: list[Any] = []
+    selection = service.model_selection
+
+    def counted(*args: Any, **kwargs: Any) -> Any:
+        made.append(args)
+        return selection(*args, **kwargs)
+
+    monkeypatch.setattr(service, "model_selection", counted)
+    again = client.post("/v1/predictions", json=body, headers=admin_headers)
+    assert again.status_code == 200 and len(made) == 1
+    np.testing.assert_allclose(again.json()["hoist_force"], first.json()["hoist_force"])
