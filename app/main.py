@@ -18,7 +18,6 @@ uvicorn or by ``TestClient`` as a context manager) then, in order:
 
 from __future__ import annotations
 
-import gc
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -223,27 +222,6 @@ def _start_jobs(state: AppState) -> None:
     state.job_runtime = runtime
 
 
-YOUNG_COLLECTION_THRESHOLD = 20_000
-"""Net new container objects between two young-generation collections while serving
-(Python's default: 700)."""
-
-
-def _serving_collections() -> None:
-    """Collect the young generation after :data:`YOUNG_COLLECTION_THRESHOLD` net new
-    container objects instead of 700 (once per process, with :func:`settle_heap`). The
-    requests' objects are freed by their reference counts (no reference cycles on the hot
-    path), so a collection finds nothing to free; but 32 concurrent requests hold ~10^4
-    records, dicts and lists at any time, and with the default threshold every burst of
-    requests crossed it: ~23 young and ~2 middle collections per second under 32 clients,
-    each traversing what the requests in flight hold (~0.1 ms of CPU per request in all,
-    docs/results.md, "Eighth round: 32 concurrent clients"). With this threshold such
-    bursts stay below it; cyclic garbage (an error's traceback) waits at most until
-    20 000 more objects were made."""
-    young, middle, old = gc.get_threshold()
-    if young and young < YOUNG_COLLECTION_THRESHOLD:
-        gc.set_threshold(YOUNG_COLLECTION_THRESHOLD, middle, old)
-
-
 @asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     state: AppState = app.state.hpinn
@@ -269,8 +247,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         else:
             state.default_model_name = settings.default_model_name
     _warm_default(state)
-    if settle_heap():  # the start-up's objects out of the garbage collector's way (once)
-        _serving_collections()
+    settle_heap()  # the start-up's objects out of the garbage collector's way (once)
     state.executor.open()  # one lifespan more (the same app may be started again)
     if state.checkpointer is not None:
         state.checkpointer.start()

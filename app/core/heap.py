@@ -15,12 +15,17 @@ from starlette.types import Message, Receive, Scope, Send
 __all__ = [
     "PAUSE_COLLECTIONS_BYTES",
     "PAUSE_COLLECTIONS_WINDOWS",
+    "YOUNG_COLLECTION_THRESHOLD",
     "BodyPause",
     "collections_paused",
     "settle_heap",
 ]
 
 _HEAP_SETTLED = threading.Event()
+
+YOUNG_COLLECTION_THRESHOLD = 20_000
+"""Net new container objects between two young-generation collections once the heap is
+settled (Python's default: 700)."""
 
 
 def settle_heap() -> bool:
@@ -29,14 +34,31 @@ def settle_heap() -> bool:
     ``gc.collect()``, then ``gc.freeze()``. Python's full collections traverse every tracked
     object; one of them came every few 1024-window batches and took ~0.3 s, ~17 ms once the
     start-up's objects are frozen (docs/results.md, "Fifth round"). Frozen objects are never
-    collected, so the garbage of the start-up is collected first. True when this call
-    settled it (the first one)."""
+    collected, so the garbage of the start-up is collected first; then the young generation's
+    threshold is raised (:func:`_serving_collections`). True when this call settled it (the
+    first one)."""
     if _HEAP_SETTLED.is_set():
         return False
     _HEAP_SETTLED.set()
     gc.collect()
     gc.freeze()
+    _serving_collections()
     return True
+
+
+def _serving_collections() -> None:
+    """Collect the young generation after :data:`YOUNG_COLLECTION_THRESHOLD` net new
+    container objects instead of 700. The requests' objects are freed by their reference
+    counts (no reference cycles on the hot path), so a collection finds nothing to free; but
+    32 concurrent requests hold ~10^4 records, dicts and lists at any time, and with the
+    default threshold every burst of requests crossed it: ~23 young and ~2 middle collections
+    per second under 32 clients, each traversing what the requests in flight hold (~0.1 ms
+    of CPU per request in all, docs/results.md, "Eighth round: 32 concurrent clients"). With
+    this threshold such bursts stay below it; cyclic garbage (an error's traceback) waits at
+    most until 20 000 more objects were made."""
+    young, middle, old = gc.get_threshold()
+    if young and young < YOUNG_COLLECTION_THRESHOLD:
+        gc.set_threshold(YOUNG_COLLECTION_THRESHOLD, middle, old)
 
 
 PAUSE_COLLECTIONS_WINDOWS = 64

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from app import main
+from app.core import heap
 from app.core.db import new_uuid
 from app.core.errors import InvalidInput
 from app.execution import Executed, ExecutionConfig, Executor
@@ -234,9 +234,9 @@ def test_the_fast_path_builds_its_service_means_once(
 
 def test_serving_collects_the_young_generation_after_more_objects(client: TestClient) -> None:
     """The started app (its lifespan settled the heap) raised the young generation's
-    threshold from Python's 700 (``app.main._serving_collections``)."""
+    threshold from Python's 700 (``app.core.heap.settle_heap``, once per process)."""
     assert client.get("/readyz").status_code == 200
-    assert gc.get_threshold()[0] >= main.YOUNG_COLLECTION_THRESHOLD > 700
+    assert gc.get_threshold()[0] >= heap.YOUNG_COLLECTION_THRESHOLD > 700
 
 
 def test_the_fast_path_makes_the_model_selection_once_per_request(
