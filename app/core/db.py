@@ -30,6 +30,7 @@ from sqlalchemy.engine import Dialect, make_url
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
 from sqlalchemy.types import TypeDecorator
 
+from app.core.json_text import dumps as json_text
 from app.core.lifespans import LifespanCount
 
 __all__ = [
@@ -313,7 +314,10 @@ def make_engine(
         if database and database != ":memory:" and not database.startswith("file:"):
             _private_file(Path(database).expanduser())
         engine = create_engine(
-            url, echo=echo, connect_args={"check_same_thread": False, "timeout": 30}
+            url,
+            echo=echo,
+            json_serializer=json_text,
+            connect_args={"check_same_thread": False, "timeout": 30},
         )
         event.listen(engine, "connect", _sqlite_pragmas)
         if background_checkpoints:
@@ -325,6 +329,7 @@ def make_engine(
         return create_engine(
             url,
             echo=echo,
+            json_serializer=json_text,
             pool_pre_ping=True,
             pool_size=5,
             max_overflow=10,

@@ -33,13 +33,14 @@ is the schema's ``hpinn`` metadata, a JSON object.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import cache
 from typing import Annotated, Any
 
 import numpy as np
 import numpy.typing as npt
+import orjson
 import pyarrow as pa
 import pyarrow.compute as pc
 from pydantic import BaseModel, TypeAdapter, ValidationError
@@ -296,8 +297,11 @@ _METADATA_OMITS: dict[type[BaseModel], frozenset[str]] = {
 """What the response's metadata leaves out: the series (the table's columns)."""
 
 
-def write_batch(out: BatchPredictionOut) -> bytes:
-    """The Arrow response of a batch (module docstring)."""
+def write_batch(
+    out: BatchPredictionOut, *, fragments: Mapping[int, orjson.Fragment] | None = None
+) -> bytes:
+    """The Arrow response of a batch (module docstring); ``fragments``: the text of records
+    already written, for the metadata (:func:`render.dumps`)."""
     lengths = [w.steps for w in out.windows]
     columns: dict[str, pa.Array] = {
         "window": pa.array(np.repeat(np.arange(len(lengths), dtype=np.int32), lengths))
@@ -315,7 +319,7 @@ def write_batch(out: BatchPredictionOut) -> bytes:
             if column is not None:
                 columns[f"{name}_{side}"] = column
     # the text of out.model_dump_json(exclude=...) of the series and the intervals' bounds
-    meta = render.dumps(out, omit=_METADATA_OMITS)
+    meta = render.dumps(out, omit=_METADATA_OMITS, fragments=fragments)
     table = pa.table(columns).replace_schema_metadata({METADATA_KEY: meta})
     sink = pa.BufferOutputStream()
     with pa.ipc.new_stream(sink, table.schema) as writer:

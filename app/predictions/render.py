@@ -122,17 +122,27 @@ def record(cls: type[_M], values: dict[str, Any], fields_set: Iterable[str] | No
 
 
 def dumps(
-    model: BaseModel, *, omit: Mapping[type[BaseModel], Collection[str]] | None = None
+    model: BaseModel,
+    *,
+    omit: Mapping[type[BaseModel], Collection[str]] | None = None,
+    fragments: Mapping[int, orjson.Fragment] | None = None,
 ) -> bytes:
     """``model`` as JSON, the text of ``model_dump_json`` (module docstring); ``omit``: per
     record class, fields left out (``model_dump_json(exclude=...)`` of those fields of every
-    record of the class)."""
-    if not omit:
+    record of the class); ``fragments``: the JSON text of records of the tree already written
+    (by the record's ``id``; the text this function writes for the record, as the caller
+    guarantees: ``storage.limits_fragments``), written as it is instead of walking the record."""
+    if not omit and not fragments:
         return orjson.dumps(model, default=_record, option=_OPTIONS)
+    written = fragments or {}
+    left: Mapping[type[BaseModel], Collection[str]] = omit or {}
 
-    def default(value: Any) -> dict[str, Any]:
+    def default(value: Any) -> dict[str, Any] | orjson.Fragment:
+        text = written.get(id(value))
+        if text is not None:
+            return text
         out = _record(value)
-        left_out = omit.get(type(value))
+        left_out = left.get(type(value))
         return {k: v for k, v in out.items() if k not in left_out} if left_out else out
 
     return orjson.dumps(model, default=default, option=_OPTIONS)

@@ -9,6 +9,7 @@ import time
 from datetime import datetime
 from typing import Annotated
 
+import orjson
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
 from fastapi.routing import APIRoute
 from pydantic import BaseModel, BeforeValidator
@@ -24,7 +25,7 @@ from app.core.heap import collections_paused
 from app.core.metrics import Metrics, observe_prediction
 from app.core.serving import Stamp
 from app.core.state import AppState
-from app.predictions import arrow, idempotency, queries, render, service
+from app.predictions import arrow, idempotency, queries, render, service, storage
 from app.predictions.schemas import (
     INT32_MAX,
     TEXT_PATTERN,
@@ -111,14 +112,23 @@ def to_batch_response(outcome: service.PredictionOutcome) -> BatchPredictionOut:
     )
 
 
-def _render(body: PredictionOut | BatchPredictionOut, *, as_arrow: bool = False) -> Response:
+def _render(
+    body: PredictionOut | BatchPredictionOut,
+    *,
+    as_arrow: bool = False,
+    fragments: dict[int, orjson.Fragment] | None = None,
+) -> Response:
     """The response, serialised to bytes now (JSON, or the Arrow stream of
     :mod:`app.predictions.arrow`), *before* the run is committed: a response that cannot be
     rendered fails the request while nothing is stored yet. JSON by :func:`render.dumps`: the
-    text of ``model_dump_json``, written from the results' numpy arrays."""
+    text of ``model_dump_json``, written from the results' numpy arrays (``fragments``: the
+    drive-limit records' text written for the stored rows, :func:`storage.limits_fragments`)."""
     if as_arrow and isinstance(body, BatchPredictionOut):
-        return Response(content=arrow.write_batch(body), media_type=arrow.ARROW_MEDIA_TYPE)
-    return Response(content=render.dumps(body), media_type="application/json")
+        return Response(
+            content=arrow.write_batch(body, fragments=fragments),
+            media_type=arrow.ARROW_MEDIA_TYPE,
+        )
+    return Response(content=render.dumps(body, fragments=fragments), media_type="application/json")
 
 
 def observe(metrics: Metrics, outcome: service.PredictionOutcome) -> None:
@@ -274,7 +284,8 @@ def render_outcome(outcome: service.PredictionOutcome, *, as_arrow: bool = False
     """The response of ``outcome``, rendered to bytes (:func:`_render`)."""
     single = outcome.run.endpoint == "single"
     body = to_single_response(outcome) if single else to_batch_response(outcome)
-    return _render(body, as_arrow=as_arrow)
+    fragments = storage.limits_fragments(outcome.results, outcome.rows) if outcome.rows else None
+    return _render(body, as_arrow=as_arrow, fragments=fragments)
 
 
 def _predict(

@@ -15,14 +15,17 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime
 from functools import lru_cache
+from math import isfinite
 from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
+import orjson
 from safetensors.numpy import load as st_load
 from sqlalchemy import insert
 from sqlalchemy.orm import Session
 
+from app.core.json_text import StoredJSON
 from app.predictions import rollup
 from app.predictions.models import PredictionRun, PredictionWindow
 from app.predictions.schemas import DriveLimits, ModelRef, WindowResult
@@ -36,9 +39,11 @@ __all__ = [
     "encode_arrays",
     "encode_window",
     "encode_windows",
+    "limits_fragments",
     "limits_value",
     "model_ref",
     "store_run",
+    "stored_limits",
     "window_row",
 ]
 
@@ -180,7 +185,7 @@ def window_row(
         "crowd_rmse": crowd.rmse if crowd else None,
         "crowd_mae": crowd.mae if crowd else None,
         "crowd_r2": crowd.r2 if crowd else None,
-        "limits": limits_value(limits) if limits else None,
+        "limits": stored_limits(limits) if limits else None,
         "limit_exceeded": limits.exceeded if limits else None,
         "warnings": list(warnings) or None,
     }
@@ -201,6 +206,47 @@ def limits_value(limits: DriveLimits) -> dict[str, Any]:
             for name, c in limits.checks.items()
         },
     }
+
+
+def stored_limits(limits: DriveLimits) -> StoredJSON:
+    """The stored ``limits`` value of a window (:func:`limits_value`) with its JSON text
+    written once (:class:`~app.core.json_text.StoredJSON`): the text orjson writes for it —
+    what the engine's serializer stores, and byte for byte what the response writes for the
+    record (``render.dumps``, which is given it: :func:`limits_fragments`) — when every value
+    is of its JSON type (booleans, finite ``float`` limits and peaks, ``int`` or None first
+    indices); else None, and the serializer writes the value itself."""
+    value = limits_value(limits)
+    return StoredJSON(value, _limits_text(value))
+
+
+def _limits_text(value: dict[str, Any]) -> str | None:
+    if type(value["exceeded"]) is not bool:
+        return None
+    for c in value["checks"].values():
+        limit, peak, first = c["limit"], c["peak"], c["first_index"]
+        if (
+            type(limit) is not float
+            or type(peak) is not float
+            or not (isfinite(limit) and isfinite(peak))
+            or type(c["exceeded"]) is not bool
+            or (first is not None and type(first) is not int)
+        ):
+            return None
+    return orjson.dumps(value).decode()
+
+
+def limits_fragments(
+    results: Sequence[WindowResult], rows: Sequence[dict[str, Any]]
+) -> dict[int, orjson.Fragment]:
+    """The JSON text of the windows' drive-limit records written for their rows
+    (:func:`stored_limits`), by the record's ``id``: what ``render.dumps(fragments=...)``
+    writes for them instead of walking each record."""
+    out: dict[int, orjson.Fragment] = {}
+    for result, row in zip(results, rows, strict=False):
+        stored, limits = row.get("limits"), result.drive_limits
+        if limits is not None and type(stored) is StoredJSON and stored.text is not None:
+            out[id(limits)] = orjson.Fragment(stored.text)
+    return out
 
 
 @dataclass

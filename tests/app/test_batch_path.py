@@ -288,3 +288,99 @@ def test_a_big_requests_pause_lasts_from_its_body_to_its_response() -> None:
     seen.clear()
     asyncio.run(request(PAUSE_COLLECTIONS_BYTES - 1))  # a small body: never paused
     assert all(enabled for _, enabled in seen)
+
+
+def _limited_batch(n: int) -> tuple[Any, list[Any], list[dict[str, Any]]]:
+    """A batch response of ``n`` windows with drive limits (as a pass builds them) and the
+    windows' rows."""
+    from datetime import UTC, datetime
+
+    from app.predictions import storage
+    from app.predictions.limits import drive_limits_all
+    from app.predictions.schemas import BatchPredictionOut, ModelRef
+    from app.predictions.service import window_result
+    from hpinn.physics.config import load_shovel
+
+    shovel = load_shovel("wk55")
+    rng = np.random.default_rng(9)
+    windows = [_window(rng, 30) for _ in range(n)]
+    preds = [w for _, w in windows]
+    for i, w in enumerate(preds):  # every other window past the hoist force limit
+        scale = 1.2 if i % 2 else 0.8
+        w.hoist_force[:] = rng.uniform(-scale, scale, 30) * (shovel.hoist_force_max or 1.0)
+    arrays = [p.arrays for p, _ in windows]
+    for a in arrays:  # within the crowd's limits
+        a["r_dot"] *= 1e-3
+        a["r_ddot"] *= 1e-3
+    speeds = [rng.uniform(-1, 1, 30) * 1e-3 for _ in range(n)]
+    limits = drive_limits_all(preds, arrays, shovel, speeds)
+    results = [
+        window_result(
+            index=i, window=p.window, dt=p.dt, outputs=w, residuals=None, limits=lim,
+            warnings=["w"], as_arrays=True,
+        )
+        for i, ((p, w), lim) in enumerate(zip(windows, limits, strict=True))
+    ]  # fmt: skip
+    rows = [
+        storage.window_row(run_id="run-1", prepared=p, pred=w, result=r)
+        for (p, w), r in zip(windows, results, strict=True)
+    ]
+    out = BatchPredictionOut.model_construct(
+        id="run-1", created_at=datetime(2026, 12, 17, tzinfo=UTC),
+        model=ModelRef(name="m", version="1", sha256="0" * 64, kind="hpinn"),
+        latency_ms=3.0, model_ms=1.5, windows=results, warnings=[],
+    )  # fmt: skip
+    return out, results, rows
+
+
+def test_stored_limits_text_is_what_the_response_and_json_write() -> None:
+    import json
+
+    import orjson
+
+    from app.core.json_text import StoredJSON
+    from app.predictions import render
+    from app.predictions.storage import stored_limits
+    from tests.app.test_fast_path import _result
+
+    _, results, rows = _limited_batch(5)
+    assert any(r.drive_limits.exceeded for r in results)
+    assert not all(r.drive_limits.exceeded for r in results)
+    for result, row in zip(results, rows, strict=True):
+        stored = row["limits"]
+        assert type(stored) is StoredJSON and stored.text is not None
+        assert stored == result.drive_limits.model_dump()  # the value, as before
+        assert json.loads(stored.text) == json.loads(json.dumps(stored))  # read back the same
+        assert stored.text.encode() == render.dumps(result.drive_limits)  # the response's text
+        assert stored.text.encode() == orjson.dumps(result.drive_limits.model_dump())
+    # an integer limit, numpy scalars: no text (the serializer and the walk write them)
+    odd = _result(True, np.random.default_rng(1), 0).drive_limits
+    assert odd is not None and stored_limits(odd).text is None
+    assert stored_limits(odd) == limits_value(odd)
+
+
+def test_responses_written_with_the_stored_limits_text_are_the_same_bytes() -> None:
+    from app.predictions import arrow, render, router
+    from app.predictions.service import PredictionOutcome
+    from app.predictions.storage import RunRecord, limits_fragments
+
+    out, results, rows = _limited_batch(4)
+    fragments = limits_fragments(results, rows)
+    assert len(fragments) == 4
+    assert render.dumps(out, fragments=fragments) == render.dumps(out)
+    metadata = arrow.write_batch(out, fragments=fragments)
+    assert metadata == arrow.write_batch(out)
+    # the route's rendering takes the rows' text (a text marked here to see it used)
+    rows[2]["limits"].text = rows[2]["limits"].text.replace('{"exceeded"', '{ "exceeded"', 1)
+    run = RunRecord(
+        id=out.id, created_at=out.created_at, endpoint="batch", model_version_id=1,
+        model_name="m", model_version="1", model_sha256="0" * 64, model_kind="hpinn",
+        api_key_id=None, latency_ms=3.0, model_ms=1.5, n_windows=4, n_steps=120,
+        material=None, limit_exceeded=None, warnings=None, idempotency_key=None,
+        request_sha256=None,
+    )  # fmt: skip
+    outcome = PredictionOutcome(run=run, model=out.model, results=results, rows=rows, stored=False)
+    body = bytes(router.render_outcome(outcome).body)
+    assert body.count(b'{ "exceeded"') == 1
+    reference = render.dumps(router.to_batch_response(outcome))
+    assert body.replace(b'{ "exceeded"', b'{"exceeded"') == reference
