@@ -113,13 +113,15 @@ def _window_tensors(prepared: PreparedWindow, pred: WindowPrediction) -> dict[st
 
 def encode_windows(
     prepared: Sequence[PreparedWindow], predictions: Sequence[WindowPrediction]
-) -> list[bytes]:
+) -> list[bytes | memoryview]:
     """:func:`encode_window` of every window of a pass, the same bytes. When the windows store
     the same arrays of the same length (a batch of one layout, no intervals), the blobs are
     written together: one ``(windows, blob bytes)`` buffer with the shared header in front of
     each row and one strided copy per stored array (a stacked ``(windows, samples)`` column),
-    then one ``tobytes`` per window — instead of a conversion, a ``tobytes`` and a join per
-    array and window."""
+    each window's blob then a ``memoryview`` of its row of the buffer (bound as a BLOB as
+    bytes are; no copy: ``tobytes`` of each row, a fresh 12-16 KB allocation each, took ~25 ms
+    of a 1024-window batch) — instead of a conversion, a ``tobytes`` and a join per array and
+    window."""
     pairs = list(zip(prepared, predictions, strict=True))
     if len(pairs) < 2 or any(w.intervals for _, w in pairs):
         return [encode_window(p, w) for p, w in pairs]
@@ -150,7 +152,8 @@ def encode_windows(
         size = 8 * int(column.shape[1])
         buffer[:, offset : offset + size].view("<f8")[...] = column
         offset += size
-    return [row.tobytes() for row in buffer]
+    flat = memoryview(buffer.reshape(-1))
+    return [flat[i : i + width] for i in range(0, flat.nbytes, width)]
 
 
 def window_row(
@@ -160,7 +163,7 @@ def window_row(
     pred: WindowPrediction,
     result: WindowResult,
     warnings: Sequence[str] = (),
-    blob: bytes | None = None,
+    blob: bytes | memoryview | None = None,
 ) -> dict[str, Any]:
     """The ``prediction_windows`` row of one predicted window (``warnings``: the window's own
     guard messages; the run's configuration warnings are stored with the run; ``blob``: its

@@ -56,7 +56,7 @@ def test_blobs_written_together_are_the_bytes_of_each_window_alone(layout: str) 
     predictions = [w for _, w in windows]
     together = encode_windows(prepared, predictions)
     assert together == [encode_window(p, w) for p, w in windows]
-    decoded = decode_arrays(together[1])
+    decoded = decode_arrays(bytes(together[1]))  # a row of the buffer: a memoryview
     np.testing.assert_array_equal(decoded["out_crowd_force"], predictions[1].crowd_force)
     assert decoded["out_kinetic_energy"].dtype == np.float64
 
@@ -384,3 +384,43 @@ def test_responses_written_with_the_stored_limits_text_are_the_same_bytes() -> N
     assert body.count(b'{ "exceeded"') == 1
     reference = render.dumps(router.to_batch_response(outcome))
     assert body.replace(b'{ "exceeded"', b'{"exceeded"') == reference
+
+
+def test_a_uniform_batch_is_stored_and_read_back_as_it_was_answered(
+    client: Any, predict_headers: dict[str, str], settings: Any
+) -> None:
+    """The blobs written together (rows of one buffer) and the limits' written text, stored
+    by the group commits and read back by the GET route and from the table, on SQLite and
+    PostgreSQL."""
+    from sqlalchemy import select
+
+    from app.core.db import make_engine
+    from app.predictions.models import PredictionWindow
+    from tests.app.test_predictions import window
+
+    windows = [window(40, seed=s, cycle_id=f"u-{s}") for s in range(4)]
+    resp = client.post("/v1/predictions:batch", json={"windows": windows}, headers=predict_headers)
+    assert resp.status_code == 200, resp.text
+    out = resp.json()
+    assert all(w["drive_limits"] is not None for w in out["windows"])
+    run = client.get(f"/v1/predictions/{out['id']}", headers=predict_headers).json()
+    assert len(run["windows"]) == 4
+    for answered, stored, sent in zip(out["windows"], run["windows"], windows, strict=True):
+        assert stored["drive_limits"] == answered["drive_limits"]
+        assert stored["hoist_force"] == answered["hoist_force"]
+        assert stored["inputs"]["psi"] == sent["psi"]
+    engine = make_engine(settings.database_url)
+    try:
+        with engine.connect() as conn:
+            rows = conn.execute(
+                select(PredictionWindow.arrays, PredictionWindow.limits)
+                .where(PredictionWindow.run_id == out["id"])
+                .order_by(PredictionWindow.position)
+            ).all()
+    finally:
+        engine.dispose()
+    for (blob, limits), answered in zip(rows, out["windows"], strict=True):
+        assert isinstance(blob, bytes)
+        decoded = decode_arrays(blob)
+        assert decoded["out_hoist_force"].tolist() == answered["hoist_force"]
+        assert limits == answered["drive_limits"]
