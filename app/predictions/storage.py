@@ -152,7 +152,7 @@ def encode_windows(
         size = 8 * int(column.shape[1])
         buffer[:, offset : offset + size].view("<f8")[...] = column
         offset += size
-    flat = memoryview(buffer.reshape(-1))
+    flat = memoryview(buffer.reshape(-1).data)
     return [flat[i : i + width] for i in range(0, flat.nbytes, width)]
 
 
