@@ -35,6 +35,7 @@ from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
 from sqlalchemy.pool import QueuePool
 from sqlalchemy.types import TypeDecorator
 
+from app.core.json_text import dumps as json_text
 from app.core.lifespans import LifespanCount
 
 __all__ = [
@@ -324,6 +325,7 @@ def make_engine(
         engine = create_engine(
             url,
             echo=echo,
+            json_serializer=json_text,
             connect_args={"check_same_thread": False, "timeout": 30},
             **({"pool_use_lifo": True} if pooled else {}),
         )
@@ -337,6 +339,7 @@ def make_engine(
         return create_engine(
             url,
             echo=echo,
+            json_serializer=json_text,
             pool_pre_ping=True,
             pool_size=5,
             max_overflow=10,
