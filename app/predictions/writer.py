@@ -30,7 +30,12 @@ transaction is being written, and the database is SQLite (a local file: the comm
 fraction of a millisecond), the run is written by the calling thread — the same transaction,
 verification and failure handling — without the two hand-overs to the writer thread and
 back (and without waking the thread, unless runs were queued meanwhile). Whenever another
-request is on its way, the runs go to the writer thread and are grouped as before.
+request is on its way, the runs go to the writer thread and are grouped as before. The
+caller's write never waits for a lock of another connection (another process of ``hpinn
+serve --workers N``, a job): its transaction runs with a busy timeout of 0, and when the
+database is locked it is rolled back and the run handed to the writer thread, which waits
+for the lock as every group does — a fast-path request's caller is the event loop, which
+must not block for up to the busy timeout.
 
 On SQLite every group, the thread's or a lone caller's, is written on one connection the
 writer holds (checked out once, kept until :meth:`RunWriter.close` or a failed transaction):
@@ -54,6 +59,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import sqlite3
 import threading
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future
@@ -62,7 +68,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from sqlalchemy import Connection, Engine, insert, inspect
+from sqlalchemy.exc import OperationalError
 
+from app.core.db import SQLITE_BUSY_TIMEOUT_MS
 from app.core.dbapi import execute_many
 from app.core.errors import ServiceUnavailable
 from app.core.lifespans import LifespanCount
@@ -106,6 +114,18 @@ class _Pending:
     presumed: Presumed | None = None
     future: Future[None] = field(default_factory=Future)
     waiter: Waiter | None = None
+
+
+class _Locked(Exception):  # noqa: N818
+    """A lone run's transaction found another connection's write lock (nothing written)."""
+
+
+def _is_busy(exc: BaseException) -> bool:
+    """``exc`` is SQLite's "database is locked" (``SQLITE_BUSY`` or one of its extended
+    codes), as raised through SQLAlchemy or by the driver."""
+    orig = exc.orig if isinstance(exc, OperationalError) else exc
+    code = getattr(orig, "sqlite_errorcode", None)
+    return isinstance(orig, sqlite3.OperationalError) and code is not None and code & 0xFF == 5
 
 
 def _pending(
@@ -178,6 +198,7 @@ class RunWriter:
         self._held: Connection | None = None  # SQLite: the connection every group is written on
         self.commits = 0  # transactions committed (tests, benchmarks)
         self.inline_commits = 0  # of which written by the calling thread (store_now)
+        self.locked_handovers = 0  # lone runs handed to the thread: another connection wrote
 
     def open(self) -> None:
         """Enter one run of the application's lifespan (the thread starts on first use)."""
@@ -282,10 +303,13 @@ class RunWriter:
         if not alone:
             return self.submit(run, rows, presumed=presumed, waiter=waiter)
         item = _pending(run, rows, presumed)
+        locked = False
         try:
-            self._write([item])
+            self._write([item], wait=False)
             if item.future.done() and item.future.exception() is None:
                 self.inline_commits += 1
+        except _Locked:  # another connection writes: the thread waits for it, not the caller
+            locked = True
         finally:
             with self._cond:
                 self._busy = False
@@ -293,6 +317,9 @@ class RunWriter:
                     self._cond.notify_all()  # takes them (closing: close() waits for this)
                 # else the thread is not woken: it would find nothing to take (a lone write
                 # that woke it each time paid a context switch and a GIL hand-over)
+        if locked:
+            self.locked_handovers += 1
+            return self.submit(run, rows, presumed=presumed, waiter=waiter)
         return item.future
 
     def _take_locked(self) -> list[_Pending]:
@@ -324,16 +351,22 @@ class RunWriter:
                     self._cond.notify_all()  # a close() waiting for the write (no one else)
                 _wake_group(group)
 
-    def _write(self, group: list[_Pending]) -> None:
+    def _write(self, group: list[_Pending], *, wait: bool = True) -> None:
+        """Store ``group`` in one transaction (its runs' futures done). ``wait=False`` (a lone
+        run written by its caller, SQLite): the transaction does not wait for another
+        connection's write lock; raises :class:`_Locked` (nothing written, the futures
+        untouched) when one holds it."""
         refused: list[tuple[_Pending, Exception]] = []
         try:
             # a Core transaction (no ORM session per group: ~0.1-0.2 ms of a lone run), committed
             # on exit and rolled back on an error
-            with self._begin() as connection:
+            with self._begin(wait=wait) as connection:
                 stored, refused = self._verified(connection, group)
                 if stored:
                     self._insert(connection, stored)
         except Exception as exc:
+            if not wait and _is_busy(exc):
+                raise _Locked from exc
             if len(group) > 1:  # isolate the failing run: the halves apart, recursively
                 half = len(group) // 2
                 self._write(group[:half])
@@ -355,13 +388,15 @@ class RunWriter:
             item.future.set_result(None)
 
     @contextmanager
-    def _begin(self) -> Iterator[Connection]:
+    def _begin(self, *, wait: bool = True) -> Iterator[Connection]:
         """A group's transaction (committed at the end of the block, rolled back on an
         error). SQLite: on the connection this writer holds (checked out of the pool once and
         kept until :meth:`close`, or until a transaction on it fails): its page cache stays
         valid from one group to the next, and no pool check-out and return per group; only
-        one group is written at a time (``_busy``), by the thread or a lone caller. Otherwise
-        a connection of the pool per group (``engine.begin()``)."""
+        one group is written at a time (``_busy``), by the thread or a lone caller;
+        ``wait=False``: with a busy timeout of 0 (a lock held by another connection fails at
+        once: :meth:`_write`). Otherwise a connection of the pool per group
+        (``engine.begin()``)."""
         if not self._inline:
             with self._engine.begin() as pooled:
                 yield pooled
@@ -369,13 +404,21 @@ class RunWriter:
         held = self._held
         if held is None:
             held = self._held = self._engine.connect()
+        raw: Any = held.connection.driver_connection
         try:
-            with held.begin():
-                yield held
-        except BaseException:
-            self._held = None  # a fresh connection for the next group
-            with contextlib.suppress(Exception):
-                held.close()
+            if not wait:  # a PRAGMA outside a transaction: it begins none
+                raw.execute("PRAGMA busy_timeout=0")
+            try:
+                with held.begin():
+                    yield held
+            finally:
+                if not wait:
+                    raw.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
+        except BaseException as exc:
+            if not (not wait and _is_busy(exc)):  # a lock of another connection: kept
+                self._held = None  # a fresh connection for the next group
+                with contextlib.suppress(Exception):
+                    held.close()
             raise
 
     @staticmethod

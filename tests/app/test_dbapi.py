@@ -5,6 +5,8 @@ transaction (a failed group stores nothing); the verification reads the same ans
 from __future__ import annotations
 
 import contextlib
+import sqlite3
+import threading
 import time
 import uuid
 from datetime import UTC, datetime
@@ -302,14 +304,14 @@ def test_a_lone_write_does_not_wake_the_writer_thread(
     queued: list[Any] = []
     write = writer._write
 
-    def write_and_queue(group: Any) -> None:
+    def write_and_queue(group: Any, **options: Any) -> None:
         if not queued:
             queued.append(
                 writer.submit(
                     PredictionRun(**_run(version_id, ids[3], created, name)), [_row(ids[3], 0)]
                 )
             )
-        write(group)
+        write(group, **options)
 
     monkeypatch.setattr(writer, "_write", write_and_queue)
     writer.store_now(
@@ -319,3 +321,58 @@ def test_a_lone_write_does_not_wake_the_writer_thread(
     assert "notify_all" in wakes
     writer.close()
     _remove(engine, ids, name)
+
+
+def test_a_lone_write_never_waits_for_another_connections_write_lock(run_store: RunStore) -> None:
+    """On SQLite, while another connection holds the write lock (another process of ``hpinn
+    serve --workers N``, a job), ``store_now`` returns at once with the run handed to the
+    writer thread — its caller, the event loop, does not wait for the busy timeout — and the
+    thread stores it once the lock is released; the writer keeps its connection, and the next
+    lone run is written by its caller again."""
+    engine, _, version_id, writer = run_store
+    if engine.dialect.name != "sqlite":
+        pytest.skip("a lone request writes its own run on SQLite only")
+    created = datetime(2026, 12, 17, 12, 30, 0, tzinfo=UTC)
+    name = f"dbapi-locked-{uuid.uuid4().hex[:8]}"
+    ids = [str(uuid.uuid4()) for _ in range(3)]
+    writer.store_now(
+        PredictionRun(**_run(version_id, ids[0], created, name)), [_row(ids[0], 0)]
+    ).result()
+    held, inline = writer._held, writer.inline_commits
+    assert held is not None
+    other = sqlite3.connect(str(engine.url.database), isolation_level=None)
+    other.execute("BEGIN IMMEDIATE")  # the write lock, held by another connection
+    returned = threading.Event()
+    handed: list[Any] = []
+
+    def lone() -> None:
+        handed.append(
+            writer.store_now(
+                PredictionRun(**_run(version_id, ids[1], created, name)), [_row(ids[1], 0)]
+            )
+        )
+        returned.set()
+
+    caller = threading.Thread(target=lone, daemon=True)
+    caller.start()
+    try:
+        # a caller that waited for the lock would return after the 30 s busy timeout, failing
+        assert returned.wait(20), "the lone write waited for another connection's lock"
+        assert not handed[0].done()  # the thread has it, waiting for the lock
+        assert writer.locked_handovers == 1 and writer.inline_commits == inline
+    finally:
+        other.execute("COMMIT")
+        other.close()
+    handed[0].result(timeout=60)
+    assert writer._held is held  # a lock is no failure of the connection
+    writer.store_now(
+        PredictionRun(**_run(version_id, ids[2], created, name)), [_row(ids[2], 0)]
+    ).result()
+    assert writer.inline_commits == inline + 1
+    writer.close()
+    with engine.connect() as c:
+        stored = c.execute(
+            text("SELECT count(*) FROM prediction_runs WHERE model_name = :n"), {"n": name}
+        ).scalar()
+    _remove(engine, ids, name)
+    assert stored == 3
