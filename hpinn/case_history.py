@@ -60,6 +60,8 @@ from hpinn.uncertainty import (
     Interval,
     ResidualStats,
     _measured_grid,
+    _padded_forces,
+    _padded_grid,
     _perturbed_passes,
     _spread,
     block_z2,
@@ -284,12 +286,8 @@ def shovel_intervals(
     ]  # fmt: skip
     if names and data is not None and forces is not None:
         sub = batch.select(rows)
-        nominal = {n: _grid([getattr(predictions[i], n) for i in rows], t) for n in names}
-        nominal_forces = np.stack(
-            [_grid([getattr(predictions[i], c) for i in rows], t) for c in ("hoist_force",
-                                                                             "crowd_force")],
-            axis=-1,
-        )  # fmt: skip
+        nominal = {n: _padded_grid([getattr(predictions[i], n) for i in rows], t) for n in names}
+        nominal_forces = _padded_forces([predictions[i] for i in rows], t)
         passes = _perturbed_passes(model, sub, data.perturbations, material)
         sigma = _spread(nominal, passes)
         mask = sub.mask.cpu().numpy()
@@ -324,11 +322,3 @@ def shovel_intervals(
         for i, found in zip(rest, own, strict=True):
             out[i] = {**found, **typed.get(i, {})}
     return ShovelIntervals(out, types)
-
-
-def _grid(values: Sequence[FloatArray], t: int) -> FloatArray:
-    """Rows of different lengths in a ``(B, t)`` zero-padded grid."""
-    out = np.zeros((len(values), t))
-    for i, v in enumerate(values):
-        out[i, : v.shape[0]] = v
-    return out

@@ -1659,21 +1659,14 @@ def window_intervals(
     nominal: dict[str, FloatArray] = {}
     for name in LATENTS:
         values = [getattr(p, name) for p in predictions]
-        if any(v is None for v in values):
-            continue
-        grid = np.zeros((b, t))
-        for i, v in enumerate(values):
-            grid[i, : v.shape[0]] = v
-        nominal[name] = grid
+        if all(v is not None for v in values):
+            nominal[name] = _padded_grid(values, t)
     if not nominal:
         return [{} for _ in predictions]
     forces = None
     if measured is not None and calibration.uses_residual:
         forces = _measured_grid(measured, predictions, b, t)
-    nominal_forces = np.zeros((b, t, 2))
-    for i, p in enumerate(predictions):
-        nominal_forces[i, : p.steps, 0] = p.hoist_force
-        nominal_forces[i, : p.steps, 1] = p.crowd_force
+    nominal_forces = _padded_forces(predictions, t)
     found = _sensitivities(model, batch, calibration.perturbations, material, forces,
                            nominal, nominal_forces)  # fmt: skip
     ivs = batch_intervals(nominal, found.sigma, batch, calibration, level, found.rho)
@@ -1725,6 +1718,23 @@ def file_intervals(
             }
         )
     return out
+
+
+def _padded_grid(values: Sequence[FloatArray], t: int) -> FloatArray:
+    """Rows of different lengths in a ``(len(values), t)`` zero-padded grid."""
+    out = np.zeros((len(values), t))
+    for i, v in enumerate(values):
+        out[i, : v.shape[0]] = v
+    return out
+
+
+def _padded_forces(predictions: Sequence[Any], t: int) -> FloatArray:
+    """The predicted (hoist, crowd) forces of ``predictions``, ``(B, t, 2)``, zero-padded."""
+    return np.stack(
+        [_padded_grid([getattr(p, c) for p in predictions], t) for c in ("hoist_force",
+                                                                          "crowd_force")],
+        axis=-1,
+    )  # fmt: skip
 
 
 def _measured_grid(
