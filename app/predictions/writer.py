@@ -415,7 +415,7 @@ class RunWriter:
                 if not wait:
                     raw.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
         except BaseException as exc:
-            if not (not wait and _is_busy(exc)):  # a lock of another connection: kept
+            if wait or not _is_busy(exc):  # (a lock of another connection: the connection kept)
                 self._held = None  # a fresh connection for the next group
                 with contextlib.suppress(Exception):
                     held.close()
