@@ -170,14 +170,9 @@ def test_history_memory_is_bounded_and_keeps_the_last_blocks() -> None:
         history.add(*_random_stats(rng, 1, k + 1))
 
 
-def test_predictor_with_histories_types_a_shovel_after_one_block(tmp_path: Path) -> None:
-    """`Predictor.predict(..., histories=...)`: two shovels' windows interleaved in one call
-    and across calls; each shovel's windows are typed from its own block on (blocks of 2
-    here), and until then get the per-window intervals (as without histories)."""
-    from dataclasses import replace
-
-    ckpt = tmp_path / "ck"
-    shutil.copytree(default_checkpoint_path(), ckpt)
+def typed_calibration() -> Calibration:
+    """A hand-made calibration with case types, blocks of 2 windows: per window q̂ = 3, the
+    quiet type q̂ = 0.5 (the gates are high: every shovel is quiet), the biased one 5."""
     floors = {k: 1.0 for k in LATENTS}
     fallback = Calibration(level=0.9, floors=floors, quantiles={k: {"0.9": 3.0} for k in LATENTS})
     biased = Calibration(level=0.9, floors=floors, quantiles={k: {"0.9": 5.0} for k in LATENTS},
@@ -185,7 +180,18 @@ def test_predictor_with_histories_types_a_shovel_after_one_block(tmp_path: Path)
     dataset = Calibration(level=0.9, floors=floors, quantiles={k: {"0.9": 0.5} for k in LATENTS},
                           unmeasured=fallback, block_windows=2, biased=biased,
                           gates={k: 1e9 for k in LATENTS})  # fmt: skip
-    cal = replace(fallback, unmeasured=fallback, dataset=dataset)
+    return Calibration(level=0.9, floors=floors, quantiles={k: {"0.9": 3.0} for k in LATENTS},
+                       unmeasured=fallback, dataset=dataset)  # fmt: skip
+
+
+def test_predictor_with_histories_types_a_shovel_after_one_block(tmp_path: Path) -> None:
+    """`Predictor.predict(..., histories=...)`: two shovels' windows interleaved in one call
+    and across calls; each shovel's windows are typed from its own block on (blocks of 2
+    here), and until then get the per-window intervals (as without histories)."""
+
+    ckpt = tmp_path / "ck"
+    shutil.copytree(default_checkpoint_path(), ckpt)
+    cal = typed_calibration()
     set_uncertainty(ckpt, cal.to_dict())
     pred = Predictor.from_checkpoint(ckpt)
     s = np.linspace(0.0, 1.0, 50)

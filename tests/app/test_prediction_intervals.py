@@ -14,6 +14,7 @@ from app.core.settings import Settings
 from hpinn.checkpoint import set_uncertainty
 from hpinn.uncertainty import DEFAULT_PERTURBATIONS, LATENTS, Calibration
 from tests.app.test_predictions import window
+from tests.test_case_history import typed_calibration
 
 KEY = "hpinn_0123abcd_" + "i" * 32
 HEADERS = {"X-API-Key": KEY}
@@ -168,27 +169,13 @@ def test_arrow_batches_carry_the_intervals_json_batches_carry(calibrated: TestCl
 # --- single windows with their shovel's history (app.predictions.shovel_cases) -------------
 
 
-def _typed_calibration() -> Calibration:
-    """A hand-made calibration with case types, blocks of 2 windows: per window q̂ = 3, the
-    quiet type q̂ = 0.5 (the gates are high: every shovel is quiet), the biased one 5."""
-    floors = {k: 1.0 for k in LATENTS}
-    fallback = Calibration(level=0.9, floors=floors, quantiles={k: {"0.9": 3.0} for k in LATENTS})
-    biased = Calibration(level=0.9, floors=floors, quantiles={k: {"0.9": 5.0} for k in LATENTS},
-                         block_windows=2)  # fmt: skip
-    dataset = Calibration(level=0.9, floors=floors, quantiles={k: {"0.9": 0.5} for k in LATENTS},
-                          unmeasured=fallback, block_windows=2, biased=biased,
-                          gates={k: 1e9 for k in LATENTS})  # fmt: skip
-    return Calibration(level=0.9, floors=floors, quantiles={k: {"0.9": 3.0} for k in LATENTS},
-                       unmeasured=fallback, dataset=dataset)  # fmt: skip
-
-
 @pytest.fixture
 def calibrated_typed(
     make_client: Any, make_checkpoint: Any, tmp_path: Path
 ) -> tuple[TestClient, Path]:
     """A service whose default model's calibration has case types (hand-made)."""
     ckpt = make_checkpoint(tmp_path / "ck", name="test-hpinn-typed")
-    set_uncertainty(ckpt, _typed_calibration().to_dict())
+    set_uncertainty(ckpt, typed_calibration().to_dict())
     settings = Settings(data_dir=tmp_path / "data", default_checkpoint=ckpt,
                         job_executor="worker", bootstrap_admin_key=SecretStr(KEY),
                         _env_file=None)  # type: ignore[call-arg]  # fmt: skip
@@ -262,7 +249,7 @@ def test_shovel_histories_are_bounded_and_least_recently_used_go_first() -> None
     empty when its shovel comes back); a calibration without case types keeps none."""
     from app.predictions.shovel_cases import ShovelCases
 
-    cal = _typed_calibration()
+    cal = typed_calibration()
     cases = ShovelCases(max_histories=2)
     h1, h2 = cases.get("v1", "s1", cal), cases.get("v1", "s2", cal)
     assert cases.get("v1", "s1", cal) is h1  # s1 used again: s2 is now the oldest
